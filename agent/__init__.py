@@ -1,0 +1,1 @@
+"""Thin process package: `python -m agent`; the logic lives in swarm_runtime."""

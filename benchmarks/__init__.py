@@ -1,0 +1,1 @@
+"""Speed and memory benchmarks; each writes its results as JSON under benchmarks/results/."""

@@ -1,0 +1,1 @@
+"""Deployment assets: router and host configs, launch scripts."""

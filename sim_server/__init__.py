@@ -1,0 +1,1 @@
+"""Thin process package: `python -m sim_server`; the logic lives in swarm_runtime."""

@@ -1,0 +1,55 @@
+"""Base class and YAML loading shared by every typed configuration.
+
+Every config and message in the project is a frozen pydantic v2 model that
+rejects unknown fields, so a typo in a YAML file is an error rather than a
+silently ignored setting.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Self, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+ConfigT = TypeVar("ConfigT", bound="FrozenModel")
+
+
+class FrozenModel(BaseModel):
+    """Immutable, strict pydantic model: unknown fields are rejected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    def replace(self, **changes: Any) -> Self:
+        """A validated copy with some fields changed (``model_copy`` would skip validation)."""
+        return self.model_validate({**self.model_dump(), **changes})
+
+
+class ConfigError(ValueError):
+    """A configuration file could not be read or did not validate."""
+
+
+def load_yaml_config(path: str | Path, model: type[ConfigT]) -> ConfigT:
+    """Read ``path`` as YAML and validate it as ``model``, with a readable error."""
+    path = Path(path)
+    try:
+        raw: Any = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {path}: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path} is not valid YAML: {exc}") from exc
+    if raw is None:
+        raw = {}
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}" for err in exc.errors()
+        )
+        raise ConfigError(f"{path}: {problems}") from exc
+
+
+def dump_yaml_config(config: BaseModel) -> str:
+    """Serialize a config back to YAML (the inverse of :func:`load_yaml_config`)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

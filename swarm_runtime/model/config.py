@@ -1,0 +1,78 @@
+"""Architecture of a GGNN controller: encoder MLP, GGNN stack, output filter, readout MLP.
+
+The architecture travels inside every exported weights file (safetensors
+metadata), so one file is a complete model.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from pydantic import Field, model_validator
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.model.support import SupportKind
+
+
+class FilterForm(StrEnum):
+    """How the k-hop terms S^k x of a graph filter are formed."""
+
+    INSTANTANEOUS = "instantaneous"
+    """S(t)^k x(t): K exchanges within one step (the paper's eq. 2)."""
+    DELAYED = "delayed"
+    """Unit-delayed (Sect. V): z⁽ᵏ⁾(t) = S(t) z⁽ᵏ⁻¹⁾(t−1), one exchange per step."""
+
+
+class ModelConfig(FrozenModel):
+    """Architecture of a GGNN controller (encoder → GGNN layers → output filter → readout)."""
+
+    input_features: int = Field(ge=1, description="Per-agent input feature size (flocking: 10).")
+    output_features: int = Field(ge=1, description="Per-agent control size (flocking: 2).")
+    max_output: float = Field(gt=0, description="Readout saturation |y_i| ≤ max_output per component.")
+    encoder_hidden: list[int] = Field(
+        description="Hidden widths of the input MLP; its last layer is tanh so ‖u‖∞ ≤ 1 (Assumption 1)."
+    )
+    encoder_output: int = Field(
+        ge=1, description="Width G of the encoded input u fed to the first GGNN layer."
+    )
+    ggnn_features: list[int] = Field(min_length=1, description="Hidden state width F of each GGNN layer.")
+    taps: int = Field(ge=0, description="Filter length K: taps k = 0..K of every graph filter.")
+    support: SupportKind = Field(description="Graph shift operator used by every filter.")
+    output_filter_features: int = Field(ge=1, description="Width of the output graph filter Y_S(x^M) + b_y.")
+    readout_hidden: list[int] = Field(description="Hidden widths of the readout MLP after the output filter.")
+    certificate_max_degree: int | None = Field(
+        default=None,
+        ge=1,
+        description=(
+            "Largest node degree the certificate assumes (Remark 2); required by the supports "
+            "whose norm depends on degree, ignored by random_walk_laplacian."
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _max_degree_when_needed(self) -> ModelConfig:
+        if self.support.needs_max_degree and self.certificate_max_degree is None:
+            raise ValueError(
+                f"support {self.support.value!r} needs certificate_max_degree: its ‖S‖∞ grows with degree"
+            )
+        return self
+
+    def layer_input_features(self, layer: int) -> int:
+        """Width of the input u^i of GGNN layer ``layer`` (0-based)."""
+        return self.encoder_output if layer == 0 else self.ggnn_features[layer - 1]
+
+
+def flocking_default_architecture() -> ModelConfig:
+    """The paper's flocking controller: 2×128 encoder, one GGNN layer F=50, K=2, 2×128 readout."""
+    return ModelConfig(
+        input_features=10,
+        output_features=2,
+        max_output=5.0,
+        encoder_hidden=[128],
+        encoder_output=128,
+        ggnn_features=[50],
+        taps=2,
+        support=SupportKind.RANDOM_WALK_LAPLACIAN,
+        output_filter_features=50,
+        readout_hidden=[128, 128],
+    )

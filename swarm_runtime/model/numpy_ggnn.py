@@ -1,0 +1,204 @@
+"""The GGNN in NumPy, as one agent computes it: no torch, no global view.
+
+``AgentGGNN`` holds one agent's state. Its building blocks (``encode``,
+``layer_update``, ``readout``) take the filter *taps* (S^k z)_i already formed;
+two drivers form those taps:
+
+- ``DelayedAgent``: the unit-delayed filter of the paper's Sect. V, one exchange
+  per step. This is what agent processes run. Each step the agent first
+  publishes :meth:`DelayedAgent.outgoing` (its taps 0..K−1 of every filter input
+  from the previous step, plus its current degree), then calls
+  :meth:`DelayedAgent.step` with the messages of the neighbours it heard.
+- ``InstantaneousSwarm``: K synchronous exchange rounds inside a step, for
+  every agent held in memory, each still computing only from neighbours' values
+  with :func:`~swarm_runtime.model.support.local_shift`. Used to check the torch
+  model's instantaneous form against purely local computation.
+
+Filter inputs ("signals") are, per GGNN layer i, the state x^i and the input
+u^i, then the input of the output filter, x^M after its update: 2M + 1 signals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarm_runtime.model.config import ModelConfig
+from swarm_runtime.model.support import SupportKind, local_shift
+from swarm_runtime.model.weights import ModelWeights
+
+Array = NDArray[np.float64]
+
+
+def _sigmoid(z: Array) -> Array:
+    return 0.5 * (1.0 + np.tanh(0.5 * z))
+
+
+def signal_widths(config: ModelConfig) -> list[int]:
+    """Width of every filter input, in the order x^0, u^0, x^1, u^1, …, y-input."""
+    widths: list[int] = []
+    for i, features in enumerate(config.ggnn_features):
+        widths += [features, config.layer_input_features(i)]
+    widths.append(config.ggnn_features[-1])
+    return widths
+
+
+class AgentGGNN:
+    """The per-agent maps of a GGNN controller, given already-formed filter taps."""
+
+    def __init__(self, weights: ModelWeights) -> None:
+        self.config = weights.config
+        t = weights.tensors
+        self._encoder = self._mlp(t, "encoder", len(self.config.encoder_hidden) + 1)
+        self._readout = self._mlp(t, "readout", len(self.config.readout_hidden) + 1)
+        self._layers = [weights.layer(i) for i in range(len(self.config.ggnn_features))]
+        # Stacking the three filters that share an input into one matrix turns three
+        # contractions into one, which matters for agents that run at 100 Hz.
+        self._state_filters = [
+            np.concatenate([w["A"], w["A_hat"], w["A_tilde"]], axis=-1) for w in self._layers
+        ]
+        self._input_filters = [
+            np.concatenate([w["B"], w["B_hat"], w["B_tilde"]], axis=-1) for w in self._layers
+        ]
+        self._output_filter = t["output.Y"]
+        self._output_bias = t["output.b_y"]
+
+    @staticmethod
+    def _mlp(t: Mapping[str, Array], prefix: str, depth: int) -> list[tuple[Array, Array]]:
+        return [(t[f"{prefix}.{j}.weight"], t[f"{prefix}.{j}.bias"]) for j in range(depth)]
+
+    def encode(self, features: Array) -> Array:
+        """Input MLP: ReLU hidden layers, tanh output so that ‖u‖∞ ≤ 1."""
+        h = np.asarray(features, dtype=np.float64)
+        for j, (w, b) in enumerate(self._encoder):
+            h = h @ w + b
+            h = np.tanh(h) if j == len(self._encoder) - 1 else np.maximum(h, 0.0)
+        return h
+
+    def layer_update(self, layer: int, state_taps: Array, input_taps: Array) -> Array:
+        """x⁺ of one layer from taps (K+1, F) of its state and (K+1, G) of its input."""
+        w = self._layers[layer]
+        f = w["b"].shape[0]
+        from_state = np.einsum("kg,kgf->f", state_taps, self._state_filters[layer])
+        from_input = np.einsum("kg,kgf->f", input_taps, self._input_filters[layer])
+        q_tilde = _sigmoid(from_state[2 * f :] + from_input[2 * f :] + w["b_tilde"])
+        q_hat = _sigmoid(from_state[f : 2 * f] + from_input[f : 2 * f] + w["b_hat"])
+        return np.tanh(q_hat * from_state[:f] + q_tilde * from_input[:f] + w["b"])
+
+    def readout(self, output_taps: Array) -> Array:
+        """Output filter Y_S(x^M) + b_y, then the readout MLP saturated to max_output."""
+        h = np.einsum("kg,kgf->f", output_taps, self._output_filter) + self._output_bias
+        for j, (w, b) in enumerate(self._readout):
+            h = h @ w + b
+            if j < len(self._readout) - 1:
+                h = np.maximum(h, 0.0)
+        return self.config.max_output * np.tanh(h)
+
+
+@dataclass(frozen=True)
+class NeighbourAggregates:
+    """What one neighbour sent for this step: its taps 0..K−1 of every signal and its degree."""
+
+    taps: Sequence[Array]
+    """One array (K, width) per signal, in :func:`signal_widths` order."""
+    degree: int
+
+
+class DelayedAgent:
+    """One agent running the unit-delayed GGNN; holds its own state and delay lines."""
+
+    def __init__(self, weights: ModelWeights) -> None:
+        self.model = AgentGGNN(weights)
+        self.config = weights.config
+        self.support = SupportKind(self.config.support)
+        self.widths = signal_widths(self.config)
+        self.reset()
+
+    def reset(self) -> None:
+        """Zero the GGNN states and the delay lines (the network's initial condition)."""
+        k = self.config.taps
+        self.states = [np.zeros(f) for f in self.config.ggnn_features]
+        self._previous_taps = [np.zeros((k, width)) for width in self.widths]
+
+    def outgoing(self, degree: int) -> NeighbourAggregates:
+        """The message to publish at the start of a step: last step's taps 0..K−1, current degree."""
+        return NeighbourAggregates(taps=[t.copy() for t in self._previous_taps], degree=degree)
+
+    def _taps(self, signal: int, value: Array, neighbours: Sequence[NeighbourAggregates]) -> Array:
+        k = self.config.taps
+        taps = np.empty((k + 1, value.shape[0]))
+        taps[0] = value
+        degrees = np.array([n.degree for n in neighbours], dtype=np.float64)
+        for hop in range(1, k + 1):
+            nbr = np.array([n.taps[signal][hop - 1] for n in neighbours]).reshape(
+                len(neighbours), value.shape[0]
+            )
+            taps[hop] = local_shift(
+                self.support, self._previous_taps[signal][hop - 1], nbr, neighbour_degrees=degrees
+            )
+        return taps
+
+    def step(self, features: Array, neighbours: Sequence[NeighbourAggregates]) -> Array:
+        """Advance one step from local features and the neighbours heard; return the action.
+
+        A neighbour whose message did not arrive is simply absent from
+        ``neighbours``: the agent's degree counts only neighbours heard from, so a
+        normalized support stays normalized and the certificate keeps holding.
+        """
+        u = self.model.encode(features)
+        new_taps: list[Array] = []
+        for layer in range(len(self.states)):
+            x_taps = self._taps(2 * layer, self.states[layer], neighbours)
+            u_taps = self._taps(2 * layer + 1, u, neighbours)
+            new_taps += [x_taps, u_taps]
+            self.states[layer] = self.model.layer_update(layer, x_taps, u_taps)
+            u = self.states[layer]
+        y_taps = self._taps(len(self.widths) - 1, u, neighbours)
+        new_taps.append(y_taps)
+        k = self.config.taps
+        self._previous_taps = [t[:k].copy() for t in new_taps]
+        return self.model.readout(y_taps)
+
+
+class InstantaneousSwarm:
+    """Every agent of one team in memory, forming S(t)^k taps with K exchange rounds per filter."""
+
+    def __init__(self, weights: ModelWeights, num_agents: int) -> None:
+        self.model = AgentGGNN(weights)
+        self.config = weights.config
+        self.support = SupportKind(self.config.support)
+        self.num_agents = num_agents
+        self.states = [np.zeros((num_agents, f)) for f in self.config.ggnn_features]
+
+    def _taps(self, values: Array, adjacency: Array) -> Array:
+        """(K+1, N, F) taps; round k: each agent shifts what its neighbours held after round k−1."""
+        neighbours = [np.flatnonzero(adjacency[i]) for i in range(self.num_agents)]
+        degrees = np.array([len(n) for n in neighbours], dtype=np.float64)
+        taps = [values]
+        for _ in range(self.config.taps):
+            previous = taps[-1]
+            taps.append(
+                np.stack(
+                    [
+                        local_shift(self.support, previous[i], previous[nbr], neighbour_degrees=degrees[nbr])
+                        for i, nbr in enumerate(neighbours)
+                    ]
+                )
+            )
+        return np.stack(taps)
+
+    def step(self, features: Array, adjacency: Array) -> Array:
+        """Advance every agent one step; ``features`` (N, G0), ``adjacency`` (N, N) → actions (N, out)."""
+        u = np.stack([self.model.encode(w) for w in features])
+        for layer in range(len(self.states)):
+            x_taps = self._taps(self.states[layer], adjacency)
+            u_taps = self._taps(u, adjacency)
+            self.states[layer] = np.stack(
+                [self.model.layer_update(layer, x_taps[:, i], u_taps[:, i]) for i in range(self.num_agents)]
+            )
+            u = self.states[layer]
+        y_taps = self._taps(u, adjacency)
+        return np.stack([self.model.readout(y_taps[:, i]) for i in range(self.num_agents)])

@@ -1,0 +1,188 @@
+"""The GGNN in torch, batched over (trajectories × agents), for training and rollouts.
+
+The recurrence is stepped once per time step with the state carried forward,
+so a rollout or a training sequence costs O(T); nothing is recomputed from the
+start of the history. Parameters use the same names, shapes and row-vector
+convention as the safetensors file (docs/model-format.md), so export is a copy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from swarm_runtime.model.config import FilterForm, ModelConfig
+from swarm_runtime.model.weights import GATE_BIASES, GATE_FILTERS, ModelWeights, expected_shapes
+
+
+@dataclass
+class RecurrentState:
+    """Everything the network carries from one step to the next, for a batch (B, N)."""
+
+    states: list[Tensor]
+    """x^i of every layer, (B, N, F_i)."""
+    previous_taps: list[Tensor]
+    """Unit-delayed form only: taps 0..K−1 of every signal at the previous step, (K, B, N, width)."""
+
+
+def _mlp_forward(h: Tensor, layers: nn.ParameterList, final: str) -> Tensor:
+    n = len(layers) // 2
+    for j in range(n):
+        h = h @ layers[2 * j] + layers[2 * j + 1]
+        if j < n - 1:
+            h = torch.relu(h)
+        elif final == "tanh":
+            h = torch.tanh(h)
+    return h
+
+
+class GGNNPolicy(nn.Module):
+    """Encoder MLP → M GGNN layers → output graph filter → readout MLP (saturated)."""
+
+    def __init__(self, config: ModelConfig, seed: int = 0) -> None:
+        super().__init__()
+        self.config = config
+        shapes = expected_shapes(config)
+        generator = torch.Generator().manual_seed(seed)
+
+        def init(shape: tuple[int, ...]) -> nn.Parameter:
+            fan_in = shape[-2] * shape[0] if len(shape) == 3 else shape[0]
+            bound = 1.0 / float(np.sqrt(fan_in))
+            return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
+
+        self.params = nn.ParameterDict(
+            {name.replace(".", "__"): init(shape) for name, shape in shapes.items()}
+        )
+        n_enc = len(config.encoder_hidden) + 1
+        n_read = len(config.readout_hidden) + 1
+        self._encoder = nn.ParameterList(
+            [self.param(f"encoder.{j}.{p}") for j in range(n_enc) for p in ("weight", "bias")]
+        )
+        self._readout = nn.ParameterList(
+            [self.param(f"readout.{j}.{p}") for j in range(n_read) for p in ("weight", "bias")]
+        )
+
+    def param(self, name: str) -> nn.Parameter:
+        """The parameter with the file's tensor name, e.g. ``ggnn.0.A_hat``."""
+        return self.params[name.replace(".", "__")]
+
+    def layer_params(self, layer: int) -> dict[str, Tensor]:
+        """The nine tensors of GGNN layer ``layer`` keyed by short name (A, b_hat, …)."""
+        return {name: self.param(f"ggnn.{layer}.{name}") for name in (*GATE_FILTERS, *GATE_BIASES)}
+
+    # ----------------------------------------------------------------- weights I/O
+    def to_weights(self, extra_metadata: dict[str, object] | None = None) -> ModelWeights:
+        """Copy the parameters into a :class:`ModelWeights` (float64 NumPy)."""
+        tensors = {
+            name: self.param(name).detach().to(torch.float64).cpu().numpy().copy()
+            for name in expected_shapes(self.config)
+        }
+        return ModelWeights(config=self.config, tensors=tensors, extra_metadata=dict(extra_metadata or {}))
+
+    @classmethod
+    def from_weights(cls, weights: ModelWeights, dtype: torch.dtype = torch.float32) -> GGNNPolicy:
+        """A policy holding exactly the given weights."""
+        policy = cls(weights.config).to(dtype)
+        with torch.no_grad():
+            for name, value in weights.tensors.items():
+                policy.param(name).copy_(torch.from_numpy(value))
+        return policy
+
+    # ----------------------------------------------------------------- recurrence
+    def initial_state(self, batch: int, agents: int, form: FilterForm | str) -> RecurrentState:
+        """Zero states (and zero delay lines for the unit-delayed form)."""
+        dtype = self.param("output.b_y").dtype
+        cfg = self.config
+        states = [torch.zeros(batch, agents, f, dtype=dtype) for f in cfg.ggnn_features]
+        previous: list[Tensor] = []
+        if FilterForm(form) is FilterForm.DELAYED:
+            widths: list[int] = []
+            for i, f in enumerate(cfg.ggnn_features):
+                widths += [f, cfg.layer_input_features(i)]
+            widths.append(cfg.ggnn_features[-1])
+            previous = [torch.zeros(cfg.taps, batch, agents, w, dtype=dtype) for w in widths]
+        return RecurrentState(states=states, previous_taps=previous)
+
+    def encode(self, features: Tensor) -> Tensor:
+        """Input MLP over any leading dims; tanh output so ‖u‖∞ ≤ 1 (Assumption 1)."""
+        return _mlp_forward(features, self._encoder, final="tanh")
+
+    def readout(self, filtered: Tensor) -> Tensor:
+        """Readout MLP over any leading dims, saturated to ±max_output."""
+        return self.config.max_output * torch.tanh(_mlp_forward(filtered, self._readout, final="linear"))
+
+    def _instant_taps(self, support: Tensor, value: Tensor) -> Tensor:
+        taps = [value]
+        for _ in range(self.config.taps):
+            taps.append(support @ taps[-1])
+        return torch.stack(taps)
+
+    @staticmethod
+    def _delayed_taps(support: Tensor, value: Tensor, previous: Tensor) -> Tensor:
+        if previous.shape[0] == 0:
+            return value.unsqueeze(0)
+        shifted = support.unsqueeze(0) @ previous
+        return torch.cat([value.unsqueeze(0), shifted], dim=0)
+
+    def core_step(
+        self, state: RecurrentState, encoded: Tensor, support: Tensor, form: FilterForm | str
+    ) -> tuple[Tensor, RecurrentState]:
+        """One step of the GGNN stack and output filter: (B, N, G) encoded input, (B, N, N) support.
+
+        Returns the output-filter result Y_S(x^M⁺) + b_y, shape (B, N, F_y), and the next state.
+        """
+        delayed = FilterForm(form) is FilterForm.DELAYED
+        k = self.config.taps
+        new_states: list[Tensor] = []
+        new_previous: list[Tensor] = []
+        u = encoded
+        for layer, x in enumerate(state.states):
+            w = self.layer_params(layer)
+            if delayed:
+                x_taps = self._delayed_taps(support, x, state.previous_taps[2 * layer])
+                u_taps = self._delayed_taps(support, u, state.previous_taps[2 * layer + 1])
+                new_previous += [x_taps[:k], u_taps[:k]]
+            else:
+                x_taps = self._instant_taps(support, x)
+                u_taps = self._instant_taps(support, u)
+            a_all = torch.cat([w["A"], w["A_hat"], w["A_tilde"]], dim=-1)
+            b_all = torch.cat([w["B"], w["B_hat"], w["B_tilde"]], dim=-1)
+            from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
+            from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
+            f = x.shape[-1]
+            q_hat = torch.sigmoid(from_state[..., f : 2 * f] + from_input[..., f : 2 * f] + w["b_hat"])
+            q_tilde = torch.sigmoid(from_state[..., 2 * f :] + from_input[..., 2 * f :] + w["b_tilde"])
+            x_new = torch.tanh(q_hat * from_state[..., :f] + q_tilde * from_input[..., :f] + w["b"])
+            new_states.append(x_new)
+            u = x_new
+        if delayed:
+            y_taps = self._delayed_taps(support, u, state.previous_taps[-1])
+            new_previous.append(y_taps[:k])
+        else:
+            y_taps = self._instant_taps(support, u)
+        filtered = torch.einsum("kbng,kgf->bnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
+        return filtered, RecurrentState(states=new_states, previous_taps=new_previous)
+
+    def step(
+        self, state: RecurrentState, features: Tensor, support: Tensor, form: FilterForm | str
+    ) -> tuple[Tensor, RecurrentState]:
+        """Closed-loop step: features (B, N, G0), support (B, N, N) → actions (B, N, out)."""
+        filtered, state = self.core_step(state, self.encode(features), support, form)
+        return self.readout(filtered), state
+
+    def forward(self, features: Tensor, supports: Tensor, form: FilterForm | str) -> Tensor:
+        """Actions for whole sequences: features (B, T, N, G0), supports (B, T, N, N) → (B, T, N, out).
+
+        Encoder and readout run once over all steps; only the recurrence loops over T.
+        """
+        batch, steps, agents, _ = features.shape
+        encoded = self.encode(features)
+        state = self.initial_state(batch, agents, form)
+        outputs = []
+        for t in range(steps):
+            filtered, state = self.core_step(state, encoded[:, t], supports[:, t], form)
+            outputs.append(filtered)
+        return self.readout(torch.stack(outputs, dim=1))

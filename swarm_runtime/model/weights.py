@@ -1,0 +1,135 @@
+"""GGNN weights on disk: one safetensors file holding tensors and the architecture.
+
+Tensor names and shapes are documented in docs/model-format.md. Everything uses
+the row-vector convention: a per-node signal is a row, a linear map is stored
+(in × out), and a graph-filter tap H_k maps y_i = Σ_k (S^k x)_i H_k.
+This module needs NumPy and safetensors only, never torch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import save_file
+
+from swarm_runtime.model.config import ModelConfig
+
+FORMAT_NAME = "swarm-runtime-ggnn"
+FORMAT_VERSION = 1
+
+GATE_FILTERS = ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")
+GATE_BIASES = ("b", "b_hat", "b_tilde")
+
+
+class ModelFileError(ValueError):
+    """A file is not a readable swarm_runtime GGNN model."""
+
+
+def expected_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
+    """Name → shape of every tensor a model with this architecture must hold."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    widths = [config.input_features, *config.encoder_hidden, config.encoder_output]
+    for j, (fan_in, fan_out) in enumerate(pairwise(widths)):
+        shapes[f"encoder.{j}.weight"] = (fan_in, fan_out)
+        shapes[f"encoder.{j}.bias"] = (fan_out,)
+    k1 = config.taps + 1
+    for i, features in enumerate(config.ggnn_features):
+        g = config.layer_input_features(i)
+        for name in GATE_FILTERS:
+            fan_in = features if name.startswith("A") else g
+            shapes[f"ggnn.{i}.{name}"] = (k1, fan_in, features)
+        for name in GATE_BIASES:
+            shapes[f"ggnn.{i}.{name}"] = (features,)
+    shapes["output.Y"] = (k1, config.ggnn_features[-1], config.output_filter_features)
+    shapes["output.b_y"] = (config.output_filter_features,)
+    widths = [config.output_filter_features, *config.readout_hidden, config.output_features]
+    for j, (fan_in, fan_out) in enumerate(pairwise(widths)):
+        shapes[f"readout.{j}.weight"] = (fan_in, fan_out)
+        shapes[f"readout.{j}.bias"] = (fan_out,)
+    return shapes
+
+
+@dataclass(frozen=True)
+class ModelWeights:
+    """A complete model: architecture plus named float64 NumPy tensors."""
+
+    config: ModelConfig
+    tensors: dict[str, NDArray[np.float64]]
+    extra_metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        shapes = expected_shapes(self.config)
+        missing = sorted(set(shapes) - set(self.tensors))
+        unexpected = sorted(set(self.tensors) - set(shapes))
+        if missing or unexpected:
+            raise ModelFileError(
+                f"tensor names do not match the architecture: missing {missing}, unexpected {unexpected}"
+            )
+        for name, shape in shapes.items():
+            if tuple(self.tensors[name].shape) != shape:
+                raise ModelFileError(f"tensor {name} has shape {self.tensors[name].shape}, expected {shape}")
+            if not np.all(np.isfinite(self.tensors[name])):
+                raise ModelFileError(f"tensor {name} holds NaN or inf")
+
+    def layer(self, i: int) -> dict[str, NDArray[np.float64]]:
+        """The nine tensors of GGNN layer ``i`` keyed by their short names (A, b_hat, …)."""
+        return {name: self.tensors[f"ggnn.{i}.{name}"] for name in (*GATE_FILTERS, *GATE_BIASES)}
+
+    def save(self, path: str | Path) -> None:
+        """Write one safetensors file; the architecture goes into its metadata as JSON."""
+        metadata = {
+            "format": FORMAT_NAME,
+            "format_version": str(FORMAT_VERSION),
+            "architecture": self.config.model_dump_json(),
+        }
+        for key, value in self.extra_metadata.items():
+            metadata[key] = json.dumps(value)
+        arrays = {name: np.ascontiguousarray(t, dtype=np.float32) for name, t in self.tensors.items()}
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        save_file(arrays, str(path), metadata=metadata)
+
+
+def load_weights(path: str | Path) -> ModelWeights:
+    """Read a model file, checking format, architecture and every tensor's shape."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: no such file")
+    try:
+        with safe_open(str(path), framework="np") as handle:
+            metadata = handle.metadata() or {}
+            tensors = {name: handle.get_tensor(name).astype(np.float64) for name in handle.keys()}  # noqa: SIM118 - safe_open has no __iter__
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ModelFileError(f"{path}: not a safetensors model file ({exc})") from exc
+    if metadata.get("format") != FORMAT_NAME:
+        raise ModelFileError(f"{path}: not a swarm_runtime GGNN model (format {metadata.get('format')!r})")
+    if metadata.get("format_version") != str(FORMAT_VERSION):
+        raise ModelFileError(f"{path}: unsupported model format version {metadata.get('format_version')!r}")
+    try:
+        config = ModelConfig.model_validate_json(metadata["architecture"])
+    except (KeyError, ValidationError) as exc:
+        raise ModelFileError(f"{path}: architecture metadata is missing or invalid") from exc
+    extra = {
+        key: json.loads(value)
+        for key, value in metadata.items()
+        if key not in {"format", "format_version", "architecture"}
+    }
+    return ModelWeights(config=config, tensors=tensors, extra_metadata=extra)
+
+
+def random_weights(config: ModelConfig, seed: int, gain: float = 1.0) -> ModelWeights:
+    """Untrained weights: every tensor uniform in ±gain/√fan_in (PyTorch's default scale)."""
+    rng = np.random.default_rng(seed)
+    tensors: dict[str, NDArray[np.float64]] = {}
+    for name, shape in expected_shapes(config).items():
+        fan_in = shape[-2] * (shape[0] if len(shape) == 3 else 1) if len(shape) > 1 else shape[0]
+        bound = gain / np.sqrt(fan_in)
+        tensors[name] = rng.uniform(-bound, bound, size=shape)
+    return ModelWeights(config=config, tensors=tensors)

@@ -1,0 +1,157 @@
+"""Certificates computed from the weights: σ_q̂, σ_q̃, ‖S̄_K‖∞, 𝒜 (Thm. 1), 𝒜_δ (Thm. 2).
+
+Norm conventions (derived in docs/stability.md):
+
+- A signal x ∈ R^{N×F} is measured by its largest absolute entry, ‖x‖∞ = max |x_if|;
+  tanh keeps the state in [−1, 1] and the encoder's tanh keeps ‖u‖∞ ≤ 1.
+- A filter tap H_k ∈ R^{G×F} acts on row vectors, so its gain in that norm is the
+  largest over output features f of Σ_g |H_k[g, f]|, i.e. ‖H_kᵀ‖∞ (not the row
+  sum of H_k as stored).
+- For the filter H_S(x) = Σ_k S^k x H_k: |y_if| ≤ ‖x‖∞ Σ_k ‖S^k‖∞ ‖H_kᵀ‖∞
+  ≤ ‖x‖∞ · ‖S̄_K‖∞ · ‖H‖, with ‖S̄_K‖∞ = Σ_k ‖S‖∞^k bounding ‖[I, S, …, S^K]‖∞ and
+  ‖H‖ = max_k ‖H_kᵀ‖∞. Every product below uses those two factors.
+
+The formula functions take either NumPy arrays or torch tensors, so the
+certificate printed by ``swarm certify`` and the regularizer Π minimized during
+training are the same arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.model.support import SupportKind, filter_support_norm_bound
+from swarm_runtime.model.weights import ModelWeights
+
+
+def filter_gain(taps: Any) -> Any:
+    """‖H‖ = max over taps k and output features f of Σ_g |H_k[g, f]|; taps shape (K+1, G, F)."""
+    return abs(taps).sum(axis=1).max()
+
+
+def bias_gain(bias: Any) -> Any:
+    """‖b‖∞ of a bias broadcast to every node: its largest absolute entry."""
+    return abs(bias).max()
+
+
+def layer_constants(
+    layer: Mapping[str, Any], support_norm: float, sigmoid: Callable[[Any], Any]
+) -> dict[str, Any]:
+    """σ_q̂, σ_q̃, 𝒜, ℬ, 𝒜_δ and ℬ_δ of one layer (the paper's eqs. 9–10, Thms. 1–2).
+
+    ``layer`` maps the short names A, B, A_hat, … to arrays or tensors;
+    ``support_norm`` is ‖S̄_K‖∞. Returns arrays/tensors of the same kind.
+    """
+    s = support_norm
+    g = {name: filter_gain(layer[name]) for name in ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")}
+    sigma_q_hat = sigmoid(s * (g["A_hat"] + g["B_hat"]) + bias_gain(layer["b_hat"]))
+    sigma_q_tilde = sigmoid(s * (g["A_tilde"] + g["B_tilde"]) + bias_gain(layer["b_tilde"]))
+    iss = sigma_q_hat * s * g["A"]
+    input_gain = sigma_q_tilde * s * g["B"]
+    diss = (
+        sigma_q_hat * s * g["A"] + 0.25 * s * s * g["A_hat"] * g["A"] + 0.25 * s * s * g["A_tilde"] * g["B"]
+    )
+    input_gain_delta = (
+        sigma_q_tilde * s * g["B"] + 0.25 * s * s * g["B_hat"] * g["A"] + 0.25 * s * s * g["B_tilde"] * g["B"]
+    )
+    return {
+        "sigma_q_hat": sigma_q_hat,
+        "sigma_q_tilde": sigma_q_tilde,
+        "iss": iss,
+        "input_gain": input_gain,
+        "diss": diss,
+        "input_gain_delta": input_gain_delta,
+        "bias_gain": bias_gain(layer["b"]),
+    }
+
+
+def _np_sigmoid(z: Any) -> float:
+    return 1.0 / (1.0 + math.exp(-float(z)))
+
+
+class LayerCertificate(FrozenModel):
+    """Stability constants of one GGNN layer."""
+
+    layer: int = Field(description="0-based layer index.")
+    sigma_q_hat: float = Field(description="Bound σ_q̂ on the state (forget) gate, eq. (9).")
+    sigma_q_tilde: float = Field(description="Bound σ_q̃ on the input gate, eq. (10).")
+    S_norm: float = Field(description="‖S̄_K‖∞, bound on ‖[I, S, …, S^K]‖∞ for the support kind.")
+    iss: float = Field(description="𝒜 of Theorem 1; the layer is ISS when 𝒜 < 1.")
+    diss: float = Field(description="𝒜_δ of Theorem 2; the layer is δISS when 𝒜_δ < 1.")
+    input_gain: float = Field(description="ℬ = σ_q̃ ‖S̄_K‖∞ ‖B‖, the input gain in the ISS bound.")
+    input_gain_delta: float = Field(description="ℬ_δ, the input-difference gain in the δISS bound.")
+    bias_gain: float = Field(description="‖b‖∞ of the state bias.")
+
+    @property
+    def is_iss(self) -> bool:
+        """Theorem 1 holds (strictly: at 𝒜 = 1 the proof's (1 − 𝒜)⁻¹ is undefined)."""
+        return self.iss < 1.0
+
+    @property
+    def is_diss(self) -> bool:
+        """Theorem 2 holds."""
+        return self.diss < 1.0
+
+
+class ModelCertificate(FrozenModel):
+    """Certificate of a deep GGNN: per-layer constants and the verdicts of Theorems 3–4."""
+
+    support: SupportKind = Field(description="Support kind the bounds were computed for.")
+    max_degree: int | None = Field(description="Maximum degree assumed by the support bound, if any.")
+    taps: int = Field(description="Filter length K.")
+    layers: list[LayerCertificate] = Field(description="One entry per GGNN layer.")
+
+    @property
+    def iss(self) -> bool:
+        """Theorem 3: the deep network is ISS if every layer is."""
+        return all(layer.is_iss for layer in self.layers)
+
+    @property
+    def diss(self) -> bool:
+        """Theorem 4: the deep network is δISS if every layer is."""
+        return all(layer.is_diss for layer in self.layers)
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON printed by ``swarm certify --json``."""
+        return {
+            "layers": [
+                {
+                    "layer": c.layer,
+                    "sigma_q_hat": c.sigma_q_hat,
+                    "sigma_q_tilde": c.sigma_q_tilde,
+                    "S_norm": c.S_norm,
+                    "iss": c.iss,
+                    "diss": c.diss,
+                }
+                for c in self.layers
+            ],
+            "iss": self.iss,
+            "diss": self.diss,
+        }
+
+
+def certify(
+    weights: ModelWeights, support: SupportKind | str | None = None, max_degree: int | None = None
+) -> ModelCertificate:
+    """Certificate of a model, optionally for another support kind or assumed maximum degree."""
+    cfg = weights.config
+    kind = SupportKind(support) if support is not None else cfg.support
+    degree = max_degree if max_degree is not None else cfg.certificate_max_degree
+    s_norm = filter_support_norm_bound(kind, degree if kind.needs_max_degree else None, cfg.taps)
+    layers = []
+    for i in range(len(cfg.ggnn_features)):
+        constants = layer_constants(weights.layer(i), s_norm, _np_sigmoid)
+        layers.append(
+            LayerCertificate(
+                layer=i, S_norm=s_norm, **{key: float(np.asarray(v)) for key, v in constants.items()}
+            )
+        )
+    return ModelCertificate(
+        support=kind, max_degree=degree if kind.needs_max_degree else None, taps=cfg.taps, layers=layers
+    )

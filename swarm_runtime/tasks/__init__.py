@@ -1,0 +1,19 @@
+"""Tasks: one file per task behind the :class:`~swarm_runtime.tasks.base.Task` base class."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from swarm_runtime.tasks.base import Task
+
+
+def get_task(name: str, config: Any = None) -> Task[Any, Any]:
+    """The task called ``name`` with its default config (or ``config``)."""
+    if name == "flocking":
+        from swarm_runtime.tasks.flocking import FlockingConfig, FlockingTask
+
+        return FlockingTask(config if config is not None else FlockingConfig())
+    raise ValueError(f"unknown task {name!r}; known tasks: flocking")
+
+
+TASK_NAMES = ("flocking",)

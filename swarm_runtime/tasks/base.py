@@ -1,0 +1,193 @@
+"""The small base class every task implements (flocking today, motion control next).
+
+A task owns, vectorized over (trajectories × agents) in NumPy:
+the world state and its dynamics, the centralized expert, each agent's local
+observation (what its own sensors give), and the metrics of a finished rollout.
+Everything else (datasets, DAgger, evaluation sweeps, the simulation server)
+works through this interface and never re-implements a task's physics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar, Generic, Self, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.model.config import ModelConfig
+from swarm_runtime.model.support import disk_adjacency
+
+Array = NDArray[np.float64]
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldState:
+    """Base of every task's state: arrays whose leading dims are (batch[, time]).
+
+    Subclasses add their own arrays; every field must be a NumPy array whose
+    first axis is the batch axis, so states can be sliced, stacked and saved
+    generically.
+    """
+
+    positions: Array
+    """(B, N, 2) agent positions, used for the communication graph."""
+
+    def arrays(self) -> dict[str, Array]:
+        """Field name → array, for saving."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def select(self, index: Any) -> Self:
+        """The same state restricted to batch entries ``index`` (a slice or index array)."""
+        return type(self)(**{k: v[index] for k, v in self.arrays().items()})
+
+    @classmethod
+    def stack_time(cls, states: Sequence[Self]) -> Self:
+        """Stack per-step states (B, …) into one state with a time axis (B, T, …)."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        return cls(**{n: np.stack([getattr(s, n) for s in states], axis=1) for n in names})
+
+    @classmethod
+    def concat(cls, states: Sequence[Self]) -> Self:
+        """Concatenate along the batch axis."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        return cls(**{n: np.concatenate([getattr(s, n) for s in states], axis=0) for n in names})
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, Array]) -> Self:
+        """Inverse of :meth:`arrays`."""
+        return cls(**{f.name: np.asarray(arrays[f.name]) for f in dataclasses.fields(cls)})
+
+    @property
+    def batch(self) -> int:
+        """Number of trajectories held."""
+        return int(self.positions.shape[0])
+
+    @property
+    def num_agents(self) -> int:
+        """Number of agents per trajectory."""
+        return int(self.positions.shape[-2])
+
+
+StateT = TypeVar("StateT", bound=WorldState)
+ConfigT = TypeVar("ConfigT", bound=FrozenModel)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollout(Generic[StateT]):
+    """A batch of closed-loop trajectories of equal length and team size."""
+
+    states: StateT
+    """Visited states with a time axis, (B, T+1, …): initial state first."""
+    observations: Array
+    """(B, T, N, G0) local observations at each visited state before acting."""
+    actions: Array
+    """(B, T, N, out) actions applied."""
+    expert_actions: Array | None
+    """(B, T, N, out) the expert's action at every visited state, when recorded."""
+    adjacency: Array
+    """(B, T, N, N) communication graph used at each step."""
+
+
+PolicyFn = Callable[[WorldState, Array, Array, int], Array]
+"""(state, observations, adjacency, t) → actions for a batch; called once per step."""
+
+
+class Task(ABC, Generic[StateT, ConfigT]):
+    """A multi-robot task: dynamics, expert, local features and metrics."""
+
+    name: ClassVar[str]
+    state_type: ClassVar[type[WorldState]]
+
+    def __init__(self, config: ConfigT) -> None:
+        self.config = config
+
+    # ------------------------------------------------------------ required by every task
+    @abstractmethod
+    def default_architecture(self) -> ModelConfig:
+        """The controller architecture the paper uses for this task."""
+
+    @property
+    @abstractmethod
+    def time_step(self) -> float:
+        """Sampling time T in seconds (action and communication clock)."""
+
+    @property
+    @abstractmethod
+    def horizon_steps(self) -> int:
+        """Steps in one episode."""
+
+    @property
+    @abstractmethod
+    def communication_range(self) -> float:
+        """Radius R of the range graph used by the controller."""
+
+    @abstractmethod
+    def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> StateT:
+        """``count`` random initial conditions for teams of ``num_agents``."""
+
+    @abstractmethod
+    def step(self, state: StateT, actions: Array) -> StateT:
+        """Apply (saturated) actions (B, N, out) for one time step."""
+
+    @abstractmethod
+    def expert_actions(self, state: StateT) -> Array:
+        """Centralized expert action (B, N, out) at ``state``."""
+
+    @abstractmethod
+    def observations(self, state: StateT) -> Array:
+        """Each agent's local input features (B, N, G0), from its own sensing only."""
+
+    @abstractmethod
+    def metrics(self, rollout: Rollout[StateT]) -> list[dict[str, float | bool]]:
+        """One metrics record per trajectory of a finished rollout (documented per task)."""
+
+    # ------------------------------------------------------------ shared behaviour
+    def adjacency(self, state: WorldState, radius: float | None = None) -> Array:
+        """Range graph (B, N, N) at ``state`` with radius R (or ``radius``)."""
+        return disk_adjacency(state.positions, self.communication_range if radius is None else radius)
+
+    def rollout(
+        self,
+        initial: StateT,
+        policy: PolicyFn,
+        steps: int | None = None,
+        record_expert: bool = True,
+        radius: float | None = None,
+        progress: Callable[[int], None] | None = None,
+    ) -> Rollout[StateT]:
+        """Run ``policy`` in closed loop from ``initial``; O(T), one policy call per step."""
+        steps = self.horizon_steps if steps is None else steps
+        state = initial
+        visited, observations, actions, experts, graphs = [state], [], [], [], []
+        for t in range(steps):
+            obs = self.observations(state)
+            adj = self.adjacency(state, radius)
+            action = policy(state, obs, adj, t)
+            observations.append(obs)
+            graphs.append(adj)
+            actions.append(action)
+            if record_expert:
+                experts.append(self.expert_actions(state))
+            state = self.step(state, action)
+            visited.append(state)
+            if progress is not None:
+                progress(t)
+        return Rollout(
+            states=type(initial).stack_time(visited),
+            observations=np.stack(observations, axis=1),
+            actions=np.stack(actions, axis=1),
+            expert_actions=np.stack(experts, axis=1) if record_expert else None,
+            adjacency=np.stack(graphs, axis=1),
+        )
+
+    def expert_policy(self) -> PolicyFn:
+        """The expert as a closed-loop policy."""
+
+        def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
+            return np.asarray(self.expert_actions(state), dtype=np.float64)  # type: ignore[arg-type]
+
+        return act

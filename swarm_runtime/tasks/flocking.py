@@ -1,0 +1,264 @@
+"""Flocking with a leader (the paper's Sect. VI-A), vectorized over (trajectories × agents).
+
+Dynamics: double integrator r⁺ = r + T v, v⁺ = v + T u, with u clipped to
+±u_max per axis. Expert (centralized, after Tolstaya et al. and Tanner et al.):
+
+- followers: u_i = −(L v)_i − ∇_{r_i} CA
+- leader:    u_l = −W_p (r_l − d) − ∇_{r_l} CA
+
+with the Tanner potential CA(r) = 1/‖r‖² + log ‖r‖² on pairs closer than R_CA,
+whose gradient −r/‖r‖⁴ + r/‖r‖² makes −∇CA push agents apart and vanishes
+at ‖r‖ = 1 (the paper prints both terms with a minus sign; see docs/flocking.md).
+
+Observation of agent i (10 features, from its own sensing within R_CA):
+[v_i, Σ r_ij/‖r_ij‖⁴, Σ r_ij/‖r_ij‖², (r_l − d if leader else 0), one-hot role
+([1, 0] leader, [0, 1] follower)].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from enum import StrEnum
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.model.config import ModelConfig, flocking_default_architecture
+from swarm_runtime.model.support import disk_adjacency
+from swarm_runtime.tasks.base import Array, Rollout, Task, WorldState
+
+
+class ConsensusGraph(StrEnum):
+    """Which graph's Laplacian the follower expert uses for −L v."""
+
+    COMPLETE = "complete"
+    """Every agent (centralized, as in Tolstaya et al.'s expert); the default."""
+    COMMUNICATION = "communication"
+    """The range graph of radius R at the current step."""
+
+
+class FlockingConfig(FrozenModel):
+    """Parameters of the flocking task; defaults are the paper's."""
+
+    time_step: float = Field(default=0.01, gt=0, description="Sampling time T [s].")
+    duration: float = Field(default=2.5, gt=0, description="Episode length [s] (2.5 s → 250 steps).")
+    max_acceleration: float = Field(default=5.0, gt=0, description="Control saturation per axis [m/s²].")
+    communication_range: float = Field(
+        default=4.0, gt=0, description="Range R of the communication graph [m]."
+    )
+    sensing_range: float = Field(default=1.0, gt=0, description="Collision-avoidance sensing range R_CA [m].")
+    leader_gain: float = Field(default=0.5, gt=0, description="Leader position gain W_p [1/s²].")
+    consensus_graph: ConsensusGraph = Field(
+        default=ConsensusGraph.COMPLETE, description="Graph of the expert's velocity consensus term −L v."
+    )
+    initial_min_distance: float = Field(
+        default=0.6, gt=0, description="Smallest initial inter-agent distance [m]."
+    )
+    initial_max_distance: float = Field(
+        default=1.0, gt=0, description="Each new agent starts this close to an agent already placed [m]."
+    )
+    initial_speed: float = Field(
+        default=2.0, ge=0, description="Initial velocities uniform in ±this per axis [m/s]."
+    )
+    target_box: float = Field(
+        default=20.0, gt=0, description="Side of the square, centred on the leader, of targets [m]."
+    )
+    collision_distance: float = Field(
+        default=0.1, gt=0, description="Failure: two agents ever closer than this [m]."
+    )
+    divergence_ratio: float = Field(
+        default=1.0,
+        gt=0,
+        description="Failure: leader error e_f/e_s above this (ended farther than it began).",
+    )
+    split_distance: float = Field(
+        default=8.0,
+        gt=0,
+        description=(
+            "Failure: the final range graph of this radius is disconnected (team split). "
+            "Twice R by default: the expert's followers lag the leader by a few metres."
+        ),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class FlockingState(WorldState):
+    """Flocking world: positions and velocities (B, N, 2), leader index (B,), target (B, 2)."""
+
+    velocities: Array
+    leader: NDArray[np.int64]
+    target: Array
+
+
+def pairwise_offsets(positions: Array) -> tuple[Array, Array]:
+    """r_ij = r_i − r_j, shape (…, N, N, 2), and ‖r_ij‖², shape (…, N, N)."""
+    diff = positions[..., :, None, :] - positions[..., None, :, :]
+    return diff, np.einsum("...d,...d->...", diff, diff)
+
+
+def repulsion_sums(positions: Array, sensing_range: float) -> tuple[Array, Array]:
+    """Σ_{j ∈ NS_i} r_ij/‖r_ij‖⁴ and Σ r_ij/‖r_ij‖² over neighbours sensed within R_CA."""
+    diff, dist2 = pairwise_offsets(positions)
+    n = positions.shape[-2]
+    sensed = (dist2 <= sensing_range**2) & ~np.eye(n, dtype=bool)
+    safe = np.where(sensed, dist2, 1.0)
+    inv4 = np.where(sensed, 1.0 / (safe * safe), 0.0)
+    inv2 = np.where(sensed, 1.0 / safe, 0.0)
+    return np.einsum("...ij,...ijd->...id", inv4, diff), np.einsum("...ij,...ijd->...id", inv2, diff)
+
+
+def connected_components(adjacency: Array) -> int:
+    """Number of connected components of one undirected graph (N, N)."""
+    n = adjacency.shape[0]
+    seen = np.zeros(n, dtype=bool)
+    components = 0
+    for start in range(n):
+        if seen[start]:
+            continue
+        components += 1
+        frontier = [start]
+        seen[start] = True
+        while frontier:
+            node = frontier.pop()
+            for nxt in np.flatnonzero(adjacency[node] > 0):
+                if not seen[nxt]:
+                    seen[nxt] = True
+                    frontier.append(int(nxt))
+    return components
+
+
+class FlockingTask(Task[FlockingState, FlockingConfig]):
+    """Flocking of N double integrators behind one leader that steers toward a target."""
+
+    name: ClassVar[str] = "flocking"
+    state_type: ClassVar[type[WorldState]] = FlockingState
+
+    def default_architecture(self) -> ModelConfig:
+        """Encoder 2×128, one GGNN layer F=50, K=2, readout 2×128, random-walk normalized Laplacian."""
+        arch = flocking_default_architecture()
+        return arch.replace(max_output=self.config.max_acceleration)
+
+    @property
+    def time_step(self) -> float:
+        return self.config.time_step
+
+    @property
+    def horizon_steps(self) -> int:
+        return round(self.config.duration / self.config.time_step)
+
+    @property
+    def communication_range(self) -> float:
+        return self.config.communication_range
+
+    # ------------------------------------------------------------ initial conditions
+    def _place_team(self, num_agents: int, rng: np.random.Generator) -> Array:
+        """Grow a cluster: each agent within [d_min, d_max] of a placed one, ≥ d_min from all."""
+        c = self.config
+        positions = np.zeros((num_agents, 2))
+        for k in range(1, num_agents):
+            for _attempt in range(10_000):
+                anchor = positions[rng.integers(k)]
+                radius = rng.uniform(c.initial_min_distance, c.initial_max_distance)
+                angle = rng.uniform(0.0, 2.0 * np.pi)
+                candidate = anchor + radius * np.array([np.cos(angle), np.sin(angle)])
+                if np.all(np.linalg.norm(positions[:k] - candidate, axis=1) >= c.initial_min_distance):
+                    positions[k] = candidate
+                    break
+            else:  # pragma: no cover - geometric packing always leaves room on the rim
+                raise RuntimeError("could not place agents with the requested spacing")
+        return positions - positions.mean(axis=0)
+
+    def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> FlockingState:
+        if num_agents < 2:
+            raise ValueError(f"flocking needs at least 2 agents, got {num_agents}")
+        c = self.config
+        positions = np.stack([self._place_team(num_agents, rng) for _ in range(count)])
+        velocities = rng.uniform(-c.initial_speed, c.initial_speed, size=(count, num_agents, 2))
+        leader = rng.integers(num_agents, size=count)
+        leader_pos = positions[np.arange(count), leader]
+        target = leader_pos + rng.uniform(-c.target_box / 2, c.target_box / 2, size=(count, 2))
+        return FlockingState(positions=positions, velocities=velocities, leader=leader, target=target)
+
+    # ------------------------------------------------------------ dynamics and expert
+    def step(self, state: FlockingState, actions: Array) -> FlockingState:
+        u = np.clip(actions, -self.config.max_acceleration, self.config.max_acceleration)
+        dt = self.config.time_step
+        return dataclasses.replace(
+            state, positions=state.positions + dt * state.velocities, velocities=state.velocities + dt * u
+        )
+
+    def _leader_mask(self, state: FlockingState) -> Array:
+        mask = np.zeros(state.positions.shape[:2], dtype=bool)
+        mask[np.arange(state.batch), state.leader.astype(int)] = True
+        return mask
+
+    def expert_actions(self, state: FlockingState) -> Array:
+        c = self.config
+        inv4_sum, inv2_sum = repulsion_sums(state.positions, c.sensing_range)
+        avoidance = inv4_sum - inv2_sum  # −∇CA, Tanner potential: repulsive inside R_CA
+        v = state.velocities
+        if c.consensus_graph is ConsensusGraph.COMPLETE:
+            n = state.num_agents
+            consensus = -(n * v - v.sum(axis=1, keepdims=True))
+        else:
+            adj = disk_adjacency(state.positions, c.communication_range)
+            consensus = -(adj.sum(axis=-1, keepdims=True) * v - adj @ v)
+        leader_pos = state.positions[np.arange(state.batch), state.leader.astype(int)]
+        to_target = -c.leader_gain * (leader_pos - state.target)
+        u = np.where(self._leader_mask(state)[..., None], to_target[:, None, :], consensus) + avoidance
+        return np.clip(u, -c.max_acceleration, c.max_acceleration)
+
+    def observations(self, state: FlockingState) -> Array:
+        inv4_sum, inv2_sum = repulsion_sums(state.positions, self.config.sensing_range)
+        leader = self._leader_mask(state)[..., None]
+        offset = state.positions - state.target[:, None, :]
+        role = np.where(leader, np.array([1.0, 0.0]), np.array([0.0, 1.0]))
+        return np.concatenate(
+            [state.velocities, inv4_sum, inv2_sum, np.where(leader, offset, 0.0), role], axis=-1
+        )
+
+    # ------------------------------------------------------------ metrics
+    def metrics(self, rollout: Rollout[FlockingState]) -> list[dict[str, float | bool]]:
+        """Per trajectory (see docs/flocking.md for the failure definitions):
+
+        - ``flocking_error``: J(v) = (1/N) Σ_i ‖v_i − v̄‖² averaged over the visited steps [m²/s²];
+        - ``leader_error``: e_f / e_s, final over initial squared leader–target distance;
+        - ``min_distance``: closest approach of any two agents [m];
+        - ``collision``, ``leader_divergence``, ``team_split`` and ``failure`` (any of them).
+        """
+        c = self.config
+        s = rollout.states
+        v = s.velocities  # (B, T+1, N, 2)
+        dev = v - v.mean(axis=2, keepdims=True)
+        flocking = np.einsum("btnd,btnd->bt", dev, dev).mean(axis=-1) / v.shape[2]
+        _, dist2 = pairwise_offsets(s.positions)
+        n = s.positions.shape[2]
+        dist2 = np.where(np.eye(n, dtype=bool), np.inf, dist2)
+        min_dist = np.sqrt(dist2.min(axis=(1, 2, 3)))
+        leader = s.leader[:, 0].astype(int)
+        batch = np.arange(v.shape[0])
+        target = s.target[:, 0]
+        e_s = np.sum((s.positions[batch, 0, leader] - target) ** 2, axis=-1)
+        e_f = np.sum((s.positions[batch, -1, leader] - target) ** 2, axis=-1)
+        leader_error = e_f / np.maximum(e_s, 1e-12)
+        final_graph = disk_adjacency(s.positions[:, -1], c.split_distance)
+        records: list[dict[str, float | bool]] = []
+        for b in range(v.shape[0]):
+            collision = bool(min_dist[b] < c.collision_distance)
+            divergence = bool(leader_error[b] > c.divergence_ratio)
+            split = connected_components(final_graph[b]) > 1
+            records.append(
+                {
+                    "flocking_error": float(flocking[b]),
+                    "leader_error": float(leader_error[b]),
+                    "min_distance": float(min_dist[b]),
+                    "collision": collision,
+                    "leader_divergence": divergence,
+                    "team_split": split,
+                    "failure": collision or divergence or split,
+                }
+            )
+        return records

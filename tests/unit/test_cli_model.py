@@ -1,0 +1,83 @@
+"""``swarm model init`` and ``swarm certify`` through the real entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swarm_runtime.cli import main
+from swarm_runtime.model.weights import load_weights
+
+
+def test_model_init_writes_the_flocking_architecture(tmp_path: Path) -> None:
+    out = tmp_path / "m.safetensors"
+    assert main(["model", "init", "--task", "flocking", "--seed", "4", "--out", str(out)]) == 0
+    weights = load_weights(out)
+    cfg = weights.config
+    assert (cfg.input_features, cfg.output_features, cfg.ggnn_features, cfg.taps) == (10, 2, [50], 2)
+    assert cfg.support.value == "random_walk_laplacian"
+    assert weights.tensors["ggnn.0.A"].shape == (3, 50, 50)
+    assert weights.tensors["ggnn.0.B"].shape == (3, 128, 50)
+
+
+def test_same_seed_same_model(tmp_path: Path) -> None:
+    for name in ("a", "b"):
+        main(
+            [
+                "model",
+                "init",
+                "--task",
+                "flocking",
+                "--seed",
+                "1",
+                "--out",
+                str(tmp_path / f"{name}.safetensors"),
+            ]
+        )
+    a, b = (load_weights(tmp_path / f"{n}.safetensors") for n in ("a", "b"))
+    assert all((a.tensors[k] == b.tensors[k]).all() for k in a.tensors)
+
+
+def test_certify_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "m.safetensors"
+    main(["model", "init", "--task", "flocking", "--out", str(out)])
+    capsys.readouterr()
+    assert main(["certify", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["layers"][0]["layer"] == 0 and summary["layers"][0]["S_norm"] == 7.0
+    assert summary["diss"] is False  # an untrained model is far from δISS
+    assert main(["certify", str(out), "--require", "diss"]) == 1
+
+
+def test_certify_table_is_readable(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "m.safetensors"
+    main(["model", "init", "--task", "flocking", "--out", str(out)])
+    capsys.readouterr()
+    main(["certify", str(out)])
+    text = capsys.readouterr().out
+    assert "random_walk_laplacian" in text and "δISS" in text
+
+
+def test_certify_rejects_a_file_that_is_not_a_model(tmp_path: Path) -> None:
+    junk = tmp_path / "notes.txt"
+    junk.write_text("hello")
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarm_runtime.cli", "certify", str(junk)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "error" in proc.stderr
+
+
+def test_help_lists_subcommands() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarm_runtime.cli", "--help"], capture_output=True, text=True, check=True
+    )
+    for command in ("model", "certify", "demo"):
+        assert command in proc.stdout
