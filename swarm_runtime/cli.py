@@ -85,6 +85,155 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------- dataset / train
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    import time
+
+    from swarm_runtime.tasks import get_task
+    from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset
+
+    try:
+        config = DatasetConfig(
+            trajectories=args.trajectories, team_sizes=args.agents, seed=args.seed, split=tuple(args.split)
+        )
+    except ValueError as exc:
+        raise CliError(str(exc).splitlines()[-1] if "\n" in str(exc) else str(exc)) from exc
+    started = time.perf_counter()
+    dataset = generate_expert_dataset(get_task(args.task), config, progress=not args.quiet)
+    dataset.save(args.out)
+    print(
+        f"wrote {dataset.count()} {args.task} expert trajectories "
+        f"({dataset.count('train')}/{dataset.count('val')}/{dataset.count('test')} train/val/test) "
+        f"to {args.out} in {time.perf_counter() - started:.1f} s"
+    )
+    return EXIT_OK
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.train.config import TrainConfig
+
+    try:
+        config = load_yaml_config(args.config, TrainConfig)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from exc
+    if config.task != args.task:
+        raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
+    from swarm_runtime.train.dagger import DaggerTrainer
+    from swarm_runtime.train.dataset import ExpertDataset
+
+    dataset = None
+    if args.dataset is not None:
+        try:
+            dataset = ExpertDataset.load(args.dataset)
+        except ValueError as exc:
+            raise CliError(str(exc)) from exc
+    out = Path(args.out)
+    command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
+    trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
+    if args.resume and trainer.resume():
+        print(f"resuming from epoch {trainer.epoch}")
+    elif (out / "checkpoint.pt").exists() and not args.resume:
+        raise CliError(f"{out} already holds a checkpoint: pass --resume to continue or choose another --out")
+    weights = trainer.run()
+    from swarm_runtime.stability.certificate import certify
+
+    cert = certify(weights)
+    diss = ", ".join(f"{layer.diss:.3f}" for layer in cert.layers)
+    print(f"model written to {out / 'model.safetensors'}; 𝒜_δ per layer: {diss}; δISS: {cert.diss}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------- eval
+def _parse_model_option(option: str) -> tuple[str, Path]:
+    name, sep, path = option.partition("=")
+    if sep:
+        return name, Path(path)
+    return Path(option).stem, Path(option)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from swarm_runtime.model.config import FilterForm
+    from swarm_runtime.model.support import SupportKind
+    from swarm_runtime.model.weights import ModelFileError, load_weights
+
+    support = None
+    if args.support is not None:
+        try:
+            support = SupportKind(args.support)
+        except ValueError:
+            known = ", ".join(k.value for k in SupportKind)
+            raise CliError(f"unknown support {args.support!r} (known: {known})") from None
+    agents = args.agents or ([] if args.suite else [10])
+    ranges = args.range or ([] if args.suite else [4.0])
+    for n in agents:
+        if n < 2:
+            raise CliError(f"--agents must be at least 2, got {n}")
+    for r in ranges:
+        if not r > 0:
+            raise CliError(f"--range must be positive, got {r:g}")
+    if args.trajectories < 1:
+        raise CliError(f"--trajectories must be at least 1, got {args.trajectories}")
+    from swarm_runtime.evaluation.sweep import (
+        EXPERT,
+        Condition,
+        Controller,
+        paper_conditions,
+        run_sweep,
+        summarize,
+        write_outputs,
+    )
+
+    controllers = [Controller(EXPERT)]
+    for option in args.model:
+        name, path = _parse_model_option(option)
+        try:
+            controllers.append(Controller(name, load_weights(path), support))
+        except ModelFileError as exc:
+            raise CliError(str(exc)) from exc
+    names = [c.name for c in controllers]
+    if len(set(names)) != len(names):
+        raise CliError(f"controller names must be unique, got {names}; use --model NAME=FILE")
+    form = FilterForm.DELAYED if args.delayed else FilterForm.INSTANTANEOUS
+    conditions = [Condition(n, r, form) for n in agents for r in ranges]
+    if args.suite == "paper":
+        conditions = paper_conditions() + conditions
+    from swarm_runtime.tasks import get_task
+
+    task = get_task(args.task)
+    result = run_sweep(task, controllers, conditions, args.trajectories, args.seed, progress=not args.quiet)
+    metrics = ["flocking_error", "leader_error"]
+    summary = summarize(result, metrics)
+    out = Path(args.out)
+    command = (
+        "swarm " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("swarm") else "swarm eval"
+    )
+    figures = write_outputs(
+        result, summary, out, metrics, extra={"task": args.task, "seed": args.seed, "command": command}
+    )
+    from swarm_runtime.evaluation.report import write_report
+
+    report = out / "report.md"
+    write_report(
+        report, f"{args.task} evaluation", summary, names, result.certificates, figures, command, metrics
+    )
+    if args.json:
+        print(json.dumps({"results": summary, "certificates": result.certificates}))
+    else:
+        print(
+            f"evaluated {len(names)} controllers × {len(conditions)} conditions "
+            f"× {args.trajectories} trajectories"
+        )
+        for ctrl in names:
+            for label, entry in summary[ctrl].items():
+                print(
+                    f"  {ctrl:>16} | {label:<24} | J median {entry['flocking_error']['median']:.3f} | "
+                    f"leader {entry['leader_error']['median']:.3f} | failures {entry['failure_rate']:.0%}"
+                )
+        print(f"report: {report}")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------- demo
 def _cmd_demo(args: argparse.Namespace) -> int:
     from swarm_runtime.demo import run_demo
@@ -141,6 +290,74 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     demo.add_argument("--json", action="store_true", help="print the results as JSON")
     demo.set_defaults(handler=_cmd_demo)
+
+    dataset = sub.add_parser(
+        "dataset",
+        help="generate an expert dataset",
+        description="Roll out the task's expert and save the trajectories (70/10/20 split) to one file.",
+    )
+    dataset.add_argument("task", choices=_task_names(), help="task")
+    dataset.add_argument("--out", required=True, type=Path, help="output .npz file")
+    dataset.add_argument("--trajectories", type=int, default=120, help="number of trajectories (default 120)")
+    dataset.add_argument(
+        "--agents", type=int, nargs="+", default=[4, 6, 10, 12, 15], help="team sizes to draw from"
+    )
+    dataset.add_argument(
+        "--split", type=float, nargs=3, default=[0.7, 0.1, 0.2], help="train/val/test fractions"
+    )
+    dataset.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    dataset.add_argument("--quiet", action="store_true", help="no progress bar")
+    dataset.set_defaults(handler=_cmd_dataset)
+
+    train = sub.add_parser(
+        "train",
+        help="train a GGNN/sGGNN with DAgger",
+        description="Imitation learning with DAgger; writes checkpoints, the model, its certificate, plots.",
+    )
+    train.add_argument("task", choices=_task_names(), help="task")
+    train.add_argument("--config", required=True, type=Path, help="training config YAML (see configs/)")
+    train.add_argument("--out", required=True, type=Path, help="output folder")
+    train.add_argument(
+        "--dataset", type=Path, default=None, help="use this dataset file instead of generating"
+    )
+    train.add_argument("--resume", action="store_true", help="continue from the folder's last checkpoint")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.set_defaults(handler=_cmd_train)
+
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate models beside the expert over a sweep",
+        description=(
+            "Roll out the expert and every --model over the product of --agents × --range (or the "
+            "paper's sets with --suite paper); write results.csv, summary.json, box plots, a "
+            "trajectory picture and report.md to --out."
+        ),
+    )
+    ev.add_argument("task", choices=_task_names(), help="task")
+    ev.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="[NAME=]FILE",
+        help="model to evaluate (repeatable); NAME defaults to the file's stem",
+    )
+    ev.add_argument("--agents", action="append", type=int, metavar="N", help="team size (repeatable)")
+    ev.add_argument(
+        "--range", action="append", type=float, metavar="R", help="communication range in m (repeatable)"
+    )
+    ev.add_argument(
+        "--delayed", action="store_true", help="unit-delayed communication (default instantaneous)"
+    )
+    ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition (default 40)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    ev.add_argument(
+        "--support", default=None, help="evaluate the models on this support instead of their own"
+    )
+    ev.add_argument("--suite", choices=["paper"], default=None, help="add the paper's three flocking sets")
+    ev.add_argument("--out", required=True, type=Path, help="output folder")
+    ev.add_argument("--json", action="store_true", help="also print the summary JSON to stdout")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(handler=_cmd_eval)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

@@ -8,7 +8,9 @@ convention as the safetensors file (docs/model-format.md), so export is a copy.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,19 +44,20 @@ def _mlp_forward(h: Tensor, layers: nn.ParameterList, final: str) -> Tensor:
 class GGNNPolicy(nn.Module):
     """Encoder MLP → M GGNN layers → output graph filter → readout MLP (saturated)."""
 
-    def __init__(self, config: ModelConfig, seed: int = 0) -> None:
+    def __init__(self, config: ModelConfig, seed: int = 0, ggnn_init_gain: float = 1.0) -> None:
+        """Uniform ±1/√fan_in initialization; GGNN filters and biases scaled by ``ggnn_init_gain``."""
         super().__init__()
         self.config = config
         shapes = expected_shapes(config)
         generator = torch.Generator().manual_seed(seed)
 
-        def init(shape: tuple[int, ...]) -> nn.Parameter:
+        def init(name: str, shape: tuple[int, ...]) -> nn.Parameter:
             fan_in = shape[-2] * shape[0] if len(shape) == 3 else shape[0]
-            bound = 1.0 / float(np.sqrt(fan_in))
+            bound = 1.0 / float(np.sqrt(fan_in)) * (ggnn_init_gain if name.startswith("ggnn.") else 1.0)
             return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
 
         self.params = nn.ParameterDict(
-            {name.replace(".", "__"): init(shape) for name, shape in shapes.items()}
+            {name.replace(".", "__"): init(name, shape) for name, shape in shapes.items()}
         )
         n_enc = len(config.encoder_hidden) + 1
         n_read = len(config.readout_hidden) + 1
@@ -74,7 +77,7 @@ class GGNNPolicy(nn.Module):
         return {name: self.param(f"ggnn.{layer}.{name}") for name in (*GATE_FILTERS, *GATE_BIASES)}
 
     # ----------------------------------------------------------------- weights I/O
-    def to_weights(self, extra_metadata: dict[str, object] | None = None) -> ModelWeights:
+    def to_weights(self, extra_metadata: Mapping[str, Any] | None = None) -> ModelWeights:
         """Copy the parameters into a :class:`ModelWeights` (float64 NumPy)."""
         tensors = {
             name: self.param(name).detach().to(torch.float64).cpu().numpy().copy()
@@ -127,6 +130,29 @@ class GGNNPolicy(nn.Module):
         shifted = support.unsqueeze(0) @ previous
         return torch.cat([value.unsqueeze(0), shifted], dim=0)
 
+    def _stacked_filters(self, layer: int) -> tuple[Tensor, Tensor]:
+        """[A | Â | Ã] and [B | B̂ | B̃]: the three filters sharing an input, as one contraction."""
+        w = self.layer_params(layer)
+        return (
+            torch.cat([w["A"], w["A_hat"], w["A_tilde"]], dim=-1),
+            torch.cat([w["B"], w["B_hat"], w["B_tilde"]], dim=-1),
+        )
+
+    def _update(self, layer: int, from_state: Tensor, from_input: Tensor) -> Tensor:
+        """x⁺ = tanh(q̂ ∘ A_S(x) + q̃ ∘ B_S(u) + b) from the stacked filter outputs (…, 3F)."""
+        w = self.layer_params(layer)
+        f = w["b"].shape[0]
+        q_hat = torch.sigmoid(from_state[..., f : 2 * f] + from_input[..., f : 2 * f] + w["b_hat"])
+        q_tilde = torch.sigmoid(from_state[..., 2 * f :] + from_input[..., 2 * f :] + w["b_tilde"])
+        return torch.tanh(q_hat * from_state[..., :f] + q_tilde * from_input[..., :f] + w["b"])
+
+    def _taps(self, support: Tensor, value: Tensor, previous: Tensor | None) -> Tensor:
+        return (
+            self._instant_taps(support, value)
+            if previous is None
+            else self._delayed_taps(support, value, previous)
+        )
+
     def core_step(
         self, state: RecurrentState, encoded: Tensor, support: Tensor, form: FilterForm | str
     ) -> tuple[Tensor, RecurrentState]:
@@ -140,29 +166,18 @@ class GGNNPolicy(nn.Module):
         new_previous: list[Tensor] = []
         u = encoded
         for layer, x in enumerate(state.states):
-            w = self.layer_params(layer)
+            a_all, b_all = self._stacked_filters(layer)
+            x_taps = self._taps(support, x, state.previous_taps[2 * layer] if delayed else None)
+            u_taps = self._taps(support, u, state.previous_taps[2 * layer + 1] if delayed else None)
             if delayed:
-                x_taps = self._delayed_taps(support, x, state.previous_taps[2 * layer])
-                u_taps = self._delayed_taps(support, u, state.previous_taps[2 * layer + 1])
                 new_previous += [x_taps[:k], u_taps[:k]]
-            else:
-                x_taps = self._instant_taps(support, x)
-                u_taps = self._instant_taps(support, u)
-            a_all = torch.cat([w["A"], w["A_hat"], w["A_tilde"]], dim=-1)
-            b_all = torch.cat([w["B"], w["B_hat"], w["B_tilde"]], dim=-1)
             from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
             from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
-            f = x.shape[-1]
-            q_hat = torch.sigmoid(from_state[..., f : 2 * f] + from_input[..., f : 2 * f] + w["b_hat"])
-            q_tilde = torch.sigmoid(from_state[..., 2 * f :] + from_input[..., 2 * f :] + w["b_tilde"])
-            x_new = torch.tanh(q_hat * from_state[..., :f] + q_tilde * from_input[..., :f] + w["b"])
-            new_states.append(x_new)
-            u = x_new
+            u = self._update(layer, from_state, from_input)
+            new_states.append(u)
+        y_taps = self._taps(support, u, state.previous_taps[-1] if delayed else None)
         if delayed:
-            y_taps = self._delayed_taps(support, u, state.previous_taps[-1])
             new_previous.append(y_taps[:k])
-        else:
-            y_taps = self._instant_taps(support, u)
         filtered = torch.einsum("kbng,kgf->bnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
         return filtered, RecurrentState(states=new_states, previous_taps=new_previous)
 
@@ -173,16 +188,65 @@ class GGNNPolicy(nn.Module):
         filtered, state = self.core_step(state, self.encode(features), support, form)
         return self.readout(filtered), state
 
+    def _sequence_taps(self, supports: Tensor, values: Tensor, delayed: bool) -> Tensor:
+        """Taps (K+1, B, T, N, F) of a whole known sequence (B, T, N, F), without the recurrence."""
+        if not delayed:
+            return self._instant_taps(supports, values)
+        k = self.config.taps
+        previous = torch.zeros(k, *values.shape[:1], *values.shape[2:], dtype=values.dtype)
+        taps = []
+        for support, value in zip(supports.unbind(dim=1), values.unbind(dim=1), strict=True):
+            current = self._delayed_taps(support, value, previous)
+            previous = current[:k]
+            taps.append(current)
+        return torch.stack(taps, dim=2)
+
     def forward(self, features: Tensor, supports: Tensor, form: FilterForm | str) -> Tensor:
         """Actions for whole sequences: features (B, T, N, G0), supports (B, T, N, N) → (B, T, N, out).
 
-        Encoder and readout run once over all steps; only the recurrence loops over T.
+        Same result as stepping :meth:`step` T times, computed faster for training: the
+        encoder, the first layer's input filters, the output filter and the readout do
+        not depend on the recurrence, so they run once over all steps; only the state
+        filters loop over T.
         """
+        delayed = FilterForm(form) is FilterForm.DELAYED
         batch, steps, agents, _ = features.shape
+        k = self.config.taps
         encoded = self.encode(features)
+        stacked = [self._stacked_filters(i) for i in range(len(self.config.ggnn_features))]
+        first_input = torch.einsum(
+            "kbtng,kgf->btnf", self._sequence_taps(supports, encoded, delayed), stacked[0][1]
+        )
         state = self.initial_state(batch, agents, form)
-        outputs = []
+        xs, previous = list(state.states), list(state.previous_taps)
+        last_states = []
+        # unbind, not [:, t]: indexing inside the loop makes backward allocate a full-size
+        # zero gradient per step (O(T²) work); unbind has one backward for all steps.
+        step_supports, step_encoded, step_first_input = (
+            supports.unbind(dim=1),
+            encoded.unbind(dim=1),
+            first_input.unbind(dim=1),
+        )
         for t in range(steps):
-            filtered, state = self.core_step(state, encoded[:, t], supports[:, t], form)
-            outputs.append(filtered)
-        return self.readout(torch.stack(outputs, dim=1))
+            support = step_supports[t]
+            u = step_encoded[t]
+            for layer in range(len(xs)):
+                a_all, b_all = stacked[layer]
+                x_taps = self._taps(support, xs[layer], previous[2 * layer] if delayed else None)
+                if delayed:
+                    previous[2 * layer] = x_taps[:k]
+                from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
+                if layer == 0:
+                    from_input = step_first_input[t]
+                else:
+                    u_taps = self._taps(support, u, previous[2 * layer + 1] if delayed else None)
+                    if delayed:
+                        previous[2 * layer + 1] = u_taps[:k]
+                    from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
+                u = self._update(layer, from_state, from_input)
+                xs[layer] = u
+            last_states.append(u)
+        last = torch.stack(last_states, dim=1)
+        y_taps = self._sequence_taps(supports, last, delayed)
+        filtered = torch.einsum("kbtng,kgf->btnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
+        return self.readout(filtered)

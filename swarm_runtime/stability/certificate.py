@@ -30,28 +30,38 @@ from swarm_runtime.model.support import SupportKind, filter_support_norm_bound
 from swarm_runtime.model.weights import ModelWeights
 
 
-def filter_gain(taps: Any) -> Any:
+def _exact_max(values: Any) -> Any:
+    return values.max()
+
+
+def filter_gain(taps: Any, maximum: Callable[[Any], Any] = _exact_max) -> Any:
     """‖H‖ = max over taps k and output features f of Σ_g |H_k[g, f]|; taps shape (K+1, G, F)."""
-    return abs(taps).sum(axis=1).max()
+    return maximum(abs(taps).sum(axis=1))
 
 
-def bias_gain(bias: Any) -> Any:
+def bias_gain(bias: Any, maximum: Callable[[Any], Any] = _exact_max) -> Any:
     """‖b‖∞ of a bias broadcast to every node: its largest absolute entry."""
-    return abs(bias).max()
+    return maximum(abs(bias))
 
 
 def layer_constants(
-    layer: Mapping[str, Any], support_norm: float, sigmoid: Callable[[Any], Any]
+    layer: Mapping[str, Any],
+    support_norm: float,
+    sigmoid: Callable[[Any], Any],
+    maximum: Callable[[Any], Any] = _exact_max,
 ) -> dict[str, Any]:
     """σ_q̂, σ_q̃, 𝒜, ℬ, 𝒜_δ and ℬ_δ of one layer (the paper's eqs. 9–10, Thms. 1–2).
 
     ``layer`` maps the short names A, B, A_hat, … to arrays or tensors;
-    ``support_norm`` is ‖S̄_K‖∞. Returns arrays/tensors of the same kind.
+    ``support_norm`` is ‖S̄_K‖∞. ``maximum`` replaces every max by another function
+    (the regularizer passes a smooth upper bound of it). Returns arrays/tensors of the
+    same kind.
     """
     s = support_norm
-    g = {name: filter_gain(layer[name]) for name in ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")}
-    sigma_q_hat = sigmoid(s * (g["A_hat"] + g["B_hat"]) + bias_gain(layer["b_hat"]))
-    sigma_q_tilde = sigmoid(s * (g["A_tilde"] + g["B_tilde"]) + bias_gain(layer["b_tilde"]))
+    names = ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")
+    g = {name: filter_gain(layer[name], maximum) for name in names}
+    sigma_q_hat = sigmoid(s * (g["A_hat"] + g["B_hat"]) + bias_gain(layer["b_hat"], maximum))
+    sigma_q_tilde = sigmoid(s * (g["A_tilde"] + g["B_tilde"]) + bias_gain(layer["b_tilde"], maximum))
     iss = sigma_q_hat * s * g["A"]
     input_gain = sigma_q_tilde * s * g["B"]
     diss = (
@@ -67,7 +77,7 @@ def layer_constants(
         "input_gain": input_gain,
         "diss": diss,
         "input_gain_delta": input_gain_delta,
-        "bias_gain": bias_gain(layer["b"]),
+        "bias_gain": bias_gain(layer["b"], maximum),
     }
 
 

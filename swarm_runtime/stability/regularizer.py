@@ -5,9 +5,20 @@
 With 0 < ρ₋ ≪ ρ₊, layers above the hinge are pushed down hard and layers below
 keep a small pull toward faster contraction. A negative ε puts the hinge below 1,
 so a trained model is certified with margin.
+
+Smooth maximum. Every norm in 𝒜_δ is a maximum (over output features and taps),
+whose gradient reaches one column at a time. Under Adam, which moves every
+parameter at about the learning rate whatever its gradient's size, the other
+columns then grow with the imitation loss faster than Π can shrink the largest,
+and 𝒜_δ climbs (measured: 1.2 → 28 in four epochs). With
+``smooth_max_temperature`` τ > 0 each max is replaced by τ·log Σ exp(v/τ), which
+is never below the max: every column near the top receives gradient, and a
+penalized value below the hinge still implies the exact certificate below it.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from pydantic import Field
@@ -25,23 +36,44 @@ class RegularizerConfig(FrozenModel):
     rho_plus: float = Field(default=1.0, ge=0, description="Weight ρ₊ on layers whose 𝒜_δ is above 1 + ε.")
     rho_minus: float = Field(default=0.01, ge=0, description="Weight ρ₋ on layers below the hinge.")
     epsilon: float = Field(default=0.0, description="Hinge offset ε; negative values certify with margin.")
+    smooth_max_temperature: float = Field(
+        default=0.0,
+        ge=0,
+        description="τ of the log-sum-exp upper bound used for every max (0: the exact max of the paper).",
+    )
 
 
-def layer_diss(policy: GGNNPolicy) -> list[Tensor]:
-    """𝒜_δ of every GGNN layer, as differentiable scalars."""
+def smooth_maximum(temperature: float) -> Callable[[Tensor], Tensor]:
+    """τ·logsumexp(v/τ): an upper bound of max(v) within τ·log(len v), with dense gradients."""
+
+    def maximum(values: Tensor) -> Tensor:
+        return temperature * torch.logsumexp(values.flatten() / temperature, dim=0)
+
+    return maximum
+
+
+def layer_diss(policy: GGNNPolicy, smooth_max_temperature: float = 0.0) -> list[Tensor]:
+    """𝒜_δ of every GGNN layer, as differentiable scalars (an upper bound of it when τ > 0)."""
     cfg = policy.config
     degree = cfg.certificate_max_degree if cfg.support.needs_max_degree else None
     s_norm = filter_support_norm_bound(cfg.support, degree, cfg.taps)
-    return [
-        layer_constants(policy.layer_params(i), s_norm, torch.sigmoid)["diss"]
-        for i in range(len(cfg.ggnn_features))
-    ]
+    maximum = smooth_maximum(smooth_max_temperature) if smooth_max_temperature > 0 else None
+    out = []
+    for i in range(len(cfg.ggnn_features)):
+        params = policy.layer_params(i)
+        constants = (
+            layer_constants(params, s_norm, torch.sigmoid)
+            if maximum is None
+            else layer_constants(params, s_norm, torch.sigmoid, maximum)
+        )
+        out.append(constants["diss"])
+    return out
 
 
 def stability_penalty(policy: GGNNPolicy, config: RegularizerConfig) -> Tensor:
     """Π summed over the layers of ``policy``."""
     total = torch.zeros((), dtype=policy.param("output.b_y").dtype)
-    for diss in layer_diss(policy):
+    for diss in layer_diss(policy, config.smooth_max_temperature):
         excess = diss - 1.0 - config.epsilon
         total = (
             total

@@ -234,10 +234,14 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         v = s.velocities  # (B, T+1, N, 2)
         dev = v - v.mean(axis=2, keepdims=True)
         flocking = np.einsum("btnd,btnd->bt", dev, dev).mean(axis=-1) / v.shape[2]
-        _, dist2 = pairwise_offsets(s.positions)
         n = s.positions.shape[2]
-        dist2 = np.where(np.eye(n, dtype=bool), np.inf, dist2)
-        min_dist = np.sqrt(dist2.min(axis=(1, 2, 3)))
+        off_diagonal = ~np.eye(n, dtype=bool)
+        # One step at a time: all pairs over all steps at N = 50 would take ~0.5 GB.
+        min_dist2 = np.full(v.shape[0], np.inf)
+        for t in range(s.positions.shape[1]):
+            _, dist2 = pairwise_offsets(s.positions[:, t])
+            min_dist2 = np.minimum(min_dist2, dist2[:, off_diagonal].min(axis=-1))
+        min_dist = np.sqrt(min_dist2)
         leader = s.leader[:, 0].astype(int)
         batch = np.arange(v.shape[0])
         target = s.target[:, 0]

@@ -1,0 +1,30 @@
+# Flocking with a leader, paper Sect. VI-A: stable GGNN (sGGNN), trained with the regularizer Π.
+# Train: swarm train flocking --config configs/flocking_laplacian_sggnn.yaml --out runs/flocking_laplacian_sggnn
+task: flocking
+task_config: {}            # the paper's task: T = 0.01 s, 2.5 s, 5 m/s², R = 4 m, R_CA = 1 m
+dataset:
+  trajectories: 120
+  team_sizes: [4, 6, 10, 12, 15]
+  split: [0.7, 0.1, 0.2]
+  seed: 0
+architecture:
+  support: laplacian             # the combinatorial Laplacian L = D − A (paper Fig. 4)
+  certificate_max_degree: 14       # training teams have at most 15 agents
+  taps: 2
+  ggnn_features: [50]
+epochs: 120
+batch_size: 16
+optimizer:
+  learning_rate: 0.001
+  betas: [0.9, 0.999]
+dagger_every: 20
+dagger_trajectories: 28    # a third of the 84 training starts per round keeps the pipeline near 10 min
+filter_form: instantaneous
+ggnn_init_gain: 0.05       # same start for GGNN and sGGNN; they differ only by Π
+seed: 0
+threads: 1
+stability:                 # Π with the paper's weights; ε < 0 puts the hinge at 0.95 to certify with margin
+  rho_plus: 1.0
+  rho_minus: 0.01
+  epsilon: -0.05
+  smooth_max_temperature: 0.01   # dense gradients for Π under Adam (stability/regularizer.py)

@@ -1,0 +1,1 @@
+"""Evaluation sweeps: controllers × conditions, CSV/JSON/plots/report (``swarm eval``)."""

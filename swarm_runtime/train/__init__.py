@@ -1,0 +1,1 @@
+"""Imitation learning: expert datasets, the DAgger training loop, and its configs (needs torch)."""

@@ -1,0 +1,91 @@
+"""Typed training configuration, loaded from YAML (configs/flocking_*.yaml)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.model.config import FilterForm, ModelConfig
+from swarm_runtime.model.support import SupportKind
+from swarm_runtime.stability.regularizer import RegularizerConfig
+from swarm_runtime.train.dataset import DatasetConfig
+
+
+class ArchitectureOverrides(FrozenModel):
+    """Changes to the task's default architecture; unset fields keep the default."""
+
+    support: SupportKind | None = Field(default=None, description="Graph shift operator of every filter.")
+    taps: int | None = Field(default=None, ge=0, description="Filter length K.")
+    ggnn_features: list[int] | None = Field(default=None, description="Hidden width of each GGNN layer.")
+    certificate_max_degree: int | None = Field(
+        default=None,
+        ge=1,
+        description="Maximum degree assumed by the certificate (degree-dependent supports).",
+    )
+
+    def apply(self, base: ModelConfig) -> ModelConfig:
+        """The default architecture with these overrides, validated."""
+        changes = {k: v for k, v in self.model_dump().items() if v is not None}
+        return base.replace(**changes)
+
+
+class OptimizerConfig(FrozenModel):
+    """Adam, as in the paper."""
+
+    learning_rate: float = Field(default=1e-3, gt=0, description="Adam step size.")
+    betas: tuple[float, float] = Field(default=(0.9, 0.999), description="Adam forgetting factors.")
+
+
+class TrainConfig(FrozenModel):
+    """Imitation learning of a GGNN controller with DAgger; with ``stability`` set it trains an sGGNN."""
+
+    task: str = Field(description="Task name, e.g. 'flocking'.")
+    task_config: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Overrides of the task's config (validated by the task's own model).",
+    )
+    dataset: DatasetConfig = Field(default_factory=DatasetConfig, description="Expert dataset generation.")
+    architecture: ArchitectureOverrides = Field(
+        default_factory=ArchitectureOverrides, description="Changes to the task's default architecture."
+    )
+    epochs: int = Field(default=120, ge=1, description="Training epochs.")
+    batch_size: int = Field(default=16, ge=1, description="Trajectories per gradient step (same team size).")
+    optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig, description="Optimizer settings.")
+    normalize_loss: bool = Field(
+        default=True,
+        description=(
+            "MSE of actions divided by the saturation (u / u_max), so the loss is O(1) whatever the "
+            "task's units and Π's weights ρ± keep the meaning they have in the paper."
+        ),
+    )
+    dagger_every: int = Field(
+        default=20, ge=0, description="Run a DAgger round after every this many epochs (0: never)."
+    )
+    dagger_trajectories: int | None = Field(
+        default=None,
+        ge=1,
+        description=(
+            "On-policy rollouts per DAgger round, from a random subset of the training starts "
+            "(None: one per training start). Bounds the growth of the training set and so the epoch cost."
+        ),
+    )
+    filter_form: FilterForm = Field(
+        default=FilterForm.INSTANTANEOUS, description="Filter form used in training and DAgger rollouts."
+    )
+    stability: RegularizerConfig | None = Field(
+        default=None, description="The regularizer Π; absent for a plain GGNN, present for an sGGNN."
+    )
+    ggnn_init_gain: float = Field(
+        default=1.0,
+        gt=0,
+        description=(
+            "Scale of the GGNN filters' initial weights relative to ±1/√fan_in. Small values start "
+            "near the δISS region (the norms' max makes Π's gradient sparse and slow from far away)."
+        ),
+    )
+    seed: int = Field(default=0, description="Seed of initialization, batching and DAgger.")
+    threads: int = Field(
+        default=1, ge=1, description="torch intra-op threads (1 lets two trainings share 2 cores)."
+    )

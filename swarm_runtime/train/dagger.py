@@ -1,0 +1,341 @@
+"""The DAgger training loop: imitation learning with periodic aggregation of on-policy data.
+
+Every ``dagger_every`` epochs the learned policy is rolled out in closed loop
+from the training trajectories' initial states, the expert labels every visited
+state, and those trajectories join the training set (Ross et al., 2011).
+
+Rollouts go through a :class:`RolloutCollector`, so collecting them in this
+process (``LocalCollector``) or across sim-server and agent processes is a
+choice of collector, not a change to the loop.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.model.config import FilterForm, ModelConfig
+from swarm_runtime.model.support import SupportKind, support_matrix
+from swarm_runtime.model.torch_ggnn import GGNNPolicy, RecurrentState
+from swarm_runtime.model.weights import ModelWeights
+from swarm_runtime.stability.certificate import certify
+from swarm_runtime.stability.regularizer import layer_diss, stability_penalty
+from swarm_runtime.tasks import get_task
+from swarm_runtime.tasks.base import Array, Task, WorldState
+from swarm_runtime.train.config import TrainConfig
+from swarm_runtime.train.dataset import (
+    ExpertDataset,
+    TrajectoryGroup,
+    generate_expert_dataset,
+    initial_state_of,
+)
+
+
+def task_from_config(config: TrainConfig) -> Task[Any, Any]:
+    """The task with the config's overrides applied (validated by the task's own config class)."""
+    default = get_task(config.task)
+    return get_task(config.task, type(default.config).model_validate(config.task_config))
+
+
+def torch_policy_fn(
+    policy: GGNNPolicy, support: SupportKind, form: FilterForm, batch: int, agents: int
+) -> Callable[[WorldState, Array, Array, int], Array]:
+    """Wrap the torch policy as a batched closed-loop policy for :meth:`Task.rollout`; O(1) per step."""
+    dtype = policy.param("output.b_y").dtype
+    holder: dict[str, RecurrentState] = {"state": policy.initial_state(batch, agents, form)}
+
+    def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
+        sup = torch.from_numpy(support_matrix(adjacency, support)).to(dtype)
+        obs = torch.from_numpy(observations).to(dtype)
+        with torch.no_grad():
+            action, holder["state"] = policy.step(holder["state"], obs, sup, form)
+        return action.double().numpy()
+
+    return act
+
+
+class RolloutCollector(Protocol):
+    """Runs a policy from given initial states and returns expert-labelled trajectories."""
+
+    def collect(
+        self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
+    ) -> list[TrajectoryGroup]:
+        """One labelled trajectory per start, grouped like ``starts``."""
+        ...
+
+
+@dataclass
+class LocalCollector:
+    """DAgger rollouts in this process, batched per team size with the torch policy."""
+
+    task: Task[Any, Any]
+    form: FilterForm
+
+    def collect(
+        self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
+    ) -> list[TrajectoryGroup]:
+        policy = GGNNPolicy.from_weights(weights, dtype=torch.float32)
+        out = []
+        for group in starts:
+            initial = initial_state_of(self.task, group)
+            fn = torch_policy_fn(policy, weights.config.support, self.form, group.size, group.num_agents)
+            rollout = self.task.rollout(initial, fn, record_expert=True)
+            assert rollout.expert_actions is not None
+            out.append(
+                TrajectoryGroup(
+                    observations=rollout.observations.astype(np.float32),
+                    expert_actions=rollout.expert_actions.astype(np.float32),
+                    positions=rollout.states.positions[:, :-1],
+                    initial=group.initial,
+                    split=np.array(["train"] * group.size),
+                    origin=np.full(group.size, round_index, dtype=np.int64),
+                )
+            )
+        return out
+
+
+@dataclass
+class _TensorGroup:
+    features: torch.Tensor
+    targets: torch.Tensor
+    supports: torch.Tensor
+
+
+def _tensorize(group: TrajectoryGroup, support: SupportKind, radius: float) -> _TensorGroup:
+    from swarm_runtime.model.support import disk_adjacency
+
+    supports = support_matrix(disk_adjacency(group.positions, radius), support).astype(np.float32)
+    return _TensorGroup(
+        features=torch.from_numpy(np.ascontiguousarray(group.observations)),
+        targets=torch.from_numpy(np.ascontiguousarray(group.expert_actions)),
+        supports=torch.from_numpy(supports),
+    )
+
+
+class DaggerTrainer:
+    """Trains one model per :class:`TrainConfig`, writing everything into ``out``.
+
+    Files: ``config.yaml``, ``checkpoint.pt`` (every epoch), ``dagger_data.npz``
+    (after every DAgger round), ``history.json``, ``model.safetensors`` (final,
+    with its certificate in the metadata), ``certificate.json`` and
+    ``training_curves.png``.
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        out: Path,
+        dataset: ExpertDataset | None = None,
+        collector: RolloutCollector | None = None,
+        progress: bool = True,
+        command: str | None = None,
+    ) -> None:
+        self.config = config
+        self.out = Path(out)
+        self.task = task_from_config(config)
+        self.architecture: ModelConfig = config.architecture.apply(self.task.default_architecture())
+        self.collector = collector or LocalCollector(self.task, config.filter_form)
+        self.progress = progress
+        self.command = command
+        torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.policy = GGNNPolicy(self.architecture, seed=config.seed, ggnn_init_gain=config.ggnn_init_gain)
+        opt = config.optimizer
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=opt.learning_rate, betas=opt.betas)
+        self.dataset = dataset if dataset is not None else generate_expert_dataset(self.task, config.dataset)
+        self.train_groups = self.dataset.split("train")
+        self.val_groups = self.dataset.split("val")
+        self.history: list[dict[str, Any]] = []
+        self.epoch = 0
+        self._cache: dict[int, list[_TensorGroup]] = {}
+
+    # ------------------------------------------------------------------ data
+    def _tensors(self, groups: list[TrajectoryGroup], key: int) -> list[_TensorGroup]:
+        if key not in self._cache:
+            radius = self.task.communication_range
+            self._cache[key] = [_tensorize(g, self.architecture.support, radius) for g in groups]
+        return self._cache[key]
+
+    def training_size(self) -> int:
+        return sum(g.size for g in self.train_groups)
+
+    # ------------------------------------------------------------------ steps
+    def _loss(self, batch: _TensorGroup, index: torch.Tensor | slice) -> torch.Tensor:
+        pred = self.policy(batch.features[index], batch.supports[index], self.config.filter_form)
+        error = pred - batch.targets[index]
+        if self.config.normalize_loss:
+            error = error / self.architecture.max_output
+        return torch.mean(error**2)
+
+    def train_epoch(self) -> dict[str, Any]:
+        """One pass over the training set in shuffled same-team-size batches."""
+        started = time.perf_counter()
+        rng = np.random.default_rng([self.config.seed, self.epoch])
+        tensors = self._tensors(self.train_groups, key=len(self.train_groups) * 1000 + self.training_size())
+        batches = []
+        for gi, g in enumerate(tensors):
+            order = rng.permutation(g.features.shape[0])
+            for s in range(0, len(order), self.config.batch_size):
+                batches.append((gi, torch.from_numpy(order[s : s + self.config.batch_size])))
+        rng.shuffle(batches)
+        self.policy.train()
+        total, weight, penalty_value = 0.0, 0, 0.0
+        for gi, index in batches:
+            loss = self._loss(tensors[gi], index)
+            objective = loss
+            if self.config.stability is not None:
+                penalty = stability_penalty(self.policy, self.config.stability)
+                objective = loss + penalty
+                penalty_value = float(penalty.detach())
+            self.optimizer.zero_grad()
+            objective.backward()
+            self.optimizer.step()
+            total += float(loss.detach()) * len(index)
+            weight += len(index)
+        val = self.validation_loss()
+        self.epoch += 1
+        diss = [float(v.detach()) for v in layer_diss(self.policy)]
+        record = {
+            "epoch": self.epoch,
+            "train_loss": total / max(weight, 1),
+            "val_loss": val,
+            "penalty": penalty_value,
+            "diss": diss,
+            "training_trajectories": self.training_size(),
+            "seconds": time.perf_counter() - started,
+        }
+        self.history.append(record)
+        return record
+
+    def validation_loss(self) -> float:
+        """Expert-imitation MSE on the validation trajectories."""
+        tensors = self._tensors(self.val_groups, key=-1)
+        self.policy.eval()
+        total, weight = 0.0, 0
+        with torch.no_grad():
+            for g in tensors:
+                total += float(self._loss(g, slice(None))) * g.features.shape[0]
+                weight += g.features.shape[0]
+        return total / max(weight, 1)
+
+    def dagger_round(self) -> int:
+        """Roll out the current policy from the training starts, label with the expert, aggregate."""
+        round_index = self.epoch // max(self.config.dagger_every, 1)
+        starts = [g.subset(g.origin == 0) for g in self.train_groups]
+        wanted = self.config.dagger_trajectories
+        total = sum(s.size for s in starts)
+        if wanted is not None and wanted < total:
+            rng = np.random.default_rng([self.config.seed, self.epoch, 1])
+            chosen = rng.permutation(total)[:wanted]
+            keep = np.zeros(total, dtype=bool)
+            keep[chosen] = True
+            offsets = np.cumsum([0] + [s.size for s in starts])
+            starts = [s.subset(keep[offsets[i] : offsets[i + 1]]) for i, s in enumerate(starts)]
+        new = self.collector.collect(self.weights(), [s for s in starts if s.size > 0], round_index)
+        by_size = {g.num_agents: g for g in new}
+        self.train_groups = [
+            g.extend(by_size[g.num_agents]) if g.num_agents in by_size else g for g in self.train_groups
+        ]
+        return sum(g.size for g in new)
+
+    # ------------------------------------------------------------------ outputs
+    def weights(self) -> ModelWeights:
+        return self.policy.to_weights()
+
+    def save_checkpoint(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        tmp = self.out / "checkpoint.pt.tmp"
+        torch.save(
+            {
+                "epoch": self.epoch,
+                "model": self.policy.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "history": self.history,
+                "config": self.config.model_dump(mode="json"),
+            },
+            tmp,
+        )
+        tmp.replace(self.out / "checkpoint.pt")
+
+    def _save_dagger_data(self) -> None:
+        data = ExpertDataset(task_name=self.task.name, meta=self.dataset.meta, groups=self.train_groups)
+        tmp = self.out / "dagger_data.npz.tmp"
+        data.save(tmp)
+        tmp.replace(self.out / "dagger_data.npz")
+
+    def resume(self) -> bool:
+        """Continue from ``out/checkpoint.pt`` if present; returns whether it resumed."""
+        path = self.out / "checkpoint.pt"
+        if not path.is_file():
+            return False
+        state = torch.load(path, weights_only=False)
+        if state["config"] != self.config.model_dump(mode="json"):
+            raise ValueError(f"{path} was written by a different training config; use another --out")
+        self.policy.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.epoch = int(state["epoch"])
+        self.history = list(state["history"])
+        dagger = self.out / "dagger_data.npz"
+        if dagger.is_file():
+            self.train_groups = ExpertDataset.load(dagger).groups
+            self._cache.clear()
+        return True
+
+    def run(self) -> ModelWeights:
+        """Train to ``epochs`` (from a resumed epoch if any) and export the final model."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.yaml").write_text(dump_yaml_config(self.config))
+        bar = tqdm(
+            total=self.config.epochs,
+            initial=self.epoch,
+            desc="training",
+            unit="epoch",
+            disable=not self.progress,
+        )
+        while self.epoch < self.config.epochs:
+            record = self.train_epoch()
+            every = self.config.dagger_every
+            if every and self.epoch % every == 0 and self.epoch < self.config.epochs:
+                record["dagger_added"] = self.dagger_round()
+                self._save_dagger_data()
+            self.save_checkpoint()
+            bar.update(1)
+            bar.set_postfix(
+                loss=f"{record['train_loss']:.4f}",
+                val=f"{record['val_loss']:.4f}",
+                diss=f"{max(record['diss']):.3f}",
+                n=record["training_trajectories"],
+            )
+        bar.close()
+        return self.export()
+
+    def export(self) -> ModelWeights:
+        """Write the final model (certificate and training provenance in its metadata) and reports."""
+        cert = certify(self.weights())
+        meta = {
+            "certificate": cert.summary(),
+            "training": {
+                "config": self.config.model_dump(mode="json"),
+                "epochs": self.epoch,
+                "command": self.command,
+                "final_val_loss": self.history[-1]["val_loss"] if self.history else None,
+            },
+        }
+        weights = self.policy.to_weights(extra_metadata=meta)
+        weights.save(self.out / "model.safetensors")
+        (self.out / "certificate.json").write_text(json.dumps(cert.summary(), indent=2))
+        (self.out / "history.json").write_text(json.dumps(self.history, indent=2))
+        if self.history:
+            from swarm_runtime.plots import plot_training_curves
+
+            plot_training_curves(self.history, self.out / "training_curves.png", title=self.out.name)
+        return weights

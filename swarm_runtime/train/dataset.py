@@ -1,0 +1,201 @@
+"""Expert trajectory datasets: generation, the 70/10/20 split, and one-file storage.
+
+A dataset is a list of *groups*, one per team size N, because trajectories of
+one group batch together without padding. Each group holds, for B trajectories
+of T steps: the agents' observations (B, T, N, G0), the expert's actions
+(B, T, N, out), the positions used for the communication graph (B, T, N, 2),
+and the initial world states (for DAgger rollouts from the same starts).
+
+Saved as one ``.npz`` whose ``meta`` entry is the JSON of the generation config,
+so a file always says how it was made.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, field_validator
+
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.tasks.base import Task, WorldState
+
+SPLITS = ("train", "val", "test")
+
+
+class DatasetConfig(FrozenModel):
+    """How an expert dataset is generated (the paper: 120 trajectories, N ∈ {4, 6, 10, 12, 15}, 70/10/20)."""
+
+    trajectories: int = Field(default=120, ge=3, description="Number of expert trajectories.")
+    team_sizes: list[int] = Field(
+        default=[4, 6, 10, 12, 15], min_length=1, description="Each trajectory draws N uniformly from these."
+    )
+    split: tuple[float, float, float] = Field(
+        default=(0.7, 0.1, 0.2), description="Fractions of trajectories for train / validation / test."
+    )
+    seed: int = Field(default=0, description="Seed of every random draw of the generation.")
+
+    @field_validator("team_sizes")
+    @classmethod
+    def _at_least_two(cls, sizes: list[int]) -> list[int]:
+        if min(sizes) < 2:
+            raise ValueError("every team needs at least 2 agents")
+        return sizes
+
+    @field_validator("split")
+    @classmethod
+    def _sums_to_one(cls, split: tuple[float, float, float]) -> tuple[float, float, float]:
+        if abs(sum(split) - 1.0) > 1e-9 or min(split) < 0:
+            raise ValueError("split fractions must be non-negative and sum to 1")
+        return split
+
+
+@dataclass
+class TrajectoryGroup:
+    """B trajectories of one team size N."""
+
+    observations: NDArray[np.float32]
+    expert_actions: NDArray[np.float32]
+    positions: NDArray[np.float64]
+    initial: dict[str, NDArray[Any]]
+    split: NDArray[np.str_]
+    origin: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """0 for expert trajectories, k for those added by the k-th DAgger round."""
+
+    def __post_init__(self) -> None:
+        if self.origin.shape[0] != self.observations.shape[0]:
+            self.origin = np.zeros(self.observations.shape[0], dtype=np.int64)
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.observations.shape[2])
+
+    @property
+    def size(self) -> int:
+        return int(self.observations.shape[0])
+
+    def subset(self, mask: NDArray[np.bool_]) -> TrajectoryGroup:
+        return TrajectoryGroup(
+            observations=self.observations[mask],
+            expert_actions=self.expert_actions[mask],
+            positions=self.positions[mask],
+            initial={k: v[mask] for k, v in self.initial.items()},
+            split=self.split[mask],
+            origin=self.origin[mask],
+        )
+
+    def extend(self, other: TrajectoryGroup) -> TrajectoryGroup:
+        return TrajectoryGroup(
+            observations=np.concatenate([self.observations, other.observations]),
+            expert_actions=np.concatenate([self.expert_actions, other.expert_actions]),
+            positions=np.concatenate([self.positions, other.positions]),
+            initial={k: np.concatenate([v, other.initial[k]]) for k, v in self.initial.items()},
+            split=np.concatenate([self.split, other.split]),
+            origin=np.concatenate([self.origin, other.origin]),
+        )
+
+
+@dataclass
+class ExpertDataset:
+    """Trajectory groups plus the config that generated them."""
+
+    task_name: str
+    meta: dict[str, Any]
+    groups: list[TrajectoryGroup]
+
+    def split(self, name: str) -> list[TrajectoryGroup]:
+        """The groups restricted to one split (empty groups dropped)."""
+        out = [g.subset(g.split == name) for g in self.groups]
+        return [g for g in out if g.size > 0]
+
+    def count(self, name: str | None = None) -> int:
+        return sum(g.size if name is None else int((g.split == name).sum()) for g in self.groups)
+
+    def save(self, path: str | Path) -> None:
+        arrays: dict[str, Any] = {"meta": np.array(json.dumps({"task": self.task_name, **self.meta}))}
+        for i, g in enumerate(self.groups):
+            arrays[f"g{i}.observations"] = g.observations
+            arrays[f"g{i}.expert_actions"] = g.expert_actions
+            arrays[f"g{i}.positions"] = g.positions
+            arrays[f"g{i}.split"] = g.split
+            arrays[f"g{i}.origin"] = g.origin
+            for k, v in g.initial.items():
+                arrays[f"g{i}.initial.{k}"] = v
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as handle:
+            np.savez_compressed(handle, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ExpertDataset:
+        try:
+            data = np.load(path, allow_pickle=False)
+            meta = json.loads(str(data["meta"]))
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"{path}: not a swarm_runtime dataset ({exc})") from exc
+        groups = []
+        i = 0
+        while f"g{i}.observations" in data:
+            prefix = f"g{i}.initial."
+            groups.append(
+                TrajectoryGroup(
+                    observations=data[f"g{i}.observations"],
+                    expert_actions=data[f"g{i}.expert_actions"],
+                    positions=data[f"g{i}.positions"],
+                    initial={k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)},
+                    split=data[f"g{i}.split"],
+                    origin=data[f"g{i}.origin"],
+                )
+            )
+            i += 1
+        task = meta.pop("task")
+        return cls(task_name=task, meta=meta, groups=groups)
+
+
+def assign_splits(
+    count: int, fractions: tuple[float, float, float], rng: np.random.Generator
+) -> NDArray[np.str_]:
+    """Split labels for ``count`` trajectories: exact counts by rounding, in random order."""
+    n_train = round(fractions[0] * count)
+    n_val = round(fractions[1] * count)
+    labels = np.array(["train"] * n_train + ["val"] * n_val + ["test"] * (count - n_train - n_val))
+    return labels[rng.permutation(count)]
+
+
+def generate_expert_dataset(
+    task: Task[Any, Any], config: DatasetConfig, progress: bool = False
+) -> ExpertDataset:
+    """Roll out the expert from random initial states; deterministic for a given config."""
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(config.seed)
+    sizes = rng.choice(config.team_sizes, size=config.trajectories)
+    splits = assign_splits(config.trajectories, config.split, rng)
+    groups = []
+    team_sizes = sorted(set(int(s) for s in sizes))
+    for n in tqdm(team_sizes, desc="expert rollouts", unit="team size", disable=not progress):
+        mask = sizes == n
+        initial = task.sample_initial_states(n, int(mask.sum()), rng)
+        rollout = task.rollout(initial, task.expert_policy(), record_expert=False)
+        groups.append(
+            TrajectoryGroup(
+                observations=rollout.observations.astype(np.float32),
+                expert_actions=rollout.actions.astype(np.float32),
+                positions=rollout.states.positions[:, :-1],
+                initial=initial.arrays(),
+                split=splits[mask],
+            )
+        )
+    meta = {
+        "config": config.model_dump(mode="json"),
+        "task_config": task.config.model_dump(mode="json"),
+    }
+    return ExpertDataset(task_name=task.name, meta=meta, groups=groups)
+
+
+def initial_state_of(task: Task[Any, Any], group: TrajectoryGroup) -> WorldState:
+    """The world states the group's trajectories started from."""
+    return task.state_type.from_arrays(group.initial)

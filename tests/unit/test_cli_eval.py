@@ -1,0 +1,146 @@
+"""``swarm eval`` and ``swarm dataset`` / ``swarm train`` option handling through the entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swarm_runtime.cli import main
+
+
+@pytest.fixture(scope="module")
+def two_models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    folder = tmp_path_factory.mktemp("models")
+    paths = (folder / "tiny_ggnn.safetensors", folder / "tiny_sggnn.safetensors")
+    for seed, path in enumerate(paths):
+        assert main(["model", "init", "--task", "flocking", "--seed", str(seed), "--out", str(path)]) == 0
+    return paths
+
+
+def test_eval_writes_every_promised_output(
+    tmp_path: Path, two_models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "eval"
+    args = [
+        "eval",
+        "flocking",
+        "--model",
+        str(two_models[0]),
+        "--model",
+        str(two_models[1]),
+        "--agents",
+        "3",
+        "--agents",
+        "4",
+        "--range",
+        "2",
+        "--trajectories",
+        "2",
+        "--out",
+        str(out),
+        "--json",
+        "--quiet",
+    ]
+    assert main(args) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for f in ("results.csv", "summary.json", "report.md", "trajectories.png", "boxplot_custom.png"):
+        assert (out / f).is_file(), f
+    summary = json.loads((out / "summary.json").read_text())
+    assert printed["results"] == summary["results"]
+    entry = summary["results"]["tiny_sggnn"]["N=3, R=2 m"]
+    assert set(entry) >= {"flocking_error", "leader_error", "failure_rate"}
+    assert set(entry["flocking_error"]) >= {"median", "q1", "q3"}
+    assert set(summary["results"]) == {"expert", "tiny_ggnn", "tiny_sggnn"}
+    rows = (out / "results.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3 * 2 * 2  # header + controllers × conditions × trajectories
+    report = (out / "report.md").read_text()
+    assert "The paper's claims" in report and "boxplot_custom.png" in report
+
+
+def test_eval_delayed_and_support_override(tmp_path: Path, two_models: tuple[Path, Path]) -> None:
+    out = tmp_path / "eval"
+    args = [
+        "eval",
+        "flocking",
+        "--model",
+        f"m={two_models[0]}",
+        "--agents",
+        "3",
+        "--delayed",
+        "--support",
+        "normalized_laplacian",
+        "--trajectories",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "N=3, R=4 m, delayed" in summary["results"]["m"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--support", "banana"], "unknown support"),
+        (["--agents", "1"], "at least 2"),
+        (["--range", "-1"], "must be positive"),
+        (["--model", "NOT_A_MODEL"], "no such file"),
+    ],
+)
+def test_eval_bad_options_give_one_line_errors(tmp_path: Path, extra: list[str], message: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarm_runtime.cli", "eval", "flocking", "--out", str(tmp_path / "x"), *extra],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr
+
+
+def test_eval_rejects_a_file_that_is_not_a_model(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00" * 64)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "swarm_runtime.cli",
+            "eval",
+            "flocking",
+            "--model",
+            str(junk),
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_dataset_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "d.npz"
+    assert (
+        main(["dataset", "flocking", "--out", str(out), "--trajectories", "5", "--agents", "3", "--quiet"])
+        == 0
+    )
+    assert out.is_file() and "5 flocking expert trajectories" in capsys.readouterr().out
+
+
+def test_dataset_rejects_teams_of_one(tmp_path: Path) -> None:
+    assert main(["dataset", "flocking", "--out", str(tmp_path / "d.npz"), "--agents", "1", "--quiet"]) == 2
+
+
+def test_train_rejects_a_bad_config(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("task: flocking\nepochs: 3\nlearning_rate_typo: 1\n")
+    assert main(["train", "flocking", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2

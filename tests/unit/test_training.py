@@ -1,0 +1,116 @@
+"""Dataset, training and DAgger on shrunk versions of the shipped configs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarm_runtime.config import load_yaml_config
+from swarm_runtime.model.weights import load_weights
+from swarm_runtime.tasks import get_task
+from swarm_runtime.train.config import TrainConfig
+from swarm_runtime.train.dagger import DaggerTrainer
+from swarm_runtime.train.dataset import DatasetConfig, ExpertDataset, generate_expert_dataset
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+def shrunk(name: str, **changes: object) -> TrainConfig:
+    """A shipped config with a 0.3 s horizon, 8 trajectories and tiny widths."""
+    config = load_yaml_config(CONFIGS / name, TrainConfig)
+    base = {
+        "task_config": {"duration": 0.3},
+        "dataset": {"trajectories": 8, "team_sizes": [3, 4], "split": [0.5, 0.25, 0.25], "seed": 1},
+        "architecture": {**config.architecture.model_dump(), "ggnn_features": [6]},
+        "epochs": 4,
+        "batch_size": 2,
+        "dagger_every": 2,
+        "dagger_trajectories": None,
+    }
+    return config.replace(**{**base, **changes})
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.yaml")))
+def test_shipped_configs_load(name: str) -> None:
+    config = load_yaml_config(CONFIGS / name, TrainConfig)
+    assert config.epochs == 120 and config.dagger_every == 20
+    assert (config.stability is not None) == ("sggnn" in name)
+    if config.stability is not None:
+        assert (config.stability.rho_plus, config.stability.rho_minus) == (1.0, 0.01)
+
+
+def test_dataset_is_deterministic_and_split(tmp_path: Path) -> None:
+    task = get_task("flocking", get_task("flocking").config.replace(duration=0.2))
+    config = DatasetConfig(trajectories=20, seed=3)
+    a, b = generate_expert_dataset(task, config), generate_expert_dataset(task, config)
+    for ga, gb in zip(a.groups, b.groups, strict=True):
+        np.testing.assert_array_equal(ga.observations, gb.observations)
+        np.testing.assert_array_equal(ga.split, gb.split)
+    assert (a.count("train"), a.count("val"), a.count("test")) == (14, 2, 4)
+    assert {g.num_agents for g in a.groups} <= {4, 6, 10, 12, 15}
+    path = tmp_path / "d.npz"
+    a.save(path)
+    loaded = ExpertDataset.load(path)
+    assert loaded.meta["config"]["seed"] == 3 and loaded.meta["task_config"]["duration"] == 0.2
+    np.testing.assert_array_equal(loaded.groups[0].expert_actions, a.groups[0].expert_actions)
+    other = generate_expert_dataset(task, config.replace(seed=4))
+    assert not np.array_equal(other.groups[0].observations[:1], a.groups[0].observations[:1])
+
+
+def test_not_a_dataset_is_reported(tmp_path: Path) -> None:
+    junk = tmp_path / "x.npz"
+    junk.write_text("nope")
+    with pytest.raises(ValueError, match="not a swarm_runtime dataset"):
+        ExpertDataset.load(junk)
+
+
+@pytest.mark.parametrize("name", ["flocking_ggnn.yaml", "flocking_sggnn.yaml"])
+def test_tiny_training_lowers_the_loss_and_dagger_grows_the_data(tmp_path: Path, name: str) -> None:
+    trainer = DaggerTrainer(shrunk(name, epochs=6, dagger_every=3), tmp_path, progress=False)
+    start = trainer.training_size()
+    weights = trainer.run()
+    history = trainer.history
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    assert history[2]["dagger_added"] == start
+    assert trainer.training_size() == 2 * start  # one DAgger round at epoch 3 (none after the last epoch)
+    for f in (
+        "model.safetensors",
+        "certificate.json",
+        "history.json",
+        "training_curves.png",
+        "checkpoint.pt",
+    ):
+        assert (tmp_path / f).is_file()
+    saved = load_weights(tmp_path / "model.safetensors")
+    assert saved.extra_metadata["certificate"]["layers"][0]["diss"] == pytest.approx(
+        weights.extra_metadata["certificate"]["layers"][0]["diss"]
+    )
+    if "sggnn" in name:
+        assert max(h["diss"][0] for h in history[1:]) < 1.0  # Π holds the layer inside the δISS region
+
+
+def test_resume_gives_the_same_model_as_an_uninterrupted_run(tmp_path: Path) -> None:
+    config = shrunk("flocking_ggnn.yaml", epochs=4, dagger_every=2)
+    straight = DaggerTrainer(config, tmp_path / "straight", progress=False).run()
+    interrupted = DaggerTrainer(config, tmp_path / "resumed", progress=False)
+    for _ in range(3):  # stopped after epoch 3, past the DAgger round at epoch 2
+        interrupted.train_epoch()
+        if interrupted.epoch == 2:
+            interrupted.dagger_round()
+            interrupted._save_dagger_data()
+        interrupted.save_checkpoint()
+    resumed = DaggerTrainer(config, tmp_path / "resumed", progress=False)
+    assert resumed.resume() and resumed.epoch == 3
+    final = resumed.run()
+    for name, value in straight.tensors.items():
+        np.testing.assert_allclose(final.tensors[name], value, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="different training config"):
+        DaggerTrainer(config.replace(epochs=5), tmp_path / "resumed", progress=False).resume()
+
+
+def test_dagger_subset_size(tmp_path: Path) -> None:
+    trainer = DaggerTrainer(shrunk("flocking_ggnn.yaml", dagger_trajectories=2), tmp_path, progress=False)
+    trainer.train_epoch()
+    assert trainer.dagger_round() == 2
