@@ -26,4 +26,4 @@ stability:                 # Π with the paper's weights; ε < 0 puts the hinge 
   rho_plus: 1.0
   rho_minus: 0.01
   epsilon: -0.05
-  smooth_max_temperature: 0.01   # dense gradients for Π under Adam (stability/regularizer.py)
+  smooth_max_temperature: 0.02   # dense gradients for Π under Adam (stability/regularizer.py)

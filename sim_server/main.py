@@ -1,12 +1,41 @@
-"""Simulation server process (filled in by the distributed runtime)."""
+"""Simulation server process. ``python -m sim_server --config run.yaml --out DIR --connect …``."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from swarm_runtime.comm.session import add_zenoh_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="sim_server", description="Simulate the world of a swarm run over Zenoh."
+    )
+    parser.add_argument(
+        "--config", required=True, type=Path, help="run config YAML (as written by swarm run)"
+    )
+    parser.add_argument("--out", required=True, type=Path, help="run folder to write")
+    parser.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
+    add_zenoh_arguments(parser)
+    return parser
 
 
 def main(argv: Sequence[str]) -> int:
-    """Not built yet: the runtime issue provides the Zenoh simulation server."""
-    print("sim_server: the distributed runtime is not built yet", file=sys.stderr)
-    return 3
+    """Parse arguments, wait for the agents, run, write the run folder; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    from swarm_runtime.comm.session import options_from_args
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.runtime import exit_codes
+    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.runtime.sim_node import SimServer
+
+    try:
+        config = load_yaml_config(args.config, RunConfig)
+        server = SimServer(config, options_from_args(args), args.out, progress=args.progress)
+    except (ConfigError, ValueError) as exc:
+        print(f"sim_server: error: {exc}", file=sys.stderr)
+        return exit_codes.BAD_INPUT
+    return server.run()

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -234,11 +236,161 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------- runtime
+def parse_duration_ms(text: str) -> float:
+    """'10ms', '0.01s', '2 ms' or a bare number (milliseconds) → milliseconds."""
+    value = text.strip().lower().replace(" ", "")
+    try:
+        if value.endswith("ms"):
+            ms = float(value[:-2])
+        elif value.endswith("s"):
+            ms = float(value[:-1]) * 1000.0
+        else:
+            ms = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a duration: {text!r} (e.g. 10ms, 0.01s)") from None
+    if ms < 0:
+        raise argparse.ArgumentTypeError(f"duration must be non-negative: {text!r}")
+    return ms
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.router import run_router
+    from swarm_runtime.comm.session import options_from_args
+
+    return run_router(options_from_args(args))
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim_server.main import main as sim_main
+
+    return sim_main(args.rest)
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from agent.main import main as agent_main
+
+    return agent_main(args.rest)
+
+
+def _print_run(result: object, json_output: bool) -> None:
+    from swarm_runtime.runtime.launcher import LocalRun
+
+    assert isinstance(result, LocalRun)
+    summary = {
+        "exit_code": result.exit_code,
+        "run_folder": str(result.out),
+        "metrics": result.metrics,
+        "messages": result.messages,
+    }
+    if json_output:
+        print(json.dumps(summary))
+        return
+    m, msg = result.metrics, result.messages
+    if m is None:
+        print(f"run failed (exit code {result.exit_code}); logs in {result.out / 'logs'}")
+        return
+    timing = m["timing"]
+    print(
+        f"{m['task']}: {m['agents']} agent processes, {m['mode']}, {timing['steps']} steps "
+        f"in {timing['seconds']:.1f} s ({timing['steps_per_second']:.1f} steps/s)"
+    )
+    print(
+        f"  flocking error {m.get('flocking_error', float('nan')):.3f} m²/s², "
+        f"leader error {m.get('leader_error', float('nan')):.3f}, failure {m.get('failure')}"
+    )
+    if m["agents_lost"]:
+        print(f"  agents lost (agent: step): {m['agents_lost']}")
+    if msg is not None:
+        ratio = msg["aggregate_delivery_ratio"]
+        totals = msg["agents_total"]
+        print(f"  aggregates heard/expected {ratio:.1%}" if ratio is not None else "  no aggregates expected")
+        print(
+            f"  dropped (emulated) {totals.get('aggregates_dropped_emulated', 0)}, "
+            f"missed {totals.get('aggregates_missed', 0)}, late {totals.get('aggregates_late', 0)}, "
+            f"invalid {totals.get('invalid', 0) + msg['sim'].get('invalid', 0)}, "
+            f"actions missed {msg['sim'].get('actions_missed', 0)}"
+        )
+        if msg["latency_ms"]:
+            lat = msg["latency_ms"]
+            print(f"  aggregate latency median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms")
+    print(f"  run folder: {result.out} (trajectory plot: {result.out / 'trajectory.png'})")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+    from swarm_runtime.model.weights import ModelFileError, load_weights
+    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.runtime.launcher import run_local
+
+    if args.agents < 2:
+        raise CliError(f"--agents must be at least 2, got {args.agents}")
+    if not 0 <= args.drop <= 1:
+        raise CliError(f"--drop must be in [0, 1], got {args.drop:g}")
+    try:
+        load_weights(args.model)
+    except ModelFileError as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out)
+    run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
+    try:
+        config = RunConfig(
+            run_id=run_id,
+            task=args.task,
+            agents=args.agents,
+            model=str(Path(args.model).resolve()),
+            mode=args.mode,
+            steps=args.steps,
+            seed=args.seed,
+            record_expert=args.record_expert,
+            impairment=ImpairmentConfig(
+                latency_ms=args.latency,
+                jitter_ms=args.jitter,
+                drop=args.drop,
+                drop_per_metre=args.drop_per_metre,
+                seed=args.seed,
+            ),
+        )
+    except ValueError as exc:
+        raise CliError(str(exc).splitlines()[-1]) from exc
+    result = run_local(config, out, progress=not args.json and not args.quiet)
+    _print_run(result, args.json)
+    return result.exit_code
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = True) -> None:
+    """Options of ``swarm run`` (``swarm demo`` reuses them with its own defaults)."""
+    parser.add_argument("--task", choices=_task_names(), default="flocking", help="task (default flocking)")
+    parser.add_argument("--agents", type=int, default=10, help="number of agent processes (default 10)")
+    parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
+    parser.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="pacing")
+    parser.add_argument(
+        "--latency", type=parse_duration_ms, default=0.0, help="extra link latency, e.g. 10ms"
+    )
+    parser.add_argument("--jitter", type=parse_duration_ms, default=0.0, help="latency jitter (±), e.g. 2ms")
+    parser.add_argument("--drop", type=float, default=0.0, help="aggregate drop probability, e.g. 0.05")
+    parser.add_argument("--drop-per-metre", type=float, default=0.0, help="extra drop probability per metre")
+    parser.add_argument("--steps", type=int, default=None, help="steps to run (default: the task's horizon)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
+    parser.add_argument(
+        "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument("--run-id", default=None, help="namespace of the run's keys (default: unique)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/latest"), help="run folder (default runs/latest)"
+    )
+    parser.add_argument("--json", action="store_true", help="print metrics and message statistics as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 # ---------------------------------------------------------------- demo
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from swarm_runtime.demo import run_demo
+    from swarm_runtime.demo import SHIPPED_MODEL
 
-    return run_demo(out=Path(args.out), json_output=args.json)
+    if not SHIPPED_MODEL.is_file():
+        raise CliError(f"the shipped model {SHIPPED_MODEL} is missing")
+    args.model = SHIPPED_MODEL
+    return _cmd_run(args)
 
 
 # ---------------------------------------------------------------- parser
@@ -285,11 +437,42 @@ def build_parser() -> argparse.ArgumentParser:
     cert.set_defaults(handler=_cmd_certify)
 
     demo = sub.add_parser(
-        "demo", help="run the shipped demo", description="Run the shipped demo on its embedded defaults."
+        "demo",
+        help="run the shipped sGGNN over Zenoh: 10 agents, 10 ms latency, 5 %% drop",
+        description=(
+            "swarm run with the shipped sGGNN flocking model, 10 agent processes, 10 ms extra latency "
+            "and 5 %% packet drop; prints the metrics and where the plot is."
+        ),
     )
-    demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    demo.add_argument("--json", action="store_true", help="print the results as JSON")
-    demo.set_defaults(handler=_cmd_demo)
+    add_run_arguments(demo, model_required=False)
+    demo.set_defaults(handler=_cmd_demo, latency=10.0, drop=0.05, out=Path("runs/demo"))
+
+    run = sub.add_parser(
+        "run",
+        help="run a swarm of agent processes over Zenoh on this machine",
+        description="Start a Zenoh router, the simulation server and N agent processes; print metrics.",
+    )
+    add_run_arguments(run)
+    run.set_defaults(handler=_cmd_run)
+
+    router = sub.add_parser(
+        "router",
+        help="run a Zenoh router (a Python session in router mode)",
+        description="A Zenoh router for agents on this or other hosts; prints READY when listening.",
+    )
+    from swarm_runtime.comm.session import add_zenoh_arguments
+
+    add_zenoh_arguments(router, default_mode="router")
+    router.set_defaults(handler=_cmd_router)
+
+    sim = sub.add_parser(
+        "sim", help="run the simulation server alone (see python -m sim_server --help)", add_help=False
+    )
+    sim.add_argument("rest", nargs=argparse.REMAINDER)
+    sim.set_defaults(handler=_cmd_sim)
+    agent = sub.add_parser("agent", help="run one agent alone (see python -m agent --help)", add_help=False)
+    agent.add_argument("rest", nargs=argparse.REMAINDER)
+    agent.set_defaults(handler=_cmd_agent)
 
     dataset = sub.add_parser(
         "dataset",

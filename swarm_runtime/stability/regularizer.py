@@ -39,15 +39,25 @@ class RegularizerConfig(FrozenModel):
     smooth_max_temperature: float = Field(
         default=0.0,
         ge=0,
-        description="τ of the log-sum-exp upper bound used for every max (0: the exact max of the paper).",
+        description=(
+            "Relative temperature τ of the log-sum-exp upper bound used for every max, as a fraction "
+            "of that max (0: the exact max of the paper; 0.02 overestimates it by at most 2 % × log n)."
+        ),
     )
 
 
-def smooth_maximum(temperature: float) -> Callable[[Tensor], Tensor]:
-    """τ·logsumexp(v/τ): an upper bound of max(v) within τ·log(len v), with dense gradients."""
+def smooth_maximum(relative_temperature: float) -> Callable[[Tensor], Tensor]:
+    """τ·logsumexp(v/τ) with τ = relative_temperature · max(v): an upper bound of max(v)
+    within τ·log(len v), with gradient on every entry near the top.
+
+    The temperature follows the scale of the weights (a Laplacian model's are ~1e-3,
+    a random-walk model's ~1e-1), so one setting fits every support.
+    """
 
     def maximum(values: Tensor) -> Tensor:
-        return temperature * torch.logsumexp(values.flatten() / temperature, dim=0)
+        flat = values.flatten()
+        tau = relative_temperature * flat.detach().max() + 1e-12
+        return tau * torch.logsumexp(flat / tau, dim=0)
 
     return maximum
 

@@ -36,6 +36,15 @@ class OptimizerConfig(FrozenModel):
 
     learning_rate: float = Field(default=1e-3, gt=0, description="Adam step size.")
     betas: tuple[float, float] = Field(default=(0.9, 0.999), description="Adam forgetting factors.")
+    ggnn_learning_rate: float | None = Field(
+        default=None,
+        gt=0,
+        description=(
+            "Step size of the GGNN filters and biases if different from learning_rate. Adam moves "
+            "every weight by about its step size, so weights that a certificate keeps near 1e-4 "
+            "(Laplacian support) need a smaller one."
+        ),
+    )
 
 
 class TrainConfig(FrozenModel):

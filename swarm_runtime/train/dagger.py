@@ -150,12 +150,24 @@ class DaggerTrainer:
         torch.manual_seed(config.seed)
         self.policy = GGNNPolicy(self.architecture, seed=config.seed, ggnn_init_gain=config.ggnn_init_gain)
         opt = config.optimizer
-        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=opt.learning_rate, betas=opt.betas)
+        ggnn = [p for name, p in self.policy.params.items() if name.startswith("ggnn__")]
+        others = [p for name, p in self.policy.params.items() if not name.startswith("ggnn__")]
+        groups: list[dict[str, Any]] = [
+            {"params": others},
+            {"params": ggnn, "lr": opt.ggnn_learning_rate or opt.learning_rate},
+        ]
+        self.optimizer = torch.optim.Adam(
+            groups,
+            lr=opt.learning_rate,
+            betas=opt.betas,
+        )
         self.dataset = dataset if dataset is not None else generate_expert_dataset(self.task, config.dataset)
         self.train_groups = self.dataset.split("train")
         self.val_groups = self.dataset.split("val")
         self.history: list[dict[str, Any]] = []
         self.epoch = 0
+        self.best: dict[str, Any] | None = None
+        """Selected weights so far: {"epoch", "val_loss", "state"} (see :meth:`eligible`)."""
         self._cache: dict[int, list[_TensorGroup]] = {}
 
     # ------------------------------------------------------------------ data
@@ -213,8 +225,23 @@ class DaggerTrainer:
             "training_trajectories": self.training_size(),
             "seconds": time.perf_counter() - started,
         }
+        if self.eligible(diss) and (self.best is None or val < self.best["val_loss"]):
+            state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.best = {"epoch": self.epoch, "val_loss": val, "state": state}
+        record["selected_epoch"] = self.best["epoch"] if self.best is not None else None
         self.history.append(record)
         return record
+
+    def eligible(self, diss: list[float]) -> bool:
+        """Whether an epoch's weights may be exported: an sGGNN's must be certified δISS.
+
+        Under Adam the hinge of Π keeps 𝒜_δ near 1 − |ε| but epoch-end values scatter
+        around it, so the exported model is the lowest-validation epoch among those that
+        meet the training's requirement, not blindly the last one.
+        """
+        if self.config.stability is None:
+            return True
+        return bool(certify(self.weights()).diss)
 
     def validation_loss(self) -> float:
         """Expert-imitation MSE on the validation trajectories."""
@@ -260,6 +287,7 @@ class DaggerTrainer:
                 "model": self.policy.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "history": self.history,
+                "best": self.best,
                 "config": self.config.model_dump(mode="json"),
             },
             tmp,
@@ -284,6 +312,7 @@ class DaggerTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch = int(state["epoch"])
         self.history = list(state["history"])
+        self.best = state.get("best")
         dagger = self.out / "dagger_data.npz"
         if dagger.is_file():
             self.train_groups = ExpertDataset.load(dagger).groups
@@ -319,13 +348,20 @@ class DaggerTrainer:
         return self.export()
 
     def export(self) -> ModelWeights:
-        """Write the final model (certificate and training provenance in its metadata) and reports."""
+        """Write the selected model (certificate and provenance in its metadata) and the reports."""
+        if self.best is None:
+            raise RuntimeError(
+                "no epoch met the training's stability requirement (certified δISS); "
+                "raise rho_plus or lower epsilon and train again"
+            )
+        self.policy.load_state_dict(self.best["state"])
         cert = certify(self.weights())
         meta = {
             "certificate": cert.summary(),
             "training": {
                 "config": self.config.model_dump(mode="json"),
                 "epochs": self.epoch,
+                "selected_epoch": self.best["epoch"],
                 "command": self.command,
                 "final_val_loss": self.history[-1]["val_loss"] if self.history else None,
             },

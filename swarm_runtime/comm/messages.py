@@ -1,0 +1,165 @@
+"""Typed wire messages: pydantic models, msgpack on the wire, a protocol version.
+
+Every received payload goes through :func:`decode`, which drops (and names the
+reason for) anything oversized, not msgpack, of another version or type, not
+matching the model, or carrying NaN/inf; array payloads are then checked for
+shape by the receiver. Nothing a peer sends can crash a process.
+
+Arrays travel as raw little-endian float64 bytes (exact, and ~50× faster than
+lists of floats); their shapes are implied by the model file both ends load.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, ValidationError
+
+from swarm_runtime.config import FrozenModel
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 1 << 20
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class Message(FrozenModel):
+    """Base of every wire message."""
+
+    TYPE: ClassVar[str]
+    v: Literal[1] = Field(default=1, description="Protocol version (PROTOCOL_VERSION).")
+
+
+class ObservationMsg(Message):
+    """Simulation server → agent, once per step: what the robot senses and who it hears."""
+
+    TYPE: ClassVar[str] = "obs"
+    step: int = Field(ge=0, description="Step index t.")
+    features: list[FiniteFloat] = Field(description="The agent's local input features w_i(t).")
+    neighbours: list[Annotated[int, Field(ge=0)]] = Field(description="Agents within range R at step t.")
+    distances: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
+        description="Distance to each neighbour [m], for distance-dependent packet loss."
+    )
+    sent_at: FiniteFloat = Field(description="Sender's wall clock (time.time()) when sent.")
+
+
+class AggregateMsg(Message):
+    """Agent → neighbours, once per step: taps 0..K−1 of every filter input from step t−1."""
+
+    TYPE: ClassVar[str] = "agg"
+    step: int = Field(ge=0, description="Step t at which the receiver combines these.")
+    sender: int = Field(ge=0, description="Sending agent.")
+    degree: int = Field(ge=0, description="The sender's degree at step t (the symmetric support needs it).")
+    taps: list[bytes] = Field(description="One float64 array (K, width) per filter input, as raw bytes.")
+    sent_at: FiniteFloat = Field(description="Sender's wall clock when sent.")
+
+
+class ActionMsg(Message):
+    """Agent → simulation server, once per step."""
+
+    TYPE: ClassVar[str] = "act"
+    step: int = Field(ge=0, description="Step the action is for.")
+    agent: int = Field(ge=0, description="Acting agent.")
+    action: list[FiniteFloat] = Field(description="Control u_i(t).")
+    heard: int = Field(ge=0, description="Neighbour aggregates combined this step.")
+    expected: int = Field(ge=0, description="Neighbours listed by the observation.")
+
+
+class StopMsg(Message):
+    """Ends a run: every process that receives it finishes and exits."""
+
+    TYPE: ClassVar[str] = "stop"
+    reason: str = Field(max_length=200, description="Why the run stops.")
+
+
+class ReportMsg(Message):
+    """An agent's message statistics, sent once after STOP."""
+
+    TYPE: ClassVar[str] = "report"
+    agent: int = Field(ge=0)
+    counters: dict[str, int] = Field(
+        description="Counts of received, dropped, late, missed, invalid … messages."
+    )
+    latency_ms: list[FiniteFloat] = Field(description="Sampled one-way latencies of aggregates heard [ms].")
+
+
+class WeightsMsg(Message):
+    """New model weights for agents (a safetensors file's bytes), for trainer-pushed updates."""
+
+    TYPE: ClassVar[str] = "weights"
+    version: int = Field(ge=0, description="Monotonic weights version.")
+    safetensors: bytes = Field(description="The model file's bytes.")
+
+
+MessageT = TypeVar("MessageT", bound=Message)
+
+
+class DecodeError(ValueError):
+    """A payload was rejected; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def encode(message: Message) -> bytes:
+    """msgpack of the model's fields plus its type tag."""
+    return msgpack.packb({"type": message.TYPE, **message.model_dump()}, use_bin_type=True)
+
+
+def decode(payload: bytes, expected: type[MessageT]) -> MessageT:
+    """Validate ``payload`` as ``expected``; raises :class:`DecodeError` on anything wrong."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise DecodeError("oversized", f"{len(payload)} bytes")
+    try:
+        raw: Any = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises many unrelated types on garbage
+        raise DecodeError("not_msgpack", type(exc).__name__) from None
+    if not isinstance(raw, dict):
+        raise DecodeError("not_a_map")
+    if raw.get("v") != PROTOCOL_VERSION:
+        raise DecodeError("wrong_version", repr(raw.get("v"))[:40])
+    if raw.pop("type", None) != expected.TYPE:
+        raise DecodeError("wrong_type")
+    try:
+        return expected.model_validate(raw)
+    except ValidationError as exc:
+        raise DecodeError("invalid_fields", str(exc.errors()[0]["loc"])) from None
+
+
+def array_to_bytes(array: NDArray[np.float64]) -> bytes:
+    """Raw little-endian float64 bytes."""
+    return np.ascontiguousarray(array, dtype="<f8").tobytes()
+
+
+def bytes_to_array(blob: bytes, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """Inverse of :func:`array_to_bytes`; raises :class:`DecodeError` on wrong size or NaN/inf."""
+    expected = 8 * math.prod(shape)
+    if len(blob) != expected:
+        raise DecodeError("wrong_shape", f"{len(blob)} bytes for shape {shape}")
+    array = np.frombuffer(blob, dtype="<f8").reshape(shape).astype(np.float64)
+    if not np.all(np.isfinite(array)):
+        raise DecodeError("not_finite")
+    return array
+
+
+class MessageCounters:
+    """Named counters of a process's traffic (received, dropped by reason, late, missed …)."""
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+
+    def add(self, name: str, amount: int = 1) -> None:
+        self.counts[name] += amount
+
+    def invalid(self, error: DecodeError) -> None:
+        self.counts["invalid"] += 1
+        self.counts[f"invalid_{error.reason}"] += 1
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(sorted(self.counts.items()))

@@ -1,0 +1,130 @@
+"""Zenoh sessions from the shared command-line flags, always closed, scouting off.
+
+Every process command takes the same flags, as zenoh-python's examples do:
+``--mode {peer,client,router}``, ``--connect ENDPOINT`` (repeatable),
+``--listen ENDPOINT`` (repeatable) and ``--zenoh-config FILE`` (a standard Zenoh
+JSON5 config, applied first so the flags override it). Multicast and gossip
+scouting are off unless that file turns them on: we connect explicitly, to
+``tcp/127.0.0.1:<port>`` endpoints on one machine or router endpoints across hosts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network."""
+
+    mode: str = "client"
+    connect: Sequence[str] = field(default_factory=tuple)
+    listen: Sequence[str] = field(default_factory=tuple)
+    config_file: Path | None = None
+
+    def to_args(self) -> list[str]:
+        """The same options as command-line flags, for starting a child process."""
+        args = ["--mode", self.mode]
+        for endpoint in self.connect:
+            args += ["--connect", endpoint]
+        for endpoint in self.listen:
+            args += ["--listen", endpoint]
+        if self.config_file is not None:
+            args += ["--zenoh-config", str(self.config_file)]
+        return args
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "client") -> None:
+    """Add the shared ``--mode/--connect/--listen/--zenoh-config`` flags."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=default_mode,
+        help=f"zenoh session mode (default {default_mode})",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a Zenoh JSON5 config file, applied before the flags above",
+    )
+
+
+def options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    """The :class:`ZenohOptions` given by :func:`add_zenoh_arguments` flags."""
+    return ZenohOptions(
+        mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen), config_file=args.zenoh_config
+    )
+
+
+def build_config(options: ZenohOptions) -> zenoh.Config:
+    """A Zenoh config: the file (if any), then mode and endpoints, scouting off by default."""
+    if options.config_file is not None:
+        if not options.config_file.is_file():
+            raise FileNotFoundError(f"zenoh config {options.config_file} not found")
+        config = zenoh.Config.from_file(str(options.config_file))
+        file_text = options.config_file.read_text()
+    else:
+        config = zenoh.Config()
+        file_text = ""
+    if "multicast" not in file_text:
+        config.insert_json5("scouting/multicast/enabled", "false")
+    if "gossip" not in file_text:
+        config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("mode", json.dumps(options.mode))
+    if options.connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))
+    if options.listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(options.listen)))
+    elif options.mode != "router":
+        # A client or peer listens nowhere unless asked: no stray open ports.
+        config.insert_json5("listen/endpoints", "[]")
+    return config
+
+
+@contextmanager
+def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
+    """``with open_session(opts) as session``: the session is closed on every exit path.
+
+    A session left open hangs the interpreter at exit, so nothing may hold one
+    outside such a block.
+    """
+    session = zenoh.open(build_config(options))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def data_publisher(session: zenoh.Session, key: str, lossless: bool) -> zenoh.Publisher:
+    """A publisher for per-step data: express (no batching delay); blocking when ``lossless``.
+
+    Zenoh's default congestion control drops samples when its queue is full. A lockstep
+    run must not lose data silently (it would stall until a timeout), so it blocks; a
+    realtime run drops, like a radio, and the receiver counts what is missing.
+    """
+    control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+    return session.declare_publisher(key, congestion_control=control, express=True)

@@ -1,0 +1,385 @@
+"""One agent process: a robot's GGNN controller exchanging unit-delayed aggregates over Zenoh.
+
+Per step t (see docs/runtime.md for the full protocol):
+
+1. the simulation server sends ``obs/{i}``: features w_i(t), neighbours N_i(t), link lengths;
+2. the agent publishes ``agg/{i}``: its taps 0..K−1 of every filter input from step t−1 and
+   its degree |N_i(t)| (one message per step: the unit-delayed filter of Sect. V);
+3. it collects its neighbours' ``agg`` for step t, each passed through the emulated link
+   (dropped or delayed, deterministically per (sender, receiver, t));
+4. it steps its own GGNN state with what it heard and publishes ``act/{i}``.
+
+Missing aggregates. In lockstep mode the agent waits until every live neighbour's message
+has arrived (or been dropped by the emulated link), at most ``neighbour_timeout_s``. In
+realtime mode it waits ``realtime_wait_fraction · T`` after the observation. A neighbour
+not heard by then is left out of the filter for that step and the agent normalizes by the
+neighbours it did hear, as if that link were down (the support stays a support of a
+subgraph, so the δISS certificate still holds); messages that come later are counted late.
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from types import FrameType
+
+import numpy as np
+
+from swarm_runtime.comm.impairment import LinkImpairment
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.messages import (
+    ActionMsg,
+    AggregateMsg,
+    DecodeError,
+    MessageCounters,
+    ObservationMsg,
+    ReportMsg,
+    StopMsg,
+    array_to_bytes,
+    bytes_to_array,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.model.numpy_ggnn import DelayedAgent, NeighbourAggregates
+from swarm_runtime.model.weights import ModelWeights, load_weights
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.inbox import Delivery, Inbox
+
+LATENCY_SAMPLES = 2000
+
+
+class Terminated(Exception):
+    """SIGTERM arrived: leave the main loop through the ``finally`` blocks."""
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated
+
+
+@dataclass
+class _Heard:
+    message: AggregateMsg
+    arrived_at: float
+    released_at: float | None = None
+    dropped: bool = False
+
+
+@dataclass
+class _StepBuffer:
+    by_sender: dict[int, _Heard] = field(default_factory=dict)
+
+
+class AgentNode:
+    """The agent process's logic; :meth:`run` returns the exit code."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        agent_id: int,
+        zenoh: ZenohOptions,
+        time_step: float,
+        weights: ModelWeights | None = None,
+    ) -> None:
+        if not 0 <= agent_id < config.agents:
+            raise ValueError(f"agent id {agent_id} outside 0..{config.agents - 1}")
+        self.config = config
+        self.agent_id = agent_id
+        self.zenoh = zenoh
+        self.time_step = time_step
+        self.weights = weights if weights is not None else load_weights(config.model)
+        self.controller = DelayedAgent(self.weights)
+        self.keys = RunKeys(config.run_id)
+        self.impairment = LinkImpairment(config.impairment)
+        self.counters = MessageCounters()
+        self.latencies: list[float] = []
+        self._latency_rng = random.Random(agent_id)
+        self._seen_latencies = 0
+        self.inbox = Inbox()
+        self.buffers: dict[int, _StepBuffer] = {}
+        self.dead: set[int] = set()
+        self.last_step = -1
+        self.sim_seen = False
+        self._neighbours_at: dict[int, set[int]] = {}
+        self._pending_obs: Delivery | None = None
+        self._tap_shapes = [(self.weights.config.taps, w) for w in self.controller.widths]
+
+    # ------------------------------------------------------------------ decoding
+    def _decode_aggregate(self, delivery: Delivery) -> AggregateMsg | None:
+        try:
+            msg = decode(delivery.payload, AggregateMsg)
+            if RunKeys.last_index(delivery.key) != msg.sender:
+                raise DecodeError("sender_mismatch")
+            if msg.sender >= self.config.agents:
+                raise DecodeError("unknown_sender")
+            if len(msg.taps) != len(self._tap_shapes):
+                raise DecodeError("wrong_shape", "number of filter inputs")
+            for blob, shape in zip(msg.taps, self._tap_shapes, strict=True):
+                bytes_to_array(blob, shape)  # shape and finiteness, raises DecodeError
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        return msg
+
+    def _on_aggregate(self, delivery: Delivery) -> None:
+        msg = self._decode_aggregate(delivery)
+        if msg is None:
+            return
+        if msg.sender == self.agent_id:
+            return  # our own message comes back through the wildcard subscription
+        if msg.step <= self.last_step:
+            was_neighbour = msg.sender in self._neighbours_at.get(msg.step, ())
+            self.counters.add("aggregates_late" if was_neighbour else "aggregates_not_neighbour")
+            return
+        if msg.step > self.last_step + 3:
+            self.counters.add("aggregates_unexpected_step")
+            return
+        self.counters.add("aggregates_received")
+        buffer = self.buffers.setdefault(msg.step, _StepBuffer())
+        buffer.by_sender.setdefault(msg.sender, _Heard(msg, delivery.arrived_at))
+
+    def _record_latency(self, seconds: float) -> None:
+        # Reservoir sampling keeps a uniform sample of every latency seen.
+        self._seen_latencies += 1
+        if len(self.latencies) < LATENCY_SAMPLES:
+            self.latencies.append(seconds * 1000.0)
+        else:
+            j = self._latency_rng.randrange(self._seen_latencies)
+            if j < LATENCY_SAMPLES:
+                self.latencies[j] = seconds * 1000.0
+
+    # ------------------------------------------------------------------ one step
+    def _resolve(self, step: int, required: dict[int, float], now: float) -> tuple[bool, float | None]:
+        """Apply link decisions to what arrived; returns (all resolved?, next release time)."""
+        buffer = self.buffers.setdefault(step, _StepBuffer())
+        next_release: float | None = None
+        done = True
+        for sender, distance in required.items():
+            if sender in self.dead:
+                continue
+            heard = buffer.by_sender.get(sender)
+            if heard is None:
+                done = False
+                continue
+            if heard.dropped or (heard.released_at is not None and heard.released_at <= now):
+                continue
+            if heard.released_at is None:
+                decision = self.impairment.decide(sender, self.agent_id, step, distance)
+                if decision.dropped:
+                    heard.dropped = True
+                    self.counters.add("aggregates_dropped_emulated")
+                    continue
+                heard.released_at = heard.arrived_at + decision.delay_s
+                if heard.released_at <= now:
+                    continue
+            done = False
+            next_release = heard.released_at if next_release is None else min(next_release, heard.released_at)
+        return done, next_release
+
+    def _handle(self, delivery: Delivery) -> int | None:
+        """Process one non-observation delivery; returns an exit code to stop with, if any."""
+        if delivery.kind == "agg":
+            self._on_aggregate(delivery)
+        elif delivery.kind == "alive_agent":
+            peer = RunKeys.last_index(delivery.key)
+            if peer is not None:
+                (self.dead.discard if delivery.live else self.dead.add)(peer)
+        elif delivery.kind == "alive_sim":
+            if delivery.live:
+                self.sim_seen = True
+            elif self.sim_seen:
+                # A sim that ends normally sends STOP just before its token goes; the two travel
+                # as different resources and may arrive in either order.
+                if self._stop_follows(grace=0.5):
+                    return exit_codes.OK
+                print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
+                return exit_codes.PEER_LOST
+        elif delivery.kind == "stop":
+            try:
+                decode(delivery.payload, StopMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return None
+            return exit_codes.OK
+        return None
+
+    def _stop_follows(self, grace: float) -> bool:
+        deadline = time.time() + grace
+        while (remaining := deadline - time.time()) > 0:
+            delivery = self.inbox.get(timeout=remaining)
+            if delivery is None:
+                break
+            if delivery.kind == "stop":
+                try:
+                    decode(delivery.payload, StopMsg)
+                    return True
+                except DecodeError as exc:
+                    self.counters.invalid(exc)
+        return False
+
+    def _step(self, obs: ObservationMsg, obs_arrived: float, publish_agg, publish_act) -> int | None:  # type: ignore[no-untyped-def]
+        step = obs.step
+        neighbours = dict(zip(obs.neighbours, obs.distances, strict=True))
+        publish_agg(
+            encode(
+                AggregateMsg(
+                    step=step,
+                    sender=self.agent_id,
+                    degree=len(neighbours),
+                    taps=[array_to_bytes(t) for t in self.controller.outgoing(len(neighbours)).taps],
+                    sent_at=time.time(),
+                )
+            )
+        )
+        lockstep = self.config.mode is RunMode.LOCKSTEP
+        wait = (
+            self.config.neighbour_timeout_s
+            if lockstep
+            else self.config.realtime_wait_fraction * self.time_step
+        )
+        deadline = obs_arrived + wait
+        while True:
+            now = time.time()
+            done, next_release = self._resolve(step, neighbours, now)
+            if done or now >= deadline:
+                break
+            until = deadline if next_release is None else min(deadline, next_release)
+            delivery = self.inbox.get(timeout=until - now)
+            if delivery is None:
+                continue
+            if delivery.kind == "obs":
+                self.counters.add("observations_overrun")  # the sim moved on while we waited
+                self._pending_obs = delivery
+                break
+            code = self._handle(delivery)
+            if code is not None:
+                return code
+        now = time.time()
+        buffer = self.buffers.get(step, _StepBuffer())
+        heard: list[NeighbourAggregates] = []
+        for sender in sorted(neighbours):
+            h = buffer.by_sender.get(sender)
+            if h is None or h.dropped or h.released_at is None or h.released_at > now:
+                if sender not in self.dead and not (h is not None and h.dropped):
+                    self.counters.add("aggregates_missed")
+                continue
+            taps = [bytes_to_array(b, s) for b, s in zip(h.message.taps, self._tap_shapes, strict=True)]
+            heard.append(NeighbourAggregates(taps=taps, degree=h.message.degree))
+            self._record_latency(h.released_at - h.message.sent_at)
+        action = self.controller.step(np.asarray(obs.features), heard)
+        publish_act(
+            encode(
+                ActionMsg(
+                    step=step,
+                    agent=self.agent_id,
+                    action=[float(a) for a in action],
+                    heard=len(heard),
+                    expected=len(neighbours),
+                )
+            )
+        )
+        self.counters.add("actions_sent")
+        self.counters.add("aggregates_not_neighbour", len(set(buffer.by_sender) - set(neighbours)))
+        self._neighbours_at[step] = set(neighbours)
+        self._neighbours_at.pop(step - 3, None)
+        self.last_step = step
+        for old in [s for s in self.buffers if s <= step]:
+            del self.buffers[old]
+        return None
+
+    def _observation(self, delivery: Delivery) -> ObservationMsg | None:
+        try:
+            obs = decode(delivery.payload, ObservationMsg)
+            if len(obs.features) != self.weights.config.input_features:
+                raise DecodeError("wrong_shape", "features")
+            if len(obs.distances) != len(obs.neighbours):
+                raise DecodeError("wrong_shape", "distances")
+            if any(n >= self.config.agents or n == self.agent_id for n in obs.neighbours):
+                raise DecodeError("invalid_neighbour")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        if obs.step <= self.last_step:
+            self.counters.add("observations_stale")
+            return None
+        self.counters.add("observations_received")
+        return obs
+
+    # ------------------------------------------------------------------ lifecycle
+    def run(self) -> int:
+        """Join the run, signal readiness, act until STOP; returns an exit code."""
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        self._pending_obs = None
+        try:
+            with open_session(self.zenoh) as session:
+                keys = self.keys
+                subscribers = [
+                    session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
+                    session.declare_subscriber(keys.aggregates, self.inbox.sink("agg")),
+                    session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
+                    session.liveliness().declare_subscriber(
+                        keys.alive_agents, self.inbox.liveliness_sink("alive_agent"), history=True
+                    ),
+                    session.liveliness().declare_subscriber(
+                        keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
+                    ),
+                ]
+                lossless = self.config.mode is RunMode.LOCKSTEP
+                agg_pub = data_publisher(session, keys.aggregate(self.agent_id), lossless)
+                act_pub = data_publisher(session, keys.action(self.agent_id), lossless)
+                # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
+                token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
+                try:
+                    code = self._loop(agg_pub.put, act_pub.put)
+                    session.put(
+                        keys.report(self.agent_id),
+                        encode(
+                            ReportMsg(
+                                agent=self.agent_id,
+                                counters=self.counters.as_dict(),
+                                latency_ms=self.latencies,
+                            )
+                        ),
+                    )
+                    return code
+                finally:
+                    token.undeclare()
+                    for sub in subscribers:
+                        sub.undeclare()
+        except Terminated:
+            return exit_codes.TERMINATED
+        except KeyboardInterrupt:
+            return exit_codes.INTERRUPTED
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _loop(self, publish_agg, publish_act) -> int:  # type: ignore[no-untyped-def]
+        started = time.time()
+        while True:
+            delivery: Delivery | None
+            if self._pending_obs is not None:
+                delivery, self._pending_obs = self._pending_obs, None
+            else:
+                delivery = self.inbox.get(timeout=1.0)
+            if delivery is None:
+                if not self.sim_seen and time.time() - started > self.config.ready_timeout_s:
+                    print(
+                        f"agent {self.agent_id}: no simulation server after "
+                        f"{self.config.ready_timeout_s:g} s; exiting",
+                        file=sys.stderr,
+                    )
+                    return exit_codes.NOT_READY
+                continue
+            if delivery.kind == "obs":
+                obs = self._observation(delivery)
+                if obs is None:
+                    continue
+                code = self._step(obs, delivery.arrived_at, publish_agg, publish_act)
+            else:
+                code = self._handle(delivery)
+            if code is not None:
+                return code

@@ -1,0 +1,63 @@
+"""The run config shared by the simulation server, every agent and the launcher (YAML)."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Any
+
+from pydantic import Field, field_validator
+
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.comm.keys import check_run_id
+from swarm_runtime.config import FrozenModel
+
+
+class RunMode(StrEnum):
+    """How the simulation server paces the run."""
+
+    LOCKSTEP = "lockstep"
+    """The sim waits for every live agent's action each step: deterministic, as fast as the slowest."""
+    REALTIME = "realtime"
+    """The sim steps on a wall clock every T; agents act on what has arrived."""
+
+
+class RunConfig(FrozenModel):
+    """One distributed run: task, team, model, pacing, link impairment and timeouts."""
+
+    run_id: str = Field(description="Namespace of the run's Zenoh keys (swarm/{run_id}/…).")
+    task: str = Field(description="Task name, e.g. 'flocking'.")
+    task_config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the task's config.")
+    agents: int = Field(ge=1, description="Number of agent processes (robots).")
+    model: str = Field(description="Path of the safetensors model every agent loads.")
+    mode: RunMode = Field(description="lockstep or realtime.")
+    steps: int | None = Field(default=None, ge=1, description="Steps to run (default: the task's horizon).")
+    seed: int = Field(default=0, description="Seed of the initial state.")
+    impairment: ImpairmentConfig = Field(
+        default_factory=ImpairmentConfig, description="Emulated link impairment."
+    )
+    record_expert: bool = Field(
+        default=False, description="Record the expert's action at every visited state."
+    )
+    ready_timeout_s: float = Field(
+        default=60.0, gt=0, description="Longest wait for every agent to be ready."
+    )
+    step_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="Lockstep: longest wait for one step's actions; late agents hold zero control.",
+    )
+    neighbour_timeout_s: float = Field(
+        default=5.0, gt=0, description="Lockstep: longest an agent waits for one neighbour's aggregate."
+    )
+    realtime_wait_fraction: float = Field(
+        default=0.5,
+        gt=0,
+        lt=1,
+        description="Realtime: agents wait this fraction of T for aggregates, then act.",
+    )
+    stop_grace_s: float = Field(default=3.0, gt=0, description="After STOP, how long processes get to exit.")
+
+    @field_validator("run_id")
+    @classmethod
+    def _valid_run_id(cls, run_id: str) -> str:
+        return check_run_id(run_id)

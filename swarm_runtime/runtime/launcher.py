@@ -1,0 +1,198 @@
+"""``swarm run``: router + simulation server + N agent processes on this machine, supervised.
+
+Every child starts in its own session (process group), so the launcher can end
+exactly what it started: STOP (sent by the sim at the end, or on SIGTERM) →
+grace period → SIGTERM to each group → grace → SIGKILL. Ctrl-C of the launcher
+runs the same sequence, and no child outlives it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.config import RunConfig
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass
+class Child:
+    """One started process."""
+
+    name: str
+    process: subprocess.Popen[bytes]
+    log: IO[bytes] | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+
+@dataclass
+class ProcessGroup:
+    """Children started by this launcher; :meth:`shutdown` ends every one of them."""
+
+    children: list[Child] = field(default_factory=list)
+
+    def start(
+        self,
+        name: str,
+        argv: Sequence[str],
+        log_path: Path | None = None,
+        stdout: int | None = None,
+        env: dict[str, str] | None = None,
+    ) -> Child:
+        log = open(log_path, "wb") if log_path is not None else None  # noqa: SIM115 - closed in shutdown
+        process = subprocess.Popen(
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=stdout if stdout is not None else (log or subprocess.DEVNULL),
+            stderr=log if log is not None else None,
+            start_new_session=True,  # own process group: Ctrl-C reaches only the launcher
+            env=env,
+        )
+        child = Child(name, process, log)
+        self.children.append(child)
+        return child
+
+    def alive(self) -> list[Child]:
+        return [c for c in self.children if c.process.poll() is None]
+
+    def _signal(self, children: Sequence[Child], sig: int) -> None:
+        for child in children:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.pid, sig)
+
+    def wait_all(self, children: Sequence[Child], timeout: float) -> list[Child]:
+        """Wait up to ``timeout`` for ``children`` to exit; returns those still running."""
+        deadline = time.monotonic() + timeout
+        for child in children:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+        return [c for c in children if c.process.poll() is None]
+
+    def shutdown(self, grace: float, last: Sequence[Child] = ()) -> None:
+        """Grace for voluntary exit, then SIGTERM, then SIGKILL; ``last`` (the router) goes last."""
+        first = [c for c in self.children if c not in last]
+        for group in (first, list(last)):
+            running = self.wait_all(group, grace if group is first else 0.0)
+            self._signal(running, signal.SIGTERM)
+            running = self.wait_all(running, grace)
+            self._signal(running, signal.SIGKILL)
+            self.wait_all(running, grace)
+            # reap any leftover member of each child's group as well
+            self._signal(group, signal.SIGKILL)
+        for child in self.children:
+            if child.log is not None:
+                child.log.close()
+
+
+@contextlib.contextmanager
+def process_group() -> Iterator[ProcessGroup]:
+    """A :class:`ProcessGroup` whose children are all ended when the block exits."""
+    group = ProcessGroup()
+    try:
+        yield group
+    finally:
+        group.shutdown(grace=1.0)
+
+
+def _wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
+    """Read the child's stdout until a line starting with ``prefix``; raises on timeout or exit."""
+    assert child.process.stdout is not None
+    deadline = time.monotonic() + timeout
+    buffer = b""
+    fd = child.process.stdout.fileno()
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            break
+        chunk = os.read(fd, 4096)
+        if not chunk:
+            break
+        buffer += chunk
+        for line in buffer.splitlines():
+            if line.startswith(prefix):
+                return line
+    raise RuntimeError(f"{child.name} did not report {prefix.decode()!r} within {timeout:g} s")
+
+
+@dataclass
+class LocalRun:
+    """Outcome of :func:`run_local`."""
+
+    exit_code: int
+    out: Path
+    metrics: dict[str, Any] | None
+    messages: dict[str, Any] | None
+
+
+def run_local(config: RunConfig, out: Path, progress: bool = True, startup_timeout: float = 30.0) -> LocalRun:
+    """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    config_path = out / "run.yaml"
+    config_path.write_text(dump_yaml_config(config))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    python = sys.executable
+    env = dict(os.environ)
+    # The children must import this very package, whatever the launcher's working directory.
+    package_root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
+    code = exit_codes.FAILED
+    with process_group() as group:
+        router = group.start(
+            "router",
+            [python, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
+            stdout=subprocess.PIPE,
+            env=env,
+        )
+        try:
+            _wait_for_line(router, b"READY", startup_timeout)
+            common = ["--config", str(config_path), "--connect", endpoint]
+            sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
+            if progress:
+                sim_args.append("--progress")
+            sim = group.start("sim", sim_args, env=env, stdout=subprocess.DEVNULL)
+            for i in range(config.agents):
+                group.start(
+                    f"agent {i}",
+                    [python, "-m", "agent", *common, "--id", str(i)],
+                    log_path=logs / f"agent_{i}.log",
+                    env=env,
+                )
+            code = sim.process.wait()
+            agents = [c for c in group.children if c.name.startswith("agent")]
+            group.wait_all(agents, config.stop_grace_s)
+        except KeyboardInterrupt:
+            code = exit_codes.INTERRUPTED
+        finally:
+            # SIGTERM makes the sim send STOP to the agents before it exits.
+            sim_children = [c for c in group.children if c.name == "sim"]
+            group._signal([c for c in sim_children if c.process.poll() is None], signal.SIGTERM)
+            group.wait_all(sim_children, config.stop_grace_s)
+            group.shutdown(config.stop_grace_s, last=[router])
+    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else None
+    messages = json.loads((out / "messages.json").read_text()) if (out / "messages.json").is_file() else None
+    return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)

@@ -1,0 +1,352 @@
+"""The simulation server: owns the world through the task interface and paces the run.
+
+Per step it computes the range graph (dead robots' radios are off: they leave the
+graph), sends every live agent its local observation and neighbour set, collects
+actions (lockstep: all live agents; realtime: what arrived by the next tick),
+holds zero control for robots without an action, and applies the task's dynamics.
+At the end it sends STOP, gathers the agents' message reports and writes the run
+folder: ``config.yaml``, ``trajectory.npz``, ``metrics.json``, ``messages.json``,
+``trajectory.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.messages import (
+    ActionMsg,
+    DecodeError,
+    MessageCounters,
+    ObservationMsg,
+    ReportMsg,
+    StopMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.inbox import Delivery, Inbox
+from swarm_runtime.tasks import get_task
+from swarm_runtime.tasks.base import Rollout, Task
+
+
+class Terminated(Exception):
+    """SIGTERM arrived."""
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated
+
+
+def make_task(config: RunConfig) -> Task[Any, Any]:
+    """The run's task with its config overrides (validated by the task's config model)."""
+    default = get_task(config.task)
+    return get_task(config.task, type(default.config).model_validate(config.task_config))
+
+
+def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
+    """The run's initial world state: one team drawn from the run seed."""
+    return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
+
+
+class SimServer:
+    """The simulation server process's logic; :meth:`run` returns the exit code."""
+
+    def __init__(self, config: RunConfig, zenoh: ZenohOptions, out: Path, progress: bool = False) -> None:
+        self.config = config
+        self.zenoh = zenoh
+        self.out = Path(out)
+        self.progress = progress
+        self.task = make_task(config)
+        self.initial = initial_state(config, self.task)  # fails early on an impossible team
+        self.keys = RunKeys(config.run_id)
+        self.inbox = Inbox()
+        self.counters = MessageCounters()
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.lost: dict[int, int] = {}
+        """Agent → step at which its loss was detected."""
+        self.reports: dict[int, dict[str, Any]] = {}
+        self.step_index = 0
+        self.finished = False
+
+    # ------------------------------------------------------------------ inbox
+    def _handle(self, delivery: Delivery, actions: dict[int, ActionMsg] | None) -> None:
+        if delivery.kind == "alive":
+            agent = RunKeys.last_index(delivery.key)
+            if agent is None or agent >= self.config.agents:
+                self.counters.add("unknown_agent_tokens")
+                return
+            if delivery.live:
+                self.alive.add(agent)
+                self.ever_alive.add(agent)
+            elif agent in self.alive:
+                self.alive.discard(agent)
+                if self.finished:
+                    return  # agents leave after STOP: that is not a loss
+                self.lost.setdefault(agent, self.step_index)
+                print(
+                    f"sim: agent {agent} lost at step {self.step_index}; its robot holds zero control",
+                    file=sys.stderr,
+                )
+        elif delivery.kind == "act":
+            try:
+                msg = decode(delivery.payload, ActionMsg)
+                if RunKeys.last_index(delivery.key) != msg.agent or msg.agent >= self.config.agents:
+                    raise DecodeError("sender_mismatch")
+                if len(msg.action) != self._action_size:
+                    raise DecodeError("wrong_shape", "action")
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return
+            if actions is None or msg.step != self.step_index:
+                self.counters.add("actions_late")
+                return
+            self.counters.add("actions_received")
+            actions[msg.agent] = msg
+            self.counters.add("aggregates_heard", msg.heard)
+            self.counters.add("aggregates_expected", msg.expected)
+        elif delivery.kind == "report":
+            try:
+                report = decode(delivery.payload, ReportMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return
+            self.reports[report.agent] = {"counters": report.counters, "latency_ms": report.latency_ms}
+
+    def _wait_ready(self) -> list[int]:
+        """Wait for every agent's liveliness token; returns the missing ones (empty when ready)."""
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while len(self.alive) < self.config.agents and time.monotonic() < deadline:
+            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+            if delivery is not None:
+                self._handle(delivery, None)
+        return sorted(set(range(self.config.agents)) - self.alive)
+
+    # ------------------------------------------------------------------ stepping
+    def _collect(self, actions: dict[int, ActionMsg], deadline: float, lockstep: bool) -> None:
+        while True:
+            if lockstep and self.alive <= set(actions):
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            delivery = self.inbox.get(timeout=remaining)
+            if delivery is not None:
+                self._handle(delivery, actions)
+
+    def _run_steps(self, publishers: dict[int, Any]) -> dict[str, Any]:
+        task, cfg = self.task, self.config
+        steps = cfg.steps or task.horizon_steps
+        lockstep = cfg.mode is RunMode.LOCKSTEP
+        state = self.initial
+        visited, observations, applied, experts, graphs, alive_mask = [state], [], [], [], [], []
+        step_seconds: list[float] = []
+        missed_steps = 0
+        t_start = time.monotonic()
+        bar = tqdm(
+            total=steps, desc=f"{cfg.mode.value} run", unit="step", disable=not self.progress, file=sys.stderr
+        )
+        for t in range(steps):
+            self.step_index = t
+            tick = time.monotonic()
+            adjacency = task.adjacency(state)
+            alive = np.array([i in self.alive for i in range(cfg.agents)])
+            adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
+            adjacency[0, :, ~alive] = 0.0
+            obs = task.observations(state)
+            positions = state.positions[0]
+            now = time.time()
+            for i in sorted(self.alive):
+                nbr = np.flatnonzero(adjacency[0, i])
+                distances = np.linalg.norm(positions[nbr] - positions[i], axis=-1)
+                publishers[i].put(
+                    encode(
+                        ObservationMsg(
+                            step=t,
+                            features=[float(f) for f in obs[0, i]],
+                            neighbours=nbr.tolist(),
+                            distances=distances.tolist(),
+                            sent_at=now,
+                        )
+                    )
+                )
+            self.counters.add("observations_sent", int(alive.sum()))
+            actions: dict[int, ActionMsg] = {}
+            deadline = tick + (cfg.step_timeout_s if lockstep else task.time_step)
+            self._collect(actions, deadline, lockstep)
+            control = np.zeros((1, cfg.agents, self._action_size))
+            for i, msg in actions.items():
+                control[0, i] = msg.action
+            expected = set(np.flatnonzero(alive)) & self.alive
+            missing = expected - set(actions)
+            if missing:
+                missed_steps += 1
+                self.counters.add("actions_missed", len(missing))
+            if cfg.record_expert:
+                experts.append(task.expert_actions(state))
+            observations.append(obs)
+            graphs.append(adjacency)
+            applied.append(control)
+            alive_mask.append(alive[None])
+            state = task.step(state, control)
+            visited.append(state)
+            step_seconds.append(time.monotonic() - tick)
+            bar.update(1)
+        bar.close()
+        elapsed = time.monotonic() - t_start
+        rollout = Rollout(
+            states=type(state).stack_time(visited),
+            observations=np.stack(observations, axis=1),
+            actions=np.stack(applied, axis=1),
+            expert_actions=np.stack(experts, axis=1) if experts else None,
+            adjacency=np.stack(graphs, axis=1),
+        )
+        return {
+            "rollout": rollout,
+            "alive": np.stack(alive_mask, axis=1),
+            "timing": {
+                "steps": steps,
+                "seconds": elapsed,
+                "steps_per_second": steps / elapsed if elapsed > 0 else float("inf"),
+                "median_step_ms": float(np.median(step_seconds) * 1000),
+                "steps_with_missing_actions": missed_steps,
+                "fraction_steps_missing_actions": missed_steps / steps,
+            },
+        }
+
+    # ------------------------------------------------------------------ outputs
+    def _write(self, result: dict[str, Any]) -> dict[str, Any]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        rollout: Rollout[Any] = result["rollout"]
+        (self.out / "config.yaml").write_text(dump_yaml_config(self.config))
+        arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
+        arrays.update(
+            observations=rollout.observations,
+            actions=rollout.actions,
+            adjacency=rollout.adjacency,
+            alive=result["alive"],
+        )
+        if rollout.expert_actions is not None:
+            arrays["expert_actions"] = rollout.expert_actions
+        np.savez_compressed(self.out / "trajectory.npz", **arrays)
+        metrics = {
+            "task": self.task.name,
+            "agents": self.config.agents,
+            "mode": self.config.mode.value,
+            **self.task.metrics(rollout)[0],
+            "agents_lost": {str(k): v for k, v in sorted(self.lost.items())},
+            "timing": result["timing"],
+        }
+        (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        totals: dict[str, int] = {}
+        latencies: list[float] = []
+        for report in self.reports.values():
+            for name, value in report["counters"].items():
+                totals[name] = totals.get(name, 0) + value
+            latencies += report["latency_ms"]
+        expected = self.counters.counts["aggregates_expected"]
+        messages = {
+            "sim": self.counters.as_dict(),
+            "agents_total": totals,
+            "agents_reported": len(self.reports),
+            "aggregate_delivery_ratio": self.counters.counts["aggregates_heard"] / expected
+            if expected
+            else None,
+            "latency_ms": (
+                {
+                    "median": float(np.median(latencies)),
+                    "p95": float(np.percentile(latencies, 95)),
+                    "max": float(np.max(latencies)),
+                    "samples": len(latencies),
+                }
+                if latencies
+                else None
+            ),
+            "per_agent": {str(k): v["counters"] for k, v in sorted(self.reports.items())},
+        }
+        (self.out / "messages.json").write_text(json.dumps(messages, indent=2))
+        from swarm_runtime.plots import plot_trajectories
+
+        plot_trajectories(
+            {f"{self.config.agents} agent processes ({self.config.mode.value})": rollout},
+            self.out / "trajectory.png",
+            title=f"run {self.config.run_id}",
+        )
+        return {"metrics": metrics, "messages": messages}
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def _action_size(self) -> int:
+        return self.task.default_architecture().output_features
+
+    def run(self) -> int:
+        """Wait for the agents, run, stop them, write the run folder; returns an exit code."""
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        code = exit_codes.FAILED
+        try:
+            with open_session(self.zenoh) as session:
+                keys = self.keys
+                subs = [
+                    session.declare_subscriber(keys.actions, self.inbox.sink("act")),
+                    session.declare_subscriber(keys.reports, self.inbox.sink("report")),
+                    session.liveliness().declare_subscriber(
+                        keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
+                    ),
+                ]
+                lossless = self.config.mode is RunMode.LOCKSTEP
+                publishers = {
+                    i: data_publisher(session, keys.observation(i), lossless)
+                    for i in range(self.config.agents)
+                }
+                stop_pub = session.declare_publisher(keys.stop)
+                token = session.liveliness().declare_token(keys.alive_sim)
+                reason = "finished"
+                try:
+                    missing = self._wait_ready()
+                    if missing:
+                        reason = f"agents not ready after {self.config.ready_timeout_s:g} s: {missing}"
+                        print(f"sim: error: {reason}", file=sys.stderr)
+                        code = exit_codes.NOT_READY
+                        return code
+                    result = self._run_steps(publishers)
+                    code = exit_codes.OK
+                except Terminated:
+                    reason, code = "simulation server terminated", exit_codes.TERMINATED
+                    return code
+                except KeyboardInterrupt:
+                    reason, code = "simulation server interrupted", exit_codes.INTERRUPTED
+                    return code
+                finally:
+                    self.finished = True
+                    stop_pub.put(encode(StopMsg(reason=reason)))
+                    if code == exit_codes.OK:
+                        self._gather_reports()
+                    token.undeclare()
+                    for sub in subs:
+                        sub.undeclare()
+            written = self._write(result)
+            print(json.dumps({"run_folder": str(self.out), "metrics": written["metrics"]}))
+            return code
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _gather_reports(self) -> None:
+        deadline = time.monotonic() + self.config.stop_grace_s
+        wanted = self.ever_alive - set(self.lost)
+        while not wanted <= set(self.reports) and time.monotonic() < deadline:
+            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+            if delivery is not None:
+                self._handle(delivery, None)

@@ -1,0 +1,155 @@
+"""Helpers for tests that start real processes: every one started is ended, also on failure."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from swarm_runtime.cli import main as swarm_main
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained model with the real flocking architecture."""
+    path = tmp_path_factory.mktemp("model") / "flocking.safetensors"
+    assert swarm_main(["model", "init", "--task", "flocking", "--seed", "7", "--out", str(path)]) == 0
+    return path
+
+
+def run_config(model: Path, agents: int, steps: int, run_id: str, **changes: object) -> RunConfig:
+    base: dict[str, object] = {
+        "run_id": run_id,
+        "task": "flocking",
+        "agents": agents,
+        "model": str(model),
+        "mode": RunMode.LOCKSTEP,
+        "steps": steps,
+        "seed": 3,
+        "ready_timeout_s": 60.0,
+        "stop_grace_s": 3.0,
+        "impairment": ImpairmentConfig(),
+    }
+    return RunConfig(**{**base, **changes})  # type: ignore[arg-type]
+
+
+class Swarm:
+    """Router + sim + agents started by hand (for tests that kill one of them)."""
+
+    def __init__(self, config: RunConfig, folder: Path) -> None:
+        self.config = config
+        self.folder = folder
+        self.group = ProcessGroup()
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.config_path = folder / "run.yaml"
+        folder.mkdir(parents=True, exist_ok=True)
+        self.config_path.write_text(dump_yaml_config(config))
+        self.env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        self.router = self.group.start(
+            "router",
+            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", self.endpoint],
+            stdout=subprocess.PIPE,
+            env=self.env,
+        )
+        from swarm_runtime.runtime.launcher import _wait_for_line
+
+        _wait_for_line(self.router, b"READY", 30)
+        self.sim = None
+        self.agents: dict[int, object] = {}
+
+    def start_sim(self) -> None:
+        self.sim = self.group.start(
+            "sim",
+            [
+                sys.executable,
+                "-m",
+                "sim_server",
+                "--config",
+                str(self.config_path),
+                "--out",
+                str(self.folder),
+                "--connect",
+                self.endpoint,
+            ],
+            log_path=self.folder / "sim.log",
+            env=self.env,
+        )
+
+    def start_agent(self, i: int) -> None:
+        self.agents[i] = self.group.start(
+            f"agent {i}",
+            [
+                sys.executable,
+                "-m",
+                "agent",
+                "--config",
+                str(self.config_path),
+                "--id",
+                str(i),
+                "--connect",
+                self.endpoint,
+            ],
+            log_path=self.folder / f"agent_{i}.log",
+            env=self.env,
+        )
+
+    def close(self) -> None:
+        self.group.shutdown(grace=2.0, last=[self.router])
+        assert not self.group.alive(), "a child survived shutdown"
+
+
+@pytest.fixture
+def swarm_factory(tmp_path: Path) -> Iterator[object]:
+    """Build :class:`Swarm` objects; all their processes are ended at teardown."""
+    made: list[Swarm] = []
+
+    def make(config: RunConfig) -> Swarm:
+        swarm = Swarm(config, tmp_path / f"swarm{len(made)}")
+        made.append(swarm)
+        return swarm
+
+    yield make
+    for swarm in made:
+        swarm.close()
+
+
+class StepWatcher:
+    """Counts the observations the sim sends, from a Zenoh session of the test's own."""
+
+    def __init__(self, session: object, keys: object) -> None:
+        self.latest = -1
+        self.changed = threading.Condition()
+        from swarm_runtime.comm.messages import ObservationMsg, decode
+
+        def on_obs(sample: object) -> None:
+            try:
+                step = decode(sample.payload.to_bytes(), ObservationMsg).step  # type: ignore[attr-defined]
+            except Exception:
+                return
+            with self.changed:
+                self.latest = max(self.latest, step)
+                self.changed.notify_all()
+
+        self.subscriber = session.declare_subscriber(f"{keys.prefix}/data/obs/*", on_obs)  # type: ignore[attr-defined]
+
+    def wait_for(self, step: int, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        with self.changed:
+            while self.latest < step:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"the run did not reach step {step} in {timeout} s (at {self.latest})")
+                self.changed.wait(remaining)
+            return self.latest

@@ -1,0 +1,295 @@
+"""Real processes over real Zenoh on loopback: equivalence, drop, kills, malformed floods, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import torch
+import zenoh
+
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.messages import ReportMsg, StopMsg, decode, encode
+from swarm_runtime.comm.session import ZenohOptions, open_session
+from swarm_runtime.model.weights import load_weights
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.runtime.sim_node import initial_state, make_task
+from tests.system.conftest import ROOT, StepWatcher, run_config
+
+
+def centralized_delayed_rollout(config, model: Path):  # type: ignore[no-untyped-def]
+    """The same weights and initial state, run as one centralized unit-delayed torch model."""
+    from swarm_runtime.model.torch_ggnn import GGNNPolicy
+    from swarm_runtime.train.dagger import torch_policy_fn
+
+    task = make_task(config)
+    weights = load_weights(model)
+    policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
+    fn = torch_policy_fn(policy, weights.config.support, "delayed", 1, config.agents)
+    return task.rollout(initial_state(config, task), fn, steps=config.steps, record_expert=False)
+
+
+def test_lockstep_run_equals_the_centralized_delayed_model(tmp_path: Path, model_file: Path) -> None:
+    config = run_config(model_file, agents=10, steps=60, run_id="equiv")
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK
+    reference = centralized_delayed_rollout(config, model_file)
+    data = np.load(tmp_path / "trajectory.npz")
+    assert np.abs(reference.actions).max() > 0.1  # a real controller output, not zeros
+    np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(data["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
+    assert result.messages is not None and result.messages["aggregate_delivery_ratio"] == 1.0
+    for name in ("config.yaml", "metrics.json", "messages.json", "trajectory.png", "trajectory.npz"):
+        assert (tmp_path / name).is_file()
+
+
+def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> None:
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    config = run_config(
+        model_file,
+        agents=6,
+        steps=50,
+        run_id="drop30",
+        impairment=ImpairmentConfig(drop=0.3, latency_ms=2, jitter_ms=1, seed=1),
+    )
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK
+    assert result.metrics is not None and result.messages is not None
+    ratio = result.messages["aggregate_delivery_ratio"]
+    assert 0.6 < ratio < 0.8
+    assert result.messages["agents_total"]["aggregates_dropped_emulated"] > 0
+    assert result.messages["agents_reported"] == 6
+
+
+def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    config = run_config(
+        model_file, agents=5, steps=200, run_id="kill-agent", impairment=ImpairmentConfig(latency_ms=5)
+    )
+    swarm = swarm_factory(config)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        watcher = StepWatcher(session, RunKeys(config.run_id))
+        swarm.start_sim()
+        for i in range(config.agents):
+            swarm.start_agent(i)
+        watcher.wait_for(20, timeout=60)
+        victim = swarm.agents[2].process
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.wait(timeout=10)
+        killed_at = watcher.latest
+        assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
+        watcher.subscriber.undeclare()
+    metrics = json.loads((swarm.folder / "metrics.json").read_text())
+    detected = metrics["agents_lost"]["2"]
+    assert detected - killed_at <= 3
+    data = np.load(swarm.folder / "trajectory.npz")
+    assert np.all(data["actions"][0, detected + 1 :, 2] == 0.0)  # holds zero control afterwards
+    assert not data["alive"][0, detected + 1 :, 2].any()
+    assert metrics["timing"]["steps"] == 200  # the run went on
+
+
+def test_agents_exit_when_the_sim_dies(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    config = run_config(
+        model_file, agents=4, steps=10_000, run_id="kill-sim", impairment=ImpairmentConfig(latency_ms=5)
+    )
+    swarm = swarm_factory(config)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        watcher = StepWatcher(session, RunKeys(config.run_id))
+        swarm.start_sim()
+        for i in range(config.agents):
+            swarm.start_agent(i)
+        watcher.wait_for(10, timeout=60)
+        os.kill(swarm.sim.process.pid, signal.SIGKILL)
+        killed = time.monotonic()
+        codes = [swarm.agents[i].process.wait(timeout=10) for i in range(config.agents)]
+        elapsed = time.monotonic() - killed
+        watcher.subscriber.undeclare()
+    assert elapsed < 5.0
+    assert codes == [exit_codes.PEER_LOST] * config.agents
+
+
+def test_sim_names_the_agents_that_never_became_ready(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    config = run_config(model_file, agents=3, steps=10, run_id="not-ready", ready_timeout_s=4.0)
+    swarm = swarm_factory(config)
+    swarm.start_sim()
+    swarm.start_agent(0)
+    swarm.start_agent(1)
+    assert swarm.sim.process.wait(timeout=60) == exit_codes.NOT_READY
+    assert "[2]" in (swarm.folder / "sim.log").read_text()
+    assert swarm.agents[0].process.wait(timeout=10) == exit_codes.OK  # STOP reached them
+
+
+def malformed_payloads(count: int, seed: int) -> list[bytes]:
+    """Garbage of every kind: random bytes, wrong versions and types, NaN, wrong shapes, oversized."""
+    rng = np.random.default_rng(seed)
+    nan_obs = {
+        "type": "obs",
+        "v": 1,
+        "step": 1,
+        "features": [float("nan")] * 10,
+        "neighbours": [],
+        "distances": [],
+        "sent_at": 0.0,
+    }
+    bad_agg = {
+        "type": "agg",
+        "v": 1,
+        "step": 1,
+        "sender": 3,
+        "degree": 1,
+        "taps": [b"\x00" * 7],
+        "sent_at": 0.0,
+    }
+    inf_act = {
+        "type": "act",
+        "v": 1,
+        "step": 0,
+        "agent": 0,
+        "action": [float("inf"), 0.0],
+        "heard": 0,
+        "expected": 0,
+    }
+    kinds = [
+        lambda: rng.bytes(int(rng.integers(0, 300))),
+        lambda: msgpack.packb({"type": "stop", "v": 99, "reason": "x"}),
+        lambda: msgpack.packb({"type": "nope", "v": 1}),
+        lambda: msgpack.packb(nan_obs),
+        lambda: msgpack.packb(bad_agg),
+        lambda: msgpack.packb(inf_act),
+        lambda: msgpack.packb([1, 2, 3]),
+        lambda: b"",
+    ]
+    payloads = [kinds[i % len(kinds)]() for i in range(count - 2)]
+    payloads += [b"\x01" * (1 << 20 + 1)] * 2  # oversized
+    return payloads
+
+
+def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    config = run_config(
+        model_file, agents=2, steps=150, run_id="fuzz", impairment=ImpairmentConfig(latency_ms=2)
+    )
+    swarm = swarm_factory(config)
+    keys = RunKeys(config.run_id)
+    payloads = malformed_payloads(10_000, seed=0)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        reports = []
+        sub = session.declare_subscriber(keys.reports, lambda s: reports.append(s.payload.to_bytes()))
+        watcher = StepWatcher(session, keys)
+        swarm.start_agent(0)
+        agent_keys = [keys.observation(0), keys.aggregate(5), keys.stop]
+        # the agent is up once its liveliness token is visible
+        deadline = time.monotonic() + 60
+        while not list(session.liveliness().get(keys.alive_agent(0), timeout=1.0)):
+            assert time.monotonic() < deadline, "agent never became ready"
+        for key in agent_keys:
+            for payload in payloads:
+                session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        swarm.start_agent(1)
+        swarm.start_sim()
+        watcher.wait_for(5, timeout=60)
+        for key in (keys.action(0), keys.report(0)):
+            for payload in payloads:
+                session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
+        assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
+        assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
+        sub.undeclare()
+        watcher.subscriber.undeclare()
+    agent_report = next(m for m in (decode(r, ReportMsg) for r in reports if decode_ok(r)) if m.agent == 0)
+    assert agent_report.counters["invalid"] == 3 * len(payloads)
+    sim_messages = json.loads((swarm.folder / "messages.json").read_text())
+    assert sim_messages["sim"]["invalid"] == 2 * len(payloads) - 0  # every payload on act/* and report/*
+    metrics = json.loads((swarm.folder / "metrics.json").read_text())
+    assert metrics["timing"]["steps"] == 150
+
+
+def decode_ok(payload: bytes) -> bool:
+    try:
+        decode(payload, ReportMsg)
+    except Exception:
+        return False
+    return True
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmdline = (
+                Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\x00", b" ").decode(errors="replace")
+            )
+        except OSError:
+            continue
+        if text in cmdline and int(pid) != os.getpid():
+            found.append(int(pid))
+    return found
+
+
+def test_ctrl_c_of_swarm_run_leaves_no_process(tmp_path: Path, model_file: Path) -> None:
+    out = tmp_path / "sigint-run"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "swarm_runtime.cli",
+            "run",
+            "--agents",
+            "4",
+            "--model",
+            str(model_file),
+            "--steps",
+            "100000",
+            "--latency",
+            "5ms",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while len(_processes_mentioning(str(out / "run.yaml"))) < 5:  # sim + 4 agents
+            assert time.monotonic() < deadline, "the swarm never started"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == exit_codes.INTERRUPTED
+        assert _processes_mentioning(str(out)) == []
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        for pid in _processes_mentioning(str(out)):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_stop_message_ends_an_agent_cleanly(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    config = run_config(model_file, agents=1, steps=10, run_id="stop")
+    swarm = swarm_factory(config)
+    keys = RunKeys(config.run_id)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        swarm.start_agent(0)
+        deadline = time.monotonic() + 60
+        while not list(session.liveliness().get(keys.alive_agent(0), timeout=1.0)):
+            assert time.monotonic() < deadline
+        session.put(keys.stop, encode(StopMsg(reason="test")))
+        assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
