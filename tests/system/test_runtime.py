@@ -293,3 +293,41 @@ def test_stop_message_ends_an_agent_cleanly(swarm_factory, model_file: Path) -> 
             assert time.monotonic() < deadline
         session.put(keys.stop, encode(StopMsg(reason="test")))
         assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
+
+
+def test_realtime_run_counts_what_it_misses(tmp_path: Path, model_file: Path) -> None:
+    from swarm_runtime.runtime.config import RunMode
+
+    config = run_config(model_file, agents=4, steps=100, run_id="realtime", mode=RunMode.REALTIME)
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK and result.metrics is not None
+    timing = result.metrics["timing"]
+    assert timing["steps"] == 100
+    assert 0.8 <= timing["seconds"] <= 5.0  # paced by the wall clock at T = 0.01 s
+    assert 0.0 <= timing["fraction_steps_missing_actions"] <= 1.0
+    assert result.messages is not None and result.messages["agents_reported"] == 4
+
+
+def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Path, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """As on two hosts: sim on router A, agents on router B, B connected to A."""
+    from swarm_runtime.runtime.launcher import _wait_for_line, free_port
+
+    config = run_config(model_file, agents=3, steps=30, run_id="two-routers")
+    swarm = swarm_factory(config)  # router A at swarm.endpoint
+    endpoint_b = f"tcp/127.0.0.1:{free_port()}"
+    router_b = swarm.group.start(
+        "router B", [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint_b,
+                     "--connect", swarm.endpoint], stdout=subprocess.PIPE, env=swarm.env,
+    )
+    _wait_for_line(router_b, b"READY", 30)
+    swarm.start_sim()
+    for i in range(config.agents):
+        swarm.group.start(
+            f"agent {i}", [sys.executable, "-m", "agent", "--config", str(swarm.config_path), "--id", str(i),
+                           "--connect", endpoint_b],
+            log_path=swarm.folder / f"agent_{i}.log", env=swarm.env,
+        )
+    assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
+    reference = centralized_delayed_rollout(config, model_file)
+    data = np.load(swarm.folder / "trajectory.npz")
+    np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)

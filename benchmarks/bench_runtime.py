@@ -1,0 +1,203 @@
+"""Runtime benchmarks (JSON in benchmarks/results/runtime.json, plot runtime_step_time.png).
+
+- lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
+  one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.9);
+- RSS and start-up time of one agent process (goals ≤ 60 MB, ≤ 1 s);
+- realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action (goal < 1 %);
+- median step time versus N up to 100 agent processes.
+
+    python benchmarks/bench_runtime.py [--repeats 3] [--steps 200] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from tempfile import TemporaryDirectory
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from swarm_runtime.cli import main as swarm_main  # noqa: E402 - after the path fix
+from swarm_runtime.runtime.config import RunConfig, RunMode  # noqa: E402
+from swarm_runtime.runtime.launcher import ProcessGroup, _wait_for_line, free_port, run_local  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def ours(model: Path, n: int, steps: int, mode: RunMode, folder: Path) -> dict[str, float]:
+    config = RunConfig(
+        run_id=f"bench-{n}-{mode.value}-{time.monotonic_ns()}",
+        task="flocking",
+        agents=n,
+        model=str(model),
+        mode=mode,
+        steps=steps,
+        seed=0,
+    )
+    result = run_local(config, folder, progress=False)
+    assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
+    return result.metrics["timing"]
+
+
+def skeleton(n: int, steps: int) -> float:
+    group = ProcessGroup()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        router = group.start(
+            "router",
+            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
+            stdout=subprocess.PIPE,
+        )
+        _wait_for_line(router, b"READY", 30)
+        script = str(ROOT / "benchmarks" / "skeleton.py")
+        coord = group.start(
+            "coordinator",
+            [sys.executable, script, "coordinator", endpoint, str(n), str(steps)],
+            stdout=subprocess.PIPE,
+        )
+        for i in range(n):
+            group.start(f"agent {i}", [sys.executable, script, "agent", endpoint, str(n), str(i)])
+        out, _ = coord.process.communicate(timeout=600)
+        return float(out.decode().strip().splitlines()[-1])
+    finally:
+        group.shutdown(grace=2.0, last=[c for c in group.children if c.name == "router"])
+
+
+def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]:
+    """Start one agent (no sim), time until its liveliness token is visible, read its RSS."""
+    from swarm_runtime.comm.keys import RunKeys
+    from swarm_runtime.comm.session import ZenohOptions, open_session
+    from swarm_runtime.config import dump_yaml_config
+
+    group = ProcessGroup()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    starts, rss = [], []
+    try:
+        router = group.start(
+            "router",
+            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
+            stdout=subprocess.PIPE,
+        )
+        _wait_for_line(router, b"READY", 30)
+        with open_session(ZenohOptions(connect=(endpoint,))) as session:
+            for r in range(repeats):
+                config = RunConfig(
+                    run_id=f"footprint{r}",
+                    task="flocking",
+                    agents=2,
+                    model=str(model),
+                    mode=RunMode.LOCKSTEP,
+                    ready_timeout_s=60,
+                )
+                path = folder / f"footprint{r}.yaml"
+                path.write_text(dump_yaml_config(config))
+                t0 = time.perf_counter()
+                child = group.start(
+                    f"agent{r}",
+                    [
+                        sys.executable,
+                        "-m",
+                        "agent",
+                        "--config",
+                        str(path),
+                        "--id",
+                        "0",
+                        "--connect",
+                        endpoint,
+                    ],
+                )
+                key = RunKeys(config.run_id).alive_agent(0)
+                while not list(session.liveliness().get(key, timeout=0.5)):
+                    if time.perf_counter() - t0 > 60:
+                        raise RuntimeError("agent did not start")
+                starts.append(time.perf_counter() - t0)
+                status = Path(f"/proc/{child.pid}/status").read_text()
+                rss.append(
+                    int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS")))
+                    / 1024
+                )
+                child.process.terminate()
+                child.process.wait(timeout=10)
+    finally:
+        group.shutdown(grace=2.0)
+    return {
+        "startup_s_median": statistics.median(starts),
+        "rss_mb_median": statistics.median(rss),
+        "startup_s": starts,
+        "rss_mb": rss,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--quick", action="store_true", help="N = 10 and 20 only, no scaling sweep")
+    args = parser.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    results: dict[str, object] = {"machine": "2 cores", "steps": args.steps, "repeats": args.repeats}
+    with TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        model = folder / "model.safetensors"
+        swarm_main(["model", "init", "--task", "flocking", "--out", str(model)])
+        lockstep = {}
+        for n in [10, 20] if args.quick else [10, 20, 50]:
+            ours_runs, skel_runs = [], []
+            for r in range(args.repeats):  # alternate so both see the same machine state
+                ours_runs.append(
+                    ours(model, n, args.steps, RunMode.LOCKSTEP, folder / f"o{n}_{r}")["steps_per_second"]
+                )
+                skel_runs.append(skeleton(n, args.steps))
+            o, s = statistics.median(ours_runs), statistics.median(skel_runs)
+            lockstep[str(n)] = {
+                "ours_steps_per_s": o,
+                "skeleton_steps_per_s": s,
+                "ratio": o / s,
+                "ours_runs": ours_runs,
+                "skeleton_runs": skel_runs,
+            }
+            print(f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}", flush=True)
+        results["lockstep"] = lockstep
+        results["agent_process"] = agent_footprint(model, folder, repeats=5)
+        print("agent process:", results["agent_process"], flush=True)
+        realtime = [ours(model, 20, 300, RunMode.REALTIME, folder / f"rt{r}") for r in range(args.repeats)]
+        results["realtime_20_agents"] = {
+            "fraction_steps_missing_actions_median": statistics.median(
+                r["fraction_steps_missing_actions"] for r in realtime
+            ),
+            "runs": realtime,
+        }
+        print("realtime:", results["realtime_20_agents"]["fraction_steps_missing_actions_median"], flush=True)
+        if not args.quick:
+            scaling = {}
+            for n in (10, 25, 50, 75, 100):
+                timing = ours(model, n, 60, RunMode.LOCKSTEP, folder / f"s{n}")
+                scaling[str(n)] = timing["median_step_ms"]
+                print(f"N={n}: median step {timing['median_step_ms']:.1f} ms", flush=True)
+            results["step_time_ms_vs_agents"] = scaling
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            fig, ax = plt.subplots(figsize=(5, 3.5))
+            ax.plot([int(k) for k in scaling], list(scaling.values()), marker="o")
+            ax.set_xlabel("agent processes N")
+            ax.set_ylabel("median lockstep step time [ms]")
+            ax.set_title("step time vs team size (2 cores)")
+            ax.grid(alpha=0.3)
+            fig.tight_layout()
+            fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
+    (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {RESULTS / 'runtime.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""A bare zenoh-python lockstep exchange with the runtime's message pattern, for comparison.
+
+One coordinator process and N agent processes, clients of one router. Per step the
+coordinator sends each agent an observation-sized message naming its neighbours; each
+agent publishes an aggregate-sized payload on its key, collects the ones of its
+neighbours for that step through a wildcard subscription (as the runtime does), and
+answers with an action; the coordinator waits for every action. msgpack only: no
+validation, no GGNN, no impairment, no recording.
+
+    python benchmarks/skeleton.py coordinator ENDPOINT N STEPS
+    python benchmarks/skeleton.py agent ENDPOINT N ID
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+
+import msgpack
+import numpy as np
+import zenoh
+
+AGG_BYTES = 8 * 2 * (50 + 128 + 50)  # taps 0..K-1 (K=2) of x, u and the output input, float64
+
+
+def open_client(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def neighbours_of(n: int, step: int) -> list[list[int]]:
+    """A fixed random geometric graph (as a team of the flocking task at R = 4 m would give)."""
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(0, 2.0 * np.sqrt(n), (n, 2))
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    return [[int(j) for j in np.flatnonzero((d[i] <= 4.0) & (np.arange(n) != i))] for i in range(n)]
+
+
+def coordinator(endpoint: str, n: int, steps: int) -> None:
+    inbox: queue.Queue[bytes] = queue.Queue()
+    alive: queue.Queue[str] = queue.Queue()
+    with open_client(endpoint) as s:
+        sub = s.declare_subscriber("skel/act/*", lambda x: inbox.put(x.payload.to_bytes()))
+        live = s.liveliness().declare_subscriber(
+            "skel/alive/*", lambda x: alive.put(str(x.key_expr)), history=True
+        )
+        pubs = [
+            s.declare_publisher(
+                f"skel/obs/{i}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for i in range(n)
+        ]
+        for _ in range(n):
+            alive.get(timeout=120)
+        nbrs = neighbours_of(n, 0)
+        start = time.perf_counter()
+        for t in range(steps):
+            for i in range(n):
+                pubs[i].put(
+                    msgpack.packb(
+                        {
+                            "step": t,
+                            "features": [0.1] * 10,
+                            "neighbours": nbrs[i],
+                            "distances": [1.0] * len(nbrs[i]),
+                            "sent_at": time.time(),
+                        }
+                    )
+                )
+            got = 0
+            while got < n:
+                msg = msgpack.unpackb(inbox.get(timeout=30))
+                got += int(msg["step"] == t)
+        elapsed = time.perf_counter() - start
+        s.put("skel/stop", b"stop")
+        print(f"{steps / elapsed:.3f}")
+        sub.undeclare()
+        live.undeclare()
+
+
+def agent(endpoint: str, n: int, me: int) -> None:
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    payload = b"\x00" * AGG_BYTES
+    with open_client(endpoint) as s:
+        subs = [
+            s.declare_subscriber(f"skel/obs/{me}", lambda x: inbox.put(("obs", x.payload.to_bytes()))),
+            s.declare_subscriber("skel/agg/*", lambda x: inbox.put(("agg", x.payload.to_bytes()))),
+            s.declare_subscriber("skel/stop", lambda x: inbox.put(("stop", b""))),
+        ]
+        agg = s.declare_publisher(
+            f"skel/agg/{me}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        act = s.declare_publisher(
+            f"skel/act/{me}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        token = s.liveliness().declare_token(f"skel/alive/{me}")
+        heard: dict[int, set[int]] = {}
+        while True:
+            kind, raw = inbox.get()
+            if kind == "stop":
+                break
+            if kind == "agg":
+                m = msgpack.unpackb(raw)
+                heard.setdefault(m["step"], set()).add(m["sender"])
+                continue
+            obs = msgpack.unpackb(raw)
+            t, need = obs["step"], set(obs["neighbours"])
+            agg.put(
+                msgpack.packb(
+                    {"step": t, "sender": me, "degree": len(need), "taps": [payload], "sent_at": time.time()}
+                )
+            )
+            while not need <= heard.get(t, set()):
+                kind, raw = inbox.get(timeout=30)
+                if kind == "agg":
+                    m = msgpack.unpackb(raw)
+                    heard.setdefault(m["step"], set()).add(m["sender"])
+            heard.pop(t, None)
+            act.put(
+                msgpack.packb(
+                    {"step": t, "agent": me, "action": [0.0, 0.0], "heard": len(need), "expected": len(need)}
+                )
+            )
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+
+
+if __name__ == "__main__":
+    role, endpoint = sys.argv[1], sys.argv[2]
+    if role == "coordinator":
+        coordinator(endpoint, int(sys.argv[3]), int(sys.argv[4]))
+    else:
+        agent(endpoint, int(sys.argv[3]), int(sys.argv[4]))

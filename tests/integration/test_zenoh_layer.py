@@ -1,0 +1,75 @@
+"""The Zenoh layer on real sessions over loopback: router, typed messages, liveliness, config."""
+
+from __future__ import annotations
+
+import queue
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.messages import ObservationMsg, decode, encode
+from swarm_runtime.comm.session import ZenohOptions, build_config, open_session
+from swarm_runtime.runtime.launcher import ProcessGroup, _wait_for_line, free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def router_endpoint() -> object:
+    group = ProcessGroup()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = group.start("router", [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
+                         stdout=subprocess.PIPE)
+    try:
+        _wait_for_line(router, b"READY", 30)
+        yield endpoint
+    finally:
+        group.shutdown(grace=2.0)
+        assert router.process.returncode == 0  # SIGTERM → clean exit
+
+
+def test_typed_messages_cross_a_router(router_endpoint: str) -> None:
+    keys = RunKeys("itest")
+    received: queue.Queue[bytes] = queue.Queue()
+    with open_session(ZenohOptions(connect=(router_endpoint,))) as a, \
+            open_session(ZenohOptions(connect=(router_endpoint,))) as b:
+        sub = b.declare_subscriber(keys.observation(1), lambda s: received.put(s.payload.to_bytes()))
+        token = b.liveliness().declare_token(keys.alive_agent(1))
+        # b's token is visible to a once its declarations reached the router: then a's put reaches b
+        replies = list(a.liveliness().get(keys.alive_agents, timeout=5.0))
+        assert len(replies) == 1
+        msg = ObservationMsg(step=0, features=[1.0] * 10, neighbours=[0], distances=[0.7], sent_at=0.0)
+        a.put(keys.observation(1), encode(msg))
+        assert decode(received.get(timeout=10), ObservationMsg) == msg
+        token.undeclare()
+        sub.undeclare()
+
+
+def test_liveliness_reports_departure(router_endpoint: str) -> None:
+    keys = RunKeys("itest2")
+    events: queue.Queue[tuple[str, bool]] = queue.Queue()
+    with open_session(ZenohOptions(connect=(router_endpoint,))) as watcher:
+        sub = watcher.liveliness().declare_subscriber(
+            keys.alive_agents, lambda s: events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
+        )
+        with open_session(ZenohOptions(connect=(router_endpoint,))) as agent:
+            agent.liveliness().declare_token(keys.alive_agent(4))
+            assert events.get(timeout=10) == (keys.alive_agent(4), True)
+        assert events.get(timeout=10) == (keys.alive_agent(4), False)  # session closed → token gone
+        sub.undeclare()
+
+
+def test_config_turns_scouting_off_and_applies_flags(tmp_path: Path) -> None:
+    config = build_config(ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7999",)))
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    assert "tcp/127.0.0.1:7999" in config.get_json("connect/endpoints")
+    custom = tmp_path / "z.json5"
+    custom.write_text('{ scouting: { multicast: { enabled: true } } }')
+    config = build_config(ZenohOptions(mode="peer", config_file=custom))
+    assert config.get_json("scouting/multicast/enabled") == "true"  # the file wins where it speaks
+    with pytest.raises(FileNotFoundError):
+        build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))
