@@ -22,8 +22,11 @@ ROOT = Path(__file__).resolve().parents[2]
 def router_endpoint() -> object:
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = group.start("router", [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
-                         stdout=subprocess.PIPE)
+    router = group.start(
+        "router",
+        [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
+        stdout=subprocess.PIPE,
+    )
     try:
         _wait_for_line(router, b"READY", 30)
         yield endpoint
@@ -35,8 +38,10 @@ def router_endpoint() -> object:
 def test_typed_messages_cross_a_router(router_endpoint: str) -> None:
     keys = RunKeys("itest")
     received: queue.Queue[bytes] = queue.Queue()
-    with open_session(ZenohOptions(connect=(router_endpoint,))) as a, \
-            open_session(ZenohOptions(connect=(router_endpoint,))) as b:
+    with (
+        open_session(ZenohOptions(connect=(router_endpoint,))) as a,
+        open_session(ZenohOptions(connect=(router_endpoint,))) as b,
+    ):
         sub = b.declare_subscriber(keys.observation(1), lambda s: received.put(s.payload.to_bytes()))
         token = b.liveliness().declare_token(keys.alive_agent(1))
         # b's token is visible to a once its declarations reached the router: then a's put reaches b
@@ -54,7 +59,9 @@ def test_liveliness_reports_departure(router_endpoint: str) -> None:
     events: queue.Queue[tuple[str, bool]] = queue.Queue()
     with open_session(ZenohOptions(connect=(router_endpoint,))) as watcher:
         sub = watcher.liveliness().declare_subscriber(
-            keys.alive_agents, lambda s: events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True
+            keys.alive_agents,
+            lambda s: events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
+            history=True,
         )
         with open_session(ZenohOptions(connect=(router_endpoint,))) as agent:
             agent.liveliness().declare_token(keys.alive_agent(4))
@@ -68,7 +75,7 @@ def test_config_turns_scouting_off_and_applies_flags(tmp_path: Path) -> None:
     assert config.get_json("scouting/multicast/enabled") == "false"
     assert "tcp/127.0.0.1:7999" in config.get_json("connect/endpoints")
     custom = tmp_path / "z.json5"
-    custom.write_text('{ scouting: { multicast: { enabled: true } } }')
+    custom.write_text("{ scouting: { multicast: { enabled: true } } }")
     config = build_config(ZenohOptions(mode="peer", config_file=custom))
     assert config.get_json("scouting/multicast/enabled") == "true"  # the file wins where it speaks
     with pytest.raises(FileNotFoundError):

@@ -316,16 +316,38 @@ def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Pa
     swarm = swarm_factory(config)  # router A at swarm.endpoint
     endpoint_b = f"tcp/127.0.0.1:{free_port()}"
     router_b = swarm.group.start(
-        "router B", [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint_b,
-                     "--connect", swarm.endpoint], stdout=subprocess.PIPE, env=swarm.env,
+        "router B",
+        [
+            sys.executable,
+            "-m",
+            "swarm_runtime.cli",
+            "router",
+            "--listen",
+            endpoint_b,
+            "--connect",
+            swarm.endpoint,
+        ],
+        stdout=subprocess.PIPE,
+        env=swarm.env,
     )
     _wait_for_line(router_b, b"READY", 30)
     swarm.start_sim()
     for i in range(config.agents):
         swarm.group.start(
-            f"agent {i}", [sys.executable, "-m", "agent", "--config", str(swarm.config_path), "--id", str(i),
-                           "--connect", endpoint_b],
-            log_path=swarm.folder / f"agent_{i}.log", env=swarm.env,
+            f"agent {i}",
+            [
+                sys.executable,
+                "-m",
+                "agent",
+                "--config",
+                str(swarm.config_path),
+                "--id",
+                str(i),
+                "--connect",
+                endpoint_b,
+            ],
+            log_path=swarm.folder / f"agent_{i}.log",
+            env=swarm.env,
         )
     assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
     reference = centralized_delayed_rollout(config, model_file)
