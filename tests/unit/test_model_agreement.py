@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -51,9 +52,12 @@ def test_torch_and_numpy_agree_on_time_varying_graphs(
     small_architecture: ModelConfig, kind: SupportKind, form: FilterForm
 ) -> None:
     config = small_architecture.replace(**{"support": kind, "certificate_max_degree": 8})
-    rng = np.random.default_rng(hash((kind.value, form.value)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(f"{kind.value}/{form.value}".encode()))
+    # Unnormalized supports multiply signals by up to degree^k; a smaller gain keeps the
+    # comparison about the algorithm rather than float64 rounding of huge pre-activations.
+    gain = 2.5 if kind in (SupportKind.RANDOM_WALK_LAPLACIAN, SupportKind.NORMALIZED_LAPLACIAN) else 1.0
     for trial in range(3):
-        weights = random_weights(config, seed=trial, gain=2.5)
+        weights = random_weights(config, seed=trial, gain=gain)
         steps, n = 15, int(rng.integers(2, 9))
         features = rng.normal(size=(steps, n, config.input_features))
         adjacency = time_varying_graphs(rng, steps, n)
