@@ -132,7 +132,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from exc
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
-    trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
+    collector = None
+    if args.collector == "zenoh":
+        from swarm_runtime.train.dagger import task_from_config
+        from swarm_runtime.train.distributed import ZenohCollector
+
+        collector = ZenohCollector(task_from_config(config), task_config=config.task_config)
+        command += " --collector zenoh"
+    trainer = DaggerTrainer(
+        config, out, dataset=dataset, collector=collector, progress=not args.quiet, command=command
+    )
     if args.resume and trainer.resume():
         print(f"resuming from epoch {trainer.epoch}")
     elif (out / "checkpoint.pt").exists() and not args.resume:
@@ -504,6 +513,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--dataset", type=Path, default=None, help="use this dataset file instead of generating"
     )
     train.add_argument("--resume", action="store_true", help="continue from the folder's last checkpoint")
+    train.add_argument(
+        "--collector",
+        choices=["local", "zenoh"],
+        default="local",
+        help="DAgger rollouts in this process (local) or as agent-process swarms over Zenoh (zenoh)",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(handler=_cmd_train)
 

@@ -32,6 +32,13 @@ class RunConfig(FrozenModel):
     mode: RunMode = Field(description="lockstep or realtime.")
     steps: int | None = Field(default=None, ge=1, description="Steps to run (default: the task's horizon).")
     seed: int = Field(default=0, description="Seed of the initial state.")
+    initial_state: str | None = Field(
+        default=None,
+        description=(
+            "An .npz of one world state (the task state's arrays, batch 1) to start from, "
+            "e.g. a DAgger start; default: drawn from the seed."
+        ),
+    )
     impairment: ImpairmentConfig = Field(
         default_factory=ImpairmentConfig, description="Emulated link impairment."
     )

@@ -57,7 +57,16 @@ def make_task(config: RunConfig) -> Task[Any, Any]:
 
 
 def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
-    """The run's initial world state: one team drawn from the run seed."""
+    """The run's initial world state: from ``config.initial_state``, else one team drawn from the seed."""
+    if config.initial_state is not None:
+        with np.load(config.initial_state) as data:
+            state = task.state_type.from_arrays({k: data[k] for k in data.files})
+        if state.batch != 1 or state.num_agents != config.agents:
+            raise ValueError(
+                f"{config.initial_state}: holds {state.batch} state(s) of {state.num_agents} agents, "
+                f"the run needs 1 of {config.agents}"
+            )
+        return state
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
 
 

@@ -1,0 +1,79 @@
+"""DAgger rollouts across processes: every start runs as a real swarm over Zenoh.
+
+``ZenohCollector`` implements the :class:`~swarm_runtime.train.dagger.RolloutCollector`
+protocol: it exports the current weights, and for each start launches router + simulation
+server + N agent processes (``swarm run`` machinery) with the sim recording the expert's
+action at every visited state; the run folder's trajectory becomes a labelled DAgger
+trajectory. The agents use the unit-delayed filter, as a real network computes it, and the
+run config's link impairment, so the aggregated data is what a deployed swarm visits.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.model.weights import ModelWeights
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.tasks.base import Task
+from swarm_runtime.train.dataset import TrajectoryGroup
+
+
+@dataclass
+class ZenohCollector:
+    """Collects each DAgger rollout from a swarm of agent processes on this machine."""
+
+    task: Task[Any, Any]
+    task_config: dict[str, Any] = field(default_factory=dict)
+    impairment: ImpairmentConfig = field(default_factory=ImpairmentConfig)
+    workdir: Path | None = None
+
+    def collect(
+        self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
+    ) -> list[TrajectoryGroup]:
+        with tempfile.TemporaryDirectory(dir=self.workdir) as tmp:
+            folder = Path(tmp)
+            model = folder / "model.safetensors"
+            weights.save(model)
+            groups = []
+            for gi, group in enumerate(starts):
+                observations, experts, positions = [], [], []
+                for b in range(group.size):
+                    start_path = folder / f"start_{gi}_{b}.npz"
+                    np.savez(start_path, **{k: v[b : b + 1] for k, v in group.initial.items()})
+                    config = RunConfig(
+                        run_id=f"dagger-{round_index}-{gi}-{b}-{np.random.default_rng().integers(1 << 30)}",
+                        task=self.task.name,
+                        task_config=self.task_config,
+                        agents=group.num_agents,
+                        model=str(model),
+                        mode=RunMode.LOCKSTEP,
+                        steps=self.task.horizon_steps,
+                        record_expert=True,
+                        initial_state=str(start_path),
+                        impairment=self.impairment,
+                    )
+                    run = run_local(config, folder / f"run_{gi}_{b}", progress=False)
+                    if run.exit_code != 0:
+                        raise RuntimeError(f"DAgger rollout {gi}/{b} failed with exit code {run.exit_code}")
+                    with np.load(folder / f"run_{gi}_{b}" / "trajectory.npz") as data:
+                        observations.append(data["observations"][0])
+                        experts.append(data["expert_actions"][0])
+                        positions.append(data["state.positions"][0, :-1])
+                groups.append(
+                    TrajectoryGroup(
+                        observations=np.stack(observations).astype(np.float32),
+                        expert_actions=np.stack(experts).astype(np.float32),
+                        positions=np.stack(positions),
+                        initial=group.initial,
+                        split=np.array(["train"] * group.size),
+                        origin=np.full(group.size, round_index, dtype=np.int64),
+                    )
+                )
+            return groups
