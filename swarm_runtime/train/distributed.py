@@ -46,7 +46,8 @@ class ZenohCollector:
                 observations, experts, positions = [], [], []
                 for b in range(group.size):
                     start_path = folder / f"start_{gi}_{b}.npz"
-                    np.savez(start_path, **{k: v[b : b + 1] for k, v in group.initial.items()})
+                    start_arrays: dict[str, Any] = {k: v[b : b + 1] for k, v in group.initial.items()}
+                    np.savez(start_path, **start_arrays)
                     config = RunConfig(
                         run_id=f"dagger-{round_index}-{gi}-{b}-{np.random.default_rng().integers(1 << 30)}",
                         task=self.task.name,
