@@ -567,6 +567,15 @@ _EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentPars
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``swarm``; returns the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `swarm sim …` and `swarm agent …` are the process entry points themselves: hand them
+    # every argument, --help included.
+    if argv and argv[0] in ("sim", "agent"):
+        if argv[0] == "sim":
+            from sim_server.main import main as process_main
+        else:
+            from agent.main import main as process_main
+        return process_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -81,3 +81,14 @@ def test_help_lists_subcommands() -> None:
     )
     for command in ("model", "certify", "demo"):
         assert command in proc.stdout
+
+
+@pytest.mark.parametrize("command", ["sim", "agent", "run", "router", "eval", "train", "dataset", "demo"])
+def test_every_subcommand_has_help(command: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarm_runtime.cli", command, "--help"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0 and "usage:" in proc.stdout
