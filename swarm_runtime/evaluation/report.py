@@ -127,6 +127,24 @@ def flocking_claims(summary: dict[str, Any], controllers: Sequence[str]) -> list
             )
         )
 
+    gaps = []
+    for radius in (8.0, 10.0):
+        s, p = _find(summary, stable, 25, radius, False), _find(summary, plain, 25, radius, False)
+        if s and p:
+            a, b = s["flocking_error"]["median"], p["flocking_error"]["median"]
+            gaps.append((radius, abs(a - b) / max(a, b, 1e-12)))
+    claim = "At ranges above the training range (R = 8, 10 m) the GGNN/sGGNN difference disappears (Fig. 4)."
+    if gaps:
+        ours = "; ".join(f"R={r:g} m: medians differ by {g:.0%}" for r, g in gaps)
+        verdict = (
+            "holds"
+            if all(g < 0.2 for _, g in gaps)
+            else ("partly holds" if any(g < 0.2 for _, g in gaps) else "does not hold")
+        )
+        checks.append(ClaimCheck(claim, ours, verdict))
+    else:
+        checks.append(ClaimCheck(claim, "R = 8, 10 m at N = 25 not in the sweep", "not evaluated"))
+
     ratios = []
     for n in (4, 10, 25, 50):
         s, p = _find(summary, stable, n, 4.0, False), _find(summary, plain, n, 4.0, False)
