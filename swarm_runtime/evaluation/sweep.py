@@ -102,7 +102,7 @@ def run_sweep(
     }
     jobs = [(cond, ctrl) for cond in conditions for ctrl in controllers]
     bar = tqdm(jobs, desc="evaluating", unit="run", disable=not progress)
-    for index, (cond, ctrl) in enumerate(bar):
+    for cond, ctrl in bar:
         bar.set_postfix_str(f"{ctrl.name} @ {cond.label}")
         cond_index = conditions.index(cond)
         rng = np.random.default_rng([seed, cond_index])
@@ -128,7 +128,6 @@ def run_sweep(
                     **metrics,
                 }
             )
-        del index
     return result
 
 
