@@ -29,11 +29,11 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.runtime import exit_codes
     from swarm_runtime.runtime.agent_node import AgentNode
     from swarm_runtime.runtime.config import RunConfig
-    from swarm_runtime.tasks import get_task
+    from swarm_runtime.tasks import task_with_overrides
 
     try:
         config = load_yaml_config(args.config, RunConfig)
-        task = get_task(config.task, type(get_task(config.task).config).model_validate(config.task_config))
+        task = task_with_overrides(config.task, config.task_config)
         node = AgentNode(config, args.id, options_from_args(args), time_step=task.time_step)
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)

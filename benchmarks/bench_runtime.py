@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from swarm_runtime.cli import main as swarm_main  # noqa: E402 - after the path fix
 from swarm_runtime.runtime.config import RunConfig, RunMode  # noqa: E402
-from swarm_runtime.runtime.launcher import ProcessGroup, _wait_for_line, free_port, run_local  # noqa: E402
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, start_router  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -49,12 +49,7 @@ def skeleton(n: int, steps: int) -> float:
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     try:
-        router = group.start(
-            "router",
-            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
-            stdout=subprocess.PIPE,
-        )
-        _wait_for_line(router, b"READY", 30)
+        start_router(group, endpoint)
         script = str(ROOT / "benchmarks" / "skeleton.py")
         coord = group.start(
             "coordinator",
@@ -79,12 +74,7 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     starts, rss = [], []
     try:
-        router = group.start(
-            "router",
-            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
-            stdout=subprocess.PIPE,
-        )
-        _wait_for_line(router, b"READY", 30)
+        start_router(group, endpoint)
         with open_session(ZenohOptions(connect=(endpoint,))) as session:
             for r in range(repeats):
                 config = RunConfig(

@@ -136,6 +136,22 @@ def _wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
     raise RuntimeError(f"{child.name} did not report {prefix.decode()!r} within {timeout:g} s")
 
 
+def start_router(
+    group: ProcessGroup,
+    endpoint: str,
+    connect: Sequence[str] = (),
+    env: dict[str, str] | None = None,
+    timeout: float = 30.0,
+) -> Child:
+    """``swarm router --listen endpoint`` as a child of ``group``; returns once it prints READY."""
+    argv = [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint]
+    for upstream in connect:
+        argv += ["--connect", upstream]
+    router = group.start("router", argv, stdout=subprocess.PIPE, env=env)
+    _wait_for_line(router, b"READY", timeout)
+    return router
+
+
 @dataclass
 class LocalRun:
     """Outcome of :func:`run_local`."""

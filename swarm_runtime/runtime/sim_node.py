@@ -38,7 +38,7 @@ from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
-from swarm_runtime.tasks import get_task
+from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task
 
 
@@ -52,8 +52,7 @@ def _raise_terminated(signum: int, frame: FrameType | None) -> None:
 
 def make_task(config: RunConfig) -> Task[Any, Any]:
     """The run's task with its config overrides (validated by the task's config model)."""
-    default = get_task(config.task)
-    return get_task(config.task, type(default.config).model_validate(config.task_config))
+    return task_with_overrides(config.task, config.task_config)
 
 
 def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:

@@ -16,4 +16,10 @@ def get_task(name: str, config: Any = None) -> Task[Any, Any]:
     raise ValueError(f"unknown task {name!r}; known tasks: flocking")
 
 
+def task_with_overrides(name: str, overrides: dict[str, Any]) -> Task[Any, Any]:
+    """The task ``name`` with some config fields changed, validated by the task's own config model."""
+    default = get_task(name)
+    return get_task(name, type(default.config).model_validate({**default.config.model_dump(), **overrides}))
+
+
 TASK_NAMES = ("flocking",)

@@ -29,7 +29,7 @@ from swarm_runtime.model.torch_ggnn import GGNNPolicy, RecurrentState
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.stability.regularizer import layer_diss, stability_penalty
-from swarm_runtime.tasks import get_task
+from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Array, Task, WorldState
 from swarm_runtime.train.config import TrainConfig
 from swarm_runtime.train.dataset import (
@@ -42,8 +42,7 @@ from swarm_runtime.train.dataset import (
 
 def task_from_config(config: TrainConfig) -> Task[Any, Any]:
     """The task with the config's overrides applied (validated by the task's own config class)."""
-    default = get_task(config.task)
-    return get_task(config.task, type(default.config).model_validate(config.task_config))
+    return task_with_overrides(config.task, config.task_config)
 
 
 def torch_policy_fn(

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import queue
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,7 +11,7 @@ import zenoh
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ObservationMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, build_config, open_session
-from swarm_runtime.runtime.launcher import ProcessGroup, _wait_for_line, free_port
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -22,13 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
 def router_endpoint() -> object:
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = group.start(
-        "router",
-        [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
-        stdout=subprocess.PIPE,
-    )
+    router = start_router(group, endpoint)
     try:
-        _wait_for_line(router, b"READY", 30)
         yield endpoint
     finally:
         group.shutdown(grace=2.0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -16,7 +15,7 @@ from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -57,15 +56,7 @@ class Swarm:
         folder.mkdir(parents=True, exist_ok=True)
         self.config_path.write_text(dump_yaml_config(config))
         self.env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        self.router = self.group.start(
-            "router",
-            [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", self.endpoint],
-            stdout=subprocess.PIPE,
-            env=self.env,
-        )
-        from swarm_runtime.runtime.launcher import _wait_for_line
-
-        _wait_for_line(self.router, b"READY", 30)
+        self.router = start_router(self.group, self.endpoint, env=self.env)
         self.sim = None
         self.agents: dict[int, object] = {}
 

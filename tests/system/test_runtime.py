@@ -310,27 +310,12 @@ def test_realtime_run_counts_what_it_misses(tmp_path: Path, model_file: Path) ->
 
 def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Path, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """As on two hosts: sim on router A, agents on router B, B connected to A."""
-    from swarm_runtime.runtime.launcher import _wait_for_line, free_port
+    from swarm_runtime.runtime.launcher import free_port, start_router
 
     config = run_config(model_file, agents=3, steps=30, run_id="two-routers")
     swarm = swarm_factory(config)  # router A at swarm.endpoint
     endpoint_b = f"tcp/127.0.0.1:{free_port()}"
-    router_b = swarm.group.start(
-        "router B",
-        [
-            sys.executable,
-            "-m",
-            "swarm_runtime.cli",
-            "router",
-            "--listen",
-            endpoint_b,
-            "--connect",
-            swarm.endpoint,
-        ],
-        stdout=subprocess.PIPE,
-        env=swarm.env,
-    )
-    _wait_for_line(router_b, b"READY", 30)
+    start_router(swarm.group, endpoint_b, connect=(swarm.endpoint,), env=swarm.env)
     swarm.start_sim()
     for i in range(config.agents):
         swarm.group.start(
