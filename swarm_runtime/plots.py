@@ -45,7 +45,7 @@ _PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
 
 _LABELS = {
     "flocking_error": ("flocking error J(v) [m²/s²]", True),
-    "leader_error": ("leader error e_f / e_s", False),
+    "leader_error": ("leader error e_f / e_s", True),
 }
 
 

@@ -184,8 +184,8 @@ def write_report(
             lines.append(f"| {name} | {diss} | {'yes' if cert['diss'] else 'no'} |")
         lines.append("")
     lines += ["## Results (median [q1, q3]; failure rate)", ""]
-    header = "| condition | controller | " + " | ".join(metrics) + " | failures |"
-    lines += [header, "|" + "---|" * (len(metrics) + 3)]
+    header = "| condition | controller | " + " | ".join(metrics) + " | failures | of which |"
+    lines += [header, "|" + "---|" * (len(metrics) + 4)]
     conditions = list(dict.fromkeys(label for c in controllers for label in summary.get(c, {})))
     for label in conditions:
         for ctrl in controllers:
@@ -195,7 +195,14 @@ def write_report(
             cells = [
                 f"{entry[m]['median']:.3f} [{entry[m]['q1']:.3f}, {entry[m]['q3']:.3f}]" for m in metrics
             ]
-            lines.append(f"| {label} | {ctrl} | " + " | ".join(cells) + f" | {entry['failure_rate']:.0%} |")
+            kinds = ", ".join(
+                f"{k.replace('_', ' ')} {v:.0%}" for k, v in entry.get("failure_kinds", {}).items() if v
+            )
+            lines.append(
+                f"| {label} | {ctrl} | "
+                + " | ".join(cells)
+                + f" | {entry['failure_rate']:.0%} | {kinds or '–'} |"
+            )
     lines += ["", "## The paper's claims", "", "| claim | ours | verdict |", "|---|---|---|"]
     for check in flocking_claims(summary, controllers):
         lines.append(f"| {check.claim} | {check.ours} | **{check.verdict}** |")

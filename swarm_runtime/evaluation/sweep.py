@@ -154,6 +154,11 @@ def summarize(result: SweepResult, metrics: Sequence[str], failure_key: str = "f
                 continue
             entry: dict[str, Any] = {name: _quartiles([r[name] for r in rows]) for name in metrics}
             entry["failure_rate"] = float(np.mean([bool(r[failure_key]) for r in rows]))
+            # every other boolean metric is a failure kind: report its rate too
+            kinds = [
+                k for k, v in rows[0].items() if isinstance(v, bool) and k not in (failure_key, "delayed")
+            ]
+            entry["failure_kinds"] = {k: float(np.mean([bool(r[k]) for r in rows])) for k in kinds}
             entry["trajectories"] = len(rows)
             per_condition[cond.label] = entry
         out[ctrl] = per_condition
