@@ -118,8 +118,11 @@ class AgentNode:
                 raise DecodeError("unknown_sender")
             if len(msg.taps) != len(self._tap_shapes):
                 raise DecodeError("wrong_shape", "number of filter inputs")
-            for blob, shape in zip(msg.taps, self._tap_shapes, strict=True):
-                bytes_to_array(blob, shape)  # shape and finiteness, raises DecodeError
+            for blob, (k, width) in zip(msg.taps, self._tap_shapes, strict=True):
+                # sizes now; values (NaN/inf) when used, so the aggregates of non-neighbours,
+                # most of what a wildcard subscription brings, cost no array work
+                if len(blob) != 8 * k * width:
+                    raise DecodeError("wrong_shape", f"{len(blob)} bytes for ({k}, {width})")
         except DecodeError as exc:
             self.counters.invalid(exc)
             return None
@@ -267,7 +270,11 @@ class AgentNode:
                 if sender not in self.dead and not (h is not None and h.dropped):
                     self.counters.add("aggregates_missed")
                 continue
-            taps = [bytes_to_array(b, s) for b, s in zip(h.message.taps, self._tap_shapes, strict=True)]
+            try:
+                taps = [bytes_to_array(b, s) for b, s in zip(h.message.taps, self._tap_shapes, strict=True)]
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                continue
             heard.append(NeighbourAggregates(taps=taps, degree=h.message.degree))
             self._record_latency(h.released_at - h.message.sent_at)
         action = self.controller.step(np.asarray(obs.features), heard)
