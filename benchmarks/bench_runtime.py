@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 from tempfile import TemporaryDirectory
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -30,7 +31,7 @@ from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, s
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def ours(model: Path, n: int, steps: int, mode: RunMode, folder: Path) -> dict[str, float]:
+def ours(model: Path, n: int, steps: int, mode: RunMode, folder: Path) -> dict[str, Any]:
     config = RunConfig(
         run_id=f"bench-{n}-{mode.value}-{time.monotonic_ns()}",
         task="flocking",
@@ -42,7 +43,7 @@ def ours(model: Path, n: int, steps: int, mode: RunMode, folder: Path) -> dict[s
     )
     result = run_local(config, folder, progress=False)
     assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
-    return result.metrics["timing"]
+    return {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
 
 
 def skeleton(n: int, steps: int) -> float:
@@ -124,11 +125,54 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
     }
 
 
+def scaling(model: Path, folder: Path) -> dict[str, Any]:
+    """Median lockstep step time for N = 10 … 100 agent processes, and agents that dropped out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points: dict[str, Any] = {}
+    for n in (10, 25, 50, 75, 100):
+        timing = ours(model, n, 40, RunMode.LOCKSTEP, folder / f"s{n}")
+        points[str(n)] = {
+            "median_step_ms": timing["median_step_ms"],
+            "agents_lost": timing["agents_lost"],
+            "steps_per_second": timing["steps_per_second"],
+        }
+        print(
+            f"N={n}: median step {timing['median_step_ms']:.1f} ms, agents lost {timing['agents_lost']}",
+            flush=True,
+        )
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ns = [int(k) for k, v in points.items() if v["agents_lost"] == 0]
+    ax.plot(ns, [points[str(n)]["median_step_ms"] for n in ns], marker="o", label="all agents stayed")
+    lost = [int(k) for k, v in points.items() if v["agents_lost"] > 0]
+    if lost:
+        ax.plot(
+            lost,
+            [1000.0 / points[str(n)]["steps_per_second"] for n in lost],
+            "rx",
+            label="agents dropped out (mean step)",
+        )
+    ax.set_xlabel("agent processes N")
+    ax.set_ylabel("lockstep step time [ms]")
+    ax.set_yscale("log")
+    ax.set_title("step time vs team size (2 cores)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
+    plt.close(fig)
+    return {"step_time_vs_agents": points}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--quick", action="store_true", help="N = 10 and 20 only, no scaling sweep")
+    parser.add_argument("--scaling-only", action="store_true", help="rerun only the step-time sweep")
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results: dict[str, object] = {"machine": "2 cores", "steps": args.steps, "repeats": args.repeats}
@@ -136,6 +180,15 @@ def main() -> int:
         folder = Path(tmp)
         model = folder / "model.safetensors"
         swarm_main(["model", "init", "--task", "flocking", "--out", str(model)])
+        if args.scaling_only:
+            previous = (
+                json.loads((RESULTS / "runtime.json").read_text())
+                if (RESULTS / "runtime.json").is_file()
+                else {}
+            )
+            results = {**previous, **scaling(model, folder)}
+            (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
+            return 0
         lockstep = {}
         for n in [10, 20] if args.quick else [10, 20, 50]:
             ours_runs, skel_runs = [], []
@@ -165,25 +218,7 @@ def main() -> int:
         }
         print("realtime:", results["realtime_20_agents"]["fraction_steps_missing_actions_median"], flush=True)
         if not args.quick:
-            scaling = {}
-            for n in (10, 25, 50, 75, 100):
-                timing = ours(model, n, 60, RunMode.LOCKSTEP, folder / f"s{n}")
-                scaling[str(n)] = timing["median_step_ms"]
-                print(f"N={n}: median step {timing['median_step_ms']:.1f} ms", flush=True)
-            results["step_time_ms_vs_agents"] = scaling
-            import matplotlib
-
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-
-            fig, ax = plt.subplots(figsize=(5, 3.5))
-            ax.plot([int(k) for k in scaling], list(scaling.values()), marker="o")
-            ax.set_xlabel("agent processes N")
-            ax.set_ylabel("median lockstep step time [ms]")
-            ax.set_title("step time vs team size (2 cores)")
-            ax.grid(alpha=0.3)
-            fig.tight_layout()
-            fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
+            results.update(scaling(model, folder))
     (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
     print(f"wrote {RESULTS / 'runtime.json'}")
     return 0
