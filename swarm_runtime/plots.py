@@ -12,6 +12,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 
+def _finish(fig: Any, path: Path, title: str) -> None:
+    """Title, layout, save to ``path`` (folders created) and free the figure."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_training_curves(history: Sequence[dict[str, Any]], path: Path, title: str = "") -> None:
     """Loss and validation loss (log), and 𝒜_δ of every layer, per epoch; DAgger rounds marked."""
     epochs = [h["epoch"] for h in history]
@@ -32,12 +42,7 @@ def plot_training_curves(history: Sequence[dict[str, Any]], path: Path, title: s
     ax_diss.set_title(r"δISS constant $\mathcal{A}_\delta$ per layer")
     ax_loss.legend()
     ax_diss.legend()
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, path, title)
 
 
 _COLOURS = {"expert": "#4d4d4d"}
@@ -93,12 +98,7 @@ def plot_box_sweep(
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, path, title)
 
 
 def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", index: int = 0) -> None:
@@ -131,9 +131,4 @@ def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", ind
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=7, loc="best")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, path, title)

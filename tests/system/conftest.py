@@ -96,6 +96,12 @@ class Swarm:
             env=self.env,
         )
 
+    def start_all(self) -> None:
+        """The simulation server and every agent of the config."""
+        self.start_sim()
+        for i in range(self.config.agents):
+            self.start_agent(i)
+
     def close(self) -> None:
         self.group.shutdown(grace=2.0, last=[self.router])
         assert not self.group.alive(), "a child survived shutdown"

@@ -79,9 +79,7 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
     swarm = swarm_factory(config)
     with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
         watcher = StepWatcher(session, RunKeys(config.run_id))
-        swarm.start_sim()
-        for i in range(config.agents):
-            swarm.start_agent(i)
+        swarm.start_all()
         watcher.wait_for(20, timeout=60)
         victim = swarm.agents[2].process
         os.kill(victim.pid, signal.SIGKILL)
@@ -107,9 +105,7 @@ def test_agents_exit_when_the_sim_dies(swarm_factory, model_file: Path) -> None:
     swarm = swarm_factory(config)
     with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
         watcher = StepWatcher(session, RunKeys(config.run_id))
-        swarm.start_sim()
-        for i in range(config.agents):
-            swarm.start_agent(i)
+        swarm.start_all()
         watcher.wait_for(10, timeout=60)
         os.kill(swarm.sim.process.pid, signal.SIGKILL)
         killed = time.monotonic()
