@@ -20,6 +20,7 @@ u^i, then the input of the output filter, x^M after its update: 2M + 1 signals.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -27,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarm_runtime.model.config import ModelConfig
-from swarm_runtime.model.support import SupportKind, local_shift
+from swarm_runtime.model.support import SupportKind, local_shift, local_shift_coefficients
 from swarm_runtime.model.weights import ModelWeights
 
 Array = NDArray[np.float64]
@@ -46,6 +47,12 @@ def signal_widths(config: ModelConfig) -> list[int]:
     return widths
 
 
+def _flat_filter(*taps: Array) -> Array:
+    """Filters (K+1, F_in, F_out) sharing an input, as one ((K+1)·F_in, ΣF_out) matrix."""
+    fused = np.concatenate(taps, axis=-1)
+    return np.ascontiguousarray(fused.reshape(-1, fused.shape[-1]))
+
+
 class AgentGGNN:
     """The per-agent maps of a GGNN controller, given already-formed filter taps."""
 
@@ -55,15 +62,12 @@ class AgentGGNN:
         self._encoder = self._mlp(t, "encoder", len(self.config.encoder_hidden) + 1)
         self._readout = self._mlp(t, "readout", len(self.config.readout_hidden) + 1)
         self._layers = [weights.layer(i) for i in range(len(self.config.ggnn_features))]
-        # Stacking the three filters that share an input into one matrix turns three
-        # contractions into one, which matters for agents that run at 100 Hz.
-        self._state_filters = [
-            np.concatenate([w["A"], w["A_hat"], w["A_tilde"]], axis=-1) for w in self._layers
-        ]
-        self._input_filters = [
-            np.concatenate([w["B"], w["B_hat"], w["B_tilde"]], axis=-1) for w in self._layers
-        ]
-        self._output_filter = t["output.Y"]
+        # Stacking the three filters that share an input into one ((K+1)·F_in, 3F) matrix
+        # turns three contractions over (tap, feature) into one matrix-vector product,
+        # which matters for agents that run at 100 Hz.
+        self._state_filters = [_flat_filter(w["A"], w["A_hat"], w["A_tilde"]) for w in self._layers]
+        self._input_filters = [_flat_filter(w["B"], w["B_hat"], w["B_tilde"]) for w in self._layers]
+        self._output_filter = _flat_filter(t["output.Y"])
         self._output_bias = t["output.b_y"]
 
     @staticmethod
@@ -82,15 +86,15 @@ class AgentGGNN:
         """x⁺ of one layer from taps (K+1, F) of its state and (K+1, G) of its input."""
         w = self._layers[layer]
         f = w["b"].shape[0]
-        from_state = np.einsum("kg,kgf->f", state_taps, self._state_filters[layer])
-        from_input = np.einsum("kg,kgf->f", input_taps, self._input_filters[layer])
+        from_state = state_taps.reshape(-1) @ self._state_filters[layer]
+        from_input = input_taps.reshape(-1) @ self._input_filters[layer]
         q_tilde = _sigmoid(from_state[2 * f :] + from_input[2 * f :] + w["b_tilde"])
         q_hat = _sigmoid(from_state[f : 2 * f] + from_input[f : 2 * f] + w["b_hat"])
         return np.tanh(q_hat * from_state[:f] + q_tilde * from_input[:f] + w["b"])
 
     def readout(self, output_taps: Array) -> Array:
         """Output filter Y_S(x^M) + b_y, then the readout MLP saturated to max_output."""
-        h = np.einsum("kg,kgf->f", output_taps, self._output_filter) + self._output_bias
+        h = output_taps.reshape(-1) @ self._output_filter + self._output_bias
         for j, (w, b) in enumerate(self._readout):
             h = h @ w + b
             if j < len(self._readout) - 1:
@@ -108,38 +112,41 @@ class NeighbourAggregates:
 
 
 class DelayedAgent:
-    """One agent running the unit-delayed GGNN; holds its own state and delay lines."""
+    """One agent running the unit-delayed GGNN; holds its own state and delay lines.
+
+    What it sends and receives is *packed*: taps 0..K−1 of every signal, signal after
+    signal, hop-major within a signal, in one float64 vector of :attr:`packed_size`.
+    :attr:`signal_slices` says where each signal's (K, width) block lies.
+    """
 
     def __init__(self, weights: ModelWeights) -> None:
         self.model = AgentGGNN(weights)
         self.config = weights.config
         self.support = SupportKind(self.config.support)
         self.widths = signal_widths(self.config)
+        k = self.config.taps
+        bounds = np.cumsum([0] + [k * w for w in self.widths])
+        self.signal_slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+        self.packed_size = int(bounds[-1])
         self.reset()
 
     def reset(self) -> None:
         """Zero the GGNN states and the delay lines (the network's initial condition)."""
-        k = self.config.taps
         self.states = [np.zeros(f) for f in self.config.ggnn_features]
-        self._previous_taps = [np.zeros((k, width)) for width in self.widths]
+        self._previous = np.zeros(self.packed_size)
+
+    def outgoing_packed(self) -> Array:
+        """Last step's taps 0..K−1 of every signal, packed: what to publish at the start of a step."""
+        return self._previous.copy()
 
     def outgoing(self, degree: int) -> NeighbourAggregates:
-        """The message to publish at the start of a step: last step's taps 0..K−1, current degree."""
-        return NeighbourAggregates(taps=[t.copy() for t in self._previous_taps], degree=degree)
-
-    def _taps(self, signal: int, value: Array, neighbours: Sequence[NeighbourAggregates]) -> Array:
+        """:meth:`outgoing_packed` split per signal, with the agent's current degree."""
         k = self.config.taps
-        taps = np.empty((k + 1, value.shape[0]))
-        taps[0] = value
-        degrees = np.array([n.degree for n in neighbours], dtype=np.float64)
-        for hop in range(1, k + 1):
-            nbr = np.array([n.taps[signal][hop - 1] for n in neighbours]).reshape(
-                len(neighbours), value.shape[0]
-            )
-            taps[hop] = local_shift(
-                self.support, self._previous_taps[signal][hop - 1], nbr, neighbour_degrees=degrees
-            )
-        return taps
+        taps = [
+            self._previous[sl].reshape(k, w).copy()
+            for sl, w in zip(self.signal_slices, self.widths, strict=True)
+        ]
+        return NeighbourAggregates(taps=taps, degree=degree)
 
     def step(self, features: Array, neighbours: Sequence[NeighbourAggregates]) -> Array:
         """Advance one step from local features and the neighbours heard; return the action.
@@ -148,18 +155,42 @@ class DelayedAgent:
         ``neighbours``: the agent's degree counts only neighbours heard from, so a
         normalized support stays normalized and the certificate keeps holding.
         """
+        packed = np.zeros((len(neighbours), self.packed_size))
+        for row, message in zip(packed, neighbours, strict=True):
+            for sl, taps in zip(self.signal_slices, message.taps, strict=True):
+                row[sl] = np.asarray(taps).reshape(-1)
+        degrees = np.array([n.degree for n in neighbours], dtype=np.float64)
+        return self.step_packed(features, packed, degrees)
+
+    def step_packed(self, features: Array, neighbour_taps: Array, neighbour_degrees: Array) -> Array:
+        """:meth:`step` with the heard messages stacked: (m, packed_size) taps, (m,) degrees."""
+        k = self.config.taps
+        own, coefficients = local_shift_coefficients(
+            self.support, neighbour_taps.shape[0], neighbour_degrees=neighbour_degrees
+        )
+        # Hops 1..K of every signal at once: hop h of a signal is S(t) applied to the
+        # hop h−1 values the neighbours (and this agent) held at t−1 (Sect. V).
+        shifted = own * self._previous
+        if len(coefficients):
+            shifted = shifted + coefficients @ neighbour_taps
+        new_previous = np.empty(self.packed_size)
+
+        def taps_of(signal: int, value: Array) -> Array:
+            sl = self.signal_slices[signal]
+            taps = np.empty((k + 1, value.shape[0]))
+            taps[0] = value
+            taps[1:] = shifted[sl].reshape(k, value.shape[0])
+            new_previous[sl] = taps[:k].reshape(-1)
+            return taps
+
         u = self.model.encode(features)
-        new_taps: list[Array] = []
         for layer in range(len(self.states)):
-            x_taps = self._taps(2 * layer, self.states[layer], neighbours)
-            u_taps = self._taps(2 * layer + 1, u, neighbours)
-            new_taps += [x_taps, u_taps]
+            x_taps = taps_of(2 * layer, self.states[layer])
+            u_taps = taps_of(2 * layer + 1, u)
             self.states[layer] = self.model.layer_update(layer, x_taps, u_taps)
             u = self.states[layer]
-        y_taps = self._taps(len(self.widths) - 1, u, neighbours)
-        new_taps.append(y_taps)
-        k = self.config.taps
-        self._previous_taps = [t[:k].copy() for t in new_taps]
+        y_taps = taps_of(len(self.widths) - 1, u)
+        self._previous = new_previous
         return self.model.readout(y_taps)
 
 

@@ -37,6 +37,11 @@ class SupportKind(StrEnum):
     ADJACENCY = "adjacency"
 
     @property
+    def needs_neighbour_degrees(self) -> bool:
+        """True when (S z)_i needs the neighbours' current degrees, not only their values."""
+        return self is SupportKind.NORMALIZED_LAPLACIAN
+
+    @property
     def needs_max_degree(self) -> bool:
         """True when ‖S‖∞ can only be bounded through an assumed maximum degree."""
         return self is not SupportKind.RANDOM_WALK_LAPLACIAN
@@ -81,6 +86,35 @@ def support_matrix(adjacency: FloatArray, kind: SupportKind | str) -> FloatArray
     return has_edges[..., :, None] * eye - inv_sqrt[..., :, None] * adj * inv_sqrt[..., None, :]
 
 
+def local_shift_coefficients(
+    kind: SupportKind | str,
+    neighbour_count: int,
+    own_degree: int | None = None,
+    neighbour_degrees: FloatArray | None = None,
+) -> tuple[float, FloatArray]:
+    """(a, c) with (S z)_i = a·z_i + Σ_j c_j z_j over the m neighbours j agent i heard.
+
+    Every support is linear in the neighbours' values, so an agent can shift all its
+    signals and hops at once: one matrix-vector product with the stacked messages.
+    ``own_degree`` defaults to m; ``neighbour_degrees`` (m,) is needed only by the
+    symmetric normalized Laplacian. An isolated agent (m = 0) gets (0, []): S z = 0.
+    """
+    kind = SupportKind(kind)
+    m = neighbour_count
+    degree = m if own_degree is None else own_degree
+    if m == 0:
+        return 0.0, np.zeros(0)
+    if kind is SupportKind.ADJACENCY:
+        return 0.0, np.ones(m)
+    if kind is SupportKind.LAPLACIAN:
+        return float(degree), -np.ones(m)
+    if kind is SupportKind.RANDOM_WALK_LAPLACIAN:
+        return 1.0, np.full(m, -1.0 / degree)
+    if neighbour_degrees is None:
+        raise ValueError("the symmetric normalized Laplacian needs the neighbours' degrees")
+    return 1.0, -1.0 / np.sqrt(degree * np.asarray(neighbour_degrees, dtype=np.float64))
+
+
 def local_shift(
     kind: SupportKind | str,
     own_value: FloatArray,
@@ -95,22 +129,12 @@ def local_shift(
     neighbours actually heard from); ``neighbour_degrees`` (m,) is needed only by
     the symmetric normalized Laplacian.
     """
-    kind = SupportKind(kind)
-    m = neighbour_values.shape[0]
-    degree = m if own_degree is None else own_degree
-    if m == 0:
+    own, coefficients = local_shift_coefficients(
+        kind, neighbour_values.shape[0], own_degree, neighbour_degrees
+    )
+    if len(coefficients) == 0:
         return np.zeros_like(own_value)
-    total = neighbour_values.sum(axis=0)
-    if kind is SupportKind.ADJACENCY:
-        return total
-    if kind is SupportKind.LAPLACIAN:
-        return degree * own_value - total
-    if kind is SupportKind.RANDOM_WALK_LAPLACIAN:
-        return own_value - total / degree
-    if neighbour_degrees is None:
-        raise ValueError("the symmetric normalized Laplacian needs the neighbours' degrees")
-    weights = 1.0 / np.sqrt(degree * np.asarray(neighbour_degrees, dtype=own_value.dtype))
-    return own_value - weights @ neighbour_values
+    return own * own_value + coefficients @ neighbour_values
 
 
 def support_norm_bound(kind: SupportKind | str, max_degree: int | None) -> float:
