@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import time
 from pathlib import Path
 
 import pytest
@@ -37,9 +38,11 @@ def test_typed_messages_cross_a_router(router_endpoint: str) -> None:
     ):
         sub = b.declare_subscriber(keys.observation(1), lambda s: received.put(s.payload.to_bytes()))
         token = b.liveliness().declare_token(keys.alive_agent(1))
-        # b's token is visible to a once its declarations reached the router: then a's put reaches b
-        replies = list(a.liveliness().get(keys.alive_agents, timeout=5.0))
-        assert len(replies) == 1
+        # b's token is visible to a once its declarations reached the router: then a's put reaches b.
+        # The declaration travels asynchronously, so ask until it shows or the deadline passes.
+        deadline = time.monotonic() + 10.0
+        while not list(a.liveliness().get(keys.alive_agents, timeout=1.0)):
+            assert time.monotonic() < deadline, "b's liveliness token never reached the router"
         msg = ObservationMsg(step=0, features=[1.0] * 10, neighbours=[0], distances=[0.7], sent_at=0.0)
         a.put(keys.observation(1), encode(msg))
         assert decode(received.get(timeout=10), ObservationMsg) == msg
