@@ -54,7 +54,11 @@ class AggregateMsg(Message):
     TYPE: ClassVar[str] = "agg"
     step: int = Field(ge=0, description="Step t at which the receiver combines these.")
     sender: int = Field(ge=0, description="Sending agent.")
-    degree: int = Field(ge=0, description="The sender's degree at step t (the symmetric support needs it).")
+    degree: int = Field(
+        ge=0,
+        description="The sender's degree: at step t when the support needs it (symmetric normalized "
+        "Laplacian), else the latest it knew when sending (informational).",
+    )
     taps: list[bytes] = Field(description="One float64 array (K, width) per filter input, as raw bytes.")
     sent_at: FiniteFloat = Field(description="Sender's wall clock when sent.")
 

@@ -3,8 +3,11 @@
 Per step t (see docs/runtime.md for the full protocol):
 
 1. the simulation server sends ``obs/{i}``: features w_i(t), neighbours N_i(t), link lengths;
-2. the agent publishes ``agg/{i}``: its taps 0..K−1 of every filter input from step t−1 and
-   its degree |N_i(t)| (one message per step: the unit-delayed filter of Sect. V);
+2. the agent's ``agg/{i}`` for step t carries its taps 0..K−1 of every filter input from
+   step t−1 (one message per step: the unit-delayed filter of Sect. V). Those are known as
+   soon as step t−1 is done, so the agent publishes them right after its action for t−1,
+   while the sim integrates; only a support that needs the sender's degree |N_i(t)|
+   (the symmetric normalized Laplacian) makes it wait for the observation of step t;
 3. it collects its neighbours' ``agg`` for step t, each passed through the emulated link
    (dropped or delayed, deterministically per (sender, receiver, t));
 4. it steps its own GGNN state with what it heard and publishes ``act/{i}``.
@@ -39,12 +42,11 @@ from swarm_runtime.comm.messages import (
     ReportMsg,
     StopMsg,
     array_to_bytes,
-    bytes_to_array,
     decode,
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
-from swarm_runtime.model.numpy_ggnn import DelayedAgent, NeighbourAggregates
+from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
@@ -106,6 +108,7 @@ class AgentNode:
         self.sim_seen = False
         self._neighbours_at: dict[int, set[int]] = {}
         self._pending_obs: Delivery | None = None
+        self._aggregate_sent_for = -1
         self._tap_shapes = [(self.weights.config.taps, w) for w in self.controller.widths]
 
     # ------------------------------------------------------------------ decoding
@@ -183,6 +186,38 @@ class AgentNode:
             next_release = heard.released_at if next_release is None else min(next_release, heard.released_at)
         return done, next_release
 
+    def _publish_aggregate(self, step: int, degree: int, publish_agg) -> None:  # type: ignore[no-untyped-def]
+        """Send taps 0..K−1 of every signal (the state after step−1) for use at ``step``."""
+        packed = self.controller.outgoing_packed()
+        publish_agg(
+            encode(
+                AggregateMsg(
+                    step=step,
+                    sender=self.agent_id,
+                    degree=degree,
+                    taps=[array_to_bytes(packed[sl]) for sl in self.controller.signal_slices],
+                    sent_at=time.time(),
+                )
+            )
+        )
+        self._aggregate_sent_for = step
+
+    def _stack(self, heard: list[_Heard]) -> tuple[np.ndarray, np.ndarray]:
+        """The heard messages as (m, packed) taps and (m,) degrees; non-finite ones dropped, counted."""
+        rows = b"".join(b"".join(h.message.taps) for h in heard)
+        taps = np.frombuffer(rows, dtype="<f8").reshape(len(heard), self.controller.packed_size)
+        degrees = np.array([h.message.degree for h in heard], dtype=np.float64)
+        finite = np.isfinite(taps).all(axis=1)
+        if not finite.all():
+            for _ in range(int((~finite).sum())):
+                self.counters.invalid(DecodeError("not_finite"))
+            taps, degrees = taps[finite], degrees[finite]
+            heard = [h for h, ok in zip(heard, finite, strict=True) if ok]
+        for h in heard:
+            released = h.released_at if h.released_at is not None else h.arrived_at
+            self._record_latency(released - h.message.sent_at)
+        return taps, degrees
+
     def _handle(self, delivery: Delivery) -> int | None:
         """Process one non-observation delivery; returns an exit code to stop with, if any."""
         if delivery.kind == "agg":
@@ -227,17 +262,8 @@ class AgentNode:
     def _step(self, obs: ObservationMsg, obs_arrived: float, publish_agg, publish_act) -> int | None:  # type: ignore[no-untyped-def]
         step = obs.step
         neighbours = dict(zip(obs.neighbours, obs.distances, strict=True))
-        publish_agg(
-            encode(
-                AggregateMsg(
-                    step=step,
-                    sender=self.agent_id,
-                    degree=len(neighbours),
-                    taps=[array_to_bytes(t) for t in self.controller.outgoing(len(neighbours)).taps],
-                    sent_at=time.time(),
-                )
-            )
-        )
+        if self._aggregate_sent_for != step:
+            self._publish_aggregate(step, len(neighbours), publish_agg)
         lockstep = self.config.mode is RunMode.LOCKSTEP
         wait = (
             self.config.neighbour_timeout_s
@@ -263,28 +289,23 @@ class AgentNode:
                 return code
         now = time.time()
         buffer = self.buffers.get(step, _StepBuffer())
-        heard: list[NeighbourAggregates] = []
+        heard: list[_Heard] = []
         for sender in sorted(neighbours):
             h = buffer.by_sender.get(sender)
             if h is None or h.dropped or h.released_at is None or h.released_at > now:
                 if sender not in self.dead and not (h is not None and h.dropped):
                     self.counters.add("aggregates_missed")
                 continue
-            try:
-                taps = [bytes_to_array(b, s) for b, s in zip(h.message.taps, self._tap_shapes, strict=True)]
-            except DecodeError as exc:
-                self.counters.invalid(exc)
-                continue
-            heard.append(NeighbourAggregates(taps=taps, degree=h.message.degree))
-            self._record_latency(h.released_at - h.message.sent_at)
-        action = self.controller.step(np.asarray(obs.features), heard)
+            heard.append(h)
+        neighbour_taps, degrees = self._stack(heard)
+        action = self.controller.step_packed(np.asarray(obs.features), neighbour_taps, degrees)
         publish_act(
             encode(
                 ActionMsg(
                     step=step,
                     agent=self.agent_id,
                     action=[float(a) for a in action],
-                    heard=len(heard),
+                    heard=len(degrees),
                     expected=len(neighbours),
                 )
             )
@@ -294,6 +315,11 @@ class AgentNode:
         self._neighbours_at[step] = set(neighbours)
         self._neighbours_at.pop(step - 3, None)
         self.last_step = step
+        if not self.controller.support.needs_neighbour_degrees:
+            # The taps for t+1 are known now; sending them while the sim integrates takes
+            # the exchange off the step's critical path. A support that needs the
+            # sender's degree at t+1 must wait for the observation of t+1 instead.
+            self._publish_aggregate(step + 1, len(neighbours), publish_agg)
         for old in [s for s in self.buffers if s <= step]:
             del self.buffers[old]
         return None

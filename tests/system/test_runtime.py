@@ -12,13 +12,15 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import torch
 import zenoh
 
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ReportMsg, StopMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, open_session
-from swarm_runtime.model.weights import load_weights
+from swarm_runtime.model.support import SupportKind
+from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import run_local
 from swarm_runtime.runtime.sim_node import initial_state, make_task
@@ -37,11 +39,34 @@ def centralized_delayed_rollout(config, model: Path):  # type: ignore[no-untyped
     return task.rollout(initial_state(config, task), fn, steps=config.steps, record_expert=False)
 
 
-def test_lockstep_run_equals_the_centralized_delayed_model(tmp_path: Path, model_file: Path) -> None:
-    config = run_config(model_file, agents=10, steps=60, run_id="equiv")
+def symmetric_support_model(model_file: Path, folder: Path) -> Path:
+    """The same weights on the symmetric normalized Laplacian, whose messages need the sender's degree."""
+    weights = load_weights(model_file)
+    config = weights.config.model_copy(
+        update={"support": SupportKind.NORMALIZED_LAPLACIAN, "certificate_max_degree": 24}
+    )
+    path = folder / "symmetric.safetensors"
+    ModelWeights(config=config, tensors=weights.tensors).save(path)
+    return path
+
+
+# The default support lets agents send their aggregates for t+1 right after acting at t; the
+# symmetric one makes them wait for the observation of t+1 (it carries the degree at t+1).
+@pytest.mark.parametrize("support", ["random_walk_laplacian", "normalized_laplacian"])
+def test_lockstep_run_equals_the_centralized_delayed_model(
+    tmp_path: Path, model_file: Path, support: str
+) -> None:
+    model = (
+        model_file if support == "random_walk_laplacian" else symmetric_support_model(model_file, tmp_path)
+    )
+    assert load_weights(model).config.support.value == support
+    # R = 1.5 m makes the graph, and so the degrees, change within the run.
+    config = run_config(
+        model, agents=10, steps=60, run_id=f"equiv-{support}", task_config={"communication_range": 1.5}
+    )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK
-    reference = centralized_delayed_rollout(config, model_file)
+    reference = centralized_delayed_rollout(config, model)
     data = np.load(tmp_path / "trajectory.npz")
     assert np.abs(reference.actions).max() > 0.1  # a real controller output, not zeros
     np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
