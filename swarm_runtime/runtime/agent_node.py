@@ -22,6 +22,7 @@ subgraph, so the δISS certificate still holds); messages that come later are co
 
 from __future__ import annotations
 
+import math
 import random
 import signal
 import sys
@@ -159,17 +160,19 @@ class AgentNode:
                 self.latencies[j] = seconds * 1000.0
 
     # ------------------------------------------------------------------ one step
-    def _resolve(self, step: int, required: dict[int, float], now: float) -> tuple[bool, float | None]:
-        """Apply link decisions to what arrived; returns (all resolved?, next release time)."""
+    def _resolve(self, step: int, required: dict[int, float], now: float) -> tuple[bool, float | None, int]:
+        """Apply link decisions to what arrived; returns (all resolved?, next release, not yet arrived)."""
         buffer = self.buffers.setdefault(step, _StepBuffer())
         next_release: float | None = None
         done = True
+        missing = 0
         for sender, distance in required.items():
             if sender in self.dead:
                 continue
             heard = buffer.by_sender.get(sender)
             if heard is None:
                 done = False
+                missing += 1
                 continue
             if heard.dropped or (heard.released_at is not None and heard.released_at <= now):
                 continue
@@ -184,7 +187,7 @@ class AgentNode:
                     continue
             done = False
             next_release = heard.released_at if next_release is None else min(next_release, heard.released_at)
-        return done, next_release
+        return done, next_release, missing
 
     def _publish_aggregate(self, step: int, degree: int, publish_agg) -> None:  # type: ignore[no-untyped-def]
         """Send taps 0..K−1 of every signal (the state after step−1) for use at ``step``."""
@@ -218,9 +221,18 @@ class AgentNode:
             self._record_latency(released - h.message.sent_at)
         return taps, degrees
 
+    def _take_held_aggregates(self, wake_after: float = math.inf) -> int:
+        """Process the aggregates the inbox held back; returns how many there were."""
+        held = self.inbox.take_held(wake_after)
+        for delivery in held:
+            self._on_aggregate(delivery)
+        return len(held)
+
     def _handle(self, delivery: Delivery) -> int | None:
         """Process one non-observation delivery; returns an exit code to stop with, if any."""
-        if delivery.kind == "agg":
+        if delivery.kind == Inbox.WAKE:
+            self._take_held_aggregates()
+        elif delivery.kind == "agg":
             self._on_aggregate(delivery)
         elif delivery.kind == "alive_agent":
             peer = RunKeys.last_index(delivery.key)
@@ -272,10 +284,14 @@ class AgentNode:
         )
         deadline = obs_arrived + wait
         while True:
+            self._take_held_aggregates()
             now = time.time()
-            done, next_release = self._resolve(step, neighbours, now)
+            done, next_release, missing = self._resolve(step, neighbours, now)
             if done or now >= deadline:
                 break
+            # Woken once the missing aggregates could all be here, not by each one.
+            if self._take_held_aggregates(wake_after=missing or math.inf):
+                continue
             until = deadline if next_release is None else min(deadline, next_release)
             delivery = self.inbox.get(timeout=until - now)
             if delivery is None:
@@ -322,6 +338,7 @@ class AgentNode:
             self._publish_aggregate(step + 1, len(neighbours), publish_agg)
         for old in [s for s in self.buffers if s <= step]:
             del self.buffers[old]
+        self._take_held_aggregates()  # and hold the next ones quietly until the next observation
         return None
 
     def _observation(self, delivery: Delivery) -> ObservationMsg | None:
@@ -352,7 +369,7 @@ class AgentNode:
                 keys = self.keys
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
-                    session.declare_subscriber(keys.aggregates, self.inbox.sink("agg")),
+                    session.declare_subscriber(keys.aggregates, self.inbox.held_sink("agg")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
                     session.liveliness().declare_subscriber(
                         keys.alive_agents, self.inbox.liveliness_sink("alive_agent"), history=True
@@ -368,6 +385,7 @@ class AgentNode:
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
                 try:
                     code = self._loop(agg_pub.put, act_pub.put)
+                    self._take_held_aggregates()  # so the report counts everything received
                     session.put(
                         keys.report(self.agent_id),
                         encode(

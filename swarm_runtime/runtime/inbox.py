@@ -3,12 +3,19 @@
 Zenoh calls subscriber callbacks on its own threads; they only enqueue
 (kind, key, payload, arrival time) so the main loop owns all state and can wait
 with deadlines (``queue.Queue.get(timeout=…)``), which Zenoh's own channels lack.
+
+Bulk data (an agent's neighbour aggregates, the sim's actions) goes through a
+*held* sink instead: it is buffered without waking the main loop until the loop
+has said how many it is waiting for (:meth:`Inbox.take_held`). With a dozen
+processes on two cores, a wake-up per message costs more than the work it does.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,8 +38,44 @@ class Delivery:
 class Inbox:
     """The queue between Zenoh's threads and the main loop."""
 
+    WAKE = "wake"
+    """Kind of the marker delivery that says held deliveries are waiting (see :meth:`take_held`)."""
+
+    MAX_HELD = 4096
+    """Held deliveries beyond which the main loop is woken anyway, so a flood cannot grow memory."""
+
     def __init__(self) -> None:
         self._queue: queue.Queue[Delivery] = queue.Queue()
+        self._lock = threading.Lock()
+        self._held: list[Delivery] = []
+        self._wake_at: float = math.inf
+
+    def held_sink(self, kind: str) -> Callable[[Any], None]:
+        """A subscriber callback that holds samples until :meth:`take_held`; it never raises."""
+
+        def callback(sample: Any) -> None:
+            with contextlib.suppress(Exception):
+                delivery = Delivery(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time())
+                with self._lock:
+                    self._held.append(delivery)
+                    wake = len(self._held) >= min(self._wake_at, self.MAX_HELD)
+                    if wake:
+                        self._wake_at = math.inf  # one marker per arming
+                if wake:
+                    self._queue.put(Delivery(self.WAKE, "", b"", time.time()))
+
+        return callback
+
+    def take_held(self, wake_after: float = math.inf) -> list[Delivery]:
+        """Every held delivery, oldest first; then wake the loop once ``wake_after`` more are held.
+
+        The loop calls it with the number of messages it still needs (``math.inf``: it needs
+        none now) and, when :attr:`WAKE` arrives, calls it again.
+        """
+        with self._lock:
+            held, self._held = self._held, []
+            self._wake_at = wake_after
+        return held
 
     def sink(self, kind: str) -> Callable[[Any], None]:
         """A subscriber callback that enqueues samples as ``kind``; it never raises."""

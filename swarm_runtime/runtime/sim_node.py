@@ -12,6 +12,7 @@ folder: ``config.yaml``, ``trajectory.npz``, ``metrics.json``, ``messages.json``
 from __future__ import annotations
 
 import json
+import math
 import signal
 import sys
 import time
@@ -144,15 +145,25 @@ class SimServer:
         return sorted(set(range(self.config.agents)) - self.alive)
 
     # ------------------------------------------------------------------ stepping
+    def _take_held_actions(self, actions: dict[int, ActionMsg] | None, wake_after: float = math.inf) -> int:
+        held = self.inbox.take_held(wake_after)
+        for delivery in held:
+            self._handle(delivery, actions)
+        return len(held)
+
     def _collect(self, actions: dict[int, ActionMsg], deadline: float, lockstep: bool) -> None:
+        """Lockstep: until every live agent acted (woken once all could have); realtime: until the tick."""
         while True:
+            self._take_held_actions(actions)
             if lockstep and self.alive <= set(actions):
                 return
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return
+            if lockstep and self._take_held_actions(actions, wake_after=len(self.alive - set(actions))):
+                continue
             delivery = self.inbox.get(timeout=remaining)
-            if delivery is not None:
+            if delivery is not None and delivery.kind != Inbox.WAKE:
                 self._handle(delivery, actions)
 
     def _run_steps(self, publishers: dict[int, Any]) -> dict[str, Any]:
@@ -308,7 +319,7 @@ class SimServer:
             with open_session(self.zenoh) as session:
                 keys = self.keys
                 subs = [
-                    session.declare_subscriber(keys.actions, self.inbox.sink("act")),
+                    session.declare_subscriber(keys.actions, self.inbox.held_sink("act")),
                     session.declare_subscriber(keys.reports, self.inbox.sink("report")),
                     session.liveliness().declare_subscriber(
                         keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
@@ -330,6 +341,7 @@ class SimServer:
                         code = exit_codes.NOT_READY
                         return code
                     result = self._run_steps(publishers)
+                    self._take_held_actions(None)  # actions that came after the last step count as late
                     code = exit_codes.OK
                 except Terminated:
                     reason, code = "simulation server terminated", exit_codes.TERMINATED
