@@ -116,6 +116,20 @@ def encode(message: Message) -> bytes:
     return msgpack.packb({"type": message.TYPE, **message.model_dump()}, use_bin_type=True)
 
 
+def encode_fields(kind: type[Message], **fields: Any) -> bytes:
+    """:func:`encode` of ``kind(**fields)`` for per-step traffic, without validating on send.
+
+    The fields are the model's own (a misspelt or missing one raises), and the receiver's
+    :func:`decode` validates everything, as it must for any peer. Skipping the sender's
+    copy of that work matters at hundreds of messages per step on two cores.
+    """
+    if set(fields) != kind.model_fields.keys() - {"v"}:
+        raise TypeError(
+            f"{kind.__name__} fields {sorted(kind.model_fields.keys() - {'v'})}, got {sorted(fields)}"
+        )
+    return msgpack.packb({"type": kind.TYPE, "v": PROTOCOL_VERSION, **fields}, use_bin_type=True)
+
+
 def decode(payload: bytes, expected: type[MessageT]) -> MessageT:
     """Validate ``payload`` as ``expected``; raises :class:`DecodeError` on anything wrong."""
     if len(payload) > MAX_MESSAGE_BYTES:

@@ -45,6 +45,7 @@ from swarm_runtime.comm.messages import (
     array_to_bytes,
     decode,
     encode,
+    encode_fields,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
@@ -193,14 +194,13 @@ class AgentNode:
         """Send taps 0..K−1 of every signal (the state after step−1) for use at ``step``."""
         packed = self.controller.outgoing_packed()
         publish_agg(
-            encode(
-                AggregateMsg(
-                    step=step,
-                    sender=self.agent_id,
-                    degree=degree,
-                    taps=[array_to_bytes(packed[sl]) for sl in self.controller.signal_slices],
-                    sent_at=time.time(),
-                )
+            encode_fields(
+                AggregateMsg,
+                step=step,
+                sender=self.agent_id,
+                degree=degree,
+                taps=[array_to_bytes(packed[sl]) for sl in self.controller.signal_slices],
+                sent_at=time.time(),
             )
         )
         self._aggregate_sent_for = step
@@ -316,14 +316,13 @@ class AgentNode:
         neighbour_taps, degrees = self._stack(heard)
         action = self.controller.step_packed(np.asarray(obs.features), neighbour_taps, degrees)
         publish_act(
-            encode(
-                ActionMsg(
-                    step=step,
-                    agent=self.agent_id,
-                    action=[float(a) for a in action],
-                    heard=len(degrees),
-                    expected=len(neighbours),
-                )
+            encode_fields(
+                ActionMsg,
+                step=step,
+                agent=self.agent_id,
+                action=action.tolist(),
+                heard=len(degrees),
+                expected=len(neighbours),
             )
         )
         self.counters.add("actions_sent")

@@ -33,6 +33,7 @@ from swarm_runtime.comm.messages import (
     StopMsg,
     decode,
     encode,
+    encode_fields,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.config import dump_yaml_config
@@ -187,19 +188,18 @@ class SimServer:
             adjacency[0, :, ~alive] = 0.0
             obs = task.observations(state)
             positions = state.positions[0]
+            link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
             for i in sorted(self.alive):
                 nbr = np.flatnonzero(adjacency[0, i])
-                distances = np.linalg.norm(positions[nbr] - positions[i], axis=-1)
                 publishers[i].put(
-                    encode(
-                        ObservationMsg(
-                            step=t,
-                            features=[float(f) for f in obs[0, i]],
-                            neighbours=nbr.tolist(),
-                            distances=distances.tolist(),
-                            sent_at=now,
-                        )
+                    encode_fields(
+                        ObservationMsg,
+                        step=t,
+                        features=obs[0, i].tolist(),
+                        neighbours=nbr.tolist(),
+                        distances=link_lengths[i, nbr].tolist(),
+                        sent_at=now,
                     )
                 )
             self.counters.add("observations_sent", int(alive.sum()))

@@ -123,3 +123,14 @@ def test_ideal_links_drop_nothing() -> None:
     link = LinkImpairment(ImpairmentConfig())
     assert not any(link.decide(0, 1, t).dropped or link.decide(0, 1, t).delay_s for t in range(100))
     assert 0.0 <= uniform(1, 2, 3) < 1.0
+
+
+def test_encode_fields_matches_encode_and_refuses_wrong_fields() -> None:
+    from swarm_runtime.comm.messages import ActionMsg, encode_fields
+
+    msg = ActionMsg(step=3, agent=1, action=[0.5, -1.0], heard=2, expected=3)
+    assert encode_fields(ActionMsg, step=3, agent=1, action=[0.5, -1.0], heard=2, expected=3) == encode(msg)
+    with pytest.raises(TypeError, match="fields"):
+        encode_fields(ActionMsg, step=3, agent=1, action=[0.5], heard=2)
+    with pytest.raises(TypeError, match="fields"):
+        encode_fields(ActionMsg, step=3, agent=1, action=[0.5], heard=2, expected=3, extra=1)
