@@ -352,6 +352,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             steps=args.steps,
             seed=args.seed,
             record_expert=args.record_expert,
+            realtime_slowdown=args.slowdown,
             impairment=ImpairmentConfig(
                 latency_ms=args.latency,
                 jitter_ms=args.jitter,
@@ -373,6 +374,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument("--agents", type=int, default=10, help="number of agent processes (default 10)")
     parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
     parser.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="pacing")
+    parser.add_argument(
+        "--slowdown",
+        type=float,
+        default=1.0,
+        help="realtime: wall-clock period = SLOWDOWN × T (default 1; the dynamics keep T)",
+    )
     parser.add_argument(
         "--latency", type=parse_duration_ms, default=0.0, help="extra link latency, e.g. 10ms"
     )

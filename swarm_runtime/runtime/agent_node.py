@@ -280,7 +280,7 @@ class AgentNode:
         wait = (
             self.config.neighbour_timeout_s
             if lockstep
-            else self.config.realtime_wait_fraction * self.time_step
+            else self.config.realtime_wait_fraction * self.config.wall_clock_period(self.time_step)
         )
         deadline = obs_arrived + wait
         while True:

@@ -62,7 +62,19 @@ class RunConfig(FrozenModel):
         lt=1,
         description="Realtime: agents wait this fraction of T for aggregates, then act.",
     )
+    realtime_slowdown: float = Field(
+        default=1.0,
+        ge=1.0,
+        description=(
+            "Realtime: the wall-clock period is this many times T while the dynamics still "
+            "integrate with T; for machines that cannot keep up with T itself."
+        ),
+    )
     stop_grace_s: float = Field(default=3.0, gt=0, description="After STOP, how long processes get to exit.")
+
+    def wall_clock_period(self, time_step: float) -> float:
+        """Realtime: seconds between two steps on the wall clock."""
+        return time_step * self.realtime_slowdown
 
     @field_validator("run_id")
     @classmethod

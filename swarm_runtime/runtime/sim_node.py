@@ -175,13 +175,24 @@ class SimServer:
         visited, observations, applied, experts, graphs, alive_mask = [state], [], [], [], [], []
         step_seconds: list[float] = []
         missed_steps = 0
+        overrun_steps = 0
+        period = cfg.wall_clock_period(task.time_step)
         t_start = time.monotonic()
         bar = tqdm(
             total=steps, desc=f"{cfg.mode.value} run", unit="step", disable=not self.progress, file=sys.stderr
         )
         for t in range(steps):
             self.step_index = t
-            tick = time.monotonic()
+            if lockstep:
+                tick = time.monotonic()
+            else:
+                # A fixed schedule, so the sim's own work does not stretch the period; a step
+                # that starts after its whole period has passed is an overrun.
+                tick = t_start + t * period
+                if (ahead := tick - time.monotonic()) > 0:
+                    time.sleep(ahead)
+                elif -ahead > period:
+                    overrun_steps += 1
             adjacency = task.adjacency(state)
             alive = np.array([i in self.alive for i in range(cfg.agents)])
             adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
@@ -204,7 +215,7 @@ class SimServer:
                 )
             self.counters.add("observations_sent", int(alive.sum()))
             actions: dict[int, ActionMsg] = {}
-            deadline = tick + (cfg.step_timeout_s if lockstep else task.time_step)
+            deadline = tick + (cfg.step_timeout_s if lockstep else period)
             self._collect(actions, deadline, lockstep)
             control = np.zeros((1, cfg.agents, self._action_size))
             for i, msg in actions.items():
@@ -241,8 +252,13 @@ class SimServer:
                 "seconds": elapsed,
                 "steps_per_second": steps / elapsed if elapsed > 0 else float("inf"),
                 "median_step_ms": float(np.median(step_seconds) * 1000),
+                "wall_clock_period_ms": None if lockstep else period * 1000,
+                "overrun_steps": overrun_steps,
                 "steps_with_missing_actions": missed_steps,
                 "fraction_steps_missing_actions": missed_steps / steps,
+                "actions_missed": self.counters.counts["actions_missed"],
+                "fraction_actions_missed": self.counters.counts["actions_missed"]
+                / max(1, self.counters.counts["observations_sent"]),
             },
         }
 

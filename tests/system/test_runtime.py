@@ -316,16 +316,28 @@ def test_stop_message_ends_an_agent_cleanly(swarm_factory, model_file: Path) -> 
         assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
 
 
-def test_realtime_run_counts_what_it_misses(tmp_path: Path, model_file: Path) -> None:
+@pytest.mark.parametrize(("slowdown", "steps"), [(1.0, 100), (5.0, 40)])
+def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
+    tmp_path: Path, model_file: Path, slowdown: float, steps: int
+) -> None:
     from swarm_runtime.runtime.config import RunMode
 
-    config = run_config(model_file, agents=4, steps=100, run_id="realtime", mode=RunMode.REALTIME)
+    config = run_config(
+        model_file,
+        agents=4,
+        steps=steps,
+        run_id=f"realtime-{slowdown:g}",
+        mode=RunMode.REALTIME,
+        realtime_slowdown=slowdown,
+    )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.metrics is not None
     timing = result.metrics["timing"]
-    assert timing["steps"] == 100
-    assert 0.8 <= timing["seconds"] <= 5.0  # paced by the wall clock at T = 0.01 s
-    assert 0.0 <= timing["fraction_steps_missing_actions"] <= 1.0
+    assert timing["steps"] == steps
+    assert timing["wall_clock_period_ms"] == pytest.approx(10.0 * slowdown)
+    expected = steps * 0.01 * slowdown  # a fixed schedule: every period is waited out
+    assert 0.98 * expected <= timing["seconds"] <= expected + 4.0
+    assert 0.0 <= timing["fraction_actions_missed"] <= timing["fraction_steps_missing_actions"] <= 1.0
     assert result.messages is not None and result.messages["agents_reported"] == 4
 
 

@@ -24,7 +24,10 @@ def test_bad_durations(text: str) -> None:
         parse_duration_ms(text)
 
 
-@pytest.mark.parametrize("extra", [["--agents", "1"], ["--drop", "1.5"], ["--model", "missing.safetensors"]])
+@pytest.mark.parametrize(
+    "extra",
+    [["--agents", "1"], ["--drop", "1.5"], ["--slowdown", "0.5"], ["--model", "missing.safetensors"]],
+)
 def test_bad_run_options_exit_2_before_starting_anything(tmp_path: Path, extra: list[str]) -> None:
     model = tmp_path / "m.safetensors"
     main(["model", "init", "--task", "flocking", "--out", str(model)])
