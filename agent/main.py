@@ -34,7 +34,13 @@ def main(argv: Sequence[str]) -> int:
     try:
         config = load_yaml_config(args.config, RunConfig)
         task = task_with_overrides(config.task, config.task_config)
-        node = AgentNode(config, args.id, options_from_args(args), time_step=task.time_step)
+        node = AgentNode(
+            config,
+            args.id,
+            options_from_args(args),
+            time_step=task.time_step,
+            horizon_steps=task.horizon_steps,
+        )
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

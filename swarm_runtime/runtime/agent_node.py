@@ -87,6 +87,7 @@ class AgentNode:
         agent_id: int,
         zenoh: ZenohOptions,
         time_step: float,
+        horizon_steps: int,
         weights: ModelWeights | None = None,
     ) -> None:
         if not 0 <= agent_id < config.agents:
@@ -95,6 +96,7 @@ class AgentNode:
         self.agent_id = agent_id
         self.zenoh = zenoh
         self.time_step = time_step
+        self.final_step = (config.steps or horizon_steps) - 1
         self.weights = weights if weights is not None else load_weights(config.model)
         self.controller = DelayedAgent(self.weights)
         self.keys = RunKeys(config.run_id)
@@ -108,6 +110,7 @@ class AgentNode:
         self.dead: set[int] = set()
         self.last_step = -1
         self.sim_seen = False
+        self.sim_alive = False
         self._neighbours_at: dict[int, set[int]] = {}
         self._pending_obs: Delivery | None = None
         self._aggregate_sent_for = -1
@@ -239,6 +242,7 @@ class AgentNode:
             if peer is not None:
                 (self.dead.discard if delivery.live else self.dead.add)(peer)
         elif delivery.kind == "alive_sim":
+            self.sim_alive = delivery.live
             if delivery.live:
                 self.sim_seen = True
             elif self.sim_seen:
@@ -330,7 +334,7 @@ class AgentNode:
         self._neighbours_at[step] = set(neighbours)
         self._neighbours_at.pop(step - 3, None)
         self.last_step = step
-        if not self.controller.support.needs_neighbour_degrees:
+        if step < self.final_step and not self.controller.support.needs_neighbour_degrees:
             # The taps for t+1 are known now; sending them while the sim integrates takes
             # the exchange off the step's critical path. A support that needs the
             # sender's degree at t+1 must wait for the observation of t+1 instead.
@@ -380,21 +384,15 @@ class AgentNode:
                 lossless = self.config.mode is RunMode.LOCKSTEP
                 agg_pub = data_publisher(session, keys.aggregate(self.agent_id), lossless)
                 act_pub = data_publisher(session, keys.action(self.agent_id), lossless)
+                # Blocking, not dropped: the report is sent once, into a network that may still
+                # be busy with the last step's traffic.
+                report_pub = data_publisher(session, keys.report(self.agent_id), lossless=True)
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
                 try:
                     code = self._loop(agg_pub.put, act_pub.put)
                     self._take_held_aggregates()  # so the report counts everything received
-                    session.put(
-                        keys.report(self.agent_id),
-                        encode(
-                            ReportMsg(
-                                agent=self.agent_id,
-                                counters=self.counters.as_dict(),
-                                latency_ms=self.latencies,
-                            )
-                        ),
-                    )
+                    self._report(report_pub)
                     return code
                 finally:
                     token.undeclare()
@@ -406,6 +404,27 @@ class AgentNode:
             return exit_codes.INTERRUPTED
         finally:
             signal.signal(signal.SIGTERM, previous)
+
+    def _report(self, report_pub) -> None:  # type: ignore[no-untyped-def]
+        """Send the message statistics, then keep the session until the sim has left.
+
+        Closing a session drops what it has not sent yet, so the agent stays (at most
+        ``stop_grace_s``) until the sim, which leaves once it has every report, is gone.
+        """
+        report_pub.put(
+            encode(
+                ReportMsg(
+                    agent=self.agent_id,
+                    counters=self.counters.as_dict(),
+                    latency_ms=self.latencies,
+                )
+            )
+        )
+        deadline = time.time() + self.config.stop_grace_s
+        while self.sim_alive and (remaining := deadline - time.time()) > 0:
+            delivery = self.inbox.get(timeout=remaining)
+            if delivery is not None and delivery.kind == "alive_sim":
+                self.sim_alive = delivery.live
 
     def _loop(self, publish_agg, publish_act) -> int:  # type: ignore[no-untyped-def]
         started = time.time()
