@@ -3,7 +3,8 @@
 - lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
   one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.9);
 - RSS and start-up time of one agent process (goals ≤ 60 MB, ≤ 1 s);
-- realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action (goal < 1 %);
+- realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action (goal < 1 %),
+  and at wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold;
 - median step time versus N up to 100 agent processes.
 
     python benchmarks/bench_runtime.py [--repeats 3] [--steps 200] [--quick]
@@ -31,8 +32,11 @@ from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, s
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def ours(model: Path, n: int, steps: int, mode: RunMode, folder: Path) -> dict[str, Any]:
+def ours(
+    model: Path, n: int, steps: int, mode: RunMode, folder: Path, slowdown: float = 1.0
+) -> dict[str, Any]:
     config = RunConfig(
+        realtime_slowdown=slowdown,
         run_id=f"bench-{n}-{mode.value}-{time.monotonic_ns()}",
         task="flocking",
         agents=n,
@@ -73,7 +77,10 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
 
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    starts, rss = [], []
+    starts: list[float] = []
+    rss: list[float] = []
+    pss: list[float] = []
+    private: list[float] = []
     try:
         start_router(group, endpoint)
         with open_session(ZenohOptions(connect=(endpoint,))) as session:
@@ -108,11 +115,10 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
                     if time.perf_counter() - t0 > 60:
                         raise RuntimeError("agent did not start")
                 starts.append(time.perf_counter() - t0)
-                status = Path(f"/proc/{child.pid}/status").read_text()
-                rss.append(
-                    int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS")))
-                    / 1024
-                )
+                rollup = _smaps_rollup_mb(child.pid)
+                rss.append(rollup["Rss"])
+                pss.append(rollup["Pss"])
+                private.append(rollup["Private_Clean"] + rollup["Private_Dirty"])
                 child.process.terminate()
                 child.process.wait(timeout=10)
     finally:
@@ -120,9 +126,21 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
     return {
         "startup_s_median": statistics.median(starts),
         "rss_mb_median": statistics.median(rss),
+        "pss_mb_median": statistics.median(pss),
+        "private_mb_median": statistics.median(private),
         "startup_s": starts,
         "rss_mb": rss,
+        "note": "RSS counts shared library pages (zenoh's .so alone ~13 MB) that every agent shares; "
+        "private memory is what each further agent adds.",
     }
+
+
+def _smaps_rollup_mb(pid: int) -> dict[str, float]:
+    fields = {}
+    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]:
+        name, value = line.split(":", 1)
+        fields[name] = int(value.split()[0]) / 1024
+    return fields
 
 
 def scaling(model: Path, folder: Path) -> dict[str, Any]:
@@ -209,14 +227,29 @@ def main() -> int:
         results["lockstep"] = lockstep
         results["agent_process"] = agent_footprint(model, folder, repeats=5)
         print("agent process:", results["agent_process"], flush=True)
-        realtime = [ours(model, 20, 300, RunMode.REALTIME, folder / f"rt{r}") for r in range(args.repeats)]
-        results["realtime_20_agents"] = {
-            "fraction_steps_missing_actions_median": statistics.median(
-                r["fraction_steps_missing_actions"] for r in realtime
-            ),
-            "runs": realtime,
-        }
-        print("realtime:", results["realtime_20_agents"]["fraction_steps_missing_actions_median"], flush=True)
+        realtime: dict[str, Any] = {}
+        for slowdown in (1.0, 2.0, 5.0, 10.0):
+            runs = [
+                ours(model, 20, 200, RunMode.REALTIME, folder / f"rt{slowdown:g}_{r}", slowdown)
+                for r in range(args.repeats)
+            ]
+            realtime[f"slowdown_{slowdown:g}"] = {
+                "wall_clock_period_ms": 10.0 * slowdown,
+                "fraction_steps_missing_actions_median": statistics.median(
+                    r["fraction_steps_missing_actions"] for r in runs
+                ),
+                "fraction_actions_missed_median": statistics.median(
+                    r["fraction_actions_missed"] for r in runs
+                ),
+                "runs": runs,
+            }
+            print(
+                f"realtime 20 agents, period {10 * slowdown:g} ms: steps missing an action "
+                f"{realtime[f'slowdown_{slowdown:g}']['fraction_steps_missing_actions_median']:.3f}, "
+                f"actions missed {realtime[f'slowdown_{slowdown:g}']['fraction_actions_missed_median']:.3f}",
+                flush=True,
+            )
+        results["realtime_20_agents"] = realtime
         if not args.quick:
             results.update(scaling(model, folder))
     (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
