@@ -47,7 +47,15 @@ def ours(
     )
     result = run_local(config, folder, progress=False)
     assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
-    return {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
+    timing = {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
+    if mode is RunMode.REALTIME:
+        # Steady state: the first second of a realtime run is a cold start (see docs/runtime.md).
+        import numpy as np
+
+        missing = np.load(folder / "trajectory.npz")["action_missing"][0]
+        first = int(np.ceil(1.0 / (timing["wall_clock_period_ms"] / 1000)))
+        timing["fraction_actions_missed_after_1s"] = float(missing[first:].mean()) if first < steps else None
+    return timing
 
 
 def skeleton(n: int, steps: int) -> float:
@@ -230,7 +238,7 @@ def main() -> int:
         realtime: dict[str, Any] = {}
         for slowdown in (1.0, 2.0, 5.0, 10.0):
             runs = [
-                ours(model, 20, 200, RunMode.REALTIME, folder / f"rt{slowdown:g}_{r}", slowdown)
+                ours(model, 20, 300, RunMode.REALTIME, folder / f"rt{slowdown:g}_{r}", slowdown)
                 for r in range(args.repeats)
             ]
             realtime[f"slowdown_{slowdown:g}"] = {
@@ -241,12 +249,17 @@ def main() -> int:
                 "fraction_actions_missed_median": statistics.median(
                     r["fraction_actions_missed"] for r in runs
                 ),
+                "fraction_actions_missed_after_1s_median": statistics.median(
+                    r["fraction_actions_missed_after_1s"] for r in runs
+                ),
                 "runs": runs,
             }
+            row = realtime[f"slowdown_{slowdown:g}"]
             print(
                 f"realtime 20 agents, period {10 * slowdown:g} ms: steps missing an action "
-                f"{realtime[f'slowdown_{slowdown:g}']['fraction_steps_missing_actions_median']:.3f}, "
-                f"actions missed {realtime[f'slowdown_{slowdown:g}']['fraction_actions_missed_median']:.3f}",
+                f"{row['fraction_steps_missing_actions_median']:.3f}, actions missed "
+                f"{row['fraction_actions_missed_median']:.3f}, "
+                f"after 1 s {row['fraction_actions_missed_after_1s_median']:.3f}",
                 flush=True,
             )
         results["realtime_20_agents"] = realtime

@@ -119,12 +119,18 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
         session.close()
 
 
-def data_publisher(session: zenoh.Session, key: str, lossless: bool) -> zenoh.Publisher:
+def data_publisher(
+    session: zenoh.Session, key: str, lossless: bool, control_loop: bool = False
+) -> zenoh.Publisher:
     """A publisher for per-step data: express (no batching delay); blocking when ``lossless``.
 
     Zenoh's default congestion control drops samples when its queue is full. A lockstep
     run must not lose data silently (it would stall until a timeout), so it blocks; a
-    realtime run drops, like a radio, and the receiver counts what is missing.
+    realtime run drops aggregates, like a radio, and the receiver counts what is missing.
+    ``control_loop`` traffic (observations, actions: the simulator's own, not radio) goes at
+    interactive priority, in Zenoh's own queue ahead of the bulk aggregates, so a burst of
+    aggregates cannot delay or drop what closes the loop.
     """
     control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
-    return session.declare_publisher(key, congestion_control=control, express=True)
+    priority = zenoh.Priority.INTERACTIVE_HIGH if control_loop else zenoh.Priority.DATA
+    return session.declare_publisher(key, congestion_control=control, priority=priority, express=True)

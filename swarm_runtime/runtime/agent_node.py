@@ -383,10 +383,11 @@ class AgentNode:
                 ]
                 lossless = self.config.mode is RunMode.LOCKSTEP
                 agg_pub = data_publisher(session, keys.aggregate(self.agent_id), lossless)
-                act_pub = data_publisher(session, keys.action(self.agent_id), lossless)
+                act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
                 # Blocking, not dropped: the report is sent once, into a network that may still
                 # be busy with the last step's traffic.
                 report_pub = data_publisher(session, keys.report(self.agent_id), lossless=True)
+                self._warm_up()
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
                 try:
@@ -426,6 +427,38 @@ class AgentNode:
             if delivery is not None and delivery.kind == "alive_sim":
                 self.sim_alive = delivery.live
 
+    def _warm_up(self) -> None:
+        """Run every per-step code path once before declaring readiness, then reset.
+
+        First calls (NumPy's BLAS set-up, msgpack and pydantic paths) cost tens of ms each;
+        paid during the first realtime steps they made every agent miss them.
+        """
+        widths = self.controller.widths
+        blobs = [array_to_bytes(np.zeros((self.weights.config.taps, w))) for w in widths]
+        payload = encode_fields(AggregateMsg, step=0, sender=0, degree=1, taps=blobs, sent_at=0.0)
+        decode(payload, AggregateMsg)
+        features = np.zeros(self.weights.config.input_features)
+        obs = encode_fields(
+            ObservationMsg, step=0, features=features.tolist(), neighbours=[], distances=[], sent_at=0.0
+        )
+        decode(obs, ObservationMsg)
+        self.controller.step_packed(features, np.zeros((2, self.controller.packed_size)), np.ones(2))
+        self.controller.reset()
+
+    def _expired(self, delivery: Delivery) -> bool:
+        """Realtime: an observation that arrived over a period ago cannot be answered in time.
+
+        The sim closed that step at most one period after sending it, so an agent that fell
+        behind skips to fresher observations instead of working through a backlog (its robot
+        holds zero control meanwhile, as the sim records). Judged on this agent's own clock.
+        """
+        if self.config.mode is RunMode.LOCKSTEP:
+            return False
+        if time.time() - delivery.arrived_at <= self.config.wall_clock_period(self.time_step):
+            return False
+        self.counters.add("observations_expired")
+        return True
+
     def _loop(self, publish_agg, publish_act) -> int:  # type: ignore[no-untyped-def]
         started = time.time()
         while True:
@@ -446,6 +479,8 @@ class AgentNode:
             if delivery.kind == "obs":
                 obs = self._observation(delivery)
                 if obs is None:
+                    continue
+                if self._expired(delivery):
                     continue
                 code = self._step(obs, delivery.arrived_at, publish_agg, publish_act)
             else:

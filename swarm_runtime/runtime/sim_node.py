@@ -173,6 +173,7 @@ class SimServer:
         lockstep = cfg.mode is RunMode.LOCKSTEP
         state = self.initial
         visited, observations, applied, experts, graphs, alive_mask = [state], [], [], [], [], []
+        missing_mask: list[np.ndarray] = []
         step_seconds: list[float] = []
         missed_steps = 0
         overrun_steps = 0
@@ -222,6 +223,7 @@ class SimServer:
                 control[0, i] = msg.action
             expected = set(np.flatnonzero(alive)) & self.alive
             missing = expected - set(actions)
+            missing_mask.append(np.isin(np.arange(cfg.agents), sorted(missing))[None])
             if missing:
                 missed_steps += 1
                 self.counters.add("actions_missed", len(missing))
@@ -247,6 +249,7 @@ class SimServer:
         return {
             "rollout": rollout,
             "alive": np.stack(alive_mask, axis=1),
+            "action_missing": np.stack(missing_mask, axis=1),
             "timing": {
                 "steps": steps,
                 "seconds": elapsed,
@@ -273,6 +276,7 @@ class SimServer:
             actions=rollout.actions,
             adjacency=rollout.adjacency,
             alive=result["alive"],
+            action_missing=result["action_missing"],
         )
         if rollout.expert_actions is not None:
             arrays["expert_actions"] = rollout.expert_actions
@@ -341,9 +345,9 @@ class SimServer:
                         keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
                     ),
                 ]
-                lossless = self.config.mode is RunMode.LOCKSTEP
+                # Observations are the simulator's own traffic, not radio: never dropped.
                 publishers = {
-                    i: data_publisher(session, keys.observation(i), lossless)
+                    i: data_publisher(session, keys.observation(i), lossless=True, control_loop=True)
                     for i in range(self.config.agents)
                 }
                 stop_pub = session.declare_publisher(keys.stop)

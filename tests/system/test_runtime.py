@@ -338,6 +338,8 @@ def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
     expected = steps * 0.01 * slowdown  # a fixed schedule: every period is waited out
     assert 0.98 * expected <= timing["seconds"] <= expected + 4.0
     assert 0.0 <= timing["fraction_actions_missed"] <= timing["fraction_steps_missing_actions"] <= 1.0
+    missing = np.load(tmp_path / "trajectory.npz")["action_missing"]
+    assert missing.shape == (1, steps, 4) and missing.sum() == timing["actions_missed"]
     assert result.messages is not None and result.messages["agents_reported"] == 4
 
 
