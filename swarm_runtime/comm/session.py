@@ -134,3 +134,13 @@ def data_publisher(
     control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
     priority = zenoh.Priority.INTERACTIVE_HIGH if control_loop else zenoh.Priority.DATA
     return session.declare_publisher(key, congestion_control=control, priority=priority, express=True)
+
+
+def token_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
+    """Whether a liveliness token on ``key`` exists now, asked of the network.
+
+    A liveliness subscriber has been seen to report a token gone while its owner was alive
+    (a few of 75 clients behind one saturated router); callers confirm a loss with this
+    query before acting on it.
+    """
+    return any(reply.ok is not None for reply in session.liveliness().get(key, timeout=timeout))

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from types import FrameType
 
 import numpy as np
+from zenoh import Session
 
 from swarm_runtime.comm.impairment import LinkImpairment
 from swarm_runtime.comm.keys import RunKeys
@@ -47,7 +48,7 @@ from swarm_runtime.comm.messages import (
     encode,
     encode_fields,
 )
-from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.runtime import exit_codes
@@ -111,6 +112,7 @@ class AgentNode:
         self.last_step = -1
         self.sim_seen = False
         self.sim_alive = False
+        self._session: Session | None = None
         self._neighbours_at: dict[int, set[int]] = {}
         self._pending_obs: Delivery | None = None
         self._aggregate_sent_for = -1
@@ -250,6 +252,10 @@ class AgentNode:
                 # as different resources and may arrive in either order.
                 if self._stop_follows(grace=0.5):
                     return exit_codes.OK
+                if self._session is not None and token_alive(self._session, self.keys.alive_sim, 1.0):
+                    self.counters.add("liveliness_false_alarms")
+                    self.sim_alive = True
+                    return None
                 print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
                 return exit_codes.PEER_LOST
         elif delivery.kind == "stop":
@@ -369,6 +375,7 @@ class AgentNode:
         self._pending_obs = None
         try:
             with open_session(self.zenoh) as session:
+                self._session = session
                 keys = self.keys
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),

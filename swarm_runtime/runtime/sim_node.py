@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 from tqdm import tqdm
+from zenoh import Session
 
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import (
@@ -35,7 +36,7 @@ from swarm_runtime.comm.messages import (
     encode,
     encode_fields,
 )
-from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
@@ -90,6 +91,7 @@ class SimServer:
         """Agent → step at which its loss was detected."""
         self.reports: dict[int, dict[str, Any]] = {}
         self.step_index = 0
+        self._session: Session | None = None
         self.finished = False
 
     # ------------------------------------------------------------------ inbox
@@ -103,9 +105,15 @@ class SimServer:
                 self.alive.add(agent)
                 self.ever_alive.add(agent)
             elif agent in self.alive:
-                self.alive.discard(agent)
                 if self.finished:
+                    self.alive.discard(agent)
                     return  # agents leave after STOP: that is not a loss
+                if self._session is not None and token_alive(
+                    self._session, self.keys.alive_agent(agent), timeout=0.5
+                ):
+                    self.counters.add("liveliness_false_alarms")
+                    return
+                self.alive.discard(agent)
                 self.lost.setdefault(agent, self.step_index)
                 print(
                     f"sim: agent {agent} lost at step {self.step_index}; its robot holds zero control",
@@ -337,6 +345,7 @@ class SimServer:
         code = exit_codes.FAILED
         try:
             with open_session(self.zenoh) as session:
+                self._session = session
                 keys = self.keys
                 subs = [
                     session.declare_subscriber(keys.actions, self.inbox.held_sink("act")),
