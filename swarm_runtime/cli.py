@@ -310,6 +310,8 @@ def _print_run(result: object, json_output: bool) -> None:
     )
     if m["agents_lost"]:
         print(f"  agents lost (agent: step): {m['agents_lost']}")
+    if m.get("agents_rejoined"):
+        print(f"  agents rejoined (agent: step): {m['agents_rejoined']}")
     if msg is not None:
         ratio = msg["aggregate_delivery_ratio"]
         totals = msg["agents_total"]

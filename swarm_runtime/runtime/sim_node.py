@@ -89,6 +89,8 @@ class SimServer:
         self.ever_alive: set[int] = set()
         self.lost: dict[int, int] = {}
         """Agent → step at which its loss was detected."""
+        self.rejoined: dict[int, int] = {}
+        """Agent → step at which a lost agent's token came back."""
         self.reports: dict[int, dict[str, Any]] = {}
         self.step_index = 0
         self._session: Session | None = None
@@ -102,6 +104,10 @@ class SimServer:
                 self.counters.add("unknown_agent_tokens")
                 return
             if delivery.live:
+                if agent in self.lost and agent not in self.alive and not self.finished:
+                    # Its session dropped and came back (seen behind a saturated router): it acts again.
+                    self.rejoined.setdefault(agent, self.step_index)
+                    print(f"sim: agent {agent} rejoined at step {self.step_index}", file=sys.stderr)
                 self.alive.add(agent)
                 self.ever_alive.add(agent)
             elif agent in self.alive:
@@ -295,6 +301,7 @@ class SimServer:
             "mode": self.config.mode.value,
             **self.task.metrics(rollout)[0],
             "agents_lost": {str(k): v for k, v in sorted(self.lost.items())},
+            "agents_rejoined": {str(k): v for k, v in sorted(self.rejoined.items())},
             "timing": result["timing"],
         }
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
@@ -394,7 +401,7 @@ class SimServer:
 
     def _gather_reports(self) -> None:
         deadline = time.monotonic() + self.config.stop_grace_s
-        wanted = self.ever_alive - set(self.lost)
+        wanted = self.ever_alive - (set(self.lost) - set(self.rejoined))
         while not wanted <= set(self.reports) and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:

@@ -119,6 +119,29 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
     assert np.all(data["actions"][0, detected + 1 :, 2] == 0.0)  # holds zero control afterwards
     assert not data["alive"][0, detected + 1 :, 2].any()
     assert metrics["timing"]["steps"] == 200  # the run went on
+    assert metrics["agents_rejoined"] == {}
+
+
+def test_a_restarted_agent_rejoins_the_run(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    config = run_config(model_file, agents=4, steps=300, run_id="rejoin")
+    swarm = swarm_factory(config)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        watcher = StepWatcher(session, RunKeys(config.run_id))
+        swarm.start_all()
+        watcher.wait_for(20, timeout=60)
+        victim = swarm.agents[1].process
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.wait(timeout=10)
+        swarm.start_agent(1)  # same id, fresh GGNN state
+        assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
+        assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
+        watcher.subscriber.undeclare()
+    metrics = json.loads((swarm.folder / "metrics.json").read_text())
+    lost, rejoined = metrics["agents_lost"]["1"], metrics["agents_rejoined"]["1"]
+    assert lost < rejoined < 300
+    data = np.load(swarm.folder / "trajectory.npz")
+    assert data["alive"][0, rejoined + 1 :, 1].all()
+    assert np.abs(data["actions"][0, rejoined + 1 :, 1]).max() > 0  # it acts again
 
 
 def test_agents_exit_when_the_sim_dies(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
