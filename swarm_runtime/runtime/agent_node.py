@@ -97,6 +97,8 @@ class AgentNode:
         self.agent_id = agent_id
         self.zenoh = zenoh
         self.time_step = time_step
+        self.period = config.wall_clock_period(time_step)
+        """Realtime: seconds between two observations on the wall clock."""
         self.final_step = (config.steps or horizon_steps) - 1
         self.weights = weights if weights is not None else load_weights(config.model)
         self.controller = DelayedAgent(self.weights)
@@ -197,18 +199,21 @@ class AgentNode:
 
     def _publish_aggregate(self, step: int, degree: int, publish_agg) -> None:  # type: ignore[no-untyped-def]
         """Send taps 0..K−1 of every signal (the state after step−1) for use at ``step``."""
-        packed = self.controller.outgoing_packed()
         publish_agg(
             encode_fields(
                 AggregateMsg,
                 step=step,
                 sender=self.agent_id,
                 degree=degree,
-                taps=[array_to_bytes(packed[sl]) for sl in self.controller.signal_slices],
+                taps=self._outgoing_blobs(),
                 sent_at=time.time(),
             )
         )
         self._aggregate_sent_for = step
+
+    def _outgoing_blobs(self) -> list[bytes]:
+        packed = self.controller.outgoing_packed()
+        return [array_to_bytes(packed[sl]) for sl in self.controller.signal_slices]
 
     def _stack(self, heard: list[_Heard]) -> tuple[np.ndarray, np.ndarray]:
         """The heard messages as (m, packed) taps and (m,) degrees; non-finite ones dropped, counted."""
@@ -228,10 +233,7 @@ class AgentNode:
 
     def _take_held_aggregates(self, wake_after: float = math.inf) -> int:
         """Process the aggregates the inbox held back; returns how many there were."""
-        held = self.inbox.take_held(wake_after)
-        for delivery in held:
-            self._on_aggregate(delivery)
-        return len(held)
+        return self.inbox.process_held(self._on_aggregate, wake_after)
 
     def _handle(self, delivery: Delivery) -> int | None:
         """Process one non-observation delivery; returns an exit code to stop with, if any."""
@@ -288,9 +290,7 @@ class AgentNode:
             self._publish_aggregate(step, len(neighbours), publish_agg)
         lockstep = self.config.mode is RunMode.LOCKSTEP
         wait = (
-            self.config.neighbour_timeout_s
-            if lockstep
-            else self.config.realtime_wait_fraction * self.config.wall_clock_period(self.time_step)
+            self.config.neighbour_timeout_s if lockstep else self.config.realtime_wait_fraction * self.period
         )
         deadline = obs_arrived + wait
         while True:
@@ -440,9 +440,9 @@ class AgentNode:
         First calls (NumPy's BLAS set-up, msgpack and pydantic paths) cost tens of ms each;
         paid during the first realtime steps they made every agent miss them.
         """
-        widths = self.controller.widths
-        blobs = [array_to_bytes(np.zeros((self.weights.config.taps, w))) for w in widths]
-        payload = encode_fields(AggregateMsg, step=0, sender=0, degree=1, taps=blobs, sent_at=0.0)
+        payload = encode_fields(
+            AggregateMsg, step=0, sender=0, degree=1, taps=self._outgoing_blobs(), sent_at=0.0
+        )
         decode(payload, AggregateMsg)
         features = np.zeros(self.weights.config.input_features)
         obs = encode_fields(
@@ -461,7 +461,7 @@ class AgentNode:
         """
         if self.config.mode is RunMode.LOCKSTEP:
             return False
-        if time.time() - delivery.arrived_at <= self.config.wall_clock_period(self.time_step):
+        if time.time() - delivery.arrived_at <= self.period:
             return False
         self.counters.add("observations_expired")
         return True

@@ -77,6 +77,13 @@ class Inbox:
             self._wake_at = wake_after
         return held
 
+    def process_held(self, handle: Callable[[Delivery], object], wake_after: float = math.inf) -> int:
+        """:meth:`take_held`, then ``handle`` each delivery in order; returns how many there were."""
+        held = self.take_held(wake_after)
+        for delivery in held:
+            handle(delivery)
+        return len(held)
+
     def sink(self, kind: str) -> Callable[[Any], None]:
         """A subscriber callback that enqueues samples as ``kind``; it never raises."""
 

@@ -161,10 +161,7 @@ class SimServer:
 
     # ------------------------------------------------------------------ stepping
     def _take_held_actions(self, actions: dict[int, ActionMsg] | None, wake_after: float = math.inf) -> int:
-        held = self.inbox.take_held(wake_after)
-        for delivery in held:
-            self._handle(delivery, actions)
-        return len(held)
+        return self.inbox.process_held(lambda delivery: self._handle(delivery, actions), wake_after)
 
     def _collect(self, actions: dict[int, ActionMsg], deadline: float, lockstep: bool) -> None:
         """Lockstep: until every live agent acted (woken once all could have); realtime: until the tick."""

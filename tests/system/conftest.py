@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import threading
 import time
@@ -95,6 +96,12 @@ class Swarm:
             log_path=self.folder / f"agent_{i}.log",
             env=self.env,
         )
+
+    def kill_agent(self, i: int) -> None:
+        """SIGKILL agent ``i`` and reap it, as a crash would."""
+        victim = self.agents[i].process
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.wait(timeout=10)
 
     def start_all(self) -> None:
         """The simulation server and every agent of the config."""

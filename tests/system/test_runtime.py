@@ -106,9 +106,7 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
         watcher = StepWatcher(session, RunKeys(config.run_id))
         swarm.start_all()
         watcher.wait_for(20, timeout=60)
-        victim = swarm.agents[2].process
-        os.kill(victim.pid, signal.SIGKILL)
-        victim.wait(timeout=10)
+        swarm.kill_agent(2)
         killed_at = watcher.latest
         assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
         watcher.subscriber.undeclare()
@@ -129,9 +127,7 @@ def test_a_restarted_agent_rejoins_the_run(swarm_factory, model_file: Path) -> N
         watcher = StepWatcher(session, RunKeys(config.run_id))
         swarm.start_all()
         watcher.wait_for(20, timeout=60)
-        victim = swarm.agents[1].process
-        os.kill(victim.pid, signal.SIGKILL)
-        victim.wait(timeout=10)
+        swarm.kill_agent(1)
         swarm.start_agent(1)  # same id, fresh GGNN state
         assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
         assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
