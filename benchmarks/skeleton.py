@@ -29,6 +29,9 @@ def open_client(endpoint: str) -> zenoh.Session:
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # The same transport as the runtime's sessions (swarm_runtime.comm.session): TCP, no
+    # shared memory, so the comparison measures our own overhead and nothing else.
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return zenoh.open(conf)
 
 

@@ -94,6 +94,13 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
         config.insert_json5("scouting/multicast/enabled", "false")
     if "gossip" not in file_text:
         config.insert_json5("scouting/gossip/enabled", "false")
+    if "shared_memory" not in file_text:
+        # Zenoh 1.x moves every message over 3 KB between processes of one host into a
+        # shared-memory pool (16 MiB per process). A swarm's aggregates (3.6 KB each, N² per
+        # step) exhaust it from about 60 agents on: the router then stalls for seconds,
+        # leases expire and healthy agents are reported lost. Over TCP on loopback the same
+        # runs go 3x faster and lose nobody (docs/runtime.md, "Shared memory").
+        config.insert_json5("transport/shared_memory/enabled", "false")
     config.insert_json5("mode", json.dumps(options.mode))
     if options.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))
@@ -110,8 +117,10 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
     """``with open_session(opts) as session``: the session is closed on every exit path.
 
     A session left open hangs the interpreter at exit, so nothing may hold one
-    outside such a block.
+    outside such a block. Zenoh's own log goes to stdout when ``RUST_LOG`` asks for it
+    (Zenoh's convention, e.g. ``RUST_LOG=zenoh_transport=debug``); silent otherwise.
     """
+    zenoh.try_init_log_from_env()
     session = zenoh.open(build_config(options))
     try:
         yield session

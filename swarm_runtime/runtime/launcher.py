@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -60,13 +61,15 @@ class ProcessGroup:
         log_path: Path | None = None,
         stdout: int | None = None,
         env: dict[str, str] | None = None,
+        stderr_to_log: bool = True,
     ) -> Child:
+        """Start ``argv``; stdout (and stderr unless ``stderr_to_log`` is false) go to ``log_path``."""
         log = open(log_path, "wb") if log_path is not None else None  # noqa: SIM115 - closed in shutdown
         process = subprocess.Popen(
             list(argv),
             stdin=subprocess.DEVNULL,
             stdout=stdout if stdout is not None else (log or subprocess.DEVNULL),
-            stderr=log if log is not None else None,
+            stderr=log if log is not None and stderr_to_log else None,
             start_new_session=True,  # own process group: Ctrl-C reaches only the launcher
             env=env,
         )
@@ -136,19 +139,43 @@ def _wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
     raise RuntimeError(f"{child.name} did not report {prefix.decode()!r} within {timeout:g} s")
 
 
+def _drain_stdout(child: Child) -> None:
+    """Copy the rest of ``child``'s stdout pipe to its log (or nowhere) until it exits.
+
+    A pipe nobody reads fills at 64 KiB and then blocks the writer: a router run with
+    ``RUST_LOG`` set (Zenoh logs to stdout) would stall every session it routes.
+    """
+    assert child.process.stdout is not None
+    pipe, log = child.process.stdout, child.log
+
+    def copy() -> None:
+        with contextlib.suppress(OSError, ValueError):
+            while chunk := os.read(pipe.fileno(), 65536):
+                if log is not None and not log.closed:
+                    log.write(chunk)
+                    log.flush()
+
+    threading.Thread(target=copy, name=f"drain {child.name}", daemon=True).start()
+
+
 def start_router(
     group: ProcessGroup,
     endpoint: str,
     connect: Sequence[str] = (),
     env: dict[str, str] | None = None,
     timeout: float = 30.0,
+    log_path: Path | None = None,
 ) -> Child:
-    """``swarm router --listen endpoint`` as a child of ``group``; returns once it prints READY."""
+    """``swarm router --listen endpoint`` as a child of ``group``; returns once it prints READY.
+
+    Its later output (Zenoh's log, when ``RUST_LOG`` asks for one) goes to ``log_path``.
+    """
     argv = [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint]
     for upstream in connect:
         argv += ["--connect", upstream]
-    router = group.start("router", argv, stdout=subprocess.PIPE, env=env)
+    router = group.start("router", argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
     _wait_for_line(router, b"READY", timeout)
+    _drain_stdout(router)
     return router
 
 
@@ -178,19 +205,14 @@ def run_local(config: RunConfig, out: Path, progress: bool = True, startup_timeo
     env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
     code = exit_codes.FAILED
     with process_group() as group:
-        router = group.start(
-            "router",
-            [python, "-m", "swarm_runtime.cli", "router", "--listen", endpoint],
-            stdout=subprocess.PIPE,
-            env=env,
-        )
         try:
-            _wait_for_line(router, b"READY", startup_timeout)
+            start_router(group, endpoint, env=env, timeout=startup_timeout, log_path=logs / "router.log")
             common = ["--config", str(config_path), "--connect", endpoint]
             sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
             if progress:
                 sim_args.append("--progress")
-            sim = group.start("sim", sim_args, env=env, stdout=subprocess.DEVNULL)
+            # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
+            sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
             for i in range(config.agents):
                 group.start(
                     f"agent {i}",
@@ -208,7 +230,7 @@ def run_local(config: RunConfig, out: Path, progress: bool = True, startup_timeo
             sim_children = [c for c in group.children if c.name == "sim"]
             group._signal([c for c in sim_children if c.process.poll() is None], signal.SIGTERM)
             group.wait_all(sim_children, config.stop_grace_s)
-            group.shutdown(config.stop_grace_s, last=[router])
+            group.shutdown(config.stop_grace_s, last=[c for c in group.children if c.name == "router"])
     metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else None
     messages = json.loads((out / "messages.json").read_text()) if (out / "messages.json").is_file() else None
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)

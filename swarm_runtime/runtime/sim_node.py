@@ -261,6 +261,7 @@ class SimServer:
             "rollout": rollout,
             "alive": np.stack(alive_mask, axis=1),
             "action_missing": np.stack(missing_mask, axis=1),
+            "step_seconds": np.array(step_seconds)[None],
             "timing": {
                 "steps": steps,
                 "seconds": elapsed,
@@ -288,6 +289,7 @@ class SimServer:
             adjacency=rollout.adjacency,
             alive=result["alive"],
             action_missing=result["action_missing"],
+            step_seconds=result["step_seconds"],
         )
         if rollout.expert_actions is not None:
             arrays["expert_actions"] = rollout.expert_actions

@@ -66,13 +66,17 @@ def test_liveliness_reports_departure(router_endpoint: str) -> None:
         sub.undeclare()
 
 
-def test_config_turns_scouting_off_and_applies_flags(tmp_path: Path) -> None:
+def test_config_turns_scouting_and_shared_memory_off_and_applies_flags(tmp_path: Path) -> None:
     config = build_config(ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7999",)))
     assert config.get_json("scouting/multicast/enabled") == "false"
+    assert config.get_json("transport/shared_memory/enabled") == "false"
     assert "tcp/127.0.0.1:7999" in config.get_json("connect/endpoints")
     custom = tmp_path / "z.json5"
-    custom.write_text("{ scouting: { multicast: { enabled: true } } }")
+    custom.write_text(
+        "{ scouting: { multicast: { enabled: true } }, transport: { shared_memory: { enabled: true } } }"
+    )
     config = build_config(ZenohOptions(mode="peer", config_file=custom))
     assert config.get_json("scouting/multicast/enabled") == "true"  # the file wins where it speaks
+    assert config.get_json("transport/shared_memory/enabled") == "true"
     with pytest.raises(FileNotFoundError):
         build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))
