@@ -5,7 +5,9 @@ coordinator sends each agent an observation-sized message naming its neighbours;
 agent publishes an aggregate-sized payload on its key, collects the ones of its
 neighbours for that step through a wildcard subscription (as the runtime does), and
 answers with an action; the coordinator waits for every action. msgpack only: no
-validation, no GGNN, no impairment, no recording.
+validation, no GGNN, no impairment, no recording. The transport is the runtime's own
+(``swarm_runtime.comm.session``): TCP without shared memory, batched (not express),
+blocking, observations and actions at interactive priority.
 
     python benchmarks/skeleton.py coordinator ENDPOINT N STEPS
     python benchmarks/skeleton.py agent ENDPOINT N ID
@@ -53,7 +55,10 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
         )
         pubs = [
             s.declare_publisher(
-                f"skel/obs/{i}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+                f"skel/obs/{i}",
+                express=False,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
             )
             for i in range(n)
         ]
@@ -95,10 +100,13 @@ def agent(endpoint: str, n: int, me: int) -> None:
             s.declare_subscriber("skel/stop", lambda x: inbox.put(("stop", b""))),
         ]
         agg = s.declare_publisher(
-            f"skel/agg/{me}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            f"skel/agg/{me}", express=False, congestion_control=zenoh.CongestionControl.BLOCK
         )
         act = s.declare_publisher(
-            f"skel/act/{me}", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            f"skel/act/{me}",
+            express=False,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
         )
         token = s.liveliness().declare_token(f"skel/alive/{me}")
         heard: dict[int, set[int]] = {}

@@ -131,7 +131,7 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
 def data_publisher(
     session: zenoh.Session, key: str, lossless: bool, control_loop: bool = False
 ) -> zenoh.Publisher:
-    """A publisher for per-step data: express (no batching delay); blocking when ``lossless``.
+    """A publisher for per-step data: batched by Zenoh; blocking when ``lossless``.
 
     Zenoh's default congestion control drops samples when its queue is full. A lockstep
     run must not lose data silently (it would stall until a timeout), so it blocks; a
@@ -139,10 +139,15 @@ def data_publisher(
     ``control_loop`` traffic (observations, actions: the simulator's own, not radio) goes at
     interactive priority, in Zenoh's own queue ahead of the bulk aggregates, so a burst of
     aggregates cannot delay or drop what closes the loop.
+
+    Not ``express``: an express sample is written out on its own (about 45 µs of the
+    sender's CPU per put, and one write per sample in the router), while batching lets
+    Zenoh put the burst of one step into few TCP writes. Lockstep runs at N = 10 / 50 went
+    from 48 / 4.0 to 60 / 6.2 steps/s on this 2-core machine (benchmarks/bench_runtime.py).
     """
     control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
     priority = zenoh.Priority.INTERACTIVE_HIGH if control_loop else zenoh.Priority.DATA
-    return session.declare_publisher(key, congestion_control=control, priority=priority, express=True)
+    return session.declare_publisher(key, congestion_control=control, priority=priority, express=False)
 
 
 def token_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
