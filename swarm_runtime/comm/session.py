@@ -153,8 +153,8 @@ def data_publisher(
 def token_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
     """Whether a liveliness token on ``key`` exists now, asked of the network.
 
-    A liveliness subscriber has been seen to report a token gone while its owner was alive
-    (a few of 75 clients behind one saturated router); callers confirm a loss with this
-    query before acting on it.
+    A liveliness subscriber reports a token gone whenever its owner's session to the router
+    drops, also when the owner lives on and reconnects (a link that stalled past its lease,
+    a brief partition between hosts); callers confirm a loss with this query before acting.
     """
     return any(reply.ok is not None for reply in session.liveliness().get(key, timeout=timeout))

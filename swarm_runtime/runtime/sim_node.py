@@ -105,7 +105,7 @@ class SimServer:
                 return
             if delivery.live:
                 if agent in self.lost and agent not in self.alive and not self.finished:
-                    # Its session dropped and came back (seen behind a saturated router): it acts again.
+                    # Its session dropped and came back (a stalled link, a partition): it acts again.
                     self.rejoined.setdefault(agent, self.step_index)
                     print(f"sim: agent {agent} rejoined at step {self.step_index}", file=sys.stderr)
                 self.alive.add(agent)
