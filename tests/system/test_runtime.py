@@ -95,6 +95,19 @@ def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> 
     assert result.messages["agents_reported"] == 6
 
 
+@pytest.mark.slow
+def test_eighty_agents_lose_nobody(tmp_path: Path, model_file: Path) -> None:
+    """Regression: with Zenoh's shared-memory transport on, 3.6 KB aggregates exhausted its
+    pool from ~60 agents on, the router stalled and healthy agents were reported lost."""
+    config = run_config(model_file, agents=80, steps=15, run_id="eighty", ready_timeout_s=120.0)
+    result = run_local(config, tmp_path, progress=False, startup_timeout=60.0)
+    assert result.exit_code == exit_codes.OK
+    assert result.metrics is not None and result.messages is not None
+    assert result.metrics["agents_lost"] == {}
+    assert result.metrics["timing"]["actions_missed"] == 0
+    assert result.messages["agents_reported"] == 80
+
+
 def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     from swarm_runtime.comm.impairment import ImpairmentConfig
 
