@@ -6,6 +6,7 @@ Every process command takes the same flags, as zenoh-python's examples do:
 JSON5 config, applied first so the flags override it). Multicast and gossip
 scouting are off unless that file turns them on: we connect explicitly, to
 ``tcp/127.0.0.1:<port>`` endpoints on one machine or router endpoints across hosts.
+Shared memory is off too, unless that file says otherwise (see :func:`build_config`).
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
         # shared-memory pool (16 MiB per process). A swarm's aggregates (3.6 KB each, N² per
         # step) exhaust it from about 60 agents on: the router then stalls for seconds,
         # leases expire and healthy agents are reported lost. Over TCP on loopback the same
-        # runs go 3x faster and lose nobody (docs/runtime.md, "Shared memory").
+        # runs go 3x faster and lose nobody (docs/runtime.md, "Transport settings").
         config.insert_json5("transport/shared_memory/enabled", "false")
     config.insert_json5("mode", json.dumps(options.mode))
     if options.connect:
@@ -143,7 +144,7 @@ def data_publisher(
     Not ``express``: an express sample is written out on its own (about 45 µs of the
     sender's CPU per put, and one write per sample in the router), while batching lets
     Zenoh put the burst of one step into few TCP writes. Lockstep runs at N = 10 / 50 went
-    from 48 / 4.0 to 60 / 6.2 steps/s on this 2-core machine (benchmarks/bench_runtime.py).
+    from 48 / 4.0 to 60 / 6.2 steps/s on a 2-core machine (docs/runtime.md, "Transport settings").
     """
     control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
     priority = zenoh.Priority.INTERACTIVE_HIGH if control_loop else zenoh.Priority.DATA
