@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -108,6 +109,19 @@ class Swarm:
         self.start_sim()
         for i in range(self.config.agents):
             self.start_agent(i)
+
+    @contextmanager
+    def watching(self) -> Iterator[StepWatcher]:
+        """A :class:`StepWatcher` on a Zenoh session of the test's own, both closed on exit."""
+        from swarm_runtime.comm.keys import RunKeys
+        from swarm_runtime.comm.session import ZenohOptions, open_session
+
+        with open_session(ZenohOptions(connect=(self.endpoint,))) as session:
+            watcher = StepWatcher(session, RunKeys(self.config.run_id))
+            try:
+                yield watcher
+            finally:
+                watcher.subscriber.undeclare()
 
     def close(self) -> None:
         self.group.shutdown(grace=2.0, last=[self.router])

@@ -115,14 +115,12 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
         model_file, agents=5, steps=200, run_id="kill-agent", impairment=ImpairmentConfig(latency_ms=5)
     )
     swarm = swarm_factory(config)
-    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
-        watcher = StepWatcher(session, RunKeys(config.run_id))
+    with swarm.watching() as watcher:
         swarm.start_all()
         watcher.wait_for(20, timeout=60)
         swarm.kill_agent(2)
         killed_at = watcher.latest
         assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
-        watcher.subscriber.undeclare()
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
     detected = metrics["agents_lost"]["2"]
     assert detected - killed_at <= 3
@@ -136,15 +134,13 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
 def test_a_restarted_agent_rejoins_the_run(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     config = run_config(model_file, agents=4, steps=300, run_id="rejoin")
     swarm = swarm_factory(config)
-    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
-        watcher = StepWatcher(session, RunKeys(config.run_id))
+    with swarm.watching() as watcher:
         swarm.start_all()
         watcher.wait_for(20, timeout=60)
         swarm.kill_agent(1)
         swarm.start_agent(1)  # same id, fresh GGNN state
         assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
         assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
-        watcher.subscriber.undeclare()
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
     lost, rejoined = metrics["agents_lost"]["1"], metrics["agents_rejoined"]["1"]
     assert lost < rejoined < 300
@@ -160,15 +156,13 @@ def test_agents_exit_when_the_sim_dies(swarm_factory, model_file: Path) -> None:
         model_file, agents=4, steps=10_000, run_id="kill-sim", impairment=ImpairmentConfig(latency_ms=5)
     )
     swarm = swarm_factory(config)
-    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
-        watcher = StepWatcher(session, RunKeys(config.run_id))
+    with swarm.watching() as watcher:
         swarm.start_all()
         watcher.wait_for(10, timeout=60)
         os.kill(swarm.sim.process.pid, signal.SIGKILL)
         killed = time.monotonic()
         codes = [swarm.agents[i].process.wait(timeout=10) for i in range(config.agents)]
         elapsed = time.monotonic() - killed
-        watcher.subscriber.undeclare()
     assert elapsed < 5.0
     assert codes == [exit_codes.PEER_LOST] * config.agents
 
