@@ -96,7 +96,6 @@ class AgentNode:
         self.config = config
         self.agent_id = agent_id
         self.zenoh = zenoh
-        self.time_step = time_step
         self.period = config.wall_clock_period(time_step)
         """Realtime: seconds between two observations on the wall clock."""
         self.final_step = (config.steps or horizon_steps) - 1
@@ -239,8 +238,6 @@ class AgentNode:
         """Process one non-observation delivery; returns an exit code to stop with, if any."""
         if delivery.kind == Inbox.WAKE:
             self._take_held_aggregates()
-        elif delivery.kind == "agg":
-            self._on_aggregate(delivery)
         elif delivery.kind == "alive_agent":
             peer = RunKeys.last_index(delivery.key)
             if peer is not None:
