@@ -164,3 +164,37 @@ def filter_support_norm_bound(kind: SupportKind | str, max_degree: int | None, t
     """
     s = support_norm_bound(kind, max_degree)
     return float(sum(s**k for k in range(taps + 1)))
+
+
+def aged_shift_coefficients(
+    kind: SupportKind | str, ages: NDArray[np.int64], message_degrees: FloatArray, max_age: int
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`local_shift_coefficients` of every agent of a batch, split by aggregate age.
+
+    ``ages`` (B, N, N) holds the age of the aggregate receiver i uses from sender j (−1:
+    none), ``message_degrees`` (B, N, N) the degree that aggregate carries. Returns own
+    coefficients (B, N) and neighbour coefficients (max_age + 1, B, N, N), c[a]_ij nonzero
+    where j's aggregate of age a is used; each agent normalizes by the m_i neighbours it uses.
+    """
+    kind = SupportKind(kind)
+    ages = np.asarray(ages)
+    used = ages >= 0
+    m = used.sum(axis=-1).astype(np.float64)
+    has = m > 0
+    safe_m = np.where(has, m, 1.0)
+    if kind is SupportKind.ADJACENCY:
+        own = np.zeros_like(m)
+        neighbour = np.ones_like(ages, dtype=np.float64)
+    elif kind is SupportKind.LAPLACIAN:
+        own = m.copy()
+        neighbour = -np.ones_like(ages, dtype=np.float64)
+    elif kind is SupportKind.RANDOM_WALK_LAPLACIAN:
+        own = has.astype(np.float64)
+        neighbour = np.broadcast_to((-1.0 / safe_m)[..., None], ages.shape).copy()
+    else:
+        own = has.astype(np.float64)
+        degrees = np.where(used, message_degrees, 1.0)
+        neighbour = -1.0 / np.sqrt(safe_m[..., None] * degrees)
+    neighbour = np.where(used, neighbour, 0.0)
+    by_age = np.stack([np.where(ages == a, neighbour, 0.0) for a in range(max_age + 1)])
+    return own, by_age

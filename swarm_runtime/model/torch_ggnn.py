@@ -30,6 +30,16 @@ class RecurrentState:
     """Unit-delayed form only: taps 0..K−1 of every signal at the previous step, (K, B, N, width)."""
 
 
+@dataclass
+class AgedState:
+    """The delayed network with per-link ages: states and the taps of the last A+1 steps."""
+
+    states: list[Tensor]
+    """x^i of every layer, (B, N, F_i)."""
+    history: list[list[Tensor]]
+    """history[a]: taps 0..K−1 of every signal at step t−1−a, each (K, B, N, width); a = 0..A."""
+
+
 def _mlp_forward(h: Tensor, layers: nn.ParameterList, final: str) -> Tensor:
     n = len(layers) // 2
     for j in range(n):
@@ -108,6 +118,50 @@ class GGNNPolicy(nn.Module):
             widths.append(cfg.ggnn_features[-1])
             previous = [torch.zeros(cfg.taps, batch, agents, w, dtype=dtype) for w in widths]
         return RecurrentState(states=states, previous_taps=previous)
+
+    def initial_aged_state(self, batch: int, agents: int, max_age: int) -> AgedState:
+        """Zero states and A+1 zero steps of history (aggregates from before step 0 carry zeros)."""
+        delayed = self.initial_state(batch, agents, FilterForm.DELAYED)
+        history = [[torch.zeros_like(p) for p in delayed.previous_taps] for _ in range(max_age + 1)]
+        return AgedState(states=delayed.states, history=history)
+
+    def step_aged(
+        self, state: AgedState, features: Tensor, own: Tensor, coefficients: Tensor
+    ) -> tuple[Tensor, AgedState]:
+        """Delayed step where neighbour j's taps in i's shift are ``a_ij`` steps older than t−1.
+
+        ``own`` (B, N) is a_i and ``coefficients`` (A+1, B, N, N) holds c_ij in slice a_ij:
+        (S^k z)_i(t) = a_i z_i^{(k−1)}(t−1) + Σ_a Σ_j c[a]_ij z_j^{(k−1)}(t−1−a) (comm/links.py).
+        With every age 0 and c + diag(a) = S(t) this is :meth:`step` in the delayed form.
+        """
+        k = self.config.taps
+        scale = own[None, :, :, None]
+
+        def taps(signal: int, value: Tensor) -> Tensor:
+            if k == 0:
+                return value.unsqueeze(0)
+            shifted = scale * state.history[0][signal]
+            for age, older in enumerate(state.history):
+                shifted = shifted + coefficients[age].unsqueeze(0) @ older[signal]
+            return torch.cat([value.unsqueeze(0), shifted], dim=0)
+
+        u = self.encode(features)
+        new_states: list[Tensor] = []
+        new_previous: list[Tensor] = []
+        for layer, x in enumerate(state.states):
+            a_all, b_all = self._stacked_filters(layer)
+            x_taps = taps(2 * layer, x)
+            u_taps = taps(2 * layer + 1, u)
+            new_previous += [x_taps[:k], u_taps[:k]]
+            from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
+            from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
+            u = self._update(layer, from_state, from_input)
+            new_states.append(u)
+        y_taps = taps(len(new_previous), u)
+        new_previous.append(y_taps[:k])
+        filtered = torch.einsum("kbng,kgf->bnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
+        history = [new_previous, *state.history[:-1]]
+        return self.readout(filtered), AgedState(states=new_states, history=history)
 
     def encode(self, features: Tensor) -> Tensor:
         """Input MLP over any leading dims; tanh output so ‖u‖∞ ≤ 1 (Assumption 1)."""

@@ -1,0 +1,120 @@
+"""Which aggregate a receiver combines: delays in steps and the freshest-within-max-age rule.
+
+The unit-delayed filter (Sect. V) combines, at step t, what each neighbour held at
+t−1: the aggregate for step t, sent once step t−1 is done. With delays, agent i
+combines for each neighbour j ∈ N_i(t) the *freshest* aggregate (j, s) it holds that is
+
+- receivable: j was i's neighbour at step s (j ∈ N_i(s): out of range, nothing is
+  heard) and the emulated link did not drop it;
+- usable by t: in lockstep, s + d ≤ t with d its delay in whole steps
+  (:func:`delay_steps`); in realtime, released by the emulated link
+  (arrival + delay ≤ the receiver's clock) when the agent acts;
+- at most ``max_age_steps`` old: age a = t − s ≤ A.
+
+Its taps are j's from step s−1 = t−1−a, so (S^k z)_i(t) = a_i z_i^{(k−1)}(t−1) +
+Σ_j c_ij z_j^{(k−1)}(t−1−a_ij(t)); the coefficients are the support's local form over
+the neighbours used (the agent normalizes by them, as if the others' links were down),
+and with every age 0 this is exactly the unit-delayed filter. A neighbour with no
+usable aggregate is left out for that step.
+
+Rounding (lockstep): an aggregate is sent at the end of step s−1 and the unit delay
+already allows one period T for the exchange, so a delay δ ≤ T is on time and each
+further started period adds a step: d = max(0, ⌈δ/T⌉ − 1) (δ = 10 ms at T = 10 ms → 0,
+10.5 ms → 1, 30 ms → 2). A tolerance of 1e-9 periods keeps 30 ms / 10 ms at 2.
+
+:class:`LinkAgeTracker` applies the rule to every link of a batch of teams at once;
+the agent process applies it to its own links, message by message, with the same
+decisions (tests check that they agree).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarm_runtime.comm.impairment import REASONS, BatchLinkImpairment, ImpairmentConfig
+
+NO_AGGREGATE = -1
+"""Age recorded for a link whose neighbour had no usable aggregate (and for non-links)."""
+
+_TOLERANCE = 1e-9
+
+
+def delay_steps(delay_s: float, period_s: float) -> int:
+    """Whole steps an aggregate delayed by ``delay_s`` arrives late in lockstep (see module doc)."""
+    return max(0, math.ceil(delay_s / period_s - _TOLERANCE) - 1)
+
+
+def delay_steps_array(delay_s: NDArray[np.float64], period_s: float) -> NDArray[np.int64]:
+    """:func:`delay_steps` elementwise, with the same floating-point operations."""
+    return np.maximum(0, np.ceil(delay_s / period_s - _TOLERANCE) - 1).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class LinkStep:
+    """What each receiver combines at one step, for a batch; arrays (B, N receivers, N senders)."""
+
+    ages: NDArray[np.int64]
+    """Age of the aggregate used, or :data:`NO_AGGREGATE`."""
+    degrees: NDArray[np.float64]
+    """The degree carried by the aggregate used (the sender's |N_j(s)|; 0 where none)."""
+    dropped: NDArray[np.int64]
+    """(len(REASONS),) messages of this step lost on links of the graph, per reason."""
+
+
+class LinkAgeTracker:
+    """The freshest-within-max-age rule over every link of B teams (centralized, lockstep timing).
+
+    Call :meth:`step` once per step with the range graph and link lengths; it decides the
+    step's messages (through :class:`BatchLinkImpairment`) and returns which aggregate
+    every receiver combines.
+    """
+
+    def __init__(
+        self,
+        config: ImpairmentConfig,
+        seeds: list[int],
+        agents: int,
+        max_age_steps: int,
+        period_s: float,
+    ) -> None:
+        if max_age_steps < 0:
+            raise ValueError(f"max_age_steps must be ≥ 0, got {max_age_steps}")
+        self.impairment = BatchLinkImpairment(config, seeds, agents)
+        self.max_age = max_age_steps
+        self.period = period_s
+        self.batch, self.agents = len(seeds), agents
+        # Ring buffers over the last A+1 steps: receivable, the step from which usable, degree.
+        self._receivable: list[NDArray[np.bool_]] = []
+        self._usable_from: list[NDArray[np.int64]] = []
+        self._degrees: list[NDArray[np.float64]] = []
+        self._t = 0
+
+    def step(self, adjacency: NDArray[np.float64], distances: NDArray[np.float64]) -> LinkStep:
+        """Ages at the next step; ``adjacency`` and ``distances`` (B, N, N) are the graph at it."""
+        t = self._t
+        self._t += 1
+        graph = adjacency > 0
+        decided = self.impairment.decide(t, distances)
+        self._receivable.insert(0, graph & ~decided.dropped)
+        self._usable_from.insert(0, t + delay_steps_array(decided.delay_s, self.period))
+        self._degrees.insert(
+            0, np.broadcast_to(graph.sum(axis=-1)[:, None, :], graph.shape).astype(np.float64)
+        )
+        del self._receivable[self.max_age + 1 :], self._usable_from[self.max_age + 1 :]
+        del self._degrees[self.max_age + 1 :]
+        ages = np.full(graph.shape, NO_AGGREGATE, dtype=np.int64)
+        degrees = np.zeros(graph.shape)
+        for age, (receivable, usable_from, degree) in enumerate(
+            zip(self._receivable, self._usable_from, self._degrees, strict=True)
+        ):
+            use = graph & (ages == NO_AGGREGATE) & receivable & (usable_from <= t)
+            ages[use] = age
+            degrees[use] = degree[use]
+        lost = np.array(
+            [int((graph & (decided.reason == code)).sum()) for code in range(len(REASONS))], dtype=np.int64
+        )
+        return LinkStep(ages=ages, degrees=degrees, dropped=lost)

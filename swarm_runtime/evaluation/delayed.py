@@ -1,0 +1,96 @@
+"""The centralized delayed model: the GGNN with the runtime's per-link delays, drops and ages.
+
+One torch rollout of B teams reproduces what B lockstep runs of agent processes compute
+(each with its own impairment seed): the same link decisions
+(:class:`~swarm_runtime.comm.impairment.BatchLinkImpairment`), the same
+freshest-within-max-age rule (:class:`~swarm_runtime.comm.links.LinkAgeTracker`) and the
+same per-agent normalization. Used as the reference of the equivalence tests and as the
+fast engine of ``swarm sweep``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
+from swarm_runtime.comm.links import LinkAgeTracker
+from swarm_runtime.model.support import SupportKind, aged_shift_coefficients
+from swarm_runtime.model.torch_ggnn import GGNNPolicy
+from swarm_runtime.model.weights import ModelWeights
+from swarm_runtime.tasks.base import Array, PolicyFn, Rollout, Task, WorldState
+
+
+def link_lengths(positions: Array) -> Array:
+    """(B, N, N) distances, computed exactly as the simulation server does for its observations."""
+    return np.stack([np.linalg.norm(p[:, None] - p[None], axis=-1) for p in positions])
+
+
+@dataclass
+class LinkRecord:
+    """What the links did during a rollout: the ages used per step and the losses per reason."""
+
+    ages: list[NDArray[np.int64]] = field(default_factory=list)
+    """Per step, (B, N, N) ages (−1: no aggregate used, or no link)."""
+    dropped: Array = field(default_factory=lambda: np.zeros(len(REASONS), dtype=np.int64))
+
+    def age_array(self) -> NDArray[np.int64]:
+        """(B, T, N, N) ages."""
+        return np.stack(self.ages, axis=1)
+
+
+def delayed_links_policy(
+    weights: ModelWeights,
+    impairment: ImpairmentConfig,
+    seeds: list[int],
+    agents: int,
+    max_age_steps: int,
+    time_step: float,
+    support: SupportKind | None = None,
+    record: LinkRecord | None = None,
+) -> PolicyFn:
+    """A batched closed-loop policy (float64) for :meth:`Task.rollout`; trajectory b uses ``seeds[b]``."""
+    policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
+    kind = SupportKind(support or weights.config.support)
+    tracker = LinkAgeTracker(impairment, seeds, agents, max_age_steps, time_step)
+    holder = {"state": policy.initial_aged_state(len(seeds), agents, max_age_steps)}
+
+    def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
+        links = tracker.step(adjacency, link_lengths(state.positions))
+        own, coefficients = aged_shift_coefficients(kind, links.ages, links.degrees, max_age_steps)
+        if record is not None:
+            record.ages.append(links.ages)
+            record.dropped += links.dropped
+        with torch.no_grad():
+            action, holder["state"] = policy.step_aged(
+                holder["state"],
+                torch.from_numpy(np.asarray(observations, dtype=np.float64)),
+                torch.from_numpy(own),
+                torch.from_numpy(coefficients),
+            )
+        return action.numpy()
+
+    return act
+
+
+def delayed_links_rollout(
+    task: Task[Any, Any],
+    weights: ModelWeights,
+    initial: WorldState,
+    impairment: ImpairmentConfig,
+    seeds: list[int],
+    max_age_steps: int,
+    steps: int | None = None,
+    radius: float | None = None,
+) -> tuple[Rollout[Any], LinkRecord]:
+    """Roll out B = len(seeds) teams from ``initial`` with the delayed model; returns the links' record."""
+    record = LinkRecord()
+    fn = delayed_links_policy(
+        weights, impairment, seeds, initial.num_agents, max_age_steps, task.time_step, record=record
+    )
+    rollout = task.rollout(initial, fn, steps=steps, record_expert=False, radius=radius)
+    return rollout, record

@@ -1,0 +1,205 @@
+"""Link impairment kinds, delays in steps, the freshest-within-max-age rule, the aged torch model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from swarm_runtime.comm.impairment import (
+    REASONS,
+    BatchLinkImpairment,
+    BurstLoss,
+    ImpairmentConfig,
+    LinkImpairment,
+    Outages,
+    OutageWindow,
+    ReceptionCurve,
+    uniform,
+    uniform_array,
+)
+from swarm_runtime.comm.links import NO_AGGREGATE, LinkAgeTracker, delay_steps, delay_steps_array
+from swarm_runtime.model.support import SupportKind, aged_shift_coefficients, support_matrix
+
+EVERYTHING = ImpairmentConfig(
+    latency_ms=12,
+    jitter_ms=9,
+    drop=0.05,
+    drop_per_metre=0.02,
+    burst=BurstLoss(enter_bad=0.1, leave_bad=0.3, loss_bad=0.9, loss_good=0.02),
+    reception=ReceptionCurve(half_range_m=3.0, width_m=0.4),
+    outages=Outages(windows=[OutageWindow(robot=2, start_step=5, steps=4)], rate=0.03, mean_steps=6),
+    seed=11,
+)
+
+
+def test_uniform_array_gives_the_scalar_numbers_bit_for_bit() -> None:
+    keys = np.arange(50, dtype=np.uint64)
+    got = uniform_array(7, keys, 3, 99)
+    want = np.array([uniform(7, int(k), 3, 99) for k in keys])
+    assert np.array_equal(got, want)
+    assert uniform_array(-5, 1).item() == uniform(-5, 1)  # negative seeds wrap the same way
+
+
+def test_batch_decisions_equal_the_per_message_ones_for_every_kind() -> None:
+    rng = np.random.default_rng(0)
+    seeds, n, steps = [11, 12, 13], 5, 60
+    batch = BatchLinkImpairment(EVERYTHING, seeds, n)
+    singles = [LinkImpairment(EVERYTHING.replace(seed=s)) for s in seeds]
+    reasons_seen = set()
+    for t in range(steps):
+        distances = rng.uniform(0, 6, size=(len(seeds), n, n))
+        decided = batch.decide(t, distances)
+        for b, single in enumerate(singles):
+            for i in range(n):
+                for j in range(n):
+                    one = single.decide(j, i, t, float(distances[b, i, j]))
+                    assert one.dropped == decided.dropped[b, i, j]
+                    assert one.delay_s == decided.delay_s[b, i, j]
+                    code = decided.reason[b, i, j]
+                    assert one.reason == (REASONS[code] if code >= 0 else None)
+                    reasons_seen.add(one.reason)
+    assert reasons_seen == {None, *REASONS}  # every kind of loss happened at least once
+
+
+def test_batch_refuses_steps_out_of_order() -> None:
+    batch = BatchLinkImpairment(EVERYTHING, [1], 3)
+    batch.decide(0, np.zeros((1, 3, 3)))
+    with pytest.raises(ValueError, match="in order"):
+        batch.decide(2, np.zeros((1, 3, 3)))
+
+
+def test_decisions_depend_on_the_receiver_and_the_jitter() -> None:
+    link = LinkImpairment(ImpairmentConfig(latency_ms=10, jitter_ms=4, drop=0.5, seed=2))
+    to_one = [link.decide(0, 1, t) for t in range(300)]
+    to_two = [link.decide(0, 2, t) for t in range(300)]
+    assert [d.dropped for d in to_one] != [d.dropped for d in to_two]
+    assert [d.delay_s for d in to_one] != [d.delay_s for d in to_two]
+    delays = np.array([d.delay_s for d in to_one])
+    assert delays.min() >= 0.006 and delays.max() <= 0.014 and delays.std() > 0.001
+    assert ImpairmentConfig(latency_ms=10).ideal is False
+    steady = LinkImpairment(ImpairmentConfig(latency_ms=10, seed=2))
+    assert {steady.decide(0, 1, t).delay_s for t in range(50)} == {0.010}
+
+
+def test_bursty_loss_comes_in_bursts_at_the_stationary_rate() -> None:
+    burst = BurstLoss(enter_bad=0.02, leave_bad=0.2)
+    link = LinkImpairment(ImpairmentConfig(burst=burst, seed=4))
+    lost = np.array([link.decide(0, 1, t).dropped for t in range(40_000)])
+    stationary = burst.enter_bad / (burst.enter_bad + burst.leave_bad)
+    assert abs(lost.mean() - stationary) < 0.02
+    # P(lost | previous lost) = 1 − leave_bad for a pure burst channel, far above the mean rate
+    after_loss = lost[1:][lost[:-1]].mean()
+    assert abs(after_loss - (1 - burst.leave_bad)) < 0.03
+    iid = LinkImpairment(ImpairmentConfig(drop=float(lost.mean()), seed=4))
+    iid_lost = np.array([iid.decide(0, 1, t).dropped for t in range(40_000)])
+    assert iid_lost[1:][iid_lost[:-1]].mean() < 0.15
+
+
+def test_an_outage_cuts_every_link_of_the_robot_both_ways_and_only_in_its_window() -> None:
+    link = LinkImpairment(
+        ImpairmentConfig(outages=Outages(windows=[OutageWindow(robot=3, start_step=10, steps=5)]))
+    )
+    for t in range(20):
+        off = 10 <= t < 15
+        for other in (0, 1, 2):
+            assert link.decide(3, other, t).dropped == off
+            assert link.decide(other, 3, t).dropped == off
+            assert link.decide(other, 3, t).reason == ("outage" if off else None)
+        assert not link.decide(0, 1, t).dropped
+
+
+def test_random_outages_last_their_mean_length() -> None:
+    link = LinkImpairment(ImpairmentConfig(outages=Outages(rate=0.01, mean_steps=25), seed=9))
+    off = np.array([link.radio_off(0, t) for t in range(60_000)])
+    starts = np.flatnonzero(off[1:] & ~off[:-1])
+    assert len(starts) > 10
+    assert 18 < off.sum() / len(starts) < 32  # mean outage length ≈ mean_steps
+
+
+def test_reception_curve_is_half_at_its_half_range() -> None:
+    link = LinkImpairment(ImpairmentConfig(reception=ReceptionCurve(half_range_m=3.0, width_m=0.3)))
+    rate = {d: np.mean([link.decide(0, 1, t, d).dropped for t in range(4000)]) for d in (1.0, 3.0, 5.0)}
+    assert rate[1.0] < 0.01 and abs(rate[3.0] - 0.5) < 0.03 and rate[5.0] > 0.99
+
+
+@pytest.mark.parametrize(
+    ("delay_ms", "steps"), [(0, 0), (5, 0), (10, 0), (10.5, 1), (20, 1), (30, 2), (50, 4), (51, 5)]
+)
+def test_delay_rounds_to_whole_steps_with_one_period_on_time(delay_ms: float, steps: int) -> None:
+    assert delay_steps(delay_ms / 1000, 0.01) == steps
+    assert delay_steps_array(np.array([delay_ms / 1000]), 0.01)[0] == steps
+
+
+def _tracker_ages(config: ImpairmentConfig, adjacency: np.ndarray, max_age: int) -> list[np.ndarray]:
+    steps, n = adjacency.shape[0], adjacency.shape[1]
+    tracker = LinkAgeTracker(config, [config.seed], n, max_age, 0.01)
+    return [tracker.step(adjacency[t][None], np.ones((1, n, n))).ages[0] for t in range(steps)]
+
+
+def test_a_fixed_delay_gives_every_link_that_age_once_the_history_allows() -> None:
+    n, steps = 4, 8
+    full = np.ones((steps, n, n)) - np.eye(n)
+    ages = _tracker_ages(ImpairmentConfig(latency_ms=30), full, max_age=5)
+    for t, a in enumerate(ages):
+        off_diagonal = a[~np.eye(n, dtype=bool)]
+        assert np.all(off_diagonal == (2 if t >= 2 else NO_AGGREGATE)), t
+    # an age beyond max_age is never used: the neighbour is left out
+    assert all(
+        np.all(a == NO_AGGREGATE) for a in _tracker_ages(ImpairmentConfig(latency_ms=30), full, max_age=1)
+    )
+
+
+def test_a_lost_aggregate_is_replaced_by_the_previous_one_within_max_age() -> None:
+    n, steps = 2, 6
+    full = np.ones((steps, n, n)) - np.eye(n)
+    outage = ImpairmentConfig(outages=Outages(windows=[OutageWindow(robot=1, start_step=2, steps=3)]))
+    ages = [a[0, 1] for a in _tracker_ages(outage, full, max_age=2)]
+    assert ages == [0, 0, 1, 2, NO_AGGREGATE, 0]
+
+
+def test_a_neighbour_out_of_range_when_it_sent_is_not_heard() -> None:
+    adjacency = np.zeros((4, 2, 2))
+    adjacency[[0, 3]] = [[0, 1], [1, 0]]  # linked at steps 0 and 3 only
+    ages = [a[0, 1] for a in _tracker_ages(ImpairmentConfig(latency_ms=30), adjacency, max_age=5)]
+    # the step-1 and step-2 aggregates were sent out of range; step 0's, 2 steps late, serves step 3
+    assert ages == [NO_AGGREGATE, NO_AGGREGATE, NO_AGGREGATE, 3]
+    ages = [a[0, 1] for a in _tracker_ages(ImpairmentConfig(latency_ms=10), adjacency, max_age=5)]
+    assert ages == [0, NO_AGGREGATE, NO_AGGREGATE, 0]
+
+
+@pytest.mark.parametrize("kind", list(SupportKind))
+def test_fresh_coefficients_rebuild_the_support(kind: SupportKind) -> None:
+    rng = np.random.default_rng(3)
+    adjacency = (rng.uniform(size=(2, 6, 6)) < 0.5).astype(float)
+    adjacency = np.triu(adjacency, 1)
+    adjacency = adjacency + np.swapaxes(adjacency, 1, 2)
+    ages = np.where(adjacency > 0, 0, NO_AGGREGATE)
+    degrees = np.broadcast_to(adjacency.sum(-1)[:, None, :], adjacency.shape)
+    own, by_age = aged_shift_coefficients(kind, ages, degrees, max_age=2)
+    rebuilt = by_age[0] + own[..., None] * np.eye(6)
+    np.testing.assert_allclose(rebuilt, support_matrix(adjacency, kind), atol=1e-15)
+    assert not by_age[1:].any()
+
+
+def test_the_aged_torch_step_with_fresh_links_is_the_unit_delayed_step() -> None:
+    from swarm_runtime.model.config import FilterForm
+    from swarm_runtime.model.torch_ggnn import GGNNPolicy
+    from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.tasks import get_task
+
+    weights = random_weights(get_task("flocking").default_architecture(), seed=1)
+    policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    b, n = 2, 5
+    plain = policy.initial_state(b, n, FilterForm.DELAYED)
+    aged = policy.initial_aged_state(b, n, max_age=3)
+    for _ in range(6):
+        adjacency = (rng.uniform(size=(b, n, n)) < 0.6).astype(float) * (1 - np.eye(n))
+        features = torch.from_numpy(rng.normal(size=(b, n, 10)))
+        support = torch.from_numpy(support_matrix(adjacency, weights.config.support))
+        want, plain = policy.step(plain, features, support, FilterForm.DELAYED)
+        ages = np.where(adjacency > 0, 0, NO_AGGREGATE)
+        own, by_age = aged_shift_coefficients(weights.config.support, ages, np.zeros_like(adjacency), 3)
+        got, aged = policy.step_aged(aged, features, torch.from_numpy(own), torch.from_numpy(by_age))
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
