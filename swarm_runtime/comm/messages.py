@@ -22,7 +22,7 @@ from pydantic import Field, ValidationError
 
 from swarm_runtime.config import FrozenModel
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -32,7 +32,7 @@ class Message(FrozenModel):
     """Base of every wire message."""
 
     TYPE: ClassVar[str]
-    v: Literal[1] = Field(default=1, description="Protocol version (PROTOCOL_VERSION).")
+    v: Literal[2] = Field(default=2, description="Protocol version (PROTOCOL_VERSION).")
 
 
 class ObservationMsg(Message):
@@ -72,6 +72,10 @@ class ActionMsg(Message):
     action: list[FiniteFloat] = Field(description="Control u_i(t).")
     heard: int = Field(ge=0, description="Neighbour aggregates combined this step.")
     expected: int = Field(ge=0, description="Neighbours listed by the observation.")
+    ages: list[Annotated[int, Field(ge=-1)]] = Field(
+        description="Per listed neighbour (observation order): age in steps of the aggregate combined, "
+        "−1 when none was usable (comm/links.py)."
+    )
 
 
 class StopMsg(Message):

@@ -42,6 +42,16 @@ class RunConfig(FrozenModel):
     impairment: ImpairmentConfig = Field(
         default_factory=ImpairmentConfig, description="Emulated link impairment."
     )
+    max_age_steps: int = Field(
+        default=5,
+        ge=0,
+        le=100,
+        description=(
+            "Oldest aggregate, in steps past its own, an agent still combines: each neighbour "
+            "contributes its freshest usable one within this age, else it is left out for that "
+            "step (0: only on-time aggregates, a late or lost one is a link down). See comm/links.py."
+        ),
+    )
     record_expert: bool = Field(
         default=False, description="Record the expert's action at every visited state."
     )

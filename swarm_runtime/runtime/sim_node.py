@@ -25,8 +25,8 @@ from tqdm import tqdm
 from zenoh import Session
 
 from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.comm.messages import (
-    ActionMsg,
     DecodeError,
     MessageCounters,
     ObservationMsg,
@@ -41,6 +41,7 @@ from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
+from swarm_runtime.runtime.sim_protocol import ActionCollector
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task
 
@@ -72,6 +73,24 @@ def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
 
 
+def age_summary(
+    ages: np.ndarray, adjacency: np.ndarray, action_missing: np.ndarray, alive: np.ndarray
+) -> dict[str, Any]:
+    """Histogram of the aggregate ages agents combined, over the links of steps they acted on."""
+    acted = alive & ~action_missing  # (B, T, N): the agents whose action (with its ages) came in
+    links = (adjacency > 0) & acted[..., None]
+    used = ages[links]
+    total = int(links.sum())
+    histogram = {str(a): int((used == a).sum()) for a in range(int(used.max()) + 1)} if used.size else {}
+    histogram["none"] = int((used == NO_AGGREGATE).sum())
+    return {
+        "aggregate_ages": histogram,
+        "fraction_aggregates_used": float((used >= 0).mean()) if total else None,
+        "fraction_aggregates_fresh": float((used == 0).mean()) if total else None,
+        "mean_aggregate_age": float(used[used >= 0].mean()) if (used >= 0).any() else None,
+    }
+
+
 class SimServer:
     """The simulation server process's logic; :meth:`run` returns the exit code."""
 
@@ -92,12 +111,15 @@ class SimServer:
         self.rejoined: dict[int, int] = {}
         """Agent → step at which a lost agent's token came back."""
         self.reports: dict[int, dict[str, Any]] = {}
+        self.collector = ActionCollector(
+            config.agents, self._action_size, config.max_age_steps, self.counters
+        )
         self.step_index = 0
         self._session: Session | None = None
         self.finished = False
 
     # ------------------------------------------------------------------ inbox
-    def _handle(self, delivery: Delivery, actions: dict[int, ActionMsg] | None) -> None:
+    def _handle(self, delivery: Delivery) -> None:
         if delivery.kind == "alive":
             agent = RunKeys.last_index(delivery.key)
             if agent is None or agent >= self.config.agents:
@@ -120,28 +142,14 @@ class SimServer:
                     self.counters.add("liveliness_false_alarms")
                     return
                 self.alive.discard(agent)
+                self.collector.agent_lost(agent)
                 self.lost.setdefault(agent, self.step_index)
                 print(
                     f"sim: agent {agent} lost at step {self.step_index}; its robot holds zero control",
                     file=sys.stderr,
                 )
         elif delivery.kind == "act":
-            try:
-                msg = decode(delivery.payload, ActionMsg)
-                if RunKeys.last_index(delivery.key) != msg.agent or msg.agent >= self.config.agents:
-                    raise DecodeError("sender_mismatch")
-                if len(msg.action) != self._action_size:
-                    raise DecodeError("wrong_shape", "action")
-            except DecodeError as exc:
-                self.counters.invalid(exc)
-                return
-            if actions is None or msg.step != self.step_index:
-                self.counters.add("actions_late")
-                return
-            self.counters.add("actions_received")
-            actions[msg.agent] = msg
-            self.counters.add("aggregates_heard", msg.heard)
-            self.counters.add("aggregates_expected", msg.expected)
+            self.collector.on_action(delivery.key, delivery.payload)
         elif delivery.kind == "report":
             try:
                 report = decode(delivery.payload, ReportMsg)
@@ -156,27 +164,27 @@ class SimServer:
         while len(self.alive) < self.config.agents and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:
-                self._handle(delivery, None)
+                self._handle(delivery)
         return sorted(set(range(self.config.agents)) - self.alive)
 
     # ------------------------------------------------------------------ stepping
-    def _take_held_actions(self, actions: dict[int, ActionMsg] | None, wake_after: float = math.inf) -> int:
-        return self.inbox.process_held(lambda delivery: self._handle(delivery, actions), wake_after)
+    def _take_held_actions(self, wake_after: float = math.inf) -> int:
+        return self.inbox.process_held(self._handle, wake_after)
 
-    def _collect(self, actions: dict[int, ActionMsg], deadline: float, lockstep: bool) -> None:
+    def _collect(self, deadline: float, lockstep: bool) -> None:
         """Lockstep: until every live agent acted (woken once all could have); realtime: until the tick."""
         while True:
-            self._take_held_actions(actions)
-            if lockstep and self.alive <= set(actions):
+            self._take_held_actions()
+            if lockstep and self.collector.complete:
                 return
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return
-            if lockstep and self._take_held_actions(actions, wake_after=len(self.alive - set(actions))):
+            if lockstep and self._take_held_actions(wake_after=self.collector.awaited):
                 continue
             delivery = self.inbox.get(timeout=remaining)
             if delivery is not None and delivery.kind != Inbox.WAKE:
-                self._handle(delivery, actions)
+                self._handle(delivery)
 
     def _run_steps(self, publishers: dict[int, Any]) -> dict[str, Any]:
         task, cfg = self.task, self.config
@@ -185,6 +193,7 @@ class SimServer:
         state = self.initial
         visited, observations, applied, experts, graphs, alive_mask = [state], [], [], [], [], []
         missing_mask: list[np.ndarray] = []
+        ages: list[np.ndarray] = []
         step_seconds: list[float] = []
         missed_steps = 0
         overrun_steps = 0
@@ -213,8 +222,9 @@ class SimServer:
             positions = state.positions[0]
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
-            for i in sorted(self.alive):
-                nbr = np.flatnonzero(adjacency[0, i])
+            sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in sorted(self.alive)}
+            self.collector.begin(t, sent_to)
+            for i, nbr in sent_to.items():
                 publishers[i].put(
                     encode_fields(
                         ObservationMsg,
@@ -225,15 +235,15 @@ class SimServer:
                         sent_at=now,
                     )
                 )
-            self.counters.add("observations_sent", int(alive.sum()))
-            actions: dict[int, ActionMsg] = {}
+            self.counters.add("observations_sent", len(sent_to))
             deadline = tick + (cfg.step_timeout_s if lockstep else period)
-            self._collect(actions, deadline, lockstep)
+            self._collect(deadline, lockstep)
+            missing = self.collector.missing(self.alive)
+            ages.append(self.collector.ages()[None])
+            actions = self.collector.close()
             control = np.zeros((1, cfg.agents, self._action_size))
             for i, msg in actions.items():
                 control[0, i] = msg.action
-            expected = set(np.flatnonzero(alive)) & self.alive
-            missing = expected - set(actions)
             missing_mask.append(np.isin(np.arange(cfg.agents), sorted(missing))[None])
             if missing:
                 missed_steps += 1
@@ -262,6 +272,7 @@ class SimServer:
             "alive": np.stack(alive_mask, axis=1),
             "action_missing": np.stack(missing_mask, axis=1),
             "step_seconds": np.array(step_seconds)[None],
+            "aggregate_age": np.stack(ages, axis=1),
             "timing": {
                 "steps": steps,
                 "seconds": elapsed,
@@ -290,6 +301,7 @@ class SimServer:
             alive=result["alive"],
             action_missing=result["action_missing"],
             step_seconds=result["step_seconds"],
+            aggregate_age=result["aggregate_age"],
         )
         if rollout.expert_actions is not None:
             arrays["expert_actions"] = rollout.expert_actions
@@ -318,6 +330,9 @@ class SimServer:
             "aggregate_delivery_ratio": self.counters.counts["aggregates_heard"] / expected
             if expected
             else None,
+            **age_summary(
+                result["aggregate_age"], rollout.adjacency, result["action_missing"], result["alive"]
+            ),
             "latency_ms": (
                 {
                     "median": float(np.median(latencies)),
@@ -376,7 +391,7 @@ class SimServer:
                         code = exit_codes.NOT_READY
                         return code
                     result = self._run_steps(publishers)
-                    self._take_held_actions(None)  # actions that came after the last step count as late
+                    self._take_held_actions()  # actions that came after the last step count as late
                     code = exit_codes.OK
                 except Terminated:
                     reason, code = "simulation server terminated", exit_codes.TERMINATED
@@ -404,4 +419,4 @@ class SimServer:
         while not wanted <= set(self.reports) and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:
-                self._handle(delivery, None)
+                self._handle(delivery)

@@ -89,10 +89,17 @@ def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> 
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK
     assert result.metrics is not None and result.messages is not None
-    ratio = result.messages["aggregate_delivery_ratio"]
-    assert 0.6 < ratio < 0.8
-    assert result.messages["agents_total"]["aggregates_dropped_emulated"] > 0
-    assert result.messages["agents_reported"] == 6
+    messages = result.messages
+    # 30 % of the step's own aggregates are lost; a lost one is replaced by the previous one
+    # (max_age_steps 5), so almost every neighbour still contributes
+    assert 0.6 < messages["fraction_aggregates_fresh"] < 0.8
+    assert messages["fraction_aggregates_used"] > 0.95
+    assert messages["aggregate_delivery_ratio"] == pytest.approx(messages["fraction_aggregates_used"])
+    ages = messages["aggregate_ages"]
+    assert ages["1"] > ages.get("2", 0) > 0
+    totals = messages["agents_total"]
+    assert totals["aggregates_dropped_random"] == totals["aggregates_dropped_emulated"] > 0
+    assert messages["agents_reported"] == 6
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ from swarm_runtime.comm.impairment import ImpairmentConfig, LinkImpairment, unif
 from swarm_runtime.comm.keys import RunKeys, check_run_id
 from swarm_runtime.comm.messages import (
     MAX_MESSAGE_BYTES,
+    PROTOCOL_VERSION,
     ActionMsg,
     AggregateMsg,
     DecodeError,
@@ -49,9 +50,10 @@ def test_round_trip_keeps_every_field() -> None:
     [
         (b"\xc1\xc1\xc1", "not_msgpack"),
         (msgpack.packb([1, 2, 3]), "not_a_map"),
-        (msgpack.packb({"type": "obs", "v": 2}), "wrong_version"),
-        (msgpack.packb({"type": "act", "v": 1}), "wrong_type"),
-        (msgpack.packb({"type": "obs", "v": 1, "step": 1}), "invalid_fields"),
+        (msgpack.packb({"type": "obs", "v": PROTOCOL_VERSION + 1}), "wrong_version"),
+        (msgpack.packb({"type": "obs", "v": PROTOCOL_VERSION - 1}), "wrong_version"),
+        (msgpack.packb({"type": "act", "v": PROTOCOL_VERSION}), "wrong_type"),
+        (msgpack.packb({"type": "obs", "v": PROTOCOL_VERSION, "step": 1}), "invalid_fields"),
         (encode(obs()).replace(b"sent_at", b"sent_xx"), "invalid_fields"),
         (b"\x00" * (MAX_MESSAGE_BYTES + 1), "oversized"),
     ],
@@ -78,7 +80,8 @@ def test_wrong_array_size_is_rejected() -> None:
 
 
 def test_unknown_fields_and_negative_steps_are_rejected() -> None:
-    raw = msgpack.unpackb(encode(ActionMsg(step=1, agent=0, action=[0.0, 1.0], heard=1, expected=1)))
+    action = ActionMsg(step=1, agent=0, action=[0.0, 1.0], heard=1, expected=1, ages=[0])
+    raw = msgpack.unpackb(encode(action))
     with pytest.raises(DecodeError):
         decode(msgpack.packb({**raw, "extra": 1}), ActionMsg)
     with pytest.raises(DecodeError):
@@ -128,9 +131,9 @@ def test_ideal_links_drop_nothing() -> None:
 def test_encode_fields_matches_encode_and_refuses_wrong_fields() -> None:
     from swarm_runtime.comm.messages import ActionMsg, encode_fields
 
-    msg = ActionMsg(step=3, agent=1, action=[0.5, -1.0], heard=2, expected=3)
-    assert encode_fields(ActionMsg, step=3, agent=1, action=[0.5, -1.0], heard=2, expected=3) == encode(msg)
+    fields = {"step": 3, "agent": 1, "action": [0.5, -1.0], "heard": 2, "expected": 3, "ages": [0, 1, -1]}
+    assert encode_fields(ActionMsg, **fields) == encode(ActionMsg(**fields))
     with pytest.raises(TypeError, match="fields"):
-        encode_fields(ActionMsg, step=3, agent=1, action=[0.5], heard=2)
+        encode_fields(ActionMsg, **{k: v for k, v in fields.items() if k != "ages"})
     with pytest.raises(TypeError, match="fields"):
-        encode_fields(ActionMsg, step=3, agent=1, action=[0.5], heard=2, expected=3, extra=1)
+        encode_fields(ActionMsg, **fields, extra=1)

@@ -1,0 +1,416 @@
+"""An agent's per-step protocol, without a network: what to wait for, what is fresh, when to act.
+
+:class:`AgentProtocol` takes what arrives (observation, aggregate or liveliness payloads,
+with their arrival times) and returns what to send; its clock is injected, so every rule
+is unit-tested without Zenoh (``tests/unit/test_agent_protocol.py``). The Zenoh node
+(:mod:`swarm_runtime.runtime.agent_node`) only moves bytes between the two.
+
+Per step t:
+
+1. the observation ``obs`` for t arrives: features, neighbours N_i(t), link lengths. Unless
+   already sent, the agent's aggregate for t (its taps from t−1) goes out now;
+2. for every live neighbour j it picks the freshest usable aggregate within
+   ``max_age_steps`` (rule and rounding in :mod:`swarm_runtime.comm.links`). Lockstep
+   waits (at most ``neighbour_timeout_s``) until every aggregate the emulated link makes
+   usable by t has arrived, so a run is reproducible bit for bit; realtime waits at most
+   ``realtime_wait_fraction · period`` for the neighbours' step-t aggregates and then
+   combines whatever has been released by then;
+3. it steps its GGNN with those aggregates, normalizing by the neighbours it used, and
+   sends the action with the age of every aggregate combined (−1: none); then, for the
+   supports that do not need the sender's degree at t+1, its aggregate for t+1 right away,
+   off the next step's critical path.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm_runtime.comm.impairment import LinkDecision, LinkImpairment
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.links import NO_AGGREGATE, delay_steps
+from swarm_runtime.comm.messages import (
+    ActionMsg,
+    AggregateMsg,
+    DecodeError,
+    MessageCounters,
+    ObservationMsg,
+    array_to_bytes,
+    decode,
+    encode_fields,
+)
+from swarm_runtime.model.numpy_ggnn import DelayedAgent
+from swarm_runtime.model.weights import ModelWeights
+from swarm_runtime.runtime.config import RunConfig, RunMode
+
+LATENCY_SAMPLES = 2000
+"""Aggregate latencies kept (a uniform reservoir sample of all those used)."""
+
+UNEXPECTED_STEPS_AHEAD = 3
+"""Aggregates for steps this far beyond the last one acted on are rejected (not buffered)."""
+
+
+@dataclass(frozen=True)
+class Send:
+    """A payload to publish: ``kind`` is "agg" (own aggregate key) or "act" (own action key)."""
+
+    kind: str
+    payload: bytes
+    step: int
+
+
+@dataclass
+class _Held:
+    message: AggregateMsg
+    arrived_at: float
+    finite: bool | None = None
+    """Values checked when first chosen (most aggregates a wildcard brings are never used)."""
+
+
+@dataclass
+class _Pending:
+    obs: ObservationMsg
+    arrived_at: float
+    deadline: float
+    neighbours: dict[int, float]
+
+
+@dataclass
+class _Choice:
+    chosen: dict[int, tuple[_Held, int]] = field(default_factory=dict)
+    """Neighbour → (aggregate, age)."""
+    unresolved: int = 0
+    """Neighbours for which something better may still come."""
+    awaited: int = 0
+    """Of those, messages not yet arrived (the inbox wakes the loop once they could all be here)."""
+    next_release: float = math.inf
+    """Realtime: the earliest emulated release of a held aggregate not yet released."""
+
+
+class AgentProtocol:
+    """One agent's decisions; ``clock`` (wall seconds, like ``time.time``) is the only time source."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        agent_id: int,
+        weights: ModelWeights,
+        time_step: float,
+        horizon_steps: int,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if not 0 <= agent_id < config.agents:
+            raise ValueError(f"agent id {agent_id} outside 0..{config.agents - 1}")
+        self.config = config
+        self.agent_id = agent_id
+        self.weights = weights
+        self.clock = clock
+        self.lockstep = config.mode is RunMode.LOCKSTEP
+        self.time_step = time_step
+        self.period = config.wall_clock_period(time_step)
+        """Realtime: seconds between two observations on the wall clock."""
+        self.max_age = config.max_age_steps
+        self.final_step = (config.steps or horizon_steps) - 1
+        self.controller = DelayedAgent(weights)
+        self.impairment = LinkImpairment(config.impairment)
+        self.counters = MessageCounters()
+        self.latencies: list[float] = []
+        self._latency_rng = random.Random(agent_id)
+        self._seen_latencies = 0
+        self._tap_sizes = [8 * weights.config.taps * w for w in self.controller.widths]
+        self.held: dict[int, dict[int, _Held]] = {}
+        """Step → sender → the first valid aggregate received for that step."""
+        self.seen: dict[int, dict[int, float]] = {}
+        """Step → this agent's neighbours at that step → link length (from its observations)."""
+        self._decisions: dict[tuple[int, int], LinkDecision] = {}
+        self.dead: set[int] = set()
+        self.alive_since: dict[int, int] = {}
+        """A peer that came back: the first step it can have sent an aggregate for since."""
+        self.last_step = -1
+        self.pending: _Pending | None = None
+        self._open = _Choice()
+        """What the last :meth:`poll` left open (read by :meth:`wake_at` and :meth:`awaited`)."""
+        self._aggregate_sent_for = -1
+
+    # ------------------------------------------------------------------ inputs
+    def on_observation(self, payload: bytes, arrived_at: float) -> list[Send]:
+        """A payload from ``obs/{i}``; returns what to send now (the step's aggregate, if due)."""
+        obs = self._decode_observation(payload)
+        if obs is None:
+            return []
+        sends: list[Send] = []
+        if self.pending is not None:
+            # The sim moved on while we waited (lockstep timeout, realtime overrun): act now.
+            self.counters.add("observations_overrun")
+            sends += self._act()
+        if not self.lockstep and self.clock() - arrived_at > self.period:
+            # Realtime: the sim closed that step at most a period after sending it; skipping to
+            # fresher observations beats working through a backlog (the robot holds zero control).
+            self.counters.add("observations_expired")
+            return sends
+        neighbours = dict(zip(obs.neighbours, obs.distances, strict=True))
+        self.seen[obs.step] = neighbours
+        wait = (
+            self.config.neighbour_timeout_s
+            if self.lockstep
+            else self.config.realtime_wait_fraction * self.period
+        )
+        self.pending = _Pending(obs, arrived_at, arrived_at + wait, neighbours)
+        self._open = _Choice()
+        if self._aggregate_sent_for != obs.step:
+            sends.append(self._aggregate(obs.step, len(neighbours)))
+        return sends
+
+    def on_aggregate(self, key: str, payload: bytes, arrived_at: float) -> None:
+        """A payload from ``agg/*``: validated, then held for the steps it can still serve."""
+        msg = self._decode_aggregate(key, payload)
+        if msg is None or msg.sender == self.agent_id:
+            return  # our own message comes back through the wildcard subscription
+        if msg.step > self.last_step + UNEXPECTED_STEPS_AHEAD:
+            self.counters.add("aggregates_unexpected_step")
+            return
+        if msg.step <= self.last_step:
+            self.counters.add("aggregates_late")  # missed its own step; may still serve a later one
+            if msg.step < self.last_step + 1 - self.max_age:
+                self.counters.add("aggregates_too_old")
+                return
+        self.counters.add("aggregates_received")
+        self.held.setdefault(msg.step, {}).setdefault(msg.sender, _Held(msg, arrived_at))
+
+    def on_peer(self, peer: int, live: bool) -> None:
+        """A neighbour's liveliness token appeared (``live``) or went away."""
+        if not 0 <= peer < self.config.agents or peer == self.agent_id:
+            return
+        if live:
+            if peer in self.dead:
+                self.alive_since[peer] = self.last_step + 1  # a restart sent nothing for older steps
+            self.dead.discard(peer)
+        else:
+            self.dead.add(peer)
+
+    # ------------------------------------------------------------------ deciding
+    def poll(self) -> list[Send]:
+        """Act on the pending step if everything awaited is in or its deadline has passed."""
+        if self.pending is None:
+            return []
+        now = self.clock()
+        choice = self._choose(self.pending, now)
+        if choice.unresolved and now < self.pending.deadline:
+            self._open = choice
+            return []
+        return self._act(choice)
+
+    def wake_at(self) -> float | None:
+        """As of the last :meth:`poll`: when it may decide differently without new input."""
+        if self.pending is None:
+            return None
+        return min(self.pending.deadline, self._open.next_release)
+
+    def awaited(self) -> int:
+        """As of the last :meth:`poll`: aggregates still awaited that have not arrived."""
+        return 0 if self.pending is None else self._open.awaited
+
+    def _decision(self, sender: int, step: int, distance: float) -> LinkDecision:
+        key = (sender, step)
+        decision = self._decisions.get(key)
+        if decision is None:
+            decision = self._decisions[key] = self.impairment.decide(sender, self.agent_id, step, distance)
+            if decision.dropped:
+                self.counters.add("aggregates_dropped_emulated")
+                self.counters.add(f"aggregates_dropped_{decision.reason}")
+        return decision
+
+    def _choose(self, pending: _Pending, now: float) -> _Choice:
+        """The freshest usable aggregate per live neighbour (comm/links.py), and what is still open."""
+        t = pending.obs.step
+        choice = _Choice()
+        for j in sorted(pending.neighbours):
+            if j in self.dead:
+                continue
+            for age in range(self.max_age + 1):
+                s = t - age
+                if s < 0 or s < self.alive_since.get(j, 0):
+                    break
+                at_s = self.seen.get(s)
+                if at_s is None or j not in at_s:
+                    continue  # out of range (or unobserved) when it was sent: never heard
+                decision = self._decision(j, s, at_s[j])
+                if decision.dropped:
+                    continue
+                held = self.held.get(s, {}).get(j)
+                if self.lockstep:
+                    if s + delay_steps(decision.delay_s, self.time_step) > t:
+                        continue  # the emulated link releases it at a later step
+                    if held is None:
+                        choice.unresolved += 1
+                        choice.awaited += 1
+                        continue  # used only if the wait times out: an older one, if held
+                elif held is None:
+                    if age == 0:
+                        choice.unresolved += 1
+                        choice.awaited += 1
+                    continue
+                else:
+                    release = held.arrived_at + decision.delay_s
+                    if release > now:
+                        choice.unresolved += 1
+                        choice.next_release = min(choice.next_release, release)
+                        continue
+                if not self._finite(held, s, j):
+                    continue
+                choice.chosen[j] = (held, age)
+                break
+        return choice
+
+    def _finite(self, held: _Held, step: int, sender: int) -> bool:
+        if held.finite is None:
+            held.finite = all(
+                np.isfinite(np.frombuffer(blob, dtype="<f8")).all() for blob in held.message.taps
+            )
+            if not held.finite:
+                self.counters.invalid(DecodeError("not_finite"))
+                del self.held[step][sender]
+        return held.finite
+
+    # ------------------------------------------------------------------ acting
+    def _act(self, choice: _Choice | None = None) -> list[Send]:
+        pending = self.pending
+        assert pending is not None
+        now = self.clock()
+        if choice is None:
+            choice = self._choose(pending, now)
+        obs, t = pending.obs, pending.obs.step
+        used = sorted(choice.chosen)
+        rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
+        taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
+        degrees = np.array([choice.chosen[j][0].message.degree for j in used], dtype=np.float64)
+        action = self.controller.step_packed(np.asarray(obs.features), taps, degrees)
+        ages = [choice.chosen[j][1] if j in choice.chosen else NO_AGGREGATE for j in obs.neighbours]
+        for j in used:
+            held, age = choice.chosen[j]
+            self.counters.add(f"aggregate_age_{age}")
+            released = held.arrived_at
+            if not self.lockstep:
+                released += self._decisions[(j, t - age)].delay_s
+            self._record_latency(released - held.message.sent_at)
+        missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)
+        self.counters.add("aggregates_missed", missed)
+        self.counters.add(
+            "aggregates_not_neighbour", len(set(self.held.get(t, {})) - set(pending.neighbours))
+        )
+        sends = [
+            Send(
+                "act",
+                encode_fields(
+                    ActionMsg,
+                    step=t,
+                    agent=self.agent_id,
+                    action=action.tolist(),
+                    heard=len(used),
+                    expected=len(pending.neighbours),
+                    ages=ages,
+                ),
+                t,
+            )
+        ]
+        self.counters.add("actions_sent")
+        self.last_step = t
+        self.pending = None
+        self._forget_before(t + 1 - self.max_age)
+        if t < self.final_step and not self.controller.support.needs_neighbour_degrees:
+            # The taps for t+1 are known now; a support that needs the sender's degree at
+            # t+1 must wait for the observation of t+1 instead.
+            sends.append(self._aggregate(t + 1, len(pending.neighbours)))
+        return sends
+
+    def _aggregate(self, step: int, degree: int) -> Send:
+        """Own taps 0..K−1 of every signal (the state after step−1), for use at ``step``."""
+        self._aggregate_sent_for = step
+        payload = encode_fields(
+            AggregateMsg,
+            step=step,
+            sender=self.agent_id,
+            degree=degree,
+            taps=self.outgoing_blobs(),
+            sent_at=self.clock(),
+        )
+        return Send("agg", payload, step)
+
+    def outgoing_blobs(self) -> list[bytes]:
+        packed = self.controller.outgoing_packed()
+        return [array_to_bytes(packed[sl]) for sl in self.controller.signal_slices]
+
+    def _forget_before(self, step: int) -> None:
+        for old in [s for s in self.held if s < step]:
+            del self.held[old]
+        for old in [s for s in self.seen if s < step]:
+            del self.seen[old]
+        for key in [k for k in self._decisions if k[1] < step]:
+            del self._decisions[key]
+
+    def _record_latency(self, seconds: float) -> None:
+        self._seen_latencies += 1
+        if len(self.latencies) < LATENCY_SAMPLES:
+            self.latencies.append(seconds * 1000.0)
+        else:
+            j = self._latency_rng.randrange(self._seen_latencies)
+            if j < LATENCY_SAMPLES:
+                self.latencies[j] = seconds * 1000.0
+
+    # ------------------------------------------------------------------ validation
+    def _decode_observation(self, payload: bytes) -> ObservationMsg | None:
+        try:
+            obs = decode(payload, ObservationMsg)
+            if len(obs.features) != self.weights.config.input_features:
+                raise DecodeError("wrong_shape", "features")
+            if len(obs.distances) != len(obs.neighbours):
+                raise DecodeError("wrong_shape", "distances")
+            if len(set(obs.neighbours)) != len(obs.neighbours):
+                raise DecodeError("invalid_neighbour", "repeated")
+            if any(n >= self.config.agents or n == self.agent_id for n in obs.neighbours):
+                raise DecodeError("invalid_neighbour")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        if obs.step <= self.last_step or (self.pending is not None and obs.step <= self.pending.obs.step):
+            self.counters.add("observations_stale")
+            return None
+        self.counters.add("observations_received")
+        return obs
+
+    def _decode_aggregate(self, key: str, payload: bytes) -> AggregateMsg | None:
+        try:
+            msg = decode(payload, AggregateMsg)
+            if RunKeys.last_index(key) != msg.sender:
+                raise DecodeError("sender_mismatch")
+            if msg.sender >= self.config.agents:
+                raise DecodeError("unknown_sender")
+            if len(msg.taps) != len(self._tap_sizes):
+                raise DecodeError("wrong_shape", "number of filter inputs")
+            for blob, size in zip(msg.taps, self._tap_sizes, strict=True):
+                if len(blob) != size:
+                    raise DecodeError("wrong_shape", f"{len(blob)} bytes, expected {size}")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        return msg
+
+    # ------------------------------------------------------------------ lifecycle
+    def warm_up(self) -> None:
+        """Run every per-step path once (first calls cost tens of ms), then reset all state."""
+        payload = encode_fields(
+            AggregateMsg, step=0, sender=0, degree=1, taps=self.outgoing_blobs(), sent_at=0.0
+        )
+        decode(payload, AggregateMsg)
+        features = np.zeros(self.weights.config.input_features)
+        obs = encode_fields(
+            ObservationMsg, step=0, features=features.tolist(), neighbours=[], distances=[], sent_at=0.0
+        )
+        decode(obs, ObservationMsg)
+        self.controller.step_packed(features, np.zeros((2, self.controller.packed_size)), np.ones(2))
+        self.controller.reset()

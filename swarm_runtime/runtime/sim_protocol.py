@@ -1,0 +1,106 @@
+"""The simulation server's per-step protocol, without a network: which actions count, when a step closes.
+
+:class:`ActionCollector` is told, per step, which agents were sent an observation (and how
+many neighbours each was given); it takes action payloads as they arrive and says when the
+step is complete. Lockstep closes a step once every expected live agent has acted (or at
+``step_timeout_s``); realtime at the next tick. An action is accepted once per agent and
+step, only for the step being collected, only from the agent its key names, with the
+task's action size and one age per neighbour listed (each −1 … ``max_age_steps``);
+anything else is counted and ignored. Tested in ``tests/unit/test_sim_protocol.py``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.links import NO_AGGREGATE
+from swarm_runtime.comm.messages import ActionMsg, DecodeError, MessageCounters, decode
+
+
+class ActionCollector:
+    """Collects one step's actions at a time."""
+
+    def __init__(self, agents: int, action_size: int, max_age_steps: int, counters: MessageCounters) -> None:
+        self.agents = agents
+        self.action_size = action_size
+        self.max_age = max_age_steps
+        self.counters = counters
+        self.step: int | None = None
+        self.actions: dict[int, ActionMsg] = {}
+        self._expected: set[int] = set()
+        self._neighbours: dict[int, NDArray[np.int64]] = {}
+
+    def begin(self, step: int, neighbours: dict[int, NDArray[np.int64]]) -> None:
+        """Start collecting ``step``; ``neighbours`` maps each agent sent an observation to its list."""
+        self.step = step
+        self.actions = {}
+        self._neighbours = neighbours
+        self._expected = set(neighbours)
+
+    def close(self) -> dict[int, ActionMsg]:
+        """End the step; later actions for it count as late. Returns the accepted actions."""
+        self.step = None
+        return self.actions
+
+    def agent_lost(self, agent: int) -> None:
+        """A lost agent is no longer waited for."""
+        self._expected.discard(agent)
+
+    @property
+    def awaited(self) -> int:
+        """Expected actions not in yet."""
+        return len(self._expected - set(self.actions))
+
+    @property
+    def complete(self) -> bool:
+        """Every expected agent acted (lockstep may close the step)."""
+        return self.awaited == 0
+
+    def missing(self, live: Iterable[int]) -> set[int]:
+        """Live agents that were sent an observation and did not act."""
+        return (set(self._neighbours) & set(live)) - set(self.actions)
+
+    def on_action(self, key: str, payload: bytes) -> None:
+        """Validate and maybe accept one payload from ``act/*``."""
+        try:
+            msg = decode(payload, ActionMsg)
+            if RunKeys.last_index(key) != msg.agent or msg.agent >= self.agents:
+                raise DecodeError("sender_mismatch")
+            if len(msg.action) != self.action_size:
+                raise DecodeError("wrong_shape", "action")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return
+        if self.step is None or msg.step != self.step:
+            self.counters.add(
+                "actions_late" if self.step is None or msg.step < self.step else "actions_unexpected_step"
+            )
+            return
+        if msg.agent not in self._neighbours:
+            self.counters.add("actions_not_expected")
+            return
+        if msg.agent in self.actions:
+            self.counters.add("actions_duplicate")
+            return
+        listed = self._neighbours[msg.agent]
+        if len(msg.ages) != len(listed) or msg.expected != len(listed):
+            self.counters.invalid(DecodeError("wrong_shape", "ages"))
+            return
+        if any(a > self.max_age for a in msg.ages) or msg.heard != sum(a != NO_AGGREGATE for a in msg.ages):
+            self.counters.invalid(DecodeError("invalid_fields", "ages"))
+            return
+        self.counters.add("actions_received")
+        self.counters.add("aggregates_heard", msg.heard)
+        self.counters.add("aggregates_expected", msg.expected)
+        self.actions[msg.agent] = msg
+
+    def ages(self) -> NDArray[np.int8]:
+        """(N, N) age of the aggregate each agent combined from each neighbour (−1: none or no link)."""
+        out = np.full((self.agents, self.agents), NO_AGGREGATE, dtype=np.int8)
+        for agent, msg in self.actions.items():
+            out[agent, self._neighbours[agent]] = msg.ages
+        return out

@@ -1,0 +1,116 @@
+"""Delay as a study axis in real processes: lockstep is deterministic and equals the centralized
+delayed model with the same per-link delays and drops; realtime uses aggregates that missed their step."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.evaluation.delayed import delayed_links_rollout
+from swarm_runtime.model.weights import load_weights
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.runtime.sim_node import initial_state, make_task
+from tests.system.conftest import run_config
+
+IMPAIRED = ImpairmentConfig(latency_ms=30, jitter_ms=15, drop=0.2, drop_per_metre=0.05, seed=5)
+
+
+def _arrays(folder: Path) -> dict[str, np.ndarray]:
+    with np.load(folder / "trajectory.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_lockstep_with_latency_jitter_and_drop_is_reproducible_and_equals_the_centralized_model(
+    tmp_path: Path, model_file: Path
+) -> None:
+    # R = 1.5 m: the graph changes during the run, so neighbours come and go between sends.
+    task_config = {"communication_range": 1.5}
+    config = run_config(
+        model_file,
+        agents=10,
+        steps=60,
+        run_id="delay-equiv",
+        task_config=task_config,
+        impairment=IMPAIRED,
+        max_age_steps=4,
+    )
+    first = run_local(config, tmp_path / "first", progress=False)
+    assert first.exit_code == exit_codes.OK
+    task = make_task(config)
+    reference, links = delayed_links_rollout(
+        task, load_weights(model_file), initial_state(config, task), IMPAIRED, [IMPAIRED.seed], 4, steps=60
+    )
+    run = _arrays(tmp_path / "first")
+    np.testing.assert_allclose(run["actions"], reference.actions, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(run["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
+    # the same aggregate, of the same age, was combined on every link at every step
+    np.testing.assert_array_equal(run["aggregate_age"], links.age_array())
+    ages = run["aggregate_age"][run["adjacency"] > 0]
+    # 30 ± 15 ms is 1 to 4 steps late: no aggregate is on time, and some links get none
+    assert set(np.unique(ages).tolist()) == {-1, 1, 2, 3, 4}
+
+    again = run_local(config.replace(run_id="delay-equiv-2"), tmp_path / "again", progress=False)
+    assert again.exit_code == exit_codes.OK
+    rerun = _arrays(tmp_path / "again")
+    for name in ("actions", "state.positions", "aggregate_age"):
+        assert np.array_equal(rerun[name], run[name]), name  # bit for bit
+
+    undelayed = run_local(
+        config.replace(run_id="delay-none", impairment=ImpairmentConfig()), tmp_path / "none", progress=False
+    )
+    assert undelayed.exit_code == exit_codes.OK
+    plain = _arrays(tmp_path / "none")
+    assert np.all(plain["aggregate_age"][plain["adjacency"] > 0] == 0)
+    assert np.abs(plain["actions"] - run["actions"]).max() > 1e-3  # the delay changes control
+
+    messages = first.messages
+    assert messages is not None
+    dropped = messages["agents_total"]["aggregates_dropped_emulated"]
+    assert dropped == int(links.dropped.sum()) > 0
+    histogram = messages["aggregate_ages"]
+    assert sum(histogram.values()) == int((run["adjacency"] > 0).sum())
+    assert histogram["none"] == int((ages == -1).sum())
+
+
+def test_realtime_with_latency_above_the_period_still_uses_aggregates(
+    tmp_path: Path, model_file: Path
+) -> None:
+    from swarm_runtime.runtime.config import RunMode
+
+    # A 50 ms period (slowdown 5) that 4 agents on two cores keep; 80 ms of emulated latency
+    # means no aggregate can serve its own step.
+    config = run_config(
+        model_file,
+        agents=4,
+        steps=60,
+        run_id="realtime-late",
+        mode=RunMode.REALTIME,
+        realtime_slowdown=5.0,
+        impairment=ImpairmentConfig(latency_ms=80, seed=2),
+    )
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK and result.messages is not None
+    messages = result.messages
+    histogram = messages["aggregate_ages"]
+    assert histogram.get("0", 0) == 0
+    assert histogram.get("1", 0) + histogram.get("2", 0) > 0.5 * sum(histogram.values())
+    assert messages["fraction_aggregates_used"] > 0.7
+
+
+def test_max_age_zero_means_a_late_aggregate_is_a_link_down(tmp_path: Path, model_file: Path) -> None:
+    config = run_config(
+        model_file,
+        agents=4,
+        steps=30,
+        run_id="max-age-0",
+        impairment=ImpairmentConfig(latency_ms=30, seed=1),
+        max_age_steps=0,
+    )
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK and result.messages is not None
+    assert result.messages["fraction_aggregates_used"] == 0.0
+    links = int((_arrays(tmp_path)["adjacency"] > 0).sum())
+    assert result.messages["aggregate_ages"] == {"none": links} and links > 0

@@ -1,0 +1,288 @@
+"""The agent protocol core on a fake clock: waiting, deadlines, release, ages, normalization, checks."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from swarm_runtime.comm.impairment import ImpairmentConfig, Outages, OutageWindow
+from swarm_runtime.comm.messages import (
+    ActionMsg,
+    AggregateMsg,
+    ObservationMsg,
+    array_to_bytes,
+    decode,
+    encode_fields,
+)
+from swarm_runtime.model.config import flocking_default_architecture
+from swarm_runtime.model.numpy_ggnn import DelayedAgent
+from swarm_runtime.model.weights import ModelWeights, random_weights
+from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
+from swarm_runtime.runtime.config import RunConfig, RunMode
+
+T = 0.01
+ME = 0
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture(scope="module")
+def weights() -> ModelWeights:
+    return random_weights(flocking_default_architecture(), seed=3)
+
+
+def make(
+    weights: ModelWeights, mode: RunMode = RunMode.LOCKSTEP, **changes: object
+) -> tuple[AgentProtocol, Clock]:
+    fields: dict[str, object] = {
+        "run_id": "unit",
+        "task": "flocking",
+        "agents": 4,
+        "model": "unused.safetensors",
+        "mode": mode,
+        "steps": 50,
+        "neighbour_timeout_s": 1.0,
+        "realtime_slowdown": 10.0,  # period 100 ms, wait 50 ms
+        **changes,
+    }
+    clock = Clock()
+    return AgentProtocol(RunConfig(**fields), ME, weights, T, 250, clock=clock), clock  # type: ignore[arg-type]
+
+
+def observation(step: int, neighbours: list[int], features: np.ndarray | None = None) -> bytes:
+    feats = np.linspace(-1, 1, 10) if features is None else features
+    return encode_fields(
+        ObservationMsg,
+        step=step,
+        features=feats.tolist(),
+        neighbours=neighbours,
+        distances=[1.0] * len(neighbours),
+        sent_at=0.0,
+    )
+
+
+def aggregate(sender: int, step: int, packed: np.ndarray, slices: list[slice], degree: int = 3) -> bytes:
+    return encode_fields(
+        AggregateMsg,
+        step=step,
+        sender=sender,
+        degree=degree,
+        taps=[array_to_bytes(packed[sl]) for sl in slices],
+        sent_at=0.0,
+    )
+
+
+def actions(sends: list[Send]) -> list[ActionMsg]:
+    return [decode(s.payload, ActionMsg) for s in sends if s.kind == "act"]
+
+
+def peer_taps(core: AgentProtocol, sender: int) -> np.ndarray:
+    return np.random.default_rng(sender).normal(size=core.controller.packed_size)
+
+
+def test_lockstep_waits_for_every_usable_aggregate_then_acts(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    sends = core.on_observation(observation(0, [1, 2]), clock.now)
+    assert [s.kind for s in sends] == ["agg"]  # its own aggregate for step 0 goes out at once
+    assert core.poll() == [] and core.awaited() == 2
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), clock.now
+    )
+    assert core.poll() == [] and core.awaited() == 1
+    core.on_aggregate(
+        "swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), core.controller.signal_slices), clock.now
+    )
+    sends = core.poll()
+    (act,) = actions(sends)
+    assert act.step == 0 and act.heard == 2 and act.ages == [0, 0]
+    # the aggregate for step 1 follows the action at once (off the next step's critical path)
+    assert [s.kind for s in sends] == ["act", "agg"] and sends[1].step == 1
+
+
+def test_the_deadline_ends_the_wait_and_the_missing_neighbour_is_left_out(weights: ModelWeights) -> None:
+    for mode, wait in ((RunMode.LOCKSTEP, 1.0), (RunMode.REALTIME, 0.05)):
+        core, clock = make(weights, mode)
+        start = clock.now
+        core.on_observation(observation(0, [1, 2]), start)
+        core.on_aggregate(
+            "swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), start
+        )
+        assert core.poll() == []
+        assert core.wake_at() == pytest.approx(start + wait)
+        clock.now = start + wait * 0.99
+        assert core.poll() == []  # not before its deadline
+        clock.now = start + wait
+        (act,) = actions(core.poll())
+        assert act.heard == 1 and act.ages == [0, -1]
+        assert core.counters.counts["aggregates_missed"] == 1
+
+
+def test_the_agent_normalizes_by_the_neighbours_it_heard(weights: ModelWeights) -> None:
+    drop_three = ImpairmentConfig(outages=Outages(windows=[OutageWindow(robot=3, start_step=0, steps=100)]))
+    core, clock = make(weights, impairment=drop_three, max_age_steps=0)
+    reference = DelayedAgent(weights)
+    by_listed = DelayedAgent(weights)  # what normalizing by all 3 listed neighbours would give
+    slices = core.controller.signal_slices
+    gaps = []
+    for t in range(4):
+        features = np.random.default_rng(t).normal(size=10)
+        core.on_observation(observation(t, [1, 2, 3], features), clock.now)
+        for j in (1, 2, 3):  # agent 3's radio is off: its aggregates arrive but the link drops them
+            core.on_aggregate(
+                f"swarm/unit/data/agg/{j}", aggregate(j, t, peer_taps(core, j + 10 * t), slices), clock.now
+            )
+        (act,) = actions(core.poll())
+        assert act.heard == 2 and act.expected == 3 and act.ages == [0, 0, -1]
+        heard = np.stack([peer_taps(core, j + 10 * t) for j in (1, 2)])
+        want = reference.step_packed(features, heard, np.array([3.0, 3.0]))
+        np.testing.assert_array_equal(np.array(act.action), want)
+        # a zero third row with m = 3 is "−1/3 per heard neighbour": normalizing by the listed ones
+        listed = by_listed.step_packed(
+            features, np.vstack([heard, np.zeros_like(heard[:1])]), np.full(3, 3.0)
+        )
+        gaps.append(np.abs(listed - want).max())
+    assert max(gaps) > 1e-3
+    assert core.counters.counts["aggregates_dropped_outage"] == 4
+
+
+def test_an_unreleased_aggregate_is_not_heard(weights: ModelWeights) -> None:
+    # realtime, period 100 ms, wait 50 ms; the emulated link holds each aggregate 60 ms
+    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=60))
+    start = clock.now
+    core.on_observation(observation(0, [1]), start)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), start
+    )
+    clock.now = start + 0.049
+    assert core.poll() == []
+    assert core.wake_at() == pytest.approx(start + 0.05)  # the deadline comes before the release
+    clock.now = start + 0.05
+    (act,) = actions(core.poll())
+    assert act.heard == 0 and act.ages == [-1]  # arrived, but not yet released by the link
+    # at the next step it has been released: it serves as an aggregate of age 1
+    clock.now = start + 0.1
+    core.on_observation(observation(1, [1]), clock.now)
+    clock.now = start + 0.15
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.ages == [1]
+
+
+def test_realtime_acts_as_soon_as_a_release_completes_the_step(weights: ModelWeights) -> None:
+    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=20))
+    start = clock.now
+    core.on_observation(observation(0, [1]), start)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), start
+    )
+    assert core.poll() == [] and core.wake_at() == pytest.approx(start + 0.02)
+    clock.now = start + 0.02
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.ages == [0]
+
+
+def test_lockstep_delay_in_steps_and_the_freshest_within_max_age(weights: ModelWeights) -> None:
+    core, clock = make(weights, impairment=ImpairmentConfig(latency_ms=30), max_age_steps=3)
+    slices = core.controller.signal_slices
+    ages = []
+    for t in range(6):
+        core.on_observation(observation(t, [1]), clock.now)
+        # every aggregate arrives at once on the real network; the emulated link makes it 2 steps late
+        core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, t, peer_taps(core, t), slices), clock.now)
+        (act,) = actions(core.poll())  # nothing to wait for: it acts at once, deterministically
+        ages.append(act.ages[0])
+    assert ages == [-1, -1, 2, 2, 2, 2]
+    short, clock = make(weights, impairment=ImpairmentConfig(latency_ms=30), max_age_steps=1)
+    for t in range(4):
+        short.on_observation(observation(t, [1]), clock.now)
+        short.on_aggregate("swarm/unit/data/agg/1", aggregate(1, t, peer_taps(short, t), slices), clock.now)
+        assert actions(short.poll())[0].ages == [-1]  # 2 steps old is older than max_age 1
+
+
+def test_lockstep_waits_for_an_older_aggregate_the_link_has_released(weights: ModelWeights) -> None:
+    core, clock = make(weights, impairment=ImpairmentConfig(latency_ms=20), max_age_steps=3)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1]), clock.now)
+    assert actions(core.poll())[0].ages == [-1]
+    core.on_observation(observation(1, [1]), clock.now)
+    assert core.poll() == [] and core.awaited() == 1  # (1, step 0) is due at step 1 and not here yet
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 0), slices), clock.now)
+    assert actions(core.poll())[0].ages == [1]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "reason"),
+    [
+        (lambda raw: raw["taps"].__setitem__(0, raw["taps"][0][:-8]), "invalid_wrong_shape"),
+        (lambda raw: raw["taps"].pop(), "invalid_wrong_shape"),
+        (lambda raw: raw.__setitem__("sender", 2), "invalid_sender_mismatch"),
+        (lambda raw: raw.__setitem__("sender", 9), "invalid_sender_mismatch"),
+    ],
+)
+def test_malformed_aggregates_are_counted_and_never_used(weights: ModelWeights, mutate, reason: str) -> None:  # type: ignore[no-untyped-def]
+    core, clock = make(weights)
+    core.on_observation(observation(0, [1]), clock.now)
+    raw = msgpack.unpackb(aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices))
+    mutate(raw)
+    core.on_aggregate("swarm/unit/data/agg/1", msgpack.packb(raw), clock.now)
+    assert core.counters.counts[reason] == 1
+    assert core.held == {}
+    assert core.poll() == [] and core.awaited() == 1
+
+
+def test_non_finite_taps_are_rejected_when_chosen_and_an_older_one_serves(weights: ModelWeights) -> None:
+    core, clock = make(weights, max_age_steps=2)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), slices), clock.now)
+    assert actions(core.poll())[0].ages == [0]
+    core.on_observation(observation(1, [1]), clock.now)
+    bad = peer_taps(core, 1)
+    bad[3] = np.nan
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 1, bad, slices), clock.now)
+    clock.now += 1.0  # lockstep timeout: the NaN one is gone, nothing fresher will come
+    (act,) = actions(core.poll())
+    assert act.ages == [1] and np.all(np.isfinite(act.action))
+    assert core.counters.counts["invalid_not_finite"] == 1
+
+
+def test_stale_and_repeated_observations_are_ignored(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(3, []), clock.now)
+    assert actions(core.poll())[0].step == 3
+    assert core.on_observation(observation(3, []), clock.now) == []
+    assert core.on_observation(observation(1, []), clock.now) == []
+    assert core.counters.counts["observations_stale"] == 2
+    assert core.on_observation(observation(4, [1, 1]), clock.now) == []
+    assert core.counters.counts["invalid_invalid_neighbour"] == 1
+
+
+def test_a_newer_observation_makes_a_waiting_agent_act_on_the_old_one_first(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(0, [1]), clock.now)
+    assert core.poll() == []
+    sends = core.on_observation(observation(1, [1]), clock.now)
+    assert [a.step for a in actions(sends)] == [0]
+    assert core.counters.counts["observations_overrun"] == 1
+    assert core.pending is not None and core.pending.obs.step == 1
+
+
+def test_a_restarted_peer_is_not_awaited_for_steps_before_it_came_back(weights: ModelWeights) -> None:
+    core, clock = make(weights, max_age_steps=3)
+    slices = core.controller.signal_slices
+    for t in range(2):
+        core.on_observation(observation(t, [1]), clock.now)
+        core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, t, peer_taps(core, t), slices), clock.now)
+        core.poll()
+    core.on_peer(1, live=False)
+    core.on_peer(1, live=True)  # it restarted: it has sent nothing for steps ≤ 1
+    core.on_observation(observation(2, [1]), clock.now)
+    assert core.poll() == [] and core.awaited() == 1
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 2, peer_taps(core, 2), slices), clock.now)
+    assert actions(core.poll())[0].ages == [0]
