@@ -282,6 +282,15 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     return agent_main(args.rest)
 
 
+def _drop_reasons(totals: dict[str, int]) -> str:
+    from swarm_runtime.comm.impairment import REASONS
+
+    parts = [
+        f"{r} {totals[f'aggregates_dropped_{r}']}" for r in REASONS if totals.get(f"aggregates_dropped_{r}")
+    ]
+    return f" ({', '.join(parts)})" if parts else ""
+
+
 def _print_run(result: object, json_output: bool) -> None:
     from swarm_runtime.runtime.launcher import LocalRun
 
@@ -315,21 +324,139 @@ def _print_run(result: object, json_output: bool) -> None:
     if msg is not None:
         ratio = msg["aggregate_delivery_ratio"]
         totals = msg["agents_total"]
-        print(f"  aggregates heard/expected {ratio:.1%}" if ratio is not None else "  no aggregates expected")
+        if ratio is None:
+            print("  no aggregates expected")
         print(
-            f"  dropped (emulated) {totals.get('aggregates_dropped_emulated', 0)}, "
+            f"  dropped (emulated) {totals.get('aggregates_dropped_emulated', 0)}{_drop_reasons(totals)}, "
             f"missed {totals.get('aggregates_missed', 0)}, late {totals.get('aggregates_late', 0)}, "
             f"invalid {totals.get('invalid', 0) + msg['sim'].get('invalid', 0)}, "
             f"actions missed {msg['sim'].get('actions_missed', 0)}"
         )
+        if msg.get("fraction_aggregates_used") is not None:
+            ages = ", ".join(f"{k}: {v}" for k, v in msg["aggregate_ages"].items())
+            print(
+                f"  aggregates combined {msg['fraction_aggregates_used']:.1%} "
+                f"(on time {msg['fraction_aggregates_fresh']:.1%}); ages in steps {{{ages}}}"
+            )
         if msg["latency_ms"]:
             lat = msg["latency_ms"]
             print(f"  aggregate latency median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms")
     print(f"  run folder: {result.out} (trajectory plot: {result.out / 'trajectory.png'})")
 
 
+def _outage_window(text: str) -> tuple[int, int, int]:
+    """'ROBOT:START:STEPS' → (robot, start step, steps)."""
+    try:
+        robot, start, steps = (int(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not ROBOT:START:STEPS: {text!r} (e.g. 3:100:50)") from None
+    return robot, start, steps
+
+
+def add_link_arguments(parser: argparse.ArgumentParser) -> None:
+    """Loss and delay-use options beyond latency/jitter/drop (``run``, ``demo``, ``sweep``)."""
+    group = parser.add_argument_group("links (docs/runtime.md, 'Delays and loss')")
+    group.add_argument(
+        "--drop-per-metre",
+        type=float,
+        default=0.0,
+        help="extra drop probability per metre of link (default 0)",
+    )
+    group.add_argument(
+        "--burst",
+        type=float,
+        nargs="+",
+        metavar="P",
+        default=None,
+        help="bursty loss, a Gilbert-Elliott channel per link: ENTER_BAD LEAVE_BAD [LOSS_BAD [LOSS_GOOD]] "
+        "(per-step probabilities; e.g. 0.05 0.3: bursts of ~3 steps, 14 %% of the time)",
+    )
+    group.add_argument(
+        "--reception",
+        type=float,
+        nargs="+",
+        metavar="M",
+        default=None,
+        help="logistic loss over link length: HALF_RANGE_M [WIDTH_M] (half the messages lost at "
+        "HALF_RANGE_M metres; width default 0.5)",
+    )
+    group.add_argument(
+        "--outage",
+        type=_outage_window,
+        action="append",
+        default=[],
+        metavar="ROBOT:START:STEPS",
+        help="robot's radio off for STEPS steps from step START, every link both ways (repeatable)",
+    )
+    group.add_argument(
+        "--outage-rate",
+        type=float,
+        default=0.0,
+        help="random outages: probability per robot and step that a working radio fails (default 0)",
+    )
+    group.add_argument(
+        "--outage-mean-steps", type=float, default=20.0, help="mean length of a random outage (default 20)"
+    )
+    group.add_argument(
+        "--max-age-steps",
+        type=int,
+        default=5,
+        help="oldest aggregate (steps past its own) an agent still combines; 0: a late or lost one is a "
+        "link down (default 5)",
+    )
+
+
+def impairment_from_args(args: argparse.Namespace, latency: float, jitter: float, drop: float, seed: int):  # type: ignore[no-untyped-def]
+    """The :class:`ImpairmentConfig` of the link options; raises CliError with the field and reason."""
+    from pydantic import ValidationError
+
+    from swarm_runtime.comm.impairment import (
+        BurstLoss,
+        ImpairmentConfig,
+        Outages,
+        OutageWindow,
+        ReceptionCurve,
+    )
+
+    try:
+        burst = None
+        if args.burst is not None:
+            if not 2 <= len(args.burst) <= 4:
+                raise CliError("--burst takes ENTER_BAD LEAVE_BAD [LOSS_BAD [LOSS_GOOD]]")
+            names = ["enter_bad", "leave_bad", "loss_bad", "loss_good"]
+            burst = BurstLoss(**dict(zip(names, args.burst, strict=False)))
+        reception = None
+        if args.reception is not None:
+            if not 1 <= len(args.reception) <= 2:
+                raise CliError("--reception takes HALF_RANGE_M [WIDTH_M]")
+            reception = ReceptionCurve(**dict(zip(["half_range_m", "width_m"], args.reception, strict=False)))
+        windows = [OutageWindow(robot=r, start_step=a, steps=n) for r, a, n in args.outage]
+        return ImpairmentConfig(
+            latency_ms=latency,
+            jitter_ms=jitter,
+            drop=drop,
+            drop_per_metre=args.drop_per_metre,
+            burst=burst,
+            reception=reception,
+            outages=Outages(windows=windows, rate=args.outage_rate, mean_steps=args.outage_mean_steps),
+            seed=seed,
+        )
+    except ValidationError as exc:
+        raise CliError(_validation_line(exc)) from None
+
+
+def _validation_line(exc: Exception) -> str:
+    """One line naming the field and the reason of a pydantic error."""
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        return "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or 'value'}: {err['msg']}" for err in exc.errors()
+        )
+    return str(exc).splitlines()[-1]
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    from swarm_runtime.comm.impairment import ImpairmentConfig
     from swarm_runtime.model.weights import ModelFileError, load_weights
     from swarm_runtime.runtime.config import RunConfig
     from swarm_runtime.runtime.launcher import run_local
@@ -344,6 +471,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     out = Path(args.out)
     run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
+    impairment = impairment_from_args(args, args.latency, args.jitter, args.drop, args.seed)
     try:
         config = RunConfig(
             run_id=run_id,
@@ -355,16 +483,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             seed=args.seed,
             record_expert=args.record_expert,
             realtime_slowdown=args.slowdown,
-            impairment=ImpairmentConfig(
-                latency_ms=args.latency,
-                jitter_ms=args.jitter,
-                drop=args.drop,
-                drop_per_metre=args.drop_per_metre,
-                seed=args.seed,
-            ),
+            max_age_steps=args.max_age_steps,
+            impairment=impairment,
         )
     except ValueError as exc:
-        raise CliError(str(exc).splitlines()[-1]) from exc
+        raise CliError(_validation_line(exc)) from exc
     result = run_local(config, out, progress=not args.json and not args.quiet)
     _print_run(result, args.json)
     return result.exit_code
@@ -383,11 +506,13 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         help="realtime: wall-clock period = SLOWDOWN × T (default 1; the dynamics keep T)",
     )
     parser.add_argument(
-        "--latency", type=parse_duration_ms, default=0.0, help="extra link latency, e.g. 10ms"
+        "--latency",
+        type=parse_duration_ms,
+        default=0.0,
+        help="extra link latency, e.g. 10ms (lockstep: whole steps, docs/runtime.md)",
     )
     parser.add_argument("--jitter", type=parse_duration_ms, default=0.0, help="latency jitter (±), e.g. 2ms")
     parser.add_argument("--drop", type=float, default=0.0, help="aggregate drop probability, e.g. 0.05")
-    parser.add_argument("--drop-per-metre", type=float, default=0.0, help="extra drop probability per metre")
     parser.add_argument("--steps", type=int, default=None, help="steps to run (default: the task's horizon)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
     parser.add_argument(
@@ -399,6 +524,93 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     )
     parser.add_argument("--json", action="store_true", help="print metrics and message statistics as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_link_arguments(parser)
+
+
+# ---------------------------------------------------------------- sweep
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from swarm_runtime.evaluation.delay_sweep import (
+        SweepError,
+        SweepModel,
+        SweepSpec,
+        file_sha256,
+        run_delay_sweep,
+    )
+    from swarm_runtime.model.weights import ModelFileError, load_weights
+    from swarm_runtime.tasks import get_task
+
+    if not args.model:
+        raise CliError("give at least one --model [NAME=]FILE")
+    models = []
+    for option in args.model:
+        name, path = _parse_model_option(option)
+        try:
+            load_weights(path)
+        except ModelFileError as exc:
+            raise CliError(str(exc)) from exc
+        models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
+    names = [m.name for m in models]
+    if len(set(names)) != len(names):
+        raise CliError(f"controller names must be unique, got {names}; use --model NAME=FILE")
+    for n in args.agents:
+        if n < 2:
+            raise CliError(f"--agents must be at least 2, got {n}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    task = get_task(args.task)
+    links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
+    try:
+        spec = SweepSpec(
+            task=args.task,
+            models=models,
+            agents=args.agents,
+            ranges=args.range or [task.communication_range],
+            latency_ms=args.latency,
+            jitter_ms=args.jitter,
+            drop=args.drop,
+            links=links,
+            max_age_steps=args.max_age_steps,
+            trajectories=args.trajectories,
+            steps=args.steps,
+            seed=args.seed,
+            engine=args.engine,
+        )
+    except (ValidationError, ValueError) as exc:
+        raise CliError(_validation_line(exc)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a folder")
+    started = time.perf_counter()
+    try:
+        outcome = run_delay_sweep(spec, out, workers=args.workers, progress=not args.quiet and not args.json)
+    except SweepError as exc:
+        print(f"swarm sweep: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    seconds = time.perf_counter() - started
+    if args.json:
+        print(json.dumps({"seconds": seconds, "computed_cells": outcome.computed, **outcome.summary}))
+        return EXIT_OK
+    summary = outcome.summary
+    metric = next(iter(summary["headline_metrics"]))
+    print(
+        f"{len(spec.models)} controllers × {len(summary['cells']) // len(spec.models)} conditions × "
+        f"{spec.trajectories} trajectories ({spec.engine}): {outcome.computed} cells computed, "
+        f"{len(summary['cells']) - outcome.computed} reused, {seconds:.1f} s"
+    )
+    for cell in summary["cells"]:
+        fail = cell["failure"]
+        print(
+            f"  {cell['controller']:>14} | N={cell['agents']:<3} R={cell['range']:g} m | "
+            f"{cell['latency_ms']:>5g} ms ± {cell['jitter_ms']:g} | drop {cell['drop']:<4g} | "
+            f"{metric} {cell[metric]['median']:.3g} | failures {fail['rate']:.0%} "
+            f"[{fail['ci95'][0]:.0%}, {fail['ci95'][1]:.0%}] | "
+            f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
+        )
+    print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
+    print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
+    return EXIT_OK
 
 
 # ---------------------------------------------------------------- demo
@@ -565,6 +777,54 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="also print the summary JSON to stdout")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(handler=_cmd_eval)
+
+    sweep = sub.add_parser(
+        "sweep",
+        help="delay × drop × team size grid for several controllers (heatmaps)",
+        description=(
+            "Run every --model over agents × range × latency × jitter × drop on the same initial states "
+            "and link seeds (paired), with the centralized delayed model (--engine batched) or real agent "
+            "processes in lockstep (--engine runtime); resumable (finished cells are kept in OUT/cells); "
+            "writes results.csv, summary.json and heatmaps of the failure rate and the median error."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sweep.add_argument("task", choices=_task_names(), help="task")
+    sweep.add_argument(
+        "--model", action="append", default=[], metavar="[NAME=]FILE", help="controller (repeatable)"
+    )
+    sweep.add_argument("--agents", type=int, nargs="+", default=[10], metavar="N", help="team sizes")
+    sweep.add_argument(
+        "--range", type=float, nargs="+", default=None, metavar="R", help="ranges [m] (default: the task's)"
+    )
+    sweep.add_argument(
+        "--latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0, 10.0, 30.0, 50.0],
+        metavar="D",
+        help="latencies, e.g. 0ms 30ms",
+    )
+    sweep.add_argument(
+        "--jitter", type=parse_duration_ms, nargs="+", default=[0.0], metavar="D", help="jitters (±)"
+    )
+    sweep.add_argument(
+        "--drop", type=float, nargs="+", default=[0.0, 0.1, 0.3], metavar="P", help="drop probabilities"
+    )
+    sweep.add_argument("--trajectories", type=int, default=10, help="trajectories per cell")
+    sweep.add_argument(
+        "--steps", type=int, default=None, help="steps per trajectory (default: the task's horizon)"
+    )
+    sweep.add_argument(
+        "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
+    )
+    sweep.add_argument("--workers", type=int, default=1, help="runtime engine: runs at a time")
+    sweep.add_argument("--seed", type=int, default=0, help="seed of the initial states and link decisions")
+    sweep.add_argument("--out", required=True, type=Path, help="output folder (reused cells are kept there)")
+    sweep.add_argument("--json", action="store_true", help="print the summary as JSON")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_link_arguments(sweep)
+    sweep.set_defaults(handler=_cmd_sweep)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

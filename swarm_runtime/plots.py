@@ -132,3 +132,123 @@ def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", ind
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=7, loc="best")
     _finish(fig, path, title)
+
+
+def plot_sweep_heatmaps(
+    cells: Sequence[dict[str, Any]],
+    comparisons: Sequence[dict[str, Any]],
+    controllers: Sequence[str],
+    agents: Sequence[int],
+    latencies: Sequence[float],
+    drops: Sequence[float],
+    metric: str,
+    label: str,
+    difference: dict[str, str] | None,
+    path: Path,
+    title: str = "",
+) -> None:
+    """One heatmap per team size (rows) and controller (columns) over latency × drop, one colour
+    scale for all of them; a last column with the paired difference B − A (diverging scale,
+    * where the paired test gives p < 0.05). ``metric`` is "failure" or a headline metric."""
+    import numpy as np
+    from matplotlib.colors import LogNorm, Normalize, TwoSlopeNorm
+
+    def value(cell: dict[str, Any]) -> float:
+        return float(cell["failure"]["rate"] if metric == "failure" else cell[metric]["median"])
+
+    grids: dict[tuple[int, str], Any] = {}
+    for n in agents:
+        for name in controllers:
+            grid = np.full((len(drops), len(latencies)), np.nan)
+            for c in cells:
+                if c["agents"] == n and c["controller"] == name:
+                    grid[drops.index(c["drop"]), latencies.index(c["latency_ms"])] = value(c)
+            grids[(n, name)] = grid
+    values = np.concatenate([g[np.isfinite(g)] for g in grids.values()]) if grids else np.zeros(0)
+    if metric == "failure":
+        norm: Any = Normalize(0.0, 1.0)
+    elif values.size and values.min() > 0 and values.max() / values.min() > 20:
+        norm = LogNorm(values.min(), values.max())
+    else:
+        norm = Normalize(values.min() if values.size else 0.0, values.max() if values.size else 1.0)
+    columns = len(controllers) + (difference is not None)
+    fig, axes = plt.subplots(
+        len(agents),
+        columns,
+        figsize=(3.4 * columns + 1.2, 2.9 * len(agents) + 0.6),
+        squeeze=False,
+        layout="constrained",
+    )
+    key = "failure" if metric == "failure" else metric
+    last_image = None
+    for row, n in enumerate(agents):
+        for col, name in enumerate(controllers):
+            ax = axes[row][col]
+            grid = grids[(n, name)]
+            last_image = ax.imshow(grid, origin="lower", cmap="viridis", norm=norm, aspect="auto")
+            _annotate(ax, grid, "{:.0%}" if metric == "failure" else "{:.3g}")
+            _heatmap_axes(ax, latencies, drops, f"{name}, N = {n}")
+        if difference is not None:
+            ax = axes[row][-1]
+            diff = np.full((len(drops), len(latencies)), np.nan)
+            marks = np.zeros_like(diff, dtype=bool)
+            rates = {
+                (c["controller"], c["drop"], c["latency_ms"]): value(c) for c in cells if c["agents"] == n
+            }
+            for comp in comparisons:
+                if comp["agents"] != n:
+                    continue
+                i, j = drops.index(comp["drop"]), latencies.index(comp["latency_ms"])
+                if metric == "failure":
+                    diff[i, j] = (
+                        rates[(comp["b"], comp["drop"], comp["latency_ms"])]
+                        - rates[(comp["a"], comp["drop"], comp["latency_ms"])]
+                    )
+                else:
+                    diff[i, j] = comp[key]["median_difference"]
+                p = comp[key]["p"]
+                marks[i, j] = p is not None and p < 0.05
+            limit = float(np.nanmax(np.abs(diff))) if np.isfinite(diff).any() else 1.0
+            limit = limit or 1.0
+            image = ax.imshow(
+                diff, origin="lower", cmap="RdBu_r", norm=TwoSlopeNorm(0.0, -limit, limit), aspect="auto"
+            )
+            _annotate(ax, diff, "{:+.0%}" if metric == "failure" else "{:+.2g}", marks)
+            _heatmap_axes(ax, latencies, drops, f"{difference['b']} − {difference['a']}, N = {n}")
+            fig.colorbar(image, ax=ax, label="difference")
+    if last_image is not None:
+        fig.colorbar(last_image, ax=axes[:, len(controllers) - 1].tolist(), label=label)
+    if title:
+        fig.suptitle(title + ("\n(difference: * paired test p < 0.05)" if difference is not None else ""))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _annotate(ax: Any, grid: Any, fmt: str, marks: Any = None) -> None:
+    import numpy as np
+
+    for (i, j), v in np.ndenumerate(grid):
+        if np.isfinite(v):
+            star = "*" if marks is not None and marks[i, j] else ""
+            ax.text(
+                j,
+                i,
+                fmt.format(v) + star,
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="white",
+                path_effects=None,
+                bbox={"facecolor": "black", "alpha": 0.25, "pad": 1, "lw": 0},
+            )
+
+
+def _heatmap_axes(ax: Any, latencies: Sequence[float], drops: Sequence[float], title: str) -> None:
+    ax.set_xticks(range(len(latencies)))
+    ax.set_xticklabels([f"{v:g}" for v in latencies])
+    ax.set_yticks(range(len(drops)))
+    ax.set_yticklabels([f"{v:g}" for v in drops])
+    ax.set_xlabel("latency [ms]")
+    ax.set_ylabel("drop probability")
+    ax.set_title(title, fontsize=9)

@@ -136,13 +136,15 @@ class GGNNPolicy(nn.Module):
         """
         k = self.config.taps
         scale = own[None, :, :, None]
+        # Most steps combine aggregates of one or two ages: skip the all-zero slices.
+        ages = [a for a in range(len(state.history)) if bool(coefficients[a].any())]
 
         def taps(signal: int, value: Tensor) -> Tensor:
             if k == 0:
                 return value.unsqueeze(0)
             shifted = scale * state.history[0][signal]
-            for age, older in enumerate(state.history):
-                shifted = shifted + coefficients[age].unsqueeze(0) @ older[signal]
+            for age in ages:
+                shifted = shifted + coefficients[age].unsqueeze(0) @ state.history[age][signal]
             return torch.cat([value.unsqueeze(0), shifted], dim=0)
 
         u = self.encode(features)

@@ -189,8 +189,22 @@ class LocalRun:
     messages: dict[str, Any] | None
 
 
-def run_local(config: RunConfig, out: Path, progress: bool = True, startup_timeout: float = 30.0) -> LocalRun:
-    """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end."""
+class Cancelled(Exception):
+    """:func:`run_local` was asked to stop through its ``cancel`` event."""
+
+
+def run_local(
+    config: RunConfig,
+    out: Path,
+    progress: bool = True,
+    startup_timeout: float = 30.0,
+    cancel: threading.Event | None = None,
+) -> LocalRun:
+    """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
+
+    ``cancel`` (for runs on worker threads, which Ctrl-C does not reach) ends the run as
+    Ctrl-C would: the sim is told to stop, every child is ended, :class:`Cancelled` is raised.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
@@ -220,7 +234,12 @@ def run_local(config: RunConfig, out: Path, progress: bool = True, startup_timeo
                     log_path=logs / f"agent_{i}.log",
                     env=env,
                 )
-            code = sim.process.wait()
+            while True:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    code = sim.process.wait(timeout=0.2)
+                    break
+                if cancel is not None and cancel.is_set():
+                    raise Cancelled(f"run {config.run_id} cancelled")
             agents = [c for c in group.children if c.name.startswith("agent")]
             group.wait_all(agents, config.stop_grace_s)
         except KeyboardInterrupt:

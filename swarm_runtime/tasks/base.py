@@ -101,6 +101,10 @@ class Task(ABC, Generic[StateT, ConfigT]):
 
     name: ClassVar[str]
     state_type: ClassVar[type[WorldState]]
+    RANGE_FIELD: ClassVar[str] = "communication_range"
+    """Every task's config names its communication range R so (sweeps override it by name)."""
+    headline_metrics: ClassVar[dict[str, str]] = {}
+    """Per-trajectory metrics that summarize the task, first the one sweeps map → axis label."""
 
     def __init__(self, config: ConfigT) -> None:
         self.config = config

@@ -135,6 +135,10 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
 
     name: ClassVar[str] = "flocking"
     state_type: ClassVar[type[WorldState]] = FlockingState
+    headline_metrics: ClassVar[dict[str, str]] = {
+        "flocking_error": "flocking error J(v) [m²/s²]",
+        "leader_error": "leader error e_f / e_s",
+    }
 
     def default_architecture(self) -> ModelConfig:
         """Encoder 2×128, one GGNN layer F=50, K=2, readout 2×128, random-walk normalized Laplacian."""

@@ -1,0 +1,480 @@
+"""``swarm sweep``: how communication delay and loss change a swarm, for several controllers at once.
+
+A *cell* is one controller in one condition (team size N, range R, latency, jitter, drop;
+the other loss kinds and ``max_age_steps`` are fixed for the sweep). Every cell of a team
+size sees the same initial states, and trajectory b uses link seed ``link_seed(seed, b)``
+in every cell, so two controllers (and two latencies) are compared on the same starts and
+the same per-message random numbers: a paired design.
+
+Two engines compute a cell:
+
+- ``batched``: the centralized delayed model (:mod:`swarm_runtime.evaluation.delayed`),
+  one torch rollout of all trajectories of the cell; fast, for large grids;
+- ``runtime``: one lockstep ``swarm run`` of real agent processes per trajectory, W at a
+  time. With the same seeds both engines give the same trajectories (test).
+
+A finished cell is written to ``cells/<key>.json`` (the key hashes everything that
+determines its result) and never recomputed, so an interrupted or extended sweep picks up
+where it stopped; the runtime engine also keeps each finished trajectory.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import itertools
+import json
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_EXCEPTION, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.comm.links import NO_AGGREGATE
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.evaluation.stats import paired_errors, paired_failures, rate_summary
+from swarm_runtime.model.weights import ModelWeights, load_weights
+from swarm_runtime.tasks import task_with_overrides
+from swarm_runtime.tasks.base import Task
+
+Engine = Literal["batched", "runtime"]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class SweepModel(FrozenModel):
+    """One controller of the sweep."""
+
+    name: str = Field(description="Label in tables and figures.")
+    path: str = Field(description="Model file (.safetensors).")
+    sha256: str = Field(description="Content hash: a changed file is a different controller.")
+
+
+class SweepSpec(FrozenModel):
+    """Everything that determines a sweep's results (saved as ``sweep.json``)."""
+
+    task: str = Field(description="Task name.")
+    task_config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the task's config.")
+    models: list[SweepModel] = Field(min_length=1, description="Controllers.")
+    agents: list[Annotated[int, Field(ge=2)]] = Field(min_length=1, description="Team sizes.")
+    ranges: list[Annotated[float, Field(gt=0)]] = Field(
+        min_length=1, description="Communication ranges R [m]."
+    )
+    latency_ms: list[NonNegative] = Field(min_length=1, description="Extra one-way latencies [ms].")
+    jitter_ms: list[NonNegative] = Field(default=[0.0], min_length=1, description="Latency jitters (±) [ms].")
+    drop: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+        min_length=1, description="Independent drop probabilities."
+    )
+    links: ImpairmentConfig = Field(
+        default_factory=ImpairmentConfig,
+        description="The other loss kinds (burst, reception, outages, drop per metre) for every cell; "
+        "its latency, jitter, drop and seed are replaced per cell and trajectory.",
+    )
+    max_age_steps: int = Field(default=5, ge=0, description="Oldest aggregate an agent combines [steps].")
+    trajectories: int = Field(ge=1, description="Trajectories per cell.")
+    steps: int | None = Field(default=None, ge=1, description="Steps per trajectory (default: horizon).")
+    seed: int = Field(default=0, description="Seed of the initial states and link decisions.")
+    engine: Engine = Field(default="batched", description="batched (torch) or runtime (agent processes).")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One controller in one condition."""
+
+    model: SweepModel
+    agents: int
+    range: float
+    latency_ms: float
+    jitter_ms: float
+    drop: float
+
+    def condition(self) -> dict[str, float | int]:
+        return {
+            "agents": self.agents,
+            "range": self.range,
+            "latency_ms": self.latency_ms,
+            "jitter_ms": self.jitter_ms,
+            "drop": self.drop,
+        }
+
+    def key(self, spec: SweepSpec) -> str:
+        """Hash of everything that determines this cell's result."""
+        links = spec.links.model_dump(exclude={"latency_ms", "jitter_ms", "drop", "seed"})
+        identity = {
+            "engine": spec.engine,
+            "task": spec.task,
+            "task_config": spec.task_config,
+            "model": self.model.sha256,
+            **self.condition(),
+            "links": links,
+            "max_age_steps": spec.max_age_steps,
+            "trajectories": spec.trajectories,
+            "steps": spec.steps,
+            "seed": spec.seed,
+        }
+        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+
+    def impairment(self, spec: SweepSpec, trajectory: int) -> ImpairmentConfig:
+        return spec.links.replace(
+            latency_ms=self.latency_ms,
+            jitter_ms=self.jitter_ms,
+            drop=self.drop,
+            seed=link_seed(spec.seed, trajectory),
+        )
+
+
+def link_seed(seed: int, trajectory: int) -> int:
+    """Impairment seed of trajectory ``trajectory``: the same in every cell of a sweep."""
+    return seed * 1_000_003 + trajectory
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def cells_of(spec: SweepSpec) -> list[Cell]:
+    """The grid, controllers innermost (so paired cells finish together)."""
+    return [
+        Cell(model, n, r, lat, jit, drop)
+        for n, r, jit, lat, drop, model in itertools.product(
+            spec.agents, spec.ranges, spec.jitter_ms, spec.latency_ms, spec.drop, spec.models
+        )
+    ]
+
+
+def task_for(spec: SweepSpec, radius: float) -> Task[Any, Any]:
+    """The task with the sweep's overrides and range ``radius``."""
+    return task_with_overrides(spec.task, {**spec.task_config, Task.RANGE_FIELD: radius})
+
+
+def initial_states(task: Task[Any, Any], spec: SweepSpec, agents: int) -> Any:
+    """The trajectories' initial states for team size ``agents``: shared by every cell with it."""
+    return task.sample_initial_states(agents, spec.trajectories, np.random.default_rng([spec.seed, agents]))
+
+
+def link_statistics(ages: np.ndarray, adjacency: np.ndarray) -> list[dict[str, float | None]]:
+    """Per trajectory: fraction of links that combined an aggregate, of fresh ones, the mean age."""
+    out = []
+    for b in range(ages.shape[0]):
+        used = ages[b][adjacency[b] > 0]
+        combined = used[used != NO_AGGREGATE]
+        out.append(
+            {
+                "fraction_aggregates_used": float(combined.size / used.size) if used.size else None,
+                "fraction_aggregates_fresh": float((used == 0).sum() / used.size) if used.size else None,
+                "mean_aggregate_age": float(combined.mean()) if combined.size else None,
+            }
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- engines
+def _batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[dict[str, Any]]:
+    from swarm_runtime.evaluation.delayed import delayed_links_rollout
+
+    task = task_for(spec, cell.range)
+    initial = initial_states(task, spec, cell.agents)
+    seeds = [link_seed(spec.seed, b) for b in range(spec.trajectories)]
+    rollout, record = delayed_links_rollout(
+        task, weights, initial, cell.impairment(spec, 0), seeds, spec.max_age_steps, steps=spec.steps
+    )
+    links = link_statistics(record.age_array(), rollout.adjacency)
+    return [{**m, **lk} for m, lk in zip(task.metrics(rollout), links, strict=True)]
+
+
+_RUNTIME_KEYS = {"task", "agents", "mode", "agents_lost", "agents_rejoined", "timing"}
+
+
+def _runtime_trajectory(
+    spec: SweepSpec, cell: Cell, trajectory: int, folder: Path, cancel: threading.Event
+) -> dict[str, Any]:
+    from swarm_runtime.runtime.config import RunConfig, RunMode
+    from swarm_runtime.runtime.launcher import run_local
+
+    done = folder / "result.json"
+    if done.is_file():
+        loaded: dict[str, Any] = json.loads(done.read_text())
+        return loaded
+    folder.mkdir(parents=True, exist_ok=True)
+    task = task_for(spec, cell.range)
+    start = initial_states(task, spec, cell.agents).select(slice(trajectory, trajectory + 1))
+    np.savez(folder / "initial.npz", **start.arrays())
+    config = RunConfig(
+        run_id=f"sweep-{cell.key(spec)[:10]}-{trajectory}-{os.getpid()}",
+        task=spec.task,
+        task_config={**spec.task_config, Task.RANGE_FIELD: cell.range},
+        agents=cell.agents,
+        model=str(Path(cell.model.path).resolve()),
+        mode=RunMode.LOCKSTEP,
+        steps=spec.steps or task.horizon_steps,
+        initial_state=str(folder / "initial.npz"),
+        impairment=cell.impairment(spec, trajectory),
+        max_age_steps=spec.max_age_steps,
+    )
+    result = run_local(config, folder, progress=False, cancel=cancel)
+    if result.exit_code != 0 or result.metrics is None:
+        raise SweepError(
+            f"{cell.model.name} at {cell.condition()}, trajectory {trajectory}: run exited "
+            f"{result.exit_code} (logs in {folder / 'logs'})"
+        )
+    with np.load(folder / "trajectory.npz") as data:
+        links = link_statistics(data["aggregate_age"], data["adjacency"])[0]
+    row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links}
+    _write_atomically(done, json.dumps(row))
+    return row
+
+
+class SweepError(RuntimeError):
+    """A cell could not be computed (a runtime run failed)."""
+
+
+# ---------------------------------------------------------------------- the sweep
+@dataclass
+class SweepOutcome:
+    """Every trajectory's row, the summaries and the written files."""
+
+    records: list[dict[str, Any]]
+    summary: dict[str, Any]
+    paths: dict[str, Path]
+    computed: int
+    """Cells computed in this call (the others came from ``cells/``)."""
+
+
+def run_delay_sweep(
+    spec: SweepSpec,
+    out: Path,
+    workers: int = 1,
+    progress: bool = True,
+    on_cell: Callable[[Cell, int, int], None] | None = None,
+) -> SweepOutcome:
+    """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    _write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
+    cells = cells_of(spec)
+    results: dict[str, list[dict[str, Any]]] = {}
+    todo = []
+    for cell in cells:
+        path = out / "cells" / f"{cell.key(spec)}.json"
+        if path.is_file():
+            results[cell.key(spec)] = json.loads(path.read_text())["rows"]
+        else:
+            todo.append(cell)
+    weights = {m.name: load_weights(m.path) for m in spec.models}
+    units = len(todo) * (spec.trajectories if spec.engine == "runtime" else 1)
+    bar = tqdm(
+        total=units,
+        desc=f"sweep ({spec.engine})",
+        unit="run" if spec.engine == "runtime" else "cell",
+        disable=not progress,
+    )
+
+    def finish(cell: Cell, rows: list[dict[str, Any]]) -> None:
+        key = cell.key(spec)
+        results[key] = rows
+        document = {"cell": {"model": cell.model.name, **cell.condition()}, "rows": rows}
+        _write_atomically(out / "cells" / f"{key}.json", json.dumps(document))
+        if on_cell is not None:
+            on_cell(cell, len(results), len(cells))
+
+    try:
+        if spec.engine == "batched":
+            for cell in todo:
+                bar.set_postfix_str(
+                    f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}"
+                )
+                finish(cell, _batched_cell(spec, cell, weights[cell.model.name]))
+                bar.update(1)
+        else:
+            _runtime_cells(spec, todo, out, max(1, workers), finish, bar)
+    finally:
+        bar.close()
+    records = []
+    for cell in cells:
+        for b, row in enumerate(results[cell.key(spec)]):
+            records.append(
+                {
+                    "controller": cell.model.name,
+                    **cell.condition(),
+                    "trajectory": b,
+                    "engine": spec.engine,
+                    **row,
+                }
+            )
+    summary = summarize_sweep(spec, records)
+    paths = write_sweep_outputs(spec, records, summary, out)
+    return SweepOutcome(records=records, summary=summary, paths=paths, computed=len(todo))
+
+
+def _runtime_cells(
+    spec: SweepSpec,
+    todo: Sequence[Cell],
+    out: Path,
+    workers: int,
+    finish: Callable[[Cell, list[dict[str, Any]]], None],
+    bar: Any,
+) -> None:
+    """W lockstep runs at a time; a cell is written once all its trajectories are in."""
+    cancel = threading.Event()
+    rows: dict[str, list[dict[str, Any] | None]] = {c.key(spec): [None] * spec.trajectories for c in todo}
+    lock = threading.Lock()
+
+    def job(cell: Cell, b: int) -> None:
+        folder = out / "runs" / cell.key(spec) / str(b)
+        row = _runtime_trajectory(spec, cell, b, folder, cancel)
+        with lock:
+            slots = rows[cell.key(spec)]
+            slots[b] = row
+            bar.update(1)
+            if all(r is not None for r in slots):
+                finish(cell, [r for r in slots if r is not None])
+
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sweep-run") as pool:
+        futures: list[Future[None]] = [pool.submit(job, c, b) for c in todo for b in range(spec.trajectories)]
+        try:
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+            for future in done:
+                future.result()  # re-raise the first failure
+        except BaseException:
+            cancel.set()  # Ctrl-C reaches this thread only: end the runs on the others
+            for future in futures:
+                future.cancel()
+            raise
+
+
+# ---------------------------------------------------------------------- summaries
+def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
+    return (row["agents"], row["range"], row["latency_ms"], row["jitter_ms"], row["drop"])
+
+
+def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
+    """(A, B) for the difference maps B − A: a δISS-certified model minus one that is not, if the
+    first two controllers are such a pair; else the second minus the first."""
+    if len(spec.models) < 2:
+        return None
+    a, b = spec.models[0].name, spec.models[1].name
+    if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
+        return b, a
+    return a, b
+
+
+def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per cell: quartiles of the task's headline metrics, failure rate with CI, link statistics;
+    per condition: paired tests of the comparison pair; the controllers' certificates."""
+    from swarm_runtime.stability.certificate import certify
+    from swarm_runtime.tasks import get_task
+
+    task = get_task(spec.task)
+    metrics = list(task.headline_metrics)
+    certificates = {m.name: certify(load_weights(m.path)).summary() for m in spec.models}
+    cells = []
+    by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]] = {}
+    for key, group in itertools.groupby(
+        sorted(records, key=lambda r: (_condition_key(r), r["controller"])),
+        key=lambda r: (_condition_key(r), r["controller"]),
+    ):
+        rows = sorted(group, key=lambda r: r["trajectory"])
+        by_condition.setdefault(key[0], {})[key[1]] = rows
+        entry: dict[str, Any] = {
+            "controller": key[1],
+            **{k: rows[0][k] for k in ("agents", "range", "latency_ms", "jitter_ms", "drop")},
+        }
+        for m in metrics:
+            values = np.array([r[m] for r in rows], dtype=float)
+            q1, med, q3 = np.percentile(values, [25, 50, 75])
+            entry[m] = {"median": float(med), "q1": float(q1), "q3": float(q3)}
+        entry["failure"] = rate_summary([bool(r["failure"]) for r in rows])
+        for name in ("fraction_aggregates_used", "fraction_aggregates_fresh", "mean_aggregate_age"):
+            present = [r[name] for r in rows if r.get(name) is not None]
+            entry[name] = float(np.mean(present)) if present else None
+        cells.append(entry)
+    pair = comparison_pair(spec, certificates)
+    comparisons = []
+    if pair is not None:
+        a, b = pair
+        for condition, per_controller in sorted(by_condition.items()):
+            if a not in per_controller or b not in per_controller:
+                continue
+            ra, rb = per_controller[a], per_controller[b]
+            comparisons.append(
+                {
+                    **dict(
+                        zip(("agents", "range", "latency_ms", "jitter_ms", "drop"), condition, strict=True)
+                    ),
+                    "a": a,
+                    "b": b,
+                    metrics[0]: paired_errors([r[metrics[0]] for r in ra], [r[metrics[0]] for r in rb]),
+                    "failure": paired_failures(
+                        [bool(r["failure"]) for r in ra], [bool(r["failure"]) for r in rb]
+                    ),
+                }
+            )
+    return {
+        "spec": json.loads(spec.model_dump_json()),
+        "certificates": certificates,
+        "headline_metrics": task.headline_metrics,
+        "difference": None if pair is None else {"a": pair[0], "b": pair[1]},
+        "cells": cells,
+        "comparisons": comparisons,
+    }
+
+
+def write_sweep_outputs(
+    spec: SweepSpec, records: list[dict[str, Any]], summary: dict[str, Any], out: Path
+) -> dict[str, Path]:
+    """``results.csv`` (one row per controller × condition × trajectory), ``summary.json``, heatmaps."""
+    from swarm_runtime.plots import plot_sweep_heatmaps
+
+    paths: dict[str, Path] = {}
+    csv_path = out / "results.csv"
+    fields = list(dict.fromkeys(k for r in records for k in r))
+    tmp = csv_path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(records)
+    tmp.replace(csv_path)
+    paths["csv"] = csv_path
+    json_path = out / "summary.json"
+    _write_atomically(json_path, json.dumps(summary, indent=2))
+    paths["json"] = json_path
+    metric = next(iter(summary["headline_metrics"]))
+    label = summary["headline_metrics"][metric]
+    for r, jitter in itertools.product(spec.ranges, spec.jitter_ms):
+        suffix = "" if len(spec.ranges) == 1 and len(spec.jitter_ms) == 1 else f"_R{r:g}_J{jitter:g}"
+        cells = [c for c in summary["cells"] if c["range"] == r and c["jitter_ms"] == jitter]
+        comparisons = [c for c in summary["comparisons"] if c["range"] == r and c["jitter_ms"] == jitter]
+        title = (
+            f"{spec.task}: R = {r:g} m, jitter ± {jitter:g} ms, "
+            f"{spec.trajectories} trajectories per cell ({spec.engine} engine)"
+        )
+        for kind in ("failure", metric):
+            path = out / f"heatmap_{'failure_rate' if kind == 'failure' else metric}{suffix}.png"
+            plot_sweep_heatmaps(
+                cells,
+                comparisons,
+                controllers=[m.name for m in spec.models],
+                agents=spec.agents,
+                latencies=spec.latency_ms,
+                drops=spec.drop,
+                metric=kind,
+                label="failure rate" if kind == "failure" else f"median {label}",
+                difference=summary["difference"],
+                path=path,
+                title=title,
+            )
+            paths[path.stem] = path
+    return paths
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

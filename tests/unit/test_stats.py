@@ -1,0 +1,63 @@
+"""Interval estimates and paired tests against hand-computed cases."""
+
+from __future__ import annotations
+
+import pytest
+
+from swarm_runtime.evaluation.stats import (
+    paired_errors,
+    paired_failures,
+    rate_summary,
+    significance,
+    wilson_interval,
+)
+
+
+@pytest.mark.parametrize(
+    ("failures", "trials", "low", "high"),
+    [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634), (10, 10, 0.7225, 1.0), (3, 40, 0.0258, 0.1989)],
+)
+def test_wilson_interval_matches_the_textbook_values(
+    failures: int, trials: int, low: float, high: float
+) -> None:
+    got = wilson_interval(failures, trials)
+    assert got == pytest.approx((low, high), abs=5e-4)
+
+
+def test_rate_summary_counts_and_rates() -> None:
+    summary = rate_summary([True, False, False, True])
+    assert summary["failures"] == 2 and summary["trials"] == 4 and summary["rate"] == 0.5
+    assert summary["ci95"][0] < 0.5 < summary["ci95"][1]
+
+
+def test_paired_errors_all_one_way_is_the_exact_sign_rank_bound() -> None:
+    a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    b = [x + d for x, d in zip(a, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6], strict=True)]
+    result = paired_errors(a, b)
+    assert result["b_higher"] == 6 and result["b_lower"] == 0
+    assert result["median_difference"] == pytest.approx(0.35)
+    assert result["p"] == pytest.approx(2 / 2**6)  # exact two-sided: only the extreme ranking
+
+
+def test_paired_errors_of_identical_samples_cannot_be_tested() -> None:
+    result = paired_errors([1.0, 2.0], [1.0, 2.0])
+    assert result["p"] is None and result["median_difference"] == 0.0
+    assert "no test" in significance(result["p"])
+    with pytest.raises(ValueError, match="equal lengths"):
+        paired_errors([1.0], [1.0, 2.0])
+
+
+def test_exact_mcnemar_uses_only_discordant_pairs() -> None:
+    a = [False] * 6 + [True] * 4
+    b = [True] * 6 + [True] * 4  # B fails 6 more times; the 4 shared failures do not count
+    result = paired_failures(a, b)
+    assert result["only_a_failed"] == 0 and result["only_b_failed"] == 6
+    assert result["p"] == pytest.approx(2 * 0.5**6)
+    assert paired_failures([True, False], [True, False])["p"] is None
+    balanced = paired_failures([True, False, True, False], [False, True, False, True])
+    assert balanced["p"] == pytest.approx(1.0)
+
+
+def test_significance_words() -> None:
+    assert significance(0.003) == "differs (p = 0.003)"
+    assert significance(0.4) == "no significant difference (p = 0.4)"

@@ -1,0 +1,122 @@
+"""``swarm sweep`` with the batched engine: grid, pairing, resumption, outputs, option errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from swarm_runtime.cli import main
+from swarm_runtime.evaluation.delay_sweep import Cell, SweepModel, SweepSpec, file_sha256
+
+GRID = [
+    "--agents",
+    "3",
+    "--latency",
+    "0ms",
+    "30ms",
+    "--drop",
+    "0",
+    "0.5",
+    "--trajectories",
+    "3",
+    "--steps",
+    "30",
+]
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    folder = tmp_path_factory.mktemp("sweep-models")
+    paths = (folder / "a.safetensors", folder / "b.safetensors")
+    for seed, path in enumerate(paths):
+        assert main(["model", "init", "--task", "flocking", "--seed", str(seed), "--out", str(path)]) == 0
+    return paths
+
+
+def sweep(out: Path, models: tuple[Path, ...], *extra: str) -> int:
+    args = ["sweep", "flocking", "--out", str(out), "--quiet", "--json"]
+    for m in models:
+        args += ["--model", str(m)]
+    return main([*args, *GRID, *extra])
+
+
+def test_the_grid_is_paired_resumable_and_written(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "sweep"
+    assert sweep(out, models) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["computed_cells"] == 8
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert len(rows) == 2 * 2 * 2 * 3
+    for name in ("heatmap_failure_rate.png", "heatmap_flocking_error.png", "summary.json", "sweep.json"):
+        assert (out / name).is_file()
+    assert len(list((out / "cells").glob("*.json"))) == 8
+    # 30 ms is 2 steps late: fewer aggregates on time, and a different trajectory than 0 ms
+    cells = {(c["controller"], c["latency_ms"], c["drop"]): c for c in first["cells"]}
+    assert cells[("a", 0.0, 0.0)]["fraction_aggregates_fresh"] == 1.0
+    assert cells[("a", 30.0, 0.0)]["fraction_aggregates_fresh"] == 0.0
+    assert cells[("a", 30.0, 0.0)]["mean_aggregate_age"] == pytest.approx(2.0)
+    assert cells[("a", 0.0, 0.5)]["fraction_aggregates_fresh"] < 0.7
+    assert cells[("a", 30.0, 0.0)]["flocking_error"] != cells[("a", 0.0, 0.0)]["flocking_error"]
+    assert len(first["comparisons"]) == 4 and first["difference"] == {"a": "a", "b": "b"}
+
+    # a rerun computes nothing and gives the same numbers; an extended grid computes only the new cells
+    assert sweep(out, models) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["computed_cells"] == 0 and again["cells"] == first["cells"]
+    assert sweep(out, models, "--drop", "0", "0.5", "0.2") == 0
+    assert json.loads(capsys.readouterr().out)["computed_cells"] == 4
+
+
+def test_the_same_model_twice_is_identical_cell_by_cell(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    twin = tmp_path / "twin.safetensors"
+    twin.write_bytes(models[0].read_bytes())
+    assert sweep(tmp_path / "out", (models[0], twin)) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for comparison in summary["comparisons"]:
+        assert comparison["flocking_error"]["median_difference"] == 0.0
+        assert comparison["flocking_error"]["p"] is None and comparison["failure"]["p"] is None
+
+
+def test_a_cell_key_follows_what_determines_the_result(models: tuple[Path, Path]) -> None:
+    a = SweepModel(name="a", path=str(models[0]), sha256=file_sha256(models[0]))
+    b = SweepModel(name="a", path=str(models[0]), sha256=file_sha256(models[1]))
+    spec = SweepSpec(
+        task="flocking", models=[a], agents=[3], ranges=[4.0], latency_ms=[0.0], drop=[0.0], trajectories=2
+    )
+    cell = Cell(a, 3, 4.0, 0.0, 0.0, 0.0)
+    assert cell.key(spec) == Cell(a, 3, 4.0, 0.0, 0.0, 0.0).key(spec)
+    assert cell.key(spec) != Cell(b, 3, 4.0, 0.0, 0.0, 0.0).key(spec)  # other weights
+    assert cell.key(spec) != Cell(a, 3, 4.0, 10.0, 0.0, 0.0).key(spec)
+    assert cell.key(spec) != cell.key(spec.replace(max_age_steps=1))
+    assert cell.key(spec) != cell.key(spec.replace(engine="runtime"))
+    assert cell.key(spec) == cell.key(spec.replace(latency_ms=[0.0, 5.0]))  # the grid around it may grow
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--drop", "1.5"], "drop"),
+        (["--agents", "1"], "--agents"),
+        (["--workers", "0"], "--workers"),
+        (["--burst", "0.1"], "--burst"),
+        (["--reception", "-1"], "half_range_m"),
+    ],
+)
+def test_bad_sweep_options_exit_2_with_one_line(
+    tmp_path: Path,
+    models: tuple[Path, Path],
+    capsys: pytest.CaptureFixture[str],
+    extra: list[str],
+    message: str,
+) -> None:
+    assert sweep(tmp_path / "bad", models[:1], *extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
