@@ -171,3 +171,40 @@ class StepWatcher:
                     raise TimeoutError(f"the run did not reach step {step} in {timeout} s (at {self.latest})")
                 self.changed.wait(remaining)
             return self.latest
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (children in their own sessions included), from /proc."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        # the command name may hold spaces and parentheses: the fields start after the last ')'
+        fields = stat.rsplit(")", 1)[1].split()
+        if fields[0] != "Z":
+            parents[int(entry.name)] = int(fields[1])
+    found: set[int] = set()
+    frontier = [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [child for child, ppid in parents.items() if ppid == parent and child not in found]
+        found.update(children)
+        frontier += children
+    return found
+
+
+def still_running(pids: set[int]) -> set[int]:
+    """Those of ``pids`` that exist and are not zombies."""
+    alive = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.add(pid)
+    return alive

@@ -53,3 +53,61 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
     assert ages[("30.0", "0.0")] > ages[("0.0", "0.0")]  # the delay reached the agent processes
     # every run of the runtime engine kept its own folder, logs included
     assert len(list((tmp_path / "runtime" / "runs").glob("*/0/trajectory.npz"))) == 4
+
+
+def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from swarm_runtime.runtime import exit_codes
+    from tests.system.conftest import ROOT, descendants, still_running
+    from tests.system.test_runtime import _processes_mentioning
+
+    out = tmp_path / "interrupted"
+    argv = [
+        sys.executable,
+        "-m",
+        "swarm_runtime.cli",
+        "sweep",
+        "flocking",
+        "--model",
+        str(model_file),
+        "--agents",
+        "3",
+        "--latency",
+        "0ms",
+        "30ms",
+        "--trajectories",
+        "2",
+        "--engine",
+        "runtime",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    proc = subprocess.Popen(
+        argv, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while len(_processes_mentioning(str(out / "runs"))) < 8:  # two runs: sim + 3 agents each
+            assert time.monotonic() < deadline, "the runs never started"
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        children = descendants(proc.pid)
+        assert len(children) >= 10  # two routers, two sims, six agents
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == exit_codes.INTERRUPTED
+        assert still_running(children) == set()  # routers included: their command line names no folder
+        assert _processes_mentioning(str(out)) == []
+        assert not list((out / "cells").glob("*.json"))  # nothing half-done is taken for a result
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        for pid in _processes_mentioning(str(out)):
+            os.kill(pid, signal.SIGKILL)
