@@ -68,8 +68,6 @@ class Send:
 class _Held:
     message: AggregateMsg
     arrived_at: float
-    finite: bool | None = None
-    """Values checked when first chosen (most aggregates a wildcard brings are never used)."""
 
 
 @dataclass
@@ -261,21 +259,29 @@ class AgentProtocol:
                         choice.unresolved += 1
                         choice.next_release = min(choice.next_release, release)
                         continue
-                if not self._finite(held, s, j):
-                    continue
                 choice.chosen[j] = (held, age)
                 break
         return choice
 
-    def _finite(self, held: _Held, step: int, sender: int) -> bool:
-        if held.finite is None:
-            held.finite = all(
-                np.isfinite(np.frombuffer(blob, dtype="<f8")).all() for blob in held.message.taps
-            )
-            if not held.finite:
-                self.counters.invalid(DecodeError("not_finite"))
-                del self.held[step][sender]
-        return held.finite
+    def _stack(self, pending: _Pending, choice: _Choice, now: float) -> tuple[_Choice, np.ndarray]:
+        """The chosen aggregates' taps as rows; one with NaN/inf is discarded and an older one serves.
+
+        Values are checked here, once per step for all rows, not on receipt: most aggregates a
+        wildcard subscription brings are never combined.
+        """
+        t = pending.obs.step
+        while True:
+            used = sorted(choice.chosen)
+            rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
+            taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
+            finite = np.isfinite(taps).all(axis=1)
+            if finite.all():
+                return choice, taps
+            for j, ok in zip(used, finite, strict=True):
+                if not ok:
+                    self.counters.invalid(DecodeError("not_finite"))
+                    del self.held[t - choice.chosen[j][1]][j]
+            choice = self._choose(pending, now)
 
     # ------------------------------------------------------------------ acting
     def _act(self, choice: _Choice | None = None) -> list[Send]:
@@ -285,9 +291,8 @@ class AgentProtocol:
         if choice is None:
             choice = self._choose(pending, now)
         obs, t = pending.obs, pending.obs.step
+        choice, taps = self._stack(pending, choice, now)
         used = sorted(choice.chosen)
-        rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
-        taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
         degrees = np.array([choice.chosen[j][0].message.degree for j in used], dtype=np.float64)
         action = self.controller.step_packed(np.asarray(obs.features), taps, degrees)
         ages = [choice.chosen[j][1] if j in choice.chosen else NO_AGGREGATE for j in obs.neighbours]
