@@ -114,3 +114,29 @@ def test_max_age_zero_means_a_late_aggregate_is_a_link_down(tmp_path: Path, mode
     assert result.messages["fraction_aggregates_used"] == 0.0
     links = int((_arrays(tmp_path)["adjacency"] > 0).sum())
     assert result.messages["aggregate_ages"] == {"none": links} and links > 0
+
+
+def test_the_symmetric_support_combines_the_degree_each_stale_aggregate_carries(
+    tmp_path: Path, model_file: Path
+) -> None:
+    from tests.system.test_runtime import symmetric_support_model
+
+    model = symmetric_support_model(model_file, tmp_path)
+    config = run_config(
+        model,
+        agents=6,
+        steps=40,
+        run_id="delay-symmetric",
+        task_config={"communication_range": 1.5},
+        impairment=IMPAIRED,
+        max_age_steps=4,
+    )
+    result = run_local(config, tmp_path / "run", progress=False)
+    assert result.exit_code == exit_codes.OK
+    task = make_task(config)
+    reference, links = delayed_links_rollout(
+        task, load_weights(model), initial_state(config, task), IMPAIRED, [IMPAIRED.seed], 4, steps=40
+    )
+    run = _arrays(tmp_path / "run")
+    np.testing.assert_array_equal(run["aggregate_age"], links.age_array())
+    np.testing.assert_allclose(run["actions"], reference.actions, rtol=0, atol=1e-9)
