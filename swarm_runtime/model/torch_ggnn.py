@@ -257,50 +257,82 @@ class GGNNPolicy(nn.Module):
             taps.append(current)
         return torch.stack(taps, dim=2)
 
+    def _flat_filters(self, layer: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """[A | Â | Ã] and [B | B̂ | B̃] as ((K+1)·F_in, 3F) matrices, the gate biases [b̂ | b̃], b.
+
+        Taps concatenated along the feature axis ([z, S z, …, S^K z], index k·F_in + f) times
+        one of these matrices is the three filters of a gate input in one matrix product.
+        """
+        a_all, b_all = self._stacked_filters(layer)
+        w = self.layer_params(layer)
+        return (
+            a_all.reshape(-1, a_all.shape[-1]),
+            b_all.reshape(-1, b_all.shape[-1]),
+            torch.cat([w["b_hat"], w["b_tilde"]]),
+            w["b"],
+        )
+
+    @staticmethod
+    def _tap_list(support: Tensor, value: Tensor, previous: list[Tensor] | None, k: int) -> list[Tensor]:
+        """[z, S z, …] (instantaneous) or [z, S z⁽⁰⁾(t−1), …, S z⁽ᴷ⁻¹⁾(t−1)] (unit-delayed)."""
+        taps = [value]
+        for hop in range(k):
+            taps.append(support @ (taps[-1] if previous is None else previous[hop]))
+        return taps
+
     def forward(self, features: Tensor, supports: Tensor, form: FilterForm | str) -> Tensor:
         """Actions for whole sequences: features (B, T, N, G0), supports (B, T, N, N) → (B, T, N, out).
 
         Same result as stepping :meth:`step` T times, computed faster for training: the
         encoder, the first layer's input filters, the output filter and the readout do
         not depend on the recurrence, so they run once over all steps; only the state
-        filters loop over T.
+        filters loop over T, each step as few operations as the recurrence allows (taps
+        concatenated along features, the three filters of an input as one matrix product,
+        both gates as one sigmoid), since backward through 250 small steps is launch-bound.
         """
         delayed = FilterForm(form) is FilterForm.DELAYED
         batch, steps, agents, _ = features.shape
         k = self.config.taps
         encoded = self.encode(features)
-        stacked = [self._stacked_filters(i) for i in range(len(self.config.ggnn_features))]
-        first_input = torch.einsum(
-            "kbtng,kgf->btnf", self._sequence_taps(supports, encoded, delayed), stacked[0][1]
-        )
-        state = self.initial_state(batch, agents, form)
-        xs, previous = list(state.states), list(state.previous_taps)
-        last_states = []
+        flat = [self._flat_filters(i) for i in range(len(self.config.ggnn_features))]
+        widths = self.config.ggnn_features
+        first_taps = torch.cat(list(self._sequence_taps(supports, encoded, delayed).unbind(0)), dim=-1)
+        first_input = first_taps @ flat[0][1]
         # unbind, not [:, t]: indexing inside the loop makes backward allocate a full-size
         # zero gradient per step (O(T²) work); unbind has one backward for all steps.
-        step_supports, step_encoded, step_first_input = (
-            supports.unbind(dim=1),
-            encoded.unbind(dim=1),
-            first_input.unbind(dim=1),
-        )
+        step_supports, step_first_input = supports.unbind(dim=1), first_input.unbind(dim=1)
+        dtype = encoded.dtype
+        xs = [torch.zeros(batch, agents, f, dtype=dtype) for f in widths]
+        zeros = [torch.zeros(batch, agents, f, dtype=dtype) for f in widths]
+        previous_x: list[list[Tensor]] = [[z] * k for z in zeros]
+        previous_u: list[list[Tensor]] = [
+            [torch.zeros(batch, agents, self.config.layer_input_features(i), dtype=dtype)] * k
+            for i in range(len(widths))
+        ]
+        last_states = []
         for t in range(steps):
             support = step_supports[t]
-            u = step_encoded[t]
-            for layer in range(len(xs)):
-                a_all, b_all = stacked[layer]
-                x_taps = self._taps(support, xs[layer], previous[2 * layer] if delayed else None)
+            u: Tensor | None = None
+            for layer, (w_state, w_input, gate_bias, bias) in enumerate(flat):
+                f = widths[layer]
+                x_taps = self._tap_list(support, xs[layer], previous_x[layer] if delayed else None, k)
                 if delayed:
-                    previous[2 * layer] = x_taps[:k]
-                from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
+                    previous_x[layer] = x_taps[:k]
+                from_state = torch.cat(x_taps, dim=-1) @ w_state
                 if layer == 0:
                     from_input = step_first_input[t]
                 else:
-                    u_taps = self._taps(support, u, previous[2 * layer + 1] if delayed else None)
+                    assert u is not None
+                    u_taps = self._tap_list(support, u, previous_u[layer] if delayed else None, k)
                     if delayed:
-                        previous[2 * layer + 1] = u_taps[:k]
-                    from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
-                u = self._update(layer, from_state, from_input)
+                        previous_u[layer] = u_taps[:k]
+                    from_input = torch.cat(u_taps, dim=-1) @ w_input
+                gates = torch.sigmoid(from_state[..., f:] + from_input[..., f:] + gate_bias)
+                u = torch.tanh(
+                    gates[..., :f] * from_state[..., :f] + gates[..., f:] * from_input[..., :f] + bias
+                )
                 xs[layer] = u
+            assert u is not None
             last_states.append(u)
         last = torch.stack(last_states, dim=1)
         y_taps = self._sequence_taps(supports, last, delayed)

@@ -4,7 +4,7 @@ Dynamics: double integrator r⁺ = r + T v, v⁺ = v + T u, with u clipped to
 ±u_max per axis. Expert (centralized, after Tolstaya et al. and Tanner et al.):
 
 - followers: u_i = −(L v)_i − ∇_{r_i} CA
-- leader:    u_l = −W_p (r_l − d) − ∇_{r_l} CA
+- leader:    u_l = −W_p (r_l − d) − W_v v_l − ∇_{r_l} CA   (W_v: damping, docs/flocking.md)
 
 with the Tanner potential CA(r) = 1/‖r‖² + log ‖r‖² on pairs closer than R_CA,
 whose gradient −r/‖r‖⁴ + r/‖r‖² makes −∇CA push agents apart and vanishes
@@ -50,7 +50,16 @@ class FlockingConfig(FrozenModel):
         default=4.0, gt=0, description="Range R of the communication graph [m]."
     )
     sensing_range: float = Field(default=1.0, gt=0, description="Collision-avoidance sensing range R_CA [m].")
-    leader_gain: float = Field(default=0.5, gt=0, description="Leader position gain W_p [1/s²].")
+    leader_gain: float = Field(default=1.0, gt=0, description="Leader position gain W_p [1/s²].")
+    leader_damping: float = Field(
+        default=2.0,
+        ge=0,
+        description=(
+            "Leader velocity damping W_v [1/s] (not in the paper's law, which leaves it open): "
+            "2·√W_p makes the leader critically damped, so it neither overshoots its target nor "
+            "carries its random initial velocity past it."
+        ),
+    )
     consensus_graph: ConsensusGraph = Field(
         default=ConsensusGraph.COMPLETE, description="Graph of the expert's velocity consensus term −L v."
     )
@@ -67,12 +76,17 @@ class FlockingConfig(FrozenModel):
         default=20.0, gt=0, description="Side of the square, centred on the leader, of targets [m]."
     )
     collision_distance: float = Field(
-        default=0.1, gt=0, description="Failure: two agents ever closer than this [m]."
-    )
-    divergence_ratio: float = Field(
-        default=1.0,
+        default=0.05,
         gt=0,
-        description="Failure: leader error e_f/e_s above this (ended farther than it began).",
+        description="Failure (collision): two agents ever closer than this [m] (docs/flocking.md).",
+    )
+    divergence_margin: float = Field(
+        default=1.0,
+        ge=0,
+        description=(
+            "Failure (leader divergence): the leader ends more than this farther from its target "
+            "than it began [m]."
+        ),
     )
     split_distance: float = Field(
         default=8.0,
@@ -210,8 +224,10 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         else:
             adj = disk_adjacency(state.positions, c.communication_range)
             consensus = -(adj.sum(axis=-1, keepdims=True) * v - adj @ v)
-        leader_pos = state.positions[np.arange(state.batch), state.leader.astype(int)]
-        to_target = -c.leader_gain * (leader_pos - state.target)
+        batch = np.arange(state.batch)
+        leader_pos = state.positions[batch, state.leader.astype(int)]
+        leader_vel = state.velocities[batch, state.leader.astype(int)]
+        to_target = -c.leader_gain * (leader_pos - state.target) - c.leader_damping * leader_vel
         u = np.where(self._leader_mask(state)[..., None], to_target[:, None, :], consensus) + avoidance
         return np.clip(u, -c.max_acceleration, c.max_acceleration)
 
@@ -230,8 +246,12 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
 
         - ``flocking_error``: J(v) = (1/N) Σ_i ‖v_i − v̄‖² averaged over the visited steps [m²/s²];
         - ``leader_error``: e_f / e_s, final over initial squared leader–target distance;
+        - ``leader_distance_growth``: final minus initial leader–target distance [m];
         - ``min_distance``: closest approach of any two agents [m];
-        - ``collision``, ``leader_divergence``, ``team_split`` and ``failure`` (any of them).
+        - failures, each with an absolute threshold: ``collision`` (two agents closer than
+          ``collision_distance``), ``leader_divergence`` (the leader ends more than
+          ``divergence_margin`` farther from its target than it began), ``team_split`` (the final
+          range graph at ``split_distance`` is disconnected) and ``failure`` (any of them).
         """
         c = self.config
         s = rollout.states
@@ -252,16 +272,18 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         e_s = np.sum((s.positions[batch, 0, leader] - target) ** 2, axis=-1)
         e_f = np.sum((s.positions[batch, -1, leader] - target) ** 2, axis=-1)
         leader_error = e_f / np.maximum(e_s, 1e-12)
+        growth = np.sqrt(e_f) - np.sqrt(e_s)
         final_graph = disk_adjacency(s.positions[:, -1], c.split_distance)
         records: list[dict[str, float | bool]] = []
         for b in range(v.shape[0]):
             collision = bool(min_dist[b] < c.collision_distance)
-            divergence = bool(leader_error[b] > c.divergence_ratio)
+            divergence = bool(growth[b] > c.divergence_margin)
             split = connected_components(final_graph[b]) > 1
             records.append(
                 {
                     "flocking_error": float(flocking[b]),
                     "leader_error": float(leader_error[b]),
+                    "leader_distance_growth": float(growth[b]),
                     "min_distance": float(min_dist[b]),
                     "collision": collision,
                     "leader_divergence": divergence,

@@ -107,3 +107,74 @@ def test_failures_are_detected(task: FlockingTask) -> None:
 def test_fewer_than_two_agents_is_rejected(task: FlockingTask) -> None:
     with pytest.raises(ValueError, match="at least 2"):
         task.sample_initial_states(1, 1, np.random.default_rng(0))
+
+
+def _rollout_through(task: FlockingTask, positions: np.ndarray, leader: int, target: tuple[float, float]):  # type: ignore[no-untyped-def]
+    """A hand-made rollout visiting ``positions`` (T+1, N, 2) with zero velocities."""
+    from swarm_runtime.tasks.base import Rollout
+
+    steps, n = positions.shape[0] - 1, positions.shape[1]
+    states = FlockingState(
+        positions=positions[None],
+        velocities=np.zeros((1, steps + 1, n, 2)),
+        leader=np.full((1, steps + 1), leader),
+        target=np.broadcast_to(np.array(target), (1, steps + 1, 2)).copy(),
+    )
+    zeros = np.zeros((1, steps, n, 2))
+    return Rollout(states=states, observations=zeros, actions=zeros, expert_actions=None, adjacency=zeros)
+
+
+def _team(gap: float) -> np.ndarray:
+    """Two pairs of agents 0.5 m apart within a pair, ``gap`` metres between the pairs."""
+    return np.array([[0.0, 0.0], [0.5, 0.0], [0.5 + gap, 0.0], [1.0 + gap, 0.0]])
+
+
+@pytest.mark.parametrize(("gap", "split"), [(5.0, False), (7.9, False), (8.1, True)])
+def test_a_team_splits_only_beyond_the_split_distance_not_beyond_R(
+    task: FlockingTask, gap: float, split: bool
+) -> None:
+    assert task.config.communication_range < 5.0 < task.config.split_distance  # parts between R and 2R
+    positions = np.stack([_team(gap), _team(gap)])
+    (record,) = task.metrics(_rollout_through(task, positions, leader=0, target=(0.0, 0.0)))
+    assert record["team_split"] is split and record["failure"] is split
+    assert not record["collision"] and not record["leader_divergence"]
+
+
+@pytest.mark.parametrize(("farther", "diverged"), [(0.99, False), (1.01, True)])
+def test_the_leader_diverges_when_it_ends_more_than_the_margin_farther(
+    task: FlockingTask, farther: float, diverged: bool
+) -> None:
+    start, end = _team(1.0), _team(1.0)
+    end[0] = [-farther, 0.0]  # the leader, which began on its target, moves away from it
+    (record,) = task.metrics(_rollout_through(task, np.stack([start, end]), leader=0, target=(0.0, 0.0)))
+    assert record["leader_distance_growth"] == pytest.approx(farther)
+    assert record["leader_divergence"] is diverged and record["failure"] is diverged
+
+
+@pytest.mark.parametrize(("closest", "collided"), [(0.049, True), (0.051, False)])
+def test_a_collision_is_two_agents_closer_than_the_collision_distance(
+    task: FlockingTask, closest: float, collided: bool
+) -> None:
+    start = _team(1.0)
+    near = start.copy()
+    near[1] = [closest, 0.0]
+    (record,) = task.metrics(
+        _rollout_through(task, np.stack([start, near, start]), leader=3, target=(1.5, 0.0))
+    )
+    assert record["min_distance"] == pytest.approx(closest)
+    assert record["collision"] is collided and record["failure"] is collided
+
+
+def test_the_leader_law_with_nobody_sensed(task: FlockingTask) -> None:
+    state = FlockingState(
+        positions=np.array([[[0.0, 0.0], [2.0, 1.0]]]),  # 2.2 m apart: beyond R_CA, no avoidance
+        velocities=np.array([[[0.0, 0.0], [0.3, -0.4]]]),
+        leader=np.array([1]),
+        target=np.array([[3.0, 2.5]]),
+    )
+    u = task.expert_actions(state)[0, 1]
+    c = task.config
+    want = -c.leader_gain * (np.array([2.0, 1.0]) - [3.0, 2.5]) - c.leader_damping * np.array([0.3, -0.4])
+    np.testing.assert_allclose(u, np.clip(want, -c.max_acceleration, c.max_acceleration))
+    other = FlockingTask(c.replace(leader_gain=2 * c.leader_gain)).expert_actions(state)[0, 1]
+    assert not np.allclose(other, u)  # the gain is not ignored
