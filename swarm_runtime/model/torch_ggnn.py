@@ -40,10 +40,21 @@ class AgedState:
     """history[a]: taps 0..K−1 of every signal at step t−1−a, each (K, B, N, width); a = 0..A."""
 
 
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """x @ weight (+ bias) over any leading dims, as one 2-D product.
+
+    A batched tensor times a matrix goes through a slower path in torch than the same rows
+    as a 2-D matrix (measured 1.7× on the training shapes), and addmm fuses the bias.
+    """
+    rows = x.reshape(-1, x.shape[-1])
+    out = torch.mm(rows, weight) if bias is None else torch.addmm(bias, rows, weight)
+    return out.reshape(*x.shape[:-1], weight.shape[-1])
+
+
 def _mlp_forward(h: Tensor, layers: nn.ParameterList, final: str) -> Tensor:
     n = len(layers) // 2
     for j in range(n):
-        h = h @ layers[2 * j] + layers[2 * j + 1]
+        h = linear(h, layers[2 * j], layers[2 * j + 1])
         if j < n - 1:
             h = torch.relu(h)
         elif final == "tanh":
@@ -258,83 +269,58 @@ class GGNNPolicy(nn.Module):
         return torch.stack(taps, dim=2)
 
     def _flat_filters(self, layer: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """[A | Â | Ã] and [B | B̂ | B̃] as ((K+1)·F_in, 3F) matrices, the gate biases [b̂ | b̃], b.
+        """[A | Â | Ã] as a ((K+1)·F, 3F) matrix, [B | B̂ | B̃] as (K+1, G, 3F), [b̂ | b̃], b.
 
-        Taps concatenated along the feature axis ([z, S z, …, S^K z], index k·F_in + f) times
-        one of these matrices is the three filters of a gate input in one matrix product.
+        State taps concatenated along the feature axis ([z, S z, …, S^K z], index k·F + f) times
+        the first matrix is the three filters of the state in one matrix product.
         """
         a_all, b_all = self._stacked_filters(layer)
         w = self.layer_params(layer)
         return (
             a_all.reshape(-1, a_all.shape[-1]),
-            b_all.reshape(-1, b_all.shape[-1]),
+            b_all,
             torch.cat([w["b_hat"], w["b_tilde"]]),
             w["b"],
         )
 
-    @staticmethod
-    def _tap_list(support: Tensor, value: Tensor, previous: list[Tensor] | None, k: int) -> list[Tensor]:
-        """[z, S z, …] (instantaneous) or [z, S z⁽⁰⁾(t−1), …, S z⁽ᴷ⁻¹⁾(t−1)] (unit-delayed)."""
-        taps = [value]
-        for hop in range(k):
-            taps.append(support @ (taps[-1] if previous is None else previous[hop]))
-        return taps
-
     def forward(self, features: Tensor, supports: Tensor, form: FilterForm | str) -> Tensor:
         """Actions for whole sequences: features (B, T, N, G0), supports (B, T, N, N) → (B, T, N, out).
 
-        Same result as stepping :meth:`step` T times, computed faster for training: the
-        encoder, the first layer's input filters, the output filter and the readout do
-        not depend on the recurrence, so they run once over all steps; only the state
-        filters loop over T, each step as few operations as the recurrence allows (taps
-        concatenated along features, the three filters of an input as one matrix product,
-        both gates as one sigmoid), since backward through 250 small steps is launch-bound.
+        Same result as stepping :meth:`step` T times, computed faster for training, layer by
+        layer: a layer's input taps depend only on the previous layer's known sequence, so the
+        encoder, every input filter, the output filter and the readout run once over all
+        steps; only each layer's state recurrence loops over T, in
+        :class:`~swarm_runtime.model.recurrence.GatedRecurrence` (hand-written backward).
         """
+        from swarm_runtime.model.recurrence import gated_recurrence
+
         delayed = FilterForm(form) is FilterForm.DELAYED
-        batch, steps, agents, _ = features.shape
         k = self.config.taps
-        encoded = self.encode(features)
-        flat = [self._flat_filters(i) for i in range(len(self.config.ggnn_features))]
-        widths = self.config.ggnn_features
-        first_taps = torch.cat(list(self._sequence_taps(supports, encoded, delayed).unbind(0)), dim=-1)
-        first_input = first_taps @ flat[0][1]
-        # unbind, not [:, t]: indexing inside the loop makes backward allocate a full-size
-        # zero gradient per step (O(T²) work); unbind has one backward for all steps.
-        step_supports, step_first_input = supports.unbind(dim=1), first_input.unbind(dim=1)
-        dtype = encoded.dtype
-        xs = [torch.zeros(batch, agents, f, dtype=dtype) for f in widths]
-        zeros = [torch.zeros(batch, agents, f, dtype=dtype) for f in widths]
-        previous_x: list[list[Tensor]] = [[z] * k for z in zeros]
-        previous_u: list[list[Tensor]] = [
-            [torch.zeros(batch, agents, self.config.layer_input_features(i), dtype=dtype)] * k
-            for i in range(len(widths))
-        ]
-        last_states = []
-        for t in range(steps):
-            support = step_supports[t]
-            u: Tensor | None = None
-            for layer, (w_state, w_input, gate_bias, bias) in enumerate(flat):
-                f = widths[layer]
-                x_taps = self._tap_list(support, xs[layer], previous_x[layer] if delayed else None, k)
-                if delayed:
-                    previous_x[layer] = x_taps[:k]
-                from_state = torch.cat(x_taps, dim=-1) @ w_state
-                if layer == 0:
-                    from_input = step_first_input[t]
-                else:
-                    assert u is not None
-                    u_taps = self._tap_list(support, u, previous_u[layer] if delayed else None, k)
-                    if delayed:
-                        previous_u[layer] = u_taps[:k]
-                    from_input = torch.cat(u_taps, dim=-1) @ w_input
-                gates = torch.sigmoid(from_state[..., f:] + from_input[..., f:] + gate_bias)
-                u = torch.tanh(
-                    gates[..., :f] * from_state[..., :f] + gates[..., f:] * from_input[..., :f] + bias
-                )
-                xs[layer] = u
-            assert u is not None
-            last_states.append(u)
-        last = torch.stack(last_states, dim=1)
-        y_taps = self._sequence_taps(supports, last, delayed)
-        filtered = torch.einsum("kbtng,kgf->btnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
+        values = self.encode(features)
+        for layer in range(len(self.config.ggnn_features)):
+            w_state, w_input, gate_bias, bias = self._flat_filters(layer)
+            from_input = self._sequence_filter(supports, values, delayed, w_input)
+            values = gated_recurrence(from_input, supports, w_state, gate_bias, bias, k, delayed)
+        filtered = self._sequence_filter(supports, values, delayed, self.param("output.Y")) + self.param(
+            "output.b_y"
+        )
         return self.readout(filtered)
+
+    def _sequence_filter(self, supports: Tensor, values: Tensor, delayed: bool, weight: Tensor) -> Tensor:
+        """Σ_k (S^k z) W_k over a whole known sequence (B, T, N, F), weight (K+1, F, F_out).
+
+        Instantaneous taps are formed and multiplied one hop at a time, so the (K+1)-fold
+        stack of a sequence-sized tensor is never materialized.
+        """
+        if delayed:
+            taps = self._sequence_taps(supports, values, delayed)
+            return sum(
+                (linear(taps[hop], weight[hop]) for hop in range(1, weight.shape[0])),
+                linear(taps[0], weight[0]),
+            )
+        z = values
+        out = linear(z, weight[0])
+        for hop in range(1, weight.shape[0]):
+            z = supports @ z
+            out = out + linear(z, weight[hop])
+        return out

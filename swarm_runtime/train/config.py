@@ -80,6 +80,15 @@ class TrainConfig(FrozenModel):
             "(None: one per training start). Bounds the growth of the training set and so the epoch cost."
         ),
     )
+    epoch_trajectories: int | None = Field(
+        default=None,
+        ge=1,
+        description=(
+            "Trajectories one epoch trains on, drawn anew each epoch from the whole aggregated set "
+            "(expert data and every DAgger round), like a DAgger replay buffer; None: a full pass. "
+            "Keeps the cost of an epoch fixed while DAgger grows the data (docs/flocking.md)."
+        ),
+    )
     filter_form: FilterForm = Field(
         default=FilterForm.INSTANTANEOUS, description="Filter form used in training and DAgger rollouts."
     )

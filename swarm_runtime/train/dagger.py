@@ -192,9 +192,12 @@ class DaggerTrainer:
         started = time.perf_counter()
         rng = np.random.default_rng([self.config.seed, self.epoch])
         tensors = self._tensors(self.train_groups, key=len(self.train_groups) * 1000 + self.training_size())
+        sizes = [g.features.shape[0] for g in tensors]
+        chosen = self._epoch_selection(rng, sizes)
         batches = []
-        for gi, g in enumerate(tensors):
-            order = rng.permutation(g.features.shape[0])
+        for gi, size in enumerate(sizes):
+            order = rng.permutation(size)
+            order = order[chosen[gi][order]]
             for s in range(0, len(order), self.config.batch_size):
                 batches.append((gi, torch.from_numpy(order[s : s + self.config.batch_size])))
         rng.shuffle(batches)
@@ -222,6 +225,7 @@ class DaggerTrainer:
             "penalty": penalty_value,
             "diss": diss,
             "training_trajectories": self.training_size(),
+            "epoch_trajectories": weight,
             "seconds": time.perf_counter() - started,
         }
         if self.eligible(diss) and (self.best is None or val < self.best["val_loss"]):
@@ -230,6 +234,18 @@ class DaggerTrainer:
         record["selected_epoch"] = self.best["epoch"] if self.best is not None else None
         self.history.append(record)
         return record
+
+    def _epoch_selection(self, rng: np.random.Generator, sizes: list[int]) -> list[np.ndarray]:
+        """Per group, which trajectories this epoch trains on (all, or ``epoch_trajectories`` of
+        the aggregated set drawn uniformly without replacement)."""
+        total = sum(sizes)
+        wanted = self.config.epoch_trajectories
+        keep = np.ones(total, dtype=bool)
+        if wanted is not None and wanted < total:
+            keep[:] = False
+            keep[rng.permutation(total)[:wanted]] = True
+        offsets = np.cumsum([0, *sizes])
+        return [keep[offsets[i] : offsets[i + 1]] for i in range(len(sizes))]
 
     def eligible(self, diss: list[float]) -> bool:
         """Whether an epoch's weights may be exported: an sGGNN's must be certified δISS.

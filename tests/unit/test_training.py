@@ -114,3 +114,16 @@ def test_dagger_subset_size(tmp_path: Path) -> None:
     trainer = DaggerTrainer(shrunk("flocking_ggnn.yaml", dagger_trajectories=2), tmp_path, progress=False)
     trainer.train_epoch()
     assert trainer.dagger_round() == 2
+
+
+def test_an_epoch_budget_trains_on_that_many_trajectories_of_the_aggregated_set(tmp_path: Path) -> None:
+    config = shrunk("flocking_ggnn.yaml", epochs=6, epoch_trajectories=3)
+    trainer = DaggerTrainer(config, tmp_path / "budget", progress=False)
+    trainer.run()
+    used = [h["epoch_trajectories"] for h in trainer.history]
+    sizes = [h["training_trajectories"] for h in trainer.history]
+    assert used == [3] * 6
+    assert sizes[0] == 4 and sizes[-1] > sizes[0]  # DAgger still grows the set it draws from
+    full = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=3), tmp_path / "full", progress=False)
+    full.run()
+    assert [h["epoch_trajectories"] for h in full.history] == [4, 4, 8]  # full passes; DAgger after epoch 2
