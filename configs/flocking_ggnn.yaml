@@ -17,8 +17,8 @@ optimizer:
   learning_rate: 0.001
   betas: [0.9, 0.999]
 dagger_every: 20
-dagger_trajectories: 28    # a third of the 84 training starts per round keeps the pipeline near 10 min
+epoch_trajectories: 84     # an epoch trains on 84 trajectories drawn from all data so far (DAgger replay)
 filter_form: instantaneous
-ggnn_init_gain: 0.05       # same start for GGNN and sGGNN; they differ only by Π
+ggnn_init_gain: 1.0        # the default initialization, as an unregularized model would be
 seed: 0
 threads: 1

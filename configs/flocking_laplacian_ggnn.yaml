@@ -17,10 +17,9 @@ batch_size: 16
 optimizer:
   learning_rate: 0.001
   betas: [0.9, 0.999]
-  ggnn_learning_rate: 0.00001   # GGNN weights must stay near 1e-4 under the Laplacian bound: Adam steps 1e-3 would swamp them
 dagger_every: 20
-dagger_trajectories: 28    # a third of the 84 training starts per round keeps the pipeline near 10 min
+epoch_trajectories: 84     # an epoch trains on 84 trajectories drawn from all data so far (DAgger replay)
 filter_form: instantaneous
-ggnn_init_gain: 0.0005     # 𝒜_δ ≈ 1.5 at start under ‖S̄_K‖∞ = 1 + 28 + 784; same for GGNN and sGGNN
+ggnn_init_gain: 1.0        # the default initialization and learning rate, as an unregularized model would be
 seed: 0
 threads: 1

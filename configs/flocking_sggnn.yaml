@@ -17,9 +17,9 @@ optimizer:
   learning_rate: 0.001
   betas: [0.9, 0.999]
 dagger_every: 20
-dagger_trajectories: 28    # a third of the 84 training starts per round keeps the pipeline near 10 min
+epoch_trajectories: 84     # an epoch trains on 84 trajectories drawn from all data so far (DAgger replay)
 filter_form: instantaneous
-ggnn_init_gain: 0.05       # same start for GGNN and sGGNN; they differ only by Π
+ggnn_init_gain: 0.05       # Π from the default init certifies no epoch in 30 (docs/flocking.md)
 seed: 0
 threads: 1
 stability:                 # Π with the paper's weights; ε < 0 puts the hinge at 0.95 to certify with margin

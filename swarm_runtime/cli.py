@@ -73,6 +73,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(f"{args.model}: {exc}") from exc
     summary = cert.summary()
+    measured = None
+    if args.measure:
+        measured = _measure(weights, args)
+        summary = {**summary, "measured": measured}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -82,9 +86,44 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             else f"assumes every node has at most {cert.max_degree} neighbours"
         )
         print(_format_certificate_table(summary, cert.support.value, note))
+        if measured is not None:
+            print(_format_measured(measured))
     if (args.require == "iss" and not cert.iss) or (args.require == "diss" and not cert.diss):
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _measure(weights: object, args: argparse.Namespace) -> dict[str, object]:
+    from swarm_runtime.evaluation.dynamics import measure_dynamics
+    from swarm_runtime.model.weights import ModelWeights
+    from swarm_runtime.tasks import get_task
+    from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset
+
+    assert isinstance(weights, ModelWeights)
+    task = get_task(args.task)
+    data = generate_expert_dataset(
+        task,
+        DatasetConfig(trajectories=args.measure_trajectories, split=(0.0, 0.0, 1.0), seed=args.measure_seed),
+    )
+    return measure_dynamics(weights, task, data.groups)
+
+
+def _format_measured(measured: dict[str, object]) -> str:
+    contraction, memory = measured["contraction"], measured["memory"]
+    assert isinstance(contraction, dict) and isinstance(memory, dict)
+    gaps = ", ".join(f"t={t}: {v:.2e}" for t, v in contraction["gap_at_step"].items())
+    return "\n".join(
+        [
+            "",
+            f"measured on {measured['trajectories']} expert trajectories (docs/stability.md, 'Measured'):",
+            f"  contraction: gap ‖x − x′‖∞ from {contraction['initial_gap']:.2f} at t=0 → {gaps}",
+            f"               rate per step {contraction['rate_per_step']:.3f} (median), "
+            f"{contraction['worst_rate_per_step']:.3f} (worst) beside 𝒜_δ = "
+            + ", ".join(f"{d:.3f}" for d in measured["diss"]),  # type: ignore[attr-defined]
+            f"  memory: open-loop MSE {memory['mse']:.4f}; with the state zeroed every step "
+            f"{memory['mse_state_reset_every_step']:.4f} (× {memory['reset_error_ratio']:.2f})",
+        ]
+    )
 
 
 # ---------------------------------------------------------------- dataset / train
@@ -121,6 +160,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if config.task != args.task:
         raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
+    overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
+    if args.threads is not None and args.threads < 1:
+        raise CliError(f"--threads must be at least 1, got {args.threads}")
+    config = config.replace(**overrides)
     from swarm_runtime.train.dagger import DaggerTrainer
     from swarm_runtime.train.dataset import ExpertDataset
 
@@ -132,6 +175,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from exc
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
+    command += "".join(f" --{k} {v}" for k, v in overrides.items())
     collector = None
     if args.collector == "zenoh":
         from swarm_runtime.train.dagger import task_from_config
@@ -163,11 +207,27 @@ def _parse_model_option(option: str) -> tuple[str, Path]:
     return Path(option).stem, Path(option)
 
 
+def _model_files(option: str) -> tuple[str, list[Path]]:
+    """``[NAME=]FILE`` where FILE may be a glob (quoted): every match is a seed of NAME."""
+    import glob
+
+    name, path = _parse_model_option(option)
+    if any(ch in str(path) for ch in "*?["):
+        matches = sorted(Path(p) for p in glob.glob(str(path)))
+        if not matches:
+            raise CliError(f"--model {option}: no file matches {path}")
+        return name, matches
+    return name, [path]
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from swarm_runtime.model.config import FilterForm
     from swarm_runtime.model.support import SupportKind
     from swarm_runtime.model.weights import ModelFileError, load_weights
+    from swarm_runtime.tasks import get_task
+    from swarm_runtime.tasks.base import Condition
 
+    task = get_task(args.task)
     support = None
     if args.support is not None:
         try:
@@ -175,8 +235,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         except ValueError:
             known = ", ".join(k.value for k in SupportKind)
             raise CliError(f"unknown support {args.support!r} (known: {known})") from None
+    suites = task.evaluation_suites()
+    for suite in args.suite:
+        if suite not in suites:
+            raise CliError(f"unknown suite {suite!r} for {args.task} (known: {', '.join(suites) or 'none'})")
     agents = args.agents or ([] if args.suite else [10])
-    ranges = args.range or ([] if args.suite else [4.0])
+    ranges = args.range or ([] if args.suite else [task.communication_range])
     for n in agents:
         if n < 2:
             raise CliError(f"--agents must be at least 2, got {n}")
@@ -185,63 +249,80 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise CliError(f"--range must be positive, got {r:g}")
     if args.trajectories < 1:
         raise CliError(f"--trajectories must be at least 1, got {args.trajectories}")
-    from swarm_runtime.evaluation.sweep import (
-        EXPERT,
-        Condition,
-        Controller,
-        paper_conditions,
-        run_sweep,
-        summarize,
-        write_outputs,
-    )
+    if not args.no_measure and args.measure_trajectories < 3:
+        raise CliError(f"--measure-trajectories must be at least 3, got {args.measure_trajectories}")
+    from swarm_runtime.evaluation.sweep import EXPERT, Controller, run_sweep
 
     controllers = [Controller(EXPERT)]
+    seen: dict[str, int] = {}
     for option in args.model:
-        name, path = _parse_model_option(option)
-        try:
-            controllers.append(Controller(name, load_weights(path), support))
-        except ModelFileError as exc:
-            raise CliError(str(exc)) from exc
-    names = [c.name for c in controllers]
-    if len(set(names)) != len(names):
-        raise CliError(f"controller names must be unique, got {names}; use --model NAME=FILE")
+        name, paths = _model_files(option)
+        if name == EXPERT:
+            raise CliError(f"{EXPERT!r} is the expert's name; give the model another NAME=")
+        for path in paths:
+            try:
+                weights = load_weights(path)
+            except ModelFileError as exc:
+                raise CliError(str(exc)) from exc
+            seed = seen.get(name, 0)
+            seen[name] = seed + 1
+            controllers.append(Controller(name, weights, support, seed=seed, source=str(path)))
     form = FilterForm.DELAYED if args.delayed else FilterForm.INSTANTANEOUS
-    conditions = [Condition(n, r, form) for n in agents for r in ranges]
-    if args.suite == "paper":
-        conditions = paper_conditions() + conditions
-    from swarm_runtime.tasks import get_task
+    conditions = [c for suite in args.suite for c in suites[suite]]
+    conditions += [Condition(n, r, form) for n in agents for r in ranges]
+    try:
+        result = run_sweep(
+            task, controllers, conditions, args.trajectories, args.seed, progress=not args.quiet
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    dynamics: dict[str, list[dict[str, object]]] = {}
+    if not args.no_measure:
+        from swarm_runtime.evaluation.dynamics import measure_dynamics
+        from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset
 
-    task = get_task(args.task)
-    result = run_sweep(task, controllers, conditions, args.trajectories, args.seed, progress=not args.quiet)
-    metrics = ["flocking_error", "leader_error"]
-    summary = summarize(result, metrics)
+        data = generate_expert_dataset(
+            task,
+            DatasetConfig(trajectories=args.measure_trajectories, split=(0.0, 0.0, 1.0), seed=args.seed + 1),
+        )
+        for ctrl in controllers:
+            if ctrl.weights is not None:
+                dynamics.setdefault(ctrl.name, []).append(measure_dynamics(ctrl.weights, task, data.groups))
+    from swarm_runtime.evaluation.study import write_study
+
     out = Path(args.out)
     command = (
         "swarm " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("swarm") else "swarm eval"
     )
-    figures = write_outputs(
-        result, summary, out, metrics, extra={"task": args.task, "seed": args.seed, "command": command}
-    )
-    from swarm_runtime.evaluation.report import write_report
-
-    report = out / "report.md"
-    write_report(
-        report, f"{args.task} evaluation", summary, names, result.certificates, figures, command, metrics
+    document = write_study(
+        result,
+        task.headline_metrics,
+        task.paper_claims(),
+        out,
+        title=f"{args.task} evaluation",
+        command=command,
+        dynamics=dynamics,
+        extra={"task": args.task, "seed": args.seed, "trajectories": args.trajectories},
     )
     if args.json:
-        print(json.dumps({"results": summary, "certificates": result.certificates}))
-    else:
-        print(
-            f"evaluated {len(names)} controllers × {len(conditions)} conditions "
-            f"× {args.trajectories} trajectories"
-        )
-        for ctrl in names:
-            for label, entry in summary[ctrl].items():
-                print(
-                    f"  {ctrl:>16} | {label:<24} | J median {entry['flocking_error']['median']:.3f} | "
-                    f"leader {entry['leader_error']['median']:.3f} | failures {entry['failure_rate']:.0%}"
-                )
-        print(f"report: {report}")
+        print(json.dumps(document))
+        return EXIT_OK
+    metric = next(iter(task.headline_metrics))
+    print(
+        f"evaluated {len(result.controllers)} controllers ({len(controllers)} model files and the expert) × "
+        f"{len(conditions)} conditions × {args.trajectories} trajectories"
+    )
+    for name in result.controllers:
+        for entry in document["results"][name].values():
+            f = entry["failure"]
+            print(
+                f"  {name:>16} | {entry['sweep'] + ': ' + entry['label']:<40} | {metric} median "
+                f"{entry[metric]['median']:.3f} | failures {f['rate']:.0%} "
+                f"[{f['ci95'][0]:.0%}, {f['ci95'][1]:.0%}]"
+            )
+    for claim in document["claims"]:
+        print(f"  claim: {claim['claim']} → {claim['verdict']}")
+    print(f"report: {out / 'report.md'}")
     return EXIT_OK
 
 
@@ -659,6 +740,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cert.add_argument("--max-degree", type=int, default=None, help="maximum node degree the bound may assume")
     cert.add_argument(
+        "--measure",
+        action="store_true",
+        help="also measure the contraction and memory of the state on expert trajectories of --task",
+    )
+    cert.add_argument("--task", choices=_task_names(), default="flocking", help="task for --measure")
+    cert.add_argument(
+        "--measure-trajectories", type=int, default=20, help="expert trajectories for --measure"
+    )
+    cert.add_argument("--measure-seed", type=int, default=1, help="seed of those trajectories")
+    cert.add_argument(
         "--require",
         choices=["iss", "diss"],
         default=None,
@@ -735,6 +826,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--resume", action="store_true", help="continue from the folder's last checkpoint")
     train.add_argument(
+        "--seed", type=int, default=None, help="training seed (init, batches, DAgger) instead of the config's"
+    )
+    train.add_argument("--threads", type=int, default=None, help="torch threads instead of the config's")
+    train.add_argument(
         "--collector",
         choices=["local", "zenoh"],
         default="local",
@@ -758,7 +853,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="[NAME=]FILE",
-        help="model to evaluate (repeatable); NAME defaults to the file's stem",
+        help="model to evaluate (repeatable); NAME defaults to the file's stem; files given the same "
+        "NAME (or a quoted glob) are seeds of one model, pooled and compared as one",
     )
     ev.add_argument("--agents", action="append", type=int, metavar="N", help="team size (repeatable)")
     ev.add_argument(
@@ -772,7 +868,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--support", default=None, help="evaluate the models on this support instead of their own"
     )
-    ev.add_argument("--suite", choices=["paper"], default=None, help="add the paper's three flocking sets")
+    ev.add_argument(
+        "--suite",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="add one of the task's paper sets (flocking: paper = Fig. 3's three sets, laplacian = Fig. 4)",
+    )
+    ev.add_argument("--no-measure", action="store_true", help="skip measuring contraction and memory")
+    ev.add_argument(
+        "--measure-trajectories", type=int, default=10, help="expert trajectories for the measurements"
+    )
     ev.add_argument("--out", required=True, type=Path, help="output folder")
     ev.add_argument("--json", action="store_true", help="also print the summary JSON to stdout")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")

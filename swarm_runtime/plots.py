@@ -48,11 +48,6 @@ def plot_training_curves(history: Sequence[dict[str, Any]], path: Path, title: s
 _COLOURS = {"expert": "#4d4d4d"}
 _PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
 
-_LABELS = {
-    "flocking_error": ("flocking error J(v) [m²/s²]", True),
-    "leader_error": ("leader error e_f / e_s", True),
-}
-
 
 def _colour(name: str, index: int) -> str:
     return _COLOURS.get(name, _PALETTE[index % len(_PALETTE)])
@@ -61,21 +56,23 @@ def _colour(name: str, index: int) -> str:
 def plot_box_sweep(
     records: Sequence[dict[str, Any]],
     controllers: Sequence[str],
-    conditions: Sequence[str],
+    conditions: Sequence[tuple[str, str]],
     metrics: Sequence[str],
     path: Path,
     title: str = "",
+    labels: dict[str, str] | None = None,
 ) -> None:
-    """The paper's box plots: per condition, one box per controller side by side (median,
-    quartiles, whiskers to min/max within 1.5 IQR, outliers as points); one panel per metric."""
+    """The paper's box plots: per condition (key, label), one box per controller side by side
+    (median, quartiles, whiskers to min/max within 1.5 IQR, outliers as points; every seed of a
+    controller pooled); one panel per metric, on a log axis."""
     fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.8), squeeze=False)
     width = 0.8 / max(len(controllers), 1)
     for ax, metric in zip(axes[0], metrics, strict=True):
-        label, log = _LABELS.get(metric, (metric, False))
+        label = (labels or {}).get(metric, metric)
         for ci, ctrl in enumerate(controllers):
             data = [
-                [r[metric] for r in records if r["controller"] == ctrl and r["condition"] == cond]
-                for cond in conditions
+                [r[metric] for r in records if r["controller"] == ctrl and r["condition_key"] == key]
+                for key, _ in conditions
             ]
             positions = [i + (ci - (len(controllers) - 1) / 2) * width for i in range(len(conditions))]
             colour = _colour(ctrl, ci)
@@ -92,9 +89,8 @@ def plot_box_sweep(
             )
             ax.plot([], [], color=colour, lw=6, alpha=0.55, label=ctrl)
         ax.set_xticks(range(len(conditions)))
-        ax.set_xticklabels([c.replace(", ", "\n") for c in conditions], fontsize=8)
-        if log:
-            ax.set_yscale("log")
+        ax.set_xticklabels([text.replace(", ", "\n") for _, text in conditions], fontsize=8)
+        ax.set_yscale("log")
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)

@@ -12,10 +12,10 @@ Each returns a plain dict that goes into JSON as is; ``p`` is None where no test
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import stats
 
 
@@ -30,14 +30,15 @@ def wilson_interval(failures: int, trials: int, confidence: float = 0.95) -> tup
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def rate_summary(failed: Sequence[bool]) -> dict[str, Any]:
+def rate_summary(failed: ArrayLike) -> dict[str, Any]:
     """Failure count, rate and its 95 % Wilson interval."""
-    n, k = len(failed), int(np.sum(failed))
+    flags = np.asarray(failed, dtype=bool)
+    n, k = int(flags.size), int(flags.sum())
     low, high = wilson_interval(k, n)
     return {"failures": k, "trials": n, "rate": k / n if n else None, "ci95": [low, high]}
 
 
-def paired_errors(a: Sequence[float], b: Sequence[float]) -> dict[str, Any]:
+def paired_errors(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     """B − A over the same trials: median difference, how often B is lower, Wilcoxon p (two-sided)."""
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
@@ -50,12 +51,19 @@ def paired_errors(a: Sequence[float], b: Sequence[float]) -> dict[str, Any]:
         "b_higher": int((diff > 0).sum()),
         "p": None,
     }
-    if np.count_nonzero(diff) >= 1:
-        out["p"] = float(stats.wilcoxon(x, y, zero_method="wilcox", alternative="two-sided").pvalue)
+    nonzero = diff[diff != 0]
+    if nonzero.size >= 1:
+        # Exact null distribution without ties up to 50 pairs; otherwise the normal approximation
+        # with tie correction (SciPy's "auto" falls back to a slow permutation test on ties).
+        ties = np.unique(np.abs(nonzero)).size < nonzero.size
+        method = "exact" if nonzero.size <= 50 and not ties else "asymptotic"
+        out["p"] = float(
+            stats.wilcoxon(x, y, zero_method="wilcox", alternative="two-sided", method=method).pvalue
+        )
     return out
 
 
-def paired_failures(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
+def paired_failures(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     """Exact McNemar test: of the pairs where exactly one failed, is B's share different from ½?"""
     x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
     if x.shape != y.shape:
@@ -71,3 +79,28 @@ def significance(p: float | None, alpha: float = 0.05) -> str:
     if p is None:
         return "no test possible (identical pairs)"
     return f"differs (p = {p:.2g})" if p < alpha else f"no significant difference (p = {p:.2g})"
+
+
+def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, seed: int = 0) -> dict[str, Any]:
+    """Mean of B − A over paired trials, its 95 % percentile interval and a two-sided p-value,
+    resampling the pairs (for failure fractions averaged over seeds, where McNemar does not apply)."""
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples need equal lengths, got {x.shape} and {y.shape}")
+    diff = y - x
+    out: dict[str, Any] = {"n": int(diff.size), "mean_difference": float(diff.mean()) if diff.size else None}
+    if not diff.size or not np.any(diff):
+        return {**out, "ci95": [0.0, 0.0] if diff.size else None, "p": None}
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(0, diff.size, size=(resamples, diff.size))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    # two-sided: how often a resample lands on the other side of zero (plus one, so p > 0)
+    tail = min((means <= 0).sum(), (means >= 0).sum())
+    p = min(1.0, 2 * (tail + 1) / (resamples + 1))
+    return {**out, "ci95": [float(low), float(high)], "p": float(p)}
+
+
+def trend(positions: ArrayLike, values: ArrayLike) -> dict[str, Any]:
+    """Spearman rank correlation of ``values`` with ``positions`` (e.g. the range of each trial)."""
+    rho, p = stats.spearmanr(np.asarray(positions, dtype=float), np.asarray(values, dtype=float))
+    return {"n": int(np.size(values)), "spearman_rho": float(rho), "p": float(p)}

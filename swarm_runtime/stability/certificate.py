@@ -130,6 +130,8 @@ class ModelCertificate(FrozenModel):
     def summary(self) -> dict[str, Any]:
         """The JSON printed by ``swarm certify --json``."""
         return {
+            "support": self.support.value,
+            "max_degree": self.max_degree,
             "layers": [
                 {
                     "layer": c.layer,

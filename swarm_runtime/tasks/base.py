@@ -12,13 +12,13 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import Any, ClassVar, Generic, Self, TypeVar
+from typing import Any, ClassVar, Generic, Literal, Self, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.model.config import ModelConfig
+from swarm_runtime.model.config import FilterForm, ModelConfig
 from swarm_runtime.model.support import disk_adjacency
 
 Array = NDArray[np.float64]
@@ -90,6 +90,52 @@ class Rollout(Generic[StateT]):
     """(B, T, N, out) the expert's action at every visited state, when recorded."""
     adjacency: Array
     """(B, T, N, N) communication graph used at each step."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """One evaluation setting: team size, communication range, filter form, and the set it belongs to."""
+
+    agents: int
+    communication_range: float
+    form: FilterForm
+    sweep: str = "custom"
+    """Name of the set this condition belongs to (one box-plot figure per set)."""
+
+    @property
+    def label(self) -> str:
+        delay = ", delayed" if self.form is FilterForm.DELAYED else ""
+        return f"N={self.agents}, R={self.communication_range:g} m{delay}"
+
+    @property
+    def key(self) -> str:
+        """Unique within an evaluation: the same label may appear in two sets (other initial states)."""
+        return f"{self.sweep}: {self.label}"
+
+
+ClaimKind = Literal["lower", "no_difference", "never_fails", "closer_to_expert", "decreasing"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperClaim:
+    """A statement of the paper about a task's evaluation, checked against ours with statistics.
+
+    Kinds (the report's evaluation/study.py decides each with a test, see docs/flocking.md):
+    ``lower``: ``lower`` ("stable" or "unstable") has the lower ``metric`` in ``conditions``;
+    ``no_difference``: stable and unstable do not differ; ``never_fails``: the stable controller
+    has no failure; ``closer_to_expert``: the stable controller's ``metric`` is closer to the
+    expert's than the unstable one's; ``decreasing``: ``metric`` falls along ``conditions``.
+    ``metric`` is a per-trajectory metric or "failure".
+    """
+
+    text: str
+    kind: ClaimKind
+    metric: str
+    conditions: tuple[str, ...]
+    """Condition keys (:attr:`Condition.key`)."""
+    lower: Literal["stable", "unstable"] = "stable"
+    paper: str = ""
+    """The paper's own figures for the claim."""
 
 
 PolicyFn = Callable[[WorldState, Array, Array, int], Array]
@@ -187,6 +233,14 @@ class Task(ABC, Generic[StateT, ConfigT]):
             expert_actions=np.stack(experts, axis=1) if record_expert else None,
             adjacency=np.stack(graphs, axis=1),
         )
+
+    def evaluation_suites(self) -> dict[str, list[Condition]]:
+        """The paper's evaluation sets for this task, by suite name (``swarm eval --suite``)."""
+        return {}
+
+    def paper_claims(self) -> list[PaperClaim]:
+        """The paper's statements about those sets, to check against ours."""
+        return []
 
     def expert_policy(self) -> PolicyFn:
         """The expert as a closed-loop policy."""

@@ -18,6 +18,7 @@ Observation of agent i (10 features, from its own sensing within R_CA):
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from enum import StrEnum
 from typing import ClassVar
 
@@ -26,9 +27,9 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.model.config import ModelConfig, flocking_default_architecture
+from swarm_runtime.model.config import FilterForm, ModelConfig, flocking_default_architecture
 from swarm_runtime.model.support import disk_adjacency
-from swarm_runtime.tasks.base import Array, Rollout, Task, WorldState
+from swarm_runtime.tasks.base import Array, Condition, PaperClaim, Rollout, Task, WorldState
 
 
 class ConsensusGraph(StrEnum):
@@ -213,6 +214,15 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         mask[np.arange(state.batch), state.leader.astype(int)] = True
         return mask
 
+    def evaluation_suites(self) -> dict[str, list[Condition]]:
+        """``paper``: the three sets of Fig. 3 (N sweep, R sweep at N = 25, N sweep with delay);
+        ``laplacian``: the R sweep of Fig. 4 (N = 25)."""
+        return _paper_suites()
+
+    def paper_claims(self) -> list[PaperClaim]:
+        """The statements of Sect. VI-A about those sets."""
+        return _paper_claims()
+
     def expert_actions(self, state: FlockingState) -> Array:
         c = self.config
         inv4_sum, inv2_sum = repulsion_sums(state.positions, c.sensing_range)
@@ -292,3 +302,111 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
                 }
             )
         return records
+
+
+# ------------------------------------------------------------------ the paper's evaluation (Sect. VI-A)
+TEAM, RANGE, DELAYED, LAPLACIAN = "team size", "communication range", "team size, delayed", "Laplacian range"
+
+
+def _paper_suites() -> dict[str, list[Condition]]:
+    inst, delayed = FilterForm.INSTANTANEOUS, FilterForm.DELAYED
+    return {
+        "paper": [Condition(n, 4.0, inst, TEAM) for n in (4, 10, 25, 50)]
+        + [Condition(25, r, inst, RANGE) for r in (2.0, 4.0, 8.0, 10.0)]
+        + [Condition(n, 4.0, delayed, DELAYED) for n in (4, 10, 25, 50)],
+        "laplacian": [Condition(25, r, inst, LAPLACIAN) for r in (2.0, 4.0, 8.0, 10.0)],
+    }
+
+
+def _keys(suite: str, sweep: str, select: Callable[[Condition], bool] = lambda c: True) -> tuple[str, ...]:
+    return tuple(c.key for c in _paper_suites()[suite] if c.sweep == sweep and select(c))
+
+
+def _paper_claims() -> list[PaperClaim]:
+    team, ranges, delayed = _keys("paper", TEAM), _keys("paper", RANGE), _keys("paper", DELAYED)
+    r2 = _keys("paper", RANGE, lambda c: c.communication_range == 2.0)
+    large_delayed = _keys("paper", DELAYED, lambda c: c.agents >= 25)
+    wide = _keys("laplacian", LAPLACIAN, lambda c: c.communication_range >= 8.0)
+    return [
+        PaperClaim(
+            "sGGNN's flocking error is generally closer to the expert's than GGNN's (N sweep).",
+            "closer_to_expert",
+            "flocking_error",
+            team,
+            paper="Fig. 3a",
+        ),
+        PaperClaim(
+            "GGNN's leader error is smaller (7–12 % on average over N) ...",
+            "lower",
+            "leader_error",
+            team,
+            lower="unstable",
+            paper="Fig. 3d: 7–12 % smaller for GGNN",
+        ),
+        PaperClaim(
+            "... at the cost of a higher flocking error than sGGNN's (N sweep).",
+            "lower",
+            "flocking_error",
+            team,
+            paper="Fig. 3a",
+        ),
+        PaperClaim(
+            "At R = 2 m GGNN's flocking error is greater than sGGNN's.",
+            "lower",
+            "flocking_error",
+            r2,
+            paper="GGNN 0.40 (outliers to 0.68), sGGNN 0.13",
+        ),
+        PaperClaim(
+            "At R = 2 m GGNN's leader error is worse than sGGNN's.",
+            "lower",
+            "leader_error",
+            r2,
+            paper="27 % worse for GGNN",
+        ),
+        PaperClaim(
+            "At R = 2 m GGNN fails more often than sGGNN.",
+            "lower",
+            "failure",
+            r2,
+            paper="GGNN 12 %, sGGNN 0 %",
+        ),
+        PaperClaim(
+            "The stable controller never fails (R sweep).", "never_fails", "failure", ranges, paper="0 %"
+        ),
+        PaperClaim(
+            "Flocking errors decrease as the range grows, for both controllers.",
+            "decreasing",
+            "flocking_error",
+            ranges,
+            paper="Fig. 3b",
+        ),
+        PaperClaim(
+            "With delayed communication at large N, GGNN fails more often than sGGNN.",
+            "lower",
+            "failure",
+            large_delayed,
+            paper="GGNN 20–35 %, sGGNN 0 %",
+        ),
+        PaperClaim(
+            "With delayed communication the stable controller never fails.",
+            "never_fails",
+            "failure",
+            delayed,
+            paper="100 % success",
+        ),
+        PaperClaim(
+            "With delayed communication sGGNN's flocking error stays closer to the expert's.",
+            "closer_to_expert",
+            "flocking_error",
+            delayed,
+            paper="Fig. 3c",
+        ),
+        PaperClaim(
+            "Laplacian support: above the training range the two controllers' flocking errors do not differ.",
+            "no_difference",
+            "flocking_error",
+            wide,
+            paper="Fig. 4: 'the differences ... disappear'",
+        ),
+    ]

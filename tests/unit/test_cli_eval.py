@@ -45,43 +45,62 @@ def test_eval_writes_every_promised_output(
         "--json",
         "--quiet",
     ]
-    assert main(args) == 0
+    assert main([*args, "--measure-trajectories", "3"]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for f in ("results.csv", "summary.json", "report.md", "trajectories.png", "boxplot_custom.png"):
         assert (out / f).is_file(), f
     summary = json.loads((out / "summary.json").read_text())
     assert printed["results"] == summary["results"]
-    entry = summary["results"]["tiny_sggnn"]["N=3, R=2 m"]
-    assert set(entry) >= {"flocking_error", "leader_error", "failure_rate"}
-    assert set(entry["flocking_error"]) >= {"median", "q1", "q3"}
+    entry = summary["results"]["tiny_sggnn"]["custom: N=3, R=2 m"]
+    assert set(entry) >= {"flocking_error", "leader_error", "failure", "failure_kinds"}
+    assert set(entry["flocking_error"]) >= {"median", "q1", "q3", "per_seed"}
+    assert set(entry["failure"]) >= {"rate", "ci95", "per_seed"}
     assert set(summary["results"]) == {"expert", "tiny_ggnn", "tiny_sggnn"}
+    # measured contraction and memory beside every model's certificate
+    assert set(summary["dynamics"]) == {"tiny_ggnn", "tiny_sggnn"}
+    assert "rate_per_step" in summary["dynamics"]["tiny_ggnn"][0]["contraction"]
     rows = (out / "results.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3 * 2 * 2  # header + controllers × conditions × trajectories
     report = (out / "report.md").read_text()
     assert "The paper's claims" in report and "boxplot_custom.png" in report
+    # both untrained models are uncertified: no stable/unstable pair, claims not evaluated
+    assert summary["roles"] == {"expert": "expert", "tiny_ggnn": "unstable", "tiny_sggnn": "unstable"}
+    assert {c["verdict"] for c in summary["claims"]} == {"not evaluated"}
 
 
-def test_eval_delayed_and_support_override(tmp_path: Path, two_models: tuple[Path, Path]) -> None:
-    out = tmp_path / "eval"
-    args = [
-        "eval",
-        "flocking",
-        "--model",
-        f"m={two_models[0]}",
-        "--agents",
-        "3",
-        "--delayed",
-        "--support",
-        "normalized_laplacian",
-        "--trajectories",
-        "1",
-        "--out",
-        str(out),
-        "--quiet",
-    ]
-    assert main(args) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert "N=3, R=4 m, delayed" in summary["results"]["m"]
+def test_files_with_one_name_are_seeds_of_one_model(
+    tmp_path: Path, two_models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "seeds"
+    common = ["--agents", "3", "--trajectories", "2", "--no-measure", "--quiet"]
+    args = ["eval", "flocking", "--model", f"m={two_models[0]}", "--model", f"m={two_models[1]}", *common]
+    assert main([*args, "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    entry = summary["results"]["m"]["custom: N=3, R=4 m"]
+    assert entry["seeds"] == 2 and len(entry["flocking_error"]["per_seed"]) == 2
+    assert summary["models"]["m"] == [str(two_models[0]), str(two_models[1])]
+    assert len(summary["certificates"]["m"]) == 2
+    pattern = str(two_models[0].parent / "tiny_*.safetensors")
+    glob_out = tmp_path / "glob"
+    assert main(["eval", "flocking", "--model", f"m={pattern}", *common, "--out", str(glob_out)]) == 0
+    assert json.loads((glob_out / "summary.json").read_text())["models"]["m"] == sorted(
+        str(p) for p in two_models
+    )
+
+
+def test_eval_delayed_and_support_override_take_effect(tmp_path: Path, two_models: tuple[Path, Path]) -> None:
+    def evaluate(out: Path, *extra: str) -> dict:  # type: ignore[type-arg]
+        args = ["eval", "flocking", "--model", f"m={two_models[0]}", "--agents", "3", "--trajectories", "2"]
+        assert main([*args, "--no-measure", "--out", str(out), "--quiet", *extra]) == 0
+        return json.loads((out / "summary.json").read_text())  # type: ignore[no-any-return]
+
+    plain = evaluate(tmp_path / "plain")
+    changed = evaluate(tmp_path / "changed", "--delayed", "--support", "normalized_laplacian")
+    assert changed["certificates"]["m"][0]["support"] == "normalized_laplacian"
+    assert plain["certificates"]["m"][0]["support"] == "random_walk_laplacian"
+    a = plain["results"]["m"]["custom: N=3, R=4 m"]["flocking_error"]["median"]
+    b = changed["results"]["m"]["custom: N=3, R=4 m, delayed"]["flocking_error"]["median"]
+    assert a != b  # same initial states (same condition index), another filter form and support
 
 
 @pytest.mark.parametrize(
@@ -91,6 +110,8 @@ def test_eval_delayed_and_support_override(tmp_path: Path, two_models: tuple[Pat
         (["--agents", "1"], "at least 2"),
         (["--range", "-1"], "must be positive"),
         (["--model", "NOT_A_MODEL"], "no such file"),
+        (["--suite", "nonsense"], "unknown suite"),
+        (["--model", "m=nothing_*.safetensors"], "no file matches"),
     ],
 )
 def test_eval_bad_options_give_one_line_errors(tmp_path: Path, extra: list[str], message: str) -> None:

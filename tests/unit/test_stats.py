@@ -61,3 +61,22 @@ def test_exact_mcnemar_uses_only_discordant_pairs() -> None:
 def test_significance_words() -> None:
     assert significance(0.003) == "differs (p = 0.003)"
     assert significance(0.4) == "no significant difference (p = 0.4)"
+
+
+def test_paired_bootstrap_finds_a_consistent_shift_and_not_noise() -> None:
+    from swarm_runtime.evaluation.stats import paired_bootstrap
+
+    a = [0.0] * 40
+    shifted = paired_bootstrap(a, [1.0] * 12 + [0.0] * 28)
+    assert shifted["mean_difference"] == pytest.approx(0.3)
+    assert shifted["ci95"][0] > 0 and shifted["p"] < 0.01
+    balanced = paired_bootstrap(a, [1.0, -1.0] * 20)
+    assert balanced["ci95"][0] < 0 < balanced["ci95"][1] and balanced["p"] > 0.5
+    assert paired_bootstrap(a, a)["p"] is None
+
+
+def test_trend_sign_and_significance() -> None:
+    from swarm_runtime.evaluation.stats import trend
+
+    down = trend([1, 1, 2, 2, 3, 3, 4, 4], [9, 8, 7, 6, 5, 4, 3, 2])
+    assert down["spearman_rho"] == pytest.approx(-0.976, abs=1e-3) and down["p"] < 0.001

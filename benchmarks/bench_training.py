@@ -1,0 +1,166 @@
+"""Training speed before/after, side by side in one run (JSON in benchmarks/results/training.json).
+
+"Before" is the previous training forward, kept here verbatim in its autograd form
+(:func:`stepwise_forward`: the recurrence stepped with autograd recording every operation,
+a 4-D × 2-D product per tap); "after" is ``GGNNPolicy.forward`` (hand-written BPTT per layer,
+2-D products). Both train the same trainer state on the same batches, alternating epoch by
+epoch, at 1 and 2 torch threads. With ``--pipeline`` it also times one whole
+train-with-DAgger pipeline of a config (after only: the before pipeline is the 990 s of
+``benchmarks/results/flocking.json`` from an earlier day, or rerun it with ``--pipeline-before``).
+
+    python benchmarks/bench_training.py [--rounds 3] [--pipeline CONFIG] [--pipeline-before]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+import types
+from pathlib import Path
+from tempfile import TemporaryDirectory
+from typing import Any
+
+import torch
+from torch import Tensor
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from swarm_runtime.config import load_yaml_config  # noqa: E402 - after the path fix
+from swarm_runtime.model.config import FilterForm  # noqa: E402
+from swarm_runtime.model.torch_ggnn import GGNNPolicy  # noqa: E402
+from swarm_runtime.tasks import get_task  # noqa: E402
+from swarm_runtime.train.config import TrainConfig  # noqa: E402
+from swarm_runtime.train.dagger import DaggerTrainer  # noqa: E402
+from swarm_runtime.train.dataset import generate_expert_dataset  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _mlp(h: Tensor, layers: Any, final: str) -> Tensor:
+    """The MLP as it was: a batched tensor times each matrix, then the bias."""
+    n = len(layers) // 2
+    for j in range(n):
+        h = h @ layers[2 * j] + layers[2 * j + 1]
+        if j < n - 1:
+            h = torch.relu(h)
+        elif final == "tanh":
+            h = torch.tanh(h)
+    return h
+
+
+def stepwise_forward(self: GGNNPolicy, features: Tensor, supports: Tensor, form: FilterForm | str) -> Tensor:
+    """The training forward before this change (autograd through every step)."""
+    delayed = FilterForm(form) is FilterForm.DELAYED
+    batch, steps, agents, _ = features.shape
+    k = self.config.taps
+    encoded = _mlp(features, self._encoder, final="tanh")
+    stacked = [self._stacked_filters(i) for i in range(len(self.config.ggnn_features))]
+    first_input = torch.einsum(
+        "kbtng,kgf->btnf", self._sequence_taps(supports, encoded, delayed), stacked[0][1]
+    )
+    state = self.initial_state(batch, agents, form)
+    xs, previous = list(state.states), list(state.previous_taps)
+    last_states = []
+    step_supports, step_encoded, step_first_input = (
+        supports.unbind(dim=1),
+        encoded.unbind(dim=1),
+        first_input.unbind(dim=1),
+    )
+    for t in range(steps):
+        support = step_supports[t]
+        u = step_encoded[t]
+        for layer in range(len(xs)):
+            a_all, b_all = stacked[layer]
+            x_taps = self._taps(support, xs[layer], previous[2 * layer] if delayed else None)
+            if delayed:
+                previous[2 * layer] = x_taps[:k]
+            from_state = torch.einsum("kbng,kgf->bnf", x_taps, a_all)
+            if layer == 0:
+                from_input = step_first_input[t]
+            else:
+                u_taps = self._taps(support, u, previous[2 * layer + 1] if delayed else None)
+                if delayed:
+                    previous[2 * layer + 1] = u_taps[:k]
+                from_input = torch.einsum("kbng,kgf->bnf", u_taps, b_all)
+            u = self._update(layer, from_state, from_input)
+            xs[layer] = u
+        last_states.append(u)
+    last = torch.stack(last_states, dim=1)
+    y_taps = self._sequence_taps(supports, last, delayed)
+    filtered = torch.einsum("kbtng,kgf->btnf", y_taps, self.param("output.Y")) + self.param("output.b_y")
+    return self.config.max_output * torch.tanh(_mlp(filtered, self._readout, final="linear"))
+
+
+def epochs_side_by_side(config: TrainConfig, rounds: int, threads: int) -> dict[str, Any]:
+    dataset = generate_expert_dataset(get_task(config.task), config.dataset)
+    with TemporaryDirectory() as tmp:
+        trainer = DaggerTrainer(config.replace(threads=threads), Path(tmp), dataset=dataset, progress=False)
+        torch.set_num_threads(threads)
+        after = trainer.policy.forward
+        before = types.MethodType(stepwise_forward, trainer.policy)
+        times: dict[str, list[float]] = {"before": [], "after": []}
+        trainer.train_epoch()  # warm-up (allocator, first calls)
+        for _ in range(rounds):
+            for name, forward in (("before", before), ("after", after)):
+                trainer.policy.forward = forward  # type: ignore[method-assign]
+                started = time.perf_counter()
+                trainer.train_epoch()
+                times[name].append(time.perf_counter() - started)
+        medians = {name: statistics.median(v) for name, v in times.items()}
+        return {
+            "threads": threads,
+            "runs_s": times,
+            "median_s": medians,
+            "speedup": medians["before"] / medians["after"],
+        }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs" / "flocking_ggnn.yaml")
+    parser.add_argument("--pipeline", type=Path, default=None, help="also time this config's whole pipeline")
+    parser.add_argument(
+        "--pipeline-before", action="store_true", help="and the same pipeline with the old forward"
+    )
+    args = parser.parse_args()
+    config = load_yaml_config(args.config, TrainConfig)
+    results: dict[str, Any] = {
+        "machine": "2 cores",
+        "config": str(args.config.relative_to(ROOT)),
+        "epoch_of": "the 84 training trajectories of the expert dataset (no DAgger data)",
+    }
+    for threads in (1, 2):
+        entry = epochs_side_by_side(config.replace(epoch_trajectories=None), args.rounds, threads)
+        results[f"epoch_threads_{threads}"] = entry
+        print(
+            f"epoch, {threads} thread(s): before {entry['median_s']['before']:.2f} s, after "
+            f"{entry['median_s']['after']:.2f} s ({entry['speedup']:.2f}x)",
+            flush=True,
+        )
+    if args.pipeline is not None:
+        pipeline = load_yaml_config(args.pipeline, TrainConfig)
+        variants = [("after", None)] + ([("before", stepwise_forward)] if args.pipeline_before else [])
+        for name, forward in variants:
+            with TemporaryDirectory() as tmp:
+                trainer = DaggerTrainer(pipeline, Path(tmp), progress=True)
+                if forward is not None:
+                    trainer.policy.forward = types.MethodType(forward, trainer.policy)  # type: ignore[method-assign]
+                started = time.perf_counter()
+                trainer.run()
+                seconds = time.perf_counter() - started
+            results[f"pipeline_{name}_s"] = seconds
+            print(f"pipeline ({name}): {seconds:.0f} s", flush=True)
+        results["pipeline_config"] = str(args.pipeline)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "training.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {RESULTS / 'training.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

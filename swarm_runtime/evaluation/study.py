@@ -1,0 +1,421 @@
+"""Statistics of an evaluation sweep and the paper's claims judged by them.
+
+- **Summaries** per controller and condition: median and IQR of the task's headline metrics,
+  pooled over seeds and per seed; the failure rate with a 95 % Wilson interval (pooled over
+  seeds × trajectories) and per seed; the rate of each failure kind.
+- **Paired comparisons** over the same initial states: per trajectory a controller's value is
+  the mean over its seeds; errors are compared with the Wilcoxon signed-rank test, failures
+  (fractions over seeds) with a paired bootstrap (and exact McNemar when both have one seed).
+- **Roles** come from the certificates: *stable* = every seed certified δISS, *unstable* = no
+  seed certified. File names play no part.
+- **Claims** (:class:`~swarm_runtime.tasks.base.PaperClaim`, declared by the task): each gets
+  "reproduced", "not reproduced" (the opposite is significant, or a "never" is broken),
+  "not significant", "partly reproduced" (some conditions significant, the rest not), or
+  "not evaluated", with the numbers behind it. p-values are not corrected for the number of
+  tests (a report checks a few dozen; about one in twenty is below 0.05 by chance).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm_runtime.evaluation.stats import (
+    paired_bootstrap,
+    paired_errors,
+    paired_failures,
+    rate_summary,
+    significance,
+    trend,
+)
+from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
+from swarm_runtime.tasks.base import Condition, PaperClaim
+
+ALPHA = 0.05
+
+
+# ---------------------------------------------------------------------- per-trajectory values
+def _rows(result: SweepResult, controller: str, key: str) -> list[dict[str, Any]]:
+    return [r for r in result.records if r["controller"] == controller and r["condition_key"] == key]
+
+
+def trajectory_values(result: SweepResult, controller: str, key: str, metric: str) -> np.ndarray:
+    """Per trajectory, the mean over the controller's seeds of ``metric`` ("failure": the fraction)."""
+    rows = _rows(result, controller, key)
+    if not rows:
+        return np.zeros(0)
+    count = 1 + max(r["trajectory"] for r in rows)
+    total, seen = np.zeros(count), np.zeros(count)
+    for r in rows:
+        total[r["trajectory"]] += float(r[metric])
+        seen[r["trajectory"]] += 1
+    return total / np.maximum(seen, 1)
+
+
+def _quartiles(values: Sequence[float]) -> dict[str, float]:
+    q1, med, q3 = np.percentile(np.asarray(values, dtype=float), [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3)}
+
+
+def summarize(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """controller → condition key → pooled and per-seed statistics."""
+    out: dict[str, dict[str, Any]] = {}
+    for ctrl in result.controllers:
+        per_condition: dict[str, Any] = {}
+        for cond in result.conditions:
+            rows = _rows(result, ctrl, cond.key)
+            if not rows:
+                continue
+            seeds = sorted({r["seed"] for r in rows})
+            entry: dict[str, Any] = {"label": cond.label, "sweep": cond.sweep, "seeds": len(seeds)}
+            for m in metrics:
+                entry[m] = {
+                    **_quartiles([r[m] for r in rows]),
+                    "per_seed": [_quartiles([r[m] for r in rows if r["seed"] == s]) for s in seeds],
+                }
+            entry["failure"] = rate_summary([bool(r["failure"]) for r in rows])
+            entry["failure"]["per_seed"] = [
+                rate_summary([bool(r["failure"]) for r in rows if r["seed"] == s])["rate"] for s in seeds
+            ]
+            kinds = [k for k, v in rows[0].items() if isinstance(v, bool) and k not in ("failure", "delayed")]
+            entry["failure_kinds"] = {k: float(np.mean([bool(r[k]) for r in rows])) for k in kinds}
+            entry["trajectories"] = len({r["trajectory"] for r in rows})
+            per_condition[cond.key] = entry
+        out[ctrl] = per_condition
+    return out
+
+
+# ---------------------------------------------------------------------- roles and comparisons
+def roles(result: SweepResult) -> dict[str, str]:
+    """controller → "stable" (every seed certified δISS), "unstable" (none), "mixed" or "expert"."""
+    out = {}
+    for ctrl in result.controllers:
+        certs = result.certificates.get(ctrl)
+        if not certs:
+            out[ctrl] = "expert"
+            continue
+        certified = [bool(c["diss"]) for c in certs]
+        out[ctrl] = "stable" if all(certified) else ("unstable" if not any(certified) else "mixed")
+    return out
+
+
+def comparison_pair(result: SweepResult) -> tuple[str, str] | None:
+    """(unstable, stable): the first model of each role, compared everywhere as B − A."""
+    r = roles(result)
+    unstable = next((c for c in result.controllers if r[c] == "unstable"), None)
+    stable = next((c for c in result.controllers if r[c] == "stable"), None)
+    return None if unstable is None or stable is None else (unstable, stable)
+
+
+def compare(result: SweepResult, a: str, b: str, key: str, metrics: Sequence[str]) -> dict[str, Any]:
+    """B − A at one condition: every metric by Wilcoxon, failures by paired bootstrap (and McNemar)."""
+    out: dict[str, Any] = {"a": a, "b": b}
+    for m in metrics:
+        out[m] = paired_errors(trajectory_values(result, a, key, m), trajectory_values(result, b, key, m))
+    fa, fb = trajectory_values(result, a, key, "failure"), trajectory_values(result, b, key, "failure")
+    out["failure"] = paired_bootstrap(fa, fb)
+    single = {
+        r["seed"] for r in result.records if r["controller"] in (a, b) and r["condition_key"] == key
+    } == {0}
+    if single:
+        out["failure"]["mcnemar"] = paired_failures(fa > 0.5, fb > 0.5)
+    return out
+
+
+def all_comparisons(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """condition key → {"unstable vs stable": …, "<model> vs expert": …}."""
+    pair = comparison_pair(result)
+    models = [c for c in result.controllers if c != EXPERT]
+    out: dict[str, dict[str, Any]] = {}
+    for cond in result.conditions:
+        entry: dict[str, Any] = {}
+        if pair is not None and _rows(result, pair[0], cond.key) and _rows(result, pair[1], cond.key):
+            entry["stable vs unstable"] = compare(result, pair[0], pair[1], cond.key, metrics)
+        if _rows(result, EXPERT, cond.key):
+            for m in models:
+                entry[f"{m} vs expert"] = compare(result, EXPERT, m, cond.key, metrics)
+        out[cond.key] = entry
+    return out
+
+
+# ---------------------------------------------------------------------- claims
+@dataclass(frozen=True)
+class ClaimVerdict:
+    """A claim, what the paper reports, what we measured, and the verdict."""
+
+    claim: PaperClaim
+    ours: str
+    verdict: str
+
+
+def _directional(p: float | None, difference: float | None, wanted_negative: bool) -> str:
+    """ "yes"/"opposite"/"ns" for a B − A difference expected below (or above) zero."""
+    if p is None or difference is None or p >= ALPHA:
+        return "ns"
+    return "yes" if (difference < 0) == wanted_negative else "opposite"
+
+
+def _combine(outcomes: list[str]) -> str:
+    if not outcomes:
+        return "not evaluated"
+    if "opposite" in outcomes:
+        return "not reproduced"
+    if all(o == "yes" for o in outcomes):
+        return "reproduced"
+    if "yes" in outcomes:
+        return "partly reproduced"
+    return "not significant"
+
+
+def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | None) -> ClaimVerdict:
+    """Judge one claim (see the module docstring) on the conditions it names."""
+    keys = [k for k in claim.conditions if any(c.key == k for c in result.conditions)]
+    if pair is None:
+        return ClaimVerdict(claim, "needs one certified (δISS) and one uncertified model", "not evaluated")
+    if not keys:
+        return ClaimVerdict(claim, "its conditions were not evaluated", "not evaluated")
+    unstable, stable = pair
+    labels = {c.key: c.label for c in result.conditions}
+    parts, outcomes = [], []
+    if claim.kind in ("lower", "no_difference"):
+        for key in keys:
+            a = trajectory_values(result, unstable, key, claim.metric)
+            b = trajectory_values(result, stable, key, claim.metric)
+            if claim.metric == "failure":
+                test = paired_bootstrap(a, b)
+                diff, p = test["mean_difference"], test["p"]
+                shown = f"{labels[key]}: unstable {a.mean():.0%}, stable {b.mean():.0%}"
+            else:
+                test = paired_errors(a, b)
+                diff, p = test["median_difference"], test["p"]
+                shown = f"{labels[key]}: median unstable {np.median(a):.3g}, stable {np.median(b):.3g}"
+            if claim.kind == "lower":
+                outcomes.append(_directional(p, diff, wanted_negative=claim.lower == "stable"))
+            else:
+                outcomes.append("yes" if p is None or p >= ALPHA else "opposite")
+            parts.append(f"{shown} ({significance(p)})")
+        verdict = _combine(outcomes)
+        if claim.kind == "no_difference" and verdict == "reproduced":
+            verdict = "reproduced (no significant difference)"
+    elif claim.kind == "closer_to_expert":
+        for key in keys:
+            expert = trajectory_values(result, EXPERT, key, claim.metric)
+            if not expert.size:
+                continue
+            du = np.abs(trajectory_values(result, unstable, key, claim.metric) - expert)
+            ds = np.abs(trajectory_values(result, stable, key, claim.metric) - expert)
+            test = paired_errors(du, ds)
+            outcomes.append(_directional(test["p"], test["median_difference"], wanted_negative=True))
+            parts.append(
+                f"{labels[key]}: median |Δ expert| unstable {np.median(du):.3g}, stable {np.median(ds):.3g} "
+                f"({significance(test['p'])})"
+            )
+        verdict = _combine(outcomes) if outcomes else "not evaluated"
+    elif claim.kind == "never_fails":
+        failures = trials = 0
+        for key in keys:
+            rows = _rows(result, stable, key)
+            failures += sum(bool(r["failure"]) for r in rows)
+            trials += len(rows)
+        summary = rate_summary([True] * failures + [False] * (trials - failures))
+        parts.append(
+            f"stable: {failures} failures in {trials} runs ({summary['rate']:.1%}, 95 % CI "
+            f"{summary['ci95'][0]:.1%}–{summary['ci95'][1]:.1%})"
+        )
+        verdict = "reproduced" if failures == 0 else "not reproduced"
+    else:  # decreasing
+        condition_of = {c.key: c for c in result.conditions}
+        for ctrl, role in ((unstable, "unstable"), (stable, "stable")):
+            positions, values = [], []
+            for key in keys:
+                vals = trajectory_values(result, ctrl, key, claim.metric)
+                positions += [condition_of[key].communication_range] * len(vals)
+                values += list(vals)
+            test = trend(positions, values)
+            outcomes.append(_directional(test["p"], test["spearman_rho"], wanted_negative=True))
+            parts.append(f"{role}: Spearman ρ = {test['spearman_rho']:+.2f} ({significance(test['p'])})")
+        verdict = _combine(outcomes)
+    return ClaimVerdict(claim, "; ".join(parts), verdict)
+
+
+# ---------------------------------------------------------------------- outputs
+def write_study(
+    result: SweepResult,
+    metrics: dict[str, str],
+    claims: Sequence[PaperClaim],
+    out: Path,
+    title: str,
+    command: str,
+    dynamics: dict[str, list[dict[str, Any]]] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """results.csv, summary.json, box plots per set, a trajectory picture and report.md."""
+    from swarm_runtime.plots import plot_box_sweep, plot_trajectories
+
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(metrics)
+    summary = summarize(result, names)
+    comparisons = all_comparisons(result, names)
+    pair = comparison_pair(result)
+    verdicts = [check_claim(c, result, pair) for c in claims]
+    with (out / "results.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(result.records[0]))
+        writer.writeheader()
+        writer.writerows(result.records)
+    figures: dict[str, Path] = {}
+    for sweep in dict.fromkeys(c.sweep for c in result.conditions):
+        conditions = [(c.key, c.label) for c in result.conditions if c.sweep == sweep]
+        slug = sweep.replace(",", "").replace(" ", "_")
+        path = out / f"boxplot_{slug}.png"
+        plot_box_sweep(
+            result.records, result.controllers, conditions, names, path, title=sweep, labels=metrics
+        )
+        figures[f"boxplot_{slug}"] = path
+    plot_trajectories(result.examples, out / "trajectories.png", title=result.conditions[0].label)
+    figures["trajectories"] = out / "trajectories.png"
+    document = {
+        **(extra or {}),
+        "command": command,
+        "conditions": [
+            {
+                "key": c.key,
+                "label": c.label,
+                "sweep": c.sweep,
+                "agents": c.agents,
+                "range": c.communication_range,
+                "delayed": c.form.value == "delayed",
+            }
+            for c in result.conditions
+        ],
+        "roles": roles(result),
+        "models": result.seeds,
+        "certificates": result.certificates,
+        "dynamics": dynamics or {},
+        "results": summary,
+        "comparisons": comparisons,
+        "claims": [
+            {"claim": v.claim.text, "paper": v.claim.paper, "ours": v.ours, "verdict": v.verdict}
+            for v in verdicts
+        ],
+    }
+    (out / "summary.json").write_text(json.dumps(document, indent=2))
+    (out / "report.md").write_text(
+        _report(title, command, result, summary, comparisons, verdicts, metrics, dynamics or {}, figures)
+    )
+    return document
+
+
+def _report(
+    title: str,
+    command: str,
+    result: SweepResult,
+    summary: dict[str, Any],
+    comparisons: dict[str, Any],
+    verdicts: list[ClaimVerdict],
+    metrics: dict[str, str],
+    dynamics: dict[str, list[dict[str, Any]]],
+    figures: dict[str, Path],
+) -> str:
+    role = roles(result)
+    lines = [f"# {title}", "", f"Command: `{command}`", ""]
+    lines += [
+        "## Controllers",
+        "",
+        "Roles come from the certificates (stable: every seed certified δISS). Measured on expert "
+        "trajectories: the per-step contraction rate of two states started apart (median), and the "
+        "open-loop error when the state is zeroed every step, relative to the model as it is "
+        "(1.00: the state carries nothing).",
+        "",
+        "| controller | role | seed | file | 𝒜_δ per layer | measured contraction rate "
+        "| error × when reset |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for ctrl in result.controllers:
+        if role[ctrl] == "expert":
+            lines.append(f"| {ctrl} | expert | – | – | – | – | – |")
+            continue
+        for s, (cert, source) in enumerate(zip(result.certificates[ctrl], result.seeds[ctrl], strict=True)):
+            diss = ", ".join(f"{layer['diss']:.3g}" for layer in cert["layers"])
+            measured = dynamics.get(ctrl, [])
+            rate = f"{measured[s]['contraction']['rate_per_step']:.3f}" if s < len(measured) else "–"
+            ratio = f"{measured[s]['memory']['reset_error_ratio']:.2f}" if s < len(measured) else "–"
+            lines.append(f"| {ctrl} | {role[ctrl]} | {s} | `{source}` | {diss} | {rate} | {ratio} |")
+    lines += ["", "## The paper's claims", "", "| claim | paper | ours | verdict |", "|---|---|---|---|"]
+    for v in verdicts:
+        lines.append(f"| {v.claim.text} | {v.claim.paper} | {v.ours} | **{v.verdict}** |")
+    names = list(metrics)
+    lines += [
+        "",
+        "## Results",
+        "",
+        "Median [q1, q3] pooled over seeds and trajectories (per-seed medians after the slash); failure "
+        "rate pooled with its 95 % Wilson interval, and per seed.",
+        "",
+        "| condition | controller | " + " | ".join(names) + " | failures | per seed | of which |",
+        "|" + "---|" * (len(names) + 5),
+    ]
+    for cond in result.conditions:
+        for ctrl in result.controllers:
+            entry = summary.get(ctrl, {}).get(cond.key)
+            if entry is None:
+                continue
+            cells = []
+            for m in names:
+                e = entry[m]
+                seeds = ", ".join(f"{s['median']:.3g}" for s in e["per_seed"]) if entry["seeds"] > 1 else ""
+                cells.append(
+                    f"{e['median']:.3g} [{e['q1']:.3g}, {e['q3']:.3g}]" + (f" / {seeds}" if seeds else "")
+                )
+            f = entry["failure"]
+            per_seed = ", ".join(f"{r:.0%}" for r in f["per_seed"])
+            kinds = ", ".join(
+                f"{k.replace('_', ' ')} {v:.0%}" for k, v in entry["failure_kinds"].items() if v
+            )
+            lines.append(
+                f"| {cond.key} | {ctrl} | "
+                + " | ".join(cells)
+                + f" | {f['rate']:.0%} [{f['ci95'][0]:.0%}, {f['ci95'][1]:.0%}]"
+                + f" | {per_seed} | {kinds or '–'} |"
+            )
+    lines += [
+        "",
+        "## Paired comparisons (B − A over the same initial states)",
+        "",
+        "Per trajectory each controller's value is the mean over its seeds; errors: median paired "
+        "difference and Wilcoxon signed-rank p; failures: mean difference of failure fractions, its 95 % "
+        "bootstrap interval and p.",
+        "",
+        "| condition | B vs A | " + " | ".join(f"Δ {m} (p)" for m in names) + " | Δ failure [95 % CI] (p) |",
+        "|" + "---|" * (len(names) + 3),
+    ]
+    for cond in result.conditions:
+        for name, comp in comparisons.get(cond.key, {}).items():
+            if name != "stable vs unstable" and not name.endswith("vs expert"):
+                continue
+            cells = [f"{comp[m]['median_difference']:+.3g} ({_p(comp[m]['p'])})" for m in names]
+            fail = comp["failure"]
+            ci = f"[{fail['ci95'][0]:+.0%}, {fail['ci95'][1]:+.0%}]" if fail.get("ci95") else ""
+            label = f"{comp['b']} vs {comp['a']}"
+            lines.append(
+                f"| {cond.key} | {label} | "
+                + " | ".join(cells)
+                + f" | {fail['mean_difference']:+.0%} {ci} ({_p(fail['p'])}) |"
+            )
+    lines += ["", "## Figures", ""]
+    for name, fig in figures.items():
+        lines.append(f"![{name}]({fig.name})")
+    return "\n".join(lines) + "\n"
+
+
+def _p(p: float | None) -> str:
+    return "–" if p is None else f"p = {p:.2g}"
+
+
+def condition_keys(conditions: Sequence[Condition]) -> list[str]:
+    return [c.key for c in conditions]

@@ -1,0 +1,171 @@
+"""Claims judged by paired statistics on hand-made sweeps: verdicts, seeds pooled, roles from certificates."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from swarm_runtime.evaluation.study import (
+    all_comparisons,
+    check_claim,
+    comparison_pair,
+    roles,
+    summarize,
+    trajectory_values,
+)
+from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
+from swarm_runtime.model.config import FilterForm
+from swarm_runtime.tasks.base import Condition, PaperClaim
+
+CONDS = [Condition(25, r, FilterForm.INSTANTANEOUS, "range") for r in (2.0, 4.0, 8.0)]
+TRAJ = 12
+
+
+def record(ctrl: str, seed: int, cond: Condition, traj: int, error: float, failure: bool) -> dict[str, Any]:
+    return {
+        "controller": ctrl,
+        "seed": seed,
+        "sweep": cond.sweep,
+        "condition": cond.label,
+        "condition_key": cond.key,
+        "agents": cond.agents,
+        "range": cond.communication_range,
+        "delayed": False,
+        "trajectory": traj,
+        "error": error,
+        "collision": failure,
+        "failure": failure,
+    }
+
+
+def sweep(
+    stable: dict[str, np.ndarray],
+    unstable: dict[str, np.ndarray],
+    expert: dict[str, np.ndarray] | None = None,
+    stable_fail: dict[str, np.ndarray] | None = None,
+    unstable_fail: dict[str, np.ndarray] | None = None,
+    seeds: int = 1,
+) -> SweepResult:
+    """Errors per condition key (per trajectory); seed s adds 0.001·s so seeds differ a little."""
+    result = SweepResult(conditions=CONDS, controllers=[EXPERT, "plain", "certified"])
+    result.certificates = {"plain": [{"diss": False}] * seeds, "certified": [{"diss": True}] * seeds}
+    result.seeds = {"plain": ["p.safetensors"] * seeds, "certified": ["c.safetensors"] * seeds}
+    for cond in CONDS:
+        for b in range(TRAJ):
+            if expert is not None:
+                result.records.append(record(EXPERT, 0, cond, b, float(expert[cond.key][b]), False))
+            for s in range(seeds):
+                for name, values, fails in (
+                    ("plain", unstable, unstable_fail),
+                    ("certified", stable, stable_fail),
+                ):
+                    fail = bool(fails[cond.key][b]) if fails is not None else False
+                    result.records.append(
+                        record(name, s, cond, b, float(values[cond.key][b]) + 0.001 * s, fail)
+                    )
+    return result
+
+
+def per_condition(fn) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
+    return {c.key: np.asarray(fn(c), dtype=float) for c in CONDS}
+
+
+BASE = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ))
+LOWER = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) - 0.3)
+KEYS = tuple(c.key for c in CONDS)
+
+
+def claim(
+    kind: str, lower: str = "stable", metric: str = "error", keys: tuple[str, ...] = KEYS
+) -> PaperClaim:
+    return PaperClaim("t", kind, metric, keys, lower=lower)  # type: ignore[arg-type]
+
+
+def test_roles_come_from_certificates_not_names() -> None:
+    result = sweep(LOWER, BASE)
+    assert roles(result) == {EXPERT: "expert", "plain": "unstable", "certified": "stable"}
+    assert comparison_pair(result) == ("plain", "certified")
+    result.certificates["certified"] = [{"diss": True}, {"diss": False}]
+    assert roles(result)["certified"] == "mixed" and comparison_pair(result) is None
+    assert check_claim(claim("lower"), result, None).verdict == "not evaluated"
+
+
+@pytest.mark.parametrize(
+    ("stable", "unstable", "lower", "verdict"),
+    [
+        (LOWER, BASE, "stable", "reproduced"),  # stable lower in every trajectory: p = 2/2^12 each
+        (BASE, LOWER, "stable", "not reproduced"),  # significantly the other way
+        (LOWER, BASE, "unstable", "not reproduced"),
+        (BASE, LOWER, "unstable", "reproduced"),
+    ],
+)
+def test_lower_claims_follow_the_sign_and_the_test(stable, unstable, lower: str, verdict: str) -> None:  # type: ignore[no-untyped-def]
+    result = sweep(stable, unstable)
+    assert check_claim(claim("lower", lower), result, comparison_pair(result)).verdict == verdict
+
+
+def test_a_difference_hidden_in_noise_is_not_significant_and_mixed_conditions_are_partly() -> None:
+    noise = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) + 0.05 * np.resize([1, -1, -1, 1], TRAJ))
+    result = sweep(noise, BASE)
+    assert check_claim(claim("lower"), result, comparison_pair(result)).verdict == "not significant"
+    mixed = {**noise, CONDS[0].key: LOWER[CONDS[0].key]}
+    result = sweep(mixed, BASE)
+    assert check_claim(claim("lower"), result, comparison_pair(result)).verdict == "partly reproduced"
+    missing = check_claim(claim("lower", keys=("nowhere: N=1",)), result, comparison_pair(result))
+    assert missing.verdict == "not evaluated"
+
+
+def test_no_difference_holds_only_without_a_significant_one() -> None:
+    noise = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) + 0.05 * np.resize([1, -1, -1, 1], TRAJ))
+    result = sweep(noise, BASE)
+    verdict = check_claim(claim("no_difference"), result, comparison_pair(result)).verdict
+    assert verdict == "reproduced (no significant difference)"
+    result = sweep(LOWER, BASE)
+    assert check_claim(claim("no_difference"), result, comparison_pair(result)).verdict == "not reproduced"
+
+
+def test_failures_are_compared_by_fractions_and_never_fails_is_broken_by_one_failure() -> None:
+    none = per_condition(lambda c: np.zeros(TRAJ))
+    half = per_condition(lambda c: np.arange(TRAJ) % 2)
+    result = sweep(BASE, BASE, stable_fail=none, unstable_fail=half)
+    pair = comparison_pair(result)
+    assert check_claim(claim("lower", metric="failure"), result, pair).verdict == "reproduced"
+    assert check_claim(claim("never_fails", metric="failure"), result, pair).verdict == "reproduced"
+    one = {**none, CONDS[1].key: np.eye(1, TRAJ)[0]}
+    result = sweep(BASE, BASE, stable_fail=one, unstable_fail=half)
+    verdict = check_claim(claim("never_fails", metric="failure"), result, comparison_pair(result))
+    assert verdict.verdict == "not reproduced" and "1 failures in 36 runs" in verdict.ours
+
+
+def test_closer_to_expert_uses_distances_to_the_expert_per_trajectory() -> None:
+    expert = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) - 0.35)
+    result = sweep(LOWER, BASE, expert=expert)  # stable is 0.05 from the expert, unstable 0.35
+    assert check_claim(claim("closer_to_expert"), result, comparison_pair(result)).verdict == "reproduced"
+    result = sweep(BASE, LOWER, expert=expert)
+    assert check_claim(claim("closer_to_expert"), result, comparison_pair(result)).verdict == "not reproduced"
+
+
+def test_decreasing_needs_both_controllers_to_fall_along_the_conditions() -> None:
+    falling = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) / c.communication_range)
+    rising = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) * c.communication_range)
+    result = sweep(falling, falling)
+    assert check_claim(claim("decreasing"), result, comparison_pair(result)).verdict == "reproduced"
+    result = sweep(falling, rising)
+    assert check_claim(claim("decreasing"), result, comparison_pair(result)).verdict == "not reproduced"
+
+
+def test_seeds_are_pooled_in_summaries_and_averaged_per_trajectory_in_comparisons() -> None:
+    result = sweep(LOWER, BASE, seeds=3)
+    key = CONDS[0].key
+    values = trajectory_values(result, "certified", key, "error")
+    np.testing.assert_allclose(values, LOWER[key] + 0.001)  # mean of +0, +0.001, +0.002
+    summary = summarize(result, ["error"])
+    entry = summary["certified"][key]
+    assert entry["seeds"] == 3 and len(entry["error"]["per_seed"]) == 3
+    assert entry["error"]["per_seed"][2]["median"] == pytest.approx(np.median(LOWER[key]) + 0.002)
+    assert entry["failure"]["trials"] == 3 * TRAJ and entry["failure"]["per_seed"] == [0.0, 0.0, 0.0]
+    comparison = all_comparisons(result, ["error"])[key]["stable vs unstable"]
+    assert comparison["error"]["median_difference"] == pytest.approx(-0.3)
+    assert "mcnemar" not in comparison["failure"]  # several seeds: the bootstrap only
