@@ -70,6 +70,14 @@ def layer_constants(
     input_gain_delta = (
         sigma_q_tilde * s * g["B"] + 0.25 * s * s * g["B_hat"] * g["A"] + 0.25 * s * s * g["B_tilde"] * g["B"]
     )
+    # 𝒲 of the proof of Thm. 2: what multiplies ‖S_K1 − S_K2‖∞ when the two trajectories see
+    # different graphs (with ‖x‖∞, ‖u‖∞ ≤ 1): each filter difference gives its gain once.
+    graph_gain = (
+        sigma_q_hat * g["A"]
+        + 0.25 * s * g["A"] * (g["A_hat"] + g["B_hat"])
+        + sigma_q_tilde * g["B"]
+        + 0.25 * s * g["B"] * (g["A_tilde"] + g["B_tilde"])
+    )
     return {
         "sigma_q_hat": sigma_q_hat,
         "sigma_q_tilde": sigma_q_tilde,
@@ -77,6 +85,7 @@ def layer_constants(
         "input_gain": input_gain,
         "diss": diss,
         "input_gain_delta": input_gain_delta,
+        "graph_gain": graph_gain,
         "bias_gain": bias_gain(layer["b"], maximum),
     }
 
@@ -96,6 +105,9 @@ class LayerCertificate(FrozenModel):
     diss: float = Field(description="𝒜_δ of Theorem 2; the layer is δISS when 𝒜_δ < 1.")
     input_gain: float = Field(description="ℬ = σ_q̃ ‖S̄_K‖∞ ‖B‖, the input gain in the ISS bound.")
     input_gain_delta: float = Field(description="ℬ_δ, the input-difference gain in the δISS bound.")
+    graph_gain: float = Field(
+        description="𝒲, the gain on ‖S_K1 − S_K2‖∞ (two graph sequences) in the δISS bound."
+    )
     bias_gain: float = Field(description="‖b‖∞ of the state bias.")
 
     @property

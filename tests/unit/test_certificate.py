@@ -85,3 +85,27 @@ def test_gradient_step_on_penalty_lowers_diss_above_one(small_architecture: Mode
     for b, a in zip(before, after, strict=True):
         if b > 1.0:
             assert a < b
+
+
+def test_penalty_on_both_sides_of_its_hinge(small_architecture: ModelConfig) -> None:
+    """Layer 0 below the hinge, layer 1 above it: Π = ρ₋(𝒜₀ − 1 − ε) + ρ₊(𝒜₁ − 1 − ε), and a
+    gradient step lowers both (the ρ₋ term pulls a certified layer toward faster contraction)."""
+    policy = GGNNPolicy(small_architecture, seed=1).double()
+    with torch.no_grad():
+        for name in ("A", "A_hat", "A_tilde", "B", "B_hat", "B_tilde"):
+            policy.param(f"ggnn.0.{name}").mul_(0.01)
+    diss = [float(v.detach()) for v in layer_diss(policy)]
+    cfg = RegularizerConfig(rho_plus=1.0, rho_minus=0.01, epsilon=-0.05)
+    assert diss[0] < 0.95 < diss[1]
+    value = float(stability_penalty(policy, cfg).detach())
+    assert value == pytest.approx(0.01 * (diss[0] - 0.95) + 1.0 * (diss[1] - 0.95))
+    optimizer = torch.optim.SGD(policy.parameters(), lr=1e-2)
+    optimizer.zero_grad()
+    stability_penalty(policy, cfg).backward()
+    below = policy.param("ggnn.0.A").grad
+    assert below is not None and float(below.abs().sum()) > 0  # the layer below still gets a gradient
+    optimizer.step()
+    after = [float(v.detach()) for v in layer_diss(policy)]
+    assert after[0] < diss[0] and after[1] < diss[1]
+    zero_minus = RegularizerConfig(rho_plus=1.0, rho_minus=0.0, epsilon=-0.05)
+    assert float(stability_penalty(policy, zero_minus).detach()) == pytest.approx(max(0.0, after[1] - 0.95))
