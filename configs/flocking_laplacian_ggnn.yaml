@@ -17,9 +17,10 @@ batch_size: 16
 optimizer:
   learning_rate: 0.001
   betas: [0.9, 0.999]
+  ggnn_learning_rate: 0.00001   # the same small steps as the Laplacian sGGNN (see ggnn_init_gain)
 dagger_every: 20
 epoch_trajectories: 84     # an epoch trains on 84 trajectories drawn from all data so far (DAgger replay)
 filter_form: instantaneous
-ggnn_init_gain: 1.0        # the default initialization and learning rate, as an unregularized model would be
+ggnn_init_gain: 0.0005     # from the default init (and learning rate) its training diverged to NaN before epoch 20
 seed: 0
 threads: 1

@@ -190,7 +190,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"resuming from epoch {trainer.epoch}")
     elif (out / "checkpoint.pt").exists() and not args.resume:
         raise CliError(f"{out} already holds a checkpoint: pass --resume to continue or choose another --out")
-    weights = trainer.run()
+    from swarm_runtime.train.dagger import TrainingDiverged
+
+    try:
+        weights = trainer.run()
+    except (TrainingDiverged, RuntimeError) as exc:
+        print(f"swarm train: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     from swarm_runtime.stability.certificate import certify
 
     cert = certify(weights)

@@ -120,6 +120,10 @@ def _tensorize(group: TrajectoryGroup, support: SupportKind, radius: float) -> _
     )
 
 
+class TrainingDiverged(RuntimeError):
+    """The training loss became NaN or infinite."""
+
+
 class DaggerTrainer:
     """Trains one model per :class:`TrainConfig`, writing everything into ``out``.
 
@@ -210,6 +214,11 @@ class DaggerTrainer:
                 penalty = stability_penalty(self.policy, self.config.stability)
                 objective = loss + penalty
                 penalty_value = float(penalty.detach())
+            if not torch.isfinite(objective):
+                raise TrainingDiverged(
+                    f"training diverged at epoch {self.epoch + 1}: the loss is {float(objective.detach())} "
+                    "(lower the learning rate or the initial scale of the GGNN weights)"
+                )
             self.optimizer.zero_grad()
             objective.backward()
             self.optimizer.step()

@@ -127,3 +127,18 @@ def test_an_epoch_budget_trains_on_that_many_trajectories_of_the_aggregated_set(
     full = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=3), tmp_path / "full", progress=False)
     full.run()
     assert [h["epoch_trajectories"] for h in full.history] == [4, 4, 8]  # full passes; DAgger after epoch 2
+
+
+def test_a_diverging_training_stops_with_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from swarm_runtime.cli import main
+
+    config = shrunk("flocking_ggnn.yaml", optimizer={"learning_rate": 1e30, "betas": [0.9, 0.999]})
+    path = tmp_path / "diverge.yaml"
+    from swarm_runtime.config import dump_yaml_config
+
+    path.write_text(dump_yaml_config(config))
+    assert main(["train", "flocking", "--config", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "training diverged at epoch" in err and len(err.splitlines()) == 1
