@@ -23,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str]) -> int:
     """Parse arguments, load the model (NumPy only), run until STOP; returns the exit code."""
     args = build_parser().parse_args(argv)
+    from swarm_runtime.lifeline import watch_parent
+
+    watch_parent()  # started by a launcher: end with it, even if it is killed
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
@@ -41,6 +44,7 @@ def main(argv: Sequence[str]) -> int:
             time_step=task.time_step,
             horizon_steps=task.horizon_steps,
         )
+        task.check_model(node.weights.config)
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

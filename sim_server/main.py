@@ -26,8 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str]) -> int:
     """Parse arguments, wait for the agents, run, write the run folder; returns the exit code."""
     args = build_parser().parse_args(argv)
+    from swarm_runtime.lifeline import watch_parent
+
+    watch_parent()  # started by a launcher: end with it, even if it is killed
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.model.weights import ModelFileError
     from swarm_runtime.runtime import exit_codes
     from swarm_runtime.runtime.config import RunConfig
     from swarm_runtime.runtime.sim_node import SimServer
@@ -35,7 +39,7 @@ def main(argv: Sequence[str]) -> int:
     try:
         config = load_yaml_config(args.config, RunConfig)
         server = SimServer(config, options_from_args(args), args.out, progress=args.progress)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT
     return server.run()

@@ -391,10 +391,21 @@ def _print_run(result: object, json_output: bool) -> None:
     if json_output:
         print(json.dumps(summary))
         return
+    from swarm_runtime.runtime import exit_codes
+
     m, msg = result.metrics, result.messages
+    if result.exit_code != exit_codes.OK:
+        print(
+            f"run FAILED: {exit_codes.describe(result.exit_code)} (exit code {result.exit_code}); "
+            f"logs in {result.out / 'logs'}"
+        )
     if m is None:
-        print(f"run failed (exit code {result.exit_code}); logs in {result.out / 'logs'}")
         return
+    if m.get("status") == "interrupted":
+        print(
+            f"  interrupted: {m['timing']['steps']} of {m['timing']['planned_steps']} steps "
+            "simulated and written"
+        )
     timing = m["timing"]
     print(
         f"{m['task']}: {m['agents']} agent processes, {m['mode']}, {timing['steps']} steps "
@@ -552,11 +563,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--agents must be at least 2, got {args.agents}")
     if not 0 <= args.drop <= 1:
         raise CliError(f"--drop must be in [0, 1], got {args.drop:g}")
+    from swarm_runtime.tasks import get_task
+
     try:
-        load_weights(args.model)
+        get_task(args.task).check_model(load_weights(args.model).config)
     except ModelFileError as exc:
         raise CliError(str(exc)) from exc
+    except ValueError as exc:
+        raise CliError(f"{args.model}: {exc}") from exc
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a run folder")
     run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
     impairment = impairment_from_args(args, args.latency, args.jitter, args.drop, args.seed)
     try:
@@ -575,7 +592,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(_validation_line(exc)) from exc
-    result = run_local(config, out, progress=not args.json and not args.quiet)
+    from swarm_runtime.runtime.launcher import RunFolderError
+
+    try:
+        result = run_local(config, out, progress=not args.json and not args.quiet, overwrite=args.overwrite)
+    except RunFolderError as exc:
+        raise CliError(str(exc)) from exc
     _print_run(result, args.json)
     return result.exit_code
 
@@ -611,6 +633,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     )
     parser.add_argument("--json", action="store_true", help="print metrics and message statistics as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace a previous run in --out (default: refuse)"
+    )
     add_link_arguments(parser)
 
 
@@ -772,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     add_run_arguments(demo, model_required=False)
-    demo.set_defaults(handler=_cmd_demo, latency=10.0, drop=0.05, out=Path("runs/demo"))
+    demo.set_defaults(handler=_cmd_demo, latency=10.0, drop=0.05, out=Path("runs/demo"), overwrite=True)
 
     run = sub.add_parser(
         "run",

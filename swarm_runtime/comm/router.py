@@ -20,6 +20,9 @@ def run_router(options: ZenohOptions) -> int:
             mode="router", connect=options.connect, listen=options.listen, config_file=options.config_file
         )
     stop = threading.Event()
+    from swarm_runtime.lifeline import watch_parent
+
+    watch_parent()  # started by a launcher: end with it, even if it is killed
 
     def _stop(signum: int, frame: FrameType | None) -> None:
         stop.set()

@@ -33,6 +33,9 @@ class Terminated(Exception):
 
 
 def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    # The first SIGTERM starts the shutdown; a second (a launcher's, after a user's) must not
+    # interrupt it halfway.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise Terminated
 
 

@@ -10,7 +10,41 @@ NOT_READY = 3
 """Sim: not every agent became ready in time (the missing ones are named). Agent: no sim appeared."""
 PEER_LOST = 4
 """Agent: the simulation server disappeared mid-run."""
+AGENTS_LOST = 5
+"""Sim (and so ``swarm run``): every agent was lost and none came back; the run controlled nothing."""
+ROUTER_LOST = 6
+"""``swarm run``: the Zenoh router died during the run."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
 TERMINATED = 143
 """SIGTERM."""
+
+
+def from_returncode(returncode: int) -> int:
+    """A child's exit status as a code of ours: a death by signal N (Popen's −N) is 128 + N."""
+    return 128 - returncode if returncode < 0 else returncode
+
+
+def describe(code: int) -> str:
+    """One line on what an exit code means (docs/runtime.md, 'Exit codes')."""
+    known = {
+        OK: "finished",
+        FAILED: "unexpected error",
+        BAD_INPUT: "bad arguments, config or model file",
+        NOT_READY: "not every process became ready in time",
+        PEER_LOST: "the simulation server disappeared",
+        AGENTS_LOST: "every agent was lost; the run controlled nothing",
+        ROUTER_LOST: "the Zenoh router died during the run",
+        INTERRUPTED: "interrupted (SIGINT)",
+        TERMINATED: "terminated (SIGTERM)",
+    }
+    if code in known:
+        return known[code]
+    if code > 128:
+        import signal
+
+        try:
+            return f"killed by {signal.Signals(code - 128).name}"
+        except ValueError:
+            pass
+    return f"exit code {code}"

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.lifeline import child_environment
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 
@@ -71,7 +72,7 @@ class ProcessGroup:
             stdout=stdout if stdout is not None else (log or subprocess.DEVNULL),
             stderr=log if log is not None and stderr_to_log else None,
             start_new_session=True,  # own process group: Ctrl-C reaches only the launcher
-            env=env,
+            env=child_environment(env),  # the child ends itself if this process dies (lifeline.py)
         )
         child = Child(name, process, log)
         self.children.append(child)
@@ -189,8 +190,50 @@ class LocalRun:
     messages: dict[str, Any] | None
 
 
+SIM_WRITE_GRACE_S = 15.0
+"""After SIGTERM, how long the simulation server gets to write the run folder."""
+
+
 class Cancelled(Exception):
     """:func:`run_local` was asked to stop through its ``cancel`` event."""
+
+
+class _Terminated(Exception):
+    """SIGTERM reached the launcher."""
+
+
+class RunFolderError(ValueError):
+    """The run folder holds another run, or another launcher is using it."""
+
+
+@contextlib.contextmanager
+def run_folder(out: Path, overwrite: bool) -> Iterator[None]:
+    """Hold an exclusive lock on ``out`` for the run; refuse a folder that already holds a run.
+
+    A second launcher on the same folder would otherwise read the first one's ``run.yaml``
+    and both would write the same files.
+    """
+    import fcntl
+    import shutil
+
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"{out} is a file, not a run folder")
+    out.mkdir(parents=True, exist_ok=True)
+    handle = (out / ".lock").open("a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunFolderError(f"{out} is in use by another run") from None
+        if (out / "run.yaml").exists():
+            if not overwrite:
+                raise RunFolderError(f"{out} already holds a run (pass --overwrite to replace it)")
+            for entry in out.iterdir():
+                if entry.name != ".lock":
+                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        yield
+    finally:
+        handle.close()
 
 
 def run_local(
@@ -199,57 +242,101 @@ def run_local(
     progress: bool = True,
     startup_timeout: float = 30.0,
     cancel: threading.Event | None = None,
+    overwrite: bool = True,
 ) -> LocalRun:
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
-    ``cancel`` (for runs on worker threads, which Ctrl-C does not reach) ends the run as
-    Ctrl-C would: the sim is told to stop, every child is ended, :class:`Cancelled` is raised.
+    The exit code is the simulation server's, unless the router died during the run
+    (:data:`~swarm_runtime.runtime.exit_codes.ROUTER_LOST`) or the launcher was stopped:
+    Ctrl-C (130), SIGTERM (143, main thread only) or ``cancel`` (for runs on worker threads,
+    which signals do not reach: the children are ended and :class:`Cancelled` is raised). A
+    child that dies by signal N gives 128 + N. ``overwrite`` False refuses a folder that already
+    holds a run (:class:`RunFolderError`).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with run_folder(out, overwrite):
+        return _run_in(config, out, progress, startup_timeout, cancel)
+
+
+def _run_in(
+    config: RunConfig, out: Path, progress: bool, startup_timeout: float, cancel: threading.Event | None
+) -> LocalRun:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     config_path = out / "run.yaml"
     config_path.write_text(dump_yaml_config(config))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # Recorded, so another process of this host (a viewer, a test, a late agent) can join.
+    (out / "endpoint").write_text(endpoint + "\n")
     python = sys.executable
     env = dict(os.environ)
     # The children must import this very package, whatever the launcher's working directory.
     package_root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
     code = exit_codes.FAILED
-    with process_group() as group:
-        try:
-            start_router(group, endpoint, env=env, timeout=startup_timeout, log_path=logs / "router.log")
-            common = ["--config", str(config_path), "--connect", endpoint]
-            sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
-            if progress:
-                sim_args.append("--progress")
-            # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
-            sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
-            for i in range(config.agents):
-                group.start(
-                    f"agent {i}",
-                    [python, "-m", "agent", *common, "--id", str(i)],
-                    log_path=logs / f"agent_{i}.log",
-                    env=env,
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        with process_group() as group:
+            try:
+                router = start_router(
+                    group, endpoint, env=env, timeout=startup_timeout, log_path=logs / "router.log"
                 )
-            while True:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    code = sim.process.wait(timeout=0.2)
-                    break
-                if cancel is not None and cancel.is_set():
-                    raise Cancelled(f"run {config.run_id} cancelled")
-            agents = [c for c in group.children if c.name.startswith("agent")]
-            group.wait_all(agents, config.stop_grace_s)
-        except KeyboardInterrupt:
-            code = exit_codes.INTERRUPTED
-        finally:
-            # SIGTERM makes the sim send STOP to the agents before it exits.
-            sim_children = [c for c in group.children if c.name == "sim"]
-            group._signal([c for c in sim_children if c.process.poll() is None], signal.SIGTERM)
-            group.wait_all(sim_children, config.stop_grace_s)
-            group.shutdown(config.stop_grace_s, last=[c for c in group.children if c.name == "router"])
-    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else None
-    messages = json.loads((out / "messages.json").read_text()) if (out / "messages.json").is_file() else None
+                common = ["--config", str(config_path), "--connect", endpoint]
+                sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
+                if progress:
+                    sim_args.append("--progress")
+                # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
+                sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
+                for i in range(config.agents):
+                    group.start(
+                        f"agent {i}",
+                        [python, "-m", "agent", *common, "--id", str(i)],
+                        log_path=logs / f"agent_{i}.log",
+                        env=env,
+                    )
+                while True:
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        code = exit_codes.from_returncode(sim.process.wait(timeout=0.2))
+                        break
+                    if router.process.poll() is not None:
+                        print("swarm run: the Zenoh router died; stopping the run", file=sys.stderr)
+                        code = exit_codes.ROUTER_LOST
+                        break
+                    if cancel is not None and cancel.is_set():
+                        raise Cancelled(f"run {config.run_id} cancelled")
+                agents = [c for c in group.children if c.name.startswith("agent")]
+                group.wait_all(agents, config.stop_grace_s)
+                if code == exit_codes.OK and router.process.poll() is not None:
+                    code = exit_codes.ROUTER_LOST
+            except KeyboardInterrupt:
+                code = exit_codes.INTERRUPTED
+            except _Terminated:
+                code = exit_codes.TERMINATED
+            finally:
+                # SIGTERM makes the sim send STOP to the agents (and write what it has) before it exits.
+                sim_children = [c for c in group.children if c.name == "sim"]
+                group._signal([c for c in sim_children if c.process.poll() is None], signal.SIGTERM)
+                # the sim writes what it simulated before it exits: give it time for that
+                group.wait_all(sim_children, max(config.stop_grace_s, SIM_WRITE_GRACE_S))
+                group.shutdown(config.stop_grace_s, last=[c for c in group.children if c.name == "router"])
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    metrics = _read_json(out / "metrics.json")
+    messages = _read_json(out / "messages.json")
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    # One SIGTERM starts the shutdown; another must not interrupt it halfway (orphans).
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise _Terminated
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        loaded: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return loaded

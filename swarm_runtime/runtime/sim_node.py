@@ -11,11 +11,14 @@ folder: ``config.yaml``, ``trajectory.npz``, ``metrics.json``, ``messages.json``
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -50,7 +53,31 @@ class Terminated(Exception):
     """SIGTERM arrived."""
 
 
+@dataclass
+class _Held:
+    code: int | None = None
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[_Held]:
+    """SIGINT and SIGTERM only noted (their exit code kept) while the block runs."""
+    held = _Held()
+
+    def note(signum: int, frame: FrameType | None) -> None:
+        held.code = exit_codes.INTERRUPTED if signum == signal.SIGINT else exit_codes.TERMINATED
+
+    previous = {sig: signal.signal(sig, note) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield held
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    # The first SIGTERM starts the shutdown; a second (a launcher's, after a user's) must not
+    # interrupt it halfway.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise Terminated
 
 
@@ -73,6 +100,12 @@ def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
 
 
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def age_summary(
     ages: np.ndarray, adjacency: np.ndarray, action_missing: np.ndarray, alive: np.ndarray
 ) -> dict[str, Any]:
@@ -91,6 +124,49 @@ def age_summary(
     }
 
 
+@dataclass
+class _Trace:
+    """What a run has simulated so far, step by step."""
+
+    visited: list[Any]
+    started: float
+    observations: list[np.ndarray] = field(default_factory=list)
+    graphs: list[np.ndarray] = field(default_factory=list)
+    applied: list[np.ndarray] = field(default_factory=list)
+    alive: list[np.ndarray] = field(default_factory=list)
+    missing: list[np.ndarray] = field(default_factory=list)
+    ages: list[np.ndarray] = field(default_factory=list)
+    experts: list[np.ndarray] = field(default_factory=list)
+    step_seconds: list[float] = field(default_factory=list)
+    missed_steps: int = 0
+    overrun_steps: int = 0
+    recent: list[tuple[int, int]] = field(default_factory=list)
+    warned: bool = False
+
+    def append(
+        self,
+        obs: np.ndarray,
+        graph: np.ndarray,
+        control: np.ndarray,
+        alive: np.ndarray,
+        missing: np.ndarray,
+        ages: np.ndarray,
+        expert: np.ndarray | None,
+        state: Any,
+        seconds: float,
+    ) -> None:
+        self.observations.append(obs)
+        self.graphs.append(graph)
+        self.applied.append(control)
+        self.alive.append(alive)
+        self.missing.append(missing)
+        self.ages.append(ages)
+        if expert is not None:
+            self.experts.append(expert)
+        self.visited.append(state)
+        self.step_seconds.append(seconds)
+
+
 class SimServer:
     """The simulation server process's logic; :meth:`run` returns the exit code."""
 
@@ -100,6 +176,9 @@ class SimServer:
         self.out = Path(out)
         self.progress = progress
         self.task = make_task(config)
+        from swarm_runtime.model.weights import load_weights
+
+        self.task.check_model(load_weights(config.model).config)  # a model that cannot run here: exit 2
         self.initial = initial_state(config, self.task)  # fails early on an impossible team
         self.keys = RunKeys(config.run_id)
         self.inbox = Inbox()
@@ -116,6 +195,7 @@ class SimServer:
         )
         self.step_index = 0
         self._session: Session | None = None
+        self.trace: _Trace | None = None
         self.finished = False
 
     # ------------------------------------------------------------------ inbox
@@ -186,19 +266,15 @@ class SimServer:
             if delivery is not None and delivery.kind != Inbox.WAKE:
                 self._handle(delivery)
 
-    def _run_steps(self, publishers: dict[int, Any]) -> dict[str, Any]:
+    def _run_steps(self, publishers: dict[int, Any]) -> None:
+        """Step the world; everything is appended to :attr:`trace` as it happens, so a run that is
+        stopped halfway still has what it simulated."""
         task, cfg = self.task, self.config
         steps = cfg.steps or task.horizon_steps
         lockstep = cfg.mode is RunMode.LOCKSTEP
+        trace = self.trace = _Trace(visited=[self.initial], started=time.monotonic())
         state = self.initial
-        visited, observations, applied, experts, graphs, alive_mask = [state], [], [], [], [], []
-        missing_mask: list[np.ndarray] = []
-        ages: list[np.ndarray] = []
-        step_seconds: list[float] = []
-        missed_steps = 0
-        overrun_steps = 0
         period = cfg.wall_clock_period(task.time_step)
-        t_start = time.monotonic()
         bar = tqdm(
             total=steps, desc=f"{cfg.mode.value} run", unit="step", disable=not self.progress, file=sys.stderr
         )
@@ -209,11 +285,11 @@ class SimServer:
             else:
                 # A fixed schedule, so the sim's own work does not stretch the period; a step
                 # that starts after its whole period has passed is an overrun.
-                tick = t_start + t * period
+                tick = trace.started + t * period
                 if (ahead := tick - time.monotonic()) > 0:
                     time.sleep(ahead)
                 elif -ahead > period:
-                    overrun_steps += 1
+                    trace.overrun_steps += 1
             adjacency = task.adjacency(state)
             alive = np.array([i in self.alive for i in range(cfg.agents)])
             adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
@@ -239,49 +315,95 @@ class SimServer:
             deadline = tick + (cfg.step_timeout_s if lockstep else period)
             self._collect(deadline, lockstep)
             missing = self.collector.missing(self.alive)
-            ages.append(self.collector.ages()[None])
+            ages = self.collector.ages()[None]
             actions = self.collector.close()
             control = np.zeros((1, cfg.agents, self._action_size))
             for i, msg in actions.items():
                 control[0, i] = msg.action
-            missing_mask.append(np.isin(np.arange(cfg.agents), sorted(missing))[None])
             if missing:
-                missed_steps += 1
+                trace.missed_steps += 1
                 self.counters.add("actions_missed", len(missing))
-            if cfg.record_expert:
-                experts.append(task.expert_actions(state))
-            observations.append(obs)
-            graphs.append(adjacency)
-            applied.append(control)
-            alive_mask.append(alive[None])
-            state = task.step(state, control)
-            visited.append(state)
-            step_seconds.append(time.monotonic() - tick)
+            if not lockstep:
+                self._warn_if_behind(trace, len(missing), len(sent_to), period)
+            experts = task.expert_actions(state) if cfg.record_expert else None
+            next_state = task.step(state, control)
+            # appended together, so an interruption between two lines cannot leave ragged lists
+            trace.append(
+                obs,
+                adjacency,
+                control,
+                alive[None],
+                np.isin(np.arange(cfg.agents), sorted(missing))[None],
+                ages,
+                experts,
+                next_state,
+                time.monotonic() - tick,
+            )
+            state = next_state
             bar.update(1)
         bar.close()
-        elapsed = time.monotonic() - t_start
+
+    def _warn_if_behind(self, trace: _Trace, missed: int, expected: int, period: float) -> None:
+        """Realtime: say so (once) when this machine cannot keep the period, and what to do."""
+        trace.recent.append((missed, expected))
+        window = trace.recent[-100:]
+        total = sum(e for _, e in window)
+        if trace.warned or len(window) < 50 or total == 0:
+            return
+        fraction = sum(m for m, _ in window) / total
+        if fraction > 0.2:
+            trace.warned = True
+            suggestion = max(2, math.ceil(4 * self.config.realtime_slowdown))
+            print(
+                f"sim: warning: {fraction:.0%} of the actions missed their {period * 1000:g} ms tick over "
+                f"the last {len(window)} steps; this machine cannot keep realtime at this period for "
+                f"{self.config.agents} agents: try --slowdown {suggestion}",
+                file=sys.stderr,
+            )
+
+    def _result(self) -> dict[str, Any]:
+        """The rollout and statistics of what :attr:`trace` holds (all steps, or those done)."""
+        trace, cfg = self.trace, self.config
+        assert trace is not None and trace.observations
+        # A signal between two appends of a step leaves one list longer: keep whole steps only.
+        lists = (trace.observations, trace.graphs, trace.applied, trace.alive, trace.missing, trace.ages)
+        steps = min(min(len(x) for x in lists), len(trace.visited) - 1, len(trace.step_seconds))
+        if trace.experts:
+            steps = min(steps, len(trace.experts))
+        for values in (*lists, trace.step_seconds):
+            del values[steps:]
+        del trace.visited[steps + 1 :]
+        if trace.experts:
+            del trace.experts[steps:]
+        planned = cfg.steps or self.task.horizon_steps
+        lockstep = cfg.mode is RunMode.LOCKSTEP
+        elapsed = time.monotonic() - trace.started
         rollout = Rollout(
-            states=type(state).stack_time(visited),
-            observations=np.stack(observations, axis=1),
-            actions=np.stack(applied, axis=1),
-            expert_actions=np.stack(experts, axis=1) if experts else None,
-            adjacency=np.stack(graphs, axis=1),
+            states=type(trace.visited[0]).stack_time(trace.visited),
+            observations=np.stack(trace.observations, axis=1),
+            actions=np.stack(trace.applied, axis=1),
+            expert_actions=np.stack(trace.experts, axis=1) if trace.experts else None,
+            adjacency=np.stack(trace.graphs, axis=1),
         )
         return {
             "rollout": rollout,
-            "alive": np.stack(alive_mask, axis=1),
-            "action_missing": np.stack(missing_mask, axis=1),
-            "step_seconds": np.array(step_seconds)[None],
-            "aggregate_age": np.stack(ages, axis=1),
+            "alive": np.stack(trace.alive, axis=1),
+            "action_missing": np.stack(trace.missing, axis=1),
+            "step_seconds": np.array(trace.step_seconds)[None],
+            "aggregate_age": np.stack(trace.ages, axis=1),
+            "interrupted": steps < planned,
             "timing": {
                 "steps": steps,
+                "planned_steps": planned,
                 "seconds": elapsed,
                 "steps_per_second": steps / elapsed if elapsed > 0 else float("inf"),
-                "median_step_ms": float(np.median(step_seconds) * 1000),
-                "wall_clock_period_ms": None if lockstep else period * 1000,
-                "overrun_steps": overrun_steps,
-                "steps_with_missing_actions": missed_steps,
-                "fraction_steps_missing_actions": missed_steps / steps,
+                "median_step_ms": float(np.median(trace.step_seconds) * 1000),
+                "wall_clock_period_ms": None
+                if lockstep
+                else cfg.wall_clock_period(self.task.time_step) * 1000,
+                "overrun_steps": trace.overrun_steps,
+                "steps_with_missing_actions": trace.missed_steps,
+                "fraction_steps_missing_actions": trace.missed_steps / steps,
                 "actions_missed": self.counters.counts["actions_missed"],
                 "fraction_actions_missed": self.counters.counts["actions_missed"]
                 / max(1, self.counters.counts["observations_sent"]),
@@ -289,10 +411,12 @@ class SimServer:
         }
 
     # ------------------------------------------------------------------ outputs
-    def _write(self, result: dict[str, Any]) -> dict[str, Any]:
+    def _write(self, result: dict[str, Any], code: int) -> dict[str, Any]:
+        """The run folder's files, each written under a temporary name and renamed into place,
+        so a folder holds complete files; an interrupted run is marked as such in metrics.json."""
         self.out.mkdir(parents=True, exist_ok=True)
         rollout: Rollout[Any] = result["rollout"]
-        (self.out / "config.yaml").write_text(dump_yaml_config(self.config))
+        _atomic_text(self.out / "config.yaml", dump_yaml_config(self.config))
         arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
         arrays.update(
             observations=rollout.observations,
@@ -305,17 +429,23 @@ class SimServer:
         )
         if rollout.expert_actions is not None:
             arrays["expert_actions"] = rollout.expert_actions
-        np.savez_compressed(self.out / "trajectory.npz", **arrays)
+        tmp = self.out / "trajectory.tmp.npz"
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(self.out / "trajectory.npz")
+        timing = result["timing"]
         metrics = {
             "task": self.task.name,
             "agents": self.config.agents,
             "mode": self.config.mode.value,
+            "status": "interrupted" if result["interrupted"] else "finished",
+            "exit_code": code,
+            "last_step": timing["steps"] - 1,
             **self.task.metrics(rollout)[0],
             "agents_lost": {str(k): v for k, v in sorted(self.lost.items())},
             "agents_rejoined": {str(k): v for k, v in sorted(self.rejoined.items())},
-            "timing": result["timing"],
+            "timing": timing,
         }
-        (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        _atomic_text(self.out / "metrics.json", json.dumps(metrics, indent=2))
         totals: dict[str, int] = {}
         latencies: list[float] = []
         for report in self.reports.values():
@@ -345,15 +475,34 @@ class SimServer:
             ),
             "per_agent": {str(k): v["counters"] for k, v in sorted(self.reports.items())},
         }
-        (self.out / "messages.json").write_text(json.dumps(messages, indent=2))
+        _atomic_text(self.out / "messages.json", json.dumps(messages, indent=2))
         from swarm_runtime.plots import plot_trajectories
 
-        plot_trajectories(
-            {f"{self.config.agents} agent processes ({self.config.mode.value})": rollout},
-            self.out / "trajectory.png",
-            title=f"run {self.config.run_id}",
-        )
+        tmp_png = self.out / "trajectory.tmp.png"
+        plot_trajectories({self._picture_label(): rollout}, tmp_png, title=self._picture_title(metrics))
+        tmp_png.replace(self.out / "trajectory.png")
         return {"metrics": metrics, "messages": messages}
+
+    def _picture_label(self) -> str:
+        c = self.config
+        return f"{c.agents} agent processes, {c.mode.value}"
+
+    def _picture_title(self, metrics: dict[str, Any]) -> str:
+        c, imp = self.config, self.config.impairment
+        try:
+            from swarm_runtime.model.weights import load_weights
+            from swarm_runtime.stability.certificate import certify
+
+            cert = certify(load_weights(c.model))
+            diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
+            model = f"{Path(c.model).stem} ({'δISS' if cert.diss else 'not δISS'}, A_δ = {diss})"
+        except Exception:  # the picture must not fail the run
+            model = Path(c.model).stem
+        status = "" if metrics["status"] == "finished" else f" — interrupted at step {metrics['last_step']}"
+        return (
+            f"{self.task.name}: N = {c.agents}, {c.mode.value}, "
+            f"latency {imp.latency_ms:g} ± {imp.jitter_ms:g} ms, drop {imp.drop:g}{status}\n{model}"
+        )
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -390,26 +539,35 @@ class SimServer:
                         print(f"sim: error: {reason}", file=sys.stderr)
                         code = exit_codes.NOT_READY
                         return code
-                    result = self._run_steps(publishers)
+                    self._run_steps(publishers)
                     self._take_held_actions()  # actions that came after the last step count as late
                     code = exit_codes.OK
+                    if self.ever_alive and not self.alive:
+                        reason = "every agent was lost"
+                        print(f"sim: error: {reason}; the run controlled nothing since", file=sys.stderr)
+                        code = exit_codes.AGENTS_LOST
                 except Terminated:
                     reason, code = "simulation server terminated", exit_codes.TERMINATED
-                    return code
                 except KeyboardInterrupt:
                     reason, code = "simulation server interrupted", exit_codes.INTERRUPTED
-                    return code
                 finally:
+                    with contextlib.suppress(Exception):
+                        self._take_held_actions()  # count what arrived, however the run ended
                     self.finished = True
                     stop_pub.put(encode(StopMsg(reason=reason)))
-                    if code == exit_codes.OK:
+                    if code in (exit_codes.OK, exit_codes.AGENTS_LOST):
                         self._gather_reports()
                     token.undeclare()
                     for sub in subs:
                         sub.undeclare()
-            written = self._write(result)
+            if self.trace is None or not self.trace.observations:
+                return code
+            # What was simulated is written, whatever stopped the run; a second signal must not
+            # leave half a folder, so signals are held until the files are in place.
+            with _signals_held() as held:
+                written = self._write(self._result(), code)
             print(json.dumps({"run_folder": str(self.out), "metrics": written["metrics"]}))
-            return code
+            return held.code if held.code is not None and code == exit_codes.OK else code
         finally:
             signal.signal(signal.SIGTERM, previous)
 

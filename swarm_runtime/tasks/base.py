@@ -234,6 +234,20 @@ class Task(ABC, Generic[StateT, ConfigT]):
             adjacency=np.stack(graphs, axis=1),
         )
 
+    def check_model(self, config: ModelConfig) -> None:
+        """Raise ValueError (one line) unless a model of ``config`` fits this task's inputs and outputs."""
+        task = self.default_architecture()
+        if config.input_features != task.input_features:
+            raise ValueError(
+                f"the model takes {config.input_features} input features, the {self.name} task gives "
+                f"{task.input_features}"
+            )
+        if config.output_features != task.output_features:
+            raise ValueError(
+                f"the model gives {config.output_features} outputs, the {self.name} task needs "
+                f"{task.output_features}"
+            )
+
     def evaluation_suites(self) -> dict[str, list[Condition]]:
         """The paper's evaluation sets for this task, by suite name (``swarm eval --suite``)."""
         return {}

@@ -139,18 +139,30 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
 
 
 def test_a_restarted_agent_rejoins_the_run(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
-    config = run_config(model_file, agents=4, steps=300, run_id="rejoin")
+    # The run is open-ended and ended by the test: with a fixed length, a run of 300 steps
+    # (~2 s) could end before the restarted process was ready (1-3 s to start on a loaded
+    # machine), which made this test fail about 1 run in 5.
+    config = run_config(model_file, agents=4, steps=1_000_000, run_id="rejoin")
     swarm = swarm_factory(config)
+    keys = RunKeys(config.run_id)
     with swarm.watching() as watcher:
         swarm.start_all()
         watcher.wait_for(20, timeout=60)
         swarm.kill_agent(1)
+        killed_at = watcher.latest
         swarm.start_agent(1)  # same id, fresh GGNN state
-        assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
-        assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
+        with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+            deadline = time.monotonic() + 60
+            while not list(session.liveliness().get(keys.alive_agent(1), timeout=1.0)):
+                assert time.monotonic() < deadline, "the restarted agent never became ready"
+        watcher.wait_for(watcher.latest + 30, timeout=60)  # it has been acting for a while
+        swarm.sim.process.send_signal(signal.SIGTERM)  # end the run: the sim writes what it simulated
+        assert swarm.sim.process.wait(timeout=60) == exit_codes.TERMINATED
+        assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK  # it got the STOP
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted"
     lost, rejoined = metrics["agents_lost"]["1"], metrics["agents_rejoined"]["1"]
-    assert lost < rejoined < 300
+    assert killed_at <= lost + 3 and lost < rejoined < metrics["last_step"] - 20
     data = np.load(swarm.folder / "trajectory.npz")
     assert data["alive"][0, rejoined + 1 :, 1].all()
     assert np.abs(data["actions"][0, rejoined + 1 :, 1]).max() > 0  # it acts again
@@ -233,8 +245,10 @@ def malformed_payloads(count: int, seed: int) -> list[bytes]:
 def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     from swarm_runtime.comm.impairment import ImpairmentConfig
 
+    # Long enough that every payload reaches the sim before its last step (checked below): with
+    # delays in whole steps a lockstep run no longer waits out latency, and 150 steps ended first.
     config = run_config(
-        model_file, agents=2, steps=150, run_id="fuzz", impairment=ImpairmentConfig(latency_ms=2)
+        model_file, agents=2, steps=3000, run_id="fuzz", impairment=ImpairmentConfig(latency_ms=2)
     )
     swarm = swarm_factory(config)
     keys = RunKeys(config.run_id)
@@ -258,6 +272,7 @@ def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, mo
         for key in (keys.action(0), keys.report(0)):
             for payload in payloads:
                 session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        watcher.wait_for(watcher.latest + 50, timeout=60)  # the run outlasts the flood
         assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
         assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
         assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
@@ -268,7 +283,7 @@ def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, mo
     sim_messages = json.loads((swarm.folder / "messages.json").read_text())
     assert sim_messages["sim"]["invalid"] == 2 * len(payloads) - 0  # every payload on act/* and report/*
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
-    assert metrics["timing"]["steps"] == 150
+    assert metrics["timing"]["steps"] == 3000
 
 
 def decode_ok(payload: bytes) -> bool:
