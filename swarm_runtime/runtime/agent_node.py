@@ -170,6 +170,8 @@ class AgentNode:
         Closing a session drops what it has not sent yet, so the agent stays (at most
         ``stop_grace_s``) until the sim, which leaves once it has every report, is gone.
         """
+        for reason, count in self.inbox.dropped.items():
+            self.counters.add(f"inbox_dropped_{reason}", count)
         report_pub.put(
             encode(
                 ReportMsg(

@@ -21,6 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES
+
 
 @dataclass(frozen=True)
 class Delivery:
@@ -42,19 +44,37 @@ class Inbox:
     """Kind of the marker delivery that says held deliveries are waiting (see :meth:`take_held`)."""
 
     MAX_HELD = 4096
-    """Held deliveries beyond which the main loop is woken anyway, so a flood cannot grow memory."""
+    """Held deliveries beyond which the main loop is woken anyway (it drains them)."""
+
+    MAX_HELD_BYTES = 32 << 20
+    """Bytes held at most: a flood beyond this is dropped (counted), so it cannot grow memory."""
+
+    MAX_PAYLOAD_BYTES = MAX_MESSAGE_BYTES
+    """A payload larger than any valid message is dropped before it is copied or held."""
 
     def __init__(self) -> None:
         self._queue: queue.Queue[Delivery] = queue.Queue()
         self._lock = threading.Lock()
         self._held: list[Delivery] = []
+        self._held_bytes = 0
         self._wake_at: float = math.inf
+        self.dropped: dict[str, int] = {"oversized": 0, "over_capacity": 0}
+        """Payloads the inbox refused (reported with the process's counters)."""
 
     def held_sink(self, kind: str) -> Callable[[Any], None]:
         """A subscriber callback that holds samples until :meth:`take_held`; it never raises."""
 
         def callback(sample: Any) -> None:
             with contextlib.suppress(Exception):
+                size = len(sample.payload)
+                if size > self.MAX_PAYLOAD_BYTES:
+                    self.dropped["oversized"] += 1
+                    return
+                with self._lock:
+                    if self._held_bytes + size > self.MAX_HELD_BYTES:
+                        self.dropped["over_capacity"] += 1
+                        return
+                    self._held_bytes += size
                 delivery = Delivery(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time())
                 with self._lock:
                     self._held.append(delivery)
@@ -74,6 +94,7 @@ class Inbox:
         """
         with self._lock:
             held, self._held = self._held, []
+            self._held_bytes = 0
             self._wake_at = wake_after
         return held
 
@@ -90,6 +111,9 @@ class Inbox:
         def callback(sample: Any) -> None:
             # A callback that raises would only be logged inside Zenoh: never let one escape.
             with contextlib.suppress(Exception):
+                if len(sample.payload) > self.MAX_PAYLOAD_BYTES:
+                    self.dropped["oversized"] += 1
+                    return
                 self._queue.put(Delivery(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time()))
 
         return callback

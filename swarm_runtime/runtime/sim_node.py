@@ -562,6 +562,8 @@ class SimServer:
                         sub.undeclare()
             if self.trace is None or not self.trace.observations:
                 return code
+            for why, count in self.inbox.dropped.items():
+                self.counters.add(f"inbox_dropped_{why}", count)
             # What was simulated is written, whatever stopped the run; a second signal must not
             # leave half a folder, so signals are held until the files are in place.
             with _signals_held() as held:

@@ -15,6 +15,9 @@ class _Payload:
     def to_bytes(self) -> bytes:
         return self.data
 
+    def __len__(self) -> int:
+        return len(self.data)
+
 
 @dataclass
 class _Sample:
@@ -69,3 +72,23 @@ def test_plain_sink_wakes_on_every_sample() -> None:
     inbox.sink("obs")(sample(5))
     delivery = inbox.get(timeout=1.0)
     assert delivery is not None and delivery.kind == "obs" and delivery.key == "swarm/run/agg/5"
+
+
+def test_a_flood_is_capped_by_bytes_and_oversized_payloads_are_never_held() -> None:
+    from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES
+
+    inbox = Inbox()
+    sink = inbox.held_sink("agg")
+    sink(_Sample("swarm/run/agg/1", _Payload(b"x" * (MAX_MESSAGE_BYTES + 1))))
+    assert inbox.dropped["oversized"] == 1 and inbox.take_held() == []
+    chunk = b"y" * (MAX_MESSAGE_BYTES // 2)
+    fits = Inbox.MAX_HELD_BYTES // len(chunk)
+    for _ in range(fits + 10):
+        sink(_Sample("swarm/run/agg/1", _Payload(chunk)))
+    assert inbox.dropped["over_capacity"] == 10
+    assert len(inbox.take_held()) == fits  # taking them frees the budget
+    sink(_Sample("swarm/run/agg/1", _Payload(chunk)))
+    assert len(inbox.take_held()) == 1 and inbox.dropped["over_capacity"] == 10
+    direct = inbox.sink("stop")
+    direct(_Sample("swarm/run/ctl/stop", _Payload(b"z" * (MAX_MESSAGE_BYTES + 1))))
+    assert inbox.dropped["oversized"] == 2 and inbox.get(timeout=0.01) is None
