@@ -48,4 +48,10 @@ def main(argv: Sequence[str]) -> int:
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT
-    return node.run()
+    from swarm_runtime.comm.session import ZenohSetupError
+
+    try:
+        return node.run()
+    except ZenohSetupError as exc:
+        print(f"agent {args.id}: error: {exc}", file=sys.stderr)
+        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT

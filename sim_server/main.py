@@ -42,4 +42,10 @@ def main(argv: Sequence[str]) -> int:
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT
-    return server.run()
+    from swarm_runtime.comm.session import ZenohSetupError
+
+    try:
+        return server.run()
+    except ZenohSetupError as exc:
+        print(f"sim_server: error: {exc}", file=sys.stderr)
+        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT

@@ -28,6 +28,16 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
 def _task_names() -> list[str]:
     return ["flocking"]
 
@@ -138,7 +148,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
             trajectories=args.trajectories, team_sizes=args.agents, seed=args.seed, split=tuple(args.split)
         )
     except ValueError as exc:
-        raise CliError(str(exc).splitlines()[-1] if "\n" in str(exc) else str(exc)) from exc
+        raise CliError(_validation_line(exc)) from None
     started = time.perf_counter()
     dataset = generate_expert_dataset(get_task(args.task), config, progress=not args.quiet)
     dataset.save(args.out)
@@ -164,6 +174,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         raise CliError(f"--threads must be at least 1, got {args.threads}")
     config = config.replace(**overrides)
+    from swarm_runtime.tasks import task_with_overrides
+
+    try:
+        task_with_overrides(config.task, config.task_config)
+    except ValueError as exc:
+        raise CliError(f"{args.config}: task_config: {_validation_line(exc)}") from None
     from swarm_runtime.train.dagger import DaggerTrainer
     from swarm_runtime.train.dataset import ExpertDataset
 
@@ -186,7 +202,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     trainer = DaggerTrainer(
         config, out, dataset=dataset, collector=collector, progress=not args.quiet, command=command
     )
-    if args.resume and trainer.resume():
+    from swarm_runtime.train.dagger import CheckpointError
+
+    try:
+        resumed = args.resume and trainer.resume()
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from exc
+    if resumed:
         print(f"resuming from epoch {trainer.epoch}")
     elif (out / "checkpoint.pt").exists() and not args.resume:
         raise CliError(f"{out} already holds a checkpoint: pass --resume to continue or choose another --out")
@@ -352,9 +374,12 @@ def parse_duration_ms(text: str) -> float:
 
 def _cmd_router(args: argparse.Namespace) -> int:
     from swarm_runtime.comm.router import run_router
-    from swarm_runtime.comm.session import options_from_args
+    from swarm_runtime.comm.session import ZenohSetupError, options_from_args
 
-    return run_router(options_from_args(args))
+    try:
+        return run_router(options_from_args(args))
+    except ZenohSetupError as exc:
+        raise CliError(str(exc)) from exc
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -752,7 +777,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write an untrained model (safetensors) with the task's default architecture.",
     )
     init.add_argument("--task", required=True, choices=_task_names(), help="task whose architecture to use")
-    init.add_argument("--seed", type=int, default=0, help="random seed of the initial weights (default 0)")
+    init.add_argument(
+        "--seed", type=_non_negative, default=0, help="random seed of the initial weights (default 0)"
+    )
     init.add_argument("--out", required=True, type=Path, help="output .safetensors file")
     init.set_defaults(handler=_cmd_model_init)
 

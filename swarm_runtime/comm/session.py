@@ -81,12 +81,50 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     )
 
 
+class ZenohSetupError(ValueError):
+    """A Zenoh config, endpoint or connection could not be used; the message is one line."""
+
+    def __init__(self, message: str, unreachable: bool = False) -> None:
+        super().__init__(message)
+        self.unreachable = unreachable
+        """True when the config was fine but no router could be reached (exit 3, not 2)."""
+
+
+def _first_line(error: Exception) -> str:
+    """Zenoh's errors carry a Rust location and a debug dump: keep the human part."""
+    text = str(error) or type(error).__name__
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    # a JSON5 parse error: "--> line:col", the source, "= expected …"
+    where = next((line[3:].strip() for line in lines if line.startswith("-->")), None)
+    what = next((line[1:].strip() for line in lines if line.startswith("=")), None)
+    if where and what:
+        text = f"{what.split(' at /')[0]} (line:column {where})"
+    else:
+        text = lines[0] if lines else text
+        if 'msg: "' in text:
+            text = text.split('msg: "', 1)[1].split('", location')[0]
+        text = text.split(" at /")[0]
+    return text.strip()
+
+
 def build_config(options: ZenohOptions) -> zenoh.Config:
     """A Zenoh config: the file (if any), then mode and endpoints, scouting off by default."""
+    try:
+        return _build_config(options)
+    except ZenohSetupError:
+        raise
+    except Exception as exc:  # zenoh raises ZError with a Rust debug dump for every mistake
+        raise ZenohSetupError(f"bad Zenoh settings: {_first_line(exc)}") from None
+
+
+def _build_config(options: ZenohOptions) -> zenoh.Config:
     if options.config_file is not None:
         if not options.config_file.is_file():
-            raise FileNotFoundError(f"zenoh config {options.config_file} not found")
-        config = zenoh.Config.from_file(str(options.config_file))
+            raise ZenohSetupError(f"zenoh config {options.config_file}: no such file")
+        try:
+            config = zenoh.Config.from_file(str(options.config_file))
+        except Exception as exc:
+            raise ZenohSetupError(f"zenoh config {options.config_file}: {_first_line(exc)}") from None
         file_text = options.config_file.read_text()
     else:
         config = zenoh.Config()
@@ -122,7 +160,12 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
     (Zenoh's convention, e.g. ``RUST_LOG=zenoh_transport=debug``); silent otherwise.
     """
     zenoh.try_init_log_from_env()
-    session = zenoh.open(build_config(options))
+    config = build_config(options)
+    try:
+        session = zenoh.open(config)
+    except Exception as exc:
+        where = ", ".join([*options.connect, *options.listen]) or "the configured endpoints"
+        raise ZenohSetupError(f"cannot open a Zenoh session on {where}: {_first_line(exc)}", True) from None
     try:
         yield session
     finally:

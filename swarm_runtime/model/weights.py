@@ -100,6 +100,8 @@ class ModelWeights:
 def load_weights(path: str | Path) -> ModelWeights:
     """Read a model file, checking format, architecture and every tensor's shape."""
     path = Path(path)
+    if path.is_dir():
+        raise ModelFileError(f"{path}: is a folder, not a model file")
     if not path.is_file():
         raise ModelFileError(f"{path}: no such file")
     try:
@@ -116,11 +118,14 @@ def load_weights(path: str | Path) -> ModelWeights:
         config = ModelConfig.model_validate_json(metadata["architecture"])
     except (KeyError, ValidationError) as exc:
         raise ModelFileError(f"{path}: architecture metadata is missing or invalid") from exc
-    extra = {
-        key: json.loads(value)
-        for key, value in metadata.items()
-        if key not in {"format", "format_version", "architecture"}
-    }
+    try:
+        extra = {
+            key: json.loads(value)
+            for key, value in metadata.items()
+            if key not in {"format", "format_version", "architecture"}
+        }
+    except ValueError as exc:
+        raise ModelFileError(f"{path}: metadata that is not JSON ({exc})") from exc
     return ModelWeights(config=config, tensors=tensors, extra_metadata=extra)
 
 

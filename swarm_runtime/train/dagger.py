@@ -124,6 +124,10 @@ class TrainingDiverged(RuntimeError):
     """The training loss became NaN or infinite."""
 
 
+class CheckpointError(ValueError):
+    """A checkpoint cannot be resumed (unreadable, or written by another config)."""
+
+
 class DaggerTrainer:
     """Trains one model per :class:`TrainConfig`, writing everything into ``out``.
 
@@ -329,9 +333,25 @@ class DaggerTrainer:
         path = self.out / "checkpoint.pt"
         if not path.is_file():
             return False
-        state = torch.load(path, weights_only=False)
-        if state["config"] != self.config.model_dump(mode="json"):
-            raise ValueError(f"{path} was written by a different training config; use another --out")
+        try:
+            # tensors and plain containers only: a checkpoint cannot run code when loaded
+            state = torch.load(path, weights_only=True)
+        except Exception as exc:
+            raise CheckpointError(f"{path}: not a checkpoint written by swarm train (corrupt or other)") from None
+        saved, wanted = dict(state["config"]), self.config.model_dump(mode="json")
+        # More epochs extend a run (finished or not); any other change is another training.
+        if {k: v for k, v in saved.items() if k != "epochs"} != {
+            k: v for k, v in wanted.items() if k != "epochs"
+        }:
+            changed = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+            raise CheckpointError(
+                f"{path} was written by another training config (changed: {', '.join(changed)}); "
+                "only 'epochs' may grow on --resume: use another --out"
+            )
+        if int(state["epoch"]) > self.config.epochs:
+            raise CheckpointError(
+                f"{path} is at epoch {state['epoch']}, beyond the config's {self.config.epochs} epochs"
+            )
         self.policy.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch = int(state["epoch"])

@@ -106,8 +106,8 @@ def test_resume_gives_the_same_model_as_an_uninterrupted_run(tmp_path: Path) -> 
     final = resumed.run()
     for name, value in straight.tensors.items():
         np.testing.assert_allclose(final.tensors[name], value, rtol=0, atol=1e-6)
-    with pytest.raises(ValueError, match="different training config"):
-        DaggerTrainer(config.replace(epochs=5), tmp_path / "resumed", progress=False).resume()
+    with pytest.raises(ValueError, match="another training config"):
+        DaggerTrainer(config.replace(seed=5), tmp_path / "resumed", progress=False).resume()
 
 
 def test_dagger_subset_size(tmp_path: Path) -> None:
@@ -142,3 +142,20 @@ def test_a_diverging_training_stops_with_a_clear_error(
     assert main(["train", "flocking", "--config", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 1
     err = capsys.readouterr().err.strip()
     assert "training diverged at epoch" in err and len(err.splitlines()) == 1
+
+
+def test_resume_extends_a_finished_run_when_only_epochs_grew(tmp_path: Path) -> None:
+    from swarm_runtime.train.dagger import CheckpointError
+
+    out = tmp_path / "extend"
+    DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=2), out, progress=False).run()
+    longer = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=3), out, progress=False)
+    assert longer.resume() and longer.epoch == 2
+    longer.run()
+    assert [h["epoch"] for h in longer.history] == [1, 2, 3]
+    other = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=3, batch_size=3), out, progress=False)
+    with pytest.raises(CheckpointError, match="changed: batch_size"):
+        other.resume()
+    shorter = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=1), out, progress=False)
+    with pytest.raises(CheckpointError, match="beyond the config's 1 epochs"):
+        shorter.resume()
