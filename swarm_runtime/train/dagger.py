@@ -336,8 +336,8 @@ class DaggerTrainer:
         try:
             # tensors and plain containers only: a checkpoint cannot run code when loaded
             state = torch.load(path, weights_only=True)
-        except Exception as exc:
-            raise CheckpointError(f"{path}: not a checkpoint written by swarm train (corrupt or other)") from None
+        except Exception:
+            raise CheckpointError(f"{path}: not a checkpoint written by swarm train (corrupt?)") from None
         saved, wanted = dict(state["config"]), self.config.model_dump(mode="json")
         # More epochs extend a run (finished or not); any other change is another training.
         if {k: v for k, v in saved.items() if k != "epochs"} != {
