@@ -15,13 +15,30 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Every --help shows defaults, except where the text already says it or there is none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default in (None, False, argparse.SUPPRESS) or default == []:
+            return text
+        return super()._get_help_string(action) or text
+
+
+class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
 
 
 class CliError(Exception):
@@ -483,7 +500,7 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
         "--drop-per-metre",
         type=float,
         default=0.0,
-        help="extra drop probability per metre of link (default 0)",
+        help="extra drop probability per metre of link",
     )
     group.add_argument(
         "--burst",
@@ -515,17 +532,17 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
         "--outage-rate",
         type=float,
         default=0.0,
-        help="random outages: probability per robot and step that a working radio fails (default 0)",
+        help="random outages: probability per robot and step that a working radio fails",
     )
     group.add_argument(
-        "--outage-mean-steps", type=float, default=20.0, help="mean length of a random outage (default 20)"
+        "--outage-mean-steps", type=float, default=20.0, help="mean length of a random outage [steps]"
     )
     group.add_argument(
         "--max-age-steps",
         type=int,
         default=5,
         help="oldest aggregate (steps past its own) an agent still combines; 0: a late or lost one is a "
-        "link down (default 5)",
+        "link down",
     )
 
 
@@ -584,6 +601,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from swarm_runtime.runtime.config import RunConfig
     from swarm_runtime.runtime.launcher import run_local
 
+    if args.mode_deprecated is not None:
+        print(
+            "swarm run: warning: --mode is deprecated here (it names Zenoh's session mode on sim, agent "
+            "and router); use --clock",
+            file=sys.stderr,
+        )
+        if args.clock is not None and args.clock != args.mode_deprecated:
+            raise CliError(f"--clock {args.clock} and --mode {args.mode_deprecated} disagree")
+    clock = args.clock or args.mode_deprecated or "lockstep"
     if args.agents < 2:
         raise CliError(f"--agents must be at least 2, got {args.agents}")
     if not 0 <= args.drop <= 1:
@@ -607,7 +633,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             task=args.task,
             agents=args.agents,
             model=str(Path(args.model).resolve()),
-            mode=args.mode,
+            mode=clock,
             steps=args.steps,
             seed=args.seed,
             record_expert=args.record_expert,
@@ -629,15 +655,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = True) -> None:
     """Options of ``swarm run`` (``swarm demo`` reuses them with its own defaults)."""
-    parser.add_argument("--task", choices=_task_names(), default="flocking", help="task (default flocking)")
-    parser.add_argument("--agents", type=int, default=10, help="number of agent processes (default 10)")
+    parser.add_argument("--task", choices=_task_names(), default="flocking", help="task")
+    parser.add_argument("--agents", type=int, default=10, help="number of agent processes")
     parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
-    parser.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="pacing")
+    parser.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default=None,
+        help="pacing: lockstep (the sim waits for every action; deterministic) or realtime (a wall clock); "
+        "default lockstep",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=["lockstep", "realtime"],
+        default=None,
+        dest="mode_deprecated",
+        help=argparse.SUPPRESS,  # the old name of --clock; --mode means Zenoh's mode on sim/agent/router
+    )
     parser.add_argument(
         "--slowdown",
         type=float,
         default=1.0,
-        help="realtime: wall-clock period = SLOWDOWN × T (default 1; the dynamics keep T)",
+        help="realtime: wall-clock period = SLOWDOWN × T (the dynamics keep T)",
     )
     parser.add_argument(
         "--latency",
@@ -653,9 +692,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         "--record-expert", action="store_true", help="record the expert action at every state"
     )
     parser.add_argument("--run-id", default=None, help="namespace of the run's keys (default: unique)")
-    parser.add_argument(
-        "--out", type=Path, default=Path("runs/latest"), help="run folder (default runs/latest)"
-    )
+    parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
     parser.add_argument("--json", action="store_true", help="print metrics and message statistics as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
@@ -763,11 +800,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The full ``swarm`` argument parser (also used to document the CLI)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="swarm",
         description="Gated GNN swarm controllers: train, certify (ISS/δISS), evaluate and run over Zenoh.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
 
     model = sub.add_parser("model", help="create model files", description="Create GGNN model files.")
     model_sub = model.add_subparsers(dest="model_command", metavar="ACTION", required=True)
@@ -777,9 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write an untrained model (safetensors) with the task's default architecture.",
     )
     init.add_argument("--task", required=True, choices=_task_names(), help="task whose architecture to use")
-    init.add_argument(
-        "--seed", type=_non_negative, default=0, help="random seed of the initial weights (default 0)"
-    )
+    init.add_argument("--seed", type=_non_negative, default=0, help="random seed of the initial weights")
     init.add_argument("--out", required=True, type=Path, help="output .safetensors file")
     init.set_defaults(handler=_cmd_model_init)
 
@@ -820,7 +855,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the shipped sGGNN over Zenoh: 10 agents, 10 ms latency, 5 %% drop",
         description=(
             "swarm run with the shipped sGGNN flocking model, 10 agent processes, 10 ms extra latency "
-            "and 5 %% packet drop; prints the metrics and where the plot is."
+            "and 5 % packet drop; prints the metrics and where the plot is."
         ),
     )
     add_run_arguments(demo, model_required=False)
@@ -860,14 +895,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dataset.add_argument("task", choices=_task_names(), help="task")
     dataset.add_argument("--out", required=True, type=Path, help="output .npz file")
-    dataset.add_argument("--trajectories", type=int, default=120, help="number of trajectories (default 120)")
+    dataset.add_argument("--trajectories", type=int, default=120, help="number of trajectories")
     dataset.add_argument(
         "--agents", type=int, nargs="+", default=[4, 6, 10, 12, 15], help="team sizes to draw from"
     )
     dataset.add_argument(
         "--split", type=float, nargs=3, default=[0.7, 0.1, 0.2], help="train/val/test fractions"
     )
-    dataset.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    dataset.add_argument("--seed", type=int, default=0, help="random seed")
     dataset.add_argument("--quiet", action="store_true", help="no progress bar")
     dataset.set_defaults(handler=_cmd_dataset)
 
@@ -921,8 +956,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--delayed", action="store_true", help="unit-delayed communication (default instantaneous)"
     )
-    ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition (default 40)")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the initial states")
     ev.add_argument(
         "--support", default=None, help="evaluate the models on this support instead of their own"
     )
@@ -989,13 +1024,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     add_link_arguments(sweep)
     sweep.set_defaults(handler=_cmd_sweep)
-
-    for register in _EXTRA_COMMANDS:
-        register(sub)
     return parser
-
-
-_EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = []
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -43,3 +43,22 @@ def test_run_config_rejects_unknown_fields_and_bad_run_ids() -> None:
         RunConfig(**{**base, "agentz": 3})
     with pytest.raises(ValueError, match="run id"):
         RunConfig(**{**base, "run_id": "has/slash"})
+
+
+def test_help_shows_true_defaults_and_plain_percent(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "5 % packet drop" in text and "%%" not in text
+    assert "run folder (default: runs/demo)" in text
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "run folder (default: runs/latest)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_the_old_mode_option_of_run_still_works_with_a_deprecation(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--mode", "realtime", "--model", "missing.safetensors"]) == 2
+    err = capsys.readouterr().err
+    assert "--mode is deprecated" in err and "use --clock" in err
+    assert main(["run", "--mode", "realtime", "--clock", "lockstep", "--model", "missing.safetensors"]) == 2
+    assert "disagree" in capsys.readouterr().err

@@ -19,6 +19,12 @@ def test_the_packaged_demo_model_is_the_shipped_one() -> None:
 
 
 def test_a_built_wheel_runs_the_demo_without_the_repository(tmp_path: Path) -> None:
+    import shutil
+
+    # A copy, so the build's own folders (build/, *.egg-info) never land in the working tree.
+    source = tmp_path / "source"
+    skip = shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info", "__pycache__", ".*_cache")
+    shutil.copytree(ROOT, source, ignore=skip)
     wheels = tmp_path / "wheels"
     build = subprocess.run(
         [
@@ -31,7 +37,7 @@ def test_a_built_wheel_runs_the_demo_without_the_repository(tmp_path: Path) -> N
             "-q",
             "-w",
             str(wheels),
-            str(ROOT),
+            str(source),
         ],
         capture_output=True,
         text=True,
