@@ -56,7 +56,9 @@ def test_help_shows_true_defaults_and_plain_percent(capsys: pytest.CaptureFixtur
     assert "run folder (default: runs/latest)" in " ".join(capsys.readouterr().out.split())
 
 
-def test_the_old_mode_option_of_run_still_works_with_a_deprecation(capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_old_mode_option_of_run_still_works_with_a_deprecation(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     assert main(["run", "--mode", "realtime", "--model", "missing.safetensors"]) == 2
     err = capsys.readouterr().err
     assert "--mode is deprecated" in err and "use --clock" in err
