@@ -373,7 +373,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- runtime
 def parse_duration_ms(text: str) -> float:
-    """'10ms', '0.01s', '2 ms' or a bare number (milliseconds) → milliseconds."""
+    """'10ms', '0.01s', '2 ms' or a bare number (milliseconds) → milliseconds.
+
+    Ours, not pytimeparse's: it has no milliseconds, and these two units are all a link needs.
+    """
     value = text.strip().lower().replace(" ", "")
     try:
         if value.endswith("ms"):

@@ -15,7 +15,10 @@ import matplotlib.pyplot as plt
 def _finish(fig: Any, path: Path, title: str) -> None:
     """Title, layout, save to ``path`` (folders created) and free the figure."""
     if title:
-        fig.suptitle(title)
+        import textwrap
+
+        width = max(30, int(fig.get_figwidth() * 11))  # characters that fit the figure at the title size
+        fig.suptitle("\n".join(textwrap.fill(line, width) for line in title.split("\n")))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -98,7 +101,8 @@ def plot_box_sweep(
 
 
 def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", index: int = 0) -> None:
-    """One rollout per controller: agent paths (leader in red, target as a blue cross)."""
+    """One rollout per controller: agent paths from start (hollow circles) to end (dots), grey marks at
+    a quarter, half and three quarters of the run (time), the leader in red, the target as a blue cross."""
     names = list(examples)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4.2), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
@@ -114,7 +118,21 @@ def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", ind
                 color="#d62728" if is_leader else "#c9a227",
                 alpha=0.9 if is_leader else 0.6,
             )
-        ax.scatter(pos[-1, :, 0], pos[-1, :, 1], s=10, color="#c9a227", zorder=3)
+        # start: hollow circles; every 0.5 of the horizon a small tick shows where time went
+        ax.scatter(
+            pos[0, :, 0],
+            pos[0, :, 1],
+            s=18,
+            facecolors="none",
+            edgecolors="#555555",
+            lw=0.7,
+            zorder=3,
+            label="start",
+        )
+        for frac, alpha in ((0.25, 0.35), (0.5, 0.55), (0.75, 0.75)):
+            t = int(frac * (pos.shape[0] - 1))
+            ax.scatter(pos[t, :, 0], pos[t, :, 1], s=4, color="#7f7f7f", alpha=alpha, zorder=3)
+        ax.scatter(pos[-1, :, 0], pos[-1, :, 1], s=10, color="#c9a227", zorder=3, label="end")
         if leader >= 0:
             ax.scatter(
                 pos[-1, leader, 0], pos[-1, leader, 1], s=25, color="#d62728", zorder=4, label="leader"

@@ -30,7 +30,10 @@ from swarm_runtime.runtime.config import RunConfig
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
+    """A TCP port on 127.0.0.1 that is free right now.
+
+    Ours, not a library's: binding port 0 is the whole technique (what portpicker does too).
+    """
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
@@ -51,7 +54,11 @@ class Child:
 
 @dataclass
 class ProcessGroup:
-    """Children started by this launcher; :meth:`shutdown` ends every one of them."""
+    """Children started by this launcher; :meth:`shutdown` ends every one of them.
+
+    Ours, not a supervisor's (supervisord, circus): those are daemons that outlive the run,
+    while a run needs its children in its own scope, each in a process group, ended in order.
+    """
 
     children: list[Child] = field(default_factory=list)
 

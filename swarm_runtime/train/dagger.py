@@ -12,6 +12,7 @@ choice of collector, not a change to the loop.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -295,7 +296,20 @@ class DaggerTrainer:
             keep[chosen] = True
             offsets = np.cumsum([0] + [s.size for s in starts])
             starts = [s.subset(keep[offsets[i] : offsets[i + 1]]) for i, s in enumerate(starts)]
+        if self.progress:
+            print(
+                f"DAgger round {round_index} (after epoch {self.epoch}): rolling out "
+                f"{sum(s.size for s in starts)} starts, labelled by the expert",
+                file=sys.stderr,
+            )
+        started = time.perf_counter()
         new = self.collector.collect(self.weights(), [s for s in starts if s.size > 0], round_index)
+        if self.progress:
+            print(
+                f"DAgger round {round_index}: {sum(g.size for g in new)} trajectories added in "
+                f"{time.perf_counter() - started:.1f} s",
+                file=sys.stderr,
+            )
         by_size = {g.num_agents: g for g in new}
         self.train_groups = [
             g.extend(by_size[g.num_agents]) if g.num_agents in by_size else g for g in self.train_groups

@@ -176,10 +176,14 @@ def generate_expert_dataset(
     splits = assign_splits(config.trajectories, config.split, rng)
     groups = []
     team_sizes = sorted(set(int(s) for s in sizes))
-    for n in tqdm(team_sizes, desc="expert rollouts", unit="team size", disable=not progress):
+    bar = tqdm(total=config.trajectories, desc="expert rollouts", unit="trajectory", disable=not progress)
+    for n in team_sizes:
         mask = sizes == n
-        initial = task.sample_initial_states(n, int(mask.sum()), rng)
+        count = int(mask.sum())
+        bar.set_postfix_str(f"N = {n}")
+        initial = task.sample_initial_states(n, count, rng)
         rollout = task.rollout(initial, task.expert_policy(), record_expert=False)
+        bar.update(count)
         groups.append(
             TrajectoryGroup(
                 observations=rollout.observations.astype(np.float32),
@@ -189,6 +193,7 @@ def generate_expert_dataset(
                 split=splits[mask],
             )
         )
+    bar.close()
     meta = {
         "config": config.model_dump(mode="json"),
         "task_config": task.config.model_dump(mode="json"),

@@ -341,8 +341,13 @@ def test_ctrl_c_of_swarm_run_leaves_no_process(tmp_path: Path, model_file: Path)
             assert time.monotonic() < deadline, "the swarm never started"
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.1)
+        from tests.system.conftest import descendants, still_running
+
+        children = descendants(proc.pid)
+        assert len(children) >= 6  # router, sim and 4 agents
         os.kill(proc.pid, signal.SIGINT)
         assert proc.wait(timeout=30) == exit_codes.INTERRUPTED
+        assert still_running(children) == set()  # the router included: its command line names no folder
         assert _processes_mentioning(str(out)) == []
     finally:
         if proc.poll() is None:

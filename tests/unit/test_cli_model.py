@@ -57,9 +57,10 @@ def test_certify_table_is_readable(tmp_path: Path, capsys: pytest.CaptureFixture
     out = tmp_path / "m.safetensors"
     main(["model", "init", "--task", "flocking", "--out", str(out)])
     capsys.readouterr()
-    main(["certify", str(out)])
+    assert main(["certify", str(out)]) == 0
     text = capsys.readouterr().out
     assert "random_walk_laplacian" in text and "δISS" in text
+    assert main(["certify", str(out), "--require", "diss"]) == 1  # an untrained model is not certified
 
 
 def test_certify_rejects_a_file_that_is_not_a_model(tmp_path: Path) -> None:
