@@ -89,3 +89,58 @@ def test_train_config_mistakes(tmp_path: Path, capsys: pytest.CaptureFixture[str
         capsys, ["train", "flocking", "--config", str(config), "--out", str(broken), "--resume"]
     )
     assert "not a checkpoint written by swarm train" in line
+
+
+@pytest.mark.parametrize("process", ["agent", "sim_server"])
+def test_a_process_refuses_a_model_that_does_not_fit_the_task(process: str, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from swarm_runtime.config import dump_yaml_config
+    from swarm_runtime.model.config import flocking_default_architecture
+    from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.runtime.config import RunConfig
+
+    wrong = tmp_path / "wrong.safetensors"
+    random_weights(flocking_default_architecture().replace(output_features=3), seed=0).save(wrong)
+    config = RunConfig(run_id="x", task="flocking", agents=2, model=str(wrong), mode="lockstep")
+    (tmp_path / "run.yaml").write_text(dump_yaml_config(config))
+    extra = ["--id", "0"] if process == "agent" else ["--out", str(tmp_path / "out")]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            process,
+            "--config",
+            str(tmp_path / "run.yaml"),
+            *extra,
+            "--connect",
+            "tcp/127.0.0.1:1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert proc.returncode == 2
+    assert "gives 3 outputs, the flocking task needs 2" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_realtime_says_once_that_the_machine_cannot_keep_up(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from swarm_runtime.comm.session import ZenohOptions
+    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.runtime.sim_node import SimServer, _Trace
+
+    config = RunConfig(run_id="x", task="flocking", agents=12, model=str(MODEL), mode="realtime")
+    server = SimServer(config, ZenohOptions(), tmp_path)
+    trace = _Trace(visited=[], started=0.0)
+    for _ in range(60):
+        server._warn_if_behind(trace, missed=1, expected=12, period=0.01)  # 8 %: fine
+    assert capsys.readouterr().err == ""
+    for _ in range(60):
+        server._warn_if_behind(trace, missed=6, expected=12, period=0.01)
+    err = capsys.readouterr().err
+    assert err.count("warning") == 1 and "--slowdown 4" in err and "10 ms tick" in err
