@@ -11,7 +11,7 @@ import zenoh
 
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ObservationMsg, decode, encode
-from swarm_runtime.comm.session import ZenohOptions, build_config, open_session
+from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, build_config, open_session
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -78,5 +78,5 @@ def test_config_turns_scouting_and_shared_memory_off_and_applies_flags(tmp_path:
     config = build_config(ZenohOptions(mode="peer", config_file=custom))
     assert config.get_json("scouting/multicast/enabled") == "true"  # the file wins where it speaks
     assert config.get_json("transport/shared_memory/enabled") == "true"
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(ZenohSetupError, match=r"missing\.json5: no such file"):
         build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))

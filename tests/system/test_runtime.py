@@ -17,7 +17,7 @@ import torch
 import zenoh
 
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.comm.messages import ReportMsg, StopMsg, decode, encode
+from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES, ReportMsg, StopMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, open_session
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.weights import ModelWeights, load_weights
@@ -278,10 +278,16 @@ def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, mo
         assert swarm.agents[1].process.wait(timeout=20) == exit_codes.OK
         sub.undeclare()
         watcher.subscriber.undeclare()
+    # Payloads larger than any valid message never reach the decoder: the inbox drops them first.
+    oversized = sum(len(p) > MAX_MESSAGE_BYTES for p in payloads)
+    assert oversized == 2
     agent_report = next(m for m in (decode(r, ReportMsg) for r in reports if decode_ok(r)) if m.agent == 0)
-    assert agent_report.counters["invalid"] == 3 * len(payloads)
+    assert agent_report.counters["invalid"] == 3 * (len(payloads) - oversized)
+    assert agent_report.counters["inbox_dropped_oversized"] == 3 * oversized
     sim_messages = json.loads((swarm.folder / "messages.json").read_text())
-    assert sim_messages["sim"]["invalid"] == 2 * len(payloads) - 0  # every payload on act/* and report/*
+    # every payload on act/* and report/* is refused, by the decoder or, when oversized, the inbox
+    assert sim_messages["sim"]["invalid"] == 2 * (len(payloads) - oversized)
+    assert sim_messages["sim"]["inbox_dropped_oversized"] == 2 * oversized
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
     assert metrics["timing"]["steps"] == 3000
 
