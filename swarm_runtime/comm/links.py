@@ -62,7 +62,7 @@ class LinkStep:
     degrees: NDArray[np.float64]
     """The degree carried by the aggregate used (the sender's |N_j(s)|; 0 where none)."""
     dropped: NDArray[np.int64]
-    """(len(REASONS),) messages of this step lost on links of the graph, per reason."""
+    """(B, len(REASONS)) messages of this step lost on links of the graph, per trajectory and reason."""
 
 
 class LinkAgeTracker:
@@ -114,7 +114,7 @@ class LinkAgeTracker:
             use = graph & (ages == NO_AGGREGATE) & receivable & (usable_from <= t)
             ages[use] = age
             degrees[use] = degree[use]
-        lost = np.array(
-            [int((graph & (decided.reason == code)).sum()) for code in range(len(REASONS))], dtype=np.int64
-        )
+        lost = np.stack(
+            [(graph & (decided.reason == code)).sum(axis=(1, 2)) for code in range(len(REASONS))], axis=1
+        ).astype(np.int64)
         return LinkStep(ages=ages, degrees=degrees, dropped=lost)

@@ -35,7 +35,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field
 
-from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.evaluation.stats import paired_errors, paired_failures, rate_summary
@@ -184,10 +184,25 @@ def _batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[di
         task, weights, initial, cell.impairment(spec, 0), seeds, spec.max_age_steps, steps=spec.steps
     )
     links = link_statistics(record.age_array(), rollout.adjacency)
-    return [{**m, **lk} for m, lk in zip(task.metrics(rollout), links, strict=True)]
+    assert record.dropped is not None
+    drops = [
+        {f"dropped_{reason}": int(count) for reason, count in zip(REASONS, row, strict=True)}
+        for row in record.dropped
+    ]
+    return [{**m, **lk, **d} for m, lk, d in zip(task.metrics(rollout), links, drops, strict=True)]
 
 
-_RUNTIME_KEYS = {"task", "agents", "mode", "agents_lost", "agents_rejoined", "timing"}
+_RUNTIME_KEYS = {
+    "task",
+    "agents",
+    "mode",
+    "status",
+    "exit_code",
+    "last_step",
+    "agents_lost",
+    "agents_rejoined",
+    "timing",
+}
 
 
 def _runtime_trajectory(
@@ -224,7 +239,9 @@ def _runtime_trajectory(
         )
     with np.load(folder / "trajectory.npz") as data:
         links = link_statistics(data["aggregate_age"], data["adjacency"])[0]
-    row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links}
+    totals = (result.messages or {}).get("agents_total", {})
+    drops = {f"dropped_{reason}": int(totals.get(f"aggregates_dropped_{reason}", 0)) for reason in REASONS}
+    row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links, **drops}
     _write_atomically(done, json.dumps(row))
     return row
 

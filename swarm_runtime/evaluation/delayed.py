@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
+from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.comm.links import LinkAgeTracker
 from swarm_runtime.model.support import SupportKind, aged_shift_coefficients
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
@@ -36,7 +36,8 @@ class LinkRecord:
 
     ages: list[NDArray[np.int64]] = field(default_factory=list)
     """Per step, (B, N, N) ages (−1: no aggregate used, or no link)."""
-    dropped: Array = field(default_factory=lambda: np.zeros(len(REASONS), dtype=np.int64))
+    dropped: NDArray[np.int64] | None = None
+    """(B, len(REASONS)) aggregates lost on graph links over the rollout, per trajectory and reason."""
 
     def age_array(self) -> NDArray[np.int64]:
         """(B, T, N, N) ages."""
@@ -64,7 +65,7 @@ def delayed_links_policy(
         own, coefficients = aged_shift_coefficients(kind, links.ages, links.degrees, max_age_steps)
         if record is not None:
             record.ages.append(links.ages)
-            record.dropped += links.dropped
+            record.dropped = links.dropped if record.dropped is None else record.dropped + links.dropped
         with torch.no_grad():
             action, holder["state"] = policy.step_aged(
                 holder["state"],

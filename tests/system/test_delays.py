@@ -69,7 +69,7 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_and_equals_the_ce
     messages = first.messages
     assert messages is not None
     dropped = messages["agents_total"]["aggregates_dropped_emulated"]
-    assert dropped == int(links.dropped.sum()) > 0
+    assert links.dropped is not None and dropped == int(links.dropped.sum()) > 0
     histogram = messages["aggregate_ages"]
     assert sum(histogram.values()) == int((run["adjacency"] > 0).sum())
     assert histogram["none"] == int((ages == -1).sum())

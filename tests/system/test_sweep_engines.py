@@ -30,6 +30,14 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
         "1",
         "--steps",
         "30",
+        # every kind of loss, so both engines must take the same decisions for each
+        "--burst",
+        "0.1",
+        "0.5",
+        "--outage-rate",
+        "0.02",
+        "--reception",
+        "1.5",
         "--quiet",
     ]
     assert main([*common, "--engine", "runtime", "--workers", "2", "--out", str(tmp_path / "runtime")]) == 0
@@ -49,6 +57,9 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
         for name in numeric:
             assert float(r[name]) == pytest.approx(float(b[name]), abs=1e-6), name
         assert r["failure"] == b["failure"]
+        for reason in ("outage", "burst", "reception", "random"):
+            assert r[f"dropped_{reason}"] == b[f"dropped_{reason}"], reason
+    assert all(sum(int(r[f"dropped_{k}"]) for r in runtime) > 0 for k in ("outage", "burst", "reception"))
     ages = {(r["latency_ms"], r["drop"]): float(r["mean_aggregate_age"]) for r in runtime}
     assert ages[("30.0", "0.0")] > ages[("0.0", "0.0")]  # the delay reached the agent processes
     # every run of the runtime engine kept its own folder, logs included
