@@ -265,6 +265,17 @@ def _model_files(option: str) -> tuple[str, list[Path]]:
     return name, [path]
 
 
+def _set_torch_threads(threads: int | None) -> None:
+    """Apply ``--threads``: torch's default uses every core, which thrashes when other work shares them."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise CliError(f"--threads must be at least 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from swarm_runtime.model.config import FilterForm
     from swarm_runtime.model.support import SupportKind
@@ -272,6 +283,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from swarm_runtime.tasks import get_task
     from swarm_runtime.tasks.base import Condition
 
+    _set_torch_threads(args.threads)
     task = get_task(args.task)
     support = None
     if args.support is not None:
@@ -720,6 +732,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     if not args.model:
         raise CliError("give at least one --model [NAME=]FILE")
+    _set_torch_threads(args.threads)
     models = []
     for option in args.model:
         name, path = _parse_model_option(option)
@@ -975,6 +988,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--measure-trajectories", type=int, default=10, help="expert trajectories for the measurements"
     )
+    ev.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's, every core; 1 when other work shares the cores)",
+    )
     ev.add_argument("--out", required=True, type=Path, help="output folder")
     ev.add_argument("--json", action="store_true", help="also print the summary JSON to stdout")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -1021,6 +1040,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
     )
     sweep.add_argument("--workers", type=int, default=1, help="runtime engine: runs at a time")
+    sweep.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's, every core; 1 when other work shares the cores)",
+    )
     sweep.add_argument("--seed", type=int, default=0, help="seed of the initial states and link decisions")
     sweep.add_argument("--out", required=True, type=Path, help="output folder (reused cells are kept there)")
     sweep.add_argument("--json", action="store_true", help="print the summary as JSON")

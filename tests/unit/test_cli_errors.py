@@ -33,6 +33,8 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         (["dataset", "flocking", "--out", "d.npz", "--trajectories", "0"], "trajectories"),
         (["dataset", "flocking", "--out", "d.npz", "--split", "0.5", "0.5", "0.5"], "split"),
         (["model", "init", "--task", "flocking", "--seed", "-1", "--out", "m.safetensors"], "--seed"),
+        (["eval", "flocking", "--model", str(MODEL), "--threads", "0", "--out", "e"], "--threads"),
+        (["sweep", "flocking", "--model", str(MODEL), "--threads", "0", "--out", "s"], "--threads"),
         (["certify", "."], "is a folder"),
         (["router", "--listen", "nonsense"], "Endpoints must be of the form"),
         (["router", "--listen", "tcp/127.0.0.1:1", "--zenoh-config", "missing.json5"], "no such file"),
@@ -144,3 +146,18 @@ def test_realtime_says_once_that_the_machine_cannot_keep_up(
         server._warn_if_behind(trace, missed=6, expected=12, period=0.01)
     err = capsys.readouterr().err
     assert err.count("warning") == 1 and "--slowdown 4" in err and "10 ms tick" in err
+
+
+def test_threads_option_sets_torchs_thread_count() -> None:
+    import torch
+
+    from swarm_runtime.cli import _set_torch_threads
+
+    before = torch.get_num_threads()
+    try:
+        _set_torch_threads(1)
+        assert torch.get_num_threads() == 1
+        _set_torch_threads(None)  # no option: torch's own choice is left alone
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
