@@ -29,9 +29,10 @@ optimizer:
   ggnn_learning_rate: null
 normalize_loss: true
 dagger_every: 20
-dagger_trajectories: 28
+dagger_trajectories: null
+epoch_trajectories: 84
 filter_form: instantaneous
 stability: null
-ggnn_init_gain: 0.05
+ggnn_init_gain: 1.0
 seed: 0
 threads: 1

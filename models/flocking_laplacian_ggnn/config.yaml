@@ -29,7 +29,8 @@ optimizer:
   ggnn_learning_rate: 1.0e-05
 normalize_loss: true
 dagger_every: 20
-dagger_trajectories: 28
+dagger_trajectories: null
+epoch_trajectories: 84
 filter_form: instantaneous
 stability: null
 ggnn_init_gain: 0.0005

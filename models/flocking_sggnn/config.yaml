@@ -29,7 +29,8 @@ optimizer:
   ggnn_learning_rate: null
 normalize_loss: true
 dagger_every: 20
-dagger_trajectories: 28
+dagger_trajectories: null
+epoch_trajectories: 84
 filter_form: instantaneous
 stability:
   rho_plus: 1.0
