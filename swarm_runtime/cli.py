@@ -735,15 +735,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     _set_torch_threads(args.threads)
     models = []
     for option in args.model:
-        name, path = _parse_model_option(option)
-        try:
-            load_weights(path)
-        except ModelFileError as exc:
-            raise CliError(str(exc)) from exc
-        models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
-    names = [m.name for m in models]
-    if len(set(names)) != len(names):
-        raise CliError(f"controller names must be unique, got {names}; use --model NAME=FILE")
+        name, paths = _model_files(option)  # several files under one NAME are its seeds
+        for path in paths:
+            try:
+                load_weights(path)
+            except ModelFileError as exc:
+                raise CliError(str(exc)) from exc
+            models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
     for n in args.agents:
         if n < 2:
             raise CliError(f"--agents must be at least 2, got {n}")
@@ -784,10 +782,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return EXIT_OK
     summary = outcome.summary
     metric = next(iter(summary["headline_metrics"]))
+    conditions = len(summary["cells"]) // len(spec.controllers())
     print(
-        f"{len(spec.models)} controllers × {len(summary['cells']) // len(spec.models)} conditions × "
-        f"{spec.trajectories} trajectories ({spec.engine}): {outcome.computed} cells computed, "
-        f"{len(summary['cells']) - outcome.computed} reused, {seconds:.1f} s"
+        f"{len(spec.controllers())} controllers ({len(spec.models)} model files) × {conditions} "
+        f"conditions × {spec.trajectories} trajectories ({spec.engine}): {outcome.computed} cells "
+        f"computed, {conditions * len(spec.models) - outcome.computed} reused, {seconds:.1f} s"
     )
     for cell in summary["cells"]:
         fail = cell["failure"]
@@ -797,6 +796,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             f"{metric} {cell[metric]['median']:.3g} | failures {fail['rate']:.0%} "
             f"[{fail['ci95'][0]:.0%}, {fail['ci95'][1]:.0%}] | "
             f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
+            + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
         )
     print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
     print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
@@ -1012,7 +1012,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument("task", choices=_task_names(), help="task")
     sweep.add_argument(
-        "--model", action="append", default=[], metavar="[NAME=]FILE", help="controller (repeatable)"
+        "--model",
+        action="append",
+        default=[],
+        metavar="[NAME=]FILE",
+        help="controller (repeatable); files given the same NAME (or a quoted glob) are its seeds, "
+        "pooled in the cells and averaged per trajectory in the paired tests",
     )
     sweep.add_argument("--agents", type=int, nargs="+", default=[10], metavar="N", help="team sizes")
     sweep.add_argument(

@@ -220,7 +220,8 @@ def plot_sweep_heatmaps(
                     )
                 else:
                     diff[i, j] = comp[key]["median_difference"]
-                p = comp[key]["p"]
+                test = comp[key].get("mcnemar") or comp[key]  # exact where each side has one seed
+                p = test["p"]
                 marks[i, j] = p is not None and p < 0.05
             limit = float(np.nanmax(np.abs(diff))) if np.isfinite(diff).any() else 1.0
             limit = limit or 1.0

@@ -4,7 +4,10 @@ A *cell* is one controller in one condition (team size N, range R, latency, jitt
 the other loss kinds and ``max_age_steps`` are fixed for the sweep). Every cell of a team
 size sees the same initial states, and trajectory b uses link seed ``link_seed(seed, b)``
 in every cell, so two controllers (and two latencies) are compared on the same starts and
-the same per-message random numbers: a paired design.
+the same per-message random numbers: a paired design. Several files under one controller
+name are its training seeds: cells are computed per file, summaries pool the seeds, and the
+paired tests compare per trajectory the mean over seeds (failures: the fraction of seeds that
+failed, by paired bootstrap; exact McNemar as well when each side has one seed).
 
 Two engines compute a cell:
 
@@ -33,12 +36,12 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.evaluation.stats import paired_errors, paired_failures, rate_summary
+from swarm_runtime.evaluation.stats import paired_bootstrap, paired_errors, paired_failures, rate_summary
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
@@ -48,9 +51,9 @@ NonNegative = Annotated[float, Field(ge=0)]
 
 
 class SweepModel(FrozenModel):
-    """One controller of the sweep."""
+    """One model file of the sweep; files that share a ``name`` are seeds of one controller."""
 
-    name: str = Field(description="Label in tables and figures.")
+    name: str = Field(description="Controller label in tables and figures (shared by its seeds).")
     path: str = Field(description="Model file (.safetensors).")
     sha256: str = Field(description="Content hash: a changed file is a different controller.")
 
@@ -80,6 +83,26 @@ class SweepSpec(FrozenModel):
     steps: int | None = Field(default=None, ge=1, description="Steps per trajectory (default: horizon).")
     seed: int = Field(default=0, description="Seed of the initial states and link decisions.")
     engine: Engine = Field(default="batched", description="batched (torch) or runtime (agent processes).")
+
+    @model_validator(mode="after")
+    def _seeds_are_distinct(self) -> SweepSpec:
+        seen: set[tuple[str, str]] = set()
+        for m in self.models:
+            if (m.name, m.sha256) in seen:
+                raise ValueError(f"controller {m.name!r} lists the same model file twice ({m.path})")
+            seen.add((m.name, m.sha256))
+        return self
+
+    def controllers(self) -> dict[str, list[SweepModel]]:
+        """Controller name → its model files (seeds), in the order given."""
+        out: dict[str, list[SweepModel]] = {}
+        for m in self.models:
+            out.setdefault(m.name, []).append(m)
+        return out
+
+    def seed_of(self, model: SweepModel) -> int:
+        """Index of ``model`` among its controller's files."""
+        return next(i for i, m in enumerate(self.controllers()[model.name]) if m.sha256 == model.sha256)
 
 
 @dataclass(frozen=True)
@@ -284,7 +307,7 @@ def run_delay_sweep(
             results[cell.key(spec)] = json.loads(path.read_text())["rows"]
         else:
             todo.append(cell)
-    weights = {m.name: load_weights(m.path) for m in spec.models}
+    weights = {m.sha256: load_weights(m.path) for m in spec.models}
     units = len(todo) * (spec.trajectories if spec.engine == "runtime" else 1)
     bar = tqdm(
         total=units,
@@ -296,7 +319,10 @@ def run_delay_sweep(
     def finish(cell: Cell, rows: list[dict[str, Any]]) -> None:
         key = cell.key(spec)
         results[key] = rows
-        document = {"cell": {"model": cell.model.name, **cell.condition()}, "rows": rows}
+        document = {
+            "cell": {"model": cell.model.name, "seed": spec.seed_of(cell.model), **cell.condition()},
+            "rows": rows,
+        }
         _write_atomically(out / "cells" / f"{key}.json", json.dumps(document))
         if on_cell is not None:
             on_cell(cell, len(results), len(cells))
@@ -307,7 +333,7 @@ def run_delay_sweep(
                 bar.set_postfix_str(
                     f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}"
                 )
-                finish(cell, _batched_cell(spec, cell, weights[cell.model.name]))
+                finish(cell, _batched_cell(spec, cell, weights[cell.model.sha256]))
                 bar.update(1)
         else:
             _runtime_cells(spec, todo, out, max(1, workers), finish, bar)
@@ -319,6 +345,7 @@ def run_delay_sweep(
             records.append(
                 {
                     "controller": cell.model.name,
+                    "seed": spec.seed_of(cell.model),
                     **cell.condition(),
                     "trajectory": b,
                     "engine": spec.engine,
@@ -372,14 +399,26 @@ def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
-    """(A, B) for the difference maps B − A: a δISS-certified model minus one that is not, if the
-    first two controllers are such a pair; else the second minus the first."""
-    if len(spec.models) < 2:
+    """(A, B) for the difference maps B − A: a δISS-certified controller (every seed) minus one
+    that is not, if the first two controllers are such a pair; else the second minus the first."""
+    names = list(spec.controllers())
+    if len(names) < 2:
         return None
-    a, b = spec.models[0].name, spec.models[1].name
+    a, b = names[0], names[1]
     if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
         return b, a
     return a, b
+
+
+def _over_seeds(rows: Sequence[dict[str, Any]], field: str) -> np.ndarray:
+    """Per trajectory the mean of ``field`` over the controller's seeds (failures: the fraction)."""
+    trajectories = sorted({r["trajectory"] for r in rows})
+    index = {t: i for i, t in enumerate(trajectories)}
+    total, count = np.zeros(len(trajectories)), np.zeros(len(trajectories))
+    for r in rows:
+        total[index[r["trajectory"]]] += float(r[field])
+        count[index[r["trajectory"]]] += 1
+    return total / count
 
 
 def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -390,24 +429,36 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
 
     task = get_task(spec.task)
     metrics = list(task.headline_metrics)
-    certificates = {m.name: certify(load_weights(m.path)).summary() for m in spec.models}
+    certificates: dict[str, dict[str, Any]] = {}
+    for name, files in spec.controllers().items():
+        per_seed = [certify(load_weights(m.path)).summary() for m in files]
+        certificates[name] = {
+            "iss": all(c["iss"] for c in per_seed),
+            "diss": all(c["diss"] for c in per_seed),
+            "seeds": per_seed,
+        }
     cells = []
     by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]] = {}
     for key, group in itertools.groupby(
         sorted(records, key=lambda r: (_condition_key(r), r["controller"])),
         key=lambda r: (_condition_key(r), r["controller"]),
     ):
-        rows = sorted(group, key=lambda r: r["trajectory"])
+        rows = sorted(group, key=lambda r: (r["seed"], r["trajectory"]))
         by_condition.setdefault(key[0], {})[key[1]] = rows
+        seeds = sorted({r["seed"] for r in rows})
         entry: dict[str, Any] = {
             "controller": key[1],
             **{k: rows[0][k] for k in ("agents", "range", "latency_ms", "jitter_ms", "drop")},
+            "seeds": len(seeds),
         }
         for m in metrics:
             values = np.array([r[m] for r in rows], dtype=float)
             q1, med, q3 = np.percentile(values, [25, 50, 75])
             entry[m] = {"median": float(med), "q1": float(q1), "q3": float(q3)}
         entry["failure"] = rate_summary([bool(r["failure"]) for r in rows])
+        entry["failure_per_seed"] = [
+            float(np.mean([bool(r["failure"]) for r in rows if r["seed"] == s])) for s in seeds
+        ]
         for name in ("fraction_aggregates_used", "fraction_aggregates_fresh", "mean_aggregate_age"):
             present = [r[name] for r in rows if r.get(name) is not None]
             entry[name] = float(np.mean(present)) if present else None
@@ -420,6 +471,10 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
             if a not in per_controller or b not in per_controller:
                 continue
             ra, rb = per_controller[a], per_controller[b]
+            fa, fb = _over_seeds(ra, "failure"), _over_seeds(rb, "failure")
+            failure = paired_bootstrap(fa, fb)
+            if {r["seed"] for r in ra} == {r["seed"] for r in rb} == {0}:
+                failure["mcnemar"] = paired_failures(fa > 0.5, fb > 0.5)
             comparisons.append(
                 {
                     **dict(
@@ -427,10 +482,8 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
                     ),
                     "a": a,
                     "b": b,
-                    metrics[0]: paired_errors([r[metrics[0]] for r in ra], [r[metrics[0]] for r in rb]),
-                    "failure": paired_failures(
-                        [bool(r["failure"]) for r in ra], [bool(r["failure"]) for r in rb]
-                    ),
+                    metrics[0]: paired_errors(_over_seeds(ra, metrics[0]), _over_seeds(rb, metrics[0])),
+                    "failure": failure,
                 }
             )
     return {
@@ -477,7 +530,7 @@ def write_sweep_outputs(
             plot_sweep_heatmaps(
                 cells,
                 comparisons,
-                controllers=[m.name for m in spec.models],
+                controllers=list(spec.controllers()),
                 agents=spec.agents,
                 latencies=spec.latency_ms,
                 drops=spec.drop,

@@ -63,6 +63,7 @@ def test_the_grid_is_paired_resumable_and_written(
     assert cells[("a", 0.0, 0.5)]["fraction_aggregates_fresh"] < 0.7
     assert cells[("a", 30.0, 0.0)]["flocking_error"] != cells[("a", 0.0, 0.0)]["flocking_error"]
     assert len(first["comparisons"]) == 4 and first["difference"] == {"a": "a", "b": "b"}
+    assert all("mcnemar" in c["failure"] for c in first["comparisons"])  # one seed each: exact too
 
     # a rerun computes nothing and gives the same numbers; an extended grid computes only the new cells
     assert sweep(out, models) == 0
@@ -120,3 +121,65 @@ def test_bad_sweep_options_exit_2_with_one_line(
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "bad").exists()
+
+
+def test_files_under_one_name_are_seeds_pooled_and_averaged_per_trajectory(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    third = tmp_path / "c.safetensors"
+    assert main(["model", "init", "--task", "flocking", "--seed", "7", "--out", str(third)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "seeds"
+    args = ["sweep", "flocking", "--out", str(out), "--quiet", "--json", *GRID]
+    args += ["--model", f"pair={models[0]}", "--model", f"pair={models[1]}", "--model", f"one={third}"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["computed_cells"] == 3 * 4  # a cell per model file and condition
+    with (out / "results.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert {(r["controller"], r["seed"]) for r in rows} == {("pair", "0"), ("pair", "1"), ("one", "0")}
+    assert len(summary["certificates"]["pair"]["seeds"]) == 2
+    for cell in summary["cells"]:
+        assert cell["seeds"] == (2 if cell["controller"] == "pair" else 1)
+        mine = [
+            r
+            for r in rows
+            if r["controller"] == cell["controller"]
+            and float(r["latency_ms"]) == cell["latency_ms"]
+            and float(r["drop"]) == cell["drop"]
+        ]
+        assert len(mine) == 3 * cell["seeds"]  # pooled: every seed's trajectories
+        per_seed = [
+            sum(r["failure"] == "True" for r in mine if r["seed"] == str(s)) / 3 for s in range(cell["seeds"])
+        ]
+        assert cell["failure_per_seed"] == pytest.approx(per_seed)
+    # paired per trajectory: the mean over the seeds of each side, B − A
+    for comparison in summary["comparisons"]:
+        a, b = comparison["a"], comparison["b"]
+
+        def per_trajectory(name: str, comparison: dict = comparison) -> list[float]:  # type: ignore[type-arg]
+            values = []
+            for t in range(3):
+                picked = [
+                    float(r["flocking_error"])
+                    for r in rows
+                    if r["controller"] == name
+                    and r["trajectory"] == str(t)
+                    and float(r["latency_ms"]) == comparison["latency_ms"]
+                    and float(r["drop"]) == comparison["drop"]
+                ]
+                values.append(sum(picked) / len(picked))
+            return values
+
+        diffs = sorted(y - x for x, y in zip(per_trajectory(a), per_trajectory(b), strict=True))
+        assert comparison["flocking_error"]["median_difference"] == pytest.approx(diffs[1])
+        assert "mcnemar" not in comparison["failure"]  # one side has two seeds: the bootstrap only
+
+
+def test_the_same_file_twice_under_one_name_is_refused(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["sweep", "flocking", "--out", str(tmp_path / "twice"), "--quiet", *GRID]
+    assert main([*args, "--model", f"x={models[0]}", "--model", f"x={models[0]}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "same model file twice" in err and len(err.splitlines()) == 1
