@@ -161,3 +161,44 @@ def test_threads_option_sets_torchs_thread_count() -> None:
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("process", ["agent", "sim_server"])
+def test_a_process_with_no_router_to_reach_exits_3_in_one_line(process: str, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from swarm_runtime.config import dump_yaml_config
+    from swarm_runtime.runtime.config import RunConfig
+
+    config = RunConfig(run_id="x", task="flocking", agents=2, model=str(MODEL), mode="lockstep")
+    (tmp_path / "run.yaml").write_text(dump_yaml_config(config))
+    extra = ["--id", "0"] if process == "agent" else ["--out", str(tmp_path / "out")]
+    nowhere = ["--connect", "tcp/127.0.0.1:1"]  # port 1: nothing listens there
+    proc = subprocess.run(
+        [sys.executable, "-m", process, "--config", str(tmp_path / "run.yaml"), *extra, *nowhere],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert proc.returncode == 3, proc.stderr
+    assert "cannot open a Zenoh session on tcp/127.0.0.1:1" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_model_whose_metadata_is_not_json_is_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(str(MODEL), framework="np") as handle:
+        metadata = dict(handle.metadata())
+        tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118 - safe_open has no __iter__
+    metadata["certificate"] = "{not json"
+    bad = tmp_path / "bad.safetensors"
+    save_file(tensors, str(bad), metadata=metadata)
+    line = one_line_error(capsys, ["run", "--model", str(bad), "--out", str(tmp_path / "run")])
+    assert "metadata that is not JSON" in line
+    assert not (tmp_path / "run" / "trajectory.npz").exists()
