@@ -432,3 +432,48 @@ def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Pa
     reference = centralized_delayed_rollout(config, model_file)
     data = np.load(swarm.folder / "trajectory.npz")
     np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
+
+
+def memory_mb(pid: int, field: str) -> float:
+    """``VmRSS`` (now) or ``VmHWM`` (peak) of a process, from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no {field} for {pid}")
+
+
+def test_a_flood_of_large_payloads_does_not_grow_an_agents_memory(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+    config = run_config(model_file, agents=2, steps=100, run_id="memory")
+    swarm = swarm_factory(config)
+    keys = RunKeys(config.run_id)
+    with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
+        reports = []
+        sub = session.declare_subscriber(keys.reports, lambda s: reports.append(s.payload.to_bytes()))
+        watcher = StepWatcher(session, keys)
+        swarm.start_agent(0)
+        pid = swarm.agents[0].process.pid
+        deadline = time.monotonic() + 60
+        while not list(session.liveliness().get(keys.alive_agent(0), timeout=1.0)):
+            assert time.monotonic() < deadline, "agent never became ready"
+        before = memory_mb(pid, "VmRSS")
+        # 400 MB at the agent before its run starts: larger than any message (dropped unread) and
+        # just under the limit (held up to the inbox's byte cap, then dropped)
+        for size in (10 << 20, MAX_MESSAGE_BYTES - 1024):
+            chunk = b"\x00" * size
+            for _ in range(40 if size > MAX_MESSAGE_BYTES else 60):
+                session.put(keys.observation(0), chunk, congestion_control=zenoh.CongestionControl.BLOCK)
+        swarm.start_agent(1)
+        swarm.start_sim()
+        watcher.wait_for(50, timeout=60)  # the flood went through the router before the run's messages
+        grown = memory_mb(pid, "VmHWM") - before
+        assert swarm.sim.process.wait(timeout=120) == exit_codes.OK
+        assert swarm.agents[0].process.wait(timeout=20) == exit_codes.OK
+        sub.undeclare()
+        watcher.subscriber.undeclare()
+    # The counters are the exact check; the bound on the peak catches a flood being kept (the
+    # issue saw +420 MB) with room for Zenoh's transient reassembly buffers.
+    assert grown < 120, f"the agent's peak memory grew by {grown:.0f} MB"
+    report = next(m for m in (decode(r, ReportMsg) for r in reports if decode_ok(r)) if m.agent == 0)
+    assert report.counters["inbox_dropped_oversized"] == 40
+    held = report.counters["invalid"] + report.counters.get("inbox_dropped_over_capacity", 0)
+    assert held == 60  # every payload under the limit was either decoded (and refused) or capped
