@@ -493,7 +493,45 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
         "difference": None if pair is None else {"a": pair[0], "b": pair[1]},
         "cells": cells,
         "comparisons": comparisons,
+        "degradation": [] if pair is None else _degradation(spec, by_condition, *pair, metrics[0]),
     }
+
+
+def _degradation(
+    spec: SweepSpec,
+    by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]],
+    a: str,
+    b: str,
+    metric: str,
+) -> list[dict[str, Any]]:
+    """Does one controller degrade less than the other? Per condition, each trajectory's change of
+    ``metric`` from the baseline link (the grid's first latency, jitter and drop, at the same N
+    and R), averaged over seeds; B's change against A's by Wilcoxon signed-rank."""
+    baseline = (spec.latency_ms[0], spec.jitter_ms[0], spec.drop[0])
+    out = []
+    for condition, per_controller in sorted(by_condition.items()):
+        agents, radius, *link = condition
+        reference = by_condition.get((agents, radius, *baseline))
+        if tuple(link) == baseline or reference is None:
+            continue
+        if not all(name in group for name in (a, b) for group in (per_controller, reference)):
+            continue
+        change_a = _over_seeds(per_controller[a], metric) - _over_seeds(reference[a], metric)
+        change_b = _over_seeds(per_controller[b], metric) - _over_seeds(reference[b], metric)
+        out.append(
+            {
+                **dict(zip(("agents", "range", "latency_ms", "jitter_ms", "drop"), condition, strict=True)),
+                "a": a,
+                "b": b,
+                "baseline": dict(zip(("latency_ms", "jitter_ms", "drop"), baseline, strict=True)),
+                metric: {
+                    "a_median_change": float(np.median(change_a)),
+                    "b_median_change": float(np.median(change_b)),
+                    **paired_errors(change_a, change_b),
+                },
+            }
+        )
+    return out
 
 
 def write_sweep_outputs(

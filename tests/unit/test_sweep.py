@@ -183,3 +183,40 @@ def test_the_same_file_twice_under_one_name_is_refused(
     assert main([*args, "--model", f"x={models[0]}", "--model", f"x={models[0]}"]) == 2
     err = capsys.readouterr().err.strip()
     assert "same model file twice" in err and len(err.splitlines()) == 1
+
+
+def test_degradation_compares_each_controllers_change_from_the_baseline_link(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "degradation"
+    assert sweep(out, models) == 0
+    summary = json.loads(capsys.readouterr().out)
+    with (out / "results.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+
+    def values(name: str, latency: float, drop: float) -> list[float]:
+        mine = [
+            r
+            for r in rows
+            if r["controller"] == name and float(r["latency_ms"]) == latency and float(r["drop"]) == drop
+        ]
+        return [float(r["flocking_error"]) for r in sorted(mine, key=lambda r: int(r["trajectory"]))]
+
+    degradation = summary["degradation"]
+    # every condition but the baseline (0 ms, drop 0) of the 2 × 2 grid
+    assert {(d["latency_ms"], d["drop"]) for d in degradation} == {(0.0, 0.5), (30.0, 0.0), (30.0, 0.5)}
+    for d in degradation:
+        assert d["baseline"] == {"latency_ms": 0.0, "jitter_ms": 0.0, "drop": 0.0}
+        changes = {
+            name: [
+                x - y
+                for x, y in zip(values(name, d["latency_ms"], d["drop"]), values(name, 0.0, 0.0), strict=True)
+            ]
+            for name in ("a", "b")
+        }
+        change = d["flocking_error"]
+        assert change["a_median_change"] == pytest.approx(sorted(changes["a"])[1])
+        assert change["b_median_change"] == pytest.approx(sorted(changes["b"])[1])
+        gap = sorted(y - x for x, y in zip(changes["a"], changes["b"], strict=True))[1]
+        assert change["median_difference"] == pytest.approx(gap)
+    assert any(abs(d["flocking_error"]["a_median_change"]) > 0 for d in degradation)  # delay does something
