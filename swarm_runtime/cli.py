@@ -798,6 +798,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
             + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
         )
+    if summary["degradation"]:
+        from swarm_runtime.evaluation.stats import significance
+
+        first = summary["degradation"][0]
+        base = first["baseline"]
+        print(
+            f"change of the median {metric} from {base['latency_ms']:g} ms ± {base['jitter_ms']:g}, drop "
+            f"{base['drop']:g} (same N, R), paired per trajectory, {first['b']} against {first['a']}:"
+        )
+        for d in summary["degradation"]:
+            change = d[metric]
+            print(
+                f"  N={d['agents']:<3} R={d['range']:g} m | {d['latency_ms']:>5g} ms ± {d['jitter_ms']:g} | "
+                f"drop {d['drop']:<4g} | {d['a']} {change['a_median_change']:+.3g}, {d['b']} "
+                f"{change['b_median_change']:+.3g} | {significance(change['p'])}"
+            )
     print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
     print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
     return EXIT_OK
