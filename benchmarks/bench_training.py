@@ -8,7 +8,8 @@ epoch, at 1 and 2 torch threads. With ``--pipeline`` it also times one whole
 train-with-DAgger pipeline of a config (after only: the before pipeline is the 990 s of
 ``benchmarks/results/flocking.json`` from an earlier day, or rerun it with ``--pipeline-before``).
 
-    python benchmarks/bench_training.py [--rounds 3] [--pipeline CONFIG] [--pipeline-before]
+    python benchmarks/bench_training.py [--rounds 3] [--pipeline CONFIG] [--pipeline-threads T]
+        [--pipeline-before]
 """
 
 from __future__ import annotations
@@ -127,6 +128,9 @@ def main() -> int:
     parser.add_argument(
         "--pipeline-before", action="store_true", help="and the same pipeline with the old forward"
     )
+    parser.add_argument(
+        "--pipeline-threads", type=int, default=None, help="the pipeline's torch threads (default: config's)"
+    )
     args = parser.parse_args()
     config = load_yaml_config(args.config, TrainConfig)
     results: dict[str, Any] = {
@@ -144,6 +148,8 @@ def main() -> int:
         )
     if args.pipeline is not None:
         pipeline = load_yaml_config(args.pipeline, TrainConfig)
+        if args.pipeline_threads is not None:
+            pipeline = pipeline.replace(threads=args.pipeline_threads)
         variants = [("after", None)] + ([("before", stepwise_forward)] if args.pipeline_before else [])
         for name, forward in variants:
             with TemporaryDirectory() as tmp:
@@ -156,6 +162,7 @@ def main() -> int:
             results[f"pipeline_{name}_s"] = seconds
             print(f"pipeline ({name}): {seconds:.0f} s", flush=True)
         results["pipeline_config"] = str(args.pipeline)
+        results["pipeline_threads"] = pipeline.threads
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "training.json").write_text(json.dumps(results, indent=2))
     print(f"wrote {RESULTS / 'training.json'}")
