@@ -21,6 +21,13 @@ from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
 
+# These tests send SIGINT as a terminal's Ctrl-C would. A shell without job control starts
+# background jobs with SIGINT ignored, and an ignored signal stays ignored in every child, so a
+# suite started that way would test a process that cannot be interrupted. A handled signal is
+# reset to the default on exec, which Python turns into KeyboardInterrupt again.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
 
 @pytest.fixture(scope="session")
 def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
