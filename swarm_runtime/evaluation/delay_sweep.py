@@ -41,7 +41,12 @@ from pydantic import Field, model_validator
 from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.evaluation.stats import paired_bootstrap, paired_errors, paired_failures, rate_summary
+from swarm_runtime.evaluation.stats import (
+    mean_over_seeds,
+    paired_errors,
+    paired_failure_fractions,
+    rate_summary,
+)
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
@@ -394,8 +399,12 @@ def _runtime_cells(
 
 
 # ---------------------------------------------------------------------- summaries
+CONDITION_FIELDS = ("agents", "range", "latency_ms", "jitter_ms", "drop")
+"""The fields of a row that name its condition (the order of :func:`_condition_key`)."""
+
+
 def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
-    return (row["agents"], row["range"], row["latency_ms"], row["jitter_ms"], row["drop"])
+    return tuple(row[k] for k in CONDITION_FIELDS)
 
 
 def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
@@ -408,17 +417,6 @@ def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) ->
     if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
         return b, a
     return a, b
-
-
-def _over_seeds(rows: Sequence[dict[str, Any]], field: str) -> np.ndarray:
-    """Per trajectory the mean of ``field`` over the controller's seeds (failures: the fraction)."""
-    trajectories = sorted({r["trajectory"] for r in rows})
-    index = {t: i for i, t in enumerate(trajectories)}
-    total, count = np.zeros(len(trajectories)), np.zeros(len(trajectories))
-    for r in rows:
-        total[index[r["trajectory"]]] += float(r[field])
-        count[index[r["trajectory"]]] += 1
-    return total / count
 
 
 def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -448,7 +446,7 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
         seeds = sorted({r["seed"] for r in rows})
         entry: dict[str, Any] = {
             "controller": key[1],
-            **{k: rows[0][k] for k in ("agents", "range", "latency_ms", "jitter_ms", "drop")},
+            **{k: rows[0][k] for k in CONDITION_FIELDS},
             "seeds": len(seeds),
         }
         for m in metrics:
@@ -471,18 +469,17 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
             if a not in per_controller or b not in per_controller:
                 continue
             ra, rb = per_controller[a], per_controller[b]
-            fa, fb = _over_seeds(ra, "failure"), _over_seeds(rb, "failure")
-            failure = paired_bootstrap(fa, fb)
-            if {r["seed"] for r in ra} == {r["seed"] for r in rb} == {0}:
-                failure["mcnemar"] = paired_failures(fa > 0.5, fb > 0.5)
+            one_seed_each = {r["seed"] for r in ra} == {r["seed"] for r in rb} == {0}
+            error = paired_errors(mean_over_seeds(ra, metrics[0]), mean_over_seeds(rb, metrics[0]))
+            failure = paired_failure_fractions(
+                mean_over_seeds(ra, "failure"), mean_over_seeds(rb, "failure"), one_seed_each
+            )
             comparisons.append(
                 {
-                    **dict(
-                        zip(("agents", "range", "latency_ms", "jitter_ms", "drop"), condition, strict=True)
-                    ),
+                    **dict(zip(CONDITION_FIELDS, condition, strict=True)),
                     "a": a,
                     "b": b,
-                    metrics[0]: paired_errors(_over_seeds(ra, metrics[0]), _over_seeds(rb, metrics[0])),
+                    metrics[0]: error,
                     "failure": failure,
                 }
             )
@@ -516,11 +513,11 @@ def _degradation(
             continue
         if not all(name in group for name in (a, b) for group in (per_controller, reference)):
             continue
-        change_a = _over_seeds(per_controller[a], metric) - _over_seeds(reference[a], metric)
-        change_b = _over_seeds(per_controller[b], metric) - _over_seeds(reference[b], metric)
+        change_a = mean_over_seeds(per_controller[a], metric) - mean_over_seeds(reference[a], metric)
+        change_b = mean_over_seeds(per_controller[b], metric) - mean_over_seeds(reference[b], metric)
         out.append(
             {
-                **dict(zip(("agents", "range", "latency_ms", "jitter_ms", "drop"), condition, strict=True)),
+                **dict(zip(CONDITION_FIELDS, condition, strict=True)),
                 "a": a,
                 "b": b,
                 "baseline": dict(zip(("latency_ms", "jitter_ms", "drop"), baseline, strict=True)),

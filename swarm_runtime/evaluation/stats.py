@@ -4,6 +4,8 @@
   behaves at 0 and 1 failures, where the normal approximation gives nonsense).
 - :func:`paired_errors`: Wilcoxon signed-rank test of paired errors (same initial states).
 - :func:`paired_failures`: exact McNemar test of paired failures (binomial on discordant pairs).
+- :func:`mean_over_seeds` and :func:`paired_failure_fractions`: the pairing when each controller
+  has several training seeds (per trajectory, the mean over seeds; failures as fractions).
 
 Each returns a plain dict that goes into JSON as is; ``p`` is None where no test is possible
 (e.g. every pair identical).
@@ -12,6 +14,7 @@ Each returns a plain dict that goes into JSON as is; ``p`` is None where no test
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -72,6 +75,28 @@ def paired_failures(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     discordant = only_a + only_b
     p = float(stats.binomtest(only_b, discordant, 0.5).pvalue) if discordant else None
     return {"n": int(x.size), "only_a_failed": only_a, "only_b_failed": only_b, "p": p}
+
+
+def mean_over_seeds(rows: Iterable[Mapping[str, Any]], field: str) -> np.ndarray:
+    """Per trajectory (in trajectory order) the mean of ``field`` over the rows of a controller's
+    seeds; for a boolean ``failure``, the fraction of seeds that failed."""
+    total: dict[int, float] = {}
+    count: dict[int, int] = {}
+    for r in rows:
+        t = int(r["trajectory"])
+        total[t] = total.get(t, 0.0) + float(r[field])
+        count[t] = count.get(t, 0) + 1
+    return np.array([total[t] / count[t] for t in sorted(total)], dtype=float)
+
+
+def paired_failure_fractions(a: ArrayLike, b: ArrayLike, one_seed_each: bool) -> dict[str, Any]:
+    """Failure fractions over seeds, B − A by :func:`paired_bootstrap`; with one seed on each side
+    the fractions are 0/1 outcomes, and the exact McNemar test is added under ``mcnemar``."""
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    out = paired_bootstrap(x, y)
+    if one_seed_each:
+        out["mcnemar"] = paired_failures(x > 0.5, y > 0.5)
+    return out
 
 
 def significance(p: float | None, alpha: float = 0.05) -> str:

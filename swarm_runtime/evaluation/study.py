@@ -27,9 +27,10 @@ from typing import Any
 import numpy as np
 
 from swarm_runtime.evaluation.stats import (
+    mean_over_seeds,
     paired_bootstrap,
     paired_errors,
-    paired_failures,
+    paired_failure_fractions,
     rate_summary,
     significance,
     trend,
@@ -47,15 +48,7 @@ def _rows(result: SweepResult, controller: str, key: str) -> list[dict[str, Any]
 
 def trajectory_values(result: SweepResult, controller: str, key: str, metric: str) -> np.ndarray:
     """Per trajectory, the mean over the controller's seeds of ``metric`` ("failure": the fraction)."""
-    rows = _rows(result, controller, key)
-    if not rows:
-        return np.zeros(0)
-    count = 1 + max(r["trajectory"] for r in rows)
-    total, seen = np.zeros(count), np.zeros(count)
-    for r in rows:
-        total[r["trajectory"]] += float(r[metric])
-        seen[r["trajectory"]] += 1
-    return total / np.maximum(seen, 1)
+    return mean_over_seeds(_rows(result, controller, key), metric)
 
 
 def _quartiles(values: Sequence[float]) -> dict[str, float]:
@@ -119,12 +112,10 @@ def compare(result: SweepResult, a: str, b: str, key: str, metrics: Sequence[str
     for m in metrics:
         out[m] = paired_errors(trajectory_values(result, a, key, m), trajectory_values(result, b, key, m))
     fa, fb = trajectory_values(result, a, key, "failure"), trajectory_values(result, b, key, "failure")
-    out["failure"] = paired_bootstrap(fa, fb)
     single = {
         r["seed"] for r in result.records if r["controller"] in (a, b) and r["condition_key"] == key
     } == {0}
-    if single:
-        out["failure"]["mcnemar"] = paired_failures(fa > 0.5, fb > 0.5)
+    out["failure"] = paired_failure_fractions(fa, fb, one_seed_each=single)
     return out
 
 

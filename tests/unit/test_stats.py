@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from swarm_runtime.evaluation.stats import (
+    mean_over_seeds,
     paired_errors,
+    paired_failure_fractions,
     paired_failures,
     rate_summary,
     significance,
@@ -80,3 +83,25 @@ def test_trend_sign_and_significance() -> None:
 
     down = trend([1, 1, 2, 2, 3, 3, 4, 4], [9, 8, 7, 6, 5, 4, 3, 2])
     assert down["spearman_rho"] == pytest.approx(-0.976, abs=1e-3) and down["p"] < 0.001
+
+
+def test_mean_over_seeds_averages_each_trajectory_in_trajectory_order() -> None:
+    rows = [
+        {"trajectory": 2, "seed": 0, "e": 1.0, "failure": True},
+        {"trajectory": 0, "seed": 0, "e": 4.0, "failure": False},
+        {"trajectory": 2, "seed": 1, "e": 3.0, "failure": False},
+        {"trajectory": 0, "seed": 1, "e": 2.0, "failure": False},
+        {"trajectory": 1, "seed": 0, "e": 5.0, "failure": True},
+        {"trajectory": 1, "seed": 1, "e": 7.0, "failure": True},
+    ]
+    np.testing.assert_allclose(mean_over_seeds(rows, "e"), [3.0, 6.0, 2.0])
+    np.testing.assert_allclose(mean_over_seeds(rows, "failure"), [0.0, 1.0, 0.5])
+    assert mean_over_seeds([], "e").size == 0
+
+
+def test_failure_fractions_add_mcnemar_only_with_one_seed_each() -> None:
+    a, b = [0.0, 0.0, 1.0, 0.0], [1.0, 1.0, 1.0, 0.0]
+    one = paired_failure_fractions(a, b, one_seed_each=True)
+    assert one["mean_difference"] == pytest.approx(0.5)
+    assert one["mcnemar"] == {"n": 4, "only_a_failed": 0, "only_b_failed": 2, "p": pytest.approx(0.5)}
+    assert "mcnemar" not in paired_failure_fractions(a, [0.5, 1.0, 1.0, 0.0], one_seed_each=False)
