@@ -167,33 +167,6 @@ def test_every_agent_lost_is_a_failed_run_not_a_success(swarm_factory, model_fil
 
 def test_a_second_run_on_the_same_folder_is_refused(tmp_path: Path, model_file: Path) -> None:
     out = tmp_path / "run"
-    with swarm_run(out, model_file) as first:
-        wait_for_swarm(first, agents=3)
-        second = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "swarm_runtime.cli",
-                "run",
-                "--agents",
-                "2",
-                "--model",
-                str(model_file),
-                "--steps",
-                "5",
-                "--out",
-                str(out),
-                "--quiet",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        assert second.returncode == exit_codes.BAD_INPUT
-        assert "in use by another run" in second.stderr and len(second.stderr.strip().splitlines()) == 1
-        os.kill(first.pid, signal.SIGINT)
-        first.wait(timeout=30)
     again = [
         sys.executable,
         "-m",
@@ -209,6 +182,13 @@ def test_a_second_run_on_the_same_folder_is_refused(tmp_path: Path, model_file: 
         str(out),
         "--quiet",
     ]
+    with swarm_run(out, model_file) as first:
+        wait_for_swarm(first, agents=3)
+        second = subprocess.run(again, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert second.returncode == exit_codes.BAD_INPUT
+        assert "in use by another run" in second.stderr and len(second.stderr.strip().splitlines()) == 1
+        os.kill(first.pid, signal.SIGINT)
+        first.wait(timeout=30)
     refused = subprocess.run(again, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert refused.returncode == exit_codes.BAD_INPUT and "--overwrite" in refused.stderr
     replaced = subprocess.run([*again, "--overwrite"], cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -93,37 +95,33 @@ def test_train_config_mistakes(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "not a checkpoint written by swarm train" in line
 
 
-@pytest.mark.parametrize("process", ["agent", "sim_server"])
-def test_a_process_refuses_a_model_that_does_not_fit_the_task(process: str, tmp_path: Path) -> None:
-    import subprocess
-    import sys
-
+def start_alone(process: str, model: Path, folder: Path) -> subprocess.CompletedProcess[str]:
+    """``python -m agent`` (as agent 0) or ``python -m sim_server`` on a 2-agent run of ``model``,
+    pointed at port 1 of loopback, where nothing listens."""
     from swarm_runtime.config import dump_yaml_config
-    from swarm_runtime.model.config import flocking_default_architecture
-    from swarm_runtime.model.weights import random_weights
     from swarm_runtime.runtime.config import RunConfig
 
-    wrong = tmp_path / "wrong.safetensors"
-    random_weights(flocking_default_architecture().replace(output_features=3), seed=0).save(wrong)
-    config = RunConfig(run_id="x", task="flocking", agents=2, model=str(wrong), mode="lockstep")
-    (tmp_path / "run.yaml").write_text(dump_yaml_config(config))
-    extra = ["--id", "0"] if process == "agent" else ["--out", str(tmp_path / "out")]
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            process,
-            "--config",
-            str(tmp_path / "run.yaml"),
-            *extra,
-            "--connect",
-            "tcp/127.0.0.1:1",
-        ],
+    config = RunConfig(run_id="x", task="flocking", agents=2, model=str(model), mode="lockstep")
+    (folder / "run.yaml").write_text(dump_yaml_config(config))
+    extra = ["--id", "0"] if process == "agent" else ["--out", str(folder / "out")]
+    nowhere = ["--connect", "tcp/127.0.0.1:1"]
+    return subprocess.run(
+        [sys.executable, "-m", process, "--config", str(folder / "run.yaml"), *extra, *nowhere],
         capture_output=True,
         text=True,
         timeout=60,
         cwd=Path(__file__).resolve().parents[2],
     )
+
+
+@pytest.mark.parametrize("process", ["agent", "sim_server"])
+def test_a_process_refuses_a_model_that_does_not_fit_the_task(process: str, tmp_path: Path) -> None:
+    from swarm_runtime.model.config import flocking_default_architecture
+    from swarm_runtime.model.weights import random_weights
+
+    wrong = tmp_path / "wrong.safetensors"
+    random_weights(flocking_default_architecture().replace(output_features=3), seed=0).save(wrong)
+    proc = start_alone(process, wrong, tmp_path)
     assert proc.returncode == 2
     assert "gives 3 outputs, the flocking task needs 2" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -165,23 +163,7 @@ def test_threads_option_sets_torchs_thread_count() -> None:
 
 @pytest.mark.parametrize("process", ["agent", "sim_server"])
 def test_a_process_with_no_router_to_reach_exits_3_in_one_line(process: str, tmp_path: Path) -> None:
-    import subprocess
-    import sys
-
-    from swarm_runtime.config import dump_yaml_config
-    from swarm_runtime.runtime.config import RunConfig
-
-    config = RunConfig(run_id="x", task="flocking", agents=2, model=str(MODEL), mode="lockstep")
-    (tmp_path / "run.yaml").write_text(dump_yaml_config(config))
-    extra = ["--id", "0"] if process == "agent" else ["--out", str(tmp_path / "out")]
-    nowhere = ["--connect", "tcp/127.0.0.1:1"]  # port 1: nothing listens there
-    proc = subprocess.run(
-        [sys.executable, "-m", process, "--config", str(tmp_path / "run.yaml"), *extra, *nowhere],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).resolve().parents[2],
-    )
+    proc = start_alone(process, MODEL, tmp_path)
     assert proc.returncode == 3, proc.stderr
     assert "cannot open a Zenoh session on tcp/127.0.0.1:1" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
