@@ -187,9 +187,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     if config.task != args.task:
         raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
+    _check_threads(args.threads)
     overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
-    if args.threads is not None and args.threads < 1:
-        raise CliError(f"--threads must be at least 1, got {args.threads}")
     config = config.replace(**overrides)
     from swarm_runtime.tasks import task_with_overrides
 
@@ -265,12 +264,16 @@ def _model_files(option: str) -> tuple[str, list[Path]]:
     return name, [path]
 
 
+def _check_threads(threads: int | None) -> None:
+    if threads is not None and threads < 1:
+        raise CliError(f"--threads must be at least 1, got {threads}")
+
+
 def _set_torch_threads(threads: int | None) -> None:
     """Apply ``--threads``: torch's default uses every core, which thrashes when other work shares them."""
+    _check_threads(threads)
     if threads is None:
         return
-    if threads < 1:
-        raise CliError(f"--threads must be at least 1, got {threads}")
     import torch
 
     torch.set_num_threads(threads)

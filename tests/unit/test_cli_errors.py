@@ -11,6 +11,7 @@ import pytest
 from swarm_runtime.cli import main
 
 MODEL = Path(__file__).resolve().parents[2] / "models" / "flocking_sggnn.safetensors"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "flocking_sggnn.yaml"
 
 
 def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
@@ -36,6 +37,7 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         (["dataset", "flocking", "--out", "d.npz", "--split", "0.5", "0.5", "0.5"], "split"),
         (["model", "init", "--task", "flocking", "--seed", "-1", "--out", "m.safetensors"], "--seed"),
         (["eval", "flocking", "--model", str(MODEL), "--threads", "0", "--out", "e"], "--threads"),
+        (["train", "flocking", "--config", str(CONFIG), "--out", "t", "--threads", "0"], "--threads"),
         (["sweep", "flocking", "--model", str(MODEL), "--threads", "0", "--out", "s"], "--threads"),
         (["certify", "."], "is a folder"),
         (["router", "--listen", "nonsense"], "Endpoints must be of the form"),
