@@ -1,4 +1,9 @@
-"""Agent process: one robot's GGNN controller. ``python -m agent --config run.yaml --id I --connect …``."""
+"""Agent process: one robot's GGNN controller.
+
+``python -m agent --config run.yaml --id I --connect …`` joins the swarm of one run (as
+``swarm run`` starts it); ``python -m agent --run RUN --worker W --id I --connect …`` joins a
+trainer coordinator's worker, whose episodes bring their own config and weights.
+"""
 
 from __future__ import annotations
 
@@ -12,20 +17,24 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm_runtime.comm.session import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(prog="agent", description="Run one agent of a swarm over Zenoh.")
-    parser.add_argument(
-        "--config", required=True, type=Path, help="run config YAML (as written by swarm run)"
-    )
+    parser.add_argument("--config", type=Path, help="run config YAML (as written by swarm run)")
+    parser.add_argument("--run", help="without --config: the coordinator run id to join")
+    parser.add_argument("--worker", help="without --config: the worker whose swarm to join")
     parser.add_argument("--id", required=True, type=int, help="this agent's index, 0..N-1")
     add_zenoh_arguments(parser)
     return parser
 
 
 def main(argv: Sequence[str]) -> int:
-    """Parse arguments, load the model (NumPy only), run until STOP; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    """Parse arguments, load the model (NumPy only), serve episodes until STOP; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if (args.config is None) == (args.run is None or args.worker is None):
+        parser.error("give either --config, or --run and --worker")
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
+    from swarm_runtime.comm.keys import RunKeys
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
@@ -35,16 +44,22 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.tasks import task_with_overrides
 
     try:
-        config = load_yaml_config(args.config, RunConfig)
-        task = task_with_overrides(config.task, config.task_config)
-        node = AgentNode(
-            config,
-            args.id,
-            options_from_args(args),
-            time_step=task.time_step,
-            horizon_steps=task.horizon_steps,
-        )
-        task.check_model(node.weights.config)
+        if args.config is not None:
+            config = load_yaml_config(args.config, RunConfig)
+            if not 0 <= args.id < config.agents:
+                raise ValueError(f"agent id {args.id} outside 0..{config.agents - 1}")
+            node = AgentNode(
+                RunKeys(config.run_id),
+                args.id,
+                options_from_args(args),
+                local_model=Path(config.model),
+                ready_timeout_s=config.ready_timeout_s,
+                stop_grace_s=config.stop_grace_s,
+            )
+            assert node.local_weights is not None
+            task_with_overrides(config.task, config.task_config).check_model(node.local_weights.config)
+        else:
+            node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args))
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

@@ -1,8 +1,13 @@
 """Every Zenoh key expression of the project, in one place.
 
 All keys of one run live under ``swarm/{run_id}/``; control traffic (readiness,
-STOP, reports) is under ``…/ctl/`` and data traffic (observations, aggregates,
-actions) under ``…/data/``, so routers and ACLs can treat them apart.
+RESET, STOP, reports, weights) is under ``…/ctl/`` and data traffic (observations,
+aggregates, actions) under ``…/data/``, so routers and ACLs can treat them apart.
+
+A trainer coordinator's workers share one router: worker ``w``'s swarm (its sim server
+and agents) lives under ``swarm/{run_id}/worker/{w}/`` with the same layout, and the
+coordinator's own traffic (worker registration, jobs, results, weights) under
+``swarm/{run_id}/coord/``.
 """
 
 from __future__ import annotations
@@ -20,12 +25,20 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
-class RunKeys:
-    """The key expressions of one run."""
+def check_worker_id(worker: str) -> str:
+    """A worker id is a single key chunk, like a run id."""
+    if not _RUN_ID.match(worker):
+        raise ValueError(f"worker id {worker!r} must be 1-64 characters of [A-Za-z0-9_-]")
+    return worker
 
-    def __init__(self, run_id: str) -> None:
+
+class RunKeys:
+    """The key expressions of one swarm: a run's, or one worker's of a coordinator run."""
+
+    def __init__(self, run_id: str, worker: str | None = None) -> None:
         self.run_id = check_run_id(run_id)
-        self.prefix = f"{ROOT}/{run_id}"
+        self.worker = None if worker is None else check_worker_id(worker)
+        self.prefix = f"{ROOT}/{run_id}" if worker is None else f"{ROOT}/{run_id}/worker/{worker}"
 
     # ---------------------------------------------------------------- control
     def alive_agent(self, agent: int) -> str:
@@ -46,18 +59,35 @@ class RunKeys:
         """STOP messages from the simulation server or the launcher."""
         return f"{self.prefix}/ctl/stop"
 
+    @property
+    def reset(self) -> str:
+        """RESET: an episode starts (sim → agents)."""
+        return f"{self.prefix}/ctl/reset"
+
+    def ack(self, agent: int) -> str:
+        """An agent's answer to a RESET: ready with these weights, or refusing them."""
+        return f"{self.prefix}/ctl/ack/{agent}"
+
+    @property
+    def acks(self) -> str:
+        return f"{self.prefix}/ctl/ack/*"
+
+    @property
+    def end(self) -> str:
+        """END of an episode (sim → agents): report, then wait for the next RESET."""
+        return f"{self.prefix}/ctl/end"
+
     def report(self, agent: int) -> str:
-        """An agent's final message statistics, sent after STOP."""
+        """An agent's message statistics of one episode, sent at its end."""
         return f"{self.prefix}/ctl/report/{agent}"
 
     @property
     def reports(self) -> str:
         return f"{self.prefix}/ctl/report/*"
 
-    @property
-    def weights(self) -> str:
-        """New model weights pushed to agents (trainer coordinator)."""
-        return f"{self.prefix}/ctl/weights"
+    def weights(self, version: int) -> str:
+        """Queryable of the sim server: the chunks of weights ``version`` for its agents."""
+        return f"{self.prefix}/ctl/weights/{version}"
 
     # ---------------------------------------------------------------- data
     def observation(self, agent: int) -> str:
@@ -85,3 +115,44 @@ class RunKeys:
         """The trailing integer of a key (the agent id), or None when it is not one."""
         tail = key.rsplit("/", 1)[-1]
         return int(tail) if tail.isdigit() else None
+
+
+class CoordinatorKeys:
+    """The key expressions between a trainer coordinator and its workers."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = check_run_id(run_id)
+        self.prefix = f"{ROOT}/{run_id}/coord"
+
+    def worker(self, worker: str) -> str:
+        """Liveliness token of a worker (its sim server): present while it can take jobs."""
+        return f"{self.prefix}/worker/{check_worker_id(worker)}"
+
+    @property
+    def workers(self) -> str:
+        return f"{self.prefix}/worker/*"
+
+    def info(self, worker: str) -> str:
+        """Queryable of a worker: what it can run (team sizes, host)."""
+        return f"{self.prefix}/info/{check_worker_id(worker)}"
+
+    def job(self, worker: str) -> str:
+        """Coordinator → worker: the episode to run next."""
+        return f"{self.prefix}/job/{check_worker_id(worker)}"
+
+    def result(self, worker: str) -> str:
+        """Worker → coordinator: a job's trajectory (chunks) or its failure."""
+        return f"{self.prefix}/result/{check_worker_id(worker)}"
+
+    @property
+    def results(self) -> str:
+        return f"{self.prefix}/result/*"
+
+    def weights(self, version: int) -> str:
+        """Queryable of the coordinator: the chunks of weights ``version``."""
+        return f"{self.prefix}/weights/{version}"
+
+    @staticmethod
+    def last_chunk(key: str) -> str:
+        """The last chunk of a key (a worker id)."""
+        return key.rsplit("/", 1)[-1]

@@ -22,7 +22,7 @@ from pydantic import Field, ValidationError
 
 from swarm_runtime.config import FrozenModel
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -32,13 +32,14 @@ class Message(FrozenModel):
     """Base of every wire message."""
 
     TYPE: ClassVar[str]
-    v: Literal[2] = Field(default=2, description="Protocol version (PROTOCOL_VERSION).")
+    v: Literal[3] = Field(default=3, description="Protocol version (PROTOCOL_VERSION).")
 
 
 class ObservationMsg(Message):
     """Simulation server → agent, once per step: what the robot senses and who it hears."""
 
     TYPE: ClassVar[str] = "obs"
+    episode: int = Field(default=0, ge=0, description="Episode the step belongs to (RESET).")
     step: int = Field(ge=0, description="Step index t.")
     features: list[FiniteFloat] = Field(description="The agent's local input features w_i(t).")
     neighbours: list[Annotated[int, Field(ge=0)]] = Field(description="Agents within range R at step t.")
@@ -52,6 +53,7 @@ class AggregateMsg(Message):
     """Agent → neighbours, once per step: taps 0..K−1 of every filter input from step t−1."""
 
     TYPE: ClassVar[str] = "agg"
+    episode: int = Field(default=0, ge=0, description="Episode the step belongs to.")
     step: int = Field(ge=0, description="Step t at which the receiver combines these.")
     sender: int = Field(ge=0, description="Sending agent.")
     degree: int = Field(
@@ -67,6 +69,7 @@ class ActionMsg(Message):
     """Agent → simulation server, once per step."""
 
     TYPE: ClassVar[str] = "act"
+    episode: int = Field(default=0, ge=0, description="Episode the step belongs to.")
     step: int = Field(ge=0, description="Step the action is for.")
     agent: int = Field(ge=0, description="Acting agent.")
     action: list[FiniteFloat] = Field(description="Control u_i(t).")
@@ -86,9 +89,10 @@ class StopMsg(Message):
 
 
 class ReportMsg(Message):
-    """An agent's message statistics, sent once after STOP."""
+    """An agent's message statistics for one episode, sent at its end (END or STOP)."""
 
     TYPE: ClassVar[str] = "report"
+    episode: int = Field(default=0, ge=0, description="Episode the statistics are of.")
     agent: int = Field(ge=0)
     counters: dict[str, int] = Field(
         description="Counts of received, dropped, late, missed, invalid … messages."
@@ -96,12 +100,87 @@ class ReportMsg(Message):
     latency_ms: list[FiniteFloat] = Field(description="Sampled one-way latencies of aggregates heard [ms].")
 
 
-class WeightsMsg(Message):
-    """New model weights for agents (a safetensors file's bytes), for trainer-pushed updates."""
+class ResetMsg(Message):
+    """Simulation server → agents: episode ``episode`` starts; reset the GGNN state, load these weights.
 
-    TYPE: ClassVar[str] = "weights"
-    version: int = Field(ge=0, description="Monotonic weights version.")
-    safetensors: bytes = Field(description="The model file's bytes.")
+    Agents ``0 … config.agents − 1`` take part; an agent with a higher id (a worker sized for
+    larger teams) sits the episode out. A RESET for the episode an agent is already in is a
+    no-op (the sim repeats it for an agent that rejoins).
+    """
+
+    TYPE: ClassVar[str] = "reset"
+    episode: int = Field(ge=0, description="Episode number, increasing within a process's life.")
+    config: dict[str, Any] = Field(description="The episode's RunConfig (its JSON fields).")
+    weights_version: int = Field(ge=0, description="Version of the weights to run.")
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the safetensors bytes.")
+
+
+class EpisodeAckMsg(Message):
+    """Agent → simulation server: ready for ``episode`` with these weights, or refusing them."""
+
+    TYPE: ClassVar[str] = "ack"
+    episode: int = Field(ge=0)
+    agent: int = Field(ge=0)
+    weights_version: int = Field(ge=0, description="The version now loaded.")
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    diss: bool = Field(description="Whether the agent's own certificate check found the model δISS.")
+    diss_values: list[FiniteFloat] = Field(description="𝒜_δ per GGNN layer, as the agent computed it.")
+    refused: str | None = Field(
+        default=None, max_length=300, description="Why the agent will not run these weights (None: runs)."
+    )
+
+
+class EpisodeEndMsg(Message):
+    """Simulation server → agents: ``episode`` is over; report and wait for the next RESET."""
+
+    TYPE: ClassVar[str] = "end"
+    episode: int = Field(ge=0)
+
+
+CHUNK_BYTES = 256 * 1024
+"""Payload bytes per :class:`ChunkMsg`, well under :data:`MAX_MESSAGE_BYTES`."""
+
+
+class ChunkMsg(Message):
+    """One piece of a blob too large for one message (weights, a trajectory), with the whole's hash."""
+
+    TYPE: ClassVar[str] = "chunk"
+    blob: str = Field(max_length=120, description="What the blob is (a weights version, a job attempt).")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the whole blob.")
+    index: int = Field(ge=0)
+    total: int = Field(ge=1, le=4096, description="Number of chunks in the blob.")
+    data: bytes = Field(max_length=CHUNK_BYTES)
+
+
+class JobMsg(Message):
+    """Coordinator → worker: run one episode and send back its trajectory."""
+
+    TYPE: ClassVar[str] = "job"
+    job: str = Field(max_length=120, description="Job id, unique within a training (e.g. r3-g0-b7).")
+    attempt: int = Field(ge=0, description="How many times the job was handed out before.")
+    config: dict[str, Any] = Field(description="The episode's RunConfig (its JSON fields).")
+    initial_state: bytes = Field(description="An .npz of the world state to start from (batch 1).")
+    weights_version: int = Field(ge=0)
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class WorkerInfoMsg(Message):
+    """A worker's answer to the coordinator's query: what it can run."""
+
+    TYPE: ClassVar[str] = "worker_info"
+    worker: str = Field(max_length=64)
+    agents_max: int = Field(ge=1, description="Largest team the worker runs (its agent processes).")
+    host: str = Field(max_length=200, description="Host name, for the coordinator's log.")
+    pid: int = Field(ge=0, description="Process id of the worker's simulation server.")
+
+
+class JobFailedMsg(Message):
+    """Worker → coordinator: a job could not be run (the reason is for the log)."""
+
+    TYPE: ClassVar[str] = "job_failed"
+    job: str = Field(max_length=120)
+    attempt: int = Field(ge=0)
+    reason: str = Field(max_length=300)
 
 
 MessageT = TypeVar("MessageT", bound=Message)
@@ -127,11 +206,17 @@ def encode_fields(kind: type[Message], **fields: Any) -> bytes:
     :func:`decode` validates everything, as it must for any peer. Skipping the sender's
     copy of that work matters at hundreds of messages per step on two cores.
     """
-    if set(fields) != kind.model_fields.keys() - {"v"}:
+    known = kind.model_fields.keys() - {"v"}
+    required = {name for name in known if kind.model_fields[name].is_required()}
+    if not required <= set(fields) <= known:
         raise TypeError(
-            f"{kind.__name__} fields {sorted(kind.model_fields.keys() - {'v'})}, got {sorted(fields)}"
+            f"{kind.__name__} fields {sorted(known)} (required {sorted(required)}), got {sorted(fields)}"
         )
-    return msgpack.packb({"type": kind.TYPE, "v": PROTOCOL_VERSION, **fields}, use_bin_type=True)
+    defaults = {name: kind.model_fields[name].default for name in known - set(fields)}
+    ordered = {
+        name: fields[name] if name in fields else defaults[name] for name in kind.model_fields if name != "v"
+    }
+    return msgpack.packb({"type": kind.TYPE, "v": PROTOCOL_VERSION, **ordered}, use_bin_type=True)
 
 
 def decode(payload: bytes, expected: type[MessageT]) -> MessageT:

@@ -96,6 +96,15 @@ class ModelWeights:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         save_file(arrays, str(path), metadata=metadata)
 
+    def to_bytes(self) -> bytes:
+        """The bytes :meth:`save` writes (what travels to agents and workers)."""
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "model.safetensors"
+            self.save(path)
+            return path.read_bytes()
+
 
 def load_weights(path: str | Path) -> ModelWeights:
     """Read a model file, checking format, architecture and every tensor's shape."""
@@ -110,14 +119,34 @@ def load_weights(path: str | Path) -> ModelWeights:
             tensors = {name: handle.get_tensor(name).astype(np.float64) for name in handle.keys()}  # noqa: SIM118 - safe_open has no __iter__
     except (SafetensorError, OSError, ValueError) as exc:
         raise ModelFileError(f"{path}: not a safetensors model file ({exc})") from exc
+    return _checked(str(path), metadata, tensors)
+
+
+def weights_from_bytes(blob: bytes, source: str) -> ModelWeights:
+    """:func:`load_weights` of a model file's bytes (received over the network); ``source`` names it."""
+    from safetensors.numpy import load
+
+    try:
+        # The metadata sits in the file's JSON header: 8 bytes of length, then the header.
+        length = int.from_bytes(blob[:8], "little")
+        if len(blob) < 8 + length:
+            raise ValueError("truncated header")
+        metadata = json.loads(blob[8 : 8 + length]).get("__metadata__") or {}
+        tensors = {name: array.astype(np.float64) for name, array in load(blob).items()}
+    except (SafetensorError, ValueError, AttributeError) as exc:
+        raise ModelFileError(f"{source}: not a safetensors model file ({exc})") from exc
+    return _checked(source, metadata, tensors)
+
+
+def _checked(source: str, metadata: dict[str, str], tensors: dict[str, NDArray[np.float64]]) -> ModelWeights:
     if metadata.get("format") != FORMAT_NAME:
-        raise ModelFileError(f"{path}: not a swarm_runtime GGNN model (format {metadata.get('format')!r})")
+        raise ModelFileError(f"{source}: not a swarm_runtime GGNN model (format {metadata.get('format')!r})")
     if metadata.get("format_version") != str(FORMAT_VERSION):
-        raise ModelFileError(f"{path}: unsupported model format version {metadata.get('format_version')!r}")
+        raise ModelFileError(f"{source}: unsupported model format version {metadata.get('format_version')!r}")
     try:
         config = ModelConfig.model_validate_json(metadata["architecture"])
     except (KeyError, ValidationError) as exc:
-        raise ModelFileError(f"{path}: architecture metadata is missing or invalid") from exc
+        raise ModelFileError(f"{source}: architecture metadata is missing or invalid") from exc
     try:
         extra = {
             key: json.loads(value)
@@ -125,7 +154,7 @@ def load_weights(path: str | Path) -> ModelWeights:
             if key not in {"format", "format_version", "architecture"}
         }
     except ValueError as exc:
-        raise ModelFileError(f"{path}: metadata that is not JSON ({exc})") from exc
+        raise ModelFileError(f"{source}: metadata that is not JSON ({exc})") from exc
     return ModelWeights(config=config, tensors=tensors, extra_metadata=extra)
 
 

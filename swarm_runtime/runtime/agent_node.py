@@ -2,9 +2,15 @@
 
 Everything the agent decides per step (what to wait for, which aggregate is fresh enough,
 when to act, what to count) lives in the protocol core, which has no network; this module
-subscribes, publishes, keeps the process's lifecycle (readiness token, STOP, a lost
-simulation server, SIGTERM) and feeds the core what arrives. The step protocol is
-described in ``agent_protocol.py`` and docs/runtime.md.
+subscribes, publishes, keeps the process's lifecycle (readiness token, RESET, END, STOP, a
+lost simulation server, SIGTERM) and feeds the core what arrives.
+
+A process serves many episodes. Each RESET names the episode, its run config and the
+weights (version and SHA-256); the agent takes the weights from its cache or queries the
+sim server for them (chunked, hash-checked), checks that they fit the task, computes their
+δISS certificate, builds a fresh protocol core (GGNN state zero) and acknowledges. END
+closes an episode (the agent reports and waits for the next RESET); STOP ends the process.
+The step protocol is described in ``agent_protocol.py`` and docs/runtime.md.
 """
 
 from __future__ import annotations
@@ -13,19 +19,44 @@ import math
 import signal
 import sys
 import time
+from collections import OrderedDict
 from collections.abc import Callable
+from pathlib import Path
 from types import FrameType
+from typing import Any
 
+from pydantic import ValidationError
 from zenoh import Session
 
+from swarm_runtime.comm.blobs import BlobUnavailable, fetch_blob, sha256
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.comm.messages import DecodeError, ReportMsg, StopMsg, decode, encode
+from swarm_runtime.comm.messages import (
+    AggregateMsg,
+    DecodeError,
+    EpisodeAckMsg,
+    EpisodeEndMsg,
+    Message,
+    MessageCounters,
+    ObservationMsg,
+    ReportMsg,
+    ResetMsg,
+    StopMsg,
+    decode,
+    encode,
+)
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
-from swarm_runtime.model.weights import ModelWeights, load_weights
+from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.inbox import Delivery, Inbox
+from swarm_runtime.stability.certificate import certify
+from swarm_runtime.tasks import task_with_overrides
+
+WEIGHTS_CACHED = 2
+"""Model versions an agent keeps (the current and the previous one)."""
+
+WEIGHTS_FETCH_TIMEOUT_S = 10.0
 
 
 class Terminated(Exception):
@@ -40,42 +71,172 @@ def _raise_terminated(signum: int, frame: FrameType | None) -> None:
 
 
 class AgentNode:
-    """The agent process's I/O; :meth:`run` returns the exit code."""
+    """The agent process's I/O; :meth:`run` returns the exit code.
+
+    ``local_model`` (a file this host has) seeds the weights cache, so a RESET that names
+    its hash needs no transfer; ``ready_timeout_s`` bounds the wait for a simulation server
+    and ``stop_grace_s`` the stay after STOP (until the sim has the report).
+    """
 
     def __init__(
         self,
-        config: RunConfig,
+        keys: RunKeys,
         agent_id: int,
         zenoh: ZenohOptions,
-        time_step: float,
-        horizon_steps: int,
-        weights: ModelWeights | None = None,
+        local_model: Path | None = None,
+        ready_timeout_s: float = 60.0,
+        stop_grace_s: float = 3.0,
     ) -> None:
-        self.config = config
+        if agent_id < 0:
+            raise ValueError(f"agent id {agent_id} is negative")
+        self.keys = keys
         self.agent_id = agent_id
         self.zenoh = zenoh
-        self.weights = weights if weights is not None else load_weights(config.model)
-        self.core = AgentProtocol(config, agent_id, self.weights, time_step, horizon_steps)
-        self.keys = RunKeys(config.run_id)
+        self.ready_timeout_s = ready_timeout_s
+        self.stop_grace_s = stop_grace_s
+        self.weights_cache: OrderedDict[str, ModelWeights] = OrderedDict()
+        self.local_weights: ModelWeights | None = None
+        if local_model is not None:
+            blob = Path(local_model).read_bytes() if Path(local_model).is_file() else b""
+            self.local_weights = weights_from_bytes(blob, str(local_model)) if blob else None
+            if self.local_weights is None:
+                raise ModelFileError(f"{local_model}: no such file")
+            self.weights_cache[sha256(blob)] = self.local_weights
+        self.node_counters = MessageCounters()
+        """What the node itself counts (RESETs, messages outside an episode); added to each report."""
+        self.core: AgentProtocol | None = None
+        self.episode = -1
+        """The last episode this agent was RESET for (−1: none yet)."""
+        self.dead_peers: set[int] = set()
         self.inbox = Inbox()
         self.sim_seen = False
         self.sim_alive = False
         self._session: Session | None = None
+        self._publish: dict[str, Callable[[bytes], Any]] = {}
 
     @property
-    def counters(self):  # type: ignore[no-untyped-def]
-        """The core's message counters (what the report sends)."""
-        return self.core.counters
+    def counters(self) -> MessageCounters:
+        """The episode's counters (the node's own between episodes)."""
+        return self.core.counters if self.core is not None else self.node_counters
 
+    # ------------------------------------------------------------------ episodes
+    def _weights(self, version: int, digest: str) -> ModelWeights:
+        if digest in self.weights_cache:
+            self.weights_cache.move_to_end(digest)
+            return self.weights_cache[digest]
+        assert self._session is not None
+        blob = fetch_blob(
+            self._session, self.keys.weights(version), f"weights-{version}", digest, WEIGHTS_FETCH_TIMEOUT_S
+        )
+        weights = weights_from_bytes(blob, f"weights version {version}")
+        self.weights_cache[digest] = weights
+        while len(self.weights_cache) > WEIGHTS_CACHED:
+            self.weights_cache.popitem(last=False)
+        self.node_counters.add("weights_fetched")
+        return weights
+
+    def _on_reset(self, payload: bytes) -> None:
+        try:
+            msg = decode(payload, ResetMsg)
+            config = RunConfig.model_validate(msg.config)
+            if config.run_id != self.keys.run_id:
+                raise DecodeError("invalid_fields", "run_id")
+        except DecodeError as exc:
+            self.node_counters.invalid(exc)
+            return
+        except ValidationError:
+            self.node_counters.invalid(DecodeError("invalid_fields", "config"))
+            return
+        if msg.episode <= self.episode:
+            # the sim repeats a RESET for agents that rejoin: a no-op for those already in it
+            self.node_counters.add("resets_repeated" if msg.episode == self.episode else "resets_stale")
+            return
+        if self.core is not None:
+            self._send_report()  # a new episode ends the previous one, also without END
+        self.core = None
+        self.episode = msg.episode
+        self.node_counters.add("resets")
+        if self.agent_id >= config.agents:
+            return  # a smaller team: this agent sits the episode out
+        refused, cert = None, None
+        try:
+            weights = self._weights(msg.weights_version, msg.weights_sha256)
+            task = task_with_overrides(config.task, config.task_config)
+            task.check_model(weights.config)
+            cert = certify(weights)
+            if config.require_diss and not cert.diss:
+                diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
+                refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"
+        except (BlobUnavailable, ModelFileError, ValueError) as exc:
+            refused = str(exc)[:300]
+        if refused is None:
+            core = AgentProtocol(
+                config, self.agent_id, weights, task.time_step, task.horizon_steps, episode=msg.episode
+            )
+            core.warm_up()
+            for peer in self.dead_peers:
+                core.on_peer(peer, live=False)
+            self.core = core
+        else:
+            print(f"agent {self.agent_id}: refusing episode {msg.episode}: {refused}", file=sys.stderr)
+        ack = EpisodeAckMsg(
+            episode=msg.episode,
+            agent=self.agent_id,
+            weights_version=msg.weights_version,
+            weights_sha256=msg.weights_sha256,
+            diss=bool(cert.diss) if cert is not None else False,
+            diss_values=[float(layer.diss) for layer in cert.layers] if cert is not None else [],
+            refused=refused,
+        )
+        self._publish["ack"](encode(ack))
+
+    def _send_report(self) -> None:
+        """The ending episode's statistics (with the node's and the inbox's counts)."""
+        core = self.core
+        counters = MessageCounters()
+        if core is not None:
+            self.inbox.process_held(self._on_aggregate)  # so the report counts everything
+            counters.counts.update(core.counters.counts)
+        counters.counts.update(self.node_counters.counts)
+        for reason, count in self.inbox.dropped.items():
+            counters.add(f"inbox_dropped_{reason}", count)
+        self.inbox.dropped.clear()
+        self.node_counters = MessageCounters()
+        self._publish["report"](
+            encode(
+                ReportMsg(
+                    episode=max(self.episode, 0),
+                    agent=self.agent_id,
+                    counters=counters.as_dict(),
+                    latency_ms=core.latencies if core is not None else [],
+                )
+            )
+        )
+
+    # ------------------------------------------------------------------ inbox
     def _on_aggregate(self, delivery: Delivery) -> None:
-        self.core.on_aggregate(delivery.key, delivery.payload, delivery.arrived_at)
+        if self.core is not None:
+            self.core.on_aggregate(delivery.key, delivery.payload, delivery.arrived_at)
+        else:
+            self._outside_episode(delivery.payload, AggregateMsg, "aggregates_outside_episode")
+
+    def _outside_episode(self, payload: bytes, kind: type[Message], counter: str) -> None:
+        """Data with no episode to serve: still validated, so malformed traffic is counted as such."""
+        try:
+            decode(payload, kind)
+        except DecodeError as exc:
+            self.node_counters.invalid(exc)
+            return
+        self.node_counters.add(counter)
 
     def _handle(self, delivery: Delivery) -> int | None:
-        """Process one non-observation delivery; returns an exit code to stop with, if any."""
+        """Process one control delivery; returns an exit code to stop with, if any."""
         if delivery.kind == "alive_agent":
             peer = RunKeys.last_index(delivery.key)
-            if peer is not None:
-                self.core.on_peer(peer, delivery.live)
+            if peer is not None and peer != self.agent_id:
+                (self.dead_peers.discard if delivery.live else self.dead_peers.add)(peer)
+                if self.core is not None:
+                    self.core.on_peer(peer, delivery.live)
         elif delivery.kind == "alive_sim":
             self.sim_alive = delivery.live
             if delivery.live:
@@ -91,6 +252,19 @@ class AgentNode:
                     return None
                 print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
                 return exit_codes.PEER_LOST
+        elif delivery.kind == "reset":
+            self._on_reset(delivery.payload)
+        elif delivery.kind == "end":
+            try:
+                end = decode(delivery.payload, EpisodeEndMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return None
+            if end.episode == self.episode and self.core is not None:
+                self._send_report()
+                self.core = None
+            else:
+                self.counters.add("ends_unexpected")
         elif delivery.kind == "stop":
             try:
                 decode(delivery.payload, StopMsg)
@@ -116,7 +290,7 @@ class AgentNode:
 
     # ------------------------------------------------------------------ lifecycle
     def run(self) -> int:
-        """Join the run, signal readiness, act until STOP; returns an exit code."""
+        """Join, signal readiness, serve episodes until STOP; returns an exit code."""
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
         try:
             with open_session(self.zenoh) as session:
@@ -126,6 +300,8 @@ class AgentNode:
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
                     session.declare_subscriber(keys.aggregates, self.inbox.held_sink("agg")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
+                    session.declare_subscriber(keys.reset, self.inbox.sink("reset")),
+                    session.declare_subscriber(keys.end, self.inbox.sink("end")),
                     session.liveliness().declare_subscriber(
                         keys.alive_agents, self.inbox.liveliness_sink("alive_agent"), history=True
                     ),
@@ -133,25 +309,30 @@ class AgentNode:
                         keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
                     ),
                 ]
-                lossless = self.config.mode is RunMode.LOCKSTEP
-                agg_pub = data_publisher(session, keys.aggregate(self.agent_id), lossless)
+                agg_lossless = data_publisher(session, keys.aggregate(self.agent_id), lossless=True)
+                agg_radio = data_publisher(session, keys.aggregate(self.agent_id), lossless=False)
                 act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
-                # Blocking, not dropped: the report is sent once, into a network that may still
-                # be busy with the last step's traffic.
+                # Blocking, not dropped: sent once, into a network that may still be busy with
+                # the last step's traffic.
                 report_pub = data_publisher(session, keys.report(self.agent_id), lossless=True)
-                publishers = {"agg": agg_pub.put, "act": act_pub.put}
+                ack_pub = data_publisher(session, keys.ack(self.agent_id), lossless=True)
+                self._publish = {"act": act_pub.put, "report": report_pub.put, "ack": ack_pub.put}
 
                 def publish(sends: list[Send]) -> None:
                     for send in sends:
-                        publishers[send.kind](send.payload)
+                        if send.kind == "agg":
+                            lockstep = self.core is None or self.core.lockstep
+                            (agg_lossless if lockstep else agg_radio).put(send.payload)
+                        else:
+                            self._publish[send.kind](send.payload)
 
-                self.core.warm_up()
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
                 try:
                     code = self._loop(publish)
-                    self.inbox.process_held(self._on_aggregate)  # so the report counts everything
-                    self._report(report_pub)
+                    if code == exit_codes.OK:
+                        self._send_report()
+                        self._stay_until_sim_left()
                     return code
                 finally:
                     token.undeclare()
@@ -164,33 +345,21 @@ class AgentNode:
         finally:
             signal.signal(signal.SIGTERM, previous)
 
-    def _report(self, report_pub) -> None:  # type: ignore[no-untyped-def]
-        """Send the message statistics, then keep the session until the sim has left.
-
-        Closing a session drops what it has not sent yet, so the agent stays (at most
-        ``stop_grace_s``) until the sim, which leaves once it has every report, is gone.
-        """
-        for reason, count in self.inbox.dropped.items():
-            self.counters.add(f"inbox_dropped_{reason}", count)
-        report_pub.put(
-            encode(
-                ReportMsg(
-                    agent=self.agent_id, counters=self.counters.as_dict(), latency_ms=self.core.latencies
-                )
-            )
-        )
-        deadline = time.time() + self.config.stop_grace_s
+    def _stay_until_sim_left(self) -> None:
+        """Closing a session drops what it has not sent yet, so after the last report the agent
+        stays (at most ``stop_grace_s``) until the sim, which leaves once it has every report, is gone."""
+        deadline = time.time() + self.stop_grace_s
         while self.sim_alive and (remaining := deadline - time.time()) > 0:
             delivery = self.inbox.get(timeout=remaining)
             if delivery is not None and delivery.kind == "alive_sim":
                 self.sim_alive = delivery.live
 
     def _loop(self, publish: Callable[[list[Send]], None]) -> int:
-        core = self.core
         started = time.time()
         while True:
             timeout = 1.0
-            if core.pending is not None:
+            core = self.core
+            if core is not None and core.pending is not None:
                 self.inbox.process_held(self._on_aggregate)
                 publish(core.poll())
                 if core.pending is not None:
@@ -201,18 +370,21 @@ class AgentNode:
                     timeout = 1.0 if wake is None else wake - time.time()
             delivery = self.inbox.get(timeout=timeout)
             if delivery is None:
-                if not self.sim_seen and time.time() - started > self.config.ready_timeout_s:
+                if not self.sim_seen and time.time() - started > self.ready_timeout_s:
                     print(
                         f"agent {self.agent_id}: no simulation server after "
-                        f"{self.config.ready_timeout_s:g} s; exiting",
+                        f"{self.ready_timeout_s:g} s; exiting",
                         file=sys.stderr,
                     )
                     return exit_codes.NOT_READY
                 continue
             if delivery.kind == "obs":
+                if self.core is None:
+                    self._outside_episode(delivery.payload, ObservationMsg, "observations_outside_episode")
+                    continue
                 # Aggregates held so far may belong to this step: hand them over first.
                 self.inbox.process_held(self._on_aggregate)
-                publish(core.on_observation(delivery.payload, delivery.arrived_at))
+                publish(self.core.on_observation(delivery.payload, delivery.arrived_at))
                 continue
             if delivery.kind == Inbox.WAKE:
                 continue

@@ -101,10 +101,13 @@ class AgentProtocol:
         time_step: float,
         horizon_steps: int,
         clock: Callable[[], float] = time.time,
+        episode: int = 0,
     ) -> None:
         if not 0 <= agent_id < config.agents:
             raise ValueError(f"agent id {agent_id} outside 0..{config.agents - 1}")
         self.config = config
+        self.episode = episode
+        """Messages of another episode (an earlier one's late traffic) are counted and ignored."""
         self.agent_id = agent_id
         self.weights = weights
         self.clock = clock
@@ -313,6 +316,7 @@ class AgentProtocol:
                 "act",
                 encode_fields(
                     ActionMsg,
+                    episode=self.episode,
                     step=t,
                     agent=self.agent_id,
                     action=action.tolist(),
@@ -338,6 +342,7 @@ class AgentProtocol:
         self._aggregate_sent_for = step
         payload = encode_fields(
             AggregateMsg,
+            episode=self.episode,
             step=step,
             sender=self.agent_id,
             degree=degree,
@@ -382,6 +387,9 @@ class AgentProtocol:
         except DecodeError as exc:
             self.counters.invalid(exc)
             return None
+        if obs.episode != self.episode:
+            self.counters.add("observations_other_episode")
+            return None
         if obs.step <= self.last_step or (self.pending is not None and obs.step <= self.pending.obs.step):
             self.counters.add("observations_stale")
             return None
@@ -402,6 +410,9 @@ class AgentProtocol:
                     raise DecodeError("wrong_shape", f"{len(blob)} bytes, expected {size}")
         except DecodeError as exc:
             self.counters.invalid(exc)
+            return None
+        if msg.episode != self.episode:
+            self.counters.add("aggregates_other_episode")
             return None
         return msg
 

@@ -52,6 +52,13 @@ class RunConfig(FrozenModel):
             "step (0: only on-time aggregates, a late or lost one is a link down). See comm/links.py."
         ),
     )
+    require_diss: bool = Field(
+        default=False,
+        description=(
+            "Every agent checks the model's δISS certificate when it loads it; with this set an "
+            "agent refuses a model that is not certified and the run ends with exit code 7."
+        ),
+    )
     record_expert: bool = Field(
         default=False, description="Record the expert's action at every visited state."
     )

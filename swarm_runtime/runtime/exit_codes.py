@@ -14,6 +14,9 @@ AGENTS_LOST = 5
 """Sim (and so ``swarm run``): every agent was lost and none came back; the run controlled nothing."""
 ROUTER_LOST = 6
 """``swarm run``: the Zenoh router died during the run."""
+MODEL_REFUSED = 7
+"""Sim (and so ``swarm run``): an agent refused the model (e.g. ``--require-diss`` and the model
+is not certified δISS, or weights that do not fit the task); the refusal is on stderr."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
 TERMINATED = 143
@@ -35,6 +38,7 @@ def describe(code: int) -> str:
         PEER_LOST: "the simulation server disappeared",
         AGENTS_LOST: "every agent was lost; the run controlled nothing",
         ROUTER_LOST: "the Zenoh router died during the run",
+        MODEL_REFUSED: "an agent refused the model (not certified δISS under --require-diss, or unfit)",
         INTERRUPTED: "interrupted (SIGINT)",
         TERMINATED: "terminated (SIGTERM)",
     }

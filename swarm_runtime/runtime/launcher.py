@@ -93,6 +93,10 @@ class ProcessGroup:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(child.pid, sig)
 
+    def terminate(self, children: Sequence[Child]) -> None:
+        """SIGTERM to each child's process group (for children that never exit on their own)."""
+        self._signal([c for c in children if c.process.poll() is None], signal.SIGTERM)
+
     def wait_all(self, children: Sequence[Child], timeout: float) -> list[Child]:
         """Wait up to ``timeout`` for ``children`` to exit; returns those still running."""
         deadline = time.monotonic() + timeout
@@ -127,7 +131,7 @@ def process_group() -> Iterator[ProcessGroup]:
         group.shutdown(grace=1.0)
 
 
-def _wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
+def wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
     """Read the child's stdout until a line starting with ``prefix``; raises on timeout or exit."""
     assert child.process.stdout is not None
     deadline = time.monotonic() + timeout
@@ -147,7 +151,7 @@ def _wait_for_line(child: Child, prefix: bytes, timeout: float) -> bytes:
     raise RuntimeError(f"{child.name} did not report {prefix.decode()!r} within {timeout:g} s")
 
 
-def _drain_stdout(child: Child) -> None:
+def drain_stdout(child: Child) -> None:
     """Copy the rest of ``child``'s stdout pipe to its log (or nowhere) until it exits.
 
     A pipe nobody reads fills at 64 KiB and then blocks the writer: a router run with
@@ -182,8 +186,8 @@ def start_router(
     for upstream in connect:
         argv += ["--connect", upstream]
     router = group.start("router", argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
-    _wait_for_line(router, b"READY", timeout)
-    _drain_stdout(router)
+    wait_for_line(router, b"READY", timeout)
+    drain_stdout(router)
     return router
 
 

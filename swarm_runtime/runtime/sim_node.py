@@ -31,9 +31,11 @@ from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.comm.messages import (
     DecodeError,
+    EpisodeAckMsg,
     MessageCounters,
     ObservationMsg,
     ReportMsg,
+    ResetMsg,
     StopMsg,
     decode,
     encode,
@@ -106,6 +108,24 @@ def _atomic_text(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
+    """The arrays of ``trajectory.npz`` (also what a worker sends its coordinator)."""
+    rollout: Rollout[Any] = result["rollout"]
+    arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
+    arrays.update(
+        observations=rollout.observations,
+        actions=rollout.actions,
+        adjacency=rollout.adjacency,
+        alive=result["alive"],
+        action_missing=result["action_missing"],
+        step_seconds=result["step_seconds"],
+        aggregate_age=result["aggregate_age"],
+    )
+    if rollout.expert_actions is not None:
+        arrays["expert_actions"] = rollout.expert_actions
+    return arrays
+
+
 def age_summary(
     ages: np.ndarray, adjacency: np.ndarray, action_missing: np.ndarray, alive: np.ndarray
 ) -> dict[str, Any]:
@@ -170,46 +190,98 @@ class _Trace:
 class SimServer:
     """The simulation server process's logic; :meth:`run` returns the exit code."""
 
-    def __init__(self, config: RunConfig, zenoh: ZenohOptions, out: Path, progress: bool = False) -> None:
-        self.config = config
-        self.zenoh = zenoh
-        self.out = Path(out)
-        self.progress = progress
-        self.task = make_task(config)
+    def __init__(
+        self,
+        config: RunConfig,
+        zenoh: ZenohOptions,
+        out: Path,
+        progress: bool = False,
+        keys: RunKeys | None = None,
+        agents_max: int | None = None,
+    ) -> None:
+        self._init_swarm(keys or RunKeys(config.run_id), agents_max or config.agents, zenoh, out, progress)
+        self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
         self.task.check_model(load_weights(config.model).config)  # a model that cannot run here: exit 2
         self.initial = initial_state(config, self.task)  # fails early on an impossible team
-        self.keys = RunKeys(config.run_id)
+
+    def _init_swarm(
+        self, keys: RunKeys, agents_max: int, zenoh: ZenohOptions, out: Path, progress: bool
+    ) -> None:
+        """What lives as long as the process: the swarm's keys, its agents' liveliness, the inbox."""
+        self.zenoh = zenoh
+        self.out = Path(out)
+        self.progress = progress
+        self.keys = keys
+        self.agents_max = agents_max
+        """Agent processes of this swarm; an episode's team is agents 0 … config.agents − 1."""
         self.inbox = Inbox()
-        self.counters = MessageCounters()
         self.alive: set[int] = set()
         self.ever_alive: set[int] = set()
+        self._session: Session | None = None
+        self._tasks: dict[str, Task[Any, Any]] = {}
+        self.episode = -1
+        self._team = range(0)
+        self._reset_payload: bytes | None = None
+        self._publish_reset: Any = None
+        self.counters = MessageCounters()
         self.lost: dict[int, int] = {}
-        """Agent → step at which its loss was detected."""
+        """Agent → step at which its loss was detected (this episode)."""
         self.rejoined: dict[int, int] = {}
         """Agent → step at which a lost agent's token came back."""
         self.reports: dict[int, dict[str, Any]] = {}
-        self.collector = ActionCollector(
-            config.agents, self._action_size, config.max_age_steps, self.counters
-        )
+        self.acks: dict[int, EpisodeAckMsg] = {}
         self.step_index = 0
-        self._session: Session | None = None
         self.trace: _Trace | None = None
         self.finished = False
+
+    def _begin(self, config: RunConfig, initial: Any, episode: int) -> None:
+        """The state one episode starts from (counters, collector, losses, reports)."""
+        if config.agents > self.agents_max:
+            raise ValueError(
+                f"a team of {config.agents} needs more than this swarm's {self.agents_max} agents"
+            )
+        self.config = config
+        self._team = range(config.agents)
+        key = json.dumps([config.task, config.task_config], sort_keys=True)
+        if key not in self._tasks:
+            self._tasks[key] = make_task(config)
+        self.task = self._tasks[key]
+        self.initial = initial
+        self.episode = episode
+        self.counters = MessageCounters()
+        self.lost = {}
+        self.rejoined = {}
+        self.reports = {}
+        self.acks = {}
+        self.collector = ActionCollector(
+            config.agents, self._action_size, config.max_age_steps, self.counters, episode
+        )
+        self.step_index = 0
+        self.trace = None
+        self.finished = False
+
+    @property
+    def team(self) -> range:
+        """The agents of the current episode (none before the first)."""
+        return self._team
 
     # ------------------------------------------------------------------ inbox
     def _handle(self, delivery: Delivery) -> None:
         if delivery.kind == "alive":
             agent = RunKeys.last_index(delivery.key)
-            if agent is None or agent >= self.config.agents:
+            if agent is None or agent >= self.agents_max:
                 self.counters.add("unknown_agent_tokens")
                 return
             if delivery.live:
                 if agent in self.lost and agent not in self.alive and not self.finished:
-                    # Its session dropped and came back (a stalled link, a partition): it acts again.
+                    # Its session dropped and came back (a stalled link, a partition) or it was
+                    # restarted: the RESET again (a no-op for a process already in the episode).
                     self.rejoined.setdefault(agent, self.step_index)
                     print(f"sim: agent {agent} rejoined at step {self.step_index}", file=sys.stderr)
+                    if self._reset_payload is not None and self._publish_reset is not None:
+                        self._publish_reset(self._reset_payload)
                 self.alive.add(agent)
                 self.ever_alive.add(agent)
             elif agent in self.alive:
@@ -222,6 +294,8 @@ class SimServer:
                     self.counters.add("liveliness_false_alarms")
                     return
                 self.alive.discard(agent)
+                if agent not in self.team:
+                    return
                 self.collector.agent_lost(agent)
                 self.lost.setdefault(agent, self.step_index)
                 print(
@@ -233,19 +307,76 @@ class SimServer:
         elif delivery.kind == "report":
             try:
                 report = decode(delivery.payload, ReportMsg)
+                if RunKeys.last_index(delivery.key) != report.agent:
+                    raise DecodeError("sender_mismatch")
             except DecodeError as exc:
                 self.counters.invalid(exc)
                 return
+            if report.episode != self.episode or report.agent not in self.team:
+                self.counters.add("reports_unexpected")
+                return
             self.reports[report.agent] = {"counters": report.counters, "latency_ms": report.latency_ms}
+        elif delivery.kind == "ack":
+            try:
+                ack = decode(delivery.payload, EpisodeAckMsg)
+                if RunKeys.last_index(delivery.key) != ack.agent:
+                    raise DecodeError("sender_mismatch")
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return
+            if ack.episode != self.episode or ack.agent not in self.team:
+                self.counters.add("acks_unexpected")
+                return
+            self.acks[ack.agent] = ack
+        else:
+            self._other(delivery)
 
-    def _wait_ready(self) -> list[int]:
-        """Wait for every agent's liveliness token; returns the missing ones (empty when ready)."""
-        deadline = time.monotonic() + self.config.ready_timeout_s
-        while len(self.alive) < self.config.agents and time.monotonic() < deadline:
+    def _other(self, delivery: Delivery) -> None:
+        """Deliveries of a kind only a subclass subscribes to (a worker's jobs)."""
+        self.counters.add(f"unhandled_{delivery.kind}")
+
+    def _wait_ready(self, wanted: range | None = None, timeout: float | None = None) -> list[int]:
+        """Wait for the liveliness token of every agent in ``wanted`` (default: the team);
+        returns the missing ones (empty when ready)."""
+        wanted = self.team if wanted is None else wanted
+        deadline = time.monotonic() + (self.config.ready_timeout_s if timeout is None else timeout)
+        while not set(wanted) <= self.alive and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:
                 self._handle(delivery)
-        return sorted(set(range(self.config.agents)) - self.alive)
+        return sorted(set(wanted) - self.alive)
+
+    def _reset_agents(self, weights_version: int, weights_sha256: str) -> tuple[int, str] | None:
+        """RESET the team for this episode and wait for every ack; None when all run the weights,
+        else (exit code, reason)."""
+        assert self._publish_reset is not None
+        self._reset_payload = encode(
+            ResetMsg(
+                episode=self.episode,
+                config=self.config.model_dump(mode="json"),
+                weights_version=weights_version,
+                weights_sha256=weights_sha256,
+            )
+        )
+        self._publish_reset(self._reset_payload)
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while len(self.acks) < self.config.agents and time.monotonic() < deadline:
+            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+            if delivery is not None:
+                self._handle(delivery)
+        missing = sorted(set(self.team) - set(self.acks))
+        if missing:
+            return exit_codes.NOT_READY, (
+                f"agents did not acknowledge episode {self.episode} within "
+                f"{self.config.ready_timeout_s:g} s: {missing}"
+            )
+        refused = {i: a.refused for i, a in sorted(self.acks.items()) if a.refused is not None}
+        if refused:
+            first = next(iter(refused))
+            return exit_codes.MODEL_REFUSED, (
+                f"{len(refused)} agent(s) refused the model (agent {first}: {refused[first]})"
+            )
+        return None
 
     # ------------------------------------------------------------------ stepping
     def _take_held_actions(self, wake_after: float = math.inf) -> int:
@@ -291,19 +422,20 @@ class SimServer:
                 elif -ahead > period:
                     trace.overrun_steps += 1
             adjacency = task.adjacency(state)
-            alive = np.array([i in self.alive for i in range(cfg.agents)])
+            alive = np.array([i in self.alive for i in self.team])
             adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
             adjacency[0, :, ~alive] = 0.0
             obs = task.observations(state)
             positions = state.positions[0]
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
-            sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in sorted(self.alive)}
+            sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in self.team if i in self.alive}
             self.collector.begin(t, sent_to)
             for i, nbr in sent_to.items():
                 publishers[i].put(
                     encode_fields(
                         ObservationMsg,
+                        episode=self.episode,
                         step=t,
                         features=obs[0, i].tolist(),
                         neighbours=nbr.tolist(),
@@ -417,20 +549,8 @@ class SimServer:
         self.out.mkdir(parents=True, exist_ok=True)
         rollout: Rollout[Any] = result["rollout"]
         _atomic_text(self.out / "config.yaml", dump_yaml_config(self.config))
-        arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
-        arrays.update(
-            observations=rollout.observations,
-            actions=rollout.actions,
-            adjacency=rollout.adjacency,
-            alive=result["alive"],
-            action_missing=result["action_missing"],
-            step_seconds=result["step_seconds"],
-            aggregate_age=result["aggregate_age"],
-        )
-        if rollout.expert_actions is not None:
-            arrays["expert_actions"] = rollout.expert_actions
         tmp = self.out / "trajectory.tmp.npz"
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, **trajectory_arrays(result))
         tmp.replace(self.out / "trajectory.npz")
         timing = result["timing"]
         metrics = {
@@ -509,28 +629,57 @@ class SimServer:
     def _action_size(self) -> int:
         return self.task.default_architecture().output_features
 
+    def _declare(self, session: Session, stack: contextlib.ExitStack) -> dict[int, Any]:
+        """Subscribers, the sim's liveliness token and publishers of one swarm; returns the
+        observation publishers. Everything is undeclared when ``stack`` closes."""
+        self._session = session
+        keys = self.keys
+        for sub in (
+            session.declare_subscriber(keys.actions, self.inbox.held_sink("act")),
+            session.declare_subscriber(keys.reports, self.inbox.sink("report")),
+            session.declare_subscriber(keys.acks, self.inbox.sink("ack")),
+            session.liveliness().declare_subscriber(
+                keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
+            ),
+        ):
+            stack.callback(sub.undeclare)
+        # Observations are the simulator's own traffic, not radio: never dropped.
+        publishers = {
+            i: data_publisher(session, keys.observation(i), lossless=True, control_loop=True)
+            for i in range(self.agents_max)
+        }
+        self._publish_reset = data_publisher(session, keys.reset, lossless=True).put
+        self._stop_pub = session.declare_publisher(keys.stop)
+        token = session.liveliness().declare_token(keys.alive_sim)
+        stack.callback(token.undeclare)
+        return publishers
+
+    def _serve_weights(self, session: Session, version: int, blob: bytes) -> None:
+        """Answer the agents' queries for weights ``version`` (the latest two versions stay served)."""
+        from swarm_runtime.comm.blobs import BlobServer
+
+        servers: dict[int, BlobServer] = self.__dict__.setdefault("_weight_servers", {})
+        if version not in servers:
+            servers[version] = BlobServer(session, self.keys.weights(version), f"weights-{version}", blob)
+            for old in sorted(servers)[:-2]:
+                servers.pop(old).close()
+
+    def _close_weight_servers(self) -> None:
+        for server in self.__dict__.pop("_weight_servers", {}).values():
+            server.close()
+
     def run(self) -> int:
-        """Wait for the agents, run, stop them, write the run folder; returns an exit code."""
+        """Wait for the agents, run one episode, stop them, write the run folder; returns an exit code."""
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
         code = exit_codes.FAILED
+        from swarm_runtime.comm.blobs import sha256
+
+        blob = Path(self.config.model).read_bytes()
         try:
-            with open_session(self.zenoh) as session:
-                self._session = session
-                keys = self.keys
-                subs = [
-                    session.declare_subscriber(keys.actions, self.inbox.held_sink("act")),
-                    session.declare_subscriber(keys.reports, self.inbox.sink("report")),
-                    session.liveliness().declare_subscriber(
-                        keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
-                    ),
-                ]
-                # Observations are the simulator's own traffic, not radio: never dropped.
-                publishers = {
-                    i: data_publisher(session, keys.observation(i), lossless=True, control_loop=True)
-                    for i in range(self.config.agents)
-                }
-                stop_pub = session.declare_publisher(keys.stop)
-                token = session.liveliness().declare_token(keys.alive_sim)
+            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
+                publishers = self._declare(session, stack)
+                stack.callback(self._close_weight_servers)
+                self._serve_weights(session, 0, blob)
                 reason = "finished"
                 try:
                     missing = self._wait_ready()
@@ -538,6 +687,11 @@ class SimServer:
                         reason = f"agents not ready after {self.config.ready_timeout_s:g} s: {missing}"
                         print(f"sim: error: {reason}", file=sys.stderr)
                         code = exit_codes.NOT_READY
+                        return code
+                    refusal = self._reset_agents(0, sha256(blob))
+                    if refusal is not None:
+                        code, reason = refusal
+                        print(f"sim: error: {reason}", file=sys.stderr)
                         return code
                     self._run_steps(publishers)
                     self._take_held_actions()  # actions that came after the last step count as late
@@ -554,12 +708,9 @@ class SimServer:
                     with contextlib.suppress(Exception):
                         self._take_held_actions()  # count what arrived, however the run ended
                     self.finished = True
-                    stop_pub.put(encode(StopMsg(reason=reason)))
+                    self._stop_pub.put(encode(StopMsg(reason=reason)))
                     if code in (exit_codes.OK, exit_codes.AGENTS_LOST):
                         self._gather_reports()
-                    token.undeclare()
-                    for sub in subs:
-                        sub.undeclare()
             if self.trace is None or not self.trace.observations:
                 return code
             for why, count in self.inbox.dropped.items():
@@ -575,7 +726,7 @@ class SimServer:
 
     def _gather_reports(self) -> None:
         deadline = time.monotonic() + self.config.stop_grace_s
-        wanted = self.ever_alive - (set(self.lost) - set(self.rejoined))
+        wanted = (self.ever_alive & set(self.team)) - (set(self.lost) - set(self.rejoined))
         while not wanted <= set(self.reports) and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:

@@ -4,7 +4,7 @@
 many neighbours each was given); it takes action payloads as they arrive and says when the
 step is complete. Lockstep closes a step once every expected live agent has acted (or at
 ``step_timeout_s``); realtime at the next tick. An action is accepted once per agent and
-step, only for the step being collected, only from the agent its key names, with the
+step, only for the episode and step being collected, only from the agent its key names, with the
 task's action size and one age per neighbour listed (each −1 … ``max_age_steps``);
 anything else is counted and ignored. Tested in ``tests/unit/test_sim_protocol.py``.
 """
@@ -24,8 +24,11 @@ from swarm_runtime.comm.messages import ActionMsg, DecodeError, MessageCounters,
 class ActionCollector:
     """Collects one step's actions at a time."""
 
-    def __init__(self, agents: int, action_size: int, max_age_steps: int, counters: MessageCounters) -> None:
+    def __init__(
+        self, agents: int, action_size: int, max_age_steps: int, counters: MessageCounters, episode: int = 0
+    ) -> None:
         self.agents = agents
+        self.episode = episode
         self.action_size = action_size
         self.max_age = max_age_steps
         self.counters = counters
@@ -74,6 +77,9 @@ class ActionCollector:
                 raise DecodeError("wrong_shape", "action")
         except DecodeError as exc:
             self.counters.invalid(exc)
+            return
+        if msg.episode != self.episode:
+            self.counters.add("actions_other_episode")
             return
         if self.step is None or msg.step != self.step:
             self.counters.add(

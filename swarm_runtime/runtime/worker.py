@@ -1,0 +1,310 @@
+"""A worker: one simulation server and its agent processes, serving a trainer coordinator's episodes.
+
+``swarm worker --run RUN --connect ENDPOINT [--agents-max N]`` starts the sim (``python -m
+sim_server --worker …``) and N agents (``python -m agent --run RUN --worker W --id i``),
+all kept for the worker's life. The sim waits for its agents, then registers with the
+coordinator (a liveliness token ``swarm/{run}/coord/worker/{w}`` plus a queryable that says
+what it can run) and serves jobs one at a time: fetch the job's weights from the
+coordinator (chunked, hash-checked; cached), RESET its agents for a new episode, simulate it
+lockstep or realtime as the job's run config says, END it, and send the trajectory back
+(chunked, with its hash). A job it cannot run is answered with a failure; a lost agent ends
+the worker (exit 5), and the coordinator hands the job to another worker.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+from zenoh import Query, Session
+
+from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
+from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys
+from swarm_runtime.comm.messages import (
+    DecodeError,
+    EpisodeEndMsg,
+    JobFailedMsg,
+    JobMsg,
+    StopMsg,
+    WorkerInfoMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.model.weights import ModelFileError, weights_from_bytes
+from swarm_runtime.runtime import exit_codes
+from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.runtime.inbox import Delivery
+from swarm_runtime.runtime.sim_node import SimServer, Terminated, _raise_terminated, trajectory_arrays
+
+WEIGHTS_FETCH_TIMEOUT_S = 30.0
+
+
+def default_worker_id() -> str:
+    """``{host}-{pid}`` with the characters a key chunk allows."""
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
+    return f"{host or 'host'}-{os.getpid()}"
+
+
+def result_blob(arrays: dict[str, Any], meta: dict[str, Any]) -> bytes:
+    """A job's result: the trajectory arrays and a JSON ``meta`` entry, as .npz bytes."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays, meta=np.array(json.dumps(meta)))
+    return buffer.getvalue()
+
+
+class WorkerSim(SimServer):
+    """The worker's simulation server; :meth:`serve` returns the exit code."""
+
+    def __init__(
+        self,
+        run_id: str,
+        worker_id: str,
+        agents_max: int,
+        zenoh: ZenohOptions,
+        ready_timeout_s: float = 60.0,
+    ) -> None:
+        # Not SimServer.__init__: a worker has no run config until its first job.
+        self._init_swarm(RunKeys(run_id, worker_id), agents_max, zenoh, Path("."), progress=False)
+        self.worker_id = worker_id
+        self.coord = CoordinatorKeys(run_id)
+        self.ready_timeout_s = ready_timeout_s
+        self.jobs: deque[bytes] = deque()
+        self.weights_blobs: dict[str, bytes] = {}
+        self.jobs_done = 0
+
+    def _other(self, delivery: Delivery) -> None:
+        if delivery.kind == "job":
+            self.jobs.append(delivery.payload)  # one episode at a time: the next waits its turn
+        else:
+            super()._other(delivery)
+
+    def _answer_info(self, query: Query) -> None:
+        info = WorkerInfoMsg(
+            worker=self.worker_id,
+            agents_max=self.agents_max,
+            host=socket.gethostname()[:200],
+            pid=os.getpid(),
+        )
+        query.reply(self.coord.info(self.worker_id), encode(info))
+
+    def serve(self) -> int:
+        """Wait for the agents, register, run jobs until SIGTERM/SIGINT or a lost agent."""
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        code = exit_codes.FAILED
+        try:
+            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
+                publishers = self._declare(session, stack)
+                stack.callback(self._close_weight_servers)
+                stack.callback(lambda: self._stop_pub.put(encode(StopMsg(reason="worker stopped"))))
+                job_sub = session.declare_subscriber(self.coord.job(self.worker_id), self.inbox.sink("job"))
+                stack.callback(job_sub.undeclare)
+                result_pub = data_publisher(session, self.coord.result(self.worker_id), lossless=True)
+                end_pub = data_publisher(session, self.keys.end, lossless=True)
+                missing = self._wait_ready(range(self.agents_max), self.ready_timeout_s)
+                if missing:
+                    print(
+                        f"worker {self.worker_id}: agents not ready after "
+                        f"{self.ready_timeout_s:g} s: {missing}",
+                        file=sys.stderr,
+                    )
+                    return exit_codes.NOT_READY
+                info = session.declare_queryable(self.coord.info(self.worker_id), self._answer_info)
+                stack.callback(info.undeclare)
+                # Registration last: a coordinator that sees the token can send a job at once.
+                token = session.liveliness().declare_token(self.coord.worker(self.worker_id))
+                stack.callback(token.undeclare)
+                print(f"READY worker {self.worker_id} ({self.agents_max} agents)", flush=True)
+                try:
+                    while True:
+                        if self.jobs:
+                            outcome = self._run_job(
+                                session, self.jobs.popleft(), publishers, end_pub, result_pub
+                            )
+                            if outcome is not None:
+                                return outcome
+                            continue
+                        delivery = self.inbox.get(timeout=1.0)
+                        if delivery is not None:
+                            self._handle(delivery)
+                        if lost := sorted(self.ever_alive - self.alive):
+                            print(f"worker {self.worker_id}: agents {lost} lost; exiting", file=sys.stderr)
+                            return exit_codes.AGENTS_LOST
+                except Terminated:
+                    code = exit_codes.TERMINATED
+                except KeyboardInterrupt:
+                    code = exit_codes.INTERRUPTED
+                return code
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _fail(self, result_pub: Any, job: JobMsg, reason: str) -> None:
+        print(f"worker {self.worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
+        result_pub.put(encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300])))
+
+    def _run_job(
+        self, session: Session, payload: bytes, publishers: dict[int, Any], end_pub: Any, result_pub: Any
+    ) -> int | None:
+        """One job, start to result; returns an exit code when the worker must end."""
+        try:
+            job = decode(payload, JobMsg)
+            config = RunConfig.model_validate(job.config)
+            if config.run_id != self.keys.run_id:
+                raise DecodeError("invalid_fields", "run_id")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        except ValidationError:
+            self.counters.invalid(DecodeError("invalid_fields", "config"))
+            return None
+        if config.agents > self.agents_max:
+            self._fail(
+                result_pub, job, f"a team of {config.agents} exceeds this worker's {self.agents_max} agents"
+            )
+            return None
+        try:
+            blob = self.weights_blobs.get(job.weights_sha256)
+            if blob is None:
+                blob = fetch_blob(
+                    session,
+                    self.coord.weights(job.weights_version),
+                    f"weights-{job.weights_version}",
+                    job.weights_sha256,
+                    WEIGHTS_FETCH_TIMEOUT_S,
+                )
+                self.weights_blobs = {job.weights_sha256: blob}  # one version per round
+            weights = weights_from_bytes(blob, f"weights version {job.weights_version}")
+            self._begin(config, None, self.episode + 1)
+            self.task.check_model(weights.config)
+            with np.load(io.BytesIO(job.initial_state)) as data:
+                initial = self.task.state_type.from_arrays({k: data[k] for k in data.files})
+            if initial.batch != 1 or initial.num_agents != config.agents:
+                raise ValueError(f"the initial state holds {initial.batch} of {initial.num_agents} agents")
+        except (BlobUnavailable, ModelFileError, ValueError, OSError, KeyError) as exc:
+            self._fail(result_pub, job, str(exc))
+            return None
+        self.initial = initial
+        self._serve_weights(session, job.weights_version, blob)
+        started = time.monotonic()
+        refusal = self._reset_agents(job.weights_version, job.weights_sha256)
+        if refusal is not None:
+            self._fail(result_pub, job, refusal[1])
+            return None
+        self._run_steps(publishers)
+        self._take_held_actions()
+        end_pub.put(encode(EpisodeEndMsg(episode=self.episode)))
+        self._gather_reports()
+        if self.lost:
+            self._fail(result_pub, job, f"agents {sorted(self.lost)} lost during the episode")
+            return exit_codes.AGENTS_LOST
+        result = self._result()
+        meta = {
+            "job": job.job,
+            "attempt": job.attempt,
+            "weights_sha256": job.weights_sha256,
+            "worker": self.worker_id,
+            "episode": self.episode,
+            "seconds": time.monotonic() - started,
+            "metrics": self.task.metrics(result["rollout"])[0],
+        }
+        for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(trajectory_arrays(result), meta)):
+            result_pub.put(chunk)
+        self.jobs_done += 1
+        return None
+
+
+def worker_command(run_id: str, worker_id: str, zenoh: ZenohOptions, agents_max: int) -> list[str]:
+    """The ``swarm worker`` command line that starts this worker (for a launcher)."""
+    return [
+        sys.executable,
+        "-m",
+        "swarm_runtime.cli",
+        "worker",
+        "--run",
+        run_id,
+        "--worker-id",
+        worker_id,
+        "--agents-max",
+        str(agents_max),
+        *zenoh.to_args(),
+    ]
+
+
+def run_worker(
+    run_id: str,
+    worker_id: str,
+    zenoh: ZenohOptions,
+    agents_max: int,
+    logs: Path | None = None,
+    ready_timeout_s: float = 60.0,
+) -> int:
+    """Start the worker's sim and agents and supervise them until the sim ends; returns its code.
+
+    Ctrl-C or SIGTERM ends every child (STOP, then SIGTERM, then SIGKILL); a child's death
+    ends the worker too (the sim notices a lost agent; a lost sim ends the agents).
+    """
+    from swarm_runtime.runtime.launcher import drain_stdout, process_group, wait_for_line
+
+    env = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
+    if logs is not None:
+        logs.mkdir(parents=True, exist_ok=True)
+    common = ["--run", run_id, "--worker", worker_id, *zenoh.to_args()]
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    code = exit_codes.FAILED
+    try:
+        with process_group() as group:
+            try:
+                sim = group.start(
+                    "sim",
+                    [
+                        sys.executable,
+                        "-m",
+                        "sim_server",
+                        *common,
+                        "--agents-max",
+                        str(agents_max),
+                        "--ready-timeout",
+                        str(ready_timeout_s),
+                    ],
+                    log_path=None if logs is None else logs / "sim.log",
+                    stdout=subprocess.PIPE,
+                    env=env,
+                    stderr_to_log=logs is not None,
+                )
+                for i in range(agents_max):
+                    group.start(
+                        f"agent {i}",
+                        [sys.executable, "-m", "agent", *common, "--id", str(i)],
+                        log_path=None if logs is None else logs / f"agent_{i}.log",
+                        env=env,
+                    )
+                try:
+                    ready = wait_for_line(sim, b"READY", ready_timeout_s + 30.0)
+                except RuntimeError:
+                    returncode = sim.process.poll()
+                    ended = None if returncode is None else exit_codes.from_returncode(returncode)
+                    return exit_codes.NOT_READY if ended in (None, exit_codes.OK) else ended
+                print(ready.decode(errors="replace"), flush=True)
+                drain_stdout(sim)
+                code = exit_codes.from_returncode(sim.process.wait())
+            except KeyboardInterrupt:
+                code = exit_codes.INTERRUPTED
+            except Terminated:
+                code = exit_codes.TERMINATED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return code

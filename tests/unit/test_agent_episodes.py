@@ -1,0 +1,120 @@
+"""An agent process's episodes without a network: RESET, weights check, certificate, END."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarm_runtime.comm.blobs import sha256
+from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.messages import (
+    EpisodeAckMsg,
+    EpisodeEndMsg,
+    ReportMsg,
+    ResetMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions
+from swarm_runtime.model.config import flocking_default_architecture
+from swarm_runtime.model.weights import random_weights
+from swarm_runtime.runtime.agent_node import AgentNode
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.inbox import Delivery
+from swarm_runtime.stability.certificate import certify
+
+
+@pytest.fixture
+def weights_file(tmp_path: Path) -> Path:
+    path = tmp_path / "model.safetensors"
+    random_weights(flocking_default_architecture(), seed=1, gain=1.0).save(path)
+    return path
+
+
+def node_and_outbox(model: Path) -> tuple[AgentNode, dict[str, list[bytes]]]:
+    node = AgentNode(RunKeys("ep", "w0"), 2, ZenohOptions(), local_model=model)
+    outbox: dict[str, list[bytes]] = {"ack": [], "report": [], "act": []}
+    node._publish = {kind: outbox[kind].append for kind in outbox}
+    return node, outbox
+
+
+def reset(model: Path, episode: int, agents: int = 4, **changes: object) -> bytes:
+    config = RunConfig(
+        run_id="ep", task="flocking", agents=agents, model="pushed", mode=RunMode.LOCKSTEP, steps=5, **changes
+    )
+    return encode(
+        ResetMsg(
+            episode=episode,
+            config=config.model_dump(mode="json"),
+            weights_version=1,
+            weights_sha256=sha256(model.read_bytes()),
+        )
+    )
+
+
+def deliver(node: AgentNode, kind: str, payload: bytes) -> None:
+    node._handle(Delivery(kind, f"swarm/ep/worker/w0/ctl/{kind}", payload, 0.0))
+
+
+def test_a_reset_builds_a_fresh_core_and_acknowledges_with_the_certificate(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    deliver(node, "reset", reset(weights_file, episode=0))
+    assert node.core is not None and node.core.episode == 0 and node.episode == 0
+    (ack,) = [decode(p, EpisodeAckMsg) for p in outbox["ack"]]
+    cert = certify(node.core.weights)
+    assert (ack.agent, ack.episode, ack.refused, ack.diss) == (2, 0, None, cert.diss)
+    assert ack.diss_values == pytest.approx([layer.diss for layer in cert.layers])
+    first = node.core
+    # the sim repeats a RESET for an agent that rejoins: a no-op for one already in the episode
+    deliver(node, "reset", reset(weights_file, episode=0))
+    assert node.core is first and len(outbox["ack"]) == 1
+    assert node.node_counters.counts["resets_repeated"] == 1
+
+
+def test_the_next_episode_starts_from_zero_state_and_reports_the_last(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    deliver(node, "reset", reset(weights_file, episode=0))
+    assert node.core is not None
+    node.core.controller.step_packed(np.ones(10), np.ones((0, node.core.controller.packed_size)), np.ones(0))
+    assert np.abs(node.core.controller.outgoing_packed()).max() > 0
+    deliver(node, "end", encode(EpisodeEndMsg(episode=0)))
+    assert node.core is None
+    (report,) = [decode(p, ReportMsg) for p in outbox["report"]]
+    assert (report.agent, report.episode) == (2, 0)
+    deliver(node, "reset", reset(weights_file, episode=3))
+    assert node.core is not None and node.core.episode == 3
+    assert np.all(node.core.controller.outgoing_packed() == 0)  # GGNN state reset
+    # an older episode's RESET (a stale or forged one) changes nothing
+    deliver(node, "reset", reset(weights_file, episode=2))
+    assert node.core.episode == 3 and node.node_counters.counts["resets_stale"] == 1
+    # an END for another episode ends nothing
+    deliver(node, "end", encode(EpisodeEndMsg(episode=2)))
+    assert node.core is not None
+
+
+def test_an_agent_outside_a_smaller_team_sits_the_episode_out(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    deliver(node, "reset", reset(weights_file, episode=0, agents=2))  # agents 0, 1: not agent 2
+    assert node.core is None and node.episode == 0 and outbox["ack"] == []
+
+
+def test_require_diss_refuses_an_uncertified_model_and_says_why(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    assert not certify(node.local_weights).diss  # type: ignore[arg-type]
+    deliver(node, "reset", reset(weights_file, episode=0, require_diss=True))
+    assert node.core is None
+    (ack,) = [decode(p, EpisodeAckMsg) for p in outbox["ack"]]
+    assert ack.refused is not None and "not certified δISS" in ack.refused and not ack.diss
+
+
+def test_a_reset_for_another_run_or_with_a_bad_config_is_invalid(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    payload = reset(weights_file, episode=0)
+    other = payload.replace(b"\xa2ep", b"\xa2xx")  # the run id inside the config
+    deliver(node, "reset", other)
+    raw = decode(payload, ResetMsg)
+    broken = encode(raw.model_copy(update={"config": {**raw.config, "agents": 0}}))
+    deliver(node, "reset", broken)
+    assert node.core is None and node.node_counters.counts["invalid"] == 2 and outbox["ack"] == []
