@@ -11,12 +11,14 @@ invalid file or config); 130 interrupted by Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -208,16 +210,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
     command += "".join(f" --{k} {v}" for k, v in overrides.items())
-    collector = None
+    if args.collector != "zenoh" and (args.workers is not None or args.listen or args.connect or args.run_id):
+        raise CliError("--workers, --listen, --connect and --run-id need --collector zenoh")
     if args.collector == "zenoh":
-        from swarm_runtime.train.dagger import task_from_config
-        from swarm_runtime.train.distributed import ZenohCollector
-
-        collector = ZenohCollector(task_from_config(config), task_config=config.task_config)
         command += " --collector zenoh"
-    trainer = DaggerTrainer(
-        config, out, dataset=dataset, collector=collector, progress=not args.quiet, command=command
-    )
+    trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
     from swarm_runtime.train.dagger import CheckpointError
 
     try:
@@ -230,17 +227,62 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"{out} already holds a checkpoint: pass --resume to continue or choose another --out")
     from swarm_runtime.train.dagger import TrainingDiverged
 
-    try:
-        weights = trainer.run()
-    except (TrainingDiverged, RuntimeError) as exc:
-        print(f"swarm train: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+    with contextlib.ExitStack() as stack:
+        if args.collector == "zenoh":
+            trainer.collector = _coordinator_collector(args, trainer, stack)
+        try:
+            weights = trainer.run()
+        except (TrainingDiverged, RuntimeError) as exc:
+            print(f"swarm train: {exc}", file=sys.stderr)
+            return EXIT_FAILED
     from swarm_runtime.stability.certificate import certify
 
     cert = certify(weights)
     diss = ", ".join(f"{layer.diss:.3f}" for layer in cert.layers)
     print(f"model written to {out / 'model.safetensors'}; 𝒜_δ per layer: {diss}; δISS: {cert.diss}")
     return EXIT_OK
+
+
+def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contextlib.ExitStack) -> Any:
+    """``--collector zenoh``: a coordinator with ``--workers`` local workers, open until ``stack`` closes."""
+    import hashlib
+
+    from swarm_runtime.comm.keys import check_run_id
+    from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
+
+    workers = 1 if args.workers is None else args.workers
+    if workers < 0:
+        raise CliError(f"--workers must be 0 or more, got {workers}")
+    if workers == 0 and not (args.listen or args.connect):
+        raise CliError("--workers 0 needs --listen ENDPOINT (or --connect) for remote workers to reach")
+    out = Path(args.out).resolve()
+    # Derived from the folder, so a --resume keeps the run id that remote workers were given.
+    run_id = args.run_id or "train-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
+    try:
+        check_run_id(run_id)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    largest = max(g.num_agents for g in trainer.train_groups)
+    try:
+        coordinator = stack.enter_context(
+            local_coordinator(
+                run_id,
+                workers,
+                agents_max=largest,
+                logs=out / "coordinator",
+                listen=args.listen,
+                connect=args.connect,
+                progress=not args.quiet,
+            )
+        )
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
+    return CoordinatorCollector(
+        coordinator,
+        trainer.task,
+        store=out / "rollouts",
+        task_config=trainer.config.task_config,
+    )
 
 
 # ---------------------------------------------------------------- eval
@@ -427,6 +469,28 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     from agent.main import main as agent_main
 
     return agent_main(args.rest)
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.keys import check_run_id, check_worker_id
+    from swarm_runtime.comm.session import options_from_args
+    from swarm_runtime.runtime.worker import default_worker_id, run_worker
+
+    worker_id = args.worker_id or default_worker_id()
+    try:
+        check_run_id(args.run)
+        check_worker_id(worker_id)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.agents_max < 1:
+        raise CliError(f"--agents-max must be at least 1, not {args.agents_max}")
+    if not args.connect and not args.listen:
+        raise CliError("give --connect ENDPOINT (the coordinator's router, or a router of this host)")
+    from swarm_runtime.lifeline import watch_parent
+
+    watch_parent()  # started by a coordinator: end with it, even if it is killed
+    print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
+    return run_worker(args.run, worker_id, options_from_args(args), args.agents_max, logs=args.logs)
 
 
 def _drop_reasons(totals: dict[str, int]) -> str:
@@ -655,6 +719,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             steps=args.steps,
             seed=args.seed,
             record_expert=args.record_expert,
+            require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
             max_age_steps=args.max_age_steps,
             impairment=impairment,
@@ -708,6 +773,11 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
     parser.add_argument(
         "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument(
+        "--require-diss",
+        action="store_true",
+        help="agents refuse a model that is not certified δISS (the run then exits with code 7)",
     )
     parser.add_argument("--run-id", default=None, help="namespace of the run's keys (default: unique)")
     parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
@@ -923,6 +993,24 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("rest", nargs=argparse.REMAINDER)
     agent.set_defaults(handler=_cmd_agent)
 
+    worker = sub.add_parser(
+        "worker",
+        help="serve a trainer coordinator's DAgger episodes (a sim server and its agents)",
+        description=(
+            "Start a simulation server and N agent processes that register with the trainer "
+            "coordinator of run RUN (swarm train --collector zenoh) and run the episodes it hands "
+            "out, on this host or another. Runs until Ctrl-C or SIGTERM."
+        ),
+    )
+    worker.add_argument("--run", required=True, help="the coordinator's run id (it prints it)")
+    worker.add_argument("--worker-id", default=None, help="this worker's id (default: HOST-PID)")
+    worker.add_argument(
+        "--agents-max", type=int, default=15, help="agent processes, i.e. the largest team it runs (15)"
+    )
+    worker.add_argument("--logs", type=Path, default=None, help="folder for the sim's and agents' logs")
+    add_zenoh_arguments(worker)
+    worker.set_defaults(handler=_cmd_worker)
+
     dataset = sub.add_parser(
         "dataset",
         help="generate an expert dataset",
@@ -961,8 +1049,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--collector",
         choices=["local", "zenoh"],
         default="local",
-        help="DAgger rollouts in this process (local) or as agent-process swarms over Zenoh (zenoh)",
+        help="DAgger rollouts in this process (local) or as episodes on worker swarms over Zenoh (zenoh)",
     )
+    train.add_argument(
+        "--workers", type=int, default=None, help="zenoh: local workers to start (default 1; 0: remote only)"
+    )
+    train.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh: the coordinator's router listens here (default a free port on 127.0.0.1)",
+    )
+    train.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh: use the router at ENDPOINT instead of starting one",
+    )
+    train.add_argument("--run-id", default=None, help="zenoh: the run id workers join (default from --out)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(handler=_cmd_train)
 

@@ -176,6 +176,8 @@ class DaggerTrainer:
         self.epoch = 0
         self.best: dict[str, Any] | None = None
         """Selected weights so far: {"epoch", "val_loss", "state"} (see :meth:`eligible`)."""
+        self.dagger_pending = False
+        """The epoch is trained and its DAgger round not yet aggregated (saved in the checkpoint)."""
         self._cache: dict[int, list[_TensorGroup]] = {}
 
     # ------------------------------------------------------------------ data
@@ -283,9 +285,12 @@ class DaggerTrainer:
                 weight += g.features.shape[0]
         return total / max(weight, 1)
 
+    def _round_index(self) -> int:
+        return self.epoch // max(self.config.dagger_every, 1)
+
     def dagger_round(self) -> int:
         """Roll out the current policy from the training starts, label with the expert, aggregate."""
-        round_index = self.epoch // max(self.config.dagger_every, 1)
+        round_index = self._round_index()
         starts = [g.subset(g.origin == 0) for g in self.train_groups]
         wanted = self.config.dagger_trajectories
         total = sum(s.size for s in starts)
@@ -330,6 +335,7 @@ class DaggerTrainer:
                 "optimizer": self.optimizer.state_dict(),
                 "history": self.history,
                 "best": self.best,
+                "dagger_pending": self.dagger_pending,
                 "config": self.config.model_dump(mode="json"),
             },
             tmp,
@@ -375,6 +381,9 @@ class DaggerTrainer:
         if dagger.is_file():
             self.train_groups = ExpertDataset.load(dagger).groups
             self._cache.clear()
+        self.dagger_pending = bool(state.get("dagger_pending", False))
+        if self.dagger_pending and any(np.any(g.origin == self._round_index()) for g in self.train_groups):
+            self.dagger_pending = False  # killed after the round's data was saved, before the checkpoint
         return True
 
     def run(self) -> ModelWeights:
@@ -388,14 +397,23 @@ class DaggerTrainer:
             unit="epoch",
             disable=not self.progress,
         )
-        while self.epoch < self.config.epochs:
-            record = self.train_epoch()
-            every = self.config.dagger_every
-            if every and self.epoch % every == 0 and self.epoch < self.config.epochs:
+        while self.epoch < self.config.epochs or self.dagger_pending:
+            trained = not self.dagger_pending
+            if trained:
+                self.train_epoch()
+                every = self.config.dagger_every
+                if every and self.epoch % every == 0 and self.epoch < self.config.epochs:
+                    # Saved before the round: a trainer killed during it resumes with these very
+                    # weights, so the trajectories a coordinator already stored are reused.
+                    self.dagger_pending = True
+                    self.save_checkpoint()
+            record = self.history[-1]
+            if self.dagger_pending:
                 record["dagger_added"] = self.dagger_round()
                 self._save_dagger_data()
+                self.dagger_pending = False
             self.save_checkpoint()
-            bar.update(1)
+            bar.update(1 if trained else 0)
             bar.set_postfix(
                 loss=f"{record['train_loss']:.4f}",
                 val=f"{record['val_loss']:.4f}",

@@ -1,6 +1,6 @@
 """DAgger rollouts across processes: every start runs as a real swarm over Zenoh.
 
-``ZenohCollector`` implements the :class:`~swarm_runtime.train.dagger.RolloutCollector`
+``LauncherCollector`` implements the :class:`~swarm_runtime.train.dagger.RolloutCollector`
 protocol: it exports the current weights, and for each start launches router + simulation
 server + N agent processes (``swarm run`` machinery) with the sim recording the expert's
 action at every visited state; the run folder's trajectory becomes a labelled DAgger
@@ -26,8 +26,12 @@ from swarm_runtime.train.dataset import TrajectoryGroup
 
 
 @dataclass
-class ZenohCollector:
-    """Collects each DAgger rollout from a swarm of agent processes on this machine."""
+class LauncherCollector:
+    """Each DAgger rollout on a fresh swarm (router, sim, agents) of its own, one after another.
+
+    What `--collector zenoh` did before the coordinator; kept as the baseline of
+    `benchmarks/bench_coordinator.py` and the reference of the coordinator's bit-for-bit test.
+    """
 
     task: Task[Any, Any]
     task_config: dict[str, Any] = field(default_factory=dict)

@@ -9,7 +9,7 @@ import numpy as np
 from swarm_runtime.model.weights import load_weights
 from swarm_runtime.tasks import get_task
 from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset, initial_state_of
-from swarm_runtime.train.distributed import ZenohCollector
+from swarm_runtime.train.distributed import LauncherCollector
 
 
 def test_zenoh_collector_labels_the_states_the_swarm_visited(tmp_path: Path, model_file: Path) -> None:
@@ -19,7 +19,7 @@ def test_zenoh_collector_labels_the_states_the_swarm_visited(tmp_path: Path, mod
         task, DatasetConfig(trajectories=3, team_sizes=[3], split=(1.0, 0.0, 0.0))
     )
     starts = dataset.split("train")
-    collector = ZenohCollector(task, task_config=task_config, workdir=tmp_path)
+    collector = LauncherCollector(task, task_config=task_config, workdir=tmp_path)
     groups = collector.collect(load_weights(model_file), starts, round_index=1)
     assert len(groups) == 1 and groups[0].size == 3
     group = groups[0]

@@ -1,0 +1,448 @@
+"""The trainer coordinator: DAgger rollouts as episodes on persistent workers, over Zenoh.
+
+``swarm train … --collector zenoh --workers K`` starts a Zenoh router, K local workers
+(``swarm worker``: a sim server and its agent processes each) and accepts remote ones that
+connect to the router (``swarm worker --run RUN --connect ENDPOINT``). Every DAgger round:
+
+1. the round's weights are served on ``swarm/{run}/coord/weights/{version}`` (chunked, with
+   their SHA-256); workers fetch them once and hand them to their agents;
+2. each start becomes a job (run config + initial state); :class:`~swarm_runtime.train.jobs.JobBook`
+   hands jobs to free workers, takes a lost worker's job back, re-queues jobs that time out
+   and keeps the first result of each job only;
+3. each trajectory comes back chunked and hash-checked and is written atomically to
+   ``OUT/rollouts/round_{r}/{job}.npz`` as it arrives. A trainer that is killed and resumed
+   (``--resume``) reuses every trajectory of the round already on disk (same weights hash)
+   and reruns only the missing ones.
+
+:class:`CoordinatorCollector` implements the :class:`~swarm_runtime.train.dagger.RolloutCollector`
+protocol, so the training loop does not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+from tqdm import tqdm
+
+from swarm_runtime.comm.blobs import Assembler, BlobServer, sha256
+from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.comm.keys import CoordinatorKeys
+from swarm_runtime.comm.messages import (
+    DecodeError,
+    JobFailedMsg,
+    JobMsg,
+    MessageCounters,
+    WorkerInfoMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, open_session, token_alive
+from swarm_runtime.model.weights import ModelWeights
+from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.runtime.inbox import Inbox
+from swarm_runtime.tasks.base import Task
+from swarm_runtime.train.dataset import TrajectoryGroup
+from swarm_runtime.train.jobs import Job, JobBook
+
+NO_WORKER_HINT_S = 20.0
+"""After this long with jobs queued and no worker able to take them, say how to add one."""
+
+
+@dataclass(frozen=True)
+class PreparedJob:
+    """A job and what travels with it."""
+
+    id: str
+    team: int
+    config: dict[str, Any]
+    initial_state: bytes
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def read_result(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and ``meta`` of a worker's result (.npz bytes)."""
+    with np.load(io.BytesIO(data)) as npz:
+        arrays = {k: npz[k] for k in npz.files if k != "meta"}
+        meta: dict[str, Any] = json.loads(str(npz["meta"]))
+    return arrays, meta
+
+
+class Coordinator:
+    """The coordinator's Zenoh side, open for a whole training (``with Coordinator(...) as c``)."""
+
+    def __init__(
+        self,
+        run_id: str,
+        zenoh_options: ZenohOptions,
+        progress: bool = True,
+        job_timeout_s: float = 600.0,
+        join_hint: str = "",
+    ) -> None:
+        self.keys = CoordinatorKeys(run_id)
+        self.run_id = run_id
+        self.zenoh = zenoh_options
+        self.progress = progress
+        self.job_timeout_s = job_timeout_s
+        self.join_hint = join_hint
+        self.inbox = Inbox()
+        self.counters = MessageCounters()
+        self.workers: dict[str, int] = {}
+        """Registered workers → agents_max, kept across rounds."""
+        self.results_kept = 0
+        self.last_book: JobBook | None = None
+        """The current (or last) round's bookkeeping, for progress and tests."""
+        self.processes: Any = None
+        """The local router and workers, when :func:`local_coordinator` started them."""
+        self._stack = contextlib.ExitStack()
+        self._session: zenoh.Session | None = None
+
+    def __enter__(self) -> Coordinator:
+        try:
+            session = self._session = self._stack.enter_context(open_session(self.zenoh))
+            for sub in (
+                session.liveliness().declare_subscriber(
+                    self.keys.workers, self.inbox.liveliness_sink("worker"), history=True
+                ),
+                session.declare_subscriber(self.keys.results, self.inbox.sink("result")),
+            ):
+                self._stack.callback(sub.undeclare)
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    # ------------------------------------------------------------------ workers
+    def _worker_info(self, worker: str) -> WorkerInfoMsg | None:
+        assert self._session is not None
+        for reply in self._session.get(self.keys.info(worker), timeout=5.0):
+            if reply.ok is None:
+                continue
+            try:
+                info = decode(reply.ok.payload.to_bytes(), WorkerInfoMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                continue
+            if info.worker == worker:
+                return info
+        return None
+
+    def _on_worker(self, key: str, live: bool, book: JobBook | None) -> None:
+        worker = CoordinatorKeys.last_chunk(key)
+        if live:
+            info = self._worker_info(worker)
+            if info is None:
+                self.counters.add("workers_without_info")
+                return
+            if worker not in self.workers:
+                self._say(f"worker {worker} joined ({info.agents_max} agents, host {info.host})")
+            self.workers[worker] = info.agents_max
+            if book is not None:
+                book.worker_up(worker, info.agents_max)
+        elif worker in self.workers:
+            assert self._session is not None
+            if token_alive(self._session, self.keys.worker(worker), timeout=0.5):
+                self.counters.add("liveliness_false_alarms")
+                return
+            del self.workers[worker]
+            self._say(f"worker {worker} lost")
+            if book is not None:
+                book.worker_down(worker)
+
+    def _say(self, text: str) -> None:
+        if self.progress:
+            tqdm.write(f"coordinator: {text}", file=sys.stderr)
+
+    def wait_for_workers(self, count: int, timeout: float) -> int:
+        """Wait until ``count`` workers have registered (or ``timeout``); returns how many have."""
+        deadline = time.monotonic() + timeout
+        while len(self.workers) < count and time.monotonic() < deadline:
+            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+            if delivery is not None and delivery.kind == "worker":
+                self._on_worker(delivery.key, delivery.live, None)
+        return len(self.workers)
+
+    # ------------------------------------------------------------------ rounds
+    def run_round(
+        self,
+        jobs: Sequence[PreparedJob],
+        weights_blob: bytes,
+        version: int,
+        keep: Callable[[str, bytes], None],
+        label: str,
+    ) -> None:
+        """Run every job on the workers; ``keep(job_id, result_bytes)`` gets each first valid result."""
+        assert self._session is not None
+        session = self._session
+        digest = sha256(weights_blob)
+        by_id = {job.id: job for job in jobs}
+        book = JobBook([Job(job.id, job.team) for job in jobs], job_timeout_s=self.job_timeout_s)
+        self.last_book = book
+        for worker, agents_max in self.workers.items():
+            book.worker_up(worker, agents_max)
+        assembler = Assembler(self.counters)
+        server = BlobServer(session, self.keys.weights(version), f"weights-{version}", weights_blob)
+        bar = tqdm(total=len(jobs), desc=label, unit="rollout", disable=not self.progress, file=sys.stderr)
+        starved_since: float | None = None
+        try:
+            while not book.complete:
+                for worker, job, attempt in book.assignments():
+                    prepared = by_id[job.id]
+                    message = JobMsg(
+                        job=job.id,
+                        attempt=attempt,
+                        config=prepared.config,
+                        initial_state=prepared.initial_state,
+                        weights_version=version,
+                        weights_sha256=digest,
+                    )
+                    session.put(
+                        self.keys.job(worker),
+                        encode(message),
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                    )
+                delivery = self.inbox.get(timeout=0.5)
+                if delivery is not None and delivery.kind == "worker":
+                    self._on_worker(delivery.key, delivery.live, book)
+                elif delivery is not None and delivery.kind == "result":
+                    worker = CoordinatorKeys.last_chunk(delivery.key)
+                    if self._on_result(worker, delivery.payload, assembler, book, digest, keep):
+                        bar.update(1)
+                for job_id in book.expire():
+                    self._say(f"job {job_id} timed out after {self.job_timeout_s:g} s; queued again")
+                bar.set_postfix(workers=book.alive, busy=book.busy, refresh=False)
+                waiting = bool(book.queue) and book.busy == 0
+                if waiting and starved_since is None:
+                    starved_since = time.monotonic()
+                elif not waiting:
+                    starved_since = None
+                if starved_since is not None and time.monotonic() - starved_since > NO_WORKER_HINT_S:
+                    largest = max(self.workers.values(), default=0)
+                    self._say(
+                        f"{len(book.queue)} rollouts wait for a worker (registered: {len(self.workers)}, "
+                        f"largest {largest} agents; needed {max(by_id[j].team for j in book.queue)})"
+                        f"{self.join_hint}"
+                    )
+                    starved_since = time.monotonic()
+        finally:
+            bar.close()
+            server.close()
+
+    def _on_result(
+        self,
+        worker: str,
+        payload: bytes,
+        assembler: Assembler,
+        book: JobBook,
+        digest: str,
+        keep: Callable[[str, bytes], None],
+    ) -> bool:
+        """One message on ``result/{worker}``; True when it completed a job's first valid result."""
+        kind = _peek_type(payload)
+        if kind == JobFailedMsg.TYPE:
+            try:
+                failed = decode(payload, JobFailedMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return False
+            self._say(f"worker {worker}: job {failed.job} failed: {failed.reason}")
+            book.failed(worker, failed.job, failed.attempt, failed.reason)
+            return False
+        whole = assembler.add(payload)
+        if whole is None:
+            return False
+        blob_id, data = whole
+        job_id, _, attempt_text = blob_id.rpartition("#")
+        try:
+            _, meta = read_result(data)
+            attempt = int(attempt_text)
+        except (ValueError, KeyError, OSError):
+            self.counters.add("results_unreadable")
+            return False
+        if meta.get("job") != job_id or meta.get("weights_sha256") != digest or meta.get("worker") != worker:
+            self.counters.add("results_mismatched")  # another round's or another worker's result
+            return False
+        if not book.result(worker, job_id, attempt):
+            return False
+        keep(job_id, data)
+        self.results_kept += 1
+        return True
+
+
+def _peek_type(payload: bytes) -> str | None:
+    try:
+        raw = msgpack.unpackb(payload, raw=False)
+    except Exception:  # garbage is for decode() to count
+        return None
+    return raw.get("type") if isinstance(raw, dict) else None
+
+
+@dataclass
+class CoordinatorCollector:
+    """DAgger rollouts through a :class:`Coordinator`; trajectories persist in ``store``."""
+
+    coordinator: Coordinator
+    task: Task[Any, Any]
+    store: Path
+    task_config: dict[str, Any] = field(default_factory=dict)
+    impairment: ImpairmentConfig = field(default_factory=ImpairmentConfig)
+
+    def _config(self, agents: int) -> dict[str, Any]:
+        config = RunConfig(
+            run_id=self.coordinator.run_id,
+            task=self.task.name,
+            task_config=self.task_config,
+            agents=agents,
+            model="(weights pushed by the coordinator)",
+            mode=RunMode.LOCKSTEP,
+            steps=self.task.horizon_steps,
+            record_expert=True,
+            impairment=self.impairment,
+        )
+        return config.model_dump(mode="json")
+
+    def collect(
+        self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
+    ) -> list[TrajectoryGroup]:
+        blob = weights.to_bytes()
+        digest = sha256(blob)
+        folder = self.store / f"round_{round_index}"
+        marker = folder / "weights.sha256"
+        if folder.exists() and (not marker.is_file() or marker.read_text().strip() != digest):
+            # trajectories of other weights (a run resumed from another checkpoint): not this round's
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        _atomic_bytes(marker, (digest + "\n").encode())
+        jobs, paths = [], {}
+        for gi, group in enumerate(starts):
+            for b in range(group.size):
+                job_id = f"r{round_index}-g{gi}-b{b}"
+                initial: dict[str, Any] = {k: v[b : b + 1] for k, v in group.initial.items()}
+                paths[(gi, b)] = path = folder / f"{job_id}.npz"
+                if path.is_file() and self._matches(path, initial):
+                    continue
+                buffer = io.BytesIO()
+                np.savez(buffer, **initial)
+                jobs.append(
+                    PreparedJob(job_id, group.num_agents, self._config(group.num_agents), buffer.getvalue())
+                )
+        reused = len(paths) - len(jobs)
+        if reused:
+            self.coordinator._say(
+                f"round {round_index}: {reused} trajectories already received, {len(jobs)} to run"
+            )
+        if jobs:
+            self.coordinator.run_round(
+                jobs,
+                blob,
+                version=round_index,
+                keep=lambda job_id, data: _atomic_bytes(folder / f"{job_id}.npz", data),
+                label=f"DAgger round {round_index}",
+            )
+        groups = []
+        for gi, group in enumerate(starts):
+            observations, experts, positions = [], [], []
+            for b in range(group.size):
+                arrays, _ = read_result(paths[(gi, b)].read_bytes())
+                observations.append(arrays["observations"][0])
+                experts.append(arrays["expert_actions"][0])
+                positions.append(arrays["state.positions"][0, :-1])
+            groups.append(
+                TrajectoryGroup(
+                    observations=np.stack(observations).astype(np.float32),
+                    expert_actions=np.stack(experts).astype(np.float32),
+                    positions=np.stack(positions),
+                    initial=group.initial,
+                    split=np.array(["train"] * group.size),
+                    origin=np.full(group.size, round_index, dtype=np.int64),
+                )
+            )
+        return groups
+
+    def _matches(self, path: Path, initial: dict[str, np.ndarray]) -> bool:
+        """Whether a stored trajectory started from ``initial`` (else it is rerun)."""
+        try:
+            arrays, _ = read_result(path.read_bytes())
+        except (ValueError, KeyError, OSError):
+            return False
+        return all(
+            f"state.{k}" in arrays and np.array_equal(arrays[f"state.{k}"][:, 0], v)
+            for k, v in initial.items()
+        )
+
+
+@contextlib.contextmanager
+def local_coordinator(
+    run_id: str,
+    workers: int,
+    agents_max: int,
+    logs: Path,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    progress: bool = True,
+    ready_timeout_s: float = 120.0,
+    job_timeout_s: float = 600.0,
+) -> Iterator[Coordinator]:
+    """A coordinator with its own router (on ``listen``, default a free loopback port; or the
+    router at ``connect``) and ``workers`` local workers; every process it started ends with it."""
+    from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+    from swarm_runtime.runtime.worker import worker_command
+
+    logs.mkdir(parents=True, exist_ok=True)
+    group = ProcessGroup()
+    router = None
+    try:
+        if connect:
+            endpoint = connect[0]
+        else:
+            endpoint = listen[0] if listen else f"tcp/127.0.0.1:{free_port()}"
+            router = start_router(group, endpoint, log_path=logs / "router.log")
+        hint = f"; add one with: swarm worker --run {run_id} --connect {endpoint}"
+        if progress:
+            print(f"coordinator: run {run_id}, router {endpoint}{hint}", file=sys.stderr)
+        worker_zenoh = ZenohOptions(connect=(endpoint,))
+        for k in range(workers):
+            group.start(
+                f"worker {k}",
+                worker_command(run_id, f"local{k}", worker_zenoh, agents_max),
+                log_path=logs / f"worker_{k}.log",
+            )
+        with Coordinator(
+            run_id, ZenohOptions(connect=(endpoint,)), progress, job_timeout_s, join_hint=hint
+        ) as coordinator:
+            coordinator.processes = group
+            registered = coordinator.wait_for_workers(workers, ready_timeout_s)
+            if registered < workers:
+                dead = [
+                    c.name
+                    for c in group.children
+                    if c.name.startswith("worker") and c.process.poll() is not None
+                ]
+                raise RuntimeError(
+                    f"{registered} of {workers} local workers registered within {ready_timeout_s:g} s"
+                    + (f" ({', '.join(dead)} exited; see {logs})" if dead else f" (see {logs})")
+                )
+            yield coordinator
+    finally:
+        # Workers serve until told to stop: SIGTERM makes each STOP its agents and exit.
+        group.terminate([c for c in group.children if c is not router])
+        group.shutdown(grace=5.0, last=[router] if router is not None else [])

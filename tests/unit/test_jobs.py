@@ -1,0 +1,110 @@
+"""The coordinator's job bookkeeping: assignment, loss, timeout, duplicates, failures."""
+
+from __future__ import annotations
+
+import pytest
+
+from swarm_runtime.train.jobs import Job, JobBook, JobsFailed
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def book(teams: list[int], timeout: float = 10.0, clock: Clock | None = None) -> JobBook:
+    return JobBook(
+        [Job(f"j{i}", t) for i, t in enumerate(teams)], job_timeout_s=timeout, clock=clock or Clock()
+    )
+
+
+def test_free_workers_get_fitting_jobs_one_at_a_time() -> None:
+    jobs = book([10, 4, 4])
+    jobs.worker_up("small", agents_max=4)
+    jobs.worker_up("big", agents_max=10)
+    first = jobs.assignments()
+    # sorted by worker name: "big" takes the first job, "small" the first one that fits it
+    assert [(w, j.id, a) for w, j, a in first] == [("big", "j0", 0), ("small", "j1", 0)]
+    assert jobs.assignments() == []  # both busy
+    assert jobs.result("small", "j1", 0)
+    assert [(w, j.id) for w, j, _ in jobs.assignments()] == [("small", "j2")]
+
+
+def test_a_team_larger_than_every_worker_waits_and_is_reported() -> None:
+    jobs = book([12])
+    jobs.worker_up("w", agents_max=10)
+    assert jobs.assignments() == []
+    assert jobs.unrunnable() == ["j0"]
+    jobs.worker_up("w2", agents_max=12)
+    assert jobs.unrunnable() == []
+    assert [w for w, _, _ in jobs.assignments()] == ["w2"]
+
+
+def test_a_lost_workers_job_goes_first_to_another_with_a_new_attempt() -> None:
+    jobs = book([4, 4])
+    jobs.worker_up("a", 4)
+    ((_, job, attempt),) = jobs.assignments()
+    assert (job.id, attempt) == ("j0", 0)
+    jobs.worker_down("a")
+    assert list(jobs.queue) == ["j0", "j1"] and jobs.counts["workers_lost"] == 1
+    jobs.worker_up("b", 4)
+    ((_, job, attempt),) = jobs.assignments()
+    assert (job.id, attempt) == ("j0", 1)
+    # the lost worker's late result (it was partitioned, not dead) is still the job's first: kept once
+    assert jobs.result("a", "j0", 0)
+    assert not jobs.result("b", "j0", 1)
+    assert jobs.counts["results_duplicate"] == 1
+    assert jobs.done == {"j0"}
+
+
+def test_a_timed_out_job_runs_elsewhere_and_the_first_result_wins() -> None:
+    clock = Clock()
+    jobs = book([4], timeout=10.0, clock=clock)
+    jobs.worker_up("slow", 4)
+    jobs.worker_up("zfast", 4)
+    assert [w for w, _, _ in jobs.assignments()] == ["slow"]
+    clock.now = 9.9
+    assert jobs.expire() == []  # the boundary: not yet
+    clock.now = 10.0
+    assert jobs.expire() == ["j0"]
+    assert jobs.expire() == []  # once per timeout period
+    ((worker, job, attempt),) = jobs.assignments()
+    assert (worker, job.id, attempt) == ("zfast", "j0", 1)
+    assert jobs.result("zfast", "j0", 1) and jobs.complete
+    assert not jobs.result("slow", "j0", 0)  # the first attempt finishing late is discarded
+    assert jobs.busy == 0  # and its worker is free again
+
+
+def test_losing_a_worker_does_not_requeue_a_job_another_worker_runs() -> None:
+    clock = Clock()
+    jobs = book([4], timeout=1.0, clock=clock)
+    jobs.worker_up("a", 4)
+    jobs.assignments()
+    clock.now = 2.0
+    jobs.expire()
+    jobs.worker_up("b", 4)
+    jobs.assignments()  # b runs attempt 1
+    jobs.worker_down("a")
+    assert list(jobs.queue) == []  # not a third copy
+
+
+def test_results_never_handed_out_or_unknown_are_refused() -> None:
+    jobs = book([4])
+    jobs.worker_up("a", 4)
+    assert not jobs.result("a", "j0", 0)  # not assigned yet: a forged result
+    assert not jobs.result("a", "nope", 0)
+    assert jobs.counts["results_unknown"] == 2 and not jobs.done
+
+
+def test_failures_requeue_until_the_limit_then_the_round_fails() -> None:
+    jobs = JobBook([Job("j0", 4)], max_failures=2)
+    jobs.worker_up("a", 4)
+    jobs.assignments()
+    jobs.failed("a", "j0", 0, "agent refused the model")
+    assert list(jobs.queue) == ["j0"] and jobs.busy == 0
+    jobs.assignments()
+    with pytest.raises(JobsFailed, match=r"failed 2 times.*refused"):
+        jobs.failed("a", "j0", 1, "agent refused the model")
