@@ -50,7 +50,7 @@ from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.inbox import Delivery, Inbox
-from swarm_runtime.stability.certificate import certify
+from swarm_runtime.stability.certificate import ModelCertificate, certify
 from swarm_runtime.tasks import task_with_overrides
 
 WEIGHTS_CACHED = 2
@@ -95,6 +95,7 @@ class AgentNode:
         self.ready_timeout_s = ready_timeout_s
         self.stop_grace_s = stop_grace_s
         self.weights_cache: OrderedDict[str, ModelWeights] = OrderedDict()
+        self._certificates: dict[str, ModelCertificate] = {}
         self.local_weights: ModelWeights | None = None
         if local_model is not None:
             blob = Path(local_model).read_bytes() if Path(local_model).is_file() else b""
@@ -135,6 +136,15 @@ class AgentNode:
         self.node_counters.add("weights_fetched")
         return weights
 
+    def _certificate(self, digest: str, weights: ModelWeights) -> ModelCertificate:
+        """The weights' certificate, computed once per version (not once per episode)."""
+        cached = self._certificates.get(digest)
+        if cached is None:
+            cached = self._certificates[digest] = certify(weights)
+            for old in [d for d in self._certificates if d not in self.weights_cache]:
+                del self._certificates[old]
+        return cached
+
     def _on_reset(self, payload: bytes) -> None:
         try:
             msg = decode(payload, ResetMsg)
@@ -163,7 +173,7 @@ class AgentNode:
             weights = self._weights(msg.weights_version, msg.weights_sha256)
             task = task_with_overrides(config.task, config.task_config)
             task.check_model(weights.config)
-            cert = certify(weights)
+            cert = self._certificate(msg.weights_sha256, weights)
             if config.require_diss and not cert.diss:
                 diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
                 refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"

@@ -1,6 +1,8 @@
 """The simulation server: owns the world through the task interface and paces the run.
 
-Per step it computes the range graph (dead robots' radios are off: they leave the
+Before step 0 it RESETs the team for the episode (run config, weights version and hash;
+it serves the weights to agents that lack them) and waits for every agent's ack. Per step
+it computes the range graph (dead robots' radios are off: they leave the
 graph), sends every live agent its local observation and neighbour set, collects
 actions (lockstep: all live agents; realtime: what arrived by the next tick),
 holds zero control for robots without an action, and applies the task's dynamics.
@@ -190,16 +192,8 @@ class _Trace:
 class SimServer:
     """The simulation server process's logic; :meth:`run` returns the exit code."""
 
-    def __init__(
-        self,
-        config: RunConfig,
-        zenoh: ZenohOptions,
-        out: Path,
-        progress: bool = False,
-        keys: RunKeys | None = None,
-        agents_max: int | None = None,
-    ) -> None:
-        self._init_swarm(keys or RunKeys(config.run_id), agents_max or config.agents, zenoh, out, progress)
+    def __init__(self, config: RunConfig, zenoh: ZenohOptions, out: Path, progress: bool = False) -> None:
+        self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress)
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
@@ -563,6 +557,7 @@ class SimServer:
             **self.task.metrics(rollout)[0],
             "agents_lost": {str(k): v for k, v in sorted(self.lost.items())},
             "agents_rejoined": {str(k): v for k, v in sorted(self.rejoined.items())},
+            "certificate_reported": self._reported_certificate(),
             "timing": timing,
         }
         _atomic_text(self.out / "metrics.json", json.dumps(metrics, indent=2))
@@ -602,6 +597,20 @@ class SimServer:
         plot_trajectories({self._picture_label(): rollout}, tmp_png, title=self._picture_title(metrics))
         tmp_png.replace(self.out / "trajectory.png")
         return {"metrics": metrics, "messages": messages}
+
+    def _reported_certificate(self) -> dict[str, Any] | None:
+        """What the agents' own certificate checks said (they all load the same weights)."""
+        if not self.acks:
+            return None
+        reports = {(a.diss, tuple(a.diss_values)) for a in self.acks.values()}
+        diss, values = next(iter(sorted(reports)))
+        return {
+            "diss": diss,
+            "diss_values": list(values),
+            "agents": len(self.acks),
+            "agree": len(reports) == 1,
+            "weights_sha256": next(iter(self.acks.values())).weights_sha256,
+        }
 
     def _picture_label(self) -> str:
         c = self.config

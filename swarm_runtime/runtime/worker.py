@@ -43,7 +43,7 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
-from swarm_runtime.model.weights import ModelFileError, weights_from_bytes
+from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.inbox import Delivery
@@ -82,7 +82,8 @@ class WorkerSim(SimServer):
         self.coord = CoordinatorKeys(run_id)
         self.ready_timeout_s = ready_timeout_s
         self.jobs: deque[bytes] = deque()
-        self.weights_blobs: dict[str, bytes] = {}
+        self.weights_blobs: dict[str, tuple[bytes, ModelWeights]] = {}
+        """SHA-256 → the round's weights, as bytes (served to the agents) and parsed."""
         self.jobs_done = 0
 
     def _other(self, delivery: Delivery) -> None:
@@ -158,6 +159,7 @@ class WorkerSim(SimServer):
         self, session: Session, payload: bytes, publishers: dict[int, Any], end_pub: Any, result_pub: Any
     ) -> int | None:
         """One job, start to result; returns an exit code when the worker must end."""
+        received = time.monotonic()
         try:
             job = decode(payload, JobMsg)
             config = RunConfig.model_validate(job.config)
@@ -175,8 +177,8 @@ class WorkerSim(SimServer):
             )
             return None
         try:
-            blob = self.weights_blobs.get(job.weights_sha256)
-            if blob is None:
+            cached = self.weights_blobs.get(job.weights_sha256)
+            if cached is None:
                 blob = fetch_blob(
                     session,
                     self.coord.weights(job.weights_version),
@@ -184,8 +186,11 @@ class WorkerSim(SimServer):
                     job.weights_sha256,
                     WEIGHTS_FETCH_TIMEOUT_S,
                 )
-                self.weights_blobs = {job.weights_sha256: blob}  # one version per round
-            weights = weights_from_bytes(blob, f"weights version {job.weights_version}")
+                weights = weights_from_bytes(blob, f"weights version {job.weights_version}")
+                cached = self.weights_blobs[job.weights_sha256] = (blob, weights)
+                for old in [d for d in self.weights_blobs if d != job.weights_sha256]:
+                    del self.weights_blobs[old]  # one version per round
+            blob, weights = cached
             self._begin(config, None, self.episode + 1)
             self.task.check_model(weights.config)
             with np.load(io.BytesIO(job.initial_state)) as data:
@@ -197,13 +202,14 @@ class WorkerSim(SimServer):
             return None
         self.initial = initial
         self._serve_weights(session, job.weights_version, blob)
-        started = time.monotonic()
         refusal = self._reset_agents(job.weights_version, job.weights_sha256)
         if refusal is not None:
             self._fail(result_pub, job, refusal[1])
             return None
+        stepping = time.monotonic()
         self._run_steps(publishers)
         self._take_held_actions()
+        stepped = time.monotonic()
         end_pub.put(encode(EpisodeEndMsg(episode=self.episode)))
         self._gather_reports()
         if self.lost:
@@ -216,7 +222,13 @@ class WorkerSim(SimServer):
             "weights_sha256": job.weights_sha256,
             "worker": self.worker_id,
             "episode": self.episode,
-            "seconds": time.monotonic() - started,
+            # what an episode costs besides its steps: weights, RESET and acks before; END and
+            # reports after (the result's own transfer follows)
+            "timing": {
+                "setup_s": stepping - received,
+                "steps_s": stepped - stepping,
+                "teardown_s": time.monotonic() - stepped,
+            },
             "metrics": self.task.metrics(result["rollout"])[0],
         }
         for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(trajectory_arrays(result), meta)):

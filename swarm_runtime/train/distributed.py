@@ -11,6 +11,7 @@ run config's link impairment, so the aggregated data is what a deployed swarm vi
 from __future__ import annotations
 
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,8 @@ class LauncherCollector:
     task_config: dict[str, Any] = field(default_factory=dict)
     impairment: ImpairmentConfig = field(default_factory=ImpairmentConfig)
     workdir: Path | None = None
+    timings: list[tuple[float, float]] = field(default_factory=list)
+    """Per rollout: (wall seconds of the whole run, seconds its steps took), for benchmarks."""
 
     def collect(
         self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
@@ -64,7 +67,10 @@ class LauncherCollector:
                         initial_state=str(start_path),
                         impairment=self.impairment,
                     )
+                    began = time.monotonic()
                     run = run_local(config, folder / f"run_{gi}_{b}", progress=False)
+                    steps_s = float((run.metrics or {}).get("timing", {}).get("seconds", float("nan")))
+                    self.timings.append((time.monotonic() - began, steps_s))
                     if run.exit_code != 0:
                         raise RuntimeError(f"DAgger rollout {gi}/{b} failed with exit code {run.exit_code}")
                     with np.load(folder / f"run_{gi}_{b}" / "trajectory.npz") as data:

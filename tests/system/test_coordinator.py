@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -237,3 +238,6 @@ def test_require_diss_refuses_an_uncertified_model_and_runs_a_certified_one(
     assert "refused the model" in refused.stderr and "not certified δISS" in refused.stderr
     certified = run(ROOT / "swarm_runtime" / "assets" / "flocking_sggnn.safetensors", "certified")
     assert certified.returncode == exit_codes.OK, certified.stderr
+    reported = json.loads((tmp_path / "certified" / "metrics.json").read_text())["certificate_reported"]
+    assert reported["diss"] is True and reported["agents"] == 2 and reported["agree"]
+    assert all(value < 1 for value in reported["diss_values"])
