@@ -96,8 +96,23 @@ class ModelWeights:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         save_file(arrays, str(path), metadata=metadata)
 
+    def fingerprint(self) -> str:
+        """SHA-256 of the model's content (architecture, metadata, float32 tensors), independent of
+        the file's byte layout: safetensors writes its metadata in no fixed order, so two saves of
+        the same model may differ byte for byte (their hashes too)."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        digest.update(self.config.model_dump_json().encode())
+        digest.update(json.dumps(self.extra_metadata, sort_keys=True).encode())
+        for name in sorted(self.tensors):
+            tensor = np.ascontiguousarray(self.tensors[name], dtype="<f4")
+            digest.update(f"{name}{tensor.shape}".encode())
+            digest.update(tensor.tobytes())
+        return digest.hexdigest()
+
     def to_bytes(self) -> bytes:
-        """The bytes :meth:`save` writes (what travels to agents and workers)."""
+        """The bytes :meth:`save` writes (what travels to agents and workers); see :meth:`fingerprint`."""
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:

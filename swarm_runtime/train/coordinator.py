@@ -11,7 +11,7 @@ connect to the router (``swarm worker --run RUN --connect ENDPOINT``). Every DAg
    and keeps the first result of each job only;
 3. each trajectory comes back chunked and hash-checked and is written atomically to
    ``OUT/rollouts/round_{r}/{job}.npz`` as it arrives. A trainer that is killed and resumed
-   (``--resume``) reuses every trajectory of the round already on disk (same weights hash)
+   (``--resume``) reuses every trajectory of the round already on disk (same model fingerprint)
    and reruns only the missing ones.
 
 :class:`CoordinatorCollector` implements the :class:`~swarm_runtime.train.dagger.RolloutCollector`
@@ -324,14 +324,15 @@ class CoordinatorCollector:
         self, weights: ModelWeights, starts: list[TrajectoryGroup], round_index: int
     ) -> list[TrajectoryGroup]:
         blob = weights.to_bytes()
-        digest = sha256(blob)
         folder = self.store / f"round_{round_index}"
-        marker = folder / "weights.sha256"
-        if folder.exists() and (not marker.is_file() or marker.read_text().strip() != digest):
+        # The round's identity is the model's content: the file's bytes differ from save to save.
+        fingerprint = weights.fingerprint()
+        marker = folder / "weights.fingerprint"
+        if folder.exists() and (not marker.is_file() or marker.read_text().strip() != fingerprint):
             # trajectories of other weights (a run resumed from another checkpoint): not this round's
             shutil.rmtree(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        _atomic_bytes(marker, (digest + "\n").encode())
+        _atomic_bytes(marker, (fingerprint + "\n").encode())
         jobs, paths = [], {}
         for gi, group in enumerate(starts):
             for b in range(group.size):
