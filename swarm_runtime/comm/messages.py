@@ -73,6 +73,12 @@ class ActionMsg(Message):
     step: int = Field(ge=0, description="Step the action is for.")
     agent: int = Field(ge=0, description="Acting agent.")
     action: list[FiniteFloat] = Field(description="Control u_i(t).")
+    token: str = Field(
+        default="",
+        max_length=32,
+        description="The agent's secret of this episode (sent once, in its ack): the sim takes "
+        "actions only with it.",
+    )
     heard: int = Field(ge=0, description="Neighbour aggregates combined this step.")
     expected: int = Field(ge=0, description="Neighbours listed by the observation.")
     ages: list[Annotated[int, Field(ge=-1)]] = Field(
@@ -86,6 +92,12 @@ class StopMsg(Message):
 
     TYPE: ClassVar[str] = "stop"
     reason: str = Field(max_length=200, description="Why the run stops.")
+    nonce: str | None = Field(
+        default=None,
+        max_length=32,
+        description="The episode's nonce (from its RESET): after a RESET an agent obeys only a "
+        "STOP that carries it.",
+    )
 
 
 class ReportMsg(Message):
@@ -113,6 +125,16 @@ class ResetMsg(Message):
     config: dict[str, Any] = Field(description="The episode's RunConfig (its JSON fields).")
     weights_version: int = Field(ge=0, description="Version of the weights to run.")
     weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the safetensors bytes.")
+    nonce: str = Field(
+        pattern=r"^[0-9a-f]{32}$", description="The episode's random nonce; END and STOP must carry it."
+    )
+    step: int = Field(
+        default=0, ge=0, description="With ``rejoining``: the first step those agents are sent."
+    )
+    rejoining: list[Annotated[int, Field(ge=0)]] = Field(
+        default_factory=list,
+        description="Agents already in the episode that may resume at ``step`` (they missed steps).",
+    )
 
 
 class EpisodeAckMsg(Message):
@@ -128,6 +150,9 @@ class EpisodeAckMsg(Message):
     refused: str | None = Field(
         default=None, max_length=300, description="Why the agent will not run these weights (None: runs)."
     )
+    token: str = Field(
+        pattern=r"^[0-9a-f]{32}$", description="The agent's random secret for this episode's actions."
+    )
 
 
 class EpisodeEndMsg(Message):
@@ -135,6 +160,7 @@ class EpisodeEndMsg(Message):
 
     TYPE: ClassVar[str] = "end"
     episode: int = Field(ge=0)
+    nonce: str = Field(pattern=r"^[0-9a-f]{32}$", description="The episode's nonce, as in its RESET.")
 
 
 CHUNK_BYTES = 256 * 1024

@@ -16,6 +16,7 @@ The step protocol is described in ``agent_protocol.py`` and docs/runtime.md.
 from __future__ import annotations
 
 import math
+import secrets
 import signal
 import sys
 import time
@@ -106,6 +107,11 @@ class AgentNode:
         self.node_counters = MessageCounters()
         """What the node itself counts (RESETs, messages outside an episode); added to each report."""
         self.core: AgentProtocol | None = None
+        self.nonce: str | None = None
+        """The current episode's nonce: END and STOP must carry it (a late forger cannot know it)."""
+        self._send: Callable[[list[Send]], None] = lambda sends: None
+        self._progress = (0, time.time())
+        """(observations accepted, when that count last grew), for the stalled-sim watchdog."""
         self.episode = -1
         """The last episode this agent was RESET for (−1: none yet)."""
         self.dead_peers: set[int] = set()
@@ -158,13 +164,20 @@ class AgentNode:
             self.node_counters.invalid(DecodeError("invalid_fields", "config"))
             return
         if msg.episode <= self.episode:
-            # the sim repeats a RESET for agents that rejoin: a no-op for those already in it
+            if msg.episode == self.episode and msg.nonce == self.nonce and self.agent_id in msg.rejoining:
+                # the sim resumes us at a later step (we missed some): the next observation may skip
+                if self.core is not None:
+                    self._send(self.core.resync(msg.step))
+                self.node_counters.add("resyncs")
+                return
+            # a repeat for agents that rejoin is a no-op for those already in the episode
             self.node_counters.add("resets_repeated" if msg.episode == self.episode else "resets_stale")
             return
         if self.core is not None:
             self._send_report()  # a new episode ends the previous one, also without END
         self.core = None
         self.episode = msg.episode
+        self.nonce = msg.nonce
         self.node_counters.add("resets")
         if self.agent_id >= config.agents:
             return  # a smaller team: this agent sits the episode out
@@ -179,9 +192,18 @@ class AgentNode:
                 refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"
         except (BlobUnavailable, ModelFileError, ValueError) as exc:
             refused = str(exc)[:300]
+        token = secrets.token_hex(16)
         if refused is None:
             core = AgentProtocol(
-                config, self.agent_id, weights, task.time_step, task.horizon_steps, episode=msg.episode
+                config,
+                self.agent_id,
+                weights,
+                task.time_step,
+                task.horizon_steps,
+                episode=msg.episode,
+                token=token,
+                # a process that joins an episode under way (it was restarted) starts where the sim says
+                resume_step=msg.step if self.agent_id in msg.rejoining else 0,
             )
             core.warm_up()
             for peer in self.dead_peers:
@@ -197,6 +219,7 @@ class AgentNode:
             diss=bool(cert.diss) if cert is not None else False,
             diss_values=[float(layer.diss) for layer in cert.layers] if cert is not None else [],
             refused=refused,
+            token=token,
         )
         self._publish["ack"](encode(ack))
 
@@ -270,18 +293,15 @@ class AgentNode:
             except DecodeError as exc:
                 self.counters.invalid(exc)
                 return None
-            if end.episode == self.episode and self.core is not None:
+            if end.nonce != self.nonce:
+                self.node_counters.add("ends_refused")
+            elif end.episode == self.episode and self.core is not None:
                 self._send_report()
                 self.core = None
             else:
                 self.counters.add("ends_unexpected")
         elif delivery.kind == "stop":
-            try:
-                decode(delivery.payload, StopMsg)
-            except DecodeError as exc:
-                self.counters.invalid(exc)
-                return None
-            return exit_codes.OK
+            return exit_codes.OK if self._valid_stop(delivery.payload) else None
         return None
 
     def _stop_follows(self, grace: float) -> bool:
@@ -290,13 +310,21 @@ class AgentNode:
             delivery = self.inbox.get(timeout=remaining)
             if delivery is None:
                 break
-            if delivery.kind == "stop":
-                try:
-                    decode(delivery.payload, StopMsg)
-                    return True
-                except DecodeError as exc:
-                    self.counters.invalid(exc)
+            if delivery.kind == "stop" and self._valid_stop(delivery.payload):
+                return True
         return False
+
+    def _valid_stop(self, payload: bytes) -> bool:
+        """A STOP ends the agent once RESET for an episode only if it carries that episode's nonce."""
+        try:
+            stop = decode(payload, StopMsg)
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return False
+        if self.nonce is not None and stop.nonce != self.nonce:
+            self.counters.add("stops_refused")
+            return False
+        return True
 
     # ------------------------------------------------------------------ lifecycle
     def run(self) -> int:
@@ -336,6 +364,8 @@ class AgentNode:
                         else:
                             self._publish[send.kind](send.payload)
 
+                self._send = publish
+
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
                 try:
@@ -354,6 +384,30 @@ class AgentNode:
             return exit_codes.INTERRUPTED
         finally:
             signal.signal(signal.SIGTERM, previous)
+
+    def _stalled(self) -> bool:
+        """In an episode under way, no observation accepted for far longer than the sim takes
+        between steps: the sim is gone or stuck, whatever its liveliness token says."""
+        core = self.core
+        if core is None:
+            return False
+        accepted = core.counters.counts["observations_received"]
+        now = time.time()
+        if accepted != self._progress[0]:
+            self._progress = (accepted, now)
+            return False
+        if accepted == 0 or core.last_step >= core.final_step:
+            return False  # not started yet, or done: END comes next
+        config = core.config
+        limit = max(3 * config.step_timeout_s, 10.0) if core.lockstep else max(50 * core.period, 5.0)
+        if now - self._progress[1] <= limit:
+            return False
+        print(
+            f"agent {self.agent_id}: no observation for {limit:g} s in episode {self.episode}; "
+            "the simulation server is gone or stalled; exiting",
+            file=sys.stderr,
+        )
+        return True
 
     def _stay_until_sim_left(self) -> None:
         """Closing a session drops what it has not sent yet, so after the last report the agent
@@ -378,7 +432,9 @@ class AgentNode:
                         continue
                     wake = core.wake_at()
                     timeout = 1.0 if wake is None else wake - time.time()
-            delivery = self.inbox.get(timeout=timeout)
+            if self._stalled():
+                return exit_codes.PEER_LOST
+            delivery = self.inbox.get(timeout=min(timeout, 1.0))
             if delivery is None:
                 if not self.sim_seen and time.time() - started > self.ready_timeout_s:
                     print(

@@ -54,6 +54,13 @@ LATENCY_SAMPLES = 2000
 UNEXPECTED_STEPS_AHEAD = 3
 """Aggregates for steps this far beyond the last one acted on are rejected (not buffered)."""
 
+REALTIME_MAX_SKIP = 50
+"""Realtime: an observation may skip at most this many steps past the next one (the agent fell
+behind, or some were lost); lockstep observations come one step after the other."""
+
+TAP_BOUND_TOLERANCE = 1e-9
+"""Slack on the bound ‖S‖∞^k of tap k (every filter input is a tanh output, in [−1, 1])."""
+
 
 @dataclass(frozen=True)
 class Send:
@@ -102,12 +109,23 @@ class AgentProtocol:
         horizon_steps: int,
         clock: Callable[[], float] = time.time,
         episode: int = 0,
+        token: str = "",
+        resume_step: int = 0,
     ) -> None:
         if not 0 <= agent_id < config.agents:
             raise ValueError(f"agent id {agent_id} outside 0..{config.agents - 1}")
         self.config = config
         self.episode = episode
         """Messages of another episode (an earlier one's late traffic) are counted and ignored."""
+        self.token = token
+        """Sent with every action: the sim takes this agent's actions only with the token of its ack."""
+        self._expect_from = resume_step
+        self._jump_allowed = resume_step > 0
+        """Whether the next observation may skip ahead (a rejoin that the sim announced in a RESET)."""
+        self._parked: tuple[bytes, float] | None = None
+        """The latest observation refused as ahead of time, reconsidered if a resync follows."""
+        self._conflicted: set[tuple[int, int]] = set()
+        """(sender, step) for which two different valid aggregates came: neither is used."""
         self.agent_id = agent_id
         self.weights = weights
         self.clock = clock
@@ -124,6 +142,7 @@ class AgentProtocol:
         self._latency_rng = random.Random(agent_id)
         self._seen_latencies = 0
         self._tap_sizes = [8 * weights.config.taps * w for w in self.controller.widths]
+        self._tap_bound = self._tap_bounds(config.agents)
         self.held: dict[int, dict[int, _Held]] = {}
         """Step → sender → the first valid aggregate received for that step."""
         self.seen: dict[int, dict[int, float]] = {}
@@ -138,10 +157,30 @@ class AgentProtocol:
         """What the last :meth:`poll` left open (read by :meth:`wake_at` and :meth:`awaited`)."""
         self._aggregate_sent_for = -1
 
+    def _tap_bounds(self, agents: int) -> np.ndarray:
+        """Per packed column, the largest |value| a genuine aggregate can hold: ‖S‖∞^k at tap k."""
+        from swarm_runtime.model.support import support_norm_bound
+
+        norm = support_norm_bound(self.weights.config.support, max(1, agents - 1))
+        blocks = [
+            np.repeat(norm ** np.arange(self.weights.config.taps, dtype=np.float64), w)
+            for w in self.controller.widths
+        ]
+        return np.concatenate(blocks) * (1.0 + TAP_BOUND_TOLERANCE) + TAP_BOUND_TOLERANCE
+
     # ------------------------------------------------------------------ inputs
+    def resync(self, step: int) -> list[Send]:
+        """The sim announced (in a repeated RESET) that this agent resumes at ``step``."""
+        self._expect_from = max(step, self.last_step + 1)
+        self._jump_allowed = True
+        parked, self._parked = self._parked, None
+        if parked is not None:
+            return self.on_observation(*parked)
+        return []
+
     def on_observation(self, payload: bytes, arrived_at: float) -> list[Send]:
         """A payload from ``obs/{i}``; returns what to send now (the step's aggregate, if due)."""
-        obs = self._decode_observation(payload)
+        obs = self._decode_observation(payload, arrived_at)
         if obs is None:
             return []
         sends: list[Send] = []
@@ -181,7 +220,21 @@ class AgentProtocol:
                 self.counters.add("aggregates_too_old")
                 return
         self.counters.add("aggregates_received")
-        self.held.setdefault(msg.step, {}).setdefault(msg.sender, _Held(msg, arrived_at))
+        if (msg.sender, msg.step) in self._conflicted:
+            self.counters.add("aggregates_conflicting")
+            return
+        at_step = self.held.setdefault(msg.step, {})
+        first = at_step.get(msg.sender)
+        if first is None:
+            at_step[msg.sender] = _Held(msg, arrived_at)
+        elif first.message.taps != msg.taps or first.message.degree != msg.degree:
+            # Two different aggregates claim the same sender and step: without an assured
+            # identity neither is trusted (the first could be a forgery sent early).
+            del at_step[msg.sender]
+            self._conflicted.add((msg.sender, msg.step))
+            self.counters.add("aggregates_conflicting", 2)
+        else:
+            self.counters.add("aggregates_duplicate")
 
     def on_peer(self, peer: int, live: bool) -> None:
         """A neighbour's liveliness token appeared (``live``) or went away."""
@@ -241,7 +294,7 @@ class AgentProtocol:
                 if at_s is None or j not in at_s:
                     continue  # out of range (or unobserved) when it was sent: never heard
                 decision = self._decision(j, s, at_s[j])
-                if decision.dropped:
+                if decision.dropped or (j, s) in self._conflicted:
                     continue
                 held = self.held.get(s, {}).get(j)
                 if self.lockstep:
@@ -278,11 +331,13 @@ class AgentProtocol:
             rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
             taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
             finite = np.isfinite(taps).all(axis=1)
-            if finite.all():
+            bounded = np.abs(np.where(np.isfinite(taps), taps, 0.0)) <= self._tap_bound
+            plausible = finite & bounded.all(axis=1)
+            if plausible.all():
                 return choice, taps
-            for j, ok in zip(used, finite, strict=True):
+            for j, ok, fin in zip(used, plausible, finite, strict=True):
                 if not ok:
-                    self.counters.invalid(DecodeError("not_finite"))
+                    self.counters.invalid(DecodeError("not_finite" if not fin else "out_of_range"))
                     del self.held[t - choice.chosen[j][1]][j]
             choice = self._choose(pending, now)
 
@@ -320,6 +375,7 @@ class AgentProtocol:
                     step=t,
                     agent=self.agent_id,
                     action=action.tolist(),
+                    token=self.token,
                     heard=len(used),
                     expected=len(pending.neighbours),
                     ages=ages,
@@ -362,6 +418,7 @@ class AgentProtocol:
             del self.seen[old]
         for key in [k for k in self._decisions if k[1] < step]:
             del self._decisions[key]
+        self._conflicted = {k for k in self._conflicted if k[1] >= step}
 
     def _record_latency(self, seconds: float) -> None:
         self._seen_latencies += 1
@@ -373,7 +430,7 @@ class AgentProtocol:
                 self.latencies[j] = seconds * 1000.0
 
     # ------------------------------------------------------------------ validation
-    def _decode_observation(self, payload: bytes) -> ObservationMsg | None:
+    def _decode_observation(self, payload: bytes, arrived_at: float) -> ObservationMsg | None:
         try:
             obs = decode(payload, ObservationMsg)
             if len(obs.features) != self.weights.config.input_features:
@@ -390,9 +447,27 @@ class AgentProtocol:
         if obs.episode != self.episode:
             self.counters.add("observations_other_episode")
             return None
-        if obs.step <= self.last_step or (self.pending is not None and obs.step <= self.pending.obs.step):
+        if obs.step > self.final_step:
+            self.counters.invalid(DecodeError("beyond_horizon", str(obs.step)))
+            return None
+        after = self.pending.obs.step if self.pending is not None else self.last_step
+        if obs.step <= after:
             self.counters.add("observations_stale")
             return None
+        # One step after the other (lockstep), a bounded skip (realtime), or where a resync
+        # said: an observation far ahead (a stale sim, a forgery) must not make the real ones stale.
+        expected = max(after + 1, self._expect_from)
+        if self._jump_allowed:
+            ahead = obs.step < expected
+        elif self.lockstep:
+            ahead = obs.step != expected
+        else:
+            ahead = not expected <= obs.step <= expected + REALTIME_MAX_SKIP
+        if ahead:
+            self.counters.add("observations_unexpected_step")
+            self._parked = (payload, arrived_at)
+            return None
+        self._jump_allowed = False
         self.counters.add("observations_received")
         return obs
 

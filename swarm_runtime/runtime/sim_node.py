@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import secrets
 import signal
 import sys
 import time
@@ -51,6 +52,9 @@ from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.runtime.sim_protocol import ActionCollector
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task
+
+SILENT_AFTER_STEPS = 3
+"""Lockstep: consecutive steps without an action after which a live agent is no longer awaited."""
 
 
 class Terminated(Exception):
@@ -217,8 +221,18 @@ class SimServer:
         self._tasks: dict[str, Task[Any, Any]] = {}
         self.episode = -1
         self._team = range(0)
-        self._reset_payload: bytes | None = None
+        self._reset_fields: dict[str, Any] | None = None
+        """The current episode's RESET (repeated, with a resume step, for agents that rejoin)."""
         self._publish_reset: Any = None
+        self.nonce = ""
+        self.last_sent: dict[int, int] = {}
+        """Agent → last step it was sent an observation for (a gap means it must resync)."""
+        self.reacked: set[int] = set()
+        self.missed_in_a_row: dict[int, int] = {}
+        self.silent: dict[int, int] = {}
+        """Agent → step since which it is not awaited: alive by its token, yet it stopped acting."""
+        self.went_silent: dict[int, int] = {}
+        """Agent → first step it went silent in this episode (for metrics.json)."""
         self.counters = MessageCounters()
         self.lost: dict[int, int] = {}
         """Agent → step at which its loss was detected (this episode)."""
@@ -249,6 +263,11 @@ class SimServer:
         self.rejoined = {}
         self.reports = {}
         self.acks = {}
+        self.last_sent = {}
+        self.reacked = set()
+        self.missed_in_a_row = {}
+        self.silent = {}
+        self.went_silent = {}
         self.collector = ActionCollector(
             config.agents, self._action_size, config.max_age_steps, self.counters, episode
         )
@@ -274,8 +293,6 @@ class SimServer:
                     # restarted: the RESET again (a no-op for a process already in the episode).
                     self.rejoined.setdefault(agent, self.step_index)
                     print(f"sim: agent {agent} rejoined at step {self.step_index}", file=sys.stderr)
-                    if self._reset_payload is not None and self._publish_reset is not None:
-                        self._publish_reset(self._reset_payload)
                 self.alive.add(agent)
                 self.ever_alive.add(agent)
             elif agent in self.alive:
@@ -321,7 +338,16 @@ class SimServer:
             if ack.episode != self.episode or ack.agent not in self.team:
                 self.counters.add("acks_unexpected")
                 return
+            if ack.agent in self.acks:
+                # A restarted agent acknowledges again, with a new token; anyone else's second ack
+                # (a forgery racing the real one) is not taken.
+                if ack.agent not in self.rejoined or ack.agent in self.reacked:
+                    self.counters.add("acks_unexpected")
+                    return
+                self.reacked.add(ack.agent)
             self.acks[ack.agent] = ack
+            if ack.refused is None:
+                self.collector.tokens[ack.agent] = ack.token
         else:
             self._other(delivery)
 
@@ -344,15 +370,15 @@ class SimServer:
         """RESET the team for this episode and wait for every ack; None when all run the weights,
         else (exit code, reason)."""
         assert self._publish_reset is not None
-        self._reset_payload = encode(
-            ResetMsg(
-                episode=self.episode,
-                config=self.config.model_dump(mode="json"),
-                weights_version=weights_version,
-                weights_sha256=weights_sha256,
-            )
-        )
-        self._publish_reset(self._reset_payload)
+        self.nonce = secrets.token_hex(16)
+        self._reset_fields = {
+            "episode": self.episode,
+            "config": self.config.model_dump(mode="json"),
+            "weights_version": weights_version,
+            "weights_sha256": weights_sha256,
+            "nonce": self.nonce,
+        }
+        self._publish_reset(encode(ResetMsg(**self._reset_fields)))
         deadline = time.monotonic() + self.config.ready_timeout_s
         while len(self.acks) < self.config.agents and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
@@ -424,7 +450,14 @@ class SimServer:
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
             sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in self.team if i in self.alive}
-            self.collector.begin(t, sent_to)
+            resuming = [i for i in sent_to if t > 0 and self.last_sent.get(i) != t - 1]
+            if resuming and self._reset_fields is not None:
+                # They missed steps (lost and back, or restarted): they may resume at t. Sent at the
+                # observations' priority, so it does not fall behind them.
+                self._publish_reset(encode(ResetMsg(**self._reset_fields, step=t, rejoining=resuming)))
+            for i in sent_to:
+                self.last_sent[i] = t
+            self.collector.begin(t, sent_to, not_awaited=self.silent if lockstep else ())
             for i, nbr in sent_to.items():
                 publishers[i].put(
                     encode_fields(
@@ -443,6 +476,8 @@ class SimServer:
             missing = self.collector.missing(self.alive)
             ages = self.collector.ages()[None]
             actions = self.collector.close()
+            if lockstep:
+                self._note_silent(t, actions, missing)
             control = np.zeros((1, cfg.agents, self._action_size))
             for i, msg in actions.items():
                 control[0, i] = msg.action
@@ -468,6 +503,26 @@ class SimServer:
             state = next_state
             bar.update(1)
         bar.close()
+
+    def _note_silent(self, t: int, acted: dict[int, Any], missing: set[int]) -> None:
+        """Lockstep: an agent whose token stays but that missed ``SILENT_AFTER_STEPS`` steps in a
+        row is no longer awaited (each step would otherwise wait ``step_timeout_s`` for it); it
+        is awaited again once it acts."""
+        for i in acted:
+            self.missed_in_a_row.pop(i, None)
+            if self.silent.pop(i, None) is not None:
+                print(f"sim: agent {i} acts again at step {t}", file=sys.stderr)
+        for i in missing:
+            self.missed_in_a_row[i] = self.missed_in_a_row.get(i, 0) + 1
+            if self.missed_in_a_row[i] >= SILENT_AFTER_STEPS and i not in self.silent:
+                self.silent[i] = t
+                self.went_silent.setdefault(i, t)
+                self.counters.add("agents_silent")
+                print(
+                    f"sim: agent {i} missed {SILENT_AFTER_STEPS} steps in a row while its token stays; "
+                    "not waiting for it until it acts again",
+                    file=sys.stderr,
+                )
 
     def _warn_if_behind(self, trace: _Trace, missed: int, expected: int, period: float) -> None:
         """Realtime: say so (once) when this machine cannot keep the period, and what to do."""
@@ -557,6 +612,7 @@ class SimServer:
             **self.task.metrics(rollout)[0],
             "agents_lost": {str(k): v for k, v in sorted(self.lost.items())},
             "agents_rejoined": {str(k): v for k, v in sorted(self.rejoined.items())},
+            "agents_silent": {str(k): v for k, v in sorted(self.went_silent.items())},
             "certificate_reported": self._reported_certificate(),
             "timing": timing,
         }
@@ -657,11 +713,15 @@ class SimServer:
             i: data_publisher(session, keys.observation(i), lossless=True, control_loop=True)
             for i in range(self.agents_max)
         }
-        self._publish_reset = data_publisher(session, keys.reset, lossless=True).put
+        self._publish_reset = data_publisher(session, keys.reset, lossless=True, control_loop=True).put
         self._stop_pub = session.declare_publisher(keys.stop)
         token = session.liveliness().declare_token(keys.alive_sim)
         stack.callback(token.undeclare)
         return publishers
+
+    def _send_stop(self, reason: str) -> None:
+        """STOP, with the episode's nonce (agents obey no other once RESET)."""
+        self._stop_pub.put(encode(StopMsg(reason=reason, nonce=self.nonce or None)))
 
     def _serve_weights(self, session: Session, version: int, blob: bytes) -> None:
         """Answer the agents' queries for weights ``version`` (the latest two versions stay served)."""
@@ -717,7 +777,7 @@ class SimServer:
                     with contextlib.suppress(Exception):
                         self._take_held_actions()  # count what arrived, however the run ended
                     self.finished = True
-                    self._stop_pub.put(encode(StopMsg(reason=reason)))
+                    self._send_stop(reason)
                     if code in (exit_codes.OK, exit_codes.AGENTS_LOST):
                         self._gather_reports()
             if self.trace is None or not self.trace.observations:

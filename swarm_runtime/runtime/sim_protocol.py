@@ -5,7 +5,8 @@ many neighbours each was given); it takes action payloads as they arrive and say
 step is complete. Lockstep closes a step once every expected live agent has acted (or at
 ``step_timeout_s``); realtime at the next tick. An action is accepted once per agent and
 step, only for the episode and step being collected, only from the agent its key names, with the
-task's action size and one age per neighbour listed (each −1 … ``max_age_steps``);
+task's action size, the token of the agent's ack, and one age per neighbour listed (each −1 …
+``max_age_steps``);
 anything else is counted and ignored. Tested in ``tests/unit/test_sim_protocol.py``.
 """
 
@@ -33,16 +34,24 @@ class ActionCollector:
         self.max_age = max_age_steps
         self.counters = counters
         self.step: int | None = None
+        self.tokens: dict[int, str] = {}
+        """Agent → the secret of its ack; an action without it is refused (``invalid_wrong_token``)."""
         self.actions: dict[int, ActionMsg] = {}
         self._expected: set[int] = set()
         self._neighbours: dict[int, NDArray[np.int64]] = {}
 
-    def begin(self, step: int, neighbours: dict[int, NDArray[np.int64]]) -> None:
-        """Start collecting ``step``; ``neighbours`` maps each agent sent an observation to its list."""
+    def begin(
+        self, step: int, neighbours: dict[int, NDArray[np.int64]], not_awaited: Iterable[int] = ()
+    ) -> None:
+        """Start collecting ``step``; ``neighbours`` maps each agent sent an observation to its list.
+
+        ``not_awaited`` agents (silent ones) are sent observations and may act, but the step does
+        not wait for them.
+        """
         self.step = step
         self.actions = {}
         self._neighbours = neighbours
-        self._expected = set(neighbours)
+        self._expected = set(neighbours) - set(not_awaited)
 
     def close(self) -> dict[int, ActionMsg]:
         """End the step; later actions for it count as late. Returns the accepted actions."""
@@ -75,6 +84,8 @@ class ActionCollector:
                 raise DecodeError("sender_mismatch")
             if len(msg.action) != self.action_size:
                 raise DecodeError("wrong_shape", "action")
+            if msg.agent in self.tokens and msg.token != self.tokens[msg.agent]:
+                raise DecodeError("wrong_token")
         except DecodeError as exc:
             self.counters.invalid(exc)
             return

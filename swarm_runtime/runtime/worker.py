@@ -37,7 +37,6 @@ from swarm_runtime.comm.messages import (
     EpisodeEndMsg,
     JobFailedMsg,
     JobMsg,
-    StopMsg,
     WorkerInfoMsg,
     decode,
     encode,
@@ -109,7 +108,7 @@ class WorkerSim(SimServer):
             with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
                 publishers = self._declare(session, stack)
                 stack.callback(self._close_weight_servers)
-                stack.callback(lambda: self._stop_pub.put(encode(StopMsg(reason="worker stopped"))))
+                stack.callback(self._send_stop, "worker stopped")
                 job_sub = session.declare_subscriber(self.coord.job(self.worker_id), self.inbox.sink("job"))
                 stack.callback(job_sub.undeclare)
                 result_pub = data_publisher(session, self.coord.result(self.worker_id), lossless=True)
@@ -210,7 +209,7 @@ class WorkerSim(SimServer):
         self._run_steps(publishers)
         self._take_held_actions()
         stepped = time.monotonic()
-        end_pub.put(encode(EpisodeEndMsg(episode=self.episode)))
+        end_pub.put(encode(EpisodeEndMsg(episode=self.episode, nonce=self.nonce)))
         self._gather_reports()
         if self.lost:
             self._fail(result_pub, job, f"agents {sorted(self.lost)} lost during the episode")

@@ -40,9 +40,25 @@ def node_and_outbox(model: Path) -> tuple[AgentNode, dict[str, list[bytes]]]:
     return node, outbox
 
 
-def reset(model: Path, episode: int, agents: int = 4, **changes: object) -> bytes:
+NONCE = "0f" * 16
+
+
+def reset(
+    model: Path,
+    episode: int,
+    agents: int = 4,
+    step: int = 0,
+    rejoining: tuple[int, ...] = (),
+    **changes: object,
+) -> bytes:
     config = RunConfig(
-        run_id="ep", task="flocking", agents=agents, model="pushed", mode=RunMode.LOCKSTEP, steps=5, **changes
+        run_id="ep",
+        task="flocking",
+        agents=agents,
+        model="pushed",
+        mode=RunMode.LOCKSTEP,
+        steps=50,
+        **changes,
     )
     return encode(
         ResetMsg(
@@ -50,6 +66,9 @@ def reset(model: Path, episode: int, agents: int = 4, **changes: object) -> byte
             config=config.model_dump(mode="json"),
             weights_version=1,
             weights_sha256=sha256(model.read_bytes()),
+            nonce=NONCE,
+            step=step,
+            rejoining=list(rejoining),
         )
     )
 
@@ -79,7 +98,7 @@ def test_the_next_episode_starts_from_zero_state_and_reports_the_last(weights_fi
     assert node.core is not None
     node.core.controller.step_packed(np.ones(10), np.ones((0, node.core.controller.packed_size)), np.ones(0))
     assert np.abs(node.core.controller.outgoing_packed()).max() > 0
-    deliver(node, "end", encode(EpisodeEndMsg(episode=0)))
+    deliver(node, "end", encode(EpisodeEndMsg(episode=0, nonce=NONCE)))
     assert node.core is None
     (report,) = [decode(p, ReportMsg) for p in outbox["report"]]
     assert (report.agent, report.episode) == (2, 0)
@@ -90,7 +109,7 @@ def test_the_next_episode_starts_from_zero_state_and_reports_the_last(weights_fi
     deliver(node, "reset", reset(weights_file, episode=2))
     assert node.core.episode == 3 and node.node_counters.counts["resets_stale"] == 1
     # an END for another episode ends nothing
-    deliver(node, "end", encode(EpisodeEndMsg(episode=2)))
+    deliver(node, "end", encode(EpisodeEndMsg(episode=2, nonce=NONCE)))
     assert node.core is not None
 
 
@@ -118,3 +137,37 @@ def test_a_reset_for_another_run_or_with_a_bad_config_is_invalid(weights_file: P
     broken = encode(raw.model_copy(update={"config": {**raw.config, "agents": 0}}))
     deliver(node, "reset", broken)
     assert node.core is None and node.node_counters.counts["invalid"] == 2 and outbox["ack"] == []
+
+
+def test_after_a_reset_only_the_episodes_nonce_stops_or_ends(weights_file: Path) -> None:
+    from swarm_runtime.comm.messages import StopMsg
+
+    node, _ = node_and_outbox(weights_file)
+    assert node._valid_stop(encode(StopMsg(reason="before any episode")))  # nothing to protect yet
+    deliver(node, "reset", reset(weights_file, episode=0))
+    assert not node._valid_stop(encode(StopMsg(reason="forged")))
+    assert not node._valid_stop(encode(StopMsg(reason="forged", nonce="1" * 32)))
+    assert node.node_counters.counts["stops_refused"] == 0  # counted in the episode's counters
+    assert node.counters.counts["stops_refused"] == 2
+    assert node._valid_stop(encode(StopMsg(reason="the sim's", nonce=NONCE)))
+    deliver(node, "end", encode(EpisodeEndMsg(episode=0, nonce="1" * 32)))
+    assert node.core is not None and node.node_counters.counts["ends_refused"] == 1
+
+
+def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -> None:
+    from swarm_runtime.comm.messages import ObservationMsg, encode_fields
+
+    node, _ = node_and_outbox(weights_file)
+    sent: list[object] = []
+    node._send = sent.extend
+    deliver(node, "reset", reset(weights_file, episode=0))
+    core = node.core
+    assert core is not None
+    obs = encode_fields(ObservationMsg, step=9, features=[0.0] * 10, neighbours=[], distances=[], sent_at=0.0)
+    core.on_observation(obs, 0.0)  # it missed 0..8
+    assert core.pending is None
+    deliver(node, "reset", reset(weights_file, episode=0, step=9, rejoining=(0, 1)))  # not agent 2
+    assert core.pending is None and node.node_counters.counts["resets_repeated"] == 1
+    deliver(node, "reset", reset(weights_file, episode=0, step=9, rejoining=(2,)))
+    assert core.pending is not None and core.pending.obs.step == 9 and sent  # its aggregate went out
+    assert node.node_counters.counts["resyncs"] == 1

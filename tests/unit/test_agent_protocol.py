@@ -84,7 +84,8 @@ def actions(sends: list[Send]) -> list[ActionMsg]:
 
 
 def peer_taps(core: AgentProtocol, sender: int) -> np.ndarray:
-    return np.random.default_rng(sender).normal(size=core.controller.packed_size)
+    # genuine taps lie within ±‖S‖∞^k (tanh outputs shifted k times); ±1 is within for every k
+    return np.random.default_rng(sender).uniform(-1.0, 1.0, size=core.controller.packed_size)
 
 
 def test_lockstep_waits_for_every_usable_aggregate_then_acts(weights: ModelWeights) -> None:
@@ -254,8 +255,9 @@ def test_non_finite_taps_are_rejected_when_chosen_and_an_older_one_serves(weight
 
 def test_stale_and_repeated_observations_are_ignored(weights: ModelWeights) -> None:
     core, clock = make(weights)
-    core.on_observation(observation(3, []), clock.now)
-    assert actions(core.poll())[0].step == 3
+    for t in range(4):
+        core.on_observation(observation(t, []), clock.now)
+        assert actions(core.poll())[0].step == t
     assert core.on_observation(observation(3, []), clock.now) == []
     assert core.on_observation(observation(1, []), clock.now) == []
     assert core.counters.counts["observations_stale"] == 2
@@ -286,3 +288,100 @@ def test_a_restarted_peer_is_not_awaited_for_steps_before_it_came_back(weights: 
     assert core.poll() == [] and core.awaited() == 1
     core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 2, peer_taps(core, 2), slices), clock.now)
     assert actions(core.poll())[0].ages == [0]
+
+
+def test_lockstep_takes_observations_one_step_after_the_other(weights: ModelWeights) -> None:
+    core, clock = make(weights)  # 50 steps: the last is 49
+    assert core.on_observation(observation(10**9, []), clock.now) == []
+    assert core.counters.counts["invalid_beyond_horizon"] == 1
+    assert core.on_observation(observation(50, []), clock.now) == []  # the boundary: one past the last
+    assert core.counters.counts["invalid_beyond_horizon"] == 2
+    assert core.on_observation(observation(5, []), clock.now) == []  # a skip ahead (a forgery, a stale sim)
+    assert core.counters.counts["observations_unexpected_step"] == 1
+    core.on_observation(observation(0, []), clock.now)  # the real observations are not made stale
+    assert actions(core.poll())[0].step == 0
+    core.on_observation(observation(1, []), clock.now)
+    assert actions(core.poll())[0].step == 1
+    core.on_observation(observation(49, []), clock.now)
+    assert core.pending is None and core.counters.counts["observations_unexpected_step"] == 2
+
+
+def test_a_resync_lets_an_agent_resume_later_once(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(0, []), clock.now)
+    actions(core.poll())
+    core.on_observation(observation(7, []), clock.now)  # it missed 1..6 (lost and back)
+    assert core.pending is None
+    # the sim's resync arrives after the observation it announces: the parked one is taken
+    sends = core.resync(7)
+    assert core.pending is not None and core.pending.obs.step == 7 and sends  # its aggregate for 7
+    actions(core.poll())
+    assert core.on_observation(observation(12, []), clock.now) == []  # one jump only: strict again
+    assert core.pending is None
+
+
+def test_a_restarted_agent_starts_where_the_sim_says() -> None:
+    weights = random_weights(flocking_default_architecture(), seed=3)
+    config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
+    core = AgentProtocol(config, ME, weights, T, 250, resume_step=20)
+    assert core.on_observation(observation(19, []), 0.0) == [] and core.pending is None
+    core.on_observation(observation(23, []), 0.0)  # at or after the announced step
+    assert core.pending is not None and core.pending.obs.step == 23
+
+
+def test_realtime_observations_may_skip_a_bounded_number_of_steps(weights: ModelWeights) -> None:
+    from swarm_runtime.runtime.agent_protocol import REALTIME_MAX_SKIP
+
+    core, clock = make(weights, RunMode.REALTIME, steps=500)
+    core.on_observation(observation(REALTIME_MAX_SKIP, []), clock.now)  # 0 + the largest skip
+    assert core.pending is not None
+    core.poll()
+    clock.now += 1.0
+    core.poll()  # acts at its deadline
+    assert core.last_step == REALTIME_MAX_SKIP
+    core.on_observation(observation(2 * REALTIME_MAX_SKIP + 2, []), clock.now)  # one too far
+    assert core.pending is None and core.counters.counts["observations_unexpected_step"] == 1
+
+
+def test_two_different_aggregates_for_one_sender_and_step_are_both_left_out(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    forged = np.full(core.controller.packed_size, 0.5)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, forged, slices), clock.now)  # early forgery
+    genuine = aggregate(1, 0, peer_taps(core, 1), slices)
+    core.on_aggregate("swarm/unit/data/agg/1", genuine, clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", genuine, clock.now)  # neither is trusted afterwards
+    core.on_aggregate("swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), slices), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), slices), clock.now)
+    assert core.counters.counts["aggregates_conflicting"] == 3
+    assert core.counters.counts["aggregates_duplicate"] == 1  # an identical repeat is no conflict
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    (act,) = actions(core.poll())  # no waiting for 1: its step-0 aggregate is void
+    assert act.ages == [-1, 0] and act.heard == 1
+
+
+def test_an_aggregate_beyond_what_a_tanh_state_can_give_is_discarded(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    huge = peer_taps(core, 1)
+    huge[0] = 1e6  # tap 0 is a tanh output: |value| <= 1
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, huge, slices), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), slices), clock.now)
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    (act,) = actions(core.poll())
+    assert act.ages == [-1, 0] and core.counters.counts["invalid_out_of_range"] == 1
+    # within the bound (tap k may reach ‖S‖∞^k = 2^k for the random-walk Laplacian): kept
+    core2, clock2 = make(weights)
+    edge = np.zeros(core2.controller.packed_size)
+    width = core2.controller.widths[0]
+    edge[width : 2 * width] = 2.0  # tap 1 of the first signal at its bound
+    core2.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, edge, slices), clock2.now)
+    core2.on_observation(observation(0, [1]), clock2.now)
+    assert actions(core2.poll())[0].ages == [0]
+
+
+def test_actions_carry_the_token_of_the_episode(weights: ModelWeights) -> None:
+    config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
+    core = AgentProtocol(config, ME, weights, T, 250, token="ab" * 16)
+    core.on_observation(observation(0, []), 0.0)
+    assert actions(core.poll())[0].token == "ab" * 16

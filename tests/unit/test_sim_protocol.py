@@ -73,3 +73,30 @@ def test_an_agent_that_was_sent_no_observation_is_not_collected() -> None:
     c.begin(0, {0: np.array([1])})
     c.on_action("swarm/r/data/act/1", act(1, 0, [0]))
     assert counters.counts["actions_not_expected"] == 1 and c.awaited == 1
+
+
+def test_an_action_needs_the_token_of_its_agents_ack() -> None:
+    c, counters = collector()
+    c.tokens = {0: "a" * 32}
+    c.on_action("swarm/r/data/act/0", act(0, 5, [0, 0]))  # no token: a forgery
+    c.on_action("swarm/r/data/act/0", act(0, 5, [0, 0], token="b" * 32))
+    assert counters.counts["invalid_wrong_token"] == 2 and 0 not in c.actions
+    c.on_action("swarm/r/data/act/0", act(0, 5, [0, 0], token="a" * 32))
+    assert 0 in c.actions
+    c.on_action("swarm/r/data/act/1", act(1, 5, [0]))  # agent 1 has no token on record: as before
+    assert 1 in c.actions
+
+
+def test_actions_of_another_episode_are_ignored() -> None:
+    c, counters = collector()
+    c.on_action("swarm/r/data/act/0", act(0, 5, [0, 0], episode=1))
+    assert counters.counts["actions_other_episode"] == 1 and c.awaited == 3
+
+
+def test_agents_not_awaited_may_still_act() -> None:
+    counters = MessageCounters()
+    c = ActionCollector(agents=3, action_size=2, max_age_steps=2, counters=counters)
+    c.begin(0, {0: np.array([1]), 1: np.array([0])}, not_awaited=[1])
+    assert c.awaited == 1
+    c.on_action("swarm/r/data/act/1", act(1, 0, [0]))
+    assert 1 in c.actions and c.awaited == 1
