@@ -54,6 +54,9 @@ LATENCY_SAMPLES = 2000
 UNEXPECTED_STEPS_AHEAD = 3
 """Aggregates for steps this far beyond the last one acted on are rejected (not buffered)."""
 
+SILENT_PEER_STEPS = 3
+"""Lockstep: steps a live neighbour's aggregate may be waited for in vain before it no longer is."""
+
 REALTIME_MAX_SKIP = 50
 """Realtime: an observation may skip at most this many steps past the next one (the agent fell
 behind, or some were lost); lockstep observations come one step after the other."""
@@ -95,6 +98,8 @@ class _Choice:
     """Of those, messages not yet arrived (the inbox wakes the loop once they could all be here)."""
     next_release: float = math.inf
     """Realtime: the earliest emulated release of a held aggregate not yet released."""
+    waiting_for: set[int] = field(default_factory=set)
+    """Lockstep: neighbours whose aggregate, usable by now, has not arrived."""
 
 
 class AgentProtocol:
@@ -125,6 +130,9 @@ class AgentProtocol:
         self._parked: tuple[bytes, float] | None = None
         """The latest observation refused as ahead of time, reconsidered if a resync follows."""
         self._conflicted: set[tuple[int, int]] = set()
+        self.silent_peers: set[int] = set()
+        """Live neighbours no longer waited for (see :meth:`_note_silent_peers`)."""
+        self._missed_in_a_row: dict[int, int] = {}
         """(sender, step) for which two different valid aggregates came: neither is used."""
         self.agent_id = agent_id
         self.weights = weights
@@ -220,6 +228,9 @@ class AgentProtocol:
                 self.counters.add("aggregates_too_old")
                 return
         self.counters.add("aggregates_received")
+        if msg.sender in self.silent_peers:
+            self.silent_peers.discard(msg.sender)  # heard again: waited for again
+            self._missed_in_a_row.pop(msg.sender, None)
         if (msg.sender, msg.step) in self._conflicted:
             self.counters.add("aggregates_conflicting")
             return
@@ -301,8 +312,11 @@ class AgentProtocol:
                     if s + delay_steps(decision.delay_s, self.time_step) > t:
                         continue  # the emulated link releases it at a later step
                     if held is None:
+                        if j in self.silent_peers:
+                            continue  # not waited for; an older one serves, if held
                         choice.unresolved += 1
                         choice.awaited += 1
+                        choice.waiting_for.add(j)
                         continue  # used only if the wait times out: an older one, if held
                 elif held is None:
                     if age == 0:
@@ -361,6 +375,7 @@ class AgentProtocol:
             if not self.lockstep:
                 released += self._decisions[(j, t - age)].delay_s
             self._record_latency(released - held.message.sent_at)
+        self._note_silent_peers(choice)
         missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)
         self.counters.add("aggregates_missed", missed)
         self.counters.add(
@@ -392,6 +407,17 @@ class AgentProtocol:
             # t+1 must wait for the observation of t+1 instead.
             sends.append(self._aggregate(t + 1, len(pending.neighbours)))
         return sends
+
+    def _note_silent_peers(self, choice: _Choice) -> None:
+        """Lockstep: a live neighbour waited for in vain ``SILENT_PEER_STEPS`` times in a row (its
+        token may be forged, its process dead) is no longer waited for, until it is heard again."""
+        for j in choice.chosen:
+            self._missed_in_a_row.pop(j, None)
+        for j in choice.waiting_for - set(choice.chosen):
+            self._missed_in_a_row[j] = self._missed_in_a_row.get(j, 0) + 1
+            if self._missed_in_a_row[j] >= SILENT_PEER_STEPS and j not in self.silent_peers:
+                self.silent_peers.add(j)
+                self.counters.add("peers_silent")
 
     def _aggregate(self, step: int, degree: int) -> Send:
         """Own taps 0..K−1 of every signal (the state after step−1), for use at ``step``."""

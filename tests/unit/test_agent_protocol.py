@@ -385,3 +385,27 @@ def test_actions_carry_the_token_of_the_episode(weights: ModelWeights) -> None:
     core = AgentProtocol(config, ME, weights, T, 250, token="ab" * 16)
     core.on_observation(observation(0, []), 0.0)
     assert actions(core.poll())[0].token == "ab" * 16
+
+
+def test_a_live_neighbour_never_heard_is_not_waited_for_after_three_timeouts(weights: ModelWeights) -> None:
+    from swarm_runtime.runtime.agent_protocol import SILENT_PEER_STEPS
+
+    core, clock = make(weights)  # neighbour_timeout_s 1.0
+    slices = core.controller.signal_slices
+    for t in range(SILENT_PEER_STEPS):
+        core.on_observation(observation(t, [1]), clock.now)
+        assert core.poll() == []  # waits for agent 1
+        clock.now += 1.01
+        assert actions(core.poll())[0].ages == [-1]  # timed out
+    assert core.silent_peers == {1} and core.counters.counts["peers_silent"] == 1
+    core.on_observation(observation(SILENT_PEER_STEPS, [1]), clock.now)
+    assert actions(core.poll())[0].ages == [-1]  # no wait at all now
+    # heard again: waited for again
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, SILENT_PEER_STEPS + 1, peer_taps(core, 1), slices), clock.now
+    )
+    assert core.silent_peers == set()
+    core.on_observation(observation(SILENT_PEER_STEPS + 1, [1]), clock.now)
+    assert actions(core.poll())[0].ages == [0]
+    core.on_observation(observation(SILENT_PEER_STEPS + 2, [1]), clock.now)
+    assert core.poll() == []  # waits for it again
