@@ -48,16 +48,20 @@ def main(argv: Sequence[str]) -> int:
             config = load_yaml_config(args.config, RunConfig)
             if not 0 <= args.id < config.agents:
                 raise ValueError(f"agent id {args.id} outside 0..{config.agents - 1}")
+            model = Path(config.model)
+            if not model.is_file():
+                # Another host's path: the sim serves the weights the RESET names.
+                print(f"agent {args.id}: no {model} here; the sim sends the weights", file=sys.stderr)
             node = AgentNode(
                 RunKeys(config.run_id),
                 args.id,
                 options_from_args(args),
-                local_model=Path(config.model),
+                local_model=model if model.is_file() else None,
                 ready_timeout_s=config.ready_timeout_s,
                 stop_grace_s=config.stop_grace_s,
             )
-            assert node.local_weights is not None
-            task_with_overrides(config.task, config.task_config).check_model(node.local_weights.config)
+            if node.local_weights is not None:
+                task_with_overrides(config.task, config.task_config).check_model(node.local_weights.config)
         else:
             node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args))
     except (ConfigError, ModelFileError, ValueError) as exc:

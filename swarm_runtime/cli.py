@@ -210,8 +210,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
     command += "".join(f" --{k} {v}" for k, v in overrides.items())
-    if args.collector != "zenoh" and (args.workers is not None or args.listen or args.connect or args.run_id):
-        raise CliError("--workers, --listen, --connect and --run-id need --collector zenoh")
+    zenoh_flags = (args.workers is not None, args.listen, args.connect, args.run_id, args.zenoh_config)
+    if args.collector != "zenoh" and any(zenoh_flags):
+        raise CliError("--workers, --listen, --connect, --run-id and --zenoh-config need --collector zenoh")
     if args.collector == "zenoh":
         command += " --collector zenoh"
     trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
@@ -241,6 +242,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     diss = ", ".join(f"{layer.diss:.3f}" for layer in cert.layers)
     print(f"model written to {out / 'model.safetensors'}; 𝒜_δ per layer: {diss}; δISS: {cert.diss}")
     return EXIT_OK
+
+
+def _existing_zenoh_config(path: Path | None) -> Path | None:
+    """``--zenoh-config`` checked here, so a typo is one line, not a child's failure."""
+    if path is not None and not path.is_file():
+        raise CliError(f"--zenoh-config {path}: no such file")
+    return None if path is None else path.resolve()
 
 
 def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contextlib.ExitStack) -> Any:
@@ -273,6 +281,7 @@ def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contex
                 listen=args.listen,
                 connect=args.connect,
                 progress=not args.quiet,
+                zenoh_config=_existing_zenoh_config(args.zenoh_config),
             )
         )
     except RuntimeError as exc:
@@ -491,6 +500,24 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     watch_parent()  # started by a coordinator: end with it, even if it is killed
     print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
     return run_worker(args.run, worker_id, options_from_args(args), args.agents_max, logs=args.logs)
+
+
+def _cmd_deploy_plan(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.secure import HostMap, write_plan
+    from swarm_runtime.config import ConfigError, load_yaml_config
+
+    try:
+        hosts = load_yaml_config(args.hostmap, HostMap)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from exc
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise CliError(f"{out} is not empty (another plan's keys?): pass --overwrite or another --out")
+    summary = write_plan(hosts, out, root=args.root)
+    for name, host in summary["hosts"].items():
+        print(f"{name}: router {host['router']}; processes {', '.join(host['processes']) or '(router only)'}")
+    print(f"wrote {out}: copy {out}/HOST/ to each host (keys are private: mode 0600); see docs/deploy.md")
+    return EXIT_OK
 
 
 def _drop_reasons(totals: dict[str, int]) -> str:
@@ -729,7 +756,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from swarm_runtime.runtime.launcher import RunFolderError
 
     try:
-        result = run_local(config, out, progress=not args.json and not args.quiet, overwrite=args.overwrite)
+        result = run_local(
+            config,
+            out,
+            progress=not args.json and not args.quiet,
+            overwrite=args.overwrite,
+            zenoh_config=_existing_zenoh_config(args.zenoh_config),
+            endpoint=args.listen,
+        )
     except RunFolderError as exc:
         raise CliError(str(exc)) from exc
     _print_run(result, args.json)
@@ -778,6 +812,19 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         "--require-diss",
         action="store_true",
         help="agents refuse a model that is not certified δISS (the run then exits with code 7)",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a Zenoh JSON5 file (TLS, credentials, access control) for the router, the sim and every agent",
+    )
+    parser.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="where the run's router listens (default tcp/127.0.0.1:<free port>; tls/… with a TLS config)",
     )
     parser.add_argument("--run-id", default=None, help="namespace of the run's keys (default: unique)")
     parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
@@ -993,6 +1040,25 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("rest", nargs=argparse.REMAINDER)
     agent.set_defaults(handler=_cmd_agent)
 
+    deploy = sub.add_parser("deploy", help="plan a secured multi-host deployment", description="Deployments.")
+    deploy_sub = deploy.add_subparsers(dest="deploy_command", metavar="COMMAND", required=True)
+    plan = deploy_sub.add_parser(
+        "plan",
+        help="TLS certificates, credentials and access control for every host of a host map",
+        description=(
+            "From a host map (YAML: run id, team size, hosts with their address, port, agents and "
+            "the sim), write per host: its router's Zenoh config (mutual TLS, user/password "
+            "dictionary, access control) and one config, certificate and password per process."
+        ),
+    )
+    plan.add_argument("hostmap", type=Path, help="host map YAML (see deploy/hosts.example.yaml)")
+    plan.add_argument("--out", required=True, type=Path, help="folder to write (one subfolder per host)")
+    plan.add_argument(
+        "--root", type=Path, default=None, help="where --out will lie on the hosts (default: --out here)"
+    )
+    plan.add_argument("--overwrite", action="store_true", help="write into a folder that is not empty")
+    plan.set_defaults(handler=_cmd_deploy_plan)
+
     worker = sub.add_parser(
         "worker",
         help="serve a trainer coordinator's DAgger episodes (a sim server and its agents)",
@@ -1069,6 +1135,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="zenoh: use the router at ENDPOINT instead of starting one",
     )
     train.add_argument("--run-id", default=None, help="zenoh: the run id workers join (default from --out)")
+    train.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="zenoh: a Zenoh JSON5 file (TLS, credentials, ACL) for the router, workers and coordinator",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(handler=_cmd_train)
 

@@ -177,6 +177,7 @@ def start_router(
     env: dict[str, str] | None = None,
     timeout: float = 30.0,
     log_path: Path | None = None,
+    zenoh_config: Path | None = None,
 ) -> Child:
     """``swarm router --listen endpoint`` as a child of ``group``; returns once it prints READY.
 
@@ -185,6 +186,8 @@ def start_router(
     argv = [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint]
     for upstream in connect:
         argv += ["--connect", upstream]
+    if zenoh_config is not None:
+        argv += ["--zenoh-config", str(zenoh_config)]
     router = group.start("router", argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
     wait_for_line(router, b"READY", timeout)
     drain_stdout(router)
@@ -254,6 +257,8 @@ def run_local(
     startup_timeout: float = 30.0,
     cancel: threading.Event | None = None,
     overwrite: bool = True,
+    zenoh_config: Path | None = None,
+    endpoint: str | None = None,
 ) -> LocalRun:
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
@@ -262,21 +267,29 @@ def run_local(
     Ctrl-C (130), SIGTERM (143, main thread only) or ``cancel`` (for runs on worker threads,
     which signals do not reach: the children are ended and :class:`Cancelled` is raised). A
     child that dies by signal N gives 128 + N. ``overwrite`` False refuses a folder that already
-    holds a run (:class:`RunFolderError`).
+    holds a run (:class:`RunFolderError`). ``zenoh_config`` (a Zenoh JSON5 file: TLS, credentials,
+    access control) goes to the router, the sim and every agent; ``endpoint`` is where the router
+    listens and the others connect (default ``tcp/127.0.0.1:<a free port>``; ``tls/…`` with TLS).
     """
     out = Path(out)
     with run_folder(out, overwrite):
-        return _run_in(config, out, progress, startup_timeout, cancel)
+        return _run_in(config, out, progress, startup_timeout, cancel, zenoh_config, endpoint)
 
 
 def _run_in(
-    config: RunConfig, out: Path, progress: bool, startup_timeout: float, cancel: threading.Event | None
+    config: RunConfig,
+    out: Path,
+    progress: bool,
+    startup_timeout: float,
+    cancel: threading.Event | None,
+    zenoh_config: Path | None = None,
+    endpoint: str | None = None,
 ) -> LocalRun:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     config_path = out / "run.yaml"
     config_path.write_text(dump_yaml_config(config))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     # Recorded, so another process of this host (a viewer, a test, a late agent) can join.
     (out / "endpoint").write_text(endpoint + "\n")
     python = sys.executable
@@ -291,9 +304,18 @@ def _run_in(
         with process_group() as group:
             try:
                 router = start_router(
-                    group, endpoint, env=env, timeout=startup_timeout, log_path=logs / "router.log"
+                    group,
+                    endpoint,
+                    env=env,
+                    timeout=startup_timeout,
+                    log_path=logs / "router.log",
+                    zenoh_config=zenoh_config,
                 )
+                if progress:
+                    print(f"swarm run: router at {endpoint} (in {out / 'endpoint'})", file=sys.stderr)
                 common = ["--config", str(config_path), "--connect", endpoint]
+                if zenoh_config is not None:
+                    common += ["--zenoh-config", str(Path(zenoh_config).resolve())]
                 sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
                 if progress:
                     sim_args.append("--progress")

@@ -402,9 +402,12 @@ def local_coordinator(
     progress: bool = True,
     ready_timeout_s: float = 120.0,
     job_timeout_s: float = 600.0,
+    zenoh_config: Path | None = None,
 ) -> Iterator[Coordinator]:
     """A coordinator with its own router (on ``listen``, default a free loopback port; or the
-    router at ``connect``) and ``workers`` local workers; every process it started ends with it."""
+    router at ``connect``) and ``workers`` local workers; every process it started ends with it.
+    ``zenoh_config`` (TLS, credentials, access control) goes to the router, the workers and the
+    coordinator's own session."""
     from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
     from swarm_runtime.runtime.worker import worker_command
 
@@ -416,20 +419,18 @@ def local_coordinator(
             endpoint = connect[0]
         else:
             endpoint = listen[0] if listen else f"tcp/127.0.0.1:{free_port()}"
-            router = start_router(group, endpoint, log_path=logs / "router.log")
+            router = start_router(group, endpoint, log_path=logs / "router.log", zenoh_config=zenoh_config)
         hint = f"; add one with: swarm worker --run {run_id} --connect {endpoint}"
         if progress:
             print(f"coordinator: run {run_id}, router {endpoint}{hint}", file=sys.stderr)
-        worker_zenoh = ZenohOptions(connect=(endpoint,))
+        worker_zenoh = ZenohOptions(connect=(endpoint,), config_file=zenoh_config)
         for k in range(workers):
             group.start(
                 f"worker {k}",
                 worker_command(run_id, f"local{k}", worker_zenoh, agents_max),
                 log_path=logs / f"worker_{k}.log",
             )
-        with Coordinator(
-            run_id, ZenohOptions(connect=(endpoint,)), progress, job_timeout_s, join_hint=hint
-        ) as coordinator:
+        with Coordinator(run_id, worker_zenoh, progress, job_timeout_s, join_hint=hint) as coordinator:
             coordinator.processes = group
             registered = coordinator.wait_for_workers(workers, ready_timeout_s)
             if registered < workers:

@@ -204,7 +204,8 @@ def test_kill_of_the_trainer_then_resume_reruns_only_the_missing_rollouts(tmp_pa
     assert left == set(), "the trainer's router or workers outlived it"
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert f"{len(before)} trajectories already received, {6 - len(before)} to run" in resumed.stderr, resumed.stderr[-4000:]
+    reused = f"{len(before)} trajectories already received, {6 - len(before)} to run"
+    assert reused in resumed.stderr, resumed.stderr[-4000:]
     after = {p.name: p.stat().st_mtime_ns for p in round_dir.glob("*.npz")}
     assert len(after) == 6 and all(after[name] == mtime for name, mtime in before.items())
     from swarm_runtime.train.dataset import ExpertDataset

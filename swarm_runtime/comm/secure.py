@@ -1,0 +1,356 @@
+"""Secured deployments: a host map becomes per-host router configs, per-process credentials and an ACL.
+
+``swarm deploy plan HOSTMAP --out DIR`` writes, for every host of the map, a Zenoh JSON5 file
+for its router (mutual TLS, a user/password dictionary, access control) and one per process
+that runs there (the sim, each agent, a coordinator): each process gets its own certificate
+(common name = its identity) and its own password. The router's access control denies
+everything not granted; each identity is granted exactly the keys its role needs, taken from
+:mod:`swarm_runtime.comm.keys` (agent i may put only its aggregates, actions, acks and
+reports, and declare only its own liveliness token; only the sim puts observations, RESET,
+END and STOP). Certificates come from ``cryptography``; nothing here is hand-rolled crypto.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, model_validator
+
+from swarm_runtime.comm.keys import RunKeys, check_run_id
+from swarm_runtime.config import FrozenModel
+
+CERT_DAYS = 365
+
+
+class HostSpec(FrozenModel):
+    """One host of a deployment."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,40}$", description="Host name used for its folder.")
+    address: str = Field(description="Address its router listens on and other hosts reach it at.")
+    port: int = Field(default=7447, ge=1, le=65535, description="Its router's TLS port.")
+    sim: bool = Field(default=False, description="Whether the simulation server runs here.")
+    agents: list[int] = Field(default_factory=list, description="Agent ids whose processes run here.")
+
+
+class HostMap(FrozenModel):
+    """Which process runs on which host (YAML; ``deploy/hosts.example.yaml``)."""
+
+    run_id: str = Field(description="The run whose keys the ACL grants.")
+    agents: int = Field(ge=1, description="Team size N (agent ids 0 … N − 1).")
+    hosts: list[HostSpec] = Field(min_length=1)
+    hub: str | None = Field(
+        default=None, description="Host whose router the others connect to (default: the sim's)."
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> HostMap:
+        check_run_id(self.run_id)
+        names = [h.name for h in self.hosts]
+        if len(set(names)) != len(names):
+            raise ValueError("host names must be unique")
+        placed = sorted(a for h in self.hosts for a in h.agents)
+        if placed != list(range(self.agents)):
+            raise ValueError(f"every agent 0 … {self.agents - 1} must run on exactly one host, got {placed}")
+        if sum(h.sim for h in self.hosts) != 1:
+            raise ValueError("exactly one host runs the sim")
+        if self.hub is not None and self.hub not in names:
+            raise ValueError(f"hub {self.hub!r} is not a host of the map")
+        return self
+
+    @property
+    def hub_host(self) -> HostSpec:
+        name = self.hub or next(h.name for h in self.hosts if h.sim)
+        return next(h for h in self.hosts if h.name == name)
+
+
+# ---------------------------------------------------------------- certificates
+def _key() -> Any:
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _name(common_name: str) -> Any:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _pem_key(key: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def _pem_cert(cert: Any) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+class CertificateAuthority:
+    """A deployment's own CA: signs one certificate per router and per process."""
+
+    def __init__(self, common_name: str = "swarm-runtime deployment CA") -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+
+        self.key = _key()
+        now = datetime.datetime.now(datetime.UTC)
+        self.cert = (
+            x509.CertificateBuilder()
+            .subject_name(_name(common_name))
+            .issuer_name(_name(common_name))
+            .public_key(self.key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(
+                x509.KeyUsage(
+                    digital_signature=True,
+                    key_cert_sign=True,
+                    crl_sign=True,
+                    content_commitment=False,
+                    key_encipherment=False,
+                    data_encipherment=False,
+                    key_agreement=False,
+                    encipher_only=False,
+                    decipher_only=False,
+                ),
+                critical=True,
+            )
+            .sign(self.key, hashes.SHA256())
+        )
+
+    def issue(self, common_name: str, addresses: list[str] = ()) -> tuple[bytes, bytes]:  # type: ignore[assignment]
+        """(certificate PEM, key PEM) for ``common_name``, valid as server and client; ``addresses``
+        (IPs or DNS names) go into the subject alternative names."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.x509.oid import ExtendedKeyUsageOID
+
+        key = _key()
+        now = datetime.datetime.now(datetime.UTC)
+        names: list[x509.GeneralName] = [x509.DNSName(common_name)]
+        for address in addresses:
+            try:
+                names.append(x509.IPAddress(ipaddress.ip_address(address)))
+            except ValueError:
+                names.append(x509.DNSName(address))
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(_name(common_name))
+            .issuer_name(self.cert.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                critical=False,
+            )
+            .sign(self.key, hashes.SHA256())
+        )
+        return _pem_cert(cert), _pem_key(key)
+
+
+# ---------------------------------------------------------------- access control
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
+
+
+def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: list[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": flows,
+        "messages": messages,
+        "key_exprs": key_exprs,
+    }
+
+
+def role_rules(keys: RunKeys, role: str, agent: int | None = None) -> list[dict[str, Any]]:
+    """What one identity may do, as ACL rules ("ingress": what it sends into its router)."""
+    everything = [f"{keys.prefix}/**"]
+    # What any member may receive and watch: deliveries to it pass the router's egress.
+    receive = [
+        # Deliveries to it, and the declarations that tell its publishers and queriers who listens
+        # (without them a client's publisher declared first filters everything out locally).
+        _rule(
+            f"{role}-{agent}-receive",
+            ["put", "reply", "liveliness_token", "declare_subscriber", "declare_queryable"],
+            everything,
+            ["egress"],
+        ),
+        _rule(
+            f"{role}-{agent}-watch",
+            ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
+            everything,
+            ["ingress"],
+        ),
+    ]
+    if role == "agent":
+        assert agent is not None
+        own = [keys.aggregate(agent), keys.action(agent), keys.report(agent), keys.ack(agent)]
+        return [
+            *receive,
+            _rule(f"agent-{agent}-put", ["put"], own, ["ingress"]),
+            _rule(f"agent-{agent}-alive", ["liveliness_token"], [keys.alive_agent(agent)], ["ingress"]),
+        ]
+    if role == "sim":
+        puts = [f"{keys.prefix}/data/obs/*", keys.reset, keys.end, keys.stop]
+        return [
+            *receive,
+            _rule("sim-put", ["put"], puts, ["ingress"]),
+            _rule("sim-alive", ["liveliness_token"], [keys.alive_sim], ["ingress"]),
+            _rule(
+                "sim-serve", ["declare_queryable", "reply"], [f"{keys.prefix}/ctl/weights/**"], ["ingress"]
+            ),
+        ]
+    if role == "router":
+        return [_rule("router-all", ALL_MESSAGES, ["**"], ["ingress", "egress"])]
+    raise ValueError(f"unknown role {role!r}")
+
+
+def access_control(keys: RunKeys, identities: dict[str, tuple[str, int | None]]) -> dict[str, Any]:
+    """The router's ``access_control`` block: deny by default; each identity (a certificate common
+    name, also its user name) gets its role's rules."""
+    rules, subjects, policies = [], [], []
+    for identity, (role, agent) in sorted(identities.items()):
+        own = role_rules(keys, role, agent)
+        for rule in own:
+            rule["id"] = f"{identity}:{rule['id']}"
+        rules += own
+        subjects.append({"id": identity, "cert_common_names": [identity], "usernames": [identity]})
+        policies.append({"rules": [r["id"] for r in own], "subjects": [identity]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# ---------------------------------------------------------------- the plan
+def _write(path: Path, data: bytes, private: bool = False) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    if private:
+        os.chmod(path, 0o600)
+
+
+def _json5(path: Path, config: dict[str, Any], private: bool = False) -> None:
+    _write(path, (json.dumps(config, indent=2) + "\n").encode(), private)
+
+
+def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str, Any]:
+    """Write every host's files under ``out/{host}/``; returns a summary (what runs where).
+
+    ``root`` is where ``out`` will lie on the hosts (default: ``out`` itself); the configs name
+    their certificate files under it.
+    """
+    out = Path(out)
+    root = Path(root) if root is not None else out.resolve()
+    keys = RunKeys(hosts.run_id)
+    ca = CertificateAuthority()
+    _write(out / "ca" / "ca.pem", _pem_cert(ca.cert))
+    _write(out / "ca" / "ca.key", _pem_key(ca.key), private=True)
+    hub = hosts.hub_host
+    identities: dict[str, tuple[str, int | None]] = {
+        f"router-{h.name}": ("router", None) for h in hosts.hosts
+    }
+    processes: dict[str, list[str]] = {}
+    for host in hosts.hosts:
+        names = (["sim"] if host.sim else []) + [f"agent-{i}" for i in host.agents]
+        processes[host.name] = names
+        for name in names:
+            identities[name] = ("sim", None) if name == "sim" else ("agent", int(name.split("-")[1]))
+    passwords = {identity: secrets.token_urlsafe(24) for identity in identities}
+    acl = access_control(keys, identities)
+    dictionary = "".join(f"{identity}:{passwords[identity]}\n" for identity in sorted(identities))
+    summary: dict[str, Any] = {"run_id": hosts.run_id, "hub": hub.name, "hosts": {}}
+    for host in hosts.hosts:
+        folder = out / host.name
+        where = root / host.name
+        endpoint = f"tls/{host.address}:{host.port}"
+        router = f"router-{host.name}"
+        cert, key = ca.issue(router, [host.address, "localhost", "127.0.0.1"])
+        _write(folder / f"{router}.pem", cert)
+        _write(folder / f"{router}.key", key, private=True)
+        _write(folder / "ca.pem", _pem_cert(ca.cert))
+        _write(folder / "credentials.txt", dictionary.encode(), private=True)
+        tls = {
+            "root_ca_certificate": str(where / "ca.pem"),
+            "enable_mtls": True,
+            "verify_name_on_connect": False,
+        }
+        router_config: dict[str, Any] = {
+            "mode": "router",
+            "listen": {"endpoints": [endpoint]},
+            "connect": {"endpoints": [] if host is hub else [f"tls/{hub.address}:{hub.port}"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {
+                "link": {
+                    "tls": {
+                        **tls,
+                        "listen_certificate": str(where / f"{router}.pem"),
+                        "listen_private_key": str(where / f"{router}.key"),
+                        "connect_certificate": str(where / f"{router}.pem"),
+                        "connect_private_key": str(where / f"{router}.key"),
+                    }
+                },
+                "auth": {
+                    "usrpwd": {
+                        "user": router,
+                        "password": passwords[router],
+                        "dictionary_file": str(where / "credentials.txt"),
+                    }
+                },
+            },
+            "access_control": acl,
+        }
+        _json5(folder / "router.json5", router_config, private=True)
+        for name in processes[host.name]:
+            cert, key = ca.issue(name)
+            _write(folder / f"{name}.pem", cert)
+            _write(folder / f"{name}.key", key, private=True)
+            client = {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint]},
+                "transport": {
+                    "link": {
+                        "tls": {
+                            **tls,
+                            "connect_certificate": str(where / f"{name}.pem"),
+                            "connect_private_key": str(where / f"{name}.key"),
+                        }
+                    },
+                    "auth": {"usrpwd": {"user": name, "password": passwords[name]}},
+                },
+            }
+            _json5(folder / f"{name}.json5", client, private=True)
+        summary["hosts"][host.name] = {"router": endpoint, "processes": processes[host.name]}
+    _json5(out / "plan.json", summary)
+    return summary
