@@ -17,7 +17,8 @@ def test_agents_without_the_model_file_fetch_the_weights_from_the_sim(
     swarm = swarm_factory(config)
     # the agents' copy of the run config names a path this "host" does not have
     agents_yaml = swarm.folder / "agents.yaml"
-    agents_yaml.write_text(dump_yaml_config(config.replace(model=str(swarm.folder / "elsewhere.safetensors"))))
+    elsewhere = config.replace(model=str(swarm.folder / "elsewhere.safetensors"))
+    agents_yaml.write_text(dump_yaml_config(elsewhere))
     swarm.start_sim()
     sim_yaml = swarm.config_path
     swarm.config_path = agents_yaml
