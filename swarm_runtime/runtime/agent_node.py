@@ -26,7 +26,6 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from pydantic import ValidationError
 from zenoh import Session
 
 from swarm_runtime.comm.blobs import BlobUnavailable, fetch_blob, sha256
@@ -49,7 +48,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.stability.certificate import ModelCertificate, certify
 from swarm_runtime.tasks import task_with_overrides
@@ -154,14 +153,9 @@ class AgentNode:
     def _on_reset(self, payload: bytes) -> None:
         try:
             msg = decode(payload, ResetMsg)
-            config = RunConfig.model_validate(msg.config)
-            if config.run_id != self.keys.run_id:
-                raise DecodeError("invalid_fields", "run_id")
+            config = episode_config(msg.config, self.keys.run_id)
         except DecodeError as exc:
             self.node_counters.invalid(exc)
-            return
-        except ValidationError:
-            self.node_counters.invalid(DecodeError("invalid_fields", "config"))
             return
         if msg.episode <= self.episode:
             if msg.episode == self.episode and msg.nonce == self.nonce and self.agent_id in msg.rejoining:

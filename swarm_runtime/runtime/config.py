@@ -5,10 +5,11 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.comm.keys import check_run_id
+from swarm_runtime.comm.messages import DecodeError
 from swarm_runtime.config import FrozenModel
 
 
@@ -97,3 +98,14 @@ class RunConfig(FrozenModel):
     @classmethod
     def _valid_run_id(cls, run_id: str) -> str:
         return check_run_id(run_id)
+
+
+def episode_config(fields: dict[str, Any], run_id: str) -> RunConfig:
+    """The run config a RESET or a job carries; :class:`DecodeError` unless valid and for ``run_id``."""
+    try:
+        config = RunConfig.model_validate(fields)
+    except ValidationError:
+        raise DecodeError("invalid_fields", "config") from None
+    if config.run_id != run_id:
+        raise DecodeError("invalid_fields", "run_id")
+    return config

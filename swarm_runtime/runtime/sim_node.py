@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -52,6 +52,8 @@ from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.runtime.sim_protocol import ActionCollector
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task
+
+AgentMessageT = TypeVar("AgentMessageT", ReportMsg, EpisodeAckMsg)
 
 SILENT_AFTER_STEPS = 3
 """Lockstep: consecutive steps without an action after which a live agent is no longer awaited."""
@@ -316,24 +318,16 @@ class SimServer:
         elif delivery.kind == "act":
             self.collector.on_action(delivery.key, delivery.payload)
         elif delivery.kind == "report":
-            try:
-                report = decode(delivery.payload, ReportMsg)
-                if RunKeys.last_index(delivery.key) != report.agent:
-                    raise DecodeError("sender_mismatch")
-            except DecodeError as exc:
-                self.counters.invalid(exc)
+            report = self._from_agent(delivery, ReportMsg)
+            if report is None:
                 return
             if report.episode != self.episode or report.agent not in self.team:
                 self.counters.add("reports_unexpected")
                 return
             self.reports[report.agent] = {"counters": report.counters, "latency_ms": report.latency_ms}
         elif delivery.kind == "ack":
-            try:
-                ack = decode(delivery.payload, EpisodeAckMsg)
-                if RunKeys.last_index(delivery.key) != ack.agent:
-                    raise DecodeError("sender_mismatch")
-            except DecodeError as exc:
-                self.counters.invalid(exc)
+            ack = self._from_agent(delivery, EpisodeAckMsg)
+            if ack is None:
                 return
             if ack.episode != self.episode or ack.agent not in self.team:
                 self.counters.add("acks_unexpected")
@@ -350,6 +344,17 @@ class SimServer:
                 self.collector.tokens[ack.agent] = ack.token
         else:
             self._other(delivery)
+
+    def _from_agent(self, delivery: Delivery, kind: type[AgentMessageT]) -> AgentMessageT | None:
+        """A message that names its agent, valid and from the key of that agent; else counted."""
+        try:
+            msg = decode(delivery.payload, kind)
+            if RunKeys.last_index(delivery.key) != msg.agent:
+                raise DecodeError("sender_mismatch")
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return None
+        return msg
 
     def _other(self, delivery: Delivery) -> None:
         """Deliveries of a kind only a subclass subscribes to (a worker's jobs)."""

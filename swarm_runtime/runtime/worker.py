@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import ValidationError
 from zenoh import Query, Session
 
 from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
@@ -44,7 +43,7 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
-from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery
 from swarm_runtime.runtime.sim_node import SimServer, Terminated, _raise_terminated, trajectory_arrays
 
@@ -161,14 +160,9 @@ class WorkerSim(SimServer):
         received = time.monotonic()
         try:
             job = decode(payload, JobMsg)
-            config = RunConfig.model_validate(job.config)
-            if config.run_id != self.keys.run_id:
-                raise DecodeError("invalid_fields", "run_id")
+            config = episode_config(job.config, self.keys.run_id)
         except DecodeError as exc:
             self.counters.invalid(exc)
-            return None
-        except ValidationError:
-            self.counters.invalid(DecodeError("invalid_fields", "config"))
             return None
         if config.agents > self.agents_max:
             self._fail(

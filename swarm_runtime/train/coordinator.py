@@ -53,7 +53,7 @@ from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Inbox
 from swarm_runtime.tasks.base import Task
-from swarm_runtime.train.dataset import TrajectoryGroup
+from swarm_runtime.train.dataset import TrajectoryGroup, labelled_group
 from swarm_runtime.train.jobs import Job, JobBook
 
 NO_WORKER_HINT_S = 20.0
@@ -359,25 +359,12 @@ class CoordinatorCollector:
                 keep=lambda job_id, data: _atomic_bytes(folder / f"{job_id}.npz", data),
                 label=f"DAgger round {round_index}",
             )
-        groups = []
-        for gi, group in enumerate(starts):
-            observations, experts, positions = [], [], []
-            for b in range(group.size):
-                arrays, _ = read_result(paths[(gi, b)].read_bytes())
-                observations.append(arrays["observations"][0])
-                experts.append(arrays["expert_actions"][0])
-                positions.append(arrays["state.positions"][0, :-1])
-            groups.append(
-                TrajectoryGroup(
-                    observations=np.stack(observations).astype(np.float32),
-                    expert_actions=np.stack(experts).astype(np.float32),
-                    positions=np.stack(positions),
-                    initial=group.initial,
-                    split=np.array(["train"] * group.size),
-                    origin=np.full(group.size, round_index, dtype=np.int64),
-                )
+        return [
+            labelled_group(
+                [read_result(paths[(gi, b)].read_bytes())[0] for b in range(group.size)], group, round_index
             )
-        return groups
+            for gi, group in enumerate(starts)
+        ]
 
     def _matches(self, path: Path, initial: dict[str, np.ndarray]) -> bool:
         """Whether a stored trajectory started from ``initial`` (else it is rerun)."""

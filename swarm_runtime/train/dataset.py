@@ -204,3 +204,16 @@ def generate_expert_dataset(
 def initial_state_of(task: Task[Any, Any], group: TrajectoryGroup) -> WorldState:
     """The world states the group's trajectories started from."""
     return task.state_type.from_arrays(group.initial)
+
+
+def labelled_group(runs: list[dict[str, Any]], starts: TrajectoryGroup, round_index: int) -> TrajectoryGroup:
+    """DAgger trajectories from the arrays of one run per start (``trajectory.npz`` of each: the
+    observations visited, the expert's action at each, the positions), grouped like ``starts``."""
+    return TrajectoryGroup(
+        observations=np.stack([r["observations"][0] for r in runs]).astype(np.float32),
+        expert_actions=np.stack([r["expert_actions"][0] for r in runs]).astype(np.float32),
+        positions=np.stack([r["state.positions"][0, :-1] for r in runs]),
+        initial=starts.initial,
+        split=np.array(["train"] * starts.size),
+        origin=np.full(starts.size, round_index, dtype=np.int64),
+    )

@@ -23,7 +23,7 @@ from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.launcher import run_local
 from swarm_runtime.tasks.base import Task
-from swarm_runtime.train.dataset import TrajectoryGroup
+from swarm_runtime.train.dataset import TrajectoryGroup, labelled_group
 
 
 @dataclass
@@ -50,7 +50,7 @@ class LauncherCollector:
             weights.save(model)
             groups = []
             for gi, group in enumerate(starts):
-                observations, experts, positions = [], [], []
+                runs = []
                 for b in range(group.size):
                     start_path = folder / f"start_{gi}_{b}.npz"
                     start_arrays: dict[str, Any] = {k: v[b : b + 1] for k, v in group.initial.items()}
@@ -74,17 +74,8 @@ class LauncherCollector:
                     if run.exit_code != 0:
                         raise RuntimeError(f"DAgger rollout {gi}/{b} failed with exit code {run.exit_code}")
                     with np.load(folder / f"run_{gi}_{b}" / "trajectory.npz") as data:
-                        observations.append(data["observations"][0])
-                        experts.append(data["expert_actions"][0])
-                        positions.append(data["state.positions"][0, :-1])
-                groups.append(
-                    TrajectoryGroup(
-                        observations=np.stack(observations).astype(np.float32),
-                        expert_actions=np.stack(experts).astype(np.float32),
-                        positions=np.stack(positions),
-                        initial=group.initial,
-                        split=np.array(["train"] * group.size),
-                        origin=np.full(group.size, round_index, dtype=np.int64),
-                    )
-                )
+                        runs.append(
+                            {k: data[k] for k in ("observations", "expert_actions", "state.positions")}
+                        )
+                groups.append(labelled_group(runs, group, round_index))
             return groups

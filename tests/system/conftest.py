@@ -215,3 +215,15 @@ def still_running(pids: set[int]) -> set[int]:
         if state != "Z":
             alive.add(pid)
     return alive
+
+
+def outliving(pids: set[int], within: float) -> set[int]:
+    """Those of ``pids`` still running after ``within`` seconds; they are killed, so a failing
+    test leaves nothing behind either."""
+    deadline = time.monotonic() + within
+    while still_running(pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = still_running(pids)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    return left

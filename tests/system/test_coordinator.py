@@ -24,7 +24,7 @@ from swarm_runtime.tasks import get_task
 from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator, read_result
 from swarm_runtime.train.dataset import DatasetConfig, TrajectoryGroup, generate_expert_dataset
 from swarm_runtime.train.distributed import LauncherCollector
-from tests.system.conftest import ROOT, descendants, still_running
+from tests.system.conftest import ROOT, descendants, outliving
 
 
 def starts(
@@ -101,13 +101,7 @@ def test_kill_9_of_a_worker_mid_round_loses_and_repeats_nothing(tmp_path: Path, 
     groups = outcome["groups"]
     assert_started_from(groups, wanted)
     assert len(list((tmp_path / "rollouts" / "round_2").glob("*.npz"))) == 8
-    deadline = time.monotonic() + 10
-    while still_running(victims) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    left = still_running(victims)
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert left == set(), "the killed worker's sim or agents outlived it"
+    assert outliving(victims, within=10) == set(), "the killed worker's sim or agents outlived it"
 
 
 def test_a_worker_behind_a_second_router_takes_part_and_a_restarted_one_is_used_again(
@@ -195,13 +189,7 @@ def test_kill_of_the_trainer_then_resume_reruns_only_the_missing_rollouts(tmp_pa
             proc.wait(timeout=10)
     before = {p.name: p.stat().st_mtime_ns for p in round_dir.glob("*.npz")}
     assert 2 <= len(before) < 6
-    deadline = time.monotonic() + 10
-    while still_running(children) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    left = still_running(children)
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert left == set(), "the trainer's router or workers outlived it"
+    assert outliving(children, within=10) == set(), "the trainer's router or workers outlived it"
     resumed = subprocess.run([*argv, "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     reused = f"{len(before)} trajectories already received, {6 - len(before)} to run"
