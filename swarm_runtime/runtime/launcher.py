@@ -29,6 +29,15 @@ from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 
 
+def package_environment() -> dict[str, str]:
+    """This environment, with this very package first on ``PYTHONPATH``: the children must import
+    it whatever the launcher's working directory."""
+    env = dict(os.environ)
+    package_root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now.
 
@@ -293,10 +302,7 @@ def _run_in(
     # Recorded, so another process of this host (a viewer, a test, a late agent) can join.
     (out / "endpoint").write_text(endpoint + "\n")
     python = sys.executable
-    env = dict(os.environ)
-    # The children must import this very package, whatever the launcher's working directory.
-    package_root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
+    env = package_environment()
     code = exit_codes.FAILED
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 from zenoh import Session
 
+from swarm_runtime.comm.blobs import BlobServer
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.comm.messages import (
@@ -226,6 +227,8 @@ class SimServer:
         self._reset_fields: dict[str, Any] | None = None
         """The current episode's RESET (repeated, with a resume step, for agents that rejoin)."""
         self._publish_reset: Any = None
+        self._weight_servers: dict[int, tuple[str, BlobServer]] = {}
+        """Weights version → (SHA-256, the queryable serving its chunks)."""
         self.nonce = ""
         self.last_sent: dict[int, int] = {}
         """Agent → last step it was sent an observation for (a gap means it must resync)."""
@@ -729,18 +732,29 @@ class SimServer:
         self._stop_pub.put(encode(StopMsg(reason=reason, nonce=self.nonce or None)))
 
     def _serve_weights(self, session: Session, version: int, blob: bytes) -> None:
-        """Answer the agents' queries for weights ``version`` (the latest two versions stay served)."""
-        from swarm_runtime.comm.blobs import BlobServer
+        """Answer the agents' queries for weights ``version`` (the latest two versions stay served).
 
-        servers: dict[int, BlobServer] = self.__dict__.setdefault("_weight_servers", {})
-        if version not in servers:
-            servers[version] = BlobServer(session, self.keys.weights(version), f"weights-{version}", blob)
-            for old in sorted(servers)[:-2]:
-                servers.pop(old).close()
+        A version served with other bytes (a resumed coordinator re-saves the same weights, and
+        safetensors' bytes differ from save to save) replaces the old copy, whose hash the agents
+        would no longer accept.
+        """
+        from swarm_runtime.comm.blobs import sha256
+
+        digest = sha256(blob)
+        served = self._weight_servers.get(version)
+        if served is not None and served[0] != digest:
+            self._weight_servers.pop(version)[1].close()
+            served = None
+        if served is None:
+            server = BlobServer(session, self.keys.weights(version), f"weights-{version}", blob)
+            self._weight_servers[version] = (digest, server)
+            for old in sorted(self._weight_servers)[:-2]:
+                self._weight_servers.pop(old)[1].close()
 
     def _close_weight_servers(self) -> None:
-        for server in self.__dict__.pop("_weight_servers", {}).values():
+        for _, server in self._weight_servers.values():
             server.close()
+        self._weight_servers.clear()
 
     def run(self) -> int:
         """Wait for the agents, run one episode, stop them, write the run folder; returns an exit code."""

@@ -260,11 +260,9 @@ def run_worker(
     Ctrl-C or SIGTERM ends every child (STOP, then SIGTERM, then SIGKILL); a child's death
     ends the worker too (the sim notices a lost agent; a lost sim ends the agents).
     """
-    from swarm_runtime.runtime.launcher import drain_stdout, process_group, wait_for_line
+    from swarm_runtime.runtime.launcher import drain_stdout, package_environment, process_group, wait_for_line
 
-    env = dict(os.environ)
-    package_root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
+    env = package_environment()
     if logs is not None:
         logs.mkdir(parents=True, exist_ok=True)
     common = ["--run", run_id, "--worker", worker_id, *zenoh.to_args()]
