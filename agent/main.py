@@ -59,6 +59,7 @@ def main(argv: Sequence[str]) -> int:
                 local_model=model if model.is_file() else None,
                 ready_timeout_s=config.ready_timeout_s,
                 stop_grace_s=config.stop_grace_s,
+                sim_loss_grace_s=config.sim_loss_grace_s,
             )
             if node.local_weights is not None:
                 task_with_overrides(config.task, config.task_config).check_model(node.local_weights.config)

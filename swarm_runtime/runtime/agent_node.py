@@ -74,8 +74,9 @@ class AgentNode:
     """The agent process's I/O; :meth:`run` returns the exit code.
 
     ``local_model`` (a file this host has) seeds the weights cache, so a RESET that names
-    its hash needs no transfer; ``ready_timeout_s`` bounds the wait for a simulation server
-    and ``stop_grace_s`` the stay after STOP (until the sim has the report).
+    its hash needs no transfer; ``ready_timeout_s`` bounds the wait for a simulation server,
+    ``stop_grace_s`` the stay after STOP (until the sim has the report) and ``sim_loss_grace_s``
+    the wait for a sim whose token went (a partition heals; a dead sim stays gone).
     """
 
     def __init__(
@@ -86,6 +87,7 @@ class AgentNode:
         local_model: Path | None = None,
         ready_timeout_s: float = 60.0,
         stop_grace_s: float = 3.0,
+        sim_loss_grace_s: float = 3.0,
     ) -> None:
         if agent_id < 0:
             raise ValueError(f"agent id {agent_id} is negative")
@@ -94,6 +96,9 @@ class AgentNode:
         self.zenoh = zenoh
         self.ready_timeout_s = ready_timeout_s
         self.stop_grace_s = stop_grace_s
+        self.sim_loss_grace_s = sim_loss_grace_s
+        self.sim_missing_since: float | None = None
+        """When the sim's token went and no query found it; None while it is there."""
         self.weights_cache: OrderedDict[str, ModelWeights] = OrderedDict()
         self._certificates: dict[str, ModelCertificate] = {}
         self.local_weights: ModelWeights | None = None
@@ -268,7 +273,14 @@ class AgentNode:
             self.sim_alive = delivery.live
             if delivery.live:
                 self.sim_seen = True
-            elif self.sim_seen:
+                if self.sim_missing_since is not None:
+                    gone = time.time() - self.sim_missing_since
+                    print(
+                        f"agent {self.agent_id}: simulation server back after {gone:.1f} s", file=sys.stderr
+                    )
+                    self.node_counters.add("sim_reconnected")
+                    self.sim_missing_since = None
+            elif self.sim_seen and self.sim_missing_since is None:
                 # A sim that ends normally sends STOP just before its token goes; the two travel
                 # as different resources and may arrive in either order.
                 if self._stop_follows(grace=0.5):
@@ -277,8 +289,14 @@ class AgentNode:
                     self.counters.add("liveliness_false_alarms")
                     self.sim_alive = True
                     return None
-                print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
-                return exit_codes.PEER_LOST
+                # Gone, or out of reach for now: a partition between hosts looks the same. A sim
+                # that does not come back within the grace is gone (checked in the main loop).
+                print(
+                    f"agent {self.agent_id}: simulation server unreachable; "
+                    f"waiting {self.sim_loss_grace_s:g} s for it",
+                    file=sys.stderr,
+                )
+                self.sim_missing_since = time.time()
         elif delivery.kind == "reset":
             self._on_reset(delivery.payload)
         elif delivery.kind == "end":
@@ -403,6 +421,13 @@ class AgentNode:
         )
         return True
 
+    def _sim_gone(self) -> bool:
+        """The sim's token went more than ``sim_loss_grace_s`` ago and has not come back."""
+        if self.sim_missing_since is None or time.time() - self.sim_missing_since <= self.sim_loss_grace_s:
+            return False
+        print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
+        return True
+
     def _stay_until_sim_left(self) -> None:
         """Closing a session drops what it has not sent yet, so after the last report the agent
         stays (at most ``stop_grace_s``) until the sim, which leaves once it has every report, is gone."""
@@ -426,7 +451,7 @@ class AgentNode:
                         continue
                     wake = core.wake_at()
                     timeout = 1.0 if wake is None else wake - time.time()
-            if self._stalled():
+            if self._stalled() or self._sim_gone():
                 return exit_codes.PEER_LOST
             delivery = self.inbox.get(timeout=min(timeout, 1.0))
             if delivery is None:

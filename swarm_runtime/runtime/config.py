@@ -89,6 +89,14 @@ class RunConfig(FrozenModel):
         ),
     )
     stop_grace_s: float = Field(default=3.0, gt=0, description="After STOP, how long processes get to exit.")
+    sim_loss_grace_s: float = Field(
+        default=3.0,
+        gt=0,
+        description=(
+            "How long an agent waits for an unreachable simulation server to come back (a "
+            "partition between hosts, a router that reconnects) before it exits as PEER_LOST."
+        ),
+    )
 
     def wall_clock_period(self, time_step: float) -> float:
         """Realtime: seconds between two steps on the wall clock."""

@@ -182,7 +182,8 @@ def test_agents_exit_when_the_sim_dies(swarm_factory, model_file: Path) -> None:
         killed = time.monotonic()
         codes = [swarm.agents[i].process.wait(timeout=10) for i in range(config.agents)]
         elapsed = time.monotonic() - killed
-    assert elapsed < 5.0
+    # a dead sim looks like one out of reach: the agents wait out their grace, then leave
+    assert config.sim_loss_grace_s <= elapsed < config.sim_loss_grace_s + 4.0
     assert codes == [exit_codes.PEER_LOST] * config.agents
 
 

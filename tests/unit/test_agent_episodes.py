@@ -14,6 +14,7 @@ from swarm_runtime.comm.messages import (
     EpisodeEndMsg,
     ReportMsg,
     ResetMsg,
+    StopMsg,
     decode,
     encode,
 )
@@ -171,3 +172,35 @@ def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -
     deliver(node, "reset", reset(weights_file, episode=0, step=9, rejoining=(2,)))
     assert core.pending is not None and core.pending.obs.step == 9 and sent  # its aggregate went out
     assert node.node_counters.counts["resyncs"] == 1
+
+
+def alive_sim(live: bool) -> Delivery:
+    return Delivery("alive_sim", "swarm/ep/worker/w0/ctl/alive/sim", b"", 0.0, live=live)
+
+
+def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
+    weights_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    node, _ = node_and_outbox(weights_file)
+    node.sim_loss_grace_s = 3.0
+    clock = [1000.0]
+    monkeypatch.setattr("swarm_runtime.runtime.agent_node.time.time", lambda: clock[0])
+    assert node._handle(alive_sim(True)) is None
+    assert node._handle(alive_sim(False)) is None  # no STOP follows: out of reach, not ended
+    assert node.sim_missing_since == 1000.0
+    clock[0] += 3.0
+    assert not node._sim_gone()  # at the grace: still waited for
+    assert node._handle(alive_sim(True)) is None
+    assert node.sim_missing_since is None and node.node_counters.counts["sim_reconnected"] == 1
+    # gone again, and this time for longer than the grace
+    node._handle(alive_sim(False))
+    clock[0] += 3.01
+    assert node._sim_gone()
+
+
+def test_a_sim_that_ends_with_stop_ends_the_agent_at_once(weights_file: Path) -> None:
+    node, _ = node_and_outbox(weights_file)
+    node._handle(alive_sim(True))
+    stop = encode(StopMsg(reason="done"))
+    node.inbox._queue.put(Delivery("stop", "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
+    assert node._handle(alive_sim(False)) == 0
