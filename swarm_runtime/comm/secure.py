@@ -7,7 +7,14 @@ that runs there (the sim, each agent, a coordinator): each process gets its own 
 everything not granted; each identity is granted exactly the keys its role needs, taken from
 :mod:`swarm_runtime.comm.keys` (agent i may put only its aggregates, actions, acks and
 reports, and declare only its own liveliness token; only the sim puts observations, RESET,
-END and STOP). Certificates come from ``cryptography``; nothing here is hand-rolled crypto.
+END and STOP; only the coordinator puts jobs and serves a training round's weights; worker w
+puts only under its own swarm's keys and its own registration and results). Certificates come
+from ``cryptography``; nothing here is hand-rolled crypto.
+
+Liveliness is bound to credentials by the same ACL: only agent i's certificate may declare
+agent i's token, so in a planned deployment a token on that key is agent i's own (Zenoh does
+not tell a subscriber which session declared a token; the router's check is where the binding
+lives). :func:`count_denials` reads what the router refused from its log.
 """
 
 from __future__ import annotations
@@ -16,13 +23,15 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import secrets
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from pydantic import Field, model_validator
 
-from swarm_runtime.comm.keys import RunKeys, check_run_id
+from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys, check_run_id, check_worker_id
 from swarm_runtime.config import FrozenModel
 
 CERT_DAYS = 365
@@ -36,16 +45,34 @@ class HostSpec(FrozenModel):
     port: int = Field(default=7447, ge=1, le=65535, description="Its router's TLS port.")
     sim: bool = Field(default=False, description="Whether the simulation server runs here.")
     agents: list[int] = Field(default_factory=list, description="Agent ids whose processes run here.")
+    coordinator: bool = Field(default=False, description="Whether the trainer coordinator runs here.")
+    workers: list[str] = Field(
+        default_factory=list,
+        description=(
+            "Coordinator workers (``swarm worker --worker-id W``) that run here; a worker's sim and "
+            "agents are its own children and share its credential."
+        ),
+    )
 
 
 class HostMap(FrozenModel):
     """Which process runs on which host (YAML; ``deploy/hosts.example.yaml``)."""
 
     run_id: str = Field(description="The run whose keys the ACL grants.")
-    agents: int = Field(ge=1, description="Team size N (agent ids 0 … N − 1).")
+    agents: int = Field(default=0, ge=0, description="Team size N of a swarm run (agent ids 0 … N − 1).")
     hosts: list[HostSpec] = Field(min_length=1)
     hub: str | None = Field(
-        default=None, description="Host whose router the others connect to (default: the sim's)."
+        default=None,
+        description="Host whose router the others connect to (default: the sim's, else the coordinator's).",
+    )
+    lease_ms: int = Field(
+        default=10_000,
+        ge=500,
+        description=(
+            "Zenoh link lease: a link silent this long is closed, its routes and liveliness tokens "
+            "dropped, and the router reconnects. Shorter notices a partition sooner; each link "
+            "sends 4 keep-alives per lease."
+        ),
     )
 
     @model_validator(mode="after")
@@ -57,16 +84,48 @@ class HostMap(FrozenModel):
         placed = sorted(a for h in self.hosts for a in h.agents)
         if placed != list(range(self.agents)):
             raise ValueError(f"every agent 0 … {self.agents - 1} must run on exactly one host, got {placed}")
-        if sum(h.sim for h in self.hosts) != 1:
-            raise ValueError("exactly one host runs the sim")
+        sims, coordinators = sum(h.sim for h in self.hosts), sum(h.coordinator for h in self.hosts)
+        if (self.agents > 0) != (sims == 1) or sims > 1:
+            raise ValueError("a swarm run needs agents and exactly one host that runs the sim")
+        workers = [w for h in self.hosts for w in h.workers]
+        for worker in workers:
+            check_worker_id(worker)
+        if len(set(workers)) != len(workers):
+            raise ValueError("worker ids must be unique")
+        if coordinators > 1 or bool(workers) != (coordinators == 1):
+            raise ValueError("a training run needs workers and exactly one host that runs the coordinator")
+        if sims == 0 and coordinators == 0:
+            raise ValueError("nothing to deploy: no sim and agents, no coordinator and workers")
         if self.hub is not None and self.hub not in names:
             raise ValueError(f"hub {self.hub!r} is not a host of the map")
         return self
 
     @property
     def hub_host(self) -> HostSpec:
-        name = self.hub or next(h.name for h in self.hosts if h.sim)
+        name = self.hub or next(h.name for h in self.hosts if h.sim or h.coordinator)
         return next(h for h in self.hosts if h.name == name)
+
+    def identities(self) -> dict[str, tuple[str, str | None]]:
+        """Every credential of the plan: identity → (role, agent id or worker id)."""
+        found: dict[str, tuple[str, str | None]] = {}
+        for host in self.hosts:
+            found[f"router-{host.name}"] = ("router", None)
+            if host.sim:
+                found["sim"] = ("sim", None)
+            found.update({f"agent-{i}": ("agent", str(i)) for i in host.agents})
+            if host.coordinator:
+                found["coordinator"] = ("coordinator", None)
+            found.update({f"worker-{w}": ("worker", w) for w in host.workers})
+        return found
+
+    def processes(self, host: HostSpec) -> list[str]:
+        """The identities of the processes (not the router) that run on ``host``."""
+        return (
+            (["sim"] if host.sim else [])
+            + [f"agent-{i}" for i in host.agents]
+            + (["coordinator"] if host.coordinator else [])
+            + [f"worker-{w}" for w in host.workers]
+        )
 
 
 # ---------------------------------------------------------------- certificates
@@ -180,6 +239,10 @@ ALL_MESSAGES = [
 ]
 
 
+SERVE = ["declare_queryable", "reply"]
+"""Answering queries: declaring a queryable and sending its replies."""
+
+
 def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: list[str]) -> dict[str, Any]:
     return {
         "id": rule_id,
@@ -190,59 +253,83 @@ def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: list[s
     }
 
 
-def role_rules(keys: RunKeys, role: str, agent: int | None = None) -> list[dict[str, Any]]:
-    """What one identity may do, as ACL rules ("ingress": what it sends into its router)."""
+def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[str, Any]]:
+    """What one identity may do, as ACL rules ("ingress": what it sends into its router);
+    ``member`` is the agent id of an agent, the worker id of a worker."""
+    keys, coord = RunKeys(run_id), CoordinatorKeys(run_id)
     everything = [f"{keys.prefix}/**"]
+    name = f"{role}-{member}" if member is not None else role
     # What any member may receive and watch: deliveries to it pass the router's egress.
     receive = [
         # Deliveries to it, and the declarations that tell its publishers and queriers who listens
         # (without them a client's publisher declared first filters everything out locally).
         _rule(
-            f"{role}-{agent}-receive",
+            f"{name}-receive",
             ["put", "reply", "liveliness_token", "declare_subscriber", "declare_queryable"],
             everything,
             ["egress"],
         ),
         _rule(
-            f"{role}-{agent}-watch",
+            f"{name}-watch",
             ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
             everything,
             ["ingress"],
         ),
     ]
     if role == "agent":
-        assert agent is not None
+        assert member is not None
+        agent = int(member)
         own = [keys.aggregate(agent), keys.action(agent), keys.report(agent), keys.ack(agent)]
         return [
             *receive,
-            _rule(f"agent-{agent}-put", ["put"], own, ["ingress"]),
-            _rule(f"agent-{agent}-alive", ["liveliness_token"], [keys.alive_agent(agent)], ["ingress"]),
+            _rule(f"{name}-put", ["put"], own, ["ingress"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [keys.alive_agent(agent)], ["ingress"]),
         ]
     if role == "sim":
         puts = [f"{keys.prefix}/data/obs/*", keys.reset, keys.end, keys.stop]
         return [
             *receive,
-            _rule("sim-put", ["put"], puts, ["ingress"]),
-            _rule("sim-alive", ["liveliness_token"], [keys.alive_sim], ["ingress"]),
-            _rule(
-                "sim-serve", ["declare_queryable", "reply"], [f"{keys.prefix}/ctl/weights/**"], ["ingress"]
-            ),
+            _rule(f"{name}-put", ["put"], puts, ["ingress"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [keys.alive_sim], ["ingress"]),
+            _rule(f"{name}-serve", SERVE, [f"{keys.prefix}/ctl/weights/**"], ["ingress"]),
+        ]
+    if role == "coordinator":
+        return [
+            *receive,
+            _rule(f"{name}-put", ["put"], [f"{coord.prefix}/job/*"], ["ingress"]),
+            _rule(f"{name}-serve", SERVE, [f"{coord.prefix}/weights/**"], ["ingress"]),
+        ]
+    if role == "worker":
+        assert member is not None
+        # A worker's sim and agents are its children on one host and share its credential: its
+        # own swarm's keys are all theirs; towards the coordinator it registers and answers.
+        swarm = f"{RunKeys(run_id, member).prefix}/**"
+        return [
+            *receive,
+            _rule(f"{name}-put", ["put"], [swarm, coord.result(member)], ["ingress"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [swarm, coord.worker(member)], ["ingress"]),
+            _rule(f"{name}-serve", SERVE, [swarm, coord.info(member)], ["ingress"]),
         ]
     if role == "router":
         return [_rule("router-all", ALL_MESSAGES, ["**"], ["ingress", "egress"])]
     raise ValueError(f"unknown role {role!r}")
 
 
-def access_control(keys: RunKeys, identities: dict[str, tuple[str, int | None]]) -> dict[str, Any]:
+def access_control(run_id: str, identities: dict[str, tuple[str, str | None]]) -> dict[str, Any]:
     """The router's ``access_control`` block: deny by default; each identity (a certificate common
     name, also its user name) gets its role's rules."""
     rules, subjects, policies = [], [], []
-    for identity, (role, agent) in sorted(identities.items()):
-        own = role_rules(keys, role, agent)
+    for identity, (role, member) in sorted(identities.items()):
+        own = role_rules(run_id, role, member)
         for rule in own:
             rule["id"] = f"{identity}:{rule['id']}"
         rules += own
-        subjects.append({"id": identity, "cert_common_names": [identity], "usernames": [identity]})
+        subject: dict[str, Any] = {"id": identity, "cert_common_names": [identity]}
+        if role != "router":
+            # A process logs in to its router with both; between routers only the side that
+            # connects sends a password, so a router is known by its (CA-signed) certificate.
+            subject["usernames"] = [identity]
+        subjects.append(subject)
         policies.append({"rules": [r["id"] for r in own], "subjects": [identity]})
     return {
         "enabled": True,
@@ -251,6 +338,46 @@ def access_control(keys: RunKeys, identities: dict[str, tuple[str, int | None]])
         "subjects": subjects,
         "policies": policies,
     }
+
+
+DENIAL_LOG = "zenoh::net::routing::interceptor::access_control=trace"
+"""``RUST_LOG`` for a router that logs every message its access control refuses."""
+
+_VERDICT = re.compile(
+    r"ThreadId\((\d+)\).*?access_control: (?:Using cached result: )?([0-9a-f]+) "
+    r"(?:on \S*?CertCommonName\(([^)]*)\)\S* )?is (authorized|unauthorized) to (.+?) "
+    r"\((ingress|egress)\) on (\S+)"
+)
+_CACHING = re.compile(r"ThreadId\((\d+)\).*caching permissions for `([^`]*)`")
+
+
+def count_denials(log_text: str) -> Counter[tuple[str, str, str]]:
+    """(identity, message, key) → how often a router refused it, read from a log written with
+    ``RUST_LOG`` = :data:`DENIAL_LOG` (ingress refusals only: what a member tried to send).
+
+    When a key is first declared the router evaluates, and logs, every message type on it
+    once ("caching permissions for …"); those verdicts are not attempts and are not counted.
+    """
+    found: Counter[tuple[str, str, str]] = Counter()
+    caching: dict[str, str] = {}  # thread → the key whose permissions it is evaluating
+    identity_of: dict[str, str] = {}  # session id → certificate name (a cached verdict names only the id)
+    for line in re.sub(r"\x1b\[[0-9;]*m", "", log_text).splitlines():
+        if started := _CACHING.search(line):
+            caching[started[1]] = started[2]
+            continue
+        verdict = _VERDICT.search(line)
+        if verdict is None:
+            continue
+        thread, zid, identity, outcome, message, flow, key = verdict.groups()
+        if identity:
+            identity_of[zid] = identity
+        identity = identity_of.get(zid, "")
+        if caching.get(thread) == key and "Using cached result" not in line:
+            continue  # one of the evaluations that follow a "caching permissions" line
+        caching.pop(thread, None)
+        if outcome == "unauthorized" and flow == "ingress" and identity:
+            found[(identity, message, key)] += 1
+    return found
 
 
 # ---------------------------------------------------------------- the plan
@@ -273,22 +400,13 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
     """
     out = Path(out)
     root = Path(root) if root is not None else out.resolve()
-    keys = RunKeys(hosts.run_id)
     ca = CertificateAuthority()
     _write(out / "ca" / "ca.pem", _pem_cert(ca.cert))
     _write(out / "ca" / "ca.key", _pem_key(ca.key), private=True)
     hub = hosts.hub_host
-    identities: dict[str, tuple[str, int | None]] = {
-        f"router-{h.name}": ("router", None) for h in hosts.hosts
-    }
-    processes: dict[str, list[str]] = {}
-    for host in hosts.hosts:
-        names = (["sim"] if host.sim else []) + [f"agent-{i}" for i in host.agents]
-        processes[host.name] = names
-        for name in names:
-            identities[name] = ("sim", None) if name == "sim" else ("agent", int(name.split("-")[1]))
+    identities = hosts.identities()
     passwords = {identity: secrets.token_urlsafe(24) for identity in identities}
-    acl = access_control(keys, identities)
+    acl = access_control(hosts.run_id, identities)
     dictionary = "".join(f"{identity}:{passwords[identity]}\n" for identity in sorted(identities))
     summary: dict[str, Any] = {"run_id": hosts.run_id, "hub": hub.name, "hosts": {}}
     for host in hosts.hosts:
@@ -309,17 +427,24 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
         router_config: dict[str, Any] = {
             "mode": "router",
             "listen": {"endpoints": [endpoint]},
-            "connect": {"endpoints": [] if host is hub else [f"tls/{hub.address}:{hub.port}"]},
+            "connect": {
+                "endpoints": [] if host is hub else [f"tls/{hub.address}:{hub.port}"],
+                # A router keeps reconnecting to the hub: a partition heals without a restart.
+                "timeout_ms": -1,
+                "exit_on_failure": False,
+                "retry": {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2},
+            },
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {
                 "link": {
+                    "tx": {"lease": hosts.lease_ms, "keep_alive": 4},
                     "tls": {
                         **tls,
                         "listen_certificate": str(where / f"{router}.pem"),
                         "listen_private_key": str(where / f"{router}.key"),
                         "connect_certificate": str(where / f"{router}.pem"),
                         "connect_private_key": str(where / f"{router}.key"),
-                    }
+                    },
                 },
                 "auth": {
                     "usrpwd": {
@@ -332,7 +457,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
             "access_control": acl,
         }
         _json5(folder / "router.json5", router_config, private=True)
-        for name in processes[host.name]:
+        for name in hosts.processes(host):
             cert, key = ca.issue(name)
             _write(folder / f"{name}.pem", cert)
             _write(folder / f"{name}.key", key, private=True)
@@ -341,16 +466,17 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
                 "connect": {"endpoints": [endpoint]},
                 "transport": {
                     "link": {
+                        "tx": {"lease": hosts.lease_ms, "keep_alive": 4},
                         "tls": {
                             **tls,
                             "connect_certificate": str(where / f"{name}.pem"),
                             "connect_private_key": str(where / f"{name}.key"),
-                        }
+                        },
                     },
                     "auth": {"usrpwd": {"user": name, "password": passwords[name]}},
                 },
             }
             _json5(folder / f"{name}.json5", client, private=True)
-        summary["hosts"][host.name] = {"router": endpoint, "processes": processes[host.name]}
+        summary["hosts"][host.name] = {"router": endpoint, "processes": hosts.processes(host)}
     _json5(out / "plan.json", summary)
     return summary

@@ -1,0 +1,156 @@
+"""`swarm deploy plan` without a network: which host maps are valid, what each identity may send."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from pydantic import ValidationError
+
+from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys
+from swarm_runtime.comm.secure import HostMap, count_denials, role_rules, write_plan
+
+SWARM = {"name": "a", "address": "10.0.0.1", "sim": True, "agents": [0, 1, 2]}
+
+
+def host_map(*hosts: dict[str, Any], agents: int = 3, **fields: Any) -> HostMap:
+    return HostMap.model_validate({"run_id": "r", "agents": agents, "hosts": list(hosts), **fields})
+
+
+def may(rules: list[dict[str, Any]], message: str, key: str) -> bool:
+    """Whether ``rules`` let their identity send ``message`` on ``key`` into its router."""
+    return any(
+        rule["permission"] == "allow"
+        and "ingress" in rule["flows"]
+        and message in rule["messages"]
+        and any(zenoh.KeyExpr(granted).includes(zenoh.KeyExpr(key)) for granted in rule["key_exprs"])
+        for rule in rules
+    )
+
+
+def test_a_swarm_a_training_run_or_both_are_valid_maps() -> None:
+    assert host_map(SWARM).hub_host.name == "a"
+    training = host_map(
+        {"name": "t", "address": "10.0.0.3", "coordinator": True},
+        {"name": "w", "address": "10.0.0.4", "workers": ["w0", "w1"]},
+        agents=0,
+    )
+    assert training.hub_host.name == "t"  # the coordinator's host, when no sim runs
+    assert set(training.identities()) == {"router-t", "router-w", "coordinator", "worker-w0", "worker-w1"}
+    both = host_map(SWARM, {"name": "t", "address": "10.0.0.3", "coordinator": True, "workers": ["w0"]})
+    assert both.hub_host.name == "a"  # the sim's, when there is one
+    assert both.processes(both.hosts[1]) == ["coordinator", "worker-w0"]
+
+
+@pytest.mark.parametrize(
+    ("hosts", "agents", "wanted"),
+    [
+        ([{**SWARM, "agents": [0, 1]}], 3, "exactly one host"),
+        ([{**SWARM, "sim": False}], 3, "exactly one host that runs the sim"),
+        ([{"name": "a", "address": "x", "sim": True}], 0, "needs agents"),
+        ([{"name": "a", "address": "x", "coordinator": True}], 0, "needs workers"),
+        ([{"name": "a", "address": "x", "workers": ["w0"]}], 0, "runs the coordinator"),
+        ([{"name": "a", "address": "x", "coordinator": True, "workers": ["w0", "w0"]}], 0, "unique"),
+        ([{"name": "a", "address": "x", "coordinator": True, "workers": ["a/b"]}], 0, "worker id"),
+        ([{"name": "a", "address": "x"}], 0, "nothing to deploy"),
+    ],
+)
+def test_an_inconsistent_map_is_refused_with_the_reason(
+    hosts: list[dict[str, Any]], agents: int, wanted: str
+) -> None:
+    with pytest.raises(ValidationError, match=wanted):
+        host_map(*hosts, agents=agents)
+
+
+def test_an_agent_may_send_only_as_itself() -> None:
+    keys, rules = RunKeys("r"), role_rules("r", "agent", "3")
+    for own in (keys.action(3), keys.aggregate(3), keys.report(3), keys.ack(3)):
+        assert may(rules, "put", own)
+    for other in (keys.action(4), keys.aggregate(4), keys.stop, keys.reset, keys.end, keys.observation(3)):
+        assert not may(rules, "put", other)
+    assert may(rules, "liveliness_token", keys.alive_agent(3))
+    assert not may(rules, "liveliness_token", keys.alive_agent(4))
+    assert not may(rules, "liveliness_token", keys.alive_sim)
+    assert not may(rules, "declare_queryable", keys.weights(1))
+    assert may(rules, "declare_subscriber", keys.aggregates)  # it listens to everyone
+
+
+def test_only_the_sim_steers_a_swarm_and_only_the_coordinator_hands_out_jobs() -> None:
+    keys, coord = RunKeys("r"), CoordinatorKeys("r")
+    sim = role_rules("r", "sim")
+    for key in (keys.observation(4), keys.stop, keys.reset, keys.end):
+        assert may(sim, "put", key)
+    assert not may(sim, "put", keys.action(0)) and not may(sim, "put", coord.job("w0"))
+    coordinator = role_rules("r", "coordinator")
+    assert may(coordinator, "put", coord.job("w0")) and may(coordinator, "reply", coord.weights(2))
+    assert not may(coordinator, "put", keys.stop) and not may(coordinator, "put", coord.result("w0"))
+    assert not may(coordinator, "liveliness_token", coord.worker("w0"))
+
+
+def test_a_worker_acts_only_within_its_own_swarm_and_registration() -> None:
+    coord, rules = CoordinatorKeys("r"), role_rules("r", "worker", "w0")
+    own, other = RunKeys("r", "w0"), RunKeys("r", "w1")
+    assert may(rules, "put", own.stop) and may(rules, "put", own.action(2))
+    assert may(rules, "liveliness_token", own.alive_sim) and may(rules, "reply", own.weights(1))
+    assert may(rules, "put", coord.result("w0")) and may(rules, "liveliness_token", coord.worker("w0"))
+    assert may(rules, "reply", coord.info("w0"))
+    for key in (other.stop, other.action(2), coord.result("w1"), coord.job("w0"), RunKeys("r").stop):
+        assert not may(rules, "put", key)
+    assert not may(rules, "liveliness_token", coord.worker("w1"))
+    assert not may(rules, "reply", coord.weights(1))
+
+
+def test_the_plan_writes_routers_that_reconnect_within_the_lease(tmp_path: Path) -> None:
+    hosts = host_map(
+        {**SWARM, "agents": [0]},
+        {"name": "b", "address": "10.0.0.2", "agents": [1, 2]},
+        lease_ms=1000,
+    )
+    summary = write_plan(hosts, tmp_path)
+    assert summary["hosts"]["b"] == {"router": "tls/10.0.0.2:7447", "processes": ["agent-1", "agent-2"]}
+    hub = json.loads((tmp_path / "a" / "router.json5").read_text())
+    spoke = json.loads((tmp_path / "b" / "router.json5").read_text())
+    assert hub["connect"]["endpoints"] == [] and spoke["connect"]["endpoints"] == ["tls/10.0.0.1:7447"]
+    assert spoke["connect"]["timeout_ms"] == -1  # keeps trying: a partition heals by itself
+    assert spoke["transport"]["link"]["tx"]["lease"] == 1000
+    agent = json.loads((tmp_path / "b" / "agent-1.json5").read_text())
+    assert agent["connect"]["endpoints"] == ["tls/10.0.0.2:7447"]  # its own host's router
+    assert agent["transport"]["auth"]["usrpwd"]["user"] == "agent-1"
+    assert not (tmp_path / "b" / "sim.json5").exists() and (tmp_path / "a" / "sim.json5").exists()
+    assert (tmp_path / "b" / "agent-1.key").stat().st_mode & 0o077 == 0  # keys private to their owner
+    subjects = {s["id"] for s in hub["access_control"]["subjects"]}
+    assert subjects == {"router-a", "router-b", "sim", "agent-0", "agent-1", "agent-2"}
+
+
+def test_denials_are_counted_per_identity_message_and_key_not_the_routers_evaluations() -> None:
+    subject = "fdc3 on Interface(lo)+CertCommonName(agent-3)+Username(agent-3)+Transport(Tls)+fdc3"
+    head = "\x1b[2m2026-12-16T14:23:57Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-1 ThreadId(09) access_control: "
+
+    def verdict(outcome: str, what: str, key: str, flow: str = "ingress", who: str = subject) -> str:
+        return f"{head}{who} is {outcome} to {what} ({flow}) on {key}\n"
+
+    stop, act, token = "swarm/r/ctl/stop", "swarm/r/data/act/4", "swarm/r/ctl/alive/agent/9"
+    log = (
+        # a subscriber declared on STOP: the router evaluates every message type there once
+        f"{head}ACL (ingress): caching permissions for `{stop}` ...\n"
+        + verdict("authorized", "Declare/Undeclare Subscriber", stop)
+        + verdict("unauthorized", "Put", stop)
+        + verdict("unauthorized", "Put", stop, flow="egress")
+        # real attempts: two forged actions, one STOP, a token refused from the cache
+        + verdict("unauthorized", "Put", act) * 2
+        + verdict("unauthorized", "Put", stop)
+        + f"{head}ACL (ingress): caching permissions for `{token}` ...\n"
+        + verdict("unauthorized", "Liveliness Token", token)
+        + verdict("unauthorized", "Liveliness Token", token, who="Using cached result: fdc3")
+        + verdict("unauthorized", "Liveliness Query", "swarm/r/x", flow="egress")
+        + verdict("authorized", "Put", "swarm/r/data/act/3")
+        + "READY zid=1\n"
+    )
+    assert count_denials(log) == {
+        ("agent-3", "Put", act): 2,
+        ("agent-3", "Put", stop): 1,
+        ("agent-3", "Liveliness Token", token): 1,
+    }
