@@ -493,8 +493,12 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     if args.agents_max < 1:
         raise CliError(f"--agents-max must be at least 1, not {args.agents_max}")
-    if not args.connect and not args.listen:
-        raise CliError("give --connect ENDPOINT (the coordinator's router, or a router of this host)")
+    if not args.connect and not args.listen and args.zenoh_config is None:
+        raise CliError(
+            "give --connect ENDPOINT (the coordinator's router, or a router of this host) "
+            "or --zenoh-config FILE (e.g. this worker's file of a swarm deploy plan)"
+        )
+    _existing_zenoh_config(args.zenoh_config)
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a coordinator: end with it, even if it is killed

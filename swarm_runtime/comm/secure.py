@@ -239,8 +239,13 @@ ALL_MESSAGES = [
 ]
 
 
-SERVE = ["declare_queryable", "reply"]
-"""Answering queries: declaring a queryable and sending its replies."""
+def _serve(name: str, key_exprs: list[str]) -> list[dict[str, Any]]:
+    """Answering queries on ``key_exprs``: declaring the queryable and sending its replies, and
+    being sent the queries (without that egress grant a queryable never hears a query)."""
+    return [
+        _rule(f"{name}-serve", ["declare_queryable", "reply"], key_exprs, ["ingress"]),
+        _rule(f"{name}-asked", ["query"], key_exprs, ["egress"]),
+    ]
 
 
 def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: list[str]) -> dict[str, Any]:
@@ -291,13 +296,13 @@ def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[s
             *receive,
             _rule(f"{name}-put", ["put"], puts, ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [keys.alive_sim], ["ingress"]),
-            _rule(f"{name}-serve", SERVE, [f"{keys.prefix}/ctl/weights/**"], ["ingress"]),
+            *_serve(name, [f"{keys.prefix}/ctl/weights/**"]),
         ]
     if role == "coordinator":
         return [
             *receive,
             _rule(f"{name}-put", ["put"], [f"{coord.prefix}/job/*"], ["ingress"]),
-            _rule(f"{name}-serve", SERVE, [f"{coord.prefix}/weights/**"], ["ingress"]),
+            *_serve(name, [f"{coord.prefix}/weights/**"]),
         ]
     if role == "worker":
         assert member is not None
@@ -308,7 +313,7 @@ def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[s
             *receive,
             _rule(f"{name}-put", ["put"], [swarm, coord.result(member)], ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [swarm, coord.worker(member)], ["ingress"]),
-            _rule(f"{name}-serve", SERVE, [swarm, coord.info(member)], ["ingress"]),
+            *_serve(name, [swarm, coord.info(member)]),
         ]
     if role == "router":
         return [_rule("router-all", ALL_MESSAGES, ["**"], ["ingress", "egress"])]

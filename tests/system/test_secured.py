@@ -100,3 +100,84 @@ def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
     assert messages["sim"].get("invalid_wrong_token", 0) == 0
     assert messages["sim"].get("invalid_sender_mismatch", 0) == 0
     assert all(a.get("stops_refused", 0) == 0 for a in messages["per_agent"].values())
+
+
+def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act_as_another(
+    tmp_path: Path, model_file: Path
+) -> None:
+    from swarm_runtime.comm.keys import CoordinatorKeys
+    from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
+    from swarm_runtime.model.weights import load_weights
+    from swarm_runtime.runtime.launcher import drain_stdout
+    from swarm_runtime.runtime.worker import worker_command
+    from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
+    from tests.system.test_coordinator import assert_started_from, starts, stored_workers
+
+    port, run_id = free_port(), "secure-train"
+    hosts = HostMap.model_validate(
+        {
+            "run_id": run_id,
+            "hosts": [
+                {
+                    "name": "t",
+                    "address": "127.0.0.1",
+                    "port": port,
+                    "coordinator": True,
+                    "workers": ["w0", "w1"],
+                }
+            ],
+        }
+    )
+    plan = tmp_path / "plan"
+    write_plan(hosts, plan)
+    endpoint = f"tls/127.0.0.1:{port}"
+    task, task_config, wanted = starts(0.2, trajectories=3, teams=[3])
+    env = {"PYTHONPATH": str(ROOT), "RUST_LOG": DENIAL_LOG}
+    coord, w0 = CoordinatorKeys(run_id), RunKeys(run_id, "w0")
+    group = ProcessGroup()
+    try:
+        router = group.start(
+            "router",
+            [
+                sys.executable,
+                "-m",
+                "swarm_runtime.cli",
+                "router",
+                "--zenoh-config",
+                str(plan / "t" / "router.json5"),
+            ],
+            stdout=-1,
+            env=env,
+            log_path=tmp_path / "router.log",
+        )
+        wait_for_line(router, b"READY", 30)
+        drain_stdout(router)
+        worker = ZenohOptions(config_file=plan / "t" / "worker-w0.json5")
+        group.start("worker w0", worker_command(run_id, "w0", worker, 3), log_path=tmp_path / "worker.log")
+        with local_coordinator(
+            run_id,
+            workers=0,
+            agents_max=3,
+            logs=tmp_path / "logs",
+            connect=[endpoint],
+            zenoh_config=plan / "t" / "coordinator.json5",
+            progress=False,
+        ) as coordinator:
+            assert coordinator.wait_for_workers(1, timeout=120) == 1
+            # worker w1's credential: no job for w0, no result as w0, nothing into w0's swarm
+            with open_session(ZenohOptions(config_file=plan / "t" / "worker-w1.json5")) as session:
+                for key in (coord.job("w0"), coord.result("w0"), w0.stop):
+                    session.put(key, b"forged", congestion_control=zenoh.CongestionControl.BLOCK)
+            collector = CoordinatorCollector(
+                coordinator, task, tmp_path / "rollouts", task_config=task_config
+            )
+            groups = collector.collect(load_weights(model_file), wanted, round_index=1)
+    finally:
+        group.shutdown(grace=5.0)
+    assert_started_from(groups, wanted)
+    assert stored_workers(tmp_path / "rollouts" / "round_1") == ["w0"] * sum(g.size for g in wanted)
+    denied = count_denials((tmp_path / "router.log").read_text(errors="replace"))
+    for key in (coord.job("w0"), coord.result("w0"), w0.stop):
+        assert denied[("worker-w1", "Put", key)] == 1, key
+    # what the coordinator and the worker did for the round, the ACL granted
+    assert not [d for d in denied if d[0] in ("coordinator", "worker-w0")], denied

@@ -20,11 +20,12 @@ def host_map(*hosts: dict[str, Any], agents: int = 3, **fields: Any) -> HostMap:
     return HostMap.model_validate({"run_id": "r", "agents": agents, "hosts": list(hosts), **fields})
 
 
-def may(rules: list[dict[str, Any]], message: str, key: str) -> bool:
-    """Whether ``rules`` let their identity send ``message`` on ``key`` into its router."""
+def may(rules: list[dict[str, Any]], message: str, key: str, flow: str = "ingress") -> bool:
+    """Whether ``rules`` let their identity send ``message`` on ``key`` into its router (ingress),
+    or be sent it (egress)."""
     return any(
         rule["permission"] == "allow"
-        and "ingress" in rule["flows"]
+        and flow in rule["flows"]
         and message in rule["messages"]
         and any(zenoh.KeyExpr(granted).includes(zenoh.KeyExpr(key)) for granted in rule["key_exprs"])
         for rule in rules
@@ -88,6 +89,15 @@ def test_only_the_sim_steers_a_swarm_and_only_the_coordinator_hands_out_jobs() -
     assert may(coordinator, "put", coord.job("w0")) and may(coordinator, "reply", coord.weights(2))
     assert not may(coordinator, "put", keys.stop) and not may(coordinator, "put", coord.result("w0"))
     assert not may(coordinator, "liveliness_token", coord.worker("w0"))
+
+
+def test_whoever_serves_a_key_is_sent_the_queries_on_it_and_no_one_else() -> None:
+    keys, coord = RunKeys("r"), CoordinatorKeys("r")
+    assert may(role_rules("r", "sim"), "query", keys.weights(3), flow="egress")
+    assert may(role_rules("r", "coordinator"), "query", coord.weights(3), flow="egress")
+    assert may(role_rules("r", "worker", "w0"), "query", coord.info("w0"), flow="egress")
+    assert not may(role_rules("r", "worker", "w0"), "query", coord.info("w1"), flow="egress")
+    assert not may(role_rules("r", "agent", "0"), "query", keys.weights(3), flow="egress")
 
 
 def test_a_worker_acts_only_within_its_own_swarm_and_registration() -> None:
