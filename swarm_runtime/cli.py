@@ -848,6 +848,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         SweepError,
         SweepModel,
         SweepSpec,
+        Transport,
         file_sha256,
         run_delay_sweep,
     )
@@ -871,6 +872,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             raise CliError(f"--agents must be at least 2, got {n}")
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
+    if args.engine != "runtime" and (args.zenoh_config is not None or args.transport != "tcp"):
+        raise CliError("--zenoh-config and --transport are for --engine runtime (agent processes)")
+    transport = Transport(_existing_zenoh_config(args.zenoh_config), args.transport)
     task = get_task(args.task)
     links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
     try:
@@ -896,7 +900,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out} is a file, not a folder")
     started = time.perf_counter()
     try:
-        outcome = run_delay_sweep(spec, out, workers=args.workers, progress=not args.quiet and not args.json)
+        outcome = run_delay_sweep(
+            spec, out, workers=args.workers, progress=not args.quiet and not args.json, transport=transport
+        )
     except SweepError as exc:
         print(f"swarm sweep: {exc}", file=sys.stderr)
         return EXIT_FAILED
@@ -1247,6 +1253,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
     )
     sweep.add_argument("--workers", type=int, default=1, help="runtime engine: runs at a time")
+    sweep.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="runtime engine: a Zenoh JSON5 file (TLS, credentials) for every run's router, sim and agents",
+    )
+    sweep.add_argument(
+        "--transport",
+        choices=["tcp", "tls"],
+        default="tcp",
+        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: a TLS config)",
+    )
     sweep.add_argument(
         "--threads",
         type=int,

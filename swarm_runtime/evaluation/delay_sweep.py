@@ -233,11 +233,26 @@ _RUNTIME_KEYS = {
 }
 
 
+@dataclass(frozen=True)
+class Transport:
+    """How the runtime engine's runs talk: not part of the spec (it does not change results)."""
+
+    zenoh_config: Path | None = None
+    """A Zenoh JSON5 file (TLS, credentials) for each run's router, sim and agents."""
+    scheme: str = "tcp"
+    """Each run's router listens on ``{scheme}/127.0.0.1:<a free port>`` (``tls`` with a TLS config)."""
+
+
 def _runtime_trajectory(
-    spec: SweepSpec, cell: Cell, trajectory: int, folder: Path, cancel: threading.Event
+    spec: SweepSpec,
+    cell: Cell,
+    trajectory: int,
+    folder: Path,
+    cancel: threading.Event,
+    transport: Transport = Transport(),
 ) -> dict[str, Any]:
     from swarm_runtime.runtime.config import RunConfig, RunMode
-    from swarm_runtime.runtime.launcher import run_local
+    from swarm_runtime.runtime.launcher import free_port, run_local
 
     done = folder / "result.json"
     if done.is_file():
@@ -259,7 +274,14 @@ def _runtime_trajectory(
         impairment=cell.impairment(spec, trajectory),
         max_age_steps=spec.max_age_steps,
     )
-    result = run_local(config, folder, progress=False, cancel=cancel)
+    result = run_local(
+        config,
+        folder,
+        progress=False,
+        cancel=cancel,
+        zenoh_config=transport.zenoh_config,
+        endpoint=f"{transport.scheme}/127.0.0.1:{free_port()}",
+    )
     if result.exit_code != 0 or result.metrics is None:
         raise SweepError(
             f"{cell.model.name} at {cell.condition()}, trajectory {trajectory}: run exited "
@@ -296,8 +318,10 @@ def run_delay_sweep(
     workers: int = 1,
     progress: bool = True,
     on_cell: Callable[[Cell, int, int], None] | None = None,
+    transport: Transport = Transport(),
 ) -> SweepOutcome:
-    """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``."""
+    """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``;
+    ``transport`` is how the runtime engine's runs connect."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -341,7 +365,7 @@ def run_delay_sweep(
                 finish(cell, _batched_cell(spec, cell, weights[cell.model.sha256]))
                 bar.update(1)
         else:
-            _runtime_cells(spec, todo, out, max(1, workers), finish, bar)
+            _runtime_cells(spec, todo, out, max(1, workers), finish, bar, transport)
     finally:
         bar.close()
     records = []
@@ -369,6 +393,7 @@ def _runtime_cells(
     workers: int,
     finish: Callable[[Cell, list[dict[str, Any]]], None],
     bar: Any,
+    transport: Transport,
 ) -> None:
     """W lockstep runs at a time; a cell is written once all its trajectories are in."""
     cancel = threading.Event()
@@ -377,7 +402,7 @@ def _runtime_cells(
 
     def job(cell: Cell, b: int) -> None:
         folder = out / "runs" / cell.key(spec) / str(b)
-        row = _runtime_trajectory(spec, cell, b, folder, cancel)
+        row = _runtime_trajectory(spec, cell, b, folder, cancel, transport)
         with lock:
             slots = rows[cell.key(spec)]
             slots[b] = row

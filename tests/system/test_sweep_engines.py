@@ -122,3 +122,54 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
             os.killpg(proc.pid, signal.SIGKILL)
         for pid in _processes_mentioning(str(out)):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_runtime_sweep_runs_over_tls_with_a_zenoh_config(tmp_path: Path, model_file: Path) -> None:
+    import json
+
+    from swarm_runtime.comm.secure import CertificateAuthority, _pem_cert
+
+    ca = CertificateAuthority()
+    cert, key = ca.issue("router", ["127.0.0.1"])
+    for name, data in (("ca.pem", _pem_cert(ca.cert)), ("router.pem", cert), ("router.key", key)):
+        (tmp_path / name).write_bytes(data)
+    tls = {
+        "root_ca_certificate": str(tmp_path / "ca.pem"),
+        "listen_certificate": str(tmp_path / "router.pem"),
+        "listen_private_key": str(tmp_path / "router.key"),
+    }
+    config = tmp_path / "tls.json5"
+    config.write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+    common = [
+        "sweep",
+        "flocking",
+        "--model",
+        f"m={model_file}",
+        "--agents",
+        "3",
+        "--latency",
+        "10ms",
+        "--drop",
+        "0.1",
+    ]
+    common += ["--trajectories", "1", "--steps", "20", "--engine", "runtime", "--quiet"]
+    out = tmp_path / "tls"
+    assert main([*common, "--zenoh-config", str(config), "--transport", "tls", "--out", str(out)]) == 0
+    endpoints = [p.read_text().strip() for p in (out / "runs").glob("*/0/endpoint")]
+    assert endpoints and all(e.startswith("tls/127.0.0.1:") for e in endpoints)  # every run, over TLS
+    # and gives what the centralized engine gives: the transport changes nothing
+    batched = [*common[:-3], "--engine", "batched", "--quiet", "--out", str(tmp_path / "batched")]
+    assert main(batched) == 0
+    tls_rows, ref_rows = [
+        list(csv.DictReader((tmp_path / d / "results.csv").open())) for d in ("tls", "batched")
+    ]
+    assert len(tls_rows) == len(ref_rows) == len(endpoints)
+    for a, b in zip(tls_rows, ref_rows, strict=True):
+        assert a["controller"] == b["controller"]
+        assert float(a["flocking_error"]) == pytest.approx(float(b["flocking_error"]), abs=1e-6)
+
+
+def test_transport_flags_need_the_runtime_engine(tmp_path: Path, model_file: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    argv = ["sweep", "flocking", "--model", f"m={model_file}", "--agents", "3", "--transport", "tls"]
+    assert main([*argv, "--out", str(tmp_path / "x")]) != 0
+    assert "--engine runtime" in capsys.readouterr().err
