@@ -17,7 +17,8 @@ from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_sessi
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, wait_for_line
-from tests.system.conftest import ROOT, run_config
+from tests.system.conftest import ROOT, outliving, run_config
+from tests.system.test_runtime import _processes_mentioning
 
 
 def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
@@ -181,3 +182,63 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
         assert denied[("worker-w1", "Put", key)] == 1, key
     # what the coordinator and the worker did for the round, the ACL granted
     assert not [d for d in denied if d[0] in ("coordinator", "worker-w0")], denied
+
+
+def test_the_planned_host_launcher_runs_each_hosts_share_and_returns_the_sims_code(
+    tmp_path: Path, model_file: Path
+) -> None:
+    import os
+    import shutil
+    import subprocess
+
+    ports = [free_port(), free_port()]
+    hosts = HostMap.model_validate(
+        {
+            "run_id": "launched",
+            "agents": 3,
+            "hosts": [
+                {"name": "a", "address": "127.0.0.1", "port": ports[0], "sim": True, "agents": [0]},
+                {"name": "b", "address": "127.0.0.1", "port": ports[1], "agents": [1, 2]},
+            ],
+        }
+    )
+    plan = tmp_path / "plan"
+    write_plan(hosts, plan)
+    run_yaml = tmp_path / "run.yaml"
+    run_yaml.write_text(dump_yaml_config(run_config(model_file, agents=3, steps=100, run_id="launched")))
+    script = ROOT / "deploy" / "launch_planned_host.sh"
+    bin_dir = str(Path(sys.executable).parent)
+    assert shutil.which("swarm", path=bin_dir) is not None
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "run"
+
+    def launch(host: str) -> subprocess.Popen[bytes]:
+        log = (tmp_path / f"host_{host}.log").open("wb")
+        argv = ["bash", str(script), str(plan / host), str(run_yaml), str(out)]
+        return subprocess.Popen(argv, stdout=log, stderr=log, env=env, start_new_session=True)
+
+    far = launch("b")
+    try:
+        near = launch("a")
+        try:
+            assert near.wait(timeout=120) == exit_codes.OK
+        finally:
+            if near.poll() is None:
+                os.killpg(near.pid, 9)
+        assert far.wait(timeout=30) == exit_codes.OK  # its agents left after STOP; it followed
+    finally:
+        if far.poll() is None:
+            os.killpg(far.pid, 9)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "finished" and metrics["agents_lost"] == {}
+    assert json.loads((plan / "b" / "host.json").read_text())["processes"] == ["agent-1", "agent-2"]
+    assert outliving(set(_processes_mentioning(str(plan))), within=10) == set()
+    # SIGKILL of a host's launcher takes its router and agents with it
+    far = launch("b")
+    deadline = time.monotonic() + 60
+    while len(started := set(_processes_mentioning(str(plan / "b")))) < 4:  # launcher, router, 2 agents
+        assert time.monotonic() < deadline and far.poll() is None, "host b never started"
+        time.sleep(0.2)
+    far.kill()
+    far.wait(timeout=10)
+    assert outliving(started, within=15) == set()
