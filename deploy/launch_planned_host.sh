@@ -9,6 +9,7 @@
 # OUT_DIR the sim's run folder (default runs/planned), used only on the host that runs the sim.
 # The script returns the sim's exit code on the sim's host; elsewhere it serves until the
 # processes end (agents leave after the run's STOP) or until it is stopped.
+# ROUTER_LOG=FILE keeps the router's output (with RUST_LOG set: `swarm deploy denials FILE`).
 # A training plan's workers (worker-W.json5) are started here too; the coordinator is
 # `swarm train … --collector zenoh --workers 0 --connect ROUTER --zenoh-config HOST_DIR/coordinator.json5`.
 set -euo pipefail
@@ -41,7 +42,7 @@ done
 # Its later output (a RUST_LOG log) must not fill the pipe; a coproc's own descriptors do not
 # reach a background job, a copy does.
 exec {router_out}<&"${ROUTER[0]}"
-cat <&"$router_out" >/dev/null &
+cat <&"$router_out" >"${ROUTER_LOG:-/dev/null}" &
 pids+=($!)
 
 sim_pid=

@@ -506,6 +506,25 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     return run_worker(args.run, worker_id, options_from_args(args), args.agents_max, logs=args.logs)
 
 
+def _cmd_deploy_denials(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
+
+    if not args.log.is_file():
+        raise CliError(f"{args.log}: no such file")
+    text = args.log.read_text(errors="replace")
+    found = count_denials(text)
+    if args.json:
+        rows = [{"identity": i, "message": m, "key": k, "count": n} for (i, m, k), n in sorted(found.items())]
+        print(json.dumps(rows))
+        return EXIT_OK
+    if not found:
+        logged = "access_control" in text
+        print("no refusals" + ("" if logged else f" (was the router started with RUST_LOG={DENIAL_LOG}?)"))
+    for (identity, message, key), count in sorted(found.items()):
+        print(f"{count:6d}  {identity}: {message} on {key}")
+    return EXIT_OK
+
+
 def _cmd_deploy_plan(args: argparse.Namespace) -> int:
     from swarm_runtime.comm.secure import HostMap, write_plan
     from swarm_runtime.config import ConfigError, load_yaml_config
@@ -1068,6 +1087,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plan.add_argument("--overwrite", action="store_true", help="write into a folder that is not empty")
     plan.set_defaults(handler=_cmd_deploy_plan)
+    denials = deploy_sub.add_parser(
+        "denials",
+        help="what a router's access control refused, per identity, message and key",
+        description=(
+            "Read a router log written with RUST_LOG=zenoh::net::routing::interceptor::access_control=trace "
+            "and count the messages its access control refused (what each member tried to send)."
+        ),
+    )
+    denials.add_argument("log", type=Path, help="the router's log")
+    denials.add_argument("--json", action="store_true", help="print the counts as JSON")
+    denials.set_defaults(handler=_cmd_deploy_denials)
 
     worker = sub.add_parser(
         "worker",
@@ -1264,7 +1294,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--transport",
         choices=["tcp", "tls"],
         default="tcp",
-        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: a TLS config)",
+        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: TLS config)",
     )
     sweep.add_argument(
         "--threads",

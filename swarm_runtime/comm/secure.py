@@ -484,6 +484,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
             _json5(folder / f"{name}.json5", client, private=True)
         summary["hosts"][host.name] = {"router": endpoint, "processes": hosts.processes(host)}
         # What a host's launcher needs to know, in the folder that host gets.
-        _json5(folder / "host.json", {"run_id": hosts.run_id, "host": host.name, **summary["hosts"][host.name]})
+        launcher = {"run_id": hosts.run_id, "host": host.name, **summary["hosts"][host.name]}
+        _json5(folder / "host.json", launcher)
     _json5(out / "plan.json", summary)
     return summary

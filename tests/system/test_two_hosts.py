@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.secure import DENIAL_LOG, HostMap, count_denials, write_plan
 from swarm_runtime.config import dump_yaml_config
@@ -207,6 +208,7 @@ def test_a_run_across_two_hosts_equals_the_centralized_model_and_its_acl_holds(
     # ... what it does not grant was stopped by host B's router, counted there, and reached no one
     keys = RunKeys(deployment.config.run_id)
     denied = count_denials((deployment.folder / "router_b.log").read_text(errors="replace"))
+    assert swarm_main(["deploy", "denials", str(deployment.folder / "router_b.log")]) == 0
     assert denied[("agent-3", "Put", keys.action(4))] == 20
     assert denied[("agent-3", "Put", keys.stop)] == 20
     assert denied[("agent-3", "Liveliness Token", keys.alive_agent(FORGED_TOKEN_AGENT))] >= 1

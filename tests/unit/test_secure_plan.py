@@ -164,3 +164,21 @@ def test_denials_are_counted_per_identity_message_and_key_not_the_routers_evalua
         ("agent-3", "Put", stop): 1,
         ("agent-3", "Liveliness Token", token): 1,
     }
+
+
+def test_swarm_deploy_denials_prints_the_counts_and_says_when_nothing_was_logged(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from swarm_runtime.cli import main
+
+    log = tmp_path / "router.log"
+    log.write_text(
+        "x ThreadId(02) access_control: ab on Interface(lo)+CertCommonName(agent-1)+Username(agent-1)+ab "
+        "is unauthorized to Put (ingress) on swarm/r/ctl/stop\n"
+    )
+    assert main(["deploy", "denials", str(log), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows == [{"identity": "agent-1", "message": "Put", "key": "swarm/r/ctl/stop", "count": 1}]
+    log.write_text("READY zid=1\n")
+    assert main(["deploy", "denials", str(log)]) == 0
+    assert "RUST_LOG=" in capsys.readouterr().out
