@@ -48,6 +48,8 @@ def run_config(model: Path, agents: int, steps: int, run_id: str, **changes: obj
         "seed": 3,
         "ready_timeout_s": 60.0,
         "stop_grace_s": 3.0,
+        # a dead sim ends the agents after this grace: short here, where no partition is meant
+        "sim_loss_grace_s": 1.0,
         "impairment": ImpairmentConfig(),
     }
     return RunConfig(**{**base, **changes})  # type: ignore[arg-type]

@@ -104,6 +104,7 @@ def test_kill_9_of_a_worker_mid_round_loses_and_repeats_nothing(tmp_path: Path, 
     assert outliving(victims, within=10) == set(), "the killed worker's sim or agents outlived it"
 
 
+@pytest.mark.slow  # the default suite's time: chained routers are covered by test_two_hosts/test_runtime
 def test_a_worker_behind_a_second_router_takes_part_and_a_restarted_one_is_used_again(
     tmp_path: Path, model_file: Path
 ) -> None:
