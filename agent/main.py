@@ -41,7 +41,7 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.runtime import exit_codes
     from swarm_runtime.runtime.agent_node import AgentNode
     from swarm_runtime.runtime.config import RunConfig
-    from swarm_runtime.tasks import task_with_overrides
+    from swarm_runtime.tasks import task_class, task_config
 
     try:
         if args.config is not None:
@@ -62,7 +62,8 @@ def main(argv: Sequence[str]) -> int:
                 sim_loss_grace_s=config.sim_loss_grace_s,
             )
             if node.local_weights is not None:
-                task_with_overrides(config.task, config.task_config).check_model(node.local_weights.config)
+                task_config(config.task, config.task_config)  # a bad override: exit 2 here, not later
+                task_class(config.task).check_io(node.local_weights.config)
         else:
             node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args))
     except (ConfigError, ModelFileError, ValueError) as exc:

@@ -58,7 +58,15 @@ def _non_negative(text: str) -> int:
 
 
 def _task_names() -> list[str]:
-    return ["flocking"]
+    from swarm_runtime.tasks import task_names
+
+    return task_names()
+
+
+def _default_task() -> str:
+    from swarm_runtime.tasks import DEFAULT_TASK
+
+    return DEFAULT_TASK
 
 
 # ---------------------------------------------------------------- model / certify
@@ -414,6 +422,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         command=command,
         dynamics=dynamics,
         extra={"task": args.task, "seed": args.seed, "trajectories": args.trajectories},
+        scene=task.scene,
     )
     if args.json:
         print(json.dumps(document))
@@ -585,10 +594,9 @@ def _print_run(result: object, json_output: bool) -> None:
         f"{m['task']}: {m['agents']} agent processes, {m['mode']}, {timing['steps']} steps "
         f"in {timing['seconds']:.1f} s ({timing['steps_per_second']:.1f} steps/s)"
     )
-    print(
-        f"  flocking error {m.get('flocking_error', float('nan')):.3f} m²/s², "
-        f"leader error {m.get('leader_error', float('nan')):.3f}, failure {m.get('failure')}"
-    )
+    from swarm_runtime.tasks import task_class
+
+    print(f"  {task_class(m['task']).summary_line(m)}")
     if m["agents_lost"]:
         print(f"  agents lost (agent: step): {m['agents_lost']}")
     if m.get("agents_rejoined"):
@@ -795,7 +803,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = True) -> None:
     """Options of ``swarm run`` (``swarm demo`` reuses them with its own defaults)."""
-    parser.add_argument("--task", choices=_task_names(), default="flocking", help="task")
+    parser.add_argument("--task", choices=_task_names(), default=_default_task(), help="task")
     parser.add_argument("--agents", type=int, default=10, help="number of agent processes")
     parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
     parser.add_argument(
@@ -1018,7 +1026,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also measure the contraction and memory of the state on expert trajectories of --task",
     )
-    cert.add_argument("--task", choices=_task_names(), default="flocking", help="task for --measure")
+    cert.add_argument("--task", choices=_task_names(), default=_default_task(), help="task for --measure")
     cert.add_argument(
         "--measure-trajectories", type=int, default=20, help="expert trajectories for --measure"
     )
@@ -1035,8 +1043,8 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="run the shipped sGGNN over Zenoh: 10 agents, 10 ms latency, 5 %% drop",
         description=(
-            "swarm run with the shipped sGGNN flocking model, 10 agent processes, 10 ms extra latency "
-            "and 5 % packet drop; prints the metrics and where the plot is."
+            "swarm run with the shipped sGGNN model of the default task, 10 agent processes, 10 ms "
+            "extra latency and 5 % packet drop; prints the metrics and where the plot is."
         ),
     )
     add_run_arguments(demo, model_required=False)
@@ -1220,7 +1228,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME",
-        help="add one of the task's paper sets (flocking: paper = Fig. 3's three sets, laplacian = Fig. 4)",
+        help="add one of the paper's sets the task declares (an unknown NAME lists them)",
     )
     ev.add_argument("--no-measure", action="store_true", help="skip measuring contraction and memory")
     ev.add_argument(

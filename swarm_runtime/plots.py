@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +10,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+
+from swarm_runtime.tasks.base import Scene
 
 
 def _finish(fig: Any, path: Path, title: str) -> None:
@@ -100,23 +102,33 @@ def plot_box_sweep(
     _finish(fig, path, title)
 
 
-def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", index: int = 0) -> None:
+def plot_trajectories(
+    examples: dict[str, Any],
+    path: Path,
+    title: str = "",
+    index: int = 0,
+    scene: Callable[[Any, int], Scene] | None = None,
+) -> None:
     """One rollout per controller: agent paths from start (hollow circles) to end (dots), grey marks at
-    a quarter, half and three quarters of the run (time), the leader in red, the target as a blue cross."""
+    a quarter, half and three quarters of the run (time), and what the task's ``scene`` adds (an
+    agent drawn apart in red, markers, filled obstacles)."""
     names = list(examples)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4.2), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
         states = examples[name].states
         pos = states.positions[index]  # (T+1, N, 2)
-        leader = int(states.leader[index, 0]) if hasattr(states, "leader") else -1
+        shown = scene(states, index) if scene is not None else Scene()
+        for polygon in shown.polygons:
+            ax.fill(polygon[:, 0], polygon[:, 1], color="#9e9e9e", alpha=0.6, lw=0, zorder=1)
+        marked = -1 if shown.highlight is None else shown.highlight
         for agent in range(pos.shape[1]):
-            is_leader = agent == leader
+            is_marked = agent == marked
             ax.plot(
                 pos[:, agent, 0],
                 pos[:, agent, 1],
-                lw=1.4 if is_leader else 0.7,
-                color="#d62728" if is_leader else "#c9a227",
-                alpha=0.9 if is_leader else 0.6,
+                lw=1.4 if is_marked else 0.7,
+                color="#d62728" if is_marked else "#c9a227",
+                alpha=0.9 if is_marked else 0.6,
             )
         # start: hollow circles; every 0.5 of the horizon a small tick shows where time went
         ax.scatter(
@@ -133,13 +145,18 @@ def plot_trajectories(examples: dict[str, Any], path: Path, title: str = "", ind
             t = int(frac * (pos.shape[0] - 1))
             ax.scatter(pos[t, :, 0], pos[t, :, 1], s=4, color="#7f7f7f", alpha=alpha, zorder=3)
         ax.scatter(pos[-1, :, 0], pos[-1, :, 1], s=10, color="#c9a227", zorder=3, label="end")
-        if leader >= 0:
+        if marked >= 0:
             ax.scatter(
-                pos[-1, leader, 0], pos[-1, leader, 1], s=25, color="#d62728", zorder=4, label="leader"
+                pos[-1, marked, 0],
+                pos[-1, marked, 1],
+                s=25,
+                color="#d62728",
+                zorder=4,
+                label=shown.highlight_label or None,
             )
-        if hasattr(states, "target"):
-            target = states.target[index, 0]
-            ax.scatter([target[0]], [target[1]], marker="x", s=60, color="#1f3fbf", zorder=5, label="target")
+        for point in shown.points:
+            x, y = point.xy
+            ax.scatter([x], [y], marker=point.marker, s=60, color=point.colour, zorder=5, label=point.label)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(name)
         ax.set_xlabel("x [m]")

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from swarm_runtime.model.config import ModelConfig, flocking_default_architecture
+from swarm_runtime.model.config import ModelConfig
+from swarm_runtime.tasks.flocking import paper_architecture
 
 
 @pytest.fixture
 def small_architecture() -> ModelConfig:
     """The flocking architecture shrunk to tiny widths (two GGNN layers to exercise stacking)."""
-    return flocking_default_architecture().replace(
+    return paper_architecture().replace(
         **{
             "encoder_hidden": [8],
             "encoder_output": 5,

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ from swarm_runtime.evaluation.stats import (
     trend,
 )
 from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
-from swarm_runtime.tasks.base import Condition, PaperClaim
+from swarm_runtime.tasks.base import Condition, PaperClaim, Scene
 
 ALPHA = 0.05
 
@@ -245,8 +245,10 @@ def write_study(
     command: str,
     dynamics: dict[str, list[dict[str, Any]]] | None = None,
     extra: dict[str, Any] | None = None,
+    scene: Callable[[Any, int], Scene] | None = None,
 ) -> dict[str, Any]:
-    """results.csv, summary.json, box plots per set, a trajectory picture and report.md."""
+    """results.csv, summary.json, box plots per set, a trajectory picture (with the task's
+    ``scene``) and report.md."""
     from swarm_runtime.plots import plot_box_sweep, plot_trajectories
 
     out.mkdir(parents=True, exist_ok=True)
@@ -268,7 +270,9 @@ def write_study(
             result.records, result.controllers, conditions, names, path, title=sweep, labels=metrics
         )
         figures[f"boxplot_{slug}"] = path
-    plot_trajectories(result.examples, out / "trajectories.png", title=result.conditions[0].label)
+    plot_trajectories(
+        result.examples, out / "trajectories.png", title=result.conditions[0].label, scene=scene
+    )
     figures["trajectories"] = out / "trajectories.png"
     document = {
         **(extra or {}),

@@ -26,8 +26,8 @@ class FilterForm(StrEnum):
 class ModelConfig(FrozenModel):
     """Architecture of a GGNN controller (encoder → GGNN layers → output filter → readout)."""
 
-    input_features: int = Field(ge=1, description="Per-agent input feature size (flocking: 10).")
-    output_features: int = Field(ge=1, description="Per-agent control size (flocking: 2).")
+    input_features: int = Field(ge=1, description="Per-agent input feature size (the task's G0).")
+    output_features: int = Field(ge=1, description="Per-agent control size (the task's).")
     max_output: float = Field(gt=0, description="Readout saturation |y_i| ≤ max_output per component.")
     encoder_hidden: list[int] = Field(
         description="Hidden widths of the input MLP; its last layer is tanh so ‖u‖∞ ≤ 1 (Assumption 1)."
@@ -60,19 +60,3 @@ class ModelConfig(FrozenModel):
     def layer_input_features(self, layer: int) -> int:
         """Width of the input u^i of GGNN layer ``layer`` (0-based)."""
         return self.encoder_output if layer == 0 else self.ggnn_features[layer - 1]
-
-
-def flocking_default_architecture() -> ModelConfig:
-    """The paper's flocking controller: 2×128 encoder, one GGNN layer F=50, K=2, 2×128 readout."""
-    return ModelConfig(
-        input_features=10,
-        output_features=2,
-        max_output=5.0,
-        encoder_hidden=[128],
-        encoder_output=128,
-        ggnn_features=[50],
-        taps=2,
-        support=SupportKind.RANDOM_WALK_LAPLACIAN,
-        output_filter_features=50,
-        readout_hidden=[128, 128],
-    )

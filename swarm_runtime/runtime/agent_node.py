@@ -51,7 +51,7 @@ from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
 from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.stability.certificate import ModelCertificate, certify
-from swarm_runtime.tasks import task_with_overrides
+from swarm_runtime.tasks import task_class, task_config
 
 WEIGHTS_CACHED = 2
 """Model versions an agent keeps (the current and the previous one)."""
@@ -183,8 +183,9 @@ class AgentNode:
         refused, cert = None, None
         try:
             weights = self._weights(msg.weights_version, msg.weights_sha256)
-            task = task_with_overrides(config.task, config.task_config)
-            task.check_model(weights.config)
+            # The task's config and class say what the agent needs; the task itself is not built.
+            spec = task_config(config.task, config.task_config)
+            task_class(config.task).check_io(weights.config)
             cert = self._certificate(msg.weights_sha256, weights)
             if config.require_diss and not cert.diss:
                 diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
@@ -197,8 +198,8 @@ class AgentNode:
                 config,
                 self.agent_id,
                 weights,
-                task.time_step,
-                task.horizon_steps,
+                spec.time_step,
+                spec.horizon_steps,
                 episode=msg.episode,
                 token=token,
                 # a process that joins an episode under way (it was restarted) starts where the sim says

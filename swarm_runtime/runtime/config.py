@@ -26,7 +26,7 @@ class RunConfig(FrozenModel):
     """One distributed run: task, team, model, pacing, link impairment and timeouts."""
 
     run_id: str = Field(description="Namespace of the run's Zenoh keys (swarm/{run_id}/…).")
-    task: str = Field(description="Task name, e.g. 'flocking'.")
+    task: str = Field(description="Task name (swarm_runtime.tasks.REGISTRY).")
     task_config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the task's config.")
     agents: int = Field(ge=1, description="Number of agent processes (robots).")
     model: str = Field(description="Path of the safetensors model every agent loads.")

@@ -658,7 +658,12 @@ class SimServer:
         from swarm_runtime.plots import plot_trajectories
 
         tmp_png = self.out / "trajectory.tmp.png"
-        plot_trajectories({self._picture_label(): rollout}, tmp_png, title=self._picture_title(metrics))
+        plot_trajectories(
+            {self._picture_label(): rollout},
+            tmp_png,
+            title=self._picture_title(metrics),
+            scene=self.task.scene,
+        )
         tmp_png.replace(self.out / "trajectory.png")
         return {"metrics": metrics, "messages": messages}
 

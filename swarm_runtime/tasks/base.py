@@ -1,10 +1,16 @@
-"""The small base class every task implements (flocking today, motion control next).
+"""The small base class every task implements, one file per task (``tasks/{name}.py``).
 
 A task owns, vectorized over (trajectories × agents) in NumPy:
 the world state and its dynamics, the centralized expert, each agent's local
-observation (what its own sensors give), and the metrics of a finished rollout.
-Everything else (datasets, DAgger, evaluation sweeps, the simulation server)
-works through this interface and never re-implements a task's physics.
+observation (what its own sensors give), the metrics of a finished rollout, and what is
+particular to it elsewhere: its default controller architecture, headline metrics, paper
+claims and evaluation suites, and what its trajectory pictures show (:class:`Scene`).
+Everything else (datasets, DAgger, evaluation sweeps, the simulation server, the CLI)
+works through this interface and never names a task.
+
+A task's module is imported by agent processes too (they read the config's time step and
+check a model's inputs and outputs, without building the task): it must not import torch, a
+planner or a solver at module level (import them where the expert needs them).
 """
 
 from __future__ import annotations
@@ -16,12 +22,48 @@ from typing import Any, ClassVar, Generic, Literal, Self, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field
 
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.model.config import FilterForm, ModelConfig
 from swarm_runtime.model.support import disk_adjacency
 
 Array = NDArray[np.float64]
+
+
+class TaskConfig(FrozenModel):
+    """Fields every task's config has (each task sets its own defaults)."""
+
+    time_step: float = Field(gt=0, description="Sampling time T [s] (action and communication clock).")
+    duration: float = Field(gt=0, description="Episode length [s].")
+    communication_range: float = Field(gt=0, description="Range R of the communication graph [m].")
+
+    @property
+    def horizon_steps(self) -> int:
+        """Steps in one episode."""
+        return round(self.duration / self.time_step)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenePoint:
+    """A marker in a trajectory picture (a target, a goal)."""
+
+    xy: tuple[float, float]
+    label: str
+    marker: str = "x"
+    colour: str = "#1f3fbf"
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """What a trajectory picture shows beside the robots' paths, for one trajectory of a rollout."""
+
+    highlight: int | None = None
+    """An agent drawn apart (the leader), or None."""
+    highlight_label: str = ""
+    points: tuple[ScenePoint, ...] = ()
+    polygons: tuple[Array, ...] = ()
+    """Filled shapes (obstacles), each (K, 2) vertices in metres."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +115,7 @@ class WorldState:
 
 
 StateT = TypeVar("StateT", bound=WorldState)
-ConfigT = TypeVar("ConfigT", bound=FrozenModel)
+ConfigT = TypeVar("ConfigT", bound=TaskConfig)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +189,11 @@ class Task(ABC, Generic[StateT, ConfigT]):
 
     name: ClassVar[str]
     state_type: ClassVar[type[WorldState]]
+    config_type: ClassVar[type[TaskConfig]]
+    input_features: ClassVar[int]
+    """Per-agent observation size G0 a controller of this task takes."""
+    output_features: ClassVar[int]
+    """Per-agent control size it gives."""
     RANGE_FIELD: ClassVar[str] = "communication_range"
     """Every task's config names its communication range R so (sweeps override it by name)."""
     headline_metrics: ClassVar[dict[str, str]] = {}
@@ -161,19 +208,19 @@ class Task(ABC, Generic[StateT, ConfigT]):
         """The controller architecture the paper uses for this task."""
 
     @property
-    @abstractmethod
     def time_step(self) -> float:
         """Sampling time T in seconds (action and communication clock)."""
+        return self.config.time_step
 
     @property
-    @abstractmethod
     def horizon_steps(self) -> int:
         """Steps in one episode."""
+        return self.config.horizon_steps
 
     @property
-    @abstractmethod
     def communication_range(self) -> float:
         """Radius R of the range graph used by the controller."""
+        return self.config.communication_range
 
     @abstractmethod
     def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> StateT:
@@ -234,19 +281,38 @@ class Task(ABC, Generic[StateT, ConfigT]):
             adjacency=np.stack(graphs, axis=1),
         )
 
+    @classmethod
+    def check_io(cls, config: ModelConfig) -> None:
+        """Raise ValueError (one line) unless a model of ``config`` fits this task's inputs and
+        outputs; a class method, so an agent checks without building the task."""
+        if config.input_features != cls.input_features:
+            raise ValueError(
+                f"the model takes {config.input_features} input features, the {cls.name} task gives "
+                f"{cls.input_features}"
+            )
+        if config.output_features != cls.output_features:
+            raise ValueError(
+                f"the model gives {config.output_features} outputs, the {cls.name} task needs "
+                f"{cls.output_features}"
+            )
+
     def check_model(self, config: ModelConfig) -> None:
-        """Raise ValueError (one line) unless a model of ``config`` fits this task's inputs and outputs."""
-        task = self.default_architecture()
-        if config.input_features != task.input_features:
-            raise ValueError(
-                f"the model takes {config.input_features} input features, the {self.name} task gives "
-                f"{task.input_features}"
-            )
-        if config.output_features != task.output_features:
-            raise ValueError(
-                f"the model gives {config.output_features} outputs, the {self.name} task needs "
-                f"{task.output_features}"
-            )
+        """:meth:`check_io` for this task."""
+        self.check_io(config)
+
+    def scene(self, states: WorldState, index: int) -> Scene:
+        """What a picture of trajectory ``index`` of ``states`` shows beside the paths."""
+        return Scene()
+
+    @classmethod
+    def summary_line(cls, metrics: dict[str, Any]) -> str:
+        """One line of a run's headline metrics, for ``swarm run``'s summary."""
+        shown = [
+            f"{label.split(' [')[0]} {float(metrics[name]):.3f}"
+            for name, label in cls.headline_metrics.items()
+            if isinstance(metrics.get(name), int | float)
+        ]
+        return ", ".join([*shown, f"failure {metrics.get('failure')}"])
 
     def evaluation_suites(self) -> dict[str, list[Condition]]:
         """The paper's evaluation sets for this task, by suite name (``swarm eval --suite``)."""

@@ -26,10 +26,19 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from swarm_runtime.config import FrozenModel
-from swarm_runtime.model.config import FilterForm, ModelConfig, flocking_default_architecture
-from swarm_runtime.model.support import disk_adjacency
-from swarm_runtime.tasks.base import Array, Condition, PaperClaim, Rollout, Task, WorldState
+from swarm_runtime.model.config import FilterForm, ModelConfig
+from swarm_runtime.model.support import SupportKind, disk_adjacency
+from swarm_runtime.tasks.base import (
+    Array,
+    Condition,
+    PaperClaim,
+    Rollout,
+    Scene,
+    ScenePoint,
+    Task,
+    TaskConfig,
+    WorldState,
+)
 
 
 class ConsensusGraph(StrEnum):
@@ -41,7 +50,7 @@ class ConsensusGraph(StrEnum):
     """The range graph of radius R at the current step."""
 
 
-class FlockingConfig(FrozenModel):
+class FlockingConfig(TaskConfig):
     """Parameters of the flocking task; defaults are the paper's."""
 
     time_step: float = Field(default=0.01, gt=0, description="Sampling time T [s].")
@@ -145,11 +154,30 @@ def connected_components(adjacency: Array) -> int:
     return components
 
 
+def paper_architecture() -> ModelConfig:
+    """The paper's flocking controller: 2×128 encoder, one GGNN layer F=50, K=2, 2×128 readout."""
+    return ModelConfig(
+        input_features=10,
+        output_features=2,
+        max_output=5.0,
+        encoder_hidden=[128],
+        encoder_output=128,
+        ggnn_features=[50],
+        taps=2,
+        support=SupportKind.RANDOM_WALK_LAPLACIAN,
+        output_filter_features=50,
+        readout_hidden=[128, 128],
+    )
+
+
 class FlockingTask(Task[FlockingState, FlockingConfig]):
     """Flocking of N double integrators behind one leader that steers toward a target."""
 
     name: ClassVar[str] = "flocking"
     state_type: ClassVar[type[WorldState]] = FlockingState
+    config_type: ClassVar[type[TaskConfig]] = FlockingConfig
+    input_features: ClassVar[int] = 10
+    output_features: ClassVar[int] = 2
     headline_metrics: ClassVar[dict[str, str]] = {
         "flocking_error": "flocking error J(v) [m²/s²]",
         "leader_error": "leader error e_f / e_s",
@@ -157,20 +185,17 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
 
     def default_architecture(self) -> ModelConfig:
         """Encoder 2×128, one GGNN layer F=50, K=2, readout 2×128, random-walk normalized Laplacian."""
-        arch = flocking_default_architecture()
-        return arch.replace(max_output=self.config.max_acceleration)
+        return paper_architecture().replace(max_output=self.config.max_acceleration)
 
-    @property
-    def time_step(self) -> float:
-        return self.config.time_step
-
-    @property
-    def horizon_steps(self) -> int:
-        return round(self.config.duration / self.config.time_step)
-
-    @property
-    def communication_range(self) -> float:
-        return self.config.communication_range
+    def scene(self, states: WorldState, index: int) -> Scene:
+        """The leader drawn apart, its target as a cross."""
+        assert isinstance(states, FlockingState)
+        target = states.target[index].reshape(-1, 2)[0]
+        return Scene(
+            highlight=int(np.asarray(states.leader[index]).reshape(-1)[0]),
+            highlight_label="leader",
+            points=(ScenePoint((float(target[0]), float(target[1])), "target"),),
+        )
 
     # ------------------------------------------------------------ initial conditions
     def _place_team(self, num_agents: int, rng: np.random.Generator) -> Array:

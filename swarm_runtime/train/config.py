@@ -1,4 +1,4 @@
-"""Typed training configuration, loaded from YAML (configs/flocking_*.yaml)."""
+"""Typed training configuration, loaded from YAML (configs/{task}_*.yaml)."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ class OptimizerConfig(FrozenModel):
 class TrainConfig(FrozenModel):
     """Imitation learning of a GGNN controller with DAgger; with ``stability`` set it trains an sGGNN."""
 
-    task: str = Field(description="Task name, e.g. 'flocking'.")
+    task: str = Field(description="Task name (swarm_runtime.tasks.REGISTRY).")
     task_config: dict[str, Any] = Field(
         default_factory=dict,
         description="Overrides of the task's config (validated by the task's own model).",

@@ -19,18 +19,18 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions
-from swarm_runtime.model.config import flocking_default_architecture
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.runtime.agent_node import AgentNode
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery
 from swarm_runtime.stability.certificate import certify
+from swarm_runtime.tasks.flocking import paper_architecture
 
 
 @pytest.fixture
 def weights_file(tmp_path: Path) -> Path:
     path = tmp_path / "model.safetensors"
-    random_weights(flocking_default_architecture(), seed=1, gain=1.0).save(path)
+    random_weights(paper_architecture(), seed=1, gain=1.0).save(path)
     return path
 
 

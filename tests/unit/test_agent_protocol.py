@@ -15,11 +15,11 @@ from swarm_runtime.comm.messages import (
     decode,
     encode_fields,
 )
-from swarm_runtime.model.config import flocking_default_architecture
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import ModelWeights, random_weights
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
 from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.tasks.flocking import paper_architecture
 
 T = 0.01
 ME = 0
@@ -35,7 +35,7 @@ class Clock:
 
 @pytest.fixture(scope="module")
 def weights() -> ModelWeights:
-    return random_weights(flocking_default_architecture(), seed=3)
+    return random_weights(paper_architecture(), seed=3)
 
 
 def make(
@@ -321,7 +321,7 @@ def test_a_resync_lets_an_agent_resume_later_once(weights: ModelWeights) -> None
 
 
 def test_a_restarted_agent_starts_where_the_sim_says() -> None:
-    weights = random_weights(flocking_default_architecture(), seed=3)
+    weights = random_weights(paper_architecture(), seed=3)
     config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
     core = AgentProtocol(config, ME, weights, T, 250, resume_step=20)
     assert core.on_observation(observation(19, []), 0.0) == [] and core.pending is None

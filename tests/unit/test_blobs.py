@@ -62,11 +62,11 @@ def test_senders_that_never_finish_cannot_fill_memory() -> None:
 
 
 def test_a_models_fingerprint_is_its_content_not_its_file_bytes() -> None:
-    from swarm_runtime.model.config import flocking_default_architecture
     from swarm_runtime.model.weights import random_weights, weights_from_bytes
+    from swarm_runtime.tasks.flocking import paper_architecture
 
-    weights = random_weights(flocking_default_architecture(), seed=0)
+    weights = random_weights(paper_architecture(), seed=0)
     copies = [weights_from_bytes(weights.to_bytes(), "copy") for _ in range(4)]
     assert {c.fingerprint() for c in copies} == {weights.fingerprint()}
-    other = random_weights(flocking_default_architecture(), seed=1)
+    other = random_weights(paper_architecture(), seed=1)
     assert other.fingerprint() != weights.fingerprint()

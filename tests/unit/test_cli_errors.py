@@ -61,11 +61,11 @@ def test_run_refuses_a_file_as_out_and_a_model_that_does_not_fit(
     target = tmp_path / "afile"
     target.write_text("x")
     assert "is a file" in one_line_error(capsys, ["run", "--model", str(MODEL), "--out", str(target)])
-    from swarm_runtime.model.config import flocking_default_architecture
     from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.tasks.flocking import paper_architecture
 
     wrong = tmp_path / "wrong.safetensors"
-    random_weights(flocking_default_architecture().replace(input_features=12), seed=0).save(wrong)
+    random_weights(paper_architecture().replace(input_features=12), seed=0).save(wrong)
     line = one_line_error(capsys, ["run", "--model", str(wrong), "--out", str(tmp_path / "r")])
     assert "takes 12 input features, the flocking task gives 10" in line
     assert not (tmp_path / "r").exists()  # refused before anything started
@@ -118,11 +118,11 @@ def start_alone(process: str, model: Path, folder: Path) -> subprocess.Completed
 
 @pytest.mark.parametrize("process", ["agent", "sim_server"])
 def test_a_process_refuses_a_model_that_does_not_fit_the_task(process: str, tmp_path: Path) -> None:
-    from swarm_runtime.model.config import flocking_default_architecture
     from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.tasks.flocking import paper_architecture
 
     wrong = tmp_path / "wrong.safetensors"
-    random_weights(flocking_default_architecture().replace(output_features=3), seed=0).save(wrong)
+    random_weights(paper_architecture().replace(output_features=3), seed=0).save(wrong)
     proc = start_alone(process, wrong, tmp_path)
     assert proc.returncode == 2
     assert "gives 3 outputs, the flocking task needs 2" in proc.stderr

@@ -5,15 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from swarm_runtime.comm.session import ZenohOptions
-from swarm_runtime.model.config import flocking_default_architecture
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.sim_node import SILENT_AFTER_STEPS, SimServer
+from swarm_runtime.tasks.flocking import paper_architecture
 
 
 def test_silent_after_consecutive_missed_steps_and_awaited_again_once_it_acts(tmp_path: Path) -> None:
     model = tmp_path / "m.safetensors"
-    random_weights(flocking_default_architecture(), seed=0).save(model)
+    random_weights(paper_architecture(), seed=0).save(model)
     config = RunConfig(
         run_id="s", task="flocking", agents=3, model=str(model), mode=RunMode.LOCKSTEP, steps=20
     )

@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Any
 
 from swarm_runtime.comm.session import ZenohOptions
-from swarm_runtime.model.config import flocking_default_architecture
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.sim_node import SimServer
+from swarm_runtime.tasks.flocking import paper_architecture
 
 
 class FakeSession:
@@ -31,7 +31,7 @@ class FakeSession:
 
 def test_a_version_re_served_with_other_bytes_replaces_the_old_copy(tmp_path: Path) -> None:
     model = tmp_path / "m.safetensors"
-    random_weights(flocking_default_architecture(), seed=0).save(model)
+    random_weights(paper_architecture(), seed=0).save(model)
     config = RunConfig(
         run_id="w", task="flocking", agents=2, model=str(model), mode=RunMode.LOCKSTEP, steps=5
     )

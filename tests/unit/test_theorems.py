@@ -29,11 +29,12 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swarm_runtime.model.config import FilterForm, flocking_default_architecture
+from swarm_runtime.model.config import FilterForm
 from swarm_runtime.model.support import SupportKind, filter_support_norm_bound, support_matrix
 from swarm_runtime.model.torch_ggnn import GGNNPolicy, RecurrentState
 from swarm_runtime.model.weights import ModelWeights, random_weights
 from swarm_runtime.stability.certificate import LayerCertificate, certify, layer_constants
+from swarm_runtime.tasks.flocking import paper_architecture
 
 BATCH = 8  # trajectories per drawn network: each hypothesis example is 8 trials
 STEPS = 25
@@ -68,7 +69,7 @@ def draw_network(
     rng = np.random.default_rng(seed)
     kind = list(SupportKind)[seed % 4]
     widths = [int(rng.integers(1, 7)) for _ in range(layers)]
-    config = flocking_default_architecture().replace(
+    config = paper_architecture().replace(
         **{
             "encoder_hidden": [],
             "encoder_output": int(rng.integers(1, 6)),
