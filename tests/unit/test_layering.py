@@ -35,3 +35,44 @@ def test_sim_server_never_imports_torch() -> None:
 )
 def test_lower_layers_never_import_zenoh(module: str) -> None:
     assert "zenoh" not in imported_after(f"import {module}")
+
+
+SOLVERS = {"torch", "zenoh", "ompl", "clarabel", "piqp", "cvxpy", "casadi"}
+
+
+@pytest.mark.parametrize("name", __import__("swarm_runtime.tasks", fromlist=["task_names"]).task_names())
+def test_a_tasks_class_loads_without_torch_zenoh_a_planner_or_a_solver(name: str) -> None:
+    # agents read a task's config and class: its module may import the heavy parts only where used
+    loaded = imported_after(f"import swarm_runtime.tasks as t; t.task_class({name!r}).config_type")
+    assert not loaded & SOLVERS, loaded & SOLVERS
+
+
+def test_the_agent_process_imports_no_planner_or_solver() -> None:
+    modules = imported_after("import agent.main, swarm_runtime.runtime.agent_node")
+    assert not modules & (SOLVERS - {"zenoh"})
+
+
+def test_nothing_outside_tasks_names_a_task() -> None:
+    """No string literal that is a task's name and no identifier that contains one, outside
+    ``swarm_runtime/tasks/`` (the registry there is the one place that lists them)."""
+    import io
+    import tokenize
+    from pathlib import Path
+
+    from swarm_runtime.tasks import task_names
+
+    root = Path(__file__).resolve().parents[2]
+    files = [
+        p
+        for folder in ("swarm_runtime", "agent", "sim_server")
+        for p in (root / folder).rglob("*.py")
+        if "tasks" not in p.relative_to(root).parts
+    ]
+    found = []
+    for path in files:
+        for token in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+            for name in task_names():
+                literal = token.type == tokenize.STRING and token.string.strip("'\"") == name
+                if literal or (token.type == tokenize.NAME and name in token.string.lower()):
+                    found.append(f"{path.relative_to(root)}:{token.start[0]}: {token.string}")
+    assert not found, found
