@@ -1,9 +1,13 @@
-"""Typed wire messages: pydantic models, msgpack on the wire, a protocol version.
+"""Typed wire messages: msgspec structs, msgpack on the wire, a protocol version.
 
 Every received payload goes through :func:`decode`, which drops (and names the
 reason for) anything oversized, not msgpack, of another version or type, not
-matching the model, or carrying NaN/inf; array payloads are then checked for
+matching the struct, or carrying NaN/inf; array payloads are then checked for
 shape by the receiver. Nothing a peer sends can crash a process.
+
+msgspec rather than pydantic (which the configs use): the agent and the sim decode hundreds
+of messages per step, and msgspec validates in C with the same constraints (bounds, lengths,
+patterns, unknown fields refused); it also imports in a fraction of the time.
 
 Arrays travel as raw little-endian float64 bytes (exact, and ~50× faster than
 lists of floats); their shapes are implied by the model file both ends load.
@@ -12,107 +16,123 @@ lists of floats); their shapes are implied by the model file both ends load.
 from __future__ import annotations
 
 import math
+import sys
 from collections import Counter
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
-import msgpack
+import msgspec
 import numpy as np
+from msgspec import Meta
 from numpy.typing import NDArray
-from pydantic import Field, ValidationError
-
-from swarm_runtime.config import FrozenModel
 
 PROTOCOL_VERSION = 3
 MAX_MESSAGE_BYTES = 1 << 20
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+"""A float that is not NaN or ±inf (the bounds exclude both, checked in C)."""
+NonNegative = Annotated[int, Meta(ge=0)]
+SHA256 = Annotated[str, Meta(pattern=r"^[0-9a-f]{64}$")]
+NONCE = Annotated[str, Meta(pattern=r"^[0-9a-f]{32}$")]
 
 
-class Message(FrozenModel):
-    """Base of every wire message."""
+Str32 = Annotated[str, Meta(max_length=32)]
+Str64 = Annotated[str, Meta(max_length=64)]
+Str120 = Annotated[str, Meta(max_length=120)]
+Str200 = Annotated[str, Meta(max_length=200)]
+Str300 = Annotated[str, Meta(max_length=300)]
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, tag_field="type"):
+    """Base of every wire message; its ``type`` tag on the wire is the subclass's ``TYPE``.
+
+    A payload must carry the tag of the struct it is decoded as. ``v`` defaults to this
+    version: every version so far sends it, and one that sends another is refused.
+    """
 
     TYPE: ClassVar[str]
-    v: Literal[3] = Field(default=3, description="Protocol version (PROTOCOL_VERSION).")
+    v: Literal[3] = 3
+    """Protocol version (PROTOCOL_VERSION)."""
 
 
-class ObservationMsg(Message):
+class ObservationMsg(Message, tag="obs", frozen=True):
     """Simulation server → agent, once per step: what the robot senses and who it hears."""
 
-    TYPE: ClassVar[str] = "obs"
-    episode: int = Field(default=0, ge=0, description="Episode the step belongs to (RESET).")
-    step: int = Field(ge=0, description="Step index t.")
-    features: list[FiniteFloat] = Field(description="The agent's local input features w_i(t).")
-    neighbours: list[Annotated[int, Field(ge=0)]] = Field(description="Agents within range R at step t.")
-    distances: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
-        description="Distance to each neighbour [m], for distance-dependent packet loss."
-    )
-    sent_at: FiniteFloat = Field(description="Sender's wall clock (time.time()) when sent.")
+    step: NonNegative
+    """Step index t."""
+    features: list[FiniteFloat]
+    """The agent's local input features w_i(t)."""
+    neighbours: list[NonNegative]
+    """Agents within range R at step t."""
+    distances: list[Annotated[float, Meta(ge=0, le=sys.float_info.max)]]
+    """Distance to each neighbour [m], for distance-dependent packet loss."""
+    sent_at: FiniteFloat
+    """Sender's wall clock (time.time()) when sent."""
+    episode: NonNegative = 0
+    """Episode the step belongs to (RESET)."""
 
 
-class AggregateMsg(Message):
+class AggregateMsg(Message, tag="agg", frozen=True):
     """Agent → neighbours, once per step: taps 0..K−1 of every filter input from step t−1."""
 
-    TYPE: ClassVar[str] = "agg"
-    episode: int = Field(default=0, ge=0, description="Episode the step belongs to.")
-    step: int = Field(ge=0, description="Step t at which the receiver combines these.")
-    sender: int = Field(ge=0, description="Sending agent.")
-    degree: int = Field(
-        ge=0,
-        description="The sender's degree: at step t when the support needs it (symmetric normalized "
-        "Laplacian), else the latest it knew when sending (informational).",
-    )
-    taps: list[bytes] = Field(description="One float64 array (K, width) per filter input, as raw bytes.")
-    sent_at: FiniteFloat = Field(description="Sender's wall clock when sent.")
+    step: NonNegative
+    """Step t at which the receiver combines these."""
+    sender: NonNegative
+    """Sending agent."""
+    degree: NonNegative
+    """The sender's degree: at step t when the support needs it (symmetric normalized
+    Laplacian), else the latest it knew when sending (informational)."""
+    taps: list[bytes]
+    """One float64 array (K, width) per filter input, as raw bytes."""
+    sent_at: FiniteFloat
+    """Sender's wall clock when sent."""
+    episode: NonNegative = 0
+    """Episode the step belongs to."""
 
 
-class ActionMsg(Message):
+class ActionMsg(Message, tag="act", frozen=True):
     """Agent → simulation server, once per step."""
 
-    TYPE: ClassVar[str] = "act"
-    episode: int = Field(default=0, ge=0, description="Episode the step belongs to.")
-    step: int = Field(ge=0, description="Step the action is for.")
-    agent: int = Field(ge=0, description="Acting agent.")
-    action: list[FiniteFloat] = Field(description="Control u_i(t).")
-    token: str = Field(
-        default="",
-        max_length=32,
-        description="The agent's secret of this episode (sent once, in its ack): the sim takes "
-        "actions only with it.",
-    )
-    heard: int = Field(ge=0, description="Neighbour aggregates combined this step.")
-    expected: int = Field(ge=0, description="Neighbours listed by the observation.")
-    ages: list[Annotated[int, Field(ge=-1)]] = Field(
-        description="Per listed neighbour (observation order): age in steps of the aggregate combined, "
-        "−1 when none was usable (comm/links.py)."
-    )
+    step: NonNegative
+    """Step the action is for."""
+    agent: NonNegative
+    """Acting agent."""
+    action: list[FiniteFloat]
+    """Control u_i(t)."""
+    heard: NonNegative
+    """Neighbour aggregates combined this step."""
+    expected: NonNegative
+    """Neighbours listed by the observation."""
+    ages: list[Annotated[int, Meta(ge=-1)]]
+    """Per listed neighbour (observation order): age in steps of the aggregate combined, −1 when
+    none was usable (comm/links.py)."""
+    token: Str32 = ""
+    """The agent's secret of this episode (sent once, in its ack): the sim takes actions only with it."""
+    episode: NonNegative = 0
+    """Episode the step belongs to."""
 
 
-class StopMsg(Message):
+class StopMsg(Message, tag="stop", frozen=True):
     """Ends a run: every process that receives it finishes and exits."""
 
-    TYPE: ClassVar[str] = "stop"
-    reason: str = Field(max_length=200, description="Why the run stops.")
-    nonce: str | None = Field(
-        default=None,
-        max_length=32,
-        description="The episode's nonce (from its RESET): after a RESET an agent obeys only a "
-        "STOP that carries it.",
-    )
+    reason: Str200
+    """Why the run stops."""
+    nonce: Str32 | None = None
+    """The episode's nonce (from its RESET): after a RESET an agent obeys only a STOP that carries it."""
 
 
-class ReportMsg(Message):
+class ReportMsg(Message, tag="report", frozen=True):
     """An agent's message statistics for one episode, sent at its end (END or STOP)."""
 
-    TYPE: ClassVar[str] = "report"
-    episode: int = Field(default=0, ge=0, description="Episode the statistics are of.")
-    agent: int = Field(ge=0)
-    counters: dict[str, int] = Field(
-        description="Counts of received, dropped, late, missed, invalid … messages."
-    )
-    latency_ms: list[FiniteFloat] = Field(description="Sampled one-way latencies of aggregates heard [ms].")
+    agent: NonNegative
+    counters: dict[str, int]
+    """Counts of received, dropped, late, missed, invalid … messages."""
+    latency_ms: list[FiniteFloat]
+    """Sampled one-way latencies of aggregates heard [ms]."""
+    episode: NonNegative = 0
+    """Episode the statistics are of."""
 
 
-class ResetMsg(Message):
+class ResetMsg(Message, tag="reset", frozen=True):
     """Simulation server → agents: episode ``episode`` starts; reset the GGNN state, load these weights.
 
     Agents ``0 … config.agents − 1`` take part; an agent with a higher id (a worker sized for
@@ -120,93 +140,106 @@ class ResetMsg(Message):
     no-op (the sim repeats it for an agent that rejoins).
     """
 
-    TYPE: ClassVar[str] = "reset"
-    episode: int = Field(ge=0, description="Episode number, increasing within a process's life.")
-    config: dict[str, Any] = Field(description="The episode's RunConfig (its JSON fields).")
-    weights_version: int = Field(ge=0, description="Version of the weights to run.")
-    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the safetensors bytes.")
-    nonce: str = Field(
-        pattern=r"^[0-9a-f]{32}$", description="The episode's random nonce; END and STOP must carry it."
-    )
-    step: int = Field(
-        default=0, ge=0, description="With ``rejoining``: the first step those agents are sent."
-    )
-    rejoining: list[Annotated[int, Field(ge=0)]] = Field(
-        default_factory=list,
-        description="Agents already in the episode that may resume at ``step`` (they missed steps).",
-    )
+    episode: NonNegative
+    """Episode number, increasing within a process's life."""
+    config: dict[str, Any]
+    """The episode's RunConfig (its JSON fields)."""
+    weights_version: NonNegative
+    """Version of the weights to run."""
+    weights_sha256: SHA256
+    """SHA-256 of the safetensors bytes."""
+    nonce: NONCE
+    """The episode's random nonce; END and STOP must carry it."""
+    step: NonNegative = 0
+    """With ``rejoining``: the first step those agents are sent."""
+    rejoining: list[NonNegative] = msgspec.field(default_factory=list)
+    """Agents already in the episode that may resume at ``step`` (they missed steps)."""
 
 
-class EpisodeAckMsg(Message):
+class EpisodeAckMsg(Message, tag="ack", frozen=True):
     """Agent → simulation server: ready for ``episode`` with these weights, or refusing them."""
 
-    TYPE: ClassVar[str] = "ack"
-    episode: int = Field(ge=0)
-    agent: int = Field(ge=0)
-    weights_version: int = Field(ge=0, description="The version now loaded.")
-    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    diss: bool = Field(description="Whether the agent's own certificate check found the model δISS.")
-    diss_values: list[FiniteFloat] = Field(description="𝒜_δ per GGNN layer, as the agent computed it.")
-    refused: str | None = Field(
-        default=None, max_length=300, description="Why the agent will not run these weights (None: runs)."
-    )
-    token: str = Field(
-        pattern=r"^[0-9a-f]{32}$", description="The agent's random secret for this episode's actions."
-    )
+    episode: NonNegative
+    agent: NonNegative
+    weights_version: NonNegative
+    """The version now loaded."""
+    weights_sha256: SHA256
+    diss: bool
+    """Whether the agent's own certificate check found the model δISS."""
+    diss_values: list[FiniteFloat]
+    """𝒜_δ per GGNN layer, as the agent computed it."""
+    token: NONCE
+    """The agent's random secret for this episode's actions."""
+    refused: Str300 | None = None
+    """Why the agent will not run these weights (None: runs)."""
 
 
-class EpisodeEndMsg(Message):
+class EpisodeEndMsg(Message, tag="end", frozen=True):
     """Simulation server → agents: ``episode`` is over; report and wait for the next RESET."""
 
-    TYPE: ClassVar[str] = "end"
-    episode: int = Field(ge=0)
-    nonce: str = Field(pattern=r"^[0-9a-f]{32}$", description="The episode's nonce, as in its RESET.")
+    episode: NonNegative
+    nonce: NONCE
+    """The episode's nonce, as in its RESET."""
 
 
 CHUNK_BYTES = 256 * 1024
 """Payload bytes per :class:`ChunkMsg`, well under :data:`MAX_MESSAGE_BYTES`."""
 
 
-class ChunkMsg(Message):
+class ChunkMsg(Message, tag="chunk", frozen=True):
     """One piece of a blob too large for one message (weights, a trajectory), with the whole's hash."""
 
-    TYPE: ClassVar[str] = "chunk"
-    blob: str = Field(max_length=120, description="What the blob is (a weights version, a job attempt).")
-    sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the whole blob.")
-    index: int = Field(ge=0)
-    total: int = Field(ge=1, le=4096, description="Number of chunks in the blob.")
-    data: bytes = Field(max_length=CHUNK_BYTES)
+    blob: Str120
+    """What the blob is (a weights version, a job attempt)."""
+    sha256: SHA256
+    """SHA-256 of the whole blob."""
+    index: NonNegative
+    total: Annotated[int, Meta(ge=1, le=4096)]
+    """Number of chunks in the blob."""
+    data: Annotated[bytes, Meta(max_length=CHUNK_BYTES)]
 
 
-class JobMsg(Message):
+class JobMsg(Message, tag="job", frozen=True):
     """Coordinator → worker: run one episode and send back its trajectory."""
 
-    TYPE: ClassVar[str] = "job"
-    job: str = Field(max_length=120, description="Job id, unique within a training (e.g. r3-g0-b7).")
-    attempt: int = Field(ge=0, description="How many times the job was handed out before.")
-    config: dict[str, Any] = Field(description="The episode's RunConfig (its JSON fields).")
-    initial_state: bytes = Field(description="An .npz of the world state to start from (batch 1).")
-    weights_version: int = Field(ge=0)
-    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    job: Str120
+    """Job id, unique within a training (e.g. r3-g0-b7)."""
+    attempt: NonNegative
+    """How many times the job was handed out before."""
+    config: dict[str, Any]
+    """The episode's RunConfig (its JSON fields)."""
+    initial_state: bytes
+    """An .npz of the world state to start from (batch 1)."""
+    weights_version: NonNegative
+    weights_sha256: SHA256
 
 
-class WorkerInfoMsg(Message):
+class WorkerInfoMsg(Message, tag="worker_info", frozen=True):
     """A worker's answer to the coordinator's query: what it can run."""
 
-    TYPE: ClassVar[str] = "worker_info"
-    worker: str = Field(max_length=64)
-    agents_max: int = Field(ge=1, description="Largest team the worker runs (its agent processes).")
-    host: str = Field(max_length=200, description="Host name, for the coordinator's log.")
-    pid: int = Field(ge=0, description="Process id of the worker's simulation server.")
+    worker: Str64
+    agents_max: Annotated[int, Meta(ge=1)]
+    """Largest team the worker runs (its agent processes)."""
+    host: Str200
+    """Host name, for the coordinator's log."""
+    pid: NonNegative
+    """Process id of the worker's simulation server."""
 
 
-class JobFailedMsg(Message):
+class JobFailedMsg(Message, tag="job_failed", frozen=True):
     """Worker → coordinator: a job could not be run (the reason is for the log)."""
 
-    TYPE: ClassVar[str] = "job_failed"
-    job: str = Field(max_length=120)
-    attempt: int = Field(ge=0)
-    reason: str = Field(max_length=300)
+    job: Str120
+    attempt: NonNegative
+    reason: Str300
+
+
+for _kind in Message.__subclasses__():
+    _kind.TYPE = str(_kind.__struct_config__.tag)
+
+
+class _NoMessage(Message, tag="\x00", frozen=True):
+    """Never sent: decoding as (``kind`` | this) makes the ``type`` tag required on the wire."""
 
 
 MessageT = TypeVar("MessageT", bound=Message)
@@ -220,29 +253,37 @@ class DecodeError(ValueError):
         self.reason = reason
 
 
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: dict[type[Message], Any] = {}
+
+
+def _decoder(kind: type[Message]) -> Any:
+    found = _DECODERS.get(kind)
+    if found is None:
+        found = _DECODERS[kind] = msgspec.msgpack.Decoder(kind | _NoMessage)
+    return found
+
+
 def encode(message: Message) -> bytes:
-    """msgpack of the model's fields plus its type tag."""
-    return msgpack.packb({"type": message.TYPE, **message.model_dump()}, use_bin_type=True)
+    """msgpack of the message's fields plus its type tag, checked as a receiver would check it
+    (control messages are few; a sender's mistake shows here, not as a peer's counter)."""
+    payload = _ENCODER.encode(message)
+    decode(payload, type(message))
+    return payload
 
 
 def encode_fields(kind: type[Message], **fields: Any) -> bytes:
     """:func:`encode` of ``kind(**fields)`` for per-step traffic, without validating on send.
 
-    The fields are the model's own (a misspelt or missing one raises), and the receiver's
+    The fields are the struct's own (a misspelt or missing one raises), and the receiver's
     :func:`decode` validates everything, as it must for any peer. Skipping the sender's
     copy of that work matters at hundreds of messages per step on two cores.
     """
-    known = kind.model_fields.keys() - {"v"}
-    required = {name for name in known if kind.model_fields[name].is_required()}
-    if not required <= set(fields) <= known:
-        raise TypeError(
-            f"{kind.__name__} fields {sorted(known)} (required {sorted(required)}), got {sorted(fields)}"
-        )
-    defaults = {name: kind.model_fields[name].default for name in known - set(fields)}
-    ordered = {
-        name: fields[name] if name in fields else defaults[name] for name in kind.model_fields if name != "v"
-    }
-    return msgpack.packb({"type": kind.TYPE, "v": PROTOCOL_VERSION, **ordered}, use_bin_type=True)
+    try:
+        message = kind(**fields)
+    except TypeError as exc:
+        raise TypeError(f"{kind.__name__} fields {sorted(kind.__struct_fields__)}: {exc}") from None
+    return _ENCODER.encode(message)
 
 
 def decode(payload: bytes, expected: type[MessageT]) -> MessageT:
@@ -250,19 +291,32 @@ def decode(payload: bytes, expected: type[MessageT]) -> MessageT:
     if len(payload) > MAX_MESSAGE_BYTES:
         raise DecodeError("oversized", f"{len(payload)} bytes")
     try:
-        raw: Any = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises many unrelated types on garbage
-        raise DecodeError("not_msgpack", type(exc).__name__) from None
-    if not isinstance(raw, dict):
-        raise DecodeError("not_a_map")
-    if raw.get("v") != PROTOCOL_VERSION:
-        raise DecodeError("wrong_version", repr(raw.get("v"))[:40])
-    if raw.pop("type", None) != expected.TYPE:
+        message = _decoder(expected).decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        raise _reason(payload, expected) from None  # the rare bad payload: why, the slower way
+    if not isinstance(message, expected):
         raise DecodeError("wrong_type")
+    return message
+
+
+def _reason(payload: bytes, expected: type[Message]) -> DecodeError:
+    """Why ``payload`` is not a valid ``expected`` (the checks in the order a reader would make them)."""
     try:
-        return expected.model_validate(raw)
-    except ValidationError as exc:
-        raise DecodeError("invalid_fields", str(exc.errors()[0]["loc"])) from None
+        raw: Any = msgspec.msgpack.decode(payload)
+    except Exception as exc:  # any failure to parse is one reason
+        return DecodeError("not_msgpack", type(exc).__name__)
+    if not isinstance(raw, dict):
+        return DecodeError("not_a_map")
+    if raw.get("v") != PROTOCOL_VERSION:
+        return DecodeError("wrong_version", repr(raw.get("v"))[:40])
+    if raw.get("type") != expected.TYPE:
+        return DecodeError("wrong_type")
+    try:
+        msgspec.convert(raw, expected)
+    except msgspec.ValidationError as exc:
+        where = str(exc).rsplit(" - at ", 1)
+        return DecodeError("invalid_fields", where[-1] if len(where) == 2 else str(exc)[:80])
+    return DecodeError("invalid_fields", "not as msgpack of this struct")
 
 
 def array_to_bytes(array: NDArray[np.float64]) -> bytes:

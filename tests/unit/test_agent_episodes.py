@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -135,7 +136,7 @@ def test_a_reset_for_another_run_or_with_a_bad_config_is_invalid(weights_file: P
     other = payload.replace(b"\xa2ep", b"\xa2xx")  # the run id inside the config
     deliver(node, "reset", other)
     raw = decode(payload, ResetMsg)
-    broken = encode(raw.model_copy(update={"config": {**raw.config, "agents": 0}}))
+    broken = encode(msgspec.structs.replace(raw, config={**raw.config, "agents": 0}))
     deliver(node, "reset", broken)
     assert node.core is None and node.node_counters.counts["invalid"] == 2 and outbox["ack"] == []
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+import msgspec
+
 from swarm_runtime.comm.blobs import Assembler, chunk_payloads, sha256
 from swarm_runtime.comm.messages import CHUNK_BYTES, MAX_MESSAGE_BYTES, ChunkMsg, decode, encode
 
@@ -28,7 +30,7 @@ def test_a_corrupted_chunk_drops_the_blob() -> None:
     blob = os.urandom(CHUNK_BYTES + 1)
     first, second = chunk_payloads("b", blob)
     chunk = decode(second, ChunkMsg)
-    forged = encode(chunk.model_copy(update={"data": b"x" * len(chunk.data)}))
+    forged = encode(msgspec.structs.replace(chunk, data=b"x" * len(chunk.data)))
     assembler = Assembler()
     assembler.add(first)
     assert assembler.add(forged) is None
