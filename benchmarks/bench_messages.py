@@ -103,7 +103,9 @@ def main() -> int:
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
     document = {
         "what": "wire-message decode/encode (µs per message) and agent import cost, alternating in one run",
-        "before": args.before,
+        "before": subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", args.before], capture_output=True, text=True
+        ).stdout.strip(),
         "after": f"working tree at {commit}",
         "rounds": args.rounds,
         "median": medians,
