@@ -63,6 +63,9 @@ def test_a_round_on_two_workers_equals_the_serial_launcher_bit_for_bit(
         for name in ("observations", "expert_actions", "positions", "origin", "split"):
             assert np.array_equal(getattr(got, name), getattr(ref, name)), name
     assert_started_from(groups, wanted)
+    for got, start in zip(groups, wanted, strict=True):
+        assert np.all(got.origin == 1) and np.abs(got.expert_actions).max() > 0
+        assert not np.allclose(got.observations, start.observations)  # the GGNN drove, not the expert
 
 
 def test_kill_9_of_a_worker_mid_round_loses_and_repeats_nothing(tmp_path: Path, model_file: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from swarm_runtime.model.weights import load_weights
 from swarm_runtime.tasks import get_task
@@ -12,6 +13,7 @@ from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset, 
 from swarm_runtime.train.distributed import LauncherCollector
 
 
+@pytest.mark.slow  # the default suite's time: test_coordinator runs this collector as its reference
 def test_zenoh_collector_labels_the_states_the_swarm_visited(tmp_path: Path, model_file: Path) -> None:
     task_config = {"duration": 0.2}
     task = get_task("flocking", get_task("flocking").config.replace(**task_config))

@@ -98,7 +98,7 @@ def test_a_forged_token_cannot_hide_a_dead_agent(swarm_factory, model_file: Path
     # neighbours give up on a missing aggregate before the sim gives up on their action (as the
     # defaults, 5 s and 10 s)
     config = run_config(
-        model_file, agents=3, steps=steps, run_id="hidden", step_timeout_s=2.0, neighbour_timeout_s=0.5
+        model_file, agents=3, steps=steps, run_id="hidden", step_timeout_s=1.0, neighbour_timeout_s=0.5
     )
     swarm = swarm_factory(config)
     keys = RunKeys(config.run_id)

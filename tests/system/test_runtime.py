@@ -138,6 +138,7 @@ def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_fi
     assert metrics["agents_rejoined"] == {}
 
 
+@pytest.mark.slow  # the default suite's time: rejoining is covered by test_two_hosts' partition
 def test_a_restarted_agent_rejoins_the_run(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     # The run is open-ended and ended by the test: with a fixed length, a run of 300 steps
     # (~2 s) could end before the restarted process was ready (1-3 s to start on a loaded

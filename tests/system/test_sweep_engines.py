@@ -124,6 +124,7 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
             os.kill(pid, signal.SIGKILL)
 
 
+@pytest.mark.slow  # the default suite's time: TLS runs are covered by test_secured and test_two_hosts
 def test_a_runtime_sweep_runs_over_tls_with_a_zenoh_config(tmp_path: Path, model_file: Path) -> None:
     import json
 

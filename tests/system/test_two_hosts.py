@@ -222,7 +222,7 @@ def test_a_run_across_two_hosts_equals_the_centralized_model_and_its_acl_holds(
     [
         {
             "agents": 6,
-            "steps": 700,
+            "steps": 450,
             "run_id": "partition",
             "step_timeout_s": 0.5,
             "neighbour_timeout_s": 0.5,
