@@ -199,6 +199,12 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--quick", action="store_true", help="N = 10 and 20 only, no scaling sweep")
     parser.add_argument("--scaling-only", action="store_true", help="rerun only the step-time sweep")
+    parser.add_argument(
+        "--lockstep-only",
+        action="store_true",
+        help="rerun only ours against the skeleton (for --agents), keeping the rest of the JSON",
+    )
+    parser.add_argument("--agents", type=int, nargs="+", default=None, help="team sizes of the lockstep part")
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results: dict[str, object] = {"machine": "2 cores", "steps": args.steps, "repeats": args.repeats}
@@ -216,7 +222,8 @@ def main() -> int:
             (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
             return 0
         lockstep = {}
-        for n in [10, 20] if args.quick else [10, 20, 50]:
+        sizes = args.agents or ([10, 20] if args.quick else [10, 20, 50])
+        for n in sizes:
             ours_runs, skel_runs = [], []
             for r in range(args.repeats):  # alternate so both see the same machine state
                 ours_runs.append(
@@ -232,6 +239,24 @@ def main() -> int:
                 "skeleton_runs": skel_runs,
             }
             print(f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}", flush=True)
+        if args.lockstep_only:
+            previous = (
+                json.loads((RESULTS / "runtime.json").read_text())
+                if (RESULTS / "runtime.json").is_file()
+                else {}
+            )
+            if "lockstep" in previous and "skeleton" not in previous["lockstep"]:
+                # measured against the earlier skeleton, which sent aggregates on the critical path
+                previous["lockstep_unpipelined_skeleton"] = previous.pop("lockstep")
+            previous["lockstep"] = {
+                **previous.get("lockstep", {}),
+                **lockstep,
+                "skeleton": "pipelined: aggregate for t+1 sent after acting at t, as the runtime does",
+                "steps": args.steps,
+                "repeats": args.repeats,
+            }
+            (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
+            return 0
         results["lockstep"] = lockstep
         results["agent_process"] = agent_footprint(model, folder, repeats=5)
         print("agent process:", results["agent_process"], flush=True)

@@ -1,13 +1,16 @@
-"""A bare zenoh-python lockstep exchange with the runtime's message pattern, for comparison.
+"""The floor for the runtime: a bare zenoh-python lockstep exchange with its message pattern.
 
-One coordinator process and N agent processes, clients of one router. Per step the
-coordinator sends each agent an observation-sized message naming its neighbours; each
-agent publishes an aggregate-sized payload on its key, collects the ones of its
-neighbours for that step through a wildcard subscription (as the runtime does), and
-answers with an action; the coordinator waits for every action. msgpack only: no
-validation, no GGNN, no impairment, no recording. The transport is the runtime's own
-(``swarm_runtime.comm.session``): TCP without shared memory, batched (not express),
-blocking, observations and actions at interactive priority.
+One coordinator process and N agent processes, clients of one router, on the runtime's keys
+(``swarm/skel/data/obs/{i}``, ``…/agg/{i}``, ``…/act/{i}``, ``…/ctl/…``) and with its sizes.
+Per step the coordinator sends each agent an observation-sized message naming its neighbours;
+each agent waits for the aggregates of its neighbours for that step (one wildcard subscription,
+as the runtime has), answers with an action, and *then* publishes its aggregate for the next
+step, as the runtime does (its aggregate for t + 1 is ready once it has acted at t), so the
+aggregate exchange overlaps the coordinator's turn instead of sitting on the critical path.
+The coordinator waits for every action. msgpack only: no validation, no GGNN, no impairment,
+no recording. The transport is the runtime's own (``swarm_runtime.comm.session``): TCP without
+shared memory, batched (not express), blocking, observations and actions at interactive
+priority.
 
     python benchmarks/skeleton.py coordinator ENDPOINT N STEPS
     python benchmarks/skeleton.py agent ENDPOINT N ID
@@ -18,10 +21,16 @@ from __future__ import annotations
 import queue
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from swarm_runtime.comm.keys import RunKeys
+
+KEYS = RunKeys("skel")
 
 AGG_BYTES = 8 * 2 * (50 + 128 + 50)  # taps 0..K-1 (K=2) of x, u and the output input, float64
 
@@ -49,13 +58,13 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
     inbox: queue.Queue[bytes] = queue.Queue()
     alive: queue.Queue[str] = queue.Queue()
     with open_client(endpoint) as s:
-        sub = s.declare_subscriber("skel/act/*", lambda x: inbox.put(x.payload.to_bytes()))
+        sub = s.declare_subscriber(KEYS.actions, lambda x: inbox.put(x.payload.to_bytes()))
         live = s.liveliness().declare_subscriber(
-            "skel/alive/*", lambda x: alive.put(str(x.key_expr)), history=True
+            KEYS.alive_agents, lambda x: alive.put(str(x.key_expr)), history=True
         )
         pubs = [
             s.declare_publisher(
-                f"skel/obs/{i}",
+                KEYS.observation(i),
                 express=False,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
@@ -84,7 +93,7 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
                 msg = msgpack.unpackb(inbox.get(timeout=30))
                 got += int(msg["step"] == t)
         elapsed = time.perf_counter() - start
-        s.put("skel/stop", b"stop")
+        s.put(KEYS.stop, b"stop")
         print(f"{steps / elapsed:.3f}")
         sub.undeclare()
         live.undeclare()
@@ -95,21 +104,30 @@ def agent(endpoint: str, n: int, me: int) -> None:
     payload = b"\x00" * AGG_BYTES
     with open_client(endpoint) as s:
         subs = [
-            s.declare_subscriber(f"skel/obs/{me}", lambda x: inbox.put(("obs", x.payload.to_bytes()))),
-            s.declare_subscriber("skel/agg/*", lambda x: inbox.put(("agg", x.payload.to_bytes()))),
-            s.declare_subscriber("skel/stop", lambda x: inbox.put(("stop", b""))),
+            s.declare_subscriber(KEYS.observation(me), lambda x: inbox.put(("obs", x.payload.to_bytes()))),
+            s.declare_subscriber(KEYS.aggregates, lambda x: inbox.put(("agg", x.payload.to_bytes()))),
+            s.declare_subscriber(KEYS.stop, lambda x: inbox.put(("stop", b""))),
         ]
         agg = s.declare_publisher(
-            f"skel/agg/{me}", express=False, congestion_control=zenoh.CongestionControl.BLOCK
+            KEYS.aggregate(me), express=False, congestion_control=zenoh.CongestionControl.BLOCK
         )
         act = s.declare_publisher(
-            f"skel/act/{me}",
+            KEYS.action(me),
             express=False,
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.INTERACTIVE_HIGH,
         )
-        token = s.liveliness().declare_token(f"skel/alive/{me}")
+
+        def publish_aggregate(step: int, degree: int) -> None:
+            agg.put(
+                msgpack.packb(
+                    {"step": step, "sender": me, "degree": degree, "taps": [payload], "sent_at": time.time()}
+                )
+            )
+
+        token = s.liveliness().declare_token(KEYS.alive_agent(me))
         heard: dict[int, set[int]] = {}
+        started = False
         while True:
             kind, raw = inbox.get()
             if kind == "stop":
@@ -120,11 +138,9 @@ def agent(endpoint: str, n: int, me: int) -> None:
                 continue
             obs = msgpack.unpackb(raw)
             t, need = obs["step"], set(obs["neighbours"])
-            agg.put(
-                msgpack.packb(
-                    {"step": t, "sender": me, "degree": len(need), "taps": [payload], "sent_at": time.time()}
-                )
-            )
+            if not started:  # nothing was sent before the first step: its aggregate goes now
+                publish_aggregate(t, len(need))
+                started = True
             while not need <= heard.get(t, set()):
                 kind, raw = inbox.get(timeout=30)
                 if kind == "agg":
@@ -136,6 +152,7 @@ def agent(endpoint: str, n: int, me: int) -> None:
                     {"step": t, "agent": me, "action": [0.0, 0.0], "heard": len(need), "expected": len(need)}
                 )
             )
+            publish_aggregate(t + 1, len(need))  # off the critical path, as the runtime sends it
         token.undeclare()
         for sub in subs:
             sub.undeclare()
