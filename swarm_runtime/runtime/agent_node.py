@@ -123,6 +123,8 @@ class AgentNode:
         self.sim_seen = False
         self.sim_alive = False
         self._session: Session | None = None
+        self._aggregates: Any = None
+        """The subscriber to the team's aggregates while this agent takes part (None otherwise)."""
         self._publish: dict[str, Callable[[bytes], Any]] = {}
 
     @property
@@ -179,7 +181,12 @@ class AgentNode:
         self.nonce = msg.nonce
         self.node_counters.add("resets")
         if self.agent_id >= config.agents:
-            return  # a smaller team: this agent sits the episode out
+            # A smaller team: this agent sits the episode out, and stops hearing the team's
+            # aggregates (the router need not copy every one of them to it).
+            self._hear_aggregates(False)
+            self.node_counters.add("episodes_sat_out")
+            return
+        self._hear_aggregates(True)  # declared before the ack: the router knows it before step 0
         refused, cert = None, None
         try:
             weights = self._weights(msg.weights_version, msg.weights_sha256)
@@ -347,9 +354,9 @@ class AgentNode:
             with open_session(self.zenoh) as session:
                 self._session = session
                 keys = self.keys
+                self._aggregates = session.declare_subscriber(keys.aggregates, self.inbox.held_sink("agg"))
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
-                    session.declare_subscriber(keys.aggregates, self.inbox.held_sink("agg")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
                     session.declare_subscriber(keys.reset, self.inbox.sink("reset")),
                     session.declare_subscriber(keys.end, self.inbox.sink("end")),
@@ -391,6 +398,7 @@ class AgentNode:
                     token.undeclare()
                     for sub in subscribers:
                         sub.undeclare()
+                    self._hear_aggregates(False)
         except Terminated:
             return exit_codes.TERMINATED
         except KeyboardInterrupt:
@@ -421,6 +429,19 @@ class AgentNode:
             file=sys.stderr,
         )
         return True
+
+    def _hear_aggregates(self, on: bool) -> None:
+        """Subscribe to the team's aggregates, or leave them (an agent that sits an episode out)."""
+        if self._session is None or on == (self._aggregates is not None):
+            return
+        if on:
+            self._aggregates = self._session.declare_subscriber(
+                self.keys.aggregates, self.inbox.held_sink("agg")
+            )
+        else:
+            assert self._aggregates is not None
+            self._aggregates.undeclare()
+            self._aggregates = None
 
     def _sim_gone(self) -> bool:
         """The sim's token went more than ``sim_loss_grace_s`` ago and has not come back."""

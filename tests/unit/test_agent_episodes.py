@@ -205,3 +205,34 @@ def test_a_sim_that_ends_with_stop_ends_the_agent_at_once(weights_file: Path) ->
     stop = encode(StopMsg(reason="done"))
     node.inbox._queue.put(Delivery("stop", "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
     assert node._handle(alive_sim(False)) == 0
+
+
+class _Subscriptions:
+    """Stands in for a Zenoh session: records which subscribers are declared."""
+
+    def __init__(self) -> None:
+        self.live: list[str] = []
+
+    def declare_subscriber(self, key: str, sink: object) -> object:
+        self.live.append(key)
+        owner = self
+
+        class Subscriber:
+            def undeclare(self) -> None:
+                owner.live.remove(key)
+
+        return Subscriber()
+
+
+def test_an_agent_that_sits_an_episode_out_stops_hearing_the_teams_aggregates(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)  # agent 2
+    session = _Subscriptions()
+    node._session = session  # type: ignore[assignment]
+    node._aggregates = session.declare_subscriber(node.keys.aggregates, None)
+    deliver(node, "reset", reset(weights_file, episode=0, agents=2))  # a team of 0 and 1
+    assert session.live == [] and outbox["ack"] == []
+    assert node.node_counters.counts["episodes_sat_out"] == 1
+    deliver(node, "reset", reset(weights_file, episode=1, agents=4))  # it takes part again
+    assert session.live == [node.keys.aggregates] and len(outbox["ack"]) == 1
+    deliver(node, "reset", reset(weights_file, episode=2, agents=4))  # and stays subscribed once
+    assert session.live == [node.keys.aggregates]
