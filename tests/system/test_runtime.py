@@ -244,17 +244,22 @@ def malformed_payloads(count: int, seed: int) -> list[bytes]:
     return payloads
 
 
-def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
+# 2,000 per key in the default suite (its time), the full 10,000 with -m slow
+@pytest.mark.parametrize("count", [2_000, pytest.param(10_000, marks=pytest.mark.slow)])
+def test_thousands_of_malformed_messages_per_key_crash_nothing(
+    swarm_factory, model_file: Path, count: int
+) -> None:  # type: ignore[no-untyped-def]
     from swarm_runtime.comm.impairment import ImpairmentConfig
 
     # Long enough that every payload reaches the sim before its last step (checked below): with
     # delays in whole steps a lockstep run no longer waits out latency, and 150 steps ended first.
+    steps = max(600, 3000 * count // 10_000)
     config = run_config(
-        model_file, agents=2, steps=3000, run_id="fuzz", impairment=ImpairmentConfig(latency_ms=2)
+        model_file, agents=2, steps=steps, run_id="fuzz", impairment=ImpairmentConfig(latency_ms=2)
     )
     swarm = swarm_factory(config)
     keys = RunKeys(config.run_id)
-    payloads = malformed_payloads(10_000, seed=0)
+    payloads = malformed_payloads(count, seed=0)
     with open_session(ZenohOptions(connect=(swarm.endpoint,))) as session:
         reports = []
         sub = session.declare_subscriber(keys.reports, lambda s: reports.append(s.payload.to_bytes()))
@@ -291,7 +296,7 @@ def test_ten_thousand_malformed_messages_per_key_crash_nothing(swarm_factory, mo
     assert sim_messages["sim"]["invalid"] == 2 * (len(payloads) - oversized)
     assert sim_messages["sim"]["inbox_dropped_oversized"] == 2 * oversized
     metrics = json.loads((swarm.folder / "metrics.json").read_text())
-    assert metrics["timing"]["steps"] == 3000
+    assert metrics["timing"]["steps"] == steps
 
 
 def decode_ok(payload: bytes) -> bool:
