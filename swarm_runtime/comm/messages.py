@@ -292,7 +292,7 @@ def decode(payload: bytes, expected: type[MessageT]) -> MessageT:
         raise DecodeError("oversized", f"{len(payload)} bytes")
     try:
         message = _decoder(expected).decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError):
+    except Exception:  # msgspec's own errors, or whatever else garbage provokes (nesting depth)
         raise _reason(payload, expected) from None  # the rare bad payload: why, the slower way
     if not isinstance(message, expected):
         raise DecodeError("wrong_type")

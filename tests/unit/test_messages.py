@@ -49,6 +49,7 @@ def test_round_trip_keeps_every_field() -> None:
     ("payload", "reason"),
     [
         (b"\xc1\xc1\xc1", "not_msgpack"),
+        (b"\x91" * 100_000 + b"\xc0", "not_msgpack"),  # nested past any parser's depth
         (msgpack.packb([1, 2, 3]), "not_a_map"),
         (msgpack.packb({"type": "obs", "v": PROTOCOL_VERSION + 1}), "wrong_version"),
         (msgpack.packb({"type": "obs", "v": PROTOCOL_VERSION - 1}), "wrong_version"),
