@@ -68,6 +68,7 @@ def test_a_round_on_two_workers_equals_the_serial_launcher_bit_for_bit(
         assert not np.allclose(got.observations, start.observations)  # the GGNN drove, not the expert
 
 
+@pytest.mark.slow  # CI time; a lost worker's jobs going back to the queue is covered by test_jobs (unit)
 def test_kill_9_of_a_worker_mid_round_loses_and_repeats_nothing(tmp_path: Path, model_file: Path) -> None:
     task, task_config, wanted = starts(0.6, trajectories=8, teams=[3])
     weights = load_weights(model_file)
@@ -166,6 +167,7 @@ threads: 1
 """
 
 
+@pytest.mark.slow  # CI time; resuming a training is covered by test_training (unit)
 def test_kill_of_the_trainer_then_resume_reruns_only_the_missing_rollouts(tmp_path: Path) -> None:
     config = tmp_path / "tiny.yaml"
     config.write_text(TINY_TRAINING)

@@ -165,6 +165,7 @@ def test_every_agent_lost_is_a_failed_run_not_a_success(swarm_factory, model_fil
     assert set(metrics["agents_lost"]) == {"0", "1"} and metrics["exit_code"] == exit_codes.AGENTS_LOST
 
 
+@pytest.mark.slow  # CI time
 def test_a_second_run_on_the_same_folder_is_refused(tmp_path: Path, model_file: Path) -> None:
     out = tmp_path / "run"
     again = [

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from swarm_runtime.comm.keys import RunKeys
@@ -93,6 +94,7 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
     assert not np.any(np.all(np.isclose(applied, FORGED), axis=-1))
 
 
+@pytest.mark.slow  # CI time; the sim's silent-agent rule is covered by test_sim_silent (unit)
 def test_a_forged_token_cannot_hide_a_dead_agent(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     steps = 300
     # neighbours give up on a missing aggregate before the sim gives up on their action (as the

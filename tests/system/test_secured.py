@@ -21,6 +21,7 @@ from tests.system.conftest import ROOT, outliving, run_config
 from tests.system.test_runtime import _processes_mentioning
 
 
+@pytest.mark.slow  # CI time; test_two_hosts runs the same checks across two hosts (as root)
 def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
     tmp_path: Path, model_file: Path
 ) -> None:
