@@ -413,6 +413,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
     passwords = {identity: secrets.token_urlsafe(24) for identity in identities}
     acl = access_control(hosts.run_id, identities)
     dictionary = "".join(f"{identity}:{passwords[identity]}\n" for identity in sorted(identities))
+    link_tx = {"lease": hosts.lease_ms, "keep_alive": 4}  # every link, routers' and clients' alike
     summary: dict[str, Any] = {"run_id": hosts.run_id, "hub": hub.name, "hosts": {}}
     for host in hosts.hosts:
         folder = out / host.name
@@ -442,7 +443,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {
                 "link": {
-                    "tx": {"lease": hosts.lease_ms, "keep_alive": 4},
+                    "tx": link_tx,
                     "tls": {
                         **tls,
                         "listen_certificate": str(where / f"{router}.pem"),
@@ -471,7 +472,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
                 "connect": {"endpoints": [endpoint]},
                 "transport": {
                     "link": {
-                        "tx": {"lease": hosts.lease_ms, "keep_alive": 4},
+                        "tx": link_tx,
                         "tls": {
                             **tls,
                             "connect_certificate": str(where / f"{name}.pem"),

@@ -354,7 +354,7 @@ class AgentNode:
             with open_session(self.zenoh) as session:
                 self._session = session
                 keys = self.keys
-                self._aggregates = session.declare_subscriber(keys.aggregates, self.inbox.held_sink("agg"))
+                self._hear_aggregates(True)
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),

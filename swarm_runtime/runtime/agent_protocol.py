@@ -130,10 +130,11 @@ class AgentProtocol:
         self._parked: tuple[bytes, float] | None = None
         """The latest observation refused as ahead of time, reconsidered if a resync follows."""
         self._conflicted: set[tuple[int, int]] = set()
+        """(sender, step) for which two different valid aggregates came: neither is used."""
         self.silent_peers: set[int] = set()
         """Live neighbours no longer waited for (see :meth:`_note_silent_peers`)."""
         self._missed_in_a_row: dict[int, int] = {}
-        """(sender, step) for which two different valid aggregates came: neither is used."""
+        """Lockstep: neighbour → steps in a row its usable aggregate was waited for in vain."""
         self.agent_id = agent_id
         self.weights = weights
         self.clock = clock
