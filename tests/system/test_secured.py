@@ -16,7 +16,7 @@ from swarm_runtime.comm.secure import HostMap, write_plan
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_session
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.runtime import exit_codes
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, wait_for_line
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 from tests.system.conftest import ROOT, outliving, run_config
 from tests.system.test_runtime import _processes_mentioning
 
@@ -43,21 +43,13 @@ def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
     env = {"PYTHONPATH": str(ROOT)}
     group = ProcessGroup()
     try:
-        router = group.start(
-            "router",
-            [
-                sys.executable,
-                "-m",
-                "swarm_runtime.cli",
-                "router",
-                "--zenoh-config",
-                str(plan / "a" / "router.json5"),
-            ],
-            stdout=-1,
+        start_router(
+            group,
+            endpoint,
             env=env,
             log_path=tmp_path / "router.log",
+            zenoh_config=plan / "a" / "router.json5",
         )
-        wait_for_line(router, b"READY", 30)
         # a client without the deployment's credentials is refused
         with pytest.raises(ZenohSetupError), open_session(ZenohOptions(connect=(endpoint,))):
             pass
@@ -110,7 +102,6 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
     from swarm_runtime.comm.keys import CoordinatorKeys
     from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
     from swarm_runtime.model.weights import load_weights
-    from swarm_runtime.runtime.launcher import drain_stdout
     from swarm_runtime.runtime.worker import worker_command
     from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
     from tests.system.test_coordinator import assert_started_from, starts, stored_workers
@@ -138,22 +129,13 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
     coord, w0 = CoordinatorKeys(run_id), RunKeys(run_id, "w0")
     group = ProcessGroup()
     try:
-        router = group.start(
-            "router",
-            [
-                sys.executable,
-                "-m",
-                "swarm_runtime.cli",
-                "router",
-                "--zenoh-config",
-                str(plan / "t" / "router.json5"),
-            ],
-            stdout=-1,
+        start_router(
+            group,
+            endpoint,
             env=env,
             log_path=tmp_path / "router.log",
+            zenoh_config=plan / "t" / "router.json5",
         )
-        wait_for_line(router, b"READY", 30)
-        drain_stdout(router)
         worker = ZenohOptions(config_file=plan / "t" / "worker-w0.json5")
         group.start("worker w0", worker_command(run_id, "w0", worker, 3), log_path=tmp_path / "worker.log")
         with local_coordinator(

@@ -26,6 +26,7 @@ from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.tasks.flocking import paper_architecture
+from tests.unit.fake_session import RecordingSession
 
 
 @pytest.fixture
@@ -207,26 +208,9 @@ def test_a_sim_that_ends_with_stop_ends_the_agent_at_once(weights_file: Path) ->
     assert node._handle(alive_sim(False)) == 0
 
 
-class _Subscriptions:
-    """Stands in for a Zenoh session: records which subscribers are declared."""
-
-    def __init__(self) -> None:
-        self.live: list[str] = []
-
-    def declare_subscriber(self, key: str, sink: object) -> object:
-        self.live.append(key)
-        owner = self
-
-        class Subscriber:
-            def undeclare(self) -> None:
-                owner.live.remove(key)
-
-        return Subscriber()
-
-
 def test_an_agent_that_sits_an_episode_out_stops_hearing_the_teams_aggregates(weights_file: Path) -> None:
     node, outbox = node_and_outbox(weights_file)  # agent 2
-    session = _Subscriptions()
+    session = RecordingSession()
     node._session = session  # type: ignore[assignment]
     node._aggregates = session.declare_subscriber(node.keys.aggregates, None)
     deliver(node, "reset", reset(weights_file, episode=0, agents=2))  # a team of 0 and 1

@@ -3,30 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.sim_node import SimServer
 from swarm_runtime.tasks.flocking import paper_architecture
-
-
-class FakeSession:
-    """Records queryables, as a Zenoh session would declare them."""
-
-    def __init__(self) -> None:
-        self.live: list[str] = []
-
-    def declare_queryable(self, key: str, handler: Any) -> Any:
-        self.live.append(key)
-        session = self
-
-        class Queryable:
-            def undeclare(self) -> None:
-                session.live.remove(key)
-
-        return Queryable()
+from tests.unit.fake_session import RecordingSession
 
 
 def test_a_version_re_served_with_other_bytes_replaces_the_old_copy(tmp_path: Path) -> None:
@@ -36,7 +19,7 @@ def test_a_version_re_served_with_other_bytes_replaces_the_old_copy(tmp_path: Pa
         run_id="w", task="flocking", agents=2, model=str(model), mode=RunMode.LOCKSTEP, steps=5
     )
     sim = SimServer(config, ZenohOptions(), tmp_path / "out")
-    session = FakeSession()
+    session = RecordingSession()
     sim._serve_weights(session, 1, b"first")  # type: ignore[arg-type]
     first = sim._weight_servers[1]
     sim._serve_weights(session, 1, b"first")  # type: ignore[arg-type]

@@ -1,0 +1,27 @@
+"""A stand-in for a Zenoh session that records which subscribers and queryables are declared."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class _Declared:
+    def __init__(self, live: list[str], key: str) -> None:
+        self._live, self._key = live, key
+        live.append(key)
+
+    def undeclare(self) -> None:
+        self._live.remove(self._key)
+
+
+class RecordingSession:
+    """``live`` lists the keys of what is declared now, in declaration order."""
+
+    def __init__(self) -> None:
+        self.live: list[str] = []
+
+    def declare_subscriber(self, key: str, handler: Any) -> _Declared:
+        return _Declared(self.live, key)
+
+    def declare_queryable(self, key: str, handler: Any) -> _Declared:
+        return _Declared(self.live, key)
