@@ -167,13 +167,17 @@ def _format_measured(measured: dict[str, object]) -> str:
 def _cmd_dataset(args: argparse.Namespace) -> int:
     import time
 
-    from swarm_runtime.tasks import get_task
+    from swarm_runtime.tasks import get_task, task_class
     from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset
 
+    given = {
+        "trajectories": args.trajectories,
+        "team_sizes": args.agents,
+        "split": None if args.split is None else tuple(args.split),
+    }
+    fields = {**task_class(args.task).dataset_defaults, **{k: v for k, v in given.items() if v is not None}}
     try:
-        config = DatasetConfig(
-            trajectories=args.trajectories, team_sizes=args.agents, seed=args.seed, split=tuple(args.split)
-        )
+        config = DatasetConfig(**fields, seed=args.seed)
     except ValueError as exc:
         raise CliError(_validation_line(exc)) from None
     started = time.perf_counter()
@@ -338,6 +342,19 @@ def _set_torch_threads(threads: int | None) -> None:
     torch.set_num_threads(threads)
 
 
+def _task_settings(options: list[str]) -> dict[str, Any]:
+    """``FIELD=VALUE`` options (VALUE read as YAML: 0.3, true, [1, 2]) as task config overrides."""
+    import yaml
+
+    settings: dict[str, Any] = {}
+    for option in options:
+        name, sep, value = option.partition("=")
+        if not sep or not name:
+            raise CliError(f"--set takes FIELD=VALUE, got {option!r}")
+        settings[name.strip()] = yaml.safe_load(value)
+    return settings
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from swarm_runtime.model.config import FilterForm
     from swarm_runtime.model.support import SupportKind
@@ -387,8 +404,16 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             seen[name] = seed + 1
             controllers.append(Controller(name, weights, support, seed=seed, source=str(path)))
     form = FilterForm.DELAYED if args.delayed else FilterForm.INSTANTANEOUS
+    overrides = _task_settings(args.set)
+    try:
+        task.with_overrides(overrides)
+    except ValueError as exc:
+        raise CliError(f"--set: {_validation_line(exc)}") from None
+    tag = ", ".join(f"{k}={v}" for k, v in overrides.items())
     conditions = [c for suite in args.suite for c in suites[suite]]
-    conditions += [Condition(n, r, form) for n in agents for r in ranges]
+    conditions += [
+        Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag) for n in agents for r in ranges
+    ]
     try:
         result = run_sweep(
             task, controllers, conditions, args.trajectories, args.seed, progress=not args.quiet
@@ -1132,12 +1157,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dataset.add_argument("task", choices=_task_names(), help="task")
     dataset.add_argument("--out", required=True, type=Path, help="output .npz file")
-    dataset.add_argument("--trajectories", type=int, default=120, help="number of trajectories")
     dataset.add_argument(
-        "--agents", type=int, nargs="+", default=[4, 6, 10, 12, 15], help="team sizes to draw from"
+        "--trajectories", type=int, default=None, help="number of trajectories (default: the paper's)"
     )
     dataset.add_argument(
-        "--split", type=float, nargs=3, default=[0.7, 0.1, 0.2], help="train/val/test fractions"
+        "--agents", type=int, nargs="+", default=None, help="team sizes to draw from (default: the paper's)"
+    )
+    dataset.add_argument(
+        "--split", type=float, nargs=3, default=None, help="train/val/test fractions (default 0.7 0.1 0.2)"
     )
     dataset.add_argument("--seed", type=int, default=0, help="random seed")
     dataset.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -1217,6 +1244,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--delayed", action="store_true", help="unit-delayed communication (default instantaneous)"
+    )
+    ev.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="change a task config field in the --agents × --range conditions (repeatable), e.g. "
+        "--set time_step=0.05; the task's config lists the fields",
     )
     ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition")
     ev.add_argument("--seed", type=int, default=0, help="seed of the initial states")

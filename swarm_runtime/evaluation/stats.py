@@ -46,6 +46,9 @@ def paired_errors(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
         raise ValueError(f"paired samples need equal lengths, got {x.shape} and {y.shape}")
+    # A metric that does not apply to a trial (NaN, e.g. a travel time of a failed run) drops the pair.
+    both = np.isfinite(x) & np.isfinite(y)
+    x, y = x[both], y[both]
     diff = y - x
     out: dict[str, Any] = {
         "n": int(diff.size),
@@ -79,14 +82,19 @@ def paired_failures(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
 
 def mean_over_seeds(rows: Iterable[Mapping[str, Any]], field: str) -> np.ndarray:
     """Per trajectory (in trajectory order) the mean of ``field`` over the rows of a controller's
-    seeds; for a boolean ``failure``, the fraction of seeds that failed."""
+    seeds; for a boolean ``failure``, the fraction of seeds that failed. Seeds of one trajectory
+    where the metric does not apply (NaN) are left out; NaN where it applies to none."""
     total: dict[int, float] = {}
     count: dict[int, int] = {}
     for r in rows:
         t = int(r["trajectory"])
-        total[t] = total.get(t, 0.0) + float(r[field])
-        count[t] = count.get(t, 0) + 1
-    return np.array([total[t] / count[t] for t in sorted(total)], dtype=float)
+        value = float(r[field])
+        total.setdefault(t, 0.0)
+        count.setdefault(t, 0)
+        if np.isfinite(value):
+            total[t] += value
+            count[t] += 1
+    return np.array([total[t] / count[t] if count[t] else np.nan for t in sorted(total)], dtype=float)
 
 
 def paired_failure_fractions(a: ArrayLike, b: ArrayLike, one_seed_each: bool) -> dict[str, Any]:
@@ -126,6 +134,9 @@ def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, seed: 
 
 
 def trend(positions: ArrayLike, values: ArrayLike) -> dict[str, Any]:
-    """Spearman rank correlation of ``values`` with ``positions`` (e.g. the range of each trial)."""
-    rho, p = stats.spearmanr(np.asarray(positions, dtype=float), np.asarray(values, dtype=float))
-    return {"n": int(np.size(values)), "spearman_rho": float(rho), "p": float(p)}
+    """Spearman rank correlation of ``values`` with ``positions`` (e.g. the range of each trial);
+    trials whose value is NaN are left out."""
+    x, y = np.asarray(positions, dtype=float), np.asarray(values, dtype=float)
+    keep = np.isfinite(y)
+    rho, p = stats.spearmanr(x[keep], y[keep])
+    return {"n": int(keep.sum()), "spearman_rho": float(rho), "p": float(p)}

@@ -52,8 +52,13 @@ def trajectory_values(result: SweepResult, controller: str, key: str, metric: st
 
 
 def _quartiles(values: Sequence[float]) -> dict[str, float]:
-    q1, med, q3 = np.percentile(np.asarray(values, dtype=float), [25, 50, 75])
-    return {"median": float(med), "q1": float(q1), "q3": float(q3)}
+    """Median and IQR of the values where the metric applies (finite), and how many those are."""
+    finite = np.asarray(values, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if not finite.size:
+        return {"median": float("nan"), "q1": float("nan"), "q3": float("nan"), "n": 0}
+    q1, med, q3 = np.percentile(finite, [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "n": int(finite.size)}
 
 
 def summarize(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -185,7 +190,7 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             else:
                 test = paired_errors(a, b)
                 diff, p = test["median_difference"], test["p"]
-                shown = f"{labels[key]}: median unstable {np.median(a):.3g}, stable {np.median(b):.3g}"
+                shown = f"{labels[key]}: median unstable {np.nanmedian(a):.3g}, stable {np.nanmedian(b):.3g}"
             if claim.kind == "lower":
                 outcomes.append(_directional(p, diff, wanted_negative=claim.lower == "stable"))
             else:
@@ -204,8 +209,8 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             test = paired_errors(du, ds)
             outcomes.append(_directional(test["p"], test["median_difference"], wanted_negative=True))
             parts.append(
-                f"{labels[key]}: median |Δ expert| unstable {np.median(du):.3g}, stable {np.median(ds):.3g} "
-                f"({significance(test['p'])})"
+                f"{labels[key]}: median |Δ expert| unstable {np.nanmedian(du):.3g}, "
+                f"stable {np.nanmedian(ds):.3g} ({significance(test['p'])})"
             )
         verdict = _combine(outcomes) if outcomes else "not evaluated"
     elif claim.kind == "never_fails":
@@ -220,16 +225,17 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             f"{summary['ci95'][0]:.1%}–{summary['ci95'][1]:.1%})"
         )
         verdict = "reproduced" if failures == 0 else "not reproduced"
-    else:  # decreasing
+    else:  # decreasing / increasing along claim.axis
         condition_of = {c.key: c for c in result.conditions}
         for ctrl, role in ((unstable, "unstable"), (stable, "stable")):
             positions, values = [], []
             for key in keys:
                 vals = trajectory_values(result, ctrl, key, claim.metric)
-                positions += [condition_of[key].communication_range] * len(vals)
+                positions += [condition_of[key].setting(claim.axis)] * len(vals)
                 values += list(vals)
             test = trend(positions, values)
-            outcomes.append(_directional(test["p"], test["spearman_rho"], wanted_negative=True))
+            wanted_negative = claim.kind == "decreasing"
+            outcomes.append(_directional(test["p"], test["spearman_rho"], wanted_negative=wanted_negative))
             parts.append(f"{role}: Spearman ρ = {test['spearman_rho']:+.2f} ({significance(test['p'])})")
         verdict = _combine(outcomes)
     return ClaimVerdict(claim, "; ".join(parts), verdict)
@@ -285,6 +291,7 @@ def write_study(
                 "agents": c.agents,
                 "range": c.communication_range,
                 "delayed": c.form.value == "delayed",
+                "overrides": dict(c.overrides),
             }
             for c in result.conditions
         ],

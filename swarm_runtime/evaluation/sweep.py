@@ -100,16 +100,17 @@ def run_sweep(
     for cond_index, cond, ctrl in bar:
         bar.set_postfix_str(f"{ctrl.run_name} @ {cond.label}")
         rng = np.random.default_rng([seed, cond_index])
-        initial = task.sample_initial_states(cond.agents, trajectories, rng)
+        here = task.with_overrides(dict(cond.overrides))
+        initial = here.sample_initial_states(cond.agents, trajectories, rng)
         if ctrl.weights is None:
-            policy = task.expert_policy()
+            policy = here.expert_policy()
         else:
             support = ctrl.support or ctrl.weights.config.support
             policy = torch_policy_fn(policies[ctrl.run_name], support, cond.form, trajectories, cond.agents)
-        rollout = task.rollout(initial, policy, record_expert=False, radius=cond.communication_range)
+        rollout = here.rollout(initial, policy, record_expert=False, radius=cond.communication_range)
         if cond_index == 0 and ctrl.seed == 0:
             result.examples[ctrl.name] = rollout
-        for traj, metrics in enumerate(task.metrics(rollout)):
+        for traj, metrics in enumerate(here.metrics(rollout)):
             result.records.append(
                 {
                     "controller": ctrl.name,
@@ -124,4 +125,17 @@ def run_sweep(
                     **metrics,
                 }
             )
+    _add_relative_metrics(task, result)
     return result
+
+
+def _add_relative_metrics(task: Task[Any, Any], result: SweepResult) -> None:
+    """Each record gains the task's metrics against the expert's run from the same initial state
+    (the expert's own record too); nothing when the expert was not evaluated."""
+    expert = {(r["condition_key"], r["trajectory"]): r for r in result.records if r["controller"] == EXPERT}
+    if not expert:
+        return
+    for record in result.records:
+        reference = expert.get((record["condition_key"], record["trajectory"]))
+        if reference is not None:
+            record.update(task.relative_to_expert(record, reference))

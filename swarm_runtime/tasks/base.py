@@ -143,11 +143,28 @@ class Condition:
     form: FilterForm
     sweep: str = "custom"
     """Name of the set this condition belongs to (one box-plot figure per set)."""
+    overrides: tuple[tuple[str, Any], ...] = ()
+    """Task config fields this condition changes (an obstacle density, a guidance mode), as pairs."""
+    tag: str = ""
+    """Words for ``overrides`` in the label ("30 % obstacles")."""
 
     @property
     def label(self) -> str:
         delay = ", delayed" if self.form is FilterForm.DELAYED else ""
-        return f"N={self.agents}, R={self.communication_range:g} m{delay}"
+        tag = f", {self.tag}" if self.tag else ""
+        return f"N={self.agents}, R={self.communication_range:g} m{delay}{tag}"
+
+    def setting(self, name: str) -> float:
+        """The value this condition gives a numeric axis: ``agents``, ``communication_range`` or
+        one of its ``overrides`` (what a trend claim orders conditions by)."""
+        if name == "agents":
+            return float(self.agents)
+        if name == "communication_range":
+            return float(self.communication_range)
+        found = dict(self.overrides)
+        if name not in found:
+            raise KeyError(f"condition {self.key!r} does not set {name!r}")
+        return float(found[name])
 
     @property
     def key(self) -> str:
@@ -155,7 +172,7 @@ class Condition:
         return f"{self.sweep}: {self.label}"
 
 
-ClaimKind = Literal["lower", "no_difference", "never_fails", "closer_to_expert", "decreasing"]
+ClaimKind = Literal["lower", "no_difference", "never_fails", "closer_to_expert", "decreasing", "increasing"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +183,8 @@ class PaperClaim:
     ``lower``: ``lower`` ("stable" or "unstable") has the lower ``metric`` in ``conditions``;
     ``no_difference``: stable and unstable do not differ; ``never_fails``: the stable controller
     has no failure; ``closer_to_expert``: the stable controller's ``metric`` is closer to the
-    expert's than the unstable one's; ``decreasing``: ``metric`` falls along ``conditions``.
+    expert's than the unstable one's; ``decreasing`` / ``increasing``: ``metric`` falls / rises
+    along ``axis`` over ``conditions``, for both controllers.
     ``metric`` is a per-trajectory metric or "failure".
     """
 
@@ -178,6 +196,8 @@ class PaperClaim:
     lower: Literal["stable", "unstable"] = "stable"
     paper: str = ""
     """The paper's own figures for the claim."""
+    axis: str = "communication_range"
+    """What a trend claim orders its conditions by (:meth:`Condition.setting`)."""
 
 
 PolicyFn = Callable[[WorldState, Array, Array, int], Array]
@@ -198,6 +218,9 @@ class Task(ABC, Generic[StateT, ConfigT]):
     """Every task's config names its communication range R so (sweeps override it by name)."""
     headline_metrics: ClassVar[dict[str, str]] = {}
     """Per-trajectory metrics that summarize the task, first the one sweeps map → axis label."""
+    dataset_defaults: ClassVar[dict[str, Any]] = {}
+    """The paper's dataset for this task (:class:`~swarm_runtime.train.dataset.DatasetConfig`
+    fields), what ``swarm dataset TASK`` generates when not told otherwise."""
 
     def __init__(self, config: ConfigT) -> None:
         self.config = config
@@ -299,6 +322,21 @@ class Task(ABC, Generic[StateT, ConfigT]):
     def check_model(self, config: ModelConfig) -> None:
         """:meth:`check_io` for this task."""
         self.check_io(config)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Self:
+        """This task with some config fields changed, validated by its config model."""
+        if not overrides:
+            return self
+        merged = {**self.config.model_dump(), **overrides}
+        return type(self)(self.config_type.model_validate(merged))  # type: ignore[arg-type]
+
+    def relative_to_expert(
+        self, metrics: dict[str, float | bool], expert: dict[str, float | bool]
+    ) -> dict[str, float]:
+        """Metrics of a trajectory measured against the expert's run from the same initial state
+        (a travel-time increase); evaluation adds them to every controller's record, the expert's
+        own included. Values that do not apply (an unsuccessful run) are NaN."""
+        return {}
 
     def scene(self, states: WorldState, index: int) -> Scene:
         """What a picture of trajectory ``index`` of ``states`` shows beside the paths."""

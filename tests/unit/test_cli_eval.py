@@ -112,6 +112,9 @@ def test_eval_delayed_and_support_override_take_effect(tmp_path: Path, two_model
         (["--model", "NOT_A_MODEL"], "no such file"),
         (["--suite", "nonsense"], "unknown suite"),
         (["--model", "m=nothing_*.safetensors"], "no file matches"),
+        (["--set", "max_acceleration"], "FIELD=VALUE"),
+        (["--set", "max_acceleration=-1"], "max_acceleration"),
+        (["--set", "no_such_field=1"], "no_such_field"),
     ],
 )
 def test_eval_bad_options_give_one_line_errors(tmp_path: Path, extra: list[str], message: str) -> None:

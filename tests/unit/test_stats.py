@@ -105,3 +105,19 @@ def test_failure_fractions_add_mcnemar_only_with_one_seed_each() -> None:
     assert one["mean_difference"] == pytest.approx(0.5)
     assert one["mcnemar"] == {"n": 4, "only_a_failed": 0, "only_b_failed": 2, "p": pytest.approx(0.5)}
     assert "mcnemar" not in paired_failure_fractions(a, [0.5, 1.0, 1.0, 0.0], one_seed_each=False)
+
+
+def test_nan_values_are_left_out_per_seed_pair_and_trend() -> None:
+    from swarm_runtime.evaluation.stats import mean_over_seeds, paired_errors, trend
+
+    rows = [
+        {"trajectory": 0, "t": 1.0},
+        {"trajectory": 0, "t": float("nan")},
+        {"trajectory": 1, "t": float("nan")},
+        {"trajectory": 1, "t": float("nan")},
+    ]
+    values = mean_over_seeds(rows, "t")
+    assert values[0] == 1.0 and np.isnan(values[1])
+    test = paired_errors([1.0, np.nan, 3.0, 4.0], [2.0, 5.0, np.nan, 6.0])
+    assert test["n"] == 2 and test["median_difference"] == 1.5
+    assert trend([1, 2, 3, 4], [1.0, np.nan, 3.0, 4.0])["n"] == 3

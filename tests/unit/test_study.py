@@ -169,3 +169,44 @@ def test_seeds_are_pooled_in_summaries_and_averaged_per_trajectory_in_comparison
     comparison = all_comparisons(result, ["error"])[key]["stable vs unstable"]
     assert comparison["error"]["median_difference"] == pytest.approx(-0.3)
     assert "mcnemar" not in comparison["failure"]  # several seeds: the bootstrap only
+
+
+def test_increasing_orders_conditions_by_the_claims_axis_not_the_range() -> None:
+    # Ranges grow along CONDS while the override "density" falls: a trend on density is the opposite.
+    dense = [
+        Condition(
+            25, c.communication_range, c.form, c.sweep, overrides=(("density", 0.3 - 0.1 * i),), tag=f"d{i}"
+        )
+        for i, c in enumerate(CONDS)
+    ]
+    rising_with_range = {d.key: np.linspace(1.0, 2.0, TRAJ) * d.communication_range for d in dense}
+    result = SweepResult(conditions=dense, controllers=[EXPERT, "plain", "certified"])
+    result.certificates = {"plain": [{"diss": False}], "certified": [{"diss": True}]}
+    for d in dense:
+        for b in range(TRAJ):
+            for name in ("plain", "certified"):
+                result.records.append(record(name, 0, d, b, float(rising_with_range[d.key][b]), False))
+    keys = tuple(d.key for d in dense)
+    along_range = PaperClaim("t", "increasing", "error", keys)
+    along_density = PaperClaim("t", "increasing", "error", keys, axis="density")
+    assert check_claim(along_range, result, comparison_pair(result)).verdict == "reproduced"
+    assert check_claim(along_density, result, comparison_pair(result)).verdict == "not reproduced"
+    falling = PaperClaim("t", "decreasing", "error", keys, axis="density")
+    assert check_claim(falling, result, comparison_pair(result)).verdict == "reproduced"
+    assert dense[0].setting("density") == pytest.approx(0.3) and dense[0].setting("agents") == 25.0
+    assert dense[0].label.endswith(", d0")
+    with pytest.raises(KeyError):
+        dense[0].setting("speed")
+
+
+def test_a_metric_that_does_not_apply_is_left_out_of_summaries_and_pairs() -> None:
+    nan_half = per_condition(
+        lambda c: np.where(np.arange(TRAJ) % 2 == 0, np.nan, np.linspace(1.0, 2.0, TRAJ))
+    )
+    result = sweep(LOWER, nan_half)
+    key = CONDS[0].key
+    summary = summarize(result, ["error"])
+    assert summary["plain"][key]["error"]["n"] == TRAJ // 2
+    assert np.isfinite(summary["plain"][key]["error"]["median"])
+    comparison = all_comparisons(result, ["error"])[key]["stable vs unstable"]["error"]
+    assert comparison["n"] == TRAJ // 2 and comparison["median_difference"] == pytest.approx(-0.3)

@@ -1,0 +1,64 @@
+"""``run_sweep``: a condition's config overrides reach the task, and metrics against the expert's
+run from the same initial state are added to every record."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from swarm_runtime.evaluation.sweep import EXPERT, Controller, run_sweep
+from swarm_runtime.model.config import FilterForm
+from swarm_runtime.tasks import get_task
+from swarm_runtime.tasks.base import Condition
+from swarm_runtime.tasks.flocking import FlockingTask
+
+
+class _Relative(FlockingTask):
+    """Flocking whose relative metric is a run's flocking error minus the expert's."""
+
+    def relative_to_expert(self, metrics: dict[str, Any], expert: dict[str, Any]) -> dict[str, float]:
+        return {"excess": float(metrics["flocking_error"]) - float(expert["flocking_error"])}
+
+
+def test_condition_overrides_change_the_task_and_only_that_condition() -> None:
+    task = get_task("flocking")
+    inst = FilterForm.INSTANTANEOUS
+    conditions = [
+        Condition(3, 4.0, inst, "a"),
+        Condition(3, 4.0, inst, "b", overrides=(("max_acceleration", 0.01),), tag="weak"),
+    ]
+    result = run_sweep(task, [Controller(EXPERT)], conditions, trajectories=2, seed=0, progress=False)
+    by_key = {c.key: [r for r in result.records if r["condition_key"] == c.key] for c in conditions}
+    # Same initial states only when the condition index is the same, so compare against a rerun:
+    # the same condition without its override gives other metrics.
+    plain = run_sweep(
+        task, [Controller(EXPERT)], [conditions[0], Condition(3, 4.0, inst, "b")], 2, 0, progress=False
+    )
+    weak = [r["flocking_error"] for r in by_key[conditions[1].key]]
+    strong = [r["flocking_error"] for r in plain.records if r["sweep"] == "b"]
+    assert not np.allclose(weak, strong)
+    assert [r["flocking_error"] for r in by_key[conditions[0].key]] == [
+        r["flocking_error"] for r in plain.records if r["sweep"] == "a"
+    ]
+    assert task.config.max_acceleration == 5.0  # the task itself is unchanged
+
+
+def test_relative_metrics_pair_each_record_with_the_experts_same_trajectory() -> None:
+    from swarm_runtime.model.weights import random_weights
+
+    task = _Relative(task_config_default())
+    weights = random_weights(task.default_architecture(), seed=0)
+    conditions = [Condition(3, 4.0, FilterForm.INSTANTANEOUS)]
+    controllers = [Controller(EXPERT), Controller("m", weights)]
+    result = run_sweep(task, controllers, conditions, trajectories=3, seed=0, progress=False)
+    expert = {r["trajectory"]: r for r in result.records if r["controller"] == EXPERT}
+    for r in result.records:
+        assert r["excess"] == r["flocking_error"] - expert[r["trajectory"]]["flocking_error"]
+    assert all(r["excess"] == 0.0 for r in expert.values())
+    alone = run_sweep(task, controllers[1:], conditions, trajectories=3, seed=0, progress=False)
+    assert all("excess" not in r for r in alone.records)
+
+
+def task_config_default() -> Any:
+    return FlockingTask.config_type.model_validate({})
