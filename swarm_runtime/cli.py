@@ -180,8 +180,12 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         config = DatasetConfig(**fields, seed=args.seed)
     except ValueError as exc:
         raise CliError(_validation_line(exc)) from None
+    try:
+        task = get_task(args.task).with_overrides(_task_settings(args.set))
+    except ValueError as exc:
+        raise CliError(f"--set: {_validation_line(exc)}") from None
     started = time.perf_counter()
-    dataset = generate_expert_dataset(get_task(args.task), config, progress=not args.quiet)
+    dataset = generate_expert_dataset(task, config, progress=not args.quiet)
     dataset.save(args.out)
     print(
         f"wrote {dataset.count()} {args.task} expert trajectories "
@@ -189,6 +193,23 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         f"to {args.out} in {time.perf_counter() - started:.1f} s"
     )
     return EXIT_OK
+
+
+def _check_dataset_fits(dataset: Any, config: Any, path: Path) -> None:
+    """A dataset made for another task, or with another task config than the training's, would
+    train a model on the wrong world without a word: refuse it with what differs."""
+    from swarm_runtime.tasks import task_with_overrides
+
+    if dataset.task_name != config.task:
+        raise CliError(f"{path}: a {dataset.task_name} dataset, the config trains {config.task}")
+    wanted = task_with_overrides(config.task, config.task_config).config.model_dump(mode="json")
+    made = dataset.meta.get("task_config")
+    if made is None:
+        return
+    differ = sorted(k for k in set(wanted) | set(made) if wanted.get(k) != made.get(k))
+    if differ:
+        shown = ", ".join(f"{k}: dataset {made.get(k)!r}, config {wanted.get(k)!r}" for k in differ)
+        raise CliError(f"{path}: made with another task config than {config.task}'s training ({shown})")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -219,6 +240,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             dataset = ExpertDataset.load(args.dataset)
         except ValueError as exc:
             raise CliError(str(exc)) from exc
+        _check_dataset_fits(dataset, config, args.dataset)
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
     command += "".join(f" --{k} {v}" for k, v in overrides.items())
@@ -1165,6 +1187,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dataset.add_argument(
         "--split", type=float, nargs=3, default=None, help="train/val/test fractions (default 0.7 0.1 0.2)"
+    )
+    dataset.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="change a task config field (repeatable), as a training config's task_config does",
     )
     dataset.add_argument("--seed", type=int, default=0, help="random seed")
     dataset.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -168,3 +168,23 @@ def test_train_rejects_a_bad_config(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("task: flocking\nepochs: 3\nlearning_rate_typo: 1\n")
     assert main(["train", "flocking", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_dataset_set_changes_the_task_and_train_refuses_a_dataset_of_another_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "d.npz"
+    args = ["dataset", "flocking", "--out", str(data), "--trajectories", "3", "--agents", "3", "--quiet"]
+    assert main([*args, "--set", "max_acceleration=2.5"]) == 0
+    from swarm_runtime.train.dataset import ExpertDataset
+
+    assert ExpertDataset.load(data).meta["task_config"]["max_acceleration"] == 2.5
+    config = tmp_path / "c.yaml"
+    config.write_text("task: flocking\nepochs: 1\ndagger_every: 0\n")
+    capsys.readouterr()
+    train = ["train", "flocking", "--config", str(config), "--dataset", str(data), "--quiet"]
+    assert main([*train, "--out", str(tmp_path / "o")]) == 2
+    assert "max_acceleration: dataset 2.5, config 5.0" in capsys.readouterr().err
+    config.write_text("task: flocking\ntask_config: {max_acceleration: 2.5}\nepochs: 1\ndagger_every: 0\n")
+    assert main([*train, "--out", str(tmp_path / "o2")]) == 0
+    assert main(["dataset", "flocking", "--out", str(data), "--set", "max_acceleration=-1", "--quiet"]) == 2
