@@ -12,6 +12,7 @@ from swarm_runtime.tasks.base import Task, TaskConfig
 
 REGISTRY: dict[str, str] = {
     "flocking": "swarm_runtime.tasks.flocking:FlockingTask",
+    "motion": "swarm_runtime.tasks.motion:MotionTask",
 }
 """Task name → ``module:class``; imported when first used."""
 

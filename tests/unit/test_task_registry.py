@@ -55,7 +55,8 @@ def test_overrides_are_validated_by_the_tasks_own_config(name: str) -> None:
 
 @pytest.mark.parametrize("name", NAMES)
 def test_a_rollout_has_metrics_a_scene_and_a_summary_line(name: str) -> None:
-    task = task_with_overrides(name, {"duration": 0.05})
+    step = task_config(name).time_step
+    task = task_with_overrides(name, {"duration": 5 * step})
     initial = task.sample_initial_states(4, 2, np.random.default_rng(0))
     rollout = task.rollout(initial, task.expert_policy())
     records = task.metrics(rollout)
@@ -64,5 +65,8 @@ def test_a_rollout_has_metrics_a_scene_and_a_summary_line(name: str) -> None:
     assert isinstance(scene, Scene)
     assert scene.highlight is None or 0 <= scene.highlight < 4
     line = task.summary_line({**records[0], "failure": False})
+    assert isinstance(line, str) and line
+    if type(task).summary_line.__func__ is not Task.summary_line.__func__:  # type: ignore[attr-defined]
+        return  # the task words its own line
     for name_, label in task.headline_metrics.items():
         assert f"{label.split(' [')[0]} {float(records[0][name_]):.3f}" in line

@@ -1,0 +1,27 @@
+# Multi-robot motion control among obstacles, paper Sect. VI-B: plain GGNN, no regularizer (the uncertified baseline)
+# trained from the default initialization, as an unregularized model would be.
+# Train: swarm train motion --config configs/motion_ggnn.yaml --out runs/motion_ggnn
+task: motion
+task_config:
+  obstacle_density: 0.15   # the paper trains at 15 % (evaluates at 20 % unless stated)
+dataset:                   # 40 expert trajectories, N = 10, 70/10/20
+  trajectories: 40
+  team_sizes: [10]
+  split: [0.7, 0.1, 0.2]
+  seed: 0
+architecture:
+  support: random_walk_laplacian   # the normalized Laplacian with ‖S‖∞ = 2 on every graph (docs/stability.md)
+  taps: 2
+  ggnn_features: [30, 30]
+epochs: 200
+batch_size: 4
+optimizer:
+  learning_rate: 0.001
+  betas: [0.9, 0.999]
+dagger_every: 20
+dagger_trajectories: 8     # on-policy rollouts per round (of 28 starts): each costs 400 MPC solves (docs/motion.md)
+epoch_trajectories: 28     # an epoch trains on 28 trajectories drawn from all data so far (DAgger replay)
+filter_form: delayed       # the paper's motion experiments are all non-instantaneous
+ggnn_init_gain: 1.0        # the default initialization
+seed: 0
+threads: 1

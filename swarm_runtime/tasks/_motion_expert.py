@@ -1,0 +1,269 @@
+"""The motion task's expert: Informed RRT* paths (OMPL) and the MPC as sequential convex
+programming on Clarabel. Imported only where the expert runs (never by agent processes).
+
+Both are maintained libraries; what is ours is the problem statement: a raster of the inflated
+obstacles as OMPL's validity checker (one list lookup per check, so a Python callback stays
+cheap), and the MPC's matrices, assembled with NumPy index arithmetic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+
+Array = NDArray[np.float64]
+
+RASTER = 0.05
+"""Cell size of the planner's validity raster [m]."""
+
+
+def occupancy(obstacles: Array, size: float, resolution: float = RASTER) -> NDArray[np.bool_]:
+    """Raster (G, G) of the cells whose centre lies in a disc of ``obstacles`` (M, 3)."""
+    cells = round(size / resolution)
+    occupied = np.zeros((cells, cells), dtype=bool)
+    for cx, cy, radius in obstacles:
+        if radius <= 0:
+            continue
+        lo = np.clip(np.floor((np.array([cx, cy]) - radius) / resolution).astype(int), 0, cells)
+        hi = np.clip(np.ceil((np.array([cx, cy]) + radius) / resolution).astype(int) + 1, 0, cells)
+        xs = (np.arange(lo[0], hi[0]) + 0.5) * resolution
+        ys = (np.arange(lo[1], hi[1]) + 0.5) * resolution
+        inside = (xs[:, None] - cx) ** 2 + (ys[None, :] - cy) ** 2 <= radius**2
+        occupied[lo[0] : hi[0], lo[1] : hi[1]] |= inside
+    return occupied
+
+
+def clearance(obstacles: Array, size: float, resolution: float = RASTER) -> Array:
+    """Per raster cell, the distance from its centre to the nearest obstacle cell [m] (0 inside),
+    by a Euclidean distance transform: within one cell of the distance to the nearest surface."""
+    from scipy import ndimage
+
+    occupied = occupancy(obstacles, size, resolution)
+    if not occupied.any():
+        return np.full(occupied.shape, np.inf)
+    return np.asarray(ndimage.distance_transform_edt(~occupied) * resolution)
+
+
+class PathPlanner:
+    """Informed RRT* on one map: discs (M, 3) inflated by ``inflation``, inside [0, size]²."""
+
+    def __init__(self, obstacles: Array, size: float, inflation: float) -> None:
+        # One cell of slack: the raster's distance is the distance to a cell centre.
+        free = clearance(obstacles, size) >= inflation + RASTER
+        self._free: list[list[bool]] = free.tolist()
+        self._cells = free.shape[0]
+        self.size = size
+
+    def valid(self, x: float, y: float) -> bool:
+        """Whether (x, y) is in the map and outside every inflated obstacle."""
+        i, j = int(x / RASTER), int(y / RASTER)
+        return 0 <= i < self._cells and 0 <= j < self._cells and self._free[i][j]
+
+    def plan(self, start: Array, goal: Array, seed: int, iterations: int) -> Array:
+        """Vertices (V, 2) of an exact path from ``start`` to ``goal``; the iteration budget doubles
+        up to 8× until the planner finds one, else the straight segment (the MPC then avoids)."""
+        budget = iterations
+        while budget <= 8 * iterations:
+            found = self._solve(start, goal, seed, budget)
+            if found is not None:
+                return _without_collinear(found)
+            budget *= 2
+        return np.stack([np.asarray(start, dtype=float), np.asarray(goal, dtype=float)])
+
+    def _solve(self, start: Array, goal: Array, seed: int, budget: int) -> Array | None:
+        """One Informed RRT* solve of at most ``budget`` iterations; None without an exact path."""
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
+
+        ou.setLogLevel(ou.LOG_NONE)
+        # Seeding before each solve makes every path a function of (map, robot, seed) alone.
+        ou.RNG.setSeed(seed)
+        space = ob.RealVectorStateSpace(2)
+        bounds = ob.RealVectorBounds(2)
+        bounds.setLow(0.0)
+        bounds.setHigh(self.size - 1e-9)
+        space.setBounds(bounds)
+        setup = og.SimpleSetup(space)
+        free, cells, scale = self._free, self._cells, 1.0 / RASTER
+
+        def valid(state: Any) -> bool:
+            i, j = int(state[0] * scale), int(state[1] * scale)
+            return 0 <= i < cells and 0 <= j < cells and free[i][j]
+
+        setup.setStateValidityChecker(valid)
+        a, b = space.allocState(), space.allocState()
+        a[0], a[1] = float(start[0]), float(start[1])
+        b[0], b[1] = float(goal[0]), float(goal[1])
+        setup.setStartAndGoalStates(a, b)
+        info = setup.getSpaceInformation()
+        # Motions are checked every ~0.2 m (a fraction of the space's extent, √2 · size): an
+        # inflated obstacle is at least 1.4 m across, so no motion steps over one.
+        info.setStateValidityCheckingResolution(0.2 / (np.sqrt(2.0) * self.size))
+        setup.setPlanner(og.InformedRRTstar(info))
+        iterations = [0]
+
+        def spent() -> bool:
+            iterations[0] += 1
+            return iterations[0] > budget
+
+        setup.solve(ob.PlannerTerminationCondition(spent))
+        if not setup.haveExactSolutionPath():
+            return None
+        path = setup.getSolutionPath()
+        return np.array([[path.getState(k)[0], path.getState(k)[1]] for k in range(path.getStateCount())])
+
+
+def _without_collinear(vertices: Array, tolerance: float = 1e-6) -> Array:
+    """The polyline without the vertices that lie on the segment of their neighbours (OMPL returns
+    a straight connection subdivided finely), so paths stay short to store and to search."""
+    keep = [0]
+    for k in range(1, len(vertices) - 1):
+        a, b, c = vertices[keep[-1]], vertices[k], vertices[k + 1]
+        ab, ac = b - a, c - a
+        cross = abs(ab[0] * ac[1] - ab[1] * ac[0])
+        if cross > tolerance * max(float(np.linalg.norm(ac)), 1e-12) or np.dot(ab, ac) < 0:
+            keep.append(k)
+    keep.append(len(vertices) - 1)
+    return vertices[keep]
+
+
+@dataclasses.dataclass(frozen=True)
+class MpcProblem:
+    """min Σ_k Σ_i ‖r_i^k − ref_i^k‖² + w_u Σ ‖u‖² + w_s Σ σ over the horizon, subject to
+    r^{k+1} = r^k + T u^k, ‖u_i^k‖₂ ≤ v_max, and linearized distance constraints
+    n̂ᵀ(r_i^k − r_j^k) ≥ d − σ (robot pairs), n̂ᵀ(r_i^k − c_o) ≥ ρ_o + m − σ (obstacles),
+    and the map's walls, each with a slack σ ≥ 0; ``linearizations`` convex programs per solve."""
+
+    time_step: float
+    max_speed: float
+    map_size: float
+    robot_separation: float
+    obstacle_margin: float
+    effort_weight: float
+    slack_weight: float
+    linearizations: int
+    wall_margin: float = 0.2
+
+    def solve(self, positions: Array, references: Array, obstacles: Array) -> Array:
+        """First action (N, 2) of the plan from ``positions`` (N, 2) tracking ``references``
+        (N, H, 2) among ``obstacles`` (M, 3)."""
+        n, horizon = references.shape[:2]
+        guess = np.repeat(positions[:, None], horizon, axis=1)  # linearize first at the current state
+        action = np.zeros((n, 2))
+        for _ in range(self.linearizations):
+            plan = self._solve_convex(positions, references, obstacles, guess)
+            if plan is None:
+                break
+            action = plan[:, 0]
+            guess = positions[:, None] + self.time_step * np.cumsum(plan, axis=1)
+        speed = np.linalg.norm(action, axis=-1, keepdims=True)
+        return np.asarray(action * np.minimum(1.0, self.max_speed / np.maximum(speed, 1e-12)))
+
+    def _solve_convex(self, p0: Array, references: Array, obstacles: Array, guess: Array) -> Array | None:
+        import clarabel
+
+        n, h = references.shape[:2]
+        dt = self.time_step
+        nu = n * h * 2
+        # r_i^{k+1} = p0_i + T Σ_{m ≤ k} u_i^m: G maps one robot's (u^0..u^{H-1}) to its positions.
+        lower = np.tril(np.ones((h, h)))
+        g = dt * np.kron(lower, np.eye(2))
+        p_block = 2.0 * (g.T @ g + self.effort_weight * np.eye(2 * h))
+        q_u = (2.0 * (g.T @ (p0[:, None, :] - references).reshape(n, 2 * h).T)).T.reshape(-1)
+        # Lower-triangular (k, m ≤ k) pairs: the u^m that move r^{k+1}.
+        ks, ms = np.tril_indices(h)
+
+        rows: list[NDArray[np.int64]] = []
+        cols: list[NDArray[np.int64]] = []
+        vals: list[Array] = []
+        rhs: list[Array] = []
+        count = 0
+
+        def add(robot: NDArray[np.int64], sign: float, normals: Array, start: int) -> None:
+            """Entries −sign·T·n̂ on u_robot^m for each constraint row (C rows × H steps)."""
+            c = robot.shape[0]
+            row = start + np.arange(c)[:, None, None] * h + ks[None, :, None]
+            col = (robot[:, None, None] * h + ms[None, :, None]) * 2 + np.arange(2)[None, None, :]
+            val = -sign * dt * normals[:, ks, :]
+            rows.append(np.broadcast_to(row, val.shape).ravel())
+            cols.append(np.broadcast_to(col, val.shape).ravel())
+            vals.append(val.ravel())
+
+        reach = h * dt * self.max_speed
+        # Obstacles near each robot.
+        real = obstacles[obstacles[:, 2] > 0]
+        if len(real):
+            surface = np.linalg.norm(p0[:, None] - real[None, :, :2], axis=-1) - real[None, :, 2]
+            robot, obstacle = np.nonzero(surface <= reach + self.obstacle_margin + 0.3)
+            if robot.size:
+                rel = guess[robot] - real[obstacle][:, None, :2]  # (C, H, 2)
+                normals = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+                add(robot, 1.0, normals, count)
+                bound = np.einsum("chd,cd->ch", normals, p0[robot] - real[obstacle][:, :2])
+                rhs.append((bound - real[obstacle][:, None, 2] - self.obstacle_margin).ravel())
+                count += robot.size * h
+        # Robot pairs that can meet within the horizon.
+        i, j = np.triu_indices(n, 1)
+        close = np.linalg.norm(p0[i] - p0[j], axis=-1) <= 2 * reach + self.robot_separation + 0.2
+        i, j = i[close], j[close]
+        if i.size:
+            rel = guess[i] - guess[j]
+            length = np.linalg.norm(rel, axis=-1, keepdims=True)
+            fallback = np.broadcast_to(np.array([1.0, 0.0]), rel.shape)
+            normals = np.where(length > 1e-9, rel / np.maximum(length, 1e-9), fallback)
+            add(i, 1.0, normals, count)
+            add(j, -1.0, normals, count)
+            bound = np.einsum("chd,cd->ch", normals, p0[i] - p0[j])
+            rhs.append((bound - self.robot_separation).ravel())
+            count += i.size * h
+        # Walls, for robots that can reach one within the horizon: ±r_d ≤ …
+        low, high = self.wall_margin, self.map_size - self.wall_margin
+        for d in range(2):
+            for sign, limit in ((1.0, high), (-1.0, low)):
+                near = np.flatnonzero(sign * (p0[:, d] - limit) >= -reach - 0.1)
+                if not near.size:
+                    continue
+                normals = np.zeros((near.size, h, 2))
+                normals[:, :, d] = -sign  # constraint −sign·r_d ≥ −sign·limit
+                add(near, 1.0, normals, count)
+                rhs.append(np.repeat(-sign * p0[near, d] + sign * limit, h))
+                count += near.size * h
+        m = count
+        nx = nu + m
+        # One COO assembly each for P (upper triangle, block diagonal per robot) and A.
+        pr, pc = np.triu_indices(2 * h)
+        offsets = (np.arange(n) * 2 * h)[:, None]
+        p_matrix = sparse.csc_matrix(
+            (np.tile(p_block[pr, pc], n), ((offsets + pr).ravel(), (offsets + pc).ravel())), shape=(nx, nx)
+        )
+        q = np.concatenate([q_u, np.full(m, self.slack_weight)])
+        slack_rows = np.arange(m)
+        soc_rows = 2 * m + (np.arange(n * h)[:, None] * 3 + np.array([1, 2])[None, :]).ravel()
+        a_matrix = sparse.csc_matrix(
+            (
+                np.concatenate([*vals, -np.ones(m), -np.ones(m), -np.ones(nu)]),
+                (
+                    np.concatenate([*rows, slack_rows, m + slack_rows, soc_rows]).astype(np.int64),
+                    np.concatenate([*cols, nu + slack_rows, nu + slack_rows, np.arange(nu)]).astype(np.int64),
+                ),
+            ),
+            shape=(2 * m + 3 * n * h, nx),
+        )
+        b_soc = np.zeros(3 * n * h)
+        b_soc[0::3] = self.max_speed  # (v_max, u_i^k) in the second-order cone: ‖u_i^k‖ ≤ v_max
+        b = np.concatenate([*rhs, np.zeros(m), b_soc])
+        cones = ([clarabel.NonnegativeConeT(2 * m)] if m else []) + [clarabel.SecondOrderConeT(3)] * (n * h)
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        # An action to 1e-6 m/s is plenty; the default 1e-8 costs iterations for nothing.
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-6
+        solver = clarabel.DefaultSolver(p_matrix, q, a_matrix, b, cones, settings)
+        solution = solver.solve()
+        if str(solution.status) not in ("Solved", "AlmostSolved"):
+            return None
+        return np.asarray(solution.x[:nu]).reshape(n, h, 2)

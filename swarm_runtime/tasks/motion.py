@@ -1,0 +1,618 @@
+"""Multi-robot motion control among obstacles (the paper's Sect. VI-B), vectorized over
+(trajectories × robots); what the paper leaves open is chosen here and argued in docs/motion.md.
+
+World: a square map (20 m) with disc obstacles placed at random until they cover a fraction of its
+area (the *density*); N robots with single-integrator dynamics r⁺ = r + T u, ‖u‖₂ ≤ 1 m/s; starts
+and goals drawn in the largest connected region of the free space, with clearance.
+
+Expert (centralized): each robot's obstacle-free path from Informed RRT* (OMPL, seeded, bounded by
+an iteration count so a path is reproducible), followed by an MPC that keeps every robot near a
+reference moving along its path at full speed, subject to robot–robot and robot–obstacle distance
+constraints and the speed bound. The MPC is solved as sequential convex programming: the
+distance constraints are linearized around the previous iterate (a half plane per pair, which
+lies inside the true feasible set), each iterate is a second-order cone program solved by
+Clarabel, and the distance constraints are soft with an exact (L1) penalty, so a state the
+learner drove into a violation still gets an action.
+
+Observation of robot i (10 features, from its own sensing within R_C):
+[r_id, Σ_o r_io/‖r_io‖⁴, Σ_o r_io/‖r_io‖², Σ_j r_ij/‖r_ij‖⁴, Σ_j r_ij/‖r_ij‖²], where r_id is
+the offset from the goal (or, with ``rrt_guidance``, from the point of its RRT path one sensing
+range ahead), r_io the offset from the nearest point of obstacle o.
+
+OMPL and Clarabel are imported where the expert needs them, never at module level: agent
+processes import this module to read the config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, ClassVar, Self
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from swarm_runtime.model.config import FilterForm, ModelConfig
+from swarm_runtime.model.support import SupportKind
+from swarm_runtime.tasks.base import (
+    Array,
+    Condition,
+    PaperClaim,
+    Rollout,
+    Scene,
+    ScenePoint,
+    Task,
+    TaskConfig,
+    WorldState,
+)
+
+FAR = 1.0e6
+"""Centre of a padding obstacle (radius 0): never sensed, never constraining."""
+
+
+class MotionConfig(TaskConfig):
+    """Parameters of the motion-control task; defaults are the paper's evaluation setting."""
+
+    time_step: float = Field(default=0.1, gt=0, description="Sampling time T [s].")
+    duration: float = Field(
+        default=40.0,
+        gt=0,
+        description="Time limit [s]: a robot not at its goal by then is deadlocked (docs/motion.md).",
+    )
+    communication_range: float = Field(
+        default=4.0, gt=0, description="Range R of the communication graph [m]."
+    )
+    map_size: float = Field(default=20.0, gt=0, description="Side of the square map [m].")
+    obstacle_density: float = Field(
+        default=0.20, ge=0, le=0.5, description="Fraction of the map's area covered by obstacles."
+    )
+    obstacle_radius: tuple[float, float] = Field(
+        default=(0.4, 1.0), description="Obstacles are discs with radii uniform in this range [m]."
+    )
+    max_speed: float = Field(default=1.0, gt=0, description="Speed bound ‖u_i‖₂ ≤ this [m/s].")
+    sensing_range: float = Field(default=1.0, gt=0, description="Sensing range R_C of the features [m].")
+    robot_radius: float = Field(
+        default=0.1,
+        gt=0,
+        description="Robots are discs of this radius: two collide closer than twice it, a robot "
+        "hits an obstacle closer to its surface than it [m].",
+    )
+    goal_tolerance: float = Field(
+        default=0.2, gt=0, description="A robot has arrived this close to its goal [m]."
+    )
+    start_clearance: float = Field(
+        default=0.5, gt=0, description="Starts and goals lie at least this far from every obstacle [m]."
+    )
+    start_separation: float = Field(
+        default=1.0, gt=0, description="Starts (and goals) lie at least this far from each other [m]."
+    )
+    robot_separation: float = Field(
+        default=0.4, gt=0, description="The expert keeps robots at least this far apart [m]."
+    )
+    obstacle_clearance: float = Field(
+        default=0.2, gt=0, description="The expert keeps robots at least this far from obstacles [m]."
+    )
+    planner_iterations: int = Field(
+        default=1000,
+        ge=10,
+        description="Informed RRT* iterations per path; doubled (up to 8×) until the path is exact.",
+    )
+    mpc_horizon: int = Field(default=8, ge=1, description="MPC horizon [steps].")
+    mpc_linearizations: int = Field(
+        default=2, ge=1, description="Convex subproblems per MPC solve (sequential convex programming)."
+    )
+    mpc_effort_weight: float = Field(
+        default=0.05, ge=0, description="Weight of Σ‖u‖² beside the path-tracking error in the MPC cost."
+    )
+    mpc_slack_weight: float = Field(
+        default=1000.0, gt=0, description="Penalty per metre of violated distance constraint (exact L1)."
+    )
+    rrt_guidance: bool = Field(
+        default=False,
+        description="Features use the robot's RRT path one sensing range ahead instead of its goal "
+        "(the paper's GGNN+RRT variant).",
+    )
+    seed: int = Field(default=0, description="Seed of the planner (each path's seed also names its robot).")
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionState(WorldState):
+    """Positions (B, N, 2) and path progress (B, N) change per step; goals (B, N, 2), obstacles
+    (B, M, 3: centre, radius; radius 0 pads) and RRT paths (B, N, V, 2, padded with the goal)
+    are the episode's and keep no time axis when states are stacked over time."""
+
+    progress: Array
+    goals: Array
+    obstacles: Array
+    paths: Array
+
+    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress")
+
+    @classmethod
+    def stack_time(cls, states: Sequence[Self]) -> Self:
+        first = states[0]
+        per_step = {n: np.stack([getattr(s, n) for s in states], axis=1) for n in cls.PER_STEP}
+        return dataclasses.replace(first, **per_step)
+
+    @classmethod
+    def concat(cls, states: Sequence[Self]) -> Self:
+        """Concatenate along the batch axis, padding obstacles and paths to the largest count."""
+        obstacles = _pad_stack([s.obstacles for s in states], axis=1, fill=np.array([FAR, FAR, 0.0]))
+        paths = _pad_paths([s.paths for s in states])
+        return cls(
+            positions=np.concatenate([s.positions for s in states]),
+            progress=np.concatenate([s.progress for s in states]),
+            goals=np.concatenate([s.goals for s in states]),
+            obstacles=obstacles,
+            paths=paths,
+        )
+
+
+def _pad_stack(arrays: Sequence[Array], axis: int, fill: Array) -> Array:
+    width = max(a.shape[axis] for a in arrays)
+    out = []
+    for a in arrays:
+        missing = width - a.shape[axis]
+        if missing:
+            shape = list(a.shape)
+            shape[axis] = missing
+            a = np.concatenate([a, np.broadcast_to(fill, shape).copy()], axis=axis)
+        out.append(a)
+    return np.concatenate(out, axis=0)
+
+
+def _pad_paths(paths: Sequence[Array]) -> Array:
+    """Paths (B, N, V, 2) of different V, padded by repeating each path's last vertex."""
+    width = max(p.shape[2] for p in paths)
+    out = []
+    for p in paths:
+        if p.shape[2] < width:
+            tail = np.repeat(p[:, :, -1:], width - p.shape[2], axis=2)
+            p = np.concatenate([p, tail], axis=2)
+        out.append(p)
+    return np.concatenate(out, axis=0)
+
+
+# ---------------------------------------------------------------------- geometry (vectorized)
+def path_lengths(paths: Array) -> Array:
+    """Arc length at each vertex, (…, V); the last entry is the path's length."""
+    seg = np.linalg.norm(np.diff(paths, axis=-2), axis=-1)
+    return np.concatenate([np.zeros((*seg.shape[:-1], 1)), np.cumsum(seg, axis=-1)], axis=-1)
+
+
+def point_at(paths: Array, lengths: Array, s: Array) -> Array:
+    """Point at arc length ``s`` (…) on each path (…, V, 2), clamped to its ends."""
+    v = paths.shape[-2]
+    s = np.clip(s, 0.0, lengths[..., -1])
+    index = np.clip((lengths <= s[..., None]).sum(axis=-1) - 1, 0, v - 2)
+    start = np.take_along_axis(lengths, index[..., None], axis=-1)[..., 0]
+    end = np.take_along_axis(lengths, index[..., None] + 1, axis=-1)[..., 0]
+    a = np.take_along_axis(paths, index[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+    b = np.take_along_axis(paths, (index[..., None, None] + 1).repeat(2, -1), axis=-2)[..., 0, :]
+    frac = np.where(end > start, (s - start) / np.where(end > start, end - start, 1.0), 0.0)
+    return a + frac[..., None] * (b - a)
+
+
+def project_progress(paths: Array, lengths: Array, points: Array, previous: Array, ahead: float) -> Array:
+    """Arc length of the point of each path nearest ``points`` within [previous, previous + ahead]:
+    progress never goes back, and cannot jump to a later pass of the path near the robot."""
+    a, b = paths[..., :-1, :], paths[..., 1:, :]
+    d = b - a
+    seg2 = np.einsum("...d,...d->...", d, d)
+    seg = np.sqrt(seg2)
+    rel = points[..., None, :] - a
+    t = np.clip(np.einsum("...d,...d->...", rel, d) / np.where(seg2 > 0, seg2, 1.0), 0.0, 1.0)
+    s = np.clip(lengths[..., :-1] + t * seg, previous[..., None], previous[..., None] + ahead)
+    # The point at the clipped arc length on the same segment (the window may cut it).
+    t = np.clip((s - lengths[..., :-1]) / np.where(seg > 0, seg, 1.0), 0.0, 1.0)
+    near = a + t[..., None] * d
+    dist2 = np.sum((near - points[..., None, :]) ** 2, axis=-1)
+    # Segments outside the window entirely are not candidates.
+    outside = (lengths[..., 1:] < previous[..., None]) | (lengths[..., :-1] > previous[..., None] + ahead)
+    dist2 = np.where(outside, np.inf, dist2)
+    best = np.argmin(dist2, axis=-1)
+    found = np.take_along_axis(s, best[..., None], axis=-1)[..., 0]
+    return np.where(np.isfinite(dist2.min(axis=-1)), np.maximum(previous, found), previous)
+
+
+def obstacle_offsets(positions: Array, obstacles: Array) -> tuple[Array, Array]:
+    """Unit vectors from each obstacle's nearest point to each robot (…, N, M, 2), pointing out of
+    the obstacle, and the distance to its surface (…, N, M), negative inside; r_io is their product."""
+    rel = positions[..., :, None, :] - obstacles[..., None, :, :2]
+    centre = np.linalg.norm(rel, axis=-1)
+    surface = centre - obstacles[..., None, :, 2]
+    return rel / np.maximum(centre, 1e-9)[..., None], surface
+
+
+def _inverse_power_sums(
+    direction: Array, distance: Array, sensed: NDArray[np.bool_], floor: float
+) -> tuple[Array, Array]:
+    """Σ r/‖r‖⁴ and Σ r/‖r‖² (r = distance · direction) over the sensed entries of the
+    second-to-last axis; distances are floored at ``floor`` so a robot inside an obstacle or
+    touching another robot keeps finite features that still push it out."""
+    dist = np.maximum(distance, floor)
+    inv4 = np.where(sensed, dist**-3, 0.0)[..., None] * direction
+    inv2 = np.where(sensed, dist**-1, 0.0)[..., None] * direction
+    return inv4.sum(axis=-2), inv2.sum(axis=-2)
+
+
+def paper_architecture() -> ModelConfig:
+    """The paper's motion controller: 2×128 encoder, two GGNN layers F=30, K=2, 2×128 readout,
+    velocity out (‖·‖∞ ≤ 1 m/s per component, then the task's ‖u‖₂ ≤ 1 m/s)."""
+    return ModelConfig(
+        input_features=10,
+        output_features=2,
+        max_output=1.0,
+        encoder_hidden=[128],
+        encoder_output=128,
+        ggnn_features=[30, 30],
+        taps=2,
+        support=SupportKind.RANDOM_WALK_LAPLACIAN,
+        output_filter_features=30,
+        readout_hidden=[128, 128],
+    )
+
+
+class MotionTask(Task[MotionState, MotionConfig]):
+    """N single integrators reaching their goals among disc obstacles, RRT + MPC expert."""
+
+    name: ClassVar[str] = "motion"
+    state_type: ClassVar[type[WorldState]] = MotionState
+    config_type: ClassVar[type[TaskConfig]] = MotionConfig
+    input_features: ClassVar[int] = 10
+    output_features: ClassVar[int] = 2
+    dataset_defaults: ClassVar[dict[str, Any]] = {"trajectories": 40, "team_sizes": [10]}
+    headline_metrics: ClassVar[dict[str, str]] = {
+        "flow_time": "flow time Σ_i T_i [s]",
+        "travel_time_increase": "travel-time increase (T_f − T_f*)/T_f*",
+    }
+
+    def default_architecture(self) -> ModelConfig:
+        return paper_architecture().replace(max_output=self.config.max_speed)
+
+    # ------------------------------------------------------------ maps, starts and goals
+    def _obstacles(self, rng: np.random.Generator, grid: Array) -> Array:
+        """Discs placed uniformly until their union covers ``obstacle_density`` of the map
+        (measured on the raster ``grid`` of cell centres, (G, G, 2))."""
+        from swarm_runtime.tasks._motion_expert import occupancy
+
+        c = self.config
+        covered = np.zeros(grid.shape[:2], dtype=bool)
+        discs: list[tuple[float, float, float]] = []
+        while covered.mean() < c.obstacle_density:
+            centre = rng.uniform(0.0, c.map_size, size=2)
+            radius = rng.uniform(*c.obstacle_radius)
+            disc = (float(centre[0]), float(centre[1]), float(radius))
+            covered |= occupancy(np.array([disc]), c.map_size)
+            discs.append(disc)
+        return np.array(discs, dtype=float).reshape(-1, 3)
+
+    def _spread_points(
+        self, candidates: Array, count: int, rng: np.random.Generator, separation: float
+    ) -> Array:
+        """``count`` points drawn from ``candidates`` (K, 2), pairwise at least ``separation`` apart."""
+        points: list[Array] = []
+        for _attempt in range(100 * count + 1000):
+            p = candidates[rng.integers(len(candidates))] + rng.uniform(-0.025, 0.025, size=2)
+            if all(np.linalg.norm(p - q) >= separation for q in points):
+                points.append(p)
+                if len(points) == count:
+                    return np.array(points)
+        raise RuntimeError(
+            f"cannot place {count} robots {separation:g} m apart in this map's free space; lower "
+            "obstacle_density or the team size"
+        )
+
+    def _sample_one(self, num_agents: int, rng: np.random.Generator) -> tuple[Array, Array, Array]:
+        from scipy import ndimage
+
+        from swarm_runtime.tasks._motion_expert import RASTER, clearance
+
+        c = self.config
+        cells = round(c.map_size / RASTER)
+        axis = (np.arange(cells) + 0.5) * RASTER
+        grid = np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1)
+        for _map in range(20):
+            obstacles = self._obstacles(rng, grid)
+            distance = clearance(obstacles, c.map_size)
+            labels, count = ndimage.label(distance >= c.robot_radius + c.obstacle_clearance + RASTER)
+            if count == 0:
+                continue
+            largest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+            roomy = (distance >= c.start_clearance + RASTER) & (labels == largest)
+            # A margin from the map's edge, where the MPC's walls sit.
+            edge = round(c.start_clearance / RASTER)
+            roomy[:edge] = roomy[-edge:] = False
+            roomy[:, :edge] = roomy[:, -edge:] = False
+            candidates = grid[roomy]
+            if len(candidates) < 4 * num_agents:
+                continue
+            try:
+                starts = self._spread_points(candidates, num_agents, rng, c.start_separation)
+                goals = self._spread_points(candidates, num_agents, rng, c.start_separation)
+            except RuntimeError:
+                continue
+            return obstacles, starts, goals
+        raise RuntimeError(
+            f"no map with room for {num_agents} robots at density {c.obstacle_density:g} in 20 tries"
+        )
+
+    def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> MotionState:
+        """Maps, starts, goals, and each robot's RRT path (planned here, seeded per map and robot)."""
+        if num_agents < 2:
+            raise ValueError(f"motion control needs at least 2 robots, got {num_agents}")
+        maps = [self._sample_one(num_agents, rng) for _ in range(count)]
+        map_seeds = rng.integers(1, 2**31 - 1, size=count)
+        paths = [
+            self._plan_paths(obstacles, starts, goals, int(seed))
+            for (obstacles, starts, goals), seed in zip(maps, map_seeds, strict=True)
+        ]
+        obstacles = _pad_stack([m[0][None] for m in maps], axis=1, fill=np.array([FAR, FAR, 0.0]))
+        return MotionState(
+            positions=np.stack([m[1] for m in maps]),
+            progress=np.zeros((count, num_agents)),
+            goals=np.stack([m[2] for m in maps]),
+            obstacles=obstacles,
+            paths=_pad_paths([p[None] for p in paths]),
+        )
+
+    def _plan_paths(self, obstacles: Array, starts: Array, goals: Array, seed: int) -> Array:
+        """One Informed RRT* path per robot (N, V, 2), padded with the goal; a path the planner
+        could not make exact within 8× the iterations falls back to the straight line (the MPC's
+        constraints then do the avoiding; counted nowhere, documented)."""
+        from swarm_runtime.tasks._motion_expert import PathPlanner
+
+        c = self.config
+        planner = PathPlanner(obstacles, c.map_size, c.robot_radius + c.obstacle_clearance)
+        planned = [
+            planner.plan(start, goal, seed=(seed + 7919 * i) % (2**31 - 1), iterations=c.planner_iterations)
+            for i, (start, goal) in enumerate(zip(starts, goals, strict=True))
+        ]
+        width = max(len(p) for p in planned)
+        return np.stack([np.concatenate([p, np.repeat(p[-1:], width - len(p), axis=0)]) for p in planned])
+
+    # ------------------------------------------------------------ dynamics, expert, features
+    def step(self, state: MotionState, actions: Array) -> MotionState:
+        c = self.config
+        speed = np.linalg.norm(actions, axis=-1, keepdims=True)
+        u = actions * np.minimum(1.0, c.max_speed / np.maximum(speed, 1e-12))
+        positions = state.positions + c.time_step * u
+        lengths = path_lengths(state.paths)
+        progress = project_progress(state.paths, lengths, positions, state.progress, ahead=1.0)
+        return dataclasses.replace(state, positions=positions, progress=progress)
+
+    def expert_actions(self, state: MotionState) -> Array:
+        from swarm_runtime.tasks._motion_expert import MpcProblem
+
+        c = self.config
+        lengths = path_lengths(state.paths)
+        horizon = np.arange(1, c.mpc_horizon + 1) * c.time_step * c.max_speed
+        s = state.progress[..., None] + horizon  # (B, N, H)
+        references = point_at(state.paths[:, :, None], lengths[:, :, None], s)  # (B, N, H, 2)
+        problem = MpcProblem(
+            time_step=c.time_step,
+            max_speed=c.max_speed,
+            map_size=c.map_size,
+            robot_separation=c.robot_separation,
+            obstacle_margin=c.robot_radius + c.obstacle_clearance,
+            effort_weight=c.mpc_effort_weight,
+            slack_weight=c.mpc_slack_weight,
+            linearizations=c.mpc_linearizations,
+        )
+        out = np.zeros_like(state.positions)
+        for b in range(state.batch):
+            out[b] = problem.solve(state.positions[b], references[b], state.obstacles[b])
+        return out
+
+    def observations(self, state: MotionState) -> Array:
+        c = self.config
+        if c.rrt_guidance:
+            lengths = path_lengths(state.paths)
+            target = point_at(state.paths, lengths, state.progress + c.sensing_range)
+        else:
+            target = state.goals
+        outward, surface = obstacle_offsets(state.positions, state.obstacles)
+        sensed = (surface <= c.sensing_range) & (state.obstacles[..., None, :, 2] > 0)
+        obs4, obs2 = _inverse_power_sums(outward, surface, sensed, floor=c.robot_radius / 2)
+        rel = state.positions[..., :, None, :] - state.positions[..., None, :, :]
+        dist = np.linalg.norm(rel, axis=-1)
+        n = state.num_agents
+        near = (dist <= c.sensing_range) & ~np.eye(n, dtype=bool)
+        away = rel / np.maximum(dist, 1e-12)[..., None]
+        rob4, rob2 = _inverse_power_sums(away, dist, near, floor=c.robot_radius / 2)
+        return np.concatenate([state.positions - target, obs4, obs2, rob4, rob2], axis=-1)
+
+    # ------------------------------------------------------------ metrics
+    def metrics(self, rollout: Rollout[MotionState]) -> list[dict[str, float | bool]]:
+        """Per trajectory (docs/motion.md):
+
+        - ``robot_collision``: two robots ever closer than twice ``robot_radius``;
+        - ``obstacle_collision``: a robot ever closer to an obstacle's surface than ``robot_radius``;
+        - ``deadlock``: a robot not within ``goal_tolerance`` of its goal by the time limit;
+        - ``failure``: any of them; ``success`` 1.0 or 0.0 (a number, for trends);
+        - ``flow_time``: Σ_i T_i, T_i the time robot i first reaches its goal [s] (NaN on deadlock),
+          ``makespan``: max_i T_i; ``arrived``: the fraction of robots that reached their goal;
+        - ``min_distance`` (robot–robot) and ``min_clearance`` (robot–obstacle surface) [m];
+        - ``travel_time_increase``: (T_f − T_f*)/T_f* with the expert's flow time from the same start
+          (added by the evaluation when the expert ran; NaN unless both succeeded).
+        """
+        c = self.config
+        s = rollout.states
+        positions = s.positions  # (B, T+1, N, 2)
+        steps = positions.shape[1]
+        n = positions.shape[2]
+        off_diagonal = ~np.eye(n, dtype=bool)
+        records: list[dict[str, float | bool]] = []
+        for b in range(positions.shape[0]):
+            p = positions[b]
+            rel = p[:, :, None, :] - p[:, None, :, :]
+            dist = np.linalg.norm(rel, axis=-1)[:, off_diagonal]
+            min_distance = float(dist.min())
+            real = s.obstacles[b][s.obstacles[b][:, 2] > 0]
+            if len(real):
+                _, surface = obstacle_offsets(p, real)
+                min_clearance = float(surface.min())
+            else:
+                min_clearance = float("inf")
+            at_goal = np.linalg.norm(p - s.goals[b][None], axis=-1) <= c.goal_tolerance  # (T+1, N)
+            reached = at_goal.any(axis=0)
+            first = np.where(reached, at_goal.argmax(axis=0), steps)
+            times = first * c.time_step
+            robot_collision = min_distance < 2 * c.robot_radius
+            obstacle_collision = min_clearance < c.robot_radius
+            deadlock = not bool(reached.all())
+            failure = robot_collision or obstacle_collision or deadlock
+            records.append(
+                {
+                    "flow_time": float(times.sum()) if not deadlock else float("nan"),
+                    "makespan": float(times.max()) if not deadlock else float("nan"),
+                    "travel_time_increase": float("nan"),
+                    "arrived": float(reached.mean()),
+                    "min_distance": min_distance,
+                    "min_clearance": min_clearance,
+                    "success": 0.0 if failure else 1.0,
+                    "robot_collision": bool(robot_collision),
+                    "obstacle_collision": bool(obstacle_collision),
+                    "deadlock": deadlock,
+                    "failure": bool(failure),
+                }
+            )
+        return records
+
+    def relative_to_expert(
+        self, metrics: dict[str, float | bool], expert: dict[str, float | bool]
+    ) -> dict[str, float]:
+        """(T_f − T_f*)/T_f* on runs where both the controller and the expert succeeded."""
+        if metrics["failure"] or expert["failure"]:
+            return {"travel_time_increase": float("nan")}
+        reference = float(expert["flow_time"])
+        return {"travel_time_increase": (float(metrics["flow_time"]) - reference) / reference}
+
+    @classmethod
+    def summary_line(cls, metrics: dict[str, Any]) -> str:
+        parts = [f"success {metrics.get('success')}", f"arrived {float(metrics.get('arrived', 0.0)):.0%}"]
+        if isinstance(metrics.get("flow_time"), int | float) and np.isfinite(metrics["flow_time"]):
+            parts.append(f"flow time {float(metrics['flow_time']):.1f} s")
+        kinds = [k for k in ("robot_collision", "obstacle_collision", "deadlock") if metrics.get(k)]
+        return ", ".join(parts + ([f"failed: {', '.join(kinds)}"] if kinds else []))
+
+    def scene(self, states: WorldState, index: int) -> Scene:
+        """Obstacles as filled discs, goals as crosses."""
+        assert isinstance(states, MotionState)
+        angles = np.linspace(0.0, 2.0 * np.pi, 33)
+        circle = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+        discs = tuple(o[:2] + o[2] * circle for o in states.obstacles[index] if o[2] > 0)
+        goals = states.goals[index]
+        points = tuple(
+            ScenePoint((float(g[0]), float(g[1])), "goal" if i == 0 else "") for i, g in enumerate(goals)
+        )
+        return Scene(points=points, polygons=discs)
+
+    # ------------------------------------------------------------ the paper's evaluation
+    def evaluation_suites(self) -> dict[str, list[Condition]]:
+        """``paper``: Fig. 5's three sets (team size, range, obstacle density; all delayed) and
+        Fig. 6's GGNN+RRT at N = 50, 30 %."""
+        return _paper_suites()
+
+    def paper_claims(self) -> list[PaperClaim]:
+        return _paper_claims()
+
+
+# ------------------------------------------------------------------ the paper's evaluation (Sect. VI-B)
+TEAM, RANGE, DENSITY, GUIDED = "team size", "communication range", "obstacle density", "RRT guidance"
+
+
+def _density(
+    value: float, sweep: str, agents: int = 10, radius: float = 4.0, guided: bool = False
+) -> Condition:
+    overrides: tuple[tuple[str, Any], ...] = (("obstacle_density", value),)
+    tag = f"{value:.0%} obstacles"
+    if guided:
+        overrides += (("rrt_guidance", True),)
+        tag += ", RRT-guided"
+    return Condition(agents, radius, FilterForm.DELAYED, sweep, overrides=overrides, tag=tag)
+
+
+def _paper_suites() -> dict[str, list[Condition]]:
+    return {
+        "paper": [_density(0.2, TEAM, agents=n) for n in (10, 30, 50)]
+        + [_density(0.2, RANGE, radius=r) for r in (2.0, 3.0, 4.0, 6.0)]
+        + [_density(d, DENSITY) for d in (0.1, 0.2, 0.3)]
+        + [_density(0.3, GUIDED, agents=50, guided=True)],
+    }
+
+
+def _keys(sweep: str) -> tuple[str, ...]:
+    return tuple(c.key for c in _paper_suites()["paper"] if c.sweep == sweep)
+
+
+def _paper_claims() -> list[PaperClaim]:
+    team, ranges, density, guided = _keys(TEAM), _keys(RANGE), _keys(DENSITY), _keys(GUIDED)
+    return [
+        PaperClaim(
+            "sGGNN succeeds more often than GGNN at every team size.",
+            "lower",
+            "failure",
+            team,
+            paper="Fig. 5b: sGGNN 65 % → 45 %, GGNN below 30 %",
+        ),
+        PaperClaim(
+            "Success falls as the team grows.",
+            "increasing",
+            "failure",
+            team,
+            axis="agents",
+            paper="Fig. 5b: sGGNN 65 % at N = 10 → 45 % at N = 50",
+        ),
+        PaperClaim(
+            "The travel-time increase is comparable for the two controllers (team size).",
+            "no_difference",
+            "travel_time_increase",
+            team,
+            paper="Fig. 5a",
+        ),
+        PaperClaim(
+            "Over the communication range sGGNN succeeds more often (GGNN collides more at short range).",
+            "lower",
+            "failure",
+            ranges,
+            paper="Fig. 5d: sGGNN steady, GGNN more robot–robot collisions at small R",
+        ),
+        PaperClaim(
+            "sGGNN succeeds more often than GGNN at every obstacle density.",
+            "lower",
+            "failure",
+            density,
+            paper="Fig. 5f",
+        ),
+        PaperClaim(
+            "Success falls as obstacles get denser.",
+            "increasing",
+            "failure",
+            density,
+            axis="obstacle_density",
+            paper="Fig. 5f: sGGNN 80 % at 10 % → 45 % at 30 %",
+        ),
+        PaperClaim(
+            "sGGNN's travel-time increase is lower than GGNN's over the densities.",
+            "lower",
+            "travel_time_increase",
+            density,
+            paper="Fig. 5e: 'lower average flow time'",
+        ),
+        PaperClaim(
+            "Following its RRT path, sGGNN never fails (N = 50, 30 %).",
+            "never_fails",
+            "failure",
+            guided,
+            paper="Fig. 6b: 100 % success, travel-time increase ≈ 0.01",
+        ),
+        PaperClaim(
+            "Following its RRT path, GGNN fails more often than sGGNN (robot–robot collisions).",
+            "lower",
+            "failure",
+            guided,
+            paper="Fig. 6b",
+        ),
+    ]
