@@ -97,11 +97,15 @@ def run_sweep(
     }
     jobs = [(ci, cond, ctrl) for ci, cond in enumerate(conditions) for ctrl in controllers]
     bar = tqdm(jobs, desc="evaluating", unit="run", disable=not progress)
+    starts: tuple[int, Any] | None = None
     for cond_index, cond, ctrl in bar:
         bar.set_postfix_str(f"{ctrl.run_name} @ {cond.label}")
-        rng = np.random.default_rng([seed, cond_index])
         here = task.with_overrides(dict(cond.overrides))
-        initial = here.sample_initial_states(cond.agents, trajectories, rng)
+        # One draw per condition serves every controller (a draw may plan paths: not free).
+        if starts is None or starts[0] != cond_index:
+            rng = np.random.default_rng([seed, cond_index])
+            starts = (cond_index, here.sample_initial_states(cond.agents, trajectories, rng))
+        initial = starts[1]
         if ctrl.weights is None:
             policy = here.expert_policy()
         else:

@@ -176,14 +176,20 @@ def generate_expert_dataset(
     splits = assign_splits(config.trajectories, config.split, rng)
     groups = []
     team_sizes = sorted(set(int(s) for s in sizes))
-    bar = tqdm(total=config.trajectories, desc="expert rollouts", unit="trajectory", disable=not progress)
+    # Progress in trajectory-steps: one team size's trajectories run as one batch, step by step.
+    steps = task.horizon_steps
+    bar = tqdm(total=config.trajectories * steps, desc="expert rollouts", unit="step", disable=not progress)
     for n in team_sizes:
         mask = sizes == n
         count = int(mask.sum())
-        bar.set_postfix_str(f"N = {n}")
+        bar.set_postfix_str(f"N = {n}, drawing {count} initial states")
         initial = task.sample_initial_states(n, count, rng)
-        rollout = task.rollout(initial, task.expert_policy(), record_expert=False)
-        bar.update(count)
+        bar.set_postfix_str(f"N = {n}, {count} trajectories")
+
+        def advance(step: int, batch: int = count) -> None:
+            bar.update(batch)
+
+        rollout = task.rollout(initial, task.expert_policy(), record_expert=False, progress=advance)
         groups.append(
             TrajectoryGroup(
                 observations=rollout.observations.astype(np.float32),

@@ -35,7 +35,8 @@ def shrunk(name: str, **changes: object) -> TrainConfig:
 @pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.yaml")))
 def test_shipped_configs_load(name: str) -> None:
     config = load_yaml_config(CONFIGS / name, TrainConfig)
-    assert config.epochs == 120 and config.dagger_every == 20
+    # The paper's schedules: flocking 120 epochs, motion 200; DAgger every 20 in both.
+    assert config.epochs == (200 if config.task == "motion" else 120) and config.dagger_every == 20
     assert (config.stability is not None) == ("sggnn" in name)
     if config.stability is not None:
         assert (config.stability.rho_plus, config.stability.rho_minus) == (1.0, 0.01)
