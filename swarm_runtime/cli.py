@@ -407,6 +407,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise CliError(f"--range must be positive, got {r:g}")
     if args.trajectories < 1:
         raise CliError(f"--trajectories must be at least 1, got {args.trajectories}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
     if not args.no_measure and args.measure_trajectories < 3:
         raise CliError(f"--measure-trajectories must be at least 3, got {args.measure_trajectories}")
     from swarm_runtime.evaluation.sweep import EXPERT, Controller, run_sweep
@@ -433,12 +435,26 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise CliError(f"--set: {_validation_line(exc)}") from None
     tag = ", ".join(f"{k}={v}" for k, v in overrides.items())
     conditions = [c for suite in args.suite for c in suites[suite]]
+    if args.sets:
+        set_names = list(dict.fromkeys(c.sweep for c in conditions))
+        unknown = [wanted for wanted in args.sets if wanted not in set_names]
+        if unknown:
+            raise CliError(
+                f"unknown set {unknown[0]!r} in the chosen suites (known: {', '.join(set_names) or 'none'})"
+            )
+        conditions = [c for c in conditions if c.sweep in args.sets]
     conditions += [
         Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag) for n in agents for r in ranges
     ]
     try:
         result = run_sweep(
-            task, controllers, conditions, args.trajectories, args.seed, progress=not args.quiet
+            task,
+            controllers,
+            conditions,
+            args.trajectories,
+            args.seed,
+            progress=not args.quiet,
+            workers=args.workers,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
@@ -1293,6 +1309,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME",
         help="add one of the paper's sets the task declares (an unknown NAME lists them)",
+    )
+    ev.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="conditions evaluated at a time, one process each (the same results as one)",
+    )
+    ev.add_argument(
+        "--set-only",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="SET",
+        help="of the --suite conditions, keep only this set (repeatable; an unknown SET lists them)",
     )
     ev.add_argument("--no-measure", action="store_true", help="skip measuring contraction and memory")
     ev.add_argument(

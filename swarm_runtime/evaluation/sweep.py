@@ -71,8 +71,10 @@ def run_sweep(
     trajectories: int,
     seed: int,
     progress: bool = True,
+    workers: int = 1,
 ) -> SweepResult:
-    """Roll out every controller (every seed) in every condition on the same initial states."""
+    """Roll out every controller (every seed) in every condition on the same initial states;
+    with ``workers`` > 1, conditions run in that many processes (same results, any order)."""
     keys = [c.key for c in conditions]
     if len(set(keys)) != len(keys):
         raise ValueError(f"conditions repeat: {sorted(k for k in keys if keys.count(k) > 1)}")
@@ -90,32 +92,80 @@ def run_sweep(
         summary = certify(c.weights, support=kind, max_degree=degree).summary()
         result.certificates.setdefault(c.name, []).append(summary)
         result.seeds.setdefault(c.name, []).append(c.source)
-    policies = {
-        c.run_name: GGNNPolicy.from_weights(c.weights, dtype=torch.float32)
-        for c in controllers
-        if c.weights is not None
-    }
-    jobs = [(ci, cond, ctrl) for ci, cond in enumerate(conditions) for ctrl in controllers]
-    bar = tqdm(jobs, desc="evaluating", unit="run", disable=not progress)
-    starts: tuple[int, Any] | None = None
-    for cond_index, cond, ctrl in bar:
-        bar.set_postfix_str(f"{ctrl.run_name} @ {cond.label}")
-        here = task.with_overrides(dict(cond.overrides))
-        # One draw per condition serves every controller (a draw may plan paths: not free).
-        if starts is None or starts[0] != cond_index:
-            rng = np.random.default_rng([seed, cond_index])
-            starts = (cond_index, here.sample_initial_states(cond.agents, trajectories, rng))
-        initial = starts[1]
+    jobs = list(enumerate(conditions))
+    bar = tqdm(total=len(jobs) * len(controllers), desc="evaluating", unit="run", disable=not progress)
+    if workers <= 1 or len(jobs) == 1:
+        for cond_index, cond in jobs:
+            records, examples = _evaluate_condition(
+                task, controllers, cond_index, cond, trajectories, seed, bar=bar
+            )
+            result.records += records
+            result.examples.update(examples)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # Conditions are independent (each seeds its own draw): one per process, merged in order.
+        done: dict[int, list[dict[str, Any]]] = {}
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_one_thread) as pool:
+            # Largest teams first: the longest jobs start while the short ones fill the gaps.
+            ordered = sorted(jobs, key=lambda job: -job[1].agents)
+            futures = {
+                pool.submit(_evaluate_condition, task, controllers, i, cond, trajectories, seed): i
+                for i, cond in ordered
+            }
+            for future in as_completed(futures):
+                records, examples = future.result()
+                done[futures[future]] = records
+                result.examples.update(examples)
+                bar.update(len(controllers))
+                bar.set_postfix_str(f"done: {conditions[futures[future]].label}")
+        for i, _ in jobs:
+            result.records += done[i]
+    bar.close()
+    _add_relative_metrics(task, result)
+    return result
+
+
+def _one_thread() -> None:
+    """Worker processes share the cores: one torch thread each."""
+    torch.set_num_threads(1)
+
+
+def _evaluate_condition(
+    task: Task[Any, Any],
+    controllers: Sequence[Controller],
+    cond_index: int,
+    cond: Condition,
+    trajectories: int,
+    seed: int,
+    bar: Any = None,
+) -> tuple[list[dict[str, Any]], dict[str, Rollout[Any]]]:
+    """Every controller in one condition from one draw of initial states (seeded by the sweep's
+    seed and the condition's index, so a condition's draw does not depend on the others)."""
+    here = task.with_overrides(dict(cond.overrides))
+    rng = np.random.default_rng([seed, cond_index])
+    initial = here.sample_initial_states(cond.agents, trajectories, rng)
+    records: list[dict[str, Any]] = []
+    examples: dict[str, Rollout[Any]] = {}
+    policies: dict[str, GGNNPolicy] = {}
+    for ctrl in controllers:
+        if bar is not None:
+            bar.set_postfix_str(f"{ctrl.run_name} @ {cond.label}")
         if ctrl.weights is None:
             policy = here.expert_policy()
         else:
             support = ctrl.support or ctrl.weights.config.support
-            policy = torch_policy_fn(policies[ctrl.run_name], support, cond.form, trajectories, cond.agents)
+            model = policies.setdefault(
+                ctrl.run_name, GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
+            )
+            policy = torch_policy_fn(model, support, cond.form, trajectories, cond.agents)
         rollout = here.rollout(initial, policy, record_expert=False, radius=cond.communication_range)
         if cond_index == 0 and ctrl.seed == 0:
-            result.examples[ctrl.name] = rollout
+            examples[ctrl.name] = rollout
         for traj, metrics in enumerate(here.metrics(rollout)):
-            result.records.append(
+            records.append(
                 {
                     "controller": ctrl.name,
                     "seed": ctrl.seed,
@@ -129,8 +179,9 @@ def run_sweep(
                     **metrics,
                 }
             )
-    _add_relative_metrics(task, result)
-    return result
+        if bar is not None:
+            bar.update(1)
+    return records, examples
 
 
 def _add_relative_metrics(task: Task[Any, Any], result: SweepResult) -> None:

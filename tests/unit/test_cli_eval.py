@@ -113,6 +113,8 @@ def test_eval_delayed_and_support_override_take_effect(tmp_path: Path, two_model
         (["--suite", "nonsense"], "unknown suite"),
         (["--model", "m=nothing_*.safetensors"], "no file matches"),
         (["--set", "max_acceleration"], "FIELD=VALUE"),
+        (["--suite", "paper", "--set-only", "nowhere"], "unknown set 'nowhere'"),
+        (["--workers", "0"], "--workers must be at least 1"),
         (["--set", "max_acceleration=-1"], "max_acceleration"),
         (["--set", "no_such_field=1"], "no_such_field"),
     ],

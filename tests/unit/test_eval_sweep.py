@@ -62,3 +62,17 @@ def test_relative_metrics_pair_each_record_with_the_experts_same_trajectory() ->
 
 def task_config_default() -> Any:
     return FlockingTask.config_type.model_validate({})
+
+
+def test_conditions_in_worker_processes_give_the_same_records() -> None:
+    from swarm_runtime.model.weights import random_weights
+
+    task = get_task("flocking").with_overrides({"duration": 0.2})
+    weights = random_weights(task.default_architecture(), seed=1)
+    controllers = [Controller(EXPERT), Controller("m", weights)]
+    inst = FilterForm.INSTANTANEOUS
+    conditions = [Condition(3, 4.0, inst, "a"), Condition(5, 2.0, inst, "b"), Condition(4, 4.0, inst, "c")]
+    one = run_sweep(task, controllers, conditions, trajectories=2, seed=5, progress=False)
+    two = run_sweep(task, controllers, conditions, trajectories=2, seed=5, progress=False, workers=2)
+    assert one.records == two.records
+    assert set(one.examples) == set(two.examples) == {EXPERT, "m"}
