@@ -32,7 +32,12 @@ def watch_parent(interval: float = 0.5, grace: float = 3.0) -> bool:
     recorded = os.environ.get(ENV)
     if not recorded or not recorded.isdigit():
         return False
-    parent = int(recorded)
+    watch_pid(int(recorded), interval, grace)
+    return True
+
+
+def watch_pid(parent: int, interval: float = 0.5, grace: float = 3.0) -> None:
+    """The watchdog of :func:`watch_parent` for a known parent pid (a worker pool's processes)."""
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -42,4 +47,3 @@ def watch_parent(interval: float = 0.5, grace: float = 3.0) -> bool:
         os._exit(128 + signal.SIGTERM)  # the normal shutdown did not finish: leave anyway
 
     threading.Thread(target=watch, name="parent watchdog", daemon=True).start()
-    return True

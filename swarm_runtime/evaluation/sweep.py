@@ -9,6 +9,7 @@ over initial states. Statistics and the report are in :mod:`swarm_runtime.evalua
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -108,7 +109,9 @@ def run_sweep(
         # Conditions are independent (each seeds its own draw): one per process, merged in order.
         done: dict[int, list[dict[str, Any]]] = {}
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_one_thread) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),)
+        ) as pool:
             # Largest teams first: the longest jobs start while the short ones fill the gaps.
             ordered = sorted(jobs, key=lambda job: -job[1].agents)
             futures = {
@@ -128,9 +131,13 @@ def run_sweep(
     return result
 
 
-def _one_thread() -> None:
-    """Worker processes share the cores: one torch thread each."""
+def _worker_start(parent: int) -> None:
+    """A worker process shares the cores (one torch thread) and ends when the evaluation's
+    process dies, even by SIGKILL (a pool's workers would otherwise wait on it forever)."""
+    from swarm_runtime.lifeline import watch_pid
+
     torch.set_num_threads(1)
+    watch_pid(parent)
 
 
 def _evaluate_condition(
@@ -161,7 +168,12 @@ def _evaluate_condition(
                 ctrl.run_name, GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
             )
             policy = torch_policy_fn(model, support, cond.form, trajectories, cond.agents)
-        rollout = here.rollout(initial, policy, record_expert=False, radius=cond.communication_range)
+        rollout = here.rollout(
+            initial,
+            policy,
+            record_expert=False,
+            radius=cond.communication_range,
+        )
         if cond_index == 0 and ctrl.seed == 0:
             examples[ctrl.name] = rollout
         for traj, metrics in enumerate(here.metrics(rollout)):
