@@ -486,6 +486,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         dynamics=dynamics,
         extra={"task": args.task, "seed": args.seed, "trajectories": args.trajectories},
         scene=task.scene,
+        animate=args.animate,
     )
     if args.json:
         print(json.dumps(document))
@@ -1323,6 +1324,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="SET",
         help="of the --suite conditions, keep only this set (repeatable; an unknown SET lists them)",
+    )
+    ev.add_argument(
+        "--animate", action="store_true", help="also write trajectories.gif, the first condition's runs"
     )
     ev.add_argument("--no-measure", action="store_true", help="skip measuring contraction and memory")
     ev.add_argument(

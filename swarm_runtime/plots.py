@@ -292,3 +292,62 @@ def _heatmap_axes(ax: Any, latencies: Sequence[float], drops: Sequence[float], t
     ax.set_xlabel("latency [ms]")
     ax.set_ylabel("drop probability")
     ax.set_title(title, fontsize=9)
+
+
+def animate_trajectories(
+    examples: dict[str, Any],
+    path: Path,
+    title: str = "",
+    index: int = 0,
+    scene: Callable[[Any, int], Scene] | None = None,
+    frames: int = 40,
+    fps: int = 8,
+    dpi: int = 60,
+) -> None:
+    """A GIF of one rollout per controller side by side (every agent's trail, the task's ``scene``
+    drawn as in :func:`plot_trajectories`), ``frames`` frames spread over the run."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    names = list(examples)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.8), squeeze=False)
+    steps = examples[names[0]].states.positions.shape[1]
+    shown_steps = np.unique(np.linspace(0, steps - 1, min(frames, steps)).astype(int))
+    trails, heads = [], []
+    for ax, name in zip(axes[0], names, strict=True):
+        states = examples[name].states
+        pos = states.positions[index]
+        shown = scene(states, index) if scene is not None else Scene()
+        for polygon in shown.polygons:
+            ax.fill(polygon[:, 0], polygon[:, 1], color="#9e9e9e", alpha=0.6, lw=0, zorder=1)
+        for point in shown.points:
+            ax.scatter([point.xy[0]], [point.xy[1]], marker=point.marker, s=30, color=point.colour, zorder=5)
+        lo, hi = pos.reshape(-1, 2).min(axis=0) - 0.5, pos.reshape(-1, 2).max(axis=0) + 0.5
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_title(f"{name} ({hi[0] - lo[0]:.0f} m wide)", fontsize=9)
+        # No tick labels: laying out their text again for every frame is most of a frame's cost.
+        ax.set_xticks([])
+        ax.set_yticks([])
+        trails.append([ax.plot([], [], lw=0.7, color="#c9a227", alpha=0.6)[0] for _ in range(pos.shape[1])])
+        heads.append(ax.scatter(pos[0, :, 0], pos[0, :, 1], s=12, color="#c9a227", zorder=4))
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+
+    def draw(frame: int) -> list[Any]:
+        t = int(shown_steps[frame])
+        artists: list[Any] = []
+        for name, lines, head in zip(names, trails, heads, strict=True):
+            pos = examples[name].states.positions[index]
+            t_here = min(t, pos.shape[0] - 1)
+            for agent, line in enumerate(lines):
+                line.set_data(pos[: t_here + 1, agent, 0], pos[: t_here + 1, agent, 1])
+            head.set_offsets(pos[t_here])
+            artists += [*lines, head]
+        return artists
+
+    animation = FuncAnimation(fig, draw, frames=len(shown_steps), blit=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    animation.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)

@@ -252,10 +252,11 @@ def write_study(
     dynamics: dict[str, list[dict[str, Any]]] | None = None,
     extra: dict[str, Any] | None = None,
     scene: Callable[[Any, int], Scene] | None = None,
+    animate: bool = False,
 ) -> dict[str, Any]:
     """results.csv, summary.json, box plots per set, a trajectory picture (with the task's
-    ``scene``) and report.md."""
-    from swarm_runtime.plots import plot_box_sweep, plot_trajectories
+    ``scene``), with ``animate`` a GIF of the same rollouts, and report.md."""
+    from swarm_runtime.plots import animate_trajectories, plot_box_sweep, plot_trajectories
 
     out.mkdir(parents=True, exist_ok=True)
     names = list(metrics)
@@ -280,6 +281,11 @@ def write_study(
         result.examples, out / "trajectories.png", title=result.conditions[0].label, scene=scene
     )
     figures["trajectories"] = out / "trajectories.png"
+    if animate:
+        animate_trajectories(
+            result.examples, out / "trajectories.gif", title=result.conditions[0].label, scene=scene
+        )
+        figures["animation"] = out / "trajectories.gif"
     document = {
         **(extra or {}),
         "command": command,

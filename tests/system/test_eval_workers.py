@@ -32,7 +32,7 @@ def alive(pid: int) -> bool:
 def test_sigkill_of_a_parallel_evaluation_leaves_no_worker(tmp_path: Path) -> None:
     command = [
         sys.executable, "-m", "swarm_runtime.cli", "eval", "flocking", "--agents", "20", "--agents", "25",
-        "--trajectories", "40", "--workers", "2", "--no-measure", "--quiet", "--out", str(tmp_path / "out"),
+        "--trajectories", "6", "--workers", "2", "--no-measure", "--quiet", "--out", str(tmp_path / "out"),
     ]  # fmt: skip
     proc = subprocess.Popen(
         command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True

@@ -45,9 +45,16 @@ def test_eval_writes_every_promised_output(
         "--json",
         "--quiet",
     ]
-    assert main([*args, "--measure-trajectories", "3"]) == 0
+    assert main([*args, "--measure-trajectories", "3", "--animate"]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for f in ("results.csv", "summary.json", "report.md", "trajectories.png", "boxplot_custom.png"):
+    for f in (
+        "results.csv",
+        "summary.json",
+        "report.md",
+        "trajectories.png",
+        "trajectories.gif",
+        "boxplot_custom.png",
+    ):
         assert (out / f).is_file(), f
     summary = json.loads((out / "summary.json").read_text())
     assert printed["results"] == summary["results"]
