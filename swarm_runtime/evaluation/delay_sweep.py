@@ -476,8 +476,12 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
         }
         for m in metrics:
             values = np.array([r[m] for r in rows], dtype=float)
-            q1, med, q3 = np.percentile(values, [25, 50, 75])
-            entry[m] = {"median": float(med), "q1": float(q1), "q3": float(q3)}
+            values = values[np.isfinite(values)]  # a metric that does not apply to a run (NaN)
+            if values.size:
+                q1, med, q3 = np.percentile(values, [25, 50, 75])
+                entry[m] = {"median": float(med), "q1": float(q1), "q3": float(q3), "n": int(values.size)}
+            else:
+                entry[m] = {"median": float("nan"), "q1": float("nan"), "q3": float("nan"), "n": 0}
         entry["failure"] = rate_summary([bool(r["failure"]) for r in rows])
         entry["failure_per_seed"] = [
             float(np.mean([bool(r["failure"]) for r in rows if r["seed"] == s])) for s in seeds
@@ -547,8 +551,12 @@ def _degradation(
                 "b": b,
                 "baseline": dict(zip(("latency_ms", "jitter_ms", "drop"), baseline, strict=True)),
                 metric: {
-                    "a_median_change": float(np.median(change_a)),
-                    "b_median_change": float(np.median(change_b)),
+                    "a_median_change": float(np.nanmedian(change_a))
+                    if np.isfinite(change_a).any()
+                    else float("nan"),
+                    "b_median_change": float(np.nanmedian(change_b))
+                    if np.isfinite(change_b).any()
+                    else float("nan"),
                     **paired_errors(change_a, change_b),
                 },
             }
