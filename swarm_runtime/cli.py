@@ -140,7 +140,14 @@ def _measure(weights: object, args: argparse.Namespace) -> dict[str, object]:
     task = get_task(args.task)
     data = generate_expert_dataset(
         task,
-        DatasetConfig(trajectories=args.measure_trajectories, split=(0.0, 0.0, 1.0), seed=args.measure_seed),
+        DatasetConfig(
+            **{
+                **task.dataset_defaults,
+                "trajectories": args.measure_trajectories,
+                "split": (0.0, 0.0, 1.0),
+                "seed": args.measure_seed,
+            }
+        ),
     )
     return measure_dynamics(weights, task, data.groups)
 
@@ -465,7 +472,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
         data = generate_expert_dataset(
             task,
-            DatasetConfig(trajectories=args.measure_trajectories, split=(0.0, 0.0, 1.0), seed=args.seed + 1),
+            DatasetConfig(
+                **{
+                    **task.dataset_defaults,
+                    "trajectories": args.measure_trajectories,
+                    "split": (0.0, 0.0, 1.0),
+                    "seed": args.seed + 1,
+                }
+            ),
         )
         for ctrl in controllers:
             if ctrl.weights is not None:
