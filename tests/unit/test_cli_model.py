@@ -93,3 +93,12 @@ def test_every_subcommand_has_help(command: str) -> None:
         check=False,
     )
     assert proc.returncode == 0 and "usage:" in proc.stdout
+
+
+def test_certify_measure_reports_contraction_and_memory(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    model = Path(__file__).resolve().parents[2] / "models" / "flocking_sggnn.safetensors"
+    assert main(["certify", str(model), "--measure", "--measure-trajectories", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "measured on 3 expert trajectories" in out and "contraction" in out and "memory" in out
