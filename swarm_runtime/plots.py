@@ -75,7 +75,7 @@ def plot_box_sweep(
     width = 0.8 / max(len(controllers), 1)
     for ax, metric in zip(axes[0], metrics, strict=True):
         label = (labels or {}).get(metric, metric)
-        positive = True
+        positive, drawn = True, False
         for ci, ctrl in enumerate(controllers):
             # Runs where the metric does not apply (NaN: a travel time of a failed run) are not drawn.
             data = [
@@ -87,6 +87,7 @@ def plot_box_sweep(
                 for key, _ in conditions
             ]
             positive = positive and all(v > 0 for values in data for v in values)
+            drawn = any(values for values in data) or drawn
             positions = [i + (ci - (len(controllers) - 1) / 2) * width for i in range(len(conditions))]
             colour = _colour(ctrl, ci)
             ax.boxplot(
@@ -103,7 +104,7 @@ def plot_box_sweep(
             ax.plot([], [], color=colour, lw=6, alpha=0.55, label=ctrl)
         ax.set_xticks(range(len(conditions)))
         ax.set_xticklabels([text.replace(", ", "\n") for _, text in conditions], fontsize=8)
-        ax.set_yscale("log" if positive else "linear")
+        ax.set_yscale("log" if positive and drawn else "linear")
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=8)

@@ -406,7 +406,12 @@ def _report(
         for name, comp in comparisons.get(cond.key, {}).items():
             if name != "stable vs unstable" and not name.endswith("vs expert"):
                 continue
-            cells = [f"{comp[m]['median_difference']:+.3g} ({_p(comp[m]['p'])})" for m in names]
+            cells = [
+                "no pairs"
+                if comp[m]["median_difference"] is None
+                else f"{comp[m]['median_difference']:+.3g} ({_p(comp[m]['p'])})"
+                for m in names
+            ]
             fail = comp["failure"]
             ci = f"[{fail['ci95'][0]:+.0%}, {fail['ci95'][1]:+.0%}]" if fail.get("ci95") else ""
             label = f"{comp['b']} vs {comp['a']}"
