@@ -190,6 +190,9 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             else:
                 test = paired_errors(a, b)
                 diff, p = test["median_difference"], test["p"]
+                if test["n"] == 0:  # the metric applies to no pair (e.g. no run of either succeeded)
+                    parts.append(f"{labels[key]}: no pair where the metric applies")
+                    continue
                 shown = f"{labels[key]}: median unstable {np.nanmedian(a):.3g}, stable {np.nanmedian(b):.3g}"
             if claim.kind == "lower":
                 outcomes.append(_directional(p, diff, wanted_negative=claim.lower == "stable"))
