@@ -338,6 +338,17 @@ class Task(ABC, Generic[StateT, ConfigT]):
         own included. Values that do not apply (an unsuccessful run) are NaN."""
         return {}
 
+    def rewards(self, state: StateT, actions: Array, next_state: StateT) -> Array:
+        """Per-agent reward (B, N) of the step ``state`` → ``next_state`` under ``actions``, for
+        reinforcement-learning users of :mod:`swarm_runtime.envs` (imitation learning ignores it).
+        Each task documents its own; a task without one says so here."""
+        raise NotImplementedError(f"the {self.name} task defines no reward")
+
+    def controlled_agent(self, state: StateT) -> NDArray[np.int64]:
+        """(B,) the agent a single-agent wrapper hands to its user in each trajectory (a task's
+        distinguished agent, such as the flocking leader); agent 0 unless a task says otherwise."""
+        return np.zeros(state.batch, dtype=np.int64)
+
     def scene(self, states: WorldState, index: int) -> Scene:
         """What a picture of trajectory ``index`` of ``states`` shows beside the paths."""
         return Scene()

@@ -267,6 +267,23 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         u = np.where(self._leader_mask(state)[..., None], to_target[:, None, :], consensus) + avoidance
         return np.clip(u, -c.max_acceleration, c.max_acceleration)
 
+    def rewards(self, state: FlockingState, actions: Array, next_state: FlockingState) -> Array:
+        """−‖v_i − v̄‖² after the step for every agent (the paper's flocking cost J, split per agent:
+        the agents' mean is J at that step) [m²/s²]; the leader's also − ‖r_l − d‖, its distance
+        to the target [m]."""
+        v = next_state.velocities
+        deviation = v - v.mean(axis=1, keepdims=True)
+        reward = -np.einsum("bnd,bnd->bn", deviation, deviation)
+        batch = np.arange(next_state.batch)
+        leader = next_state.leader.astype(int)
+        to_target = next_state.positions[batch, leader] - next_state.target
+        reward[batch, leader] -= np.linalg.norm(to_target, axis=-1)
+        return reward
+
+    def controlled_agent(self, state: FlockingState) -> NDArray[np.int64]:
+        """The leader."""
+        return np.asarray(state.leader, dtype=np.int64).reshape(state.batch)
+
     def observations(self, state: FlockingState) -> Array:
         inv4_sum, inv2_sum = repulsion_sums(state.positions, self.config.sensing_range)
         leader = self._leader_mask(state)[..., None]

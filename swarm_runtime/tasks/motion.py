@@ -47,6 +47,9 @@ from swarm_runtime.tasks.base import (
     WorldState,
 )
 
+COLLISION_REWARD = -10.0
+"""Reward of a step that ends in a collision (:meth:`MotionTask.rewards`): ten full-speed steps."""
+
 FAR = 1.0e6
 """Centre of a padding obstacle (radius 0): never sensed, never constraining."""
 
@@ -422,6 +425,23 @@ class MotionTask(Task[MotionState, MotionConfig]):
         away = rel / np.maximum(dist, 1e-12)[..., None]
         rob4, rob2 = _inverse_power_sums(away, dist, near, floor=c.robot_radius / 2)
         return np.concatenate([state.positions - target, obs4, obs2, rob4, rob2], axis=-1)
+
+    def rewards(self, state: MotionState, actions: Array, next_state: MotionState) -> Array:
+        """Progress toward the goal over the step, in units of a full-speed step (1 for moving
+        straight at the goal at full speed, 0 once there), plus :data:`COLLISION_REWARD` for a robot
+        that ends the step in collision with another robot or an obstacle (the metrics' definitions)."""
+        c = self.config
+        before = np.linalg.norm(state.positions - state.goals, axis=-1)
+        after = np.linalg.norm(next_state.positions - next_state.goals, axis=-1)
+        reward = (before - after) / (c.max_speed * c.time_step)
+        p = next_state.positions
+        dist = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
+        dist[:, np.arange(p.shape[1]), np.arange(p.shape[1])] = np.inf
+        _, surface = obstacle_offsets(p, next_state.obstacles)
+        surface = np.where(next_state.obstacles[:, None, :, 2] > 0, surface, np.inf)
+        robot_hit = dist.min(axis=-1) < 2 * c.robot_radius
+        hit = robot_hit | (surface.min(axis=-1, initial=np.inf) < c.robot_radius)
+        return np.asarray(reward + np.where(hit, COLLISION_REWARD, 0.0), dtype=np.float64)
 
     # ------------------------------------------------------------ metrics
     def metrics(self, rollout: Rollout[MotionState]) -> list[dict[str, float | bool]]:

@@ -50,6 +50,7 @@ def test_a_tasks_class_loads_without_torch_zenoh_a_planner_or_a_solver(name: str
 def test_the_agent_process_imports_no_planner_or_solver() -> None:
     modules = imported_after("import agent.main, swarm_runtime.runtime.agent_node")
     assert not modules & (SOLVERS - {"zenoh"})
+    assert not modules & {"pettingzoo", "gymnasium", "swarm_runtime.envs"}
 
 
 def test_nothing_outside_tasks_names_a_task() -> None:
