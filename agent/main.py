@@ -21,6 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--run", help="without --config: the coordinator run id to join")
     parser.add_argument("--worker", help="without --config: the worker whose swarm to join")
     parser.add_argument("--id", required=True, type=int, help="this agent's index, 0..N-1")
+    parser.add_argument(
+        "--record-to", type=Path, help="write this agent's part of the run's recording (MCAP) here"
+    )
     add_zenoh_arguments(parser)
     return parser
 
@@ -60,6 +63,7 @@ def main(argv: Sequence[str]) -> int:
                 ready_timeout_s=config.ready_timeout_s,
                 stop_grace_s=config.stop_grace_s,
                 sim_loss_grace_s=config.sim_loss_grace_s,
+                record_to=args.record_to,
             )
             if node.local_weights is not None:
                 task_config(config.task, config.task_config)  # a bad override: exit 2 here, not later

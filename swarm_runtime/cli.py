@@ -855,6 +855,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             steps=args.steps,
             seed=args.seed,
             record_expert=args.record_expert,
+            record=args.record,
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
             max_age_steps=args.max_age_steps,
@@ -916,6 +917,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
     parser.add_argument(
         "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument(
+        "--record",
+        action="store_true",
+        help="write run.mcap: every message each agent received, with its clock, sends and link "
+        "decisions, and the world per step (check it with swarm replay)",
     )
     parser.add_argument(
         "--require-diss",
@@ -1055,6 +1062,33 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- demo
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from swarm_runtime.runtime import exit_codes
+    from swarm_runtime.runtime.recording import RUN_FILE
+    from swarm_runtime.runtime.replay import replay_run
+
+    path = Path(args.run)
+    if path.is_dir():
+        path = path / RUN_FILE
+    if not path.is_file():
+        raise CliError(f"{path}: no recording (swarm run --record writes {RUN_FILE})")
+    try:
+        results = replay_run(path, args.agent)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+    code = exit_codes.OK
+    for result in results:
+        if result.mismatch is None:
+            print(
+                f"agent {result.agent}: {result.actions} actions in {result.episodes} episode(s), "
+                f"{result.inputs} inputs: reproduced bit for bit"
+            )
+        else:
+            print(f"agent {result.agent}: differs at {result.mismatch}")
+            code = exit_codes.REPLAY_MISMATCH
+    return code
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from swarm_runtime.demo import SHIPPED_MODEL
 
@@ -1135,6 +1169,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_arguments(run)
     run.set_defaults(handler=_cmd_run)
+
+    replay = sub.add_parser(
+        "replay",
+        help="replay a recorded run's agents and check every message bit for bit",
+        description="Feed each agent's recorded inputs (swarm run --record) to a fresh protocol core "
+        "with the recorded clock readings, in recorded order, and compare what it sends with what "
+        "the agent sent. Exit code 8 names the first difference.",
+    )
+    replay.add_argument("run", type=Path, help="a run folder (or its run.mcap)")
+    replay.add_argument("--agent", type=int, action="append", help="replay only this agent (repeatable)")
+    replay.set_defaults(handler=_cmd_replay)
 
     router = sub.add_parser(
         "router",

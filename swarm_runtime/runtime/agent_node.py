@@ -15,6 +15,7 @@ The step protocol is described in ``agent_protocol.py`` and docs/runtime.md.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import secrets
 import signal
@@ -88,6 +89,7 @@ class AgentNode:
         ready_timeout_s: float = 60.0,
         stop_grace_s: float = 3.0,
         sim_loss_grace_s: float = 3.0,
+        record_to: Path | None = None,
     ) -> None:
         if agent_id < 0:
             raise ValueError(f"agent id {agent_id} is negative")
@@ -97,6 +99,9 @@ class AgentNode:
         self.ready_timeout_s = ready_timeout_s
         self.stop_grace_s = stop_grace_s
         self.sim_loss_grace_s = sim_loss_grace_s
+        self.record_to = record_to
+        """Where this agent writes its part of the run's recording (None: it records nothing)."""
+        self._record: Any = None
         self.sim_missing_since: float | None = None
         """When the sim's token went and no query found it; None while it is there."""
         self.weights_cache: OrderedDict[str, ModelWeights] = OrderedDict()
@@ -201,17 +206,35 @@ class AgentNode:
             refused = str(exc)[:300]
         token = secrets.token_hex(16)
         if refused is None:
-            core = AgentProtocol(
-                config,
-                self.agent_id,
-                weights,
-                spec.time_step,
-                spec.horizon_steps,
-                episode=msg.episode,
-                token=token,
-                # a process that joins an episode under way (it was restarted) starts where the sim says
-                resume_step=msg.step if self.agent_id in msg.rejoining else 0,
-            )
+            # a process that joins an episode under way (it was restarted) starts where the sim says
+            resume = msg.step if self.agent_id in msg.rejoining else 0
+            core: AgentProtocol
+            if self._record is not None:
+                from swarm_runtime.runtime.recording import RecordingProtocol
+
+                core = RecordingProtocol(
+                    self._record,
+                    msg.weights_sha256,
+                    config,
+                    self.agent_id,
+                    weights,
+                    spec.time_step,
+                    spec.horizon_steps,
+                    episode=msg.episode,
+                    token=token,
+                    resume_step=resume,
+                )
+            else:
+                core = AgentProtocol(
+                    config,
+                    self.agent_id,
+                    weights,
+                    spec.time_step,
+                    spec.horizon_steps,
+                    episode=msg.episode,
+                    token=token,
+                    resume_step=resume,
+                )
             core.warm_up()
             for peer in self.dead_peers:
                 core.on_peer(peer, live=False)
@@ -351,7 +374,12 @@ class AgentNode:
         """Join, signal readiness, serve episodes until STOP; returns an exit code."""
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
         try:
-            with open_session(self.zenoh) as session:
+            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
+                if self.record_to is not None:
+                    from swarm_runtime.runtime.recording import McapLog
+
+                    self._record = McapLog(self.record_to)
+                    stack.callback(self._record.close)
                 self._session = session
                 keys = self.keys
                 self._hear_aggregates(True)

@@ -63,6 +63,14 @@ class RunConfig(FrozenModel):
     record_expert: bool = Field(
         default=False, description="Record the expert's action at every visited state."
     )
+    record: bool = Field(
+        default=False,
+        description=(
+            "Write run.mcap: every input of every agent's core with its clock readings and sends, "
+            "every link decision, the world per step (swarm_runtime/runtime/recording.py); "
+            "swarm replay checks it."
+        ),
+    )
     ready_timeout_s: float = Field(
         default=60.0, gt=0, description="Longest wait for every agent to be ready."
     )

@@ -17,6 +17,8 @@ ROUTER_LOST = 6
 MODEL_REFUSED = 7
 """Sim (and so ``swarm run``): an agent refused the model (e.g. ``--require-diss`` and the model
 is not certified δISS, or weights that do not fit the task); the refusal is on stderr."""
+REPLAY_MISMATCH = 8
+"""``swarm replay``: an agent's replayed sends differ from the recorded ones (the first is named)."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
 TERMINATED = 143
@@ -39,6 +41,7 @@ def describe(code: int) -> str:
         AGENTS_LOST: "every agent was lost; the run controlled nothing",
         ROUTER_LOST: "the Zenoh router died during the run",
         MODEL_REFUSED: "an agent refused the model (not certified δISS under --require-diss, or unfit)",
+        REPLAY_MISMATCH: "a replayed agent did not reproduce its recorded messages",
         INTERRUPTED: "interrupted (SIGINT)",
         TERMINATED: "terminated (SIGTERM)",
     }

@@ -27,6 +27,7 @@ from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.lifeline import child_environment
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.runtime.recording import RECORD_FOLDER, RUN_FILE, merge_parts
 
 
 def package_environment() -> dict[str, str]:
@@ -328,9 +329,11 @@ def _run_in(
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
                 for i in range(config.agents):
+                    part = out / RECORD_FOLDER / f"agent_{i}.mcap"
+                    record = ["--record-to", str(part)] if config.record else []
                     group.start(
                         f"agent {i}",
-                        [python, "-m", "agent", *common, "--id", str(i)],
+                        [python, "-m", "agent", *common, "--id", str(i), *record],
                         log_path=logs / f"agent_{i}.log",
                         env=env,
                     )
@@ -362,9 +365,31 @@ def _run_in(
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+    if config.record:
+        _merge_recording(out, progress)
     metrics = _read_json(out / "metrics.json")
     messages = _read_json(out / "messages.json")
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)
+
+
+def _merge_recording(out: Path, progress: bool) -> None:
+    """Every process's part (all have ended) into ``run.mcap``; the parts are then removed."""
+    parts = sorted((out / RECORD_FOLDER).glob("*.mcap"))
+    if not parts:
+        print("swarm run: --record: no process wrote a recording", file=sys.stderr)
+        return
+    counts = merge_parts(parts, out / RUN_FILE, metadata={})
+    for part in parts:
+        part.unlink()
+    with contextlib.suppress(OSError):
+        (out / RECORD_FOLDER).rmdir()
+    if progress:
+        calls = sum(n for topic, n in counts.items() if topic.endswith("/calls"))
+        print(
+            f"swarm run: recorded {calls} agent inputs and {counts.get('/world', 0)} world steps "
+            f"in {out / RUN_FILE}",
+            file=sys.stderr,
+        )
 
 
 def _raise_terminated(signum: int, frame: object) -> None:

@@ -665,7 +665,46 @@ class SimServer:
             scene=self.task.scene,
         )
         tmp_png.replace(self.out / "trajectory.png")
+        if self.config.record:
+            self._write_record(code, metrics)
         return {"metrics": metrics, "messages": messages}
+
+    def _write_record(self, code: int, metrics: dict[str, Any]) -> None:
+        """The sim's part of the recording: the world per step, the run, the certificate, the model."""
+        from swarm_runtime.comm.blobs import sha256
+        from swarm_runtime.runtime.recording import RECORD_FOLDER, McapLog, weights_attachment, write_world
+
+        trace = self.trace
+        assert trace is not None
+        log = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
+        try:
+            blob = Path(self.config.model).read_bytes()
+            log.attach(weights_attachment(sha256(blob)), "application/x-safetensors", blob)
+            started_at = time.time() - (time.monotonic() - trace.started)
+            write_world(
+                log,
+                self.episode,
+                self.task.time_step,
+                trace.visited,
+                trace.graphs,
+                trace.applied,
+                trace.alive,
+                trace.missing,
+                trace.ages,
+                started_at,
+            )
+            log.metadata(
+                "run",
+                {
+                    "config": dump_yaml_config(self.config),
+                    "exit_code": str(code),
+                    "status": str(metrics["status"]),
+                    "task": self.task.name,
+                },
+            )
+            log.metadata("certificate", {"reported": json.dumps(metrics["certificate_reported"])})
+        finally:
+            log.close()
 
     def _reported_certificate(self) -> dict[str, Any] | None:
         """What the agents' own certificate checks said (they all load the same weights)."""

@@ -51,6 +51,8 @@ def test_the_agent_process_imports_no_planner_or_solver() -> None:
     modules = imported_after("import agent.main, swarm_runtime.runtime.agent_node")
     assert not modules & (SOLVERS - {"zenoh"})
     assert not modules & {"pettingzoo", "gymnasium", "swarm_runtime.envs"}
+    # recording's libraries load only in an agent that records
+    assert not modules & {"mcap", "zstandard", "lz4", "swarm_runtime.runtime.recording"}
 
 
 def test_nothing_outside_tasks_names_a_task() -> None:
