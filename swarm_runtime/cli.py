@@ -675,6 +675,18 @@ def _print_run(result: object, json_output: bool) -> None:
     from swarm_runtime.tasks import task_class
 
     print(f"  {task_class(m['task']).summary_line(m)}")
+    if m.get("probe"):
+        probe = m["probe"]
+        diss = ", ".join(f"{d:.3g}" for d in probe["diss"] or [])
+        verdict = "certified δISS" if probe["certified_diss"] else "not certified δISS"
+        rate = probe["rate_per_step"]
+        print(
+            f"  δISS probe: measured contraction {rate:.3g} per step (worst agent "
+            f"{probe['worst_rate_per_step']:.3g}), 𝒜_δ per layer {diss} ({verdict}); "
+            f"gap {probe['gap_first_step']:.3g} → {probe['gap_last_step']:.3g}"
+            if rate is not None
+            else "  δISS probe: too few steps to measure"
+        )
     if m["agents_lost"]:
         print(f"  agents lost (agent: step): {m['agents_lost']}")
     if m.get("agents_rejoined"):
@@ -856,6 +868,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             seed=args.seed,
             record_expert=args.record_expert,
             record=args.record,
+            probe=args.probe,
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
             max_age_steps=args.max_age_steps,
@@ -917,6 +930,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
     parser.add_argument(
         "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument(
+        "--probe",
+        action="store_true",
+        help="live δISS probe: each agent also runs its GGNN from another initial state on the same "
+        "inputs; the run reports the measured contraction beside 𝒜_δ (probe.png)",
     )
     parser.add_argument(
         "--record",

@@ -51,6 +51,42 @@ def plot_training_curves(history: Sequence[dict[str, Any]], path: Path, title: s
     _finish(fig, path, title)
 
 
+def plot_probe(gaps: np.ndarray, summary: dict[str, Any], path: Path, time_step: float) -> None:
+    """A probed run: ‖x − x′‖∞ per step (median and range over agents, log) beside the decay
+    𝒜_δ^t that the certificate allows from the first step's gap (largest 𝒜_δ over layers)."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    steps = np.arange(gaps.shape[0])
+    with np.errstate(all="ignore"):
+        positive = np.where(gaps > 0, gaps, np.nan)
+        median = np.nanmedian(positive, axis=1)
+        low, high = np.nanmin(positive, axis=1), np.nanmax(positive, axis=1)
+    ax.fill_between(steps, low, high, color="#1f77b4", alpha=0.2, label="range over agents")
+    ax.plot(
+        steps, median, color="#1f77b4", label=f"median (rate {summary.get('rate_per_step') or 0:.3g}/step)"
+    )
+    diss = summary.get("diss") or []
+    if diss and np.isfinite(median[0]):
+        bound = max(diss)
+        with np.errstate(over="ignore"):
+            allowed = median[0] * bound ** steps.astype(float)
+        ax.plot(
+            steps,
+            allowed,
+            "k--",
+            lw=1,
+            label=rf"$\mathcal{{A}}_\delta^t$ from step 0 ($\mathcal{{A}}_\delta$ = {bound:.3g})",
+        )
+        # the allowed decay would otherwise squash the measured curve at the bottom of the axis
+        ax.set_ylim(bottom=max(float(np.nanmin(low)) / 10, 1e-300), top=10 * float(np.nanmax(high)))
+    if np.isfinite(np.nanmax(positive)):
+        ax.set_yscale("log")
+    ax.set_xlabel(f"step (T = {time_step:g} s)")
+    ax.set_ylabel(r"$\|x - x'\|_\infty$")
+    ax.set_title("live δISS probe: GGNN state vs a shadow started elsewhere")
+    ax.legend(fontsize=8)
+    _finish(fig, path, "")
+
+
 _COLOURS = {"expert": "#4d4d4d"}
 _PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
 

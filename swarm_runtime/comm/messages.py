@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -50,7 +50,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[3] = 3
+    v: Literal[4] = 4
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -109,6 +109,9 @@ class ActionMsg(Message, tag="act", frozen=True):
     """The agent's secret of this episode (sent once, in its ack): the sim takes actions only with it."""
     episode: NonNegative = 0
     """Episode the step belongs to."""
+    probe_gap: Annotated[float, Meta(ge=0, le=sys.float_info.max)] | None = None
+    """With ``--probe``: ‖x(t) − x′(t)‖∞ over layers between the agent's GGNN state and its shadow's
+    (the same inputs from another initial state) after this step; None without a probe."""
 
 
 class StopMsg(Message, tag="stop", frozen=True):

@@ -26,6 +26,7 @@ from swarm_runtime.model.support import support_matrix
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
+from swarm_runtime.stability.measured import contraction_rate
 from swarm_runtime.tasks.base import Task
 from swarm_runtime.train.dataset import TrajectoryGroup
 
@@ -108,8 +109,8 @@ def measure_dynamics(
         "contraction": {
             "initial_gap": float(median_gap[0]),
             "gap_at_step": {str(t): float(median_gap[t]) for t in CHECKPOINTS if t < len(median_gap)},
-            "rate_per_step": _rate(median_gap),
-            "worst_rate_per_step": _rate(np.max(gap_all, axis=0)),
+            "rate_per_step": contraction_rate(median_gap),
+            "worst_rate_per_step": contraction_rate(np.max(gap_all, axis=0)),
         },
         "memory": {
             "mse": mse,
@@ -124,12 +125,3 @@ def _gap(a: list[torch.Tensor], b: list[torch.Tensor]) -> np.ndarray:
     """Per batch entry, ‖x − x′‖∞ over agents, features and layers."""
     per_layer = [(x - y).abs().flatten(1).max(dim=1).values for x, y in zip(a, b, strict=True)]
     return torch.stack(per_layer).max(dim=0).values.numpy()
-
-
-def _rate(gap: np.ndarray, floor: float = 1e-12, window: int = 25) -> float:
-    """Geometric-mean gap ratio per step over the first ``window`` steps (or until the gap vanishes)."""
-    usable = [t for t in range(1, min(window, len(gap) - 1) + 1) if gap[t] > floor]
-    if not usable or gap[0] <= floor:
-        return 0.0
-    last = usable[-1]
-    return float((gap[last] / gap[0]) ** (1.0 / last))

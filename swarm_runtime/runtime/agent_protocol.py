@@ -61,6 +61,9 @@ REALTIME_MAX_SKIP = 50
 """Realtime: an observation may skip at most this many steps past the next one (the agent fell
 behind, or some were lost); lockstep observations come one step after the other."""
 
+PROBE_SEED = 0x5EED
+"""Mixed with the run seed and the agent id into the seed of the probe's shadow initial state."""
+
 TAP_BOUND_TOLERANCE = 1e-9
 """Slack on the bound ‖S‖∞^k of tap k (every filter input is a tanh output, in [−1, 1])."""
 
@@ -145,6 +148,12 @@ class AgentProtocol:
         self.max_age = config.max_age_steps
         self.final_step = (config.steps or horizon_steps) - 1
         self.controller = DelayedAgent(weights)
+        self.shadow: DelayedAgent | None = None
+        """With ``config.probe``: the same GGNN from a state drawn in [−1, 1], fed the same inputs."""
+        if config.probe:
+            self.shadow = DelayedAgent(weights)
+            rng = np.random.default_rng([PROBE_SEED, config.seed, agent_id])
+            self.shadow.states = [rng.uniform(-1.0, 1.0, f) for f in weights.config.ggnn_features]
         self.impairment = LinkImpairment(config.impairment)
         self.counters = MessageCounters()
         self.latencies: list[float] = []
@@ -368,6 +377,13 @@ class AgentProtocol:
         used = sorted(choice.chosen)
         degrees = np.array([choice.chosen[j][0].message.degree for j in used], dtype=np.float64)
         action = self.controller.step_packed(np.asarray(obs.features), taps, degrees)
+        probe_gap = None
+        if self.shadow is not None:
+            self.shadow.step_packed(np.asarray(obs.features), taps, degrees)
+            probe_gap = max(
+                float(np.max(np.abs(x - y)))
+                for x, y in zip(self.controller.states, self.shadow.states, strict=True)
+            )
         ages = [choice.chosen[j][1] if j in choice.chosen else NO_AGGREGATE for j in obs.neighbours]
         for j in used:
             held, age = choice.chosen[j]
@@ -395,6 +411,7 @@ class AgentProtocol:
                     heard=len(used),
                     expected=len(pending.neighbours),
                     ages=ages,
+                    probe_gap=probe_gap,
                 ),
                 t,
             )

@@ -63,6 +63,14 @@ class RunConfig(FrozenModel):
     record_expert: bool = Field(
         default=False, description="Record the expert's action at every visited state."
     )
+    probe: bool = Field(
+        default=False,
+        description=(
+            "Live δISS probe: each agent also runs a shadow GGNN from another initial state on the "
+            "same inputs and sends ‖x − x′‖∞ with every action; the run reports the measured "
+            "contraction per step beside the certificate's 𝒜_δ."
+        ),
+    )
     record: bool = Field(
         default=False,
         description=(

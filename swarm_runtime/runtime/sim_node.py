@@ -132,7 +132,42 @@ def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
     )
     if rollout.expert_actions is not None:
         arrays["expert_actions"] = rollout.expert_actions
+    if result.get("probe_gap") is not None:
+        arrays["probe_gap"] = result["probe_gap"]
     return arrays
+
+
+def probe_gaps(actions: dict[int, Any], agents: int) -> np.ndarray:
+    """(N,) the probe gap each agent sent with its action this step (NaN: no action, no probe)."""
+    gaps = np.full(agents, np.nan)
+    for i, msg in actions.items():
+        if msg.probe_gap is not None:
+            gaps[i] = msg.probe_gap
+    return gaps
+
+
+def probe_summary(gaps: np.ndarray, certificate: dict[str, Any] | None) -> dict[str, Any]:
+    """The measured contraction of a probed run beside the certificate.
+
+    ``gaps`` (T, N): per step and agent ‖x − x′‖∞ after the step. The rate is the geometric mean
+    per-step ratio of the median gap over agents, from step 0 over the first 25 steps (or until the
+    gap vanishes), as ``swarm certify --measure`` reports it; the certificate bounds it by 𝒜_δ for a
+    δISS layer when the inputs agree, which they do here by construction.
+    """
+    from swarm_runtime.stability.measured import contraction_rate
+
+    usable = ~np.isnan(gaps).all(axis=1)
+    median = np.nanmedian(gaps[usable], axis=1) if usable.any() else np.array([])
+    worst = np.nanmax(gaps[usable], axis=1) if usable.any() else np.array([])
+    return {
+        "steps": int(usable.sum()),
+        "gap_first_step": float(median[0]) if len(median) else None,
+        "gap_last_step": float(median[-1]) if len(median) else None,
+        "rate_per_step": contraction_rate(median) if len(median) > 1 else None,
+        "worst_rate_per_step": contraction_rate(worst) if len(worst) > 1 else None,
+        "diss": certificate.get("diss_values") if certificate else None,
+        "certified_diss": certificate.get("diss") if certificate else None,
+    }
 
 
 def age_summary(
@@ -167,6 +202,8 @@ class _Trace:
     ages: list[np.ndarray] = field(default_factory=list)
     experts: list[np.ndarray] = field(default_factory=list)
     step_seconds: list[float] = field(default_factory=list)
+    probe: list[np.ndarray] = field(default_factory=list)
+    """Per step (1, N) the probe gaps the agents sent (NaN: none), when the run probes."""
     missed_steps: int = 0
     overrun_steps: int = 0
     recent: list[tuple[int, int]] = field(default_factory=list)
@@ -183,7 +220,10 @@ class _Trace:
         expert: np.ndarray | None,
         state: Any,
         seconds: float,
+        probe: np.ndarray | None = None,
     ) -> None:
+        if probe is not None:
+            self.probe.append(probe)
         self.observations.append(obs)
         self.graphs.append(graph)
         self.applied.append(control)
@@ -507,6 +547,7 @@ class SimServer:
                 experts,
                 next_state,
                 time.monotonic() - tick,
+                probe_gaps(actions, cfg.agents)[None] if cfg.probe else None,
             )
             state = next_state
             bar.update(1)
@@ -555,12 +596,22 @@ class SimServer:
         trace, cfg = self.trace, self.config
         assert trace is not None and trace.observations
         # A signal between two appends of a step leaves one list longer: keep whole steps only.
-        lists = (trace.observations, trace.graphs, trace.applied, trace.alive, trace.missing, trace.ages)
+        lists: tuple[list[np.ndarray], ...] = (
+            trace.observations,
+            trace.graphs,
+            trace.applied,
+            trace.alive,
+            trace.missing,
+            trace.ages,
+        )
+        if trace.probe:
+            lists = (*lists, trace.probe)
         steps = min(min(len(x) for x in lists), len(trace.visited) - 1, len(trace.step_seconds))
         if trace.experts:
             steps = min(steps, len(trace.experts))
-        for values in (*lists, trace.step_seconds):
+        for values in lists:
             del values[steps:]
+        del trace.step_seconds[steps:]
         del trace.visited[steps + 1 :]
         if trace.experts:
             del trace.experts[steps:]
@@ -580,6 +631,7 @@ class SimServer:
             "action_missing": np.stack(trace.missing, axis=1),
             "step_seconds": np.array(trace.step_seconds)[None],
             "aggregate_age": np.stack(trace.ages, axis=1),
+            "probe_gap": np.stack(trace.probe, axis=1) if trace.probe else None,
             "interrupted": steps < planned,
             "timing": {
                 "steps": steps,
@@ -624,6 +676,8 @@ class SimServer:
             "certificate_reported": self._reported_certificate(),
             "timing": timing,
         }
+        if result.get("probe_gap") is not None:
+            metrics["probe"] = probe_summary(result["probe_gap"][0], metrics["certificate_reported"])
         _atomic_text(self.out / "metrics.json", json.dumps(metrics, indent=2))
         totals: dict[str, int] = {}
         latencies: list[float] = []
@@ -665,6 +719,12 @@ class SimServer:
             scene=self.task.scene,
         )
         tmp_png.replace(self.out / "trajectory.png")
+        if result.get("probe_gap") is not None:
+            from swarm_runtime.plots import plot_probe
+
+            tmp_probe = self.out / "probe.tmp.png"
+            plot_probe(result["probe_gap"][0], metrics["probe"], tmp_probe, self.task.time_step)
+            tmp_probe.replace(self.out / "probe.png")
         if self.config.record:
             self._write_record(code, metrics)
         return {"metrics": metrics, "messages": messages}

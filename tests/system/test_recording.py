@@ -184,3 +184,16 @@ def test_a_run_without_record_writes_no_recording(tmp_path: Path, model_file: Pa
     assert run_local(config, tmp_path, progress=False).exit_code == exit_codes.OK
     assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "record").exists()
     assert swarm_main(["replay", str(tmp_path)]) == exit_codes.BAD_INPUT
+
+
+def test_a_probed_run_reports_its_contraction_and_replays(tmp_path: Path, model_file: Path) -> None:
+    config = run_config(model_file, 3, 20, "rec-probe", probe=True, record=True)
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK and result.metrics is not None
+    gaps = np.load(tmp_path / "trajectory.npz")["probe_gap"]
+    assert gaps.shape == (1, 20, 3) and np.isfinite(gaps).all() and (gaps >= 0).all()
+    probe = result.metrics["probe"]
+    assert probe["steps"] == 20 and probe["diss"] == result.metrics["certificate_reported"]["diss_values"]
+    assert probe["gap_first_step"] == pytest.approx(float(np.median(gaps[0, 0])))
+    assert (tmp_path / "probe.png").stat().st_size > 0
+    assert swarm_main(["replay", str(tmp_path)]) == exit_codes.OK

@@ -409,3 +409,44 @@ def test_a_live_neighbour_never_heard_is_not_waited_for_after_three_timeouts(wei
     assert actions(core.poll())[0].ages == [0]
     core.on_observation(observation(SILENT_PEER_STEPS + 2, [1]), clock.now)
     assert core.poll() == []  # waits for it again
+
+
+def test_the_probe_runs_a_shadow_on_the_same_inputs_and_never_steers(weights: ModelWeights) -> None:
+    plain, clock = make(weights)
+    probed, probe_clock = make(weights, probe=True)
+    twin = DelayedAgent(weights)  # the shadow by hand: its own start, the same inputs
+    twin.states = [s.copy() for s in probed.shadow.states]  # type: ignore[union-attr]
+    assert max(np.abs(s).max() for s in twin.states) > 0.5  # another initial state than zero
+    gaps = []
+    for step in range(6):
+        features = np.linspace(-1, 1, 10) * (1 + 0.1 * step)
+        sent = []
+        for core, c in ((plain, clock), (probed, probe_clock)):
+            core.on_observation(observation(step, [1], features), c.now)
+            core.on_aggregate(
+                "swarm/unit/data/agg/1",
+                aggregate(1, step, peer_taps(core, 1 + step), core.controller.signal_slices),
+                c.now,
+            )
+            sent.append(actions(core.poll())[0])
+        expected_action = twin.step_packed(features, peer_taps(probed, 1 + step)[None], np.array([3.0]))
+        without, with_probe = sent
+        assert without.probe_gap is None
+        assert with_probe.action == without.action  # the probe only watches
+        gap = max(
+            float(np.abs(x - y).max()) for x, y in zip(probed.controller.states, twin.states, strict=True)
+        )
+        assert with_probe.probe_gap == gap
+        assert not np.allclose(expected_action, with_probe.action)  # the shadow acted otherwise
+        gaps.append(gap)
+    assert gaps[-1] < gaps[0]  # these weights contract on these inputs
+
+
+def test_the_probe_s_shadow_start_depends_on_the_run_seed_and_the_agent(weights: ModelWeights) -> None:
+    a, _ = make(weights, probe=True, seed=1)
+    b, _ = make(weights, probe=True, seed=1)
+    c, _ = make(weights, probe=True, seed=2)
+    assert a.shadow is not None and b.shadow is not None and c.shadow is not None
+    assert all(np.array_equal(x, y) for x, y in zip(a.shadow.states, b.shadow.states, strict=True))
+    assert not np.array_equal(a.shadow.states[0], c.shadow.states[0])
+    assert make(weights)[0].shadow is None
