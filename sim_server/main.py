@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", type=Path, help="run config YAML (as written by swarm run)")
     parser.add_argument("--out", type=Path, help="with --config: the run folder to write")
     parser.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
+    parser.add_argument(
+        "--live", type=int, default=None, metavar="PORT", help="with --config: serve the run to Foxglove"
+    )
     parser.add_argument("--run", help="without --config: the coordinator run id to serve")
     parser.add_argument("--worker", help="without --config: this worker's id")
     parser.add_argument("--agents-max", type=int, default=None, help="worker: its agent processes")
@@ -62,7 +65,9 @@ def main(argv: Sequence[str]) -> int:
             )
         else:
             config = load_yaml_config(args.config, RunConfig)
-            server = SimServer(config, options_from_args(args), args.out, progress=args.progress)
+            server = SimServer(
+                config, options_from_args(args), args.out, progress=args.progress, live_port=args.live
+            )
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

@@ -886,6 +886,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             zenoh_config=_existing_zenoh_config(args.zenoh_config),
             endpoint=args.listen,
+            live_port=args.live,
         )
     except RunFolderError as exc:
         raise CliError(str(exc)) from exc
@@ -930,6 +931,16 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
     parser.add_argument(
         "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the running swarm to the Foxglove app at ws://127.0.0.1:PORT (default 8765): "
+        "robots, links coloured by aggregate age, the task's scene, per-step metrics",
     )
     parser.add_argument(
         "--probe",

@@ -269,6 +269,7 @@ def run_local(
     overwrite: bool = True,
     zenoh_config: Path | None = None,
     endpoint: str | None = None,
+    live_port: int | None = None,
 ) -> LocalRun:
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
@@ -280,10 +281,11 @@ def run_local(
     holds a run (:class:`RunFolderError`). ``zenoh_config`` (a Zenoh JSON5 file: TLS, credentials,
     access control) goes to the router, the sim and every agent; ``endpoint`` is where the router
     listens and the others connect (default ``tcp/127.0.0.1:<a free port>``; ``tls/…`` with TLS).
+    ``live_port``: the sim serves the run to the Foxglove app there (``swarm run --live``).
     """
     out = Path(out)
     with run_folder(out, overwrite):
-        return _run_in(config, out, progress, startup_timeout, cancel, zenoh_config, endpoint)
+        return _run_in(config, out, progress, startup_timeout, cancel, zenoh_config, endpoint, live_port)
 
 
 def _run_in(
@@ -294,6 +296,7 @@ def _run_in(
     cancel: threading.Event | None,
     zenoh_config: Path | None = None,
     endpoint: str | None = None,
+    live_port: int | None = None,
 ) -> LocalRun:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -326,6 +329,8 @@ def _run_in(
                 sim_args = [python, "-m", "sim_server", *common, "--out", str(out)]
                 if progress:
                     sim_args.append("--progress")
+                if live_port is not None:
+                    sim_args += ["--live", str(live_port)]
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
                 for i in range(config.agents):

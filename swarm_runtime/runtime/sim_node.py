@@ -239,8 +239,18 @@ class _Trace:
 class SimServer:
     """The simulation server process's logic; :meth:`run` returns the exit code."""
 
-    def __init__(self, config: RunConfig, zenoh: ZenohOptions, out: Path, progress: bool = False) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        zenoh: ZenohOptions,
+        out: Path,
+        progress: bool = False,
+        live_port: int | None = None,
+    ) -> None:
         self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress)
+        self.live_port = live_port
+        """Serve the run to the Foxglove app on this port (``swarm run --live``); None: no live view."""
+        self.live: Any = None
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
@@ -534,6 +544,9 @@ class SimServer:
                 self.counters.add("actions_missed", len(missing))
             if not lockstep:
                 self._warn_if_behind(trace, len(missing), len(sent_to), period)
+            if self.live is not None:
+                missed = np.isin(np.arange(cfg.agents), sorted(missing))
+                self.live.publish(t, state, adjacency[0], ages[0], alive, missed)
             experts = task.expert_actions(state) if cfg.record_expert else None
             next_state = task.step(state, control)
             # appended together, so an interruption between two lines cannot leave ragged lists
@@ -871,6 +884,8 @@ class SimServer:
             with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
                 publishers = self._declare(session, stack)
                 stack.callback(self._close_weight_servers)
+                if self.live_port is not None:
+                    self._start_live_view(stack)
                 self._serve_weights(session, 0, blob)
                 reason = "finished"
                 try:
@@ -915,6 +930,19 @@ class SimServer:
             return held.code if held.code is not None and code == exit_codes.OK else code
         finally:
             signal.signal(signal.SIGTERM, previous)
+
+    def _start_live_view(self, stack: contextlib.ExitStack) -> None:
+        from swarm_runtime.runtime.live_view import LiveView
+
+        assert self.live_port is not None
+        self.live = LiveView(self.task, self.live_port)
+        stack.callback(self.live.close)
+        # A line a launcher or a test can wait for (the port may have been 0: any free one).
+        print(
+            f"sim: live view at ws://127.0.0.1:{self.live.port} (Foxglove: Open connection)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _gather_reports(self) -> None:
         deadline = time.monotonic() + self.config.stop_grace_s

@@ -344,6 +344,11 @@ class Task(ABC, Generic[StateT, ConfigT]):
         Each task documents its own; a task without one says so here."""
         raise NotImplementedError(f"the {self.name} task defines no reward")
 
+    def step_metrics(self, state: StateT) -> dict[str, float]:
+        """A few numbers about one state of batch 1 that a live view plots over time (the
+        flocking error); none unless a task says."""
+        return {}
+
     def controlled_agent(self, state: StateT) -> NDArray[np.int64]:
         """(B,) the agent a single-agent wrapper hands to its user in each trajectory (a task's
         distinguished agent, such as the flocking leader); agent 0 unless a task says otherwise."""

@@ -280,6 +280,16 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         reward[batch, leader] -= np.linalg.norm(to_target, axis=-1)
         return reward
 
+    def step_metrics(self, state: FlockingState) -> dict[str, float]:
+        """J(v) and the leader–target distance at this state (trajectory 0)."""
+        v = state.velocities[0]
+        deviation = v - v.mean(axis=0)
+        leader = int(np.asarray(state.leader).reshape(-1)[0])
+        return {
+            "flocking_error": float(np.sum(deviation**2) / v.shape[0]),
+            "leader_target_distance": float(np.linalg.norm(state.positions[0, leader] - state.target[0])),
+        }
+
     def controlled_agent(self, state: FlockingState) -> NDArray[np.int64]:
         """The leader."""
         return np.asarray(state.leader, dtype=np.int64).reshape(state.batch)

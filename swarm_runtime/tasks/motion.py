@@ -443,6 +443,14 @@ class MotionTask(Task[MotionState, MotionConfig]):
         hit = robot_hit | (surface.min(axis=-1, initial=np.inf) < c.robot_radius)
         return np.asarray(reward + np.where(hit, COLLISION_REWARD, 0.0), dtype=np.float64)
 
+    def step_metrics(self, state: MotionState) -> dict[str, float]:
+        """The fraction of robots at their goal and the closest robot–robot distance (trajectory 0)."""
+        p = state.positions[0]
+        at_goal = np.linalg.norm(p - state.goals[0], axis=-1) <= self.config.goal_tolerance
+        dist = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        np.fill_diagonal(dist, np.inf)
+        return {"arrived": float(at_goal.mean()), "min_distance": float(dist.min())}
+
     # ------------------------------------------------------------ metrics
     def metrics(self, rollout: Rollout[MotionState]) -> list[dict[str, float | bool]]:
         """Per trajectory (docs/motion.md):

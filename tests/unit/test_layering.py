@@ -20,7 +20,9 @@ def test_agent_process_never_imports_torch() -> None:
 
 
 def test_sim_server_never_imports_torch() -> None:
-    assert "torch" not in imported_after("import sim_server.main, swarm_runtime.runtime.sim_node")
+    modules = imported_after("import sim_server.main, swarm_runtime.runtime.sim_node")
+    assert "torch" not in modules
+    assert not modules & {"foxglove", "mcap"}  # only a sim that serves a live view or records
 
 
 @pytest.mark.parametrize(
@@ -52,7 +54,7 @@ def test_the_agent_process_imports_no_planner_or_solver() -> None:
     assert not modules & (SOLVERS - {"zenoh"})
     assert not modules & {"pettingzoo", "gymnasium", "swarm_runtime.envs"}
     # recording's libraries load only in an agent that records
-    assert not modules & {"mcap", "zstandard", "lz4", "swarm_runtime.runtime.recording"}
+    assert not modules & {"mcap", "zstandard", "lz4", "swarm_runtime.runtime.recording", "foxglove"}
 
 
 def test_nothing_outside_tasks_names_a_task() -> None:

@@ -1,0 +1,168 @@
+"""``swarm run --live``: the running swarm served to the Foxglove app over its WebSocket protocol.
+
+The simulation server publishes, once per step, through foxglove-sdk's server:
+
+- ``/swarm/scene`` (``foxglove.SceneUpdate``, frame ``world``): the robots as spheres (the task's
+  distinguished agent, the flocking leader, in red; a lost robot grey), the range graph's links
+  coloured by the age of the aggregate each end combined from the other (green on time, yellow,
+  orange, red for older; grey where an end combined no aggregate: dropped, or late past the
+  oldest age used), and what the task's pictures add (the target, goals,
+  obstacle outlines);
+- ``/swarm/metrics`` (JSON): per step the task's :meth:`~swarm_runtime.tasks.base.Task.step_metrics`
+  (the flocking error), the actions missed, the links without an aggregate, the median age.
+
+Open the Foxglove app, "Open connection", ``ws://127.0.0.1:PORT``, add a 3D panel and a Plot
+panel (docs/runtime.md, "Live view"). The server listens on loopback only.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from swarm_runtime.tasks.base import Task, WorldState
+
+METRICS_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "swarm_runtime.StepMetrics",
+    "properties": {
+        "step": {"type": "integer"},
+        "time_s": {"type": "number"},
+        "actions_missed": {"type": "integer"},
+        "links": {"type": "integer", "description": "directed links of the range graph"},
+        "links_without_aggregate": {"type": "integer"},
+        "median_age": {"type": ["number", "null"]},
+        "task": {"type": "object", "description": "the task's step metrics"},
+    },
+}
+
+AGE_COLOURS = ((0.1, 0.7, 0.2), (0.95, 0.8, 0.1), (1.0, 0.5, 0.0), (0.85, 0.1, 0.1))
+"""Link colour by aggregate age 0, 1, 2, ≥ 3 steps."""
+NO_AGGREGATE_COLOUR = (0.55, 0.55, 0.55)
+
+
+def link_colour(age_ij: int, age_ji: int) -> tuple[float, float, float]:
+    """The colour of an undirected link from the ages each end used (−1: none): the older end
+    decides, and a link an end heard nothing on is grey."""
+    if age_ij < 0 or age_ji < 0:
+        return NO_AGGREGATE_COLOUR
+    return AGE_COLOURS[min(max(age_ij, age_ji), len(AGE_COLOURS) - 1)]
+
+
+class LiveView:
+    """A Foxglove WebSocket server on ``127.0.0.1:port``, fed one step at a time."""
+
+    def __init__(self, task: Task[Any, Any], port: int) -> None:
+        import foxglove
+        from foxglove.channels import SceneUpdateChannel
+
+        self.task = task
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(
+            name="swarm_runtime", host="127.0.0.1", port=port, context=self.context
+        )
+        self.port = self.server.port
+        self.scene = SceneUpdateChannel("/swarm/scene", context=self.context)
+        self.metrics = foxglove.Channel(
+            "/swarm/metrics", schema=METRICS_SCHEMA, message_encoding="json", context=self.context
+        )
+
+    def publish(
+        self,
+        step: int,
+        state: WorldState,
+        adjacency: np.ndarray,
+        ages: np.ndarray,
+        alive: np.ndarray,
+        missing: np.ndarray,
+    ) -> None:
+        """One step of batch 1: ``adjacency`` (N, N), ``ages`` (N, N) receiver × sender, ``alive``
+        and ``missing`` (N,)."""
+        from foxglove.messages import (
+            Color,
+            LinePrimitive,
+            LinePrimitiveLineType,
+            Point3,
+            Pose,
+            SceneEntity,
+            SceneUpdate,
+            SpherePrimitive,
+            Vector3,
+        )
+
+        stamp = int(time.time() * 1e9)
+        positions = np.asarray(state.positions)[0]
+        scene = self.task.scene(state, 0)
+
+        def colour(rgb: tuple[float, float, float], a: float = 1.0) -> Any:
+            return Color(r=rgb[0], g=rgb[1], b=rgb[2], a=a)
+
+        def at(x: float, y: float) -> Any:
+            return Pose(position=Vector3(x=x, y=y, z=0.0))
+
+        spheres = []
+        for i, (x, y) in enumerate(positions):
+            rgb = (0.85, 0.15, 0.15) if i == scene.highlight else (0.15, 0.35, 0.85)
+            if not alive[i]:
+                rgb = NO_AGGREGATE_COLOUR
+            spheres.append(
+                SpherePrimitive(
+                    pose=at(float(x), float(y)), size=Vector3(x=0.3, y=0.3, z=0.3), color=colour(rgb)
+                )
+            )
+        points, colours = [], []
+        n = len(positions)
+        for i in range(n):
+            for j in range(i + 1, n):
+                if adjacency[i, j] > 0 or adjacency[j, i] > 0:
+                    c = colour(link_colour(int(ages[i, j]), int(ages[j, i])), 0.8)
+                    for k in (i, j):
+                        points.append(Point3(x=float(positions[k, 0]), y=float(positions[k, 1]), z=0.0))
+                        colours.append(c)
+        lines = [
+            LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.04, points=points, colors=colours)
+        ]
+        for polygon in scene.polygons:
+            loop = [Point3(x=float(px), y=float(py), z=0.0) for px, py in polygon]
+            lines.append(
+                LinePrimitive(
+                    type=LinePrimitiveLineType.LineLoop,
+                    thickness=0.05,
+                    points=loop,
+                    color=colour((0.2, 0.2, 0.2)),
+                )
+            )
+        marks = [
+            SpherePrimitive(
+                pose=at(p.xy[0], p.xy[1]), size=Vector3(x=0.2, y=0.2, z=0.2), color=colour((0.1, 0.6, 0.6))
+            )
+            for p in scene.points
+        ]
+        self.scene.log(
+            SceneUpdate(
+                entities=[
+                    SceneEntity(frame_id="world", id="robots", spheres=spheres),
+                    SceneEntity(frame_id="world", id="links", lines=lines[:1]),
+                    SceneEntity(frame_id="world", id="scene", lines=lines[1:], spheres=marks),
+                ]
+            ),
+            log_time=stamp,
+        )
+        graph = adjacency > 0
+        used = ages[graph]
+        record = {
+            "step": step,
+            "time_s": step * self.task.time_step,
+            "actions_missed": int(np.sum(missing)),
+            "links": int(graph.sum()),
+            "links_without_aggregate": int(np.sum(used < 0)),
+            "median_age": float(np.median(used[used >= 0])) if np.any(used >= 0) else None,
+            "task": self.task.step_metrics(state),
+        }
+        self.metrics.log(json.dumps(record), log_time=stamp)
+
+    def close(self) -> None:
+        self.server.stop()
