@@ -77,8 +77,11 @@ def skeleton(n: int, steps: int) -> float:
         group.shutdown(grace=2.0, last=[c for c in group.children if c.name == "router"])
 
 
-def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]:
-    """Start one agent (no sim), time until its liveliness token is visible, read its RSS."""
+def agent_footprint(
+    model: Path, folder: Path, repeats: int, extra_args: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """Start one agent (no sim), time until its liveliness token is visible, read its RSS;
+    ``extra_args`` go to ``python -m agent`` (``--record-to``)."""
     from swarm_runtime.comm.keys import RunKeys
     from swarm_runtime.comm.session import ZenohOptions, open_session
     from swarm_runtime.config import dump_yaml_config
@@ -116,6 +119,7 @@ def agent_footprint(model: Path, folder: Path, repeats: int) -> dict[str, float]
                         "0",
                         "--connect",
                         endpoint,
+                        *[a.replace("{r}", str(r)) for a in extra_args],
                     ],
                 )
                 key = RunKeys(config.run_id).alive_agent(0)

@@ -9,6 +9,8 @@ What is recorded, as JSON messages under declared JSON schemas (``SCHEMAS``):
   ``start``, holds what built the core (run config, weights digest, token, resume step).
 - ``/agents/{i}/links``: each emulated link decision the core made (delay, drop and its reason),
   once per (sender, step).
+- ``/sim/received``: every sample the simulation server took (actions, acks, reports, liveliness),
+  raw, with its arrival time;
 - ``/world``: per step, the world state (a field left out is unchanged since the step before),
   the range graph as edges, the actions applied, which agents were alive or missed their action,
   and the age of every aggregate combined.
@@ -30,6 +32,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+import msgspec
 import numpy as np
 
 from swarm_runtime.comm.impairment import LinkDecision
@@ -86,6 +89,19 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "reason": {"type": ["string", "null"], "description": "why it was lost (null: delivered)"},
         },
     },
+    "swarm_runtime.Received": {
+        "title": "swarm_runtime.Received",
+        "description": "One sample the simulation server received (actions, acks, reports, liveliness).",
+        "type": "object",
+        "properties": {
+            "kind": {"type": "string", "description": "act, ack, report, alive, …"},
+            "key": {"type": "string"},
+            "payload": {"type": "string", "contentEncoding": "base64"},
+            "arrived_at": {"type": "number"},
+            "sent_at": {"type": "number"},
+            "live": {"type": "boolean", "description": "liveliness: the token appeared (true) or went"},
+        },
+    },
     "swarm_runtime.World": {
         "title": "swarm_runtime.World",
         "description": "The simulated world after one step's observations were sent, and what acted on it.",
@@ -103,6 +119,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
     },
 }
+
+
+_JSON = msgspec.json.Encoder()
 
 
 def encode_bytes(data: bytes) -> str:
@@ -143,7 +162,9 @@ class McapLog:
             self._channels[topic] = channel
         self._sequence += 1
         stamp = _ns(log_time)
-        data = json.dumps(message, allow_nan=True).encode()
+        # msgspec's encoder (C, shortest round-trip floats) rather than json's: this runs for
+        # every input of every agent, and a payload's base64 text is kilobytes.
+        data = _JSON.encode(message)
         self._writer.add_message(channel, stamp, data, stamp, self._sequence)
 
     def attach(self, name: str, media_type: str, data: bytes) -> None:
@@ -291,8 +312,6 @@ class RecordingProtocol(AgentProtocol):
 
 def _sent_at(payload: bytes) -> dict[str, float]:
     """The sender's ``sent_at``, read leniently (a malformed payload is recorded as it came)."""
-    import msgspec
-
     try:
         value = msgspec.msgpack.decode(payload)
     except Exception:
@@ -302,6 +321,18 @@ def _sent_at(payload: bytes) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------- the world (sim)
+def write_received(log: McapLog, kind: str, key: str, payload: bytes, arrived_at: float, live: bool) -> None:
+    """One sample the sim took from its inbox, as it came."""
+    message: dict[str, Any] = {
+        "kind": kind,
+        "key": key,
+        "payload": encode_bytes(payload),
+        "arrived_at": arrived_at,
+        "live": live,
+        **_sent_at(payload),
+    }
+    log.write("/sim/received", "swarm_runtime.Received", message, time.time())
+
 def _listed(value: np.ndarray) -> Any:
     return np.asarray(value).tolist()
 

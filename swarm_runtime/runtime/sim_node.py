@@ -251,6 +251,8 @@ class SimServer:
         self.live_port = live_port
         """Serve the run to the Foxglove app on this port (``swarm run --live``); None: no live view."""
         self.live: Any = None
+        self._record: Any = None
+        """The sim's part of the run's recording (``config.record``), open while it runs."""
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
@@ -337,6 +339,11 @@ class SimServer:
 
     # ------------------------------------------------------------------ inbox
     def _handle(self, delivery: Delivery) -> None:
+        if self._record is not None:
+            from swarm_runtime.runtime.recording import write_received
+
+            d = delivery
+            write_received(self._record, d.kind, d.key, d.payload, d.arrived_at, d.live)
         if delivery.kind == "alive":
             agent = RunKeys.last_index(delivery.key)
             if agent is None or agent >= self.agents_max:
@@ -745,11 +752,10 @@ class SimServer:
     def _write_record(self, code: int, metrics: dict[str, Any]) -> None:
         """The sim's part of the recording: the world per step, the run, the certificate, the model."""
         from swarm_runtime.comm.blobs import sha256
-        from swarm_runtime.runtime.recording import RECORD_FOLDER, McapLog, weights_attachment, write_world
+        from swarm_runtime.runtime.recording import weights_attachment, write_world
 
-        trace = self.trace
-        assert trace is not None
-        log = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
+        trace, log = self.trace, self._record
+        assert trace is not None and log is not None
         try:
             blob = Path(self.config.model).read_bytes()
             log.attach(weights_attachment(sha256(blob)), "application/x-safetensors", blob)
@@ -880,6 +886,10 @@ class SimServer:
         from swarm_runtime.comm.blobs import sha256
 
         blob = Path(self.config.model).read_bytes()
+        if self.config.record:
+            from swarm_runtime.runtime.recording import RECORD_FOLDER, McapLog
+
+            self._record = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
         try:
             with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
                 publishers = self._declare(session, stack)
@@ -929,6 +939,8 @@ class SimServer:
             print(json.dumps({"run_folder": str(self.out), "metrics": written["metrics"]}))
             return held.code if held.code is not None and code == exit_codes.OK else code
         finally:
+            if self._record is not None:
+                self._record.close()  # a run that simulated nothing still leaves a readable part
             signal.signal(signal.SIGTERM, previous)
 
     def _start_live_view(self, stack: contextlib.ExitStack) -> None:

@@ -57,7 +57,17 @@ def plain_read(
 def test_a_recording_reads_back_with_the_plain_mcap_reader(recorded: Path, model_file: Path) -> None:
     topics, schemas, metadata, attachments = plain_read(recorded / "run.mcap")
     assert not (recorded / "record").exists()  # the parts were merged and removed
-    assert set(schemas) == {"swarm_runtime.AgentCall", "swarm_runtime.LinkDecision", "swarm_runtime.World"}
+    assert set(schemas) == {
+        "swarm_runtime.AgentCall",
+        "swarm_runtime.LinkDecision",
+        "swarm_runtime.World",
+        "swarm_runtime.Received",
+    }
+    # What the sim received: every action each agent sent, with its arrival time.
+    received = topics["/sim/received"]
+    acts = [r for r in received if r["kind"] == "act"]
+    assert len(acts) >= 3 * STEPS and all(r["arrived_at"] > 0 and r["payload"] for r in acts)
+    assert {r["kind"] for r in received} >= {"act", "ack", "alive", "report"}
     assert all(s["type"] == "object" and "properties" in s for s in schemas.values())
     # The world per step equals what the sim wrote to trajectory.npz.
     world = topics["/world"]
