@@ -133,6 +133,11 @@ class ReportMsg(Message, tag="report", frozen=True):
     """Sampled one-way latencies of aggregates heard [ms]."""
     episode: NonNegative = 0
     """Episode the statistics are of."""
+    diss_values: list[FiniteFloat] = msgspec.field(default_factory=list)
+    """𝒜_δ per layer of the weights the agent ran the episode with, as it computed them when it
+    loaded them (empty: it ran none)."""
+    weights_sha256: Str64 = ""
+    """Those weights' digest."""
 
 
 class ResetMsg(Message, tag="reset", frozen=True):

@@ -102,6 +102,9 @@ class AgentNode:
         self.record_to = record_to
         """Where this agent writes its part of the run's recording (None: it records nothing)."""
         self._record: Any = None
+        self._episode_diss: list[float] = []
+        self._episode_weights = ""
+        """The current episode's weights digest and certificate (𝒜_δ per layer), for the report."""
         self.sim_missing_since: float | None = None
         """When the sim's token went and no query found it; None while it is there."""
         self.weights_cache: OrderedDict[str, ModelWeights] = OrderedDict()
@@ -112,7 +115,9 @@ class AgentNode:
             self.local_weights = weights_from_bytes(blob, str(local_model)) if blob else None
             if self.local_weights is None:
                 raise ModelFileError(f"{local_model}: no such file")
-            self.weights_cache[sha256(blob)] = self.local_weights
+            digest = sha256(blob)
+            self.weights_cache[digest] = self.local_weights
+            self._certificate(digest, self.local_weights)  # at start: a bad model shows at once
         self.node_counters = MessageCounters()
         """What the node itself counts (RESETs, messages outside an episode); added to each report."""
         self.core: AgentProtocol | None = None
@@ -193,12 +198,15 @@ class AgentNode:
             return
         self._hear_aggregates(True)  # declared before the ack: the router knows it before step 0
         refused, cert = None, None
+        self._episode_diss, self._episode_weights = [], ""
         try:
             weights = self._weights(msg.weights_version, msg.weights_sha256)
             # The task's config and class say what the agent needs; the task itself is not built.
             spec = task_config(config.task, config.task_config)
             task_class(config.task).check_io(weights.config)
             cert = self._certificate(msg.weights_sha256, weights)
+            self._episode_diss = [float(layer.diss) for layer in cert.layers]
+            self._episode_weights = msg.weights_sha256
             if config.require_diss and not cert.diss:
                 diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
                 refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"
@@ -272,6 +280,8 @@ class AgentNode:
                     agent=self.agent_id,
                     counters=counters.as_dict(),
                     latency_ms=core.latencies if core is not None else [],
+                    diss_values=self._episode_diss,
+                    weights_sha256=self._episode_weights,
                 )
             )
         )

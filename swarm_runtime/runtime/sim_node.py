@@ -384,7 +384,12 @@ class SimServer:
             if report.episode != self.episode or report.agent not in self.team:
                 self.counters.add("reports_unexpected")
                 return
-            self.reports[report.agent] = {"counters": report.counters, "latency_ms": report.latency_ms}
+            self.reports[report.agent] = {
+                "counters": report.counters,
+                "latency_ms": report.latency_ms,
+                "diss_values": report.diss_values,
+                "weights_sha256": report.weights_sha256,
+            }
         elif delivery.kind == "ack":
             ack = self._from_agent(delivery, EpisodeAckMsg)
             if ack is None:
@@ -727,6 +732,10 @@ class SimServer:
                 else None
             ),
             "per_agent": {str(k): v["counters"] for k, v in sorted(self.reports.items())},
+            "certificates_reported": {
+                str(k): {"diss_values": v["diss_values"], "weights_sha256": v["weights_sha256"]}
+                for k, v in sorted(self.reports.items())
+            },
         }
         _atomic_text(self.out / "messages.json", json.dumps(messages, indent=2))
         from swarm_runtime.plots import plot_trajectories

@@ -206,4 +206,8 @@ def test_a_probed_run_reports_its_contraction_and_replays(tmp_path: Path, model_
     assert probe["steps"] == 20 and probe["diss"] == result.metrics["certificate_reported"]["diss_values"]
     assert probe["gap_first_step"] == pytest.approx(float(np.median(gaps[0, 0])))
     assert (tmp_path / "probe.png").stat().st_size > 0
+    # Every agent's report carries the certificate it computed when it loaded the weights.
+    reports = json.loads((tmp_path / "messages.json").read_text())["certificates_reported"]
+    assert sorted(reports) == ["0", "1", "2"]
+    assert all(r["diss_values"] == probe["diss"] and len(r["weights_sha256"]) == 64 for r in reports.values())
     assert swarm_main(["replay", str(tmp_path)]) == exit_codes.OK
