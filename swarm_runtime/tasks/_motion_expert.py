@@ -21,10 +21,13 @@ RASTER = 0.05
 """Cell size of the planner's validity raster [m]."""
 
 
-def occupancy(obstacles: Array, size: float, resolution: float = RASTER) -> NDArray[np.bool_]:
-    """Raster (G, G) of the cells whose centre lies in a disc of ``obstacles`` (M, 3)."""
+def occupancy(
+    obstacles: Array, size: float, resolution: float = RASTER, out: NDArray[np.bool_] | None = None
+) -> NDArray[np.bool_]:
+    """Raster (G, G) of the cells whose centre lies in a disc of ``obstacles`` (M, 3); with
+    ``out``, those cells are set in it (each disc touches only its bounding box)."""
     cells = round(size / resolution)
-    occupied = np.zeros((cells, cells), dtype=bool)
+    occupied = np.zeros((cells, cells), dtype=bool) if out is None else out
     for cx, cy, radius in obstacles:
         if radius <= 0:
             continue

@@ -287,7 +287,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
             centre = rng.uniform(0.0, c.map_size, size=2)
             radius = rng.uniform(*c.obstacle_radius)
             disc = (float(centre[0]), float(centre[1]), float(radius))
-            covered |= occupancy(np.array([disc]), c.map_size)
+            occupancy(np.array([disc]), c.map_size, out=covered)  # in place: a disc touches its box
             discs.append(disc)
         return np.array(discs, dtype=float).reshape(-1, 3)
 
