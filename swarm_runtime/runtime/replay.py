@@ -87,7 +87,7 @@ def read_recording(path: Path) -> tuple[dict[int, list[dict[str, Any]]], dict[st
                 digest = attachment.name.removeprefix("weights-")
                 weights[digest] = weights_from_bytes(bytes(attachment.data), attachment.name)
     for records in calls.values():
-        records.sort(key=lambda r: r["seq"])
+        records.sort(key=lambda r: (r["episode"], r["seq"]))  # each episode's core counts from 0
     return calls, weights
 
 
