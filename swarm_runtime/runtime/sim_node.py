@@ -249,10 +249,6 @@ class SimServer:
     ) -> None:
         self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress)
         self.live_port = live_port
-        """Serve the run to the Foxglove app on this port (``swarm run --live``); None: no live view."""
-        self.live: Any = None
-        self._record: Any = None
-        """The sim's part of the run's recording (``config.record``), open while it runs."""
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
@@ -266,6 +262,12 @@ class SimServer:
         self.zenoh = zenoh
         self.out = Path(out)
         self.progress = progress
+        self.live_port = None
+        """Serve the run to the Foxglove app on this port (``swarm run --live``); None: no live view."""
+        self.live: Any = None
+        self._record: Any = None
+        """The sim's part of the run's recording (``config.record``), open while it runs; a
+        trainer's worker records nothing."""
         self.keys = keys
         self.agents_max = agents_max
         """Agent processes of this swarm; an episode's team is agents 0 … config.agents − 1."""
