@@ -64,8 +64,8 @@ def test_a_foxglove_client_receives_the_scene_and_the_metrics_of_a_running_swarm
     tmp_path: Path, model_file: Path
 ) -> None:
     port = free_port()
-    # Realtime at 5 × T: 150 steps last about 7.5 s, time to connect and watch.
-    config = run_config(model_file, 3, 150, "live", mode=RunMode.REALTIME, realtime_slowdown=5.0)
+    # Realtime at 4 × T: 120 steps last about 5 s, time to connect and watch.
+    config = run_config(model_file, 3, 120, "live", mode=RunMode.REALTIME, realtime_slowdown=4.0)
     outcome: dict[str, LocalRun] = {}
     runner = threading.Thread(
         target=lambda: outcome.update(run=run_local(config, tmp_path, progress=False, live_port=port))

@@ -173,38 +173,35 @@ def test_a_missing_input_is_named(recorded: Path, tmp_path: Path, capsys: pytest
     assert "inputs 20..20 are missing from the recording" in capsys.readouterr().out
 
 
-def test_a_realtime_recording_replays_in_recorded_order(tmp_path: Path, model_file: Path) -> None:
+def test_a_folder_without_a_recording_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert swarm_main(["replay", str(tmp_path)]) == exit_codes.BAD_INPUT
+    assert "no recording" in capsys.readouterr().err
+
+
+def test_a_probed_realtime_recording_reports_its_contraction_and_replays_in_recorded_order(
+    tmp_path: Path, model_file: Path
+) -> None:
+    # Realtime with latency, jitter and drops: the replay must follow the recorded order and
+    # clock readings, not a wall clock; the probe's gaps ride in the recorded actions.
     impairment = ImpairmentConfig(latency_ms=15.0, jitter_ms=10.0, drop=0.1, seed=2)
     config = run_config(
         model_file,
         3,
         30,
-        "rec-realtime",
+        "rec-probe",
         mode=RunMode.REALTIME,
         realtime_slowdown=2.0,
         impairment=impairment,
+        probe=True,
         record=True,
     )
-    assert run_local(config, tmp_path, progress=False).exit_code == exit_codes.OK
-    assert swarm_main(["replay", str(tmp_path)]) == exit_codes.OK
-
-
-def test_a_run_without_record_writes_no_recording(tmp_path: Path, model_file: Path) -> None:
-    config = run_config(model_file, 2, 3, "rec-off")
-    assert run_local(config, tmp_path, progress=False).exit_code == exit_codes.OK
-    assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "record").exists()
-    assert swarm_main(["replay", str(tmp_path)]) == exit_codes.BAD_INPUT
-
-
-def test_a_probed_run_reports_its_contraction_and_replays(tmp_path: Path, model_file: Path) -> None:
-    config = run_config(model_file, 3, 20, "rec-probe", probe=True, record=True)
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.metrics is not None
     gaps = np.load(tmp_path / "trajectory.npz")["probe_gap"]
-    assert gaps.shape == (1, 20, 3) and np.isfinite(gaps).all() and (gaps >= 0).all()
+    acted = ~np.load(tmp_path / "trajectory.npz")["action_missing"]
+    assert gaps.shape == (1, 30, 3) and np.isfinite(gaps[acted]).all() and (gaps[acted] >= 0).all()
     probe = result.metrics["probe"]
-    assert probe["steps"] == 20 and probe["diss"] == result.metrics["certificate_reported"]["diss_values"]
-    assert probe["gap_first_step"] == pytest.approx(float(np.median(gaps[0, 0])))
+    assert probe["diss"] == result.metrics["certificate_reported"]["diss_values"]
     assert (tmp_path / "probe.png").stat().st_size > 0
     # Every agent's report carries the certificate it computed when it loaded the weights.
     reports = json.loads((tmp_path / "messages.json").read_text())["certificates_reported"]

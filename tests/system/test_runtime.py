@@ -74,6 +74,9 @@ def test_lockstep_run_equals_the_centralized_delayed_model(
     assert result.messages is not None and result.messages["aggregate_delivery_ratio"] == 1.0
     for name in ("config.yaml", "metrics.json", "messages.json", "trajectory.png", "trajectory.npz"):
         assert (tmp_path / name).is_file()
+    # opt-in outputs stay off: no recording, no probe
+    assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "record").exists()
+    assert not (tmp_path / "probe.png").exists() and "probe_gap" not in data
 
 
 def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> None:
