@@ -16,6 +16,7 @@ The step protocol is described in ``agent_protocol.py`` and docs/runtime.md.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import secrets
 import signal
@@ -216,33 +217,21 @@ class AgentNode:
         if refused is None:
             # a process that joins an episode under way (it was restarted) starts where the sim says
             resume = msg.step if self.agent_id in msg.rejoining else 0
-            core: AgentProtocol
+            build: Callable[..., AgentProtocol] = AgentProtocol
             if self._record is not None:
                 from swarm_runtime.runtime.recording import RecordingProtocol
 
-                core = RecordingProtocol(
-                    self._record,
-                    msg.weights_sha256,
-                    config,
-                    self.agent_id,
-                    weights,
-                    spec.time_step,
-                    spec.horizon_steps,
-                    episode=msg.episode,
-                    token=token,
-                    resume_step=resume,
-                )
-            else:
-                core = AgentProtocol(
-                    config,
-                    self.agent_id,
-                    weights,
-                    spec.time_step,
-                    spec.horizon_steps,
-                    episode=msg.episode,
-                    token=token,
-                    resume_step=resume,
-                )
+                build = functools.partial(RecordingProtocol, self._record, msg.weights_sha256)
+            core = build(
+                config,
+                self.agent_id,
+                weights,
+                spec.time_step,
+                spec.horizon_steps,
+                episode=msg.episode,
+                token=token,
+                resume_step=resume,
+            )
             core.warm_up()
             for peer in self.dead_peers:
                 core.on_peer(peer, live=False)

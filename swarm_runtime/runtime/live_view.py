@@ -122,12 +122,12 @@ class LiveView:
                     for k in (i, j):
                         points.append(Point3(x=float(positions[k, 0]), y=float(positions[k, 1]), z=0.0))
                         colours.append(c)
-        lines = [
-            LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.04, points=points, colors=colours)
-        ]
+        line_list = LinePrimitiveLineType.LineList
+        links = LinePrimitive(type=line_list, thickness=0.04, points=points, colors=colours)
+        outlines = []
         for polygon in scene.polygons:
             loop = [Point3(x=float(px), y=float(py), z=0.0) for px, py in polygon]
-            lines.append(
+            outlines.append(
                 LinePrimitive(
                     type=LinePrimitiveLineType.LineLoop,
                     thickness=0.05,
@@ -145,8 +145,8 @@ class LiveView:
             SceneUpdate(
                 entities=[
                     SceneEntity(frame_id="world", id="robots", spheres=spheres),
-                    SceneEntity(frame_id="world", id="links", lines=lines[:1]),
-                    SceneEntity(frame_id="world", id="scene", lines=lines[1:], spheres=marks),
+                    SceneEntity(frame_id="world", id="links", lines=[links]),
+                    SceneEntity(frame_id="world", id="scene", lines=outlines, spheres=marks),
                 ]
             ),
             log_time=stamp,

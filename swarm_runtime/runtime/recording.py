@@ -251,24 +251,24 @@ class RecordingProtocol(AgentProtocol):
         self._reads = []
         self._log.write(f"{self._topic}/calls", "swarm_runtime.AgentCall", message, log_time)
 
-    def _logged(self, fields: dict[str, Any], call: Callable[[], list[Send] | None]) -> list[Send] | None:
+    def _logged(self, fields: dict[str, Any], call: Callable[[], list[Send] | None]) -> list[Send]:
+        """Run one input of the core and log it with what it sent (inputs that send nothing give [])."""
         if self._depth:  # a call made by another input (resync → observation) is part of it
-            return call()
+            return call() or []
         self._depth += 1
         try:
-            result = call()
+            sends = call() or []
         finally:
             self._depth -= 1
         # Logged at the call's time, not the arrival's: the inbox may hold a message a while, and
         # the log's time order must be the order the core took its inputs.
-        self._emit(fields, list(result or []), time.time())
-        return result
+        self._emit(fields, sends, time.time())
+        return sends
 
     def on_observation(self, payload: bytes, arrived_at: float) -> list[Send]:
         fields = {"call": "observation", "payload": encode_bytes(payload), "arrived_at": arrived_at}
         fields.update(_sent_at(payload))
-        result = self._logged(fields, lambda: AgentProtocol.on_observation(self, payload, arrived_at))
-        return list(result or [])
+        return self._logged(fields, lambda: AgentProtocol.on_observation(self, payload, arrived_at))
 
     def on_aggregate(self, key: str, payload: bytes, arrived_at: float) -> None:
         fields = {"call": "aggregate", "key": key, "payload": encode_bytes(payload), "arrived_at": arrived_at}
@@ -281,12 +281,10 @@ class RecordingProtocol(AgentProtocol):
         )
 
     def poll(self) -> list[Send]:
-        return list(self._logged({"call": "poll"}, lambda: AgentProtocol.poll(self)) or [])
+        return self._logged({"call": "poll"}, lambda: AgentProtocol.poll(self))
 
     def resync(self, step: int) -> list[Send]:
-        return list(
-            self._logged({"call": "resync", "step": step}, lambda: AgentProtocol.resync(self, step)) or []
-        )
+        return self._logged({"call": "resync", "step": step}, lambda: AgentProtocol.resync(self, step))
 
     def _decision(self, sender: int, step: int, distance: float) -> LinkDecision:
         new = (sender, step) not in self._decisions
