@@ -462,6 +462,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             args.seed,
             progress=not args.quiet,
             workers=args.workers,
+            parts=Path(args.out) / "parts",
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
@@ -1427,7 +1428,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="torch threads (default: torch's, every core; 1 when other work shares the cores)",
     )
-    ev.add_argument("--out", required=True, type=Path, help="output folder")
+    ev.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="output folder; its parts/ keeps each finished job, so rerunning the same command "
+        "resumes an interrupted evaluation (delete parts/ to recompute)",
+    )
     ev.add_argument("--json", action="store_true", help="also print the summary JSON to stdout")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(handler=_cmd_eval)

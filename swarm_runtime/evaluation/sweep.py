@@ -9,9 +9,12 @@ over initial states. Statistics and the report are in :mod:`swarm_runtime.evalua
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,7 +26,7 @@ from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
-from swarm_runtime.tasks.base import Condition, Rollout, Task
+from swarm_runtime.tasks.base import Condition, Rollout, Task, WorldState
 from swarm_runtime.train.dagger import torch_policy_fn
 
 EXPERT = "expert"
@@ -65,6 +68,25 @@ class SweepResult:
     """Controller name → the certificate of each seed."""
 
 
+EXPERT_CHUNK = 5
+"""Expert trajectories per job. The expert is solved trajectory by trajectory (the motion task's
+MPC takes minutes per run at N = 50), so its share of a condition splits across workers; a model's
+rollout of a whole condition is one batched pass and stays one job."""
+
+RESULT_CODE = ("tasks", "model", "evaluation/sweep.py", "train/dagger.py")
+"""Package sources that determine a part's result: a part is reused only while they are unchanged."""
+
+
+@dataclass(frozen=True)
+class _Job:
+    """One controller's trajectories ``first`` .. ``stop`` − 1 of one condition."""
+
+    condition: int
+    controller: int
+    first: int
+    stop: int
+
+
 def run_sweep(
     task: Task[Any, Any],
     controllers: Sequence[Controller],
@@ -73,9 +95,14 @@ def run_sweep(
     seed: int,
     progress: bool = True,
     workers: int = 1,
+    parts: Path | None = None,
 ) -> SweepResult:
     """Roll out every controller (every seed) in every condition on the same initial states;
-    with ``workers`` > 1, conditions run in that many processes (same results, any order)."""
+    with ``workers`` > 1, jobs run in that many processes (same results, any order).
+
+    With ``parts``, each condition's initial states and each job's metrics are written there as
+    they finish, and a later call with the same arguments reuses them instead of recomputing (an
+    interrupted evaluation resumes); a part whose inputs or result code differ is not reused."""
     keys = [c.key for c in conditions]
     if len(set(keys)) != len(keys):
         raise ValueError(f"conditions repeat: {sorted(k for k in keys if keys.count(k) > 1)}")
@@ -93,40 +120,106 @@ def run_sweep(
         summary = certify(c.weights, support=kind, max_degree=degree).summary()
         result.certificates.setdefault(c.name, []).append(summary)
         result.seeds.setdefault(c.name, []).append(c.source)
-    jobs = list(enumerate(conditions))
-    bar = tqdm(total=len(jobs) * len(controllers), desc="evaluating", unit="run", disable=not progress)
-    if workers <= 1 or len(jobs) == 1:
-        for cond_index, cond in jobs:
-            records, examples = _evaluate_condition(
-                task, controllers, cond_index, cond, trajectories, seed, bar=bar
+    store = _Parts(parts, task, controllers, conditions, trajectories, seed) if parts is not None else None
+    jobs = [
+        _Job(
+            ci, k, first, min(first + (EXPERT_CHUNK if ctrl.weights is None else trajectories), trajectories)
+        )
+        for ci in range(len(conditions))
+        for k, ctrl in enumerate(controllers)
+        for first in range(0, trajectories, EXPERT_CHUNK if ctrl.weights is None else trajectories)
+    ]
+    metrics: dict[_Job, list[dict[str, Any]]] = {}
+    examples: dict[_Job, Rollout[Any]] = {}
+    for job in jobs:
+        part = store.load(job) if store is not None else None
+        if part is not None:
+            metrics[job] = part[0]
+            if part[1] is not None:
+                examples[job] = part[1]
+    todo = [job for job in jobs if job not in metrics]
+    bar = tqdm(
+        total=len(todo) and sum(job.stop - job.first for job in todo),
+        desc="evaluating",
+        unit="trajectory",
+        disable=not progress,
+    )
+    if len(todo) < len(jobs):
+        bar.write(f"reusing {len(jobs) - len(todo)} of {len(jobs)} finished parts in {parts}")
+
+    def finish(job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
+        metrics[job] = found
+        if example is not None:
+            examples[job] = example
+        if store is not None:
+            store.save(job, found, example)
+        bar.update(job.stop - job.first)
+        bar.set_postfix_str(
+            f"done: {controllers[job.controller].run_name} @ {conditions[job.condition].label}"
+        )
+
+    # Largest teams first, the expert's chunks before the models: long jobs start while short ones
+    # fill the gaps.
+    todo.sort(
+        key=lambda job: (-conditions[job.condition].agents, controllers[job.controller].weights is not None)
+    )
+    needed = sorted({job.condition for job in todo})
+    states: dict[int, Any] = {}
+    if workers <= 1 or len(todo) <= 1:
+        for ci in needed:
+            states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
+        for job in todo:
+            found, example = _run_job(
+                task, controllers[job.controller], job, conditions[job.condition], states[job.condition]
             )
-            result.records += records
-            result.examples.update(examples)
+            finish(job, found, example)
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        # Conditions are independent (each seeds its own draw): one per process, merged in order.
-        done: dict[int, list[dict[str, Any]]] = {}
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
             max_workers=workers, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),)
         ) as pool:
-            # Largest teams first: the longest jobs start while the short ones fill the gaps.
-            ordered = sorted(jobs, key=lambda job: -job[1].agents)
-            futures = {
-                pool.submit(_evaluate_condition, task, controllers, i, cond, trajectories, seed): i
-                for i, cond in ordered
+            # Each condition's initial states once (they cost planning), then every job from them.
+            drawn = {
+                pool.submit(_states, task, conditions[ci], ci, trajectories, seed, store): ci for ci in needed
             }
-            for future in as_completed(futures):
-                records, examples = future.result()
-                done[futures[future]] = records
-                result.examples.update(examples)
-                bar.update(len(controllers))
-                bar.set_postfix_str(f"done: {conditions[futures[future]].label}")
-        for i, _ in jobs:
-            result.records += done[i]
+            for drawing in as_completed(drawn):
+                states[drawn[drawing]] = drawing.result()
+            running = {
+                pool.submit(
+                    _run_job,
+                    task,
+                    controllers[job.controller],
+                    job,
+                    conditions[job.condition],
+                    states[job.condition],
+                ): job
+                for job in todo
+            }
+            for future in as_completed(running):
+                finish(running[future], *future.result())
     bar.close()
+    for job in jobs:
+        cond, ctrl = conditions[job.condition], controllers[job.controller]
+        if job in examples:
+            result.examples[ctrl.name] = examples[job]
+        for traj, row in enumerate(metrics[job], start=job.first):
+            result.records.append(
+                {
+                    "controller": ctrl.name,
+                    "seed": ctrl.seed,
+                    "sweep": cond.sweep,
+                    "condition": cond.label,
+                    "condition_key": cond.key,
+                    "agents": cond.agents,
+                    "range": cond.communication_range,
+                    "delayed": cond.form is FilterForm.DELAYED,
+                    "trajectory": traj,
+                    **row,
+                }
+            )
     _add_relative_metrics(task, result)
     return result
 
@@ -140,60 +233,179 @@ def _worker_start(parent: int) -> None:
     watch_pid(parent)
 
 
-def _evaluate_condition(
-    task: Task[Any, Any],
-    controllers: Sequence[Controller],
-    cond_index: int,
-    cond: Condition,
-    trajectories: int,
-    seed: int,
-    bar: Any = None,
-) -> tuple[list[dict[str, Any]], dict[str, Rollout[Any]]]:
-    """Every controller in one condition from one draw of initial states (seeded by the sweep's
-    seed and the condition's index, so a condition's draw does not depend on the others)."""
+def _states(
+    task: Task[Any, Any], cond: Condition, cond_index: int, trajectories: int, seed: int, store: _Parts | None
+) -> WorldState:
+    """A condition's draw of initial states, seeded by the sweep's seed and the condition's index
+    (so it does not depend on the other conditions); from ``store`` when it holds them."""
+    found = store.load_states(cond_index) if store is not None else None
+    if found is not None:
+        return found
     here = task.with_overrides(dict(cond.overrides))
-    rng = np.random.default_rng([seed, cond_index])
-    initial = here.sample_initial_states(cond.agents, trajectories, rng)
-    records: list[dict[str, Any]] = []
-    examples: dict[str, Rollout[Any]] = {}
-    policies: dict[str, GGNNPolicy] = {}
-    for ctrl in controllers:
-        if bar is not None:
-            bar.set_postfix_str(f"{ctrl.run_name} @ {cond.label}")
-        if ctrl.weights is None:
-            policy = here.expert_policy()
-        else:
-            support = ctrl.support or ctrl.weights.config.support
-            model = policies.setdefault(
-                ctrl.run_name, GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
+    drawn = here.sample_initial_states(cond.agents, trajectories, np.random.default_rng([seed, cond_index]))
+    if store is not None:
+        store.save_states(cond_index, drawn)
+    return drawn
+
+
+def _run_job(
+    task: Task[Any, Any], ctrl: Controller, job: _Job, cond: Condition, initial: WorldState
+) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
+    """The task's metrics of each trajectory of ``job``, and its first trajectory's rollout when
+    it is the picture's (the first condition, a controller's first seed)."""
+    here = task.with_overrides(dict(cond.overrides))
+    count = job.stop - job.first
+    if ctrl.weights is None:
+        policy = here.expert_policy()
+    else:
+        support = ctrl.support or ctrl.weights.config.support
+        model = GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
+        policy = torch_policy_fn(model, support, cond.form, count, cond.agents)
+    rollout = here.rollout(
+        initial.select(slice(job.first, job.stop)),
+        policy,
+        record_expert=False,
+        radius=cond.communication_range,
+    )
+    example = _first_trajectory(rollout) if _wants_example(job, ctrl.seed) else None
+    return list(here.metrics(rollout)), example
+
+
+def _wants_example(job: _Job, seed: int) -> bool:
+    """The picture shows the first condition's first trajectory, one per controller (its first seed)."""
+    return job.condition == 0 and job.first == 0 and seed == 0
+
+
+def _first_trajectory(rollout: Rollout[Any]) -> Rollout[Any]:
+    keep = slice(0, 1)
+    return Rollout(
+        states=rollout.states.select(keep),
+        observations=rollout.observations[keep],
+        actions=rollout.actions[keep],
+        expert_actions=None if rollout.expert_actions is None else rollout.expert_actions[keep],
+        adjacency=rollout.adjacency[keep],
+    )
+
+
+class _Parts:
+    """Finished parts of one sweep in a folder: ``states-<key>.npz`` per condition, and per job
+    ``<key>.json`` (its metrics) plus ``<key>.npz`` when it holds the picture's rollout. A key
+    digests everything the part's result depends on, so changed arguments never reuse a part."""
+
+    def __init__(
+        self,
+        folder: Path,
+        task: Task[Any, Any],
+        controllers: Sequence[Controller],
+        conditions: Sequence[Condition],
+        trajectories: int,
+        seed: int,
+    ) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._task = task
+        self._state_type = task.state_type
+        code = hashlib.sha256()
+        package = Path(__file__).resolve().parents[1]
+        for entry in RESULT_CODE:
+            files = (
+                sorted((package / entry).rglob("*.py")) if (package / entry).is_dir() else [package / entry]
             )
-            policy = torch_policy_fn(model, support, cond.form, trajectories, cond.agents)
-        rollout = here.rollout(
-            initial,
-            policy,
-            record_expert=False,
-            radius=cond.communication_range,
+            for source in files:
+                code.update(str(source.relative_to(package)).encode())
+                code.update(source.read_bytes())
+        self._base = {
+            "task": task.name,
+            "config": task.config.model_dump(mode="json"),
+            "trajectories": trajectories,
+            "seed": seed,
+            "code": code.hexdigest(),
+        }
+        self._conditions = [
+            {
+                "key": c.key,
+                "index": i,
+                "overrides": [list(o) for o in c.overrides],
+                "range": c.communication_range,
+            }
+            for i, c in enumerate(conditions)
+        ]
+        self._seeds = [c.seed for c in controllers]
+        self._controllers = [
+            "expert"
+            if c.weights is None
+            else {"model": c.weights.fingerprint(), "support": None if c.support is None else c.support.value}
+            for c in controllers
+        ]
+
+    def _key(self, what: dict[str, Any]) -> str:
+        blob = json.dumps({**self._base, **what}, sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:24]
+
+    def _states_path(self, cond_index: int) -> Path:
+        return self.folder / f"states-{self._key({'condition': self._conditions[cond_index]})}.npz"
+
+    def _job_path(self, job: _Job, suffix: str) -> Path:
+        key = self._key(
+            {
+                "condition": self._conditions[job.condition],
+                "controller": self._controllers[job.controller],
+                "trajectories_of_job": [job.first, job.stop],
+                "example": _wants_example(job, self._seeds[job.controller]),
+            }
         )
-        if cond_index == 0 and ctrl.seed == 0:
-            examples[ctrl.name] = rollout
-        for traj, metrics in enumerate(here.metrics(rollout)):
-            records.append(
-                {
-                    "controller": ctrl.name,
-                    "seed": ctrl.seed,
-                    "sweep": cond.sweep,
-                    "condition": cond.label,
-                    "condition_key": cond.key,
-                    "agents": cond.agents,
-                    "range": cond.communication_range,
-                    "delayed": cond.form is FilterForm.DELAYED,
-                    "trajectory": traj,
-                    **metrics,
-                }
+        return self.folder / f"{key}{suffix}"
+
+    def load_states(self, cond_index: int) -> WorldState | None:
+        path = self._states_path(cond_index)
+        if not path.is_file():
+            return None
+        with np.load(path) as data:
+            return self._state_type.from_arrays(dict(data))
+
+    def save_states(self, cond_index: int, states: WorldState) -> None:
+        arrays: dict[str, Any] = states.arrays()
+        _atomically(self._states_path(cond_index), lambda f: np.savez(f, **arrays))
+
+    def load(self, job: _Job) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
+        path = self._job_path(job, ".json")
+        if not path.is_file():
+            return None
+        found: list[dict[str, Any]] = json.loads(path.read_text())["metrics"]
+        example = None
+        rollout_path = self._job_path(job, ".npz")
+        if rollout_path.is_file():
+            with np.load(rollout_path) as data:
+                arrays = dict(data)
+            example = Rollout(
+                states=self._state_type.from_arrays(
+                    {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
+                ),
+                observations=arrays["observations"],
+                actions=arrays["actions"],
+                expert_actions=None,
+                adjacency=arrays["adjacency"],
             )
-        if bar is not None:
-            bar.update(1)
-    return records, examples
+        return found, example
+
+    def save(self, job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
+        if example is not None:
+            arrays: dict[str, Any] = {f"state.{k}": v for k, v in example.states.arrays().items()}
+            arrays.update(
+                observations=example.observations, actions=example.actions, adjacency=example.adjacency
+            )
+            _atomically(self._job_path(job, ".npz"), lambda f: np.savez(f, **arrays))
+        # The metrics last: a part counts as finished once its JSON exists.
+        text = json.dumps({"job": [job.condition, job.controller, job.first, job.stop], "metrics": found})
+        _atomically(self._job_path(job, ".json"), lambda f: f.write(text.encode()))
+
+
+def _atomically(path: Path, write: Any) -> None:
+    """Write through a temporary file and rename, so a killed evaluation leaves no torn part."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        write(handle)
+    tmp.replace(path)
 
 
 def _add_relative_metrics(task: Task[Any, Any], result: SweepResult) -> None:

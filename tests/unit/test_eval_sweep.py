@@ -76,3 +76,66 @@ def test_conditions_in_worker_processes_give_the_same_records() -> None:
     two = run_sweep(task, controllers, conditions, trajectories=2, seed=5, progress=False, workers=2)
     assert one.records == two.records
     assert set(one.examples) == set(two.examples) == {EXPERT, "m"}
+
+
+def test_the_experts_chunks_give_the_records_of_one_batched_rollout() -> None:
+    from swarm_runtime.evaluation import sweep
+
+    task = get_task("flocking").with_overrides({"duration": 0.3})
+    trajectories = sweep.EXPERT_CHUNK + 2  # one full chunk and a short one
+    cond = Condition(4, 3.0, FilterForm.INSTANTANEOUS)
+    result = run_sweep(task, [Controller(EXPERT)], [cond], trajectories, seed=3, progress=False)
+    initial = task.sample_initial_states(4, trajectories, np.random.default_rng([3, 0]))
+    whole = task.metrics(task.rollout(initial, task.expert_policy(), record_expert=False, radius=3.0))
+    assert [r["trajectory"] for r in result.records] == list(range(trajectories))
+    for record, expected in zip(result.records, whole, strict=True):
+        assert {k: record[k] for k in expected} == expected
+
+
+def test_a_rerun_reuses_finished_parts_and_recomputes_only_what_is_missing_or_changed(
+    tmp_path: Any, monkeypatch: Any
+) -> None:
+    from swarm_runtime.evaluation import sweep
+    from swarm_runtime.model.weights import random_weights
+
+    task = get_task("flocking").with_overrides({"duration": 0.2})
+    controllers = [Controller(EXPERT), Controller("m", random_weights(task.default_architecture(), seed=2))]
+    conditions = [
+        Condition(3, 4.0, FilterForm.INSTANTANEOUS, "a"),
+        Condition(4, 2.0, FilterForm.DELAYED, "b"),
+    ]
+    parts = tmp_path / "parts"
+    first = run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
+    jobs = sorted(parts.glob("*.json"))
+    assert len(jobs) == 2 * (2 + 1)  # per condition: two expert chunks and one model job
+    assert len(list(parts.glob("states-*.npz"))) == 2
+
+    calls: list[Any] = []
+    real = sweep._run_job
+
+    def counted(*args: Any) -> Any:
+        calls.append(args[2])
+        return real(*args)
+
+    monkeypatch.setattr(sweep, "_run_job", counted)
+    again = run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
+    assert calls == []
+    assert again.records == first.records
+    assert set(again.examples) == {EXPERT, "m"}
+    np.testing.assert_array_equal(again.examples["m"].actions, first.examples["m"].actions)
+
+    jobs[0].unlink()
+    assert (
+        run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts).records
+        == first.records
+    )
+    assert len(calls) == 1
+    calls.clear()
+    # Another seed draws other initial states: nothing of the first sweep applies.
+    run_sweep(task, controllers, conditions, 7, seed=2, progress=False, parts=parts)
+    assert len(calls) == 6
+    calls.clear()
+    # A change to the code that computes results (here: what counts as that code) reuses nothing.
+    monkeypatch.setattr(sweep, "RESULT_CODE", ("tasks",))
+    run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
+    assert len(calls) == 6
