@@ -10,6 +10,7 @@ over initial states. Statistics and the report are in :mod:`swarm_runtime.evalua
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 from collections.abc import Sequence
@@ -73,8 +74,15 @@ EXPERT_CHUNK = 5
 MPC takes minutes per run at N = 50), so its share of a condition splits across workers; a model's
 rollout of a whole condition is one batched pass and stays one job."""
 
-RESULT_CODE = ("tasks", "model", "evaluation/sweep.py", "train/dagger.py")
-"""Package sources that determine a part's result: a part is reused only while they are unchanged."""
+RESULT_CODE = (
+    "tasks/base.py",
+    "model/torch_ggnn.py",
+    "model/support.py",
+    "evaluation/sweep.py",
+    "train/dagger.py",
+)
+"""Package sources that determine a part's result, beside the task's own module and its private
+helpers (``tasks/_<name>*.py``): a part is reused only while all of them are unchanged."""
 
 
 @dataclass(frozen=True)
@@ -307,13 +315,12 @@ class _Parts:
         self._state_type = task.state_type
         code = hashlib.sha256()
         package = Path(__file__).resolve().parents[1]
-        for entry in RESULT_CODE:
-            files = (
-                sorted((package / entry).rglob("*.py")) if (package / entry).is_dir() else [package / entry]
-            )
-            for source in files:
-                code.update(str(source.relative_to(package)).encode())
-                code.update(source.read_bytes())
+        module = Path(inspect.getfile(type(task))).resolve()
+        sources = [package / entry for entry in RESULT_CODE]
+        sources += [module, *sorted(module.parent.glob(f"_{module.stem}*.py"))]
+        for source in sources:
+            code.update(source.name.encode())
+            code.update(source.read_bytes())
         self._base = {
             "task": task.name,
             "config": task.config.model_dump(mode="json"),

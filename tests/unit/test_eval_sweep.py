@@ -136,6 +136,6 @@ def test_a_rerun_reuses_finished_parts_and_recomputes_only_what_is_missing_or_ch
     assert len(calls) == 6
     calls.clear()
     # A change to the code that computes results (here: what counts as that code) reuses nothing.
-    monkeypatch.setattr(sweep, "RESULT_CODE", ("tasks",))
+    monkeypatch.setattr(sweep, "RESULT_CODE", sweep.RESULT_CODE[1:])
     run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
     assert len(calls) == 6
