@@ -74,15 +74,15 @@ EXPERT_CHUNK = 5
 MPC takes minutes per run at N = 50), so its share of a condition splits across workers; a model's
 rollout of a whole condition is one batched pass and stays one job."""
 
-RESULT_CODE = (
-    "tasks/base.py",
-    "model/torch_ggnn.py",
-    "model/support.py",
-    "evaluation/sweep.py",
-    "train/dagger.py",
-)
-"""Package sources that determine a part's result, beside the task's own module and its private
-helpers (``tasks/_<name>*.py``): a part is reused only while all of them are unchanged."""
+PARTS_FORMAT = 1
+"""Bump when this module changes how a part is drawn, split or stored: older parts are then ignored."""
+
+TASK_CODE = ("tasks/base.py",)
+"""Sources every part's result depends on, beside the task's own module and its private helpers
+(``tasks/_<name>*.py``); a part is reused only while they are unchanged."""
+
+MODEL_CODE = ("model/torch_ggnn.py", "model/support.py", "train/dagger.py")
+"""Sources a model's rollout also depends on (the expert's parts survive a change to them)."""
 
 
 @dataclass(frozen=True)
@@ -313,21 +313,19 @@ class _Parts:
         self.folder.mkdir(parents=True, exist_ok=True)
         self._task = task
         self._state_type = task.state_type
-        code = hashlib.sha256()
         package = Path(__file__).resolve().parents[1]
         module = Path(inspect.getfile(type(task))).resolve()
-        sources = [package / entry for entry in RESULT_CODE]
-        sources += [module, *sorted(module.parent.glob(f"_{module.stem}*.py"))]
-        for source in sources:
-            code.update(source.name.encode())
-            code.update(source.read_bytes())
+        task_sources = [package / entry for entry in TASK_CODE]
+        task_sources += [module, *sorted(module.parent.glob(f"_{module.stem}*.py"))]
         self._base = {
             "task": task.name,
             "config": task.config.model_dump(mode="json"),
             "trajectories": trajectories,
             "seed": seed,
-            "code": code.hexdigest(),
+            "format": PARTS_FORMAT,
+            "code": _digest(task_sources),
         }
+        model_code = _digest([package / entry for entry in MODEL_CODE])
         self._conditions = [
             {
                 "key": c.key,
@@ -341,7 +339,11 @@ class _Parts:
         self._controllers = [
             "expert"
             if c.weights is None
-            else {"model": c.weights.fingerprint(), "support": None if c.support is None else c.support.value}
+            else {
+                "model": c.weights.fingerprint(),
+                "support": None if c.support is None else c.support.value,
+                "code": model_code,
+            }
             for c in controllers
         ]
 
@@ -405,6 +407,14 @@ class _Parts:
         # The metrics last: a part counts as finished once its JSON exists.
         text = json.dumps({"job": [job.condition, job.controller, job.first, job.stop], "metrics": found})
         _atomically(self._job_path(job, ".json"), lambda f: f.write(text.encode()))
+
+
+def _digest(sources: Sequence[Path]) -> str:
+    code = hashlib.sha256()
+    for source in sources:
+        code.update(source.name.encode())
+        code.update(source.read_bytes())
+    return code.hexdigest()
 
 
 def _atomically(path: Path, write: Any) -> None:

@@ -135,7 +135,11 @@ def test_a_rerun_reuses_finished_parts_and_recomputes_only_what_is_missing_or_ch
     run_sweep(task, controllers, conditions, 7, seed=2, progress=False, parts=parts)
     assert len(calls) == 6
     calls.clear()
-    # A change to the code that computes results (here: what counts as that code) reuses nothing.
-    monkeypatch.setattr(sweep, "RESULT_CODE", sweep.RESULT_CODE[1:])
+    # A change to the model's code recomputes the models' parts only; one to the task's, everything.
+    monkeypatch.setattr(sweep, "MODEL_CODE", sweep.MODEL_CODE[1:])
+    run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
+    assert sorted(call.controller for call in calls) == [1, 1]
+    calls.clear()
+    monkeypatch.setattr(sweep, "TASK_CODE", ())
     run_sweep(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
     assert len(calls) == 6
