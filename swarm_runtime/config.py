@@ -19,7 +19,9 @@ ConfigT = TypeVar("ConfigT", bound="FrozenModel")
 class FrozenModel(BaseModel):
     """Immutable, strict pydantic model: unknown fields are rejected."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Schemas are built at a model's first use, not at import: an agent process imports modules
+    # defining many configs but validates only its run config, and each schema costs memory.
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
     def replace(self, **changes: Any) -> Self:
         """A validated copy with some fields changed (``model_copy`` would skip validation)."""

@@ -834,7 +834,9 @@ class SimServer:
     # ------------------------------------------------------------------ lifecycle
     @property
     def _action_size(self) -> int:
-        return self.task.default_architecture().output_features
+        # The task's class constant, not its default architecture: that builds a pydantic model,
+        # and this is read every step.
+        return self.task.output_features
 
     def _declare(self, session: Session, stack: contextlib.ExitStack) -> dict[int, Any]:
         """Subscribers, the sim's liveliness token and publishers of one swarm; returns the
