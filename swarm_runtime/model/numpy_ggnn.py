@@ -128,6 +128,8 @@ class DelayedAgent:
         bounds = np.cumsum([0] + [k * w for w in self.widths])
         self.signal_slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
         self.packed_size = int(bounds[-1])
+        self._buffers = _StepBuffers.of(self)
+        self._shift_cache: dict[int, tuple[float, Array]] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -163,35 +165,121 @@ class DelayedAgent:
         return self.step_packed(features, packed, degrees)
 
     def step_packed(self, features: Array, neighbour_taps: Array, neighbour_degrees: Array) -> Array:
-        """:meth:`step` with the heard messages stacked: (m, packed_size) taps, (m,) degrees."""
-        k = self.config.taps
-        own, coefficients = local_shift_coefficients(
-            self.support, neighbour_taps.shape[0], neighbour_degrees=neighbour_degrees
-        )
+        """:meth:`step` with the heard messages stacked: (m, packed_size) taps, (m,) degrees.
+
+        The same operations as :class:`AgentGGNN`'s building blocks in the same order (so the
+        same bits), written into buffers allocated once: at 100 Hz the agent's step is a few
+        dozen operations on vectors of 50–400 numbers, where allocating each result costs about
+        as much as computing it.
+        """
+        b = self._buffers
+        m = neighbour_taps.shape[0]
+        own, coefficients = self._coefficients(m, neighbour_degrees)
         # Hops 1..K of every signal at once: hop h of a signal is S(t) applied to the
         # hop h−1 values the neighbours (and this agent) held at t−1 (Sect. V).
-        shifted = own * self._previous
-        if len(coefficients):
-            shifted = shifted + coefficients @ neighbour_taps
-        new_previous = np.empty(self.packed_size)
-
-        def taps_of(signal: int, value: Array) -> Array:
-            sl = self.signal_slices[signal]
-            taps = np.empty((k + 1, value.shape[0]))
-            taps[0] = value
-            taps[1:] = shifted[sl].reshape(k, value.shape[0])
-            new_previous[sl] = taps[:k].reshape(-1)
-            return taps
-
-        u = self.model.encode(features)
+        shifted = np.multiply(self._previous, own, out=b.shifted)
+        if m:
+            shifted += np.dot(coefficients, neighbour_taps, out=b.mixed)
+        upcoming = b.upcoming
+        h: Array = np.asarray(features, dtype=np.float64)
+        for j, ((w, bias), out) in enumerate(zip(self.model._encoder, b.encoder, strict=True)):
+            h = np.dot(h, w, out=out)
+            h += bias
+            if j == len(b.encoder) - 1:
+                np.tanh(h, out=h)
+            else:
+                np.maximum(h, 0.0, out=h)
+        u = h
         for layer in range(len(self.states)):
-            x_taps = taps_of(2 * layer, self.states[layer])
-            u_taps = taps_of(2 * layer + 1, u)
-            self.states[layer] = self.model.layer_update(layer, x_taps, u_taps)
-            u = self.states[layer]
-        y_taps = taps_of(len(self.widths) - 1, u)
-        self._previous = new_previous
-        return self.model.readout(y_taps)
+            x_taps = self._taps(2 * layer, self.states[layer], shifted, upcoming)
+            u_taps = self._taps(2 * layer + 1, u, shifted, upcoming)
+            u = self.states[layer] = self._layer(layer, x_taps, u_taps)
+        y_taps = self._taps(len(self.widths) - 1, u, shifted, upcoming)
+        b.upcoming, self._previous = self._previous, upcoming
+        h = np.dot(y_taps, self.model._output_filter, out=b.readout[0])
+        h += self.model._output_bias
+        for j, ((w, bias), out) in enumerate(zip(self.model._readout, b.readout[1:], strict=True)):
+            h = np.dot(h, w, out=out)
+            h += bias
+            if j < len(self.model._readout) - 1:
+                np.maximum(h, 0.0, out=h)
+        action: Array = self.config.max_output * np.tanh(h)
+        return action
+
+    def _coefficients(self, m: int, neighbour_degrees: Array) -> tuple[float, Array]:
+        if self.support.needs_neighbour_degrees:
+            return local_shift_coefficients(self.support, m, neighbour_degrees=neighbour_degrees)
+        found = self._shift_cache.get(m)  # the other supports depend on the neighbour count only
+        if found is None:
+            found = self._shift_cache[m] = local_shift_coefficients(self.support, m)
+        return found
+
+    def _taps(self, signal: int, value: Array, shifted: Array, upcoming: Array) -> Array:
+        """Taps 0..K of ``signal`` as one row ((K+1)·width): its value, then its shifted hops; taps
+        0..K−1 also go to ``upcoming`` (what the next step sends)."""
+        sl = self.signal_slices[signal]
+        width = value.shape[0]
+        taps = self._buffers.taps[signal]
+        taps[:width] = value
+        taps[width:] = shifted[sl]
+        upcoming[sl] = taps[: sl.stop - sl.start]
+        return taps
+
+    def _layer(self, layer: int, x_taps: Array, u_taps: Array) -> Array:
+        """:meth:`AgentGGNN.layer_update` into the buffers; the new state is a fresh array."""
+        w = self.model._layers[layer]
+        f = w["b"].shape[0]
+        b = self._buffers
+        from_state = np.dot(x_taps, self.model._state_filters[layer], out=b.from_state[layer])
+        from_input = np.dot(u_taps, self.model._input_filters[layer], out=b.from_input[layer])
+        gates = b.gates[layer]  # [q̂, q̃]
+        np.add(from_state[f:], from_input[f:], out=gates)
+        gates += b.gate_bias[layer]
+        gates *= 0.5  # the sigmoid as 0.5 (1 + tanh(z / 2)), as _sigmoid computes it
+        np.tanh(gates, out=gates)
+        gates += 1.0
+        gates *= 0.5
+        state = np.multiply(gates[:f], from_state[:f])
+        state += np.multiply(gates[f:], from_input[:f], out=b.candidate[layer])
+        state += w["b"]
+        np.tanh(state, out=state)
+        return state
+
+
+@dataclass
+class _StepBuffers:
+    """Everything :meth:`DelayedAgent.step_packed` writes, allocated once per agent."""
+
+    shifted: Array
+    mixed: Array
+    upcoming: Array
+    taps: list[Array]
+    encoder: list[Array]
+    from_state: list[Array]
+    from_input: list[Array]
+    gates: list[Array]
+    gate_bias: list[Array]
+    candidate: list[Array]
+    readout: list[Array]
+
+    @classmethod
+    def of(cls, agent: DelayedAgent) -> _StepBuffers:
+        model, k = agent.model, agent.config.taps
+        features = agent.config.ggnn_features
+        return cls(
+            shifted=np.empty(agent.packed_size),
+            mixed=np.empty(agent.packed_size),
+            upcoming=np.empty(agent.packed_size),
+            taps=[np.empty((k + 1) * w) for w in agent.widths],
+            encoder=[np.empty(w.shape[1]) for w, _ in model._encoder],
+            from_state=[np.empty(3 * f) for f in features],
+            from_input=[np.empty(3 * f) for f in features],
+            gates=[np.empty(2 * f) for f in features],
+            gate_bias=[np.concatenate([w["b_hat"], w["b_tilde"]]) for w in model._layers],
+            candidate=[np.empty(f) for f in features],
+            readout=[np.empty(model._output_filter.shape[1])]
+            + [np.empty(w.shape[1]) for w, _ in model._readout],
+        )
 
 
 class InstantaneousSwarm:

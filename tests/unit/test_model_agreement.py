@@ -169,3 +169,51 @@ def test_wrong_shape_is_rejected(small_architecture: ModelConfig) -> None:
     tensors["ggnn.0.A"] = np.zeros((2, 6, 6))
     with pytest.raises(ModelFileError, match=r"ggnn\.0\.A has shape"):
         ModelWeights(config=small_architecture, tensors=tensors)
+
+
+def _reference_step(
+    agent: DelayedAgent, features: np.ndarray, taps: np.ndarray, degrees: np.ndarray
+) -> np.ndarray:
+    """The agent's step composed from AgentGGNN's building blocks, allocating as it goes."""
+    from swarm_runtime.model.support import local_shift_coefficients
+
+    k, model = agent.config.taps, agent.model
+    own, coefficients = local_shift_coefficients(agent.support, taps.shape[0], neighbour_degrees=degrees)
+    shifted = own * agent._previous + (coefficients @ taps if len(coefficients) else 0.0)
+    upcoming = np.empty(agent.packed_size)
+
+    def taps_of(signal: int, value: np.ndarray) -> np.ndarray:
+        sl = agent.signal_slices[signal]
+        out = np.concatenate([value[None], shifted[sl].reshape(k, -1)])
+        upcoming[sl] = out[:k].reshape(-1)
+        return out
+
+    u = model.encode(features)
+    for layer in range(len(agent.states)):
+        x_taps, u_taps = taps_of(2 * layer, agent.states[layer]), taps_of(2 * layer + 1, u)
+        u = agent.states[layer] = model.layer_update(layer, x_taps, u_taps)
+    y_taps = taps_of(len(agent.widths) - 1, u)
+    agent._previous = upcoming
+    return model.readout(y_taps)
+
+
+@pytest.mark.parametrize("kind", list(SupportKind))
+def test_the_agents_buffered_step_gives_the_building_blocks_bits(
+    small_architecture: ModelConfig, kind: SupportKind
+) -> None:
+    weights = random_weights(
+        small_architecture.replace(support=kind, certificate_max_degree=8), seed=7, gain=2.5
+    )
+    fast, reference = DelayedAgent(weights), DelayedAgent(weights)
+    rng = np.random.default_rng(1)
+    for step in range(12):
+        m = [2, 0, 3, 1, 3][step % 5]  # neighbour counts change, so a cached shift must follow
+        taps = rng.uniform(-1, 1, (m, fast.packed_size))
+        degrees = rng.integers(1, 5, m).astype(float)
+        features = rng.normal(size=small_architecture.input_features)
+        expected = _reference_step(reference, features, taps, degrees)
+        np.testing.assert_array_equal(fast.step_packed(features, taps, degrees), expected)
+        np.testing.assert_array_equal(fast.outgoing_packed(), reference.outgoing_packed())
+        for mine, theirs in zip(fast.states, reference.states, strict=True):
+            np.testing.assert_array_equal(mine, theirs)
+    assert np.abs(expected).max() > 1e-3
