@@ -141,6 +141,10 @@ class DelayedAgent:
         """Last step's taps 0..K−1 of every signal, packed: what to publish at the start of a step."""
         return self._previous.copy()
 
+    def outgoing_blobs(self) -> list[bytes]:
+        """:meth:`outgoing_packed` as one little-endian float64 byte string per signal (the wire form)."""
+        return [np.ascontiguousarray(self._previous[sl], dtype="<f8").tobytes() for sl in self.signal_slices]
+
     def outgoing(self, degree: int) -> NeighbourAggregates:
         """:meth:`outgoing_packed` split per signal, with the agent's current degree."""
         k = self.config.taps

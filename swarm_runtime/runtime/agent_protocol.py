@@ -40,7 +40,6 @@ from swarm_runtime.comm.messages import (
     DecodeError,
     MessageCounters,
     ObservationMsg,
-    array_to_bytes,
     decode,
     encode_fields,
 )
@@ -161,11 +160,13 @@ class AgentProtocol:
         self._seen_latencies = 0
         self._tap_sizes = [8 * weights.config.taps * w for w in self.controller.widths]
         self._tap_bound = self._tap_bounds(config.agents)
+        self._senders: dict[str, int] = {}
         self.held: dict[int, dict[int, _Held]] = {}
         """Step → sender → the first valid aggregate received for that step."""
         self.seen: dict[int, dict[int, float]] = {}
         """Step → this agent's neighbours at that step → link length (from its observations)."""
-        self._decisions: dict[tuple[int, int], LinkDecision] = {}
+        self._decisions: dict[int, dict[int, LinkDecision]] = {}
+        """Step → sender → the emulated link's decision (by step, so old ones go in one deletion)."""
         self.dead: set[int] = set()
         self.alive_since: dict[int, int] = {}
         """A peer that came back: the first step it can have sent an aggregate for since."""
@@ -291,10 +292,10 @@ class AgentProtocol:
         return 0 if self.pending is None else self._open.awaited
 
     def _decision(self, sender: int, step: int, distance: float) -> LinkDecision:
-        key = (sender, step)
-        decision = self._decisions.get(key)
+        at_step = self._decisions.setdefault(step, {})
+        decision = at_step.get(sender)
         if decision is None:
-            decision = self._decisions[key] = self.impairment.decide(sender, self.agent_id, step, distance)
+            decision = at_step[sender] = self.impairment.decide(sender, self.agent_id, step, distance)
             if decision.dropped:
                 self.counters.add("aggregates_dropped_emulated")
                 self.counters.add(f"aggregates_dropped_{decision.reason}")
@@ -354,11 +355,11 @@ class AgentProtocol:
             used = sorted(choice.chosen)
             rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
             taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
-            finite = np.isfinite(taps).all(axis=1)
-            bounded = np.abs(np.where(np.isfinite(taps), taps, 0.0)) <= self._tap_bound
-            plausible = finite & bounded.all(axis=1)
+            # One comparison rejects NaN, ±inf and out-of-range values alike; why, only on failure.
+            plausible = (np.abs(taps) <= self._tap_bound).all(axis=1)
             if plausible.all():
                 return choice, taps
+            finite = np.isfinite(taps).all(axis=1)
             for j, ok, fin in zip(used, plausible, finite, strict=True):
                 if not ok:
                     self.counters.invalid(DecodeError("not_finite" if not fin else "out_of_range"))
@@ -390,7 +391,7 @@ class AgentProtocol:
             self.counters.add(f"aggregate_age_{age}")
             released = held.arrived_at
             if not self.lockstep:
-                released += self._decisions[(j, t - age)].delay_s
+                released += self._decisions[t - age][j].delay_s
             self._record_latency(released - held.message.sent_at)
         self._note_silent_peers(choice)
         missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)
@@ -452,17 +453,17 @@ class AgentProtocol:
         return Send("agg", payload, step)
 
     def outgoing_blobs(self) -> list[bytes]:
-        packed = self.controller.outgoing_packed()
-        return [array_to_bytes(packed[sl]) for sl in self.controller.signal_slices]
+        return self.controller.outgoing_blobs()
 
     def _forget_before(self, step: int) -> None:
         for old in [s for s in self.held if s < step]:
             del self.held[old]
         for old in [s for s in self.seen if s < step]:
             del self.seen[old]
-        for key in [k for k in self._decisions if k[1] < step]:
-            del self._decisions[key]
-        self._conflicted = {k for k in self._conflicted if k[1] >= step}
+        for old in [s for s in self._decisions if s < step]:
+            del self._decisions[old]
+        if self._conflicted:
+            self._conflicted = {k for k in self._conflicted if k[1] >= step}
 
     def _record_latency(self, seconds: float) -> None:
         self._seen_latencies += 1
@@ -515,10 +516,22 @@ class AgentProtocol:
         self.counters.add("observations_received")
         return obs
 
+    def _sender_of(self, key: str) -> int | None:
+        """The agent a key names; the team's own keys are remembered (a wildcard subscription
+        brings every agent's aggregate every step), others parsed each time, so forged keys
+        cannot grow the cache."""
+        found = self._senders.get(key)
+        if found is None:
+            found = RunKeys.last_index(key)
+            team = self.config.agents
+            if found is not None and found < team and len(self._senders) < 2 * team:
+                self._senders[key] = found
+        return found
+
     def _decode_aggregate(self, key: str, payload: bytes) -> AggregateMsg | None:
         try:
             msg = decode(payload, AggregateMsg)
-            if RunKeys.last_index(key) != msg.sender:
+            if self._sender_of(key) != msg.sender:
                 raise DecodeError("sender_mismatch")
             if msg.sender >= self.config.agents:
                 raise DecodeError("unknown_sender")

@@ -287,7 +287,7 @@ class RecordingProtocol(AgentProtocol):
         return self._logged({"call": "resync", "step": step}, lambda: AgentProtocol.resync(self, step))
 
     def _decision(self, sender: int, step: int, distance: float) -> LinkDecision:
-        new = (sender, step) not in self._decisions
+        new = sender not in self._decisions.get(step, {})
         decision = super()._decision(sender, step, distance)
         if new:
             self._log.write(

@@ -237,6 +237,24 @@ def test_malformed_aggregates_are_counted_and_never_used(weights: ModelWeights, 
     assert core.poll() == [] and core.awaited() == 1
 
 
+def test_keys_are_checked_against_the_sender_every_time_and_forged_keys_do_not_grow_memory(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(0, [1]), clock.now)
+    genuine = aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices)
+    # Agent 1's aggregate on agent 2's key, after agent 2's key has been seen (and remembered).
+    core.on_aggregate(
+        "swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), core.controller.signal_slices), clock.now
+    )
+    core.on_aggregate("swarm/unit/data/agg/2", genuine, clock.now)
+    assert core.counters.counts["invalid_sender_mismatch"] == 1
+    for zeros in range(1, 60):  # the same sender under ever new spellings of its key
+        core.on_aggregate("swarm/unit/data/agg/" + "0" * zeros + "1", genuine, clock.now)
+    assert len(core._senders) <= 2 * core.config.agents
+    assert actions(core.poll())[0].heard == 1  # the genuine aggregate still serves
+
+
 def test_non_finite_taps_are_rejected_when_chosen_and_an_older_one_serves(weights: ModelWeights) -> None:
     core, clock = make(weights, max_age_steps=2)
     slices = core.controller.signal_slices
