@@ -135,8 +135,13 @@ def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, seed: 
 
 def trend(positions: ArrayLike, values: ArrayLike) -> dict[str, Any]:
     """Spearman rank correlation of ``values`` with ``positions`` (e.g. the range of each trial);
-    trials whose value is NaN are left out."""
+    trials whose value is NaN are left out; ``p`` and ``spearman_rho`` are None when either is
+    constant (every run failed, say), as no test is possible."""
     x, y = np.asarray(positions, dtype=float), np.asarray(values, dtype=float)
     keep = np.isfinite(y)
+    n = int(keep.sum())
+    if n < 3 or np.ptp(x[keep]) == 0 or np.ptp(y[keep]) == 0:
+        # Every value (or every position) equal: a rank correlation is undefined, so no test.
+        return {"n": n, "spearman_rho": None, "p": None}
     rho, p = stats.spearmanr(x[keep], y[keep])
-    return {"n": int(keep.sum()), "spearman_rho": float(rho), "p": float(p)}
+    return {"n": n, "spearman_rho": float(rho), "p": float(p)}

@@ -22,7 +22,7 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -152,9 +152,14 @@ class ClaimVerdict:
 
 def _directional(p: float | None, difference: float | None, wanted_negative: bool) -> str:
     """ "yes"/"opposite"/"ns" for a B − A difference expected below (or above) zero."""
-    if p is None or difference is None or p >= ALPHA:
+    if not _tested(p) or difference is None or not np.isfinite(difference) or p >= ALPHA:
         return "ns"
     return "yes" if (difference < 0) == wanted_negative else "opposite"
+
+
+def _tested(p: float | None) -> TypeGuard[float]:
+    """A p-value a verdict may rest on: None (no test possible) and NaN are not."""
+    return p is not None and bool(np.isfinite(p))
 
 
 def _combine(outcomes: list[str]) -> str:
@@ -197,7 +202,7 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             if claim.kind == "lower":
                 outcomes.append(_directional(p, diff, wanted_negative=claim.lower == "stable"))
             else:
-                outcomes.append("yes" if p is None or p >= ALPHA else "opposite")
+                outcomes.append("opposite" if _tested(p) and p < ALPHA else "yes")
             parts.append(f"{shown} ({significance(p)})")
         verdict = _combine(outcomes)
         if claim.kind == "no_difference" and verdict == "reproduced":
@@ -239,7 +244,10 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
             test = trend(positions, values)
             wanted_negative = claim.kind == "decreasing"
             outcomes.append(_directional(test["p"], test["spearman_rho"], wanted_negative=wanted_negative))
-            parts.append(f"{role}: Spearman ρ = {test['spearman_rho']:+.2f} ({significance(test['p'])})")
+            if test["spearman_rho"] is None:
+                parts.append(f"{role}: every run alike (no test possible)")
+            else:
+                parts.append(f"{role}: Spearman ρ = {test['spearman_rho']:+.2f} ({significance(test['p'])})")
         verdict = _combine(outcomes)
     return ClaimVerdict(claim, "; ".join(parts), verdict)
 

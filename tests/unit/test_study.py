@@ -210,3 +210,27 @@ def test_a_metric_that_does_not_apply_is_left_out_of_summaries_and_pairs() -> No
     assert np.isfinite(summary["plain"][key]["error"]["median"])
     comparison = all_comparisons(result, ["error"])[key]["stable vs unstable"]["error"]
     assert comparison["n"] == TRAJ // 2 and comparison["median_difference"] == pytest.approx(-0.3)
+
+
+def test_a_controller_that_fails_everywhere_gives_no_trend_and_no_verdict_from_it() -> None:
+    every = per_condition(lambda c: np.ones(TRAJ))
+    # The stable one's failures do not follow the range either (the same pattern in each).
+    mixed = per_condition(lambda c: np.arange(TRAJ) % 2)
+    result = sweep(BASE, BASE, stable_fail=mixed, unstable_fail=every)
+    verdict = check_claim(claim("increasing", metric="failure"), result, comparison_pair(result))
+    assert verdict.verdict == "not significant"
+    assert "unstable: every run alike (no test possible)" in verdict.ours
+    rising = per_condition(lambda c: (np.arange(TRAJ) < 4 * c.communication_range / 2).astype(float))
+    result = sweep(BASE, BASE, stable_fail=rising, unstable_fail=every)
+    verdict = check_claim(claim("increasing", metric="failure"), result, comparison_pair(result))
+    assert verdict.verdict == "partly reproduced"  # the stable one's failures rise; the other: no test
+
+
+def test_a_comparison_without_a_test_is_not_a_difference() -> None:
+    every = per_condition(lambda c: np.ones(TRAJ))
+    result = sweep(BASE, BASE, stable_fail=every, unstable_fail=every)
+    pair = comparison_pair(result)
+    assert check_claim(claim("no_difference", metric="failure"), result, pair).verdict.startswith(
+        "reproduced"
+    )
+    assert check_claim(claim("lower", metric="failure"), result, pair).verdict == "not significant"
