@@ -46,7 +46,7 @@ def ggnn_team(weights: ModelWeights, form: FilterForm | str = FilterForm.DELAYED
         import torch
 
         from swarm_runtime.model.torch_ggnn import GGNNPolicy
-        from swarm_runtime.train.dagger import torch_policy_fn
+        from swarm_runtime.train.policy import torch_policy_fn
 
         task.check_model(weights.config)
         policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)

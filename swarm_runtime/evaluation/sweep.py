@@ -28,7 +28,7 @@ from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.tasks.base import Condition, Rollout, Task, WorldState
-from swarm_runtime.train.dagger import torch_policy_fn
+from swarm_runtime.train.policy import torch_policy_fn
 
 EXPERT = "expert"
 
@@ -81,7 +81,7 @@ TASK_CODE = ("tasks/base.py",)
 """Sources every part's result depends on, beside the task's own module and its private helpers
 (``tasks/_<name>*.py``); a part is reused only while they are unchanged."""
 
-MODEL_CODE = ("model/torch_ggnn.py", "model/support.py", "train/dagger.py")
+MODEL_CODE = ("model/torch_ggnn.py", "model/support.py", "train/policy.py")
 """Sources a model's rollout also depends on (the expert's parts survive a change to them)."""
 
 

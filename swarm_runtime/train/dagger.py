@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,12 +25,12 @@ from tqdm import tqdm
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.model.config import FilterForm, ModelConfig
 from swarm_runtime.model.support import SupportKind, support_matrix
-from swarm_runtime.model.torch_ggnn import GGNNPolicy, RecurrentState
+from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.stability.regularizer import layer_diss, stability_penalty
 from swarm_runtime.tasks import task_with_overrides
-from swarm_runtime.tasks.base import Array, Task, WorldState
+from swarm_runtime.tasks.base import Task
 from swarm_runtime.train.config import TrainConfig
 from swarm_runtime.train.dataset import (
     ExpertDataset,
@@ -39,28 +38,12 @@ from swarm_runtime.train.dataset import (
     generate_expert_dataset,
     initial_state_of,
 )
+from swarm_runtime.train.policy import torch_policy_fn
 
 
 def task_from_config(config: TrainConfig) -> Task[Any, Any]:
     """The task with the config's overrides applied (validated by the task's own config class)."""
     return task_with_overrides(config.task, config.task_config)
-
-
-def torch_policy_fn(
-    policy: GGNNPolicy, support: SupportKind, form: FilterForm, batch: int, agents: int
-) -> Callable[[WorldState, Array, Array, int], Array]:
-    """Wrap the torch policy as a batched closed-loop policy for :meth:`Task.rollout`; O(1) per step."""
-    dtype = policy.param("output.b_y").dtype
-    holder: dict[str, RecurrentState] = {"state": policy.initial_state(batch, agents, form)}
-
-    def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
-        sup = torch.from_numpy(support_matrix(adjacency, support)).to(dtype)
-        obs = torch.from_numpy(observations).to(dtype)
-        with torch.no_grad():
-            action, holder["state"] = policy.step(holder["state"], obs, sup, form)
-        return action.double().numpy()
-
-    return act
 
 
 class RolloutCollector(Protocol):

@@ -30,7 +30,7 @@ from tests.system.conftest import ROOT, StepWatcher, run_config
 def centralized_delayed_rollout(config, model: Path):  # type: ignore[no-untyped-def]
     """The same weights and initial state, run as one centralized unit-delayed torch model."""
     from swarm_runtime.model.torch_ggnn import GGNNPolicy
-    from swarm_runtime.train.dagger import torch_policy_fn
+    from swarm_runtime.train.policy import torch_policy_fn
 
     task = make_task(config)
     weights = load_weights(model)

@@ -19,7 +19,7 @@ from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.tasks import get_task, task_with_overrides
 from swarm_runtime.tasks.motion import COLLISION_REWARD
-from swarm_runtime.train.dagger import torch_policy_fn
+from swarm_runtime.train.policy import torch_policy_fn
 from tests.unit.test_motion import state as motion_state
 
 SHORT = {"duration": 1.0}  # 20 flocking steps
