@@ -147,7 +147,7 @@ def run_sweep(
                 examples[job] = part[1]
     todo = [job for job in jobs if job not in metrics]
     bar = tqdm(
-        total=len(todo) and sum(job.stop - job.first for job in todo),
+        total=sum(job.stop - job.first for job in todo),
         desc="evaluating",
         unit="trajectory",
         disable=not progress,
