@@ -22,7 +22,10 @@ def two_models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 
 def test_eval_writes_every_promised_output(
-    tmp_path: Path, two_models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    two_models: tuple[Path, Path],
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     out = tmp_path / "eval"
     args = [
@@ -73,6 +76,17 @@ def test_eval_writes_every_promised_output(
     # both untrained models are uncertified: no stable/unstable pair, claims not evaluated
     assert summary["roles"] == {"expert": "expert", "tiny_ggnn": "unstable", "tiny_sggnn": "unstable"}
     assert {c["verdict"] for c in summary["claims"]} == {"not evaluated"}
+    # The same command again resumes from OUT/parts: no rollout runs, the same records come out.
+    from swarm_runtime.evaluation import sweep
+
+    def no_rollout(*_: object) -> None:
+        raise AssertionError("a finished part was recomputed")
+
+    monkeypatch.setattr(sweep, "_run_job", no_rollout)
+    before = (out / "results.csv").read_text()
+    assert main([*args, "--no-measure"]) == 0
+    assert (out / "results.csv").read_text() == before
+    assert len(list((out / "parts").glob("*.json"))) == 3 * 2  # controllers × conditions (one chunk each)
 
 
 def test_files_with_one_name_are_seeds_of_one_model(
