@@ -34,10 +34,6 @@ from swarm_runtime.model.weights import ModelWeights
 Array = NDArray[np.float64]
 
 
-def _sigmoid(z: Array) -> Array:
-    return 0.5 * (1.0 + np.tanh(0.5 * z))
-
-
 def signal_widths(config: ModelConfig) -> list[int]:
     """Width of every filter input, in the order x^0, u^0, x^1, u^1, …, y-input."""
     widths: list[int] = []
@@ -69,37 +65,88 @@ class AgentGGNN:
         self._input_filters = [_flat_filter(w["B"], w["B_hat"], w["B_tilde"]) for w in self._layers]
         self._output_filter = _flat_filter(t["output.Y"])
         self._output_bias = t["output.b_y"]
+        self._gate_biases = [np.concatenate([w["b_hat"], w["b_tilde"]]) for w in self._layers]
 
     @staticmethod
     def _mlp(t: Mapping[str, Array], prefix: str, depth: int) -> list[tuple[Array, Array]]:
         return [(t[f"{prefix}.{j}.weight"], t[f"{prefix}.{j}.bias"]) for j in range(depth)]
 
-    def encode(self, features: Array) -> Array:
-        """Input MLP: ReLU hidden layers, tanh output so that ‖u‖∞ ≤ 1."""
+    def buffers(self) -> ModelBuffers:
+        """Buffers for :meth:`encode`, :meth:`layer_update` and :meth:`readout` to write into."""
+        features = self.config.ggnn_features
+        return ModelBuffers(
+            encoder=[np.empty(w.shape[1]) for w, _ in self._encoder],
+            from_state=[np.empty(3 * f) for f in features],
+            from_input=[np.empty(3 * f) for f in features],
+            gates=[np.empty(2 * f) for f in features],
+            candidate=[np.empty(f) for f in features],
+            readout=[np.empty(self._output_filter.shape[1])]
+            + [np.empty(w.shape[1]) for w, _ in self._readout],
+        )
+
+    def encode(self, features: Array, out: ModelBuffers | None = None) -> Array:
+        """Input MLP: ReLU hidden layers, tanh output so that ‖u‖∞ ≤ 1 (into ``out`` when given)."""
         h = np.asarray(features, dtype=np.float64)
         for j, (w, b) in enumerate(self._encoder):
-            h = h @ w + b
-            h = np.tanh(h) if j == len(self._encoder) - 1 else np.maximum(h, 0.0)
+            h = np.dot(h, w, out=None if out is None else out.encoder[j])
+            h += b
+            if j == len(self._encoder) - 1:
+                np.tanh(h, out=h)
+            else:
+                np.maximum(h, 0.0, out=h)
         return h
 
-    def layer_update(self, layer: int, state_taps: Array, input_taps: Array) -> Array:
-        """x⁺ of one layer from taps (K+1, F) of its state and (K+1, G) of its input."""
+    def layer_update(
+        self, layer: int, state_taps: Array, input_taps: Array, out: ModelBuffers | None = None
+    ) -> Array:
+        """x⁺ of one layer from taps (K+1, F) of its state and (K+1, G) of its input; a fresh array
+        (intermediate results go to ``out`` when given)."""
         w = self._layers[layer]
         f = w["b"].shape[0]
-        from_state = state_taps.reshape(-1) @ self._state_filters[layer]
-        from_input = input_taps.reshape(-1) @ self._input_filters[layer]
-        q_tilde = _sigmoid(from_state[2 * f :] + from_input[2 * f :] + w["b_tilde"])
-        q_hat = _sigmoid(from_state[f : 2 * f] + from_input[f : 2 * f] + w["b_hat"])
-        return np.tanh(q_hat * from_state[:f] + q_tilde * from_input[:f] + w["b"])
+        to_state, to_input, to_gates, to_candidate = (
+            (None, None, None, None)
+            if out is None
+            else (out.from_state[layer], out.from_input[layer], out.gates[layer], out.candidate[layer])
+        )
+        from_state = np.dot(state_taps.reshape(-1), self._state_filters[layer], out=to_state)
+        from_input = np.dot(input_taps.reshape(-1), self._input_filters[layer], out=to_input)
+        gates = np.add(from_state[f:], from_input[f:], out=to_gates)  # [q̂, q̃]
+        gates += self._gate_biases[layer]
+        gates *= 0.5  # the sigmoid, as 0.5 (1 + tanh(z / 2))
+        np.tanh(gates, out=gates)
+        gates += 1.0
+        gates *= 0.5
+        state = np.multiply(gates[:f], from_state[:f])
+        state += np.multiply(gates[f:], from_input[:f], out=to_candidate)
+        state += w["b"]
+        np.tanh(state, out=state)
+        return state
 
-    def readout(self, output_taps: Array) -> Array:
+    def readout(self, output_taps: Array, out: ModelBuffers | None = None) -> Array:
         """Output filter Y_S(x^M) + b_y, then the readout MLP saturated to max_output."""
-        h = output_taps.reshape(-1) @ self._output_filter + self._output_bias
+        h = np.dot(output_taps.reshape(-1), self._output_filter, out=None if out is None else out.readout[0])
+        h += self._output_bias
         for j, (w, b) in enumerate(self._readout):
-            h = h @ w + b
+            h = np.dot(h, w, out=None if out is None else out.readout[j + 1])
+            h += b
             if j < len(self._readout) - 1:
-                h = np.maximum(h, 0.0)
-        return self.config.max_output * np.tanh(h)
+                np.maximum(h, 0.0, out=h)
+        action: Array = self.config.max_output * np.tanh(h)
+        return action
+
+
+@dataclass
+class ModelBuffers:
+    """Where :class:`AgentGGNN`'s building blocks write, allocated once per agent: at 100 Hz a
+    step is a few dozen operations on vectors of 50–400 numbers, where allocating each result
+    costs about as much as computing it."""
+
+    encoder: list[Array]
+    from_state: list[Array]
+    from_input: list[Array]
+    gates: list[Array]
+    candidate: list[Array]
+    readout: list[Array]
 
 
 @dataclass(frozen=True)
@@ -141,10 +188,6 @@ class DelayedAgent:
         """Last step's taps 0..K−1 of every signal, packed: what to publish at the start of a step."""
         return self._previous.copy()
 
-    def outgoing_blobs(self) -> list[bytes]:
-        """:meth:`outgoing_packed` as one little-endian float64 byte string per signal (the wire form)."""
-        return [np.ascontiguousarray(self._previous[sl], dtype="<f8").tobytes() for sl in self.signal_slices]
-
     def outgoing(self, degree: int) -> NeighbourAggregates:
         """:meth:`outgoing_packed` split per signal, with the agent's current degree."""
         k = self.config.taps
@@ -169,13 +212,8 @@ class DelayedAgent:
         return self.step_packed(features, packed, degrees)
 
     def step_packed(self, features: Array, neighbour_taps: Array, neighbour_degrees: Array) -> Array:
-        """:meth:`step` with the heard messages stacked: (m, packed_size) taps, (m,) degrees.
-
-        The same operations as :class:`AgentGGNN`'s building blocks in the same order (so the
-        same bits), written into buffers allocated once: at 100 Hz the agent's step is a few
-        dozen operations on vectors of 50–400 numbers, where allocating each result costs about
-        as much as computing it.
-        """
+        """:meth:`step` with the heard messages stacked: (m, packed_size) taps, (m,) degrees; every
+        intermediate result goes into buffers allocated once (:class:`ModelBuffers`)."""
         b = self._buffers
         m = neighbour_taps.shape[0]
         own, coefficients = self._coefficients(m, neighbour_degrees)
@@ -185,30 +223,14 @@ class DelayedAgent:
         if m:
             shifted += np.dot(coefficients, neighbour_taps, out=b.mixed)
         upcoming = b.upcoming
-        h: Array = np.asarray(features, dtype=np.float64)
-        for j, ((w, bias), out) in enumerate(zip(self.model._encoder, b.encoder, strict=True)):
-            h = np.dot(h, w, out=out)
-            h += bias
-            if j == len(b.encoder) - 1:
-                np.tanh(h, out=h)
-            else:
-                np.maximum(h, 0.0, out=h)
-        u = h
+        u = self.model.encode(features, b.model)
         for layer in range(len(self.states)):
             x_taps = self._taps(2 * layer, self.states[layer], shifted, upcoming)
             u_taps = self._taps(2 * layer + 1, u, shifted, upcoming)
-            u = self.states[layer] = self._layer(layer, x_taps, u_taps)
+            u = self.states[layer] = self.model.layer_update(layer, x_taps, u_taps, b.model)
         y_taps = self._taps(len(self.widths) - 1, u, shifted, upcoming)
         b.upcoming, self._previous = self._previous, upcoming
-        h = np.dot(y_taps, self.model._output_filter, out=b.readout[0])
-        h += self.model._output_bias
-        for j, ((w, bias), out) in enumerate(zip(self.model._readout, b.readout[1:], strict=True)):
-            h = np.dot(h, w, out=out)
-            h += bias
-            if j < len(self.model._readout) - 1:
-                np.maximum(h, 0.0, out=h)
-        action: Array = self.config.max_output * np.tanh(h)
-        return action
+        return self.model.readout(y_taps, b.model)
 
     def _coefficients(self, m: int, neighbour_degrees: Array) -> tuple[float, Array]:
         if self.support.needs_neighbour_degrees:
@@ -229,26 +251,6 @@ class DelayedAgent:
         upcoming[sl] = taps[: sl.stop - sl.start]
         return taps
 
-    def _layer(self, layer: int, x_taps: Array, u_taps: Array) -> Array:
-        """:meth:`AgentGGNN.layer_update` into the buffers; the new state is a fresh array."""
-        w = self.model._layers[layer]
-        f = w["b"].shape[0]
-        b = self._buffers
-        from_state = np.dot(x_taps, self.model._state_filters[layer], out=b.from_state[layer])
-        from_input = np.dot(u_taps, self.model._input_filters[layer], out=b.from_input[layer])
-        gates = b.gates[layer]  # [q̂, q̃]
-        np.add(from_state[f:], from_input[f:], out=gates)
-        gates += b.gate_bias[layer]
-        gates *= 0.5  # the sigmoid as 0.5 (1 + tanh(z / 2)), as _sigmoid computes it
-        np.tanh(gates, out=gates)
-        gates += 1.0
-        gates *= 0.5
-        state = np.multiply(gates[:f], from_state[:f])
-        state += np.multiply(gates[f:], from_input[:f], out=b.candidate[layer])
-        state += w["b"]
-        np.tanh(state, out=state)
-        return state
-
 
 @dataclass
 class _StepBuffers:
@@ -258,31 +260,17 @@ class _StepBuffers:
     mixed: Array
     upcoming: Array
     taps: list[Array]
-    encoder: list[Array]
-    from_state: list[Array]
-    from_input: list[Array]
-    gates: list[Array]
-    gate_bias: list[Array]
-    candidate: list[Array]
-    readout: list[Array]
+    model: ModelBuffers
 
     @classmethod
     def of(cls, agent: DelayedAgent) -> _StepBuffers:
-        model, k = agent.model, agent.config.taps
-        features = agent.config.ggnn_features
+        k = agent.config.taps
         return cls(
             shifted=np.empty(agent.packed_size),
             mixed=np.empty(agent.packed_size),
             upcoming=np.empty(agent.packed_size),
             taps=[np.empty((k + 1) * w) for w in agent.widths],
-            encoder=[np.empty(w.shape[1]) for w, _ in model._encoder],
-            from_state=[np.empty(3 * f) for f in features],
-            from_input=[np.empty(3 * f) for f in features],
-            gates=[np.empty(2 * f) for f in features],
-            gate_bias=[np.concatenate([w["b_hat"], w["b_tilde"]]) for w in model._layers],
-            candidate=[np.empty(f) for f in features],
-            readout=[np.empty(model._output_filter.shape[1])]
-            + [np.empty(w.shape[1]) for w, _ in model._readout],
+            model=agent.model.buffers(),
         )
 
 

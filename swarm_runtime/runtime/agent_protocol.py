@@ -40,6 +40,7 @@ from swarm_runtime.comm.messages import (
     DecodeError,
     MessageCounters,
     ObservationMsg,
+    array_to_bytes,
     decode,
     encode_fields,
 )
@@ -453,7 +454,8 @@ class AgentProtocol:
         return Send("agg", payload, step)
 
     def outgoing_blobs(self) -> list[bytes]:
-        return self.controller.outgoing_blobs()
+        packed = self.controller.outgoing_packed()
+        return [array_to_bytes(packed[sl]) for sl in self.controller.signal_slices]
 
     def _forget_before(self, step: int) -> None:
         for old in [s for s in self.held if s < step]:
