@@ -129,14 +129,13 @@ def run_sweep(
         result.certificates.setdefault(c.name, []).append(summary)
         result.seeds.setdefault(c.name, []).append(c.source)
     store = _Parts(parts, task, controllers, conditions, trajectories, seed) if parts is not None else None
-    jobs = [
-        _Job(
-            ci, k, first, min(first + (EXPERT_CHUNK if ctrl.weights is None else trajectories), trajectories)
-        )
-        for ci in range(len(conditions))
-        for k, ctrl in enumerate(controllers)
-        for first in range(0, trajectories, EXPERT_CHUNK if ctrl.weights is None else trajectories)
-    ]
+    jobs = []
+    for ci in range(len(conditions)):
+        for k, ctrl in enumerate(controllers):
+            size = EXPERT_CHUNK if ctrl.weights is None else trajectories
+            jobs += [
+                _Job(ci, k, first, min(first + size, trajectories)) for first in range(0, trajectories, size)
+            ]
     metrics: dict[_Job, list[dict[str, Any]]] = {}
     examples: dict[_Job, Rollout[Any]] = {}
     for job in jobs:
@@ -178,7 +177,7 @@ def run_sweep(
             states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
         for job in todo:
             found, example = _run_job(
-                task, controllers[job.controller], job, conditions[job.condition], states[job.condition]
+                task, controllers[job.controller], job, conditions[job.condition], _of_job(states, job)
             )
             finish(job, found, example)
     else:
@@ -202,7 +201,7 @@ def run_sweep(
                     controllers[job.controller],
                     job,
                     conditions[job.condition],
-                    states[job.condition],
+                    _of_job(states, job),
                 ): job
                 for job in todo
             }
@@ -256,21 +255,26 @@ def _states(
     return drawn
 
 
+def _of_job(states: dict[int, Any], job: _Job) -> WorldState:
+    """The initial states of ``job``'s trajectories (all a worker process is sent)."""
+    drawn: WorldState = states[job.condition].select(slice(job.first, job.stop))
+    return drawn
+
+
 def _run_job(
     task: Task[Any, Any], ctrl: Controller, job: _Job, cond: Condition, initial: WorldState
 ) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
-    """The task's metrics of each trajectory of ``job``, and its first trajectory's rollout when
-    it is the picture's (the first condition, a controller's first seed)."""
+    """The task's metrics of each trajectory of ``job`` from its ``initial`` states, and its first
+    trajectory's rollout when it is the picture's (the first condition, a controller's first seed)."""
     here = task.with_overrides(dict(cond.overrides))
-    count = job.stop - job.first
     if ctrl.weights is None:
         policy = here.expert_policy()
     else:
         support = ctrl.support or ctrl.weights.config.support
         model = GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
-        policy = torch_policy_fn(model, support, cond.form, count, cond.agents)
+        policy = torch_policy_fn(model, support, cond.form, initial.batch, cond.agents)
     rollout = here.rollout(
-        initial.select(slice(job.first, job.stop)),
+        initial,
         policy,
         record_expert=False,
         radius=cond.communication_range,
@@ -311,7 +315,6 @@ class _Parts:
     ) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        self._task = task
         self._state_type = task.state_type
         package = Path(__file__).resolve().parents[1]
         module = Path(inspect.getfile(type(task))).resolve()
