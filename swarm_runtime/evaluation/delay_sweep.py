@@ -47,6 +47,7 @@ from swarm_runtime.evaluation.stats import (
     paired_failure_fractions,
     rate_summary,
 )
+from swarm_runtime.files import write_atomically
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
@@ -292,7 +293,7 @@ def _runtime_trajectory(
     totals = (result.messages or {}).get("agents_total", {})
     drops = {f"dropped_{reason}": int(totals.get(f"aggregates_dropped_{reason}", 0)) for reason in REASONS}
     row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links, **drops}
-    _write_atomically(done, json.dumps(row))
+    write_atomically(done, json.dumps(row))
     return row
 
 
@@ -326,7 +327,7 @@ def run_delay_sweep(
 
     out = Path(out)
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    _write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
+    write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
     cells = cells_of(spec)
     results: dict[str, list[dict[str, Any]]] = {}
     todo = []
@@ -352,7 +353,7 @@ def run_delay_sweep(
             "cell": {"model": cell.model.name, "seed": spec.seed_of(cell.model), **cell.condition()},
             "rows": rows,
         }
-        _write_atomically(out / "cells" / f"{key}.json", json.dumps(document))
+        write_atomically(out / "cells" / f"{key}.json", json.dumps(document))
         if on_cell is not None:
             on_cell(cell, len(results), len(cells))
 
@@ -581,7 +582,7 @@ def write_sweep_outputs(
     tmp.replace(csv_path)
     paths["csv"] = csv_path
     json_path = out / "summary.json"
-    _write_atomically(json_path, json.dumps(summary, indent=2))
+    write_atomically(json_path, json.dumps(summary, indent=2))
     paths["json"] = json_path
     metric = next(iter(summary["headline_metrics"]))
     label = summary["headline_metrics"][metric]
@@ -610,9 +611,3 @@ def write_sweep_outputs(
             )
             paths[path.stem] = path
     return paths
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)

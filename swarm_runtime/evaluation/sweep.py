@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import io
 import json
 import os
 from collections.abc import Sequence
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from swarm_runtime.files import write_atomically
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
@@ -376,8 +378,7 @@ class _Parts:
             return self._state_type.from_arrays(dict(data))
 
     def save_states(self, cond_index: int, states: WorldState) -> None:
-        arrays: dict[str, Any] = states.arrays()
-        _atomically(self._states_path(cond_index), lambda f: np.savez(f, **arrays))
+        write_atomically(self._states_path(cond_index), _npz(states.arrays()))
 
     def load(self, job: _Job) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
         path = self._job_path(job, ".json")
@@ -406,10 +407,10 @@ class _Parts:
             arrays.update(
                 observations=example.observations, actions=example.actions, adjacency=example.adjacency
             )
-            _atomically(self._job_path(job, ".npz"), lambda f: np.savez(f, **arrays))
+            write_atomically(self._job_path(job, ".npz"), _npz(arrays))
         # The metrics last: a part counts as finished once its JSON exists.
         text = json.dumps({"job": [job.condition, job.controller, job.first, job.stop], "metrics": found})
-        _atomically(self._job_path(job, ".json"), lambda f: f.write(text.encode()))
+        write_atomically(self._job_path(job, ".json"), text)
 
 
 def _digest(sources: Sequence[Path]) -> str:
@@ -420,12 +421,10 @@ def _digest(sources: Sequence[Path]) -> str:
     return code.hexdigest()
 
 
-def _atomically(path: Path, write: Any) -> None:
-    """Write through a temporary file and rename, so a killed evaluation leaves no torn part."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as handle:
-        write(handle)
-    tmp.replace(path)
+def _npz(arrays: dict[str, Any]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
 def _add_relative_metrics(task: Task[Any, Any], result: SweepResult) -> None:

@@ -47,6 +47,7 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.files import write_atomically
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
@@ -109,12 +110,6 @@ def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
             )
         return state
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
@@ -684,7 +679,7 @@ class SimServer:
         so a folder holds complete files; an interrupted run is marked as such in metrics.json."""
         self.out.mkdir(parents=True, exist_ok=True)
         rollout: Rollout[Any] = result["rollout"]
-        _atomic_text(self.out / "config.yaml", dump_yaml_config(self.config))
+        write_atomically(self.out / "config.yaml", dump_yaml_config(self.config))
         tmp = self.out / "trajectory.tmp.npz"
         np.savez_compressed(tmp, **trajectory_arrays(result))
         tmp.replace(self.out / "trajectory.npz")
@@ -705,7 +700,7 @@ class SimServer:
         }
         if result.get("probe_gap") is not None:
             metrics["probe"] = probe_summary(result["probe_gap"][0], metrics["certificate_reported"])
-        _atomic_text(self.out / "metrics.json", json.dumps(metrics, indent=2))
+        write_atomically(self.out / "metrics.json", json.dumps(metrics, indent=2))
         totals: dict[str, int] = {}
         latencies: list[float] = []
         for report in self.reports.values():
@@ -739,7 +734,7 @@ class SimServer:
                 for k, v in sorted(self.reports.items())
             },
         }
-        _atomic_text(self.out / "messages.json", json.dumps(messages, indent=2))
+        write_atomically(self.out / "messages.json", json.dumps(messages, indent=2))
         from swarm_runtime.plots import plot_trajectories
 
         tmp_png = self.out / "trajectory.tmp.png"

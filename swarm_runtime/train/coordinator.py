@@ -49,6 +49,7 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, open_session, token_alive
+from swarm_runtime.files import write_atomically
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Inbox
@@ -68,12 +69,6 @@ class PreparedJob:
     team: int
     config: dict[str, Any]
     initial_state: bytes
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
 
 
 def read_result(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -332,7 +327,7 @@ class CoordinatorCollector:
             # trajectories of other weights (a run resumed from another checkpoint): not this round's
             shutil.rmtree(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        _atomic_bytes(marker, (fingerprint + "\n").encode())
+        write_atomically(marker, (fingerprint + "\n").encode())
         jobs, paths = [], {}
         for gi, group in enumerate(starts):
             for b in range(group.size):
@@ -356,7 +351,7 @@ class CoordinatorCollector:
                 jobs,
                 blob,
                 version=round_index,
-                keep=lambda job_id, data: _atomic_bytes(folder / f"{job_id}.npz", data),
+                keep=lambda job_id, data: write_atomically(folder / f"{job_id}.npz", data),
                 label=f"DAgger round {round_index}",
             )
         return [
