@@ -319,8 +319,9 @@ class GGNNPolicy(nn.Module):
                 linear(taps[0], weight[0]),
             )
         z = values
-        out = linear(z, weight[0])
+        rows = torch.mm(z.reshape(-1, z.shape[-1]), weight[0])
         for hop in range(1, weight.shape[0]):
             z = supports @ z
-            out = out + linear(z, weight[hop])
-        return out
+            # Accumulating inside the product saves a pass over a sequence-sized tensor per tap.
+            rows.addmm_(z.reshape(-1, z.shape[-1]), weight[hop])
+        return rows.view(*values.shape[:-1], weight.shape[-1])
