@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from swarm_runtime.model.recurrence import GatedRecurrence
+from swarm_runtime.model.recurrence import GatedRecurrence, gated_recurrence
 
 
 def reference(inputs, supports, weight, gate_bias, bias, k: int, delayed: bool):  # type: ignore[no-untyped-def]
@@ -50,3 +50,25 @@ def test_backward_matches_autograd(delayed: bool, k: int) -> None:
         lambda i, w, gb, bb: GatedRecurrence.apply(i, supports, w, gb, bb, k, delayed),
         (inputs, weight, gate_bias, bias),
     )
+
+
+@pytest.mark.parametrize("delayed", [False, True])
+def test_the_no_gradient_path_gives_the_same_states_and_keeps_no_graph(delayed: bool) -> None:
+    """Validation runs the loop alone; it must give the training forward's states bit for bit."""
+    g = torch.Generator().manual_seed(3)
+    b, t, n, f, k = 2, 6, 4, 3, 2
+    inputs = torch.randn(b, t, n, 3 * f, generator=g, requires_grad=True)
+    supports = torch.randn(b, t, n, n, generator=g) * 0.5
+    weight = torch.randn((k + 1) * f, 3 * f, generator=g, requires_grad=True)
+    gate_bias = torch.randn(2 * f, generator=g, requires_grad=True)
+    bias = torch.randn(f, generator=g, requires_grad=True)
+    args = (inputs, supports, weight, gate_bias, bias, k, delayed)
+    trained = gated_recurrence(*args)
+    assert trained.grad_fn is not None  # the branch that records the hand-written backward
+    with torch.no_grad():
+        validated = gated_recurrence(*args)
+    assert validated.grad_fn is None and validated.is_contiguous()
+    detached = gated_recurrence(*(a.detach() if isinstance(a, torch.Tensor) else a for a in args))
+    assert detached.grad_fn is None
+    torch.testing.assert_close(validated, trained.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(detached, trained.detach(), rtol=0, atol=0)
