@@ -25,6 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from revisions import revision_tree, short_commit  # this folder: run as a script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 MEASURE = r"""
@@ -82,30 +84,22 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "messages.json")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as scratch:
-        before = Path(scratch) / "before"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(before), args.before],
-                       check=True, capture_output=True)  # fmt: skip
-        try:
-            rows: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
-            for r in range(args.rounds):
-                for label, tree in (("before", before), ("after", ROOT)):
-                    row = {**run(tree, MEASURE), **run(tree, IMPORTS)}
-                    rows[label].append(row)
-                    print(f"round {r + 1} {label}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()))
-        finally:
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before)], check=False
-            )
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        revision_tree(args.before, Path(scratch) / "before") as before,
+    ):
+        rows: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
+        for r in range(args.rounds):
+            for label, tree in (("before", before), ("after", ROOT)):
+                row = {**run(tree, MEASURE), **run(tree, IMPORTS)}
+                rows[label].append(row)
+                print(f"round {r + 1} {label}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()))
     medians = {label: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for label, rs in rows.items()}
     ratios = {k: medians["after"][k] / medians["before"][k] for k in medians["after"]}
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                            capture_output=True, text=True).stdout.strip()  # fmt: skip
+    commit = short_commit()
     document = {
         "what": "wire-message decode/encode (µs per message) and agent import cost, alternating in one run",
-        "before": subprocess.run(
-            ["git", "-C", str(ROOT), "rev-parse", "--short", args.before], capture_output=True, text=True
-        ).stdout.strip(),
+        "before": short_commit(args.before),
         "after": f"working tree at {commit}",
         "rounds": args.rounds,
         "median": medians,

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from revisions import revision_tree, short_commit  # this folder: run as a script
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 TICK = os.sysconf("SC_CLK_TCK")
@@ -139,10 +141,7 @@ def main() -> int:
     results: dict[str, Any] = {"machine": "2 cores", "steps": args.steps, "rounds": args.rounds}
     with tempfile.TemporaryDirectory() as scratch:
         scratch_path = Path(scratch)
-        before = scratch_path / "before"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(before), args.before],
-                       check=True, capture_output=True)  # fmt: skip
-        try:
+        with revision_tree(args.before, scratch_path / "before") as before:
             model = scratch_path / "model.safetensors"
             subprocess.run([sys.executable, "-m", "swarm_runtime.cli", "model", "init", "--task", "flocking",
                             "--out", str(model)], check=True, capture_output=True)  # fmt: skip
@@ -174,14 +173,8 @@ def main() -> int:
                     json.dumps({k: v for k, v in results[str(n)].items() if k != "runs"}, indent=1),
                     flush=True,
                 )
-        finally:
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(before)], check=False
-            )
-    results["before"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.before],
-                                       capture_output=True, text=True).stdout.strip()  # fmt: skip
-    results["after"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                                      capture_output=True, text=True).stdout.strip()  # fmt: skip
+    results["before"] = short_commit(args.before)
+    results["after"] = short_commit()
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "runtime_ab.json").write_text(json.dumps(results, indent=2))
     print(f"wrote {RESULTS / 'runtime_ab.json'}")

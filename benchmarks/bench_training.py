@@ -10,14 +10,24 @@ train-with-DAgger pipeline of a config (after only: the before pipeline is the 9
 
     python benchmarks/bench_training.py [--rounds 3] [--pipeline CONFIG] [--pipeline-threads T]
         [--pipeline-before]
+
+With ``--baseline REV`` it instead compares a git revision with this tree, each in its own
+processes (a ``git worktree`` of REV on PYTHONPATH): epochs alternating process by process,
+then one whole pipeline each; the result goes under ``"revision_ab"`` in the same JSON.
+
+    python benchmarks/bench_training.py --baseline REV [--rounds 3] [--threads 1 2]
+        [--pipeline CONFIG --pipeline-threads T]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import types
 from pathlib import Path
@@ -25,6 +35,7 @@ from tempfile import TemporaryDirectory
 from typing import Any
 
 import torch
+from revisions import revision_tree, short_commit  # this folder: run as a script
 from torch import Tensor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,8 +131,97 @@ def epochs_side_by_side(config: TrainConfig, rounds: int, threads: int) -> dict[
         }
 
 
+# Run in a fresh interpreter with one tree's package on PYTHONPATH, so both trees run the same
+# measuring code. argv: config, threads, epochs (0: the whole pipeline instead).
+_WORKER = r"""
+import json, sys, time
+from pathlib import Path
+from tempfile import TemporaryDirectory
+import torch
+from swarm_runtime.config import load_yaml_config
+from swarm_runtime.tasks import get_task
+from swarm_runtime.train.config import TrainConfig
+from swarm_runtime.train.dagger import DaggerTrainer
+from swarm_runtime.train.dataset import generate_expert_dataset
+config_path, threads, epochs = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+config = load_yaml_config(config_path, TrainConfig).replace(threads=threads)
+torch.set_num_threads(threads)
+with TemporaryDirectory() as tmp:
+    if epochs == 0:
+        started = time.perf_counter()
+        DaggerTrainer(config, Path(tmp), progress=False).run()
+        print(json.dumps({"pipeline_s": time.perf_counter() - started}))
+    else:
+        config = config.replace(epoch_trajectories=None)
+        dataset = generate_expert_dataset(get_task(config.task), config.dataset)
+        trainer = DaggerTrainer(config, Path(tmp), dataset=dataset, progress=False)
+        trainer.train_epoch()  # warm-up (allocator, first calls)
+        times = []
+        for _ in range(epochs):
+            started = time.perf_counter()
+            trainer.train_epoch()
+            times.append(time.perf_counter() - started)
+        print(json.dumps({"epoch_s": times, "val_loss": trainer.validation_loss()}))
+"""
+
+
+def _in_tree(tree: Path, config: Path, threads: int, epochs: int) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    done = subprocess.run([sys.executable, "-c", _WORKER, str(config), str(threads), str(epochs)],
+                          env=env, capture_output=True, text=True, check=True)  # fmt: skip
+    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
+def against_revision(
+    revision: str, config: Path, rounds: int, threads: list[int], pipeline: Path | None, pipeline_threads: int
+) -> dict[str, Any]:
+    """Epoch times of ``revision`` and this tree, alternating process by process; then one pipeline each."""
+    out: dict[str, Any] = {
+        "baseline": short_commit(revision),
+        "after": f"working tree at {short_commit()}",
+        "config": str(config.relative_to(ROOT)),
+        "epoch_of": "the 84 training trajectories of the expert dataset (no DAgger data)",
+        "rounds": rounds,
+    }
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        revision_tree(revision, Path(scratch) / "baseline") as base,
+    ):
+        for n in threads:
+            runs: dict[str, list[float]] = {"baseline": [], "after": []}
+            losses: dict[str, float] = {}
+            for r in range(rounds):
+                order = [("baseline", base), ("after", ROOT)]
+                for label, tree in order if r % 2 == 0 else order[::-1]:
+                    got = _in_tree(tree, config, n, 2)
+                    runs[label] += got["epoch_s"]
+                    losses[label] = got["val_loss"]
+            medians = {label: statistics.median(v) for label, v in runs.items()}
+            out[f"epoch_threads_{n}"] = {
+                "runs_s": runs,
+                "median_s": medians,
+                "after_over_baseline": medians["after"] / medians["baseline"],
+                "val_loss_after_3_epochs": losses,
+            }
+            print(f"epoch, {n} thread(s): {json.dumps(out[f'epoch_threads_{n}']['median_s'])}", flush=True)
+        if pipeline is not None:
+            seconds = {label: _in_tree(tree, pipeline, pipeline_threads, 0)["pipeline_s"]
+                       for label, tree in (("baseline", base), ("after", ROOT))}  # fmt: skip
+            out["pipeline"] = {
+                "config": str(pipeline.relative_to(ROOT)),
+                "threads": pipeline_threads,
+                "seconds": seconds,
+                "after_over_baseline": seconds["after"] / seconds["baseline"],
+            }
+            print(f"pipeline: {json.dumps(seconds)}", flush=True)
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--baseline", help="compare this git revision with the tree (see above)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="with --baseline")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "flocking_ggnn.yaml")
     parser.add_argument("--pipeline", type=Path, default=None, help="also time this config's whole pipeline")
@@ -132,6 +232,24 @@ def main() -> int:
         "--pipeline-threads", type=int, default=None, help="the pipeline's torch threads (default: config's)"
     )
     args = parser.parse_args()
+    if args.baseline is not None:
+        previous = (
+            json.loads((RESULTS / "training.json").read_text())
+            if (RESULTS / "training.json").is_file()
+            else {}
+        )
+        previous["revision_ab"] = against_revision(
+            args.baseline,
+            args.config.resolve(),
+            args.rounds,
+            args.threads,
+            None if args.pipeline is None else args.pipeline.resolve(),
+            args.pipeline_threads or 2,
+        )
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / "training.json").write_text(json.dumps(previous, indent=2))
+        print(f"wrote {RESULTS / 'training.json'}")
+        return 0
     config = load_yaml_config(args.config, TrainConfig)
     results: dict[str, Any] = {
         "machine": "2 cores",
