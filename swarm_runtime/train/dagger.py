@@ -328,7 +328,7 @@ class DaggerTrainer:
     def _save_dagger_data(self) -> None:
         data = ExpertDataset(task_name=self.task.name, meta=self.dataset.meta, groups=self.train_groups)
         tmp = self.out / "dagger_data.npz.tmp"
-        data.save(tmp)
+        data.save(tmp, compress=False)  # rewritten after every round, read back only on --resume
         tmp.replace(self.out / "dagger_data.npz")
 
     def resume(self) -> bool:

@@ -115,7 +115,10 @@ class ExpertDataset:
     def count(self, name: str | None = None) -> int:
         return sum(g.size if name is None else int((g.split == name).sum()) for g in self.groups)
 
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path, compress: bool = True) -> None:
+        """Write every group to one ``.npz``; ``compress=False`` for scratch copies rewritten often
+        (zlib on float trajectories saves about a third of the size at about twenty times the time).
+        """
         arrays: dict[str, Any] = {"meta": np.array(json.dumps({"task": self.task_name, **self.meta}))}
         for i, g in enumerate(self.groups):
             arrays[f"g{i}.observations"] = g.observations
@@ -127,7 +130,7 @@ class ExpertDataset:
                 arrays[f"g{i}.initial.{k}"] = v
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
+            (np.savez_compressed if compress else np.savez)(handle, **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> ExpertDataset:

@@ -56,6 +56,12 @@ def test_dataset_is_deterministic_and_split(tmp_path: Path) -> None:
     loaded = ExpertDataset.load(path)
     assert loaded.meta["config"]["seed"] == 3 and loaded.meta["task_config"]["duration"] == 0.2
     np.testing.assert_array_equal(loaded.groups[0].expert_actions, a.groups[0].expert_actions)
+    raw = tmp_path / "raw.npz"  # DAgger's scratch copy: not compressed, read back alike
+    a.save(raw, compress=False)
+    assert raw.stat().st_size > path.stat().st_size
+    for got, want in zip(ExpertDataset.load(raw).groups, a.groups, strict=True):
+        np.testing.assert_array_equal(got.observations, want.observations)
+        np.testing.assert_array_equal(got.origin, want.origin)
     other = generate_expert_dataset(task, config.replace(seed=4))
     assert not np.array_equal(other.groups[0].observations[:1], a.groups[0].observations[:1])
 
