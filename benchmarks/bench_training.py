@@ -11,9 +11,11 @@ train-with-DAgger pipeline of a config (after only: the before pipeline is the 9
     python benchmarks/bench_training.py [--rounds 3] [--pipeline CONFIG] [--pipeline-threads T]
         [--pipeline-before]
 
-With ``--baseline REV`` it instead compares a git revision with this tree, each in its own
-processes (a ``git worktree`` of REV on PYTHONPATH): epochs alternating process by process,
-then one whole pipeline each; the result goes under ``"revision_ab"`` in the same JSON.
+With ``--baseline REV`` it instead compares a git revision (a ``git worktree`` of it) with this
+tree: epochs on one trainer alternating between REV's training forward and ours (in one process:
+the steadiest figure), epochs in separate processes per tree alternating (the whole tree, but
+process-to-process spread is large here), then one whole pipeline each; the result goes under
+``"revision_ab"`` in the same JSON.
 
     python benchmarks/bench_training.py --baseline REV [--rounds 3] [--threads 1 2]
         [--pipeline CONFIG --pipeline-threads T]
@@ -173,6 +175,68 @@ def _in_tree(tree: Path, config: Path, threads: int, epochs: int) -> dict[str, A
     return result
 
 
+def _swap_forward(base: Path) -> Any:
+    """REV's training forward beside this tree's, and a switch between them for one policy.
+
+    Loads REV's ``model/recurrence.py`` and ``model/torch_ggnn.py`` under other names; the switch
+    sets the policy's ``forward`` and ``_sequence_filter`` and the recurrence those call. So the
+    in-process comparison covers exactly the training forward of the two trees, nothing else.
+    """
+    import importlib.util
+
+    import swarm_runtime.model.recurrence as recurrence
+
+    def load(name: str, path: Path) -> Any:
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        return module
+
+    base_recurrence = load("baseline_recurrence", base / "swarm_runtime" / "model" / "recurrence.py")
+    base_model = load("baseline_torch_ggnn", base / "swarm_runtime" / "model" / "torch_ggnn.py")
+    ours = recurrence.gated_recurrence
+
+    def use(policy: GGNNPolicy, baseline: bool) -> None:
+        recurrence.gated_recurrence = base_recurrence.gated_recurrence if baseline else ours  # type: ignore[assignment]
+        cls = base_model.GGNNPolicy if baseline else GGNNPolicy
+        policy.forward = types.MethodType(cls.forward, policy)  # type: ignore[method-assign]
+        policy._sequence_filter = types.MethodType(cls._sequence_filter, policy)  # type: ignore[method-assign]
+
+    return use
+
+
+def epochs_against_revision(base: Path, config: TrainConfig, rounds: int, threads: int) -> dict[str, Any]:
+    """One trainer, epochs alternating between REV's training forward and this tree's."""
+    use = _swap_forward(base)
+    dataset = generate_expert_dataset(get_task(config.task), config.dataset)
+    with TemporaryDirectory() as tmp:
+        trainer = DaggerTrainer(config.replace(threads=threads), Path(tmp), dataset=dataset, progress=False)
+        torch.set_num_threads(threads)
+        group = trainer._tensors(trainer.train_groups, key=-2)[0]
+        outputs = []
+        for baseline in (True, False):  # the same model, the same batch: the same actions?
+            use(trainer.policy, baseline)
+            with torch.no_grad():
+                outputs.append(trainer.policy(group.features[:4], group.supports[:4], config.filter_form))
+        trainer.train_epoch()  # warm-up (allocator, first calls)
+        times: dict[str, list[float]] = {"baseline": [], "after": []}
+        for r in range(rounds):
+            for label in ("baseline", "after") if r % 2 == 0 else ("after", "baseline"):
+                use(trainer.policy, label == "baseline")
+                started = time.perf_counter()
+                trainer.train_epoch()
+                times[label].append(time.perf_counter() - started)
+    medians = {label: statistics.median(v) for label, v in times.items()}
+    return {
+        "runs_s": times,
+        "median_s": medians,
+        "after_over_baseline": medians["after"] / medians["baseline"],
+        "max_abs_action_difference": float((outputs[0] - outputs[1]).abs().max()),
+    }
+
+
 def against_revision(
     revision: str, config: Path, rounds: int, threads: list[int], pipeline: Path | None, pipeline_threads: int
 ) -> dict[str, Any]:
@@ -188,6 +252,11 @@ def against_revision(
         tempfile.TemporaryDirectory() as scratch,
         revision_tree(revision, Path(scratch) / "baseline") as base,
     ):
+        train_config = load_yaml_config(config, TrainConfig).replace(epoch_trajectories=None)
+        for n in threads:
+            entry = epochs_against_revision(base, train_config, 2 * rounds, n)
+            out[f"epoch_threads_{n}"] = entry
+            print(f"epoch, {n} thread(s), one process: {json.dumps(entry['median_s'])}", flush=True)
         for n in threads:
             runs: dict[str, list[float]] = {"baseline": [], "after": []}
             losses: dict[str, float] = {}
@@ -198,17 +267,18 @@ def against_revision(
                     runs[label] += got["epoch_s"]
                     losses[label] = got["val_loss"]
             medians = {label: statistics.median(v) for label, v in runs.items()}
-            out[f"epoch_threads_{n}"] = {
+            out[f"epoch_threads_{n}_processes"] = {
                 "runs_s": runs,
                 "median_s": medians,
                 "after_over_baseline": medians["after"] / medians["baseline"],
                 "val_loss_after_3_epochs": losses,
             }
-            print(f"epoch, {n} thread(s): {json.dumps(out[f'epoch_threads_{n}']['median_s'])}", flush=True)
+            print(f"epoch, {n} thread(s), processes: {json.dumps(medians)}", flush=True)
         if pipeline is not None:
             seconds = {label: _in_tree(tree, pipeline, pipeline_threads, 0)["pipeline_s"]
                        for label, tree in (("baseline", base), ("after", ROOT))}  # fmt: skip
             out["pipeline"] = {
+                "after": out["after"],
                 "config": str(pipeline.relative_to(ROOT)),
                 "threads": pipeline_threads,
                 "seconds": seconds,
@@ -238,6 +308,7 @@ def main() -> int:
             if (RESULTS / "training.json").is_file()
             else {}
         )
+        earlier = previous.get("revision_ab", {})
         previous["revision_ab"] = against_revision(
             args.baseline,
             args.config.resolve(),
@@ -246,6 +317,9 @@ def main() -> int:
             None if args.pipeline is None else args.pipeline.resolve(),
             args.pipeline_threads or 2,
         )
+        now = previous["revision_ab"]
+        if "pipeline" not in now and earlier.get("baseline") == now["baseline"]:
+            now["pipeline"] = earlier.get("pipeline")  # a rerun without --pipeline keeps the last one
         RESULTS.mkdir(parents=True, exist_ok=True)
         (RESULTS / "training.json").write_text(json.dumps(previous, indent=2))
         print(f"wrote {RESULTS / 'training.json'}")
