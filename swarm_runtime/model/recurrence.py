@@ -38,7 +38,7 @@ def _run_steps(
     x = torch.zeros(batch, agents, f, dtype=dtype)
     previous = [torch.zeros(batch, agents, f, dtype=dtype) for _ in range(k)]
     # Every per-step view is cut once here and every step writes in place: the loop is
-    # launch-bound, so each indexing or allocation it saves is time saved 250 times.
+    # launch-bound, so each indexing or allocation it avoids is saved at every step.
     step_supports = supports.unbind(1)
     step_z, step_x = z_all.unbind(0), x_all.unbind(0)
     step_rows = p_all.view(steps, -1, three_f).unbind(0)
