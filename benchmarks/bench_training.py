@@ -356,7 +356,10 @@ def main() -> int:
         results["pipeline_config"] = str(args.pipeline)
         results["pipeline_threads"] = pipeline.threads
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "training.json").write_text(json.dumps(results, indent=2))
+    path = RESULTS / "training.json"
+    if path.is_file() and "revision_ab" in (kept := json.loads(path.read_text())):
+        results["revision_ab"] = kept["revision_ab"]  # the other mode's result stays
+    path.write_text(json.dumps(results, indent=2))
     print(f"wrote {RESULTS / 'training.json'}")
     return 0
 
