@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 import types
+from collections.abc import Callable
 from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
@@ -109,21 +110,36 @@ def stepwise_forward(self: GGNNPolicy, features: Tensor, supports: Tensor, form:
     return self.config.max_output * torch.tanh(_mlp(filtered, self._readout, final="linear"))
 
 
+def _timed_epochs(
+    trainer: DaggerTrainer, variants: dict[str, Callable[[], None]], rounds: int, alternate: bool
+) -> dict[str, list[float]]:
+    """A warm-up epoch, then ``rounds`` epochs of each variant (``variants[label]()`` switches to
+    it); with ``alternate`` every other round runs the variants in reverse order."""
+    trainer.train_epoch()  # warm-up (allocator, first calls)
+    times: dict[str, list[float]] = {label: [] for label in variants}
+    for r in range(rounds):
+        labels = list(variants) if not alternate or r % 2 == 0 else list(variants)[::-1]
+        for label in labels:
+            variants[label]()
+            started = time.perf_counter()
+            trainer.train_epoch()
+            times[label].append(time.perf_counter() - started)
+    return times
+
+
 def epochs_side_by_side(config: TrainConfig, rounds: int, threads: int) -> dict[str, Any]:
     dataset = generate_expert_dataset(get_task(config.task), config.dataset)
     with TemporaryDirectory() as tmp:
         trainer = DaggerTrainer(config.replace(threads=threads), Path(tmp), dataset=dataset, progress=False)
         torch.set_num_threads(threads)
-        after = trainer.policy.forward
         before = types.MethodType(stepwise_forward, trainer.policy)
-        times: dict[str, list[float]] = {"before": [], "after": []}
-        trainer.train_epoch()  # warm-up (allocator, first calls)
-        for _ in range(rounds):
-            for name, forward in (("before", before), ("after", after)):
-                trainer.policy.forward = forward  # type: ignore[method-assign]
-                started = time.perf_counter()
-                trainer.train_epoch()
-                times[name].append(time.perf_counter() - started)
+        after = trainer.policy.forward
+
+        def use(forward: Callable[..., Tensor]) -> None:
+            trainer.policy.forward = forward  # type: ignore[method-assign]
+
+        variants = {"before": lambda: use(before), "after": lambda: use(after)}
+        times = _timed_epochs(trainer, variants, rounds, alternate=False)
         medians = {name: statistics.median(v) for name, v in times.items()}
         return {
             "threads": threads,
@@ -220,14 +236,15 @@ def epochs_against_revision(base: Path, config: TrainConfig, rounds: int, thread
             use(trainer.policy, baseline)
             with torch.no_grad():
                 outputs.append(trainer.policy(group.features[:4], group.supports[:4], config.filter_form))
-        trainer.train_epoch()  # warm-up (allocator, first calls)
-        times: dict[str, list[float]] = {"baseline": [], "after": []}
-        for r in range(rounds):
-            for label in ("baseline", "after") if r % 2 == 0 else ("after", "baseline"):
-                use(trainer.policy, label == "baseline")
-                started = time.perf_counter()
-                trainer.train_epoch()
-                times[label].append(time.perf_counter() - started)
+        times = _timed_epochs(
+            trainer,
+            {
+                "baseline": lambda: use(trainer.policy, True),
+                "after": lambda: use(trainer.policy, False),
+            },
+            rounds,
+            alternate=True,
+        )
     medians = {label: statistics.median(v) for label, v in times.items()}
     return {
         "runs_s": times,
