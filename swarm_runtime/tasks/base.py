@@ -266,6 +266,13 @@ class Task(ABC, Generic[StateT, ConfigT]):
         """One metrics record per trajectory of a finished rollout (documented per task)."""
 
     # ------------------------------------------------------------ shared behaviour
+    def step_reach(self, state: StateT) -> Array | None:
+        """Per agent (B, N), the farthest [m] it can move in the step from ``state``, whatever its
+        action; None when the task does not bound it. The runtime sends an agent's aggregate for
+        the next step only to the agents within R plus both reaches, the only ones that can be
+        its neighbours then (None: to every agent)."""
+        return None
+
     def adjacency(self, state: WorldState, radius: float | None = None) -> Array:
         """Range graph (B, N, N) at ``state`` with radius R (or ``radius``)."""
         return disk_adjacency(state.positions, self.communication_range if radius is None else radius)

@@ -235,6 +235,10 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
             state, positions=state.positions + dt * state.velocities, velocities=state.velocities + dt * u
         )
 
+    def step_reach(self, state: FlockingState) -> Array:
+        """Exact: a step moves positions by T·v, before the action acts."""
+        return self.config.time_step * np.linalg.norm(state.velocities, axis=-1)
+
     def _leader_mask(self, state: FlockingState) -> Array:
         mask = np.zeros(state.positions.shape[:2], dtype=bool)
         mask[np.arange(state.batch), state.leader.astype(int)] = True

@@ -385,6 +385,10 @@ class MotionTask(Task[MotionState, MotionConfig]):
         progress = project_progress(state.paths, lengths, positions, state.progress, ahead=1.0)
         return dataclasses.replace(state, positions=positions, progress=progress)
 
+    def step_reach(self, state: MotionState) -> Array:
+        """The speed bound: a step moves a robot by at most T·v_max."""
+        return np.full(state.positions.shape[:2], self.config.time_step * self.config.max_speed)
+
     def expert_actions(self, state: MotionState) -> Array:
         from swarm_runtime.tasks._motion_expert import MpcProblem
 
