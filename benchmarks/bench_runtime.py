@@ -5,9 +5,12 @@
 - RSS and start-up time of one agent process (goals ≤ 60 MB, ≤ 1 s);
 - realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action (goal < 1 %),
   and at wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold;
-- median step time versus N up to 100 agent processes.
+- median step time versus N up to 250 agent processes, for each aggregate routing (broadcast:
+  N² deliveries a step; addressed: N × degree), with the mean degree, so the growth can be read
+  per delivery.
 
     python benchmarks/bench_runtime.py [--repeats 3] [--steps 200] [--quick]
+    python benchmarks/bench_runtime.py --scaling-only [--scaling-agents 10 50 100 …] [--routings addressed …]
 """
 
 from __future__ import annotations
@@ -26,16 +29,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from swarm_runtime.cli import main as swarm_main  # noqa: E402 - after the path fix
-from swarm_runtime.runtime.config import RunConfig, RunMode  # noqa: E402
+from swarm_runtime.runtime.config import AggregateRouting, RunConfig, RunMode  # noqa: E402
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, start_router  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
 
 def ours(
-    model: Path, n: int, steps: int, mode: RunMode, folder: Path, slowdown: float = 1.0
+    model: Path,
+    n: int,
+    steps: int,
+    mode: RunMode,
+    folder: Path,
+    slowdown: float = 1.0,
+    routing: AggregateRouting = AggregateRouting.AUTO,
 ) -> dict[str, Any]:
     config = RunConfig(
+        aggregate_routing=routing,
+        # hundreds of agent processes take minutes to start on two cores
+        ready_timeout_s=max(60.0, 3.0 * n),
         realtime_slowdown=slowdown,
         run_id=f"bench-{n}-{mode.value}-{time.monotonic_ns()}",
         task="flocking",
@@ -48,6 +60,11 @@ def ours(
     result = run_local(config, folder, progress=False)
     assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
     timing = {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
+    import numpy as np
+
+    with np.load(folder / "trajectory.npz") as data:
+        timing["mean_degree"] = float(data["adjacency"].sum(axis=-1).mean())
+    timing["addressed"] = config.addressed
     if mode is RunMode.REALTIME:
         # Steady state: the first second of a realtime run is a cold start (see docs/runtime.md).
         import numpy as np
@@ -58,7 +75,7 @@ def ours(
     return timing
 
 
-def skeleton(n: int, steps: int) -> float:
+def skeleton(n: int, steps: int, routing: AggregateRouting = AggregateRouting.AUTO) -> float:
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     try:
@@ -66,11 +83,13 @@ def skeleton(n: int, steps: int) -> float:
         script = str(ROOT / "benchmarks" / "skeleton.py")
         coord = group.start(
             "coordinator",
-            [sys.executable, script, "coordinator", endpoint, str(n), str(steps)],
+            [sys.executable, script, "coordinator", endpoint, str(n), str(steps), routing.value],
             stdout=subprocess.PIPE,
         )
         for i in range(n):
-            group.start(f"agent {i}", [sys.executable, script, "agent", endpoint, str(n), str(i)])
+            group.start(
+                f"agent {i}", [sys.executable, script, "agent", endpoint, str(n), str(i), routing.value]
+            )
         out, _ = coord.process.communicate(timeout=600)
         return float(out.decode().strip().splitlines()[-1])
     finally:
@@ -155,46 +174,69 @@ def _smaps_rollup_mb(pid: int) -> dict[str, float]:
     return fields
 
 
-def scaling(model: Path, folder: Path) -> dict[str, Any]:
-    """Median lockstep step time for N = 10 … 100 agent processes, and agents that dropped out."""
+SCALING_AGENTS = (10, 25, 50, 100, 150, 200, 250)
+SCALING_STEPS = 40
+
+
+def scaling(
+    model: Path,
+    folder: Path,
+    agents: tuple[int, ...] = SCALING_AGENTS,
+    routings: tuple[AggregateRouting, ...] = (AggregateRouting.BROADCAST, AggregateRouting.ADDRESSED),
+) -> dict[str, Any]:
+    """Median lockstep step time per routing and N (sizes alternating between the routings), the
+    mean degree, the step time per delivery (N × degree), and agents that dropped out."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    points: dict[str, Any] = {}
-    for n in (10, 25, 50, 75, 100):
-        timing = ours(model, n, 40, RunMode.LOCKSTEP, folder / f"s{n}")
-        points[str(n)] = {
-            "median_step_ms": timing["median_step_ms"],
-            "agents_lost": timing["agents_lost"],
-            "steps_per_second": timing["steps_per_second"],
-        }
-        print(
-            f"N={n}: median step {timing['median_step_ms']:.1f} ms, agents lost {timing['agents_lost']}",
-            flush=True,
-        )
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    ns = [int(k) for k, v in points.items() if v["agents_lost"] == 0]
-    ax.plot(ns, [points[str(n)]["median_step_ms"] for n in ns], marker="o", label="all agents stayed")
-    lost = [int(k) for k, v in points.items() if v["agents_lost"] > 0]
-    if lost:
-        ax.plot(
-            lost,
-            [1000.0 / points[str(n)]["steps_per_second"] for n in lost],
-            "rx",
-            label="agents dropped out (mean step)",
-        )
-    ax.set_xlabel("agent processes N")
-    ax.set_ylabel("lockstep step time [ms]")
-    ax.set_yscale("log")
-    ax.set_title("step time vs team size (2 cores)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    points: dict[str, dict[str, Any]] = {r.value: {} for r in routings}
+    for n in agents:
+        for routing in routings:
+            timing = ours(
+                model, n, SCALING_STEPS, RunMode.LOCKSTEP, folder / f"s{n}{routing.value}", routing=routing
+            )
+            deliveries = n * timing["mean_degree"] if routing is AggregateRouting.ADDRESSED else n * (n - 1)
+            points[routing.value][str(n)] = {
+                "median_step_ms": timing["median_step_ms"],
+                "agents_lost": timing["agents_lost"],
+                "steps_per_second": timing["steps_per_second"],
+                "mean_degree": timing["mean_degree"],
+                "aggregate_deliveries_per_step": deliveries,
+                "step_us_per_delivery": 1000.0 * timing["median_step_ms"] / deliveries,
+            }
+            print(
+                f"{routing.value} N={n}: median step {timing['median_step_ms']:.1f} ms, mean degree "
+                f"{timing['mean_degree']:.1f}, {points[routing.value][str(n)]['step_us_per_delivery']:.1f} "
+                f"µs per delivery, agents lost {timing['agents_lost']}",
+                flush=True,
+            )
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for routing, by_n in points.items():
+        ns = [int(k) for k, v in by_n.items() if v["agents_lost"] == 0]
+        axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
+        axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
+        lost = [int(k) for k, v in by_n.items() if v["agents_lost"] > 0]
+        if lost:
+            axes[0].plot(
+                lost, [by_n[str(n)]["median_step_ms"] for n in lost], "rx", label=f"{routing}: agents lost"
+            )
+    axes[0].set_ylabel("lockstep step time [ms]")
+    axes[0].set_yscale("log")
+    axes[1].set_ylabel("step time per aggregate delivery [µs]")
+    axes[1].set_ylim(bottom=0)
+    for ax in axes:
+        ax.set_xlabel("agent processes N")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(
+        "flocking, lockstep, 2 cores: broadcast delivers N(N−1) aggregates a step, addressed N·degree"
+    )
     fig.tight_layout()
     fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
     plt.close(fig)
-    return {"step_time_vs_agents": points}
+    return {"step_time_vs_agents": {"steps": SCALING_STEPS, **points}}
 
 
 def main() -> int:
@@ -209,6 +251,10 @@ def main() -> int:
         help="rerun only ours against the skeleton (for --agents), keeping the rest of the JSON",
     )
     parser.add_argument("--agents", type=int, nargs="+", default=None, help="team sizes of the lockstep part")
+    parser.add_argument("--scaling-agents", type=int, nargs="+", default=list(SCALING_AGENTS))
+    parser.add_argument(
+        "--routings", nargs="+", default=["broadcast", "addressed"], choices=["broadcast", "addressed"]
+    )
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results: dict[str, object] = {"machine": "2 cores", "steps": args.steps, "repeats": args.repeats}
@@ -222,7 +268,8 @@ def main() -> int:
                 if (RESULTS / "runtime.json").is_file()
                 else {}
             )
-            results = {**previous, **scaling(model, folder)}
+            routings = tuple(AggregateRouting(r) for r in args.routings)
+            results = {**previous, **scaling(model, folder, tuple(args.scaling_agents), routings)}
             (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
             return 0
         lockstep = {}

@@ -12,8 +12,13 @@ no recording. The transport is the runtime's own (``swarm_runtime.comm.session``
 shared memory, batched (not express), blocking, observations and actions at interactive
 priority.
 
-    python benchmarks/skeleton.py coordinator ENDPOINT N STEPS
-    python benchmarks/skeleton.py agent ENDPOINT N ID
+ROUTING is the runtime's ``aggregate_routing`` (``auto`` resolved by the same rule): broadcast
+(one put on ``agg/{i}``, every agent subscribed to ``agg/*``) or addressed (one put per
+neighbour on ``agg/{i}/{j}``, each agent subscribed to ``agg/*/{j}``; the graph is fixed, so
+the candidates are the neighbours, the fewest any addressed scheme can send).
+
+    python benchmarks/skeleton.py coordinator ENDPOINT N STEPS [ROUTING]
+    python benchmarks/skeleton.py agent ENDPOINT N ID [ROUTING]
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
 
 KEYS = RunKeys("skel")
 
@@ -44,6 +50,11 @@ def open_client(endpoint: str) -> zenoh.Session:
     # shared memory, so the comparison measures our own overhead and nothing else.
     conf.insert_json5("transport/shared_memory/enabled", "false")
     return zenoh.open(conf)
+
+
+def addressed(n: int, routing: str) -> bool:
+    """The runtime's rule (RunConfig.addressed), without building a RunConfig."""
+    return routing == "addressed" or (routing == "auto" and n > ADDRESSED_FROM_AGENTS)
 
 
 def neighbours_of(n: int, step: int) -> list[list[int]]:
@@ -99,18 +110,28 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
         live.undeclare()
 
 
-def agent(endpoint: str, n: int, me: int) -> None:
+def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
     payload = b"\x00" * AGG_BYTES
+    to_each = addressed(n, routing)
     with open_client(endpoint) as s:
         subs = [
             s.declare_subscriber(KEYS.observation(me), lambda x: inbox.put(("obs", x.payload.to_bytes()))),
-            s.declare_subscriber(KEYS.aggregates, lambda x: inbox.put(("agg", x.payload.to_bytes()))),
+            s.declare_subscriber(
+                KEYS.aggregates_to(me) if to_each else KEYS.aggregates,
+                lambda x: inbox.put(("agg", x.payload.to_bytes())),
+            ),
             s.declare_subscriber(KEYS.stop, lambda x: inbox.put(("stop", b""))),
         ]
-        agg = s.declare_publisher(
-            KEYS.aggregate(me), express=False, congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        receivers: list[int | None] = list(neighbours_of(n, 0)[me]) if to_each else [None]
+        aggs = [
+            s.declare_publisher(
+                KEYS.aggregate(me) if j is None else KEYS.aggregate_to(me, j),
+                express=False,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for j in receivers
+        ]
         act = s.declare_publisher(
             KEYS.action(me),
             express=False,
@@ -119,11 +140,11 @@ def agent(endpoint: str, n: int, me: int) -> None:
         )
 
         def publish_aggregate(step: int, degree: int) -> None:
-            agg.put(
-                msgpack.packb(
-                    {"step": step, "sender": me, "degree": degree, "taps": [payload], "sent_at": time.time()}
-                )
+            message = msgpack.packb(
+                {"step": step, "sender": me, "degree": degree, "taps": [payload], "sent_at": time.time()}
             )
+            for agg in aggs:
+                agg.put(message)
 
         token = s.liveliness().declare_token(KEYS.alive_agent(me))
         heard: dict[int, set[int]] = {}
@@ -156,11 +177,14 @@ def agent(endpoint: str, n: int, me: int) -> None:
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+        for agg in aggs:
+            agg.undeclare()
 
 
 if __name__ == "__main__":
     role, endpoint = sys.argv[1], sys.argv[2]
+    routing = sys.argv[5] if len(sys.argv) > 5 else "auto"
     if role == "coordinator":
         coordinator(endpoint, int(sys.argv[3]), int(sys.argv[4]))
     else:
-        agent(endpoint, int(sys.argv[3]), int(sys.argv[4]))
+        agent(endpoint, int(sys.argv[3]), int(sys.argv[4]), routing)

@@ -102,6 +102,28 @@ class RunKeys:
     def aggregates(self) -> str:
         return f"{self.prefix}/data/agg/*"
 
+    def aggregate_to(self, sender: int, receiver: int) -> str:
+        """Agent → one agent (addressed routing): its aggregate, for that receiver only."""
+        return f"{self.prefix}/data/agg/{sender}/{receiver}"
+
+    def aggregates_to(self, receiver: int) -> str:
+        """Every aggregate addressed to ``receiver`` (``*`` matches one chunk: not the broadcast keys)."""
+        return f"{self.prefix}/data/agg/*/{receiver}"
+
+    @staticmethod
+    def aggregate_sender(key: str, receiver: int | None = None) -> int | None:
+        """The sender an aggregate key names: ``…/agg/{sender}`` (broadcast, ``receiver`` None) or
+        ``…/agg/{sender}/{receiver}`` (addressed to ``receiver``); None for any other key. The
+        prefix is the subscription's to check."""
+        chunks = key.rsplit("/", 3)
+        if receiver is None:
+            sender, marker = chunks[-1], chunks[-2] if len(chunks) > 1 else ""
+        elif len(chunks) < 3 or chunks[-1] != str(receiver):
+            return None
+        else:
+            sender, marker = chunks[-2], chunks[-3]
+        return int(sender) if marker == "agg" and sender.isdigit() else None
+
     def action(self, agent: int) -> str:
         """Agent → simulation server: the control for one step."""
         return f"{self.prefix}/data/act/{agent}"

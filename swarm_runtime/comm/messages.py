@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -50,7 +50,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[4] = 4
+    v: Literal[5] = 5
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -69,6 +69,9 @@ class ObservationMsg(Message, tag="obs", frozen=True):
     """Sender's wall clock (time.time()) when sent."""
     episode: NonNegative = 0
     """Episode the step belongs to (RESET)."""
+    candidates: list[NonNegative] | None = None
+    """Addressed routing: every agent that can be a neighbour at t + 1 (within R plus both agents'
+    reach in one step), those the aggregate for t + 1 goes to; None under broadcast routing."""
 
 
 class AggregateMsg(Message, tag="agg", frozen=True):

@@ -284,7 +284,8 @@ def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[s
     if role == "agent":
         assert member is not None
         agent = int(member)
-        own = [keys.aggregate(agent), keys.action(agent), keys.report(agent), keys.ack(agent)]
+        addressed = f"{keys.aggregate(agent)}/*"  # its aggregates addressed to one agent each
+        own = [keys.aggregate(agent), addressed, keys.action(agent), keys.report(agent), keys.ack(agent)]
         return [
             *receive,
             _rule(f"{name}-put", ["put"], own, ["ingress"]),

@@ -135,7 +135,8 @@ class AgentNode:
         self.sim_alive = False
         self._session: Session | None = None
         self._aggregates: Any = None
-        """The subscriber to the team's aggregates while this agent takes part (None otherwise)."""
+        """The subscriber to the episode's aggregates while this agent takes part (None otherwise)."""
+        self._aggregates_key: str | None = None
         self._publish: dict[str, Callable[[bytes], Any]] = {}
 
     @property
@@ -194,10 +195,10 @@ class AgentNode:
         if self.agent_id >= config.agents:
             # A smaller team: this agent sits the episode out, and stops hearing the team's
             # aggregates (the router need not copy every one of them to it).
-            self._hear_aggregates(False)
+            self._hear_aggregates(None)
             self.node_counters.add("episodes_sat_out")
             return
-        self._hear_aggregates(True)  # declared before the ack: the router knows it before step 0
+        self._hear_aggregates(config.addressed)  # before the ack: the router knows it before step 0
         refused, cert = None, None
         self._episode_diss, self._episode_weights = [], ""
         try:
@@ -381,7 +382,6 @@ class AgentNode:
                     stack.callback(self._record.close)
                 self._session = session
                 keys = self.keys
-                self._hear_aggregates(True)
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
@@ -394,8 +394,22 @@ class AgentNode:
                         keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
                     ),
                 ]
-                agg_lossless = data_publisher(session, keys.aggregate(self.agent_id), lossless=True)
-                agg_radio = data_publisher(session, keys.aggregate(self.agent_id), lossless=False)
+                aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
+
+                def aggregate_publisher(receiver: int | None, lossless: bool) -> Any:
+                    """Declared on first use: addressed, an agent sends to its candidates only."""
+                    found = aggregate_publishers.get((receiver, lossless))
+                    if found is None:
+                        key = (
+                            keys.aggregate(self.agent_id)
+                            if receiver is None
+                            else keys.aggregate_to(self.agent_id, receiver)
+                        )
+                        found = aggregate_publishers[(receiver, lossless)] = data_publisher(
+                            session, key, lossless=lossless
+                        )
+                    return found
+
                 act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
                 # Blocking, not dropped: sent once, into a network that may still be busy with
                 # the last step's traffic.
@@ -406,8 +420,9 @@ class AgentNode:
                 def publish(sends: list[Send]) -> None:
                     for send in sends:
                         if send.kind == "agg":
-                            lockstep = self.core is None or self.core.lockstep
-                            (agg_lossless if lockstep else agg_radio).put(send.payload)
+                            lossless = self.core is None or self.core.lockstep
+                            for receiver in (None,) if send.to is None else send.to:
+                                aggregate_publisher(receiver, lossless).put(send.payload)
                         else:
                             self._publish[send.kind](send.payload)
 
@@ -425,7 +440,9 @@ class AgentNode:
                     token.undeclare()
                     for sub in subscribers:
                         sub.undeclare()
-                    self._hear_aggregates(False)
+                    for publisher in aggregate_publishers.values():
+                        publisher.undeclare()
+                    self._hear_aggregates(None)
         except Terminated:
             return exit_codes.TERMINATED
         except KeyboardInterrupt:
@@ -457,18 +474,22 @@ class AgentNode:
         )
         return True
 
-    def _hear_aggregates(self, on: bool) -> None:
-        """Subscribe to the team's aggregates, or leave them (an agent that sits an episode out)."""
-        if self._session is None or on == (self._aggregates is not None):
+    def _hear_aggregates(self, addressed: bool | None) -> None:
+        """Subscribe to the aggregates of an episode's routing: those addressed to this agent, or
+        the team's broadcast ones; None leaves them (an agent that sits an episode out)."""
+        if self._session is None:
             return
-        if on:
-            self._aggregates = self._session.declare_subscriber(
-                self.keys.aggregates, self.inbox.held_sink("agg")
-            )
-        else:
-            assert self._aggregates is not None
+        key = None
+        if addressed is not None:
+            key = self.keys.aggregates_to(self.agent_id) if addressed else self.keys.aggregates
+        if key == self._aggregates_key:
+            return
+        if self._aggregates is not None:
             self._aggregates.undeclare()
             self._aggregates = None
+        if key is not None:
+            self._aggregates = self._session.declare_subscriber(key, self.inbox.held_sink("agg"))
+        self._aggregates_key = key
 
     def _sim_gone(self) -> bool:
         """The sim's token went more than ``sim_loss_grace_s`` ago and has not come back."""

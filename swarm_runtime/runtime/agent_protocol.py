@@ -19,6 +19,12 @@ Per step t:
    sends the action with the age of every aggregate combined (−1: none); then, for the
    supports that do not need the sender's degree at t+1, its aggregate for t+1 right away,
    off the next step's critical path.
+
+Under addressed routing an aggregate for step s goes only to the agents that can be neighbours
+at s: those the observation of s names when it is sent with that observation, else the
+*candidates* the observation of s − 1 names (within R plus both agents' reach in one step). No
+other agent can combine it: an aggregate is used only by a receiver that had its sender in range
+at its step (see ``_choose``).
 """
 
 from __future__ import annotations
@@ -75,6 +81,8 @@ class Send:
     kind: str
     payload: bytes
     step: int
+    to: tuple[int, ...] | None = None
+    """Addressed routing: the agents an aggregate goes to, each on its own key (None: broadcast)."""
 
 
 @dataclass
@@ -176,6 +184,9 @@ class AgentProtocol:
         self._open = _Choice()
         """What the last :meth:`poll` left open (read by :meth:`wake_at` and :meth:`awaited`)."""
         self._aggregate_sent_for = -1
+        self.addressed = config.addressed
+        """Addressed routing: aggregates come on ``agg/{sender}/{this agent}`` and go to the
+        candidates; else on the broadcast keys ``agg/{sender}``."""
 
     def _tap_bounds(self, agents: int) -> np.ndarray:
         """Per packed column, the largest |value| a genuine aggregate can hold: ‖S‖∞^k at tap k."""
@@ -223,7 +234,7 @@ class AgentProtocol:
         self.pending = _Pending(obs, arrived_at, arrived_at + wait, neighbours)
         self._open = _Choice()
         if self._aggregate_sent_for != obs.step:
-            sends.append(self._aggregate(obs.step, len(neighbours)))
+            sends.append(self._aggregate(obs.step, len(neighbours), obs.neighbours))
         return sends
 
     def on_aggregate(self, key: str, payload: bytes, arrived_at: float) -> None:
@@ -425,7 +436,7 @@ class AgentProtocol:
         if t < self.final_step and not self.controller.support.needs_neighbour_degrees:
             # The taps for t+1 are known now; a support that needs the sender's degree at
             # t+1 must wait for the observation of t+1 instead.
-            sends.append(self._aggregate(t + 1, len(pending.neighbours)))
+            sends.append(self._aggregate(t + 1, len(pending.neighbours), obs.candidates))
         return sends
 
     def _note_silent_peers(self, choice: _Choice) -> None:
@@ -439,8 +450,9 @@ class AgentProtocol:
                 self.silent_peers.add(j)
                 self.counters.add("peers_silent")
 
-    def _aggregate(self, step: int, degree: int) -> Send:
-        """Own taps 0..K−1 of every signal (the state after step−1), for use at ``step``."""
+    def _aggregate(self, step: int, degree: int, receivers: list[int] | None) -> Send:
+        """Own taps 0..K−1 of every signal (the state after step−1), for use at ``step``; under
+        addressed routing for ``receivers`` only."""
         self._aggregate_sent_for = step
         payload = encode_fields(
             AggregateMsg,
@@ -451,7 +463,7 @@ class AgentProtocol:
             taps=self.outgoing_blobs(),
             sent_at=self.clock(),
         )
-        return Send("agg", payload, step)
+        return Send("agg", payload, step, tuple(receivers or ()) if self.addressed else None)
 
     def outgoing_blobs(self) -> list[bytes]:
         packed = self.controller.outgoing_packed()
@@ -488,6 +500,17 @@ class AgentProtocol:
                 raise DecodeError("invalid_neighbour", "repeated")
             if any(n >= self.config.agents or n == self.agent_id for n in obs.neighbours):
                 raise DecodeError("invalid_neighbour")
+            if self.addressed:
+                # Whom our next aggregate reaches is the sim's word; it must at least be a team.
+                candidates = obs.candidates
+                if candidates is None:
+                    raise DecodeError("candidates", "missing")
+                if len(set(candidates)) != len(candidates):
+                    raise DecodeError("candidates", "repeated")
+                if any(n >= self.config.agents or n == self.agent_id for n in candidates):
+                    raise DecodeError("candidates")
+            elif obs.candidates is not None:
+                raise DecodeError("candidates", "not addressed")
         except DecodeError as exc:
             self.counters.invalid(exc)
             return None
@@ -519,12 +542,12 @@ class AgentProtocol:
         return obs
 
     def _sender_of(self, key: str) -> int | None:
-        """The agent a key names; the team's own keys are remembered (a wildcard subscription
-        brings every agent's aggregate every step), others parsed each time, so forged keys
-        cannot grow the cache."""
+        """The agent a key names (a key of the other routing, or addressed to another agent, names
+        none); the team's own keys are remembered (a wildcard subscription brings every agent's
+        aggregate every step), others parsed each time, so forged keys cannot grow the cache."""
         found = self._senders.get(key)
         if found is None:
-            found = RunKeys.last_index(key)
+            found = RunKeys.aggregate_sender(key, self.agent_id if self.addressed else None)
             team = self.config.agents
             if found is not None and found < team and len(self._senders) < 2 * team:
                 self._senders[key] = found

@@ -22,6 +22,23 @@ class RunMode(StrEnum):
     """The sim steps on a wall clock every T; agents act on what has arrived."""
 
 
+class AggregateRouting(StrEnum):
+    """How an agent's aggregate reaches its neighbours (docs/runtime.md, "Aggregate routing")."""
+
+    BROADCAST = "broadcast"
+    """One put on the sender's key; every agent subscribes to the team's: N² deliveries a step,
+    the cheapest for a team that is nearly complete."""
+    ADDRESSED = "addressed"
+    """One put per agent that can be the sender's neighbour at the aggregate's step (the sim
+    names them with each observation), each subscribed to its own: N × degree deliveries."""
+    AUTO = "auto"
+    """Addressed for teams above :data:`ADDRESSED_FROM_AGENTS` agents, else broadcast."""
+
+
+ADDRESSED_FROM_AGENTS = 20
+"""AUTO routes a team larger than this addressed."""
+
+
 class RunConfig(FrozenModel):
     """One distributed run: task, team, model, pacing, link impairment and timeouts."""
 
@@ -51,6 +68,14 @@ class RunConfig(FrozenModel):
             "Oldest aggregate, in steps past its own, an agent still combines: each neighbour "
             "contributes its freshest usable one within this age, else it is left out for that "
             "step (0: only on-time aggregates, a late or lost one is a link down). See comm/links.py."
+        ),
+    )
+    aggregate_routing: AggregateRouting = Field(
+        default=AggregateRouting.AUTO,
+        description=(
+            "broadcast (every agent hears every aggregate and keeps its neighbours'), addressed "
+            "(each aggregate goes only to the agents that can be the sender's neighbours) or auto "
+            "(addressed above ADDRESSED_FROM_AGENTS agents); the results are the same."
         ),
     )
     require_diss: bool = Field(
@@ -113,6 +138,13 @@ class RunConfig(FrozenModel):
             "partition between hosts, a router that reconnects) before it exits as PEER_LOST."
         ),
     )
+
+    @property
+    def addressed(self) -> bool:
+        """Whether aggregates are routed addressed in this run (AUTO resolved by team size)."""
+        if self.aggregate_routing is AggregateRouting.AUTO:
+            return self.agents > ADDRESSED_FROM_AGENTS
+        return self.aggregate_routing is AggregateRouting.ADDRESSED
 
     def wall_clock_period(self, time_step: float) -> float:
         """Realtime: seconds between two steps on the wall clock."""

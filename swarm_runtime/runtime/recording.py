@@ -50,6 +50,11 @@ _SEND = {
         "kind": {"type": "string", "description": "agg (own aggregate) or act (own action)"},
         "step": {"type": "integer"},
         "payload": {"type": "string", "contentEncoding": "base64"},
+        "to": {
+            "type": ["array", "null"],
+            "items": {"type": "integer"},
+            "description": "addressed routing: the agents an aggregate went to (null: broadcast)",
+        },
     },
 }
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -245,7 +250,15 @@ class RecordingProtocol(AgentProtocol):
             "seq": self._seq,
             **fields,
             "clock": self._reads,
-            "sends": [{"kind": s.kind, "step": s.step, "payload": encode_bytes(s.payload)} for s in sends],
+            "sends": [
+                {
+                    "kind": s.kind,
+                    "step": s.step,
+                    "payload": encode_bytes(s.payload),
+                    "to": None if s.to is None else list(s.to),
+                }
+                for s in sends
+            ],
         }
         self._seq += 1
         self._reads = []

@@ -91,14 +91,23 @@ def read_recording(path: Path) -> tuple[dict[int, list[dict[str, Any]]], dict[st
     return calls, weights
 
 
-def _describe(send: tuple[str, int, bytes]) -> str:
-    kind, _step, payload = send
+_Sent = tuple[str, int, bytes, tuple[int, ...] | None]
+"""A send as compared: kind, step, payload and, addressed, its receivers."""
+
+
+def _describe(send: _Sent) -> str:
+    kind, _step, payload, to = send
     try:
         if kind == "act":
             return f"action {decode(payload, ActionMsg).action}"
-        return f"aggregate of degree {decode(payload, AggregateMsg).degree}"
+        sent = "" if to is None else f" to {list(to)}"
+        return f"aggregate of degree {decode(payload, AggregateMsg).degree}{sent}"
     except DecodeError:
         return f"{kind} ({len(payload)} bytes)"
+
+
+def _receivers(recorded: Any) -> tuple[int, ...] | None:
+    return None if recorded is None else tuple(int(r) for r in recorded)
 
 
 class _Differs(Exception):
@@ -107,7 +116,7 @@ class _Differs(Exception):
         self.what, self.step = what, step
 
 
-def _compare(recorded: list[tuple[str, int, bytes]], replayed: list[tuple[str, int, bytes]]) -> int:
+def _compare(recorded: list[_Sent], replayed: list[_Sent]) -> int:
     """Raise :class:`_Differs` at the first send that differs; returns the actions matched."""
     actions = 0
     for i in range(max(len(recorded), len(replayed))):
@@ -181,8 +190,11 @@ class _Replayer:
         read = self.clock.used + self.clock.extra
         if read != len(self.clock.readings):
             raise _Differs(f"the core read the clock {read} times, the agent {len(self.clock.readings)}")
-        recorded = [(s["kind"], int(s["step"]), decode_bytes(s["payload"])) for s in record["sends"]]
-        self.actions += _compare(recorded, [(s.kind, s.step, s.payload) for s in sends])
+        recorded = [
+            (s["kind"], int(s["step"]), decode_bytes(s["payload"]), _receivers(s.get("to")))
+            for s in record["sends"]
+        ]
+        self.actions += _compare(recorded, [(s.kind, s.step, s.payload, s.to) for s in sends])
 
 
 def replay_agent(

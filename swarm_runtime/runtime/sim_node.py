@@ -51,7 +51,7 @@ from swarm_runtime.files import write_atomically
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
-from swarm_runtime.runtime.sim_protocol import ActionCollector
+from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task
 
@@ -517,6 +517,13 @@ class SimServer:
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
             sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in self.team if i in self.alive}
+            candidates: list[list[int]] | list[None] = [None] * cfg.agents
+            if cfg.addressed:
+                # Dead robots are candidates too: one that comes back at t + 1 needs our aggregate.
+                reach = task.step_reach(state)
+                candidates = candidate_receivers(
+                    positions, None if reach is None else reach[0], task.communication_range
+                )
             resuming = [i for i in sent_to if t > 0 and self.last_sent.get(i) != t - 1]
             if resuming and self._reset_fields is not None:
                 # They missed steps (lost and back, or restarted): they may resume at t. Sent at the
@@ -535,6 +542,7 @@ class SimServer:
                         neighbours=nbr.tolist(),
                         distances=link_lengths[i, nbr].tolist(),
                         sent_at=now,
+                        candidates=candidates[i],
                     )
                 )
             self.counters.add("observations_sent", len(sent_to))

@@ -13,6 +13,7 @@ from swarm_runtime.model.weights import load_weights
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import run_local
 from swarm_runtime.runtime.sim_node import initial_state, make_task
+from swarm_runtime.runtime.sim_protocol import candidate_receivers
 from tests.system.conftest import run_config
 
 IMPAIRED = ImpairmentConfig(latency_ms=30, jitter_ms=15, drop=0.2, drop_per_metre=0.05, seed=5)
@@ -23,10 +24,11 @@ def _arrays(folder: Path) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
-def test_lockstep_with_latency_jitter_and_drop_is_reproducible_and_equals_the_centralized_model(
+def test_lockstep_with_latency_jitter_and_drop_is_reproducible_whatever_the_routing_and_equals_the_centralized_model(
     tmp_path: Path, model_file: Path
 ) -> None:
     # R = 1.5 m: the graph changes during the run, so neighbours come and go between sends.
+    # Addressed, each aggregate goes only to the candidates the sim named a step before.
     task_config = {"communication_range": 1.5}
     config = run_config(
         model_file,
@@ -36,6 +38,7 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_and_equals_the_ce
         task_config=task_config,
         impairment=IMPAIRED,
         max_age_steps=4,
+        aggregate_routing="addressed",
     )
     first = run_local(config, tmp_path / "first", progress=False)
     assert first.exit_code == exit_codes.OK
@@ -52,11 +55,25 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_and_equals_the_ce
     # 30 ± 15 ms is 1 to 4 steps late: no aggregate is on time, and some links get none
     assert set(np.unique(ages).tolist()) == {-1, 1, 2, 3, 4}
 
-    again = run_local(config.replace(run_id="delay-equiv-2"), tmp_path / "again", progress=False)
+    broadcast = config.replace(run_id="delay-equiv-2", aggregate_routing="broadcast")
+    again = run_local(broadcast, tmp_path / "again", progress=False)
     assert again.exit_code == exit_codes.OK
     rerun = _arrays(tmp_path / "again")
     for name in ("actions", "state.positions", "aggregate_age"):
         assert np.array_equal(rerun[name], run[name]), name  # bit for bit
+    # ... though addressed, fewer aggregates travelled: none to an agent out of reach
+    assert first.messages is not None and again.messages is not None
+    received = [r.messages["agents_total"]["aggregates_received"] for r in (first, again)]
+    # Step 0's aggregates go to the neighbours at 0, each later one to the candidates a step before.
+    visited = reference.states.select(0)  # the time axis as the batch
+    reach = task.step_reach(visited)
+    assert reach is not None
+    addressed = int(reference.adjacency[0, 0].sum()) + sum(
+        len(to)
+        for t in range(59)
+        for to in candidate_receivers(visited.positions[t], reach[t], task.communication_range)
+    )
+    assert received[0] <= addressed < 0.8 * 9 * 10 * 60 <= received[1] + 10 * 9
 
     undelayed = run_local(
         config.replace(run_id="delay-none", impairment=ImpairmentConfig()), tmp_path / "none", progress=False

@@ -33,6 +33,7 @@ def test_a_motion_run_equals_the_centralized_model_and_reports_its_metrics(
         run_id="motion-equiv",
         task="motion",
         task_config={"communication_range": 3.0, "planner_iterations": 300},
+        aggregate_routing="addressed",  # candidates from the speed bound (Task.step_reach)
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK

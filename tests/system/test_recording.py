@@ -30,7 +30,10 @@ def recorded(tmp_path_factory: pytest.TempPathFactory, model_file: Path) -> Path
     """A lockstep run of 3 agents with latency, jitter and drops, recorded."""
     out = tmp_path_factory.mktemp("recorded")
     impairment = ImpairmentConfig(latency_ms=60.0, jitter_ms=40.0, drop=0.15, seed=4)
-    config = run_config(model_file, 3, STEPS, "rec-lockstep", impairment=impairment, record=True)
+    # addressed, so the replay also checks whom every aggregate went to
+    config = run_config(
+        model_file, 3, STEPS, "rec-lockstep", impairment=impairment, record=True, aggregate_routing="addressed"
+    )
     assert run_local(config, out, progress=False).exit_code == exit_codes.OK
     return out
 

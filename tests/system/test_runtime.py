@@ -60,9 +60,15 @@ def test_lockstep_run_equals_the_centralized_delayed_model(
         model_file if support == "random_walk_laplacian" else symmetric_support_model(model_file, tmp_path)
     )
     assert load_weights(model).config.support.value == support
-    # R = 1.5 m makes the graph, and so the degrees, change within the run.
+    # R = 1.5 m makes the graph, and so the degrees, change within the run. The symmetric support
+    # runs addressed: its aggregates go, with each observation, to the neighbours it names.
     config = run_config(
-        model, agents=10, steps=60, run_id=f"equiv-{support}", task_config={"communication_range": 1.5}
+        model,
+        agents=10,
+        steps=60,
+        run_id=f"equiv-{support}",
+        task_config={"communication_range": 1.5},
+        aggregate_routing="broadcast" if support == "random_walk_laplacian" else "addressed",
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK

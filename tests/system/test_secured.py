@@ -36,7 +36,10 @@ def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
     plan = tmp_path / "plan"
     write_plan(hosts, plan)
     endpoint = f"tls/127.0.0.1:{port}"
-    config = run_config(model_file, agents=3, steps=300, run_id="secure", step_timeout_s=3.0)
+    # addressed: the ACL must let an agent put its aggregates on the per-receiver keys too
+    config = run_config(
+        model_file, agents=3, steps=300, run_id="secure", step_timeout_s=3.0, aggregate_routing="addressed"
+    )
     run_yaml = tmp_path / "run.yaml"
     run_yaml.write_text(dump_yaml_config(config))
     out = tmp_path / "run"

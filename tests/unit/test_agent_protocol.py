@@ -468,3 +468,94 @@ def test_the_probe_s_shadow_start_depends_on_the_run_seed_and_the_agent(weights:
     assert all(np.array_equal(x, y) for x, y in zip(a.shadow.states, b.shadow.states, strict=True))
     assert not np.array_equal(a.shadow.states[0], c.shadow.states[0])
     assert make(weights)[0].shadow is None
+
+
+# ---------------------------------------------------------------- addressed routing
+
+
+def addressed_observation(step: int, neighbours: list[int], candidates: list[int] | None) -> bytes:
+    return encode_fields(
+        ObservationMsg,
+        step=step,
+        features=np.linspace(-1, 1, 10).tolist(),
+        neighbours=neighbours,
+        distances=[1.0] * len(neighbours),
+        sent_at=0.0,
+        candidates=candidates,
+    )
+
+
+def test_addressed_aggregates_go_to_the_neighbours_then_to_the_candidates(weights: ModelWeights) -> None:
+    core, clock = make(weights, aggregate_routing="addressed")
+    (first,) = core.on_observation(addressed_observation(0, [1], [1, 3]), clock.now)
+    # sent with the observation of its own step: the neighbours it names are exactly its receivers
+    assert first.kind == "agg" and first.step == 0 and first.to == (1,)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1/0", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), clock.now
+    )
+    act, following = core.poll()
+    assert decode(act.payload, ActionMsg).heard == 1
+    # sent after acting, before the next observation: to every agent that can be a neighbour then
+    assert following.kind == "agg" and following.step == 1 and following.to == (1, 3)
+
+
+def test_broadcast_aggregates_name_no_receivers(weights: ModelWeights) -> None:
+    core, clock = make(weights, aggregate_routing="broadcast")
+    (first,) = core.on_observation(observation(0, [1]), clock.now)
+    assert first.to is None
+
+
+@pytest.mark.parametrize(
+    ("routing", "key", "heard"),
+    [
+        ("addressed", "swarm/unit/data/agg/1/0", True),
+        ("addressed", "swarm/unit/data/agg/1/2", False),  # addressed to another agent
+        ("addressed", "swarm/unit/data/agg/1", False),  # the other routing's key
+        ("broadcast", "swarm/unit/data/agg/1", True),
+        ("broadcast", "swarm/unit/data/agg/1/0", False),
+    ],
+)
+def test_an_aggregate_counts_only_on_its_routings_key_for_this_agent(
+    weights: ModelWeights, routing: str, key: str, heard: bool
+) -> None:
+    core, clock = make(weights, aggregate_routing=routing)
+    obs = addressed_observation(0, [1], [1]) if routing == "addressed" else observation(0, [1])
+    core.on_observation(obs, clock.now)
+    core.on_aggregate(key, aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), clock.now)
+    assert core.counters.counts["aggregates_received"] == int(heard)
+    assert core.counters.counts["invalid_sender_mismatch"] == int(not heard)
+
+
+@pytest.mark.parametrize(
+    ("routing", "candidates", "reason"),
+    [
+        ("addressed", None, "invalid_candidates"),
+        ("addressed", [1, 1], "invalid_candidates"),
+        ("addressed", [ME], "invalid_candidates"),
+        ("addressed", [4], "invalid_candidates"),  # the team is 0..3
+        ("broadcast", [1], "invalid_candidates"),
+        ("addressed", [], None),  # nobody in reach: valid
+        ("addressed", [3, 1], None),
+    ],
+)
+def test_the_candidates_of_an_observation_are_checked(
+    weights: ModelWeights, routing: str, candidates: list[int] | None, reason: str | None
+) -> None:
+    core, clock = make(weights, aggregate_routing=routing)
+    core.on_observation(addressed_observation(0, [1], candidates), clock.now)
+    if reason is None:
+        assert core.counters.counts["observations_received"] == 1
+    else:
+        assert core.counters.counts["observations_received"] == 0 and core.counters.counts[reason] == 1
+
+
+def test_auto_routing_addresses_only_large_teams() -> None:
+    from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
+
+    base = {"run_id": "u", "task": "flocking", "model": "m", "mode": RunMode.LOCKSTEP}
+    assert not RunConfig(**base, agents=ADDRESSED_FROM_AGENTS).addressed  # type: ignore[arg-type]
+    assert RunConfig(**base, agents=ADDRESSED_FROM_AGENTS + 1).addressed  # type: ignore[arg-type]
+    big = RunConfig(**base, agents=ADDRESSED_FROM_AGENTS + 1, aggregate_routing="broadcast")  # type: ignore[arg-type]
+    assert not big.addressed
+    small = RunConfig(**base, agents=2, aggregate_routing="addressed")  # type: ignore[arg-type]
+    assert small.addressed

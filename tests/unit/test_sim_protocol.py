@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from swarm_runtime.comm.messages import ActionMsg, MessageCounters, encode_fields
-from swarm_runtime.runtime.sim_protocol import ActionCollector
+from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers
 
 
 def act(agent: int, step: int, ages: list[int], **changes: object) -> bytes:
@@ -100,3 +100,61 @@ def test_agents_not_awaited_may_still_act() -> None:
     assert c.awaited == 1
     c.on_action("swarm/r/data/act/1", act(1, 0, [0]))
     assert 1 in c.actions and c.awaited == 1
+
+
+# ---------------------------------------------------------------- addressed routing's candidates
+
+
+def _neighbour_pairs(adjacency: np.ndarray) -> set[tuple[int, int]]:
+    return {(int(i), int(j)) for i, j in zip(*np.nonzero(adjacency), strict=True)}
+
+
+@pytest.mark.parametrize("name", ["flocking", "motion"])
+def test_the_candidates_hold_every_neighbour_after_the_step_whatever_the_actions(name: str) -> None:
+    from swarm_runtime.tasks import get_task
+
+    overrides: dict[str, object] = {"communication_range": 2.0}
+    if name == "motion":
+        overrides["planner_iterations"] = 300
+    task = get_task(name).with_overrides(overrides)
+    rng = np.random.default_rng(11)
+    state = task.sample_initial_states(12, 1, rng)
+    entered = 0
+    for _ in range(25):
+        # actions far beyond the bounds: the step saturates them, the reach must still hold
+        actions = rng.normal(scale=50.0, size=(1, 12, task.output_features))
+        reach = task.step_reach(state)
+        assert reach is not None and reach.shape == (1, 12)
+        candidates = candidate_receivers(state.positions[0], reach[0], task.communication_range)
+        before = _neighbour_pairs(task.adjacency(state)[0])
+        state = task.step(state, actions)
+        after = _neighbour_pairs(task.adjacency(state)[0])
+        assert after <= {(i, j) for i, to in enumerate(candidates) for j in to}
+        entered += len(after - before)
+    assert entered > 0  # pairs came into range: R alone would have missed them
+
+
+def test_a_candidate_is_within_range_plus_both_reaches_boundary_included() -> None:
+    reach = np.array([0.25, 0.5, 0.0])
+    # agent 1 exactly at R + 0.25 + 0.5 from agent 0; agent 2 a hair beyond R + 0.25 from agent 0
+    positions = np.array([[0.0, 0.0], [2.75, 0.0], [0.0, -2.25 * (1 + 1e-6)]])
+    assert candidate_receivers(positions, reach, 2.0) == [[1], [0], []]
+    assert candidate_receivers(positions, None, 2.0) == [[1, 2], [0, 2], [0, 1]]  # unbounded: all
+
+
+def test_the_reach_is_how_far_a_step_moves_an_agent_at_most() -> None:
+    from swarm_runtime.tasks import get_task
+
+    rng = np.random.default_rng(2)
+    flocking = get_task("flocking")
+    state = flocking.sample_initial_states(6, 2, rng)
+    moved = np.linalg.norm(flocking.step(state, rng.normal(size=(2, 6, 2))).positions - state.positions, axis=-1)
+    np.testing.assert_allclose(moved, flocking.step_reach(state), rtol=1e-12)  # exact: T·|v|
+
+    motion = get_task("motion").with_overrides({"planner_iterations": 300})
+    state = motion.sample_initial_states(4, 1, rng)
+    reach = motion.step_reach(state)
+    for scale, saturated in ((100.0, True), (0.01, False)):
+        moved = np.linalg.norm(motion.step(state, rng.normal(scale=scale, size=(1, 4, 2))).positions - state.positions, axis=-1)
+        assert np.all(moved <= reach * (1 + 1e-12))
+        assert np.allclose(moved, reach) == saturated
