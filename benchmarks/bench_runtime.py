@@ -65,6 +65,8 @@ def ours(
     with np.load(folder / "trajectory.npz") as data:
         timing["mean_degree"] = float(data["adjacency"].sum(axis=-1).mean())
     timing["addressed"] = config.addressed
+    assert result.messages is not None
+    timing["aggregates_received_per_step"] = result.messages["agents_total"]["aggregates_received"] / steps
     if mode is RunMode.REALTIME:
         # Steady state: the first second of a realtime run is a cold start (see docs/runtime.md).
         import numpy as np
@@ -185,7 +187,7 @@ def scaling(
     routings: tuple[AggregateRouting, ...] = (AggregateRouting.BROADCAST, AggregateRouting.ADDRESSED),
 ) -> dict[str, Any]:
     """Median lockstep step time per routing and N (sizes alternating between the routings), the
-    mean degree, the step time per delivery (N × degree), and agents that dropped out."""
+    mean degree, the step time per aggregate the agents received, and agents that dropped out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,7 +199,7 @@ def scaling(
             timing = ours(
                 model, n, SCALING_STEPS, RunMode.LOCKSTEP, folder / f"s{n}{routing.value}", routing=routing
             )
-            deliveries = n * timing["mean_degree"] if routing is AggregateRouting.ADDRESSED else n * (n - 1)
+            deliveries = timing["aggregates_received_per_step"]  # counted by the agents, not estimated
             points[routing.value][str(n)] = {
                 "median_step_ms": timing["median_step_ms"],
                 "agents_lost": timing["agents_lost"],

@@ -873,6 +873,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
             max_age_steps=args.max_age_steps,
+            aggregate_routing=args.routing,
             impairment=impairment,
         )
     except ValueError as exc:
@@ -942,6 +943,14 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         metavar="PORT",
         help="serve the running swarm to the Foxglove app at ws://127.0.0.1:PORT (default 8765): "
         "robots, links coloured by aggregate age, the task's scene, per-step metrics",
+    )
+    parser.add_argument(
+        "--routing",
+        choices=["auto", "broadcast", "addressed"],
+        default="auto",
+        help="how aggregates reach neighbours: broadcast (every agent hears all), addressed (each goes "
+        "only to the agents that can be the sender's neighbours), auto (addressed for large teams); "
+        "the results are the same (docs/runtime.md, 'Aggregate routing')",
     )
     parser.add_argument(
         "--probe",

@@ -64,3 +64,28 @@ def test_the_old_mode_option_of_run_still_works_with_a_deprecation(
     assert "--mode is deprecated" in err and "use --clock" in err
     assert main(["run", "--mode", "realtime", "--clock", "lockstep", "--model", "missing.safetensors"]) == 2
     assert "disagree" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("flag", "addressed"), [([], False), (["--routing", "addressed"], True)])
+def test_the_routing_option_reaches_the_run_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flag: list[str], addressed: bool
+) -> None:
+    import swarm_runtime.runtime.launcher as launcher
+
+    class Captured(Exception):
+        pass
+
+    seen: list[RunConfig] = []
+
+    def capture(config: RunConfig, *args: object, **kwargs: object) -> None:
+        seen.append(config)
+        raise Captured
+
+    monkeypatch.setattr(launcher, "run_local", capture)
+    model = tmp_path / "m.safetensors"
+    main(["model", "init", "--task", "flocking", "--out", str(model)])
+    with pytest.raises(Captured):
+        main(["run", "--agents", "4", "--model", str(model), "--out", str(tmp_path / "run"), *flag])
+    (config,) = seen
+    assert config.aggregate_routing.value == (flag[1] if flag else "auto")
+    assert config.addressed == addressed  # auto: 4 agents are broadcast
