@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -58,7 +59,8 @@ def ours(
         seed=0,
     )
     result = run_local(config, folder, progress=False)
-    assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
+    if result.exit_code != 0 or result.metrics is None:
+        raise RunFailed(result.exit_code, folder)
     timing = {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
     import numpy as np
 
@@ -75,6 +77,15 @@ def ours(
         first = int(np.ceil(1.0 / (timing["wall_clock_period_ms"] / 1000)))
         timing["fraction_actions_missed_after_1s"] = float(missing[first:].mean()) if first < steps else None
     return timing
+
+
+class RunFailed(Exception):
+    """A benchmarked run that did not end well (its exit code, docs/runtime.md "Exit codes")."""
+
+    def __init__(self, exit_code: int, folder: Path) -> None:
+        super().__init__(f"run failed with exit code {exit_code} ({folder})")
+        self.exit_code = exit_code
+        self.folder = folder
 
 
 def skeleton(n: int, steps: int, routing: AggregateRouting = AggregateRouting.AUTO) -> float:
@@ -196,9 +207,26 @@ def scaling(
     points: dict[str, dict[str, Any]] = {r.value: {} for r in routings}
     for n in agents:
         for routing in routings:
-            timing = ours(
-                model, n, SCALING_STEPS, RunMode.LOCKSTEP, folder / f"s{n}{routing.value}", routing=routing
-            )
+            try:
+                timing = ours(
+                    model,
+                    n,
+                    SCALING_STEPS,
+                    RunMode.LOCKSTEP,
+                    folder / f"s{n}{routing.value}",
+                    routing=routing,
+                )
+            except RunFailed as failed:
+                # Kept, not hidden: where a size stops working is a result too.
+                kept = ROOT / "runs" / "bench_scaling" / f"{routing.value}_{n}"
+                shutil.rmtree(kept, ignore_errors=True)
+                shutil.copytree(failed.folder, kept, ignore=shutil.ignore_patterns("*.npz", "*.mcap"))
+                points[routing.value][str(n)] = {"failed_exit_code": failed.exit_code, "logs": str(kept)}
+                print(
+                    f"{routing.value} N={n}: failed with exit code {failed.exit_code}; logs in {kept}",
+                    flush=True,
+                )
+                continue
             deliveries = timing["aggregates_received_per_step"]  # counted by the agents, not estimated
             points[routing.value][str(n)] = {
                 "median_step_ms": timing["median_step_ms"],
@@ -216,10 +244,10 @@ def scaling(
             )
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for routing, by_n in points.items():
-        ns = [int(k) for k, v in by_n.items() if v["agents_lost"] == 0]
+        ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
         axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
         axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
-        lost = [int(k) for k, v in by_n.items() if v["agents_lost"] > 0]
+        lost = [int(k) for k, v in by_n.items() if v.get("agents_lost", 0) > 0]
         if lost:
             axes[0].plot(
                 lost, [by_n[str(n)]["median_step_ms"] for n in lost], "rx", label=f"{routing}: agents lost"
