@@ -217,6 +217,8 @@ def scaling(
                     routing=routing,
                 )
             except RunFailed as failed:
+                if failed.exit_code in (130, 143):
+                    raise  # the benchmark itself was interrupted (SIGINT, SIGTERM): stop, not the next size
                 # Kept, not hidden: where a size stops working is a result too.
                 kept = ROOT / "runs" / "bench_scaling" / f"{routing.value}_{n}"
                 shutil.rmtree(kept, ignore_errors=True)

@@ -17,7 +17,6 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
@@ -190,16 +189,9 @@ def data_publisher(
     Zenoh put the burst of one step into few TCP writes. Lockstep runs at N = 10 / 50 went
     from 48 / 4.0 to 60 / 6.2 steps/s on a 2-core machine (docs/runtime.md, "Transport settings").
     """
-    return session.declare_publisher(key, **data_qos(lossless, control_loop))
-
-
-def data_qos(lossless: bool, control_loop: bool = False) -> dict[str, Any]:
-    """The settings of :func:`data_publisher`, for a ``session.put`` without a declared publisher
-    (an agent's addressed aggregates: one key per receiver, and declaring a publisher for each
-    floods the router with declarations when a large team starts)."""
     control = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
     priority = zenoh.Priority.INTERACTIVE_HIGH if control_loop else zenoh.Priority.DATA
-    return {"congestion_control": control, "priority": priority, "express": False}
+    return session.declare_publisher(key, congestion_control=control, priority=priority, express=False)
 
 
 def token_alive(session: zenoh.Session, key: str, timeout: float) -> bool:

@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from zenoh import KeyExpr, Session
+from zenoh import Session
 
 from swarm_runtime.comm.blobs import BlobUnavailable, fetch_blob, sha256
 from swarm_runtime.comm.keys import RunKeys
@@ -46,7 +46,7 @@ from swarm_runtime.comm.messages import (
     decode,
     encode,
 )
-from swarm_runtime.comm.session import ZenohOptions, data_publisher, data_qos, open_session, token_alive
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
@@ -394,20 +394,21 @@ class AgentNode:
                         keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
                     ),
                 ]
-                broadcast = {
-                    lossless: data_publisher(session, keys.aggregate(self.agent_id), lossless=lossless)
-                    for lossless in (True, False)
-                }
-                qos = {lossless: data_qos(lossless) for lossless in (True, False)}
-                addressed_keys: dict[int, KeyExpr] = {}
+                aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
 
-                def put_addressed(receiver: int, payload: bytes, lossless: bool) -> None:
-                    key = addressed_keys.get(receiver)
-                    if key is None:
-                        key = addressed_keys[receiver] = KeyExpr(
-                            keys.aggregate_to(self.agent_id, receiver)
+                def aggregate_publisher(receiver: int | None, lossless: bool) -> Any:
+                    """Declared on first use: addressed, an agent sends to its candidates only."""
+                    found = aggregate_publishers.get((receiver, lossless))
+                    if found is None:
+                        key = (
+                            keys.aggregate(self.agent_id)
+                            if receiver is None
+                            else keys.aggregate_to(self.agent_id, receiver)
                         )
-                    session.put(key, payload, **qos[lossless])
+                        found = aggregate_publishers[(receiver, lossless)] = data_publisher(
+                            session, key, lossless=lossless
+                        )
+                    return found
 
                 act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
                 # Blocking, not dropped: sent once, into a network that may still be busy with
@@ -420,11 +421,8 @@ class AgentNode:
                     for send in sends:
                         if send.kind == "agg":
                             lossless = self.core is None or self.core.lockstep
-                            if send.to is None:
-                                broadcast[lossless].put(send.payload)
-                            else:
-                                for receiver in send.to:
-                                    put_addressed(receiver, send.payload, lossless)
+                            for receiver in (None,) if send.to is None else send.to:
+                                aggregate_publisher(receiver, lossless).put(send.payload)
                         else:
                             self._publish[send.kind](send.payload)
 
@@ -442,7 +440,7 @@ class AgentNode:
                     token.undeclare()
                     for sub in subscribers:
                         sub.undeclare()
-                    for publisher in broadcast.values():
+                    for publisher in aggregate_publishers.values():
                         publisher.undeclare()
                     self._hear_aggregates(None)
         except Terminated:
