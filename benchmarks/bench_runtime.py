@@ -22,6 +22,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import Any
@@ -196,9 +197,11 @@ def scaling(
     folder: Path,
     agents: tuple[int, ...] = SCALING_AGENTS,
     routings: tuple[AggregateRouting, ...] = (AggregateRouting.BROADCAST, AggregateRouting.ADDRESSED),
+    save: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Median lockstep step time per routing and N (sizes alternating between the routings), the
-    mean degree, the step time per aggregate the agents received, and agents that dropped out."""
+    mean degree, the step time per aggregate the agents received, and agents that dropped out;
+    ``save`` gets the result so far after every size (a sweep of hundreds of agents takes an hour)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -224,6 +227,8 @@ def scaling(
                 shutil.rmtree(kept, ignore_errors=True)
                 shutil.copytree(failed.folder, kept, ignore=shutil.ignore_patterns("*.npz", "*.mcap"))
                 points[routing.value][str(n)] = {"failed_exit_code": failed.exit_code, "logs": str(kept)}
+                if save is not None:
+                    save({"step_time_vs_agents": {"steps": SCALING_STEPS, **points}})
                 print(
                     f"{routing.value} N={n}: failed with exit code {failed.exit_code}; logs in {kept}",
                     flush=True,
@@ -244,6 +249,8 @@ def scaling(
                 f"µs per delivery, agents lost {timing['agents_lost']}",
                 flush=True,
             )
+            if save is not None:
+                save({"step_time_vs_agents": {"steps": SCALING_STEPS, **points}})
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for routing, by_n in points.items():
         ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
@@ -301,8 +308,11 @@ def main() -> int:
                 else {}
             )
             routings = tuple(AggregateRouting(r) for r in args.routings)
-            results = {**previous, **scaling(model, folder, tuple(args.scaling_agents), routings)}
-            (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
+
+            def save(part: dict[str, Any]) -> None:
+                (RESULTS / "runtime.json").write_text(json.dumps({**previous, **part}, indent=2))
+
+            save(scaling(model, folder, tuple(args.scaling_agents), routings, save))
             return 0
         lockstep = {}
         sizes = args.agents or ([10, 20] if args.quick else [10, 20, 50])

@@ -35,8 +35,9 @@ class AggregateRouting(StrEnum):
     """Addressed for teams above :data:`ADDRESSED_FROM_AGENTS` agents, else broadcast."""
 
 
-ADDRESSED_FROM_AGENTS = 20
-"""AUTO routes a team larger than this addressed."""
+ADDRESSED_FROM_AGENTS = 100
+"""AUTO routes a team larger than this addressed: the measured crossover on two cores lies between
+100 and 150 flocking agents (docs/runtime.md, "Aggregate routing")."""
 
 
 class RunConfig(FrozenModel):
