@@ -310,7 +310,15 @@ def main() -> int:
             routings = tuple(AggregateRouting(r) for r in args.routings)
 
             def save(part: dict[str, Any]) -> None:
-                (RESULTS / "runtime.json").write_text(json.dumps({**previous, **part}, indent=2))
+                """Merged by routing and size into what earlier sweeps measured."""
+                merged = dict(previous.get("step_time_vs_agents", {}))
+                for routing, by_n in part["step_time_vs_agents"].items():
+                    if isinstance(by_n, dict):
+                        by_n = {**merged.get(routing, {}), **by_n}
+                    merged[routing] = by_n
+                (RESULTS / "runtime.json").write_text(
+                    json.dumps({**previous, "step_time_vs_agents": merged}, indent=2)
+                )
 
             save(scaling(model, folder, tuple(args.scaling_agents), routings, save))
             return 0

@@ -140,6 +140,11 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
         # leases expire and healthy agents are reported lost. Over TCP on loopback the same
         # runs go 3x faster and lose nobody (docs/runtime.md, "Transport settings").
         config.insert_json5("transport/shared_memory/enabled", "false")
+    if options.mode == "router" and "accept_pending" not in file_text:
+        # A swarm's agents connect all at once. Past Zenoh's default of 100 handshakes in progress
+        # a router refuses the rest, and at 250 agents on two cores 18 exited with "Unable to
+        # connect" (docs/runtime.md, "Scaling, footprint, realtime").
+        config.insert_json5("transport/unicast/accept_pending", "1000")
     config.insert_json5("mode", json.dumps(options.mode))
     if options.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))

@@ -80,3 +80,15 @@ def test_config_turns_scouting_and_shared_memory_off_and_applies_flags(tmp_path:
     assert config.get_json("transport/shared_memory/enabled") == "true"
     with pytest.raises(ZenohSetupError, match=r"missing\.json5: no such file"):
         build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))
+
+
+def test_a_router_takes_a_whole_swarm_connecting_at_once(tmp_path: Path) -> None:
+    router = build_config(ZenohOptions(mode="router", listen=("tcp/127.0.0.1:7999",)))
+    assert router.get_json("transport/unicast/accept_pending") == "1000"
+    default = zenoh.Config().get_json("transport/unicast/accept_pending")
+    client = build_config(ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7999",)))
+    assert client.get_json("transport/unicast/accept_pending") == default != "1000"  # clients accept nobody
+    custom = tmp_path / "z.json5"
+    custom.write_text("{ transport: { unicast: { accept_pending: 7 } } }")
+    mine = build_config(ZenohOptions(mode="router", config_file=custom))
+    assert mine.get_json("transport/unicast/accept_pending") == "7"  # the file wins
