@@ -24,7 +24,7 @@ def _arrays(folder: Path) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
-def test_lockstep_with_latency_jitter_and_drop_is_reproducible_whatever_the_routing_and_equals_the_centralized_model(
+def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routings_and_centralized(
     tmp_path: Path, model_file: Path
 ) -> None:
     # R = 1.5 m: the graph changes during the run, so neighbours come and go between sends.

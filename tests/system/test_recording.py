@@ -32,7 +32,13 @@ def recorded(tmp_path_factory: pytest.TempPathFactory, model_file: Path) -> Path
     impairment = ImpairmentConfig(latency_ms=60.0, jitter_ms=40.0, drop=0.15, seed=4)
     # addressed, so the replay also checks whom every aggregate went to
     config = run_config(
-        model_file, 3, STEPS, "rec-lockstep", impairment=impairment, record=True, aggregate_routing="addressed"
+        model_file,
+        3,
+        STEPS,
+        "rec-lockstep",
+        impairment=impairment,
+        record=True,
+        aggregate_routing="addressed",
     )
     assert run_local(config, out, progress=False).exit_code == exit_codes.OK
     return out

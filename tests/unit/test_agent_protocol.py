@@ -491,7 +491,9 @@ def test_addressed_aggregates_go_to_the_neighbours_then_to_the_candidates(weight
     # sent with the observation of its own step: the neighbours it names are exactly its receivers
     assert first.kind == "agg" and first.step == 0 and first.to == (1,)
     core.on_aggregate(
-        "swarm/unit/data/agg/1/0", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), clock.now
+        "swarm/unit/data/agg/1/0",
+        aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices),
+        clock.now,
     )
     act, following = core.poll()
     assert decode(act.payload, ActionMsg).heard == 1

@@ -148,13 +148,17 @@ def test_the_reach_is_how_far_a_step_moves_an_agent_at_most() -> None:
     rng = np.random.default_rng(2)
     flocking = get_task("flocking")
     state = flocking.sample_initial_states(6, 2, rng)
-    moved = np.linalg.norm(flocking.step(state, rng.normal(size=(2, 6, 2))).positions - state.positions, axis=-1)
+    moved = np.linalg.norm(
+        flocking.step(state, rng.normal(size=(2, 6, 2))).positions - state.positions, axis=-1
+    )
     np.testing.assert_allclose(moved, flocking.step_reach(state), rtol=1e-12)  # exact: T·|v|
 
     motion = get_task("motion").with_overrides({"planner_iterations": 300})
     state = motion.sample_initial_states(4, 1, rng)
     reach = motion.step_reach(state)
     for scale, saturated in ((100.0, True), (0.01, False)):
-        moved = np.linalg.norm(motion.step(state, rng.normal(scale=scale, size=(1, 4, 2))).positions - state.positions, axis=-1)
+        moved = np.linalg.norm(
+            motion.step(state, rng.normal(scale=scale, size=(1, 4, 2))).positions - state.positions, axis=-1
+        )
         assert np.all(moved <= reach * (1 + 1e-12))
         assert np.allclose(moved, reach) == saturated
