@@ -192,6 +192,39 @@ SCALING_AGENTS = (10, 25, 50, 100, 150, 200, 250)
 SCALING_STEPS = 40
 
 
+def plot_scaling(points: dict[str, dict[str, Any]]) -> None:
+    """``runtime_step_time.png``: step time and time per delivery against N, per routing."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for routing, by_n in points.items():
+        ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
+        axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
+        axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
+        lost = [int(k) for k, v in by_n.items() if v.get("agents_lost", 0) > 0]
+        if lost:
+            axes[0].plot(
+                lost, [by_n[str(n)]["median_step_ms"] for n in lost], "rx", label=f"{routing}: agents lost"
+            )
+    axes[0].set_ylabel("lockstep step time [ms]")
+    axes[0].set_yscale("log")
+    axes[1].set_ylabel("step time per aggregate delivery [µs]")
+    axes[1].set_ylim(bottom=0)
+    for ax in axes:
+        ax.set_xlabel("agent processes N")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(
+        "flocking, lockstep, 2 cores: broadcast delivers N(N−1) aggregates a step, addressed N·degree"
+    )
+    fig.tight_layout()
+    fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
+    plt.close(fig)
+
+
 def scaling(
     model: Path,
     folder: Path,
@@ -202,11 +235,6 @@ def scaling(
     """Median lockstep step time per routing and N (sizes alternating between the routings), the
     mean degree, the step time per aggregate the agents received, and agents that dropped out;
     ``save`` gets the result so far after every size (a sweep of hundreds of agents takes an hour)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     points: dict[str, dict[str, Any]] = {r.value: {} for r in routings}
     for n in agents:
         for routing in routings:
@@ -251,30 +279,7 @@ def scaling(
             )
             if save is not None:
                 save({"step_time_vs_agents": {"steps": SCALING_STEPS, **points}})
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for routing, by_n in points.items():
-        ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
-        axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
-        axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
-        lost = [int(k) for k, v in by_n.items() if v.get("agents_lost", 0) > 0]
-        if lost:
-            axes[0].plot(
-                lost, [by_n[str(n)]["median_step_ms"] for n in lost], "rx", label=f"{routing}: agents lost"
-            )
-    axes[0].set_ylabel("lockstep step time [ms]")
-    axes[0].set_yscale("log")
-    axes[1].set_ylabel("step time per aggregate delivery [µs]")
-    axes[1].set_ylim(bottom=0)
-    for ax in axes:
-        ax.set_xlabel("agent processes N")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(
-        "flocking, lockstep, 2 cores: broadcast delivers N(N−1) aggregates a step, addressed N·degree"
-    )
-    fig.tight_layout()
-    fig.savefig(RESULTS / "runtime_step_time.png", dpi=120)
-    plt.close(fig)
+    plot_scaling(points)
     return {"step_time_vs_agents": {"steps": SCALING_STEPS, **points}}
 
 
