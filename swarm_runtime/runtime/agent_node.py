@@ -382,6 +382,8 @@ class AgentNode:
                     stack.callback(self._record.close)
                 self._session = session
                 keys = self.keys
+                # Until the first RESET says the routing: the broadcast keys (a small team's).
+                self._hear_aggregates(False)
                 subscribers = [
                     session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
                     session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
@@ -482,9 +484,9 @@ class AgentNode:
         key = None
         if addressed is not None:
             key = self.keys.aggregates_to(self.agent_id) if addressed else self.keys.aggregates
-        if key == self._aggregates_key:
-            return
         if self._aggregates is not None:
+            if key is not None and key == self._aggregates_key:
+                return  # already subscribed to it
             self._aggregates.undeclare()
             self._aggregates = None
         if key is not None:

@@ -220,3 +220,8 @@ def test_an_agent_that_sits_an_episode_out_stops_hearing_the_teams_aggregates(we
     assert session.live == [node.keys.aggregates] and len(outbox["ack"]) == 1
     deliver(node, "reset", reset(weights_file, episode=2, agents=4))  # and stays subscribed once
     assert session.live == [node.keys.aggregates]
+    # an addressed episode hears only what is addressed to it, and a broadcast one the team again
+    deliver(node, "reset", reset(weights_file, episode=3, agents=4, aggregate_routing="addressed"))
+    assert session.live == [node.keys.aggregates_to(2)]
+    deliver(node, "reset", reset(weights_file, episode=4, agents=4))
+    assert session.live == [node.keys.aggregates]
