@@ -522,7 +522,7 @@ class SimServer:
                 # Dead robots are candidates too: one that comes back at t + 1 needs our aggregate.
                 reach = task.step_reach(state)
                 candidates = candidate_receivers(
-                    positions, None if reach is None else reach[0], task.communication_range
+                    link_lengths, None if reach is None else reach[0], task.communication_range
                 )
             resuming = [i for i in sent_to if t > 0 and self.last_sent.get(i) != t - 1]
             if resuming and self._reset_fields is not None:

@@ -128,16 +128,16 @@ CANDIDATE_SLACK = 1e-9
 
 
 def candidate_receivers(
-    positions: NDArray[np.float64], reach: NDArray[np.float64] | None, radius: float
+    distances: NDArray[np.float64], reach: NDArray[np.float64] | None, radius: float
 ) -> list[list[int]]:
     """Per agent, every other agent that can be in its range R after one step: within R plus both
-    agents' reach (the most each can move in the step; None: unbounded, every agent). Addressed
-    routing sends an agent's next aggregate to these, a superset of its next neighbours."""
-    n = len(positions)
+    agents' reach (the most each can move in the step; None: unbounded, every agent), from the
+    (N, N) distances now (the sim has them for the link lengths). Addressed routing sends an
+    agent's next aggregate to these, a superset of its next neighbours."""
+    n = len(distances)
     if reach is None:
         return [[j for j in range(n) if j != i] for i in range(n)]
     bound = (radius + reach[:, None] + reach[None, :]) * (1.0 + CANDIDATE_SLACK)
-    diff = positions[:, None, :] - positions[None, :, :]
-    within = np.einsum("ijd,ijd->ij", diff, diff) <= bound * bound
+    within = distances <= bound
     np.fill_diagonal(within, False)
     return [row.nonzero()[0].tolist() for row in within]

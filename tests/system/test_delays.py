@@ -71,7 +71,11 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routin
     addressed = int(reference.adjacency[0, 0].sum()) + sum(
         len(to)
         for t in range(59)
-        for to in candidate_receivers(visited.positions[t], reach[t], task.communication_range)
+        for to in candidate_receivers(
+            np.linalg.norm(visited.positions[t][:, None] - visited.positions[t][None], axis=-1),
+            reach[t],
+            task.communication_range,
+        )
     )
     assert received[0] <= addressed < 0.8 * 9 * 10 * 60 <= received[1] + 10 * 9
 

@@ -105,6 +105,10 @@ def test_agents_not_awaited_may_still_act() -> None:
 # ---------------------------------------------------------------- addressed routing's candidates
 
 
+def _distances(positions: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+
+
 def _neighbour_pairs(adjacency: np.ndarray) -> set[tuple[int, int]]:
     return {(int(i), int(j)) for i, j in zip(*np.nonzero(adjacency), strict=True)}
 
@@ -125,7 +129,7 @@ def test_the_candidates_hold_every_neighbour_after_the_step_whatever_the_actions
         actions = rng.normal(scale=50.0, size=(1, 12, task.output_features))
         reach = task.step_reach(state)
         assert reach is not None and reach.shape == (1, 12)
-        candidates = candidate_receivers(state.positions[0], reach[0], task.communication_range)
+        candidates = candidate_receivers(_distances(state.positions[0]), reach[0], task.communication_range)
         before = _neighbour_pairs(task.adjacency(state)[0])
         state = task.step(state, actions)
         after = _neighbour_pairs(task.adjacency(state)[0])
@@ -138,8 +142,8 @@ def test_a_candidate_is_within_range_plus_both_reaches_boundary_included() -> No
     reach = np.array([0.25, 0.5, 0.0])
     # agent 1 exactly at R + 0.25 + 0.5 from agent 0; agent 2 a hair beyond R + 0.25 from agent 0
     positions = np.array([[0.0, 0.0], [2.75, 0.0], [0.0, -2.25 * (1 + 1e-6)]])
-    assert candidate_receivers(positions, reach, 2.0) == [[1], [0], []]
-    assert candidate_receivers(positions, None, 2.0) == [[1, 2], [0, 2], [0, 1]]  # unbounded: all
+    assert candidate_receivers(_distances(positions), reach, 2.0) == [[1], [0], []]
+    assert candidate_receivers(_distances(positions), None, 2.0) == [[1, 2], [0, 2], [0, 1]]  # all
 
 
 def test_the_reach_is_how_far_a_step_moves_an_agent_at_most() -> None:
