@@ -324,7 +324,7 @@ class AgentNode:
                 # that does not come back within the grace is gone (checked in the main loop).
                 print(
                     f"agent {self.agent_id}: simulation server unreachable; "
-                    f"waiting {self.sim_loss_grace_s:g} s for it",
+                    f"waiting {self._sim_grace_s():g} s for it",
                     file=sys.stderr,
                 )
                 self.sim_missing_since = time.time()
@@ -432,6 +432,8 @@ class AgentNode:
 
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
+                # For a launcher that bounds how many agents start at once (runtime/launcher.py).
+                print(f"READY agent {self.agent_id}", flush=True)
                 try:
                     code = self._loop(publish)
                     if code == exit_codes.OK:
@@ -493,9 +495,19 @@ class AgentNode:
             self._aggregates = self._session.declare_subscriber(key, self.inbox.held_sink("agg"))
         self._aggregates_key = key
 
+    def _sim_grace_s(self) -> float:
+        """How long a vanished sim is waited for: ``sim_loss_grace_s`` once this agent has been
+        RESET; before that, ``ready_timeout_s``, as for a sim not yet seen.
+
+        A team still assembling loses nothing by waiting, and while hundreds of processes start
+        on a few cores sessions flap: an agent that left after the short grace was one the sim
+        then waited for until its own ready timeout.
+        """
+        return self.sim_loss_grace_s if self.episode >= 0 else self.ready_timeout_s
+
     def _sim_gone(self) -> bool:
-        """The sim's token went more than ``sim_loss_grace_s`` ago and has not come back."""
-        if self.sim_missing_since is None or time.time() - self.sim_missing_since <= self.sim_loss_grace_s:
+        """The sim's token went more than :meth:`_sim_grace_s` ago and has not come back."""
+        if self.sim_missing_since is None or time.time() - self.sim_missing_since <= self._sim_grace_s():
             return False
         print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
         return True

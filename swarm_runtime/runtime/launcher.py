@@ -8,6 +8,7 @@ runs the same sequence, and no child outlives it.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
@@ -204,6 +205,71 @@ def start_router(
     return router
 
 
+def start_window(cpus: int | None = None) -> int:
+    """How many agents may be starting (not yet READY) at once: a few per core.
+
+    An agent's start-up is about a CPU second of imports; hundreds at once on a few cores
+    starve the sessions already open (liveliness tokens seem to vanish, handshakes time out),
+    while a team that fits the window starts all at once, as before.
+    """
+    return max(16, 4 * (cpus or os.cpu_count() or 1))
+
+
+class AgentStarter:
+    """Starts agent processes with at most ``window`` of them starting at a time.
+
+    An agent counts as started once it prints READY (its liveliness token is declared), once
+    it exits (the launcher reports that), or after ``timeout`` seconds without either, so a
+    hung agent cannot hold the rest back. Its stdout then goes to its log.
+    """
+
+    def __init__(self, group: ProcessGroup, window: int, timeout: float) -> None:
+        self.group = group
+        self.window = window
+        self.timeout = timeout
+        self._queued: collections.deque[tuple[str, list[str], Path, dict[str, str]]] = collections.deque()
+        self._starting: dict[int, tuple[Child, float, bytes]] = {}
+        """stdout fd → (child, when it was started, what it printed so far)."""
+
+    def add(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+        self._queued.append((name, argv, log_path, env))
+
+    @property
+    def done(self) -> bool:
+        return not self._queued and not self._starting
+
+    def advance(self, timeout: float) -> None:
+        """Start what the window allows, then wait at most ``timeout`` for READY lines."""
+        while self._queued and len(self._starting) < self.window:
+            name, argv, log_path, env = self._queued.popleft()
+            child = self.group.start(name, argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
+            assert child.process.stdout is not None
+            self._starting[child.process.stdout.fileno()] = (child, time.monotonic(), b"")
+        if not self._starting:
+            time.sleep(timeout)
+            return
+        readable, _, _ = select.select(list(self._starting), [], [], timeout)
+        for fd in readable:
+            child, started, printed = self._starting[fd]
+            chunk = os.read(fd, 4096)
+            printed += chunk
+            if not chunk or any(line.startswith(b"READY") for line in printed.splitlines()):
+                self._started(fd, printed)
+            else:
+                self._starting[fd] = (child, started, printed)
+        now = time.monotonic()
+        for fd, (_, started, printed) in list(self._starting.items()):
+            if now - started > self.timeout:
+                self._started(fd, printed)
+
+    def _started(self, fd: int, printed: bytes) -> None:
+        child, _, _ = self._starting.pop(fd)
+        if child.log is not None and printed:
+            child.log.write(printed)
+            child.log.flush()
+        drain_stdout(child)
+
+
 @dataclass
 class LocalRun:
     """Outcome of :func:`run_local`."""
@@ -333,19 +399,27 @@ def _run_in(
                     sim_args += ["--live", str(live_port)]
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
+                starter = AgentStarter(group, start_window(), startup_timeout)
                 for i in range(config.agents):
                     part = out / RECORD_FOLDER / f"agent_{i}.mcap"
                     record = ["--record-to", str(part)] if config.record else []
-                    group.start(
+                    starter.add(
                         f"agent {i}",
                         [python, "-m", "agent", *common, "--id", str(i), *record],
-                        log_path=logs / f"agent_{i}.log",
-                        env=env,
+                        logs / f"agent_{i}.log",
+                        env,
                     )
+                reported: set[str] = set()
                 while True:
+                    wait_s = 0.2
+                    if not starter.done:
+                        starter.advance(wait_s)  # the wait for READY lines is the loop's pause
+                        wait_s = 0.0
                     with contextlib.suppress(subprocess.TimeoutExpired):
-                        code = exit_codes.from_returncode(sim.process.wait(timeout=0.2))
+                        code = exit_codes.from_returncode(sim.process.wait(timeout=wait_s))
                         break
+                    if progress:
+                        _report_exited_agents(group, logs, reported)
                     if router.process.poll() is not None:
                         print("swarm run: the Zenoh router died; stopping the run", file=sys.stderr)
                         code = exit_codes.ROUTER_LOST
@@ -375,6 +449,23 @@ def _run_in(
     metrics = _read_json(out / "metrics.json")
     messages = _read_json(out / "messages.json")
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)
+
+
+def _report_exited_agents(group: ProcessGroup, logs: Path, reported: set[str]) -> None:
+    """Name each agent that failed while the sim still runs: the sim sees only a token that went,
+    which looks the same as an agent out of reach, and a user needs the log that says why.
+    (An agent that exits 0 got STOP: the run is ending.)"""
+    for child in group.children:
+        returncode = child.process.poll()
+        if child.name.startswith("agent") and returncode and child.name not in reported:
+            reported.add(child.name)
+            name = child.name.replace(" ", "_")
+            print(
+                f"swarm run: {child.name} exited with code {exit_codes.from_returncode(returncode)} "
+                f"while the run goes on ({exit_codes.describe(exit_codes.from_returncode(returncode))}); "
+                f"its log: {logs / (name + '.log')}",
+                file=sys.stderr,
+            )
 
 
 def _merge_recording(out: Path, progress: bool) -> None:

@@ -188,6 +188,7 @@ def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
     clock = [1000.0]
     monkeypatch.setattr("swarm_runtime.runtime.agent_node.time.time", lambda: clock[0])
     assert node._handle(alive_sim(True)) is None
+    deliver(node, "reset", reset(weights_file, episode=0))  # in an episode: the short grace
     assert node._handle(alive_sim(False)) is None  # no STOP follows: out of reach, not ended
     assert node.sim_missing_since == 1000.0
     clock[0] += 3.0
@@ -197,6 +198,23 @@ def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
     # gone again, and this time for longer than the grace
     node._handle(alive_sim(False))
     clock[0] += 3.01
+    assert node._sim_gone()
+
+
+def test_before_its_first_reset_an_agent_waits_its_ready_timeout_for_a_vanished_sim(
+    weights_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    node, _ = node_and_outbox(weights_file)
+    node.sim_loss_grace_s, node.ready_timeout_s = 3.0, 60.0
+    clock = [1000.0]
+    monkeypatch.setattr("swarm_runtime.runtime.agent_node.time.time", lambda: clock[0])
+    node._handle(alive_sim(True))
+    node._handle(alive_sim(False))
+    clock[0] += 3.01
+    assert not node._sim_gone()  # the short grace is over, but no episode has begun
+    clock[0] += 60.0 - 3.01
+    assert not node._sim_gone()  # at the ready timeout: still waited for
+    clock[0] += 0.01
     assert node._sim_gone()
 
 
