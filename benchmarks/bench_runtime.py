@@ -201,6 +201,7 @@ def plot_scaling(points: dict[str, dict[str, Any]]) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for routing, by_n in points.items():
+        by_n = dict(sorted(by_n.items(), key=lambda item: int(item[0])))
         ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
         axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
         axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
@@ -326,6 +327,9 @@ def main() -> int:
                 )
 
             save(scaling(model, folder, tuple(args.scaling_agents), routings, save))
+            # Every size measured so far, not only this sweep's (the JSON merges by routing and size).
+            merged = json.loads((RESULTS / "runtime.json").read_text())["step_time_vs_agents"]
+            plot_scaling({r: v for r, v in merged.items() if isinstance(v, dict)})
             return 0
         lockstep = {}
         sizes = args.agents or ([10, 20] if args.quick else [10, 20, 50])

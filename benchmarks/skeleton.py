@@ -7,10 +7,12 @@ each agent waits for the aggregates of its neighbours for that step (one wildcar
 as the runtime has), answers with an action, and *then* publishes its aggregate for the next
 step, as the runtime does (its aggregate for t + 1 is ready once it has acted at t), so the
 aggregate exchange overlaps the coordinator's turn instead of sitting on the critical path.
-The coordinator waits for every action. msgpack only: no validation, no GGNN, no impairment,
-no recording. The transport is the runtime's own (``swarm_runtime.comm.session``): TCP without
-shared memory, batched (not express), blocking, observations and actions at interactive
-priority.
+The coordinator waits for every action. Both act inside the Zenoh callback that completes a
+step, so no step waits for a thread to wake (the runtime wakes its main loop once per step;
+handing every message to a main thread made the skeleton slower than that, so not a floor).
+msgpack only: no validation, no GGNN, no impairment, no recording. The transport is the
+runtime's own (``swarm_runtime.comm.session``): TCP without shared memory, batched (not
+express), blocking, observations and actions at interactive priority.
 
 ROUTING is the runtime's ``aggregate_routing`` (``auto`` resolved by the same rule): broadcast
 (one put on ``agg/{i}``, every agent subscribed to ``agg/*``) or addressed (one put per
@@ -23,10 +25,11 @@ the candidates are the neighbours, the fewest any addressed scheme can send).
 
 from __future__ import annotations
 
-import queue
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -66,13 +69,14 @@ def neighbours_of(n: int, step: int) -> list[list[int]]:
 
 
 def coordinator(endpoint: str, n: int, steps: int) -> None:
-    inbox: queue.Queue[bytes] = queue.Queue()
-    alive: queue.Queue[str] = queue.Queue()
+    """Sends step t's observations once every action of t − 1 is in, from the callback that took
+    the last one: no hand-over to another thread on the step's critical path."""
+    lock = threading.Lock()
+    done = threading.Event()
+    alive = threading.Semaphore(0)
+    progress = {"step": 0, "got": 0}
+    nbrs = neighbours_of(n, 0)
     with open_client(endpoint) as s:
-        sub = s.declare_subscriber(KEYS.actions, lambda x: inbox.put(x.payload.to_bytes()))
-        live = s.liveliness().declare_subscriber(
-            KEYS.alive_agents, lambda x: alive.put(str(x.key_expr)), history=True
-        )
         pubs = [
             s.declare_publisher(
                 KEYS.observation(i),
@@ -82,11 +86,8 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
             )
             for i in range(n)
         ]
-        for _ in range(n):
-            alive.get(timeout=120)
-        nbrs = neighbours_of(n, 0)
-        start = time.perf_counter()
-        for t in range(steps):
+
+        def send(t: int) -> None:
             for i in range(n):
                 pubs[i].put(
                     msgpack.packb(
@@ -99,10 +100,31 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
                         }
                     )
                 )
-            got = 0
-            while got < n:
-                msg = msgpack.unpackb(inbox.get(timeout=30))
-                got += int(msg["step"] == t)
+
+        def on_action(sample: zenoh.Sample) -> None:
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            with lock:
+                if msg["step"] != progress["step"]:
+                    return
+                progress["got"] += 1
+                if progress["got"] < n:
+                    return
+                progress["step"], progress["got"] = progress["step"] + 1, 0
+                t = progress["step"]
+            if t < steps:
+                send(t)
+            else:
+                done.set()
+
+        sub = s.declare_subscriber(KEYS.actions, on_action)
+        live = s.liveliness().declare_subscriber(KEYS.alive_agents, lambda _: alive.release(), history=True)
+        for _ in range(n):
+            if not alive.acquire(timeout=120):
+                raise SystemExit("skeleton: agents not ready")
+        start = time.perf_counter()
+        send(0)
+        if not done.wait(timeout=600):
+            raise SystemExit("skeleton: the run stalled")
         elapsed = time.perf_counter() - start
         s.put(KEYS.stop, b"stop")
         print(f"{steps / elapsed:.3f}")
@@ -111,18 +133,15 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
 
 
 def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    """Acts from the callback that completes a step (its observation, or the last awaited
+    aggregate), then sends the next step's aggregate: the fewest wake-ups a step can take."""
     payload = b"\x00" * AGG_BYTES
     to_each = addressed(n, routing)
+    lock = threading.Lock()
+    stop = threading.Event()
+    heard: dict[int, set[int]] = {}
+    current: dict[str, Any] = {"obs": None, "need": set(), "started": False}
     with open_client(endpoint) as s:
-        subs = [
-            s.declare_subscriber(KEYS.observation(me), lambda x: inbox.put(("obs", x.payload.to_bytes()))),
-            s.declare_subscriber(
-                KEYS.aggregates_to(me) if to_each else KEYS.aggregates,
-                lambda x: inbox.put(("agg", x.payload.to_bytes())),
-            ),
-            s.declare_subscriber(KEYS.stop, lambda x: inbox.put(("stop", b""))),
-        ]
         receivers: list[int | None] = list(neighbours_of(n, 0)[me]) if to_each else [None]
         aggs = [
             s.declare_publisher(
@@ -146,34 +165,51 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
             for agg in aggs:
                 agg.put(message)
 
-        token = s.liveliness().declare_token(KEYS.alive_agent(me))
-        heard: dict[int, set[int]] = {}
-        started = False
-        while True:
-            kind, raw = inbox.get()
-            if kind == "stop":
-                break
-            if kind == "agg":
-                m = msgpack.unpackb(raw)
-                heard.setdefault(m["step"], set()).add(m["sender"])
-                continue
-            obs = msgpack.unpackb(raw)
-            t, need = obs["step"], set(obs["neighbours"])
-            if not started:  # nothing was sent before the first step: its aggregate goes now
-                publish_aggregate(t, len(need))
-                started = True
-            while not need <= heard.get(t, set()):
-                kind, raw = inbox.get(timeout=30)
-                if kind == "agg":
-                    m = msgpack.unpackb(raw)
-                    heard.setdefault(m["step"], set()).add(m["sender"])
-            heard.pop(t, None)
+        def ready_step() -> tuple[int, int] | None:
+            """With the lock held: the step to act on now, if all its aggregates are in."""
+            obs = current["obs"]
+            if obs is None or not current["need"] <= heard.get(obs["step"], set()):
+                return None
+            heard.pop(obs["step"], None)
+            current["obs"] = None
+            return obs["step"], len(current["need"])
+
+        def act_on(ready: tuple[int, int] | None) -> None:
+            if ready is None:
+                return
+            t, degree = ready
             act.put(
                 msgpack.packb(
-                    {"step": t, "agent": me, "action": [0.0, 0.0], "heard": len(need), "expected": len(need)}
+                    {"step": t, "agent": me, "action": [0.0, 0.0], "heard": degree, "expected": degree}
                 )
             )
-            publish_aggregate(t + 1, len(need))  # off the critical path, as the runtime sends it
+            publish_aggregate(t + 1, degree)  # off the critical path, as the runtime sends it
+
+        def on_observation(sample: zenoh.Sample) -> None:
+            obs = msgpack.unpackb(sample.payload.to_bytes())
+            with lock:
+                first = not current["started"]
+                current.update(obs=obs, need=set(obs["neighbours"]), started=True)
+            if first:  # nothing was sent before the first step: its aggregate goes now
+                publish_aggregate(obs["step"], len(obs["neighbours"]))
+            with lock:
+                ready = ready_step()
+            act_on(ready)
+
+        def on_aggregate(sample: zenoh.Sample) -> None:
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            with lock:
+                heard.setdefault(msg["step"], set()).add(msg["sender"])
+                ready = ready_step()
+            act_on(ready)
+
+        subs = [
+            s.declare_subscriber(KEYS.observation(me), on_observation),
+            s.declare_subscriber(KEYS.aggregates_to(me) if to_each else KEYS.aggregates, on_aggregate),
+            s.declare_subscriber(KEYS.stop, lambda _: stop.set()),
+        ]
+        token = s.liveliness().declare_token(KEYS.alive_agent(me))
+        stop.wait()
         token.undeclare()
         for sub in subs:
             sub.undeclare()
