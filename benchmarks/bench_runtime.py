@@ -188,6 +188,12 @@ def _smaps_rollup_mb(pid: int) -> dict[str, float]:
     return fields
 
 
+PIPELINED_QUEUE_SKELETON = "pipelined: aggregate for t+1 sent after acting at t, as the runtime does"
+SKELETON = (
+    "pipelined (aggregate for t+1 sent after acting at t, as the runtime does), acting in the "
+    "Zenoh callback that completes a step"
+)
+
 SCALING_AGENTS = (10, 25, 50, 100, 150, 200, 250)
 SCALING_STEPS = 40
 
@@ -200,15 +206,34 @@ def plot_scaling(points: dict[str, dict[str, Any]]) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for routing, by_n in points.items():
-        by_n = dict(sorted(by_n.items(), key=lambda item: int(item[0])))
-        ns = [int(k) for k, v in by_n.items() if v.get("agents_lost") == 0]
-        axes[0].plot(ns, [by_n[str(n)]["median_step_ms"] for n in ns], marker="o", label=routing)
+    for routing in sorted(points):
+        by_n = {k: v for k, v in points[routing].items() if "median_step_ms" in v}  # failed sizes have none
+        ns = sorted(int(k) for k in by_n)
+        if not ns:
+            continue
+        step_ms = [by_n[str(n)]["median_step_ms"] for n in ns]
+        (line,) = axes[0].plot(ns, step_ms, marker="o", label=routing)
         axes[1].plot(ns, [by_n[str(n)]["step_us_per_delivery"] for n in ns], marker="o", label=routing)
-        lost = [int(k) for k, v in by_n.items() if v.get("agents_lost", 0) > 0]
+        if routing == AggregateRouting.ADDRESSED.value and "mean_degree" in by_n[str(ns[0])]:
+            # what linear growth in N × degree would give, from the smallest size
+            work = [n * by_n[str(n)]["mean_degree"] for n in ns]
+            axes[0].plot(
+                ns,
+                [step_ms[0] * w / work[0] for w in work],
+                "--",
+                color=line.get_color(),
+                alpha=0.6,
+                label="∝ N × degree",
+            )
+        lost = [n for n in ns if by_n[str(n)].get("agents_lost", 0) > 0]
         if lost:
             axes[0].plot(
-                lost, [by_n[str(n)]["median_step_ms"] for n in lost], "rx", label=f"{routing}: agents lost"
+                lost,
+                [by_n[str(n)]["median_step_ms"] for n in lost],
+                "x",
+                color="red",
+                markersize=9,
+                label=f"{routing}: agents reported lost (rejoined)",
             )
     axes[0].set_ylabel("lockstep step time [ms]")
     axes[0].set_yscale("log")
@@ -358,10 +383,13 @@ def main() -> int:
             if "lockstep" in previous and "skeleton" not in previous["lockstep"]:
                 # measured against the earlier skeleton, which sent aggregates on the critical path
                 previous["lockstep_unpipelined_skeleton"] = previous.pop("lockstep")
+            if previous.get("lockstep", {}).get("skeleton") == PIPELINED_QUEUE_SKELETON:
+                # measured against the skeleton that handed every message to its main thread
+                previous["lockstep_queue_skeleton"] = previous.pop("lockstep")
             previous["lockstep"] = {
                 **previous.get("lockstep", {}),
                 **lockstep,
-                "skeleton": "pipelined: aggregate for t+1 sent after acting at t, as the runtime does",
+                "skeleton": SKELETON,
                 "steps": args.steps,
                 "repeats": args.repeats,
             }
