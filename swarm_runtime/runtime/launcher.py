@@ -336,6 +336,7 @@ def run_local(
     zenoh_config: Path | None = None,
     endpoint: str | None = None,
     live_port: int | None = None,
+    agents_at_once: int | None = None,
 ) -> LocalRun:
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
@@ -348,10 +349,13 @@ def run_local(
     access control) goes to the router, the sim and every agent; ``endpoint`` is where the router
     listens and the others connect (default ``tcp/127.0.0.1:<a free port>``; ``tls/…`` with TLS).
     ``live_port``: the sim serves the run to the Foxglove app there (``swarm run --live``).
+    ``agents_at_once``: how many agents may be starting at a time (default :func:`start_window`).
     """
     out = Path(out)
     with run_folder(out, overwrite):
-        return _run_in(config, out, progress, startup_timeout, cancel, zenoh_config, endpoint, live_port)
+        return _run_in(
+            config, out, progress, startup_timeout, cancel, zenoh_config, endpoint, live_port, agents_at_once
+        )
 
 
 def _run_in(
@@ -363,6 +367,7 @@ def _run_in(
     zenoh_config: Path | None = None,
     endpoint: str | None = None,
     live_port: int | None = None,
+    agents_at_once: int | None = None,
 ) -> LocalRun:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -399,7 +404,7 @@ def _run_in(
                     sim_args += ["--live", str(live_port)]
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
-                starter = AgentStarter(group, start_window(), startup_timeout)
+                starter = AgentStarter(group, agents_at_once or start_window(), startup_timeout)
                 for i in range(config.agents):
                     part = out / RECORD_FOLDER / f"agent_{i}.mcap"
                     record = ["--record-to", str(part)] if config.record else []

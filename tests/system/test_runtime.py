@@ -95,7 +95,8 @@ def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> 
         run_id="drop30",
         impairment=ImpairmentConfig(drop=0.3, latency_ms=2, jitter_ms=1, seed=1),
     )
-    result = run_local(config, tmp_path, progress=False)
+    # Two agents starting at a time: the team of six still assembles and every agent reports.
+    result = run_local(config, tmp_path, progress=False, agents_at_once=2)
     assert result.exit_code == exit_codes.OK
     assert result.metrics is not None and result.messages is not None
     messages = result.messages
