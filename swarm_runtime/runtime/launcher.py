@@ -230,6 +230,8 @@ class AgentStarter:
         self._queued: collections.deque[tuple[str, list[str], Path, dict[str, str]]] = collections.deque()
         self._starting: dict[int, tuple[Child, float, bytes]] = {}
         """stdout fd → (child, when it was started, what it printed so far)."""
+        self.started = 0
+        """Agents past their start (READY, exited, or timed out)."""
 
     def add(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
         self._queued.append((name, argv, log_path, env))
@@ -264,10 +266,34 @@ class AgentStarter:
 
     def _started(self, fd: int, printed: bytes) -> None:
         child, _, _ = self._starting.pop(fd)
+        self.started += 1
         if child.log is not None and printed:
             child.log.write(printed)
             child.log.flush()
         drain_stdout(child)
+
+
+class StartProgress:
+    """The lines that tell a user how a long start-up goes: at most one per ``every_s`` while
+    agents start, and one when all have (a team of hundreds takes minutes on a few cores)."""
+
+    def __init__(self, agents: int, began: float, every_s: float = 5.0) -> None:
+        self.agents = agents
+        self.began = began
+        self.every_s = every_s
+        self._last = began
+        self._finished = False
+
+    def update(self, started: int, now: float) -> str | None:
+        if self._finished:
+            return None
+        if started >= self.agents:
+            self._finished = True
+            return f"swarm run: all {self.agents} agents started in {now - self.began:.0f} s"
+        if now - self._last >= self.every_s:
+            self._last = now
+            return f"swarm run: {started} of {self.agents} agents started"
+        return None
 
 
 @dataclass
@@ -405,6 +431,12 @@ def _run_in(
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
                 starter = AgentStarter(group, agents_at_once or start_window(), startup_timeout)
+                # Only a team larger than the window takes long enough to start to report on.
+                start_progress = (
+                    StartProgress(config.agents, time.monotonic())
+                    if progress and config.agents > starter.window
+                    else None
+                )
                 for i in range(config.agents):
                     part = out / RECORD_FOLDER / f"agent_{i}.mcap"
                     record = ["--record-to", str(part)] if config.record else []
@@ -420,6 +452,10 @@ def _run_in(
                     if not starter.done:
                         starter.advance(wait_s)  # the wait for READY lines is the loop's pause
                         wait_s = 0.0
+                    if start_progress is not None and (
+                        line := start_progress.update(starter.started, time.monotonic())
+                    ):
+                        print(line, file=sys.stderr)
                     with contextlib.suppress(subprocess.TimeoutExpired):
                         code = exit_codes.from_returncode(sim.process.wait(timeout=wait_s))
                         break

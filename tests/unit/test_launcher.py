@@ -10,7 +10,13 @@ from pathlib import Path
 import pytest
 
 from swarm_runtime.runtime import exit_codes
-from swarm_runtime.runtime.launcher import AgentStarter, _report_exited_agents, process_group, start_window
+from swarm_runtime.runtime.launcher import (
+    AgentStarter,
+    StartProgress,
+    _report_exited_agents,
+    process_group,
+    start_window,
+)
 
 
 def test_the_launcher_names_each_failed_agent_once_and_not_those_that_stopped(
@@ -74,6 +80,7 @@ def test_at_most_a_window_of_agents_starts_at_once_and_each_ready_or_exited_one_
         go[2].touch()
         go[3].touch()
         _advance_until(starter, lambda: starter.done)
+        assert starter.started == 4
         assert group.children[1].process.wait(timeout=30) == 4
         assert [c.process.poll() for c in (group.children[0], group.children[2])] == [None, None]
     assert (tmp_path / "a0.log").read_bytes() == b"starting\nREADY agent\n"  # what it printed, kept
@@ -99,3 +106,13 @@ def test_an_agent_that_neither_gets_ready_nor_exits_holds_its_slot_only_until_th
 def test_the_start_window_is_a_few_agents_per_core_and_never_below_a_small_team() -> None:
     assert start_window(2) == 16
     assert start_window(8) == 32
+
+
+def test_start_progress_speaks_at_most_every_few_seconds_and_once_when_all_have_started() -> None:
+    progress = StartProgress(agents=250, began=100.0, every_s=5.0)
+    assert progress.update(10, 104.9) is None  # not yet 5 s
+    assert progress.update(16, 105.0) == "swarm run: 16 of 250 agents started"
+    assert progress.update(40, 109.0) is None
+    assert progress.update(48, 110.0) == "swarm run: 48 of 250 agents started"
+    assert progress.update(250, 111.0) == "swarm run: all 250 agents started in 11 s"  # at once, not in 5 s
+    assert progress.update(250, 200.0) is None  # said once
