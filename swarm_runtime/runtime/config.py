@@ -106,7 +106,12 @@ class RunConfig(FrozenModel):
         ),
     )
     ready_timeout_s: float = Field(
-        default=60.0, gt=0, description="Longest wait for every agent to be ready."
+        default=60.0,
+        gt=0,
+        description=(
+            "Longest wait for the next agent to become ready (each one that does restarts it, so "
+            "a large team still starting is not cut off); agents wait as long for the sim."
+        ),
     )
     step_timeout_s: float = Field(
         default=10.0,

@@ -424,14 +424,26 @@ class SimServer:
 
     def _wait_ready(self, wanted: range | None = None, timeout: float | None = None) -> list[int]:
         """Wait for the liveliness token of every agent in ``wanted`` (default: the team);
-        returns the missing ones (empty when ready)."""
-        wanted = self.team if wanted is None else wanted
-        deadline = time.monotonic() + (self.config.ready_timeout_s if timeout is None else timeout)
-        while not set(wanted) <= self.alive and time.monotonic() < deadline:
+        returns the missing ones (empty when ready).
+
+        ``timeout`` (default ``ready_timeout_s``) is the longest wait for the *next* agent: each
+        agent that becomes ready restarts it. A launcher starts a large team a window at a time
+        (minutes for hundreds of agents on a few cores), and a team still assembling must not
+        be cut off; one that has stopped assembling still fails after ``timeout``.
+        """
+        wanted_set = set(wanted if wanted is not None else self.team)
+        limit = self.config.ready_timeout_s if timeout is None else timeout
+        deadline = time.monotonic() + limit
+        most_ready = len(wanted_set & self.alive)
+        while not wanted_set <= self.alive and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
             if delivery is not None:
                 self._handle(delivery)
-        return sorted(set(wanted) - self.alive)
+                ready = len(wanted_set & self.alive)
+                if ready > most_ready:  # more than ever before: a token that flaps extends nothing
+                    most_ready = ready
+                    deadline = time.monotonic() + limit
+        return sorted(wanted_set - self.alive)
 
     def _reset_agents(self, weights_version: int, weights_sha256: str) -> tuple[int, str] | None:
         """RESET the team for this episode and wait for every ack; None when all run the weights,
@@ -917,7 +929,10 @@ class SimServer:
                 try:
                     missing = self._wait_ready()
                     if missing:
-                        reason = f"agents not ready after {self.config.ready_timeout_s:g} s: {missing}"
+                        reason = (
+                            f"agents not ready: {missing} (no further agent became ready for "
+                            f"{self.config.ready_timeout_s:g} s)"
+                        )
                         print(f"sim: error: {reason}", file=sys.stderr)
                         code = exit_codes.NOT_READY
                         return code

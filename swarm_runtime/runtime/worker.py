@@ -115,8 +115,8 @@ class WorkerSim(SimServer):
                 missing = self._wait_ready(range(self.agents_max), self.ready_timeout_s)
                 if missing:
                     print(
-                        f"worker {self.worker_id}: agents not ready after "
-                        f"{self.ready_timeout_s:g} s: {missing}",
+                        f"worker {self.worker_id}: agents not ready: {missing} (no further agent "
+                        f"became ready for {self.ready_timeout_s:g} s)",
                         file=sys.stderr,
                     )
                     return exit_codes.NOT_READY
@@ -296,7 +296,8 @@ def run_worker(
                         env=env,
                     )
                 try:
-                    ready = wait_for_line(sim, b"READY", ready_timeout_s + 30.0)
+                    # The sim bounds its own wait (ready_timeout_s per agent that becomes ready).
+                    ready = wait_for_line(sim, b"READY", ready_timeout_s * (agents_max + 1) + 30.0)
                 except RuntimeError:
                     returncode = sim.process.poll()
                     ended = None if returncode is None else exit_codes.from_returncode(returncode)
