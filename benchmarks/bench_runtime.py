@@ -1,16 +1,19 @@
 """Runtime benchmarks (JSON in benchmarks/results/runtime.json, plot runtime_step_time.png).
 
 - lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
-  one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.9);
-- RSS and start-up time of one agent process (goals ≤ 60 MB, ≤ 1 s);
-- realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action (goal < 1 %),
-  and at wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold;
+  one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.8);
+- RSS, private memory and start-up time of one agent process (goals ≤ 55 MB, ≤ 25 MB, ≤ 0.3 s);
+- realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action, and at
+  wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold; the
+  goals themselves (``--realtime-only``): 12 agents at 10 ms and 20 agents at 20 ms, < 1 % missed;
 - median step time versus N up to 250 agent processes, for each aggregate routing (broadcast:
   N² deliveries a step; addressed: N × degree), with the mean degree, so the growth can be read
   per delivery.
 
     python benchmarks/bench_runtime.py [--repeats 3] [--steps 200] [--quick]
     python benchmarks/bench_runtime.py --scaling-only [--scaling-agents 10 50 100 …] [--routings addressed …]
+    python benchmarks/bench_runtime.py --lockstep-only [--agents 10 20 50]
+    python benchmarks/bench_runtime.py --realtime-only [--repeats 3]
 """
 
 from __future__ import annotations
@@ -309,6 +312,42 @@ def scaling(
     return {"step_time_vs_agents": {"steps": SCALING_STEPS, **points}}
 
 
+REALTIME_TARGETS = ((12, 1.0), (20, 2.0))
+"""Issue 14's realtime goals: 12 agents at T = 10 ms, 20 agents at a 20 ms period (< 1 % missed)."""
+
+
+def realtime_runs(
+    model: Path, folder: Path, n: int, slowdowns: tuple[float, ...], repeats: int
+) -> dict[str, Any]:
+    """Realtime runs of ``n`` agents (300 steps) at each wall-clock period 10 ms × slowdown:
+    medians over ``repeats`` of the fractions of steps and actions that missed their tick."""
+    realtime: dict[str, Any] = {}
+    for slowdown in slowdowns:
+        runs = [
+            ours(model, n, 300, RunMode.REALTIME, folder / f"rt{n}_{slowdown:g}_{r}", slowdown)
+            for r in range(repeats)
+        ]
+        row = realtime[f"slowdown_{slowdown:g}"] = {
+            "wall_clock_period_ms": 10.0 * slowdown,
+            "fraction_steps_missing_actions_median": statistics.median(
+                r["fraction_steps_missing_actions"] for r in runs
+            ),
+            "fraction_actions_missed_median": statistics.median(r["fraction_actions_missed"] for r in runs),
+            "fraction_actions_missed_after_1s_median": statistics.median(
+                r["fraction_actions_missed_after_1s"] for r in runs
+            ),
+            "runs": runs,
+        }
+        print(
+            f"realtime {n} agents, period {10 * slowdown:g} ms: steps missing an action "
+            f"{row['fraction_steps_missing_actions_median']:.3f}, actions missed "
+            f"{row['fraction_actions_missed_median']:.3f}, "
+            f"after 1 s {row['fraction_actions_missed_after_1s_median']:.3f}",
+            flush=True,
+        )
+    return realtime
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=3)
@@ -323,6 +362,11 @@ def main() -> int:
     parser.add_argument("--agents", type=int, nargs="+", default=None, help="team sizes of the lockstep part")
     parser.add_argument("--scaling-agents", type=int, nargs="+", default=list(SCALING_AGENTS))
     parser.add_argument(
+        "--realtime-only",
+        action="store_true",
+        help="rerun only the issue's realtime goals (12 agents at 10 ms, 20 at 20 ms), keeping the rest",
+    )
+    parser.add_argument(
         "--routings", nargs="+", default=["broadcast", "addressed"], choices=["broadcast", "addressed"]
     )
     args = parser.parse_args()
@@ -332,6 +376,18 @@ def main() -> int:
         folder = Path(tmp)
         model = folder / "model.safetensors"
         swarm_main(["model", "init", "--task", "flocking", "--out", str(model)])
+        if args.realtime_only:
+            previous = (
+                json.loads((RESULTS / "runtime.json").read_text())
+                if (RESULTS / "runtime.json").is_file()
+                else {}
+            )
+            previous["realtime_targets"] = {
+                f"{n}_agents": realtime_runs(model, folder, n, (slowdown,), args.repeats)
+                for n, slowdown in REALTIME_TARGETS
+            }
+            (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
+            return 0
         if args.scaling_only:
             previous = (
                 json.loads((RESULTS / "runtime.json").read_text())
@@ -398,34 +454,7 @@ def main() -> int:
         results["lockstep"] = lockstep
         results["agent_process"] = agent_footprint(model, folder, repeats=5)
         print("agent process:", results["agent_process"], flush=True)
-        realtime: dict[str, Any] = {}
-        for slowdown in (1.0, 2.0, 5.0, 10.0):
-            runs = [
-                ours(model, 20, 300, RunMode.REALTIME, folder / f"rt{slowdown:g}_{r}", slowdown)
-                for r in range(args.repeats)
-            ]
-            realtime[f"slowdown_{slowdown:g}"] = {
-                "wall_clock_period_ms": 10.0 * slowdown,
-                "fraction_steps_missing_actions_median": statistics.median(
-                    r["fraction_steps_missing_actions"] for r in runs
-                ),
-                "fraction_actions_missed_median": statistics.median(
-                    r["fraction_actions_missed"] for r in runs
-                ),
-                "fraction_actions_missed_after_1s_median": statistics.median(
-                    r["fraction_actions_missed_after_1s"] for r in runs
-                ),
-                "runs": runs,
-            }
-            row = realtime[f"slowdown_{slowdown:g}"]
-            print(
-                f"realtime 20 agents, period {10 * slowdown:g} ms: steps missing an action "
-                f"{row['fraction_steps_missing_actions_median']:.3f}, actions missed "
-                f"{row['fraction_actions_missed_median']:.3f}, "
-                f"after 1 s {row['fraction_actions_missed_after_1s_median']:.3f}",
-                flush=True,
-            )
-        results["realtime_20_agents"] = realtime
+        results["realtime_20_agents"] = realtime_runs(model, folder, 20, (1.0, 2.0, 5.0, 10.0), args.repeats)
         if not args.quick:
             results.update(scaling(model, folder))
     (RESULTS / "runtime.json").write_text(json.dumps(results, indent=2))
