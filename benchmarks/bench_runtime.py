@@ -14,6 +14,7 @@
     python benchmarks/bench_runtime.py --scaling-only [--scaling-agents 10 50 100 …] [--routings addressed …]
     python benchmarks/bench_runtime.py --lockstep-only [--agents 10 20 50]
     python benchmarks/bench_runtime.py --realtime-only [--repeats 3]
+    python benchmarks/bench_runtime.py --footprint-only
 """
 
 from __future__ import annotations
@@ -362,6 +363,9 @@ def main() -> int:
     parser.add_argument("--agents", type=int, nargs="+", default=None, help="team sizes of the lockstep part")
     parser.add_argument("--scaling-agents", type=int, nargs="+", default=list(SCALING_AGENTS))
     parser.add_argument(
+        "--footprint-only", action="store_true", help="rerun only the agent process's memory and start-up"
+    )
+    parser.add_argument(
         "--realtime-only",
         action="store_true",
         help="rerun only the issue's realtime goals (12 agents at 10 ms, 20 at 20 ms), keeping the rest",
@@ -376,6 +380,16 @@ def main() -> int:
         folder = Path(tmp)
         model = folder / "model.safetensors"
         swarm_main(["model", "init", "--task", "flocking", "--out", str(model)])
+        if args.footprint_only:
+            previous = (
+                json.loads((RESULTS / "runtime.json").read_text())
+                if (RESULTS / "runtime.json").is_file()
+                else {}
+            )
+            previous["agent_process"] = agent_footprint(model, folder, repeats=5)
+            print("agent process:", previous["agent_process"], flush=True)
+            (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
+            return 0
         if args.realtime_only:
             previous = (
                 json.loads((RESULTS / "runtime.json").read_text())
