@@ -349,6 +349,14 @@ def realtime_runs(
     return realtime
 
 
+def previous_results() -> dict[str, Any]:
+    """What ``runtime.json`` holds so far (empty when absent): the ``--…-only`` modes rerun one
+    part and keep the rest."""
+    path = RESULTS / "runtime.json"
+    found: dict[str, Any] = json.loads(path.read_text()) if path.is_file() else {}
+    return found
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=3)
@@ -381,21 +389,13 @@ def main() -> int:
         model = folder / "model.safetensors"
         swarm_main(["model", "init", "--task", "flocking", "--out", str(model)])
         if args.footprint_only:
-            previous = (
-                json.loads((RESULTS / "runtime.json").read_text())
-                if (RESULTS / "runtime.json").is_file()
-                else {}
-            )
+            previous = previous_results()
             previous["agent_process"] = agent_footprint(model, folder, repeats=5)
             print("agent process:", previous["agent_process"], flush=True)
             (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
             return 0
         if args.realtime_only:
-            previous = (
-                json.loads((RESULTS / "runtime.json").read_text())
-                if (RESULTS / "runtime.json").is_file()
-                else {}
-            )
+            previous = previous_results()
             previous["realtime_targets"] = {
                 f"{n}_agents": realtime_runs(model, folder, n, (slowdown,), args.repeats)
                 for n, slowdown in REALTIME_TARGETS
@@ -403,11 +403,7 @@ def main() -> int:
             (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
             return 0
         if args.scaling_only:
-            previous = (
-                json.loads((RESULTS / "runtime.json").read_text())
-                if (RESULTS / "runtime.json").is_file()
-                else {}
-            )
+            previous = previous_results()
             routings = tuple(AggregateRouting(r) for r in args.routings)
 
             def save(part: dict[str, Any]) -> None:
@@ -445,11 +441,7 @@ def main() -> int:
             }
             print(f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}", flush=True)
         if args.lockstep_only:
-            previous = (
-                json.loads((RESULTS / "runtime.json").read_text())
-                if (RESULTS / "runtime.json").is_file()
-                else {}
-            )
+            previous = previous_results()
             if "lockstep" in previous and "skeleton" not in previous["lockstep"]:
                 # measured against the earlier skeleton, which sent aggregates on the critical path
                 previous["lockstep_unpipelined_skeleton"] = previous.pop("lockstep")
