@@ -69,6 +69,12 @@ def paired_errors(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     return out
 
 
+def smallest_wilcoxon_p(pairs: int) -> float:
+    """The smallest two-sided p the exact signed-rank test can give on ``pairs`` pairs (every
+    difference one way): below it no data of that size can show a difference."""
+    return 1.0 if pairs <= 0 else min(1.0, 2.0 / 2.0**pairs)
+
+
 def paired_failures(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     """Exact McNemar test: of the pairs where exactly one failed, is B's share different from ½?"""
     x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)

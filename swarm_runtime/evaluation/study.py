@@ -10,9 +10,12 @@
   seed certified. File names play no part.
 - **Claims** (:class:`~swarm_runtime.tasks.base.PaperClaim`, declared by the task): each gets
   "reproduced", "not reproduced" (the opposite is significant, or a "never" is broken),
-  "not significant", "partly reproduced" (some conditions significant, the rest not), or
-  "not evaluated", with the numbers behind it. p-values are not corrected for the number of
-  tests (a report checks a few dozen; about one in twenty is below 0.05 by chance).
+  "not significant", "partly reproduced" (some conditions significant, the rest not),
+  "inconclusive (too few pairs)" (a metric that applies to too few paired runs for any test to
+  reach significance, e.g. a travel time when nearly every run failed), or "not evaluated",
+  with the numbers behind it. A "no difference" rests only on conditions with enough pairs.
+  p-values are not corrected for the number of tests (a report checks a few dozen; about one
+  in twenty is below 0.05 by chance).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from swarm_runtime.evaluation.stats import (
     paired_failure_fractions,
     rate_summary,
     significance,
+    smallest_wilcoxon_p,
     trend,
 )
 from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
@@ -198,7 +202,14 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
                 if test["n"] == 0:  # the metric applies to no pair (e.g. no run of either succeeded)
                     parts.append(f"{labels[key]}: no pair where the metric applies")
                     continue
-                shown = f"{labels[key]}: median unstable {np.nanmedian(a):.3g}, stable {np.nanmedian(b):.3g}"
+                shown = (
+                    f"{labels[key]}: median unstable {np.nanmedian(a):.3g}, stable {np.nanmedian(b):.3g}, "
+                    f"{test['n']} pairs"
+                )
+                if claim.kind == "no_difference" and smallest_wilcoxon_p(test["n"]) >= ALPHA:
+                    # Absence of a difference is evidence only where a difference could have shown.
+                    parts.append(f"{shown} (too few to show a difference)")
+                    continue
             if claim.kind == "lower":
                 outcomes.append(_directional(p, diff, wanted_negative=claim.lower == "stable"))
             else:
@@ -207,6 +218,8 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
         verdict = _combine(outcomes)
         if claim.kind == "no_difference" and verdict == "reproduced":
             verdict = "reproduced (no significant difference)"
+        if not outcomes and parts:
+            verdict = "inconclusive (too few pairs)"
     elif claim.kind == "closer_to_expert":
         for key in keys:
             expert = trajectory_values(result, EXPERT, key, claim.metric)

@@ -126,6 +126,26 @@ def test_no_difference_holds_only_without_a_significant_one() -> None:
     assert check_claim(claim("no_difference"), result, comparison_pair(result)).verdict == "not reproduced"
 
 
+def test_no_difference_on_too_few_pairs_is_inconclusive_and_six_pairs_can_decide() -> None:
+    """Five pairs cannot reach p < 0.05 (exact Wilcoxon: at best 2/32), so they say nothing;
+    six pairs all one way can (2/64), and then the verdict is a real "not reproduced"."""
+
+    def applies_to(pairs: int, values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: np.where(np.arange(TRAJ) < pairs, v, np.nan) for k, v in values.items()}
+
+    result = sweep(applies_to(5, LOWER), applies_to(5, BASE))
+    verdict = check_claim(claim("no_difference"), result, comparison_pair(result))
+    assert verdict.verdict == "inconclusive (too few pairs)"
+    assert "5 pairs (too few to show a difference)" in verdict.ours
+    result = sweep(applies_to(6, LOWER), applies_to(6, BASE))
+    assert check_claim(claim("no_difference"), result, comparison_pair(result)).verdict == "not reproduced"
+    # Where some conditions have enough pairs, the verdict rests on those alone.
+    mixed_stable = {**applies_to(3, LOWER), CONDS[0].key: LOWER[CONDS[0].key]}
+    mixed_unstable = {**applies_to(3, BASE), CONDS[0].key: BASE[CONDS[0].key]}
+    result = sweep(mixed_stable, mixed_unstable)
+    assert check_claim(claim("no_difference"), result, comparison_pair(result)).verdict == "not reproduced"
+
+
 def test_failures_are_compared_by_fractions_and_never_fails_is_broken_by_one_failure() -> None:
     none = per_condition(lambda c: np.zeros(TRAJ))
     half = per_condition(lambda c: np.arange(TRAJ) % 2)
