@@ -466,6 +466,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
+    metrics = _report_metrics(task.headline_metrics, args.metric, result.records)
     dynamics: dict[str, list[dict[str, object]]] = {}
     if not args.no_measure:
         from swarm_runtime.evaluation.dynamics import measure_dynamics
@@ -493,7 +494,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     )
     document = write_study(
         result,
-        task.headline_metrics,
+        metrics,
         task.paper_claims(),
         out,
         title=f"{args.task} evaluation",
@@ -523,6 +524,31 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"  claim: {claim['claim']} → {claim['verdict']}")
     print(f"report: {out / 'report.md'}")
     return EXIT_OK
+
+
+def _report_metrics(
+    headline: dict[str, str], extra: list[str], records: list[dict[str, Any]]
+) -> dict[str, str]:
+    """The task's headline metrics plus each ``--metric`` NAME, which must be a numeric
+    per-trajectory column of the results (checked once the runs exist: their parts are kept)."""
+    metrics = dict(headline)
+    numeric = [
+        k
+        for k, v in (records[0].items() if records else ())
+        if isinstance(v, int | float) and not isinstance(v, bool) and k not in _RECORD_KEYS
+    ]
+    for name in extra:
+        if name not in numeric:
+            raise CliError(
+                f"--metric {name!r} is not a numeric metric of these runs (known: {', '.join(numeric)}); "
+                "the finished runs are kept, so the same command with a known NAME only writes the report"
+            )
+        metrics.setdefault(name, name.replace("_", " "))
+    return metrics
+
+
+_RECORD_KEYS = frozenset({"seed", "trajectory", "agents", "range"})
+"""Columns of a result record that say which run it is, not how it went."""
 
 
 # ---------------------------------------------------------------- runtime
@@ -1397,6 +1423,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="change a task config field in the --agents × --range conditions (repeatable), e.g. "
         "--set time_step=0.05; the task's config lists the fields",
+    )
+    ev.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also summarise and compare this per-trajectory metric (a column of results.csv) beside "
+        "the task's headline ones (repeatable), e.g. --metric arrived for motion",
     )
     ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition")
     ev.add_argument("--seed", type=int, default=0, help="seed of the initial states")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -107,6 +108,28 @@ def test_files_with_one_name_are_seeds_of_one_model(
     assert json.loads((glob_out / "summary.json").read_text())["models"]["m"] == sorted(
         str(p) for p in two_models
     )
+
+
+def test_metric_adds_a_column_of_the_results_to_the_summary_and_rejects_a_flag(
+    tmp_path: Path, two_models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "metric"
+    args = ["eval", "flocking", "--model", f"m={two_models[0]}", "--agents", "3", "--trajectories", "3"]
+    args += ["--no-measure", "--quiet", "--out", str(out)]
+    assert main([*args, "--metric", "min_distance"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    entry = summary["results"]["m"]["custom: N=3, R=4 m"]
+    assert set(entry) >= {"flocking_error", "leader_error", "min_distance"}
+    with (out / "results.csv").open() as f:
+        ours = sorted(float(r["min_distance"]) for r in csv.DictReader(f) if r["controller"] == "m")
+    assert entry["min_distance"]["median"] == pytest.approx(ours[1])
+    assert "Δ min_distance (p)" in (out / "report.md").read_text()
+    capsys.readouterr()
+    # A flag (collision) and a run's coordinate (trajectory) are not metrics to take medians of.
+    for wrong in ("collision", "trajectory", "nonsense"):
+        assert main([*args, "--metric", wrong]) == 2
+        error = capsys.readouterr().err
+        assert f"--metric {wrong!r}" in error and "min_distance" in error and "collision," not in error
 
 
 def test_eval_delayed_and_support_override_take_effect(tmp_path: Path, two_models: tuple[Path, Path]) -> None:
