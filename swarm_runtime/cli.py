@@ -607,6 +607,8 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     if args.agents_max < 1:
         raise CliError(f"--agents-max must be at least 1, not {args.agents_max}")
+    if args.agents_at_once is not None and args.agents_at_once < 1:
+        raise CliError(f"--agents-at-once must be at least 1, not {args.agents_at_once}")
     if not args.connect and not args.listen and args.zenoh_config is None:
         raise CliError(
             "give --connect ENDPOINT (the coordinator's router, or a router of this host) "
@@ -617,7 +619,14 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     watch_parent()  # started by a coordinator: end with it, even if it is killed
     print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
-    return run_worker(args.run, worker_id, options_from_args(args), args.agents_max, logs=args.logs)
+    return run_worker(
+        args.run,
+        worker_id,
+        options_from_args(args),
+        args.agents_max,
+        logs=args.logs,
+        agents_at_once=args.agents_at_once,
+    )
 
 
 def _cmd_deploy_denials(args: argparse.Namespace) -> int:
@@ -1309,6 +1318,13 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--worker-id", default=None, help="this worker's id (default: HOST-PID)")
     worker.add_argument(
         "--agents-max", type=int, default=15, help="agent processes, i.e. the largest team it runs (15)"
+    )
+    worker.add_argument(
+        "--agents-at-once",
+        type=int,
+        default=None,
+        metavar="N",
+        help="agents starting at a time (default: 16, or 4 per core where more)",
     )
     worker.add_argument("--logs", type=Path, default=None, help="folder for the sim's and agents' logs")
     add_zenoh_arguments(worker)

@@ -227,13 +227,15 @@ class AgentStarter:
         self.group = group
         self.window = window
         self.timeout = timeout
-        self._queued: collections.deque[tuple[str, list[str], Path, dict[str, str]]] = collections.deque()
+        self._queued: collections.deque[tuple[str, list[str], Path | None, dict[str, str]]] = (
+            collections.deque()
+        )
         self._starting: dict[int, tuple[Child, float, bytes]] = {}
         """stdout fd → (child, when it was started, what it printed so far)."""
         self.started = 0
         """Agents past their start (READY, exited, or timed out)."""
 
-    def add(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+    def add(self, name: str, argv: list[str], log_path: Path | None, env: dict[str, str]) -> None:
         self._queued.append((name, argv, log_path, env))
 
     @property

@@ -230,8 +230,11 @@ class WorkerSim(SimServer):
         return None
 
 
-def worker_command(run_id: str, worker_id: str, zenoh: ZenohOptions, agents_max: int) -> list[str]:
+def worker_command(
+    run_id: str, worker_id: str, zenoh: ZenohOptions, agents_max: int, agents_at_once: int | None = None
+) -> list[str]:
     """The ``swarm worker`` command line that starts this worker (for a launcher)."""
+    window = [] if agents_at_once is None else ["--agents-at-once", str(agents_at_once)]
     return [
         sys.executable,
         "-m",
@@ -243,6 +246,7 @@ def worker_command(run_id: str, worker_id: str, zenoh: ZenohOptions, agents_max:
         worker_id,
         "--agents-max",
         str(agents_max),
+        *window,
         *zenoh.to_args(),
     ]
 
@@ -254,13 +258,22 @@ def run_worker(
     agents_max: int,
     logs: Path | None = None,
     ready_timeout_s: float = 60.0,
+    agents_at_once: int | None = None,
 ) -> int:
     """Start the worker's sim and agents and supervise them until the sim ends; returns its code.
 
+    At most ``agents_at_once`` agents start at a time (default :func:`start_window`).
     Ctrl-C or SIGTERM ends every child (STOP, then SIGTERM, then SIGKILL); a child's death
     ends the worker too (the sim notices a lost agent; a lost sim ends the agents).
     """
-    from swarm_runtime.runtime.launcher import drain_stdout, package_environment, process_group, wait_for_line
+    from swarm_runtime.runtime.launcher import (
+        AgentStarter,
+        drain_stdout,
+        package_environment,
+        process_group,
+        start_window,
+        wait_for_line,
+    )
 
     env = package_environment()
     if logs is not None:
@@ -288,13 +301,18 @@ def run_worker(
                     env=env,
                     stderr_to_log=logs is not None,
                 )
+                # A few agents at a time, as swarm run does: hundreds starting at once on a few
+                # cores starve each other's sessions.
+                starter = AgentStarter(group, agents_at_once or start_window(), ready_timeout_s)
                 for i in range(agents_max):
-                    group.start(
+                    starter.add(
                         f"agent {i}",
                         [sys.executable, "-m", "agent", *common, "--id", str(i)],
-                        log_path=None if logs is None else logs / f"agent_{i}.log",
-                        env=env,
+                        None if logs is None else logs / f"agent_{i}.log",
+                        env,
                     )
+                while not starter.done and sim.process.poll() is None:
+                    starter.advance(0.2)
                 try:
                     # The sim bounds its own wait (ready_timeout_s per agent that becomes ready).
                     ready = wait_for_line(sim, b"READY", ready_timeout_s * (agents_max + 1) + 30.0)

@@ -385,11 +385,13 @@ def local_coordinator(
     ready_timeout_s: float = 120.0,
     job_timeout_s: float = 600.0,
     zenoh_config: Path | None = None,
+    agents_at_once: int | None = None,
 ) -> Iterator[Coordinator]:
     """A coordinator with its own router (on ``listen``, default a free loopback port; or the
     router at ``connect``) and ``workers`` local workers; every process it started ends with it.
     ``zenoh_config`` (TLS, credentials, access control) goes to the router, the workers and the
-    coordinator's own session."""
+    coordinator's own session; ``agents_at_once`` bounds how many of a worker's agents start at
+    a time (default :func:`~swarm_runtime.runtime.launcher.start_window`)."""
     from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
     from swarm_runtime.runtime.worker import worker_command
 
@@ -409,7 +411,7 @@ def local_coordinator(
         for k in range(workers):
             group.start(
                 f"worker {k}",
-                worker_command(run_id, f"local{k}", worker_zenoh, agents_max),
+                worker_command(run_id, f"local{k}", worker_zenoh, agents_max, agents_at_once),
                 log_path=logs / f"worker_{k}.log",
             )
         with Coordinator(run_id, worker_zenoh, progress, job_timeout_s, join_hint=hint) as coordinator:

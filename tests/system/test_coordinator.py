@@ -53,7 +53,10 @@ def test_a_round_on_two_workers_equals_the_serial_launcher_bit_for_bit(
 ) -> None:
     task, task_config, wanted = starts(0.2, trajectories=4, teams=[3, 4])
     weights = load_weights(model_file)
-    with local_coordinator("coord-eq", workers=2, agents_max=4, logs=tmp_path / "logs") as coordinator:
+    # Two of each worker's four agents start at a time: the start window must not change a bit.
+    with local_coordinator(
+        "coord-eq", workers=2, agents_max=4, logs=tmp_path / "logs", agents_at_once=2
+    ) as coordinator:
         collector = CoordinatorCollector(coordinator, task, tmp_path / "rollouts", task_config=task_config)
         groups = collector.collect(weights, wanted, round_index=1)
     # both workers ran episodes, in parallel
