@@ -85,7 +85,7 @@ def summarize(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str
             entry["failure"]["per_seed"] = [
                 rate_summary([bool(r["failure"]) for r in rows if r["seed"] == s])["rate"] for s in seeds
             ]
-            kinds = [k for k, v in rows[0].items() if isinstance(v, bool) and k not in ("failure", "delayed")]
+            kinds = _failure_kinds(rows)
             entry["failure_kinds"] = {k: float(np.mean([bool(r[k]) for r in rows])) for k in kinds}
             entry["trajectories"] = len({r["trajectory"] for r in rows})
             per_condition[cond.key] = entry
@@ -125,7 +125,21 @@ def compare(result: SweepResult, a: str, b: str, key: str, metrics: Sequence[str
         r["seed"] for r in result.records if r["controller"] in (a, b) and r["condition_key"] == key
     } == {0}
     out["failure"] = paired_failure_fractions(fa, fb, one_seed_each=single)
+    # Each kind of failure on its own: two controllers that fail equally often may fail differently.
+    out["failure_kinds"] = {
+        kind: paired_bootstrap(
+            trajectory_values(result, a, key, kind), trajectory_values(result, b, key, kind)
+        )
+        for kind in _failure_kinds(_rows(result, a, key) or _rows(result, b, key))
+    }
     return out
+
+
+def _failure_kinds(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The per-trajectory flags that name a kind of failure (every boolean but the verdict)."""
+    if not rows:
+        return []
+    return [k for k, v in rows[0].items() if isinstance(v, bool) and k not in ("failure", "delayed")]
 
 
 def all_comparisons(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -421,10 +435,12 @@ def _report(
         "",
         "Per trajectory each controller's value is the mean over its seeds; errors: median paired "
         "difference and Wilcoxon signed-rank p; failures: mean difference of failure fractions, its 95 % "
-        "bootstrap interval and p.",
+        "bootstrap interval and p; then each kind of failure the same way.",
         "",
-        "| condition | B vs A | " + " | ".join(f"Δ {m} (p)" for m in names) + " | Δ failure [95 % CI] (p) |",
-        "|" + "---|" * (len(names) + 3),
+        "| condition | B vs A | "
+        + " | ".join(f"Δ {m} (p)" for m in names)
+        + " | Δ failure [95 % CI] (p) | Δ by kind (p) |",
+        "|" + "---|" * (len(names) + 4),
     ]
     for cond in result.conditions:
         for name, comp in comparisons.get(cond.key, {}).items():
@@ -439,10 +455,15 @@ def _report(
             fail = comp["failure"]
             ci = f"[{fail['ci95'][0]:+.0%}, {fail['ci95'][1]:+.0%}]" if fail.get("ci95") else ""
             label = f"{comp['b']} vs {comp['a']}"
+            by_kind = ", ".join(
+                f"{kind.replace('_', ' ')} {test['mean_difference']:+.0%} ({_p(test['p'])})"
+                for kind, test in comp.get("failure_kinds", {}).items()
+                if test["mean_difference"] is not None
+            )
             lines.append(
                 f"| {cond.key} | {label} | "
                 + " | ".join(cells)
-                + f" | {fail['mean_difference']:+.0%} {ci} ({_p(fail['p'])}) |"
+                + f" | {fail['mean_difference']:+.0%} {ci} ({_p(fail['p'])}) | {by_kind or '–'} |"
             )
     lines += ["", "## Figures", ""]
     for name, fig in figures.items():

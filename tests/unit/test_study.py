@@ -254,3 +254,17 @@ def test_a_comparison_without_a_test_is_not_a_difference() -> None:
         "reproduced"
     )
     assert check_claim(claim("lower", metric="failure"), result, pair).verdict == "not significant"
+
+
+def test_each_kind_of_failure_is_compared_even_where_the_failure_rates_are_equal() -> None:
+    half = per_condition(lambda c: np.arange(TRAJ) % 2)
+    result = sweep(BASE, BASE, stable_fail=half, unstable_fail=half)
+    for r in result.records:  # the same runs fail, the plain one by collisions, the certified one by stalls
+        stalled = r["controller"] == "certified" and r["failure"]
+        r["collision"], r["stall"] = r["failure"] and not stalled, stalled
+    comp = all_comparisons(result, ["error"])[KEYS[0]]["stable vs unstable"]
+    assert comp["failure"]["mean_difference"] == 0.0 and comp["failure"]["p"] is None
+    kinds = comp["failure_kinds"]
+    assert set(kinds) == {"collision", "stall"}
+    assert kinds["collision"]["mean_difference"] == pytest.approx(-0.5)
+    assert kinds["stall"]["mean_difference"] == pytest.approx(0.5) and kinds["stall"]["p"] < 0.05
