@@ -1446,7 +1446,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME",
         help="also summarise and compare this per-trajectory metric (a column of results.csv) beside "
-        "the task's headline ones (repeatable), e.g. --metric arrived for motion",
+        "the task's headline ones (repeatable), e.g. --metric min_distance",
     )
     ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition")
     ev.add_argument("--seed", type=int, default=0, help="seed of the initial states")
