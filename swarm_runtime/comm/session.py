@@ -107,6 +107,13 @@ def _first_line(error: Exception) -> str:
     return text.strip()
 
 
+LINK_LEASE_MS = 30_000
+"""Zenoh link lease of every session, unless its config file sets one (Zenoh's default: 10 s)."""
+
+INTEREST_TIMEOUT_MS = 30_000
+"""How long a session waits for the answers to its interests (Zenoh's default: 10 s)."""
+
+
 def build_config(options: ZenohOptions) -> zenoh.Config:
     """A Zenoh config: the file (if any), then mode and endpoints, scouting off by default."""
     try:
@@ -145,6 +152,17 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
         # a router refuses the rest, and at 250 agents on two cores 18 exited with "Unable to
         # connect" (docs/runtime.md, "Scaling, footprint, realtime").
         config.insert_json5("transport/unicast/accept_pending", "1000")
+    if "lease" not in file_text:
+        # At 250 agents on two cores, the first step's burst of publisher declarations kept the
+        # router from sending keep-alives for longer than Zenoh's default lease (10 s). The
+        # agents closed and reopened their links, the sim saw them lost, and a few stayed deaf.
+        # A crashed process still goes at once (its TCP link closes); only a silent link waits
+        # for the lease (docs/runtime.md, "Why agents are lost at 250").
+        config.insert_json5("transport/link/tx/lease", str(LINK_LEASE_MS))
+    if "interests" not in file_text:
+        # The same burst: a router that answers a publisher's interest after Zenoh's 10 s leaves
+        # the discovery possibly incomplete ("Didn't receive DeclareFinal").
+        config.insert_json5("routing/interests/timeout", str(INTEREST_TIMEOUT_MS))
     config.insert_json5("mode", json.dumps(options.mode))
     if options.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))

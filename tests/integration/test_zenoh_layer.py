@@ -82,6 +82,21 @@ def test_config_turns_scouting_and_shared_memory_off_and_applies_flags(tmp_path:
         build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))
 
 
+def test_links_outlive_a_router_busy_for_longer_than_zenohs_default_lease(tmp_path: Path) -> None:
+    for mode in ("router", "client"):
+        config = build_config(ZenohOptions(mode=mode, connect=("tcp/127.0.0.1:7999",)))
+        assert config.get_json("transport/link/tx/lease") == "30000"
+        assert config.get_json("routing/interests/timeout") == "30000"
+    assert zenoh.Config().get_json("transport/link/tx/lease") == "10000"  # what it replaces
+    custom = tmp_path / "z.json5"  # a deploy plan's file sets its own lease: the file wins
+    custom.write_text(
+        "{ transport: { link: { tx: { lease: 1000 } } }, routing: { interests: { timeout: 500 } } }"
+    )
+    mine = build_config(ZenohOptions(mode="client", config_file=custom))
+    assert mine.get_json("transport/link/tx/lease") == "1000"
+    assert mine.get_json("routing/interests/timeout") == "500"
+
+
 def test_a_router_takes_a_whole_swarm_connecting_at_once(tmp_path: Path) -> None:
     router = build_config(ZenohOptions(mode="router", listen=("tcp/127.0.0.1:7999",)))
     assert router.get_json("transport/unicast/accept_pending") == "1000"
