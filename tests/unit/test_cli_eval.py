@@ -163,16 +163,23 @@ def test_eval_delayed_and_support_override_take_effect(tmp_path: Path, two_model
         (["--set", "no_such_field=1"], "no_such_field"),
     ],
 )
-def test_eval_bad_options_give_one_line_errors(tmp_path: Path, extra: list[str], message: str) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "swarm_runtime.cli", "eval", "flocking", "--out", str(tmp_path / "x"), *extra],
-        capture_output=True,
-        text=True,
-        check=False,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 2
-    assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr
+def test_eval_bad_options_give_one_line_errors(
+    tmp_path: Path,
+    extra: list[str],
+    message: str,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # In-process (a subprocess per case cost seconds of imports each); the entry point as a
+    # process is test_eval_rejects_a_file_that_is_not_a_model's.
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(["eval", "flocking", "--out", str(tmp_path / "x"), *extra])
+    except SystemExit as exited:  # argparse's own refusals
+        code = exited.code  # type: ignore[assignment]
+    assert code == 2
+    error = capsys.readouterr().err
+    assert len(error.strip().splitlines()) == 1 and message in error
 
 
 def test_eval_rejects_a_file_that_is_not_a_model(tmp_path: Path) -> None:
