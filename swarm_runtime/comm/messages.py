@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 5
+PROTOCOL_VERSION = 6
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -50,7 +50,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[5] = 5
+    v: Literal[6] = 6
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -165,6 +165,10 @@ class ResetMsg(Message, tag="reset", frozen=True):
     """With ``rejoining``: the first step those agents are sent."""
     rejoining: list[NonNegative] = msgspec.field(default_factory=list)
     """Agents already in the episode that may resume at ``step`` (they missed steps)."""
+    receivers: list[list[NonNegative]] | None = None
+    """Addressed routing, at an episode's start: per agent, the candidates that the observation of
+    step 0 will name, so that each agent declares its publishers to them before the first step
+    rather than all at once inside it; None under broadcast routing."""
 
 
 class EpisodeAckMsg(Message, tag="ack", frozen=True):

@@ -50,7 +50,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import episode_config
+from swarm_runtime.runtime.config import RunConfig, episode_config
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.stability.certificate import ModelCertificate, certify
 from swarm_runtime.tasks import task_class, task_config
@@ -138,6 +138,41 @@ class AgentNode:
         """The subscriber to the episode's aggregates while this agent takes part (None otherwise)."""
         self._aggregates_key: str | None = None
         self._publish: dict[str, Callable[[bytes], Any]] = {}
+        self._aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
+        """(receiver, lossless) → publisher; receiver None: the broadcast key."""
+
+    def _aggregate_publisher(self, receiver: int | None, lossless: bool) -> Any:
+        """Declared once; addressed, an agent sends to its candidates only."""
+        found = self._aggregate_publishers.get((receiver, lossless))
+        if found is None:
+            assert self._session is not None
+            key = (
+                self.keys.aggregate(self.agent_id)
+                if receiver is None
+                else self.keys.aggregate_to(self.agent_id, receiver)
+            )
+            found = self._aggregate_publishers[(receiver, lossless)] = data_publisher(
+                self._session, key, lossless=lossless
+            )
+        return found
+
+    def _first_receivers(self, msg: ResetMsg, config: RunConfig) -> list[int]:
+        """This agent's row of the RESET's ``receivers`` (empty without them); receivers under
+        broadcast routing, a table that is not one row per agent of the team, or a row that names
+        this agent, one outside the team or one twice, make a malformed RESET."""
+        agents = config.agents
+        if msg.receivers is None:
+            return []
+        if not config.addressed:
+            raise DecodeError("receivers", "not addressed")
+        if self.agent_id >= agents:
+            return []
+        if len(msg.receivers) != agents:
+            raise DecodeError("receivers", "not one row per agent")
+        row = msg.receivers[self.agent_id]
+        if len(set(row)) != len(row) or any(n >= agents or n == self.agent_id for n in row):
+            raise DecodeError("receivers")
+        return row
 
     @property
     def counters(self) -> MessageCounters:
@@ -173,6 +208,7 @@ class AgentNode:
         try:
             msg = decode(payload, ResetMsg)
             config = episode_config(msg.config, self.keys.run_id)
+            receivers = self._first_receivers(msg, config)
         except DecodeError as exc:
             self.node_counters.invalid(exc)
             return
@@ -234,6 +270,11 @@ class AgentNode:
                 resume_step=resume,
             )
             core.warm_up()
+            # Declared now, before the ack: a large team's declarations (each one an interest the
+            # router answers) then load the router while the sim waits for the acks, not inside
+            # the first step, where they delayed aggregates past the neighbour timeout.
+            for receiver in receivers:
+                self._aggregate_publisher(receiver, lossless=core.lockstep)
             for peer in self.dead_peers:
                 core.on_peer(peer, live=False)
             self.core = core
@@ -396,22 +437,6 @@ class AgentNode:
                         keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
                     ),
                 ]
-                aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
-
-                def aggregate_publisher(receiver: int | None, lossless: bool) -> Any:
-                    """Declared on first use: addressed, an agent sends to its candidates only."""
-                    found = aggregate_publishers.get((receiver, lossless))
-                    if found is None:
-                        key = (
-                            keys.aggregate(self.agent_id)
-                            if receiver is None
-                            else keys.aggregate_to(self.agent_id, receiver)
-                        )
-                        found = aggregate_publishers[(receiver, lossless)] = data_publisher(
-                            session, key, lossless=lossless
-                        )
-                    return found
-
                 act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
                 # Blocking, not dropped: sent once, into a network that may still be busy with
                 # the last step's traffic.
@@ -424,7 +449,7 @@ class AgentNode:
                         if send.kind == "agg":
                             lossless = self.core is None or self.core.lockstep
                             for receiver in (None,) if send.to is None else send.to:
-                                aggregate_publisher(receiver, lossless).put(send.payload)
+                                self._aggregate_publisher(receiver, lossless).put(send.payload)
                         else:
                             self._publish[send.kind](send.payload)
 
@@ -444,8 +469,9 @@ class AgentNode:
                     token.undeclare()
                     for sub in subscribers:
                         sub.undeclare()
-                    for publisher in aggregate_publishers.values():
+                    for publisher in self._aggregate_publishers.values():
                         publisher.undeclare()
+                    self._aggregate_publishers.clear()
                     self._hear_aggregates(None)
         except Terminated:
             return exit_codes.TERMINATED

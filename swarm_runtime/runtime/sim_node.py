@@ -60,6 +60,10 @@ AgentMessageT = TypeVar("AgentMessageT", ReportMsg, EpisodeAckMsg)
 SILENT_AFTER_STEPS = 3
 """Lockstep: consecutive steps without an action after which a live agent is no longer awaited."""
 
+RECEIVERS_MAX_ENTRIES = 200_000
+"""A RESET carries the agents' first receivers only up to this many in all (each at most 3 bytes of
+msgpack), so it stays well inside MAX_MESSAGE_BYTES; beyond, publishers are declared on first use."""
+
 
 class Terminated(Exception):
     """SIGTERM arrived."""
@@ -445,6 +449,17 @@ class SimServer:
                     deadline = time.monotonic() + limit
         return sorted(wanted_set - self.alive)
 
+    def _candidates(self, state: Any, link_lengths: np.ndarray | None = None) -> list[list[int]]:
+        """Addressed routing: per agent, whom its aggregate for the step after ``state`` goes to.
+        Dead robots are candidates too: one that comes back at t + 1 needs our aggregate."""
+        if link_lengths is None:
+            positions = state.positions[0]
+            link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+        reach = self.task.step_reach(state)
+        return candidate_receivers(
+            link_lengths, None if reach is None else reach[0], self.task.communication_range
+        )
+
     def _reset_agents(self, weights_version: int, weights_sha256: str) -> tuple[int, str] | None:
         """RESET the team for this episode and wait for every ack; None when all run the weights,
         else (exit code, reason)."""
@@ -457,7 +472,13 @@ class SimServer:
             "weights_sha256": weights_sha256,
             "nonce": self.nonce,
         }
-        self._publish_reset(encode(ResetMsg(**self._reset_fields)))
+        receivers = None
+        if self.config.addressed:
+            receivers = self._candidates(self.initial)
+            if sum(map(len, receivers)) > RECEIVERS_MAX_ENTRIES:
+                receivers = None  # the agents declare their publishers on first use instead
+        # Not in the fields a rejoin's RESET repeats: an agent resuming later needs other ones.
+        self._publish_reset(encode(ResetMsg(**self._reset_fields, receivers=receivers)))
         deadline = time.monotonic() + self.config.ready_timeout_s
         while len(self.acks) < self.config.agents and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
@@ -531,11 +552,7 @@ class SimServer:
             sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in self.team if i in self.alive}
             candidates: list[list[int]] | list[None] = [None] * cfg.agents
             if cfg.addressed:
-                # Dead robots are candidates too: one that comes back at t + 1 needs our aggregate.
-                reach = task.step_reach(state)
-                candidates = candidate_receivers(
-                    link_lengths, None if reach is None else reach[0], task.communication_range
-                )
+                candidates = self._candidates(state, link_lengths)
             resuming = [i for i in sent_to if t > 0 and self.last_sent.get(i) != t - 1]
             if resuming and self._reset_fields is not None:
                 # They missed steps (lost and back, or restarted): they may resume at t. Sent at the

@@ -1,4 +1,4 @@
-"""A stand-in for a Zenoh session that records which subscribers and queryables are declared."""
+"""A stand-in for a Zenoh session that records which subscribers, queryables and publishers are declared."""
 
 from __future__ import annotations
 
@@ -24,4 +24,7 @@ class RecordingSession:
         return _Declared(self.live, key)
 
     def declare_queryable(self, key: str, handler: Any) -> _Declared:
+        return _Declared(self.live, key)
+
+    def declare_publisher(self, key: str, **options: Any) -> _Declared:
         return _Declared(self.live, key)

@@ -52,6 +52,7 @@ def reset(
     agents: int = 4,
     step: int = 0,
     rejoining: tuple[int, ...] = (),
+    receivers: list[list[int]] | None = None,
     **changes: object,
 ) -> bytes:
     config = RunConfig(
@@ -72,6 +73,7 @@ def reset(
             nonce=NONCE,
             step=step,
             rejoining=list(rejoining),
+            receivers=receivers,
         )
     )
 
@@ -243,3 +245,64 @@ def test_an_agent_that_sits_an_episode_out_stops_hearing_the_teams_aggregates(we
     assert session.live == [node.keys.aggregates_to(2)]
     deliver(node, "reset", reset(weights_file, episode=4, agents=4))
     assert session.live == [node.keys.aggregates]
+
+
+FIRST_RECEIVERS = [[1, 2], [0], [0, 3], [2]]
+"""Per agent of a team of 4, whom its step-0 aggregates go to (agent 2: agents 0 and 3)."""
+
+
+def test_an_addressed_reset_declares_the_first_receivers_publishers_before_the_ack(
+    weights_file: Path,
+) -> None:
+    node, _outbox = node_and_outbox(weights_file)  # agent 2
+    session = RecordingSession()
+    node._session = session  # type: ignore[assignment]
+    declared_at_ack: list[list[str]] = []
+    node._publish["ack"] = lambda payload: declared_at_ack.append(list(session.live))
+    deliver(node, "reset", reset(weights_file, 0, receivers=FIRST_RECEIVERS, aggregate_routing="addressed"))
+    first = [node.keys.aggregate_to(2, 0), node.keys.aggregate_to(2, 3)]
+    (at_ack,) = declared_at_ack
+    assert [key for key in at_ack if key in first] == first
+    # the first observation's candidates are those: sending to them declares nothing new
+    node._aggregate_publisher(3, lossless=True)
+    assert len(session.live) == len(at_ack)
+    # a later RESET (the next episode) declares only the receivers it adds
+    deliver(
+        node,
+        "reset",
+        reset(weights_file, 1, receivers=[[1], [0], [3, 1], [2]], aggregate_routing="addressed"),
+    )
+    assert set(session.live) - set(at_ack) == {node.keys.aggregate_to(2, 1)}
+
+
+@pytest.mark.parametrize(
+    ("receivers", "routing", "why"),
+    [
+        ([[1], [0], [0, 2], [2]], "addressed", "names itself"),
+        ([[1], [0], [0, 4], [2]], "addressed", "outside the team"),
+        ([[1], [0], [3, 3], [2]], "addressed", "repeated"),
+        ([[1], [0], [0, 3]], "addressed", "one row short"),
+        (FIRST_RECEIVERS, "broadcast", "under broadcast routing"),
+    ],
+)
+def test_a_reset_with_malformed_first_receivers_is_invalid(
+    weights_file: Path, receivers: list[list[int]], routing: str, why: str
+) -> None:
+    node, outbox = node_and_outbox(weights_file)  # agent 2
+    node._session = RecordingSession()  # type: ignore[assignment]
+    deliver(node, "reset", reset(weights_file, 0, receivers=receivers, aggregate_routing=routing))
+    assert node.core is None and node.episode == -1 and outbox["ack"] == [], why
+    assert node.node_counters.counts["invalid_receivers"] == 1, why
+    # the same RESET with a valid table (or none) starts the episode
+    valid = FIRST_RECEIVERS if routing == "addressed" else None
+    deliver(node, "reset", reset(weights_file, 0, receivers=valid, aggregate_routing=routing))
+    assert node.core is not None and len(outbox["ack"]) == 1, why
+
+
+def test_a_reset_without_first_receivers_declares_publishers_on_first_use(weights_file: Path) -> None:
+    node, outbox = node_and_outbox(weights_file)
+    session = RecordingSession()
+    node._session = session  # type: ignore[assignment]
+    deliver(node, "reset", reset(weights_file, 0, aggregate_routing="addressed"))
+    assert node.core is not None and len(outbox["ack"]) == 1
+    assert session.live == [node.keys.aggregates_to(2)]  # its subscription, no publisher yet
