@@ -626,6 +626,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         args.agents_max,
         logs=args.logs,
         agents_at_once=args.agents_at_once,
+        spawn_agents=args.spawn_agents,
     )
 
 
@@ -924,6 +925,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             zenoh_config=_existing_zenoh_config(args.zenoh_config),
             endpoint=args.listen,
             live_port=args.live,
+            spawn_agents=args.spawn_agents,
         )
     except RunFolderError as exc:
         raise CliError(str(exc)) from exc
@@ -978,6 +980,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         metavar="PORT",
         help="serve the running swarm to the Foxglove app at ws://127.0.0.1:PORT (default 8765): "
         "robots, links coloured by aggregate age, the task's scene, per-step metrics",
+    )
+    parser.add_argument(
+        "--spawn-agents",
+        action="store_true",
+        help="start each agent as a fresh interpreter, not as a fork of one that has imported an "
+        "agent's modules (slower to start, twice the private memory; docs/runtime.md)",
     )
     parser.add_argument(
         "--routing",
@@ -1325,6 +1333,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="agents starting at a time (default: 16, or 4 per core where more)",
+    )
+    worker.add_argument(
+        "--spawn-agents",
+        action="store_true",
+        help="start each agent as a fresh interpreter, not as a fork of a pre-loaded one",
     )
     worker.add_argument("--logs", type=Path, default=None, help="folder for the sim's and agents' logs")
     add_zenoh_arguments(worker)

@@ -3,7 +3,8 @@
 Every child starts in its own session (process group), so the launcher can end
 exactly what it started: STOP (sent by the sim at the end, or on SIGTERM) →
 grace period → SIGTERM to each group → grace → SIGKILL. Ctrl-C of the launcher
-runs the same sequence, and no child outlives it.
+runs the same sequence, and no child outlives it. Agents are forked from one pre-loaded fork
+server (:mod:`~swarm_runtime.runtime.forkserver`), each in its own group too, unless spawned.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.lifeline import child_environment
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
 from swarm_runtime.runtime.recording import RECORD_FOLDER, RUN_FILE, merge_parts
 
 
@@ -52,11 +54,13 @@ def free_port() -> int:
 
 @dataclass
 class Child:
-    """One started process."""
+    """One started process (or one forked by this launcher's fork server)."""
 
     name: str
-    process: subprocess.Popen[bytes]
+    process: subprocess.Popen[bytes] | ForkedProcess
     log: IO[bytes] | None = None
+    ends_last: bool = False
+    """Ended with the last ones (the router): a fork server, whose children report through it."""
 
     @property
     def pid(self) -> int:
@@ -81,6 +85,7 @@ class ProcessGroup:
         stdout: int | None = None,
         env: dict[str, str] | None = None,
         stderr_to_log: bool = True,
+        pass_fds: tuple[int, ...] = (),
     ) -> Child:
         """Start ``argv``; stdout (and stderr unless ``stderr_to_log`` is false) go to ``log_path``."""
         log = open(log_path, "wb") if log_path is not None else None  # noqa: SIM115 - closed in shutdown
@@ -91,7 +96,14 @@ class ProcessGroup:
             stderr=log if log is not None and stderr_to_log else None,
             start_new_session=True,  # own process group: Ctrl-C reaches only the launcher
             env=child_environment(env),  # the child ends itself if this process dies (lifeline.py)
+            pass_fds=pass_fds,
         )
+        child = Child(name, process, log)
+        self.children.append(child)
+        return child
+
+    def adopt(self, name: str, process: ForkedProcess, log: IO[bytes] | None) -> Child:
+        """A process this launcher's fork server started, ended like the others."""
         child = Child(name, process, log)
         self.children.append(child)
         return child
@@ -118,6 +130,7 @@ class ProcessGroup:
 
     def shutdown(self, grace: float, last: Sequence[Child] = ()) -> None:
         """Grace for voluntary exit, then SIGTERM, then SIGKILL; ``last`` (the router) goes last."""
+        last = [*last, *(c for c in self.children if c.ends_last and c not in last)]
         first = [c for c in self.children if c not in last]
         for group in (first, list(last)):
             running = self.wait_all(group, grace if group is first else 0.0)
@@ -215,18 +228,41 @@ def start_window(cpus: int | None = None) -> int:
     return max(16, 4 * (cpus or os.cpu_count() or 1))
 
 
+def forking_supported() -> bool:
+    """Whether agents can be forked from a pre-loaded server here (Linux: ``SOCK_SEQPACKET``)."""
+    return sys.platform.startswith("linux")
+
+
 class AgentStarter:
     """Starts agent processes with at most ``window`` of them starting at a time.
 
     An agent counts as started once it prints READY (its liveliness token is declared), once
     it exits (the launcher reports that), or after ``timeout`` seconds without either, so a
     hung agent cannot hold the rest back. Its stdout then goes to its log.
+
+    ``add`` takes an agent's arguments (those of ``python -m agent``). Unless ``spawn`` (or where
+    forking is not supported), agents are forked from one pre-loaded fork server
+    (:mod:`~swarm_runtime.runtime.forkserver`), started at the first agent with that agent's
+    environment; should it fail to start, agents start as fresh interpreters and the launcher
+    says so.
     """
 
-    def __init__(self, group: ProcessGroup, window: int, timeout: float) -> None:
+    def __init__(
+        self,
+        group: ProcessGroup,
+        window: int,
+        timeout: float,
+        spawn: bool = False,
+        program: Sequence[str] | None = None,
+    ) -> None:
         self.group = group
         self.window = window
         self.timeout = timeout
+        self.program = list(program) if program is not None else [sys.executable, "-m", "agent"]
+        """What the arguments are given to when spawned (another ``program`` than an agent's is
+        always spawned)."""
+        self.fork = not spawn and program is None and forking_supported()
+        self._forks: ForkServer | None = None
         self._queued: collections.deque[tuple[str, list[str], Path | None, dict[str, str]]] = (
             collections.deque()
         )
@@ -245,8 +281,8 @@ class AgentStarter:
     def advance(self, timeout: float) -> None:
         """Start what the window allows, then wait at most ``timeout`` for READY lines."""
         while self._queued and len(self._starting) < self.window:
-            name, argv, log_path, env = self._queued.popleft()
-            child = self.group.start(name, argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
+            name, args, log_path, env = self._queued.popleft()
+            child = self._start(name, args, log_path, env)
             assert child.process.stdout is not None
             self._starting[child.process.stdout.fileno()] = (child, time.monotonic(), b"")
         if not self._starting:
@@ -265,6 +301,45 @@ class AgentStarter:
         for fd, (_, started, printed) in list(self._starting.items()):
             if now - started > self.timeout:
                 self._started(fd, printed)
+
+    def _start(self, name: str, args: list[str], log_path: Path | None, env: dict[str, str]) -> Child:
+        forks = self._fork_server(env) if self.fork else None
+        if forks is None:
+            argv = [*self.program, *args]
+            return self.group.start(name, argv, log_path=log_path, stdout=subprocess.PIPE, env=env)
+        log = open(log_path, "wb") if log_path is not None else None  # noqa: SIM115 - closed in shutdown
+        try:
+            # titled as the command it stands for, so ps and pgrep -f tell agents apart
+            title = " ".join([*self.program, *args])
+            process = forks.spawn(args, child_environment(env), stderr=log, title=title)
+        except ForkServerError as exc:
+            print(f"swarm: {exc}; starting agents as fresh interpreters", file=sys.stderr)
+            self.fork = False
+            if log is not None:
+                log.close()
+            return self._start(name, args, log_path, env)
+        return self.group.adopt(name, process, log)
+
+    def _fork_server(self, env: dict[str, str]) -> ForkServer | None:
+        if self._forks is None:
+
+            def start(argv: list[str], pass_fds: tuple[int, ...]) -> Child:
+                child = self.group.start("fork server", argv, env=env, pass_fds=pass_fds)
+                child.ends_last = True
+                return child
+
+            try:
+                self._forks = ForkServer.start(start, timeout=self.timeout)
+            except ForkServerError as exc:
+                print(f"swarm: {exc}; starting agents as fresh interpreters", file=sys.stderr)
+                self.fork = False
+                return None
+        return self._forks
+
+    def close(self) -> None:
+        """Hang up on the fork server (it ends whatever it still runs); the group ends it too."""
+        if self._forks is not None:
+            self._forks.close()
 
     def _started(self, fd: int, printed: bytes) -> None:
         child, _, _ = self._starting.pop(fd)
@@ -365,6 +440,7 @@ def run_local(
     endpoint: str | None = None,
     live_port: int | None = None,
     agents_at_once: int | None = None,
+    spawn_agents: bool = False,
 ) -> LocalRun:
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
@@ -378,11 +454,22 @@ def run_local(
     listens and the others connect (default ``tcp/127.0.0.1:<a free port>``; ``tls/…`` with TLS).
     ``live_port``: the sim serves the run to the Foxglove app there (``swarm run --live``).
     ``agents_at_once``: how many agents may be starting at a time (default :func:`start_window`).
+    ``spawn_agents``: each agent a fresh interpreter, not a fork of the pre-loaded fork server
+    (:class:`AgentStarter`).
     """
     out = Path(out)
     with run_folder(out, overwrite):
         return _run_in(
-            config, out, progress, startup_timeout, cancel, zenoh_config, endpoint, live_port, agents_at_once
+            config,
+            out,
+            progress,
+            startup_timeout,
+            cancel,
+            zenoh_config,
+            endpoint,
+            live_port,
+            agents_at_once,
+            spawn_agents,
         )
 
 
@@ -396,6 +483,7 @@ def _run_in(
     endpoint: str | None = None,
     live_port: int | None = None,
     agents_at_once: int | None = None,
+    spawn_agents: bool = False,
 ) -> LocalRun:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -432,7 +520,9 @@ def _run_in(
                     sim_args += ["--live", str(live_port)]
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
                 sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
-                starter = AgentStarter(group, agents_at_once or start_window(), startup_timeout)
+                starter = AgentStarter(
+                    group, agents_at_once or start_window(), startup_timeout, spawn=spawn_agents
+                )
                 # Only a team larger than the window takes long enough to start to report on.
                 start_progress = (
                     StartProgress(config.agents, time.monotonic())
@@ -444,7 +534,7 @@ def _run_in(
                     record = ["--record-to", str(part)] if config.record else []
                     starter.add(
                         f"agent {i}",
-                        [python, "-m", "agent", *common, "--id", str(i), *record],
+                        [*common, "--id", str(i), *record],
                         logs / f"agent_{i}.log",
                         env,
                     )

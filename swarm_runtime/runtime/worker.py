@@ -259,10 +259,12 @@ def run_worker(
     logs: Path | None = None,
     ready_timeout_s: float = 60.0,
     agents_at_once: int | None = None,
+    spawn_agents: bool = False,
 ) -> int:
     """Start the worker's sim and agents and supervise them until the sim ends; returns its code.
 
-    At most ``agents_at_once`` agents start at a time (default :func:`start_window`).
+    At most ``agents_at_once`` agents start at a time (default :func:`start_window`); they are
+    forked from a pre-loaded fork server unless ``spawn_agents``.
     Ctrl-C or SIGTERM ends every child (STOP, then SIGTERM, then SIGKILL); a child's death
     ends the worker too (the sim notices a lost agent; a lost sim ends the agents).
     """
@@ -303,11 +305,13 @@ def run_worker(
                 )
                 # A few agents at a time, as swarm run does: hundreds starting at once on a few
                 # cores starve each other's sessions.
-                starter = AgentStarter(group, agents_at_once or start_window(), ready_timeout_s)
+                starter = AgentStarter(
+                    group, agents_at_once or start_window(), ready_timeout_s, spawn=spawn_agents
+                )
                 for i in range(agents_max):
                     starter.add(
                         f"agent {i}",
-                        [sys.executable, "-m", "agent", *common, "--id", str(i)],
+                        [*common, "--id", str(i)],
                         None if logs is None else logs / f"agent_{i}.log",
                         env,
                     )

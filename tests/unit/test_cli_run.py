@@ -89,3 +89,26 @@ def test_the_routing_option_reaches_the_run_config(
     (config,) = seen
     assert config.aggregate_routing.value == (flag[1] if flag else "auto")
     assert config.addressed == addressed  # auto: 4 agents are broadcast
+
+
+@pytest.mark.parametrize(("flag", "spawn"), [([], False), (["--spawn-agents"], True)])
+def test_spawn_agents_reaches_the_launcher(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flag: list[str], spawn: bool
+) -> None:
+    import swarm_runtime.runtime.launcher as launcher
+
+    class Captured(Exception):
+        pass
+
+    seen: list[object] = []
+
+    def capture(config: RunConfig, *args: object, **kwargs: object) -> None:
+        seen.append(kwargs.get("spawn_agents"))
+        raise Captured
+
+    monkeypatch.setattr(launcher, "run_local", capture)
+    model = tmp_path / "m.safetensors"
+    main(["model", "init", "--task", "flocking", "--out", str(model)])
+    with pytest.raises(Captured):
+        main(["run", "--agents", "4", "--model", str(model), "--out", str(tmp_path / "run"), *flag])
+    assert seen == [spawn]

@@ -63,12 +63,10 @@ def test_at_most_a_window_of_agents_starts_at_once_and_each_ready_or_exited_one_
     tmp_path: Path,
 ) -> None:
     with process_group() as group:
-        starter = AgentStarter(group, window=2, timeout=60.0)
+        starter = AgentStarter(group, window=2, timeout=60.0, program=[sys.executable, "-c", CHILD])
         go = [tmp_path / f"go_{i}" for i in range(4)]
         for i, how in enumerate(["ready", "exit", "ready", "ready"]):
-            starter.add(
-                f"agent {i}", [sys.executable, "-c", CHILD, str(go[i]), how], tmp_path / f"a{i}.log", {}
-            )
+            starter.add(f"agent {i}", [str(go[i]), how], tmp_path / f"a{i}.log", {})
         for _ in range(5):
             starter.advance(0.05)
         assert [c.name for c in group.children] == ["agent 0", "agent 1"]  # the window, no more
@@ -90,12 +88,10 @@ def test_an_agent_that_neither_gets_ready_nor_exits_holds_its_slot_only_until_th
     tmp_path: Path,
 ) -> None:
     with process_group() as group:
-        starter = AgentStarter(group, window=1, timeout=0.5)
+        starter = AgentStarter(group, window=1, timeout=0.5, program=[sys.executable, "-c", CHILD])
         for i in range(2):
             never = tmp_path / f"never_{i}"
-            starter.add(
-                f"agent {i}", [sys.executable, "-c", CHILD, str(never), "ready"], tmp_path / f"a{i}.log", {}
-            )
+            starter.add(f"agent {i}", [str(never), "ready"], tmp_path / f"a{i}.log", {})
         starter.advance(0.05)
         assert len(group.children) == 1
         began = time.monotonic()
