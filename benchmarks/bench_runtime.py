@@ -2,7 +2,8 @@
 
 - lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
   one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.8);
-- RSS, private memory and start-up time of one agent process (goals ≤ 55 MB, ≤ 25 MB, ≤ 0.3 s);
+- RSS, private memory and start-up time of one agent process (goals ≤ 55 MB, ≤ 25 MB, ≤ 0.3 s),
+  forked from the fork server (as swarm run starts agents) and spawned, alternating;
 - realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action, and at
   wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold; the
   goals themselves (``--realtime-only``): 12 agents at 10 ms and 20 agents at 20 ms, < 1 % missed;
@@ -117,22 +118,31 @@ def skeleton(n: int, steps: int, routing: AggregateRouting = AggregateRouting.AU
 def agent_footprint(
     model: Path, folder: Path, repeats: int, extra_args: tuple[str, ...] = ()
 ) -> dict[str, Any]:
-    """Start one agent (no sim), time until its liveliness token is visible, read its RSS;
-    ``extra_args`` go to ``python -m agent`` (``--record-to``)."""
+    """Start one agent (no sim), time until its liveliness token is visible, read its memory;
+    ``extra_args`` go to the agent (``--record-to``). Both ways a launcher starts agents,
+    alternating: forked from the pre-loaded fork server (the default; the top-level figures) and
+    as a fresh interpreter (``spawned``). The fork server's own start is timed once."""
     from swarm_runtime.comm.keys import RunKeys
     from swarm_runtime.comm.session import ZenohOptions, open_session
     from swarm_runtime.config import dump_yaml_config
+    from swarm_runtime.lifeline import child_environment
+    from swarm_runtime.runtime.forkserver import ForkServer
+    from swarm_runtime.runtime.launcher import package_environment
 
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    starts: list[float] = []
-    rss: list[float] = []
-    pss: list[float] = []
-    private: list[float] = []
+    env = package_environment()
+    ways: dict[str, dict[str, list[float]]] = {
+        way: {"startup_s": [], "rss_mb": [], "pss_mb": [], "private_mb": []} for way in ("forked", "spawned")
+    }
     try:
         start_router(group, endpoint)
+        t0 = time.perf_counter()
+        forks = ForkServer.start(lambda argv, fds: group.start("fork server", argv, env=env, pass_fds=fds))
+        server_start = time.perf_counter() - t0
         with open_session(ZenohOptions(connect=(endpoint,))) as session:
-            for r in range(repeats):
+            for r in range(2 * repeats):
+                way = ("forked", "spawned")[r % 2]
                 config = RunConfig(
                     run_id=f"footprint{r}",
                     task="flocking",
@@ -143,43 +153,47 @@ def agent_footprint(
                 )
                 path = folder / f"footprint{r}.yaml"
                 path.write_text(dump_yaml_config(config))
+                args = [
+                    "--config",
+                    str(path),
+                    "--id",
+                    "0",
+                    "--connect",
+                    endpoint,
+                    *[a.replace("{r}", str(r)) for a in extra_args],
+                ]
                 t0 = time.perf_counter()
-                child = group.start(
-                    f"agent{r}",
-                    [
-                        sys.executable,
-                        "-m",
-                        "agent",
-                        "--config",
-                        str(path),
-                        "--id",
-                        "0",
-                        "--connect",
-                        endpoint,
-                        *[a.replace("{r}", str(r)) for a in extra_args],
-                    ],
-                )
+                if way == "forked":
+                    process: Any = forks.spawn(args, child_environment(env), stderr=None)
+                else:
+                    argv = [sys.executable, "-m", "agent", *args]
+                    process = group.start(f"agent{r}", argv, env=env).process
                 key = RunKeys(config.run_id).alive_agent(0)
                 while not list(session.liveliness().get(key, timeout=0.5)):
                     if time.perf_counter() - t0 > 60:
                         raise RuntimeError("agent did not start")
-                starts.append(time.perf_counter() - t0)
-                rollup = _smaps_rollup_mb(child.pid)
-                rss.append(rollup["Rss"])
-                pss.append(rollup["Pss"])
-                private.append(rollup["Private_Clean"] + rollup["Private_Dirty"])
-                child.process.terminate()
-                child.process.wait(timeout=10)
+                ways[way]["startup_s"].append(time.perf_counter() - t0)
+                rollup = _smaps_rollup_mb(process.pid)
+                ways[way]["rss_mb"].append(rollup["Rss"])
+                ways[way]["pss_mb"].append(rollup["Pss"])
+                ways[way]["private_mb"].append(rollup["Private_Clean"] + rollup["Private_Dirty"])
+                process.terminate()
+                process.wait(timeout=10)
+        forks.close()
     finally:
         group.shutdown(grace=2.0)
+
+    def summary(measured: dict[str, list[float]]) -> dict[str, Any]:
+        medians = {f"{name}_median": statistics.median(values) for name, values in measured.items()}
+        return {**medians, **measured}
+
     return {
-        "startup_s_median": statistics.median(starts),
-        "rss_mb_median": statistics.median(rss),
-        "pss_mb_median": statistics.median(pss),
-        "private_mb_median": statistics.median(private),
-        "startup_s": starts,
-        "rss_mb": rss,
-        "note": "RSS counts shared library pages (zenoh's .so alone ~13 MB) that every agent shares; "
+        **summary(ways["forked"]),
+        "spawned": summary(ways["spawned"]),
+        "fork_server_start_s": server_start,
+        "note": "forked: an agent as swarm run starts it, a fork of the fork server (which imported an "
+        "agent's modules once); spawned: python -m agent (swarm run --spawn-agents). RSS counts shared "
+        "library pages (zenoh's .so alone ~13 MB) and, forked, the server's pages the agent shares; "
         "private memory is what each further agent adds.",
     }
 
