@@ -66,27 +66,35 @@ def test_the_old_mode_option_of_run_still_works_with_a_deprecation(
     assert "disagree" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("flag", "addressed"), [([], False), (["--routing", "addressed"], True)])
-def test_the_routing_option_reaches_the_run_config(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flag: list[str], addressed: bool
-) -> None:
+def launched_with(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flags: list[str]
+) -> tuple[RunConfig, dict[str, object]]:
+    """What ``swarm run --agents 4 … FLAGS`` hands the launcher (the run itself is not started)."""
     import swarm_runtime.runtime.launcher as launcher
 
     class Captured(Exception):
         pass
 
-    seen: list[RunConfig] = []
+    seen: list[tuple[RunConfig, dict[str, object]]] = []
 
     def capture(config: RunConfig, *args: object, **kwargs: object) -> None:
-        seen.append(config)
+        seen.append((config, kwargs))
         raise Captured
 
     monkeypatch.setattr(launcher, "run_local", capture)
     model = tmp_path / "m.safetensors"
     main(["model", "init", "--task", "flocking", "--out", str(model)])
     with pytest.raises(Captured):
-        main(["run", "--agents", "4", "--model", str(model), "--out", str(tmp_path / "run"), *flag])
-    (config,) = seen
+        main(["run", "--agents", "4", "--model", str(model), "--out", str(tmp_path / "run"), *flags])
+    (launched,) = seen
+    return launched
+
+
+@pytest.mark.parametrize(("flag", "addressed"), [([], False), (["--routing", "addressed"], True)])
+def test_the_routing_option_reaches_the_run_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flag: list[str], addressed: bool
+) -> None:
+    config, _ = launched_with(tmp_path, monkeypatch, flag)
     assert config.aggregate_routing.value == (flag[1] if flag else "auto")
     assert config.addressed == addressed  # auto: 4 agents are broadcast
 
@@ -95,20 +103,5 @@ def test_the_routing_option_reaches_the_run_config(
 def test_spawn_agents_reaches_the_launcher(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flag: list[str], spawn: bool
 ) -> None:
-    import swarm_runtime.runtime.launcher as launcher
-
-    class Captured(Exception):
-        pass
-
-    seen: list[object] = []
-
-    def capture(config: RunConfig, *args: object, **kwargs: object) -> None:
-        seen.append(kwargs.get("spawn_agents"))
-        raise Captured
-
-    monkeypatch.setattr(launcher, "run_local", capture)
-    model = tmp_path / "m.safetensors"
-    main(["model", "init", "--task", "flocking", "--out", str(model)])
-    with pytest.raises(Captured):
-        main(["run", "--agents", "4", "--model", str(model), "--out", str(tmp_path / "run"), *flag])
-    assert seen == [spawn]
+    _, options = launched_with(tmp_path, monkeypatch, flag)
+    assert options["spawn_agents"] is spawn
