@@ -3,7 +3,8 @@
 - lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
   one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.8);
 - RSS, private memory and start-up time of one agent process (goals ≤ 55 MB, ≤ 25 MB, ≤ 0.3 s),
-  forked from the fork server (as swarm run starts agents) and spawned, alternating;
+  forked from the fork server (as swarm run starts agents) and spawned, alternating; and
+  (``--start-ab``) whole lockstep runs with forked and with spawned agents, alternating;
 - realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action, and at
   wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold; the
   goals themselves (``--realtime-only``): 12 agents at 10 ms and 20 agents at 20 ms, < 1 % missed;
@@ -16,6 +17,7 @@
     python benchmarks/bench_runtime.py --lockstep-only [--agents 10 20 50]
     python benchmarks/bench_runtime.py --realtime-only [--repeats 3]
     python benchmarks/bench_runtime.py --footprint-only
+    python benchmarks/bench_runtime.py --start-ab 50 250 --steps 40 --repeats 2
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ def ours(
     folder: Path,
     slowdown: float = 1.0,
     routing: AggregateRouting = AggregateRouting.AUTO,
+    spawn_agents: bool = False,
 ) -> dict[str, Any]:
     config = RunConfig(
         aggregate_routing=routing,
@@ -64,10 +67,17 @@ def ours(
         steps=steps,
         seed=0,
     )
-    result = run_local(config, folder, progress=False)
+    began = time.monotonic()
+    result = run_local(config, folder, progress=False, spawn_agents=spawn_agents)
+    wall_s = time.monotonic() - began
     if result.exit_code != 0 or result.metrics is None:
         raise RunFailed(result.exit_code, folder)
-    timing = {**result.metrics["timing"], "agents_lost": len(result.metrics["agents_lost"])}
+    timing = {
+        **result.metrics["timing"],
+        "agents_lost": len(result.metrics["agents_lost"]),
+        "run_wall_s": wall_s,
+        "aggregates_missed": (result.messages or {}).get("agents_total", {}).get("aggregates_missed"),
+    }
     import numpy as np
 
     with np.load(folder / "trajectory.npz") as data:
@@ -363,6 +373,43 @@ def realtime_runs(
     return realtime
 
 
+def start_ab(model: Path, folder: Path, sizes: tuple[int, ...], steps: int, rounds: int) -> dict[str, Any]:
+    """Lockstep runs with forked and with spawned agents, alternating at each size: the median
+    step, the whole run's wall time (start-up included) and what was lost or missed. Addressed
+    routing from 100 agents on, as ``auto`` would choose."""
+    out: dict[str, Any] = {"steps": steps, "rounds": rounds}
+    for n in sizes:
+        routing = AggregateRouting.ADDRESSED if n >= 100 else AggregateRouting.AUTO
+        runs: dict[str, list[dict[str, Any]]] = {"forked": [], "spawned": []}
+        for r in range(rounds):
+            for way in ("spawned", "forked"):
+                timing = ours(
+                    model,
+                    n,
+                    steps,
+                    RunMode.LOCKSTEP,
+                    folder / f"ab{n}_{way}_{r}",
+                    routing=routing,
+                    spawn_agents=way == "spawned",
+                )
+                runs[way].append(
+                    {
+                        k: timing[k]
+                        for k in ("median_step_ms", "run_wall_s", "agents_lost", "aggregates_missed")
+                    }
+                )
+                print(f"N={n} {way} round {r}: {runs[way][-1]}", flush=True)
+        out[str(n)] = {
+            way: {
+                "median_step_ms": statistics.median(x["median_step_ms"] for x in measured),
+                "run_wall_s": statistics.median(x["run_wall_s"] for x in measured),
+                "runs": measured,
+            }
+            for way, measured in runs.items()
+        }
+    return out
+
+
 def previous_results() -> dict[str, Any]:
     """What ``runtime.json`` holds so far (empty when absent): the ``--…-only`` modes rerun one
     part and keep the rest."""
@@ -395,6 +442,14 @@ def main() -> int:
     parser.add_argument(
         "--routings", nargs="+", default=["broadcast", "addressed"], choices=["broadcast", "addressed"]
     )
+    parser.add_argument(
+        "--start-ab",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="N",
+        help="rerun only forked against spawned agents at these team sizes (lockstep, --steps, --repeats)",
+    )
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results: dict[str, object] = {"machine": "2 cores", "steps": args.steps, "repeats": args.repeats}
@@ -406,6 +461,13 @@ def main() -> int:
             previous = previous_results()
             previous["agent_process"] = agent_footprint(model, folder, repeats=5)
             print("agent process:", previous["agent_process"], flush=True)
+            (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
+            return 0
+        if args.start_ab:
+            previous = previous_results()
+            previous["forked_vs_spawned"] = start_ab(
+                model, folder, tuple(args.start_ab), args.steps, args.repeats
+            )
             (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
             return 0
         if args.realtime_only:
