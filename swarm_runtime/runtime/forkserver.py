@@ -113,7 +113,9 @@ def _run_child(request: dict[str, Any], fds: list[int], closing: Sequence[int]) 
         sys.argv = [request["entry"], *argv]
         try:
             code = int(_entry(request["entry"])(argv))
-        except SystemExit as exc:  # argparse's errors, sys.exit(n)
+        except SystemExit as exc:  # argparse's errors, sys.exit(n), sys.exit("why")
+            if exc.code is not None and not isinstance(exc.code, int):
+                print(exc.code, file=sys.stderr)  # as the interpreter does on its way out
             code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except BaseException:  # a child must end with a code, never return into the server's loop
         with contextlib.suppress(Exception):

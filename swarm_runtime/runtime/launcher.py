@@ -336,11 +336,6 @@ class AgentStarter:
                 return None
         return self._forks
 
-    def close(self) -> None:
-        """Hang up on the fork server (it ends whatever it still runs); the group ends it too."""
-        if self._forks is not None:
-            self._forks.close()
-
     def _started(self, fd: int, printed: bytes) -> None:
         child, _, _ = self._starting.pop(fd)
         self.started += 1

@@ -33,8 +33,8 @@ def sleep(argv: list[str]) -> int:
 
 
 def fail_usage(argv: list[str]) -> int:
-    """Exit as argparse does on a bad option."""
-    raise SystemExit(2)
+    """Exit as argparse does on a bad option, or (``argv`` given) as ``sys.exit("why")`` does."""
+    raise SystemExit(argv[0] if argv else 2)
 
 
 def sleep_with_lifeline(argv: list[str]) -> int:

@@ -73,7 +73,7 @@ def test_a_forked_child_has_its_argv_environment_pipes_group_and_exit_code(
 
 
 def test_death_by_signal_and_argparse_exits_read_as_a_started_process_gives_them(
-    forks: tuple[ProcessGroup, ForkServer],
+    forks: tuple[ProcessGroup, ForkServer], tmp_path: Path
 ) -> None:
     _, server = forks
     sleeper = server.spawn(["600"], ENV, stderr=None, entry=f"{ENTRIES}:sleep")
@@ -85,6 +85,11 @@ def test_death_by_signal_and_argparse_exits_read_as_a_started_process_gives_them
     assert sleeper.wait(timeout=30) == -signal.SIGTERM
     usage = server.spawn([], ENV, stderr=None, entry=f"{ENTRIES}:fail_usage")
     assert usage.wait(timeout=30) == 2
+    log = (tmp_path / "why.log").open("wb")
+    why = server.spawn(["no model here"], ENV, stderr=log, entry=f"{ENTRIES}:fail_usage")
+    assert why.wait(timeout=30) == 1
+    log.close()
+    assert (tmp_path / "why.log").read_text() == "no model here\n"
 
 
 def test_an_unknown_entry_is_refused_and_the_server_goes_on_serving(
