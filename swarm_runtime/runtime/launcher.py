@@ -221,9 +221,10 @@ def start_router(
 def start_window(cpus: int | None = None) -> int:
     """How many agents may be starting (not yet READY) at once: a few per core.
 
-    An agent's start-up is about a CPU second of imports; hundreds at once on a few cores
-    starve the sessions already open (liveliness tokens seem to vanish, handshakes time out),
-    while a team that fits the window starts all at once, as before.
+    A fresh interpreter's start-up is about a CPU second of imports (a fork of the fork server's,
+    a fifth of that, but its session's handshake and declarations remain); hundreds at once on a
+    few cores starve the sessions already open (liveliness tokens seem to vanish, handshakes time
+    out), while a team that fits the window starts all at once, as before.
     """
     return max(16, 4 * (cpus or os.cpu_count() or 1))
 
