@@ -49,7 +49,7 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.runtime import exit_codes
-from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
+from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send, check_peers
 from swarm_runtime.runtime.config import RunConfig, episode_config
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.stability.certificate import ModelCertificate, certify
@@ -170,8 +170,7 @@ class AgentNode:
         if len(msg.receivers) != agents:
             raise DecodeError("receivers", "not one row per agent")
         row = msg.receivers[self.agent_id]
-        if len(set(row)) != len(row) or any(n >= agents or n == self.agent_id for n in row):
-            raise DecodeError("receivers")
+        check_peers(row, self.agent_id, agents, "receivers")
         return row
 
     @property

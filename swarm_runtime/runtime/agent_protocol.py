@@ -74,6 +74,15 @@ TAP_BOUND_TOLERANCE = 1e-9
 """Slack on the bound ‖S‖∞^k of tap k (every filter input is a tanh output, in [−1, 1])."""
 
 
+def check_peers(ids: list[int], agent_id: int, agents: int, reason: str) -> None:
+    """Raise ``DecodeError(reason)`` unless ``ids`` name other members of the team, each once
+    (neighbours and candidates in an observation, first receivers in a RESET)."""
+    if len(set(ids)) != len(ids):
+        raise DecodeError(reason, "repeated")
+    if any(n >= agents or n == agent_id for n in ids):
+        raise DecodeError(reason)
+
+
 @dataclass(frozen=True)
 class Send:
     """A payload to publish: ``kind`` is "agg" (own aggregate key) or "act" (own action key)."""
@@ -496,19 +505,13 @@ class AgentProtocol:
                 raise DecodeError("wrong_shape", "features")
             if len(obs.distances) != len(obs.neighbours):
                 raise DecodeError("wrong_shape", "distances")
-            if len(set(obs.neighbours)) != len(obs.neighbours):
-                raise DecodeError("invalid_neighbour", "repeated")
-            if any(n >= self.config.agents or n == self.agent_id for n in obs.neighbours):
-                raise DecodeError("invalid_neighbour")
+            check_peers(obs.neighbours, self.agent_id, self.config.agents, "invalid_neighbour")
             if self.addressed:
                 # Whom our next aggregate reaches is the sim's word; it must at least be a team.
                 candidates = obs.candidates
                 if candidates is None:
                     raise DecodeError("candidates", "missing")
-                if len(set(candidates)) != len(candidates):
-                    raise DecodeError("candidates", "repeated")
-                if any(n >= self.config.agents or n == self.agent_id for n in candidates):
-                    raise DecodeError("candidates")
+                check_peers(candidates, self.agent_id, self.config.agents, "candidates")
             elif obs.candidates is not None:
                 raise DecodeError("candidates", "not addressed")
         except DecodeError as exc:
