@@ -136,8 +136,7 @@ def agent_footprint(
     from swarm_runtime.comm.session import ZenohOptions, open_session
     from swarm_runtime.config import dump_yaml_config
     from swarm_runtime.lifeline import child_environment
-    from swarm_runtime.runtime.forkserver import ForkServer
-    from swarm_runtime.runtime.launcher import package_environment
+    from swarm_runtime.runtime.launcher import package_environment, start_fork_server
 
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -148,7 +147,7 @@ def agent_footprint(
     try:
         start_router(group, endpoint)
         t0 = time.perf_counter()
-        forks = ForkServer.start(lambda argv, fds: group.start("fork server", argv, env=env, pass_fds=fds))
+        forks = start_fork_server(group, env)
         server_start = time.perf_counter() - t0
         with open_session(ZenohOptions(connect=(endpoint,))) as session:
             for r in range(2 * repeats):

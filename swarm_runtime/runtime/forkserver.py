@@ -147,20 +147,14 @@ def _end_children(children: set[int], sock: socket.socket) -> None:
     for pid in children:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(pid, signal.SIGKILL)
-    while children:
-        try:
-            pid, status = os.waitpid(-1, 0)
-        except ChildProcessError:
-            return
-        if pid in children:
-            children.discard(pid)
-            _send(sock, {"exit": pid, "returncode": os.waitstatus_to_exitcode(status)})
+    _reap(children, sock, block=True)
 
 
-def _reap(children: set[int], sock: socket.socket) -> None:
+def _reap(children: set[int], sock: socket.socket, block: bool = False) -> None:
+    """Report every child that has ended (``block``: wait until none is left)."""
     while children:
         try:
-            pid, status = os.waitpid(-1, os.WNOHANG)
+            pid, status = os.waitpid(-1, 0 if block else os.WNOHANG)
         except ChildProcessError:
             return
         if pid == 0:

@@ -229,6 +229,19 @@ def start_window(cpus: int | None = None) -> int:
     return max(16, 4 * (cpus or os.cpu_count() or 1))
 
 
+def start_fork_server(
+    group: ProcessGroup, env: dict[str, str], preload: Sequence[str] | None = None, timeout: float = 60.0
+) -> ForkServer:
+    """A fork server (default preload: an agent's modules) as a child of ``group``, ended last."""
+
+    def start(argv: list[str], pass_fds: tuple[int, ...]) -> Child:
+        child = group.start("fork server", argv, env=env, pass_fds=pass_fds)
+        child.ends_last = True
+        return child
+
+    return ForkServer.start(start, preload=preload, timeout=timeout)
+
+
 def forking_supported() -> bool:
     """Whether agents can be forked from a pre-loaded server here (Linux: ``SOCK_SEQPACKET``)."""
     return sys.platform.startswith("linux")
@@ -323,14 +336,8 @@ class AgentStarter:
 
     def _fork_server(self, env: dict[str, str]) -> ForkServer | None:
         if self._forks is None:
-
-            def start(argv: list[str], pass_fds: tuple[int, ...]) -> Child:
-                child = self.group.start("fork server", argv, env=env, pass_fds=pass_fds)
-                child.ends_last = True
-                return child
-
             try:
-                self._forks = ForkServer.start(start, timeout=self.timeout)
+                self._forks = start_fork_server(self.group, env, timeout=self.timeout)
             except ForkServerError as exc:
                 print(f"swarm: {exc}; starting agents as fresh interpreters", file=sys.stderr)
                 self.fork = False

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from swarm_runtime.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
-from swarm_runtime.runtime.launcher import AgentStarter, ProcessGroup, process_group
+from swarm_runtime.runtime.launcher import AgentStarter, process_group, start_fork_server
 from tests.system.conftest import ROOT, outliving, still_running
 
 ENTRIES = "tests.system.forked_entries"
@@ -23,17 +23,11 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT), "FORKED_MARKER": "from the request
 
 
 @pytest.fixture
-def forks() -> Iterator[tuple[ProcessGroup, ForkServer]]:
+def server() -> Iterator[ForkServer]:
     with process_group() as group:
-
-        def start(argv: list[str], pass_fds: tuple[int, ...]) -> object:
-            child = group.start("fork server", argv, env=ENV, pass_fds=pass_fds)
-            child.ends_last = True
-            return child
-
-        server = ForkServer.start(start, preload=[ENTRIES])
+        server = start_fork_server(group, ENV, preload=[ENTRIES])
         try:
-            yield group, server
+            yield server
         finally:
             server.close()
 
@@ -54,16 +48,15 @@ def read_lines(process: ForkedProcess, count: int, timeout: float = 30.0) -> lis
 
 
 def test_a_forked_child_has_its_argv_environment_pipes_group_and_exit_code(
-    forks: tuple[ProcessGroup, ForkServer], tmp_path: Path
+    server: ForkServer, tmp_path: Path
 ) -> None:
-    group, server = forks
     log = (tmp_path / "child.log").open("wb")
     child = server.spawn(["7", "x"], ENV, stderr=log, entry=f"{ENTRIES}:report", title="agent --id 7")
     ready, facts_line = read_lines(child, 2)
     assert ready == "READY"
     facts = json.loads(facts_line)
     assert facts["argv"] == ["7", "x"] and facts["marker"] == "from the request"
-    server_pid = group.children[0].pid
+    server_pid = server.server.pid
     # its lifeline watches the server, its parent; its own process group, as start_new_session gives
     assert facts["parent"] == server_pid and facts["parent_recorded"] == str(server_pid)
     assert facts["own_group"] and facts["cmdline"] == "agent --id 7"
@@ -73,9 +66,8 @@ def test_a_forked_child_has_its_argv_environment_pipes_group_and_exit_code(
 
 
 def test_death_by_signal_and_argparse_exits_read_as_a_started_process_gives_them(
-    forks: tuple[ProcessGroup, ForkServer], tmp_path: Path
+    server: ForkServer, tmp_path: Path
 ) -> None:
-    _, server = forks
     sleeper = server.spawn(["600"], ENV, stderr=None, entry=f"{ENTRIES}:sleep")
     assert read_lines(sleeper, 1) == ["READY"]
     with pytest.raises(subprocess.TimeoutExpired):
@@ -93,9 +85,8 @@ def test_death_by_signal_and_argparse_exits_read_as_a_started_process_gives_them
 
 
 def test_an_unknown_entry_is_refused_and_the_server_goes_on_serving(
-    forks: tuple[ProcessGroup, ForkServer],
+    server: ForkServer,
 ) -> None:
-    _, server = forks
     with pytest.raises(ForkServerError, match="refused"):
         server.spawn([], ENV, stderr=None, entry="tests.system.forked_entries:no_such_function")
     with pytest.raises(ForkServerError, match="refused"):
@@ -103,25 +94,22 @@ def test_an_unknown_entry_is_refused_and_the_server_goes_on_serving(
     assert server.spawn(["0"], ENV, stderr=None, entry=f"{ENTRIES}:report").wait(timeout=30) == 0
 
 
-def test_children_of_a_killed_server_end_and_read_as_killed(forks: tuple[ProcessGroup, ForkServer]) -> None:
-    group, server = forks
+def test_children_of_a_killed_server_end_and_read_as_killed(server: ForkServer) -> None:
     child = server.spawn([], ENV, stderr=None, entry=f"{ENTRIES}:sleep_with_lifeline")
     assert read_lines(child, 1) == ["READY"]
-    os.kill(group.children[0].pid, signal.SIGKILL)  # the server: no exit report can come now
+    os.kill(server.server.pid, signal.SIGKILL)  # the server: no exit report can come now
     assert child.wait(timeout=15) == -signal.SIGKILL
     assert still_running({child.pid}) == set()
 
 
 LAUNCHER = """
 import os, sys
-from swarm_runtime.runtime.forkserver import ForkServer
-from swarm_runtime.runtime.launcher import ProcessGroup
+from swarm_runtime.runtime.launcher import ProcessGroup, start_fork_server
 group = ProcessGroup()
-server = ForkServer.start(lambda argv, fds: group.start("fork server", argv, pass_fds=fds),
-                          preload=["tests.system.forked_entries"])
+server = start_fork_server(group, dict(os.environ), preload=["tests.system.forked_entries"])
 children = [server.spawn(["600"], dict(os.environ), None, entry="tests.system.forked_entries:sleep")
             for _ in range(3)]
-print(" ".join(str(p) for p in [group.children[0].pid, *(c.pid for c in children)]), flush=True)
+print(" ".join(str(p) for p in [server.server.pid, *(c.pid for c in children)]), flush=True)
 sys.stdin.read()
 """
 
