@@ -1,7 +1,9 @@
 """Runtime benchmarks (JSON in benchmarks/results/runtime.json, plot runtime_step_time.png).
 
-- lockstep steps/s at N = 10, 20, 50: ours (swarm run) and the bare skeleton, side by side in
-  one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal ≥ 0.8);
+- lockstep steps/s at N = 10, 20, 50: ours (swarm run), the bare skeleton and the work floor
+  (the skeleton with the runtime's validated messages, GGNN and world: ``benchmarks/skeleton.py``),
+  side by side in one run, alternating, median of ``--repeats``; ratio ours / skeleton (goal
+  ≥ 0.8), and how much of the skeleton's pace the work alone leaves;
 - RSS, private memory and start-up time of one agent process (goals ≤ 55 MB, ≤ 25 MB, ≤ 0.3 s),
   forked from the fork server (as swarm run starts agents) and spawned, alternating; and
   (``--start-ab``) whole lockstep runs with forked and with spawned agents, alternating;
@@ -38,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from swarm_runtime.cli import main as swarm_main  # noqa: E402 - after the path fix
-from swarm_runtime.runtime.config import AggregateRouting, RunConfig, RunMode  # noqa: E402
+from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS, AggregateRouting, RunConfig, RunMode  # noqa: E402
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, start_router  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -104,23 +106,33 @@ class RunFailed(Exception):
         self.folder = folder
 
 
-def skeleton(n: int, steps: int, routing: AggregateRouting = AggregateRouting.AUTO) -> float:
+def skeleton(
+    n: int, steps: int, routing: AggregateRouting = AggregateRouting.AUTO, work: Path | None = None
+) -> float:
+    """Steps/s of ``benchmarks/skeleton.py``: the bare exchange, or with ``work`` (a model) the
+    work floor (the runtime's messages validated, its GGNN, the flocking world)."""
+    return float(skeleton_output(n, steps, routing, work)[-1])
+
+
+def skeleton_output(
+    n: int, steps: int, routing: AggregateRouting = AggregateRouting.AUTO, work: Path | None = None
+) -> list[str]:
+    """The skeleton coordinator's output lines (the last one: steps/s)."""
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    extra = [routing.value] + ([str(work)] if work is not None else [])
     try:
         start_router(group, endpoint)
         script = str(ROOT / "benchmarks" / "skeleton.py")
         coord = group.start(
             "coordinator",
-            [sys.executable, script, "coordinator", endpoint, str(n), str(steps), routing.value],
+            [sys.executable, script, "coordinator", endpoint, str(n), str(steps), *extra],
             stdout=subprocess.PIPE,
         )
         for i in range(n):
-            group.start(
-                f"agent {i}", [sys.executable, script, "agent", endpoint, str(n), str(i), routing.value]
-            )
+            group.start(f"agent {i}", [sys.executable, script, "agent", endpoint, str(n), str(i), *extra])
         out, _ = coord.process.communicate(timeout=600)
-        return float(out.decode().strip().splitlines()[-1])
+        return out.decode().strip().splitlines()
     finally:
         group.shutdown(grace=2.0, last=[c for c in group.children if c.name == "router"])
 
@@ -500,12 +512,16 @@ def main() -> int:
         lockstep = {}
         sizes = args.agents or ([10, 20] if args.quick else [10, 20, 50])
         for n in sizes:
-            ours_runs, skel_runs = [], []
-            for r in range(args.repeats):  # alternate so both see the same machine state
+            ours_runs, skel_runs, work_runs = [], [], []
+            # The work floor sends on the broadcast keys only, as ours does up to this size.
+            with_work = n <= ADDRESSED_FROM_AGENTS
+            for r in range(args.repeats):  # alternate so all see the same machine state
                 ours_runs.append(
                     ours(model, n, args.steps, RunMode.LOCKSTEP, folder / f"o{n}_{r}")["steps_per_second"]
                 )
                 skel_runs.append(skeleton(n, args.steps))
+                if with_work:
+                    work_runs.append(skeleton(n, args.steps, work=model))
             o, s = statistics.median(ours_runs), statistics.median(skel_runs)
             lockstep[str(n)] = {
                 "ours_steps_per_s": o,
@@ -514,7 +530,17 @@ def main() -> int:
                 "ours_runs": ours_runs,
                 "skeleton_runs": skel_runs,
             }
-            print(f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}", flush=True)
+            line = f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}"
+            if with_work:
+                w = statistics.median(work_runs)
+                lockstep[str(n)].update(
+                    work_floor_steps_per_s=w,
+                    work_floor_over_skeleton=w / s,
+                    ours_over_work_floor=o / w,
+                    work_floor_runs=work_runs,
+                )
+                line += f"; work floor {w:.1f} steps/s ({w / s:.2f} of the skeleton, ours {o / w:.2f} of it)"
+            print(line, flush=True)
         if args.lockstep_only:
             previous = previous_results()
             if "lockstep" in previous and "skeleton" not in previous["lockstep"]:

@@ -19,12 +19,21 @@ ROUTING is the runtime's ``aggregate_routing`` (``auto`` resolved by the same ru
 neighbour on ``agg/{i}/{j}``, each agent subscribed to ``agg/*/{j}``; the graph is fixed, so
 the candidates are the neighbours, the fewest any addressed scheme can send).
 
-    python benchmarks/skeleton.py coordinator ENDPOINT N STEPS [ROUTING]
-    python benchmarks/skeleton.py agent ENDPOINT N ID [ROUTING]
+With a MODEL (a safetensors file) the skeleton also does the work a run cannot do without,
+and nothing else: the *work floor*. Every message is the runtime's own, decoded and validated
+by its msgspec definition; each agent steps the NumPy GGNN (``DelayedAgent``) with the taps of
+its neighbours and sends its real action and taps; the coordinator steps the flocking world
+(graph, features, dynamics) from the actions and sends real observations. No freshness rules,
+impairment, counters, ages, recording or watchdogs: what the runtime spends beyond this floor
+is its protocol's bookkeeping, what this floor spends beyond the bare one is the work itself.
+
+    python benchmarks/skeleton.py coordinator ENDPOINT N STEPS [ROUTING [MODEL]]
+    python benchmarks/skeleton.py agent ENDPOINT N ID [ROUTING [MODEL]]
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -68,7 +77,55 @@ def neighbours_of(n: int, step: int) -> list[list[int]]:
     return [[int(j) for j in np.flatnonzero((d[i] <= 4.0) & (np.arange(n) != i))] for i in range(n)]
 
 
-def coordinator(endpoint: str, n: int, steps: int) -> None:
+class World:
+    """The work floor's world: the flocking task's state, stepped from the agents' actions."""
+
+    def __init__(self, n: int) -> None:
+        from swarm_runtime.tasks import task_with_overrides
+
+        self.task = task_with_overrides("flocking", {})
+        self.state = self.task.sample_initial_states(n, 1, np.random.default_rng(0))
+        self.control = np.zeros((1, n, 2))
+
+    def observations(self, t: int) -> list[bytes]:
+        """Step t's observation of every agent (the sim's fields, encoded as the sim encodes them)."""
+        from swarm_runtime.comm.messages import ObservationMsg, encode_fields
+
+        adjacency = self.task.adjacency(self.state)[0]
+        features = self.task.observations(self.state)[0]
+        positions = self.state.positions[0]
+        lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+        now = time.time()
+        out = []
+        for i in range(len(adjacency)):
+            nbr = np.flatnonzero(adjacency[i])
+            out.append(
+                encode_fields(
+                    ObservationMsg,
+                    step=t,
+                    features=features[i].tolist(),
+                    neighbours=nbr.tolist(),
+                    distances=lengths[i, nbr].tolist(),
+                    sent_at=now,
+                )
+            )
+        return out
+
+    def act(self, payload: bytes, step: int) -> bool:
+        """Validate one action and keep it if it is for ``step``."""
+        from swarm_runtime.comm.messages import ActionMsg, decode
+
+        msg = decode(payload, ActionMsg)
+        if msg.step != step:
+            return False
+        self.control[0, msg.agent] = msg.action
+        return True
+
+    def step(self) -> None:
+        self.state = self.task.step(self.state, self.control)
+
+
+def coordinator(endpoint: str, n: int, steps: int, model: str | None = None) -> None:
     """Sends step t's observations once every action of t − 1 is in, from the callback that took
     the last one: no hand-over to another thread on the step's critical path."""
     lock = threading.Lock()
@@ -76,6 +133,7 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
     alive = threading.Semaphore(0)
     progress = {"step": 0, "got": 0}
     nbrs = neighbours_of(n, 0)
+    world = World(n) if model else None
     with open_client(endpoint) as s:
         pubs = [
             s.declare_publisher(
@@ -88,6 +146,12 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
         ]
 
         def send(t: int) -> None:
+            if world is not None:
+                if t > 0:
+                    world.step()
+                for i, payload in enumerate(world.observations(t)):
+                    pubs[i].put(payload)
+                return
             for i in range(n):
                 pubs[i].put(
                     msgpack.packb(
@@ -102,9 +166,12 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
                 )
 
         def on_action(sample: zenoh.Sample) -> None:
-            msg = msgpack.unpackb(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
             with lock:
-                if msg["step"] != progress["step"]:
+                if world is not None:
+                    if not world.act(payload, progress["step"]):
+                        return
+                elif msgpack.unpackb(payload)["step"] != progress["step"]:
                     return
                 progress["got"] += 1
                 if progress["got"] < n:
@@ -127,15 +194,75 @@ def coordinator(endpoint: str, n: int, steps: int) -> None:
             raise SystemExit("skeleton: the run stalled")
         elapsed = time.perf_counter() - start
         s.put(KEYS.stop, b"stop")
+        if world is not None:  # to check that the floor did the runtime's work (tests/system)
+            world.step()  # with the last step's actions, as the sim ends
+            print("positions", json.dumps(world.state.positions[0].tolist()))
         print(f"{steps / elapsed:.3f}")
         sub.undeclare()
         live.undeclare()
 
 
-def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
+class Controller:
+    """The work floor's agent: the runtime's messages, validated, and its NumPy GGNN."""
+
+    def __init__(self, model: str, me: int) -> None:
+        from swarm_runtime.model.numpy_ggnn import DelayedAgent
+        from swarm_runtime.model.weights import load_weights
+
+        self.me = me
+        self.agent = DelayedAgent(load_weights(model))
+        self.held: dict[int, dict[int, tuple[list[bytes], int]]] = {}
+        """Step → sender → (taps, degree)."""
+
+    def observation(self, payload: bytes) -> dict[str, Any]:
+        from swarm_runtime.comm.messages import ObservationMsg, decode
+
+        msg = decode(payload, ObservationMsg)
+        return {"step": msg.step, "neighbours": msg.neighbours, "features": msg.features}
+
+    def aggregate(self, payload: bytes) -> dict[str, Any]:
+        """Validate one aggregate and hold its taps (to be called with the agent's lock held)."""
+        from swarm_runtime.comm.messages import AggregateMsg, decode
+
+        msg = decode(payload, AggregateMsg)
+        self.held.setdefault(msg.step, {})[msg.sender] = (msg.taps, msg.degree)
+        return {"step": msg.step, "sender": msg.sender}
+
+    def act(self, obs: dict[str, Any]) -> tuple[bytes, bytes]:
+        """Step the GGNN with the neighbours' taps; the action and the taps for the next step."""
+        from swarm_runtime.comm.messages import ActionMsg, encode_fields
+
+        t, used = obs["step"], sorted(obs["neighbours"])
+        held = self.held.pop(t, {})
+        for old in [s for s in self.held if s < t]:
+            del self.held[old]
+        rows = b"".join(b"".join(held[j][0]) for j in used)
+        taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.agent.packed_size)
+        degrees = np.array([held[j][1] for j in used], dtype=np.float64)
+        action = self.agent.step_packed(np.asarray(obs["features"]), taps, degrees)
+        payload = encode_fields(
+            ActionMsg, step=t, agent=self.me, action=action.tolist(), heard=len(used), expected=len(used),
+            ages=[0] * len(used),
+        )  # fmt: skip
+        return payload, self.outgoing(t + 1, len(used))
+
+    def outgoing(self, step: int, degree: int) -> bytes:
+        from swarm_runtime.comm.messages import AggregateMsg, array_to_bytes, encode_fields
+
+        packed = self.agent.outgoing_packed()
+        taps = [array_to_bytes(packed[sl]) for sl in self.agent.signal_slices]
+        return encode_fields(
+            AggregateMsg, step=step, sender=self.me, degree=degree, taps=taps, sent_at=time.time()
+        )
+
+
+def agent(endpoint: str, n: int, me: int, routing: str = "auto", model: str | None = None) -> None:
     """Acts from the callback that completes a step (its observation, or the last awaited
     aggregate), then sends the next step's aggregate: the fewest wake-ups a step can take."""
     payload = b"\x00" * AGG_BYTES
+    work = Controller(model, me) if model else None
+    if work is not None and addressed(n, routing):
+        raise SystemExit("skeleton: the work floor sends on the broadcast keys only (the graph moves)")
     to_each = addressed(n, routing)
     lock = threading.Lock()
     stop = threading.Event()
@@ -158,10 +285,11 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
             priority=zenoh.Priority.INTERACTIVE_HIGH,
         )
 
-        def publish_aggregate(step: int, degree: int) -> None:
-            message = msgpack.packb(
-                {"step": step, "sender": me, "degree": degree, "taps": [payload], "sent_at": time.time()}
-            )
+        def publish_aggregate(step: int, degree: int, message: bytes | None = None) -> None:
+            if message is None:
+                message = msgpack.packb(
+                    {"step": step, "sender": me, "degree": degree, "taps": [payload], "sent_at": time.time()}
+                )
             for agg in aggs:
                 agg.put(message)
 
@@ -174,10 +302,17 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
             current["obs"] = None
             return obs["step"], len(current["need"])
 
-        def act_on(ready: tuple[int, int] | None) -> None:
+        def act_on(ready: tuple[int, int] | None, obs: dict[str, Any] | None = None) -> None:
             if ready is None:
                 return
             t, degree = ready
+            if work is not None:
+                assert obs is not None
+                with lock:  # the held taps are shared with the other callback thread
+                    action, next_aggregate = work.act(obs)
+                act.put(action)
+                publish_aggregate(t + 1, degree, next_aggregate)
+                return
             act.put(
                 msgpack.packb(
                     {"step": t, "agent": me, "action": [0.0, 0.0], "heard": degree, "expected": degree}
@@ -186,22 +321,26 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
             publish_aggregate(t + 1, degree)  # off the critical path, as the runtime sends it
 
         def on_observation(sample: zenoh.Sample) -> None:
-            obs = msgpack.unpackb(sample.payload.to_bytes())
+            raw = sample.payload.to_bytes()
+            obs = work.observation(raw) if work is not None else msgpack.unpackb(raw)
             with lock:
                 first = not current["started"]
                 current.update(obs=obs, need=set(obs["neighbours"]), started=True)
             if first:  # nothing was sent before the first step: its aggregate goes now
-                publish_aggregate(obs["step"], len(obs["neighbours"]))
+                degree = len(obs["neighbours"])
+                publish_aggregate(obs["step"], degree, work.outgoing(obs["step"], degree) if work else None)
             with lock:
                 ready = ready_step()
-            act_on(ready)
+            act_on(ready, obs)
 
         def on_aggregate(sample: zenoh.Sample) -> None:
-            msg = msgpack.unpackb(sample.payload.to_bytes())
+            raw = sample.payload.to_bytes()
             with lock:
+                msg = work.aggregate(raw) if work is not None else msgpack.unpackb(raw)
                 heard.setdefault(msg["step"], set()).add(msg["sender"])
+                obs = current["obs"]
                 ready = ready_step()
-            act_on(ready)
+            act_on(ready, obs)
 
         subs = [
             s.declare_subscriber(KEYS.observation(me), on_observation),
@@ -220,7 +359,8 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto") -> None:
 if __name__ == "__main__":
     role, endpoint = sys.argv[1], sys.argv[2]
     routing = sys.argv[5] if len(sys.argv) > 5 else "auto"
+    model = sys.argv[6] if len(sys.argv) > 6 else None
     if role == "coordinator":
-        coordinator(endpoint, int(sys.argv[3]), int(sys.argv[4]))
+        coordinator(endpoint, int(sys.argv[3]), int(sys.argv[4]), model)
     else:
-        agent(endpoint, int(sys.argv[3]), int(sys.argv[4]), routing)
+        agent(endpoint, int(sys.argv[3]), int(sys.argv[4]), routing, model)
