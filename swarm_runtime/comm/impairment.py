@@ -188,6 +188,10 @@ class LinkDecision:
     """Why it was lost (one of :data:`REASONS`), None when delivered."""
 
 
+DELIVERED = LinkDecision(False, 0.0)
+"""The decision of every message over an ideal link (shared: an agent asks once per link and step)."""
+
+
 def reception_loss(curve: ReceptionCurve, distance: NDArray[np.float64] | float) -> NDArray[np.float64]:
     """P(lost) of the logistic curve; NumPy's exp in both deciders, so both get the same bits."""
     return np.asarray(
@@ -257,7 +261,7 @@ class LinkImpairment:
     def decide(self, sender: int, receiver: int, step: int, distance: float = 0.0) -> LinkDecision:
         """Drop (and why) and extra delay of the message ``sender`` → ``receiver`` for ``step``."""
         if self.ideal:
-            return LinkDecision(False, 0.0)
+            return DELIVERED
         c = self.config
         link = self._prefixes.get((sender, receiver))
         if link is None:

@@ -176,6 +176,7 @@ class AgentProtocol:
         self.latencies: list[float] = []
         self._latency_rng = random.Random(agent_id)
         self._seen_latencies = 0
+        self._age_counters = [f"aggregate_age_{age}" for age in range(self.max_age + 1)]
         self._tap_sizes = [8 * weights.config.taps * w for w in self.controller.widths]
         self._tap_bound = self._tap_bounds(config.agents)
         self._senders: dict[str, int] = {}
@@ -326,22 +327,26 @@ class AgentProtocol:
         """The freshest usable aggregate per live neighbour (comm/links.py), and what is still open."""
         t = pending.obs.step
         choice = _Choice()
+        # Locals: this loop runs for every neighbour at every step.
+        dead, seen, held_at, conflicted = self.dead, self.seen, self.held, self._conflicted
+        alive_since, lockstep, ages = self.alive_since, self.lockstep, range(self.max_age + 1)
+        nothing: dict[int, _Held] = {}
         for j in sorted(pending.neighbours):
-            if j in self.dead:
+            if j in dead:
                 continue
-            for age in range(self.max_age + 1):
+            for age in ages:
                 s = t - age
-                if s < 0 or s < self.alive_since.get(j, 0):
+                if s < 0 or (alive_since and s < alive_since.get(j, 0)):
                     break
-                at_s = self.seen.get(s)
+                at_s = seen.get(s)
                 if at_s is None or j not in at_s:
                     continue  # out of range (or unobserved) when it was sent: never heard
                 decision = self._decision(j, s, at_s[j])
-                if decision.dropped or (j, s) in self._conflicted:
+                if decision.dropped or (conflicted and (j, s) in conflicted):
                     continue
-                held = self.held.get(s, {}).get(j)
-                if self.lockstep:
-                    if s + delay_steps(decision.delay_s, self.time_step) > t:
+                held = held_at.get(s, nothing).get(j)
+                if lockstep:
+                    if decision.delay_s > 0 and s + delay_steps(decision.delay_s, self.time_step) > t:
                         continue  # the emulated link releases it at a later step
                     if held is None:
                         if j in self.silent_peers:
@@ -407,13 +412,15 @@ class AgentProtocol:
                 for x, y in zip(self.controller.states, self.shadow.states, strict=True)
             )
         ages = [choice.chosen[j][1] if j in choice.chosen else NO_AGGREGATE for j in obs.neighbours]
+        counts, latencies = self.counters.counts, []
         for j in used:
             held, age = choice.chosen[j]
-            self.counters.add(f"aggregate_age_{age}")
+            counts[self._age_counters[age]] += 1
             released = held.arrived_at
             if not self.lockstep:
                 released += self._decisions[t - age][j].delay_s
-            self._record_latency(released - held.message.sent_at)
+            latencies.append(released - held.message.sent_at)
+        self._record_latencies(latencies)
         self._note_silent_peers(choice)
         missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)
         self.counters.add("aggregates_missed", missed)
@@ -451,9 +458,10 @@ class AgentProtocol:
     def _note_silent_peers(self, choice: _Choice) -> None:
         """Lockstep: a live neighbour waited for in vain ``SILENT_PEER_STEPS`` times in a row (its
         token may be forged, its process dead) is no longer waited for, until it is heard again."""
-        for j in choice.chosen:
-            self._missed_in_a_row.pop(j, None)
-        for j in choice.waiting_for - set(choice.chosen):
+        if self._missed_in_a_row:
+            for j in choice.chosen:
+                self._missed_in_a_row.pop(j, None)
+        for j in choice.waiting_for.difference(choice.chosen):
             self._missed_in_a_row[j] = self._missed_in_a_row.get(j, 0) + 1
             if self._missed_in_a_row[j] >= SILENT_PEER_STEPS and j not in self.silent_peers:
                 self.silent_peers.add(j)
@@ -488,14 +496,18 @@ class AgentProtocol:
         if self._conflicted:
             self._conflicted = {k for k in self._conflicted if k[1] >= step}
 
-    def _record_latency(self, seconds: float) -> None:
-        self._seen_latencies += 1
-        if len(self.latencies) < LATENCY_SAMPLES:
-            self.latencies.append(seconds * 1000.0)
-        else:
-            j = self._latency_rng.randrange(self._seen_latencies)
-            if j < LATENCY_SAMPLES:
-                self.latencies[j] = seconds * 1000.0
+    def _record_latencies(self, seconds: list[float]) -> None:
+        """Keep each latency (in ms) in :attr:`latencies` with probability LATENCY_SAMPLES / seen, so
+        that it stays a uniform sample of all of them (reservoir sampling)."""
+        kept, rng = self.latencies, self._latency_rng
+        for value in seconds:
+            self._seen_latencies += 1
+            if len(kept) < LATENCY_SAMPLES:
+                kept.append(value * 1000.0)
+            else:
+                j = int(rng.random() * self._seen_latencies)
+                if j < LATENCY_SAMPLES:
+                    kept[j] = value * 1000.0
 
     # ------------------------------------------------------------------ validation
     def _decode_observation(self, payload: bytes, arrived_at: float) -> ObservationMsg | None:

@@ -561,3 +561,22 @@ def test_auto_routing_addresses_only_large_teams() -> None:
     assert not big.addressed
     small = RunConfig(**base, agents=2, aggregate_routing="addressed")  # type: ignore[arg-type]
     assert small.addressed
+
+
+def test_the_latency_sample_is_bounded_and_uniform(weights: ModelWeights) -> None:
+    """The report's latencies are a reservoir: at most LATENCY_SAMPLES, each latency used kept
+    with the same chance (a sample biased toward the first or the last steps would misreport a
+    run whose latency drifts)."""
+    from swarm_runtime.runtime.agent_protocol import LATENCY_SAMPLES
+
+    core, _ = make(weights)
+    core._record_latencies([0.001 * k for k in range(LATENCY_SAMPLES)])
+    assert core.latencies == pytest.approx([float(k) for k in range(LATENCY_SAMPLES)])  # seconds → ms
+    population = 10 * LATENCY_SAMPLES
+    for start in range(LATENCY_SAMPLES, population, 9):  # as an agent adds them: a step's worth at a time
+        core._record_latencies([0.001 * k for k in range(start, min(start + 9, population))])
+    kept = np.array(core.latencies)
+    assert len(kept) == LATENCY_SAMPLES
+    # Uniform over 0..population ms: each tenth of the range holds about a tenth of the sample.
+    share = np.histogram(kept, bins=10, range=(0, population))[0] / LATENCY_SAMPLES
+    assert np.all(np.abs(share - 0.1) < 0.03), share
