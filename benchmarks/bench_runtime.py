@@ -9,7 +9,8 @@
   (``--start-ab``) whole lockstep runs with forked and with spawned agents, alternating;
 - realtime mode at T = 0.01 s with 20 agents: fraction of steps with a missing action, and at
   wall-clock slowdowns 2, 5, 10 (period = slowdown × T) to find the pace 20 agents can hold; the
-  goals themselves (``--realtime-only``): 12 agents at 10 ms and 20 agents at 20 ms, < 1 % missed;
+  goals themselves (``--realtime-only``): 12 agents at 10 ms and 20 agents at 20 ms, < 1 % missed,
+  each beside the lockstep step time of both skeletons at that size;
 - median step time versus N up to 250 agent processes, for each aggregate routing (broadcast:
   N² deliveries a step; addressed: N × degree), with the mean degree, so the growth can be read
   per delivery.
@@ -363,25 +364,54 @@ def realtime_runs(
             ours(model, n, 300, RunMode.REALTIME, folder / f"rt{n}_{slowdown:g}_{r}", slowdown)
             for r in range(repeats)
         ]
-        row = realtime[f"slowdown_{slowdown:g}"] = {
-            "wall_clock_period_ms": 10.0 * slowdown,
-            "fraction_steps_missing_actions_median": statistics.median(
-                r["fraction_steps_missing_actions"] for r in runs
-            ),
-            "fraction_actions_missed_median": statistics.median(r["fraction_actions_missed"] for r in runs),
-            "fraction_actions_missed_after_1s_median": statistics.median(
-                r["fraction_actions_missed_after_1s"] for r in runs
-            ),
-            "runs": runs,
-        }
-        print(
-            f"realtime {n} agents, period {10 * slowdown:g} ms: steps missing an action "
-            f"{row['fraction_steps_missing_actions_median']:.3f}, actions missed "
-            f"{row['fraction_actions_missed_median']:.3f}, "
-            f"after 1 s {row['fraction_actions_missed_after_1s_median']:.3f}",
-            flush=True,
-        )
+        realtime[f"slowdown_{slowdown:g}"] = _realtime_row(n, slowdown, runs)
     return realtime
+
+
+def _realtime_row(n: int, slowdown: float, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    row = {
+        "wall_clock_period_ms": 10.0 * slowdown,
+        "fraction_steps_missing_actions_median": statistics.median(
+            r["fraction_steps_missing_actions"] for r in runs
+        ),
+        "fraction_actions_missed_median": statistics.median(r["fraction_actions_missed"] for r in runs),
+        "fraction_actions_missed_after_1s_median": statistics.median(
+            r["fraction_actions_missed_after_1s"] for r in runs
+        ),
+        "runs": runs,
+    }
+    print(
+        f"realtime {n} agents, period {10 * slowdown:g} ms: steps missing an action "
+        f"{row['fraction_steps_missing_actions_median']:.3f}, actions missed "
+        f"{row['fraction_actions_missed_median']:.3f}, "
+        f"after 1 s {row['fraction_actions_missed_after_1s_median']:.3f}",
+        flush=True,
+    )
+    return row
+
+
+def realtime_target(model: Path, folder: Path, n: int, slowdown: float, repeats: int) -> dict[str, Any]:
+    """A realtime goal (``n`` agents at 10 ms × slowdown), and beside it, alternating, the lockstep
+    step time of the bare skeleton and of the work floor at the same size: a period shorter than
+    the floor's step leaves the 2 cores no time to do a step's work within it, whatever the runtime."""
+    runs, bare, work = [], [], []
+    for r in range(repeats):
+        runs.append(ours(model, n, 300, RunMode.REALTIME, folder / f"rt{n}_{slowdown:g}_{r}", slowdown))
+        bare.append(1000.0 / skeleton(n, 300))
+        work.append(1000.0 / skeleton(n, 300, work=model))
+    row = _realtime_row(n, slowdown, runs)
+    row.update(
+        skeleton_lockstep_step_ms=statistics.median(bare),
+        work_floor_lockstep_step_ms=statistics.median(work),
+        skeleton_lockstep_step_ms_runs=bare,
+        work_floor_lockstep_step_ms_runs=work,
+    )
+    print(
+        f"  lockstep floors at {n} agents: bare skeleton {row['skeleton_lockstep_step_ms']:.1f} ms a step, "
+        f"work floor {row['work_floor_lockstep_step_ms']:.1f} ms (period {10 * slowdown:g} ms)",
+        flush=True,
+    )
+    return {f"slowdown_{slowdown:g}": row}
 
 
 def start_ab(model: Path, folder: Path, sizes: tuple[int, ...], steps: int, rounds: int) -> dict[str, Any]:
@@ -484,7 +514,7 @@ def main() -> int:
         if args.realtime_only:
             previous = previous_results()
             previous["realtime_targets"] = {
-                f"{n}_agents": realtime_runs(model, folder, n, (slowdown,), args.repeats)
+                f"{n}_agents": realtime_target(model, folder, n, slowdown, args.repeats)
                 for n, slowdown in REALTIME_TARGETS
             }
             (RESULTS / "runtime.json").write_text(json.dumps(previous, indent=2))
