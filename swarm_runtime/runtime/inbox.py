@@ -18,15 +18,14 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES
 
 
-@dataclass(frozen=True)
-class Delivery:
-    """One received sample."""
+class Delivery(NamedTuple):
+    """One received sample (a named tuple: one is made per message, and a frozen dataclass costs
+    twice as much to build)."""
 
     kind: str
     key: str

@@ -543,8 +543,9 @@ class SimServer:
                     trace.overrun_steps += 1
             adjacency = task.adjacency(state)
             alive = np.array([i in self.alive for i in self.team])
-            adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
-            adjacency[0, :, ~alive] = 0.0
+            if not alive.all():
+                adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
+                adjacency[0, :, ~alive] = 0.0
             obs = task.observations(state)
             positions = state.positions[0]
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
@@ -590,8 +591,9 @@ class SimServer:
                 self.counters.add("actions_missed", len(missing))
             if not lockstep:
                 self._warn_if_behind(trace, len(missing), len(sent_to), period)
+            missed = np.zeros(cfg.agents, dtype=bool)
+            missed[list(missing)] = True
             if self.live is not None:
-                missed = np.isin(np.arange(cfg.agents), sorted(missing))
                 self.live.publish(t, state, adjacency[0], ages[0], alive, missed)
             experts = task.expert_actions(state) if cfg.record_expert else None
             next_state = task.step(state, control)
@@ -601,7 +603,7 @@ class SimServer:
                 adjacency,
                 control,
                 alive[None],
-                np.isin(np.arange(cfg.agents), sorted(missing))[None],
+                missed[None],
                 ages,
                 experts,
                 next_state,

@@ -37,6 +37,8 @@ class ActionCollector:
         self.tokens: dict[int, str] = {}
         """Agent → the secret of its ack; an action without it is refused (``invalid_wrong_token``)."""
         self.actions: dict[int, ActionMsg] = {}
+        self._senders: dict[str, int | None] = {}
+        """The agent each action key names, remembered for the team's own keys (at most one each)."""
         self._expected: set[int] = set()
         self._neighbours: dict[int, NDArray[np.int64]] = {}
 
@@ -80,7 +82,7 @@ class ActionCollector:
         """Validate and maybe accept one payload from ``act/*``."""
         try:
             msg = decode(payload, ActionMsg)
-            if RunKeys.last_index(key) != msg.agent or msg.agent >= self.agents:
+            if self._sender_of(key) != msg.agent or msg.agent >= self.agents:
                 raise DecodeError("sender_mismatch")
             if len(msg.action) != self.action_size:
                 raise DecodeError("wrong_shape", "action")
@@ -107,13 +109,24 @@ class ActionCollector:
         if len(msg.ages) != len(listed) or msg.expected != len(listed):
             self.counters.invalid(DecodeError("wrong_shape", "ages"))
             return
-        if any(a > self.max_age for a in msg.ages) or msg.heard != sum(a != NO_AGGREGATE for a in msg.ages):
+        # msgspec has checked each age ≥ NO_AGGREGATE (−1)
+        if max(msg.ages, default=NO_AGGREGATE) > self.max_age or msg.heard != len(msg.ages) - msg.ages.count(
+            NO_AGGREGATE
+        ):
             self.counters.invalid(DecodeError("invalid_fields", "ages"))
             return
         self.counters.add("actions_received")
         self.counters.add("aggregates_heard", msg.heard)
         self.counters.add("aggregates_expected", msg.expected)
         self.actions[msg.agent] = msg
+
+    def _sender_of(self, key: str) -> int | None:
+        found = self._senders.get(key, -1)
+        if found == -1:
+            found = RunKeys.last_index(key)
+            if found is not None and found < self.agents and len(self._senders) < self.agents:
+                self._senders[key] = found  # only keys that name a team member: forged ones cannot grow it
+        return found
 
     def ages(self) -> NDArray[np.int8]:
         """(N, N) age of the aggregate each agent combined from each neighbour (−1: none or no link)."""

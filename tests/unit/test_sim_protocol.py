@@ -166,3 +166,14 @@ def test_the_reach_is_how_far_a_step_moves_an_agent_at_most() -> None:
         )
         assert np.all(moved <= reach * (1 + 1e-12))
         assert np.allclose(moved, reach) == saturated
+
+
+def test_keys_are_checked_against_the_agent_every_time_and_forged_keys_do_not_grow_memory() -> None:
+    c, counters = collector()
+    c.on_action("swarm/r/data/act/1", act(1, 5, [0]))  # agent 1's key, now remembered
+    c.on_action("swarm/r/data/act/1", act(2, 5, [0]))  # agent 2's action on it
+    assert counters.counts["invalid_sender_mismatch"] == 1
+    for zeros in range(1, 60):  # the same agent under ever new spellings of its key
+        c.on_action("swarm/r/data/act/" + "0" * zeros + "2", act(2, 5, [0]))
+    assert len(c._senders) <= c.agents
+    assert set(c.actions) == {1, 2}  # the first of agent 2's actions under a spelling of its key
