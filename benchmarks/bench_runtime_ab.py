@@ -1,13 +1,13 @@
-"""The runtime at two revisions and the skeleton, alternating in one run, with CPU per step per process.
+"""The runtime at two revisions and both skeletons, alternating in one run, with CPU per step per process.
 
 For each team size, each round runs a lockstep ``swarm run`` (flocking, an untrained model of the
 shipped architecture) from a ``git worktree`` of ``--before`` and from this tree, then
-``benchmarks/skeleton.py``, one after the other. Each run reports steps/s, and the CPU time
-of every process of the run (from /proc, sampled once the run is under way and again before it
-ends) divided by the steps between the samples: milliseconds of CPU per step for each agent,
-the sim (or the skeleton's coordinator), and the whole machine's busy CPU (the router and the
-rest; nothing else should run). Medians over rounds; ratios against the
-skeleton and after/before go to ``benchmarks/results/runtime_ab.json``.
+``benchmarks/skeleton.py`` bare and as the work floor (with that model), one after the other.
+Each run reports steps/s, and the CPU time of every process of the run (from /proc, sampled
+once the run is under way and again before it ends) divided by the steps between the samples:
+milliseconds of CPU per step for each agent, the sim (or the skeleton's coordinator), and the
+whole machine's busy CPU (the router and the rest; nothing else should run). Medians over
+rounds; ratios against both skeletons and after/before go to ``benchmarks/results/runtime_ab.json``.
 
     python benchmarks/bench_runtime_ab.py --before REV [--agents 10 20] [--rounds 3] [--steps 600]
 """
@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from revisions import revision_tree, short_commit  # this folder: run as a script
+
+from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -120,12 +122,15 @@ def ours(tree: Path, model: Path, n: int, steps: int, folder: Path, seconds: flo
     return {"steps_per_s": timing["steps_per_second"], **_per_step(samples, timing["steps_per_second"])}
 
 
-def skeleton(n: int, steps: int, seconds: float) -> dict[str, float]:
+def skeleton(n: int, steps: int, seconds: float, work: Path | None = None) -> dict[str, float]:
+    """The bare skeleton, or with ``work`` (a model) the work floor (``benchmarks/skeleton.py``)."""
     code = (
         "import sys; sys.path[:0] = [sys.argv[1], sys.argv[1] + '/benchmarks']; import bench_runtime as b; "
-        "print(b.skeleton(int(sys.argv[2]), int(sys.argv[3])))"
+        "from pathlib import Path; from swarm_runtime.runtime.config import AggregateRouting as R; "
+        "work = Path(sys.argv[4]) if sys.argv[4] else None; "
+        "print(b.skeleton(int(sys.argv[2]), int(sys.argv[3]), R.AUTO, work))"
     )
-    command = [sys.executable, "-c", code, str(ROOT), str(n), str(steps)]
+    command = [sys.executable, "-c", code, str(ROOT), str(n), str(steps), str(work or "")]
     out, samples = _sampled(command, dict(os.environ), n, seconds)
     rate = float(out.strip().splitlines()[-1])
     return {"steps_per_s": rate, **_per_step(samples, rate)}
@@ -147,6 +152,8 @@ def main() -> int:
                             "--out", str(model)], check=True, capture_output=True)  # fmt: skip
             for n in args.agents:
                 rows: dict[str, list[dict[str, float]]] = {"before": [], "after": [], "skeleton": []}
+                if n <= ADDRESSED_FROM_AGENTS:  # the work floor sends on the broadcast keys only
+                    rows["work_floor"] = []
                 seconds = 2.0  # between the two CPU samples: well inside a run of --steps
                 for r in range(args.rounds):
                     for label, tree in (("before", before), ("after", ROOT)):
@@ -154,6 +161,8 @@ def main() -> int:
                             ours(tree, model, n, args.steps, scratch_path / f"{label}{n}_{r}", seconds)
                         )
                     rows["skeleton"].append(skeleton(n, args.steps, seconds))
+                    if "work_floor" in rows:
+                        rows["work_floor"].append(skeleton(n, args.steps, seconds, work=model))
                     rates = ", ".join(f"{k} {v[-1]['steps_per_s']:.1f} steps/s" for k, v in rows.items())
                     print(f"N={n} round {r + 1}: {rates}", flush=True)
                 medians = {
@@ -169,6 +178,13 @@ def main() -> int:
                     "after_over_skeleton": medians["after"]["steps_per_s"]
                     / medians["skeleton"]["steps_per_s"],
                 }
+                if "work_floor" in medians:
+                    results[str(n)].update(
+                        after_over_work_floor=medians["after"]["steps_per_s"]
+                        / medians["work_floor"]["steps_per_s"],
+                        work_floor_over_skeleton=medians["work_floor"]["steps_per_s"]
+                        / medians["skeleton"]["steps_per_s"],
+                    )
                 print(
                     json.dumps({k: v for k, v in results[str(n)].items() if k != "runs"}, indent=1),
                     flush=True,

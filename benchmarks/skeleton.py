@@ -220,11 +220,15 @@ class Controller:
         msg = decode(payload, ObservationMsg)
         return {"step": msg.step, "neighbours": msg.neighbours, "features": msg.features}
 
-    def aggregate(self, payload: bytes) -> dict[str, Any]:
-        """Validate one aggregate and hold its taps (to be called with the agent's lock held)."""
+    @staticmethod
+    def aggregate(payload: bytes) -> Any:
+        """Validate one aggregate (an ``AggregateMsg``)."""
         from swarm_runtime.comm.messages import AggregateMsg, decode
 
-        msg = decode(payload, AggregateMsg)
+        return decode(payload, AggregateMsg)
+
+    def hold(self, msg: Any) -> dict[str, Any]:
+        """Hold an aggregate's taps (with the agent's lock held)."""
         self.held.setdefault(msg.step, {})[msg.sender] = (msg.taps, msg.degree)
         return {"step": msg.step, "sender": msg.sender}
 
@@ -335,8 +339,10 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto", model: str | No
 
         def on_aggregate(sample: zenoh.Sample) -> None:
             raw = sample.payload.to_bytes()
+            msg = Controller.aggregate(raw) if work is not None else msgpack.unpackb(raw)
             with lock:
-                msg = work.aggregate(raw) if work is not None else msgpack.unpackb(raw)
+                if work is not None:
+                    msg = work.hold(msg)
                 heard.setdefault(msg["step"], set()).add(msg["sender"])
                 obs = current["obs"]
                 ready = ready_step()
