@@ -37,8 +37,9 @@ class ActionCollector:
         self.tokens: dict[int, str] = {}
         """Agent → the secret of its ack; an action without it is refused (``invalid_wrong_token``)."""
         self.actions: dict[int, ActionMsg] = {}
-        self._senders: dict[str, int | None] = {}
-        """The agent each action key names, remembered for the team's own keys (at most one each)."""
+        self._senders: dict[str, int] = {}
+        """The agent an action key names, remembered for keys that name a team member (at most as
+        many keys as the team has agents)."""
         self._expected: set[int] = set()
         self._neighbours: dict[int, NDArray[np.int64]] = {}
 
@@ -109,10 +110,8 @@ class ActionCollector:
         if len(msg.ages) != len(listed) or msg.expected != len(listed):
             self.counters.invalid(DecodeError("wrong_shape", "ages"))
             return
-        # msgspec has checked each age ≥ NO_AGGREGATE (−1)
-        if max(msg.ages, default=NO_AGGREGATE) > self.max_age or msg.heard != len(msg.ages) - msg.ages.count(
-            NO_AGGREGATE
-        ):
+        heard = len(msg.ages) - msg.ages.count(NO_AGGREGATE)  # msgspec has checked every age ≥ −1
+        if max(msg.ages, default=NO_AGGREGATE) > self.max_age or msg.heard != heard:
             self.counters.invalid(DecodeError("invalid_fields", "ages"))
             return
         self.counters.add("actions_received")
@@ -121,7 +120,7 @@ class ActionCollector:
         self.actions[msg.agent] = msg
 
     def _sender_of(self, key: str) -> int | None:
-        found = self._senders.get(key, -1)
+        found: int | None = self._senders.get(key, -1)
         if found == -1:
             found = RunKeys.last_index(key)
             if found is not None and found < self.agents and len(self._senders) < self.agents:
