@@ -13,6 +13,7 @@ coordinator's own traffic (worker registration, jobs, results, weights) under
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 
 ROOT = "swarm"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -137,6 +138,30 @@ class RunKeys:
         """The trailing integer of a key (the agent id), or None when it is not one."""
         tail = key.rsplit("/", 1)[-1]
         return int(tail) if tail.isdigit() else None
+
+
+class KeyIndex:
+    """The agent each key names, parsed once per key: a wildcard subscription brings the team's keys
+    every step. Only keys that name a team member are remembered, at most ``capacity`` of them, so
+    forged spellings of a key are parsed each time instead of growing the table."""
+
+    def __init__(self, parse: Callable[[str], int | None], team: int, capacity: int) -> None:
+        self._parse = parse
+        self._team = team
+        self._capacity = capacity
+        self._known: dict[str, int] = {}
+
+    def of(self, key: str) -> int | None:
+        """The agent ``key`` names (None: it names none)."""
+        found: int | None = self._known.get(key, -1)
+        if found == -1:
+            found = self._parse(key)
+            if found is not None and found < self._team and len(self._known) < self._capacity:
+                self._known[key] = found
+        return found
+
+    def __len__(self) -> int:
+        return len(self._known)
 
 
 class CoordinatorKeys:

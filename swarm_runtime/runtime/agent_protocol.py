@@ -29,6 +29,7 @@ at its step (see ``_choose``).
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import time
@@ -38,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm_runtime.comm.impairment import LinkDecision, LinkImpairment
-from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.keys import KeyIndex, RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE, delay_steps
 from swarm_runtime.comm.messages import (
     ActionMsg,
@@ -179,7 +180,6 @@ class AgentProtocol:
         self._age_counters = [f"aggregate_age_{age}" for age in range(self.max_age + 1)]
         self._tap_sizes = [8 * weights.config.taps * w for w in self.controller.widths]
         self._tap_bound = self._tap_bounds(config.agents)
-        self._senders: dict[str, int] = {}
         self.held: dict[int, dict[int, _Held]] = {}
         """Step → sender → the first valid aggregate received for that step."""
         self.seen: dict[int, dict[int, float]] = {}
@@ -197,6 +197,13 @@ class AgentProtocol:
         self.addressed = config.addressed
         """Addressed routing: aggregates come on ``agg/{sender}/{this agent}`` and go to the
         candidates; else on the broadcast keys ``agg/{sender}``."""
+        self._senders = KeyIndex(
+            functools.partial(RunKeys.aggregate_sender, receiver=agent_id if self.addressed else None),
+            config.agents,
+            capacity=2 * config.agents,
+        )
+        """The sender an aggregate key names (a key of the other routing, or addressed to another
+        agent, names none)."""
 
     def _tap_bounds(self, agents: int) -> np.ndarray:
         """Per packed column, the largest |value| a genuine aggregate can hold: ‖S‖∞^k at tap k."""
@@ -556,22 +563,10 @@ class AgentProtocol:
         self.counters.add("observations_received")
         return obs
 
-    def _sender_of(self, key: str) -> int | None:
-        """The agent a key names (a key of the other routing, or addressed to another agent, names
-        none); the team's own keys are remembered (a wildcard subscription brings every agent's
-        aggregate every step), others parsed each time, so forged keys cannot grow the cache."""
-        found = self._senders.get(key)
-        if found is None:
-            found = RunKeys.aggregate_sender(key, self.agent_id if self.addressed else None)
-            team = self.config.agents
-            if found is not None and found < team and len(self._senders) < 2 * team:
-                self._senders[key] = found
-        return found
-
     def _decode_aggregate(self, key: str, payload: bytes) -> AggregateMsg | None:
         try:
             msg = decode(payload, AggregateMsg)
-            if self._sender_of(key) != msg.sender:
+            if self._senders.of(key) != msg.sender:
                 raise DecodeError("sender_mismatch")
             if msg.sender >= self.config.agents:
                 raise DecodeError("unknown_sender")

@@ -17,7 +17,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
-from swarm_runtime.comm.keys import RunKeys
+from swarm_runtime.comm.keys import KeyIndex, RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.comm.messages import ActionMsg, DecodeError, MessageCounters, decode
 
@@ -37,9 +37,7 @@ class ActionCollector:
         self.tokens: dict[int, str] = {}
         """Agent → the secret of its ack; an action without it is refused (``invalid_wrong_token``)."""
         self.actions: dict[int, ActionMsg] = {}
-        self._senders: dict[str, int] = {}
-        """The agent an action key names, remembered for keys that name a team member (at most as
-        many keys as the team has agents)."""
+        self._senders = KeyIndex(RunKeys.last_index, agents, capacity=agents)
         self._expected: set[int] = set()
         self._neighbours: dict[int, NDArray[np.int64]] = {}
 
@@ -83,7 +81,7 @@ class ActionCollector:
         """Validate and maybe accept one payload from ``act/*``."""
         try:
             msg = decode(payload, ActionMsg)
-            if self._sender_of(key) != msg.agent or msg.agent >= self.agents:
+            if self._senders.of(key) != msg.agent or msg.agent >= self.agents:
                 raise DecodeError("sender_mismatch")
             if len(msg.action) != self.action_size:
                 raise DecodeError("wrong_shape", "action")
@@ -118,14 +116,6 @@ class ActionCollector:
         self.counters.add("aggregates_heard", msg.heard)
         self.counters.add("aggregates_expected", msg.expected)
         self.actions[msg.agent] = msg
-
-    def _sender_of(self, key: str) -> int | None:
-        found: int | None = self._senders.get(key, -1)
-        if found == -1:
-            found = RunKeys.last_index(key)
-            if found is not None and found < self.agents and len(self._senders) < self.agents:
-                self._senders[key] = found  # only keys that name a team member: forged ones cannot grow it
-        return found
 
     def ages(self) -> NDArray[np.int8]:
         """(N, N) age of the aggregate each agent combined from each neighbour (−1: none or no link)."""
