@@ -41,6 +41,7 @@ def test_the_work_floor_does_the_runtimes_work(tmp_path: Path) -> None:
         expected = data["state.positions"][0, steps]
         moved = np.abs(data["state.positions"][0, steps] - data["state.positions"][0, 0]).max()
     lines = skeleton_output(n, steps, AggregateRouting.BROADCAST, work=model)
-    positions = np.array(json.loads(next(line for line in lines if line.startswith("positions"))[10:]))
+    reported = next(line for line in lines if line.startswith("positions "))
+    positions = np.array(json.loads(reported.removeprefix("positions ")))
     assert moved > 1e-3  # the comparison means something only if the team moved
     np.testing.assert_allclose(positions, expected, rtol=0, atol=1e-12)
