@@ -264,9 +264,10 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto", model: str | No
     """Acts from the callback that completes a step (its observation, or the last awaited
     aggregate), then sends the next step's aggregate: the fewest wake-ups a step can take."""
     payload = b"\x00" * AGG_BYTES
+    if model and addressed(n, routing):
+        print("skeleton: the work floor sends on the broadcast keys only (the graph moves)", file=sys.stderr)
+        raise SystemExit(2)  # a usage error, as argparse exits
     work = Controller(model, me) if model else None
-    if work is not None and addressed(n, routing):
-        raise SystemExit("skeleton: the work floor sends on the broadcast keys only (the graph moves)")
     to_each = addressed(n, routing)
     lock = threading.Lock()
     stop = threading.Event()
