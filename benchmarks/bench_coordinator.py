@@ -66,6 +66,26 @@ def _same(a: list[TrajectoryGroup], b: list[TrajectoryGroup]) -> bool:
     )
 
 
+def _paired_step_ratios(
+    starts: list[TrajectoryGroup], serial_steps: list[float], worker_steps: dict[str, float]
+) -> dict[str, Any]:
+    """Each start's stepping time on a worker over the same start's on a fresh swarm, by team size.
+
+    Medians over all starts mix team sizes whose steps differ by ×5; pairing per start keeps
+    the comparison to the one thing that differs, the swarm the episode runs on.
+    """
+    by_team: dict[int, list[float]] = {}
+    fresh = iter(serial_steps)
+    for gi, group in enumerate(starts):
+        for b in range(group.size):
+            by_team.setdefault(group.num_agents, []).append(worker_steps[f"r1-g{gi}-b{b}"] / next(fresh))
+    every = [r for ratios in by_team.values() for r in ratios]
+    return {
+        "median": statistics.median(every),
+        "by_team": {str(n): statistics.median(r) for n, r in sorted(by_team.items())},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "flocking_sggnn.yaml")
@@ -112,13 +132,22 @@ def main() -> None:
                 collector = CoordinatorCollector(coordinator, task, folder / "rollouts", config.task_config)
                 groups = collector.collect(weights, starts, 1)
                 wall = time.monotonic() - began
-            metas = [read_result(p.read_bytes())[1] for p in (folder / "rollouts" / "round_1").glob("*.npz")]
+            by_job = {
+                p.stem: read_result(p.read_bytes())[1]
+                for p in (folder / "rollouts" / "round_1").glob("*.npz")
+            }
+            metas = list(by_job.values())
             overhead = [m["timing"]["setup_s"] + m["timing"]["teardown_s"] for m in metas]
             result["modes"][f"coordinator K={k}"] = {
                 "wall_s": wall,
                 "workers_ready_s": ready,
                 "episode_overhead_s": _summary(overhead),
                 "episode_steps_s": _summary([m["timing"]["steps_s"] for m in metas]),
+                "episode_steps_over_serial": _paired_step_ratios(
+                    starts,
+                    [s for _, s in serial.timings],
+                    {j: m["timing"]["steps_s"] for j, m in by_job.items()},
+                ),
                 "identical_to_serial": _same(groups, reference),
                 "speedup_vs_serial": result["modes"]["serial launcher"]["wall_s"] / wall,
             }
