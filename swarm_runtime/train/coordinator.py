@@ -26,6 +26,7 @@ import json
 import shutil
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,11 +73,61 @@ class PreparedJob:
 
 
 def read_result(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The arrays and ``meta`` of a worker's result (.npz bytes)."""
-    with np.load(io.BytesIO(data)) as npz:
-        arrays = {k: npz[k] for k in npz.files if k != "meta"}
-        meta: dict[str, Any] = json.loads(str(npz["meta"]))
+    """The arrays and ``meta`` of a worker's result (.npz bytes); ValueError if it is not one."""
+    try:
+        # np.load refuses pickled objects by default: nothing from the wire is executed
+        with np.load(io.BytesIO(data)) as npz:
+            arrays = {k: npz[k] for k in npz.files if k != "meta"}
+            meta = json.loads(str(npz["meta"]))
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"not a result file: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError("not a result file: its meta is not a JSON object")
     return arrays, meta
+
+
+@dataclass(frozen=True)
+class ExpectedResult:
+    """What a job's trajectory must hold before it enters the dataset.
+
+    A result that names the right job, worker and weights can still be wrong (another version
+    of the worker, a bug, a forger with a worker's credentials): it must also have the task's
+    shapes for this team and horizon, hold only finite numbers, and start from the job's own
+    initial state, or the round's dataset would be misaligned, poisoned or fail to stack.
+    """
+
+    steps: int
+    input_features: int
+    output_features: int
+    initial: dict[str, np.ndarray]
+    """The job's initial state, each array (1, N, …) or (1, …)."""
+
+    @classmethod
+    def of(cls, task: Task[Any, Any], initial: dict[str, np.ndarray]) -> ExpectedResult:
+        return cls(task.horizon_steps, task.input_features, task.output_features, initial)
+
+    def problem(self, arrays: dict[str, np.ndarray]) -> str | None:
+        """Why ``arrays`` are not this job's trajectory, or None when they are."""
+        agents = self.initial["positions"].shape[1]
+        wanted = {
+            "observations": (1, self.steps, agents, self.input_features),
+            "expert_actions": (1, self.steps, agents, self.output_features),
+        }
+        wanted.update({f"state.{k}": (1, self.steps + 1, *v.shape[1:]) for k, v in self.initial.items()})
+        for name, shape in wanted.items():
+            array = arrays.get(name)
+            if array is None:
+                return f"{name} is missing"
+            if array.shape != shape:
+                return f"{name} has shape {array.shape}, expected {shape}"
+            if array.dtype.kind not in "fiub":
+                return f"{name} holds {array.dtype}, not numbers"
+            if array.dtype.kind == "f" and not np.isfinite(array).all():
+                return f"{name} holds values that are not finite"
+        for k, v in self.initial.items():
+            if not np.array_equal(arrays[f"state.{k}"][:, 0], v):
+                return f"it did not start from the job's initial state (state.{k} differs)"
+        return None
 
 
 class Coordinator:
@@ -184,8 +235,13 @@ class Coordinator:
         version: int,
         keep: Callable[[str, bytes], None],
         label: str,
+        check: Callable[[str, dict[str, np.ndarray]], str | None] = lambda job_id, arrays: None,
     ) -> None:
-        """Run every job on the workers; ``keep(job_id, result_bytes)`` gets each first valid result."""
+        """Run every job on the workers; ``keep(job_id, result_bytes)`` gets each first valid result.
+
+        ``check(job_id, arrays)`` says why a result is not that job's trajectory (None: it is);
+        a refused result counts as a failure of its attempt, which is queued again.
+        """
         assert self._session is not None
         session = self._session
         digest = sha256(weights_blob)
@@ -220,7 +276,7 @@ class Coordinator:
                     self._on_worker(delivery.key, delivery.live, book)
                 elif delivery is not None and delivery.kind == "result":
                     worker = CoordinatorKeys.last_chunk(delivery.key)
-                    if self._on_result(worker, delivery.payload, assembler, book, digest, keep):
+                    if self._on_result(worker, delivery.payload, assembler, book, digest, keep, check):
                         bar.update(1)
                 for job_id in book.expire():
                     self._say(f"job {job_id} timed out after {self.job_timeout_s:g} s; queued again")
@@ -250,6 +306,7 @@ class Coordinator:
         book: JobBook,
         digest: str,
         keep: Callable[[str, bytes], None],
+        check: Callable[[str, dict[str, np.ndarray]], str | None],
     ) -> bool:
         """One message on ``result/{worker}``; True when it completed a job's first valid result."""
         kind = _peek_type(payload)
@@ -268,13 +325,24 @@ class Coordinator:
         blob_id, data = whole
         job_id, _, attempt_text = blob_id.rpartition("#")
         try:
-            _, meta = read_result(data)
+            arrays, meta = read_result(data)
             attempt = int(attempt_text)
-        except (ValueError, KeyError, OSError):
+        except ValueError:
             self.counters.add("results_unreadable")
             return False
-        if meta.get("job") != job_id or meta.get("weights_sha256") != digest or meta.get("worker") != worker:
+        if (meta.get("job"), meta.get("attempt"), meta.get("worker"), meta.get("weights_sha256")) != (
+            job_id,
+            attempt,
+            worker,
+            digest,
+        ):
             self.counters.add("results_mismatched")  # another round's or another worker's result
+            return False
+        problem = check(job_id, arrays) if book.expects(job_id) else None
+        if problem is not None:
+            self.counters.add("results_refused")
+            self._say(f"worker {worker}: result of job {job_id} refused: {problem}")
+            book.failed(worker, job_id, attempt, f"result refused: {problem}")
             return False
         if not book.result(worker, job_id, attempt):
             return False
@@ -328,13 +396,14 @@ class CoordinatorCollector:
             shutil.rmtree(folder)
         folder.mkdir(parents=True, exist_ok=True)
         write_atomically(marker, (fingerprint + "\n").encode())
-        jobs, paths = [], {}
+        jobs, paths, expected = [], {}, {}
         for gi, group in enumerate(starts):
             for b in range(group.size):
                 job_id = f"r{round_index}-g{gi}-b{b}"
                 initial: dict[str, Any] = {k: v[b : b + 1] for k, v in group.initial.items()}
+                expected[job_id] = ExpectedResult.of(self.task, initial)
                 paths[(gi, b)] = path = folder / f"{job_id}.npz"
-                if path.is_file() and self._matches(path, initial):
+                if path.is_file() and self._fits(path, expected[job_id]):
                     continue
                 buffer = io.BytesIO()
                 np.savez(buffer, **initial)
@@ -353,6 +422,7 @@ class CoordinatorCollector:
                 version=round_index,
                 keep=lambda job_id, data: write_atomically(folder / f"{job_id}.npz", data),
                 label=f"DAgger round {round_index}",
+                check=lambda job_id, arrays: expected[job_id].problem(arrays),
             )
         return [
             labelled_group(
@@ -361,16 +431,13 @@ class CoordinatorCollector:
             for gi, group in enumerate(starts)
         ]
 
-    def _matches(self, path: Path, initial: dict[str, np.ndarray]) -> bool:
-        """Whether a stored trajectory started from ``initial`` (else it is rerun)."""
+    def _fits(self, path: Path, expected: ExpectedResult) -> bool:
+        """Whether a stored trajectory is the job's (its start, shapes, finite), else it is rerun."""
         try:
             arrays, _ = read_result(path.read_bytes())
-        except (ValueError, KeyError, OSError):
+        except (ValueError, OSError):
             return False
-        return all(
-            f"state.{k}" in arrays and np.array_equal(arrays[f"state.{k}"][:, 0], v)
-            for k, v in initial.items()
-        )
+        return expected.problem(arrays) is None
 
 
 @contextlib.contextmanager

@@ -132,6 +132,10 @@ class JobBook:
             self.queue.remove(job_id)
         return True
 
+    def expects(self, job_id: str) -> bool:
+        """Whether ``job_id`` is one of this round's jobs and still without a result."""
+        return job_id in self.jobs and job_id not in self.done
+
     def failed(self, worker: str, job_id: str, attempt: int, reason: str) -> None:
         """A worker could not run a job; it is queued again, or the round fails after too many."""
         state = self.workers.get(worker)

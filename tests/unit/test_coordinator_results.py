@@ -1,0 +1,188 @@
+"""What the coordinator lets into a DAgger round's dataset: a worker's result is screened first.
+
+No network: results are built as a worker builds them (``result_blob``, ``chunk_payloads``) and
+handed to the coordinator's result handler with a job book, as its Zenoh callback would.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import numpy as np
+import pytest
+
+from swarm_runtime.comm.blobs import Assembler, chunk_payloads
+from swarm_runtime.comm.session import ZenohOptions
+from swarm_runtime.runtime.worker import result_blob
+from swarm_runtime.tasks import get_task
+from swarm_runtime.train.coordinator import Coordinator, ExpectedResult, read_result
+from swarm_runtime.train.jobs import Job, JobBook, JobsFailed
+
+STEPS = 4
+AGENTS = 3
+DIGEST = "ab" * 32
+
+
+@pytest.fixture(scope="module")
+def task() -> Any:
+    flocking = get_task("flocking")
+    return get_task("flocking", flocking.config.replace(duration=STEPS * flocking.config.time_step))
+
+
+@pytest.fixture(scope="module")
+def trajectory(task: Any) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A job's initial state and the arrays of its real trajectory (what a worker sends)."""
+    initial = task.sample_initial_states(AGENTS, 1, np.random.default_rng(0))
+    rollout = task.rollout(initial, lambda state, obs, adj, t: task.expert_actions(state))
+    arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
+    arrays.update(observations=rollout.observations, expert_actions=rollout.expert_actions)
+    return initial.arrays(), arrays
+
+
+def expected(task: Any, initial: dict[str, np.ndarray]) -> ExpectedResult:
+    return ExpectedResult.of(task, initial)
+
+
+def test_a_real_trajectory_fits_its_job(task: Any, trajectory: Any) -> None:
+    initial, arrays = trajectory
+    assert task.horizon_steps == STEPS
+    assert expected(task, initial).problem(arrays) is None
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        (lambda a: a.pop("expert_actions"), "expert_actions is missing"),
+        # a team of one agent fewer: stacks wrongly or not at all
+        (lambda a: a.update(observations=a["observations"][:, :, :-1]), "observations has shape"),
+        # one step short: the positions must be the horizon plus the start
+        (lambda a: a.update({"state.positions": a["state.positions"][:, :-1]}), "state.positions has shape"),
+        (lambda a: a["expert_actions"].__setitem__((0, 1, 0, 0), np.nan), "not finite"),
+        (lambda a: a["observations"].__setitem__((0, 2, 1, 3), np.inf), "not finite"),
+        (lambda a: a.update(observations=a["observations"].astype(str)), "not numbers"),
+        (lambda a: a["state.positions"].__setitem__((0, 0, 0, 0), 99.0), "initial state"),
+        (lambda a: a["state.leader"].__setitem__((0, 0), 2), "initial state (state.leader"),
+    ],
+)
+def test_a_result_that_is_not_the_jobs_trajectory_is_refused(
+    task: Any, trajectory: Any, change: Any, reason: str
+) -> None:
+    initial, arrays = trajectory
+    changed = {k: v.copy() for k, v in arrays.items()}
+    change(changed)
+    problem = expected(task, initial).problem(changed)
+    assert problem is not None and reason in problem
+
+
+def test_only_a_later_step_may_differ_from_the_start(task: Any, trajectory: Any) -> None:
+    initial, arrays = trajectory
+    moved = {k: v.copy() for k, v in arrays.items()}
+    moved["state.positions"][0, 1:] += 0.5  # later steps are the rollout's business
+    assert expected(task, initial).problem(moved) is None
+
+
+def test_bytes_that_are_not_a_result_raise_value_error(trajectory: Any) -> None:
+    _, arrays = trajectory
+    blob = result_blob(arrays, {"job": "j0"})
+    assert read_result(blob)[1] == {"job": "j0"}
+    corrupted = blob[:60] + bytes(40) + blob[100:]  # a zip whose CRC fails
+    for data in (corrupted, blob[: len(blob) // 2], b"PK\x03\x04junk", b"", b"\x93NUMPY"):
+        with pytest.raises(ValueError, match="not a result file"):
+            read_result(data)
+    buffer = io.BytesIO()
+    np.savez(buffer, observations=np.zeros(2), meta=np.array("[1, 2]"))
+    with pytest.raises(ValueError, match="not a JSON object"):
+        read_result(buffer.getvalue())
+    buffer = io.BytesIO()
+    np.savez(buffer, observations=np.zeros(2))
+    with pytest.raises(ValueError, match="not a result file"):
+        read_result(buffer.getvalue())
+
+
+class Round:
+    """One job handed to worker ``w0``, and the coordinator's handler for its result topic."""
+
+    def __init__(self, task: Any, initial: dict[str, np.ndarray]) -> None:
+        self.coordinator = Coordinator("results-test", ZenohOptions(), progress=False)
+        self.book = JobBook([Job("j0", AGENTS)], job_timeout_s=60.0, clock=lambda: 0.0)
+        self.book.worker_up("w0", AGENTS)
+        assert [(w, j.id, a) for w, j, a in self.book.assignments()] == [("w0", "j0", 0)]
+        self.assembler = Assembler(self.coordinator.counters)
+        self.expected = ExpectedResult.of(task, initial)
+        self.kept: list[str] = []
+
+    def send(self, blob: bytes, blob_id: str = "j0#0", worker: str = "w0") -> bool:
+        done = False
+        for chunk in chunk_payloads(blob_id, blob):
+            done = self.coordinator._on_result(
+                worker,
+                chunk,
+                self.assembler,
+                self.book,
+                DIGEST,
+                lambda job_id, data: self.kept.append(job_id),
+                lambda job_id, arrays: self.expected.problem(arrays),
+            )
+        return done
+
+    def counts(self) -> dict[str, int]:
+        return self.coordinator.counters.as_dict()
+
+
+def meta(job: str = "j0", attempt: int = 0, worker: str = "w0", digest: str = DIGEST) -> dict[str, Any]:
+    return {"job": job, "attempt": attempt, "worker": worker, "weights_sha256": digest}
+
+
+def test_the_jobs_own_result_is_kept(task: Any, trajectory: Any) -> None:
+    initial, arrays = trajectory
+    round_ = Round(task, initial)
+    assert round_.send(result_blob(arrays, meta()))
+    assert round_.kept == ["j0"] and round_.book.complete
+
+
+def test_a_corrupt_result_with_a_matching_hash_is_counted_not_fatal(task: Any, trajectory: Any) -> None:
+    initial, arrays = trajectory
+    round_ = Round(task, initial)
+    blob = result_blob(arrays, meta())
+    assert not round_.send(blob[:60] + bytes(40) + blob[100:])
+    assert round_.counts()["results_unreadable"] == 1
+    assert round_.kept == []
+    assert round_.send(blob)  # the real one still counts
+    assert round_.kept == ["j0"]
+
+
+@pytest.mark.parametrize(
+    "wrong",
+    [meta(attempt=1), meta(job="j1"), meta(worker="w1"), meta(digest="cd" * 32)],
+    ids=["attempt", "job", "worker", "weights"],
+)
+def test_a_result_whose_meta_names_another_attempt_job_worker_or_weights_is_ignored(
+    task: Any, trajectory: Any, wrong: dict[str, Any]
+) -> None:
+    initial, arrays = trajectory
+    round_ = Round(task, initial)
+    assert not round_.send(result_blob(arrays, wrong))
+    assert round_.counts()["results_mismatched"] == 1
+    assert round_.kept == [] and not round_.book.queue  # the worker still holds the job
+    assert round_.book.workers["w0"].job == "j0"
+
+
+def test_a_wrong_trajectory_is_refused_and_its_job_queued_again_until_the_round_fails(
+    task: Any, trajectory: Any
+) -> None:
+    initial, arrays = trajectory
+    round_ = Round(task, initial)
+    short = {k: v[:, :-1] for k, v in arrays.items()}
+    assert not round_.send(result_blob(short, meta()))
+    assert round_.counts()["results_refused"] == 1
+    assert round_.kept == [] and list(round_.book.queue) == ["j0"] and not round_.book.complete
+    assert round_.book.jobs["j0"].failures[-1].startswith("w0: result refused: observations has shape")
+    for attempt in (1, 2):
+        assert [(w, a) for w, _, a in round_.book.assignments()] == [("w0", attempt)]
+        if attempt == 1:
+            assert not round_.send(result_blob(short, meta(attempt=1)), "j0#1")
+        else:
+            with pytest.raises(JobsFailed, match="result refused"):
+                round_.send(result_blob(short, meta(attempt=2)), "j0#2")
+    assert round_.kept == []
