@@ -96,25 +96,24 @@ class ExpectedResult:
     initial state, or the round's dataset would be misaligned, poisoned or fail to stack.
     """
 
-    steps: int
-    input_features: int
-    output_features: int
+    shapes: dict[str, tuple[int, ...]]
+    """Array name → the shape a trajectory of this job has."""
     initial: dict[str, np.ndarray]
-    """The job's initial state, each array (1, N, …) or (1, …)."""
+    """The job's initial state, each array (1, …)."""
 
     @classmethod
     def of(cls, task: Task[Any, Any], initial: dict[str, np.ndarray]) -> ExpectedResult:
-        return cls(task.horizon_steps, task.input_features, task.output_features, initial)
+        steps, state = task.horizon_steps, task.state_type.from_arrays(initial)
+        # the task's own stacking says which of its arrays gain a time axis (some are the episode's)
+        stacked = task.state_type.stack_time([state] * (steps + 1)).arrays()
+        shapes = {f"state.{k}": v.shape for k, v in stacked.items()}
+        shapes["observations"] = (1, steps, state.num_agents, task.input_features)
+        shapes["expert_actions"] = (1, steps, state.num_agents, task.output_features)
+        return cls(shapes, initial)
 
     def problem(self, arrays: dict[str, np.ndarray]) -> str | None:
         """Why ``arrays`` are not this job's trajectory, or None when they are."""
-        agents = self.initial["positions"].shape[1]
-        wanted = {
-            "observations": (1, self.steps, agents, self.input_features),
-            "expert_actions": (1, self.steps, agents, self.output_features),
-        }
-        wanted.update({f"state.{k}": (1, self.steps + 1, *v.shape[1:]) for k, v in self.initial.items()})
-        for name, shape in wanted.items():
+        for name, shape in self.shapes.items():
             array = arrays.get(name)
             if array is None:
                 return f"{name} is missing"
@@ -125,7 +124,9 @@ class ExpectedResult:
             if array.dtype.kind == "f" and not np.isfinite(array).all():
                 return f"{name} holds values that are not finite"
         for k, v in self.initial.items():
-            if not np.array_equal(arrays[f"state.{k}"][:, 0], v):
+            stored = arrays[f"state.{k}"]
+            start = stored[:, 0] if stored.ndim == v.ndim + 1 else stored
+            if not np.array_equal(start, v):
                 return f"it did not start from the job's initial state (state.{k} differs)"
         return None
 

@@ -24,20 +24,31 @@ AGENTS = 3
 DIGEST = "ab" * 32
 
 
+def short(name: str) -> Any:
+    default = get_task(name)
+    return get_task(name, default.config.replace(duration=STEPS * default.config.time_step))
+
+
+def rolled_out(task: Any, seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A job's initial state and the arrays of its trajectory, as a worker sends them (the
+    expert's labels are zeros here: the motion expert solves an MPC per step)."""
+    initial = task.sample_initial_states(AGENTS, 1, np.random.default_rng(seed))
+    rollout = task.rollout(
+        initial, lambda state, obs, adj, t: np.zeros((1, AGENTS, task.output_features)), record_expert=False
+    )
+    arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
+    arrays.update(observations=rollout.observations, expert_actions=np.zeros_like(rollout.actions))
+    return initial.arrays(), arrays
+
+
 @pytest.fixture(scope="module")
 def task() -> Any:
-    flocking = get_task("flocking")
-    return get_task("flocking", flocking.config.replace(duration=STEPS * flocking.config.time_step))
+    return short("flocking")
 
 
 @pytest.fixture(scope="module")
 def trajectory(task: Any) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """A job's initial state and the arrays of its real trajectory (what a worker sends)."""
-    initial = task.sample_initial_states(AGENTS, 1, np.random.default_rng(0))
-    rollout = task.rollout(initial, lambda state, obs, adj, t: task.expert_actions(state))
-    arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
-    arrays.update(observations=rollout.observations, expert_actions=rollout.expert_actions)
-    return initial.arrays(), arrays
+    return rolled_out(task)
 
 
 def expected(task: Any, initial: dict[str, np.ndarray]) -> ExpectedResult:
@@ -73,6 +84,20 @@ def test_a_result_that_is_not_the_jobs_trajectory_is_refused(
     change(changed)
     problem = expected(task, initial).problem(changed)
     assert problem is not None and reason in problem
+
+
+def test_arrays_that_are_the_episodes_have_no_time_axis_and_must_equal_the_start() -> None:
+    # motion's goals, obstacles and RRT paths are the episode's: stacked over time they stay
+    # (1, …), and a result with other goals did not run this job
+    motion = short("motion")
+    initial, arrays = rolled_out(motion)
+    assert arrays["state.goals"].shape == initial["goals"].shape
+    assert arrays["state.positions"].shape[:2] == (1, STEPS + 1)
+    assert expected(motion, initial).problem(arrays) is None
+    other_goals = dict(arrays, **{"state.goals": arrays["state.goals"] + 1.0})
+    assert "initial state (state.goals differs)" in str(expected(motion, initial).problem(other_goals))
+    timed = dict(arrays, **{"state.goals": np.repeat(arrays["state.goals"][:, None], STEPS + 1, axis=1)})
+    assert "state.goals has shape" in str(expected(motion, initial).problem(timed))
 
 
 def test_only_a_later_step_may_differ_from_the_start(task: Any, trajectory: Any) -> None:
@@ -177,7 +202,7 @@ def test_a_wrong_trajectory_is_refused_and_its_job_queued_again_until_the_round_
     assert not round_.send(result_blob(short, meta()))
     assert round_.counts()["results_refused"] == 1
     assert round_.kept == [] and list(round_.book.queue) == ["j0"] and not round_.book.complete
-    assert round_.book.jobs["j0"].failures[-1].startswith("w0: result refused: observations has shape")
+    assert round_.book.jobs["j0"].failures[-1].startswith("w0: result refused: state.positions has shape")
     for attempt in (1, 2):
         assert [(w, a) for w, _, a in round_.book.assignments()] == [("w0", attempt)]
         if attempt == 1:
