@@ -199,6 +199,13 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         f"({dataset.count('train')}/{dataset.count('val')}/{dataset.count('test')} train/val/test) "
         f"to {args.out} in {time.perf_counter() - started:.1f} s"
     )
+    empty = [name for name, part in (("training", "train"), ("validation", "val")) if not dataset.count(part)]
+    if empty:
+        print(
+            f"swarm dataset: note: no {' and no '.join(empty)} trajectories in this split; "
+            "swarm train needs both (more --trajectories, or another --split)",
+            file=sys.stderr,
+        )
     return EXIT_OK
 
 
@@ -256,8 +263,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise CliError("--workers, --listen, --connect, --run-id and --zenoh-config need --collector zenoh")
     if args.collector == "zenoh":
         command += " --collector zenoh"
-    trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
-    from swarm_runtime.train.dagger import CheckpointError
+    from swarm_runtime.train.dagger import CheckpointError, DatasetUnfit
+
+    try:
+        trainer = DaggerTrainer(config, out, dataset=dataset, progress=not args.quiet, command=command)
+    except DatasetUnfit as exc:
+        raise CliError(f"{args.dataset or args.config}: {exc}") from None
 
     try:
         resumed = args.resume and trainer.resume()

@@ -108,6 +108,10 @@ class TrainingDiverged(RuntimeError):
     """The training loss became NaN or infinite."""
 
 
+class DatasetUnfit(ValueError):
+    """The dataset cannot train a model: it holds no training or no validation trajectories."""
+
+
 class CheckpointError(ValueError):
     """A checkpoint cannot be resumed (unreadable, or written by another config)."""
 
@@ -155,6 +159,20 @@ class DaggerTrainer:
         self.dataset = dataset if dataset is not None else generate_expert_dataset(self.task, config.dataset)
         self.train_groups = self.dataset.split("train")
         self.val_groups = self.dataset.split("val")
+        # Without validation trajectories every epoch's validation loss would read 0 and the
+        # first eligible epoch would be exported, silently.
+        missing = [
+            name
+            for name, part in (("training", "train"), ("validation", "val"))
+            if not self.dataset.count(part)
+        ]
+        if missing:
+            counts = "/".join(str(self.dataset.count(part)) for part in ("train", "val", "test"))
+            raise DatasetUnfit(
+                f"the dataset holds no {' and no '.join(missing)} trajectories ({counts} train/val/test): "
+                "training fits the first and selects its epoch on the second; "
+                "use more trajectories or other split fractions"
+            )
         self.history: list[dict[str, Any]] = []
         self.epoch = 0
         self.best: dict[str, Any] | None = None

@@ -13,6 +13,7 @@ so a file always says how it was made.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,27 +135,38 @@ class ExpertDataset:
 
     @classmethod
     def load(cls, path: str | Path) -> ExpertDataset:
-        try:
-            data = np.load(path, allow_pickle=False)
-            meta = json.loads(str(data["meta"]))
-        except (OSError, ValueError, KeyError) as exc:
-            raise ValueError(f"{path}: not a swarm_runtime dataset ({exc})") from exc
         groups = []
-        i = 0
-        while f"g{i}.observations" in data:
-            prefix = f"g{i}.initial."
-            groups.append(
-                TrajectoryGroup(
-                    observations=data[f"g{i}.observations"],
-                    expert_actions=data[f"g{i}.expert_actions"],
-                    positions=data[f"g{i}.positions"],
-                    initial={k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)},
-                    split=data[f"g{i}.split"],
-                    origin=data[f"g{i}.origin"],
-                )
-            )
-            i += 1
-        task = meta.pop("task")
+        try:
+            # arrays are read as they are named, so a damaged member fails here too
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                task = meta.pop("task")
+                i = 0
+                while f"g{i}.observations" in data:
+                    prefix = f"g{i}.initial."
+                    groups.append(
+                        TrajectoryGroup(
+                            observations=data[f"g{i}.observations"],
+                            expert_actions=data[f"g{i}.expert_actions"],
+                            positions=data[f"g{i}.positions"],
+                            initial={k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)},
+                            split=data[f"g{i}.split"],
+                            origin=data[f"g{i}.origin"],
+                        )
+                    )
+                    i += 1
+        except (
+            OSError,
+            ValueError,
+            KeyError,
+            TypeError,
+            AttributeError,
+            EOFError,
+            zipfile.BadZipFile,
+        ) as exc:
+            raise ValueError(f"{path}: not a swarm_runtime dataset ({exc})") from exc
+        if not groups:
+            raise ValueError(f"{path}: a swarm_runtime dataset without trajectories")
         return cls(task_name=task, meta=meta, groups=groups)
 
 

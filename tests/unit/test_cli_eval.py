@@ -227,7 +227,8 @@ def test_dataset_set_changes_the_task_and_train_refuses_a_dataset_of_another_con
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     data = tmp_path / "d.npz"
-    args = ["dataset", "flocking", "--out", str(data), "--trajectories", "3", "--agents", "3", "--quiet"]
+    # six: the default split's 10 % must leave a validation trajectory
+    args = ["dataset", "flocking", "--out", str(data), "--trajectories", "6", "--agents", "3", "--quiet"]
     assert main([*args, "--set", "max_acceleration=2.5"]) == 0
     from swarm_runtime.train.dataset import ExpertDataset
 
@@ -241,3 +242,24 @@ def test_dataset_set_changes_the_task_and_train_refuses_a_dataset_of_another_con
     config.write_text("task: flocking\ntask_config: {max_acceleration: 2.5}\nepochs: 1\ndagger_every: 0\n")
     assert main([*train, "--out", str(tmp_path / "o2")]) == 0
     assert main(["dataset", "flocking", "--out", str(data), "--set", "max_acceleration=-1", "--quiet"]) == 2
+
+
+def test_a_dataset_without_validation_trajectories_is_noted_then_refused_by_train(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "d.npz"
+    made = ["dataset", "flocking", "--out", str(data), "--agents", "3", "--set", "duration=0.2", "--quiet"]
+    assert main([*made, "--trajectories", "3"]) == 0
+    captured = capsys.readouterr()
+    assert "(2/0/1 train/val/test)" in captured.out
+    assert "note: no validation trajectories in this split" in captured.err
+    config = tmp_path / "c.yaml"
+    config.write_text("task: flocking\ntask_config: {duration: 0.2}\nepochs: 1\ndagger_every: 0\n")
+    train = ["train", "flocking", "--config", str(config), "--dataset", str(data), "--quiet"]
+    assert main([*train, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"{data}: the dataset holds no validation trajectories (2/0/1 train/val/test)" in err
+    assert len(err.strip().splitlines()) == 1
+    assert main([*made, "--trajectories", "6"]) == 0  # 4/1/1: no note, and it trains
+    assert "note" not in capsys.readouterr().err
+    assert main([*train, "--out", str(tmp_path / "o2")]) == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,41 @@ def test_not_a_dataset_is_reported(tmp_path: Path) -> None:
     junk.write_text("nope")
     with pytest.raises(ValueError, match="not a swarm_runtime dataset"):
         ExpertDataset.load(junk)
+    task = get_task("flocking", get_task("flocking").config.replace(duration=0.1))
+    path = tmp_path / "d.npz"
+    generate_expert_dataset(task, DatasetConfig(trajectories=3, team_sizes=[3])).save(path, compress=False)
+    whole = path.read_bytes()
+    member = whole.find(b"g0.observations.npy")  # damage that member's data, past its header
+    damaged = tmp_path / "damaged.npz"
+    damaged.write_bytes(whole[: member + 200] + bytes(64) + whole[member + 264 :])
+    with pytest.raises(ValueError, match=r"not a swarm_runtime dataset.*CRC"):
+        ExpertDataset.load(damaged)
+    empty = tmp_path / "empty.npz"
+    np.savez(empty, meta=np.array('{"task": "flocking"}'))
+    with pytest.raises(ValueError, match="without trajectories"):
+        ExpertDataset.load(empty)
+
+
+@pytest.mark.parametrize(
+    ("split", "missing"),
+    [
+        ((0.7, 0.1, 0.2), "no validation trajectories (2/0/1"),  # 3 trajectories: 0.3 rounds to 0
+        ((0.0, 0.7, 0.3), "no training trajectories (0/2/1"),
+        ((0.0, 0.0, 1.0), "no training and no validation trajectories"),
+    ],
+)
+def test_training_refuses_a_dataset_without_training_or_validation_trajectories(
+    tmp_path: Path, split: tuple[float, float, float], missing: str
+) -> None:
+    # with no validation trajectory every epoch's validation loss read 0 and the first eligible
+    # epoch was exported without a word
+    config = shrunk("flocking_ggnn.yaml", dataset={"trajectories": 3, "team_sizes": [3], "split": split})
+    from swarm_runtime.train.dagger import DatasetUnfit
+
+    with pytest.raises(DatasetUnfit, match=re.escape(missing)):
+        DaggerTrainer(config, tmp_path, progress=False)
+    one_each = config.replace(dataset={"trajectories": 3, "team_sizes": [3], "split": (0.34, 0.33, 0.33)})
+    assert DaggerTrainer(one_each, tmp_path, progress=False).val_groups
 
 
 @pytest.mark.parametrize("name", ["flocking_ggnn.yaml", "flocking_sggnn.yaml"])
