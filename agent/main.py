@@ -67,7 +67,7 @@ def main(argv: Sequence[str]) -> int:
             )
             if node.local_weights is not None:
                 task_config(config.task, config.task_config)  # a bad override: exit 2 here, not later
-                task_class(config.task).check_io(node.local_weights.config)
+                task_class(config.task).check_weights(node.local_weights)
         else:
             node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args))
     except (ConfigError, ModelFileError, ValueError) as exc:

@@ -76,6 +76,7 @@ def _cmd_model_init(args: argparse.Namespace) -> int:
 
     task = get_task(args.task)
     weights = random_weights(task.default_architecture(), seed=args.seed)
+    weights.extra_metadata["task"] = task.name  # so that a run of another task refuses it
     weights.save(args.out)
     print(f"wrote untrained {args.task} model (seed {args.seed}) to {args.out}")
     return EXIT_OK
@@ -440,8 +441,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         for path in paths:
             try:
                 weights = load_weights(path)
+                task.check_weights(weights)
             except ModelFileError as exc:
                 raise CliError(str(exc)) from exc
+            except ValueError as exc:
+                raise CliError(f"{path}: {exc}") from exc
             seed = seen.get(name, 0)
             seen[name] = seed + 1
             controllers.append(Controller(name, weights, support, seed=seed, source=str(path)))
@@ -895,7 +899,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from swarm_runtime.tasks import get_task
 
     try:
-        get_task(args.task).check_model(load_weights(args.model).config)
+        get_task(args.task).check_weights(load_weights(args.model))
     except ModelFileError as exc:
         raise CliError(str(exc)) from exc
     except ValueError as exc:
@@ -1059,7 +1063,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         run_delay_sweep,
     )
     from swarm_runtime.model.weights import ModelFileError, load_weights
-    from swarm_runtime.tasks import get_task
+    from swarm_runtime.tasks import get_task, task_class
 
     if not args.model:
         raise CliError("give at least one --model [NAME=]FILE")
@@ -1069,9 +1073,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         name, paths = _model_files(option)  # several files under one NAME are its seeds
         for path in paths:
             try:
-                load_weights(path)
+                task_class(args.task).check_weights(load_weights(path))
             except ModelFileError as exc:
                 raise CliError(str(exc)) from exc
+            except ValueError as exc:
+                raise CliError(f"{path}: {exc}") from exc
             models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
     for n in args.agents:
         if n < 2:

@@ -48,7 +48,7 @@ def ggnn_team(weights: ModelWeights, form: FilterForm | str = FilterForm.DELAYED
         from swarm_runtime.model.torch_ggnn import GGNNPolicy
         from swarm_runtime.train.policy import torch_policy_fn
 
-        task.check_model(weights.config)
+        task.check_weights(weights)
         policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
         return torch_policy_fn(policy, SupportKind(weights.config.support), FilterForm(form), teams, agents)
 

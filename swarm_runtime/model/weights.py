@@ -79,6 +79,15 @@ class ModelWeights:
             if not np.all(np.isfinite(self.tensors[name])):
                 raise ModelFileError(f"tensor {name} holds NaN or inf")
 
+    @property
+    def task(self) -> str | None:
+        """The task this model was made for, where its file says: ``task`` (``swarm model init``)
+        or the training config's (``swarm train``); None for a file that records neither."""
+        training = self.extra_metadata.get("training")
+        config = training.get("config") if isinstance(training, dict) else None
+        named = config.get("task") if isinstance(config, dict) else self.extra_metadata.get("task")
+        return named if isinstance(named, str) else None
+
     def layer(self, i: int) -> dict[str, NDArray[np.float64]]:
         """The nine tensors of GGNN layer ``i`` keyed by their short names (A, b_hat, …)."""
         return {name: self.tensors[f"ggnn.{i}.{name}"] for name in (*GATE_FILTERS, *GATE_BIASES)}

@@ -240,7 +240,7 @@ class AgentNode:
             weights = self._weights(msg.weights_version, msg.weights_sha256)
             # The task's config and class say what the agent needs; the task itself is not built.
             spec = task_config(config.task, config.task_config)
-            task_class(config.task).check_io(weights.config)
+            task_class(config.task).check_weights(weights)
             cert = self._certificate(msg.weights_sha256, weights)
             self._episode_diss = [float(layer.diss) for layer in cert.layers]
             self._episode_weights = msg.weights_sha256

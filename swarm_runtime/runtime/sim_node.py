@@ -251,7 +251,7 @@ class SimServer:
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
-        self.task.check_model(load_weights(config.model).config)  # a model that cannot run here: exit 2
+        self.task.check_weights(load_weights(config.model))  # a model that cannot run here: exit 2
         self.initial = initial_state(config, self.task)  # fails early on an impossible team
 
     def _init_swarm(

@@ -204,7 +204,7 @@ class WorkerSim(SimServer):
                     del self.weights_blobs[old]  # one version per round
             blob, weights = cached
             self._begin(config, None, self.episode + 1)
-            self.task.check_model(weights.config)
+            self.task.check_weights(weights)
             initial = read_initial_state(self.task, job.initial_state, config.agents)
         except (BlobUnavailable, ModelFileError, ValueError, OSError, KeyError) as exc:
             self._fail(result_pub, job, str(exc))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import Any, ClassVar, Generic, Literal, Self, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, Self, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +27,9 @@ from pydantic import Field
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.model.config import FilterForm, ModelConfig
 from swarm_runtime.model.support import disk_adjacency
+
+if TYPE_CHECKING:
+    from swarm_runtime.model.weights import ModelWeights
 
 Array = NDArray[np.float64]
 
@@ -325,6 +328,15 @@ class Task(ABC, Generic[StateT, ConfigT]):
                 f"the model gives {config.output_features} outputs, the {cls.name} task needs "
                 f"{cls.output_features}"
             )
+
+    @classmethod
+    def check_weights(cls, weights: ModelWeights) -> None:
+        """:meth:`check_io`, and ValueError for a model its file says was made for another task
+        (both tasks may take 10 features and give 2 outputs, so the sizes alone let a motion model
+        steer a flock without a word)."""
+        cls.check_io(weights.config)
+        if weights.task is not None and weights.task != cls.name:
+            raise ValueError(f"the model was made for the {weights.task} task, not {cls.name}")
 
     def check_model(self, config: ModelConfig) -> None:
         """:meth:`check_io` for this task."""

@@ -102,3 +102,46 @@ def test_certify_measure_reports_contraction_and_memory(
     assert main(["certify", str(model), "--measure", "--measure-trajectories", "3"]) == 0
     out = capsys.readouterr().out
     assert "measured on 3 expert trajectories" in out and "contraction" in out and "memory" in out
+
+
+def test_a_model_made_for_another_task_is_refused_by_run_eval_and_sweep(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Both tasks take 10 features and give 2 outputs: only the file's record tells them apart.
+    motion = tmp_path / "motion.safetensors"
+    assert main(["model", "init", "--task", "motion", "--seed", "0", "--out", str(motion)]) == 0
+    assert load_weights(motion).task == "motion"
+    out = str(tmp_path / "o")
+    refused = {
+        "run": ["run", "--agents", "3", "--model", str(motion), "--steps", "2", "--out", out, "--quiet"],
+        "eval": ["eval", "flocking", "--model", f"m={motion}", "--agents", "3", "--trajectories", "1",
+                 "--no-measure", "--quiet", "--out", out],
+        "sweep": ["sweep", "flocking", "--model", f"m={motion}", "--agents", "3", "--latency", "0ms",
+                  "--drop", "0", "--trajectories", "1", "--quiet", "--out", out],
+    }  # fmt: skip
+    for command, argv in refused.items():
+        capsys.readouterr()
+        assert main(argv) == 2, command
+        err = capsys.readouterr().err.strip()
+        assert err.endswith(f"{motion}: the model was made for the motion task, not flocking"), (command, err)
+        assert len(err.splitlines()) == 1
+    assert not Path(out).exists()  # refused before anything ran
+    shipped = Path(__file__).resolve().parents[2] / "models" / "flocking_sggnn.safetensors"
+    assert load_weights(shipped).task == "flocking"  # a trained file: from its training config
+    argv = ["run", "--task", "motion", "--agents", "3", "--model", str(shipped), "--steps", "2", "--out", out]
+    assert main(argv) == 2
+    assert "made for the flocking task, not motion" in capsys.readouterr().err
+
+
+def test_a_model_that_records_no_task_runs_on_any_task_of_its_sizes() -> None:
+    from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.tasks import get_task, task_class
+
+    bare = random_weights(get_task("flocking").default_architecture(), seed=0)
+    assert bare.task is None
+    task_class("flocking").check_weights(bare)
+    task_class("motion").check_weights(bare)
+    bare.extra_metadata["task"] = "motion"
+    task_class("motion").check_weights(bare)
+    with pytest.raises(ValueError, match="made for the motion task, not flocking"):
+        task_class("flocking").check_weights(bare)
