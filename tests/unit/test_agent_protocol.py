@@ -39,7 +39,7 @@ def weights() -> ModelWeights:
 
 
 def make(
-    weights: ModelWeights, mode: RunMode = RunMode.LOCKSTEP, **changes: object
+    weights: ModelWeights, mode: RunMode = RunMode.LOCKSTEP, episode: int = 0, **changes: object
 ) -> tuple[AgentProtocol, Clock]:
     fields: dict[str, object] = {
         "run_id": "unit",
@@ -53,13 +53,17 @@ def make(
         **changes,
     }
     clock = Clock()
-    return AgentProtocol(RunConfig(**fields), ME, weights, T, 250, clock=clock), clock  # type: ignore[arg-type]
+    config = RunConfig(**fields)  # type: ignore[arg-type]
+    return AgentProtocol(config, ME, weights, T, 250, clock=clock, episode=episode), clock
 
 
-def observation(step: int, neighbours: list[int], features: np.ndarray | None = None) -> bytes:
+def observation(
+    step: int, neighbours: list[int], features: np.ndarray | None = None, episode: int = 0
+) -> bytes:
     feats = np.linspace(-1, 1, 10) if features is None else features
     return encode_fields(
         ObservationMsg,
+        episode=episode,
         step=step,
         features=feats.tolist(),
         neighbours=neighbours,
@@ -68,9 +72,12 @@ def observation(step: int, neighbours: list[int], features: np.ndarray | None = 
     )
 
 
-def aggregate(sender: int, step: int, packed: np.ndarray, slices: list[slice], degree: int = 3) -> bytes:
+def aggregate(
+    sender: int, step: int, packed: np.ndarray, slices: list[slice], degree: int = 3, episode: int = 0
+) -> bytes:
     return encode_fields(
         AggregateMsg,
+        episode=episode,
         step=step,
         sender=sender,
         degree=degree,
@@ -580,3 +587,77 @@ def test_the_latency_sample_is_bounded_and_uniform(weights: ModelWeights) -> Non
     # Uniform over 0..population ms: each tenth of the range holds about a tenth of the sample.
     share = np.histogram(kept, bins=10, range=(0, population))[0] / LATENCY_SAMPLES
     assert np.all(np.abs(share - 0.1) < 0.03), share
+
+
+def test_an_aggregate_too_far_ahead_is_refused_so_the_genuine_one_serves_its_step(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    key = "swarm/unit/data/agg/1"
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate(key, aggregate(1, 0, peer_taps(core, 1), slices), clock.now)
+    assert actions(core.poll())[0].heard == 1  # acted on step 0
+    forged = np.full(core.controller.packed_size, 0.5)
+    core.on_aggregate(key, aggregate(1, 3, forged, slices), clock.now)  # 3 ahead: still held
+    assert 3 in core.held
+    core.on_aggregate(key, aggregate(1, 4, forged, slices), clock.now)  # 4 ahead: refused
+    assert 4 not in core.held and core.counters.counts["aggregates_unexpected_step"] == 1
+    for t in (1, 2, 3, 4):
+        core.on_observation(observation(t, [1]), clock.now)
+        core.on_aggregate(key, aggregate(1, t, peer_taps(core, 10 + t), slices), clock.now)
+        (act,) = actions(core.poll())
+        # step 3's early copy differs from the real one: both are left out and step 2's serves;
+        # step 4's was never held, so the real one is used
+        assert (act.heard, act.ages) == ((1, [1]) if t == 3 else (1, [0])), t
+    assert core.counters.counts["aggregates_conflicting"] == 2  # both copies of step 3
+
+
+def test_an_aggregate_older_than_max_age_is_not_held(weights: ModelWeights) -> None:
+    core, clock = make(weights, max_age_steps=1)
+    slices = core.controller.signal_slices
+    key = "swarm/unit/data/agg/1"
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate(key, aggregate(1, 0, peer_taps(core, 0), slices), clock.now)
+    assert actions(core.poll())[0].ages == [0]
+    for t in (1, 2):  # neighbour 1's aggregates of steps 1 and 2 miss their deadlines
+        core.on_observation(observation(t, [1]), clock.now)
+        clock.now += 1.0
+        assert actions(core.poll())[0].ages == [1 if t == 1 else -1]  # step 0's is too old for step 2
+    # step 3 may combine aggregates of steps 2 and 3: step 2's, late, is held; step 1's is too old
+    core.on_aggregate(key, aggregate(1, 2, peer_taps(core, 2), slices), clock.now)
+    core.on_aggregate(key, aggregate(1, 1, peer_taps(core, 1), slices), clock.now)
+    assert 2 in core.held and 1 not in core.held
+    counts = core.counters.counts
+    assert (counts["aggregates_late"], counts["aggregates_too_old"]) == (2, 1)
+    core.on_observation(observation(3, [1]), clock.now)
+    clock.now += 1.0  # step 3's own never comes: at the deadline the late one of step 2 serves
+    assert actions(core.poll())[0].ages == [1]
+
+
+def test_observations_and_aggregates_of_another_episode_are_ignored(weights: ModelWeights) -> None:
+    core, clock = make(weights, episode=2)
+    slices = core.controller.signal_slices
+    key = "swarm/unit/data/agg/1"
+    assert core.on_observation(observation(0, [1], episode=1), clock.now) == []
+    assert core.pending is None and core.counters.counts["observations_other_episode"] == 1
+    assert [s.kind for s in core.on_observation(observation(0, [1], episode=2), clock.now)] == ["agg"]
+    core.on_aggregate(key, aggregate(1, 0, peer_taps(core, 1), slices, episode=1), clock.now)
+    assert core.held == {} and core.counters.counts["aggregates_other_episode"] == 1
+    assert core.poll() == [] and core.awaited() == 1
+    core.on_aggregate(key, aggregate(1, 0, peer_taps(core, 1), slices, episode=2), clock.now)
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.episode == 2
+
+
+def test_realtime_skips_an_observation_older_than_a_period_and_lockstep_does_not(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights, RunMode.REALTIME)  # period 100 ms
+    assert core.on_observation(observation(0, []), clock.now - 0.101) == []
+    assert core.pending is None and core.counters.counts["observations_expired"] == 1
+    assert [s.kind for s in core.on_observation(observation(1, []), clock.now - 0.099)] == ["agg"]
+    assert core.pending is not None and core.pending.obs.step == 1
+    lockstep, clock = make(weights)
+    assert [s.kind for s in lockstep.on_observation(observation(0, []), clock.now - 60.0)] == ["agg"]
+    assert "observations_expired" not in lockstep.counters.counts
