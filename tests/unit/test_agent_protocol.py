@@ -661,3 +661,13 @@ def test_realtime_skips_an_observation_older_than_a_period_and_lockstep_does_not
     lockstep, clock = make(weights)
     assert [s.kind for s in lockstep.on_observation(observation(0, []), clock.now - 60.0)] == ["agg"]
     assert "observations_expired" not in lockstep.counters.counts
+
+
+def test_an_aggregate_from_outside_the_team_is_invalid_even_on_its_own_key(weights: ModelWeights) -> None:
+    core, clock = make(weights)  # a team of 4: agents 0-3
+    core.on_observation(observation(0, [1]), clock.now)
+    taps = peer_taps(core, 4)
+    core.on_aggregate(
+        "swarm/unit/data/agg/4", aggregate(4, 0, taps, core.controller.signal_slices), clock.now
+    )
+    assert core.counters.counts["invalid_unknown_sender"] == 1 and core.held == {}

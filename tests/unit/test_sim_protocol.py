@@ -56,6 +56,10 @@ def test_a_step_completes_when_every_expected_agent_acted_once() -> None:
         ("swarm/r/data/act/0", act(0, 5, [0, 3]), "invalid_invalid_fields"),
         ("swarm/r/data/act/0", act(0, 5, [0, 0], heard=1), "invalid_invalid_fields"),
         ("swarm/r/data/act/0", act(0, 5, [0, 0], action=[0.0]), "invalid_wrong_shape"),
+        # its key and its agent agree, but a team of 3 has no agent 3
+        ("swarm/r/data/act/3", act(3, 5, [0]), "invalid_sender_mismatch"),
+        # it claims to have expected 3 aggregates where it was sent 2 neighbours
+        ("swarm/r/data/act/0", act(0, 5, [0, 0], expected=3), "invalid_wrong_shape"),
     ],
 )
 def test_actions_that_do_not_fit_the_step_are_counted_and_ignored(
