@@ -108,3 +108,38 @@ def test_failures_requeue_until_the_limit_then_the_round_fails() -> None:
     jobs.assignments()
     with pytest.raises(JobsFailed, match=r"failed 2 times.*refused"):
         jobs.failed("a", "j0", 1, "agent refused the model")
+
+
+def test_a_late_result_of_a_timed_out_job_still_queued_completes_it_and_leaves_the_queue() -> None:
+    clock = Clock()
+    jobs = book([4, 4], timeout=1.0, clock=clock)
+    jobs.worker_up("a", 4)
+    jobs.assignments()  # a runs j0; j1 waits
+    clock.now = 1.0
+    assert jobs.expire() == ["j0"] and list(jobs.queue) == ["j1", "j0"]
+    assert jobs.result("a", "j0", 0)  # the slow first attempt arrives before anyone reran it
+    assert list(jobs.queue) == ["j1"]  # so it is not handed out again
+    assert [j.id for _, j, _ in jobs.assignments()] == ["j1"]
+
+
+def test_a_job_queued_again_by_a_timeout_is_not_queued_twice_when_its_worker_is_lost() -> None:
+    clock = Clock()
+    jobs = book([4], timeout=1.0, clock=clock)
+    jobs.worker_up("a", 4)
+    jobs.assignments()
+    clock.now = 1.0
+    jobs.expire()
+    jobs.worker_down("a")
+    assert list(jobs.queue) == ["j0"]
+
+
+def test_news_of_an_unknown_worker_or_a_finished_job_changes_nothing() -> None:
+    jobs = book([4])
+    jobs.worker_down("ghost")  # a liveliness drop for a worker never registered
+    assert jobs.counts["workers_lost"] == 0
+    jobs.worker_up("a", 4)
+    jobs.assignments()
+    assert jobs.result("a", "j0", 0)
+    jobs.failed("a", "j0", 0, "a failure reported after the result")
+    jobs.failed("a", "nope", 0, "a job that is not this round's")
+    assert list(jobs.queue) == [] and jobs.jobs["j0"].failures == [] and jobs.counts["jobs_failed"] == 0
