@@ -203,3 +203,26 @@ def test_the_aged_torch_step_with_fresh_links_is_the_unit_delayed_step() -> None
         own, by_age = aged_shift_coefficients(weights.config.support, ages, np.zeros_like(adjacency), 3)
         got, aged = policy.step_aged(aged, features, torch.from_numpy(own), torch.from_numpy(by_age))
         torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+
+
+def test_outage_windows_may_not_repeat_a_robot_and_start() -> None:
+    window = OutageWindow(robot=1, start_step=3, steps=2)
+    with pytest.raises(ValueError, match="repeat a"):
+        ImpairmentConfig(outages=Outages(windows=[window, OutageWindow(robot=1, start_step=3, steps=5)]))
+    ImpairmentConfig(outages=Outages(windows=[window, OutageWindow(robot=1, start_step=4, steps=2)]))
+
+
+def test_a_burst_chain_keeps_a_bounded_window_and_answers_older_steps_as_a_fresh_one() -> None:
+    from swarm_runtime.comm.impairment import _Chain
+
+    def chain() -> _Chain:
+        return _Chain((7, 1, 2), tag=3, enter=0.2, leave=0.3)
+
+    steps = 5 * _Chain.KEEP
+    fresh = [chain().bad(s) for s in (0, 17, steps // 2)]
+    long = chain()
+    states = [long.bad(s) for s in range(steps)]
+    assert len(long.states) <= 2 * _Chain.KEEP and long.base > 0  # memory stays bounded
+    assert 0.2 < np.mean(states) < 0.8  # both states occur: the draws below are not trivial
+    # a query older than the window it kept recomputes from step 0: the same answers as a fresh chain
+    assert [long.bad(s) for s in (0, 17, steps // 2)] == fresh
