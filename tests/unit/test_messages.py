@@ -99,6 +99,14 @@ def test_keys_are_namespaced_and_separate_control_from_data() -> None:
     assert RunKeys.last_index("swarm/exp-1/data/agg/x") is None
     with pytest.raises(ValueError, match="run id"):
         check_run_id("bad/id")
+    from swarm_runtime.comm.keys import CoordinatorKeys
+
+    coord = CoordinatorKeys("exp-1")
+    assert coord.worker("host-2_a") == "swarm/exp-1/coord/worker/host-2_a"
+    # a worker id is one key chunk: "*" or "a/b" would name (or subscribe to) other workers' keys
+    for forged in ("*", "a/b", "**", ""):
+        with pytest.raises(ValueError, match="worker id"):
+            coord.worker(forged)
 
 
 def test_impairment_is_deterministic_and_has_the_requested_rate() -> None:

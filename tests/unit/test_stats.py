@@ -7,11 +7,13 @@ import pytest
 
 from swarm_runtime.evaluation.stats import (
     mean_over_seeds,
+    paired_bootstrap,
     paired_errors,
     paired_failure_fractions,
     paired_failures,
     rate_summary,
     significance,
+    trend,
     wilson_interval,
 )
 
@@ -121,3 +123,23 @@ def test_nan_values_are_left_out_per_seed_pair_and_trend() -> None:
     test = paired_errors([1.0, np.nan, 3.0, 4.0], [2.0, 5.0, np.nan, 6.0])
     assert test["n"] == 2 and test["median_difference"] == 1.5
     assert trend([1, 2, 3, 4], [1.0, np.nan, 3.0, 4.0])["n"] == 3
+
+
+def test_no_trials_give_the_whole_interval_and_unpaired_samples_are_refused() -> None:
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    for paired in (paired_failures, paired_bootstrap):
+        with pytest.raises(ValueError, match="equal lengths"):
+            paired([0, 1, 0], [1, 0])
+
+
+def test_a_trend_needs_three_finite_values_that_vary() -> None:
+    assert trend([1, 2, 3, 4], [0.1, 0.3, 0.2, 0.5])["p"] is not None
+    untestable = {
+        "constant values (every run failed)": ([1, 2, 3, 4], [1.0, 1.0, 1.0, 1.0]),
+        "one position": ([2, 2, 2, 2], [0.1, 0.3, 0.2, 0.5]),
+        "two finite values": ([1, 2, 3, 4], [0.1, np.nan, 0.2, np.nan]),
+    }
+    for why, (x, y) in untestable.items():
+        result = trend(x, y)
+        assert result["p"] is None and result["spearman_rho"] is None, why
+    assert trend([1, 2, 3, 4], [0.1, np.nan, 0.2, 0.5])["n"] == 3  # the NaN trial is left out
