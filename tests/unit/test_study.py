@@ -268,3 +268,44 @@ def test_each_kind_of_failure_is_compared_even_where_the_failure_rates_are_equal
     assert set(kinds) == {"collision", "stall"}
     assert kinds["collision"]["mean_difference"] == pytest.approx(-0.5)
     assert kinds["stall"]["mean_difference"] == pytest.approx(0.5) and kinds["stall"]["p"] < 0.05
+
+
+def test_failure_claims_show_and_compare_the_failure_fractions() -> None:
+    none = per_condition(lambda c: np.zeros(TRAJ))
+    half = per_condition(lambda c: np.arange(TRAJ) % 2)
+    result = sweep(BASE, BASE, stable_fail=none, unstable_fail=half)
+    verdict = check_claim(claim("lower", metric="failure"), result, comparison_pair(result))
+    assert "unstable 50%, stable 0%" in verdict.ours and "median" not in verdict.ours
+
+
+def test_a_metric_that_applies_to_no_pair_is_inconclusive_not_a_null_result() -> None:
+    nowhere = per_condition(lambda c: np.full(TRAJ, np.nan))  # e.g. a travel time where nobody arrived
+    result = sweep(nowhere, nowhere)
+    verdict = check_claim(claim("lower"), result, comparison_pair(result))
+    assert verdict.verdict == "inconclusive (too few pairs)"
+    assert verdict.ours.count("no pair where the metric applies") == len(CONDS)
+
+
+def test_expert_comparisons_need_the_experts_runs() -> None:
+    with_expert = sweep(LOWER, BASE, expert=BASE)
+    assert set(all_comparisons(with_expert, ["error"])[KEYS[0]]) == {
+        "stable vs unstable",
+        "plain vs expert",
+        "certified vs expert",
+    }
+    without = sweep(LOWER, BASE)
+    assert set(all_comparisons(without, ["error"])[KEYS[0]]) == {"stable vs unstable"}
+    verdict = check_claim(claim("closer_to_expert"), without, comparison_pair(without))
+    assert verdict.verdict == "not evaluated"
+    assert check_claim(claim("closer_to_expert"), with_expert, comparison_pair(with_expert)).verdict != (
+        "not evaluated"
+    )
+
+
+def test_summaries_leave_out_controllers_that_did_not_run_and_metrics_that_never_applied() -> None:
+    nowhere = per_condition(lambda c: np.full(TRAJ, np.nan))
+    summary = summarize(sweep(nowhere, BASE), ["error"])
+    assert summary.get(EXPERT, {}) == {}  # the expert ran no condition: no entries, not empty ones
+    stable = summary["certified"][KEYS[0]]["error"]
+    assert stable["n"] == 0 and np.isnan(stable["median"])
+    assert summary["plain"][KEYS[0]]["error"]["n"] == TRAJ
