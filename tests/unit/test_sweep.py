@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -220,3 +221,20 @@ def test_degradation_compares_each_controllers_change_from_the_baseline_link(
         gap = sorted(y - x for x, y in zip(changes["a"], changes["b"], strict=True))[1]
         assert change["median_difference"] == pytest.approx(gap)
     assert any(abs(d["flocking_error"]["a_median_change"]) > 0 for d in degradation)  # delay does something
+
+
+def test_the_difference_is_certified_minus_uncertified_whichever_is_listed_first() -> None:
+    from types import SimpleNamespace
+
+    from swarm_runtime.evaluation.delay_sweep import comparison_pair
+
+    def listed(*names: str) -> Any:
+        return SimpleNamespace(controllers=lambda: {n: [] for n in names})
+
+    certificates = {"sggnn": {"diss": True}, "ggnn": {"diss": False}}
+    # (A, B) for B − A: the sign of every comparison and degradation in summary.json hangs on it
+    assert comparison_pair(listed("ggnn", "sggnn"), certificates) == ("ggnn", "sggnn")
+    assert comparison_pair(listed("sggnn", "ggnn"), certificates) == ("ggnn", "sggnn")
+    both = {"a": {"diss": True}, "b": {"diss": True}}
+    assert comparison_pair(listed("a", "b"), both) == ("a", "b")  # no such pair: second minus first
+    assert comparison_pair(listed("a"), both) is None
