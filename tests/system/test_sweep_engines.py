@@ -174,3 +174,29 @@ def test_transport_flags_need_the_runtime_engine(tmp_path: Path, model_file: Pat
     argv = ["sweep", "flocking", "--model", f"m={model_file}", "--agents", "3", "--transport", "tls"]
     assert main([*argv, "--out", str(tmp_path / "x")]) != 0
     assert "--engine runtime" in capsys.readouterr().err
+
+
+def test_a_runtime_run_that_fails_fails_the_sweep_with_its_code(tmp_path: Path) -> None:
+    import threading
+
+    from swarm_runtime.evaluation.delay_sweep import (
+        Cell,
+        SweepError,
+        SweepModel,
+        SweepSpec,
+        _runtime_trajectory,
+        file_sha256,
+    )
+
+    # a model made for the other task: the sim refuses it (exit 2) after the processes started
+    motion = tmp_path / "motion.safetensors"
+    assert main(["model", "init", "--task", "motion", "--seed", "0", "--out", str(motion)]) == 0
+    model = SweepModel(name="m", path=str(motion), sha256=file_sha256(motion))
+    spec = SweepSpec(
+        task="flocking", models=[model], agents=[3], ranges=[4.0], latency_ms=[0.0], drop=[0.0],
+        trajectories=1, steps=5, engine="runtime",
+    )  # fmt: skip
+    cell = tmp_path / "cell"
+    with pytest.raises(SweepError, match="trajectory 0: run exited 2"):
+        _runtime_trajectory(spec, Cell(model, 3, 4.0, 0.0, 0.0, 0.0), 0, cell, threading.Event())
+    assert not (cell / "result.json").exists()  # nothing that a resumed sweep would take as done
