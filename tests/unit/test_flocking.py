@@ -178,3 +178,18 @@ def test_the_leader_law_with_nobody_sensed(task: FlockingTask) -> None:
     np.testing.assert_allclose(u, np.clip(want, -c.max_acceleration, c.max_acceleration))
     other = FlockingTask(c.replace(leader_gain=2 * c.leader_gain)).expert_actions(state)[0, 1]
     assert not np.allclose(other, u)  # the gain is not ignored
+
+
+def test_the_default_expert_agrees_velocities_with_the_whole_team_not_only_the_range_graph() -> None:
+    # three agents 10 m apart (beyond R and the sensing range): no avoidance, no range-graph links
+    far = FlockingState(
+        positions=np.array([[[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]]),
+        velocities=np.array([[[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]),
+        leader=np.array([2]),
+        target=np.array([[20.0, 0.0]]),
+    )
+    complete = FlockingTask(FlockingConfig()).expert_actions(far)
+    np.testing.assert_allclose(complete[0, 0], [-2.0, 0.0])  # −(N v₀ − Σ v) over every agent
+    np.testing.assert_allclose(complete[0, 1], [1.0, 0.0])
+    ranged = FlockingTask(FlockingConfig(consensus_graph="communication")).expert_actions(far)
+    np.testing.assert_allclose(ranged[0, :2], 0.0)  # no neighbour in range: no consensus term
