@@ -1,12 +1,18 @@
-"""Writing a file whole or not at all: through a temporary name beside it, then one rename.
+"""Files whole or not at all: written through a temporary name and one rename, read with one error.
 
 A reader (a resumed run, a launcher reading a run folder) never sees a torn file, even when the
-writer is killed halfway.
+writer is killed halfway; an .npz that is damaged or not an .npz (a file, or bytes off the wire)
+is one ``ValueError``, never the zip module's own exceptions.
 """
 
 from __future__ import annotations
 
+import io
+import zipfile
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 
 def write_atomically(path: Path, data: str | bytes) -> None:
@@ -17,3 +23,13 @@ def write_atomically(path: Path, data: str | bytes) -> None:
     else:
         tmp.write_bytes(data)
     tmp.replace(path)
+
+
+def read_npz(source: bytes | Path) -> dict[str, Any]:
+    """Every array of an .npz (bytes or a file), read now; ValueError if it cannot be read whole."""
+    try:
+        # np.load refuses pickled objects by default: nothing in the file is executed
+        with np.load(io.BytesIO(source) if isinstance(source, bytes) else source) as npz:
+            return {k: npz[k] for k in npz.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(str(exc) or type(exc).__name__) from exc

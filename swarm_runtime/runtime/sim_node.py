@@ -47,13 +47,13 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.files import write_atomically
+from swarm_runtime.files import read_npz, write_atomically
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers
 from swarm_runtime.tasks import task_with_overrides
-from swarm_runtime.tasks.base import Rollout, Task
+from swarm_runtime.tasks.base import Rollout, Task, WorldState
 
 AgentMessageT = TypeVar("AgentMessageT", ReportMsg, EpisodeAckMsg)
 
@@ -102,17 +102,30 @@ def make_task(config: RunConfig) -> Task[Any, Any]:
     return task_with_overrides(config.task, config.task_config)
 
 
+def read_initial_state(task: Task[Any, Any], source: bytes | Path, agents: int) -> WorldState:
+    """An initial state from .npz bytes (a worker's job) or a file (``--initial-state``);
+    ValueError unless it is one readable, finite start of ``agents``."""
+    try:
+        initial = task.state_type.from_arrays(read_npz(source))
+    except (ValueError, KeyError) as exc:
+        raise ValueError(f"the initial state is not readable: {exc}") from exc
+    if initial.batch != 1 or initial.num_agents != agents:
+        raise ValueError(
+            f"the initial state holds {initial.batch} starts of {initial.num_agents} agents, "
+            f"not one of {agents}"
+        )
+    if not all(np.isfinite(v).all() for v in initial.arrays().values() if v.dtype.kind == "f"):
+        raise ValueError("the initial state holds values that are not finite")
+    return initial
+
+
 def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
     """The run's initial world state: from ``config.initial_state``, else one team drawn from the seed."""
     if config.initial_state is not None:
-        with np.load(config.initial_state) as data:
-            state = task.state_type.from_arrays({k: data[k] for k in data.files})
-        if state.batch != 1 or state.num_agents != config.agents:
-            raise ValueError(
-                f"{config.initial_state}: holds {state.batch} state(s) of {state.num_agents} agents, "
-                f"the run needs 1 of {config.agents}"
-            )
-        return state
+        try:
+            return read_initial_state(task, Path(config.initial_state), config.agents)
+        except ValueError as exc:
+            raise ValueError(f"{config.initial_state}: {exc}") from None
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
 
 

@@ -22,7 +22,6 @@ import socket
 import subprocess
 import sys
 import time
-import zipfile
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -46,8 +45,13 @@ from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_fr
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery
-from swarm_runtime.runtime.sim_node import SimServer, Terminated, _raise_terminated, trajectory_arrays
-from swarm_runtime.tasks.base import Task, WorldState
+from swarm_runtime.runtime.sim_node import (
+    SimServer,
+    Terminated,
+    _raise_terminated,
+    read_initial_state,
+    trajectory_arrays,
+)
 
 WEIGHTS_FETCH_TIMEOUT_S = 30.0
 
@@ -63,23 +67,6 @@ def result_blob(arrays: dict[str, Any], meta: dict[str, Any]) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, **arrays, meta=np.array(json.dumps(meta)))
     return buffer.getvalue()
-
-
-def read_initial_state(task: Task[Any, Any], data: bytes, agents: int) -> WorldState:
-    """A job's initial state from its .npz bytes; ValueError unless it is one start of ``agents``."""
-    try:
-        with np.load(io.BytesIO(data)) as npz:  # no pickled objects: nothing from the wire runs
-            initial = task.state_type.from_arrays({k: npz[k] for k in npz.files})
-    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"the initial state is not readable: {exc}") from exc
-    if initial.batch != 1 or initial.num_agents != agents:
-        raise ValueError(
-            f"the initial state holds {initial.batch} starts of {initial.num_agents} agents, "
-            f"not one of {agents}"
-        )
-    if not all(np.isfinite(v).all() for v in initial.arrays().values() if v.dtype.kind == "f"):
-        raise ValueError("the initial state holds values that are not finite")
-    return initial
 
 
 class WorkerSim(SimServer):

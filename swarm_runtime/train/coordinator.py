@@ -26,7 +26,6 @@ import json
 import shutil
 import sys
 import time
-import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +49,7 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, open_session, token_alive
-from swarm_runtime.files import write_atomically
+from swarm_runtime.files import read_npz, write_atomically
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Inbox
@@ -75,11 +74,9 @@ class PreparedJob:
 def read_result(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and ``meta`` of a worker's result (.npz bytes); ValueError if it is not one."""
     try:
-        # np.load refuses pickled objects by default: nothing from the wire is executed
-        with np.load(io.BytesIO(data)) as npz:
-            arrays = {k: npz[k] for k in npz.files if k != "meta"}
-            meta = json.loads(str(npz["meta"]))
-    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        arrays = read_npz(data)
+        meta = json.loads(str(arrays.pop("meta")))
+    except (ValueError, KeyError) as exc:
         raise ValueError(f"not a result file: {exc}") from exc
     if not isinstance(meta, dict):
         raise ValueError("not a result file: its meta is not a JSON object")

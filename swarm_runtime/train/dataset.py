@@ -13,7 +13,6 @@ so a file always says how it was made.
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from numpy.typing import NDArray
 from pydantic import Field, field_validator
 
 from swarm_runtime.config import FrozenModel
+from swarm_runtime.files import read_npz
 from swarm_runtime.tasks.base import Task, WorldState
 
 SPLITS = ("train", "val", "test")
@@ -137,33 +137,24 @@ class ExpertDataset:
     def load(cls, path: str | Path) -> ExpertDataset:
         groups = []
         try:
-            # arrays are read as they are named, so a damaged member fails here too
-            with np.load(path, allow_pickle=False) as data:
-                meta = json.loads(str(data["meta"]))
-                task = meta.pop("task")
-                i = 0
-                while f"g{i}.observations" in data:
-                    prefix = f"g{i}.initial."
-                    groups.append(
-                        TrajectoryGroup(
-                            observations=data[f"g{i}.observations"],
-                            expert_actions=data[f"g{i}.expert_actions"],
-                            positions=data[f"g{i}.positions"],
-                            initial={k[len(prefix) :]: data[k] for k in data.files if k.startswith(prefix)},
-                            split=data[f"g{i}.split"],
-                            origin=data[f"g{i}.origin"],
-                        )
+            data = read_npz(Path(path))
+            meta = json.loads(str(data["meta"]))
+            task = meta.pop("task")
+            i = 0
+            while f"g{i}.observations" in data:
+                prefix = f"g{i}.initial."
+                groups.append(
+                    TrajectoryGroup(
+                        observations=data[f"g{i}.observations"],
+                        expert_actions=data[f"g{i}.expert_actions"],
+                        positions=data[f"g{i}.positions"],
+                        initial={k[len(prefix) :]: v for k, v in data.items() if k.startswith(prefix)},
+                        split=data[f"g{i}.split"],
+                        origin=data[f"g{i}.origin"],
                     )
-                    i += 1
-        except (
-            OSError,
-            ValueError,
-            KeyError,
-            TypeError,
-            AttributeError,
-            EOFError,
-            zipfile.BadZipFile,
-        ) as exc:
+                )
+                i += 1
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"{path}: not a swarm_runtime dataset ({exc})") from exc
         if not groups:
             raise ValueError(f"{path}: a swarm_runtime dataset without trajectories")
