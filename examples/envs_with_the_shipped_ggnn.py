@@ -30,7 +30,7 @@ def run_parallel(model: Path, agents: int, seed: int, duration: float | None) ->
     config = {"duration": duration} if duration else None
     env = SwarmParallelEnv("flocking", agents, task_config=config, expert=False)
     weights = load_weights(model)
-    env.task.check_model(weights.config)
+    env.task.check_weights(weights)
     controllers = {name: DelayedAgent(weights) for name in env.possible_agents}
     observations, infos = env.reset(seed=seed)
     metrics: dict[str, float | bool] = {}

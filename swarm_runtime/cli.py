@@ -99,6 +99,20 @@ def _format_certificate_table(cert_summary: dict[str, object], support: str, s_b
     return "\n".join(rows)
 
 
+def _task_model(task: Any, path: Path | str) -> Any:
+    """The model at ``path``, checked to run on ``task`` (a Task or its class); CliError if not."""
+    from swarm_runtime.model.weights import ModelFileError, load_weights
+
+    try:
+        weights = load_weights(path)
+        task.check_weights(weights)
+    except ModelFileError as exc:
+        raise CliError(str(exc)) from exc
+    except ValueError as exc:
+        raise CliError(f"{path}: {exc}") from exc
+    return weights
+
+
 def _cmd_certify(args: argparse.Namespace) -> int:
     from swarm_runtime.model.weights import ModelFileError, load_weights
     from swarm_runtime.stability.certificate import certify
@@ -200,7 +214,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         f"({dataset.count('train')}/{dataset.count('val')}/{dataset.count('test')} train/val/test) "
         f"to {args.out} in {time.perf_counter() - started:.1f} s"
     )
-    empty = [name for name, part in (("training", "train"), ("validation", "val")) if not dataset.count(part)]
+    empty = dataset.missing_for_training()
     if empty:
         print(
             f"swarm dataset: note: no {' and no '.join(empty)} trajectories in this split; "
@@ -399,7 +413,6 @@ def _task_settings(options: list[str]) -> dict[str, Any]:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from swarm_runtime.model.config import FilterForm
     from swarm_runtime.model.support import SupportKind
-    from swarm_runtime.model.weights import ModelFileError, load_weights
     from swarm_runtime.tasks import get_task
     from swarm_runtime.tasks.base import Condition
 
@@ -439,13 +452,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if name == EXPERT:
             raise CliError(f"{EXPERT!r} is the expert's name; give the model another NAME=")
         for path in paths:
-            try:
-                weights = load_weights(path)
-                task.check_weights(weights)
-            except ModelFileError as exc:
-                raise CliError(str(exc)) from exc
-            except ValueError as exc:
-                raise CliError(f"{path}: {exc}") from exc
+            weights = _task_model(task, path)
             seed = seen.get(name, 0)
             seen[name] = seed + 1
             controllers.append(Controller(name, weights, support, seed=seed, source=str(path)))
@@ -879,7 +886,6 @@ def _validation_line(exc: Exception) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from swarm_runtime.model.weights import ModelFileError, load_weights
     from swarm_runtime.runtime.config import RunConfig
     from swarm_runtime.runtime.launcher import run_local
 
@@ -898,12 +904,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--drop must be in [0, 1], got {args.drop:g}")
     from swarm_runtime.tasks import get_task
 
-    try:
-        get_task(args.task).check_weights(load_weights(args.model))
-    except ModelFileError as exc:
-        raise CliError(str(exc)) from exc
-    except ValueError as exc:
-        raise CliError(f"{args.model}: {exc}") from exc
+    _task_model(get_task(args.task), args.model)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} is a file, not a run folder")
@@ -1062,7 +1063,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         file_sha256,
         run_delay_sweep,
     )
-    from swarm_runtime.model.weights import ModelFileError, load_weights
     from swarm_runtime.tasks import get_task, task_class
 
     if not args.model:
@@ -1072,12 +1072,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     for option in args.model:
         name, paths = _model_files(option)  # several files under one NAME are its seeds
         for path in paths:
-            try:
-                task_class(args.task).check_weights(load_weights(path))
-            except ModelFileError as exc:
-                raise CliError(str(exc)) from exc
-            except ValueError as exc:
-                raise CliError(f"{path}: {exc}") from exc
+            _task_model(task_class(args.task), path)
             models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
     for n in args.agents:
         if n < 2:

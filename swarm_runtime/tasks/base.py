@@ -338,10 +338,6 @@ class Task(ABC, Generic[StateT, ConfigT]):
         if weights.task is not None and weights.task != cls.name:
             raise ValueError(f"the model was made for the {weights.task} task, not {cls.name}")
 
-    def check_model(self, config: ModelConfig) -> None:
-        """:meth:`check_io` for this task."""
-        self.check_io(config)
-
     def with_overrides(self, overrides: dict[str, Any]) -> Self:
         """This task with some config fields changed, validated by its config model."""
         if not overrides:

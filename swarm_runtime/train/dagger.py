@@ -161,11 +161,7 @@ class DaggerTrainer:
         self.val_groups = self.dataset.split("val")
         # Without validation trajectories every epoch's validation loss would read 0 and the
         # first eligible epoch would be exported, silently.
-        missing = [
-            name
-            for name, part in (("training", "train"), ("validation", "val"))
-            if not self.dataset.count(part)
-        ]
+        missing = self.dataset.missing_for_training()
         if missing:
             counts = "/".join(str(self.dataset.count(part)) for part in ("train", "val", "test"))
             raise DatasetUnfit(

@@ -113,6 +113,10 @@ class ExpertDataset:
         out = [g.subset(g.split == name) for g in self.groups]
         return [g for g in out if g.size > 0]
 
+    def missing_for_training(self) -> list[str]:
+        """Which of the sets training needs hold no trajectory ("training", "validation")."""
+        return [name for name, part in (("training", "train"), ("validation", "val")) if not self.count(part)]
+
     def count(self, name: str | None = None) -> int:
         return sum(g.size if name is None else int((g.split == name).sum()) for g in self.groups)
 
