@@ -32,7 +32,12 @@ sys.path.insert(0, str(ROOT))
 from swarm_runtime.config import load_yaml_config  # noqa: E402 - after the path fix
 from swarm_runtime.model.weights import load_weights  # noqa: E402
 from swarm_runtime.train.config import TrainConfig  # noqa: E402
-from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator, read_result  # noqa: E402
+from swarm_runtime.train.coordinator import (  # noqa: E402
+    CoordinatorCollector,
+    local_coordinator,
+    read_result,
+    rollout_job_id,
+)
 from swarm_runtime.train.dagger import task_from_config  # noqa: E402
 from swarm_runtime.train.dataset import TrajectoryGroup, generate_expert_dataset  # noqa: E402
 from swarm_runtime.train.distributed import LauncherCollector  # noqa: E402
@@ -78,7 +83,9 @@ def _paired_step_ratios(
     fresh = iter(serial_steps)
     for gi, group in enumerate(starts):
         for b in range(group.size):
-            by_team.setdefault(group.num_agents, []).append(worker_steps[f"r1-g{gi}-b{b}"] / next(fresh))
+            by_team.setdefault(group.num_agents, []).append(
+                worker_steps[rollout_job_id(1, gi, b)] / next(fresh)
+            )
     every = [r for ratios in by_team.values() for r in ratios]
     return {
         "median": statistics.median(every),

@@ -71,6 +71,11 @@ class PreparedJob:
     initial_state: bytes
 
 
+def rollout_job_id(round_index: int, group: int, index: int) -> str:
+    """The job (and result file) name of start ``index`` of group ``group`` in a DAgger round."""
+    return f"r{round_index}-g{group}-b{index}"
+
+
 def read_result(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and ``meta`` of a worker's result (.npz bytes); ValueError if it is not one."""
     try:
@@ -397,16 +402,16 @@ class CoordinatorCollector:
         jobs, paths, expected = [], {}, {}
         for gi, group in enumerate(starts):
             for b in range(group.size):
-                job_id = f"r{round_index}-g{gi}-b{b}"
+                name = rollout_job_id(round_index, gi, b)
                 initial: dict[str, Any] = {k: v[b : b + 1] for k, v in group.initial.items()}
-                expected[job_id] = ExpectedResult.of(self.task, initial)
-                paths[(gi, b)] = path = folder / f"{job_id}.npz"
-                if path.is_file() and self._fits(path, expected[job_id]):
+                expected[name] = ExpectedResult.of(self.task, initial)
+                paths[(gi, b)] = path = folder / f"{name}.npz"
+                if path.is_file() and self._fits(path, expected[name]):
                     continue
                 buffer = io.BytesIO()
                 np.savez(buffer, **initial)
                 jobs.append(
-                    PreparedJob(job_id, group.num_agents, self._config(group.num_agents), buffer.getvalue())
+                    PreparedJob(name, group.num_agents, self._config(group.num_agents), buffer.getvalue())
                 )
         reused = len(paths) - len(jobs)
         if reused:
@@ -418,9 +423,9 @@ class CoordinatorCollector:
                 jobs,
                 blob,
                 version=round_index,
-                keep=lambda job_id, data: write_atomically(folder / f"{job_id}.npz", data),
+                keep=lambda name, data: write_atomically(folder / f"{name}.npz", data),
                 label=f"DAgger round {round_index}",
-                check=lambda job_id, arrays: expected[job_id].problem(arrays),
+                check=lambda name, arrays: expected[name].problem(arrays),
             )
         return [
             labelled_group(
