@@ -130,6 +130,40 @@ class ModelWeights:
             return path.read_bytes()
 
 
+TENSOR_DTYPES = frozenset({"F16", "F32", "F64"})
+"""Tensor dtypes a model file may hold: those NumPy reads exactly (bfloat16 and float8 it cannot)."""
+
+
+MAX_HEADER_BYTES = 100_000_000
+"""safetensors' own bound on a header."""
+
+
+def _check_dtypes(source: str, header: dict[str, Any]) -> None:
+    """ModelFileError for a tensor of a dtype outside :data:`TENSOR_DTYPES`, named."""
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        dtype = entry.get("dtype") if isinstance(entry, dict) else None
+        if dtype not in TENSOR_DTYPES:
+            raise ModelFileError(
+                f"{source}: tensor {name!r} is {dtype!r}; "
+                f"a model holds {', '.join(sorted(TENSOR_DTYPES))} only"
+            )
+
+
+def _header(blob: bytes) -> dict[str, Any]:
+    """The JSON header of safetensors bytes (8 bytes of length, then the header)."""
+    length = int.from_bytes(blob[:8], "little")
+    if length > MAX_HEADER_BYTES:
+        raise ValueError(f"a header of {length} bytes")
+    if len(blob) < 8 + length:
+        raise ValueError("truncated header")
+    header = json.loads(blob[8 : 8 + length])
+    if not isinstance(header, dict):
+        raise ValueError("the header is not a JSON object")
+    return header
+
+
 def load_weights(path: str | Path) -> ModelWeights:
     """Read a model file, checking format, architecture and every tensor's shape."""
     path = Path(path)
@@ -138,6 +172,10 @@ def load_weights(path: str | Path) -> ModelWeights:
     if not path.is_file():
         raise ModelFileError(f"{path}: no such file")
     try:
+        with open(path, "rb") as raw:
+            head = raw.read(8)
+            length = min(int.from_bytes(head, "little"), MAX_HEADER_BYTES + 1)
+            _check_dtypes(str(path), _header(head + raw.read(length)))
         with safe_open(str(path), framework="np") as handle:
             metadata = handle.metadata() or {}
             tensors = {name: handle.get_tensor(name).astype(np.float64) for name in handle.keys()}  # noqa: SIM118 - safe_open has no __iter__
@@ -151,11 +189,9 @@ def weights_from_bytes(blob: bytes, source: str) -> ModelWeights:
     from safetensors.numpy import load
 
     try:
-        # The metadata sits in the file's JSON header: 8 bytes of length, then the header.
-        length = int.from_bytes(blob[:8], "little")
-        if len(blob) < 8 + length:
-            raise ValueError("truncated header")
-        metadata = json.loads(blob[8 : 8 + length]).get("__metadata__") or {}
+        header = _header(blob)  # the metadata sits in the file's JSON header
+        _check_dtypes(source, header)
+        metadata = header.get("__metadata__") or {}
         tensors = {name: array.astype(np.float64) for name, array in load(blob).items()}
     except (SafetensorError, ValueError, AttributeError) as exc:
         raise ModelFileError(f"{source}: not a safetensors model file ({exc})") from exc
