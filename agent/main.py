@@ -14,6 +14,7 @@ from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from swarm_runtime.comm.auth import add_key_argument
     from swarm_runtime.comm.session import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(prog="agent", description="Run one agent of a swarm over Zenoh.")
@@ -25,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--record-to", type=Path, help="write this agent's part of the run's recording (MCAP) here"
     )
     add_zenoh_arguments(parser)
+    add_key_argument(parser)
     return parser
 
 
@@ -37,6 +39,7 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
+    from swarm_runtime.comm.auth import key_from_environment
     from swarm_runtime.comm.keys import RunKeys
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
@@ -47,6 +50,7 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.tasks import task_class, task_config
 
     try:
+        key = key_from_environment(args.key_file)
         if args.config is not None:
             config = load_yaml_config(args.config, RunConfig)
             if not 0 <= args.id < config.agents:
@@ -64,12 +68,13 @@ def main(argv: Sequence[str]) -> int:
                 stop_grace_s=config.stop_grace_s,
                 sim_loss_grace_s=config.sim_loss_grace_s,
                 record_to=args.record_to,
+                key=key,
             )
             if node.local_weights is not None:
                 task_config(config.task, config.task_config)  # a bad override: exit 2 here, not later
                 task_class(config.task).check_weights(node.local_weights)
         else:
-            node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args))
+            node = AgentNode(RunKeys(args.run, args.worker), args.id, options_from_args(args), key=key)
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

@@ -14,6 +14,7 @@ from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from swarm_runtime.comm.auth import add_key_argument
     from swarm_runtime.comm.session import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(
@@ -32,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--ready-timeout", type=float, default=60.0, help="worker: longest wait for its agents [s]"
     )
     add_zenoh_arguments(parser)
+    add_key_argument(parser)
     return parser
 
 
@@ -47,6 +49,7 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
+    from swarm_runtime.comm.auth import key_from_environment
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
@@ -57,16 +60,22 @@ def main(argv: Sequence[str]) -> int:
 
     server: SimServer | WorkerSim
     try:
+        key = key_from_environment(args.key_file)
         if worker_mode:
             if args.agents_max < 1:
                 raise ValueError(f"--agents-max must be at least 1, not {args.agents_max}")
             server = WorkerSim(
-                args.run, args.worker, args.agents_max, options_from_args(args), args.ready_timeout
+                args.run, args.worker, args.agents_max, options_from_args(args), args.ready_timeout, key
             )
         else:
             config = load_yaml_config(args.config, RunConfig)
             server = SimServer(
-                config, options_from_args(args), args.out, progress=args.progress, live_port=args.live
+                config,
+                options_from_args(args),
+                args.out,
+                progress=args.progress,
+                live_port=args.live,
+                key=key,
             )
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)

@@ -8,6 +8,8 @@ is one ``ValueError``, never the zip module's own exceptions.
 from __future__ import annotations
 
 import io
+import json
+import math
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -33,3 +35,19 @@ def read_npz(source: bytes | Path) -> dict[str, Any]:
             return {k: npz[k] for k in npz.files}
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(str(exc) or type(exc).__name__) from exc
+
+
+def strict_json(value: Any, indent: int | None = 2) -> str:
+    """JSON as RFC 8259 has it: a float that is not finite becomes null (Python's default writes
+    ``NaN`` and ``Infinity``, which other readers refuse)."""
+
+    def finite(item: Any) -> Any:
+        if isinstance(item, float):
+            return item if math.isfinite(item) else None
+        if isinstance(item, dict):
+            return {k: finite(v) for k, v in item.items()}
+        if isinstance(item, list | tuple):
+            return [finite(v) for v in item]
+        return item
+
+    return json.dumps(finite(value), indent=indent, allow_nan=False)

@@ -123,7 +123,7 @@ class RunKeys:
             return None
         else:
             sender, marker = chunks[-2], chunks[-3]
-        return int(sender) if marker == "agg" and sender.isdigit() else None
+        return _index(sender) if marker == "agg" else None
 
     def action(self, agent: int) -> str:
         """Agent → simulation server: the control for one step."""
@@ -135,9 +135,21 @@ class RunKeys:
 
     @staticmethod
     def last_index(key: str) -> int | None:
-        """The trailing integer of a key (the agent id), or None when it is not one."""
-        tail = key.rsplit("/", 1)[-1]
-        return int(tail) if tail.isdigit() else None
+        """The trailing agent id of a key, or None when it is not one (written as ``str(i)`` writes
+        it: ``03``, ``+3`` or ``٣`` name no agent, so one agent has one key)."""
+        return _index(key.rsplit("/", 1)[-1])
+
+    def agent_of_token(self, key: str) -> int | None:
+        """The agent whose liveliness token ``key`` is, exactly as :meth:`alive_agent` spells it."""
+        agent = self.last_index(key)
+        return agent if agent is not None and key == self.alive_agent(agent) else None
+
+
+def _index(chunk: str) -> int | None:
+    """A key chunk that is an index in its one canonical spelling (ASCII digits, no leading zero)."""
+    if not chunk or not chunk.isascii() or not chunk.isdigit() or (chunk[0] == "0" and len(chunk) > 1):
+        return None
+    return int(chunk)
 
 
 class KeyIndex:

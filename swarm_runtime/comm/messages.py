@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 6
+PROTOCOL_VERSION = 7
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -33,6 +33,10 @@ FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.ma
 NonNegative = Annotated[int, Meta(ge=0)]
 SHA256 = Annotated[str, Meta(pattern=r"^[0-9a-f]{64}$")]
 NONCE = Annotated[str, Meta(pattern=r"^[0-9a-f]{32}$")]
+Count = Annotated[int, Meta(ge=0, le=2**53)]
+"""A message counter: what JSON holds exactly."""
+LatencyMs = Annotated[float, Meta(ge=-1e9, le=1e9)]
+"""A one-way latency [ms]; negative between hosts whose clocks differ, never beyond ±11 days."""
 
 
 Str32 = Annotated[str, Meta(max_length=32)]
@@ -50,7 +54,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[6] = 6
+    v: Literal[7] = 7
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -69,6 +73,8 @@ class ObservationMsg(Message, tag="obs", frozen=True):
     """Sender's wall clock (time.time()) when sent."""
     episode: NonNegative = 0
     """Episode the step belongs to (RESET)."""
+    nonce: Str32 = ""
+    """The episode's nonce (its RESET's): an observation of another run or episode is refused."""
     candidates: list[NonNegative] | None = None
     """Addressed routing: every agent that can be a neighbour at t + 1 (within R plus both agents'
     reach in one step), those the aggregate for t + 1 goes to; None under broadcast routing."""
@@ -130,12 +136,14 @@ class ReportMsg(Message, tag="report", frozen=True):
     """An agent's message statistics for one episode, sent at its end (END or STOP)."""
 
     agent: NonNegative
-    counters: dict[str, int]
+    counters: Annotated[dict[Str64, Count], Meta(max_length=512)]
     """Counts of received, dropped, late, missed, invalid … messages."""
-    latency_ms: list[FiniteFloat]
+    latency_ms: Annotated[list[LatencyMs], Meta(max_length=10_000)]
     """Sampled one-way latencies of aggregates heard [ms]."""
     episode: NonNegative = 0
     """Episode the statistics are of."""
+    nonce: Str32 = ""
+    """That episode's nonce (empty: the agent was never RESET)."""
     diss_values: list[FiniteFloat] = msgspec.field(default_factory=list)
     """𝒜_δ per layer of the weights the agent ran the episode with, as it computed them when it
     loaded them (empty: it ran none)."""
@@ -185,8 +193,13 @@ class EpisodeAckMsg(Message, tag="ack", frozen=True):
     """𝒜_δ per GGNN layer, as the agent computed it."""
     token: NONCE
     """The agent's random secret for this episode's actions."""
+    nonce: NONCE
+    """The nonce of the RESET this answers: the sim takes no ack for a RESET it did not send."""
     refused: Str300 | None = None
     """Why the agent will not run these weights (None: runs)."""
+    conflict: bool = False
+    """The agent was sent two different RESETs for this episode (one is forged, or two sims share
+    the run id): it runs neither, and the sim ends the run (exit code 9)."""
 
 
 class EpisodeEndMsg(Message, tag="end", frozen=True):
@@ -233,8 +246,8 @@ class WorkerInfoMsg(Message, tag="worker_info", frozen=True):
     """A worker's answer to the coordinator's query: what it can run."""
 
     worker: Str64
-    agents_max: Annotated[int, Meta(ge=1)]
-    """Largest team the worker runs (its agent processes)."""
+    agents_max: Annotated[int, Meta(ge=1, le=4096)]
+    """Largest team the worker runs (its agent processes; at most as many as a broadcast tags)."""
     host: Str200
     """Host name, for the coordinator's log."""
     pid: NonNegative

@@ -30,6 +30,7 @@ from typing import Any
 
 from zenoh import Session
 
+from swarm_runtime.comm.auth import Key, open_broadcast
 from swarm_runtime.comm.blobs import BlobUnavailable, fetch_blob, sha256
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import (
@@ -91,9 +92,15 @@ class AgentNode:
         stop_grace_s: float = 3.0,
         sim_loss_grace_s: float = 3.0,
         record_to: Path | None = None,
+        key: Key | None = None,
     ) -> None:
         if agent_id < 0:
             raise ValueError(f"agent id {agent_id} is negative")
+        self.key = key
+        """This agent's secret (comm/auth.py): RESET, END, STOP and observations count only with its
+        tag, and what it sends carries it; None: unauthenticated (the episode rules still hold)."""
+        self._conflicting_nonces: set[str] = set()
+        """Nonces of a second, different RESET for the current episode (a forgery or a second sim)."""
         self.keys = keys
         self.agent_id = agent_id
         self.zenoh = zenoh
@@ -203,24 +210,44 @@ class AgentNode:
                 del self._certificates[old]
         return cached
 
+    def _from_sim(self, key_expr: str, payload: bytes, broadcast: bool) -> bytes:
+        """A sim message's payload, its tag checked in a keyed run (DecodeError ``unauthenticated``)."""
+        if self.key is None:
+            return payload
+        if broadcast:
+            return open_broadcast(self.key, self.agent_id, key_expr, payload)
+        return self.key.open(key_expr, payload)
+
+    def _to_sim(self, key_expr: str, payload: bytes) -> bytes:
+        return payload if self.key is None else self.key.seal(key_expr, payload)
+
     def _on_reset(self, payload: bytes) -> None:
         try:
-            msg = decode(payload, ResetMsg)
+            msg = decode(self._from_sim(self.keys.reset, payload, broadcast=True), ResetMsg)
             config = episode_config(msg.config, self.keys.run_id)
             receivers = self._first_receivers(msg, config)
         except DecodeError as exc:
             self.node_counters.invalid(exc)
             return
-        if msg.episode <= self.episode:
-            if msg.episode == self.episode and msg.nonce == self.nonce and self.agent_id in msg.rejoining:
+        if msg.episode == self.episode:
+            if msg.nonce != self.nonce:
+                self._conflicting_reset(msg)
+            elif self.agent_id in msg.rejoining:
                 # the sim resumes us at a later step (we missed some): the next observation may skip
                 if self.core is not None:
                     self._send(self.core.resync(msg.step))
                 self.node_counters.add("resyncs")
-                return
-            # a repeat for agents that rejoin is a no-op for those already in the episode
-            self.node_counters.add("resets_repeated" if msg.episode == self.episode else "resets_stale")
+            else:
+                self.node_counters.add("resets_repeated")  # a repeat for agents that rejoin: a no-op
             return
+        # Episodes follow one another: the next one, or, for a process that was never RESET (it was
+        # restarted), the one under way that the sim resumes it in. Anything else (an old RESET, one
+        # far ahead that would make every genuine one stale) is refused.
+        follows = msg.episode == self.episode + 1 or (self.episode == -1 and self.agent_id in msg.rejoining)
+        if not follows:
+            self.node_counters.add("resets_stale" if msg.episode < self.episode else "resets_out_of_sequence")
+            return
+        self._conflicting_nonces = set()
         if self.core is not None:
             self._send_report()  # a new episode ends the previous one, also without END
         self.core = None
@@ -249,6 +276,7 @@ class AgentNode:
                 refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"
         except (BlobUnavailable, ModelFileError, ValueError) as exc:
             refused = str(exc)[:300]
+            self.node_counters.add("models_refused")  # unreadable, unfit or not served
         token = secrets.token_hex(16)
         if refused is None:
             # a process that joins an episode under way (it was restarted) starts where the sim says
@@ -267,6 +295,7 @@ class AgentNode:
                 episode=msg.episode,
                 token=token,
                 resume_step=resume,
+                nonce=msg.nonce,
             )
             core.warm_up()
             # Declared now, before the ack: a large team's declarations (each one an interest the
@@ -288,8 +317,40 @@ class AgentNode:
             diss_values=[float(layer.diss) for layer in cert.layers] if cert is not None else [],
             refused=refused,
             token=token,
+            nonce=msg.nonce,
         )
-        self._publish["ack"](encode(ack))
+        self._publish["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
+
+    def _conflicting_reset(self, msg: ResetMsg) -> None:
+        """A second, different RESET for the episode under way: one of the two is forged (or two sims
+        share the run id), and nothing tells which. The agent runs neither and says so to both, so
+        the genuine sim ends the run naming the cause (exit code 9) instead of running a forgery."""
+        if msg.nonce in self._conflicting_nonces:
+            self.node_counters.add("resets_repeated")
+            return
+        self._conflicting_nonces.add(msg.nonce)
+        self.node_counters.add("resets_conflicting")
+        print(
+            f"agent {self.agent_id}: two different RESETs for episode {msg.episode}; running neither",
+            file=sys.stderr,
+        )
+        self.core = None
+        for nonce in (self.nonce, msg.nonce):
+            if nonce is None:
+                continue
+            ack = EpisodeAckMsg(
+                episode=msg.episode,
+                agent=self.agent_id,
+                weights_version=msg.weights_version,
+                weights_sha256=msg.weights_sha256,
+                diss=False,
+                diss_values=[],
+                refused="two different RESETs for this episode",
+                token=secrets.token_hex(16),
+                nonce=nonce,
+                conflict=True,
+            )
+            self._publish["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
 
     def _send_report(self) -> None:
         """The ending episode's statistics (with the node's and the inbox's counts)."""
@@ -303,18 +364,16 @@ class AgentNode:
             counters.add(f"inbox_dropped_{reason}", count)
         self.inbox.dropped.clear()
         self.node_counters = MessageCounters()
-        self._publish["report"](
-            encode(
-                ReportMsg(
-                    episode=max(self.episode, 0),
-                    agent=self.agent_id,
-                    counters=counters.as_dict(),
-                    latency_ms=core.latencies if core is not None else [],
-                    diss_values=self._episode_diss,
-                    weights_sha256=self._episode_weights,
-                )
-            )
+        report = ReportMsg(
+            episode=max(self.episode, 0),
+            agent=self.agent_id,
+            counters=counters.as_dict(),
+            latency_ms=core.latencies if core is not None else [],
+            diss_values=self._episode_diss,
+            weights_sha256=self._episode_weights,
+            nonce=self.nonce or "",
         )
+        self._publish["report"](self._to_sim(self.keys.report(self.agent_id), encode(report)))
 
     # ------------------------------------------------------------------ inbox
     def _on_aggregate(self, delivery: Delivery) -> None:
@@ -335,8 +394,19 @@ class AgentNode:
     def _handle(self, delivery: Delivery) -> int | None:
         """Process one control delivery; returns an exit code to stop with, if any."""
         if delivery.kind == "alive_agent":
-            peer = RunKeys.last_index(delivery.key)
-            if peer is not None and peer != self.agent_id:
+            peer = self.keys.agent_of_token(delivery.key)
+            if peer is None:
+                self.node_counters.add("unknown_agent_tokens")
+            elif peer != self.agent_id:
+                if (
+                    not delivery.live
+                    and self._session is not None
+                    and token_alive(self._session, delivery.key, timeout=0.5)
+                ):
+                    # The token is still there: a session that flapped, or a second (forged) one
+                    # on the same key that went; the peer lives.
+                    self.counters.add("liveliness_false_alarms")
+                    return None
                 (self.dead_peers.discard if delivery.live else self.dead_peers.add)(peer)
                 if self.core is not None:
                     self.core.on_peer(peer, delivery.live)
@@ -372,7 +442,7 @@ class AgentNode:
             self._on_reset(delivery.payload)
         elif delivery.kind == "end":
             try:
-                end = decode(delivery.payload, EpisodeEndMsg)
+                end = decode(self._from_sim(self.keys.end, delivery.payload, broadcast=True), EpisodeEndMsg)
             except DecodeError as exc:
                 self.counters.invalid(exc)
                 return None
@@ -400,11 +470,11 @@ class AgentNode:
     def _valid_stop(self, payload: bytes) -> bool:
         """A STOP ends the agent once RESET for an episode only if it carries that episode's nonce."""
         try:
-            stop = decode(payload, StopMsg)
+            stop = decode(self._from_sim(self.keys.stop, payload, broadcast=True), StopMsg)
         except DecodeError as exc:
             self.counters.invalid(exc)
             return False
-        if self.nonce is not None and stop.nonce != self.nonce:
+        if self.nonce is not None and stop.nonce != self.nonce and stop.nonce not in self._conflicting_nonces:
             self.counters.add("stops_refused")
             return False
         return True
@@ -436,7 +506,8 @@ class AgentNode:
                         keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
                     ),
                 ]
-                act_pub = data_publisher(session, keys.action(self.agent_id), True, control_loop=True)
+                action_key = keys.action(self.agent_id)
+                act_pub = data_publisher(session, action_key, True, control_loop=True)
                 # Blocking, not dropped: sent once, into a network that may still be busy with
                 # the last step's traffic.
                 report_pub = data_publisher(session, keys.report(self.agent_id), lossless=True)
@@ -449,6 +520,8 @@ class AgentNode:
                             lossless = self.core is None or self.core.lockstep
                             for receiver in (None,) if send.to is None else send.to:
                                 self._aggregate_publisher(receiver, lossless).put(send.payload)
+                        elif send.kind == "act":
+                            self._publish["act"](self._to_sim(action_key, send.payload))
                         else:
                             self._publish[send.kind](send.payload)
 
@@ -548,6 +621,7 @@ class AgentNode:
 
     def _loop(self, publish: Callable[[list[Send]], None]) -> int:
         started = time.time()
+        observation_key = self.keys.observation(self.agent_id)
         while True:
             timeout = 1.0
             core = self.core
@@ -576,9 +650,14 @@ class AgentNode:
                 if self.core is None:
                     self._outside_episode(delivery.payload, ObservationMsg, "observations_outside_episode")
                     continue
+                try:
+                    payload = self._from_sim(observation_key, delivery.payload, broadcast=False)
+                except DecodeError as exc:
+                    self.counters.invalid(exc)
+                    continue
                 # Aggregates held so far may belong to this step: hand them over first.
                 self.inbox.process_held(self._on_aggregate)
-                publish(self.core.on_observation(delivery.payload, delivery.arrived_at))
+                publish(self.core.on_observation(payload, delivery.arrived_at))
                 continue
             if delivery.kind == Inbox.WAKE:
                 continue

@@ -137,12 +137,15 @@ class AgentProtocol:
         episode: int = 0,
         token: str = "",
         resume_step: int = 0,
+        nonce: str = "",
     ) -> None:
         if not 0 <= agent_id < config.agents:
             raise ValueError(f"agent id {agent_id} outside 0..{config.agents - 1}")
         self.config = config
         self.episode = episode
         """Messages of another episode (an earlier one's late traffic) are counted and ignored."""
+        self.nonce = nonce
+        """The episode's nonce (its RESET's): observations carry it, so one of another run is refused."""
         self.token = token
         """Sent with every action: the sim takes this agent's actions only with the token of its ack."""
         self._expect_from = resume_step
@@ -279,6 +282,15 @@ class AgentProtocol:
         if first is None:
             at_step[msg.sender] = _Held(msg, arrived_at)
         elif first.message.taps != msg.taps or first.message.degree != msg.degree:
+            # Values first: an aggregate no genuine sender can send (out of range, not finite) is
+            # invalid, and must not void a genuine one by conflicting with it.
+            if not self._plausible(msg):
+                self.counters.invalid(DecodeError("out_of_range"))
+                return
+            if not self._plausible(first.message):
+                self.counters.invalid(DecodeError("out_of_range"))
+                at_step[msg.sender] = _Held(msg, arrived_at)
+                return
             # Two different aggregates claim the same sender and step: without an assured
             # identity neither is trusted (the first could be a forgery sent early).
             del at_step[msg.sender]
@@ -286,6 +298,11 @@ class AgentProtocol:
             self.counters.add("aggregates_conflicting", 2)
         else:
             self.counters.add("aggregates_duplicate")
+
+    def _plausible(self, msg: AggregateMsg) -> bool:
+        """Whether every tap value is one a genuine sender can hold (finite, within ‖S‖∞^k)."""
+        taps = np.frombuffer(b"".join(msg.taps), dtype="<f8")
+        return bool((np.abs(taps) <= self._tap_bound).all())
 
     def on_peer(self, peer: int, live: bool) -> None:
         """A neighbour's liveliness token appeared (``live``) or went away."""
@@ -536,7 +553,7 @@ class AgentProtocol:
         except DecodeError as exc:
             self.counters.invalid(exc)
             return None
-        if obs.episode != self.episode:
+        if obs.episode != self.episode or obs.nonce != self.nonce:
             self.counters.add("observations_other_episode")
             return None
         if obs.step > self.final_step:

@@ -19,6 +19,11 @@ MODEL_REFUSED = 7
 is not certified δISS, or weights that do not fit the task); the refusal is on stderr."""
 REPLAY_MISMATCH = 8
 """``swarm replay``: an agent's replayed sends differ from the recorded ones (the first is named)."""
+FORGED = 9
+"""Sim (and so ``swarm run``): two different messages claimed one sender and exchange (two acks of
+one agent for one RESET, or an agent sent two different RESETs): traffic was forged, or two
+simulation servers share a run id. The run stops rather than guess which is genuine; the agent
+and the exchange are named on stderr."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
 TERMINATED = 143
@@ -42,6 +47,7 @@ def describe(code: int) -> str:
         ROUTER_LOST: "the Zenoh router died during the run",
         MODEL_REFUSED: "an agent refused the model (not certified δISS under --require-diss, or unfit)",
         REPLAY_MISMATCH: "a replayed agent did not reproduce its recorded messages",
+        FORGED: "forged or conflicting control traffic (two senders claim one identity)",
         INTERRUPTED: "interrupted (SIGINT)",
         TERMINATED: "terminated (SIGTERM)",
     }

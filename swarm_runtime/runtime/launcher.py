@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from swarm_runtime.comm.auth import KEY_ENV, Key, TeamKeys, with_key
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.lifeline import child_environment
 from swarm_runtime.runtime import exit_codes
@@ -36,7 +37,7 @@ from swarm_runtime.runtime.recording import RECORD_FOLDER, RUN_FILE, merge_parts
 def package_environment() -> dict[str, str]:
     """This environment, with this very package first on ``PYTHONPATH``: the children must import
     it whatever the launcher's working directory."""
-    env = dict(os.environ)
+    env = {k: v for k, v in os.environ.items() if k != KEY_ENV}  # each child gets only its own key
     package_root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = package_root + os.pathsep + env.get("PYTHONPATH", "")
     return env
@@ -337,7 +338,8 @@ class AgentStarter:
     def _fork_server(self, env: dict[str, str]) -> ForkServer | None:
         if self._forks is None:
             try:
-                self._forks = start_fork_server(self.group, env, timeout=self.timeout)
+                # The server is no agent: it gets no agent's key (each child's comes with its request).
+                self._forks = start_fork_server(self.group, with_key(env, None), timeout=self.timeout)
             except ForkServerError as exc:
                 print(f"swarm: {exc}; starting agents as fresh interpreters", file=sys.stderr)
                 self.fork = False
@@ -521,8 +523,18 @@ def _run_in(
                     sim_args.append("--progress")
                 if live_port is not None:
                     sim_args += ["--live", str(live_port)]
+                # The run's key: the sim holds it, each agent only its own (comm/auth.py), so nothing
+                # sent without them steers the run, even on an open network.
+                run_key = Key.generate()
+                team_keys = TeamKeys(run_key)
                 # The sim's stderr stays on the terminal: its progress bar and the agents it loses.
-                sim = group.start("sim", sim_args, log_path=logs / "sim.log", env=env, stderr_to_log=False)
+                sim = group.start(
+                    "sim",
+                    sim_args,
+                    log_path=logs / "sim.log",
+                    env=with_key(env, run_key),
+                    stderr_to_log=False,
+                )
                 starter = AgentStarter(
                     group, agents_at_once or start_window(), startup_timeout, spawn=spawn_agents
                 )
@@ -539,7 +551,7 @@ def _run_in(
                         f"agent {i}",
                         [*common, "--id", str(i), *record],
                         logs / f"agent_{i}.log",
-                        env,
+                        with_key(env, team_keys.agent(i)),
                     )
                 reported: set[str] = set()
                 while True:

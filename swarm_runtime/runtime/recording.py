@@ -6,7 +6,7 @@ What is recorded, as JSON messages under declared JSON schemas (``SCHEMAS``):
   observation and aggregate received (key, raw payload, arrival time, the sender's ``sent_at``),
   each neighbour's liveliness change, each poll and resync, with every clock reading the core
   made during the call and every message it sent in answer. The first call of an episode,
-  ``start``, holds what built the core (run config, weights digest, token, resume step).
+  ``start``, holds what built the core (run config, weights digest, token, resume step, nonce).
 - ``/agents/{i}/links``: each emulated link decision the core made (delay, drop and its reason),
   once per (sender, step).
 - ``/sim/received``: every sample the simulation server took (actions, acks, reports, liveliness),
@@ -217,6 +217,7 @@ class RecordingProtocol(AgentProtocol):
         episode: int = 0,
         token: str = "",
         resume_step: int = 0,
+        nonce: str = "",
     ) -> None:
         self._reads: list[float] = []
         self._depth = 0
@@ -228,7 +229,7 @@ class RecordingProtocol(AgentProtocol):
             return value
 
         super().__init__(
-            config, agent_id, weights, time_step, horizon_steps, reading, episode, token, resume_step
+            config, agent_id, weights, time_step, horizon_steps, reading, episode, token, resume_step, nonce
         )
         self._log = log
         self._topic = f"/agents/{agent_id}"
@@ -239,6 +240,7 @@ class RecordingProtocol(AgentProtocol):
             "time_step": time_step,
             "horizon_steps": horizon_steps,
             "token": token,
+            "nonce": nonce,
             "resume_step": resume_step,
         }
         self._emit({"call": "start", "start": start}, [], time.time())
@@ -333,7 +335,7 @@ def _sent_at(payload: bytes) -> dict[str, float]:
 
 # ---------------------------------------------------------------------- the world (sim)
 def write_received(log: McapLog, kind: str, key: str, payload: bytes, arrived_at: float, live: bool) -> None:
-    """One sample the sim took from its inbox, as it came."""
+    """One sample the sim took from its inbox, as it came (in a keyed run its tag follows: comm/auth.py)."""
     message: dict[str, Any] = {
         "kind": kind,
         "key": key,
@@ -343,6 +345,7 @@ def write_received(log: McapLog, kind: str, key: str, payload: bytes, arrived_at
         **_sent_at(payload),
     }
     log.write("/sim/received", "swarm_runtime.Received", message, time.time())
+
 
 def _listed(value: np.ndarray) -> Any:
     return np.asarray(value).tolist()

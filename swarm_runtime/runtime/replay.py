@@ -159,6 +159,7 @@ class _Replayer:
             episode=int(record["episode"]),
             token=str(start["token"]),
             resume_step=int(start["resume_step"]),
+            nonce=str(start.get("nonce", "")),  # recordings before protocol version 7 have none
         )
         self.core.warm_up()
         self.episodes += 1

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 from zenoh import Session
 
+from swarm_runtime.comm.auth import Key, TeamKeys
 from swarm_runtime.comm.blobs import BlobServer
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE
@@ -47,7 +48,7 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.files import read_npz, write_atomically
+from swarm_runtime.files import read_npz, strict_json, write_atomically
 from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
@@ -60,6 +61,9 @@ AgentMessageT = TypeVar("AgentMessageT", ReportMsg, EpisodeAckMsg)
 SILENT_AFTER_STEPS = 3
 """Lockstep: consecutive steps without an action after which a live agent is no longer awaited."""
 
+RESET_REPEAT_S = 1.0
+"""While acks are missing, the episode's RESET is sent again this often."""
+
 RECEIVERS_MAX_ENTRIES = 200_000
 """A RESET carries the agents' first receivers only up to this many in all (each at most 3 bytes of
 msgpack), so it stays well inside MAX_MESSAGE_BYTES; beyond, publishers are declared on first use."""
@@ -67,6 +71,10 @@ msgpack), so it stays well inside MAX_MESSAGE_BYTES; beyond, publishers are decl
 
 class Terminated(Exception):
     """SIGTERM arrived."""
+
+
+class ForgedTraffic(Exception):
+    """Two different messages claim one agent's part of one exchange; the message names them."""
 
 
 @dataclass
@@ -258,8 +266,9 @@ class SimServer:
         out: Path,
         progress: bool = False,
         live_port: int | None = None,
+        key: Key | None = None,
     ) -> None:
-        self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress)
+        self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress, key)
         self.live_port = live_port
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
@@ -268,9 +277,24 @@ class SimServer:
         self.initial = initial_state(config, self.task)  # fails early on an impossible team
 
     def _init_swarm(
-        self, keys: RunKeys, agents_max: int, zenoh: ZenohOptions, out: Path, progress: bool
+        self,
+        keys: RunKeys,
+        agents_max: int,
+        zenoh: ZenohOptions,
+        out: Path,
+        progress: bool,
+        key: Key | None = None,
     ) -> None:
         """What lives as long as the process: the swarm's keys, its agents' liveliness, the inbox."""
+        self.team_keys = None if key is None else TeamKeys(key)
+        """A keyed run (comm/auth.py): what the sim sends is tagged for its agents, and what an agent
+        sends counts only with that agent's tag; None: unauthenticated."""
+        self.next_episode = 0
+        """The episode number the next RESET carries: episodes follow one another without a gap."""
+        self.reports_open = False
+        """Reports are taken once the episode's END or STOP is sent, not before."""
+        self.report_conflicts: set[int] = set()
+        """Agents that sent two different reports for the episode: neither is kept."""
         self.zenoh = zenoh
         self.out = Path(out)
         self.progress = progress
@@ -334,13 +358,16 @@ class SimServer:
         self.rejoined = {}
         self.reports = {}
         self.acks = {}
+        self._reset_fields = None  # no ack counts before this episode's RESET is sent
+        self.reports_open = False
+        self.report_conflicts = set()
         self.last_sent = {}
         self.reacked = set()
         self.missed_in_a_row = {}
         self.silent = {}
         self.went_silent = {}
         self.collector = ActionCollector(
-            config.agents, self._action_size, config.max_age_steps, self.counters, episode
+            config.agents, self._action_size, config.max_age_steps, self.counters, episode, self.team_keys
         )
         self.step_index = 0
         self.trace = None
@@ -359,7 +386,7 @@ class SimServer:
             d = delivery
             write_received(self._record, d.kind, d.key, d.payload, d.arrived_at, d.live)
         if delivery.kind == "alive":
-            agent = RunKeys.last_index(delivery.key)
+            agent = self.keys.agent_of_token(delivery.key)
             if agent is None or agent >= self.agents_max:
                 self.counters.add("unknown_agent_tokens")
                 return
@@ -381,8 +408,8 @@ class SimServer:
                     self.counters.add("liveliness_false_alarms")
                     return
                 self.alive.discard(agent)
-                if agent not in self.team:
-                    return
+                if agent not in self.team or self.trace is None:
+                    return  # before the episode steps, a token that goes is no loss (yet) of a robot
                 self.collector.agent_lost(agent)
                 self.lost.setdefault(agent, self.step_index)
                 print(
@@ -392,43 +419,98 @@ class SimServer:
         elif delivery.kind == "act":
             self.collector.on_action(delivery.key, delivery.payload)
         elif delivery.kind == "report":
-            report = self._from_agent(delivery, ReportMsg)
-            if report is None:
-                return
-            if report.episode != self.episode or report.agent not in self.team:
-                self.counters.add("reports_unexpected")
-                return
-            self.reports[report.agent] = {
-                "counters": report.counters,
-                "latency_ms": report.latency_ms,
-                "diss_values": report.diss_values,
-                "weights_sha256": report.weights_sha256,
-            }
+            self._on_report(delivery)
         elif delivery.kind == "ack":
-            ack = self._from_agent(delivery, EpisodeAckMsg)
-            if ack is None:
-                return
-            if ack.episode != self.episode or ack.agent not in self.team:
-                self.counters.add("acks_unexpected")
-                return
-            if ack.agent in self.acks:
-                # A restarted agent acknowledges again, with a new token; anyone else's second ack
-                # (a forgery racing the real one) is not taken.
-                if ack.agent not in self.rejoined or ack.agent in self.reacked:
-                    self.counters.add("acks_unexpected")
-                    return
-                self.reacked.add(ack.agent)
-            self.acks[ack.agent] = ack
-            if ack.refused is None:
-                self.collector.tokens[ack.agent] = ack.token
+            self._on_ack(delivery)
         else:
             self._other(delivery)
 
+    def _on_ack(self, delivery: Delivery) -> None:
+        """An agent's answer to this episode's RESET: only once that RESET is sent, with its nonce and
+        weights; an agent's second, different ack (but a restarted agent's one re-ack) is forgery."""
+        ack = self._from_agent(delivery, EpisodeAckMsg)
+        if ack is None:
+            return
+        reset = self._reset_fields
+        if (
+            reset is None
+            or ack.episode != self.episode
+            or ack.agent not in self.team
+            or ack.nonce != self.nonce
+        ):
+            self.counters.add("acks_unexpected")  # before the RESET, for another one, or outside the team
+            return
+        if (ack.weights_version, ack.weights_sha256) != (reset["weights_version"], reset["weights_sha256"]):
+            self.counters.invalid(DecodeError("wrong_weights", f"agent {ack.agent}"))
+            return
+        if ack.conflict:
+            self._forged(f"agent {ack.agent} was sent two different RESETs for episode {self.episode}")
+            return
+        earlier = self.acks.get(ack.agent)
+        if earlier is not None:
+            if earlier == ack:
+                self.counters.add("acks_duplicate")
+                return
+            if ack.agent not in self.rejoined or ack.agent in self.reacked:
+                self._forged(f"two different acks from agent {ack.agent} for episode {self.episode}")
+                return
+            self.reacked.add(ack.agent)  # a restarted agent acknowledges again, with a new token
+        self.acks[ack.agent] = ack
+        if ack.refused is None:
+            self.collector.tokens[ack.agent] = ack.token
+
+    def _forged(self, what: str) -> None:
+        self.counters.add("forgeries_detected")
+        if not self.finished:
+            raise ForgedTraffic(
+                f"{what}: forged control traffic, or two simulation servers on run id {self.keys.run_id}"
+            )
+
+    def _on_report(self, delivery: Delivery) -> None:
+        """An agent's statistics: once its episode's END or STOP is out, with that episode's nonce,
+        one per agent (two different ones: neither is kept)."""
+        report = self._from_agent(delivery, ReportMsg)
+        if report is None:
+            return
+        agent = report.agent
+        if (
+            not self.reports_open
+            or report.episode != self.episode
+            or agent not in self.team
+            or report.nonce != self.nonce
+        ):
+            self.counters.add("reports_unexpected")
+            return
+        entry = {
+            "counters": report.counters,
+            "latency_ms": report.latency_ms,
+            "diss_values": report.diss_values,
+            "weights_sha256": report.weights_sha256,
+        }
+        if agent in self.report_conflicts:
+            self.counters.add("reports_conflicting")
+        elif agent not in self.reports:
+            self.reports[agent] = entry
+        elif self.reports[agent] == entry:
+            self.counters.add("reports_duplicate")
+        else:
+            del self.reports[agent]
+            self.report_conflicts.add(agent)
+            self.counters.add("reports_conflicting", 2)
+            print(f"sim: two different reports claim agent {agent}; neither is kept", file=sys.stderr)
+
     def _from_agent(self, delivery: Delivery, kind: type[AgentMessageT]) -> AgentMessageT | None:
-        """A message that names its agent, valid and from the key of that agent; else counted."""
+        """A message that names its agent, valid, from the key of that agent and, in a keyed run,
+        with its tag; else counted."""
         try:
-            msg = decode(delivery.payload, kind)
-            if RunKeys.last_index(delivery.key) != msg.agent:
+            sender = RunKeys.last_index(delivery.key)
+            payload = delivery.payload
+            if self.team_keys is not None:
+                if sender is None or sender >= self.agents_max:
+                    raise DecodeError("sender_mismatch")
+                payload = self.team_keys.agent(sender).open(delivery.key, payload)
+            msg = decode(payload, kind)
+            if sender != msg.agent:
                 raise DecodeError("sender_mismatch")
         except DecodeError as exc:
             self.counters.invalid(exc)
@@ -491,17 +573,33 @@ class SimServer:
             if sum(map(len, receivers)) > RECEIVERS_MAX_ENTRIES:
                 receivers = None  # the agents declare their publishers on first use instead
         # Not in the fields a rejoin's RESET repeats: an agent resuming later needs other ones.
-        self._publish_reset(encode(ResetMsg(**self._reset_fields, receivers=receivers)))
-        deadline = time.monotonic() + self.config.ready_timeout_s
-        while len(self.acks) < self.config.agents and time.monotonic() < deadline:
-            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+        reset = self._broadcast(self.keys.reset, encode(ResetMsg(**self._reset_fields, receivers=receivers)))
+        self._publish_reset(reset)
+        self.next_episode = self.episode + 1
+        started = time.monotonic()
+        deadline = started + self.config.ready_timeout_s
+        repeat_at = started + RESET_REPEAT_S
+        while len(self.acks) < self.config.agents and (now := time.monotonic()) < deadline:
+            if now >= repeat_at:
+                # Again for agents that were not listening yet: a token is no proof of readiness
+                # (a forged one, or a session up before its subscriptions); a repeat is a no-op
+                # for an agent that has it.
+                self._publish_reset(reset)
+                repeat_at = now + RESET_REPEAT_S
+            delivery = self.inbox.get(timeout=min(deadline, repeat_at) - now)
             if delivery is not None:
                 self._handle(delivery)
         missing = sorted(set(self.team) - set(self.acks))
         if missing:
+            unauthenticated = self.counters.counts["invalid_unauthenticated"]
+            hint = (
+                f"; {unauthenticated} message(s) failed authentication (an agent without this run's key?)"
+                if unauthenticated
+                else ""
+            )
             return exit_codes.NOT_READY, (
                 f"agents did not acknowledge episode {self.episode} within "
-                f"{self.config.ready_timeout_s:g} s: {missing}"
+                f"{self.config.ready_timeout_s:g} s: {missing}{hint}"
             )
         refused = {i: a.refused for i, a in sorted(self.acks.items()) if a.refused is not None}
         if refused:
@@ -571,23 +669,27 @@ class SimServer:
             if resuming and self._reset_fields is not None:
                 # They missed steps (lost and back, or restarted): they may resume at t. Sent at the
                 # observations' priority, so it does not fall behind them.
-                self._publish_reset(encode(ResetMsg(**self._reset_fields, step=t, rejoining=resuming)))
+                reset = encode(ResetMsg(**self._reset_fields, step=t, rejoining=resuming))
+                self._publish_reset(self._broadcast(self.keys.reset, reset))
             for i in sent_to:
                 self.last_sent[i] = t
             self.collector.begin(t, sent_to, not_awaited=self.silent if lockstep else ())
+            team_keys = self.team_keys
             for i, nbr in sent_to.items():
-                publishers[i].put(
-                    encode_fields(
-                        ObservationMsg,
-                        episode=self.episode,
-                        step=t,
-                        features=obs[0, i].tolist(),
-                        neighbours=nbr.tolist(),
-                        distances=link_lengths[i, nbr].tolist(),
-                        sent_at=now,
-                        candidates=candidates[i],
-                    )
+                payload = encode_fields(
+                    ObservationMsg,
+                    episode=self.episode,
+                    step=t,
+                    features=obs[0, i].tolist(),
+                    neighbours=nbr.tolist(),
+                    distances=link_lengths[i, nbr].tolist(),
+                    sent_at=now,
+                    nonce=self.nonce,
+                    candidates=candidates[i],
                 )
+                if team_keys is not None:
+                    payload = team_keys.agent(i).seal(self.keys.observation(i), payload)
+                publishers[i].put(payload)
             self.counters.add("observations_sent", len(sent_to))
             deadline = tick + (cfg.step_timeout_s if lockstep else period)
             self._collect(deadline, lockstep)
@@ -752,7 +854,7 @@ class SimServer:
         }
         if result.get("probe_gap") is not None:
             metrics["probe"] = probe_summary(result["probe_gap"][0], metrics["certificate_reported"])
-        write_atomically(self.out / "metrics.json", json.dumps(metrics, indent=2))
+        write_atomically(self.out / "metrics.json", strict_json(metrics))
         totals: dict[str, int] = {}
         latencies: list[float] = []
         for report in self.reports.values():
@@ -786,7 +888,7 @@ class SimServer:
                 for k, v in sorted(self.reports.items())
             },
         }
-        write_atomically(self.out / "messages.json", json.dumps(messages, indent=2))
+        write_atomically(self.out / "messages.json", strict_json(messages))
         from swarm_runtime.plots import plot_trajectories
 
         tmp_png = self.out / "trajectory.tmp.png"
@@ -910,9 +1012,17 @@ class SimServer:
         stack.callback(token.undeclare)
         return publishers
 
+    def _broadcast(self, key_expr: str, payload: bytes) -> bytes:
+        """A message for every agent of the swarm: tagged for each in a keyed run."""
+        if self.team_keys is None:
+            return payload
+        return self.team_keys.broadcast(key_expr, payload, self.agents_max)
+
     def _send_stop(self, reason: str) -> None:
         """STOP, with the episode's nonce (agents obey no other once RESET)."""
-        self._stop_pub.put(encode(StopMsg(reason=reason, nonce=self.nonce or None)))
+        self.reports_open = True
+        stop = encode(StopMsg(reason=reason, nonce=self.nonce or None))
+        self._stop_pub.put(self._broadcast(self.keys.stop, stop))
 
     def _serve_weights(self, session: Session, version: int, blob: bytes) -> None:
         """Answer the agents' queries for weights ``version`` (the latest two versions stay served).
@@ -980,6 +1090,9 @@ class SimServer:
                         reason = "every agent was lost"
                         print(f"sim: error: {reason}; the run controlled nothing since", file=sys.stderr)
                         code = exit_codes.AGENTS_LOST
+                except ForgedTraffic as exc:
+                    reason, code = str(exc), exit_codes.FORGED
+                    print(f"sim: error: {reason}; the run stops", file=sys.stderr)
                 except Terminated:
                     reason, code = "simulation server terminated", exit_codes.TERMINATED
                 except KeyboardInterrupt:
@@ -989,7 +1102,7 @@ class SimServer:
                         self._take_held_actions()  # count what arrived, however the run ended
                     self.finished = True
                     self._send_stop(reason)
-                    if code in (exit_codes.OK, exit_codes.AGENTS_LOST):
+                    if code in (exit_codes.OK, exit_codes.AGENTS_LOST, exit_codes.FORGED):
                         self._gather_reports()
             if self.trace is None or not self.trace.observations:
                 return code

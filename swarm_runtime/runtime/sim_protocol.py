@@ -5,8 +5,8 @@ many neighbours each was given); it takes action payloads as they arrive and say
 step is complete. Lockstep closes a step once every expected live agent has acted (or at
 ``step_timeout_s``); realtime at the next tick. An action is accepted once per agent and
 step, only for the episode and step being collected, only from the agent its key names, with the
-task's action size, the token of the agent's ack, and one age per neighbour listed (each −1 …
-``max_age_steps``);
+task's action size, the token of the agent's ack, the agent's tag when the run is keyed
+(comm/auth.py), and one age per neighbour listed (each −1 … ``max_age_steps``);
 anything else is counted and ignored. Tested in ``tests/unit/test_sim_protocol.py``.
 """
 
@@ -17,6 +17,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
+from swarm_runtime.comm.auth import TeamKeys
 from swarm_runtime.comm.keys import KeyIndex, RunKeys
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.comm.messages import ActionMsg, DecodeError, MessageCounters, decode
@@ -26,9 +27,17 @@ class ActionCollector:
     """Collects one step's actions at a time."""
 
     def __init__(
-        self, agents: int, action_size: int, max_age_steps: int, counters: MessageCounters, episode: int = 0
+        self,
+        agents: int,
+        action_size: int,
+        max_age_steps: int,
+        counters: MessageCounters,
+        episode: int = 0,
+        team_keys: TeamKeys | None = None,
     ) -> None:
         self.agents = agents
+        self.team_keys = team_keys
+        """A keyed run: an action counts only with its agent's tag (``invalid_unauthenticated``)."""
         self.episode = episode
         self.action_size = action_size
         self.max_age = max_age_steps
@@ -80,6 +89,11 @@ class ActionCollector:
     def on_action(self, key: str, payload: bytes) -> None:
         """Validate and maybe accept one payload from ``act/*``."""
         try:
+            if self.team_keys is not None:
+                sender = self._senders.of(key)
+                if sender is None or sender >= self.agents:
+                    raise DecodeError("sender_mismatch")
+                payload = self.team_keys.agent(sender).open(key, payload)
             msg = decode(payload, ActionMsg)
             if self._senders.of(key) != msg.agent or msg.agent >= self.agents:
                 raise DecodeError("sender_mismatch")

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from zenoh import Query, Session
 
+from swarm_runtime.comm.auth import Key, TeamKeys, with_key
 from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
 from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys
 from swarm_runtime.comm.messages import (
@@ -46,6 +47,7 @@ from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery
 from swarm_runtime.runtime.sim_node import (
+    ForgedTraffic,
     SimServer,
     Terminated,
     _raise_terminated,
@@ -79,9 +81,12 @@ class WorkerSim(SimServer):
         agents_max: int,
         zenoh: ZenohOptions,
         ready_timeout_s: float = 60.0,
+        key: Key | None = None,
     ) -> None:
         # Not SimServer.__init__: a worker has no run config until its first job.
-        self._init_swarm(RunKeys(run_id, worker_id), agents_max, zenoh, Path("."), progress=False)
+        # Its key (comm/auth.py: its own under the coordinator's) is its swarm's run key too.
+        self._init_swarm(RunKeys(run_id, worker_id), agents_max, zenoh, Path("."), progress=False, key=key)
+        self.key = key
         self.worker_id = worker_id
         self.coord = CoordinatorKeys(run_id)
         self.ready_timeout_s = ready_timeout_s
@@ -103,7 +108,12 @@ class WorkerSim(SimServer):
             host=socket.gethostname()[:200],
             pid=os.getpid(),
         )
-        query.reply(self.coord.info(self.worker_id), encode(info))
+        key_expr = self.coord.info(self.worker_id)
+        query.reply(key_expr, self._to_coordinator(key_expr, encode(info)))
+
+    def _to_coordinator(self, key_expr: str, payload: bytes) -> bytes:
+        """Tagged with this worker's key, when it has one: the coordinator takes nothing else."""
+        return payload if self.key is None else self.key.seal(key_expr, payload)
 
     def serve(self) -> int:
         """Wait for the agents, register, run jobs until SIGTERM/SIGINT or a lost agent."""
@@ -157,7 +167,8 @@ class WorkerSim(SimServer):
 
     def _fail(self, result_pub: Any, job: JobMsg, reason: str) -> None:
         print(f"worker {self.worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
-        result_pub.put(encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300])))
+        failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
+        result_pub.put(self._to_coordinator(self.coord.result(self.worker_id), failed))
 
     def _run_job(
         self, session: Session, payload: bytes, publishers: dict[int, Any], end_pub: Any, result_pub: Any
@@ -165,6 +176,8 @@ class WorkerSim(SimServer):
         """One job, start to result; returns an exit code when the worker must end."""
         received = time.monotonic()
         try:
+            if self.key is not None:
+                payload = self.key.open(self.coord.job(self.worker_id), payload)
             job = decode(payload, JobMsg)
             config = episode_config(job.config, self.keys.run_id)
         except DecodeError as exc:
@@ -190,7 +203,7 @@ class WorkerSim(SimServer):
                 for old in [d for d in self.weights_blobs if d != job.weights_sha256]:
                     del self.weights_blobs[old]  # one version per round
             blob, weights = cached
-            self._begin(config, None, self.episode + 1)
+            self._begin(config, None, self.next_episode)  # no gap: the agents take only the next one
             self.task.check_weights(weights)
             initial = read_initial_state(self.task, job.initial_state, config.agents)
         except (BlobUnavailable, ModelFileError, ValueError, OSError, KeyError) as exc:
@@ -198,15 +211,21 @@ class WorkerSim(SimServer):
             return None
         self.initial = initial
         self._serve_weights(session, job.weights_version, blob)
-        refusal = self._reset_agents(job.weights_version, job.weights_sha256)
-        if refusal is not None:
-            self._fail(result_pub, job, refusal[1])
+        try:
+            refusal = self._reset_agents(job.weights_version, job.weights_sha256)
+            if refusal is not None:
+                self._fail(result_pub, job, refusal[1])
+                return None
+            stepping = time.monotonic()
+            self._run_steps(publishers)
+            self._take_held_actions()
+        except ForgedTraffic as exc:
+            # No trajectory of an episode whose control traffic was forged goes to a dataset.
+            self._fail(result_pub, job, str(exc))
+            self._end_episode(end_pub)
             return None
-        stepping = time.monotonic()
-        self._run_steps(publishers)
-        self._take_held_actions()
         stepped = time.monotonic()
-        end_pub.put(encode(EpisodeEndMsg(episode=self.episode, nonce=self.nonce)))
+        self._end_episode(end_pub)
         self._gather_reports()
         if self.lost:
             self._fail(result_pub, job, f"agents {sorted(self.lost)} lost during the episode")
@@ -227,10 +246,18 @@ class WorkerSim(SimServer):
             },
             "metrics": self.task.metrics(result["rollout"])[0],
         }
+        result_key = self.coord.result(self.worker_id)
         for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(trajectory_arrays(result), meta)):
-            result_pub.put(chunk)
+            result_pub.put(self._to_coordinator(result_key, chunk))
         self.jobs_done += 1
         return None
+
+    def _end_episode(self, end_pub: Any) -> None:
+        """END (tagged for every agent in a keyed swarm); the agents' reports are taken from now."""
+        self.reports_open = True
+        end_pub.put(
+            self._broadcast(self.keys.end, encode(EpisodeEndMsg(episode=self.episode, nonce=self.nonce)))
+        )
 
 
 def worker_command(
@@ -263,8 +290,12 @@ def run_worker(
     ready_timeout_s: float = 60.0,
     agents_at_once: int | None = None,
     spawn_agents: bool = False,
+    key: Key | None = None,
 ) -> int:
     """Start the worker's sim and agents and supervise them until the sim ends; returns its code.
+
+    ``key``: this worker's secret (comm/auth.py); its sim gets it, each agent only its own derived
+    one. None: the worker and its swarm run unauthenticated.
 
     At most ``agents_at_once`` agents start at a time (default :func:`start_window`); they are
     forked from a pre-loaded fork server unless ``spawn_agents``.
@@ -303,7 +334,7 @@ def run_worker(
                     ],
                     log_path=None if logs is None else logs / "sim.log",
                     stdout=subprocess.PIPE,
-                    env=env,
+                    env=with_key(env, key),
                     stderr_to_log=logs is not None,
                 )
                 # A few agents at a time, as swarm run does: hundreds starting at once on a few
@@ -316,7 +347,7 @@ def run_worker(
                         f"agent {i}",
                         [*common, "--id", str(i)],
                         None if logs is None else logs / f"agent_{i}.log",
-                        env,
+                        with_key(env, None if key is None else TeamKeys(key).agent(i)),
                     )
                 while not starter.done and sim.process.poll() is None:
                     starter.advance(0.2)

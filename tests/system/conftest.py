@@ -66,7 +66,8 @@ class Swarm:
         self.config_path = folder / "run.yaml"
         folder.mkdir(parents=True, exist_ok=True)
         self.config_path.write_text(dump_yaml_config(config))
-        self.env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        # unkeyed (no SWARM_KEY): these swarms test the rules that hold without message keys
+        self.env = {**{k: v for k, v in os.environ.items() if k != "SWARM_KEY"}, "PYTHONPATH": str(ROOT)}
         self.router = start_router(self.group, self.endpoint, env=self.env)
         self.sim = None
         self.agents: dict[int, object] = {}
@@ -158,13 +159,18 @@ class StepWatcher:
     def __init__(self, session: object, keys: object) -> None:
         self.latest = -1
         self.changed = threading.Condition()
+        from swarm_runtime.comm.auth import TAG_BYTES
         from swarm_runtime.comm.messages import ObservationMsg, decode
 
         def on_obs(sample: object) -> None:
+            payload = sample.payload.to_bytes()  # type: ignore[attr-defined]
             try:
-                step = decode(sample.payload.to_bytes(), ObservationMsg).step  # type: ignore[attr-defined]
+                step = decode(payload, ObservationMsg).step
             except Exception:
-                return
+                try:  # a keyed run's observation: its tag follows (a watcher reads, it cannot check)
+                    step = decode(payload[:-TAG_BYTES], ObservationMsg).step
+                except Exception:
+                    return
             with self.changed:
                 self.latest = max(self.latest, step)
                 self.changed.notify_all()

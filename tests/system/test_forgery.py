@@ -80,7 +80,7 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
     agents = messages["per_agent"]
     assert all(agents[str(i)]["stops_refused"] == 2 for i in range(3))
     assert messages["sim"]["invalid_wrong_token"] == 30
-    assert agents["1"]["invalid_beyond_horizon"] == 1
+    assert agents["1"]["observations_other_episode"] == 1  # without the episode's nonce
     assert messages["agents_reported"] == 3
     assert messages["sim"].get("invalid_sender_mismatch", 0) == 1  # agent 0's report on agent 1's key
     assert messages["sim"].get("reports_unexpected", 0) == 1  # agent 7 of 3

@@ -53,6 +53,7 @@ def reset(
     step: int = 0,
     rejoining: tuple[int, ...] = (),
     receivers: list[list[int]] | None = None,
+    nonce: str = NONCE,
     **changes: object,
 ) -> bytes:
     config = RunConfig(
@@ -70,7 +71,7 @@ def reset(
             config=config.model_dump(mode="json"),
             weights_version=1,
             weights_sha256=sha256(model.read_bytes()),
-            nonce=NONCE,
+            nonce=nonce,
             step=step,
             rejoining=list(rejoining),
             receivers=receivers,
@@ -107,14 +108,14 @@ def test_the_next_episode_starts_from_zero_state_and_reports_the_last(weights_fi
     assert node.core is None
     (report,) = [decode(p, ReportMsg) for p in outbox["report"]]
     assert (report.agent, report.episode) == (2, 0)
-    deliver(node, "reset", reset(weights_file, episode=3))
-    assert node.core is not None and node.core.episode == 3
+    deliver(node, "reset", reset(weights_file, episode=1))
+    assert node.core is not None and node.core.episode == 1
     assert np.all(node.core.controller.outgoing_packed() == 0)  # GGNN state reset
     # an older episode's RESET (a stale or forged one) changes nothing
-    deliver(node, "reset", reset(weights_file, episode=2))
-    assert node.core.episode == 3 and node.node_counters.counts["resets_stale"] == 1
+    deliver(node, "reset", reset(weights_file, episode=0))
+    assert node.core.episode == 1 and node.node_counters.counts["resets_stale"] == 1
     # an END for another episode ends nothing
-    deliver(node, "end", encode(EpisodeEndMsg(episode=2, nonce=NONCE)))
+    deliver(node, "end", encode(EpisodeEndMsg(episode=0, nonce=NONCE)))
     assert node.core is not None
 
 
@@ -168,7 +169,9 @@ def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -
     deliver(node, "reset", reset(weights_file, episode=0))
     core = node.core
     assert core is not None
-    obs = encode_fields(ObservationMsg, step=9, features=[0.0] * 10, neighbours=[], distances=[], sent_at=0.0)
+    obs = encode_fields(
+        ObservationMsg, step=9, features=[0.0] * 10, neighbours=[], distances=[], sent_at=0.0, nonce=NONCE
+    )
     core.on_observation(obs, 0.0)  # it missed 0..8
     assert core.pending is None
     deliver(node, "reset", reset(weights_file, episode=0, step=9, rejoining=(0, 1)))  # not agent 2

@@ -256,10 +256,12 @@ def test_keys_are_checked_against_the_sender_every_time_and_forged_keys_do_not_g
     )
     core.on_aggregate("swarm/unit/data/agg/2", genuine, clock.now)
     assert core.counters.counts["invalid_sender_mismatch"] == 1
-    for zeros in range(1, 60):  # the same sender under ever new spellings of its key
+    for zeros in range(1, 60):  # the same sender under ever new spellings of its key: none is its key
         core.on_aggregate("swarm/unit/data/agg/" + "0" * zeros + "1", genuine, clock.now)
     assert len(core._senders) <= 2 * core.config.agents
-    assert actions(core.poll())[0].heard == 1  # the genuine aggregate still serves
+    assert core.counters.counts["invalid_sender_mismatch"] == 60
+    core.on_aggregate("swarm/unit/data/agg/1", genuine, clock.now)  # on its one key
+    assert actions(core.poll())[0].heard == 1  # the genuine aggregate serves
 
 
 def test_non_finite_taps_are_rejected_when_chosen_and_an_older_one_serves(weights: ModelWeights) -> None:
@@ -671,3 +673,46 @@ def test_an_aggregate_from_outside_the_team_is_invalid_even_on_its_own_key(weigh
         "swarm/unit/data/agg/4", aggregate(4, 0, taps, core.controller.signal_slices), clock.now
     )
     assert core.counters.counts["invalid_unknown_sender"] == 1 and core.held == {}
+
+
+@pytest.mark.parametrize("forged_first", [True, False], ids=["forged first", "genuine first"])
+def test_an_out_of_range_aggregate_never_voids_a_genuine_one(
+    weights: ModelWeights, forged_first: bool
+) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1]), clock.now)
+    genuine = aggregate(1, 0, peer_taps(core, 1), slices)
+    forged = aggregate(1, 0, np.full(core.controller.packed_size, 1e308), slices)
+    for payload in (forged, genuine) if forged_first else (genuine, forged):
+        core.on_aggregate("swarm/unit/data/agg/1", payload, clock.now)
+    assert core.counters.counts["invalid_out_of_range"] == 1
+    assert core.counters.counts["aggregates_conflicting"] == 0
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.ages == [0]  # the genuine one served
+
+
+def test_two_different_in_range_aggregates_for_one_sender_and_step_still_void_each_other(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights, neighbour_timeout_s=0.01)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), slices), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1) / 2, slices), clock.now)
+    assert core.counters.counts["aggregates_conflicting"] == 2
+    clock.now += 0.02  # past the neighbour timeout: nothing usable came
+    (act,) = actions(core.poll())
+    assert act.heard == 0
+
+
+def test_an_observation_of_another_run_or_episode_nonce_is_refused(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.nonce = "a" * 32
+    core.on_observation(observation(0, []), clock.now)  # no nonce: another run's, or a forgery
+    assert core.pending is None and core.counters.counts["observations_other_episode"] == 1
+    fields = {"features": [0.0] * 10, "neighbours": [], "distances": [], "sent_at": 0.0}
+    core.on_observation(encode_fields(ObservationMsg, step=0, nonce="b" * 32, **fields), clock.now)
+    assert core.pending is None and core.counters.counts["observations_other_episode"] == 2
+    core.on_observation(encode_fields(ObservationMsg, step=0, nonce="a" * 32, **fields), clock.now)
+    assert core.pending is not None

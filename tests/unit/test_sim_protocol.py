@@ -177,7 +177,10 @@ def test_keys_are_checked_against_the_agent_every_time_and_forged_keys_do_not_gr
     c.on_action("swarm/r/data/act/1", act(1, 5, [0]))  # agent 1's key, now remembered
     c.on_action("swarm/r/data/act/1", act(2, 5, [0]))  # agent 2's action on it
     assert counters.counts["invalid_sender_mismatch"] == 1
-    for zeros in range(1, 60):  # the same agent under ever new spellings of its key
+    for zeros in range(1, 60):  # the same agent under ever new spellings of its key: none is its key
         c.on_action("swarm/r/data/act/" + "0" * zeros + "2", act(2, 5, [0]))
     assert len(c._senders) <= c.agents
-    assert set(c.actions) == {1, 2}  # the first of agent 2's actions under a spelling of its key
+    assert counters.counts["invalid_sender_mismatch"] == 60
+    assert set(c.actions) == {1}
+    c.on_action("swarm/r/data/act/2", act(2, 5, [0]))
+    assert set(c.actions) == {1, 2}
