@@ -338,6 +338,21 @@ def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contex
     except ValueError as exc:
         raise CliError(str(exc)) from None
     largest = max(g.num_agents for g in trainer.train_groups)
+    from swarm_runtime.comm.auth import Key, read_key_file, write_key_file
+
+    # The coordinator's key: a plan's, or one kept in the run folder, so that a --resume keeps
+    # the keys remote workers were given (they derive from it: swarm deploy worker-key).
+    key_file = args.key_file or out / "coordinator" / "coordinator.key"
+    try:
+        if key_file.is_file():
+            key = read_key_file(key_file)
+        elif args.key_file is not None:
+            raise CliError(f"--key-file {args.key_file}: no such file")
+        else:
+            key = Key.generate()
+            write_key_file(key_file, key)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     try:
         coordinator = stack.enter_context(
             local_coordinator(
@@ -349,6 +364,8 @@ def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contex
                 connect=args.connect,
                 progress=not args.quiet,
                 zenoh_config=_existing_zenoh_config(args.zenoh_config),
+                key=key,
+                key_file=key_file,
             )
         )
     except RuntimeError as exc:
@@ -627,8 +644,10 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         check_worker_id(worker_id)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    if args.agents_max < 1:
-        raise CliError(f"--agents-max must be at least 1, not {args.agents_max}")
+    from swarm_runtime.comm.auth import MAX_RECIPIENTS
+
+    if not 1 <= args.agents_max <= MAX_RECIPIENTS:
+        raise CliError(f"--agents-max must be 1 … {MAX_RECIPIENTS}, not {args.agents_max}")
     if args.agents_at_once is not None and args.agents_at_once < 1:
         raise CliError(f"--agents-at-once must be at least 1, not {args.agents_at_once}")
     if not args.connect and not args.listen and args.zenoh_config is None:
@@ -640,6 +659,18 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a coordinator: end with it, even if it is killed
+    from swarm_runtime.comm.auth import key_from_environment
+
+    try:
+        key = key_from_environment(args.key_file)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if key is None:
+        print(
+            f"worker {worker_id}: warning: no --key-file; a coordinator takes no result of a worker "
+            "without its key",
+            file=sys.stderr,
+        )
     print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
     return run_worker(
         args.run,
@@ -649,7 +680,24 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         logs=args.logs,
         agents_at_once=args.agents_at_once,
         spawn_agents=args.spawn_agents,
+        key=key,
     )
+
+
+def _cmd_deploy_worker_key(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.auth import read_key_file, worker_key, write_key_file
+    from swarm_runtime.comm.keys import check_worker_id
+
+    try:
+        check_worker_id(args.worker)
+        write_key_file(args.out, worker_key(read_key_file(args.coordinator_key), args.worker))
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(
+        f"{args.out}: the key of worker {args.worker} "
+        f"(swarm worker --worker-id {args.worker} --key-file {args.out})"
+    )
+    return EXIT_OK
 
 
 def _cmd_deploy_denials(args: argparse.Namespace) -> int:
@@ -1324,6 +1372,19 @@ def build_parser() -> argparse.ArgumentParser:
     denials.add_argument("log", type=Path, help="the router's log")
     denials.add_argument("--json", action="store_true", help="print the counts as JSON")
     denials.set_defaults(handler=_cmd_deploy_denials)
+    worker_key = deploy_sub.add_parser(
+        "worker-key",
+        help="the message key of one coordinator worker, derived from the coordinator's",
+        description=(
+            "Write worker W's own key (derived from the coordinator's, which swarm train keeps in "
+            "OUT/coordinator/coordinator.key): a remote swarm worker --worker-id W needs it in "
+            "--key-file, and holds no other worker's."
+        ),
+    )
+    worker_key.add_argument("coordinator_key", type=Path, help="the coordinator's key file")
+    worker_key.add_argument("worker", help="the worker's id")
+    worker_key.add_argument("--out", required=True, type=Path, help="the worker's key file to write")
+    worker_key.set_defaults(handler=_cmd_deploy_worker_key)
 
     worker = sub.add_parser(
         "worker",
@@ -1353,6 +1414,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     worker.add_argument("--logs", type=Path, default=None, help="folder for the sim's and agents' logs")
     add_zenoh_arguments(worker)
+    from swarm_runtime.comm.auth import add_key_argument
+
+    add_key_argument(worker)
     worker.set_defaults(handler=_cmd_worker)
 
     dataset = sub.add_parser(
@@ -1428,6 +1492,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="zenoh: a Zenoh JSON5 file (TLS, credentials, ACL) for the router, workers and coordinator",
+    )
+    train.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=(
+            "zenoh: the coordinator's message key (swarm deploy plan writes it); default: "
+            "OUT/coordinator/coordinator.key, made on first use"
+        ),
     )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(handler=_cmd_train)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import shutil
 import sys
 import time
@@ -36,6 +37,7 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
+from swarm_runtime.comm.auth import Key, with_key, worker_key
 from swarm_runtime.comm.blobs import Assembler, BlobServer, sha256
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.comm.keys import CoordinatorKeys
@@ -59,6 +61,12 @@ from swarm_runtime.train.jobs import Job, JobBook
 
 NO_WORKER_HINT_S = 20.0
 """After this long with jobs queued and no worker able to take them, say how to add one."""
+
+MAX_WORKERS = 1024
+"""Most workers registered at once: registrations past it are refused (and counted)."""
+
+LABEL_TOLERANCE = 1e-6
+"""Relative slack on the task's action bound for a result's labels (float rounding)."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +110,8 @@ class ExpectedResult:
     """Array name → the shape a trajectory of this job has."""
     initial: dict[str, np.ndarray]
     """The job's initial state, each array (1, …)."""
+    action_bound: float = math.inf
+    """The task's bound on every action component (its model's saturation): no expert label exceeds it."""
 
     @classmethod
     def of(cls, task: Task[Any, Any], initial: dict[str, np.ndarray]) -> ExpectedResult:
@@ -111,7 +121,7 @@ class ExpectedResult:
         shapes = {f"state.{k}": v.shape for k, v in stacked.items()}
         shapes["observations"] = (1, steps, state.num_agents, task.input_features)
         shapes["expert_actions"] = (1, steps, state.num_agents, task.output_features)
-        return cls(shapes, initial)
+        return cls(shapes, initial, float(task.default_architecture().max_output))
 
     def problem(self, arrays: dict[str, np.ndarray]) -> str | None:
         """Why ``arrays`` are not this job's trajectory, or None when they are."""
@@ -123,14 +133,26 @@ class ExpectedResult:
                 return f"{name} has shape {array.shape}, expected {shape}"
             if array.dtype.kind not in "fiub":
                 return f"{name} holds {array.dtype}, not numbers"
-            if array.dtype.kind == "f" and not np.isfinite(array).all():
-                return f"{name} holds values that are not finite"
+            # in float32, as training reads them: 1e39 is finite in float64 and inf there
+            if array.dtype.kind == "f" and not _finite_in_float32(array):
+                return f"{name} holds values that are not finite (in float32, as training reads them)"
+        labels = np.abs(arrays["expert_actions"])
+        if labels.size and labels.max() > self.action_bound * (1.0 + LABEL_TOLERANCE):
+            return (
+                f"expert_actions reach {labels.max():.3g}, beyond the task's action bound "
+                f"{self.action_bound:g}"
+            )
         for k, v in self.initial.items():
             stored = arrays[f"state.{k}"]
             start = stored[:, 0] if stored.ndim == v.ndim + 1 else stored
             if not np.array_equal(start, v):
                 return f"it did not start from the job's initial state (state.{k} differs)"
         return None
+
+
+def _finite_in_float32(array: np.ndarray) -> bool:
+    with np.errstate(over="ignore"):  # what overflows is the finding, not a warning
+        return bool(np.isfinite(array.astype(np.float32)).all())
 
 
 class Coordinator:
@@ -143,8 +165,16 @@ class Coordinator:
         progress: bool = True,
         job_timeout_s: float = 600.0,
         join_hint: str = "",
+        key: Key | None = None,
     ) -> None:
         self.keys = CoordinatorKeys(run_id)
+        self.key = key if key is not None else Key.generate()
+        """The coordinator's secret (comm/auth.py): worker w holds only its own derived one, and a
+        registration, result or failure counts only with w's tag; a job goes out with it."""
+        self._worker_keys: dict[str, Key] = {}
+        self._told_unkeyed: set[str] = set()
+        self.refused_workers: dict[str, str] = {}
+        """Worker id → why its registration was refused (two workers under one id)."""
         self.run_id = run_id
         self.zenoh = zenoh_options
         self.progress = progress
@@ -181,26 +211,59 @@ class Coordinator:
         self._stack.close()
 
     # ------------------------------------------------------------------ workers
+    def worker_key(self, worker: str) -> Key:
+        """Worker ``worker``'s secret (what a remote worker's ``--key-file`` must hold)."""
+        found = self._worker_keys.get(worker)
+        if found is None:
+            if len(self._worker_keys) >= 4 * MAX_WORKERS:
+                self._worker_keys.clear()  # derived again on demand: a cache, not a registry
+            found = self._worker_keys[worker] = worker_key(self.key, worker)
+        return found
+
     def _worker_info(self, worker: str) -> WorkerInfoMsg | None:
+        """The registration of ``worker``: the one answer with its tag; two different ones (two
+        processes under one id) refuse it, named."""
         assert self._session is not None
-        for reply in self._session.get(self.keys.info(worker), timeout=5.0):
+        key_expr = self.keys.info(worker)
+        found: list[WorkerInfoMsg] = []
+        for reply in self._session.get(key_expr, timeout=5.0):
             if reply.ok is None:
                 continue
             try:
-                info = decode(reply.ok.payload.to_bytes(), WorkerInfoMsg)
+                payload = self.worker_key(worker).open(key_expr, reply.ok.payload.to_bytes())
+                info = decode(payload, WorkerInfoMsg)
             except DecodeError as exc:
                 self.counters.invalid(exc)
+                if exc.reason == "unauthenticated" and worker not in self._told_unkeyed:
+                    self._told_unkeyed.add(worker)
+                    self._say(
+                        f"worker {worker} registers without its key; start it with --key-file "
+                        f"(swarm deploy worker-key COORDINATOR_KEY {worker} --out FILE)"
+                    )
                 continue
-            if info.worker == worker:
-                return info
-        return None
+            if info.worker == worker and info not in found:
+                found.append(info)
+        if len(found) > 1:
+            who = "; ".join(f"host {i.host} pid {i.pid}" for i in found)
+            self.refused_workers[worker] = f"{len(found)} workers answer as {worker} ({who})"
+            self.counters.add("workers_duplicate")
+            self._say(
+                f"refusing worker {worker}: {self.refused_workers[worker]}; give each its own --worker-id"
+            )
+            return None
+        return found[0] if found else None
 
     def _on_worker(self, key: str, live: bool, book: JobBook | None) -> None:
         worker = CoordinatorKeys.last_chunk(key)
         if live:
+            if worker not in self.workers and len(self.workers) >= MAX_WORKERS:
+                self.counters.add("workers_over_limit")
+                return
             info = self._worker_info(worker)
             if info is None:
                 self.counters.add("workers_without_info")
+                if worker in self.workers:  # a second process now answers under a registered id
+                    self._drop_worker(worker, book)
                 return
             if worker not in self.workers:
                 self._say(f"worker {worker} joined ({info.agents_max} agents, host {info.host})")
@@ -212,10 +275,13 @@ class Coordinator:
             if token_alive(self._session, self.keys.worker(worker), timeout=0.5):
                 self.counters.add("liveliness_false_alarms")
                 return
-            del self.workers[worker]
             self._say(f"worker {worker} lost")
-            if book is not None:
-                book.worker_down(worker)
+            self._drop_worker(worker, book)
+
+    def _drop_worker(self, worker: str, book: JobBook | None) -> None:
+        del self.workers[worker]
+        if book is not None:
+            book.worker_down(worker)
 
     def _say(self, text: str) -> None:
         if self.progress:
@@ -253,7 +319,8 @@ class Coordinator:
         self.last_book = book
         for worker, agents_max in self.workers.items():
             book.worker_up(worker, agents_max)
-        assembler = Assembler(self.counters)
+        assemblers: dict[str, Assembler] = {}
+        """Per worker: a blob's chunks count only from the worker that sent its first."""
         server = BlobServer(session, self.keys.weights(version), f"weights-{version}", weights_blob)
         bar = tqdm(total=len(jobs), desc=label, unit="rollout", disable=not self.progress, file=sys.stderr)
         starved_since: float | None = None
@@ -269,9 +336,10 @@ class Coordinator:
                         weights_version=version,
                         weights_sha256=digest,
                     )
+                    key_expr = self.keys.job(worker)
                     session.put(
-                        self.keys.job(worker),
-                        encode(message),
+                        key_expr,
+                        self.worker_key(worker).seal(key_expr, encode(message)),
                         congestion_control=zenoh.CongestionControl.BLOCK,
                     )
                 delivery = self.inbox.get(timeout=0.5)
@@ -279,8 +347,13 @@ class Coordinator:
                     self._on_worker(delivery.key, delivery.live, book)
                 elif delivery is not None and delivery.kind == "result":
                     worker = CoordinatorKeys.last_chunk(delivery.key)
-                    if self._on_result(worker, delivery.payload, assembler, book, digest, keep, check):
-                        bar.update(1)
+                    payload = self._from_worker(worker, delivery.key, delivery.payload)
+                    if payload is not None:
+                        if worker not in assemblers and len(assemblers) >= MAX_WORKERS:
+                            assemblers.clear()
+                        assembler = assemblers.setdefault(worker, Assembler(self.counters))
+                        if self._on_result(worker, payload, assembler, book, digest, keep, check):
+                            bar.update(1)
                 for job_id in book.expire():
                     self._say(f"job {job_id} timed out after {self.job_timeout_s:g} s; queued again")
                 bar.set_postfix(workers=book.alive, busy=book.busy, refresh=False)
@@ -300,6 +373,14 @@ class Coordinator:
         finally:
             bar.close()
             server.close()
+
+    def _from_worker(self, worker: str, key_expr: str, sealed: bytes) -> bytes | None:
+        """A message on ``result/{worker}`` with that worker's tag (else counted, None)."""
+        try:
+            return self.worker_key(worker).open(key_expr, sealed)
+        except (DecodeError, ValueError) as exc:  # ValueError: a key chunk that is no worker id
+            self.counters.invalid(exc if isinstance(exc, DecodeError) else DecodeError("unknown_worker"))
+            return None
 
     def _on_result(
         self,
@@ -456,13 +537,18 @@ def local_coordinator(
     job_timeout_s: float = 600.0,
     zenoh_config: Path | None = None,
     agents_at_once: int | None = None,
+    key: Key | None = None,
+    key_file: Path | None = None,
 ) -> Iterator[Coordinator]:
     """A coordinator with its own router (on ``listen``, default a free loopback port; or the
     router at ``connect``) and ``workers`` local workers; every process it started ends with it.
     ``zenoh_config`` (TLS, credentials, access control) goes to the router, the workers and the
     coordinator's own session; ``agents_at_once`` bounds how many of a worker's agents start at
-    a time (default :func:`~swarm_runtime.runtime.launcher.start_window`)."""
-    from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+    a time (default :func:`~swarm_runtime.runtime.launcher.start_window`). ``key`` is the
+    coordinator's secret (default: a new one); each local worker gets only its own derived one,
+    and a remote worker needs its own in ``--key-file`` (``swarm deploy worker-key``, from the
+    coordinator's ``key_file``, when given, which the hint names)."""
+    from swarm_runtime.runtime.launcher import ProcessGroup, free_port, package_environment, start_router
     from swarm_runtime.runtime.worker import worker_command
 
     logs.mkdir(parents=True, exist_ok=True)
@@ -474,17 +560,30 @@ def local_coordinator(
         else:
             endpoint = listen[0] if listen else f"tcp/127.0.0.1:{free_port()}"
             router = start_router(group, endpoint, log_path=logs / "router.log", zenoh_config=zenoh_config)
-        hint = f"; add one with: swarm worker --run {run_id} --connect {endpoint}"
+        key = key if key is not None else Key.generate()
+        made = (
+            f"swarm deploy worker-key {key_file} W --out W.key"
+            if key_file
+            else "its key from swarm deploy plan"
+        )
+        hint = (
+            f"; add one with: swarm worker --run {run_id} --connect {endpoint} --worker-id W "
+            f"--key-file W.key ({made})"
+        )
         if progress:
             print(f"coordinator: run {run_id}, router {endpoint}{hint}", file=sys.stderr)
         worker_zenoh = ZenohOptions(connect=(endpoint,), config_file=zenoh_config)
+        env = package_environment()
         for k in range(workers):
             group.start(
                 f"worker {k}",
                 worker_command(run_id, f"local{k}", worker_zenoh, agents_max, agents_at_once),
                 log_path=logs / f"worker_{k}.log",
+                env=with_key(env, worker_key(key, f"local{k}")),
             )
-        with Coordinator(run_id, worker_zenoh, progress, job_timeout_s, join_hint=hint) as coordinator:
+        with Coordinator(
+            run_id, worker_zenoh, progress, job_timeout_s, join_hint=hint, key=key
+        ) as coordinator:
             coordinator.processes = group
             registered = coordinator.wait_for_workers(workers, ready_timeout_s)
             if registered < workers:

@@ -9,6 +9,8 @@ run them. Rules, each unit-tested (``tests/unit/test_jobs.py``):
   the queue, with the attempt number raised;
 - a job held longer than ``job_timeout_s`` is queued again for another worker (its first
   worker stays busy until it answers: it is still running an episode);
+- a result or a failure counts only from the worker that attempt was handed to (anyone else's,
+  for a job it eavesdropped or never had, is counted and ignored);
 - the first valid result of a job is kept; every later one (a timed-out attempt finishing,
   a duplicate) is counted and discarded, so nothing is counted twice;
 - a job that failed ``max_failures`` times (on any workers) makes the round fail, with the
@@ -31,6 +33,8 @@ class Job:
     team: int
     attempts: int = 0
     failures: list[str] = field(default_factory=list)
+    holders: dict[int, str] = field(default_factory=dict)
+    """Attempt → the worker it was handed to."""
 
 
 @dataclass
@@ -112,12 +116,21 @@ class JobBook:
             job = self.jobs[fitting]
             attempt = job.attempts
             job.attempts += 1
+            job.holders[attempt] = name
             state.job, state.attempt, state.since = fitting, attempt, self.clock()
             out.append((name, job, attempt))
         return out
 
+    def holds(self, worker: str, job_id: str, attempt: int) -> bool:
+        """Whether attempt ``attempt`` of ``job_id`` was handed to ``worker``."""
+        job = self.jobs.get(job_id)
+        return job is not None and job.holders.get(attempt) == worker
+
     def result(self, worker: str, job_id: str, attempt: int) -> bool:
         """A worker's result for a job arrived; True when it is the job's first and must be kept."""
+        if job_id in self.jobs and not self.holds(worker, job_id, attempt):
+            self.counts["results_not_holder"] += 1  # an attempt this worker was never given
+            return False
         state = self.workers.get(worker)
         if state is not None and (state.job, state.attempt) == (job_id, attempt):
             state.job = None
@@ -138,6 +151,9 @@ class JobBook:
 
     def failed(self, worker: str, job_id: str, attempt: int, reason: str) -> None:
         """A worker could not run a job; it is queued again, or the round fails after too many."""
+        if not self.holds(worker, job_id, attempt):
+            self.counts["failures_not_holder"] += 1
+            return
         state = self.workers.get(worker)
         if state is not None and (state.job, state.attempt) == (job_id, attempt):
             state.job = None

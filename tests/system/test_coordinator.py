@@ -15,10 +15,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from swarm_runtime.comm.auth import with_key
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import load_weights, random_weights
 from swarm_runtime.runtime import exit_codes
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+from swarm_runtime.runtime.launcher import ProcessGroup, free_port, package_environment, start_router
 from swarm_runtime.runtime.worker import worker_command
 from swarm_runtime.tasks import get_task
 from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator, read_result
@@ -126,8 +127,12 @@ def test_a_worker_behind_a_second_router_takes_part_and_a_restarted_one_is_used_
             edge = f"tcp/127.0.0.1:{free_port()}"
             start_router(group, edge, connect=[hub])  # the remote host's router, chained to the hub
             remote = ZenohOptions(connect=(edge,))
+            keyed = with_key(package_environment(), coordinator.worker_key("far"))  # its own key only
             group.start(
-                "remote worker", worker_command("coord-chain", "far", remote, 3), log_path=tmp_path / "w1.log"
+                "remote worker",
+                worker_command("coord-chain", "far", remote, 3),
+                log_path=tmp_path / "w1.log",
+                env=keyed,
             )
             assert coordinator.wait_for_workers(1, timeout=120) == 1
             collector = CoordinatorCollector(
@@ -141,7 +146,10 @@ def test_a_worker_behind_a_second_router_takes_part_and_a_restarted_one_is_used_
             os.kill(first.pid, signal.SIGTERM)
             assert first.process.wait(timeout=30) == exit_codes.TERMINATED
             group.start(
-                "remote worker", worker_command("coord-chain", "far", remote, 3), log_path=tmp_path / "w2.log"
+                "remote worker",
+                worker_command("coord-chain", "far", remote, 3),
+                log_path=tmp_path / "w2.log",
+                env=keyed,
             )
             # new weights for the new round: the agents switch at the episode boundary
             other = random_weights(weights.config, seed=11, gain=0.3)

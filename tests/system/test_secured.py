@@ -102,6 +102,7 @@ def test_a_planned_secured_run_works_and_refuses_what_its_acl_does_not_grant(
 def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act_as_another(
     tmp_path: Path, model_file: Path
 ) -> None:
+    from swarm_runtime.comm.auth import read_key_file, with_key
     from swarm_runtime.comm.keys import CoordinatorKeys
     from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
     from swarm_runtime.model.weights import load_weights
@@ -140,7 +141,14 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
             zenoh_config=plan / "t" / "router.json5",
         )
         worker = ZenohOptions(config_file=plan / "t" / "worker-w0.json5")
-        group.start("worker w0", worker_command(run_id, "w0", worker, 3), log_path=tmp_path / "worker.log")
+        # the plan's message keys: the worker's own, derived from the coordinator's
+        worker_key = read_key_file(plan / "t" / "worker-w0.msgkey")
+        group.start(
+            "worker w0",
+            worker_command(run_id, "w0", worker, 3),
+            log_path=tmp_path / "worker.log",
+            env=with_key(env, worker_key),
+        )
         with local_coordinator(
             run_id,
             workers=0,
@@ -149,6 +157,7 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
             connect=[endpoint],
             zenoh_config=plan / "t" / "coordinator.json5",
             progress=False,
+            key=read_key_file(plan / "t" / "coordinator.msgkey"),
         ) as coordinator:
             assert coordinator.wait_for_workers(1, timeout=120) == 1
             # worker w1's credential: no job for w0, no result as w0, nothing into w0's swarm

@@ -74,6 +74,11 @@ def test_a_real_trajectory_fits_its_job(task: Any, trajectory: Any) -> None:
         (lambda a: a.update(observations=a["observations"].astype(str)), "not numbers"),
         (lambda a: a["state.positions"].__setitem__((0, 0, 0, 0), 99.0), "initial state"),
         (lambda a: a["state.leader"].__setitem__((0, 0), 2), "initial state (state.leader"),
+        # finite in float64, inf in the float32 training reads
+        (lambda a: a["expert_actions"].__setitem__((0, 1, 0, 0), 1e39), "in float32"),
+        (lambda a: a["observations"].__setitem__((0, 1, 0, 0), -1e39), "in float32"),
+        # a label beyond what the task's actuators can do (flocking: 5 m/s² per axis)
+        (lambda a: a["expert_actions"].__setitem__((0, 1, 0, 0), 7.0), "beyond the task's action bound 5"),
     ],
 )
 def test_a_result_that_is_not_the_jobs_trajectory_is_refused(
@@ -211,3 +216,29 @@ def test_a_wrong_trajectory_is_refused_and_its_job_queued_again_until_the_round_
             with pytest.raises(JobsFailed, match="result refused"):
                 round_.send(result_blob(short, meta(attempt=2)), "j0#2")
     assert round_.kept == []
+
+
+def test_labels_at_the_action_bound_fit(task: Any, trajectory: Any) -> None:
+    initial, arrays = trajectory
+    at_bound = {**arrays, "expert_actions": np.full_like(arrays["expert_actions"], -5.0)}
+    assert expected(task, initial).problem(at_bound) is None
+
+
+def test_a_result_or_failure_from_a_worker_not_given_the_attempt_is_ignored(
+    task: Any, trajectory: Any
+) -> None:
+    from swarm_runtime.comm.messages import JobFailedMsg, encode
+
+    initial, arrays = trajectory
+    round_ = Round(task, initial)
+    # an eavesdropper sends the job's result under its own id, with a meta that matches it
+    assert not round_.send(result_blob(arrays, meta(worker="nobody")), worker="nobody")
+    assert round_.book.counts["results_not_holder"] == 1 and round_.kept == []
+    for _ in range(3):  # three forged failures used to abort the training
+        failed = encode(JobFailedMsg(job="j0", attempt=0, reason="forged"))
+        round_.coordinator._on_result(
+            "nobody", failed, round_.assembler, round_.book, DIGEST, lambda *a: None, lambda *a: None
+        )
+    assert round_.book.counts["failures_not_holder"] == 3 and round_.book.jobs["j0"].failures == []
+    assert round_.send(result_blob(arrays, meta()))  # the holder's own
+    assert round_.kept == ["j0"]

@@ -96,7 +96,28 @@ def test_results_never_handed_out_or_unknown_are_refused() -> None:
     jobs.worker_up("a", 4)
     assert not jobs.result("a", "j0", 0)  # not assigned yet: a forged result
     assert not jobs.result("a", "nope", 0)
-    assert jobs.counts["results_unknown"] == 2 and not jobs.done
+    assert jobs.counts["results_not_holder"] == 1 and jobs.counts["results_unknown"] == 1
+    assert not jobs.done
+
+
+def test_a_result_or_failure_counts_only_from_the_worker_its_attempt_was_handed_to() -> None:
+    clock = Clock()
+    jobs = book([4], timeout=1.0, clock=clock)
+    jobs.worker_up("a", 4)
+    jobs.worker_up("b", 4)
+    assert [(w, j.id, n) for w, j, n in jobs.assignments()] == [("a", "j0", 0)]
+    # b eavesdropped the job; "nobody" never registered: neither's result or failure counts
+    assert not jobs.result("b", "j0", 0) and not jobs.result("nobody", "j0", 0)
+    jobs.failed("b", "j0", 0, "forged")
+    jobs.failed("nobody", "j0", 0, "forged")
+    assert jobs.counts["results_not_holder"] == 2 and jobs.counts["failures_not_holder"] == 2
+    assert jobs.jobs["j0"].failures == [] and jobs.busy == 1 and not jobs.done
+    clock.now = 1.0
+    jobs.expire()
+    assert [(w, j.id, n) for w, j, n in jobs.assignments()] == [("b", "j0", 1)]
+    assert not jobs.result("a", "j0", 1)  # a holds attempt 0, not 1
+    assert jobs.result("a", "j0", 0)  # its own, late: the first result, kept
+    assert jobs.done == {"j0"}
 
 
 def test_failures_requeue_until_the_limit_then_the_round_fails() -> None:
