@@ -11,7 +11,8 @@
 # processes end (agents leave after the run's STOP) or until it is stopped.
 # ROUTER_LOG=FILE keeps the router's output (with RUST_LOG set: `swarm deploy denials FILE`).
 # A training plan's workers (worker-W.json5) are started here too; the coordinator is
-# `swarm train … --collector zenoh --workers 0 --connect ROUTER --zenoh-config HOST_DIR/coordinator.json5`.
+# `swarm train … --collector zenoh --workers 0 --connect ROUTER --zenoh-config HOST_DIR/coordinator.json5
+#  --key-file HOST_DIR/coordinator.msgkey`.
 set -euo pipefail
 host_dir=$1 run_yaml=${2:-} out=${3:-runs/planned}
 run_id=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["run_id"])' "$host_dir/host.json")
@@ -47,7 +48,7 @@ pids+=($!)
 
 sim_pid=
 if [ -f "$host_dir/sim.json5" ]; then
-  swarm sim --config "$run_yaml" --out "$out" --zenoh-config "$host_dir/sim.json5" &
+  swarm sim --config "$run_yaml" --out "$out" --zenoh-config "$host_dir/sim.json5" --key-file "$host_dir/sim.msgkey" &
   sim_pid=$!
   pids+=("$sim_pid")
 fi
@@ -55,13 +56,13 @@ members=()
 for config in "$host_dir"/agent-*.json5; do
   [ -e "$config" ] || continue
   id=${config##*/agent-}; id=${id%.json5}
-  swarm agent --config "$run_yaml" --id "$id" --zenoh-config "$config" &
+  swarm agent --config "$run_yaml" --id "$id" --zenoh-config "$config" --key-file "${config%.json5}.msgkey" &
   pids+=($!) members+=($!)
 done
 for config in "$host_dir"/worker-*.json5; do
   [ -e "$config" ] || continue
   worker=${config##*/worker-}; worker=${worker%.json5}
-  swarm worker --run "$run_id" --worker-id "$worker" --zenoh-config "$config" &
+  swarm worker --run "$run_id" --worker-id "$worker" --zenoh-config "$config" --key-file "${config%.json5}.msgkey" &
   pids+=($!) members+=($!)
 done
 

@@ -9,7 +9,10 @@ everything not granted; each identity is granted exactly the keys its role needs
 reports, and declare only its own liveliness token; only the sim puts observations, RESET,
 END and STOP; only the coordinator puts jobs and serves a training round's weights; worker w
 puts only under its own swarm's keys and its own registration and results). Certificates come
-from ``cryptography``; nothing here is hand-rolled crypto.
+from ``cryptography``; nothing here is hand-rolled crypto. A router may forward what the processes
+it serves may send, nothing more; a host's folder holds its router's credential and its own
+processes' (certificates, passwords, message keys ``NAME.msgkey``: comm/auth.py), never another
+host's.
 
 Liveliness is bound to credentials by the same ACL: only agent i's certificate may declare
 agent i's token, so in a planned deployment a token on that key is agent i's own (Zenoh does
@@ -26,11 +29,13 @@ import os
 import re
 import secrets
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from pydantic import Field, model_validator
 
+from swarm_runtime.comm.auth import Key, TeamKeys, worker_key, write_key_file
 from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys, check_run_id, check_worker_id
 from swarm_runtime.config import FrozenModel
 
@@ -258,9 +263,13 @@ def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: list[s
     }
 
 
-def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[str, Any]]:
+def role_rules(
+    run_id: str, role: str, member: str | None = None, forwards: Sequence[tuple[str, str | None]] = ()
+) -> list[dict[str, Any]]:
     """What one identity may do, as ACL rules ("ingress": what it sends into its router);
-    ``member`` is the agent id of an agent, the worker id of a worker."""
+    ``member`` is the agent id of an agent, the worker id of a worker. A router forwards: it may
+    send what the processes it serves (``forwards``: their roles and members) may send, and
+    nothing of its own, so a router's credential is worth no more than its host's processes'."""
     keys, coord = RunKeys(run_id), CoordinatorKeys(run_id)
     everything = [f"{keys.prefix}/**"]
     name = f"{role}-{member}" if member is not None else role
@@ -317,16 +326,27 @@ def role_rules(run_id: str, role: str, member: str | None = None) -> list[dict[s
             *_serve(name, [swarm, coord.info(member)]),
         ]
     if role == "router":
-        return [_rule("router-all", ALL_MESSAGES, ["**"], ["ingress", "egress"])]
+        rules = list(receive)
+        for other_role, other_member in forwards:
+            for rule in role_rules(run_id, other_role, other_member):
+                if not rule["id"].endswith(("-receive", "-watch")):  # a router's own are above
+                    rules.append({**rule, "id": f"{name}-forward-{rule['id']}"})
+        return rules
     raise ValueError(f"unknown role {role!r}")
 
 
-def access_control(run_id: str, identities: dict[str, tuple[str, str | None]]) -> dict[str, Any]:
+def access_control(
+    run_id: str,
+    identities: dict[str, tuple[str, str | None]],
+    forwards: dict[str, list[tuple[str, str | None]]] | None = None,
+) -> dict[str, Any]:
     """The router's ``access_control`` block: deny by default; each identity (a certificate common
-    name, also its user name) gets its role's rules."""
+    name, also its user name) gets its role's rules; ``forwards`` names, per router identity, the
+    processes whose messages it forwards (default: none)."""
     rules, subjects, policies = [], [], []
+    forwards = forwards or {}
     for identity, (role, member) in sorted(identities.items()):
-        own = role_rules(run_id, role, member)
+        own = role_rules(run_id, role, member, forwards.get(identity, []))
         for rule in own:
             rule["id"] = f"{identity}:{rule['id']}"
         rules += own
@@ -398,6 +418,38 @@ def _json5(path: Path, config: dict[str, Any], private: bool = False) -> None:
     _write(path, (json.dumps(config, indent=2) + "\n").encode(), private)
 
 
+def router_forwards(hosts: HostMap) -> dict[str, list[tuple[str, str | None]]]:
+    """Per router identity, the processes whose messages it forwards: a spoke's, its own host's;
+    the hub's, every host's (it relays between the spokes)."""
+    identities = hosts.identities()
+    hub = hosts.hub_host
+    found: dict[str, list[tuple[str, str | None]]] = {}
+    for host in hosts.hosts:
+        served = (
+            hosts.processes(host) if host is not hub else [n for h in hosts.hosts for n in hosts.processes(h)]
+        )
+        found[f"router-{host.name}"] = [identities[name] for name in served]
+    return found
+
+
+def process_keys(hosts: HostMap) -> dict[str, Key]:
+    """Each process's message key (comm/auth.py), from one run key and one coordinator key: the sim
+    holds the run key, agent i its own derived one, the coordinator its key, worker w its own."""
+    run_key, coordinator = Key.generate(), Key.generate()
+    team = TeamKeys(run_key)
+    keys: dict[str, Key] = {}
+    for identity, (role, member) in hosts.identities().items():
+        if role == "sim":
+            keys[identity] = run_key
+        elif role == "agent":
+            keys[identity] = team.agent(int(str(member)))
+        elif role == "coordinator":
+            keys[identity] = coordinator
+        elif role == "worker":
+            keys[identity] = worker_key(coordinator, str(member))
+    return keys
+
+
 def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str, Any]:
     """Write every host's files under ``out/{host}/``; returns a summary (what runs where).
 
@@ -412,8 +464,8 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
     hub = hosts.hub_host
     identities = hosts.identities()
     passwords = {identity: secrets.token_urlsafe(24) for identity in identities}
-    acl = access_control(hosts.run_id, identities)
-    dictionary = "".join(f"{identity}:{passwords[identity]}\n" for identity in sorted(identities))
+    acl = access_control(hosts.run_id, identities, router_forwards(hosts))
+    message_keys = process_keys(hosts)
     link_tx = {"lease": hosts.lease_ms, "keep_alive": 4}  # every link, routers' and clients' alike
     summary: dict[str, Any] = {"run_id": hosts.run_id, "hub": hub.name, "hosts": {}}
     for host in hosts.hosts:
@@ -425,6 +477,12 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
         _write(folder / f"{router}.pem", cert)
         _write(folder / f"{router}.key", key, private=True)
         _write(folder / "ca.pem", _pem_cert(ca.cert))
+        # The passwords this router checks: its own processes', and at the hub the routers that
+        # connect to it; never another host's processes'.
+        checked = hosts.processes(host) + (
+            [f"router-{h.name}" for h in hosts.hosts if h is not hub] if host is hub else []
+        )
+        dictionary = "".join(f"{identity}:{passwords[identity]}\n" for identity in sorted(checked))
         _write(folder / "credentials.txt", dictionary.encode(), private=True)
         tls = {
             "root_ca_certificate": str(where / "ca.pem"),
@@ -468,6 +526,7 @@ def write_plan(hosts: HostMap, out: Path, root: Path | None = None) -> dict[str,
             cert, key = ca.issue(name)
             _write(folder / f"{name}.pem", cert)
             _write(folder / f"{name}.key", key, private=True)
+            write_key_file(folder / f"{name}.msgkey", message_keys[name])
             client = {
                 "mode": "client",
                 "connect": {"endpoints": [endpoint]},
