@@ -84,18 +84,34 @@ def _cmd_model_init(args: argparse.Namespace) -> int:
 
 def _format_certificate_table(cert_summary: dict[str, object], support: str, s_bound_note: str) -> str:
     rows = [f"support: {support}  ({s_bound_note})", ""]
-    header = f"{'layer':>5}  {'σ_q̂':>8}  {'σ_q̃':>8}  {'‖S̄_K‖∞':>9}  {'𝒜 (ISS)':>10}  {'𝒜_δ (δISS)':>11}"
+    header = (
+        f"{'layer':>5}  {'bound':>8}  {'σ_q̂':>8}  {'σ_q̃':>8}  {'‖S̄_K‖∞':>9}  {'𝒜 (ISS)':>10}  "
+        f"{'𝒜_δ (δISS)':>11}"
+    )
     rows += [header, "-" * len(header)]
-    layers = cert_summary["layers"]
-    assert isinstance(layers, list)
-    for layer in layers:
+    layers, tight = cert_summary["layers"], cert_summary.get("tight_layers") or []
+    assert isinstance(layers, list) and isinstance(tight, list)
+    for layer, per_tap in zip(layers, tight or [None] * len(layers), strict=True):
         rows.append(
-            f"{layer['layer']:>5}  {layer['sigma_q_hat']:>8.4f}  {layer['sigma_q_tilde']:>8.4f}  "
-            f"{layer['S_norm']:>9.3f}  {layer['iss']:>10.4f}  {layer['diss']:>11.4f}"
+            f"{layer['layer']:>5}  {'standard':>8}  {layer['sigma_q_hat']:>8.4f}  "
+            f"{layer['sigma_q_tilde']:>8.4f}  {layer['S_norm']:>9.3f}  "
+            f"{layer['iss']:>10.4f}  {layer['diss']:>11.4f}"
         )
+        if per_tap is not None:
+            rows.append(
+                f"{'':>5}  {'tight':>8}  {per_tap['sigma_q_hat']:>8.4f}  "
+                f"{per_tap['sigma_q_tilde']:>8.4f}  {'':>9}  "
+                f"{per_tap['iss']:>10.4f}  {per_tap['diss']:>11.4f}"
+            )
+    bound = cert_summary.get("diss_bound")
+    by = f" (by the {bound} bound)" if bound else ""
     rows.append("")
     rows.append(f"ISS  (Theorems 1, 3: every 𝒜 < 1):   {'yes' if cert_summary['iss'] else 'no'}")
-    rows.append(f"δISS (Theorems 2, 4: every 𝒜_δ < 1): {'yes' if cert_summary['diss'] else 'no'}")
+    rows.append(f"δISS (Theorems 2, 4: every 𝒜_δ < 1): {'yes' if cert_summary['diss'] else 'no'}{by}")
+    rows.append(
+        "standard: the paper's bound made true; tight: each tap k charged its own ‖S‖∞^k ‖H_k‖, each "
+        "output feature apart (docs/stability.md)"
+    )
     return "\n".join(rows)
 
 
@@ -306,8 +322,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from swarm_runtime.stability.certificate import certify
 
     cert = certify(weights)
-    diss = ", ".join(f"{layer.diss:.3f}" for layer in cert.layers)
-    print(f"model written to {out / 'model.safetensors'}; 𝒜_δ per layer: {diss}; δISS: {cert.diss}")
+    print(f"model written to {out / 'model.safetensors'}: {cert.verdict()}")
     return EXIT_OK
 
 
@@ -785,6 +800,9 @@ def _print_run(result: object, json_output: bool) -> None:
     if m.get("probe"):
         probe = m["probe"]
         diss = ", ".join(f"{d:.3g}" for d in probe["diss"] or [])
+        tight = probe.get("diss_tight") or []
+        if tight:
+            diss += " (tight bound: " + ", ".join(f"{d:.3g}" for d in tight) + ")"
         verdict = "certified δISS" if probe["certified_diss"] else "not certified δISS"
         rate = probe["rate_per_step"]
         print(

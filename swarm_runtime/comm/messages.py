@@ -188,15 +188,18 @@ class EpisodeAckMsg(Message, tag="ack", frozen=True):
     """The version now loaded."""
     weights_sha256: SHA256
     diss: bool
-    """Whether the agent's own certificate check found the model δISS."""
+    """Whether the agent's own certificate check found the model δISS (by either bound)."""
     diss_values: list[FiniteFloat]
-    """𝒜_δ per GGNN layer, as the agent computed it."""
+    """𝒜_δ per GGNN layer by the standard bound, as the agent computed it."""
     token: NONCE
     """The agent's random secret for this episode's actions."""
     nonce: NONCE
     """The nonce of the RESET this answers: the sim takes no ack for a RESET it did not send."""
     refused: Str300 | None = None
     """Why the agent will not run these weights (None: runs)."""
+    diss_tight_values: list[FiniteFloat] = msgspec.field(default_factory=list)
+    """𝒜_δ per GGNN layer by the per-tap, per-feature bound (``diss`` holds when either is below 1
+    in every layer)."""
     conflict: bool = False
     """The agent was sent two different RESETs for this episode (one is forged, or two sims share
     the run id): it runs neither, and the sim ends the run (exit code 9)."""

@@ -105,7 +105,9 @@ def measure_dynamics(
     mse, mse_reset = squared / count, squared_reset / count
     return {
         "diss": [layer.diss for layer in cert.layers],
+        "diss_tight": cert.diss_tight_values,
         "certified_diss": cert.diss,
+        "certified_by": cert.diss_bound,
         "contraction": {
             "initial_gap": float(median_gap[0]),
             "gap_at_step": {str(t): float(median_gap[t]) for t in CHECKPOINTS if t < len(median_gap)},

@@ -272,8 +272,8 @@ class AgentNode:
             self._episode_diss = [float(layer.diss) for layer in cert.layers]
             self._episode_weights = msg.weights_sha256
             if config.require_diss and not cert.diss:
-                diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
-                refused = f"the model is not certified δISS (A_δ = {diss}) and the run requires it"
+                details = cert.verdict().removeprefix("not δISS ")
+                refused = f"the model is not certified δISS {details} and the run requires it"
         except (BlobUnavailable, ModelFileError, ValueError) as exc:
             refused = str(exc)[:300]
             self.node_counters.add("models_refused")  # unreadable, unfit or not served
@@ -315,6 +315,7 @@ class AgentNode:
             weights_sha256=msg.weights_sha256,
             diss=bool(cert.diss) if cert is not None else False,
             diss_values=[float(layer.diss) for layer in cert.layers] if cert is not None else [],
+            diss_tight_values=cert.diss_tight_values if cert is not None else [],
             refused=refused,
             token=token,
             nonce=msg.nonce,

@@ -186,6 +186,7 @@ def probe_summary(gaps: np.ndarray, certificate: dict[str, Any] | None) -> dict[
         "rate_per_step": contraction_rate(median) if len(median) > 1 else None,
         "worst_rate_per_step": contraction_rate(worst) if len(worst) > 1 else None,
         "diss": certificate.get("diss_values") if certificate else None,
+        "diss_tight": certificate.get("diss_tight_values") if certificate else None,
         "certified_diss": certificate.get("diss") if certificate else None,
     }
 
@@ -949,11 +950,12 @@ class SimServer:
         """What the agents' own certificate checks said (they all load the same weights)."""
         if not self.acks:
             return None
-        reports = {(a.diss, tuple(a.diss_values)) for a in self.acks.values()}
-        diss, values = next(iter(sorted(reports)))
+        reports = {(a.diss, tuple(a.diss_values), tuple(a.diss_tight_values)) for a in self.acks.values()}
+        diss, values, tight = next(iter(sorted(reports)))
         return {
             "diss": diss,
             "diss_values": list(values),
+            "diss_tight_values": list(tight),
             "agents": len(self.acks),
             "agree": len(reports) == 1,
             "weights_sha256": next(iter(self.acks.values())).weights_sha256,
@@ -970,8 +972,7 @@ class SimServer:
             from swarm_runtime.stability.certificate import certify
 
             cert = certify(load_weights(c.model))
-            diss = ", ".join(f"{layer.diss:.3g}" for layer in cert.layers)
-            model = f"{Path(c.model).stem} ({'δISS' if cert.diss else 'not δISS'}, A_δ = {diss})"
+            model = f"{Path(c.model).stem} ({cert.verdict()})"
         except Exception:  # the picture must not fail the run
             model = Path(c.model).stem
         status = "" if metrics["status"] == "finished" else f" — interrupted at step {metrics['last_step']}"

@@ -11,6 +11,13 @@ Norm conventions (derived in docs/stability.md):
   ≤ ‖x‖∞ · ‖S̄_K‖∞ · ‖H‖, with ‖S̄_K‖∞ = Σ_k ‖S‖∞^k bounding ‖[I, S, …, S^K]‖∞ and
   ‖H‖ = max_k ‖H_kᵀ‖∞. Every product below uses those two factors.
 
+Two bounds are computed from the same weights (docs/stability.md, "A per-tap, per-feature
+bound"): the *standard* one above, the paper's proof made a true bound, and the *tight* one,
+which charges each tap k with its own gain ‖S‖∞^k ‖H_kᵀ‖∞ and keeps every output feature f apart
+until the last step: 𝒜_δ = max_f [σ_q̂,f γ_f(A) + ¼ γ_f(A) γ_f(Â) + ¼ γ_f(B) γ_f(Ã)] with
+γ_f(H) = Σ_k ‖S‖∞^k Σ_g |H_k[g, f]|. It is never looser, and lets tap 0 (the agent's own state)
+carry memory while the layer stays certified.
+
 The formula functions take either NumPy arrays or torch tensors, so the
 certificate printed by ``swarm certify`` and the regularizer Π minimized during
 training are the same arithmetic.
@@ -26,7 +33,7 @@ import numpy as np
 from pydantic import Field
 
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.model.support import SupportKind, filter_support_norm_bound
+from swarm_runtime.model.support import SupportKind, filter_support_norm_bound, support_norm_bound
 from swarm_runtime.model.weights import ModelWeights
 
 
@@ -90,7 +97,51 @@ def layer_constants(
     }
 
 
-def _np_sigmoid(z: Any) -> float:
+def feature_gains(taps: Any, shift_norm: float) -> Any:
+    """γ_f(H) = Σ_k s^k Σ_g |H_k[g, f]| per output feature f (taps (K+1, G, F); s bounds ‖S‖∞):
+    what one filter can make of an input of largest entry 1, at feature f."""
+    per_tap = abs(taps).sum(axis=1)  # (K+1, F)
+    total = per_tap[0]
+    for k in range(1, per_tap.shape[0]):
+        total = total + (shift_norm**k) * per_tap[k]
+    return total
+
+
+def tight_layer_constants(
+    layer: Mapping[str, Any],
+    shift_norm: float,
+    sigmoid: Callable[[Any], Any],
+    maximum: Callable[[Any], Any] = _exact_max,
+) -> dict[str, Any]:
+    """The same constants as :func:`layer_constants` by the per-tap, per-feature bound.
+
+    ``shift_norm`` is s ≥ ‖S‖∞ (not ‖S̄_K‖∞); ``sigmoid`` is applied elementwise. Per output
+    feature f (docs/stability.md): |q̂_f| ≤ σ_q̂,f = σ(γ_f(Â) + γ_f(B̂) + |b̂_f|), likewise σ_q̃,f;
+    |A_S(x)_f| ≤ γ_f(A) for ‖x‖∞ ≤ 1, |Δ A_S(x)_f| ≤ γ_f(A) ‖Δx‖∞, and σ' ≤ ¼. Every constant is
+    the max over f of that feature's bound, so each is at most the standard one.
+    """
+    g = {
+        name: feature_gains(layer[name], shift_norm)
+        for name in ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")
+    }
+    q_hat = sigmoid(g["A_hat"] + g["B_hat"] + abs(layer["b_hat"]))
+    q_tilde = sigmoid(g["A_tilde"] + g["B_tilde"] + abs(layer["b_tilde"]))
+    diss = q_hat * g["A"] + 0.25 * g["A"] * g["A_hat"] + 0.25 * g["B"] * g["A_tilde"]
+    input_gain_delta = q_tilde * g["B"] + 0.25 * g["A"] * g["B_hat"] + 0.25 * g["B"] * g["B_tilde"]
+    return {
+        "sigma_q_hat": maximum(q_hat),
+        "sigma_q_tilde": maximum(q_tilde),
+        "iss": maximum(q_hat * g["A"]),
+        "input_gain": maximum(q_tilde * g["B"]),
+        "diss": maximum(diss),
+        "input_gain_delta": maximum(input_gain_delta),
+        "bias_gain": bias_gain(layer["b"], maximum),
+    }
+
+
+def _np_sigmoid(z: Any) -> Any:
+    if np.ndim(z):
+        return 1.0 / (1.0 + np.exp(-np.asarray(z, dtype=np.float64)))
     return 1.0 / (1.0 + math.exp(-float(z)))
 
 
@@ -127,17 +178,56 @@ class ModelCertificate(FrozenModel):
     support: SupportKind = Field(description="Support kind the bounds were computed for.")
     max_degree: int | None = Field(description="Maximum degree assumed by the support bound, if any.")
     taps: int = Field(description="Filter length K.")
-    layers: list[LayerCertificate] = Field(description="One entry per GGNN layer.")
+    layers: list[LayerCertificate] = Field(description="One entry per GGNN layer: the standard bound.")
+    tight_layers: list[LayerCertificate] = Field(
+        default_factory=list,
+        description="One entry per GGNN layer: the per-tap, per-feature bound (never above the standard).",
+    )
+
+    def _bounds(self) -> list[tuple[LayerCertificate, LayerCertificate]]:
+        return list(zip(self.layers, self.tight_layers or self.layers, strict=True))
 
     @property
     def iss(self) -> bool:
-        """Theorem 3: the deep network is ISS if every layer is."""
-        return all(layer.is_iss for layer in self.layers)
+        """Theorem 3: the deep network is ISS if every layer is (by either bound: both are true)."""
+        return all(a.is_iss or b.is_iss for a, b in self._bounds())
 
     @property
     def diss(self) -> bool:
-        """Theorem 4: the deep network is δISS if every layer is."""
+        """Theorem 4: the deep network is δISS if every layer is (by either bound: both are true)."""
+        return all(a.is_diss or b.is_diss for a, b in self._bounds())
+
+    @property
+    def diss_standard(self) -> bool:
+        """Theorem 4 by the standard bound alone."""
         return all(layer.is_diss for layer in self.layers)
+
+    @property
+    def diss_bound(self) -> str | None:
+        """Which bound certifies δISS: "standard" (then the tight one does too), "tight", or None."""
+        if self.diss_standard:
+            return "standard"
+        return "tight" if self.diss else None
+
+    @property
+    def diss_values(self) -> list[float]:
+        """𝒜_δ per layer by the standard bound."""
+        return [layer.diss for layer in self.layers]
+
+    @property
+    def diss_tight_values(self) -> list[float]:
+        """𝒜_δ per layer by the tight bound."""
+        return [layer.diss for layer in self.tight_layers]
+
+    def verdict(self) -> str:
+        """One line: δISS or not, and by which bound with its 𝒜_δ per layer."""
+        standard = ", ".join(f"{v:.3g}" for v in self.diss_values)
+        tight = ", ".join(f"{v:.3g}" for v in self.diss_tight_values)
+        if self.diss_bound == "standard":
+            return f"δISS (standard bound: A_δ = {standard}; tight: {tight})"
+        if self.diss_bound == "tight":
+            return f"δISS by the tight bound (A_δ = {tight}; standard: {standard})"
+        return f"not δISS (tight bound: A_δ = {tight}; standard: {standard})"
 
     def summary(self) -> dict[str, Any]:
         """The JSON printed by ``swarm certify --json``."""
@@ -155,8 +245,20 @@ class ModelCertificate(FrozenModel):
                 }
                 for c in self.layers
             ],
+            "tight_layers": [
+                {
+                    "layer": c.layer,
+                    "sigma_q_hat": c.sigma_q_hat,
+                    "sigma_q_tilde": c.sigma_q_tilde,
+                    "iss": c.iss,
+                    "diss": c.diss,
+                }
+                for c in self.tight_layers
+            ],
             "iss": self.iss,
             "diss": self.diss,
+            "diss_bound": self.diss_bound,
+            "diss_standard": self.diss_standard,
         }
 
 
@@ -167,15 +269,19 @@ def certify(
     cfg = weights.config
     kind = SupportKind(support) if support is not None else cfg.support
     degree = max_degree if max_degree is not None else cfg.certificate_max_degree
-    s_norm = filter_support_norm_bound(kind, degree if kind.needs_max_degree else None, cfg.taps)
-    layers = []
+    assumed = degree if kind.needs_max_degree else None
+    s_norm = filter_support_norm_bound(kind, assumed, cfg.taps)
+    shift = support_norm_bound(kind, assumed)
+    layers, tight = [], []
     for i in range(len(cfg.ggnn_features)):
-        constants = layer_constants(weights.layer(i), s_norm, _np_sigmoid)
-        layers.append(
-            LayerCertificate(
-                layer=i, S_norm=s_norm, **{key: float(np.asarray(v)) for key, v in constants.items()}
-            )
-        )
+        params = weights.layer(i)
+        constants = {k: float(np.asarray(v)) for k, v in layer_constants(params, s_norm, _np_sigmoid).items()}
+        layers.append(LayerCertificate(layer=i, S_norm=s_norm, **constants))
+        per_tap = {
+            k: float(np.asarray(v)) for k, v in tight_layer_constants(params, shift, _np_sigmoid).items()
+        }
+        # 𝒲 (two graph sequences) keeps the standard form: a true bound whatever σ_q̂ bounds it uses
+        tight.append(LayerCertificate(layer=i, S_norm=s_norm, graph_gain=constants["graph_gain"], **per_tap))
     return ModelCertificate(
-        support=kind, max_degree=degree if kind.needs_max_degree else None, taps=cfg.taps, layers=layers
+        support=kind, max_degree=assumed, taps=cfg.taps, layers=layers, tight_layers=tight
     )

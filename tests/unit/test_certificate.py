@@ -41,7 +41,16 @@ def test_filter_bound_holds_on_random_filters_and_graphs() -> None:
 def test_certificate_summary_has_the_documented_keys(small_architecture: ModelConfig) -> None:
     cert = certify(random_weights(small_architecture, seed=0))
     summary = cert.summary()
-    assert set(summary) == {"support", "max_degree", "layers", "iss", "diss"}
+    assert set(summary) == {
+        "support",
+        "max_degree",
+        "layers",
+        "tight_layers",
+        "iss",
+        "diss",
+        "diss_bound",
+        "diss_standard",
+    }
     assert summary["support"] == "random_walk_laplacian" and summary["max_degree"] is None
     assert [layer["layer"] for layer in summary["layers"]] == [0, 1]
     assert set(summary["layers"][0]) == {"layer", "sigma_q_hat", "sigma_q_tilde", "S_norm", "iss", "diss"}

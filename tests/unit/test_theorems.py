@@ -30,10 +30,20 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from swarm_runtime.model.config import FilterForm
-from swarm_runtime.model.support import SupportKind, filter_support_norm_bound, support_matrix
+from swarm_runtime.model.support import (
+    SupportKind,
+    filter_support_norm_bound,
+    support_matrix,
+    support_norm_bound,
+)
 from swarm_runtime.model.torch_ggnn import GGNNPolicy, RecurrentState
 from swarm_runtime.model.weights import ModelWeights, random_weights
-from swarm_runtime.stability.certificate import LayerCertificate, certify, layer_constants
+from swarm_runtime.stability.certificate import (
+    LayerCertificate,
+    certify,
+    layer_constants,
+    tight_layer_constants,
+)
 from swarm_runtime.tasks.flocking import paper_architecture
 
 BATCH = 8  # trajectories per drawn network: each hypothesis example is 8 trials
@@ -58,6 +68,7 @@ def draw_network(
     layers: int = 1,
     input_scale: float = 1.0,
     s_norm_factor: float = 1.0,
+    bound: str = "standard",
 ) -> tuple[ModelWeights, list[LayerCertificate]]:
     """A random network whose every layer has 𝒜 (which='iss') or 𝒜_δ (which='diss') = ``target``.
 
@@ -65,6 +76,8 @@ def draw_network(
     ``input_scale`` · (1 − 𝒜): the bound's fixed point (ℬ + ‖b‖∞)/(1 − 𝒜) is then
     2 · ``input_scale`` < 1, where tanh alone would not give the bound. ``s_norm_factor``
     scales the ‖S̄_K‖∞ used for the rescaling (1: the true constant; 0.5: a wrong one).
+    ``bound`` "tight" rescales by the per-tap, per-feature constants (with s = ‖S‖∞ scaled by
+    ``s_norm_factor``) and returns those layers: each of them is linear in the same weights.
     """
     rng = np.random.default_rng(seed)
     kind = list(SupportKind)[seed % 4]
@@ -83,28 +96,43 @@ def draw_network(
     )
     weights = random_weights(config, seed=seed, gain=float(rng.uniform(0.5, 3.0)))
     tensors = dict(weights.tensors)
-    s_norm = filter_support_norm_bound(kind, MAX_DEGREE, config.taps) * s_norm_factor
+    if bound == "tight":
+        s_norm = support_norm_bound(kind, MAX_DEGREE) * s_norm_factor
+
+        def constants_of(params: dict[str, np.ndarray]) -> dict[str, object]:
+            return tight_layer_constants(params, s_norm, _vector_sigmoid)
+    else:
+        s_norm = filter_support_norm_bound(kind, MAX_DEGREE, config.taps) * s_norm_factor
+
+        def constants_of(params: dict[str, np.ndarray]) -> dict[str, object]:
+            return layer_constants(params, s_norm, _sigmoid)
+
     for layer in range(layers):
         params = {name: tensors[f"ggnn.{layer}.{name}"] for name in weights.layer(layer)}
         if input_scale < 1:
-            constants = layer_constants(params, s_norm, _sigmoid)
+            constants = constants_of(params)
             # ℬ is linear in B (σ_q̃ depends on B̃, not B) and ‖b‖∞ in b
             for name, gain in (("B", "input_gain"), ("b", "bias_gain")):
                 key = f"ggnn.{layer}.{name}"
                 tensors[key] = tensors[key] * (input_scale * (1 - target) / float(constants[gain]))
             params = {name: tensors[f"ggnn.{layer}.{name}"] for name in weights.layer(layer)}
-        current = float(layer_constants(params, s_norm, _sigmoid)[which])
+        current = float(constants_of(params)[which])  # type: ignore[arg-type]
         # 𝒜 is linear in A; 𝒜_δ is linear in (A, Ã) scaled together (σ_q̂ depends on neither).
         factor = target / current
         tensors[f"ggnn.{layer}.A"] = tensors[f"ggnn.{layer}.A"] * factor
         if which == "diss":
             tensors[f"ggnn.{layer}.A_tilde"] = tensors[f"ggnn.{layer}.A_tilde"] * factor
     weights = ModelWeights(config=config, tensors=tensors)
-    return weights, certify(weights).layers
+    cert = certify(weights)
+    return weights, cert.tight_layers if bound == "tight" else cert.layers
 
 
 def _sigmoid(z: float) -> float:
     return float(1.0 / (1.0 + np.exp(-z)))
+
+
+def _vector_sigmoid(z: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-z))
 
 
 def graphs(rng: np.random.Generator, n: int, kind: SupportKind) -> np.ndarray:
@@ -239,16 +267,18 @@ forms = st.sampled_from(list(FilterForm))
 depths = st.sampled_from([1, 2])
 
 
-def check_iss(seed: int, target: float, form: FilterForm, depth: int) -> tuple[Check, Check]:
-    weights, layers = draw_network(seed, target, "iss", depth, input_scale=0.2)
+def check_iss(
+    seed: int, target: float, form: FilterForm, depth: int, bound: str = "standard"
+) -> tuple[Check, Check]:
+    weights, layers = draw_network(seed, target, "iss", depth, input_scale=0.2, bound=bound)
     assert all(layer.iss == pytest.approx(target) for layer in layers)
     step, over_time = iss_checks(make_trial(weights, seed, form), layers, seed)
     assert step.violations == 0 and over_time.violations == 0
     return step, over_time
 
 
-def check_diss(seed: int, target: float, form: FilterForm, depth: int) -> Check:
-    weights, layers = draw_network(seed, target, "diss", depth)
+def check_diss(seed: int, target: float, form: FilterForm, depth: int, bound: str = "standard") -> Check:
+    weights, layers = draw_network(seed, target, "diss", depth, bound=bound)
     assert all(layer.diss == pytest.approx(target) for layer in layers)
     trial = make_trial(weights, seed, form)
     # different graphs only for the instantaneous filter (the delayed bound takes the same graphs)
@@ -266,6 +296,20 @@ LONG = settings(max_examples=1300, deadline=None, suppress_health_check=[HealthC
 @given(seed=seeds, target=targets, form=forms, depth=depths)
 def test_iss_bounds_hold(seed: int, target: float, form: FilterForm, depth: int) -> None:
     check_iss(seed, target, form, depth)
+
+
+@SHORT
+@given(seed=seeds, target=targets, form=forms, depth=depths)
+def test_the_tight_iss_bounds_hold(seed: int, target: float, form: FilterForm, depth: int) -> None:
+    check_iss(seed, target, form, depth, bound="tight")
+
+
+@SHORT
+@given(seed=seeds, target=targets, form=forms, depth=depths)
+def test_the_tight_diss_bound_holds_with_different_inputs_and_graphs(
+    seed: int, target: float, form: FilterForm, depth: int
+) -> None:
+    check_diss(seed, target, form, depth, bound="tight")
 
 
 @SHORT
@@ -312,10 +356,12 @@ def test_the_diss_bound_is_reached_within_a_factor() -> None:
     assert 0.05 < tightest <= 1.0 + TOL
 
 
-def contraction_violations(weights: ModelWeights, claimed: float, seed: int) -> int:
+def contraction_violations(weights: ModelWeights, claimed: float, seed: int, bound: str = "standard") -> int:
     """Steps where two trajectories (same inputs and graphs) contract by less than ``claimed``."""
     trial = make_trial(weights, seed, FilterForm.INSTANTANEOUS)
-    layers = [layer.model_copy(update={"diss": claimed}) for layer in certify(weights).layers]
+    cert = certify(weights)
+    own = cert.tight_layers if bound == "tight" else cert.layers
+    layers = [layer.model_copy(update={"diss": claimed}) for layer in own]
     return diss_check(trial, trial, layers, seed).violations
 
 
@@ -328,6 +374,20 @@ def test_a_halved_support_norm_is_caught() -> None:
         wrong += contraction_violations(weights, 0.95, seed)
         weights, _ = draw_network(4 * seed + 3, 0.95, "diss")
         right += contraction_violations(weights, 0.95, seed)
+    assert wrong > 0 and right == 0
+
+
+def test_a_halved_shift_norm_in_the_tight_bound_is_caught() -> None:
+    """The same check for the per-tap, per-feature bound: with s = 0.3 ‖S‖∞ (each tap k charged
+    0.3ᵏ of its gain) the networks contract slower than claimed; with the true s, never. (s/2 stays
+    inside this bound's slack on random trajectories; the adversarial search of
+    test_tight_bound.py catches it.)"""
+    wrong = right = 0
+    for seed in range(16):
+        weights, _ = draw_network(4 * seed + 3, 0.95, "diss", s_norm_factor=0.3, bound="tight")
+        wrong += contraction_violations(weights, 0.95, seed, bound="tight")
+        weights, _ = draw_network(4 * seed + 3, 0.95, "diss", bound="tight")
+        right += contraction_violations(weights, 0.95, seed, bound="tight")
     assert wrong > 0 and right == 0
 
 
