@@ -2,6 +2,9 @@
 
 Π = Σ_i ρ₋ min(0, 𝒜_δ,i − 1 − ε) + ρ₊ max(0, 𝒜_δ,i − 1 − ε)
 
+with 𝒜_δ,i of the standard bound, or of the per-tap, per-feature one (``bound: tight``: Π_tight,
+the same hinge and weights).
+
 With 0 < ρ₋ ≪ ρ₊, layers above the hinge are pushed down hard and layers below
 keep a small pull toward faster contraction. A negative ε puts the hinge below 1,
 so a trained model is certified with margin.
@@ -19,15 +22,16 @@ penalized value below the hinge still implies the exact certificate below it.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal
 
 import torch
 from pydantic import Field
 from torch import Tensor
 
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.model.support import filter_support_norm_bound
+from swarm_runtime.model.support import filter_support_norm_bound, support_norm_bound
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
-from swarm_runtime.stability.certificate import layer_constants
+from swarm_runtime.stability.certificate import layer_constants, tight_layer_constants
 
 
 class RegularizerConfig(FrozenModel):
@@ -42,6 +46,13 @@ class RegularizerConfig(FrozenModel):
         description=(
             "Relative temperature τ of the log-sum-exp upper bound used for every max, as a fraction "
             "of that max (0: the exact max of the paper; 0.02 overestimates it by at most 2 % × log n)."
+        ),
+    )
+    bound: Literal["standard", "tight"] = Field(
+        default="standard",
+        description=(
+            "Which 𝒜_δ Π penalizes: the standard bound (the paper's, made true), or the per-tap, "
+            "per-feature one (Π_tight, docs/stability.md), which lets tap 0 keep memory while certified."
         ),
     )
 
@@ -62,19 +73,28 @@ def smooth_maximum(relative_temperature: float) -> Callable[[Tensor], Tensor]:
     return maximum
 
 
-def layer_diss(policy: GGNNPolicy, smooth_max_temperature: float = 0.0) -> list[Tensor]:
-    """𝒜_δ of every GGNN layer, as differentiable scalars (an upper bound of it when τ > 0)."""
+def layer_diss(
+    policy: GGNNPolicy, smooth_max_temperature: float = 0.0, bound: str = "standard"
+) -> list[Tensor]:
+    """𝒜_δ of every GGNN layer by ``bound`` ("standard" or "tight"), as differentiable scalars
+    (an upper bound of it when τ > 0)."""
     cfg = policy.config
     degree = cfg.certificate_max_degree if cfg.support.needs_max_degree else None
-    s_norm = filter_support_norm_bound(cfg.support, degree, cfg.taps)
+    constants_of: Callable[..., dict[str, Tensor]]
+    if bound == "tight":
+        norm, constants_of = support_norm_bound(cfg.support, degree), tight_layer_constants
+    elif bound == "standard":
+        norm, constants_of = filter_support_norm_bound(cfg.support, degree, cfg.taps), layer_constants
+    else:
+        raise ValueError(f"unknown bound {bound!r}")
     maximum = smooth_maximum(smooth_max_temperature) if smooth_max_temperature > 0 else None
     out = []
     for i in range(len(cfg.ggnn_features)):
         params = policy.layer_params(i)
         constants = (
-            layer_constants(params, s_norm, torch.sigmoid)
+            constants_of(params, norm, torch.sigmoid)
             if maximum is None
-            else layer_constants(params, s_norm, torch.sigmoid, maximum)
+            else constants_of(params, norm, torch.sigmoid, maximum)
         )
         out.append(constants["diss"])
     return out
@@ -83,7 +103,7 @@ def layer_diss(policy: GGNNPolicy, smooth_max_temperature: float = 0.0) -> list[
 def stability_penalty(policy: GGNNPolicy, config: RegularizerConfig) -> Tensor:
     """Π summed over the layers of ``policy``."""
     total = torch.zeros((), dtype=policy.param("output.b_y").dtype)
-    for diss in layer_diss(policy, config.smooth_max_temperature):
+    for diss in layer_diss(policy, config.smooth_max_temperature, config.bound):
         excess = diss - 1.0 - config.epsilon
         total = (
             total

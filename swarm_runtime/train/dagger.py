@@ -231,12 +231,14 @@ class DaggerTrainer:
         val = self.validation_loss()
         self.epoch += 1
         diss = [float(v.detach()) for v in layer_diss(self.policy)]
+        diss_tight = [float(v.detach()) for v in layer_diss(self.policy, bound="tight")]
         record = {
             "epoch": self.epoch,
             "train_loss": total / max(weight, 1),
             "val_loss": val,
             "penalty": penalty_value,
             "diss": diss,
+            "diss_tight": diss_tight,
             "training_trajectories": self.training_size(),
             "epoch_trajectories": weight,
             "seconds": time.perf_counter() - started,
@@ -259,6 +261,11 @@ class DaggerTrainer:
             keep[rng.permutation(total)[:wanted]] = True
         offsets = np.cumsum([0, *sizes])
         return [keep[offsets[i] : offsets[i + 1]] for i in range(len(sizes))]
+
+    def _shown_bound(self) -> str:
+        """The history entry of the bound the training penalizes (progress shows that one)."""
+        stability = self.config.stability
+        return "diss_tight" if stability is not None and stability.bound == "tight" else "diss"
 
     def eligible(self, diss: list[float]) -> bool:
         """Whether an epoch's weights may be exported: an sGGNN's must be certified δISS.
@@ -414,7 +421,7 @@ class DaggerTrainer:
             bar.set_postfix(
                 loss=f"{record['train_loss']:.4f}",
                 val=f"{record['val_loss']:.4f}",
-                diss=f"{max(record['diss']):.3f}",
+                diss=f"{max(record.get(self._shown_bound(), record['diss'])):.3f}",
                 n=record["training_trajectories"],
             )
         bar.close()
