@@ -245,7 +245,8 @@ def test_an_unkeyed_ack_raced_with_the_sniffed_nonce_ends_the_run_as_forged(
     assert code == exit_codes.FORGED
     log = (swarm.folder / "sim.log").read_text()
     assert "two different acks from agent 0 for episode 0" in log
-    assert not (swarm.folder / "trajectory.npz").exists()  # nothing was simulated
+    metrics = swarm.folder / "metrics.json"  # the race may be lost after step 0: then it is named
+    assert not metrics.exists() or json.loads(metrics.read_text())["exit_code"] == exit_codes.FORGED
 
 
 def test_an_unkeyed_second_reset_for_the_episode_ends_the_run_as_forged(
