@@ -234,3 +234,24 @@ def test_features_are_bounded_apart() -> None:
     constants = tight_layer_constants(layer, 2.0, sigmoid)
     q0 = 1 / (1 + np.exp(-0.0))  # feature 0's gate sees nothing: σ(0)
     assert float(constants["diss"]) == pytest.approx(q0 * 0.6)  # feature 1 contributes 0·… only
+
+
+def test_a_layer_that_keeps_its_state_is_certified_by_the_tight_bound_only() -> None:
+    """Tap 0 (the agent's own state) of gain 0.8 behind an open gate: the standard bound charges it
+    ‖S̄_2‖∞ = 7 times and refuses the layer; the tight bound charges it once and certifies it, and
+    the layer does keep its state: a uniform state decays by about 0.8 a step, not 0.01."""
+    zero = np.zeros((3, 1, 1))
+    layer = {name: zero.copy() for name in NAMES}
+    layer["A"] = np.array([[[0.8]], [[0.0]], [[0.0]]])
+    layer["B"] = np.array([[[0.1]], [[0.0]], [[0.0]]])
+    layer.update(b=np.zeros(1), b_hat=np.array([3.0]), b_tilde=np.zeros(1))
+    tight = tight_layer_constants(layer, 2.0, sigmoid)
+    standard = layer_constants(layer, 7.0, sigmoid)
+    assert float(tight["diss"]) < 1 < float(standard["diss"])
+    params = {k: torch.from_numpy(v) for k, v in layer.items()}
+    x = torch.full((4, 1), 0.5, dtype=torch.float64)
+    u = torch.zeros(4, 1, dtype=torch.float64)
+    ring = np.roll(np.eye(4), 1, axis=1) + np.roll(np.eye(4), -1, axis=1)
+    support = torch.from_numpy(support_matrix(ring, SupportKind.RANDOM_WALK_LAPLACIAN))
+    after = layer_step(params, x, u, support)
+    assert 0.7 < float(after.abs().max() / x.abs().max()) <= float(tight["diss"]) + 1e-12
