@@ -222,7 +222,10 @@ def test_a_run_across_two_hosts_equals_the_centralized_model_and_its_acl_holds(
     [
         {
             "agents": 6,
-            "steps": 450,
+            # Long enough to outlast the partition and the reconnection (~5 s) even when the near
+            # agents step alone at full speed (~200 steps/s on an idle 2-core machine: with 450
+            # steps the run ended before the far host came back, and the test failed alone).
+            "steps": 3000,
             "run_id": "partition",
             "step_timeout_s": 0.5,
             "neighbour_timeout_s": 0.5,
