@@ -1201,16 +1201,17 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
             + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
         )
-    if summary["degradation"]:
-        from swarm_runtime.evaluation.stats import significance
+    from swarm_runtime.evaluation.stats import significance
 
-        first = summary["degradation"][0]
-        base = first["baseline"]
+    pairs = list(dict.fromkeys((d["a"], d["b"]) for d in summary["degradation"]))
+    for a, b in pairs:
+        rows = [d for d in summary["degradation"] if (d["a"], d["b"]) == (a, b)]
+        base = rows[0]["baseline"]
         print(
             f"change of the median {metric} from {base['latency_ms']:g} ms ± {base['jitter_ms']:g}, drop "
-            f"{base['drop']:g} (same N, R), paired per trajectory, {first['b']} against {first['a']}:"
+            f"{base['drop']:g} (same N, R), paired per trajectory, {b} against {a}:"
         )
-        for d in summary["degradation"]:
+        for d in rows:
             change = d[metric]
             print(
                 f"  N={d['agents']:<3} R={d['range']:g} m | {d['latency_ms']:>5g} ms ± {d['jitter_ms']:g} | "

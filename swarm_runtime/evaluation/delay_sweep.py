@@ -433,16 +433,27 @@ def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
     return tuple(row[k] for k in CONDITION_FIELDS)
 
 
+def _oriented(a: str, b: str, certificates: dict[str, dict[str, Any]]) -> tuple[str, str]:
+    """(A, B) for differences B − A: the δISS-certified one (every seed) as B when only one is."""
+    if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
+        return b, a
+    return a, b
+
+
 def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
     """(A, B) for the difference maps B − A: a δISS-certified controller (every seed) minus one
     that is not, if the first two controllers are such a pair; else the second minus the first."""
     names = list(spec.controllers())
     if len(names) < 2:
         return None
-    a, b = names[0], names[1]
-    if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
-        return b, a
-    return a, b
+    return _oriented(names[0], names[1], certificates)
+
+
+def comparison_pairs(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
+    """Every pair of controllers, each oriented as :func:`comparison_pair` orients the first two
+    (which come first): a third arm is compared with each of the others."""
+    names = list(spec.controllers())
+    return [_oriented(a, b, certificates) for i, a in enumerate(names) for b in names[i + 1 :]]
 
 
 def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -493,8 +504,9 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
         cells.append(entry)
     pair = comparison_pair(spec, certificates)
     comparisons = []
-    if pair is not None:
-        a, b = pair
+    degradation = []
+    for a, b in comparison_pairs(spec, certificates):
+        degradation += _degradation(spec, by_condition, a, b, metrics[0])
         for condition, per_controller in sorted(by_condition.items()):
             if a not in per_controller or b not in per_controller:
                 continue
@@ -520,7 +532,7 @@ def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str,
         "difference": None if pair is None else {"a": pair[0], "b": pair[1]},
         "cells": cells,
         "comparisons": comparisons,
-        "degradation": [] if pair is None else _degradation(spec, by_condition, *pair, metrics[0]),
+        "degradation": degradation,
     }
 
 
@@ -589,7 +601,14 @@ def write_sweep_outputs(
     for r, jitter in itertools.product(spec.ranges, spec.jitter_ms):
         suffix = "" if len(spec.ranges) == 1 and len(spec.jitter_ms) == 1 else f"_R{r:g}_J{jitter:g}"
         cells = [c for c in summary["cells"] if c["range"] == r and c["jitter_ms"] == jitter]
-        comparisons = [c for c in summary["comparisons"] if c["range"] == r and c["jitter_ms"] == jitter]
+        difference = summary["difference"] or {}
+        comparisons = [
+            c
+            for c in summary["comparisons"]
+            if c["range"] == r
+            and c["jitter_ms"] == jitter
+            and (c["a"], c["b"]) == (difference.get("a"), difference.get("b"))  # the map's pair
+        ]
         title = (
             f"{spec.task}: R = {r:g} m, jitter ± {jitter:g} ms, "
             f"{spec.trajectories} trajectories per cell ({spec.engine} engine)"

@@ -238,3 +238,43 @@ def test_the_difference_is_certified_minus_uncertified_whichever_is_listed_first
     both = {"a": {"diss": True}, "b": {"diss": True}}
     assert comparison_pair(listed("a", "b"), both) == ("a", "b")  # no such pair: second minus first
     assert comparison_pair(listed("a"), both) is None
+
+
+def test_every_pair_of_three_controllers_is_compared_and_the_map_keeps_the_first_pair() -> None:
+    from types import SimpleNamespace
+
+    from swarm_runtime.evaluation.delay_sweep import comparison_pairs
+
+    def listed(*names: str) -> Any:
+        return SimpleNamespace(controllers=lambda: {n: [] for n in names})
+
+    certificates = {"ggnn": {"diss": False}, "sggnn": {"diss": True}, "tight": {"diss": True}}
+    # a third arm against each of the others; certified minus uncertified, else later minus earlier
+    assert comparison_pairs(listed("ggnn", "sggnn", "tight"), certificates) == [
+        ("ggnn", "sggnn"),
+        ("ggnn", "tight"),
+        ("sggnn", "tight"),
+    ]
+    assert comparison_pairs(listed("tight", "ggnn", "sggnn"), certificates) == [
+        ("ggnn", "tight"),
+        ("tight", "sggnn"),
+        ("ggnn", "sggnn"),
+    ]
+    assert comparison_pairs(listed("a"), certificates) == []
+
+
+def test_a_sweep_of_three_controllers_reports_each_pair(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "three"
+    args = ["sweep", "flocking", "--out", str(out), "--quiet", "--json"]
+    for name, path in (("a", models[0]), ("b", models[1]), ("c", models[0])):
+        args += ["--model", f"{name}={path}"]
+    assert main([*args, *GRID]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    pairs = {(c["a"], c["b"]) for c in summary["comparisons"]}
+    assert pairs == {(d["a"], d["b"]) for d in summary["degradation"]} == {("a", "b"), ("a", "c"), ("b", "c")}
+    assert summary["difference"] == {"a": "a", "b": "b"}
+    # c is a's file: every one of their paired differences is zero
+    same = [c for c in summary["comparisons"] if (c["a"], c["b"]) == ("a", "c")]
+    assert same and all(c["flocking_error"]["median_difference"] == 0 for c in same)
