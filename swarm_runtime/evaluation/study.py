@@ -142,15 +142,32 @@ def _failure_kinds(rows: Sequence[dict[str, Any]]) -> list[str]:
     return [k for k, v in rows[0].items() if isinstance(v, bool) and k not in ("failure", "delayed")]
 
 
+def model_pairs(result: SweepResult) -> list[tuple[str, str]]:
+    """Every pair of models as (A, B) for B − A: the stable one as B when only one of the two is
+    stable, else the later listed; a third arm is compared with each of the others."""
+    r = roles(result)
+    models = [c for c in result.controllers if c != EXPERT]
+    out = []
+    for i, a in enumerate(models):
+        for b in models[i + 1 :]:
+            out.append((b, a) if r[a] == "stable" and r[b] != "stable" else (a, b))
+    return out
+
+
 def all_comparisons(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """condition key → {"unstable vs stable": …, "<model> vs expert": …}."""
+    """condition key → {"stable vs unstable": …, "<B> vs <A>" for every other pair of models,
+    "<model> vs expert": …}."""
     pair = comparison_pair(result)
     models = [c for c in result.controllers if c != EXPERT]
+    others = [p for p in model_pairs(result) if pair is None or set(p) != set(pair)]
     out: dict[str, dict[str, Any]] = {}
     for cond in result.conditions:
         entry: dict[str, Any] = {}
         if pair is not None and _rows(result, pair[0], cond.key) and _rows(result, pair[1], cond.key):
             entry["stable vs unstable"] = compare(result, pair[0], pair[1], cond.key, metrics)
+        for a, b in others:
+            if _rows(result, a, cond.key) and _rows(result, b, cond.key):
+                entry[f"{b} vs {a}"] = compare(result, a, b, cond.key, metrics)
         if _rows(result, EXPERT, cond.key):
             for m in models:
                 entry[f"{m} vs expert"] = compare(result, EXPERT, m, cond.key, metrics)
@@ -443,9 +460,7 @@ def _report(
         "|" + "---|" * (len(names) + 4),
     ]
     for cond in result.conditions:
-        for name, comp in comparisons.get(cond.key, {}).items():
-            if name != "stable vs unstable" and not name.endswith("vs expert"):
-                continue
+        for comp in comparisons.get(cond.key, {}).values():
             cells = [
                 "no pairs"
                 if comp[m]["median_difference"] is None

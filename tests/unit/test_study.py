@@ -309,3 +309,24 @@ def test_summaries_leave_out_controllers_that_did_not_run_and_metrics_that_never
     stable = summary["certified"][KEYS[0]]["error"]
     assert stable["n"] == 0 and np.isnan(stable["median"])
     assert summary["plain"][KEYS[0]]["error"]["n"] == TRAJ
+
+
+def test_a_third_model_is_compared_with_each_of_the_others_and_the_claims_keep_the_first_pair() -> None:
+    from swarm_runtime.evaluation.study import model_pairs
+
+    result = sweep(LOWER, BASE)
+    result.controllers = [EXPERT, "plain", "certified", "tight"]
+    result.certificates["tight"] = [{"diss": True}]
+    result.seeds["tight"] = ["t.safetensors"]
+    lowest = per_condition(lambda c: np.linspace(1.0, 2.0, TRAJ) - 0.5)
+    for cond in CONDS:
+        for b in range(TRAJ):
+            result.records.append(record("tight", 0, cond, b, float(lowest[cond.key][b]), False))
+    # the stable one as B against the unstable one, else the later listed
+    assert model_pairs(result) == [("plain", "certified"), ("plain", "tight"), ("certified", "tight")]
+    entry = all_comparisons(result, ["error"])[KEYS[0]]
+    assert set(entry) == {"stable vs unstable", "tight vs plain", "tight vs certified"}
+    assert (entry["stable vs unstable"]["a"], entry["stable vs unstable"]["b"]) == ("plain", "certified")
+    assert entry["tight vs certified"]["error"]["median_difference"] == pytest.approx(-0.2)
+    assert entry["tight vs plain"]["error"]["median_difference"] == pytest.approx(-0.5)
+    assert comparison_pair(result) == ("plain", "certified")  # what the paper's claims are judged on
