@@ -22,7 +22,6 @@ import zenoh
 from swarm_runtime.comm.auth import TAG_BYTES
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import (
-    EpisodeAckMsg,
     ObservationMsg,
     ReportMsg,
     ResetMsg,
@@ -36,24 +35,10 @@ from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.launcher import free_port, run_local
 from tests.system.conftest import run_config
+from tests.unit.test_handshake import ack as forged_ack
 
 AGENTS = 3
 TIMING = {"step_seconds"}  # wall-clock figures: the only arrays two equal runs may differ in
-
-
-def forged_ack(agent: int, nonce: str, digest: str, token: str, **changes: object) -> bytes:
-    fields: dict[str, object] = {
-        "episode": 0,
-        "agent": agent,
-        "weights_version": 0,
-        "weights_sha256": digest,
-        "diss": True,
-        "diss_values": [0.5],
-        "token": token,
-        "nonce": nonce,
-        **changes,
-    }
-    return encode(EpisodeAckMsg(**fields))  # type: ignore[arg-type]
 
 
 def open_reset(payload: bytes) -> ResetMsg | None:
