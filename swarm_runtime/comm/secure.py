@@ -270,11 +270,20 @@ def role_rules(
     ``member`` is the agent id of an agent, the worker id of a worker. A router forwards: it may
     send what the processes it serves (``forwards``: their roles and members) may send, and
     nothing of its own, so a router's credential is worth no more than its host's processes'."""
-    keys, coord = RunKeys(run_id), CoordinatorKeys(run_id)
-    everything = [f"{keys.prefix}/**"]
     name = f"{role}-{member}" if member is not None else role
-    # What any member may receive and watch: deliveries to it pass the router's egress.
-    receive = [
+    if role != "router":
+        return [*_receive_rules(run_id, name), *_sending_rules(run_id, role, member, name)]
+    rules = _receive_rules(run_id, name)
+    for other_role, other_member in forwards:
+        other = f"{other_role}-{other_member}" if other_member is not None else other_role
+        rules += _sending_rules(run_id, other_role, other_member, f"{name}-forward-{other}")
+    return rules
+
+
+def _receive_rules(run_id: str, name: str) -> list[dict[str, Any]]:
+    """What any member may receive and watch: deliveries to it pass the router's egress."""
+    everything = [f"{RunKeys(run_id).prefix}/**"]
+    return [
         # Deliveries to it, and the declarations that tell its publishers and queriers who listens
         # (without them a client's publisher declared first filters everything out locally).
         _rule(
@@ -290,27 +299,29 @@ def role_rules(
             ["ingress"],
         ),
     ]
+
+
+def _sending_rules(run_id: str, role: str, member: str | None, name: str) -> list[dict[str, Any]]:
+    """What a process of ``role`` may send: its puts, its liveliness token, the keys it answers."""
+    keys, coord = RunKeys(run_id), CoordinatorKeys(run_id)
     if role == "agent":
         assert member is not None
         agent = int(member)
         addressed = f"{keys.aggregate(agent)}/*"  # its aggregates addressed to one agent each
         own = [keys.aggregate(agent), addressed, keys.action(agent), keys.report(agent), keys.ack(agent)]
         return [
-            *receive,
             _rule(f"{name}-put", ["put"], own, ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [keys.alive_agent(agent)], ["ingress"]),
         ]
     if role == "sim":
         puts = [f"{keys.prefix}/data/obs/*", keys.reset, keys.end, keys.stop]
         return [
-            *receive,
             _rule(f"{name}-put", ["put"], puts, ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [keys.alive_sim], ["ingress"]),
             *_serve(name, [f"{keys.prefix}/ctl/weights/**"]),
         ]
     if role == "coordinator":
         return [
-            *receive,
             _rule(f"{name}-put", ["put"], [f"{coord.prefix}/job/*"], ["ingress"]),
             *_serve(name, [f"{coord.prefix}/weights/**"]),
         ]
@@ -320,18 +331,10 @@ def role_rules(
         # own swarm's keys are all theirs; towards the coordinator it registers and answers.
         swarm = f"{RunKeys(run_id, member).prefix}/**"
         return [
-            *receive,
             _rule(f"{name}-put", ["put"], [swarm, coord.result(member)], ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [swarm, coord.worker(member)], ["ingress"]),
             *_serve(name, [swarm, coord.info(member)]),
         ]
-    if role == "router":
-        rules = list(receive)
-        for other_role, other_member in forwards:
-            for rule in role_rules(run_id, other_role, other_member):
-                if not rule["id"].endswith(("-receive", "-watch")):  # a router's own are above
-                    rules.append({**rule, "id": f"{name}-forward-{rule['id']}"})
-        return rules
     raise ValueError(f"unknown role {role!r}")
 
 

@@ -269,7 +269,7 @@ class AgentNode:
             spec = task_config(config.task, config.task_config)
             task_class(config.task).check_weights(weights)
             cert = self._certificate(msg.weights_sha256, weights)
-            self._episode_diss = [float(layer.diss) for layer in cert.layers]
+            self._episode_diss = cert.diss_values
             self._episode_weights = msg.weights_sha256
             if config.require_diss and not cert.diss:
                 details = cert.verdict().removeprefix("not δISS ")
@@ -308,17 +308,30 @@ class AgentNode:
             self.core = core
         else:
             print(f"agent {self.agent_id}: refusing episode {msg.episode}: {refused}", file=sys.stderr)
+        self._send_ack(msg, msg.nonce, token, refused, cert)
+
+    def _send_ack(
+        self,
+        msg: ResetMsg,
+        nonce: str,
+        token: str,
+        refused: str | None,
+        cert: ModelCertificate | None = None,
+        conflict: bool = False,
+    ) -> None:
+        """The answer to RESET ``msg`` (the one of ``nonce``), tagged in a keyed run."""
         ack = EpisodeAckMsg(
             episode=msg.episode,
             agent=self.agent_id,
             weights_version=msg.weights_version,
             weights_sha256=msg.weights_sha256,
             diss=bool(cert.diss) if cert is not None else False,
-            diss_values=[float(layer.diss) for layer in cert.layers] if cert is not None else [],
+            diss_values=cert.diss_values if cert is not None else [],
             diss_tight_values=cert.diss_tight_values if cert is not None else [],
             refused=refused,
             token=token,
-            nonce=msg.nonce,
+            nonce=nonce,
+            conflict=conflict,
         )
         self._publish["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
 
@@ -339,19 +352,8 @@ class AgentNode:
         for nonce in (self.nonce, msg.nonce):
             if nonce is None:
                 continue
-            ack = EpisodeAckMsg(
-                episode=msg.episode,
-                agent=self.agent_id,
-                weights_version=msg.weights_version,
-                weights_sha256=msg.weights_sha256,
-                diss=False,
-                diss_values=[],
-                refused="two different RESETs for this episode",
-                token=secrets.token_hex(16),
-                nonce=nonce,
-                conflict=True,
-            )
-            self._publish["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
+            refusal = "two different RESETs for this episode"
+            self._send_ack(msg, nonce, secrets.token_hex(16), refusal, conflict=True)
 
     def _send_report(self) -> None:
         """The ending episode's statistics (with the node's and the inbox's counts)."""

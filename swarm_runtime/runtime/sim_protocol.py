@@ -89,13 +89,13 @@ class ActionCollector:
     def on_action(self, key: str, payload: bytes) -> None:
         """Validate and maybe accept one payload from ``act/*``."""
         try:
+            sender = self._senders.of(key)
             if self.team_keys is not None:
-                sender = self._senders.of(key)
                 if sender is None or sender >= self.agents:
                     raise DecodeError("sender_mismatch")
                 payload = self.team_keys.agent(sender).open(key, payload)
             msg = decode(payload, ActionMsg)
-            if self._senders.of(key) != msg.agent or msg.agent >= self.agents:
+            if sender != msg.agent or msg.agent >= self.agents:
                 raise DecodeError("sender_mismatch")
             if len(msg.action) != self.action_size:
                 raise DecodeError("wrong_shape", "action")

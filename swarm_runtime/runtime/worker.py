@@ -337,6 +337,7 @@ def run_worker(
                     env=with_key(env, key),
                     stderr_to_log=logs is not None,
                 )
+                team_keys = None if key is None else TeamKeys(key)
                 # A few agents at a time, as swarm run does: hundreds starting at once on a few
                 # cores starve each other's sessions.
                 starter = AgentStarter(
@@ -347,7 +348,7 @@ def run_worker(
                         f"agent {i}",
                         [*common, "--id", str(i)],
                         None if logs is None else logs / f"agent_{i}.log",
-                        with_key(env, None if key is None else TeamKeys(key).agent(i)),
+                        with_key(env, None if team_keys is None else team_keys.agent(i)),
                     )
                 while not starter.done and sim.process.poll() is None:
                     starter.advance(0.2)

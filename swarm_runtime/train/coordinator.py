@@ -378,8 +378,8 @@ class Coordinator:
         """A message on ``result/{worker}`` with that worker's tag (else counted, None)."""
         try:
             return self.worker_key(worker).open(key_expr, sealed)
-        except (DecodeError, ValueError) as exc:  # ValueError: a key chunk that is no worker id
-            self.counters.invalid(exc if isinstance(exc, DecodeError) else DecodeError("unknown_worker"))
+        except DecodeError as exc:
+            self.counters.invalid(exc)
             return None
 
     def _on_result(
