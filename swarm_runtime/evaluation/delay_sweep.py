@@ -43,6 +43,7 @@ from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.evaluation.stats import (
     mean_over_seeds,
+    oriented_pairs,
     paired_errors,
     paired_failure_fractions,
     rate_summary,
@@ -433,27 +434,16 @@ def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
     return tuple(row[k] for k in CONDITION_FIELDS)
 
 
-def _oriented(a: str, b: str, certificates: dict[str, dict[str, Any]]) -> tuple[str, str]:
-    """(A, B) for differences B − A: the δISS-certified one (every seed) as B when only one is."""
-    if certificates.get(a, {}).get("diss") and not certificates.get(b, {}).get("diss"):
-        return b, a
-    return a, b
+def comparison_pairs(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
+    """Every pair of controllers, oriented by :func:`oriented_pairs`: a δISS-certified one (every
+    seed) minus one that is not, else the later listed minus the earlier; the first two come first."""
+    return oriented_pairs(list(spec.controllers()), lambda name: bool(certificates.get(name, {}).get("diss")))
 
 
 def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
-    """(A, B) for the difference maps B − A: a δISS-certified controller (every seed) minus one
-    that is not, if the first two controllers are such a pair; else the second minus the first."""
-    names = list(spec.controllers())
-    if len(names) < 2:
-        return None
-    return _oriented(names[0], names[1], certificates)
-
-
-def comparison_pairs(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
-    """Every pair of controllers, each oriented as :func:`comparison_pair` orients the first two
-    (which come first): a third arm is compared with each of the others."""
-    names = list(spec.controllers())
-    return [_oriented(a, b, certificates) for i, a in enumerate(names) for b in names[i + 1 :]]
+    """(A, B) for the difference maps B − A: the first two controllers' pair (None with one)."""
+    pairs = comparison_pairs(spec, certificates)
+    return pairs[0] if pairs else None
 
 
 def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:

@@ -14,7 +14,7 @@ Each returns a plain dict that goes into JSON as is; ``p`` is None where no test
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -151,3 +151,14 @@ def trend(positions: ArrayLike, values: ArrayLike) -> dict[str, Any]:
         return {"n": n, "spearman_rho": None, "p": None}
     rho, p = stats.spearmanr(x[keep], y[keep])
     return {"n": n, "spearman_rho": float(rho), "p": float(p)}
+
+
+def oriented_pairs(names: Sequence[str], certified: Callable[[str], bool]) -> list[tuple[str, str]]:
+    """Every pair of controllers as (A, B) for differences B − A, in listing order: the certified
+    one as B when only one of the two is, else the later listed (so a third arm is compared with
+    each of the others, every sign read the same way)."""
+    return [
+        (b, a) if certified(a) and not certified(b) else (a, b)
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+    ]

@@ -31,6 +31,7 @@ import numpy as np
 
 from swarm_runtime.evaluation.stats import (
     mean_over_seeds,
+    oriented_pairs,
     paired_bootstrap,
     paired_errors,
     paired_failure_fractions,
@@ -146,12 +147,7 @@ def model_pairs(result: SweepResult) -> list[tuple[str, str]]:
     """Every pair of models as (A, B) for B − A: the stable one as B when only one of the two is
     stable, else the later listed; a third arm is compared with each of the others."""
     r = roles(result)
-    models = [c for c in result.controllers if c != EXPERT]
-    out = []
-    for i, a in enumerate(models):
-        for b in models[i + 1 :]:
-            out.append((b, a) if r[a] == "stable" and r[b] != "stable" else (a, b))
-    return out
+    return oriented_pairs([c for c in result.controllers if c != EXPERT], lambda c: r[c] == "stable")
 
 
 def all_comparisons(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
