@@ -105,6 +105,14 @@ class TeamKeys:
             found = self._agents[agent] = self.run_key.derive(f"agent/{agent}")
         return found
 
+    def open_from(self, sender: int | None, team: int, key_expr: str, sealed: bytes) -> bytes:
+        """The payload of agent ``sender``'s message on ``key_expr`` (the sender its key names);
+        DecodeError ``sender_mismatch`` for a key that names no agent of 0 … ``team`` − 1,
+        ``unauthenticated`` without that agent's tag."""
+        if sender is None or not 0 <= sender < team:
+            raise DecodeError("sender_mismatch")
+        return self.agent(sender).open(key_expr, sealed)
+
     def broadcast(self, key_expr: str, payload: bytes, recipients: int) -> bytes:
         """``payload`` with one tag for each of agents 0 … ``recipients`` − 1."""
         if not 0 < recipients <= MAX_RECIPIENTS:

@@ -507,9 +507,7 @@ class SimServer:
             sender = RunKeys.last_index(delivery.key)
             payload = delivery.payload
             if self.team_keys is not None:
-                if sender is None or sender >= self.agents_max:
-                    raise DecodeError("sender_mismatch")
-                payload = self.team_keys.agent(sender).open(delivery.key, payload)
+                payload = self.team_keys.open_from(sender, self.agents_max, delivery.key, payload)
             msg = decode(payload, kind)
             if sender != msg.agent:
                 raise DecodeError("sender_mismatch")

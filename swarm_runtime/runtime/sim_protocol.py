@@ -91,9 +91,7 @@ class ActionCollector:
         try:
             sender = self._senders.of(key)
             if self.team_keys is not None:
-                if sender is None or sender >= self.agents:
-                    raise DecodeError("sender_mismatch")
-                payload = self.team_keys.agent(sender).open(key, payload)
+                payload = self.team_keys.open_from(sender, self.agents, key, payload)
             msg = decode(payload, ActionMsg)
             if sender != msg.agent or msg.agent >= self.agents:
                 raise DecodeError("sender_mismatch")

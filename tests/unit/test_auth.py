@@ -93,3 +93,14 @@ def test_a_process_takes_its_key_from_a_file_or_the_environment_and_leaves_none_
     env = with_key({"A": "1", KEY_ENV: "old"}, None)
     assert env == {"A": "1"}
     assert with_key(env, key)[KEY_ENV] == key.hex()
+
+
+def test_a_team_member_s_message_opens_only_from_the_key_of_an_agent_of_the_team() -> None:
+    team = TeamKeys(Key.generate())
+    sealed = team.agent(2).seal("swarm/r/ctl/ack/2", b"ack")
+    assert team.open_from(2, 3, "swarm/r/ctl/ack/2", sealed) == b"ack"
+    for sender, size in ((None, 3), (3, 3), (-1, 3), (2, 2)):  # no agent, or outside the team
+        with pytest.raises(DecodeError, match="sender_mismatch"):
+            team.open_from(sender, size, "swarm/r/ctl/ack/2", sealed)
+    with pytest.raises(DecodeError, match="unauthenticated"):
+        team.open_from(1, 3, "swarm/r/ctl/ack/2", sealed)  # agent 1's key for agent 2's tag
