@@ -103,6 +103,14 @@ def _format_certificate_table(cert_summary: dict[str, object], support: str, s_b
                 f"{per_tap['sigma_q_tilde']:>8.4f}  {'':>9}  "
                 f"{per_tap['iss']:>10.4f}  {per_tap['diss']:>11.4f}"
             )
+        printed = cert_summary.get("paper_printed")
+        if isinstance(printed, list):
+            paper = printed[layer["layer"]]
+            rows.append(
+                f"{'':>5}  {'printed':>8}  {paper['sigma_q_hat']:>8.4f}  "
+                f"{paper['sigma_q_tilde']:>8.4f}  {layer['S_norm']:>9.3f}  "
+                f"{paper['iss']:>10.4f}  {paper['diss']:>11.4f}"
+            )
     bound = cert_summary.get("diss_bound")
     by = f" (by the {bound} bound)" if bound else ""
     rows.append("")
@@ -112,6 +120,11 @@ def _format_certificate_table(cert_summary: dict[str, object], support: str, s_b
         "standard: the paper's bound made true; tight: each tap k charged its own ‖S‖∞^k ‖H_k‖, each "
         "output feature apart (docs/stability.md)"
     )
+    if "paper_printed" in cert_summary:
+        rows.append(
+            "printed: Theorems 1-2 exactly as the paper prints them, for comparison only: not a bound "
+            "(docs/stability.md, 'The printed Theorem 2'); the verdicts above never use it"
+        )
     return "\n".join(rows)
 
 
@@ -131,7 +144,7 @@ def _task_model(task: Any, path: Path | str) -> Any:
 
 def _cmd_certify(args: argparse.Namespace) -> int:
     from swarm_runtime.model.weights import ModelFileError, load_weights
-    from swarm_runtime.stability.certificate import certify
+    from swarm_runtime.stability.certificate import certify, printed_certificate
 
     try:
         weights = load_weights(args.model)
@@ -141,6 +154,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(f"{args.model}: {exc}") from exc
     summary = cert.summary()
+    if args.paper:
+        summary["paper_printed"] = [
+            layer.model_dump() for layer in printed_certificate(weights, args.support, args.max_degree)
+        ]
     measured = None
     if args.measure:
         measured = _measure(weights, args)
@@ -1295,6 +1312,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="certify for another support kind than the model's own",
     )
     cert.add_argument("--max-degree", type=int, default=None, help="maximum node degree the bound may assume")
+    cert.add_argument(
+        "--paper",
+        action="store_true",
+        help="also print Theorems 1-2 exactly as the paper prints them (not a bound; for comparison)",
+    )
     cert.add_argument(
         "--measure",
         action="store_true",

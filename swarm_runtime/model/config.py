@@ -49,6 +49,19 @@ class ModelConfig(FrozenModel):
         ),
     )
 
+    input_scaling: bool = Field(
+        default=False,
+        description=(
+            "Whether the file holds per-feature input statistics ``input.shift`` and ``input.scale`` "
+            "(G0,): the encoder then takes (x − shift) / scale, in every implementation alike."
+        ),
+    )
+    input_clip: float | None = Field(
+        default=None,
+        gt=0,
+        description="Clip every (scaled) input feature to ±input_clip before the encoder; None: no clip.",
+    )
+
     @model_validator(mode="after")
     def _max_degree_when_needed(self) -> ModelConfig:
         if self.support.needs_max_degree and self.certificate_max_degree is None:

@@ -56,6 +56,7 @@ class AgentGGNN:
         self.config = weights.config
         t = weights.tensors
         self._encoder = self._mlp(t, "encoder", len(self.config.encoder_hidden) + 1)
+        self._input_statistics = (t["input.shift"], t["input.scale"]) if self.config.input_scaling else None
         self._readout = self._mlp(t, "readout", len(self.config.readout_hidden) + 1)
         self._layers = [weights.layer(i) for i in range(len(self.config.ggnn_features))]
         # Stacking the three filters that share an input into one ((K+1)·F_in, 3F) matrix
@@ -85,8 +86,14 @@ class AgentGGNN:
         )
 
     def encode(self, features: Array, out: ModelBuffers | None = None) -> Array:
-        """Input MLP: ReLU hidden layers, tanh output so that ‖u‖∞ ≤ 1 (into ``out`` when given)."""
+        """Input scaling ((x − shift) / scale, clipped, where the architecture says), then the input
+        MLP: ReLU hidden layers, tanh output so that ‖u‖∞ ≤ 1 (into ``out`` when given)."""
         h = np.asarray(features, dtype=np.float64)
+        if self._input_statistics is not None:
+            shift, scale = self._input_statistics
+            h = (h - shift) / scale
+        if self.config.input_clip is not None:
+            h = np.clip(h, -self.config.input_clip, self.config.input_clip)
         for j, (w, b) in enumerate(self._encoder):
             h = np.dot(h, w, out=None if out is None else out.encoder[j])
             h += b

@@ -73,6 +73,9 @@ class GGNNPolicy(nn.Module):
         generator = torch.Generator().manual_seed(seed)
 
         def init(name: str, shape: tuple[int, ...]) -> nn.Parameter:
+            if name.startswith("input."):  # data statistics, set from the training set, never trained
+                start = torch.zeros(shape) if name == "input.shift" else torch.ones(shape)
+                return nn.Parameter(start, requires_grad=False)
             fan_in = shape[-2] * shape[0] if len(shape) == 3 else shape[0]
             bound = 1.0 / float(np.sqrt(fan_in)) * (ggnn_init_gain if name.startswith("ggnn.") else 1.0)
             return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
@@ -176,9 +179,26 @@ class GGNNPolicy(nn.Module):
         history = [new_previous, *state.history[:-1]]
         return self.readout(filtered), AgedState(states=new_states, history=history)
 
+    def set_input_statistics(self, shift: np.ndarray, scale: np.ndarray) -> None:
+        """The per-feature ``input.shift`` and ``input.scale`` (a model with ``input_scaling``)."""
+        if not self.config.input_scaling:
+            raise ValueError("the architecture has no input scaling (input_scaling: false)")
+        with torch.no_grad():
+            self.param("input.shift").copy_(torch.from_numpy(np.asarray(shift, dtype=np.float64)))
+            self.param("input.scale").copy_(torch.from_numpy(np.asarray(scale, dtype=np.float64)))
+
+    def scale_input(self, features: Tensor) -> Tensor:
+        """(x − shift) / scale, then clipped to ±input_clip, as the file's architecture says."""
+        if self.config.input_scaling:
+            features = (features - self.param("input.shift")) / self.param("input.scale")
+        if self.config.input_clip is not None:
+            features = torch.clamp(features, -self.config.input_clip, self.config.input_clip)
+        return features
+
     def encode(self, features: Tensor) -> Tensor:
-        """Input MLP over any leading dims; tanh output so ‖u‖∞ ≤ 1 (Assumption 1)."""
-        return _mlp_forward(features, self._encoder, final="tanh")
+        """Input scaling, then the input MLP over any leading dims; tanh output so ‖u‖∞ ≤ 1
+        (Assumption 1)."""
+        return _mlp_forward(self.scale_input(features), self._encoder, final="tanh")
 
     def readout(self, filtered: Tensor) -> Tensor:
         """Readout MLP over any leading dims, saturated to ±max_output."""

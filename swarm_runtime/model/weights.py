@@ -36,6 +36,9 @@ class ModelFileError(ValueError):
 def expected_shapes(config: ModelConfig) -> dict[str, tuple[int, ...]]:
     """Name → shape of every tensor a model with this architecture must hold."""
     shapes: dict[str, tuple[int, ...]] = {}
+    if config.input_scaling:
+        shapes["input.shift"] = (config.input_features,)
+        shapes["input.scale"] = (config.input_features,)
     widths = [config.input_features, *config.encoder_hidden, config.encoder_output]
     for j, (fan_in, fan_out) in enumerate(pairwise(widths)):
         shapes[f"encoder.{j}.weight"] = (fan_in, fan_out)
@@ -78,6 +81,8 @@ class ModelWeights:
                 raise ModelFileError(f"tensor {name} has shape {self.tensors[name].shape}, expected {shape}")
             if not np.all(np.isfinite(self.tensors[name])):
                 raise ModelFileError(f"tensor {name} holds NaN or inf")
+        if self.config.input_scaling and not np.all(self.tensors["input.scale"] > 0):
+            raise ModelFileError("tensor input.scale holds a value that is not positive")
 
     @property
     def task(self) -> str | None:
@@ -223,6 +228,9 @@ def random_weights(config: ModelConfig, seed: int, gain: float = 1.0) -> ModelWe
     rng = np.random.default_rng(seed)
     tensors: dict[str, NDArray[np.float64]] = {}
     for name, shape in expected_shapes(config).items():
+        if name.startswith("input."):  # statistics, not weights: the identity until a dataset sets them
+            tensors[name] = np.zeros(shape) if name == "input.shift" else np.ones(shape)
+            continue
         fan_in = shape[-2] * (shape[0] if len(shape) == 3 else 1) if len(shape) > 1 else shape[0]
         bound = gain / np.sqrt(fan_in)
         tensors[name] = rng.uniform(-bound, bound, size=shape)

@@ -285,3 +285,68 @@ def certify(
     return ModelCertificate(
         support=kind, max_degree=assumed, taps=cfg.taps, layers=layers, tight_layers=tight
     )
+
+
+class PrintedLayerConstants(FrozenModel):
+    """Theorems 1–2 of one layer exactly as the paper prints them (not a bound: docs/stability.md)."""
+
+    layer: int = Field(description="0-based layer index.")
+    sigma_q_hat: float = Field(description="σ_q̂ of eq. (9): σ(‖S_K‖∞(‖Â‖∞ + ‖B̂‖∞) + ‖b̂‖∞).")
+    sigma_q_tilde: float = Field(description="σ_q̃ of eq. (10), likewise with Ã, B̃, b̃.")
+    iss: float = Field(description="𝒜 = σ_q̂ ‖S_K‖∞ ‖A‖∞ (Thm. 1 as printed).")
+    diss: float = Field(
+        description="𝒜_δ = σ_q̂ ‖S̄‖∞ ‖A‖∞ + ¼ ‖S̄‖∞² ‖Â‖∞ ‖A‖∞ + ¼ ‖S̄‖∞² ‖Ã‖∞ ‖B‖∞ (Thm. 2 as printed)."
+    )
+
+
+def stacked_row_sum_norm(taps: Any) -> Any:
+    """‖[H_0, …, H_K]ᵀ‖∞ as the paper writes it: the induced ∞-norm of the taps stacked as rows,
+    i.e. the largest over taps k and input features g of Σ_f |H_k[g, f]| (taps (K+1, G, F))."""
+    return abs(taps).sum(axis=2).max()
+
+
+def printed_layer_constants(
+    layer: Mapping[str, Any], shift_norm: float, filter_norm: float
+) -> dict[str, float]:
+    """The paper's printed σ_q̂, σ_q̃, 𝒜 and 𝒜_δ: ``shift_norm`` is ‖S̄‖∞ (a bound on ‖S‖∞ over
+    graphs), ``filter_norm`` ‖S_K‖∞ = Σ_k ‖S̄‖∞^k, every tap norm :func:`stacked_row_sum_norm`.
+
+    Two steps of its proof do not hold in this model's convention (row vectors, y = Σ_k S^k x H_k):
+    the δISS first term charges the state filter with ‖S̄‖∞ although A_S sums K+1 taps S^k x A_k,
+    and a tap's gain on a row vector is its column sum, not its row sum. So a layer can satisfy
+    the printed 𝒜_δ < 1 while two of its trajectories move apart (tests/unit/test_printed_theorem.py).
+    """
+    g = {
+        name: float(stacked_row_sum_norm(np.asarray(layer[name])))
+        for name in ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")
+    }
+    b_hat = float(np.abs(np.asarray(layer["b_hat"])).max())
+    b_tilde = float(np.abs(np.asarray(layer["b_tilde"])).max())
+    sigma_q_hat = float(_np_sigmoid(filter_norm * (g["A_hat"] + g["B_hat"]) + b_hat))
+    sigma_q_tilde = float(_np_sigmoid(filter_norm * (g["A_tilde"] + g["B_tilde"]) + b_tilde))
+    s = shift_norm
+    return {
+        "sigma_q_hat": sigma_q_hat,
+        "sigma_q_tilde": sigma_q_tilde,
+        "iss": sigma_q_hat * filter_norm * g["A"],
+        "diss": sigma_q_hat * s * g["A"]
+        + 0.25 * s * s * g["A_hat"] * g["A"]
+        + 0.25 * s * s * g["A_tilde"] * g["B"],
+    }
+
+
+def printed_certificate(
+    weights: ModelWeights, support: SupportKind | str | None = None, max_degree: int | None = None
+) -> list[PrintedLayerConstants]:
+    """Per layer, the paper's printed Thms. 1–2 for the model (same support and degree rules as
+    :func:`certify`); shown by ``swarm certify --paper`` beside ours, never used to certify."""
+    cfg = weights.config
+    kind = SupportKind(support) if support is not None else cfg.support
+    degree = max_degree if max_degree is not None else cfg.certificate_max_degree
+    assumed = degree if kind.needs_max_degree else None
+    shift = support_norm_bound(kind, assumed)
+    filter_norm = filter_support_norm_bound(kind, assumed, cfg.taps)
+    return [
+        PrintedLayerConstants(layer=i, **printed_layer_constants(weights.layer(i), shift, filter_norm))
+        for i in range(len(cfg.ggnn_features))
+    ]

@@ -221,6 +221,10 @@ class Task(ABC, Generic[StateT, ConfigT]):
     """Every task's config names its communication range R so (sweeps override it by name)."""
     headline_metrics: ClassVar[dict[str, str]] = {}
     """Per-trajectory metrics that summarize the task, first the one sweeps map → axis label."""
+    selection_metrics: ClassVar[tuple[tuple[str, Literal["min", "max"]], ...]] = (("failure", "min"),)
+    """What closed-loop model selection compares (``swarm train``, ``selection: closed_loop``): per
+    metric its mean over the selection rollouts, to minimize or maximize, compared in this order
+    (the second breaks ties of the first)."""
     dataset_defaults: ClassVar[dict[str, Any]] = {}
     """The paper's dataset for this task (:class:`~swarm_runtime.train.dataset.DatasetConfig`
     fields), what ``swarm dataset TASK`` generates when not told otherwise."""

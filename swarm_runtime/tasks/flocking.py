@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from enum import StrEnum
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,6 +179,10 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
     input_features: ClassVar[int] = 10
     output_features: ClassVar[int] = 2
     dataset_defaults: ClassVar[dict[str, Any]] = {"trajectories": 120, "team_sizes": [4, 6, 10, 12, 15]}
+    selection_metrics: ClassVar[tuple[tuple[str, Literal["min", "max"]], ...]] = (
+        ("failure", "min"),
+        ("flocking_error", "min"),
+    )
     headline_metrics: ClassVar[dict[str, str]] = {
         "flocking_error": "flocking error J(v) [m²/s²]",
         "leader_error": "leader error e_f / e_s",

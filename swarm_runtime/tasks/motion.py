@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Literal, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -266,6 +266,10 @@ class MotionTask(Task[MotionState, MotionConfig]):
     input_features: ClassVar[int] = 10
     output_features: ClassVar[int] = 2
     dataset_defaults: ClassVar[dict[str, Any]] = {"trajectories": 40, "team_sizes": [10]}
+    selection_metrics: ClassVar[tuple[tuple[str, Literal["min", "max"]], ...]] = (
+        ("success", "max"),
+        ("arrived", "max"),
+    )
     headline_metrics: ClassVar[dict[str, str]] = {
         "flow_time": "flow time Σ_i T_i [s]",
         "travel_time_increase": "travel-time increase (T_f − T_f*)/T_f*",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -63,10 +63,47 @@ class TrainConfig(FrozenModel):
     batch_size: int = Field(default=16, ge=1, description="Trajectories per gradient step (same team size).")
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig, description="Optimizer settings.")
     normalize_loss: bool = Field(
-        default=True,
+        default=False,
         description=(
-            "MSE of actions divided by the saturation (u / u_max), so the loss is O(1) whatever the "
-            "task's units and Π's weights ρ± keep the meaning they have in the paper."
+            "MSE of actions divided by the saturation (u / u_max) instead of the paper's MSE in the "
+            "task's raw units. The normalized loss is the raw one over u_max², so against it Π weighs "
+            "u_max² times more: normalized with ρ± trains as raw with u_max²·ρ± (docs/training.md)."
+        ),
+    )
+    feature_scaling: Literal["none", "standardize", "robust"] = Field(
+        default="none",
+        description=(
+            "Per-feature input statistics from the training set's expert trajectories, stored in the "
+            "model file and applied by every implementation: 'standardize' (mean, standard "
+            "deviation), 'robust' (median, interquartile range / 1.349, which heavy tails do not "
+            "inflate) or 'none' (raw features)."
+        ),
+    )
+    feature_clip: float | None = Field(
+        default=None,
+        gt=0,
+        description="Clip every scaled feature to ±feature_clip before the encoder (None: no clip).",
+    )
+    selection: Literal["closed_loop", "last"] = Field(
+        default="closed_loop",
+        description=(
+            "Which epoch model.safetensors holds: 'closed_loop', the one whose closed-loop rollouts "
+            "from the selection starts score best on the task's selection metrics "
+            "(Task.selection_metrics); 'last', the last epoch. An sGGNN's must be certified δISS "
+            "either way. Both candidates are written (model_closed_loop / model_last)."
+        ),
+    )
+    selection_every: int = Field(
+        default=5,
+        ge=1,
+        description="Closed-loop selection rollouts after every this many epochs, and after the last.",
+    )
+    selection_trajectories: int | None = Field(
+        default=None,
+        ge=1,
+        description=(
+            "Selection starts: None, the validation split's initial states; a number, that many "
+            "fresh initial states of the dataset's team sizes (their own seed, never the test set's)."
         ),
     )
     dagger_every: int = Field(
@@ -77,7 +114,8 @@ class TrainConfig(FrozenModel):
         ge=1,
         description=(
             "On-policy rollouts per DAgger round, from a random subset of the training starts "
-            "(None: one per training start). Bounds the growth of the training set and so the epoch cost."
+            "(None: one per training start, as DAgger is defined). Bounds the growth of the training "
+            "set and so the epoch cost."
         ),
     )
     epoch_trajectories: int | None = Field(

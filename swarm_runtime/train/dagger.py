@@ -30,7 +30,7 @@ from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.stability.regularizer import layer_diss, stability_penalty
 from swarm_runtime.tasks import task_with_overrides
-from swarm_runtime.tasks.base import Task
+from swarm_runtime.tasks.base import Task, WorldState
 from swarm_runtime.train.config import TrainConfig
 from swarm_runtime.train.dataset import (
     ExpertDataset,
@@ -38,7 +38,11 @@ from swarm_runtime.train.dataset import (
     generate_expert_dataset,
     initial_state_of,
 )
+from swarm_runtime.train.feature_scaling import feature_statistics
 from swarm_runtime.train.policy import torch_policy_fn
+
+SELECTION_STREAM = 0x5E1EC7
+"""Second word of the seed of fresh selection starts (the first is the dataset's seed)."""
 
 
 def task_from_config(config: TrainConfig) -> Task[Any, Any]:
@@ -120,9 +124,10 @@ class DaggerTrainer:
     """Trains one model per :class:`TrainConfig`, writing everything into ``out``.
 
     Files: ``config.yaml``, ``checkpoint.pt`` (every epoch), ``dagger_data.npz``
-    (after every DAgger round), ``history.json``, ``model.safetensors`` (final,
-    with its certificate in the metadata), ``certificate.json`` and
-    ``training_curves.png``.
+    (after every DAgger round), ``history.json``, ``model_closed_loop.safetensors``
+    and ``model_last.safetensors`` (the two selection rules' epochs, each with its
+    certificate in the metadata), ``model.safetensors`` (the one ``selection`` names),
+    its ``certificate.json`` and ``training_curves.png``.
     """
 
     def __init__(
@@ -137,25 +142,17 @@ class DaggerTrainer:
         self.config = config
         self.out = Path(out)
         self.task = task_from_config(config)
-        self.architecture: ModelConfig = config.architecture.apply(self.task.default_architecture())
+        architecture = config.architecture.apply(self.task.default_architecture())
+        if config.feature_scaling != "none" or config.feature_clip is not None:
+            architecture = architecture.replace(
+                input_scaling=config.feature_scaling != "none", input_clip=config.feature_clip
+            )
+        self.architecture: ModelConfig = architecture
         self.collector = collector or LocalCollector(self.task, config.filter_form)
         self.progress = progress
         self.command = command
         torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
-        self.policy = GGNNPolicy(self.architecture, seed=config.seed, ggnn_init_gain=config.ggnn_init_gain)
-        opt = config.optimizer
-        ggnn = [p for name, p in self.policy.params.items() if name.startswith("ggnn__")]
-        others = [p for name, p in self.policy.params.items() if not name.startswith("ggnn__")]
-        groups: list[dict[str, Any]] = [
-            {"params": others},
-            {"params": ggnn, "lr": opt.ggnn_learning_rate or opt.learning_rate},
-        ]
-        self.optimizer = torch.optim.Adam(
-            groups,
-            lr=opt.learning_rate,
-            betas=opt.betas,
-        )
         self.dataset = dataset if dataset is not None else generate_expert_dataset(self.task, config.dataset)
         self.train_groups = self.dataset.split("train")
         self.val_groups = self.dataset.split("val")
@@ -169,13 +166,36 @@ class DaggerTrainer:
                 "training fits the first and selects its epoch on the second; "
                 "use more trajectories or other split fractions"
             )
+        # The same initialization whatever the scaling: the statistics are data, not weights.
+        self.policy = GGNNPolicy(self.architecture, seed=config.seed, ggnn_init_gain=config.ggnn_init_gain)
+        if config.feature_scaling != "none":
+            expert = [g.subset(g.origin == 0) for g in self.train_groups]
+            self.policy.set_input_statistics(*feature_statistics(expert, config.feature_scaling))
+        opt = config.optimizer
+        trained = {name: p for name, p in self.policy.params.items() if p.requires_grad}
+        ggnn = [p for name, p in trained.items() if name.startswith("ggnn__")]
+        others = [p for name, p in trained.items() if not name.startswith("ggnn__")]
+        groups: list[dict[str, Any]] = [
+            {"params": others},
+            {"params": ggnn, "lr": opt.ggnn_learning_rate or opt.learning_rate},
+        ]
+        self.optimizer = torch.optim.Adam(
+            groups,
+            lr=opt.learning_rate,
+            betas=opt.betas,
+        )
+        self.selection_starts = self._selection_starts()
         self.history: list[dict[str, Any]] = []
         self.epoch = 0
-        self.best: dict[str, Any] | None = None
-        """Selected weights so far: {"epoch", "val_loss", "state"} (see :meth:`eligible`)."""
+        self.candidates: dict[str, dict[str, Any]] = {}
+        """The epochs that may be exported, by rule ("closed_loop", "last"): {"epoch", "state",
+        and for closed_loop "score"}; only eligible epochs (:meth:`eligible`)."""
+        self.selection_due = False
+        """A scheduled closed-loop evaluation waits for the next eligible epoch."""
         self.dagger_pending = False
         """The epoch is trained and its DAgger round not yet aggregated (saved in the checkpoint)."""
         self._cache: dict[int, list[_TensorGroup]] = {}
+        self.last_round_seconds = 0.0
 
     # ------------------------------------------------------------------ data
     def _tensors(self, groups: list[TrajectoryGroup], key: int) -> list[_TensorGroup]:
@@ -230,6 +250,7 @@ class DaggerTrainer:
             weight += len(index)
         val = self.validation_loss()
         self.epoch += 1
+        trained_s = time.perf_counter() - started
         diss = [float(v.detach()) for v in layer_diss(self.policy)]
         diss_tight = [float(v.detach()) for v in layer_diss(self.policy, bound="tight")]
         record = {
@@ -241,14 +262,72 @@ class DaggerTrainer:
             "diss_tight": diss_tight,
             "training_trajectories": self.training_size(),
             "epoch_trajectories": weight,
-            "seconds": time.perf_counter() - started,
+            "seconds": trained_s,
         }
-        if self.eligible(diss) and (self.best is None or val < self.best["val_loss"]):
-            state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
-            self.best = {"epoch": self.epoch, "val_loss": val, "state": state}
-        record["selected_epoch"] = self.best["epoch"] if self.best is not None else None
+        self._select(record, val)
         self.history.append(record)
         return record
+
+    def _select(self, record: dict[str, Any], val: float) -> None:
+        """Keep this epoch as a candidate where it is eligible: always as "last"; as "closed_loop"
+        where a scheduled evaluation is due and its closed-loop score beats the best so far."""
+        every = self.config.selection_every
+        if self.epoch % every == 0 or self.epoch == self.config.epochs:
+            self.selection_due = True
+        eligible = self.eligible()
+        record["eligible"] = eligible
+        if eligible:
+            state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.candidates["last"] = {"epoch": self.epoch, "state": state}
+            if self.selection_due:
+                started = time.perf_counter()
+                means, score = self.closed_loop_score(val)
+                record["closed_loop"] = means
+                record["closed_loop_seconds"] = time.perf_counter() - started
+                best = self.candidates.get("closed_loop")
+                if best is None or score < tuple(best["score"]):
+                    self.candidates["closed_loop"] = {
+                        "epoch": self.epoch,
+                        "state": state,
+                        "score": list(score),
+                    }
+                self.selection_due = False
+        chosen = self.candidates.get(self.config.selection)
+        record["selected_epoch"] = chosen["epoch"] if chosen is not None else None
+
+    # ------------------------------------------------------------------ selection
+    def _selection_starts(self) -> list[WorldState]:
+        """Initial states of the closed-loop selection rollouts, one batch per team size."""
+        wanted = self.config.selection_trajectories
+        if wanted is None:
+            return [initial_state_of(self.task, g.subset(g.origin == 0)) for g in self.val_groups]
+        sizes = sorted({g.num_agents for g in self.dataset.groups})
+        # Their own stream: a function of the dataset's seed, apart from every stream that draws
+        # the dataset's (or an evaluation's) initial states.
+        rng = np.random.default_rng([self.config.dataset.seed, SELECTION_STREAM])
+        counts = [wanted // len(sizes) + (1 if i < wanted % len(sizes) else 0) for i in range(len(sizes))]
+        return [self.task.sample_initial_states(n, c, rng) for n, c in zip(sizes, counts, strict=True) if c]
+
+    def closed_loop_score(self, val_loss: float) -> tuple[dict[str, float], tuple[float, ...]]:
+        """Roll the current policy out from the selection starts (no expert labels) and score it:
+        the means of the task's selection metrics, and the tuple compared (lower is better; the
+        expert-imitation validation loss only breaks exact ties)."""
+        records: list[dict[str, float | bool]] = []
+        policy = GGNNPolicy.from_weights(self.weights(), dtype=torch.float32)
+        for initial in self.selection_starts:
+            fn = torch_policy_fn(
+                policy, self.architecture.support, self.config.filter_form, initial.batch, initial.num_agents
+            )
+            records += self.task.metrics(self.task.rollout(initial, fn, record_expert=False))
+        means: dict[str, float] = {}
+        score: list[float] = []
+        for name, direction in self.task.selection_metrics:
+            values = np.array([float(r[name]) for r in records])
+            mean = float(np.mean(values)) if np.all(np.isfinite(values)) else float("nan")
+            means[name] = mean
+            # A metric that is NaN (a run that blew up) ranks below every finite one.
+            score.append(float("inf") if not np.isfinite(mean) else (mean if direction == "min" else -mean))
+        return means, (*score, val_loss)
 
     def _epoch_selection(self, rng: np.random.Generator, sizes: list[int]) -> list[np.ndarray]:
         """Per group, which trajectories this epoch trains on (all, or ``epoch_trajectories`` of
@@ -267,12 +346,11 @@ class DaggerTrainer:
         stability = self.config.stability
         return "diss_tight" if stability is not None and stability.bound == "tight" else "diss"
 
-    def eligible(self, diss: list[float]) -> bool:
+    def eligible(self) -> bool:
         """Whether an epoch's weights may be exported: an sGGNN's must be certified δISS.
 
         Under Adam the hinge of Π keeps 𝒜_δ near 1 − |ε| but epoch-end values scatter
-        around it, so the exported model is the lowest-validation epoch among those that
-        meet the training's requirement, not blindly the last one.
+        around it, so both selection rules pick among the epochs that meet the requirement.
         """
         if self.config.stability is None:
             return True
@@ -313,10 +391,11 @@ class DaggerTrainer:
             )
         started = time.perf_counter()
         new = self.collector.collect(self.weights(), [s for s in starts if s.size > 0], round_index)
+        self.last_round_seconds = time.perf_counter() - started
         if self.progress:
             print(
                 f"DAgger round {round_index}: {sum(g.size for g in new)} trajectories added in "
-                f"{time.perf_counter() - started:.1f} s",
+                f"{self.last_round_seconds:.1f} s",
                 file=sys.stderr,
             )
         by_size = {g.num_agents: g for g in new}
@@ -338,7 +417,8 @@ class DaggerTrainer:
                 "model": self.policy.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "history": self.history,
-                "best": self.best,
+                "candidates": self.candidates,
+                "selection_due": self.selection_due,
                 "dagger_pending": self.dagger_pending,
                 "config": self.config.model_dump(mode="json"),
             },
@@ -380,7 +460,8 @@ class DaggerTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch = int(state["epoch"])
         self.history = list(state["history"])
-        self.best = state.get("best")
+        self.candidates = dict(state.get("candidates") or {})
+        self.selection_due = bool(state.get("selection_due", False))
         dagger = self.out / "dagger_data.npz"
         if dagger.is_file():
             self.train_groups = ExpertDataset.load(dagger).groups
@@ -414,6 +495,7 @@ class DaggerTrainer:
             record = self.history[-1]
             if self.dagger_pending:
                 record["dagger_added"] = self.dagger_round()
+                record["dagger_seconds"] = self.last_round_seconds
                 self._save_dagger_data()
                 self.dagger_pending = False
             self.save_checkpoint()
@@ -428,26 +510,46 @@ class DaggerTrainer:
         return self.export()
 
     def export(self) -> ModelWeights:
-        """Write the selected model (certificate and provenance in its metadata) and the reports."""
-        if self.best is None:
+        """Write every candidate (``model_closed_loop``, ``model_last``) and, as ``model``, the one
+        the selection rule names (certificate and provenance in each file's metadata), and the
+        reports."""
+        if "last" not in self.candidates:
             raise RuntimeError(
                 "no epoch met the training's stability requirement (certified δISS); "
                 "raise rho_plus or lower epsilon and train again"
             )
-        self.policy.load_state_dict(self.best["state"])
-        cert = certify(self.weights())
-        meta = {
-            "certificate": cert.summary(),
-            "training": {
-                "config": self.config.model_dump(mode="json"),
-                "epochs": self.epoch,
-                "selected_epoch": self.best["epoch"],
-                "command": self.command,
-                "final_val_loss": self.history[-1]["val_loss"] if self.history else None,
-            },
-        }
-        weights = self.policy.to_weights(extra_metadata=meta)
+        if "closed_loop" not in self.candidates:
+            # Every eligible epoch came before the first scheduled evaluation: score the last one.
+            last = self.candidates["last"]
+            self.policy.load_state_dict(last["state"])
+            record = next(h for h in self.history if h["epoch"] == last["epoch"])
+            record["closed_loop"], score = self.closed_loop_score(record["val_loss"])
+            self.candidates["closed_loop"] = {**last, "score": list(score)}
+        by_epoch = {record["epoch"]: record for record in self.history}
+        exported: dict[str, ModelWeights] = {}
+        for name, candidate in sorted(self.candidates.items()):
+            self.policy.load_state_dict(candidate["state"])
+            cert = certify(self.weights())
+            record = by_epoch.get(candidate["epoch"], {})
+            meta = {
+                "certificate": cert.summary(),
+                "training": {
+                    "config": self.config.model_dump(mode="json"),
+                    "epochs": self.epoch,
+                    "selection": name,
+                    "selected_epoch": candidate["epoch"],
+                    "selected_val_loss": record.get("val_loss"),
+                    "selected_closed_loop": record.get("closed_loop"),
+                    "command": self.command,
+                    "final_val_loss": self.history[-1]["val_loss"] if self.history else None,
+                },
+            }
+            exported[name] = self.policy.to_weights(extra_metadata=meta)
+            exported[name].save(self.out / f"model_{name}.safetensors")
+        weights = exported[self.config.selection]
+        self.policy.load_state_dict(self.candidates[self.config.selection]["state"])
         weights.save(self.out / "model.safetensors")
+        cert = certify(weights)
         (self.out / "certificate.json").write_text(json.dumps(cert.summary(), indent=2))
         (self.out / "history.json").write_text(json.dumps(self.history, indent=2))
         if self.history:

@@ -63,6 +63,26 @@ def test_certify_table_is_readable(tmp_path: Path, capsys: pytest.CaptureFixture
     assert main(["certify", str(out), "--require", "diss"]) == 1  # an untrained model is not certified
 
 
+def test_certify_paper_shows_the_printed_theorems_beside_ours(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from swarm_runtime.stability.certificate import printed_certificate
+
+    out = tmp_path / "m.safetensors"
+    main(["model", "init", "--task", "flocking", "--out", str(out)])
+    capsys.readouterr()
+    assert main(["certify", str(out), "--json"]) == 0
+    assert "paper_printed" not in json.loads(capsys.readouterr().out)  # only when asked
+    assert main(["certify", str(out), "--json", "--paper"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    want = printed_certificate(load_weights(out))[0]
+    assert summary["paper_printed"][0]["diss"] == pytest.approx(want.diss, rel=1e-12)
+    assert summary["diss"] is False  # the verdict stays ours
+    assert main(["certify", str(out), "--paper"]) == 0
+    text = capsys.readouterr().out
+    assert "printed" in text and "not a bound" in text and f"{want.diss:.4f}" in text
+
+
 def test_certify_rejects_a_file_that_is_not_a_model(tmp_path: Path) -> None:
     junk = tmp_path / "notes.txt"
     junk.write_text("hello")
