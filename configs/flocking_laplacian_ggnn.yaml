@@ -21,6 +21,9 @@ optimizer:
 dagger_every: 20
 epoch_trajectories: 84     # an epoch trains on 84 trajectories drawn from all data so far (DAgger replay)
 filter_form: instantaneous
+normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
+selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
+selection_every: 5
 ggnn_init_gain: 0.0005     # from the default init (and learning rate) its training diverged to NaN before epoch 20
 seed: 0
 threads: 1

@@ -19,9 +19,13 @@ optimizer:
   learning_rate: 0.001
   betas: [0.9, 0.999]
 dagger_every: 20
-dagger_trajectories: 8     # on-policy rollouts per round (of 28 starts): each costs 400 MPC solves (docs/motion.md)
+dagger_trajectories: null  # DAgger rolls out every training start each round (docs/training.md)
 epoch_trajectories: 28     # an epoch trains on 28 trajectories drawn from all data so far (DAgger replay)
 filter_form: delayed       # the paper's motion experiments are all non-instantaneous
+normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
+selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
+selection_every: 5
+selection_trajectories: 20  # fresh selection starts: the validation split holds only 4
 ggnn_init_gain: 0.05       # start near the δISS region, as the flocking sGGNN does
 seed: 0
 threads: 1

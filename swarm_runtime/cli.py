@@ -339,7 +339,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from swarm_runtime.stability.certificate import certify
 
     cert = certify(weights)
-    print(f"model written to {out / 'model.safetensors'}: {cert.verdict()}")
+    training = weights.extra_metadata.get("training", {})
+    epoch, epochs, rule = (training.get(k) for k in ("selected_epoch", "epochs", "selection"))
+    model = out / "model.safetensors"
+    print(f"model written to {model}, epoch {epoch} of {epochs} ({rule}): {cert.verdict()}")
+    kept = ", ".join(str(out / f"model_{name}.safetensors") for name in ("closed_loop", "last"))
+    print(f"  both candidates kept: {kept}")
     return EXIT_OK
 
 

@@ -20,6 +20,10 @@ Array = NDArray[np.float64]
 RASTER = 0.05
 """Cell size of the planner's validity raster [m]."""
 
+WALL_MARGIN = 0.2
+"""The MPC keeps robots this far inside the map's edges [m]; paths keep to the same walls (a path
+between an obstacle and the edge that the MPC's wall closes would hold its robot there forever)."""
+
 
 def occupancy(
     obstacles: Array, size: float, resolution: float = RASTER, out: NDArray[np.bool_] | None = None
@@ -51,12 +55,27 @@ def clearance(obstacles: Array, size: float, resolution: float = RASTER) -> Arra
     return np.asarray(ndimage.distance_transform_edt(~occupied) * resolution)
 
 
-class PathPlanner:
-    """Informed RRT* on one map: discs (M, 3) inflated by ``inflation``, inside [0, size]²."""
+def free_space(
+    obstacles: Array, size: float, inflation: float, wall_margin: float = WALL_MARGIN
+) -> NDArray[np.bool_]:
+    """Raster (G, G) of the cells a robot's centre may pass: ``inflation`` from every obstacle
+    and inside the MPC's walls, each with one cell of slack (the raster's distance is to a cell
+    centre). What the planner searches, and what starts and goals must be connected in."""
+    free = clearance(obstacles, size) >= inflation + RASTER
+    edge = int(np.ceil(wall_margin / RASTER)) + 1
+    free[:edge] = free[-edge:] = False
+    free[:, :edge] = free[:, -edge:] = False
+    return np.asarray(free)
 
-    def __init__(self, obstacles: Array, size: float, inflation: float) -> None:
-        # One cell of slack: the raster's distance is the distance to a cell centre.
-        free = clearance(obstacles, size) >= inflation + RASTER
+
+class PathPlanner:
+    """Informed RRT* on one map: discs (M, 3) inflated by ``inflation``, inside the MPC's walls
+    (``wall_margin`` from each edge of [0, size]²)."""
+
+    def __init__(
+        self, obstacles: Array, size: float, inflation: float, wall_margin: float = WALL_MARGIN
+    ) -> None:
+        free = free_space(obstacles, size, inflation, wall_margin)
         self._free: list[list[bool]] = free.tolist()
         self._cells = free.shape[0]
         self.size = size
@@ -67,15 +86,78 @@ class PathPlanner:
         return 0 <= i < self._cells and 0 <= j < self._cells and self._free[i][j]
 
     def plan(self, start: Array, goal: Array, seed: int, iterations: int) -> Array:
-        """Vertices (V, 2) of an exact path from ``start`` to ``goal``; the iteration budget doubles
-        up to 8× until the planner finds one, else the straight segment (the MPC then avoids)."""
+        """Vertices (V, 2) of an exact path from ``start`` to ``goal``: Informed RRT* with an
+        iteration budget doubling up to 8×; where it finds none (a narrow passage it does not
+        sample), the shortest 8-connected path on the planner's own raster, shortcut by line of
+        sight (complete: it finds a path whenever the two cells are connected); else, start and
+        goal in two components, the straight segment."""
         budget = iterations
         while budget <= 8 * iterations:
             found = self._solve(start, goal, seed, budget)
             if found is not None:
                 return _without_collinear(found)
             budget *= 2
+        cells = self._grid_path(start, goal)
+        if cells is not None:
+            return _without_collinear(self._shortcut(cells))
         return np.stack([np.asarray(start, dtype=float), np.asarray(goal, dtype=float)])
+
+    def _cell(self, point: Array) -> tuple[int, int]:
+        return int(point[0] / RASTER), int(point[1] / RASTER)
+
+    def _grid_path(self, start: Array, goal: Array) -> Array | None:
+        """Points (P, 2) from ``start`` through free cell centres to ``goal`` along a shortest
+        8-connected raster path (no corner cut between two occupied cells), by scipy's Dijkstra;
+        None when the two cells are not connected."""
+        from scipy.sparse.csgraph import dijkstra
+
+        free = np.array(self._free, dtype=bool)
+        a, b = self._cell(start), self._cell(goal)
+        cells = self._cells
+        if not all(0 <= c < cells for c in (*a, *b)) or not (free[a] and free[b]):
+            return None
+        index = np.arange(cells * cells).reshape(cells, cells)
+        rows, cols, weights = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            i0, i1 = max(0, -di), cells - max(0, di)
+            j0, j1 = max(0, -dj), cells - max(0, dj)
+            both = free[i0:i1, j0:j1] & free[i0 + di : i1 + di, j0 + dj : j1 + dj]
+            if di and dj:  # a diagonal step needs both cells it passes between
+                both &= free[i0 + di : i1 + di, j0:j1] & free[i0:i1, j0 + dj : j1 + dj]
+            rows.append(index[i0:i1, j0:j1][both])
+            cols.append(index[i0 + di : i1 + di, j0 + dj : j1 + dj][both])
+            weights.append(np.full(int(both.sum()), RASTER * (np.sqrt(2.0) if di and dj else 1.0)))
+        graph = sparse.csr_matrix(
+            (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(cells**2, cells**2),
+        )
+        source, target = int(index[a]), int(index[b])
+        distance, previous = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+        if not np.isfinite(distance[target]):
+            return None
+        chain = [target]
+        while chain[-1] != source:
+            chain.append(int(previous[chain[-1]]))
+        ij = np.array(np.unravel_index(np.array(chain[::-1]), (cells, cells))).T
+        points = (ij + 0.5) * RASTER
+        points[0], points[-1] = start, goal
+        return np.asarray(points, dtype=np.float64)
+
+    def _visible(self, a: Array, b: Array) -> bool:
+        """Whether the segment a → b stays in free cells (checked every half cell)."""
+        steps = max(2, int(np.ceil(float(np.linalg.norm(b - a)) / (0.5 * RASTER))) + 1)
+        return all(self.valid(float(x), float(y)) for x, y in np.linspace(a, b, steps))
+
+    def _shortcut(self, points: Array) -> Array:
+        """The polyline through ``points`` with runs replaced by straight segments: from each kept
+        point, on to the last point before the first one out of line of sight."""
+        kept = [0]
+        while kept[-1] < len(points) - 1:
+            here, reach = kept[-1], kept[-1] + 1
+            while reach + 1 < len(points) and self._visible(points[here], points[reach + 1]):
+                reach += 1
+            kept.append(reach)
+        return points[kept]
 
     def _solve(self, start: Array, goal: Array, seed: int, budget: int) -> Array | None:
         """One Informed RRT* solve of at most ``budget`` iterations; None without an exact path."""
@@ -150,7 +232,7 @@ class MpcProblem:
     effort_weight: float
     slack_weight: float
     linearizations: int
-    wall_margin: float = 0.2
+    wall_margin: float = WALL_MARGIN
 
     def solve(self, positions: Array, references: Array, obstacles: Array) -> Array:
         """First action (N, 2) of the plan from ``positions`` (N, 2) tracking ``references``

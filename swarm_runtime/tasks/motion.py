@@ -50,6 +50,10 @@ from swarm_runtime.tasks.base import (
 COLLISION_REWARD = -10.0
 """Reward of a step that ends in a collision (:meth:`MotionTask.rewards`): ten full-speed steps."""
 
+LATE_WINDOW_S = 5.0
+"""A robot short of its goal at the time limit that moved less than a tenth of full speed's
+distance over this last stretch is stuck (a deadlock); one that moved more is late [s]."""
+
 FAR = 1.0e6
 """Centre of a padding obstacle (radius 0): never sensed, never constraining."""
 
@@ -117,20 +121,57 @@ class MotionConfig(TaskConfig):
         "(the paper's GGNN+RRT variant).",
     )
     seed: int = Field(default=0, description="Seed of the planner (each path's seed also names its robot).")
+    coordination: bool = Field(
+        default=True,
+        description="The expert resolves jams: robots that block each other for deadlock_stall_s "
+        "give way to the one of lowest index, backing along their own paths (docs/motion.md); "
+        "false: independent paths, the MPC's constraints alone.",
+    )
+    deadlock_stall_s: float = Field(
+        default=2.0,
+        gt=0,
+        description="A robot slower than a fifth of full speed this long, short of its goal, is stalled [s].",
+    )
+    deadlock_retreat_s: float = Field(
+        default=3.0,
+        gt=0,
+        description="How long a robot that gives way backs along its own path, at full speed [s].",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class MotionState(WorldState):
-    """Positions (B, N, 2) and path progress (B, N) change per step; goals (B, N, 2), obstacles
-    (B, M, 3: centre, radius; radius 0 pads) and RRT paths (B, N, V, 2, padded with the goal)
-    are the episode's and keep no time axis when states are stacked over time."""
+    """Positions (B, N, 2), path progress (B, N) and the expert's jam bookkeeping (B, N) change per
+    step; goals (B, N, 2), obstacles (B, M, 3: centre, radius; radius 0 pads) and RRT paths
+    (B, N, V, 2, padded with the goal) are the episode's and keep no time axis when states are
+    stacked over time.
+
+    The bookkeeping is the coordinated expert's memory, kept in the state (like ``progress``) so the
+    expert stays a function of the state it labels: ``stall``, seconds a robot has been stalled
+    short of its goal; ``retreat``, seconds it still gives way; ``anchor``, the arc length on its
+    own path its retreat has reached. All zero at the start (and when a file lacks them)."""
 
     progress: Array
     goals: Array
     obstacles: Array
     paths: Array
+    stall: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    retreat: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    anchor: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
 
-    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress")
+    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress", "stall", "retreat", "anchor")
+    BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor")
+
+    def __post_init__(self) -> None:
+        for name in self.BOOKKEEPING:
+            if np.size(getattr(self, name)) == 0 and np.size(self.progress):  # frozen: filled in once, here
+                object.__setattr__(self, name, np.zeros(np.shape(self.progress)))
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, Array]) -> Self:
+        """:meth:`WorldState.from_arrays`; a state saved before the bookkeeping existed starts it at 0."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        return cls(**{n: np.asarray(arrays[n]) for n in names if n in arrays or n not in cls.BOOKKEEPING})
 
     @classmethod
     def stack_time(cls, states: Sequence[Self]) -> Self:
@@ -149,6 +190,7 @@ class MotionState(WorldState):
             goals=np.concatenate([s.goals for s in states]),
             obstacles=obstacles,
             paths=paths,
+            **{n: np.concatenate([getattr(s, n) for s in states]) for n in cls.BOOKKEEPING},
         )
 
 
@@ -314,7 +356,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
     def _sample_one(self, num_agents: int, rng: np.random.Generator) -> tuple[Array, Array, Array]:
         from scipy import ndimage
 
-        from swarm_runtime.tasks._motion_expert import RASTER, clearance
+        from swarm_runtime.tasks._motion_expert import RASTER, clearance, free_space
 
         c = self.config
         cells = round(c.map_size / RASTER)
@@ -323,7 +365,10 @@ class MotionTask(Task[MotionState, MotionConfig]):
         for _map in range(20):
             obstacles = self._obstacles(rng, grid)
             distance = clearance(obstacles, c.map_size)
-            labels, count = ndimage.label(distance >= c.robot_radius + c.obstacle_clearance + RASTER)
+            # Connected as the planner sees the map: a gap the MPC's walls close does not connect.
+            labels, count = ndimage.label(
+                free_space(obstacles, c.map_size, c.robot_radius + c.obstacle_clearance)
+            )
             if count == 0:
                 continue
             largest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
@@ -381,13 +426,61 @@ class MotionTask(Task[MotionState, MotionConfig]):
 
     # ------------------------------------------------------------ dynamics, expert, features
     def step(self, state: MotionState, actions: Array) -> MotionState:
+        """Single integrators with the speed bound; then the expert's bookkeeping: path progress,
+        and with ``coordination`` which robots are stalled and which give way."""
         c = self.config
         speed = np.linalg.norm(actions, axis=-1, keepdims=True)
         u = actions * np.minimum(1.0, c.max_speed / np.maximum(speed, 1e-12))
         positions = state.positions + c.time_step * u
         lengths = path_lengths(state.paths)
         progress = project_progress(state.paths, lengths, positions, state.progress, ahead=1.0)
-        return dataclasses.replace(state, positions=positions, progress=progress)
+        moved = dataclasses.replace(state, positions=positions, progress=progress)
+        if not c.coordination:
+            return moved
+        return self._give_way(state, moved)
+
+    def _give_way(self, before: MotionState, after: MotionState) -> MotionState:
+        """Jam resolution (docs/motion.md, "Expert"). A robot short of its goal that moved less than
+        a fifth of full speed for ``deadlock_stall_s`` is stalled; the robots linked to a stalled
+        one by gaps under the separation plus 0.25 m form a jam, in which the robot of lowest index
+        short of its goal goes on and every other one (parked robots too) backs along its own path
+        for ``deadlock_retreat_s`` at full speed, its progress going back with it. Index order is a
+        fixed priority, so two jams never wait on each other in a cycle; the jam's stall clocks
+        restart, giving the winner time to move."""
+        c = self.config
+        dt = c.time_step
+        arrived = np.linalg.norm(after.positions - after.goals, axis=-1) <= c.goal_tolerance
+        slow = np.linalg.norm(after.positions - before.positions, axis=-1) < 0.2 * c.max_speed * dt
+        retreat = np.maximum(before.retreat - dt, 0.0)
+        giving_way = retreat > 0
+        anchor = np.where(giving_way, np.maximum(before.anchor - c.max_speed * dt, 0.0), before.anchor)
+        # Progress goes back with a retreat, so the robot does not rush back to where it gave way.
+        progress = np.where(before.retreat > 0, np.minimum(after.progress, anchor), after.progress)
+        stall = np.where(slow & ~arrived & ~giving_way, before.stall + dt, 0.0)
+        stalled = stall >= c.deadlock_stall_s - 1e-9
+        for b in np.flatnonzero(stalled.any(axis=1)):
+            p = after.positions[b]
+            gaps = np.linalg.norm(p[:, None] - p[None], axis=-1)
+            linked = gaps < c.robot_separation + 0.25
+            from scipy.sparse.csgraph import connected_components
+
+            _, label = connected_components(linked, directed=False)
+            for jam in np.unique(label[stalled[b]]):
+                members = np.flatnonzero(label == jam)
+                waiting = members[~arrived[b, members]]
+                if len(members) < 2 or not len(waiting):
+                    continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
+                winner = waiting.min()
+                losers = members[(members != winner) & (retreat[b, members] == 0)]
+                retreat[b, losers] = c.deadlock_retreat_s
+                # Where the robot is on its own path (it may have been pushed back from its progress).
+                lengths = path_lengths(after.paths[b, losers])
+                anchor[b, losers] = project_progress(
+                    after.paths[b, losers], lengths, p[losers], np.zeros(len(losers)), ahead=1e9
+                )
+                anchor[b, losers] = np.minimum(anchor[b, losers], progress[b, losers])
+                stall[b, members] = 0.0
+        return dataclasses.replace(after, progress=progress, stall=stall, retreat=retreat, anchor=anchor)
 
     def step_reach(self, state: MotionState) -> Array:
         """The speed bound: a step moves a robot by at most T·v_max."""
@@ -400,7 +493,18 @@ class MotionTask(Task[MotionState, MotionConfig]):
         lengths = path_lengths(state.paths)
         horizon = np.arange(1, c.mpc_horizon + 1) * c.time_step * c.max_speed
         s = state.progress[..., None] + horizon  # (B, N, H)
+        # A robot giving way tracks its own path backward from its anchor, kept to the right of it
+        # by the separation: two robots face to face in the open do not stay on one line.
+        giving_way = state.retreat[..., None] > 0
+        backward = np.maximum(state.anchor[..., None] - horizon, 0.0)
+        s = np.where(giving_way, backward, s)
         references = point_at(state.paths[:, :, None], lengths[:, :, None], s)  # (B, N, H, 2)
+        ahead = point_at(state.paths, lengths, state.anchor + 0.05) - point_at(
+            state.paths, lengths, state.anchor - 0.05
+        )
+        right = np.stack([ahead[..., 1], -ahead[..., 0]], axis=-1)
+        right /= np.maximum(np.linalg.norm(right, axis=-1, keepdims=True), 1e-12)
+        references = references + np.where(giving_way[..., None], c.robot_separation * right[:, :, None], 0.0)
         problem = MpcProblem(
             time_step=c.time_step,
             max_speed=c.max_speed,
@@ -465,9 +569,11 @@ class MotionTask(Task[MotionState, MotionConfig]):
 
         - ``robot_collision``: two robots ever closer than twice ``robot_radius``;
         - ``obstacle_collision``: a robot ever closer to an obstacle's surface than ``robot_radius``;
-        - ``deadlock``: a robot not within ``goal_tolerance`` of its goal by the time limit;
+        - a robot never within ``goal_tolerance`` of its goal by the time limit is either stuck, when
+          it moved less than a tenth of full speed's distance over the last ``LATE_WINDOW_S``, or
+          late, still on its way: ``deadlock``, some robot stuck; ``late``, some robot late;
         - ``failure``: any of them; ``success`` 1.0 or 0.0 (a number, for trends);
-        - ``flow_time``: Σ_i T_i, T_i the time robot i first reaches its goal [s] (NaN on deadlock),
+        - ``flow_time``: Σ_i T_i, T_i the time robot i first reaches its goal [s] (NaN unless all did),
           ``makespan``: max_i T_i; ``arrived``: the fraction of robots that reached their goal;
         - ``min_distance`` (robot–robot) and ``min_clearance`` (robot–obstacle surface) [m];
         - ``travel_time_increase``: (T_f − T_f*)/T_f* with the expert's flow time from the same start
@@ -497,12 +603,17 @@ class MotionTask(Task[MotionState, MotionConfig]):
             times = first * c.time_step
             robot_collision = min_distance < 2 * c.robot_radius
             obstacle_collision = min_clearance < c.robot_radius
-            deadlock = not bool(reached.all())
-            failure = robot_collision or obstacle_collision or deadlock
+            window = min(round(LATE_WINDOW_S / c.time_step), steps - 1)
+            recent = np.linalg.norm(p[-1] - p[-1 - window], axis=-1)
+            moving = recent >= 0.1 * c.max_speed * window * c.time_step
+            deadlock = bool((~reached & ~moving).any())
+            late = bool((~reached & moving).any())
+            incomplete = not bool(reached.all())
+            failure = robot_collision or obstacle_collision or incomplete
             records.append(
                 {
-                    "flow_time": float(times.sum()) if not deadlock else float("nan"),
-                    "makespan": float(times.max()) if not deadlock else float("nan"),
+                    "flow_time": float(times.sum()) if not incomplete else float("nan"),
+                    "makespan": float(times.max()) if not incomplete else float("nan"),
                     "travel_time_increase": float("nan"),
                     "arrived": float(reached.mean()),
                     "min_distance": min_distance,
@@ -511,6 +622,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
                     "robot_collision": bool(robot_collision),
                     "obstacle_collision": bool(obstacle_collision),
                     "deadlock": deadlock,
+                    "late": late,
                     "failure": bool(failure),
                 }
             )
@@ -530,7 +642,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
         parts = [f"success {metrics.get('success')}", f"arrived {float(metrics.get('arrived', 0.0)):.0%}"]
         if isinstance(metrics.get("flow_time"), int | float) and np.isfinite(metrics["flow_time"]):
             parts.append(f"flow time {float(metrics['flow_time']):.1f} s")
-        kinds = [k for k in ("robot_collision", "obstacle_collision", "deadlock") if metrics.get(k)]
+        kinds = [k for k in ("robot_collision", "obstacle_collision", "deadlock", "late") if metrics.get(k)]
         return ", ".join(parts + ([f"failed: {', '.join(kinds)}"] if kinds else []))
 
     def scene(self, states: WorldState, index: int) -> Scene:

@@ -4,6 +4,7 @@ the paper's suites and claims."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -169,9 +170,22 @@ def test_states_stack_over_time_without_copying_the_episodes_arrays(sampled) -> 
     t, s = sampled
     stacked = MotionState.stack_time([s, t.step(s, np.zeros_like(s.positions))])
     assert stacked.positions.shape == (2, 2, 5, 2) and stacked.progress.shape == (2, 2, 5)
+    assert stacked.stall.shape == stacked.retreat.shape == stacked.anchor.shape == (2, 2, 5)
     assert stacked.obstacles.shape == s.obstacles.shape and stacked.paths.shape == s.paths.shape
     joined = MotionState.concat([s.select(slice(0, 1)), s.select(slice(1, 2))])
     assert joined.positions.shape == s.positions.shape and joined.obstacles.shape[1] >= 1
+
+
+def test_a_state_saved_before_the_jam_bookkeeping_loads_with_it_at_zero(sampled) -> None:  # type: ignore[no-untyped-def]
+    _, s = sampled
+    saved = {k: v for k, v in s.arrays().items() if k not in MotionState.BOOKKEEPING}
+    loaded = MotionState.from_arrays(saved)
+    for name in MotionState.BOOKKEEPING:
+        np.testing.assert_array_equal(getattr(loaded, name), np.zeros(s.progress.shape), err_msg=name)
+    again = MotionState.from_arrays(s.arrays())
+    np.testing.assert_array_equal(again.positions, s.positions)
+    with pytest.raises(KeyError):
+        MotionState.from_arrays({k: v for k, v in saved.items() if k != "goals"})  # only those may be missing
 
 
 # ---------------------------------------------------------------------- the expert
@@ -210,6 +224,63 @@ def test_the_expert_follows_its_rrt_path_round_an_obstacle_in_the_way() -> None:
     assert record["min_clearance"] >= margin - 0.02 and record["success"] == 1.0, record
 
 
+def test_paths_keep_inside_the_mpc_s_walls_so_no_gap_the_walls_close_holds_a_robot() -> None:
+    from swarm_runtime.tasks._motion_expert import WALL_MARGIN, PathPlanner
+
+    # An obstacle 0.4 m from the bottom edge: with the inflation (0.3 m) the gap under it is open to
+    # a planner searching all of [0, 20]², closed for the MPC, whose wall sits 0.2 m inside the edge.
+    # A robot sent under it stopped there for the rest of the episode (seen at N = 30).
+    t = task(duration=12.0)
+    obstacle = [10.0, 1.0, 0.6]
+    start, goal = np.array([8.5, 0.5]), np.array([11.5, 0.5])
+    planner = PathPlanner(np.array([obstacle]), 20.0, t.config.robot_radius + t.config.obstacle_clearance)
+    assert not planner.valid(10.0, 0.05) and not planner.valid(5.0, WALL_MARGIN) and planner.valid(5.0, 0.5)
+    path = planner.plan(start, goal, seed=3, iterations=500)
+    assert path[:, 1].min() >= WALL_MARGIN and path[:, 1].max() > 1.9  # over the obstacle, not under
+    other = np.array([[3.0, 10.0]] + [[3.0, 12.0]] * (len(path) - 1))  # a second robot far away
+    paths = np.stack([path, other])[None]
+    s = state([start.tolist(), [3.0, 10.0]], [goal.tolist(), [3.0, 12.0]], obstacles=[obstacle], paths=paths)
+    record = t.metrics(t.rollout(s, t.expert_policy(), record_expert=False))[0]
+    assert record["success"] == 1.0, record
+
+
+def test_a_one_lane_corridor_deadlocks_independent_plans_and_the_coordinated_expert_passes() -> None:
+    # Two rows of discs leave a band 0.2 m wide for the robots' centres: one lane, less than the
+    # separation, so two robots meeting head-on cannot pass inside it.
+    radius, band = 0.5, 0.1
+    offset = radius + 0.3 + band
+    obstacles = [[x, 10.0 + side * offset, radius] for x in np.arange(7.0, 13.01, 0.5) for side in (1, -1)]
+    starts, goals = [[5.0, 10.0], [15.0, 10.0]], [[15.0, 10.0], [5.0, 10.0]]
+    records = {}
+    for coordination in (False, True):
+        t = task(duration=30.0, coordination=coordination)
+        rollout = t.rollout(state(starts, goals, obstacles=obstacles), t.expert_policy(), record_expert=False)
+        records[coordination] = t.metrics(rollout)[0]
+        if coordination:  # robot 1 (the higher index) gave way, backing along its own path
+            assert rollout.states.retreat[0, :, 1].max() > 0 and rollout.states.retreat[0, :, 0].max() == 0
+    assert records[False]["deadlock"] and records[False]["arrived"] == 0.0, records[False]
+    assert records[True]["success"] == 1.0, records[True]
+    for record in records.values():  # neither collides: the jam is resolved, not run through
+        assert not record["robot_collision"] and not record["obstacle_collision"]
+
+
+def test_a_narrow_passage_the_sampling_planner_misses_is_found_on_the_raster() -> None:
+    from swarm_runtime.tasks._motion_expert import PathPlanner
+
+    # A wall of discs across the map with one gap; with 10 iterations Informed RRT* finds no path.
+    wall = [[10.0, y, 0.5] for y in np.arange(0.0, 20.01, 0.5) if abs(y - 10.0) > 0.9]
+    planner = PathPlanner(np.array(wall), 20.0, 0.3)
+    start, goal = np.array([5.0, 3.0]), np.array([15.0, 17.0])
+    assert planner._solve(start, goal, seed=1, budget=10) is None
+    path = planner.plan(start, goal, seed=1, iterations=10)
+    assert len(path) > 2 and np.allclose(path[0], start) and np.allclose(path[-1], goal)
+    assert all(planner._visible(a, b) for a, b in itertools.pairwise(path))
+    crossing = path[np.argmin(np.abs(path[:, 0] - 10.0))]
+    assert abs(crossing[1] - 10.0) < 0.5  # through the gap
+    closed = PathPlanner(np.array([*wall, [10.0, 10.0, 0.5]]), 20.0, 0.3)  # the gap shut: no path
+    np.testing.assert_array_equal(closed.plan(start, goal, seed=1, iterations=10), np.stack([start, goal]))
+
+
 def test_the_expert_acts_from_a_state_that_violates_its_constraints() -> None:
     t = task()
     s = state([[10.2, 10.0], [10.25, 10.0]], [[15.0, 10.0], [5.0, 10.0]], obstacles=[[10.0, 10.0, 0.5]])
@@ -241,10 +312,18 @@ def test_metrics_name_each_failure_and_time_the_arrivals() -> None:
     record = t.metrics(rollout_of(t, s, late))[0]
     assert (
         record["deadlock"]
+        and not record["late"]
         and record["failure"]
         and np.isnan(record["flow_time"])
         and record["arrived"] == 0.5
     )
+    # Short of the goal but still on its way: late, not deadlocked. Over the 30-step (3 s) window
+    # the line is a tenth of full speed's distance, 0.3 m.
+    for moved, is_late in ((0.31, True), (0.29, False)):
+        slow = good.copy()
+        slow[:, 0] = [2.0, 2.0] + x * [moved, 0.0]
+        record = t.metrics(rollout_of(t, s, slow))[0]
+        assert (record["late"], record["deadlock"], record["failure"]) == (is_late, not is_late, True)
     crash = good.copy()
     crash[10, 1] = crash[10, 0] + [0.15, 0.0]
     record = t.metrics(rollout_of(t, s, crash))[0]

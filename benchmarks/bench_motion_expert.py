@@ -1,0 +1,155 @@
+"""The motion expert as a reference: how often it succeeds, how it fails, what a step costs.
+
+Per condition (team size N, obstacle density, the paper's 40 s limit) and arm, ``--runs`` expert
+rollouts from the same initial states (paired): ``coordinated``, the shipped expert (jams resolved
+by giving way, docs/motion.md), and ``independent``, the same expert with ``coordination: false``
+(each robot on its own path, the MPC's constraints alone). Recorded per run: success, the failure
+kinds (robot/obstacle collision, deadlock: a robot stuck short of its goal, late: still on its
+way), the fraction of robots arrived, and the expert's time per step (the whole loop of one step:
+MPC action, dynamics, bookkeeping). Every finished run is appended to ``--parts`` as one JSON line
+and never run again, so the command resumes after any stop.
+
+    python benchmarks/bench_motion_expert.py [--runs 40] [--workers 2] [--arms coordinated independent]
+
+Output: benchmarks/results/motion_expert.json (success rate with a Wilson 95 % interval, failure
+kinds, median and p90 step time per condition and arm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from swarm_runtime.tasks import task_with_overrides  # noqa: E402 - after the path fix
+
+CONDITIONS = {
+    "N=10, 20%": (10, 0.2),
+    "N=10, 30%": (10, 0.3),
+    "N=30, 20%": (30, 0.2),
+    "N=50, 20%": (50, 0.2),
+}
+"""The issue's conditions: N = 10, 30, 50 at 20 % (the paper's), and 30 % density at N = 10."""
+
+KINDS = ("robot_collision", "obstacle_collision", "deadlock", "late")
+
+
+def run_one(condition: str, index: int, arm: str) -> dict[str, Any]:
+    """One expert rollout; the initial state is drawn from the condition's own seed and index."""
+    agents, density = CONDITIONS[condition]
+    task = task_with_overrides("motion", {"obstacle_density": density, "coordination": arm == "coordinated"})
+    rng = np.random.default_rng([agents, round(density * 100), index])
+    initial = task.sample_initial_states(agents, 1, rng)
+    started = time.perf_counter()
+    step_times: list[float] = []
+    policy = task.expert_policy()
+
+    def timed(state: Any, observations: Any, adjacency: Any, t: int) -> Any:
+        t0 = time.perf_counter()
+        action = policy(state, observations, adjacency, t)
+        step_times.append(time.perf_counter() - t0)
+        return action
+
+    rollout = task.rollout(initial, timed, record_expert=False)
+    record = task.metrics(rollout)[0]
+    return {
+        "condition": condition,
+        "index": index,
+        "arm": arm,
+        "success": record["success"],
+        "arrived": record["arrived"],
+        **{kind: bool(record[kind]) for kind in KINDS},
+        "step_s_median": statistics.median(step_times),
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return (math.nan, math.nan)
+    z = 1.959964
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (centre - half, centre + half)
+
+
+def summarize(parts: list[dict[str, Any]], runs: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for condition in CONDITIONS:
+        for arm in ("coordinated", "independent"):
+            rows = [p for p in parts if p["condition"] == condition and p["arm"] == arm and p["index"] < runs]
+            if not rows:
+                continue
+            wins = sum(int(r["success"]) for r in rows)
+            steps = sorted(r["step_s_median"] for r in rows)
+            out.setdefault(condition, {})[arm] = {
+                "runs": len(rows),
+                "success": wins / len(rows),
+                "success_ci95": wilson(wins, len(rows)),
+                "failures": {kind: sum(r[kind] for r in rows) for kind in KINDS},
+                "arrived_mean": statistics.fmean(r["arrived"] for r in rows),
+                "step_s_median": statistics.median(steps),
+                "step_s_p90": steps[min(len(steps) - 1, int(0.9 * len(steps)))],
+            }
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=40, help="expert rollouts per condition and arm")
+    parser.add_argument("--workers", type=int, default=1, help="processes running rollouts")
+    parser.add_argument(
+        "--arms", nargs="+", default=["coordinated", "independent"], choices=["coordinated", "independent"]
+    )
+    parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    parser.add_argument(
+        "--parts", type=Path, default=ROOT / "runs" / "bench_motion_expert.jsonl", help="finished runs"
+    )
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "motion_expert.json")
+    args = parser.parse_args()
+    args.parts.parent.mkdir(parents=True, exist_ok=True)
+    done = [json.loads(line) for line in args.parts.read_text().splitlines()] if args.parts.is_file() else []
+    have = {(p["condition"], p["index"], p["arm"]) for p in done}
+    todo = [
+        (condition, index, arm)
+        for arm in args.arms
+        for condition in args.conditions
+        for index in range(args.runs)
+        if (condition, index, arm) not in have
+    ]
+    print(f"{len(have)} runs found in {args.parts}, {len(todo)} to go", file=sys.stderr)
+    with ProcessPoolExecutor(max_workers=args.workers) as pool, open(args.parts, "a") as sink:
+        for part in pool.map(run_one, *zip(*todo, strict=True)) if todo else []:
+            done.append(part)
+            sink.write(json.dumps(part) + "\n")
+            sink.flush()
+            print(
+                f"{part['arm']:>11} {part['condition']} #{part['index']}: success {part['success']}",
+                file=sys.stderr,
+            )
+    result = {
+        "command": " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]]),
+        "runs_per_condition": args.runs,
+        "time_limit_s": task_with_overrides("motion", {}).config.duration,
+        "results": summarize(done, args.runs),
+    }
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result["results"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
