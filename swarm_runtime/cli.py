@@ -285,6 +285,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if config.task != args.task:
         raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
     _check_threads(args.threads)
+    config = _with_settings(config, _task_settings(args.set))
     overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
     config = config.replace(**overrides)
     from swarm_runtime.tasks import task_with_overrides
@@ -305,6 +306,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         _check_dataset_fits(dataset, config, args.dataset)
     out = Path(args.out)
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
+    command += "".join(f" --set {option}" for option in args.set)
     command += "".join(f" --{k} {v}" for k, v in overrides.items())
     zenoh_flags = (args.workers is not None, args.listen, args.connect, args.run_id, args.zenoh_config)
     if args.collector != "zenoh" and any(zenoh_flags):
@@ -451,6 +453,27 @@ def _set_torch_threads(threads: int | None) -> None:
     torch.set_num_threads(threads)
 
 
+def _with_settings(config: Any, settings: dict[str, Any]) -> Any:
+    """``config`` (a pydantic model) with dotted ``FIELD=VALUE`` settings applied, validated; a
+    misspelled field or a bad value is a CliError naming it."""
+    data = config.model_dump(mode="json")
+    for dotted, value in settings.items():
+        *parents, leaf = dotted.split(".")
+        node = data
+        for part in parents:
+            child = node.get(part) if isinstance(node, dict) else None
+            if child is None and isinstance(node, dict) and part in node:
+                child = node[part] = {}  # an optional section left out (stability of a GGNN)
+            if not isinstance(child, dict):
+                raise CliError(f"--set {dotted}: {part!r} is not a section of the config")
+            node = child
+        node[leaf] = value
+    try:
+        return type(config).model_validate(data)
+    except ValueError as exc:
+        raise CliError(f"--set: {_validation_line(exc)}") from None
+
+
 def _task_settings(options: list[str]) -> dict[str, Any]:
     """``FIELD=VALUE`` options (VALUE read as YAML: 0.3, true, [1, 2]) as task config overrides."""
     import yaml
@@ -460,7 +483,11 @@ def _task_settings(options: list[str]) -> dict[str, Any]:
         name, sep, value = option.partition("=")
         if not sep or not name:
             raise CliError(f"--set takes FIELD=VALUE, got {option!r}")
-        settings[name.strip()] = yaml.safe_load(value)
+        try:
+            settings[name.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            example = "0.3, true, [1, 2]"
+            raise CliError(f"--set {name.strip()}: {value!r} is not a YAML value ({example})") from None
     return settings
 
 
@@ -1508,6 +1535,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=None, help="training seed (init, batches, DAgger) instead of the config's"
     )
     train.add_argument("--threads", type=int, default=None, help="torch threads instead of the config's")
+    train.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="change one field of the training config, dotted for nested ones (VALUE as YAML): "
+        "--set epochs=5 --set dataset.trajectories=12 --set stability.rho_plus=2 "
+        "--set task_config.duration=1.0; validated like the file",
+    )
     train.add_argument(
         "--collector",
         choices=["local", "zenoh"],

@@ -106,6 +106,22 @@ class FlockingConfig(TaskConfig):
             "Twice R by default: the expert's followers lag the leader by a few metres."
         ),
     )
+    split_range_multiple: float | None = Field(
+        default=None,
+        gt=0,
+        description=(
+            "Judge the split relative to the communication range instead: the final graph of radius "
+            "this × R (e.g. 2: 8 m at R = 4 m, 4 m at R = 2 m); None keeps split_distance fixed "
+            "(a sensitivity arm of the paper's unstated rule, docs/flocking.md)."
+        ),
+    )
+
+    @property
+    def split_radius(self) -> float:
+        """The radius of the final graph a team split is judged on [m]."""
+        if self.split_range_multiple is not None:
+            return self.split_range_multiple * self.communication_range
+        return self.split_distance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,7 +338,7 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         - failures, each with an absolute threshold: ``collision`` (two agents closer than
           ``collision_distance``), ``leader_divergence`` (the leader ends more than
           ``divergence_margin`` farther from its target than it began), ``team_split`` (the final
-          range graph at ``split_distance`` is disconnected) and ``failure`` (any of them).
+          range graph at ``split_radius`` is disconnected) and ``failure`` (any of them).
         """
         c = self.config
         s = rollout.states
@@ -344,7 +360,7 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         e_f = np.sum((s.positions[batch, -1, leader] - target) ** 2, axis=-1)
         leader_error = e_f / np.maximum(e_s, 1e-12)
         growth = np.sqrt(e_f) - np.sqrt(e_s)
-        final_graph = disk_adjacency(s.positions[:, -1], c.split_distance)
+        final_graph = disk_adjacency(s.positions[:, -1], c.split_radius)
         records: list[dict[str, float | bool]] = []
         for b in range(v.shape[0]):
             collision = bool(min_dist[b] < c.collision_distance)

@@ -140,6 +140,21 @@ def test_a_team_splits_only_beyond_the_split_distance_not_beyond_R(
     assert not record["collision"] and not record["leader_divergence"]
 
 
+@pytest.mark.parametrize(("radius", "gap", "split"), [(2.0, 3.9, False), (2.0, 4.1, True), (4.0, 7.9, False)])
+def test_a_split_judged_relative_to_r_moves_with_it(
+    task: FlockingTask, radius: float, gap: float, split: bool
+) -> None:
+    relative = task.with_overrides({"communication_range": radius, "split_range_multiple": 2.0})
+    assert relative.config.split_radius == 2.0 * radius
+    positions = np.stack([_team(gap), _team(gap)])
+    (record,) = relative.metrics(_rollout_through(relative, positions, leader=0, target=(0.0, 0.0)))
+    assert record["team_split"] is split
+    # The fixed rule (8 m whatever R) reads the same team at R = 2 m as whole.
+    fixed = task.with_overrides({"communication_range": radius})
+    (record,) = fixed.metrics(_rollout_through(fixed, positions, leader=0, target=(0.0, 0.0)))
+    assert record["team_split"] is False
+
+
 @pytest.mark.parametrize(("farther", "diverged"), [(0.99, False), (1.01, True)])
 def test_the_leader_diverges_when_it_ends_more_than_the_margin_farther(
     task: FlockingTask, farther: float, diverged: bool

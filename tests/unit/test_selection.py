@@ -157,3 +157,41 @@ def test_each_dagger_round_s_cost_is_in_the_history(tmp_path: Path) -> None:
     rounds = [h for h in trainer.history if "dagger_added" in h]
     assert [h["epoch"] for h in rounds] == [2]
     assert rounds[0]["dagger_seconds"] > 0 and "dagger_seconds" not in trainer.history[0]
+
+
+def test_train_set_changes_nested_fields_validated_like_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from swarm_runtime.cli import main
+    from swarm_runtime.config import load_yaml_config
+    from swarm_runtime.train.config import TrainConfig
+
+    config = "configs/flocking_sggnn.yaml"
+    small = [
+        "--set", "epochs=1",
+        "--set", "dataset.trajectories=4",
+        "--set", "dataset.team_sizes=[3]",
+        "--set", "dataset.split=[0.5, 0.25, 0.25]",
+        "--set", "task_config.duration=0.1",
+        "--set", "architecture.ggnn_features=[4]",
+        "--set", "stability.rho_plus=2.0",
+    ]  # fmt: skip
+    out = tmp_path / "o"
+    assert main(["train", "flocking", "--config", config, "--out", str(out), "--quiet", *small]) == 0
+    written = load_yaml_config(out / "config.yaml", TrainConfig)
+    assert (
+        written.epochs == 1 and written.dataset.team_sizes == [3] and written.task_config == {"duration": 0.1}
+    )
+    assert written.architecture.ggnn_features == [4] and written.stability is not None
+    assert written.stability.rho_plus == 2.0 and written.stability.rho_minus == 0.01  # the rest kept
+    printed = capsys.readouterr().out
+    assert "epoch 1 of 1 (closed_loop)" in printed and "model_last.safetensors" in printed
+    for bad, says in (
+        ("epocs=3", "epocs"),
+        ("epochs=0", "epochs"),
+        ("epochs.count=3", "'epochs' is not a section"),
+        ("stability.rho_plus=[1", "--set"),
+    ):
+        code = main(["train", "flocking", "--config", config, "--out", str(tmp_path / "x"), "--set", bad])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and says in err and len(err.splitlines()) == 1, (bad, err)
