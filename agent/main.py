@@ -17,7 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm_runtime.comm.auth import add_key_argument
     from swarm_runtime.comm.session import add_zenoh_arguments
 
-    parser = argparse.ArgumentParser(prog="agent", description="Run one agent of a swarm over Zenoh.")
+    parser = argparse.ArgumentParser(
+        prog="agent", description="Run one agent of a swarm over Zenoh.", allow_abbrev=False
+    )
     parser.add_argument("--config", type=Path, help="run config YAML (as written by swarm run)")
     parser.add_argument("--run", help="without --config: the coordinator run id to join")
     parser.add_argument("--worker", help="without --config: the worker whose swarm to join")

@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm_runtime.comm.session import add_zenoh_arguments
 
     parser = argparse.ArgumentParser(
-        prog="sim_server", description="Simulate the world of a swarm run over Zenoh."
+        prog="sim_server", description="Simulate the world of a swarm run over Zenoh.", allow_abbrev=False
     )
     parser.add_argument("--config", type=Path, help="run config YAML (as written by swarm run)")
     parser.add_argument("--out", type=Path, help="with --config: the run folder to write")

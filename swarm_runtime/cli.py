@@ -38,9 +38,40 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
 
 
 class _Parser(argparse.ArgumentParser):
+    """No abbreviated flags (``--agent 3`` is not ``--agents``, ``--mode`` not ``--model``)."""
+
     def __init__(self, *args: object, **kwargs: object) -> None:
         kwargs.setdefault("formatter_class", _Help)
+        kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+
+def _chosen_parser(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.ArgumentParser:
+    """The deepest subcommand's parser that ``argv`` names (``swarm deploy plan …`` → deploy plan)."""
+    current = parser
+    while True:
+        commands = [a for a in current._actions if isinstance(a, argparse._SubParsersAction)]
+        if not commands:
+            return current
+        chosen = next((t for t in argv if t in commands[0].choices), None)
+        if chosen is None:
+            return current
+        current = commands[0].choices[chosen]
+        argv = argv[list(argv).index(chosen) + 1 :]
+
+
+def unrecognized_message(parser: argparse.ArgumentParser, extra: Sequence[str]) -> str:
+    """argparse's "unrecognized arguments" line, with the closest flag of ``parser`` for each typo."""
+    import difflib
+
+    flags = [f for f in parser._option_string_actions if f.startswith("--")]
+    hints = []
+    for token in extra:
+        if token.startswith("-"):
+            close = difflib.get_close_matches(token.split("=")[0], flags, n=1, cutoff=0.6)
+            if close:
+                hints.append(f"{token.split('=')[0]}: did you mean {close[0]}?")
+    return " ".join([f"unrecognized arguments: {' '.join(extra)}", *(f"({h})" for h in hints)])
 
 
 class CliError(Exception):
@@ -1765,7 +1796,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from agent.main import main as process_main
         return process_main(argv[1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        target = _chosen_parser(parser, argv)
+        target.error(unrecognized_message(target, extra))
     try:
         code: int = args.handler(args)
     except CliError as exc:

@@ -186,3 +186,25 @@ def test_a_model_whose_metadata_is_not_json_is_refused_in_one_line(
     line = one_line_error(capsys, ["run", "--model", str(bad), "--out", str(tmp_path / "run")])
     assert "metadata that is not JSON" in line
     assert not (tmp_path / "run" / "trajectory.npz").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["run", "--model", "m.safetensors", "--agent", "3"], "--agent: did you mean --agents?"),
+        (["run", "--model", "m.safetensors", "--lantency=10ms"], "--lantency: did you mean --latency?"),
+        (["certify", "m.safetensors", "--jsn"], "--jsn: did you mean --json?"),
+        (["deploy", "plan", "h.yaml", "--out", "o", "--overwrit"], "--overwrit: did you mean --overwrite?"),
+        (["certify", "m.safetensors", "--zzzz"], "unrecognized arguments: --zzzz"),
+    ],
+)
+def test_no_flag_is_abbreviated_and_a_typo_gets_the_closest_flag(
+    argv: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert exited.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert says in err and "error: unrecognized arguments" in err
+    if "zzzz" in says:
+        assert "did you mean" not in err  # nothing close: no guess
