@@ -751,9 +751,6 @@ def _cmd_worker(args: argparse.Namespace) -> int:
             "or --zenoh-config FILE (e.g. this worker's file of a swarm deploy plan)"
         )
     _existing_zenoh_config(args.zenoh_config)
-    from swarm_runtime.lifeline import watch_parent
-
-    watch_parent()  # started by a coordinator: end with it, even if it is killed
     from swarm_runtime.comm.auth import key_from_environment
 
     try:
@@ -1795,6 +1792,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             from agent.main import main as process_main
         return process_main(argv[1:])
+    from swarm_runtime.lifeline import watch_parent
+
+    # Started by a swarm process that recorded itself (a coordinator's worker, a campaign's
+    # training): end with it, even if it is killed.
+    watch_parent()
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     if extra:

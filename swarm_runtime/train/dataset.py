@@ -133,9 +133,14 @@ class ExpertDataset:
             arrays[f"g{i}.origin"] = g.origin
             for k, v in g.initial.items():
                 arrays[f"g{i}.initial.{k}"] = v
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as handle:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # Written beside and renamed: a file at ``path`` is always a whole dataset (a campaign
+        # takes its existence as "done").
+        partial = path.with_name(path.name + ".partial")
+        with open(partial, "wb") as handle:
             (np.savez_compressed if compress else np.savez)(handle, **arrays)
+        partial.replace(path)
 
     @classmethod
     def load(cls, path: str | Path) -> ExpertDataset:
