@@ -183,8 +183,9 @@ def task_for(spec: SweepSpec, radius: float) -> Task[Any, Any]:
 
 
 def initial_states(task: Task[Any, Any], spec: SweepSpec, agents: int) -> Any:
-    """The trajectories' initial states for team size ``agents``: shared by every cell with it."""
-    return task.sample_initial_states(agents, spec.trajectories, np.random.default_rng([spec.seed, agents]))
+    """The trajectories' initial states for team size ``agents``: shared by every cell with it, and
+    trajectory k the same start for any ``--trajectories`` above k."""
+    return task.draw_initial_states(agents, spec.trajectories, [spec.seed, agents])
 
 
 def link_statistics(ages: np.ndarray, adjacency: np.ndarray) -> list[dict[str, float | None]]:

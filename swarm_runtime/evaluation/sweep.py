@@ -76,7 +76,7 @@ EXPERT_CHUNK = 5
 MPC takes minutes per run at N = 50), so its share of a condition splits across workers; a model's
 rollout of a whole condition is one batched pass and stays one job."""
 
-PARTS_FORMAT = 1
+PARTS_FORMAT = 2
 """Bump when this module changes how a part is drawn, split or stored: older parts are then ignored."""
 
 TASK_CODE = ("tasks/base.py",)
@@ -246,12 +246,13 @@ def _states(
     task: Task[Any, Any], cond: Condition, cond_index: int, trajectories: int, seed: int, store: _Parts | None
 ) -> WorldState:
     """A condition's draw of initial states, seeded by the sweep's seed and the condition's index
-    (so it does not depend on the other conditions); from ``store`` when it holds them."""
+    (so it does not depend on the other conditions), trajectory k by k alone (so it does not depend
+    on the count either); from ``store`` when it holds them."""
     found = store.load_states(cond_index) if store is not None else None
     if found is not None:
         return found
     here = task.with_overrides(dict(cond.overrides))
-    drawn = here.sample_initial_states(cond.agents, trajectories, np.random.default_rng([seed, cond_index]))
+    drawn = here.draw_initial_states(cond.agents, trajectories, [seed, cond_index])
     if store is not None:
         store.save_states(cond_index, drawn)
     return drawn

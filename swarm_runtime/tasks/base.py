@@ -256,6 +256,15 @@ class Task(ABC, Generic[StateT, ConfigT]):
     def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> StateT:
         """``count`` random initial conditions for teams of ``num_agents``."""
 
+    def draw_initial_states(self, num_agents: int, count: int, seed: Sequence[int]) -> StateT:
+        """``count`` initial states, trajectory k drawn from its own stream ``[*seed, k]``: it is
+        the same start whatever ``count`` is, so a study with more trajectories extends one with
+        fewer (evaluations and sweeps draw this way)."""
+        draws = [
+            self.sample_initial_states(num_agents, 1, np.random.default_rng([*seed, k])) for k in range(count)
+        ]
+        return self.state_type.concat(draws)  # type: ignore[return-value]
+
     @abstractmethod
     def step(self, state: StateT, actions: Array) -> StateT:
         """Apply (saturated) actions (B, N, out) for one time step."""
