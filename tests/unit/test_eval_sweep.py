@@ -85,7 +85,7 @@ def test_the_experts_chunks_give_the_records_of_one_batched_rollout() -> None:
     trajectories = sweep.EXPERT_CHUNK + 2  # one full chunk and a short one
     cond = Condition(4, 3.0, FilterForm.INSTANTANEOUS)
     result = run_sweep(task, [Controller(EXPERT)], [cond], trajectories, seed=3, progress=False)
-    initial = task.sample_initial_states(4, trajectories, np.random.default_rng([3, 0]))
+    initial = task.draw_initial_states(4, trajectories, [3, 0])
     whole = task.metrics(task.rollout(initial, task.expert_policy(), record_expert=False, radius=3.0))
     assert [r["trajectory"] for r in result.records] == list(range(trajectories))
     for record, expected in zip(result.records, whole, strict=True):
