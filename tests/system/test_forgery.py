@@ -57,14 +57,21 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
         # an observation for step 10⁹ (made every later real one stale before)
         obs = {"step": 10**9, "features": [0.0] * 10, "neighbours": [], "distances": [], "sent_at": 0.0}
         put(keys.observation(1), encode_fields(ObservationMsg, **obs))
-        # aggregates of 1e6 published ahead for agent 2, for the next steps
-        for step in range(watcher.latest + 1, watcher.latest + 3):
-            taps = [array_to_bytes(huge[sl]) for sl in slices]
-            agg = {"step": step, "sender": 2, "degree": 2, "taps": taps, "sent_at": 0.0}
-            put(keys.aggregate(2), encode_fields(AggregateMsg, **agg))
         # reports for an agent that is not in the team, and one claiming another agent's key
         put(keys.report(7), encode(ReportMsg(agent=7, counters={"x": 1}, latency_ms=[])))
         put(keys.report(1), encode(ReportMsg(agent=0, counters={"x": 1}, latency_ms=[])))
+        # aggregates of 1e6 published ahead for agent 2, for the next steps. Repeated for a
+        # while: under load the watcher's step lags the agents', and an aggregate older than the
+        # agents' window is dropped as too old before its values are looked at.
+        taps = [array_to_bytes(huge[sl]) for sl in slices]
+        injecting_until = time.monotonic() + 3.0
+        while (
+            time.monotonic() < injecting_until and swarm.sim is not None and swarm.sim.process.poll() is None
+        ):
+            for step in range(watcher.latest + 1, watcher.latest + 3):
+                agg = {"step": step, "sender": 2, "degree": 2, "taps": taps, "sent_at": 0.0}
+                put(keys.aggregate(2), encode_fields(AggregateMsg, **agg))
+            time.sleep(0.05)  # pacing the injection, not waiting on an event
         assert swarm.sim is not None
         code = swarm.sim.process.wait(timeout=300)
         elapsed = time.monotonic() - started
@@ -75,7 +82,9 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
     messages = json.loads((swarm.folder / "messages.json").read_text())
     assert metrics["status"] == "finished" and metrics["last_step"] == steps - 1
     assert metrics["agents_lost"] == {} and metrics["agents_silent"] == {}
-    assert elapsed < 60, "a forged message stalled the run"
+    # A stall would wait step_timeout_s (2 s) at every one of the 400 steps; a loaded machine
+    # runs them in well under this.
+    assert elapsed < 120, "a forged message stalled the run"
     # every forgery was refused and counted where it arrived
     agents = messages["per_agent"]
     assert all(agents[str(i)]["stops_refused"] == 2 for i in range(3))
