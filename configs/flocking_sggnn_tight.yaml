@@ -24,7 +24,7 @@ filter_form: instantaneous
 normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
-ggnn_init_gain: 0.05       # Π from the default init certifies no epoch in 30 (docs/flocking.md)
+ggnn_init_gain: 1.0        # equal arms: the GGNN's initialization; Π certifies from it (docs/training.md, "Equal arms")
 seed: 0
 threads: 1
 stability:                 # Π with the paper's weights; ε < 0 puts the hinge at 0.95 to certify with margin

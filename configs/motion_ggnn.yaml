@@ -26,6 +26,6 @@ normalize_loss: false      # the paper's MSE in raw action units (docs/training.
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
 selection_trajectories: 20  # fresh selection starts: the validation split holds only 4
-ggnn_init_gain: 1.0        # the default initialization
+ggnn_init_gain: 1.0        # the default initialization, the same as every arm of this task (docs/training.md)
 seed: 0
 threads: 1

@@ -27,7 +27,7 @@ normalize_loss: false      # the paper's MSE in raw action units (docs/training.
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
 selection_trajectories: 20  # fresh selection starts: the validation split holds only 4
-ggnn_init_gain: 0.05       # start near the δISS region, as the flocking sGGNN does
+ggnn_init_gain: 1.0        # equal arms: the GGNN's initialization; Π certifies from it (docs/training.md, "Equal arms")
 seed: 0
 threads: 1
 stability:                 # Π with the paper's weights; ε < 0 puts the hinge at 0.95 to certify with margin

@@ -43,6 +43,23 @@ def test_shipped_configs_load(name: str) -> None:
         assert (config.stability.rho_plus, config.stability.rho_minus) == (1.0, 0.01)
 
 
+@pytest.mark.parametrize(
+    ("plain", "stable"),
+    [
+        ("flocking_ggnn", "flocking_sggnn"),
+        ("flocking_ggnn", "flocking_sggnn_tight"),
+        ("flocking_laplacian_ggnn", "flocking_laplacian_sggnn"),
+        ("motion_ggnn", "motion_sggnn"),
+        ("motion_ggnn", "motion_sggnn_tight"),
+    ],
+)
+def test_the_arms_a_study_compares_differ_only_in_pi(plain: str, stable: str) -> None:
+    # Equal arms (docs/training.md): the same initialization, data, schedule and selection rule.
+    a, b = (load_yaml_config(CONFIGS / f"{name}.yaml", TrainConfig).model_dump() for name in (plain, stable))
+    assert a.pop("stability") is None and b.pop("stability") is not None
+    assert a == b
+
+
 def test_dataset_is_deterministic_and_split(tmp_path: Path) -> None:
     task = get_task("flocking", get_task("flocking").config.replace(duration=0.2))
     config = DatasetConfig(trajectories=20, seed=3)
