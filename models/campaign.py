@@ -13,7 +13,9 @@ sGGNN-tight on the paper's 15 % dataset, seeds 0-2; and the paper's ambiguities 
 on seed 0 (issue 31): the follower expert's consensus on the range graph instead of the complete
 graph, the leader law without the added damping, and motion features relative to the robot's RRT
 path instead of its goal. (The fourth, a split judged relative to R, changes only the metric:
-``swarm eval … --set split_range_multiple=2`` on the main models.)
+``swarm eval … --set split_range_multiple=2`` on the main models.) And the feature-scaling
+evidence for motion (seed 0, GGNN): standardized and robust-with-clip features beside the raw
+ones of ``motion_ggnn_seed0`` (flocking's is in docs/training.md).
 """
 
 from __future__ import annotations
@@ -88,6 +90,14 @@ def jobs() -> list[Job]:
                 ("dataset", "motion", "--set", "obstacle_density=0.15", "--set", f"rrt_guidance={guided}",
                  "--out", "{out}", "--quiet"),
                 "",
+            )
+        )  # fmt: skip
+    for scaling, extra in (("standardize", ()), ("robust", ("--set", "feature_clip=5.0"))):
+        out.append(
+            _train(
+                "motion", "motion_ggnn", f"scaling_motion_ggnn_{scaling}", 0,
+                "--set", f"feature_scaling={scaling}", *extra,
+                "--dataset", "{root}/motion_data_d15.npz", needs=("motion_data_d15.npz",),
             )
         )  # fmt: skip
     for seed in SEEDS:
