@@ -8,14 +8,15 @@ its checkpoint (``--resume``), so the command may be stopped at any point and ru
 starts when the jobs it needs are finished (motion trainings need their dataset). Each job's
 output goes to ``ROOT/<name>.log``; its wall time and exit code to ``ROOT/campaign.jsonl``.
 
-Jobs: flocking GGNN, sGGNN, sGGNN-tight and the Laplacian pair, seeds 0-2; motion GGNN, sGGNN and
-sGGNN-tight on the paper's 15 % dataset, seeds 0-2; and the paper's ambiguities as sensitivity arms
-on seed 0 (issue 31): the follower expert's consensus on the range graph instead of the complete
-graph, the leader law without the added damping, and motion features relative to the robot's RRT
-path instead of its goal. (The fourth, a split judged relative to R, changes only the metric:
-``swarm eval … --set split_range_multiple=2`` on the main models.) And the feature-scaling
-evidence for motion (seed 0, GGNN): standardized and robust-with-clip features beside the raw
-ones of ``motion_ggnn_seed0`` (flocking's is in docs/training.md).
+Jobs: flocking GGNN, sGGNN, sGGNN-tight and the Laplacian GGNN, sGGNN, sGGNN-tight, seeds 0-2;
+motion GGNN, sGGNN and sGGNN-tight on the paper's 15 % dataset, seeds 0-2; and the paper's
+ambiguities as sensitivity arms on seed 0 (issue 31): the follower expert's consensus on the range
+graph instead of the complete graph, the leader law without the added damping, and motion
+features relative to the robot's RRT path instead of its goal. (The fourth, a split judged
+relative to R, changes only the metric: ``swarm eval … --set split_range_multiple=2`` on the main
+models.) And the feature-scaling evidence for motion (seed 0, GGNN): standardized and
+robust-with-clip features beside the raw ones of ``motion_ggnn_seed0`` (flocking's is in
+docs/training.md).
 """
 
 from __future__ import annotations
@@ -68,7 +69,14 @@ def _train(task: str, config: str, name: str, seed: int, *extra: str, needs: tup
 def jobs() -> list[Job]:
     out: list[Job] = []
     for seed in SEEDS:
-        for arm in ("ggnn", "sggnn", "sggnn_tight", "laplacian_ggnn", "laplacian_sggnn"):
+        for arm in (
+            "ggnn",
+            "sggnn",
+            "sggnn_tight",
+            "laplacian_ggnn",
+            "laplacian_sggnn",
+            "laplacian_sggnn_tight",
+        ):
             out.append(_train("flocking", f"flocking_{arm}", f"flocking_{arm}_seed{seed}", seed))
     for arm in ("ggnn", "sggnn"):
         out.append(

@@ -24,7 +24,7 @@ def test_every_arm_has_three_seeds_and_every_job_s_inputs_exist() -> None:
     jobs = campaign.jobs()
     names = [j.name for j in jobs]
     assert len(names) == len(set(names))
-    for arm in ("ggnn", "sggnn", "sggnn_tight", "laplacian_ggnn", "laplacian_sggnn"):
+    for arm in ("ggnn", "sggnn", "sggnn_tight", "laplacian_ggnn", "laplacian_sggnn", "laplacian_sggnn_tight"):
         assert {f"flocking_{arm}_seed{s}" for s in (0, 1, 2)} <= set(names)
     for arm in ("ggnn", "sggnn", "sggnn_tight"):
         assert {f"motion_{arm}_seed{s}" for s in (0, 1, 2)} <= set(names)

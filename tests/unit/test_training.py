@@ -49,6 +49,7 @@ def test_shipped_configs_load(name: str) -> None:
         ("flocking_ggnn", "flocking_sggnn"),
         ("flocking_ggnn", "flocking_sggnn_tight"),
         ("flocking_laplacian_ggnn", "flocking_laplacian_sggnn"),
+        ("flocking_laplacian_ggnn", "flocking_laplacian_sggnn_tight"),
         ("motion_ggnn", "motion_sggnn"),
         ("motion_ggnn", "motion_sggnn_tight"),
     ],
