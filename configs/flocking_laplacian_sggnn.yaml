@@ -24,6 +24,7 @@ filter_form: instantaneous
 normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
+feature_scaling: none      # raw features: the evidence did not favour scaling (docs/training.md)
 ggnn_init_gain: 0.0005     # 𝒜_δ ≈ 1.5 at start under ‖S̄_K‖∞ = 1 + 28 + 784
 seed: 0
 threads: 1

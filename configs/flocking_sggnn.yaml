@@ -22,6 +22,7 @@ filter_form: instantaneous
 normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
+feature_scaling: none      # raw features: the evidence did not favour scaling (docs/training.md)
 ggnn_init_gain: 1.0        # equal arms: the GGNN's initialization; Π certifies from it (docs/training.md, "Equal arms")
 seed: 0
 threads: 1

@@ -25,6 +25,7 @@ filter_form: delayed       # the paper's motion experiments are all non-instanta
 normalize_loss: false      # the paper's MSE in raw action units (docs/training.md)
 selection: closed_loop     # export the epoch whose closed-loop rollouts score best (docs/training.md)
 selection_every: 5
+feature_scaling: none      # raw features until the campaign's motion scaling arms decide (docs/training.md)
 selection_trajectories: 20  # fresh selection starts: the validation split holds only 4
 ggnn_init_gain: 1.0        # equal arms: the GGNN's initialization; Π certifies from it (docs/training.md, "Equal arms")
 seed: 0
