@@ -86,11 +86,15 @@ def wilson(successes: int, n: int) -> tuple[float, float]:
     return (centre - half, centre + half)
 
 
-def summarize(parts: list[dict[str, Any]], runs: int) -> dict[str, Any]:
+def summarize(parts: list[dict[str, Any]], first: int, runs: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for condition in CONDITIONS:
         for arm in ("coordinated", "independent"):
-            rows = [p for p in parts if p["condition"] == condition and p["arm"] == arm and p["index"] < runs]
+            rows = [
+                p
+                for p in parts
+                if p["condition"] == condition and p["arm"] == arm and first <= p["index"] < first + runs
+            ]
             if not rows:
                 continue
             wins = sum(int(r["success"]) for r in rows)
@@ -110,6 +114,12 @@ def summarize(parts: list[dict[str, Any]], runs: int) -> dict[str, Any]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=40, help="expert rollouts per condition and arm")
+    parser.add_argument(
+        "--first",
+        type=int,
+        default=0,
+        help="index of the first initial state (40: a fresh set, apart from states used to tune)",
+    )
     parser.add_argument("--workers", type=int, default=1, help="processes running rollouts")
     parser.add_argument(
         "--arms", nargs="+", default=["coordinated", "independent"], choices=["coordinated", "independent"]
@@ -127,7 +137,7 @@ def main() -> int:
         (condition, index, arm)
         for arm in args.arms
         for condition in args.conditions
-        for index in range(args.runs)
+        for index in range(args.first, args.first + args.runs)
         if (condition, index, arm) not in have
     ]
     print(f"{len(have)} runs found in {args.parts}, {len(todo)} to go", file=sys.stderr)
@@ -143,8 +153,9 @@ def main() -> int:
     result = {
         "command": " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]]),
         "runs_per_condition": args.runs,
+        "first_index": args.first,
         "time_limit_s": task_with_overrides("motion", {}).config.duration,
-        "results": summarize(done, args.runs),
+        "results": summarize(done, args.first, args.runs),
     }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result["results"], indent=2))

@@ -124,16 +124,16 @@ class MotionConfig(TaskConfig):
     coordination: bool = Field(
         default=True,
         description="The expert resolves jams: robots that block each other for deadlock_stall_s "
-        "give way to the one of lowest index, backing along their own paths (docs/motion.md); "
+        "give way to the one of highest priority, backing along their own paths (docs/motion.md); "
         "false: independent paths, the MPC's constraints alone.",
     )
     deadlock_stall_s: float = Field(
-        default=2.0,
+        default=1.0,
         gt=0,
         description="A robot slower than a fifth of full speed this long, short of its goal, is stalled [s].",
     )
     deadlock_retreat_s: float = Field(
-        default=3.0,
+        default=2.0,
         gt=0,
         description="How long a robot that gives way backs along its own path, at full speed [s].",
     )
@@ -442,11 +442,12 @@ class MotionTask(Task[MotionState, MotionConfig]):
     def _give_way(self, before: MotionState, after: MotionState) -> MotionState:
         """Jam resolution (docs/motion.md, "Expert"). A robot short of its goal that moved less than
         a fifth of full speed for ``deadlock_stall_s`` is stalled; the robots linked to a stalled
-        one by gaps under the separation plus 0.25 m form a jam, in which the robot of lowest index
-        short of its goal goes on and every other one (parked robots too) backs along its own path
-        for ``deadlock_retreat_s`` at full speed, its progress going back with it. Index order is a
-        fixed priority, so two jams never wait on each other in a cycle; the jam's stall clocks
-        restart, giving the winner time to move."""
+        one by gaps under the separation plus 0.25 m form a jam, in which one robot short of its goal
+        goes on, by a fixed priority (the longest path, then the lowest index), and every other one
+        (parked robots too) backs along its own path for ``deadlock_retreat_s`` at full speed, its
+        progress going back with it. A fixed total order means two robots never take turns at
+        losing, and the robots with the most to do within the time limit lose least; the jam's
+        stall clocks restart, giving the winner time to move."""
         c = self.config
         dt = c.time_step
         arrived = np.linalg.norm(after.positions - after.goals, axis=-1) <= c.goal_tolerance
@@ -470,7 +471,10 @@ class MotionTask(Task[MotionState, MotionConfig]):
                 waiting = members[~arrived[b, members]]
                 if len(members) < 2 or not len(waiting):
                     continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
-                winner = waiting.min()
+                # A fixed priority, so two robots never take turns at losing: the longest path
+                # first (the robot with the most to do within the time limit), then the lowest index.
+                length = path_lengths(after.paths[b, waiting])[:, -1]
+                winner = waiting[np.lexsort((waiting, -length))[0]]
                 losers = members[(members != winner) & (retreat[b, members] == 0)]
                 retreat[b, losers] = c.deadlock_retreat_s
                 # Where the robot is on its own path (it may have been pushed back from its progress).

@@ -176,6 +176,25 @@ def test_states_stack_over_time_without_copying_the_episodes_arrays(sampled) -> 
     assert joined.positions.shape == s.positions.shape and joined.obstacles.shape[1] >= 1
 
 
+def test_in_a_jam_the_longest_path_goes_on_then_the_lowest_index_and_the_others_give_way() -> None:
+    t = task(coordination=True)
+    # Three robots 0.5 m apart (linked: under the separation plus 0.25 m), none moving: a jam once
+    # the stall clock runs out. Paths are the straight segments to the goals.
+    starts = [[10.0, 10.0], [10.5, 10.0], [11.0, 10.0]]
+    for goals, winner in (
+        ([[14.0, 10.0], [6.0, 10.0], [6.0, 12.0]], 2),  # lengths 4, 4.5, 5.39: the longest
+        ([[14.0, 10.0], [4.0, 10.0], [6.0, 12.0]], 1),  # 4, 6.5, 5.39
+        ([[13.0, 10.0], [7.5, 10.0], [14.0, 10.0]], 0),  # 3, 3, 3: the lowest index
+    ):
+        s = dataclasses.replace(state(starts, goals), stall=np.full((1, 3), t.config.deadlock_stall_s))
+        after = t.step(s, np.zeros((1, 3, 2)))
+        giving_way = after.retreat[0] > 0
+        assert not giving_way[winner] and giving_way.sum() == 2, (goals, after.retreat)
+        assert (after.stall == 0).all()  # the jam's clocks restart
+    one_short = dataclasses.replace(s, stall=np.full((1, 3), t.config.deadlock_stall_s - 0.2))
+    assert (t.step(one_short, np.zeros((1, 3, 2))).retreat == 0).all()  # not stalled long enough yet
+
+
 def test_a_state_saved_before_the_jam_bookkeeping_loads_with_it_at_zero(sampled) -> None:  # type: ignore[no-untyped-def]
     _, s = sampled
     saved = {k: v for k, v in s.arrays().items() if k not in MotionState.BOOKKEEPING}
@@ -256,8 +275,9 @@ def test_a_one_lane_corridor_deadlocks_independent_plans_and_the_coordinated_exp
         t = task(duration=30.0, coordination=coordination)
         rollout = t.rollout(state(starts, goals, obstacles=obstacles), t.expert_policy(), record_expert=False)
         records[coordination] = t.metrics(rollout)[0]
-        if coordination:  # robot 1 (the higher index) gave way, backing along its own path
-            assert rollout.states.retreat[0, :, 1].max() > 0 and rollout.states.retreat[0, :, 0].max() == 0
+        if coordination:  # someone gave way, and never both at once: each jam has one winner
+            giving_way = rollout.states.retreat[0] > 0
+            assert giving_way.any() and not giving_way.all(axis=1).any()
     assert records[False]["deadlock"] and records[False]["arrived"] == 0.0, records[False]
     assert records[True]["success"] == 1.0, records[True]
     for record in records.values():  # neither collides: the jam is resolved, not run through
