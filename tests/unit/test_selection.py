@@ -175,6 +175,7 @@ def test_train_set_changes_nested_fields_validated_like_the_file(
         "--set", "task_config.duration=0.1",
         "--set", "architecture.ggnn_features=[4]",
         "--set", "stability.rho_plus=2.0",
+        "--set", "ggnn_init_gain=0.05",  # one epoch: start inside δISS
     ]  # fmt: skip
     out = tmp_path / "o"
     assert main(["train", "flocking", "--config", config, "--out", str(out), "--quiet", *small]) == 0

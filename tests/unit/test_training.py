@@ -129,7 +129,11 @@ def test_training_refuses_a_dataset_without_training_or_validation_trajectories(
 
 @pytest.mark.parametrize("name", ["flocking_ggnn.yaml", "flocking_sggnn.yaml"])
 def test_tiny_training_lowers_the_loss_and_dagger_grows_the_data(tmp_path: Path, name: str) -> None:
-    trainer = DaggerTrainer(shrunk(name, epochs=6, dagger_every=3), tmp_path, progress=False)
+    # Six epochs are too few for Π to bring the default initialization inside δISS: start near it.
+    gain = 0.05 if "sggnn" in name else 1.0
+    trainer = DaggerTrainer(
+        shrunk(name, epochs=6, dagger_every=3, ggnn_init_gain=gain), tmp_path, progress=False
+    )
     start = trainer.training_size()
     weights = trainer.run()
     history = trainer.history
