@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -68,6 +69,22 @@ def test_driven_by_the_expert_in_info_the_env_replays_the_library_s_expert_rollo
     assert env.agents == []
 
 
+def per_agent_actions(env: SwarmParallelEnv, weights: Any, observations: Any, infos: Any) -> np.ndarray:
+    """(T, N, out) actions of one NumPy GGNN per agent, each hearing its neighbours' aggregates,
+    stepping ``env`` (just reset to ``observations``, ``infos``) to its end."""
+    agents = {a: DelayedAgent(weights) for a in env.possible_agents}
+    seen = []
+    while env.agents:
+        sent = {a: agents[a].outgoing(len(infos[a]["neighbours"])) for a in env.agents}
+        actions = {
+            a: agents[a].step(observations[a], [sent[f"agent_{j}"] for j in infos[a]["neighbours"]])
+            for a in env.agents
+        }
+        seen.append(np.stack([actions[a] for a in env.possible_agents]))
+        observations, _, _, _, infos = env.step(actions)
+    return np.stack(seen)
+
+
 def test_one_numpy_ggnn_per_agent_equals_the_centralized_delayed_model() -> None:
     task = task_with_overrides("flocking", {"duration": 2.0, "communication_range": 2.0})
     weights = random_weights(task.default_architecture(), seed=4, gain=0.5)
@@ -79,18 +96,9 @@ def test_one_numpy_ggnn_per_agent_equals_the_centralized_delayed_model() -> None
         torch_policy_fn(policy, weights.config.support, "delayed", 1, 6),
         record_expert=False,
     )
-    agents = {a: DelayedAgent(weights) for a in env.possible_agents}
-    actions_seen = []
-    while env.agents:
-        sent = {a: agents[a].outgoing(len(infos[a]["neighbours"])) for a in env.agents}
-        actions = {
-            a: agents[a].step(observations[a], [sent[f"agent_{j}"] for j in infos[a]["neighbours"]])
-            for a in env.agents
-        }
-        actions_seen.append(np.stack([actions[a] for a in env.possible_agents]))
-        observations, _, _, _, infos = env.step(actions)
+    actions_seen = per_agent_actions(env, weights, observations, infos)
     assert np.abs(reference.actions).max() > 0.1
-    np.testing.assert_allclose(np.stack(actions_seen), reference.actions[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(actions_seen, reference.actions[0], rtol=0, atol=1e-9)
     # The graph changed during the run, so the test exercised the neighbour lists.
     assert (reference.adjacency[0, 0] != reference.adjacency[0, -1]).any()
 

@@ -15,14 +15,14 @@ from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.envs import SwarmParallelEnv
 from swarm_runtime.evaluation.delayed import delayed_links_rollout
 from swarm_runtime.model.config import FilterForm, ModelConfig
-from swarm_runtime.model.numpy_ggnn import DelayedAgent, InstantaneousSwarm
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, random_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.train.dataset import TrajectoryGroup
 from swarm_runtime.train.feature_scaling import feature_statistics
 from swarm_runtime.train.policy import torch_policy_fn
-from tests.unit.test_model_agreement import delayed_agent_actions, time_varying_graphs, torch_actions
+from tests.unit.test_envs import per_agent_actions
+from tests.unit.test_model_agreement import numpy_actions, time_varying_graphs, torch_actions
 
 
 def _group(observations: np.ndarray) -> TrajectoryGroup:
@@ -80,12 +80,9 @@ def test_torch_and_the_numpy_agent_apply_the_same_scaling(
     features = rng.normal(0, 3, size=(steps, n, small_architecture.input_features))
     adjacency = time_varying_graphs(rng, steps, n)
     expected = torch_actions(weights, features, adjacency, form)
-    if form is FilterForm.DELAYED:
-        got = delayed_agent_actions(weights, features, adjacency)
-    else:
-        swarm = InstantaneousSwarm(weights, n)
-        got = np.stack([swarm.step(features[t], adjacency[t]) for t in range(steps)])
-    np.testing.assert_allclose(got, expected, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(
+        numpy_actions(weights, features, adjacency, form), expected, atol=1e-12, rtol=0
+    )
     # The statistics matter: the same weights read as raw features give another controller.
     raw = ModelWeights(
         config=weights.config.replace(input_scaling=False, input_clip=None),
@@ -106,18 +103,9 @@ def test_the_env_s_agents_and_the_batched_evaluator_match_the_torch_rollout() ->
         torch_policy_fn(policy, weights.config.support, FilterForm.DELAYED, 1, 6),
         record_expert=False,
     )
-    agents = {a: DelayedAgent(weights) for a in env.possible_agents}
-    seen = []
-    while env.agents:
-        sent = {a: agents[a].outgoing(len(infos[a]["neighbours"])) for a in env.agents}
-        actions = {
-            a: agents[a].step(observations[a], [sent[f"agent_{j}"] for j in infos[a]["neighbours"]])
-            for a in env.agents
-        }
-        seen.append(np.stack([actions[a] for a in env.possible_agents]))
-        observations, _, _, _, infos = env.step(actions)
+    seen = per_agent_actions(env, weights, observations, infos)
     assert np.abs(reference.actions).max() > 0.1
-    np.testing.assert_allclose(np.stack(seen), reference.actions[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(seen, reference.actions[0], rtol=0, atol=1e-12)
     batched, _ = delayed_links_rollout(task, weights, initial, ImpairmentConfig(), seeds=[0], max_age_steps=1)
     np.testing.assert_allclose(batched.actions, reference.actions, rtol=0, atol=1e-12)
 

@@ -46,6 +46,17 @@ def delayed_agent_actions(weights: ModelWeights, features: np.ndarray, adjacency
     return np.stack(actions)
 
 
+def numpy_actions(
+    weights: ModelWeights, features: np.ndarray, adjacency: np.ndarray, form: FilterForm
+) -> np.ndarray:
+    """(T, N, out) actions of the per-agent NumPy model in ``form``: one DelayedAgent per agent, or
+    an InstantaneousSwarm's K exchange rounds per step."""
+    if form is FilterForm.DELAYED:
+        return delayed_agent_actions(weights, features, adjacency)
+    swarm = InstantaneousSwarm(weights, features.shape[1])
+    return np.stack([swarm.step(features[t], adjacency[t]) for t in range(features.shape[0])])
+
+
 @pytest.mark.parametrize("kind", list(SupportKind))
 @pytest.mark.parametrize("form", list(FilterForm))
 def test_torch_and_numpy_agree_on_time_varying_graphs(
@@ -62,11 +73,7 @@ def test_torch_and_numpy_agree_on_time_varying_graphs(
         features = rng.normal(size=(steps, n, config.input_features))
         adjacency = time_varying_graphs(rng, steps, n)
         expected = torch_actions(weights, features, adjacency, form)
-        if form is FilterForm.DELAYED:
-            got = delayed_agent_actions(weights, features, adjacency)
-        else:
-            swarm = InstantaneousSwarm(weights, n)
-            got = np.stack([swarm.step(features[t], adjacency[t]) for t in range(steps)])
+        got = numpy_actions(weights, features, adjacency, form)
         np.testing.assert_allclose(got, expected, atol=1e-10, rtol=0)
         assert np.abs(expected).max() > 1e-3  # the comparison is not between zeros
 
