@@ -238,7 +238,8 @@ def _format_measured(measured: dict[str, object]) -> str:
     return "\n".join(
         [
             "",
-            f"measured on {measured['trajectories']} expert trajectories (docs/stability.md, 'Measured'):",
+            f"measured on {measured['trajectories']} expert trajectories "
+            "(docs/stability.md, 'Measured: contraction and memory'):",
             f"  contraction: gap ‖x − x′‖∞ from {contraction['initial_gap']:.2f} at t=0 → {gaps}",
             f"               rate per step {contraction['rate_per_step']:.3f} (median), "
             f"{contraction['worst_rate_per_step']:.3f} (worst) beside 𝒜_δ = "
