@@ -655,8 +655,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                 f"{entry[metric]['median']:.3f} | failures {f['rate']:.0%} "
                 f"[{f['ci95'][0]:.0%}, {f['ci95'][1]:.0%}]"
             )
-    for claim in document["claims"]:
+    # Claims whose conditions were not run (a custom --agents/--range set) stay in the report's
+    # table only: printed, they were lines of "not evaluated" that said nothing.
+    judged = [c for c in document["claims"] if c["verdict"] != "not evaluated"]
+    for claim in judged:
         print(f"  claim: {claim['claim']} → {claim['verdict']}")
+    if len(judged) < len(document["claims"]):
+        print(f"  ({len(document['claims']) - len(judged)} paper claims not evaluated here: see the report)")
     print(f"report: {out / 'report.md'}")
     return EXIT_OK
 

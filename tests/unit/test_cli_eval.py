@@ -263,3 +263,17 @@ def test_a_dataset_without_validation_trajectories_is_noted_then_refused_by_trai
     assert main([*made, "--trajectories", "6"]) == 0  # 4/1/1: no note, and it trains
     assert "note" not in capsys.readouterr().err
     assert main([*train, "--out", str(tmp_path / "o2")]) == 0
+
+
+def test_eval_prints_only_the_claims_it_judged(
+    tmp_path: Path, two_models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["eval", "flocking", "--model", str(two_models[0]), "--model", str(two_models[1])]
+    args += ["--agents", "3", "--trajectories", "1", "--measure-trajectories", "3", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "e")]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "e" / "summary.json").read_text())
+    skipped = [c for c in summary["claims"] if c["verdict"] == "not evaluated"]
+    assert skipped  # a custom condition: none of the paper's sets ran
+    assert "not evaluated" not in printed.replace("not evaluated here", "")
+    assert f"({len(skipped)} paper claims not evaluated here: see the report)" in printed
