@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -56,10 +57,14 @@ def plot_probe(gaps: np.ndarray, summary: dict[str, Any], path: Path, time_step:
     𝒜_δ^t that the certificate allows from the first step's gap (largest 𝒜_δ over layers)."""
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     steps = np.arange(gaps.shape[0])
-    with np.errstate(all="ignore"):
+    # A step where every agent's gap is 0 (or none was measured) is a column of NaN here: numpy
+    # warns "All-NaN slice" for it, and NaN is the value wanted (matplotlib leaves a gap).
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         positive = np.where(gaps > 0, gaps, np.nan)
         median = np.nanmedian(positive, axis=1)
         low, high = np.nanmin(positive, axis=1), np.nanmax(positive, axis=1)
+        lowest, highest = (float(np.nanmin(v)) if np.isfinite(v).any() else np.nan for v in (low, high))
     ax.fill_between(steps, low, high, color="#1f77b4", alpha=0.2, label="range over agents")
     ax.plot(
         steps, median, color="#1f77b4", label=f"median (rate {summary.get('rate_per_step') or 0:.3g}/step)"
@@ -77,8 +82,9 @@ def plot_probe(gaps: np.ndarray, summary: dict[str, Any], path: Path, time_step:
             label=rf"$\mathcal{{A}}_\delta^t$ from step 0 ($\mathcal{{A}}_\delta$ = {bound:.3g})",
         )
         # the allowed decay would otherwise squash the measured curve at the bottom of the axis
-        ax.set_ylim(bottom=max(float(np.nanmin(low)) / 10, 1e-300), top=10 * float(np.nanmax(high)))
-    if np.isfinite(np.nanmax(positive)):
+        if np.isfinite(lowest) and np.isfinite(highest):
+            ax.set_ylim(bottom=max(lowest / 10, 1e-300), top=10 * highest)
+    if np.isfinite(highest):
         ax.set_yscale("log")
     ax.set_xlabel(f"step (T = {time_step:g} s)")
     ax.set_ylabel(r"$\|x - x'\|_\infty$")
