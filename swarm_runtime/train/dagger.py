@@ -154,6 +154,7 @@ class DaggerTrainer:
         torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
         self.dataset = dataset if dataset is not None else generate_expert_dataset(self.task, config.dataset)
+        self.dataset_fingerprint = self.dataset.fingerprint()
         self.train_groups = self.dataset.split("train")
         self.val_groups = self.dataset.split("val")
         # Without validation trajectories every epoch's validation loss would read 0 and the
@@ -420,6 +421,7 @@ class DaggerTrainer:
                 "candidates": self.candidates,
                 "selection_due": self.selection_due,
                 "dagger_pending": self.dagger_pending,
+                "dataset": self.dataset_fingerprint,
                 "config": self.config.model_dump(mode="json"),
             },
             tmp,
@@ -451,6 +453,13 @@ class DaggerTrainer:
             raise CheckpointError(
                 f"{path} was written by another training config (changed: {', '.join(changed)}); "
                 "only 'epochs' may grow on --resume: use another --out"
+            )
+        saved_dataset = state.get("dataset")  # absent in checkpoints written before it was recorded
+        if saved_dataset is not None and saved_dataset != self.dataset_fingerprint:
+            raise CheckpointError(
+                f"{path} was trained on another expert dataset than this one (another --dataset, or "
+                "one generated from another dataset config): resume with the dataset it started "
+                "from, or use another --out"
             )
         if int(state["epoch"]) > self.config.epochs:
             raise CheckpointError(

@@ -117,6 +117,17 @@ class ExpertDataset:
         """Which of the sets training needs hold no trajectory ("training", "validation")."""
         return [name for name, part in (("training", "train"), ("validation", "val")) if not self.count(part)]
 
+    def fingerprint(self) -> str:
+        """SHA-256 of what training reads: the generation record and every group's arrays (a
+        resumed training refuses another dataset by it)."""
+        import hashlib
+
+        digest = hashlib.sha256(json.dumps({"task": self.task_name, **self.meta}, sort_keys=True).encode())
+        for g in self.groups:
+            for array in (g.observations, g.expert_actions, g.positions, g.split, g.origin):
+                digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest()
+
     def count(self, name: str | None = None) -> int:
         return sum(g.size if name is None else int((g.split == name).sum()) for g in self.groups)
 

@@ -224,3 +224,17 @@ def test_resume_extends_a_finished_run_when_only_epochs_grew(tmp_path: Path) -> 
     shorter = DaggerTrainer(shrunk("flocking_ggnn.yaml", epochs=1), out, progress=False)
     with pytest.raises(CheckpointError, match="beyond the config's 1 epochs"):
         shorter.resume()
+
+
+def test_resume_refuses_another_dataset_and_takes_the_same_one(tmp_path: Path) -> None:
+    from swarm_runtime.train.dagger import CheckpointError, task_from_config
+
+    config = shrunk("flocking_ggnn.yaml", epochs=1)
+    task = task_from_config(config)
+    first = generate_expert_dataset(task, config.dataset)
+    other = generate_expert_dataset(task, config.dataset.replace(seed=9))
+    DaggerTrainer(config, tmp_path, dataset=first, progress=False).run()
+    again = DaggerTrainer(config.replace(epochs=2), tmp_path, dataset=first, progress=False)
+    assert again.resume()
+    with pytest.raises(CheckpointError, match="another expert dataset"):
+        DaggerTrainer(config.replace(epochs=2), tmp_path, dataset=other, progress=False).resume()
