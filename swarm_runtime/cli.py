@@ -1028,9 +1028,12 @@ def _validation_line(exc: Exception) -> str:
     from pydantic import ValidationError
 
     if isinstance(exc, ValidationError):
-        return "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or 'value'}: {err['msg']}" for err in exc.errors()
-        )
+        parts = []
+        for err in exc.errors():
+            where = ".".join(str(p) for p in err["loc"])
+            message = str(err["msg"]).removeprefix("Value error, ")  # a validator's own sentence
+            parts.append(f"{where}: {message}" if where else message)
+        return "; ".join(parts)
     return str(exc).splitlines()[-1]
 
 

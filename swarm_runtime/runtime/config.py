@@ -5,7 +5,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.comm.keys import check_run_id
@@ -160,6 +160,23 @@ class RunConfig(FrozenModel):
     @classmethod
     def _valid_run_id(cls, run_id: str) -> str:
         return check_run_id(run_id)
+
+    @model_validator(mode="after")
+    def _outages_of_this_team(self) -> RunConfig:
+        """An outage window must name a robot of the team and begin within the run: one that
+        cannot happen was accepted and did nothing."""
+        for window in self.impairment.outages.windows:
+            if window.robot >= self.agents:
+                raise ValueError(
+                    f"an outage for robot {window.robot}, but the team has {self.agents} robots "
+                    f"(0 … {self.agents - 1})"
+                )
+            if self.steps is not None and window.start_step >= self.steps:
+                raise ValueError(
+                    f"an outage for robot {window.robot} from step {window.start_step}, but the run has "
+                    f"{self.steps} steps (0 … {self.steps - 1})"
+                )
+        return self
 
 
 def episode_config(fields: dict[str, Any], run_id: str) -> RunConfig:

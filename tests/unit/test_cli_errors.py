@@ -208,3 +208,19 @@ def test_no_flag_is_abbreviated_and_a_typo_gets_the_closest_flag(
     assert says in err and "error: unrecognized arguments" in err
     if "zzzz" in says:
         assert "did you mean" not in err  # nothing close: no guess
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--agents", "3", "--outage", "5:10:20"], "an outage for robot 5, but the team has 3 robots"),
+        (["--agents", "3", "--steps", "50", "--outage", "1:60:5"], "from step 60, but the run has 50 steps"),
+    ],
+)
+def test_an_outage_that_cannot_happen_is_refused(
+    extra: list[str], says: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    model = Path(__file__).resolve().parents[2] / "models" / "flocking_sggnn.safetensors"
+    code = main(["run", "--model", str(model), "--out", str(tmp_path), *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and says in err and len(err.splitlines()) == 1 and "Value error" not in err
