@@ -154,7 +154,9 @@ class ImpairmentConfig(FrozenModel):
     burst: BurstLoss | None = Field(default=None, description="Bursty (Gilbert–Elliott) loss per link.")
     reception: ReceptionCurve | None = Field(default=None, description="Logistic loss over link length.")
     outages: Outages = Field(default_factory=Outages, description="Per-robot radio outages.")
-    seed: int = Field(default=0, description="Seed of every drop and delay decision.")
+    seed: int = Field(
+        default=0, ge=0, description="Seed of every drop and delay decision (numpy takes no negative seed)."
+    )
 
     @model_validator(mode="after")
     def _windows_are_listed_once(self) -> ImpairmentConfig:

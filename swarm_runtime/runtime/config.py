@@ -50,7 +50,9 @@ class RunConfig(FrozenModel):
     model: str = Field(description="Path of the safetensors model every agent loads.")
     mode: RunMode = Field(description="lockstep or realtime.")
     steps: int | None = Field(default=None, ge=1, description="Steps to run (default: the task's horizon).")
-    seed: int = Field(default=0, description="Seed of the initial state.")
+    seed: int = Field(
+        default=0, ge=0, description="Seed of the initial state (numpy takes no negative seed)."
+    )
     initial_state: str | None = Field(
         default=None,
         description=(

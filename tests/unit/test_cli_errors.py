@@ -215,9 +215,13 @@ def test_no_flag_is_abbreviated_and_a_typo_gets_the_closest_flag(
     [
         (["--agents", "3", "--outage", "5:10:20"], "an outage for robot 5, but the team has 3 robots"),
         (["--agents", "3", "--steps", "50", "--outage", "1:60:5"], "from step 60, but the run has 50 steps"),
+        (
+            ["--agents", "3", "--seed", "-1"],
+            "seed: Input should be greater than or equal to 0",
+        ),  # was 8 s later
     ],
 )
-def test_an_outage_that_cannot_happen_is_refused(
+def test_an_outage_that_cannot_happen_or_a_negative_seed_is_refused_before_start_up(
     extra: list[str], says: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
     model = Path(__file__).resolve().parents[2] / "models" / "flocking_sggnn.safetensors"
