@@ -243,7 +243,10 @@ def _format_measured(measured: dict[str, object]) -> str:
             f"  contraction: gap ‖x − x′‖∞ from {contraction['initial_gap']:.2f} at t=0 → {gaps}",
             f"               rate per step {contraction['rate_per_step']:.3f} (median), "
             f"{contraction['worst_rate_per_step']:.3f} (worst) beside 𝒜_δ = "
-            + ", ".join(f"{d:.3f}" for d in measured["diss"]),  # type: ignore[attr-defined]
+            + ", ".join(f"{d:.3f}" for d in measured["diss"])  # type: ignore[attr-defined]
+            + " (standard), "
+            + ", ".join(f"{d:.3f}" for d in measured.get("diss_tight") or [])  # type: ignore[attr-defined]
+            + " (tight)",
             f"  memory: open-loop MSE {memory['mse']:.4f}; with the state zeroed every step "
             f"{memory['mse_state_reset_every_step']:.4f} (× {memory['reset_error_ratio']:.2f})",
         ]

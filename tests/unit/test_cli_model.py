@@ -122,6 +122,7 @@ def test_certify_measure_reports_contraction_and_memory(
     assert main(["certify", str(model), "--measure", "--measure-trajectories", "3"]) == 0
     out = capsys.readouterr().out
     assert "measured on 3 expert trajectories" in out and "contraction" in out and "memory" in out
+    assert "(standard)" in out and "(tight)" in out  # the rate beside both bounds, not one
 
 
 def test_a_model_made_for_another_task_is_refused_by_run_eval_and_sweep(
