@@ -55,13 +55,12 @@ def clearance(obstacles: Array, size: float, resolution: float = RASTER) -> Arra
     return np.asarray(ndimage.distance_transform_edt(~occupied) * resolution)
 
 
-def free_space(
-    obstacles: Array, size: float, inflation: float, wall_margin: float = WALL_MARGIN
-) -> NDArray[np.bool_]:
-    """Raster (G, G) of the cells a robot's centre may pass: ``inflation`` from every obstacle
-    and inside the MPC's walls, each with one cell of slack (the raster's distance is to a cell
-    centre). What the planner searches, and what starts and goals must be connected in."""
-    free = clearance(obstacles, size) >= inflation + RASTER
+def free_space(distance: Array, inflation: float, wall_margin: float = WALL_MARGIN) -> NDArray[np.bool_]:
+    """Raster (G, G) of the cells a robot's centre may pass, from the map's :func:`clearance`
+    ``distance``: ``inflation`` from every obstacle and inside the MPC's walls, each with one cell
+    of slack (the raster's distance is to a cell centre). What the planner searches, and what
+    starts and goals must be connected in."""
+    free = distance >= inflation + RASTER
     edge = int(np.ceil(wall_margin / RASTER)) + 1
     free[:edge] = free[-edge:] = False
     free[:, :edge] = free[:, -edge:] = False
@@ -75,8 +74,9 @@ class PathPlanner:
     def __init__(
         self, obstacles: Array, size: float, inflation: float, wall_margin: float = WALL_MARGIN
     ) -> None:
-        free = free_space(obstacles, size, inflation, wall_margin)
-        self._free: list[list[bool]] = free.tolist()
+        free = free_space(clearance(obstacles, size), inflation, wall_margin)
+        self._raster = free
+        self._free: list[list[bool]] = free.tolist()  # one list lookup per OMPL validity check
         self._cells = free.shape[0]
         self.size = size
 
@@ -111,7 +111,7 @@ class PathPlanner:
         None when the two cells are not connected."""
         from scipy.sparse.csgraph import dijkstra
 
-        free = np.array(self._free, dtype=bool)
+        free = self._raster
         a, b = self._cell(start), self._cell(goal)
         cells = self._cells
         if not all(0 <= c < cells for c in (*a, *b)) or not (free[a] and free[b]):

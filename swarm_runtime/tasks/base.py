@@ -103,8 +103,16 @@ class WorldState:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, Array]) -> Self:
-        """Inverse of :meth:`arrays`."""
-        return cls(**{f.name: np.asarray(arrays[f.name]) for f in dataclasses.fields(cls)})
+        """Inverse of :meth:`arrays`. A field with a default may be absent (a file saved before the
+        field existed): the default fills it; any other missing field is a KeyError."""
+        return cls(
+            **{
+                f.name: np.asarray(arrays[f.name])
+                for f in dataclasses.fields(cls)
+                if f.name in arrays
+                or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+            }
+        )
 
     @property
     def batch(self) -> int:

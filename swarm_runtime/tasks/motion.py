@@ -168,12 +168,6 @@ class MotionState(WorldState):
                 object.__setattr__(self, name, np.zeros(np.shape(self.progress)))
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, Array]) -> Self:
-        """:meth:`WorldState.from_arrays`; a state saved before the bookkeeping existed starts it at 0."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        return cls(**{n: np.asarray(arrays[n]) for n in names if n in arrays or n not in cls.BOOKKEEPING})
-
-    @classmethod
     def stack_time(cls, states: Sequence[Self]) -> Self:
         first = states[0]
         per_step = {n: np.stack([getattr(s, n) for s in states], axis=1) for n in cls.PER_STEP}
@@ -366,9 +360,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
             obstacles = self._obstacles(rng, grid)
             distance = clearance(obstacles, c.map_size)
             # Connected as the planner sees the map: a gap the MPC's walls close does not connect.
-            labels, count = ndimage.label(
-                free_space(obstacles, c.map_size, c.robot_radius + c.obstacle_clearance)
-            )
+            labels, count = ndimage.label(free_space(distance, c.robot_radius + c.obstacle_clearance))
             if count == 0:
                 continue
             largest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
@@ -437,9 +429,9 @@ class MotionTask(Task[MotionState, MotionConfig]):
         moved = dataclasses.replace(state, positions=positions, progress=progress)
         if not c.coordination:
             return moved
-        return self._give_way(state, moved)
+        return self._give_way(state, moved, lengths)
 
-    def _give_way(self, before: MotionState, after: MotionState) -> MotionState:
+    def _give_way(self, before: MotionState, after: MotionState, lengths: Array) -> MotionState:
         """Jam resolution (docs/motion.md, "Expert"). A robot short of its goal that moved less than
         a fifth of full speed for ``deadlock_stall_s`` is stalled; the robots linked to a stalled
         one by gaps under the separation plus 0.25 m form a jam, in which one robot short of its goal
@@ -447,7 +439,10 @@ class MotionTask(Task[MotionState, MotionConfig]):
         (parked robots too) backs along its own path for ``deadlock_retreat_s`` at full speed, its
         progress going back with it. A fixed total order means two robots never take turns at
         losing, and the robots with the most to do within the time limit lose least; the jam's
-        stall clocks restart, giving the winner time to move."""
+        stall clocks restart, giving the winner time to move. ``lengths``: the paths' arc lengths
+        (B, N, V), which ``step`` has computed."""
+        from scipy.sparse.csgraph import connected_components
+
         c = self.config
         dt = c.time_step
         arrived = np.linalg.norm(after.positions - after.goals, axis=-1) <= c.goal_tolerance
@@ -463,8 +458,6 @@ class MotionTask(Task[MotionState, MotionConfig]):
             p = after.positions[b]
             gaps = np.linalg.norm(p[:, None] - p[None], axis=-1)
             linked = gaps < c.robot_separation + 0.25
-            from scipy.sparse.csgraph import connected_components
-
             _, label = connected_components(linked, directed=False)
             for jam in np.unique(label[stalled[b]]):
                 members = np.flatnonzero(label == jam)
@@ -473,14 +466,12 @@ class MotionTask(Task[MotionState, MotionConfig]):
                     continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
                 # A fixed priority, so two robots never take turns at losing: the longest path
                 # first (the robot with the most to do within the time limit), then the lowest index.
-                length = path_lengths(after.paths[b, waiting])[:, -1]
-                winner = waiting[np.lexsort((waiting, -length))[0]]
+                winner = waiting[np.lexsort((waiting, -lengths[b, waiting, -1]))[0]]
                 losers = members[(members != winner) & (retreat[b, members] == 0)]
                 retreat[b, losers] = c.deadlock_retreat_s
                 # Where the robot is on its own path (it may have been pushed back from its progress).
-                lengths = path_lengths(after.paths[b, losers])
                 anchor[b, losers] = project_progress(
-                    after.paths[b, losers], lengths, p[losers], np.zeros(len(losers)), ahead=1e9
+                    after.paths[b, losers], lengths[b, losers], p[losers], np.zeros(len(losers)), ahead=1e9
                 )
                 anchor[b, losers] = np.minimum(anchor[b, losers], progress[b, losers])
                 stall[b, members] = 0.0
@@ -503,12 +494,15 @@ class MotionTask(Task[MotionState, MotionConfig]):
         backward = np.maximum(state.anchor[..., None] - horizon, 0.0)
         s = np.where(giving_way, backward, s)
         references = point_at(state.paths[:, :, None], lengths[:, :, None], s)  # (B, N, H, 2)
-        ahead = point_at(state.paths, lengths, state.anchor + 0.05) - point_at(
-            state.paths, lengths, state.anchor - 0.05
-        )
-        right = np.stack([ahead[..., 1], -ahead[..., 0]], axis=-1)
-        right /= np.maximum(np.linalg.norm(right, axis=-1, keepdims=True), 1e-12)
-        references = references + np.where(giving_way[..., None], c.robot_separation * right[:, :, None], 0.0)
+        if giving_way.any():
+            ahead = point_at(state.paths, lengths, state.anchor + 0.05) - point_at(
+                state.paths, lengths, state.anchor - 0.05
+            )
+            right = np.stack([ahead[..., 1], -ahead[..., 0]], axis=-1)
+            right /= np.maximum(np.linalg.norm(right, axis=-1, keepdims=True), 1e-12)
+            references = references + np.where(
+                giving_way[..., None], c.robot_separation * right[:, :, None], 0.0
+            )
         problem = MpcProblem(
             time_step=c.time_step,
             max_speed=c.max_speed,
