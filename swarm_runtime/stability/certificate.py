@@ -262,14 +262,23 @@ class ModelCertificate(FrozenModel):
         }
 
 
+def _assumed_support(
+    weights: ModelWeights, support: SupportKind | str | None, max_degree: int | None
+) -> tuple[SupportKind, int | None]:
+    """The support kind a certificate is for and the maximum degree it assumes (None where the
+    kind's norm does not depend on degree): the model's own unless given."""
+    cfg = weights.config
+    kind = SupportKind(support) if support is not None else cfg.support
+    degree = max_degree if max_degree is not None else cfg.certificate_max_degree
+    return kind, degree if kind.needs_max_degree else None
+
+
 def certify(
     weights: ModelWeights, support: SupportKind | str | None = None, max_degree: int | None = None
 ) -> ModelCertificate:
     """Certificate of a model, optionally for another support kind or assumed maximum degree."""
     cfg = weights.config
-    kind = SupportKind(support) if support is not None else cfg.support
-    degree = max_degree if max_degree is not None else cfg.certificate_max_degree
-    assumed = degree if kind.needs_max_degree else None
+    kind, assumed = _assumed_support(weights, support, max_degree)
     s_norm = filter_support_norm_bound(kind, assumed, cfg.taps)
     shift = support_norm_bound(kind, assumed)
     layers, tight = [], []
@@ -320,8 +329,8 @@ def printed_layer_constants(
         name: float(stacked_row_sum_norm(np.asarray(layer[name])))
         for name in ("A", "B", "A_hat", "B_hat", "A_tilde", "B_tilde")
     }
-    b_hat = float(np.abs(np.asarray(layer["b_hat"])).max())
-    b_tilde = float(np.abs(np.asarray(layer["b_tilde"])).max())
+    b_hat = float(bias_gain(np.asarray(layer["b_hat"])))
+    b_tilde = float(bias_gain(np.asarray(layer["b_tilde"])))
     sigma_q_hat = float(_np_sigmoid(filter_norm * (g["A_hat"] + g["B_hat"]) + b_hat))
     sigma_q_tilde = float(_np_sigmoid(filter_norm * (g["A_tilde"] + g["B_tilde"]) + b_tilde))
     s = shift_norm
@@ -341,9 +350,7 @@ def printed_certificate(
     """Per layer, the paper's printed Thms. 1–2 for the model (same support and degree rules as
     :func:`certify`); shown by ``swarm certify --paper`` beside ours, never used to certify."""
     cfg = weights.config
-    kind = SupportKind(support) if support is not None else cfg.support
-    degree = max_degree if max_degree is not None else cfg.certificate_max_degree
-    assumed = degree if kind.needs_max_degree else None
+    kind, assumed = _assumed_support(weights, support, max_degree)
     shift = support_norm_bound(kind, assumed)
     filter_norm = filter_support_norm_bound(kind, assumed, cfg.taps)
     return [

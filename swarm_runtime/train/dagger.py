@@ -314,10 +314,14 @@ class DaggerTrainer:
         the means of the task's selection metrics, and the tuple compared (lower is better; the
         expert-imitation validation loss only breaks exact ties)."""
         records: list[dict[str, float | bool]] = []
-        policy = GGNNPolicy.from_weights(self.weights(), dtype=torch.float32)
         for initial in self.selection_starts:
+            # The trainer's own policy (the rollout runs under no_grad and keeps its state apart).
             fn = torch_policy_fn(
-                policy, self.architecture.support, self.config.filter_form, initial.batch, initial.num_agents
+                self.policy,
+                self.architecture.support,
+                self.config.filter_form,
+                initial.batch,
+                initial.num_agents,
             )
             records += self.task.metrics(self.task.rollout(initial, fn, record_expert=False))
         means: dict[str, float] = {}
@@ -536,9 +540,10 @@ class DaggerTrainer:
             self.candidates["closed_loop"] = {**last, "score": list(score)}
         by_epoch = {record["epoch"]: record for record in self.history}
         exported: dict[str, ModelWeights] = {}
+        certificates = {}
         for name, candidate in sorted(self.candidates.items()):
             self.policy.load_state_dict(candidate["state"])
-            cert = certify(self.weights())
+            cert = certificates[name] = certify(self.weights())
             record = by_epoch.get(candidate["epoch"], {})
             meta = {
                 "certificate": cert.summary(),
@@ -558,7 +563,7 @@ class DaggerTrainer:
         weights = exported[self.config.selection]
         self.policy.load_state_dict(self.candidates[self.config.selection]["state"])
         weights.save(self.out / "model.safetensors")
-        cert = certify(weights)
+        cert = certificates[self.config.selection]
         (self.out / "certificate.json").write_text(json.dumps(cert.summary(), indent=2))
         (self.out / "history.json").write_text(json.dumps(self.history, indent=2))
         if self.history:
