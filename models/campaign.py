@@ -139,7 +139,8 @@ def main() -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     root: Path = args.root.resolve()
     root.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs() if j.name.startswith(args.only)]
+    every = {j.name: j for j in jobs()}
+    todo = [j for j in every.values() if j.name.startswith(args.only)]
     if args.list:
         for job in todo:
             state = "done" if job.finished(root) else ("started" if (root / job.name).exists() else "to do")
@@ -160,12 +161,7 @@ def main() -> int:
                 print(json.dumps(record), flush=True)
                 if process.returncode != 0:
                     failed.add(name)
-            names = {j.name for j in todo}
-            ready = [
-                j for j in pending
-                if all(n not in names or any(d.name == n and d.finished(root) for d in todo) for n in j.needs)
-                and not set(j.needs) & failed
-            ]  # fmt: skip
+            ready = [j for j in pending if all(every[n].finished(root) for n in j.needs)]
             blocked = [j for j in pending if set(j.needs) & failed]
             for job in blocked:
                 pending.remove(job)
@@ -173,14 +169,22 @@ def main() -> int:
             while ready and len(running) < args.jobs:
                 job = ready.pop(0)
                 pending.remove(job)
-                log = open(root / f"{job.name}.log", "ab")  # noqa: SIM115 - held open by the child
-                child = subprocess.Popen(
-                    job.command(root), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=child_environment()
-                )
+                with open(root / f"{job.name}.log", "ab") as log:  # the child keeps its own copy
+                    child = subprocess.Popen(
+                        job.command(root),
+                        cwd=ROOT,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        env=child_environment(),
+                    )
                 running[job.name] = (child, time.time())
                 print(f"started {job.name}", flush=True)
             if not ready and not running and pending:
-                break  # waiting on nothing that can finish
+                for job in pending:  # a need this run does not make (left out by --only)
+                    missing = [n for n in job.needs if not every[n].finished(root)]
+                    print(f"not started {job.name}: needs {', '.join(missing)} first", flush=True)
+                failed.update(j.name for j in pending)
+                break
             time.sleep(5)
     finally:
         for process, _ in running.values():  # our children end with us

@@ -48,3 +48,22 @@ def test_list_shows_the_state_of_each_job(tmp_path: Path) -> None:
     ).stdout
     assert "    done  flocking_ggnn_seed0:" in listed and " started  flocking_sggnn_seed0:" in listed
     assert "   to do  motion_ggnn_seed0:" in listed and "--resume" in listed
+
+
+def test_a_training_whose_dataset_is_left_out_by_only_is_not_started(tmp_path: Path) -> None:
+    ran = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "models" / "campaign.py"),
+            "--only",
+            "motion_ggnn_seed0",
+            "--root",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ran.returncode == 1, ran.stdout + ran.stderr
+    assert "not started motion_ggnn_seed0: needs motion_data_d15.npz first" in ran.stdout
+    assert not (tmp_path / "motion_ggnn_seed0").exists()
