@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -32,7 +31,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swarm_runtime.tasks import task_with_overrides  # noqa: E402 - after the path fix
+from swarm_runtime.evaluation.stats import wilson_interval  # noqa: E402 - after the path fix
+from swarm_runtime.tasks import task_with_overrides  # noqa: E402
 
 CONDITIONS = {
     "N=10, 20%": (10, 0.2),
@@ -75,21 +75,11 @@ def run_one(condition: str, index: int, arm: str) -> dict[str, Any]:
     }
 
 
-def wilson(successes: int, n: int) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate."""
-    if n == 0:
-        return (math.nan, math.nan)
-    z = 1.959964
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (centre - half, centre + half)
-
-
-def summarize(parts: list[dict[str, Any]], first: int, runs: int) -> dict[str, Any]:
+def summarize(parts: list[dict[str, Any]], first: int, runs: int, arms: list[str]) -> dict[str, Any]:
+    """Per condition and arm asked for, the runs of ``parts`` with index in [first, first + runs)."""
     out: dict[str, Any] = {}
     for condition in CONDITIONS:
-        for arm in ("coordinated", "independent"):
+        for arm in arms:
             rows = [
                 p
                 for p in parts
@@ -102,7 +92,7 @@ def summarize(parts: list[dict[str, Any]], first: int, runs: int) -> dict[str, A
             out.setdefault(condition, {})[arm] = {
                 "runs": len(rows),
                 "success": wins / len(rows),
-                "success_ci95": wilson(wins, len(rows)),
+                "success_ci95": wilson_interval(wins, len(rows)),
                 "failures": {kind: sum(r[kind] for r in rows) for kind in KINDS},
                 "arrived_mean": statistics.fmean(r["arrived"] for r in rows),
                 "step_s_median": statistics.median(steps),
@@ -155,7 +145,7 @@ def main() -> int:
         "runs_per_condition": args.runs,
         "first_index": args.first,
         "time_limit_s": task_with_overrides("motion", {}).config.duration,
-        "results": summarize(done, args.first, args.runs),
+        "results": summarize(done, args.first, args.runs, args.arms),
     }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result["results"], indent=2))
