@@ -30,6 +30,7 @@ from typing import Any
 
 from zenoh import Session
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, open_broadcast
 from swarm_runtime.comm.blobs import BlobUnavailable, fetch_blob, sha256
 from swarm_runtime.comm.keys import RunKeys
@@ -49,7 +50,6 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send, check_peers
 from swarm_runtime.runtime.config import RunConfig, episode_config
 from swarm_runtime.runtime.inbox import Delivery, Inbox

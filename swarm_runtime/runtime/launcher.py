@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import KEY_ENV, Key, TeamKeys, with_key
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.lifeline import child_environment
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
 from swarm_runtime.runtime.recording import RECORD_FOLDER, RUN_FILE, merge_parts
@@ -450,7 +450,7 @@ def run_local(
     """Start a router, the simulation server and ``config.agents`` agents; wait for the run to end.
 
     The exit code is the simulation server's, unless the router died during the run
-    (:data:`~swarm_runtime.runtime.exit_codes.ROUTER_LOST`) or the launcher was stopped:
+    (:data:`~swarm_runtime.exit_codes.ROUTER_LOST`) or the launcher was stopped:
     Ctrl-C (130), SIGTERM (143, main thread only) or ``cancel`` (for runs on worker threads,
     which signals do not reach: the children are ended and :class:`Cancelled` is raised). A
     child that dies by signal N gives 128 + N. ``overwrite`` False refuses a folder that already

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 from zenoh import Session
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, TeamKeys
 from swarm_runtime.comm.blobs import BlobServer
 from swarm_runtime.comm.keys import RunKeys
@@ -49,7 +50,6 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.files import read_npz, strict_json, write_atomically
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery, Inbox
 from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from zenoh import Query, Session
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, TeamKeys, with_key
 from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
 from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys
@@ -43,7 +44,6 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import episode_config
 from swarm_runtime.runtime.inbox import Delivery
 from swarm_runtime.runtime.sim_node import (

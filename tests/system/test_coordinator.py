@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import with_key
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import load_weights, random_weights
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, package_environment, start_router
 from swarm_runtime.runtime.worker import worker_command
 from swarm_runtime.tasks import get_task

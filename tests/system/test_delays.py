@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.evaluation.delayed import delayed_links_rollout
 from swarm_runtime.model.weights import load_weights
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import run_local
 from swarm_runtime.runtime.sim_node import initial_state, make_task
 from swarm_runtime.runtime.sim_protocol import candidate_receivers

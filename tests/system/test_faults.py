@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swarm_runtime.runtime import exit_codes
+from swarm_runtime import exit_codes
 from tests.system.conftest import ROOT, descendants, still_running
 
 RUN_ID = "faults"

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import TAG_BYTES
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import (
@@ -31,7 +32,6 @@ from swarm_runtime.comm.messages import (
     encode_fields,
 )
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_session
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.launcher import free_port, run_local
 from tests.system.conftest import run_config

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import (
     ActionMsg,
@@ -24,7 +25,6 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, open_session
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import load_weights
-from swarm_runtime.runtime import exit_codes
 from tests.system.conftest import run_config
 
 FORGED = (4.321, -4.321)

@@ -14,7 +14,7 @@ import pytest
 from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect
 
-from swarm_runtime.runtime import exit_codes
+from swarm_runtime import exit_codes
 from swarm_runtime.runtime.config import RunMode
 from swarm_runtime.runtime.launcher import LocalRun, free_port, run_local
 from swarm_runtime.runtime.live_view import AGE_COLOURS, NO_AGGREGATE_COLOUR, link_colour

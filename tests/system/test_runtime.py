@@ -16,12 +16,12 @@ import pytest
 import torch
 import zenoh
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES, ReportMsg, StopMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, open_session
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.weights import ModelWeights, load_weights
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import run_local
 from swarm_runtime.runtime.sim_node import initial_state, make_task
 from tests.system.conftest import ROOT, StepWatcher, run_config

@@ -10,12 +10,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ActionMsg, StopMsg, encode, encode_fields
 from swarm_runtime.comm.secure import HostMap, write_plan
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_session
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
 from tests.system.conftest import ROOT, outliving, run_config
 from tests.system.test_runtime import _processes_mentioning

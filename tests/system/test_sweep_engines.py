@@ -73,7 +73,7 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
     import sys
     import time
 
-    from swarm_runtime.runtime import exit_codes
+    from swarm_runtime import exit_codes
     from tests.system.conftest import ROOT, descendants, still_running
     from tests.system.test_runtime import _processes_mentioning
 

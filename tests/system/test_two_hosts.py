@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from swarm_runtime import exit_codes
 from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.secure import DENIAL_LOG, HostMap, count_denials, write_plan
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.config import RunConfig
 from swarm_runtime.runtime.launcher import ProcessGroup, drain_stdout, wait_for_line
 from tests.system.conftest import ROOT, run_config

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from swarm_runtime import exit_codes
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime import exit_codes
 from tests.system.conftest import run_config
 
 

@@ -151,13 +151,13 @@ def test_realtime_says_once_that_the_machine_cannot_keep_up(
 def test_threads_option_sets_torchs_thread_count() -> None:
     import torch
 
-    from swarm_runtime.cli import _set_torch_threads
+    from swarm_runtime.cli.common import set_torch_threads
 
     before = torch.get_num_threads()
     try:
-        _set_torch_threads(1)
+        set_torch_threads(1)
         assert torch.get_num_threads() == 1
-        _set_torch_threads(None)  # no option: torch's own choice is left alone
+        set_torch_threads(None)  # no option: torch's own choice is left alone
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.cli import main, parse_duration_ms
+from swarm_runtime.cli import main
+from swarm_runtime.cli.parsing import parse_duration_ms
 from swarm_runtime.runtime.config import RunConfig
 
 

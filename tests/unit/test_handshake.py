@@ -11,6 +11,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, TeamKeys, open_broadcast
 from swarm_runtime.comm.blobs import sha256
 from swarm_runtime.comm.keys import RunKeys
@@ -28,7 +29,6 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime import exit_codes
 from swarm_runtime.runtime.agent_node import AgentNode
 from swarm_runtime.runtime.config import RunConfig, RunMode
 from swarm_runtime.runtime.inbox import Delivery

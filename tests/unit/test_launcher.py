@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.runtime import exit_codes
+from swarm_runtime import exit_codes
 from swarm_runtime.runtime.launcher import (
     AgentStarter,
     StartProgress,

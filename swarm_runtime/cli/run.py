@@ -1,0 +1,198 @@
+"""``swarm run``: a router, the simulation server and N agent processes on this machine."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from swarm_runtime.cli.common import (
+    CliError,
+    existing_zenoh_config,
+    task_model,
+    validation_line,
+)
+from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
+from swarm_runtime.cli.parsing import default_task, parse_duration_ms, task_names
+from swarm_runtime.cli.render import print_run
+
+
+def register(sub: Any) -> None:
+    """Add this command's parser to ``swarm``'s subcommands."""
+    parser = sub.add_parser(
+        "run",
+        help="run a swarm of agent processes over Zenoh on this machine",
+        description="Start a Zenoh router, the simulation server and N agent processes; print metrics.",
+    )
+    add_run_arguments(parser)
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the swarm and print its summary; the run's exit code."""
+    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.runtime.launcher import run_local
+
+    if args.mode_deprecated is not None:
+        print(
+            "swarm run: warning: --mode is deprecated here (it names Zenoh's session mode on sim, agent "
+            "and router); use --clock",
+            file=sys.stderr,
+        )
+        if args.clock is not None and args.clock != args.mode_deprecated:
+            raise CliError(f"--clock {args.clock} and --mode {args.mode_deprecated} disagree")
+    clock = args.clock or args.mode_deprecated or "lockstep"
+    if args.agents < 2:
+        raise CliError(f"--agents must be at least 2, got {args.agents}")
+    if not 0 <= args.drop <= 1:
+        raise CliError(f"--drop must be in [0, 1], got {args.drop:g}")
+    from swarm_runtime.tasks import get_task
+
+    task_model(get_task(args.task), args.model)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a run folder")
+    run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
+    impairment = impairment_from_args(args, args.latency, args.jitter, args.drop, args.seed)
+    try:
+        config = RunConfig(
+            run_id=run_id,
+            task=args.task,
+            agents=args.agents,
+            model=str(Path(args.model).resolve()),
+            mode=clock,
+            steps=args.steps,
+            seed=args.seed,
+            record_expert=args.record_expert,
+            record=args.record,
+            probe=args.probe,
+            require_diss=args.require_diss,
+            realtime_slowdown=args.slowdown,
+            max_age_steps=args.max_age_steps,
+            aggregate_routing=args.routing,
+            impairment=impairment,
+        )
+    except ValueError as exc:
+        raise CliError(validation_line(exc)) from exc
+    from swarm_runtime.runtime.launcher import RunFolderError
+
+    try:
+        result = run_local(
+            config,
+            out,
+            progress=not args.json and not args.quiet,
+            overwrite=args.overwrite,
+            zenoh_config=existing_zenoh_config(args.zenoh_config),
+            endpoint=args.listen,
+            live_port=args.live,
+            spawn_agents=args.spawn_agents,
+        )
+    except RunFolderError as exc:
+        raise CliError(str(exc)) from exc
+    print_run(result, args.json)
+    return result.exit_code
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = True) -> None:
+    """Options of ``swarm run`` (``swarm demo`` reuses them with its own defaults)."""
+    parser.add_argument("--task", choices=task_names(), default=default_task(), help="task")
+    parser.add_argument("--agents", type=int, default=10, help="number of agent processes")
+    parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
+    parser.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default=None,
+        help="pacing: lockstep (the sim waits for every action; deterministic) or realtime (a wall clock); "
+        "default lockstep",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=["lockstep", "realtime"],
+        default=None,
+        dest="mode_deprecated",
+        help=argparse.SUPPRESS,  # the old name of --clock; --mode means Zenoh's mode on sim/agent/router
+    )
+    parser.add_argument(
+        "--slowdown",
+        type=float,
+        default=1.0,
+        help="realtime: wall-clock period = SLOWDOWN × T (the dynamics keep T)",
+    )
+    parser.add_argument(
+        "--latency",
+        type=parse_duration_ms,
+        default=0.0,
+        help="extra link latency, e.g. 10ms (lockstep: whole steps, docs/runtime.md)",
+    )
+    parser.add_argument("--jitter", type=parse_duration_ms, default=0.0, help="latency jitter (±), e.g. 2ms")
+    parser.add_argument("--drop", type=float, default=0.0, help="aggregate drop probability, e.g. 0.05")
+    parser.add_argument("--steps", type=int, default=None, help="steps to run (default: the task's horizon)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
+    parser.add_argument(
+        "--record-expert", action="store_true", help="record the expert action at every state"
+    )
+    parser.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the running swarm to the Foxglove app at ws://127.0.0.1:PORT (default 8765): "
+        "robots, links coloured by aggregate age, the task's scene, per-step metrics",
+    )
+    parser.add_argument(
+        "--spawn-agents",
+        action="store_true",
+        help="start each agent as a fresh interpreter, not as a fork of one that has imported an "
+        "agent's modules (slower to start, twice the private memory; docs/runtime.md)",
+    )
+    parser.add_argument(
+        "--routing",
+        choices=["auto", "broadcast", "addressed"],
+        default="auto",
+        help="how aggregates reach neighbours: broadcast (every agent hears all), addressed (each goes "
+        "only to the agents that can be the sender's neighbours), auto (addressed for large teams); "
+        "the results are the same (docs/runtime.md, 'Aggregate routing')",
+    )
+    parser.add_argument(
+        "--probe",
+        action="store_true",
+        help="live δISS probe: each agent also runs its GGNN from another initial state on the same "
+        "inputs; the run reports the measured contraction beside 𝒜_δ (probe.png)",
+    )
+    parser.add_argument(
+        "--record",
+        action="store_true",
+        help="write run.mcap: every message each agent received, with its clock, sends and link "
+        "decisions, and the world per step (check it with swarm replay)",
+    )
+    parser.add_argument(
+        "--require-diss",
+        action="store_true",
+        help="agents refuse a model that is not certified δISS (the run then exits with code 7)",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a Zenoh JSON5 file (TLS, credentials, access control) for the router, the sim and every agent",
+    )
+    parser.add_argument(
+        "--listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="where the run's router listens (default tcp/127.0.0.1:<free port>; tls/… with a TLS config)",
+    )
+    parser.add_argument("--run-id", default=None, help="namespace of the run's keys (default: unique)")
+    parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="run folder")
+    parser.add_argument("--json", action="store_true", help="print metrics and message statistics as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace a previous run in --out (default: refuse)"
+    )
+    add_link_arguments(parser)

@@ -1,0 +1,203 @@
+"""``swarm sweep``: a delay × drop × team-size grid for several controllers, paired."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from swarm_runtime import exit_codes
+from swarm_runtime.cli.common import (
+    CliError,
+    existing_zenoh_config,
+    model_files,
+    set_torch_threads,
+    task_model,
+    validation_line,
+)
+from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
+from swarm_runtime.cli.parsing import parse_duration_ms, task_names
+
+
+def register(sub: Any) -> None:
+    """Add this command's parser to ``swarm``'s subcommands."""
+    sweep = sub.add_parser(
+        "sweep",
+        help="delay × drop × team size grid for several controllers (heatmaps)",
+        description=(
+            "Run every --model over agents × range × latency × jitter × drop on the same initial states "
+            "and link seeds (paired), with the centralized delayed model (--engine batched) or real agent "
+            "processes in lockstep (--engine runtime); resumable (finished cells are kept in OUT/cells); "
+            "writes results.csv, summary.json and heatmaps of the failure rate and the median error."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sweep.add_argument("task", choices=task_names(), help="task")
+    sweep.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="[NAME=]FILE",
+        help="controller (repeatable); files given the same NAME (or a quoted glob) are its seeds, "
+        "pooled in the cells and averaged per trajectory in the paired tests",
+    )
+    sweep.add_argument("--agents", type=int, nargs="+", default=[10], metavar="N", help="team sizes")
+    sweep.add_argument(
+        "--range", type=float, nargs="+", default=None, metavar="R", help="ranges [m] (default: the task's)"
+    )
+    sweep.add_argument(
+        "--latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0, 10.0, 30.0, 50.0],
+        metavar="D",
+        help="latencies, e.g. 0ms 30ms",
+    )
+    sweep.add_argument(
+        "--jitter", type=parse_duration_ms, nargs="+", default=[0.0], metavar="D", help="jitters (±)"
+    )
+    sweep.add_argument(
+        "--drop", type=float, nargs="+", default=[0.0, 0.1, 0.3], metavar="P", help="drop probabilities"
+    )
+    sweep.add_argument("--trajectories", type=int, default=10, help="trajectories per cell")
+    sweep.add_argument(
+        "--steps", type=int, default=None, help="steps per trajectory (default: the task's horizon)"
+    )
+    sweep.add_argument(
+        "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
+    )
+    sweep.add_argument("--workers", type=int, default=1, help="runtime engine: runs at a time")
+    sweep.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="runtime engine: a Zenoh JSON5 file (TLS, credentials) for every run's router, sim and agents",
+    )
+    sweep.add_argument(
+        "--transport",
+        choices=["tcp", "tls"],
+        default="tcp",
+        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: TLS config)",
+    )
+    sweep.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's, every core; 1 when other work shares the cores)",
+    )
+    sweep.add_argument("--seed", type=int, default=0, help="seed of the initial states and link decisions")
+    sweep.add_argument("--out", required=True, type=Path, help="output folder (reused cells are kept there)")
+    sweep.add_argument("--json", action="store_true", help="print the summary as JSON")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_link_arguments(sweep)
+    sweep.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run (or resume) the grid and print its cells and paired changes."""
+    from pydantic import ValidationError
+
+    from swarm_runtime.evaluation.delay_sweep import (
+        SweepError,
+        SweepModel,
+        SweepSpec,
+        Transport,
+        file_sha256,
+        run_delay_sweep,
+    )
+    from swarm_runtime.tasks import get_task, task_class
+
+    if not args.model:
+        raise CliError("give at least one --model [NAME=]FILE")
+    set_torch_threads(args.threads)
+    models = []
+    for option in args.model:
+        name, paths = model_files(option)  # several files under one NAME are its seeds
+        for path in paths:
+            task_model(task_class(args.task), path)
+            models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
+    for n in args.agents:
+        if n < 2:
+            raise CliError(f"--agents must be at least 2, got {n}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    if args.engine != "runtime" and (args.zenoh_config is not None or args.transport != "tcp"):
+        raise CliError("--zenoh-config and --transport are for --engine runtime (agent processes)")
+    transport = Transport(existing_zenoh_config(args.zenoh_config), args.transport)
+    task = get_task(args.task)
+    links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
+    try:
+        spec = SweepSpec(
+            task=args.task,
+            models=models,
+            agents=args.agents,
+            ranges=args.range or [task.communication_range],
+            latency_ms=args.latency,
+            jitter_ms=args.jitter,
+            drop=args.drop,
+            links=links,
+            max_age_steps=args.max_age_steps,
+            trajectories=args.trajectories,
+            steps=args.steps,
+            seed=args.seed,
+            engine=args.engine,
+        )
+    except (ValidationError, ValueError) as exc:
+        raise CliError(validation_line(exc)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} is a file, not a folder")
+    started = time.perf_counter()
+    try:
+        outcome = run_delay_sweep(
+            spec, out, workers=args.workers, progress=not args.quiet and not args.json, transport=transport
+        )
+    except SweepError as exc:
+        print(f"swarm sweep: {exc}", file=sys.stderr)
+        return exit_codes.FAILED
+    seconds = time.perf_counter() - started
+    if args.json:
+        print(json.dumps({"seconds": seconds, "computed_cells": outcome.computed, **outcome.summary}))
+        return exit_codes.OK
+    summary = outcome.summary
+    metric = next(iter(summary["headline_metrics"]))
+    conditions = len(summary["cells"]) // len(spec.controllers())
+    print(
+        f"{len(spec.controllers())} controllers ({len(spec.models)} model files) × {conditions} "
+        f"conditions × {spec.trajectories} trajectories ({spec.engine}): {outcome.computed} cells "
+        f"computed, {conditions * len(spec.models) - outcome.computed} reused, {seconds:.1f} s"
+    )
+    for cell in summary["cells"]:
+        fail = cell["failure"]
+        print(
+            f"  {cell['controller']:>14} | N={cell['agents']:<3} R={cell['range']:g} m | "
+            f"{cell['latency_ms']:>5g} ms ± {cell['jitter_ms']:g} | drop {cell['drop']:<4g} | "
+            f"{metric} {cell[metric]['median']:.3g} | failures {fail['rate']:.0%} "
+            f"[{fail['ci95'][0]:.0%}, {fail['ci95'][1]:.0%}] | "
+            f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
+            + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
+        )
+    from swarm_runtime.evaluation.stats import significance
+
+    pairs = list(dict.fromkeys((d["a"], d["b"]) for d in summary["degradation"]))
+    for a, b in pairs:
+        rows = [d for d in summary["degradation"] if (d["a"], d["b"]) == (a, b)]
+        base = rows[0]["baseline"]
+        print(
+            f"change of the median {metric} from {base['latency_ms']:g} ms ± {base['jitter_ms']:g}, drop "
+            f"{base['drop']:g} (same N, R), paired per trajectory, {b} against {a}:"
+        )
+        for d in rows:
+            change = d[metric]
+            print(
+                f"  N={d['agents']:<3} R={d['range']:g} m | {d['latency_ms']:>5g} ms ± {d['jitter_ms']:g} | "
+                f"drop {d['drop']:<4g} | {d['a']} {change['a_median_change']:+.3g}, {d['b']} "
+                f"{change['b_median_change']:+.3g} | {significance(change['p'])}"
+            )
+    print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
+    print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
+    return exit_codes.OK
