@@ -49,11 +49,11 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
+    from swarm_runtime import exit_codes
     from swarm_runtime.comm.auth import key_from_environment
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
-    from swarm_runtime.runtime import exit_codes
     from swarm_runtime.runtime.config import RunConfig
     from swarm_runtime.runtime.sim_node import SimServer
     from swarm_runtime.runtime.worker import WorkerSim
