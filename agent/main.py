@@ -38,7 +38,7 @@ def main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     if (args.config is None) == (args.run is None or args.worker is None):
         parser.error("give either --config, or --run and --worker")
-    from swarm_runtime.lifeline import watch_parent
+    from swarm_runtime.supervise.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
     from swarm_runtime import exit_codes
@@ -47,8 +47,8 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
-    from swarm_runtime.runtime.agent_node import AgentNode
-    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.nodes.agent import AgentNode
+    from swarm_runtime.run_config import RunConfig
     from swarm_runtime.tasks import task_class, task_config
 
     try:

@@ -31,10 +31,10 @@ sys.path.insert(0, str(ROOT))
 
 from swarm_runtime.config import load_yaml_config  # noqa: E402 - after the path fix
 from swarm_runtime.model.weights import load_weights  # noqa: E402
+from swarm_runtime.nodes.coordinator import local_coordinator  # noqa: E402
 from swarm_runtime.train.config import TrainConfig  # noqa: E402
 from swarm_runtime.train.coordinator import (  # noqa: E402
     CoordinatorCollector,
-    local_coordinator,
     read_result,
     rollout_job_id,
 )

@@ -6,7 +6,7 @@ Each round measures both trees in fresh interpreters, one after the other:
 - decode and encode of the per-step messages (µs per message, best of 5 batches of 5000), with
   the payloads the runtime sends: an observation, an action, and an aggregate with the taps of
   the flocking sGGNN (K = 2 of a 128-wide encoder output and a 50-wide GGNN output);
-- the agent process's imports (``import agent.main, swarm_runtime.runtime.agent_node``): wall
+- the agent process's imports (``import agent.main, swarm_runtime.nodes.agent``): wall
   time, and RSS and anonymous (private) memory after them.
 
 Medians over rounds, and after/before ratios, go to the JSON. The revision is checked out with
@@ -58,7 +58,7 @@ print(json.dumps(out))
 IMPORTS = r"""
 import time
 started = time.perf_counter()
-import agent.main, swarm_runtime.runtime.agent_node
+import agent.main, swarm_runtime.nodes.agent
 seconds = time.perf_counter() - started
 status = dict(line.split(":", 1) for line in open("/proc/self/status"))
 kb = lambda key: float(status[key].split()[0])

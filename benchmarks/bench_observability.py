@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_runtime import agent_footprint  # noqa: E402 - after the path fix
 from swarm_runtime.cli import main as swarm_main  # noqa: E402
-from swarm_runtime.runtime.config import RunConfig, RunMode  # noqa: E402
-from swarm_runtime.runtime.launcher import run_local  # noqa: E402
+from swarm_runtime.run_config import RunConfig, RunMode  # noqa: E402
+from swarm_runtime.supervise.launcher import run_local  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 VARIANTS = {

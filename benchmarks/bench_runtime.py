@@ -41,8 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from swarm_runtime.cli import main as swarm_main  # noqa: E402 - after the path fix
-from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS, AggregateRouting, RunConfig, RunMode  # noqa: E402
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, run_local, start_router  # noqa: E402
+from swarm_runtime.run_config import ADDRESSED_FROM_AGENTS, AggregateRouting, RunConfig, RunMode  # noqa: E402
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, run_local, start_router  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -148,8 +148,8 @@ def agent_footprint(
     from swarm_runtime.comm.keys import RunKeys
     from swarm_runtime.comm.session import ZenohOptions, open_session
     from swarm_runtime.config import dump_yaml_config
-    from swarm_runtime.lifeline import child_environment
-    from swarm_runtime.runtime.launcher import package_environment, start_fork_server
+    from swarm_runtime.supervise.launcher import package_environment, start_fork_server
+    from swarm_runtime.supervise.lifeline import child_environment
 
     group = ProcessGroup()
     endpoint = f"tcp/127.0.0.1:{free_port()}"

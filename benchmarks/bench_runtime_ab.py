@@ -28,7 +28,7 @@ from typing import Any
 
 from revisions import revision_tree, short_commit  # this folder: run as a script
 
-from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
+from swarm_runtime.run_config import ADDRESSED_FROM_AGENTS
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -126,7 +126,7 @@ def skeleton(n: int, steps: int, seconds: float, work: Path | None = None) -> di
     """The bare skeleton, or with ``work`` (a model) the work floor (``benchmarks/skeleton.py``)."""
     code = (
         "import sys; sys.path[:0] = [sys.argv[1], sys.argv[1] + '/benchmarks']; import bench_runtime as b; "
-        "from pathlib import Path; from swarm_runtime.runtime.config import AggregateRouting as R; "
+        "from pathlib import Path; from swarm_runtime.run_config import AggregateRouting as R; "
         "work = Path(sys.argv[4]) if sys.argv[4] else None; "
         "print(b.skeleton(int(sys.argv[2]), int(sys.argv[3]), R.AUTO, work))"
     )

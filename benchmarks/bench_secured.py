@@ -22,10 +22,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swarm_runtime.comm.secure import HostMap, write_plan  # noqa: E402 - after the path fix
 from swarm_runtime.config import dump_yaml_config  # noqa: E402
-from swarm_runtime.runtime.config import RunConfig, RunMode  # noqa: E402
-from swarm_runtime.runtime.launcher import ProcessGroup, drain_stdout, free_port, wait_for_line  # noqa: E402
+from swarm_runtime.deploy.plan import HostMap, write_plan  # noqa: E402 - after the path fix
+from swarm_runtime.run_config import RunConfig, RunMode  # noqa: E402
+from swarm_runtime.supervise.launcher import ProcessGroup, drain_stdout, free_port, wait_for_line  # noqa: E402
 
 
 def one_run(folder: Path, agents: int, steps: int, model: Path, secured: bool) -> dict[str, Any]:

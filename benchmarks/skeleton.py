@@ -46,7 +46,7 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
+from swarm_runtime.run_config import ADDRESSED_FROM_AGENTS
 
 KEYS = RunKeys("skel")
 

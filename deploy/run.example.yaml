@@ -1,5 +1,5 @@
 # A run config for agents on several hosts (see docs/deploy.md). Every host needs the same
-# file and the model at the same path. Fields are documented in swarm_runtime/runtime/config.py.
+# file and the model at the same path. Fields are documented in swarm_runtime/run_config.py.
 run_id: multi-host-demo
 task: flocking
 task_config: {}

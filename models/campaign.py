@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swarm_runtime.lifeline import child_environment  # noqa: E402 - after the path fix
+from swarm_runtime.supervise.lifeline import child_environment  # noqa: E402 - after the path fix
 
 SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
 SEEDS = (0, 1, 2)

@@ -46,7 +46,7 @@ def main(argv: Sequence[str]) -> int:
         parser.error("give --config and --out, or --run, --worker and --agents-max")
     if not worker_mode and args.out is None:
         parser.error("--config needs --out")
-    from swarm_runtime.lifeline import watch_parent
+    from swarm_runtime.supervise.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
     from swarm_runtime import exit_codes
@@ -54,9 +54,9 @@ def main(argv: Sequence[str]) -> int:
     from swarm_runtime.comm.session import options_from_args
     from swarm_runtime.config import ConfigError, load_yaml_config
     from swarm_runtime.model.weights import ModelFileError
-    from swarm_runtime.runtime.config import RunConfig
-    from swarm_runtime.runtime.sim_node import SimServer
-    from swarm_runtime.runtime.worker import WorkerSim
+    from swarm_runtime.nodes.sim import SimServer
+    from swarm_runtime.nodes.worker import WorkerSim
+    from swarm_runtime.run_config import RunConfig
 
     server: SimServer | WorkerSim
     try:

@@ -67,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # every argument, --help included.
     if argv and argv[0] in processes.NAMES:
         return processes.main(argv[0], argv[1:])
-    from swarm_runtime.lifeline import watch_parent
+    from swarm_runtime.supervise.lifeline import watch_parent
 
     # Started by a swarm process that recorded itself (a coordinator's worker, a campaign's
     # training): end with it, even if it is killed.

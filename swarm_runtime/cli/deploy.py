@@ -58,8 +58,8 @@ def register(sub: Any) -> None:
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from swarm_runtime.comm.secure import HostMap, write_plan
     from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap, write_plan
 
     try:
         hosts = load_yaml_config(args.hostmap, HostMap)
@@ -76,7 +76,7 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _denials(args: argparse.Namespace) -> int:
-    from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
+    from swarm_runtime.deploy.plan import DENIAL_LOG, count_denials
 
     if not args.log.is_file():
         raise CliError(f"{args.log}: no such file")

@@ -83,7 +83,7 @@ def drop_reasons(totals: dict[str, int]) -> str:
 
 
 def print_run(result: object, json_output: bool) -> None:
-    from swarm_runtime.runtime.launcher import LocalRun
+    from swarm_runtime.supervise.launcher import LocalRun
 
     assert isinstance(result, LocalRun)
     summary = {

@@ -26,8 +26,8 @@ def register(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Replay every (or each ``--agent``) agent; exit 8 at the first difference."""
     from swarm_runtime import exit_codes
-    from swarm_runtime.runtime.recording import RUN_FILE
-    from swarm_runtime.runtime.replay import replay_run
+    from swarm_runtime.outputs.recording import RUN_FILE
+    from swarm_runtime.outputs.replay import replay_run
 
     path = Path(args.run)
     if path.is_dir():

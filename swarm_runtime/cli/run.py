@@ -33,8 +33,8 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the swarm and print its summary; the run's exit code."""
-    from swarm_runtime.runtime.config import RunConfig
-    from swarm_runtime.runtime.launcher import run_local
+    from swarm_runtime.run_config import RunConfig
+    from swarm_runtime.supervise.launcher import run_local
 
     if args.mode_deprecated is not None:
         print(
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(validation_line(exc)) from exc
-    from swarm_runtime.runtime.launcher import RunFolderError
+    from swarm_runtime.supervise.launcher import RunFolderError
 
     try:
         result = run_local(

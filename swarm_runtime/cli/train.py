@@ -191,7 +191,8 @@ def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contex
     import hashlib
 
     from swarm_runtime.comm.keys import check_run_id
-    from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
+    from swarm_runtime.nodes.coordinator import local_coordinator
+    from swarm_runtime.train.coordinator import CoordinatorCollector
 
     workers = 1 if args.workers is None else args.workers
     if workers < 0:

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     """Serve the coordinator until Ctrl-C or SIGTERM."""
     from swarm_runtime.comm.keys import check_run_id, check_worker_id
     from swarm_runtime.comm.session import options_from_args
-    from swarm_runtime.runtime.worker import default_worker_id, run_worker
+    from swarm_runtime.nodes.worker import default_worker_id, run_worker
 
     worker_id = args.worker_id or default_worker_id()
     try:

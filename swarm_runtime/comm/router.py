@@ -20,7 +20,7 @@ def run_router(options: ZenohOptions) -> int:
             mode="router", connect=options.connect, listen=options.listen, config_file=options.config_file
         )
     stop = threading.Event()
-    from swarm_runtime.lifeline import watch_parent
+    from swarm_runtime.supervise.lifeline import watch_parent
 
     watch_parent()  # started by a launcher: end with it, even if it is killed
 

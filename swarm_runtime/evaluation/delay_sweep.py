@@ -254,8 +254,8 @@ def _runtime_trajectory(
     cancel: threading.Event,
     transport: Transport = Transport(),
 ) -> dict[str, Any]:
-    from swarm_runtime.runtime.config import RunConfig, RunMode
-    from swarm_runtime.runtime.launcher import free_port, run_local
+    from swarm_runtime.run_config import RunConfig, RunMode
+    from swarm_runtime.supervise.launcher import free_port, run_local
 
     done = folder / "result.json"
     if done.is_file():

@@ -236,7 +236,7 @@ def run_sweep(
 def _worker_start(parent: int) -> None:
     """A worker process shares the cores (one torch thread) and ends when the evaluation's
     process dies, even by SIGKILL (a pool's workers would otherwise wait on it forever)."""
-    from swarm_runtime.lifeline import watch_pid
+    from swarm_runtime.supervise.lifeline import watch_pid
 
     torch.set_num_threads(1)
     watch_pid(parent)

@@ -20,8 +20,8 @@ import numpy as np
 
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.model.weights import ModelWeights
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.run_config import RunConfig, RunMode
+from swarm_runtime.supervise.launcher import run_local
 from swarm_runtime.tasks.base import Task
 from swarm_runtime.train.dataset import TrajectoryGroup, labelled_group
 

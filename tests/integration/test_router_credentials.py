@@ -14,9 +14,9 @@ import zenoh
 
 from swarm_runtime.comm.auth import TeamKeys, read_key_file
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.comm.secure import HostMap, write_plan
 from swarm_runtime.comm.session import ZenohOptions, open_session
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+from swarm_runtime.deploy.plan import HostMap, write_plan
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, start_router
 from tests.system.conftest import ROOT
 
 RUN = "split"

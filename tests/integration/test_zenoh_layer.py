@@ -12,7 +12,7 @@ import zenoh
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ObservationMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, build_config, open_session
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -16,8 +16,8 @@ import pytest
 from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+from swarm_runtime.run_config import RunConfig, RunMode
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, start_router
 
 ROOT = Path(__file__).resolve().parents[2]
 

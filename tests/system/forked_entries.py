@@ -39,7 +39,7 @@ def fail_usage(argv: list[str]) -> int:
 
 def sleep_with_lifeline(argv: list[str]) -> int:
     """Sleep as an agent does, with the lifeline that ends it when its parent goes."""
-    from swarm_runtime.lifeline import watch_parent
+    from swarm_runtime.supervise.lifeline import watch_parent
 
     assert watch_parent()
     print("READY", flush=True)

@@ -19,10 +19,11 @@ from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import with_key
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import load_weights, random_weights
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, package_environment, start_router
-from swarm_runtime.runtime.worker import worker_command
+from swarm_runtime.nodes.coordinator import local_coordinator
+from swarm_runtime.nodes.worker import worker_command
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, package_environment, start_router
 from swarm_runtime.tasks import get_task
-from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator, read_result
+from swarm_runtime.train.coordinator import CoordinatorCollector, read_result
 from swarm_runtime.train.dataset import DatasetConfig, TrajectoryGroup, generate_expert_dataset
 from swarm_runtime.train.distributed import LauncherCollector
 from tests.system.conftest import ROOT, descendants, outliving

@@ -11,9 +11,9 @@ from swarm_runtime import exit_codes
 from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.evaluation.delayed import delayed_links_rollout
 from swarm_runtime.model.weights import load_weights
-from swarm_runtime.runtime.launcher import run_local
-from swarm_runtime.runtime.sim_node import initial_state, make_task
-from swarm_runtime.runtime.sim_protocol import candidate_receivers
+from swarm_runtime.nodes.sim import initial_state, make_task
+from swarm_runtime.protocol.sim import candidate_receivers
+from swarm_runtime.supervise.launcher import run_local
 from tests.system.conftest import run_config
 
 IMPAIRED = ImpairmentConfig(latency_ms=30, jitter_ms=15, drop=0.2, drop_per_metre=0.05, seed=5)
@@ -99,7 +99,7 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routin
 def test_realtime_with_latency_above_the_period_still_uses_aggregates(
     tmp_path: Path, model_file: Path
 ) -> None:
-    from swarm_runtime.runtime.config import RunMode
+    from swarm_runtime.run_config import RunMode
 
     # A 50 ms period (slowdown 5) that 4 agents on two cores keep; 80 ms of emulated latency
     # means no aggregate can serve its own step.

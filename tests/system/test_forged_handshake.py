@@ -32,8 +32,8 @@ from swarm_runtime.comm.messages import (
     encode_fields,
 )
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_session
-from swarm_runtime.runtime.config import RunConfig
-from swarm_runtime.runtime.launcher import free_port, run_local
+from swarm_runtime.run_config import RunConfig
+from swarm_runtime.supervise.launcher import free_port, run_local
 from tests.system.conftest import run_config
 from tests.unit.test_handshake import ack as forged_ack
 

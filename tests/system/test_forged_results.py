@@ -17,9 +17,10 @@ from swarm_runtime.comm.messages import JobFailedMsg, JobMsg, WorkerInfoMsg, dec
 from swarm_runtime.comm.session import ZenohOptions, open_session
 from swarm_runtime.files import read_npz
 from swarm_runtime.model.weights import load_weights
-from swarm_runtime.runtime.launcher import free_port
-from swarm_runtime.runtime.worker import result_blob
-from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
+from swarm_runtime.nodes.coordinator import local_coordinator
+from swarm_runtime.nodes.worker import result_blob
+from swarm_runtime.supervise.launcher import free_port
+from swarm_runtime.train.coordinator import CoordinatorCollector
 from swarm_runtime.train.distributed import LauncherCollector
 from tests.system.test_coordinator import assert_started_from, starts, stored_workers
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
-from swarm_runtime.runtime.launcher import AgentStarter, process_group, start_fork_server
+from swarm_runtime.supervise.forkserver import ForkedProcess, ForkServer, ForkServerError
+from swarm_runtime.supervise.launcher import AgentStarter, process_group, start_fork_server
 from tests.system.conftest import ROOT, outliving, still_running
 
 ENTRIES = "tests.system.forked_entries"
@@ -104,7 +104,7 @@ def test_children_of_a_killed_server_end_and_read_as_killed(server: ForkServer) 
 
 LAUNCHER = """
 import os, sys
-from swarm_runtime.runtime.launcher import ProcessGroup, start_fork_server
+from swarm_runtime.supervise.launcher import ProcessGroup, start_fork_server
 group = ProcessGroup()
 server = start_fork_server(group, dict(os.environ), preload=["tests.system.forked_entries"])
 children = [server.spawn(["600"], dict(os.environ), None, entry="tests.system.forked_entries:sleep")

@@ -15,9 +15,9 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect
 
 from swarm_runtime import exit_codes
-from swarm_runtime.runtime.config import RunMode
-from swarm_runtime.runtime.launcher import LocalRun, free_port, run_local
-from swarm_runtime.runtime.live_view import AGE_COLOURS, NO_AGGREGATE_COLOUR, link_colour
+from swarm_runtime.outputs.live_view import AGE_COLOURS, NO_AGGREGATE_COLOUR, link_colour
+from swarm_runtime.run_config import RunMode
+from swarm_runtime.supervise.launcher import LocalRun, free_port, run_local
 from tests.system.conftest import run_config
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk servers speak (the app offers it)

@@ -10,7 +10,7 @@ import pytest
 
 from swarm_runtime import exit_codes
 from swarm_runtime.cli import main as swarm_main
-from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.supervise.launcher import run_local
 from tests.system.conftest import run_config
 from tests.system.test_runtime import centralized_delayed_rollout
 

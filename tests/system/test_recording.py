@@ -18,8 +18,8 @@ from mcap.writer import Writer
 from swarm_runtime import exit_codes
 from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.impairment import ImpairmentConfig
-from swarm_runtime.runtime.config import RunMode
-from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.run_config import RunMode
+from swarm_runtime.supervise.launcher import run_local
 from tests.system.conftest import run_config
 
 STEPS = 25

@@ -22,8 +22,8 @@ from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES, ReportMsg, StopMsg, d
 from swarm_runtime.comm.session import ZenohOptions, open_session
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.weights import ModelWeights, load_weights
-from swarm_runtime.runtime.launcher import run_local
-from swarm_runtime.runtime.sim_node import initial_state, make_task
+from swarm_runtime.nodes.sim import initial_state, make_task
+from swarm_runtime.supervise.launcher import run_local
 from tests.system.conftest import ROOT, StepWatcher, run_config
 
 
@@ -396,7 +396,7 @@ def test_stop_message_ends_an_agent_cleanly(swarm_factory, model_file: Path) -> 
 def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
     tmp_path: Path, model_file: Path, slowdown: float, steps: int
 ) -> None:
-    from swarm_runtime.runtime.config import RunMode
+    from swarm_runtime.run_config import RunMode
 
     config = run_config(
         model_file,
@@ -421,7 +421,7 @@ def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
 
 def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Path, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """As on two hosts: sim on router A, agents on router B, B connected to A."""
-    from swarm_runtime.runtime.launcher import free_port, start_router
+    from swarm_runtime.supervise.launcher import free_port, start_router
 
     config = run_config(model_file, agents=3, steps=30, run_id="two-routers")
     swarm = swarm_factory(config)  # router A at swarm.endpoint

@@ -13,10 +13,10 @@ import zenoh
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ActionMsg, StopMsg, encode, encode_fields
-from swarm_runtime.comm.secure import HostMap, write_plan
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, open_session
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime.launcher import ProcessGroup, free_port, start_router
+from swarm_runtime.deploy.plan import HostMap, write_plan
+from swarm_runtime.supervise.launcher import ProcessGroup, free_port, start_router
 from tests.system.conftest import ROOT, outliving, run_config
 from tests.system.test_runtime import _processes_mentioning
 
@@ -104,10 +104,11 @@ def test_a_planned_training_run_collects_through_its_acl_and_a_worker_cannot_act
 ) -> None:
     from swarm_runtime.comm.auth import read_key_file, with_key
     from swarm_runtime.comm.keys import CoordinatorKeys
-    from swarm_runtime.comm.secure import DENIAL_LOG, count_denials
+    from swarm_runtime.deploy.plan import DENIAL_LOG, count_denials
     from swarm_runtime.model.weights import load_weights
-    from swarm_runtime.runtime.worker import worker_command
-    from swarm_runtime.train.coordinator import CoordinatorCollector, local_coordinator
+    from swarm_runtime.nodes.coordinator import local_coordinator
+    from swarm_runtime.nodes.worker import worker_command
+    from swarm_runtime.train.coordinator import CoordinatorCollector
     from tests.system.test_coordinator import assert_started_from, starts, stored_workers
 
     port, run_id = free_port(), "secure-train"

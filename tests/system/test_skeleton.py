@@ -15,8 +15,8 @@ import pytest
 
 from benchmarks.bench_runtime import skeleton, skeleton_output
 from swarm_runtime.cli import main as swarm_main
-from swarm_runtime.runtime.config import AggregateRouting, RunConfig, RunMode
-from swarm_runtime.runtime.launcher import run_local
+from swarm_runtime.run_config import AggregateRouting, RunConfig, RunMode
+from swarm_runtime.supervise.launcher import run_local
 
 
 @pytest.mark.parametrize("routing", [AggregateRouting.BROADCAST, AggregateRouting.ADDRESSED])

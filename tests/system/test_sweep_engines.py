@@ -128,7 +128,7 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
 def test_a_runtime_sweep_runs_over_tls_with_a_zenoh_config(tmp_path: Path, model_file: Path) -> None:
     import json
 
-    from swarm_runtime.comm.secure import CertificateAuthority, _pem_cert
+    from swarm_runtime.deploy.plan import CertificateAuthority, _pem_cert
 
     ca = CertificateAuthority()
     cert, key = ca.issue("router", ["127.0.0.1"])

@@ -25,10 +25,10 @@ import pytest
 from swarm_runtime import exit_codes
 from swarm_runtime.cli import main as swarm_main
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.comm.secure import DENIAL_LOG, HostMap, count_denials, write_plan
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.runtime.config import RunConfig
-from swarm_runtime.runtime.launcher import ProcessGroup, drain_stdout, wait_for_line
+from swarm_runtime.deploy.plan import DENIAL_LOG, HostMap, count_denials, write_plan
+from swarm_runtime.run_config import RunConfig
+from swarm_runtime.supervise.launcher import ProcessGroup, drain_stdout, wait_for_line
 from tests.system.conftest import ROOT, run_config
 from tests.system.netns_client import FORGED_TOKEN_AGENT
 from tests.system.test_runtime import centralized_delayed_rollout

@@ -21,9 +21,9 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime.agent_node import AgentNode
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.inbox import Delivery
+from swarm_runtime.nodes.agent import AgentNode
+from swarm_runtime.nodes.inbox import Delivery
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.fake_session import RecordingSession
@@ -191,7 +191,7 @@ def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
     node, _ = node_and_outbox(weights_file)
     node.sim_loss_grace_s = 3.0
     clock = [1000.0]
-    monkeypatch.setattr("swarm_runtime.runtime.agent_node.time.time", lambda: clock[0])
+    monkeypatch.setattr("swarm_runtime.nodes.agent.time.time", lambda: clock[0])
     assert node._handle(alive_sim(True)) is None
     deliver(node, "reset", reset(weights_file, episode=0))  # in an episode: the short grace
     assert node._handle(alive_sim(False)) is None  # no STOP follows: out of reach, not ended
@@ -212,7 +212,7 @@ def test_before_its_first_reset_an_agent_waits_its_ready_timeout_for_a_vanished_
     node, _ = node_and_outbox(weights_file)
     node.sim_loss_grace_s, node.ready_timeout_s = 3.0, 60.0
     clock = [1000.0]
-    monkeypatch.setattr("swarm_runtime.runtime.agent_node.time.time", lambda: clock[0])
+    monkeypatch.setattr("swarm_runtime.nodes.agent.time.time", lambda: clock[0])
     node._handle(alive_sim(True))
     node._handle(alive_sim(False))
     clock[0] += 3.01

@@ -17,8 +17,8 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import ModelWeights, random_weights
-from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.protocol.agent import AgentProtocol, Send
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 
 T = 0.01
@@ -350,14 +350,14 @@ def test_a_resync_lets_an_agent_resume_later_once(weights: ModelWeights) -> None
 def test_a_restarted_agent_starts_where_the_sim_says() -> None:
     weights = random_weights(paper_architecture(), seed=3)
     config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
-    core = AgentProtocol(config, ME, weights, T, 250, resume_step=20)
+    core = AgentProtocol(config, ME, weights, T, 250, clock=Clock(), resume_step=20)
     assert core.on_observation(observation(19, []), 0.0) == [] and core.pending is None
     core.on_observation(observation(23, []), 0.0)  # at or after the announced step
     assert core.pending is not None and core.pending.obs.step == 23
 
 
 def test_realtime_observations_may_skip_a_bounded_number_of_steps(weights: ModelWeights) -> None:
-    from swarm_runtime.runtime.agent_protocol import REALTIME_MAX_SKIP
+    from swarm_runtime.protocol.agent import REALTIME_MAX_SKIP
 
     core, clock = make(weights, RunMode.REALTIME, steps=500)
     core.on_observation(observation(REALTIME_MAX_SKIP, []), clock.now)  # 0 + the largest skip
@@ -409,13 +409,13 @@ def test_an_aggregate_beyond_what_a_tanh_state_can_give_is_discarded(weights: Mo
 
 def test_actions_carry_the_token_of_the_episode(weights: ModelWeights) -> None:
     config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
-    core = AgentProtocol(config, ME, weights, T, 250, token="ab" * 16)
+    core = AgentProtocol(config, ME, weights, T, 250, clock=Clock(), token="ab" * 16)
     core.on_observation(observation(0, []), 0.0)
     assert actions(core.poll())[0].token == "ab" * 16
 
 
 def test_a_live_neighbour_never_heard_is_not_waited_for_after_three_timeouts(weights: ModelWeights) -> None:
-    from swarm_runtime.runtime.agent_protocol import SILENT_PEER_STEPS
+    from swarm_runtime.protocol.agent import SILENT_PEER_STEPS
 
     core, clock = make(weights)  # neighbour_timeout_s 1.0
     slices = core.controller.signal_slices
@@ -561,7 +561,7 @@ def test_the_candidates_of_an_observation_are_checked(
 
 
 def test_auto_routing_addresses_only_large_teams() -> None:
-    from swarm_runtime.runtime.config import ADDRESSED_FROM_AGENTS
+    from swarm_runtime.run_config import ADDRESSED_FROM_AGENTS
 
     base = {"run_id": "u", "task": "flocking", "model": "m", "mode": RunMode.LOCKSTEP}
     assert not RunConfig(**base, agents=ADDRESSED_FROM_AGENTS).addressed  # type: ignore[arg-type]
@@ -576,7 +576,7 @@ def test_the_latency_sample_is_bounded_and_uniform(weights: ModelWeights) -> Non
     """The report's latencies are a reservoir: at most LATENCY_SAMPLES, each latency used kept
     with the same chance (a sample biased toward the first or the last steps would misreport a
     run whose latency drifts)."""
-    from swarm_runtime.runtime.agent_protocol import LATENCY_SAMPLES
+    from swarm_runtime.protocol.agent import LATENCY_SAMPLES
 
     core, _ = make(weights)
     core._record_latencies([0.001 * k for k in range(LATENCY_SAMPLES)])

@@ -101,7 +101,7 @@ def start_alone(process: str, model: Path, folder: Path) -> subprocess.Completed
     """``python -m agent`` (as agent 0) or ``python -m sim_server`` on a 2-agent run of ``model``,
     pointed at port 1 of loopback, where nothing listens."""
     from swarm_runtime.config import dump_yaml_config
-    from swarm_runtime.runtime.config import RunConfig
+    from swarm_runtime.run_config import RunConfig
 
     config = RunConfig(run_id="x", task="flocking", agents=2, model=str(model), mode="lockstep")
     (folder / "run.yaml").write_text(dump_yaml_config(config))
@@ -133,8 +133,8 @@ def test_realtime_says_once_that_the_machine_cannot_keep_up(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from swarm_runtime.comm.session import ZenohOptions
-    from swarm_runtime.runtime.config import RunConfig
-    from swarm_runtime.runtime.sim_node import SimServer, _Trace
+    from swarm_runtime.nodes.sim import SimServer, _Trace
+    from swarm_runtime.run_config import RunConfig
 
     config = RunConfig(run_id="x", task="flocking", agents=12, model=str(MODEL), mode="realtime")
     server = SimServer(config, ZenohOptions(), tmp_path)

@@ -9,7 +9,7 @@ import pytest
 
 from swarm_runtime.cli import main
 from swarm_runtime.cli.parsing import parse_duration_ms
-from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.run_config import RunConfig
 
 
 @pytest.mark.parametrize(
@@ -71,7 +71,7 @@ def launched_with(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flags: list[str]
 ) -> tuple[RunConfig, dict[str, object]]:
     """What ``swarm run --agents 4 … FLAGS`` hands the launcher (the run itself is not started)."""
-    import swarm_runtime.runtime.launcher as launcher
+    import swarm_runtime.supervise.launcher as launcher
 
     class Captured(Exception):
         pass

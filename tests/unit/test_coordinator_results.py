@@ -14,9 +14,10 @@ import pytest
 
 from swarm_runtime.comm.blobs import Assembler, chunk_payloads
 from swarm_runtime.comm.session import ZenohOptions
-from swarm_runtime.runtime.worker import result_blob
+from swarm_runtime.nodes.coordinator import Coordinator
+from swarm_runtime.nodes.worker import result_blob
 from swarm_runtime.tasks import get_task
-from swarm_runtime.train.coordinator import Coordinator, ExpectedResult, read_result
+from swarm_runtime.train.coordinator import ExpectedResult, read_result
 from swarm_runtime.train.jobs import Job, JobBook, JobsFailed
 
 STEPS = 4

@@ -29,10 +29,10 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime.agent_node import AgentNode
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.inbox import Delivery
-from swarm_runtime.runtime.sim_node import ForgedTraffic, SimServer
+from swarm_runtime.nodes.agent import AgentNode
+from swarm_runtime.nodes.inbox import Delivery
+from swarm_runtime.nodes.sim import ForgedTraffic, SimServer
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.test_agent_episodes import NONCE, deliver, node_and_outbox, reset
 from tests.unit.test_sim_silent import ScriptedInbox
@@ -56,7 +56,7 @@ def make_sim(
     )
     sim = SimServer(config, ZenohOptions(), tmp_path / "out", key=key)
     clock = [0.0]
-    monkeypatch.setattr("swarm_runtime.runtime.sim_node.time.monotonic", lambda: clock[0])
+    monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
     sim.inbox = ScriptedInbox(clock, [])  # type: ignore[assignment]
     published: list[bytes] = []
     sim._publish_reset = published.append
@@ -357,7 +357,7 @@ class _Reply:
 
 def test_two_workers_answering_under_one_id_are_refused_and_named() -> None:
     from swarm_runtime.comm.messages import WorkerInfoMsg
-    from swarm_runtime.train.coordinator import Coordinator
+    from swarm_runtime.nodes.coordinator import Coordinator
 
     coordinator = Coordinator("reg", ZenohOptions(), progress=False)
     key_expr = coordinator.keys.info("w")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from swarm_runtime.runtime.inbox import Inbox
+from swarm_runtime.nodes.inbox import Inbox
 
 
 @dataclass

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from swarm_runtime import exit_codes
-from swarm_runtime.runtime.launcher import (
+from swarm_runtime.supervise.launcher import (
     AgentStarter,
     StartProgress,
     _report_exited_agents,

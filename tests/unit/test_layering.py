@@ -1,9 +1,13 @@
-"""Layers point down: agents never import torch; model, stability and tasks never import zenoh."""
+"""Layers point down: agents never import torch; model, stability and tasks never import zenoh;
+and the layout's rules (docs/architecture.md) hold: zenoh only in comm/ and nodes/, protocol/
+without clock or network, no private imports, short command modules, one table of exit codes."""
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -15,12 +19,12 @@ def imported_after(statement: str) -> set[str]:
 
 
 def test_agent_process_never_imports_torch() -> None:
-    modules = imported_after("import agent.main, swarm_runtime.runtime.agent_node")
+    modules = imported_after("import agent.main, swarm_runtime.nodes.agent")
     assert "torch" not in modules and "zenoh" in modules
 
 
 def test_sim_server_never_imports_torch() -> None:
-    modules = imported_after("import sim_server.main, swarm_runtime.runtime.sim_node")
+    modules = imported_after("import sim_server.main, swarm_runtime.nodes.sim")
     assert "torch" not in modules
     assert not modules & {"foxglove", "mcap"}  # only a sim that serves a live view or records
 
@@ -50,11 +54,11 @@ def test_a_tasks_class_loads_without_torch_zenoh_a_planner_or_a_solver(name: str
 
 
 def test_the_agent_process_imports_no_planner_or_solver() -> None:
-    modules = imported_after("import agent.main, swarm_runtime.runtime.agent_node")
+    modules = imported_after("import agent.main, swarm_runtime.nodes.agent")
     assert not modules & (SOLVERS - {"zenoh"})
     assert not modules & {"pettingzoo", "gymnasium", "swarm_runtime.envs"}
     # recording's libraries load only in an agent that records
-    assert not modules & {"mcap", "zstandard", "lz4", "swarm_runtime.runtime.recording", "foxglove"}
+    assert not modules & {"mcap", "zstandard", "lz4", "swarm_runtime.outputs.recording", "foxglove"}
 
 
 def test_nothing_outside_tasks_names_a_task() -> None:
@@ -80,4 +84,136 @@ def test_nothing_outside_tasks_names_a_task() -> None:
                 literal = token.type == tokenize.STRING and token.string.strip("'\"") == name
                 if literal or (token.type == tokenize.NAME and name in token.string.lower()):
                     found.append(f"{path.relative_to(root)}:{token.start[0]}: {token.string}")
+    assert not found, found
+
+
+# ---------------------------------------------------------------- the layout's rules (static)
+ROOT = Path(__file__).resolve().parents[2]
+LIBRARY = ROOT / "swarm_runtime"
+
+
+def _modules() -> list[tuple[str, ast.Module]]:
+    found = []
+    for folder in ("swarm_runtime", "agent", "sim_server"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            found.append((path.relative_to(ROOT).as_posix(), ast.parse(path.read_text())))
+    return found
+
+
+def _imported(tree: ast.Module) -> set[str]:
+    """Every module an import statement of ``tree`` names (also inside functions)."""
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+    return names
+
+
+def _names_a_module(imported: set[str], module: str) -> bool:
+    return any(name == module or name.startswith(module + ".") for name in imported)
+
+
+def test_zenoh_is_imported_only_by_comm_and_nodes() -> None:
+    allowed = ("swarm_runtime/comm/", "swarm_runtime/nodes/")
+    found = [path for path, tree in _modules() if _names_a_module(_imported(tree), "zenoh")]
+    assert found and not [p for p in found if not p.startswith(allowed)], found
+
+
+@pytest.mark.parametrize(
+    "forbidden",
+    ["time", "threading", "zenoh", "swarm_runtime.nodes", "swarm_runtime.outputs", "swarm_runtime.supervise"],
+)
+def test_protocol_rules_have_no_clock_thread_network_or_process(forbidden: str) -> None:
+    rules = [(p, t) for p, t in _modules() if p.startswith("swarm_runtime/protocol/")]
+    assert len(rules) >= 3
+    assert not [p for p, t in rules if _names_a_module(_imported(t), forbidden)]
+
+
+def test_the_rule_checker_sees_an_import_inside_a_function() -> None:
+    tree = ast.parse("def f():\n    import time\n    from zenoh import Session\n")
+    assert _names_a_module(_imported(tree), "time") and _names_a_module(_imported(tree), "zenoh")
+    assert not _names_a_module(_imported(ast.parse("import timeit")), "time")
+
+
+def test_no_module_imports_another_modules_private_names() -> None:
+    found = []
+    for path, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                ("swarm_runtime", "agent", "sim_server")
+            ):
+                found += [f"{path}: {node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
+    assert not found, found
+
+
+def test_every_command_module_registers_and_runs_and_stays_short() -> None:
+    import importlib
+
+    from swarm_runtime.cli.app import COMMANDS
+
+    folder = LIBRARY / "cli"
+    shared = {"__init__", "__main__", "app", "common", "parsing", "links", "render"}
+    command_files = {p.stem for p in folder.glob("*.py")} - shared
+    assert command_files == {c.__name__.rsplit(".", 1)[1] for c in COMMANDS}  # none left out
+    for name in command_files:
+        module = importlib.import_module(f"swarm_runtime.cli.{name}")
+        assert callable(module.register) and callable(module.run), name
+        assert len((folder / f"{name}.py").read_text().splitlines()) < 300, name
+
+
+LONG_FUNCTIONS = {
+    "swarm_runtime/cli/eval.py": {"register", "run"},
+    "swarm_runtime/cli/run.py": {"add_run_arguments"},
+    "swarm_runtime/cli/sweep.py": {"run"},
+    "swarm_runtime/deploy/plan.py": {"write_plan"},
+    "swarm_runtime/evaluation/study.py": {"check_claim", "_report"},
+    "swarm_runtime/evaluation/sweep.py": {"run_sweep"},
+    "swarm_runtime/nodes/agent.py": {"_on_reset"},
+    "swarm_runtime/nodes/sim.py": {"_run_steps"},
+    "swarm_runtime/nodes/worker.py": {"run_worker", "_run_job"},
+    "swarm_runtime/outputs/live_view.py": {"publish"},
+    "swarm_runtime/plots.py": {"plot_sweep_heatmaps"},
+    "swarm_runtime/protocol/agent.py": {"__init__"},
+    "swarm_runtime/supervise/launcher.py": {"_run_in"},
+    "swarm_runtime/tasks/_motion_expert.py": {"_solve_convex"},
+    "swarm_runtime/tasks/flocking.py": {"_paper_claims"},
+}
+"""Functions over 80 lines that exist today: this list may only shrink (remove an entry when its
+function is cut; the test fails on an entry that is no longer long, so that it is removed)."""
+
+
+def test_no_function_is_over_80_lines_except_the_shrinking_allow_list() -> None:
+    long: dict[str, set[str]] = {}
+    for path, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                assert node.end_lineno is not None
+                if node.end_lineno - node.lineno + 1 > 80:
+                    long.setdefault(path, set()).add(node.name)
+    assert long == LONG_FUNCTIONS
+
+
+def test_integer_exit_codes_are_defined_only_in_exit_codes() -> None:
+    """No second table: no ``EXIT_…`` constant, no ``sys.exit``/``SystemExit`` of a literal other
+    than 0, outside ``swarm_runtime/exit_codes.py``."""
+    found = []
+    for path, tree in _modules():
+        if path == "swarm_runtime/exit_codes.py":
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Assign | ast.AnnAssign):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                found += [f"{path}: {t.id}" for t in targets if isinstance(t, ast.Name) and "EXIT" in t.id]
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute | ast.Name):
+                called = node.func.attr if isinstance(node.func, ast.Attribute) else node.func.id
+                literal = node.args and isinstance(node.args[0], ast.Constant) and node.args[0].value != 0
+                if (
+                    called in {"exit", "_exit", "SystemExit"}
+                    and literal
+                    and isinstance(node.args[0].value, int)
+                ):
+                    found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
     assert not found, found

@@ -11,7 +11,7 @@ import zenoh
 from pydantic import ValidationError
 
 from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys
-from swarm_runtime.comm.secure import HostMap, count_denials, role_rules, write_plan
+from swarm_runtime.deploy.plan import HostMap, count_denials, role_rules, write_plan
 
 SWARM = {"name": "a", "address": "10.0.0.1", "sim": True, "agents": [0, 1, 2]}
 

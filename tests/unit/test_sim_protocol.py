@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from swarm_runtime.comm.messages import ActionMsg, MessageCounters, encode_fields
-from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers
+from swarm_runtime.protocol.sim import ActionCollector, candidate_receivers
 
 
 def act(agent: int, step: int, ages: list[int], **changes: object) -> bytes:

@@ -11,9 +11,9 @@ import pytest
 from swarm_runtime.comm.messages import ResetMsg, decode
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime import sim_node
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.sim_node import SimServer
+from swarm_runtime.nodes import sim as sim_node
+from swarm_runtime.nodes.sim import SimServer
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.test_sim_silent import ScriptedInbox
 
@@ -32,7 +32,7 @@ def sent_reset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, routing: str, ag
     )
     sim = SimServer(config, ZenohOptions(), tmp_path / "out")
     clock = [0.0]
-    monkeypatch.setattr("swarm_runtime.runtime.sim_node.time.monotonic", lambda: clock[0])
+    monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
     sim.inbox = ScriptedInbox(clock, [])  # type: ignore[assignment]  # no agent acknowledges
     published: list[bytes] = []
     sim._publish_reset = published.append

@@ -9,8 +9,8 @@ import pytest
 
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.sim_node import SILENT_AFTER_STEPS, SimServer
+from swarm_runtime.nodes.sim import SILENT_AFTER_STEPS, SimServer
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 
 
@@ -50,7 +50,7 @@ class ScriptedInbox:
 def test_each_agent_that_becomes_ready_restarts_the_ready_timeout_and_a_flapping_one_does_not(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from swarm_runtime.runtime.inbox import Delivery
+    from swarm_runtime.nodes.inbox import Delivery
 
     model = tmp_path / "m.safetensors"
     random_weights(paper_architecture(), seed=0).save(model)
@@ -63,7 +63,7 @@ def test_each_agent_that_becomes_ready_restarts_the_ready_timeout_and_a_flapping
         return Delivery("alive", sim.keys.alive_agent(agent), b"", 0.0, live=live)
 
     clock = [0.0]
-    monkeypatch.setattr("swarm_runtime.runtime.sim_node.time.monotonic", lambda: clock[0])
+    monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
     sim.inbox = ScriptedInbox(  # type: ignore[assignment]
         clock,
         [
@@ -74,7 +74,7 @@ def test_each_agent_that_becomes_ready_restarts_the_ready_timeout_and_a_flapping
             (27.5, alive(2)),  # too late
         ],
     )
-    monkeypatch.setattr("swarm_runtime.runtime.sim_node.token_alive", lambda *args, **kwargs: False)
+    monkeypatch.setattr("swarm_runtime.nodes.sim.token_alive", lambda *args, **kwargs: False)
     sim._session = object()  # type: ignore[assignment]  # so a vanished token is checked (and not found)
     assert sim._wait_ready() == [2]
     assert clock[0] == pytest.approx(27.0)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.sim_node import SimServer
+from swarm_runtime.nodes.sim import SimServer
+from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.fake_session import RecordingSession
 

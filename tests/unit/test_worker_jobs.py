@@ -11,7 +11,7 @@ import io
 import numpy as np
 import pytest
 
-from swarm_runtime.runtime.sim_node import read_initial_state
+from swarm_runtime.nodes.sim import read_initial_state
 from swarm_runtime.tasks import get_task
 
 

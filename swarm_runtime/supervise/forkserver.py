@@ -12,7 +12,7 @@ Ours, not ``multiprocessing``'s forkserver: that one is a process-wide singleton
 no stdout pipe and takes no per-child environment or process group, which the launcher's start
 window (READY lines), logs and shutdown by process group need.
 
-The server (``python -m swarm_runtime.runtime.forkserver --fd N --preload MOD …``) never holds
+The server (``python -m swarm_runtime.supervise.forkserver --fd N --preload MOD …``) never holds
 a Zenoh session, so forking it is safe, and it stays single-threaded. It talks to its launcher
 over one ``SOCK_SEQPACKET`` socket, a JSON message per packet:
 
@@ -56,8 +56,8 @@ AGENT_PRELOAD = (
     "agent.main",
     "swarm_runtime.comm.session",
     "swarm_runtime.config",
-    "swarm_runtime.runtime.agent_node",
-    "swarm_runtime.runtime.config",
+    "swarm_runtime.nodes.agent",
+    "swarm_runtime.run_config",
     "swarm_runtime.tasks",
 )
 """What an agent imports before its first RESET; the server imports it once for all of them."""
@@ -276,7 +276,7 @@ class ForkServer:
     """The launcher's end: :meth:`spawn` forks a pre-loaded child.
 
     ``start`` runs the server's command (``argv``, with ``pass_fds``); a launcher passes its
-    :class:`~swarm_runtime.runtime.launcher.ProcessGroup`'s start so the server is one of its
+    :class:`~swarm_runtime.supervise.launcher.ProcessGroup`'s start so the server is one of its
     children and is ended with them.
     """
 
@@ -303,7 +303,7 @@ class ForkServer:
         """Run the server through ``start(argv, pass_fds)``; returns once it has pre-loaded."""
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
-            argv = [sys.executable, "-m", "swarm_runtime.runtime.forkserver", "--fd", str(theirs.fileno())]
+            argv = [sys.executable, "-m", "swarm_runtime.supervise.forkserver", "--fd", str(theirs.fileno())]
             if preload is not None:
                 argv += ["--preload", *preload]
             server = start(argv, (theirs.fileno(),))

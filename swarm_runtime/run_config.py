@@ -103,7 +103,7 @@ class RunConfig(FrozenModel):
         default=False,
         description=(
             "Write run.mcap: every input of every agent's core with its clock readings and sends, "
-            "every link decision, the world per step (swarm_runtime/runtime/recording.py); "
+            "every link decision, the world per step (swarm_runtime/outputs/recording.py); "
             "swarm replay checks it."
         ),
     )

@@ -50,9 +50,10 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.files import read_npz, strict_json, write_atomically
-from swarm_runtime.runtime.config import RunConfig, RunMode
-from swarm_runtime.runtime.inbox import Delivery, Inbox
-from swarm_runtime.runtime.sim_protocol import ActionCollector, candidate_receivers
+from swarm_runtime.nodes.inbox import Delivery, Inbox
+from swarm_runtime.protocol.sim import ActionCollector, candidate_receivers
+from swarm_runtime.run_config import RunConfig, RunMode
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Rollout, Task, WorldState
 
@@ -67,10 +68,6 @@ RESET_REPEAT_S = 1.0
 RECEIVERS_MAX_ENTRIES = 200_000
 """A RESET carries the agents' first receivers only up to this many in all (each at most 3 bytes of
 msgpack), so it stays well inside MAX_MESSAGE_BYTES; beyond, publishers are declared on first use."""
-
-
-class Terminated(Exception):
-    """SIGTERM arrived."""
 
 
 class ForgedTraffic(Exception):
@@ -96,13 +93,6 @@ def _signals_held() -> Iterator[_Held]:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-def _raise_terminated(signum: int, frame: FrameType | None) -> None:
-    # The first SIGTERM starts the shutdown; a second (a launcher's, after a user's) must not
-    # interrupt it halfway.
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    raise Terminated
 
 
 def make_task(config: RunConfig) -> Task[Any, Any]:
@@ -382,7 +372,7 @@ class SimServer:
     # ------------------------------------------------------------------ inbox
     def _handle(self, delivery: Delivery) -> None:
         if self._record is not None:
-            from swarm_runtime.runtime.recording import write_received
+            from swarm_runtime.outputs.recording import write_received
 
             d = delivery
             write_received(self._record, d.kind, d.key, d.payload, d.arrived_at, d.live)
@@ -911,7 +901,7 @@ class SimServer:
     def _write_record(self, code: int, metrics: dict[str, Any]) -> None:
         """The sim's part of the recording: the world per step, the run, the certificate, the model."""
         from swarm_runtime.comm.blobs import sha256
-        from swarm_runtime.runtime.recording import weights_attachment, write_world
+        from swarm_runtime.outputs.recording import weights_attachment, write_world
 
         trace, log = self.trace, self._record
         assert trace is not None and log is not None
@@ -1050,13 +1040,13 @@ class SimServer:
 
     def run(self) -> int:
         """Wait for the agents, run one episode, stop them, write the run folder; returns an exit code."""
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
         code = exit_codes.FAILED
         from swarm_runtime.comm.blobs import sha256
 
         blob = Path(self.config.model).read_bytes()
         if self.config.record:
-            from swarm_runtime.runtime.recording import RECORD_FOLDER, McapLog
+            from swarm_runtime.outputs.recording import RECORD_FOLDER, McapLog
 
             self._record = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
         try:
@@ -1119,7 +1109,7 @@ class SimServer:
             signal.signal(signal.SIGTERM, previous)
 
     def _start_live_view(self, stack: contextlib.ExitStack) -> None:
-        from swarm_runtime.runtime.live_view import LiveView
+        from swarm_runtime.outputs.live_view import LiveView
 
         assert self.live_port is not None
         self.live = LiveView(self.task, self.live_port)

@@ -1,8 +1,8 @@
 """``swarm replay``: feed an agent's recorded inputs to a fresh protocol core and check every byte.
 
-A recording (:mod:`swarm_runtime.runtime.recording`) holds, per agent, every input its core
+A recording (:mod:`swarm_runtime.outputs.recording`) holds, per agent, every input its core
 took in the order it came, with the clock readings the core made during each. The replay
-builds a plain :class:`~swarm_runtime.runtime.agent_protocol.AgentProtocol` from the recorded
+builds a plain :class:`~swarm_runtime.protocol.agent.AgentProtocol` from the recorded
 ``start`` (config, weights from the file's attachment, token, resume step), answers its clock
 with the recorded readings, calls it with the recorded inputs in the recorded order (a realtime
 recording too: order, not wall time, decides) and compares what it sends, byte for byte, with
@@ -19,9 +19,9 @@ from typing import Any
 
 from swarm_runtime.comm.messages import ActionMsg, AggregateMsg, DecodeError, decode
 from swarm_runtime.model.weights import ModelWeights, weights_from_bytes
-from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import RunConfig
-from swarm_runtime.runtime.recording import decode_bytes, opened
+from swarm_runtime.outputs.recording import decode_bytes, opened
+from swarm_runtime.protocol.agent import AgentProtocol, Send
+from swarm_runtime.run_config import RunConfig
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,7 +3,7 @@
 :class:`AgentProtocol` takes what arrives (observation, aggregate or liveliness payloads,
 with their arrival times) and returns what to send; its clock is injected, so every rule
 is unit-tested without Zenoh (``tests/unit/test_agent_protocol.py``). The Zenoh node
-(:mod:`swarm_runtime.runtime.agent_node`) only moves bytes between the two.
+(:mod:`swarm_runtime.nodes.agent`) only moves bytes between the two.
 
 Per step t:
 
@@ -32,7 +32,6 @@ from __future__ import annotations
 import functools
 import math
 import random
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -53,7 +52,7 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.model.numpy_ggnn import DelayedAgent
 from swarm_runtime.model.weights import ModelWeights
-from swarm_runtime.runtime.config import RunConfig, RunMode
+from swarm_runtime.run_config import RunConfig, RunMode
 
 LATENCY_SAMPLES = 2000
 """Aggregate latencies kept (a uniform reservoir sample of all those used)."""
@@ -133,7 +132,8 @@ class AgentProtocol:
         weights: ModelWeights,
         time_step: float,
         horizon_steps: int,
-        clock: Callable[[], float] = time.time,
+        *,
+        clock: Callable[[], float],
         episode: int = 0,
         token: str = "",
         resume_step: int = 0,

@@ -1,4 +1,4 @@
-"""One agent process: the Zenoh adapter around :class:`~swarm_runtime.runtime.agent_protocol.AgentProtocol`.
+"""One agent process: the Zenoh adapter around :class:`~swarm_runtime.protocol.agent.AgentProtocol`.
 
 Everything the agent decides per step (what to wait for, which aggregate is fresh enough,
 when to act, what to count) lives in the protocol core, which has no network; this module
@@ -25,7 +25,6 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from zenoh import Session
@@ -50,27 +49,17 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session, token_alive
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
-from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send, check_peers
-from swarm_runtime.runtime.config import RunConfig, episode_config
-from swarm_runtime.runtime.inbox import Delivery, Inbox
+from swarm_runtime.nodes.inbox import Delivery, Inbox
+from swarm_runtime.protocol.agent import AgentProtocol, Send, check_peers
+from swarm_runtime.run_config import RunConfig, episode_config
 from swarm_runtime.stability.certificate import ModelCertificate, certify
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
 from swarm_runtime.tasks import task_class, task_config
 
 WEIGHTS_CACHED = 2
 """Model versions an agent keeps (the current and the previous one)."""
 
 WEIGHTS_FETCH_TIMEOUT_S = 10.0
-
-
-class Terminated(Exception):
-    """SIGTERM arrived: leave the main loop through the ``finally`` blocks."""
-
-
-def _raise_terminated(signum: int, frame: FrameType | None) -> None:
-    # The first SIGTERM starts the shutdown; a second (a launcher's, after a user's) must not
-    # interrupt it halfway.
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    raise Terminated
 
 
 class AgentNode:
@@ -283,7 +272,7 @@ class AgentNode:
             resume = msg.step if self.agent_id in msg.rejoining else 0
             build: Callable[..., AgentProtocol] = AgentProtocol
             if self._record is not None:
-                from swarm_runtime.runtime.recording import RecordingProtocol
+                from swarm_runtime.outputs.recording import RecordingProtocol
 
                 build = functools.partial(RecordingProtocol, self._record, msg.weights_sha256)
             core = build(
@@ -292,6 +281,7 @@ class AgentNode:
                 weights,
                 spec.time_step,
                 spec.horizon_steps,
+                clock=time.time,
                 episode=msg.episode,
                 token=token,
                 resume_step=resume,
@@ -485,11 +475,11 @@ class AgentNode:
     # ------------------------------------------------------------------ lifecycle
     def run(self) -> int:
         """Join, signal readiness, serve episodes until STOP; returns an exit code."""
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
         try:
             with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
                 if self.record_to is not None:
-                    from swarm_runtime.runtime.recording import McapLog
+                    from swarm_runtime.outputs.recording import McapLog
 
                     self._record = McapLog(self.record_to)
                     stack.callback(self._record.close)
@@ -532,7 +522,7 @@ class AgentNode:
 
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
-                # For a launcher that bounds how many agents start at once (runtime/launcher.py).
+                # For a launcher that bounds how many agents start at once (supervise/launcher.py).
                 print(f"READY agent {self.agent_id}", flush=True)
                 try:
                     code = self._loop(publish)

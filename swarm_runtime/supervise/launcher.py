@@ -4,7 +4,7 @@ Every child starts in its own session (process group), so the launcher can end
 exactly what it started: STOP (sent by the sim at the end, or on SIGTERM) →
 grace period → SIGTERM to each group → grace → SIGKILL. Ctrl-C of the launcher
 runs the same sequence, and no child outlives it. Agents are forked from one pre-loaded fork
-server (:mod:`~swarm_runtime.runtime.forkserver`), each in its own group too, unless spawned.
+server (:mod:`~swarm_runtime.supervise.forkserver`), each in its own group too, unless spawned.
 """
 
 from __future__ import annotations
@@ -28,10 +28,11 @@ from typing import IO, Any
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import KEY_ENV, Key, TeamKeys, with_key
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.lifeline import child_environment
-from swarm_runtime.runtime.config import RunConfig
-from swarm_runtime.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
-from swarm_runtime.runtime.recording import RECORD_FOLDER, RUN_FILE, merge_parts
+from swarm_runtime.outputs.recording import RECORD_FOLDER, RUN_FILE, merge_parts
+from swarm_runtime.run_config import RunConfig
+from swarm_runtime.supervise.forkserver import ForkedProcess, ForkServer, ForkServerError
+from swarm_runtime.supervise.lifeline import child_environment
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
 
 def package_environment() -> dict[str, str]:
@@ -96,7 +97,7 @@ class ProcessGroup:
             stdout=stdout if stdout is not None else (log or subprocess.DEVNULL),
             stderr=log if log is not None and stderr_to_log else None,
             start_new_session=True,  # own process group: Ctrl-C reaches only the launcher
-            env=child_environment(env),  # the child ends itself if this process dies (lifeline.py)
+            env=child_environment(env),  # the child ends itself if this process dies (supervise/lifeline.py)
             pass_fds=pass_fds,
         )
         child = Child(name, process, log)
@@ -257,7 +258,7 @@ class AgentStarter:
 
     ``add`` takes an agent's arguments (those of ``python -m agent``). Unless ``spawn`` (or where
     forking is not supported), agents are forked from one pre-loaded fork server
-    (:mod:`~swarm_runtime.runtime.forkserver`), started at the first agent with that agent's
+    (:mod:`~swarm_runtime.supervise.forkserver`), started at the first agent with that agent's
     environment; should it fail to start, agents start as fresh interpreters and the launcher
     says so.
     """
@@ -396,10 +397,6 @@ class Cancelled(Exception):
     """:func:`run_local` was asked to stop through its ``cancel`` event."""
 
 
-class _Terminated(Exception):
-    """SIGTERM reached the launcher."""
-
-
 class RunFolderError(ValueError):
     """The run folder holds another run, or another launcher is using it."""
 
@@ -501,7 +498,7 @@ def _run_in(
     env = package_environment()
     code = exit_codes.FAILED
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    previous = signal.signal(signal.SIGTERM, raise_terminated) if main_thread else None
     try:
         with process_group() as group:
             try:
@@ -580,7 +577,7 @@ def _run_in(
                     code = exit_codes.ROUTER_LOST
             except KeyboardInterrupt:
                 code = exit_codes.INTERRUPTED
-            except _Terminated:
+            except Terminated:
                 code = exit_codes.TERMINATED
             finally:
                 # SIGTERM makes the sim send STOP to the agents (and write what it has) before it exits.
@@ -634,12 +631,6 @@ def _merge_recording(out: Path, progress: bool) -> None:
             f"in {out / RUN_FILE}",
             file=sys.stderr,
         )
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    # One SIGTERM starts the shutdown; another must not interrupt it halfway (orphans).
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    raise _Terminated
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:

@@ -37,8 +37,8 @@ import numpy as np
 
 from swarm_runtime.comm.impairment import LinkDecision
 from swarm_runtime.model.weights import ModelWeights
-from swarm_runtime.runtime.agent_protocol import AgentProtocol, Send
-from swarm_runtime.runtime.config import RunConfig
+from swarm_runtime.protocol.agent import AgentProtocol, Send
+from swarm_runtime.run_config import RunConfig
 
 PROFILE = "swarm_runtime"
 RECORD_FOLDER = "record"
@@ -213,7 +213,8 @@ class RecordingProtocol(AgentProtocol):
         weights: ModelWeights,
         time_step: float,
         horizon_steps: int,
-        clock: Callable[[], float] = time.time,
+        *,
+        clock: Callable[[], float],
         episode: int = 0,
         token: str = "",
         resume_step: int = 0,
@@ -229,7 +230,16 @@ class RecordingProtocol(AgentProtocol):
             return value
 
         super().__init__(
-            config, agent_id, weights, time_step, horizon_steps, reading, episode, token, resume_step, nonce
+            config,
+            agent_id,
+            weights,
+            time_step,
+            horizon_steps,
+            clock=reading,
+            episode=episode,
+            token=token,
+            resume_step=resume_step,
+            nonce=nonce,
         )
         self._log = log
         self._topic = f"/agents/{agent_id}"

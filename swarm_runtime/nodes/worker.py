@@ -44,16 +44,15 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
-from swarm_runtime.runtime.config import episode_config
-from swarm_runtime.runtime.inbox import Delivery
-from swarm_runtime.runtime.sim_node import (
+from swarm_runtime.nodes.inbox import Delivery
+from swarm_runtime.nodes.sim import (
     ForgedTraffic,
     SimServer,
-    Terminated,
-    _raise_terminated,
     read_initial_state,
     trajectory_arrays,
 )
+from swarm_runtime.run_config import episode_config
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
 WEIGHTS_FETCH_TIMEOUT_S = 30.0
 
@@ -117,7 +116,7 @@ class WorkerSim(SimServer):
 
     def serve(self) -> int:
         """Wait for the agents, register, run jobs until SIGTERM/SIGINT or a lost agent."""
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
         code = exit_codes.FAILED
         try:
             with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
@@ -302,7 +301,7 @@ def run_worker(
     Ctrl-C or SIGTERM ends every child (STOP, then SIGTERM, then SIGKILL); a child's death
     ends the worker too (the sim notices a lost agent; a lost sim ends the agents).
     """
-    from swarm_runtime.runtime.launcher import (
+    from swarm_runtime.supervise.launcher import (
         AgentStarter,
         drain_stdout,
         package_environment,
@@ -315,7 +314,7 @@ def run_worker(
     if logs is not None:
         logs.mkdir(parents=True, exist_ok=True)
     common = ["--run", run_id, "--worker", worker_id, *zenoh.to_args()]
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
     code = exit_codes.FAILED
     try:
         with process_group() as group:

@@ -1,0 +1,1 @@
+"""Deployments to separate hosts: plans (TLS, credentials, per-identity ACL) and router-log denials."""
