@@ -37,6 +37,9 @@ def test_sim_server_never_imports_torch() -> None:
         "swarm_runtime.tasks.flocking",
         "swarm_runtime.model.torch_ggnn",
         "swarm_runtime.train.dagger",
+        "swarm_runtime.train.coordinator",
+        "swarm_runtime.protocol.agent",
+        "swarm_runtime.protocol.sim",
     ],
 )
 def test_lower_layers_never_import_zenoh(module: str) -> None:
