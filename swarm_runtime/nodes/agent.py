@@ -51,6 +51,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery, Inbox
 from swarm_runtime.protocol.agent import AgentProtocol, Send, check_peers
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import RunConfig, episode_config
 from swarm_runtime.stability.certificate import ModelCertificate, certify
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
@@ -386,7 +387,7 @@ class AgentNode:
 
     def _handle(self, delivery: Delivery) -> int | None:
         """Process one control delivery; returns an exit code to stop with, if any."""
-        if delivery.kind == "alive_agent":
+        if delivery.kind == EventKind.AGENT_ALIVE:
             peer = self.keys.agent_of_token(delivery.key)
             if peer is None:
                 self.node_counters.add("unknown_agent_tokens")
@@ -403,7 +404,7 @@ class AgentNode:
                 (self.dead_peers.discard if delivery.live else self.dead_peers.add)(peer)
                 if self.core is not None:
                     self.core.on_peer(peer, delivery.live)
-        elif delivery.kind == "alive_sim":
+        elif delivery.kind == EventKind.SIM_ALIVE:
             self.sim_alive = delivery.live
             if delivery.live:
                 self.sim_seen = True
@@ -431,9 +432,9 @@ class AgentNode:
                     file=sys.stderr,
                 )
                 self.sim_missing_since = time.time()
-        elif delivery.kind == "reset":
+        elif delivery.kind == EventKind.RESET:
             self._on_reset(delivery.payload)
-        elif delivery.kind == "end":
+        elif delivery.kind == EventKind.END:
             try:
                 end = decode(self._from_sim(self.keys.end, delivery.payload, broadcast=True), EpisodeEndMsg)
             except DecodeError as exc:
@@ -446,7 +447,7 @@ class AgentNode:
                 self.core = None
             else:
                 self.counters.add("ends_unexpected")
-        elif delivery.kind == "stop":
+        elif delivery.kind == EventKind.STOP:
             return exit_codes.OK if self._valid_stop(delivery.payload) else None
         return None
 
@@ -456,7 +457,7 @@ class AgentNode:
             delivery = self.inbox.get(timeout=remaining)
             if delivery is None:
                 break
-            if delivery.kind == "stop" and self._valid_stop(delivery.payload):
+            if delivery.kind == EventKind.STOP and self._valid_stop(delivery.payload):
                 return True
         return False
 
@@ -488,15 +489,17 @@ class AgentNode:
                 # Until the first RESET says the routing: the broadcast keys (a small team's).
                 self._hear_aggregates(False)
                 subscribers = [
-                    session.declare_subscriber(keys.observation(self.agent_id), self.inbox.sink("obs")),
-                    session.declare_subscriber(keys.stop, self.inbox.sink("stop")),
-                    session.declare_subscriber(keys.reset, self.inbox.sink("reset")),
-                    session.declare_subscriber(keys.end, self.inbox.sink("end")),
+                    session.declare_subscriber(
+                        keys.observation(self.agent_id), self.inbox.sink(EventKind.OBSERVATION)
+                    ),
+                    session.declare_subscriber(keys.stop, self.inbox.sink(EventKind.STOP)),
+                    session.declare_subscriber(keys.reset, self.inbox.sink(EventKind.RESET)),
+                    session.declare_subscriber(keys.end, self.inbox.sink(EventKind.END)),
                     session.liveliness().declare_subscriber(
-                        keys.alive_agents, self.inbox.liveliness_sink("alive_agent"), history=True
+                        keys.alive_agents, self.inbox.liveliness_sink(EventKind.AGENT_ALIVE), history=True
                     ),
                     session.liveliness().declare_subscriber(
-                        keys.alive_sim, self.inbox.liveliness_sink("alive_sim"), history=True
+                        keys.alive_sim, self.inbox.liveliness_sink(EventKind.SIM_ALIVE), history=True
                     ),
                 ]
                 action_key = keys.action(self.agent_id)
@@ -583,7 +586,9 @@ class AgentNode:
             self._aggregates.undeclare()
             self._aggregates = None
         if key is not None:
-            self._aggregates = self._session.declare_subscriber(key, self.inbox.held_sink("agg"))
+            self._aggregates = self._session.declare_subscriber(
+                key, self.inbox.held_sink(EventKind.AGGREGATE)
+            )
         self._aggregates_key = key
 
     def _sim_grace_s(self) -> float:
@@ -609,7 +614,7 @@ class AgentNode:
         deadline = time.time() + self.stop_grace_s
         while self.sim_alive and (remaining := deadline - time.time()) > 0:
             delivery = self.inbox.get(timeout=remaining)
-            if delivery is not None and delivery.kind == "alive_sim":
+            if delivery is not None and delivery.kind == EventKind.SIM_ALIVE:
                 self.sim_alive = delivery.live
 
     def _loop(self, publish: Callable[[list[Send]], None]) -> int:
@@ -639,7 +644,7 @@ class AgentNode:
                     )
                     return exit_codes.NOT_READY
                 continue
-            if delivery.kind == "obs":
+            if delivery.kind == EventKind.OBSERVATION:
                 if self.core is None:
                     self._outside_episode(delivery.payload, ObservationMsg, "observations_outside_episode")
                     continue
@@ -652,7 +657,7 @@ class AgentNode:
                 self.inbox.process_held(self._on_aggregate)
                 publish(self.core.on_observation(payload, delivery.arrived_at))
                 continue
-            if delivery.kind == Inbox.WAKE:
+            if delivery.kind == EventKind.WAKE:
                 continue
             code = self._handle(delivery)
             if code is not None:

@@ -32,6 +32,7 @@ from swarm_runtime.comm.messages import (
 )
 from swarm_runtime.comm.session import ZenohOptions, open_session, token_alive
 from swarm_runtime.nodes.inbox import Inbox
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.train.coordinator import PreparedJob, read_result
 from swarm_runtime.train.jobs import Job, JobBook
 
@@ -85,9 +86,9 @@ class Coordinator:
             session = self._session = self._stack.enter_context(open_session(self.zenoh))
             for sub in (
                 session.liveliness().declare_subscriber(
-                    self.keys.workers, self.inbox.liveliness_sink("worker"), history=True
+                    self.keys.workers, self.inbox.liveliness_sink(EventKind.WORKER), history=True
                 ),
-                session.declare_subscriber(self.keys.results, self.inbox.sink("result")),
+                session.declare_subscriber(self.keys.results, self.inbox.sink(EventKind.RESULT)),
             ):
                 self._stack.callback(sub.undeclare)
         except BaseException:
@@ -181,7 +182,7 @@ class Coordinator:
         deadline = time.monotonic() + timeout
         while len(self.workers) < count and time.monotonic() < deadline:
             delivery = self.inbox.get(timeout=deadline - time.monotonic())
-            if delivery is not None and delivery.kind == "worker":
+            if delivery is not None and delivery.kind == EventKind.WORKER:
                 self._on_worker(delivery.key, delivery.live, None)
         return len(self.workers)
 
@@ -232,9 +233,9 @@ class Coordinator:
                         congestion_control=zenoh.CongestionControl.BLOCK,
                     )
                 delivery = self.inbox.get(timeout=0.5)
-                if delivery is not None and delivery.kind == "worker":
+                if delivery is not None and delivery.kind == EventKind.WORKER:
                     self._on_worker(delivery.key, delivery.live, book)
-                elif delivery is not None and delivery.kind == "result":
+                elif delivery is not None and delivery.kind == EventKind.RESULT:
                     worker = CoordinatorKeys.last_chunk(delivery.key)
                     payload = self._from_worker(worker, delivery.key, delivery.payload)
                     if payload is not None:

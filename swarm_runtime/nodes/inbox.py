@@ -21,13 +21,14 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from swarm_runtime.comm.messages import MAX_MESSAGE_BYTES
+from swarm_runtime.protocol.events import EventKind
 
 
 class Delivery(NamedTuple):
     """One received sample (a named tuple: one is made per message, and a frozen dataclass costs
     twice as much to build)."""
 
-    kind: str
+    kind: EventKind
     key: str
     payload: bytes
     arrived_at: float
@@ -39,7 +40,7 @@ class Delivery(NamedTuple):
 class Inbox:
     """The queue between Zenoh's threads and the main loop."""
 
-    WAKE = "wake"
+    WAKE = EventKind.WAKE
     """Kind of the marker delivery that says held deliveries are waiting (see :meth:`take_held`)."""
 
     MAX_HELD = 4096
@@ -60,7 +61,7 @@ class Inbox:
         self.dropped: dict[str, int] = {"oversized": 0, "over_capacity": 0}
         """Payloads the inbox refused (reported with the process's counters)."""
 
-    def held_sink(self, kind: str) -> Callable[[Any], None]:
+    def held_sink(self, kind: EventKind) -> Callable[[Any], None]:
         """A subscriber callback that holds samples until :meth:`take_held`; it never raises."""
 
         def callback(sample: Any) -> None:
@@ -81,7 +82,7 @@ class Inbox:
                     if wake:
                         self._wake_at = math.inf  # one marker per arming
                 if wake:
-                    self._queue.put(Delivery(self.WAKE, "", b"", time.time()))
+                    self._queue.put(Delivery(EventKind.WAKE, "", b"", time.time()))
 
         return callback
 
@@ -104,7 +105,7 @@ class Inbox:
             handle(delivery)
         return len(held)
 
-    def sink(self, kind: str) -> Callable[[Any], None]:
+    def sink(self, kind: EventKind) -> Callable[[Any], None]:
         """A subscriber callback that enqueues samples as ``kind``; it never raises."""
 
         def callback(sample: Any) -> None:
@@ -117,7 +118,7 @@ class Inbox:
 
         return callback
 
-    def liveliness_sink(self, kind: str) -> Callable[[Any], None]:
+    def liveliness_sink(self, kind: EventKind) -> Callable[[Any], None]:
         """A liveliness-subscriber callback: PUT → live, DELETE → gone."""
         import zenoh
 

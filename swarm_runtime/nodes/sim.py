@@ -51,6 +51,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.files import read_npz, strict_json, write_atomically
 from swarm_runtime.nodes.inbox import Delivery, Inbox
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.protocol.sim import ActionCollector, candidate_receivers
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
@@ -376,7 +377,7 @@ class SimServer:
 
             d = delivery
             write_received(self._record, d.kind, d.key, d.payload, d.arrived_at, d.live)
-        if delivery.kind == "alive":
+        if delivery.kind == EventKind.AGENT_ALIVE:
             agent = self.keys.agent_of_token(delivery.key)
             if agent is None or agent >= self.agents_max:
                 self.counters.add("unknown_agent_tokens")
@@ -407,11 +408,11 @@ class SimServer:
                     f"sim: agent {agent} lost at step {self.step_index}; its robot holds zero control",
                     file=sys.stderr,
                 )
-        elif delivery.kind == "act":
+        elif delivery.kind == EventKind.ACTION:
             self.collector.on_action(delivery.key, delivery.payload)
-        elif delivery.kind == "report":
+        elif delivery.kind == EventKind.REPORT:
             self._on_report(delivery)
-        elif delivery.kind == "ack":
+        elif delivery.kind == EventKind.ACK:
             self._on_ack(delivery)
         else:
             self._other(delivery)
@@ -614,7 +615,7 @@ class SimServer:
             if lockstep and self._take_held_actions(wake_after=self.collector.awaited):
                 continue
             delivery = self.inbox.get(timeout=remaining)
-            if delivery is not None and delivery.kind != Inbox.WAKE:
+            if delivery is not None and delivery.kind != EventKind.WAKE:
                 self._handle(delivery)
 
     def _run_steps(self, publishers: dict[int, Any]) -> None:
@@ -982,11 +983,11 @@ class SimServer:
         self._session = session
         keys = self.keys
         for sub in (
-            session.declare_subscriber(keys.actions, self.inbox.held_sink("act")),
-            session.declare_subscriber(keys.reports, self.inbox.sink("report")),
-            session.declare_subscriber(keys.acks, self.inbox.sink("ack")),
+            session.declare_subscriber(keys.actions, self.inbox.held_sink(EventKind.ACTION)),
+            session.declare_subscriber(keys.reports, self.inbox.sink(EventKind.REPORT)),
+            session.declare_subscriber(keys.acks, self.inbox.sink(EventKind.ACK)),
             session.liveliness().declare_subscriber(
-                keys.alive_agents, self.inbox.liveliness_sink("alive"), history=True
+                keys.alive_agents, self.inbox.liveliness_sink(EventKind.AGENT_ALIVE), history=True
             ),
         ):
             stack.callback(sub.undeclare)

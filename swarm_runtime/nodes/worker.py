@@ -51,6 +51,7 @@ from swarm_runtime.nodes.sim import (
     read_initial_state,
     trajectory_arrays,
 )
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import episode_config
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
@@ -95,7 +96,7 @@ class WorkerSim(SimServer):
         self.jobs_done = 0
 
     def _other(self, delivery: Delivery) -> None:
-        if delivery.kind == "job":
+        if delivery.kind == EventKind.JOB:
             self.jobs.append(delivery.payload)  # one episode at a time: the next waits its turn
         else:
             super()._other(delivery)
@@ -123,7 +124,9 @@ class WorkerSim(SimServer):
                 publishers = self._declare(session, stack)
                 stack.callback(self._close_weight_servers)
                 stack.callback(self._send_stop, "worker stopped")
-                job_sub = session.declare_subscriber(self.coord.job(self.worker_id), self.inbox.sink("job"))
+                job_sub = session.declare_subscriber(
+                    self.coord.job(self.worker_id), self.inbox.sink(EventKind.JOB)
+                )
                 stack.callback(job_sub.undeclare)
                 result_pub = data_publisher(session, self.coord.result(self.worker_id), lossless=True)
                 end_pub = data_publisher(session, self.keys.end, lossless=True)

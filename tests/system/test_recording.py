@@ -76,7 +76,7 @@ def test_a_recording_reads_back_with_the_plain_mcap_reader(recorded: Path, model
     received = topics["/sim/received"]
     acts = [r for r in received if r["kind"] == "act"]
     assert len(acts) >= 3 * STEPS and all(r["arrived_at"] > 0 and r["payload"] for r in acts)
-    assert {r["kind"] for r in received} >= {"act", "ack", "alive", "report"}
+    assert {r["kind"] for r in received} >= {"act", "ack", "alive_agent", "report"}
     assert all(s["type"] == "object" and "properties" in s for s in schemas.values())
     # The world per step equals what the sim wrote to trajectory.npz.
     world = topics["/world"]

@@ -23,6 +23,7 @@ from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.nodes.agent import AgentNode
 from swarm_runtime.nodes.inbox import Delivery
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.tasks.flocking import paper_architecture
@@ -80,7 +81,7 @@ def reset(
 
 
 def deliver(node: AgentNode, kind: str, payload: bytes) -> None:
-    node._handle(Delivery(kind, f"swarm/ep/worker/w0/ctl/{kind}", payload, 0.0))
+    node._handle(Delivery(EventKind(kind), f"swarm/ep/worker/w0/ctl/{kind}", payload, 0.0))
 
 
 def test_a_reset_builds_a_fresh_core_and_acknowledges_with_the_certificate(weights_file: Path) -> None:
@@ -182,7 +183,7 @@ def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -
 
 
 def alive_sim(live: bool) -> Delivery:
-    return Delivery("alive_sim", "swarm/ep/worker/w0/ctl/alive/sim", b"", 0.0, live=live)
+    return Delivery(EventKind.SIM_ALIVE, "swarm/ep/worker/w0/ctl/alive/sim", b"", 0.0, live=live)
 
 
 def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
@@ -227,7 +228,7 @@ def test_a_sim_that_ends_with_stop_ends_the_agent_at_once(weights_file: Path) ->
     node, _ = node_and_outbox(weights_file)
     node._handle(alive_sim(True))
     stop = encode(StopMsg(reason="done"))
-    node.inbox._queue.put(Delivery("stop", "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
+    node.inbox._queue.put(Delivery(EventKind.STOP, "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
     assert node._handle(alive_sim(False)) == 0
 
 

@@ -32,6 +32,7 @@ from swarm_runtime.model.weights import random_weights
 from swarm_runtime.nodes.agent import AgentNode
 from swarm_runtime.nodes.inbox import Delivery
 from swarm_runtime.nodes.sim import ForgedTraffic, SimServer
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.test_agent_episodes import NONCE, deliver, node_and_outbox, reset
@@ -79,7 +80,7 @@ def ack(agent: int, nonce: str, digest: str, token: str = "1" * 32, **changes: A
 
 
 def deliver_ack(sim: SimServer, agent: int, payload: bytes) -> None:
-    sim._handle(Delivery("ack", KEYS.ack(agent), payload, 0.0))
+    sim._handle(Delivery(EventKind.ACK, KEYS.ack(agent), payload, 0.0))
 
 
 def sent_reset(sim: SimServer, published: list[bytes], digest: str) -> ResetMsg:
@@ -142,7 +143,7 @@ def test_reports_count_once_per_agent_after_stop_with_the_nonce_and_two_void_eac
     nonce = sent_reset(sim, published, sha256(model.read_bytes())).nonce
 
     def send(agent: int, payload: bytes) -> None:
-        sim._handle(Delivery("report", KEYS.report(agent), payload, 0.0))
+        sim._handle(Delivery(EventKind.REPORT, KEYS.report(agent), payload, 0.0))
 
     send(0, report(0, nonce))  # before END or STOP: no agent reports yet
     assert sim.reports == {} and sim.counters.counts["reports_unexpected"] == 1

@@ -220,3 +220,33 @@ def test_integer_exit_codes_are_defined_only_in_exit_codes() -> None:
                 ):
                     found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
     assert not found, found
+
+
+def test_inbox_kinds_are_the_enum_in_every_node() -> None:
+    """Every subscription names its kind as ``EventKind.X`` and every test of a delivery's kind
+    compares with one, so a misspelled kind is an AttributeError and a mypy error, not silence."""
+    from swarm_runtime.protocol.events import EventKind
+
+    def is_member(node: ast.expr) -> bool:
+        return (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Name)
+            and node.value.id == "EventKind"
+            and node.attr in EventKind.__members__
+        )
+
+    bad, subscriptions = [], 0
+    sinks = {"sink", "held_sink", "liveliness_sink"}
+    for path, tree in _modules():
+        if not path.startswith("swarm_runtime/nodes/"):
+            continue
+        for node in ast.walk(tree):
+            calls = isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+            if calls and node.func.attr in sinks:
+                subscriptions += 1
+                if not (node.args and is_member(node.args[0])):
+                    bad.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
+            tests_kind = isinstance(node, ast.Compare) and ast.unparse(node.left).endswith("delivery.kind")
+            if tests_kind and not all(is_member(c) for c in node.comparators):
+                bad.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
+    assert subscriptions >= 12 and not bad, bad

@@ -10,6 +10,7 @@ import pytest
 from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.nodes.sim import SILENT_AFTER_STEPS, SimServer
+from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 
@@ -60,7 +61,7 @@ def test_each_agent_that_becomes_ready_restarts_the_ready_timeout_and_a_flapping
     sim = SimServer(config, ZenohOptions(), tmp_path / "out")
 
     def alive(agent: int, live: bool = True) -> Delivery:
-        return Delivery("alive", sim.keys.alive_agent(agent), b"", 0.0, live=live)
+        return Delivery(EventKind.AGENT_ALIVE, sim.keys.alive_agent(agent), b"", 0.0, live=live)
 
     clock = [0.0]
     monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
