@@ -117,3 +117,10 @@ def existing_zenoh_config(path: Path | None) -> Path | None:
     if path is not None and not path.is_file():
         raise CliError(f"--zenoh-config {path}: no such file")
     return None if path is None else path.resolve()
+
+
+def default_of(model: Any, field: str) -> Any:
+    """The default of ``model``'s ``field``: a CLI option that sets a config field has the field's
+    own default, so the two cannot drift apart (``tests/unit/test_cli_defaults.py``)."""
+    default = model.model_fields[field].get_default(call_default_factory=True)
+    return getattr(default, "value", default)  # an enum's option takes its value

@@ -6,6 +6,7 @@ import argparse
 
 from swarm_runtime.cli.common import (
     CliError,
+    default_of,
     validation_line,
 )
 
@@ -21,11 +22,14 @@ def outage_window(text: str) -> tuple[int, int, int]:
 
 def add_link_arguments(parser: argparse.ArgumentParser) -> None:
     """Loss and delay-use options beyond latency/jitter/drop (``run``, ``demo``, ``sweep``)."""
+    from swarm_runtime.comm.impairment import ImpairmentConfig, Outages
+    from swarm_runtime.run_config import RunConfig
+
     group = parser.add_argument_group("links (docs/runtime.md, 'Delays and loss')")
     group.add_argument(
         "--drop-per-metre",
         type=float,
-        default=0.0,
+        default=default_of(ImpairmentConfig, "drop_per_metre"),
         help="extra drop probability per metre of link",
     )
     group.add_argument(
@@ -57,16 +61,19 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--outage-rate",
         type=float,
-        default=0.0,
+        default=default_of(Outages, "rate"),
         help="random outages: probability per robot and step that a working radio fails",
     )
     group.add_argument(
-        "--outage-mean-steps", type=float, default=20.0, help="mean length of a random outage [steps]"
+        "--outage-mean-steps",
+        type=float,
+        default=default_of(Outages, "mean_steps"),
+        help="mean length of a random outage [steps]",
     )
     group.add_argument(
         "--max-age-steps",
         type=int,
-        default=5,
+        default=default_of(RunConfig, "max_age_steps"),
         help="oldest aggregate (steps past its own) an agent still combines; 0: a late or lost one is a "
         "link down",
     )

@@ -11,6 +11,7 @@ from typing import Any
 
 from swarm_runtime.cli.common import (
     CliError,
+    default_of,
     existing_zenoh_config,
     task_model,
     validation_line,
@@ -98,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
 
 def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = True) -> None:
     """Options of ``swarm run`` (``swarm demo`` reuses them with its own defaults)."""
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+    from swarm_runtime.run_config import RunConfig
+
     parser.add_argument("--task", choices=task_names(), default=default_task(), help="task")
     parser.add_argument("--agents", type=int, default=10, help="number of agent processes")
     parser.add_argument("--model", required=model_required, type=Path, help="model file (.safetensors)")
@@ -118,19 +122,34 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument(
         "--slowdown",
         type=float,
-        default=1.0,
+        default=default_of(RunConfig, "realtime_slowdown"),
         help="realtime: wall-clock period = SLOWDOWN × T (the dynamics keep T)",
     )
     parser.add_argument(
         "--latency",
         type=parse_duration_ms,
-        default=0.0,
+        default=default_of(ImpairmentConfig, "latency_ms"),
         help="extra link latency, e.g. 10ms (lockstep: whole steps, docs/runtime.md)",
     )
-    parser.add_argument("--jitter", type=parse_duration_ms, default=0.0, help="latency jitter (±), e.g. 2ms")
-    parser.add_argument("--drop", type=float, default=0.0, help="aggregate drop probability, e.g. 0.05")
+    parser.add_argument(
+        "--jitter",
+        type=parse_duration_ms,
+        default=default_of(ImpairmentConfig, "jitter_ms"),
+        help="latency jitter (±), e.g. 2ms",
+    )
+    parser.add_argument(
+        "--drop",
+        type=float,
+        default=default_of(ImpairmentConfig, "drop"),
+        help="aggregate drop probability, e.g. 0.05",
+    )
     parser.add_argument("--steps", type=int, default=None, help="steps to run (default: the task's horizon)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the initial state and link decisions")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=default_of(RunConfig, "seed"),
+        help="seed of the initial state and link decisions",
+    )
     parser.add_argument(
         "--record-expert", action="store_true", help="record the expert action at every state"
     )
@@ -153,7 +172,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     parser.add_argument(
         "--routing",
         choices=["auto", "broadcast", "addressed"],
-        default="auto",
+        default=default_of(RunConfig, "aggregate_routing"),
         help="how aggregates reach neighbours: broadcast (every agent hears all), addressed (each goes "
         "only to the agents that can be the sender's neighbours), auto (addressed for large teams); "
         "the results are the same (docs/runtime.md, 'Aggregate routing')",
