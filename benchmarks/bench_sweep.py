@@ -22,7 +22,7 @@ from tempfile import TemporaryDirectory
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swarm_runtime.evaluation.delay_sweep import (  # noqa: E402 - after the path fix
+from swarm_runtime.evaluation.sweep import (  # noqa: E402 - after the path fix
     SweepModel,
     SweepSpec,
     file_sha256,

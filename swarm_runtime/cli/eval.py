@@ -100,7 +100,8 @@ def register(sub: Any) -> None:
         "--threads",
         type=int,
         default=None,
-        help="torch threads (default: torch's, every core; 1 when other work shares the cores)",
+        help="torch threads of the contraction and memory measurements (default: torch's, every core); "
+        "rollouts use one thread per process, so the results never depend on --threads or --workers",
     )
     ev.add_argument(
         "--out",
@@ -148,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     if not args.no_measure and args.measure_trajectories < 3:
         raise CliError(f"--measure-trajectories must be at least 3, got {args.measure_trajectories}")
-    from swarm_runtime.evaluation.sweep import EXPERT, Controller, run_sweep
+    from swarm_runtime.evaluation.evaluate import EXPERT, Controller, run_evaluation
 
     controllers = [Controller(EXPERT)]
     seen: dict[str, int] = {}
@@ -181,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag) for n in agents for r in ranges
     ]
     try:
-        result = run_sweep(
+        result = run_evaluation(
             task,
             controllers,
             conditions,

@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     """Run (or resume) the grid and print its cells and paired changes."""
     from pydantic import ValidationError
 
-    from swarm_runtime.evaluation.delay_sweep import (
+    from swarm_runtime.evaluation.sweep import (
         SweepError,
         SweepModel,
         SweepSpec,

@@ -29,6 +29,7 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
+from swarm_runtime.evaluation.evaluate import EXPERT, EvaluationResult
 from swarm_runtime.evaluation.stats import (
     mean_over_seeds,
     oriented_pairs,
@@ -40,18 +41,17 @@ from swarm_runtime.evaluation.stats import (
     smallest_wilcoxon_p,
     trend,
 )
-from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
 from swarm_runtime.tasks.base import Condition, PaperClaim, Scene
 
 ALPHA = 0.05
 
 
 # ---------------------------------------------------------------------- per-trajectory values
-def _rows(result: SweepResult, controller: str, key: str) -> list[dict[str, Any]]:
+def _rows(result: EvaluationResult, controller: str, key: str) -> list[dict[str, Any]]:
     return [r for r in result.records if r["controller"] == controller and r["condition_key"] == key]
 
 
-def trajectory_values(result: SweepResult, controller: str, key: str, metric: str) -> np.ndarray:
+def trajectory_values(result: EvaluationResult, controller: str, key: str, metric: str) -> np.ndarray:
     """Per trajectory, the mean over the controller's seeds of ``metric`` ("failure": the fraction)."""
     return mean_over_seeds(_rows(result, controller, key), metric)
 
@@ -66,7 +66,7 @@ def _quartiles(values: Sequence[float]) -> dict[str, float]:
     return {"median": float(med), "q1": float(q1), "q3": float(q3), "n": int(finite.size)}
 
 
-def summarize(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
+def summarize(result: EvaluationResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
     """controller → condition key → pooled and per-seed statistics."""
     out: dict[str, dict[str, Any]] = {}
     for ctrl in result.controllers:
@@ -95,7 +95,7 @@ def summarize(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str
 
 
 # ---------------------------------------------------------------------- roles and comparisons
-def roles(result: SweepResult) -> dict[str, str]:
+def roles(result: EvaluationResult) -> dict[str, str]:
     """controller → "stable" (every seed certified δISS), "unstable" (none), "mixed" or "expert"."""
     out = {}
     for ctrl in result.controllers:
@@ -108,7 +108,7 @@ def roles(result: SweepResult) -> dict[str, str]:
     return out
 
 
-def comparison_pair(result: SweepResult) -> tuple[str, str] | None:
+def comparison_pair(result: EvaluationResult) -> tuple[str, str] | None:
     """(unstable, stable): the first model of each role, compared everywhere as B − A."""
     r = roles(result)
     unstable = next((c for c in result.controllers if r[c] == "unstable"), None)
@@ -116,7 +116,7 @@ def comparison_pair(result: SweepResult) -> tuple[str, str] | None:
     return None if unstable is None or stable is None else (unstable, stable)
 
 
-def compare(result: SweepResult, a: str, b: str, key: str, metrics: Sequence[str]) -> dict[str, Any]:
+def compare(result: EvaluationResult, a: str, b: str, key: str, metrics: Sequence[str]) -> dict[str, Any]:
     """B − A at one condition: every metric by Wilcoxon, failures by paired bootstrap (and McNemar)."""
     out: dict[str, Any] = {"a": a, "b": b}
     for m in metrics:
@@ -143,14 +143,14 @@ def _failure_kinds(rows: Sequence[dict[str, Any]]) -> list[str]:
     return [k for k, v in rows[0].items() if isinstance(v, bool) and k not in ("failure", "delayed")]
 
 
-def model_pairs(result: SweepResult) -> list[tuple[str, str]]:
+def model_pairs(result: EvaluationResult) -> list[tuple[str, str]]:
     """Every pair of models as (A, B) for B − A: the stable one as B when only one of the two is
     stable, else the later listed; a third arm is compared with each of the others."""
     r = roles(result)
     return oriented_pairs([c for c in result.controllers if c != EXPERT], lambda c: r[c] == "stable")
 
 
-def all_comparisons(result: SweepResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
+def all_comparisons(result: EvaluationResult, metrics: Sequence[str]) -> dict[str, dict[str, Any]]:
     """condition key → {"stable vs unstable": …, "<B> vs <A>" for every other pair of models,
     "<model> vs expert": …}."""
     pair = comparison_pair(result)
@@ -205,7 +205,7 @@ def _combine(outcomes: list[str]) -> str:
     return "not significant"
 
 
-def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | None) -> ClaimVerdict:
+def check_claim(claim: PaperClaim, result: EvaluationResult, pair: tuple[str, str] | None) -> ClaimVerdict:
     """Judge one claim (see the module docstring) on the conditions it names."""
     keys = [k for k in claim.conditions if any(c.key == k for c in result.conditions)]
     if pair is None:
@@ -294,7 +294,7 @@ def check_claim(claim: PaperClaim, result: SweepResult, pair: tuple[str, str] | 
 
 # ---------------------------------------------------------------------- outputs
 def write_study(
-    result: SweepResult,
+    result: EvaluationResult,
     metrics: dict[str, str],
     claims: Sequence[PaperClaim],
     out: Path,
@@ -373,7 +373,7 @@ def write_study(
 def _report(
     title: str,
     command: str,
-    result: SweepResult,
+    result: EvaluationResult,
     summary: dict[str, Any],
     comparisons: dict[str, Any],
     verdicts: list[ClaimVerdict],

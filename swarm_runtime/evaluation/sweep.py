@@ -1,440 +1,623 @@
-"""Run controllers (the expert and GGNN models, several seeds each) over a set of conditions.
+"""``swarm sweep``: how communication delay and loss change a swarm, for several controllers at once.
 
-A *condition* (:class:`~swarm_runtime.tasks.base.Condition`) fixes the team size N, the
-communication range R and the filter form (instantaneous or unit-delayed communication).
-Every controller and every seed of it sees the same initial states in a condition (seeded by
-the sweep seed and the condition's position), so differences between controllers are paired
-over initial states. Statistics and the report are in :mod:`swarm_runtime.evaluation.study`.
+A *cell* is one controller in one condition (team size N, range R, latency, jitter, drop;
+the other loss kinds and ``max_age_steps`` are fixed for the sweep). Every cell of a team
+size sees the same initial states, and trajectory b uses link seed ``link_seed(seed, b)``
+in every cell, so two controllers (and two latencies) are compared on the same starts and
+the same per-message random numbers: a paired design. Several files under one controller
+name are its training seeds: cells are computed per file, summaries pool the seeds, and the
+paired tests compare per trajectory the mean over seeds (failures: the fraction of seeds that
+failed, by paired bootstrap; exact McNemar as well when each side has one seed).
+
+Two engines compute a cell:
+
+- ``batched``: the centralized delayed model (:mod:`swarm_runtime.evaluation.delayed`),
+  one torch rollout of all trajectories of the cell; fast, for large grids;
+- ``runtime``: one lockstep ``swarm run`` of real agent processes per trajectory, W at a
+  time. With the same seeds both engines give the same trajectories (test).
+
+A finished cell is written to ``cells/<key>.json`` (the key hashes everything that
+determines its result) and never recomputed, so an interrupted or extended sweep picks up
+where it stopped; the runtime engine also keeps each finished trajectory.
 """
 
 from __future__ import annotations
 
+import csv
 import hashlib
-import inspect
-import io
+import itertools
 import json
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_EXCEPTION, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-import torch
-from tqdm import tqdm
+from pydantic import Field, model_validator
 
+from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
+from swarm_runtime.comm.links import NO_AGGREGATE
+from swarm_runtime.config import FrozenModel
+from swarm_runtime.evaluation.stats import (
+    mean_over_seeds,
+    oriented_pairs,
+    paired_errors,
+    paired_failure_fractions,
+    rate_summary,
+)
 from swarm_runtime.files import write_atomically
-from swarm_runtime.model.config import FilterForm
-from swarm_runtime.model.support import SupportKind
-from swarm_runtime.model.torch_ggnn import GGNNPolicy
-from swarm_runtime.model.weights import ModelWeights
-from swarm_runtime.stability.certificate import certify
-from swarm_runtime.tasks.base import Condition, Rollout, Task, WorldState
-from swarm_runtime.train.policy import torch_policy_fn
+from swarm_runtime.model.weights import ModelWeights, load_weights
+from swarm_runtime.tasks import task_with_overrides
+from swarm_runtime.tasks.base import Task
 
-EXPERT = "expert"
+Engine = Literal["batched", "runtime"]
+NonNegative = Annotated[float, Field(ge=0)]
 
 
-@dataclass(frozen=True)
-class Controller:
-    """The expert (``weights`` None) or one seed of a GGNN model evaluated on ``support``.
+class SweepModel(FrozenModel):
+    """One model file of the sweep; files that share a ``name`` are seeds of one controller."""
 
-    Controllers that share a ``name`` are seeds of one model: they are summarized apart and
-    pooled, and compared with other models as one.
-    """
-
-    name: str
-    weights: ModelWeights | None = None
-    support: SupportKind | None = None
-    seed: int = 0
-    """Index of this file among the controller's seeds."""
-    source: str = ""
-    """The model file, for the report."""
-
-    @property
-    def run_name(self) -> str:
-        return self.name if self.weights is None else f"{self.name}#{self.seed}"
+    name: str = Field(description="Controller label in tables and figures (shared by its seeds).")
+    path: str = Field(description="Model file (.safetensors).")
+    sha256: str = Field(description="Content hash: a changed file is a different controller.")
 
 
-@dataclass
-class SweepResult:
-    """Per-trajectory records and one example rollout per controller."""
+class SweepSpec(FrozenModel):
+    """Everything that determines a sweep's results (saved as ``sweep.json``)."""
 
-    records: list[dict[str, Any]] = field(default_factory=list)
-    examples: dict[str, Rollout[Any]] = field(default_factory=dict)
-    conditions: list[Condition] = field(default_factory=list)
-    controllers: list[str] = field(default_factory=list)
-    """Controller names, each once, in order."""
-    seeds: dict[str, list[str]] = field(default_factory=dict)
-    """Controller name → its model files (one per seed)."""
-    certificates: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
-    """Controller name → the certificate of each seed."""
-
-
-EXPERT_CHUNK = 5
-"""Expert trajectories per job. The expert is solved trajectory by trajectory (the motion task's
-MPC takes minutes per run at N = 50), so its share of a condition splits across workers; a model's
-rollout of a whole condition is one batched pass and stays one job."""
-
-PARTS_FORMAT = 2
-"""Bump when this module changes how a part is drawn, split or stored: older parts are then ignored."""
-
-TASK_CODE = ("tasks/base.py",)
-"""Sources every part's result depends on, beside the task's own module and its private helpers
-(``tasks/_<name>*.py``); a part is reused only while they are unchanged."""
-
-MODEL_CODE = ("model/torch_ggnn.py", "model/support.py", "train/policy.py")
-"""Sources a model's rollout also depends on (the expert's parts survive a change to them)."""
-
-
-@dataclass(frozen=True)
-class _Job:
-    """One controller's trajectories ``first`` .. ``stop`` − 1 of one condition."""
-
-    condition: int
-    controller: int
-    first: int
-    stop: int
-
-
-def run_sweep(
-    task: Task[Any, Any],
-    controllers: Sequence[Controller],
-    conditions: Sequence[Condition],
-    trajectories: int,
-    seed: int,
-    progress: bool = True,
-    workers: int = 1,
-    parts: Path | None = None,
-) -> SweepResult:
-    """Roll out every controller (every seed) in every condition on the same initial states;
-    with ``workers`` > 1, jobs run in that many processes (same results, any order).
-
-    With ``parts``, each condition's initial states and each job's metrics are written there as
-    they finish, and a later call with the same arguments reuses them instead of recomputing (an
-    interrupted evaluation resumes); a part whose inputs or result code differ is not reused."""
-    keys = [c.key for c in conditions]
-    if len(set(keys)) != len(keys):
-        raise ValueError(f"conditions repeat: {sorted(k for k in keys if keys.count(k) > 1)}")
-    names = list(dict.fromkeys(c.name for c in controllers))
-    result = SweepResult(conditions=list(conditions), controllers=names)
-    # A degree-dependent support is certified for the largest degree the sweep can produce.
-    largest_degree = max(cond.agents for cond in conditions) - 1
-    for c in controllers:
-        if c.weights is None:
-            continue
-        kind = c.support or c.weights.config.support
-        degree = c.weights.config.certificate_max_degree if c.support is None else None
-        if kind.needs_max_degree and degree is None:
-            degree = largest_degree
-        summary = certify(c.weights, support=kind, max_degree=degree).summary()
-        result.certificates.setdefault(c.name, []).append(summary)
-        result.seeds.setdefault(c.name, []).append(c.source)
-    store = _Parts(parts, task, controllers, conditions, trajectories, seed) if parts is not None else None
-    jobs = []
-    for ci in range(len(conditions)):
-        for k, ctrl in enumerate(controllers):
-            size = EXPERT_CHUNK if ctrl.weights is None else trajectories
-            jobs += [
-                _Job(ci, k, first, min(first + size, trajectories)) for first in range(0, trajectories, size)
-            ]
-    metrics: dict[_Job, list[dict[str, Any]]] = {}
-    examples: dict[_Job, Rollout[Any]] = {}
-    for job in jobs:
-        part = store.load(job) if store is not None else None
-        if part is not None:
-            metrics[job] = part[0]
-            if part[1] is not None:
-                examples[job] = part[1]
-    todo = [job for job in jobs if job not in metrics]
-    bar = tqdm(
-        total=sum(job.stop - job.first for job in todo),
-        desc="evaluating",
-        unit="trajectory",
-        disable=not progress,
+    task: str = Field(description="Task name.")
+    task_config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the task's config.")
+    models: list[SweepModel] = Field(min_length=1, description="Controllers.")
+    agents: list[Annotated[int, Field(ge=2)]] = Field(min_length=1, description="Team sizes.")
+    ranges: list[Annotated[float, Field(gt=0)]] = Field(
+        min_length=1, description="Communication ranges R [m]."
     )
-    if len(todo) < len(jobs):
-        bar.write(f"reusing {len(jobs) - len(todo)} of {len(jobs)} finished parts in {parts}")
+    latency_ms: list[NonNegative] = Field(min_length=1, description="Extra one-way latencies [ms].")
+    jitter_ms: list[NonNegative] = Field(default=[0.0], min_length=1, description="Latency jitters (±) [ms].")
+    drop: list[Annotated[float, Field(ge=0, le=1)]] = Field(
+        min_length=1, description="Independent drop probabilities."
+    )
+    links: ImpairmentConfig = Field(
+        default_factory=ImpairmentConfig,
+        description="The other loss kinds (burst, reception, outages, drop per metre) for every cell; "
+        "its latency, jitter, drop and seed are replaced per cell and trajectory.",
+    )
+    max_age_steps: int = Field(default=5, ge=0, description="Oldest aggregate an agent combines [steps].")
+    trajectories: int = Field(ge=1, description="Trajectories per cell.")
+    steps: int | None = Field(default=None, ge=1, description="Steps per trajectory (default: horizon).")
+    seed: int = Field(default=0, description="Seed of the initial states and link decisions.")
+    engine: Engine = Field(default="batched", description="batched (torch) or runtime (agent processes).")
 
-    def finish(job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
-        metrics[job] = found
-        if example is not None:
-            examples[job] = example
-        if store is not None:
-            store.save(job, found, example)
-        bar.update(job.stop - job.first)
-        bar.set_postfix_str(
-            f"done: {controllers[job.controller].run_name} @ {conditions[job.condition].label}"
+    @model_validator(mode="after")
+    def _seeds_are_distinct(self) -> SweepSpec:
+        seen: set[tuple[str, str]] = set()
+        for m in self.models:
+            if (m.name, m.sha256) in seen:
+                raise ValueError(f"controller {m.name!r} lists the same model file twice ({m.path})")
+            seen.add((m.name, m.sha256))
+        return self
+
+    def controllers(self) -> dict[str, list[SweepModel]]:
+        """Controller name → its model files (seeds), in the order given."""
+        out: dict[str, list[SweepModel]] = {}
+        for m in self.models:
+            out.setdefault(m.name, []).append(m)
+        return out
+
+    def seed_of(self, model: SweepModel) -> int:
+        """Index of ``model`` among its controller's files."""
+        return next(i for i, m in enumerate(self.controllers()[model.name]) if m.sha256 == model.sha256)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One controller in one condition."""
+
+    model: SweepModel
+    agents: int
+    range: float
+    latency_ms: float
+    jitter_ms: float
+    drop: float
+
+    def condition(self) -> dict[str, float | int]:
+        return {
+            "agents": self.agents,
+            "range": self.range,
+            "latency_ms": self.latency_ms,
+            "jitter_ms": self.jitter_ms,
+            "drop": self.drop,
+        }
+
+    def key(self, spec: SweepSpec) -> str:
+        """Hash of everything that determines this cell's result."""
+        links = spec.links.model_dump(exclude={"latency_ms", "jitter_ms", "drop", "seed"})
+        identity = {
+            "engine": spec.engine,
+            "task": spec.task,
+            "task_config": spec.task_config,
+            "model": self.model.sha256,
+            **self.condition(),
+            "links": links,
+            "max_age_steps": spec.max_age_steps,
+            "trajectories": spec.trajectories,
+            "steps": spec.steps,
+            "seed": spec.seed,
+        }
+        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+
+    def impairment(self, spec: SweepSpec, trajectory: int) -> ImpairmentConfig:
+        return spec.links.replace(
+            latency_ms=self.latency_ms,
+            jitter_ms=self.jitter_ms,
+            drop=self.drop,
+            seed=link_seed(spec.seed, trajectory),
         )
 
-    # Largest teams first, the expert's chunks before the models: long jobs start while short ones
-    # fill the gaps.
-    todo.sort(
-        key=lambda job: (-conditions[job.condition].agents, controllers[job.controller].weights is not None)
-    )
-    needed = sorted({job.condition for job in todo})
-    states: dict[int, Any] = {}
-    if workers <= 1 or len(todo) <= 1:
-        for ci in needed:
-            states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
-        for job in todo:
-            found, example = _run_job(
-                task, controllers[job.controller], job, conditions[job.condition], _of_job(states, job)
-            )
-            finish(job, found, example)
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),)
-        ) as pool:
-            # Each condition's initial states once (they cost planning), then every job from them.
-            drawn = {
-                pool.submit(_states, task, conditions[ci], ci, trajectories, seed, store): ci for ci in needed
+def link_seed(seed: int, trajectory: int) -> int:
+    """Impairment seed of trajectory ``trajectory``: the same in every cell of a sweep."""
+    return seed * 1_000_003 + trajectory
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def cells_of(spec: SweepSpec) -> list[Cell]:
+    """The grid, controllers innermost (so paired cells finish together)."""
+    return [
+        Cell(model, n, r, lat, jit, drop)
+        for n, r, jit, lat, drop, model in itertools.product(
+            spec.agents, spec.ranges, spec.jitter_ms, spec.latency_ms, spec.drop, spec.models
+        )
+    ]
+
+
+def task_for(spec: SweepSpec, radius: float) -> Task[Any, Any]:
+    """The task with the sweep's overrides and range ``radius``."""
+    return task_with_overrides(spec.task, {**spec.task_config, Task.RANGE_FIELD: radius})
+
+
+def initial_states(task: Task[Any, Any], spec: SweepSpec, agents: int) -> Any:
+    """The trajectories' initial states for team size ``agents``: shared by every cell with it, and
+    trajectory k the same start for any ``--trajectories`` above k."""
+    return task.draw_initial_states(agents, spec.trajectories, [spec.seed, agents])
+
+
+def link_statistics(ages: np.ndarray, adjacency: np.ndarray) -> list[dict[str, float | None]]:
+    """Per trajectory: fraction of links that combined an aggregate, of fresh ones, the mean age."""
+    out = []
+    for b in range(ages.shape[0]):
+        used = ages[b][adjacency[b] > 0]
+        combined = used[used != NO_AGGREGATE]
+        out.append(
+            {
+                "fraction_aggregates_used": float(combined.size / used.size) if used.size else None,
+                "fraction_aggregates_fresh": float((used == 0).sum() / used.size) if used.size else None,
+                "mean_aggregate_age": float(combined.mean()) if combined.size else None,
             }
-            for drawing in as_completed(drawn):
-                states[drawn[drawing]] = drawing.result()
-            running = {
-                pool.submit(
-                    _run_job,
-                    task,
-                    controllers[job.controller],
-                    job,
-                    conditions[job.condition],
-                    _of_job(states, job),
-                ): job
-                for job in todo
-            }
-            for future in as_completed(running):
-                finish(running[future], *future.result())
-    bar.close()
-    for job in jobs:
-        cond, ctrl = conditions[job.condition], controllers[job.controller]
-        if job in examples:
-            result.examples[ctrl.name] = examples[job]
-        for traj, row in enumerate(metrics[job], start=job.first):
-            result.records.append(
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- engines
+def _batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[dict[str, Any]]:
+    from swarm_runtime.evaluation.delayed import delayed_links_rollout
+
+    task = task_for(spec, cell.range)
+    initial = initial_states(task, spec, cell.agents)
+    seeds = [link_seed(spec.seed, b) for b in range(spec.trajectories)]
+    rollout, record = delayed_links_rollout(
+        task, weights, initial, cell.impairment(spec, 0), seeds, spec.max_age_steps, steps=spec.steps
+    )
+    links = link_statistics(record.age_array(), rollout.adjacency)
+    assert record.dropped is not None
+    drops = [
+        {f"dropped_{reason}": int(count) for reason, count in zip(REASONS, row, strict=True)}
+        for row in record.dropped
+    ]
+    return [{**m, **lk, **d} for m, lk, d in zip(task.metrics(rollout), links, drops, strict=True)]
+
+
+_RUNTIME_KEYS = {
+    "task",
+    "agents",
+    "mode",
+    "status",
+    "exit_code",
+    "last_step",
+    "agents_lost",
+    "agents_rejoined",
+    "timing",
+}
+
+
+@dataclass(frozen=True)
+class Transport:
+    """How the runtime engine's runs talk: not part of the spec (it does not change results)."""
+
+    zenoh_config: Path | None = None
+    """A Zenoh JSON5 file (TLS, credentials) for each run's router, sim and agents."""
+    scheme: str = "tcp"
+    """Each run's router listens on ``{scheme}/127.0.0.1:<a free port>`` (``tls`` with a TLS config)."""
+
+
+def _runtime_trajectory(
+    spec: SweepSpec,
+    cell: Cell,
+    trajectory: int,
+    folder: Path,
+    cancel: threading.Event,
+    transport: Transport = Transport(),
+) -> dict[str, Any]:
+    from swarm_runtime.run_config import RunConfig, RunMode
+    from swarm_runtime.supervise.launcher import free_port, run_local
+
+    done = folder / "result.json"
+    if done.is_file():
+        loaded: dict[str, Any] = json.loads(done.read_text())
+        return loaded
+    folder.mkdir(parents=True, exist_ok=True)
+    task = task_for(spec, cell.range)
+    start = initial_states(task, spec, cell.agents).select(slice(trajectory, trajectory + 1))
+    np.savez(folder / "initial.npz", **start.arrays())
+    config = RunConfig(
+        run_id=f"sweep-{cell.key(spec)[:10]}-{trajectory}-{os.getpid()}",
+        task=spec.task,
+        task_config={**spec.task_config, Task.RANGE_FIELD: cell.range},
+        agents=cell.agents,
+        model=str(Path(cell.model.path).resolve()),
+        mode=RunMode.LOCKSTEP,
+        steps=spec.steps or task.horizon_steps,
+        initial_state=str(folder / "initial.npz"),
+        impairment=cell.impairment(spec, trajectory),
+        max_age_steps=spec.max_age_steps,
+    )
+    result = run_local(
+        config,
+        folder,
+        progress=False,
+        cancel=cancel,
+        zenoh_config=transport.zenoh_config,
+        endpoint=f"{transport.scheme}/127.0.0.1:{free_port()}",
+    )
+    if result.exit_code != 0 or result.metrics is None:
+        raise SweepError(
+            f"{cell.model.name} at {cell.condition()}, trajectory {trajectory}: run exited "
+            f"{result.exit_code} (logs in {folder / 'logs'})"
+        )
+    with np.load(folder / "trajectory.npz") as data:
+        links = link_statistics(data["aggregate_age"], data["adjacency"])[0]
+    totals = (result.messages or {}).get("agents_total", {})
+    drops = {f"dropped_{reason}": int(totals.get(f"aggregates_dropped_{reason}", 0)) for reason in REASONS}
+    row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links, **drops}
+    write_atomically(done, json.dumps(row))
+    return row
+
+
+class SweepError(RuntimeError):
+    """A cell could not be computed (a runtime run failed)."""
+
+
+# ---------------------------------------------------------------------- the sweep
+@dataclass
+class SweepOutcome:
+    """Every trajectory's row, the summaries and the written files."""
+
+    records: list[dict[str, Any]]
+    summary: dict[str, Any]
+    paths: dict[str, Path]
+    computed: int
+    """Cells computed in this call (the others came from ``cells/``)."""
+
+
+def run_delay_sweep(
+    spec: SweepSpec,
+    out: Path,
+    workers: int = 1,
+    progress: bool = True,
+    on_cell: Callable[[Cell, int, int], None] | None = None,
+    transport: Transport = Transport(),
+) -> SweepOutcome:
+    """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``;
+    ``transport`` is how the runtime engine's runs connect."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
+    cells = cells_of(spec)
+    results: dict[str, list[dict[str, Any]]] = {}
+    todo = []
+    for cell in cells:
+        path = out / "cells" / f"{cell.key(spec)}.json"
+        if path.is_file():
+            results[cell.key(spec)] = json.loads(path.read_text())["rows"]
+        else:
+            todo.append(cell)
+    weights = {m.sha256: load_weights(m.path) for m in spec.models}
+    units = len(todo) * (spec.trajectories if spec.engine == "runtime" else 1)
+    bar = tqdm(
+        total=units,
+        desc=f"sweep ({spec.engine})",
+        unit="run" if spec.engine == "runtime" else "cell",
+        disable=not progress,
+    )
+
+    def finish(cell: Cell, rows: list[dict[str, Any]]) -> None:
+        key = cell.key(spec)
+        results[key] = rows
+        document = {
+            "cell": {"model": cell.model.name, "seed": spec.seed_of(cell.model), **cell.condition()},
+            "rows": rows,
+        }
+        write_atomically(out / "cells" / f"{key}.json", json.dumps(document))
+        if on_cell is not None:
+            on_cell(cell, len(results), len(cells))
+
+    try:
+        if spec.engine == "batched":
+            for cell in todo:
+                bar.set_postfix_str(
+                    f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}"
+                )
+                finish(cell, _batched_cell(spec, cell, weights[cell.model.sha256]))
+                bar.update(1)
+        else:
+            _runtime_cells(spec, todo, out, max(1, workers), finish, bar, transport)
+    finally:
+        bar.close()
+    records = []
+    for cell in cells:
+        for b, row in enumerate(results[cell.key(spec)]):
+            records.append(
                 {
-                    "controller": ctrl.name,
-                    "seed": ctrl.seed,
-                    "sweep": cond.sweep,
-                    "condition": cond.label,
-                    "condition_key": cond.key,
-                    "agents": cond.agents,
-                    "range": cond.communication_range,
-                    "delayed": cond.form is FilterForm.DELAYED,
-                    "trajectory": traj,
+                    "controller": cell.model.name,
+                    "seed": spec.seed_of(cell.model),
+                    **cell.condition(),
+                    "trajectory": b,
+                    "engine": spec.engine,
                     **row,
                 }
             )
-    _add_relative_metrics(task, result)
-    return result
+    summary = summarize_sweep(spec, records)
+    paths = write_sweep_outputs(spec, records, summary, out)
+    return SweepOutcome(records=records, summary=summary, paths=paths, computed=len(todo))
 
 
-def _worker_start(parent: int) -> None:
-    """A worker process shares the cores (one torch thread) and ends when the evaluation's
-    process dies, even by SIGKILL (a pool's workers would otherwise wait on it forever)."""
-    from swarm_runtime.supervise.lifeline import watch_pid
+def _runtime_cells(
+    spec: SweepSpec,
+    todo: Sequence[Cell],
+    out: Path,
+    workers: int,
+    finish: Callable[[Cell, list[dict[str, Any]]], None],
+    bar: Any,
+    transport: Transport,
+) -> None:
+    """W lockstep runs at a time; a cell is written once all its trajectories are in."""
+    cancel = threading.Event()
+    rows: dict[str, list[dict[str, Any] | None]] = {c.key(spec): [None] * spec.trajectories for c in todo}
+    lock = threading.Lock()
 
-    torch.set_num_threads(1)
-    watch_pid(parent)
+    def job(cell: Cell, b: int) -> None:
+        folder = out / "runs" / cell.key(spec) / str(b)
+        row = _runtime_trajectory(spec, cell, b, folder, cancel, transport)
+        with lock:
+            slots = rows[cell.key(spec)]
+            slots[b] = row
+            bar.update(1)
+            if all(r is not None for r in slots):
+                finish(cell, [r for r in slots if r is not None])
 
-
-def _states(
-    task: Task[Any, Any], cond: Condition, cond_index: int, trajectories: int, seed: int, store: _Parts | None
-) -> WorldState:
-    """A condition's draw of initial states, seeded by the sweep's seed and the condition's index
-    (so it does not depend on the other conditions), trajectory k by k alone (so it does not depend
-    on the count either); from ``store`` when it holds them."""
-    found = store.load_states(cond_index) if store is not None else None
-    if found is not None:
-        return found
-    here = task.with_overrides(dict(cond.overrides))
-    drawn = here.draw_initial_states(cond.agents, trajectories, [seed, cond_index])
-    if store is not None:
-        store.save_states(cond_index, drawn)
-    return drawn
-
-
-def _of_job(states: dict[int, Any], job: _Job) -> WorldState:
-    """The initial states of ``job``'s trajectories (all a worker process is sent)."""
-    drawn: WorldState = states[job.condition].select(slice(job.first, job.stop))
-    return drawn
-
-
-def _run_job(
-    task: Task[Any, Any], ctrl: Controller, job: _Job, cond: Condition, initial: WorldState
-) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
-    """The task's metrics of each trajectory of ``job`` from its ``initial`` states, and its first
-    trajectory's rollout when it is the picture's (the first condition, a controller's first seed)."""
-    here = task.with_overrides(dict(cond.overrides))
-    if ctrl.weights is None:
-        policy = here.expert_policy()
-    else:
-        support = ctrl.support or ctrl.weights.config.support
-        model = GGNNPolicy.from_weights(ctrl.weights, dtype=torch.float32)
-        policy = torch_policy_fn(model, support, cond.form, initial.batch, cond.agents)
-    rollout = here.rollout(
-        initial,
-        policy,
-        record_expert=False,
-        radius=cond.communication_range,
-    )
-    example = _first_trajectory(rollout) if _wants_example(job, ctrl.seed) else None
-    return list(here.metrics(rollout)), example
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sweep-run") as pool:
+        futures: list[Future[None]] = [pool.submit(job, c, b) for c in todo for b in range(spec.trajectories)]
+        try:
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+            for future in done:
+                future.result()  # re-raise the first failure
+        except BaseException:
+            cancel.set()  # Ctrl-C reaches this thread only: end the runs on the others
+            for future in futures:
+                future.cancel()
+            raise
 
 
-def _wants_example(job: _Job, seed: int) -> bool:
-    """The picture shows the first condition's first trajectory, one per controller (its first seed)."""
-    return job.condition == 0 and job.first == 0 and seed == 0
+# ---------------------------------------------------------------------- summaries
+CONDITION_FIELDS = ("agents", "range", "latency_ms", "jitter_ms", "drop")
+"""The fields of a row that name its condition (the order of :func:`_condition_key`)."""
 
 
-def _first_trajectory(rollout: Rollout[Any]) -> Rollout[Any]:
-    keep = slice(0, 1)
-    return Rollout(
-        states=rollout.states.select(keep),
-        observations=rollout.observations[keep],
-        actions=rollout.actions[keep],
-        expert_actions=None if rollout.expert_actions is None else rollout.expert_actions[keep],
-        adjacency=rollout.adjacency[keep],
-    )
+def _condition_key(row: dict[str, Any]) -> tuple[Any, ...]:
+    return tuple(row[k] for k in CONDITION_FIELDS)
 
 
-class _Parts:
-    """Finished parts of one sweep in a folder: ``states-<key>.npz`` per condition, and per job
-    ``<key>.json`` (its metrics) plus ``<key>.npz`` when it holds the picture's rollout. A key
-    digests everything the part's result depends on, so changed arguments never reuse a part."""
+def comparison_pairs(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
+    """Every pair of controllers, oriented by :func:`oriented_pairs`: a δISS-certified one (every
+    seed) minus one that is not, else the later listed minus the earlier; the first two come first."""
+    return oriented_pairs(list(spec.controllers()), lambda name: bool(certificates.get(name, {}).get("diss")))
 
-    def __init__(
-        self,
-        folder: Path,
-        task: Task[Any, Any],
-        controllers: Sequence[Controller],
-        conditions: Sequence[Condition],
-        trajectories: int,
-        seed: int,
-    ) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self._state_type = task.state_type
-        package = Path(__file__).resolve().parents[1]
-        module = Path(inspect.getfile(type(task))).resolve()
-        task_sources = [package / entry for entry in TASK_CODE]
-        task_sources += [module, *sorted(module.parent.glob(f"_{module.stem}*.py"))]
-        self._base = {
-            "task": task.name,
-            "config": task.config.model_dump(mode="json"),
-            "trajectories": trajectories,
-            "seed": seed,
-            "format": PARTS_FORMAT,
-            "code": _digest(task_sources),
+
+def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
+    """(A, B) for the difference maps B − A: the first two controllers' pair (None with one)."""
+    pairs = comparison_pairs(spec, certificates)
+    return pairs[0] if pairs else None
+
+
+def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per cell: quartiles of the task's headline metrics, failure rate with CI, link statistics;
+    per condition: paired tests of the comparison pair; the controllers' certificates."""
+    from swarm_runtime.stability.certificate import certify
+    from swarm_runtime.tasks import get_task
+
+    task = get_task(spec.task)
+    metrics = list(task.headline_metrics)
+    certificates: dict[str, dict[str, Any]] = {}
+    for name, files in spec.controllers().items():
+        per_seed = [certify(load_weights(m.path)).summary() for m in files]
+        certificates[name] = {
+            "iss": all(c["iss"] for c in per_seed),
+            "diss": all(c["diss"] for c in per_seed),
+            "seeds": per_seed,
         }
-        model_code = _digest([package / entry for entry in MODEL_CODE])
-        self._conditions = [
-            {
-                "key": c.key,
-                "index": i,
-                "overrides": [list(o) for o in c.overrides],
-                "range": c.communication_range,
-            }
-            for i, c in enumerate(conditions)
+    cells = []
+    by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]] = {}
+    for key, group in itertools.groupby(
+        sorted(records, key=lambda r: (_condition_key(r), r["controller"])),
+        key=lambda r: (_condition_key(r), r["controller"]),
+    ):
+        rows = sorted(group, key=lambda r: (r["seed"], r["trajectory"]))
+        by_condition.setdefault(key[0], {})[key[1]] = rows
+        seeds = sorted({r["seed"] for r in rows})
+        entry: dict[str, Any] = {
+            "controller": key[1],
+            **{k: rows[0][k] for k in CONDITION_FIELDS},
+            "seeds": len(seeds),
+        }
+        for m in metrics:
+            values = np.array([r[m] for r in rows], dtype=float)
+            values = values[np.isfinite(values)]  # a metric that does not apply to a run (NaN)
+            if values.size:
+                q1, med, q3 = np.percentile(values, [25, 50, 75])
+                entry[m] = {"median": float(med), "q1": float(q1), "q3": float(q3), "n": int(values.size)}
+            else:
+                entry[m] = {"median": float("nan"), "q1": float("nan"), "q3": float("nan"), "n": 0}
+        entry["failure"] = rate_summary([bool(r["failure"]) for r in rows])
+        entry["failure_per_seed"] = [
+            float(np.mean([bool(r["failure"]) for r in rows if r["seed"] == s])) for s in seeds
         ]
-        self._seeds = [c.seed for c in controllers]
-        self._controllers = [
-            "expert"
-            if c.weights is None
-            else {
-                "model": c.weights.fingerprint(),
-                "support": None if c.support is None else c.support.value,
-                "code": model_code,
-            }
-            for c in controllers
-        ]
+        for name in ("fraction_aggregates_used", "fraction_aggregates_fresh", "mean_aggregate_age"):
+            present = [r[name] for r in rows if r.get(name) is not None]
+            entry[name] = float(np.mean(present)) if present else None
+        cells.append(entry)
+    pair = comparison_pair(spec, certificates)
+    comparisons = []
+    degradation = []
+    for a, b in comparison_pairs(spec, certificates):
+        degradation += _degradation(spec, by_condition, a, b, metrics[0])
+        for condition, per_controller in sorted(by_condition.items()):
+            if a not in per_controller or b not in per_controller:
+                continue
+            ra, rb = per_controller[a], per_controller[b]
+            one_seed_each = {r["seed"] for r in ra} == {r["seed"] for r in rb} == {0}
+            error = paired_errors(mean_over_seeds(ra, metrics[0]), mean_over_seeds(rb, metrics[0]))
+            failure = paired_failure_fractions(
+                mean_over_seeds(ra, "failure"), mean_over_seeds(rb, "failure"), one_seed_each
+            )
+            comparisons.append(
+                {
+                    **dict(zip(CONDITION_FIELDS, condition, strict=True)),
+                    "a": a,
+                    "b": b,
+                    metrics[0]: error,
+                    "failure": failure,
+                }
+            )
+    return {
+        "spec": json.loads(spec.model_dump_json()),
+        "certificates": certificates,
+        "headline_metrics": task.headline_metrics,
+        "difference": None if pair is None else {"a": pair[0], "b": pair[1]},
+        "cells": cells,
+        "comparisons": comparisons,
+        "degradation": degradation,
+    }
 
-    def _key(self, what: dict[str, Any]) -> str:
-        blob = json.dumps({**self._base, **what}, sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:24]
 
-    def _states_path(self, cond_index: int) -> Path:
-        return self.folder / f"states-{self._key({'condition': self._conditions[cond_index]})}.npz"
-
-    def _job_path(self, job: _Job, suffix: str) -> Path:
-        key = self._key(
+def _degradation(
+    spec: SweepSpec,
+    by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]],
+    a: str,
+    b: str,
+    metric: str,
+) -> list[dict[str, Any]]:
+    """Does one controller degrade less than the other? Per condition, each trajectory's change of
+    ``metric`` from the baseline link (the grid's first latency, jitter and drop, at the same N
+    and R), averaged over seeds; B's change against A's by Wilcoxon signed-rank."""
+    baseline = (spec.latency_ms[0], spec.jitter_ms[0], spec.drop[0])
+    out = []
+    for condition, per_controller in sorted(by_condition.items()):
+        agents, radius, *link = condition
+        reference = by_condition.get((agents, radius, *baseline))
+        if tuple(link) == baseline or reference is None:
+            continue
+        if not all(name in group for name in (a, b) for group in (per_controller, reference)):
+            continue
+        change_a = mean_over_seeds(per_controller[a], metric) - mean_over_seeds(reference[a], metric)
+        change_b = mean_over_seeds(per_controller[b], metric) - mean_over_seeds(reference[b], metric)
+        out.append(
             {
-                "condition": self._conditions[job.condition],
-                "controller": self._controllers[job.controller],
-                "trajectories_of_job": [job.first, job.stop],
-                "example": _wants_example(job, self._seeds[job.controller]),
+                **dict(zip(CONDITION_FIELDS, condition, strict=True)),
+                "a": a,
+                "b": b,
+                "baseline": dict(zip(("latency_ms", "jitter_ms", "drop"), baseline, strict=True)),
+                metric: {
+                    "a_median_change": float(np.nanmedian(change_a))
+                    if np.isfinite(change_a).any()
+                    else float("nan"),
+                    "b_median_change": float(np.nanmedian(change_b))
+                    if np.isfinite(change_b).any()
+                    else float("nan"),
+                    **paired_errors(change_a, change_b),
+                },
             }
         )
-        return self.folder / f"{key}{suffix}"
+    return out
 
-    def load_states(self, cond_index: int) -> WorldState | None:
-        path = self._states_path(cond_index)
-        if not path.is_file():
-            return None
-        with np.load(path) as data:
-            return self._state_type.from_arrays(dict(data))
 
-    def save_states(self, cond_index: int, states: WorldState) -> None:
-        write_atomically(self._states_path(cond_index), _npz(states.arrays()))
+def write_sweep_outputs(
+    spec: SweepSpec, records: list[dict[str, Any]], summary: dict[str, Any], out: Path
+) -> dict[str, Path]:
+    """``results.csv`` (one row per controller × condition × trajectory), ``summary.json``, heatmaps."""
+    from swarm_runtime.plots import plot_sweep_heatmaps
 
-    def load(self, job: _Job) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
-        path = self._job_path(job, ".json")
-        if not path.is_file():
-            return None
-        found: list[dict[str, Any]] = json.loads(path.read_text())["metrics"]
-        example = None
-        rollout_path = self._job_path(job, ".npz")
-        if rollout_path.is_file():
-            with np.load(rollout_path) as data:
-                arrays = dict(data)
-            example = Rollout(
-                states=self._state_type.from_arrays(
-                    {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
-                ),
-                observations=arrays["observations"],
-                actions=arrays["actions"],
-                expert_actions=None,
-                adjacency=arrays["adjacency"],
+    paths: dict[str, Path] = {}
+    csv_path = out / "results.csv"
+    fields = list(dict.fromkeys(k for r in records for k in r))
+    tmp = csv_path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(records)
+    tmp.replace(csv_path)
+    paths["csv"] = csv_path
+    json_path = out / "summary.json"
+    write_atomically(json_path, json.dumps(summary, indent=2))
+    paths["json"] = json_path
+    metric = next(iter(summary["headline_metrics"]))
+    label = summary["headline_metrics"][metric]
+    for r, jitter in itertools.product(spec.ranges, spec.jitter_ms):
+        suffix = "" if len(spec.ranges) == 1 and len(spec.jitter_ms) == 1 else f"_R{r:g}_J{jitter:g}"
+        cells = [c for c in summary["cells"] if c["range"] == r and c["jitter_ms"] == jitter]
+        difference = summary["difference"] or {}
+        comparisons = [
+            c
+            for c in summary["comparisons"]
+            if c["range"] == r
+            and c["jitter_ms"] == jitter
+            and (c["a"], c["b"]) == (difference.get("a"), difference.get("b"))  # the map's pair
+        ]
+        title = (
+            f"{spec.task}: R = {r:g} m, jitter ± {jitter:g} ms, "
+            f"{spec.trajectories} trajectories per cell ({spec.engine} engine)"
+        )
+        for kind in ("failure", metric):
+            path = out / f"heatmap_{'failure_rate' if kind == 'failure' else metric}{suffix}.png"
+            plot_sweep_heatmaps(
+                cells,
+                comparisons,
+                controllers=list(spec.controllers()),
+                agents=spec.agents,
+                latencies=spec.latency_ms,
+                drops=spec.drop,
+                metric=kind,
+                label="failure rate" if kind == "failure" else f"median {label}",
+                difference=summary["difference"],
+                path=path,
+                title=title,
             )
-        return found, example
-
-    def save(self, job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
-        if example is not None:
-            arrays: dict[str, Any] = {f"state.{k}": v for k, v in example.states.arrays().items()}
-            arrays.update(
-                observations=example.observations, actions=example.actions, adjacency=example.adjacency
-            )
-            write_atomically(self._job_path(job, ".npz"), _npz(arrays))
-        # The metrics last: a part counts as finished once its JSON exists.
-        text = json.dumps({"job": [job.condition, job.controller, job.first, job.stop], "metrics": found})
-        write_atomically(self._job_path(job, ".json"), text)
-
-
-def _digest(sources: Sequence[Path]) -> str:
-    code = hashlib.sha256()
-    for source in sources:
-        code.update(source.name.encode())
-        code.update(source.read_bytes())
-    return code.hexdigest()
-
-
-def _npz(arrays: dict[str, Any]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
-def _add_relative_metrics(task: Task[Any, Any], result: SweepResult) -> None:
-    """Each record gains the task's metrics against the expert's run from the same initial state
-    (the expert's own record too); nothing when the expert was not evaluated."""
-    expert = {(r["condition_key"], r["trajectory"]): r for r in result.records if r["controller"] == EXPERT}
-    if not expert:
-        return
-    for record in result.records:
-        reference = expert.get((record["condition_key"], record["trajectory"]))
-        if reference is not None:
-            record.update(task.relative_to_expert(record, reference))
+            paths[path.stem] = path
+    return paths

@@ -1,7 +1,7 @@
 """A torch GGNN as a closed-loop policy for :meth:`Task.rollout`, batched over trajectories.
 
 Its own module because both training (DAgger rollouts) and evaluation roll models out with it,
-and an evaluation's stored parts depend on exactly this code (``evaluation.sweep.MODEL_CODE``),
+and an evaluation's stored parts depend on exactly this code (``evaluation.evaluate.MODEL_CODE``),
 not on the rest of the training loop.
 """
 

@@ -179,7 +179,7 @@ def test_transport_flags_need_the_runtime_engine(tmp_path: Path, model_file: Pat
 def test_a_runtime_run_that_fails_fails_the_sweep_with_its_code(tmp_path: Path) -> None:
     import threading
 
-    from swarm_runtime.evaluation.delay_sweep import (
+    from swarm_runtime.evaluation.sweep import (
         Cell,
         SweepError,
         SweepModel,

@@ -10,7 +10,7 @@ import pytest
 
 from swarm_runtime.cli import build_parser
 from swarm_runtime.comm.impairment import ImpairmentConfig, Outages
-from swarm_runtime.evaluation.delay_sweep import SweepSpec
+from swarm_runtime.evaluation.sweep import SweepSpec
 from swarm_runtime.run_config import RunConfig
 
 RUN_OPTIONS: dict[str, tuple[Any, str]] = {

@@ -78,7 +78,7 @@ def test_eval_writes_every_promised_output(
     assert summary["roles"] == {"expert": "expert", "tiny_ggnn": "unstable", "tiny_sggnn": "unstable"}
     assert {c["verdict"] for c in summary["claims"]} == {"not evaluated"}
     # The same command again resumes from OUT/parts: no rollout runs, the same records come out.
-    from swarm_runtime.evaluation import sweep
+    from swarm_runtime.evaluation import evaluate as sweep
 
     def no_rollout(*_: object) -> None:
         raise AssertionError("a finished part was recomputed")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm_runtime.evaluation import delay_sweep
-from swarm_runtime.evaluation.sweep import _states
+from swarm_runtime.evaluation import sweep as delay_sweep
+from swarm_runtime.evaluation.evaluate import _states
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Condition

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from swarm_runtime.evaluation.evaluate import EXPERT, EvaluationResult
 from swarm_runtime.evaluation.study import (
     all_comparisons,
     check_claim,
@@ -15,7 +16,6 @@ from swarm_runtime.evaluation.study import (
     summarize,
     trajectory_values,
 )
-from swarm_runtime.evaluation.sweep import EXPERT, SweepResult
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.tasks.base import Condition, PaperClaim
 
@@ -47,9 +47,9 @@ def sweep(
     stable_fail: dict[str, np.ndarray] | None = None,
     unstable_fail: dict[str, np.ndarray] | None = None,
     seeds: int = 1,
-) -> SweepResult:
+) -> EvaluationResult:
     """Errors per condition key (per trajectory); seed s adds 0.001·s so seeds differ a little."""
-    result = SweepResult(conditions=CONDS, controllers=[EXPERT, "plain", "certified"])
+    result = EvaluationResult(conditions=CONDS, controllers=[EXPERT, "plain", "certified"])
     result.certificates = {"plain": [{"diss": False}] * seeds, "certified": [{"diss": True}] * seeds}
     result.seeds = {"plain": ["p.safetensors"] * seeds, "certified": ["c.safetensors"] * seeds}
     for cond in CONDS:
@@ -200,7 +200,7 @@ def test_increasing_orders_conditions_by_the_claims_axis_not_the_range() -> None
         for i, c in enumerate(CONDS)
     ]
     rising_with_range = {d.key: np.linspace(1.0, 2.0, TRAJ) * d.communication_range for d in dense}
-    result = SweepResult(conditions=dense, controllers=[EXPERT, "plain", "certified"])
+    result = EvaluationResult(conditions=dense, controllers=[EXPERT, "plain", "certified"])
     result.certificates = {"plain": [{"diss": False}], "certified": [{"diss": True}]}
     for d in dense:
         for b in range(TRAJ):

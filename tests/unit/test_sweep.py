@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from swarm_runtime.cli import main
-from swarm_runtime.evaluation.delay_sweep import Cell, SweepModel, SweepSpec, file_sha256
+from swarm_runtime.evaluation.sweep import Cell, SweepModel, SweepSpec, file_sha256
 
 GRID = [
     "--agents",
@@ -226,7 +226,7 @@ def test_degradation_compares_each_controllers_change_from_the_baseline_link(
 def test_the_difference_is_certified_minus_uncertified_whichever_is_listed_first() -> None:
     from types import SimpleNamespace
 
-    from swarm_runtime.evaluation.delay_sweep import comparison_pair
+    from swarm_runtime.evaluation.sweep import comparison_pair
 
     def listed(*names: str) -> Any:
         return SimpleNamespace(controllers=lambda: {n: [] for n in names})
@@ -243,7 +243,7 @@ def test_the_difference_is_certified_minus_uncertified_whichever_is_listed_first
 def test_every_pair_of_three_controllers_is_compared_and_the_map_keeps_the_first_pair() -> None:
     from types import SimpleNamespace
 
-    from swarm_runtime.evaluation.delay_sweep import comparison_pairs
+    from swarm_runtime.evaluation.sweep import comparison_pairs
 
     def listed(*names: str) -> Any:
         return SimpleNamespace(controllers=lambda: {n: [] for n in names})
