@@ -150,7 +150,7 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
     if options.mode == "router" and "accept_pending" not in file_text:
         # A swarm's agents connect all at once. Past Zenoh's default of 100 handshakes in progress
         # a router refuses the rest, and at 250 agents on two cores 18 exited with "Unable to
-        # connect" (docs/runtime.md, "Scaling, footprint, realtime").
+        # connect" (docs/performance.md, "Scaling, footprint, realtime").
         config.insert_json5("transport/unicast/accept_pending", "1000")
     if "lease" not in file_text:
         # At 250 agents on two cores, the first step's burst of publisher declarations kept the

@@ -5,7 +5,7 @@ on a loaded 2-core machine), and each fresh interpreter keeps its own copy of wh
 allocate. A *fork server* imports them once; every agent is then a ``fork()`` of it that calls
 ``agent.main.main(argv)``. The children share the pre-loaded pages copy-on-write (the server
 calls ``gc.freeze()`` so a child's collector does not touch, and so copy, them), start in a
-fraction of the time, and each holds about half the private memory (docs/runtime.md,
+fraction of the time, and each holds about half the private memory (docs/performance.md,
 "Scaling, footprint, realtime").
 
 Ours, not ``multiprocessing``'s forkserver: that one is a process-wide singleton that hands back
