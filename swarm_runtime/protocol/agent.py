@@ -165,6 +165,9 @@ class AgentProtocol:
         self.lockstep = config.mode is RunMode.LOCKSTEP
         self.time_step = time_step
         self.period = config.wall_clock_period(time_step)
+        self.wall_per_robot_s = 1.0 if self.lockstep else config.realtime_slowdown
+        """Wall seconds per second of the robots' time: an emulated delay is robot time, so under
+        ``--slowdown S`` a 10 ms link holds an aggregate S·10 ms of wall time (one time base)."""
         """Realtime: seconds between two observations on the wall clock."""
         self.max_age = config.max_age_steps
         self.final_step = (config.steps or horizon_steps) - 1
@@ -385,7 +388,7 @@ class AgentProtocol:
                         choice.awaited += 1
                     continue
                 else:
-                    release = held.arrived_at + decision.delay_s
+                    release = held.arrived_at + decision.delay_s * self.wall_per_robot_s
                     if release > now:
                         choice.unresolved += 1
                         choice.next_release = min(choice.next_release, release)
@@ -442,8 +445,9 @@ class AgentProtocol:
             counts[self._age_counters[age]] += 1
             released = held.arrived_at
             if not self.lockstep:
-                released += self._decisions[t - age][j].delay_s
-            latencies.append(released - held.message.sent_at)
+                released += self._decisions[t - age][j].delay_s * self.wall_per_robot_s
+            # in the robots' time, like the emulated delay it includes
+            latencies.append((released - held.message.sent_at) / self.wall_per_robot_s)
         self._record_latencies(latencies)
         self._note_silent_peers(choice)
         missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)

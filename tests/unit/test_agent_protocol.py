@@ -73,7 +73,13 @@ def observation(
 
 
 def aggregate(
-    sender: int, step: int, packed: np.ndarray, slices: list[slice], degree: int = 3, episode: int = 0
+    sender: int,
+    step: int,
+    packed: np.ndarray,
+    slices: list[slice],
+    degree: int = 3,
+    episode: int = 0,
+    sent_at: float = 0.0,
 ) -> bytes:
     return encode_fields(
         AggregateMsg,
@@ -82,7 +88,7 @@ def aggregate(
         sender=sender,
         degree=degree,
         taps=[array_to_bytes(packed[sl]) for sl in slices],
-        sent_at=0.0,
+        sent_at=sent_at,
     )
 
 
@@ -161,8 +167,9 @@ def test_the_agent_normalizes_by_the_neighbours_it_heard(weights: ModelWeights) 
 
 
 def test_an_unreleased_aggregate_is_not_heard(weights: ModelWeights) -> None:
-    # realtime, period 100 ms, wait 50 ms; the emulated link holds each aggregate 60 ms
-    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=60))
+    # realtime, period 100 ms, wait 50 ms; the emulated link holds each aggregate 6 ms of the
+    # robots' time, 60 ms of wall time at slowdown 10
+    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=6))
     start = clock.now
     core.on_observation(observation(0, [1]), start)
     core.on_aggregate(
@@ -183,7 +190,8 @@ def test_an_unreleased_aggregate_is_not_heard(weights: ModelWeights) -> None:
 
 
 def test_realtime_acts_as_soon_as_a_release_completes_the_step(weights: ModelWeights) -> None:
-    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=20))
+    # 2 ms of the robots' time: 20 ms of wall time at slowdown 10
+    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=2))
     start = clock.now
     core.on_observation(observation(0, [1]), start)
     core.on_aggregate(
@@ -716,3 +724,29 @@ def test_an_observation_of_another_run_or_episode_nonce_is_refused(weights: Mode
     assert core.pending is None and core.counters.counts["observations_other_episode"] == 2
     core.on_observation(encode_fields(ObservationMsg, step=0, nonce="a" * 32, **fields), clock.now)
     assert core.pending is not None
+
+
+@pytest.mark.parametrize("slowdown", [1.0, 4.0])
+def test_an_emulated_delay_is_robot_time_so_the_slowdown_stretches_it(
+    weights: ModelWeights, slowdown: float
+) -> None:
+    """2 ms of emulated latency is released after slowdown × 2 ms of wall time, not before (the
+    wait, half of the slowdown × 10 ms period, stretches alike); the latency statistics are in the
+    robots' time."""
+    core, clock = make(
+        weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=2), realtime_slowdown=slowdown
+    )
+    start = clock.now
+    core.on_observation(observation(0, [1]), start)
+    packed = peer_taps(core, 1)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, 0, packed, core.controller.signal_slices, sent_at=start), start
+    )
+    release = start + 0.002 * slowdown
+    assert core.poll() == [] and core.wake_at() == pytest.approx(release)
+    clock.now = release - 1e-6
+    assert core.poll() == []
+    clock.now = release
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.ages == [0]
+    assert core.latencies == [pytest.approx(2.0)]  # ms of the robots' time: sent and arrived at once
