@@ -35,6 +35,16 @@ class AggregateRouting(StrEnum):
     """Addressed for teams above :data:`ADDRESSED_FROM_AGENTS` agents, else broadcast."""
 
 
+class LateActions(StrEnum):
+    """Realtime: what a robot does in a step whose action is not in by the step's tick."""
+
+    HOLD = "hold"
+    """As a motor controller does: it applies the latest action it has received (a late one from
+    the step after it arrives), up to ``action_hold_s`` old; then zero control."""
+    ZERO = "zero"
+    """The earlier rule: zero control for the step, and an action that comes late is dropped."""
+
+
 ADDRESSED_FROM_AGENTS = 100
 """AUTO routes a team larger than this addressed: the measured crossover on two cores lies between
 100 and 150 flocking agents (docs/runtime.md, "Aggregate routing")."""
@@ -137,6 +147,24 @@ class RunConfig(FrozenModel):
             "integrate with T; for machines that cannot keep up with T itself."
         ),
     )
+    late_actions: LateActions = Field(
+        default=LateActions.HOLD,
+        description=(
+            "Realtime: hold (a robot applies its latest action, a late one once it arrives, up to "
+            "action_hold_s old, then zero control) or zero (no action by the tick: zero control, "
+            "and a late one is dropped). Lockstep waits for every action, so neither applies."
+        ),
+    )
+    action_hold_s: float = Field(
+        default=0.5,
+        ge=0,
+        le=60,
+        description=(
+            "Realtime, late_actions hold: the oldest action a robot still applies, in the robots' "
+            "time from the step it was computed for (0: only the step's own, as zero does, but "
+            "a late action still counts as late)."
+        ),
+    )
     stop_grace_s: float = Field(default=3.0, gt=0, description="After STOP, how long processes get to exit.")
     sim_loss_grace_s: float = Field(
         default=3.0,
@@ -153,6 +181,13 @@ class RunConfig(FrozenModel):
         if self.aggregate_routing is AggregateRouting.AUTO:
             return self.agents > ADDRESSED_FROM_AGENTS
         return self.aggregate_routing is AggregateRouting.ADDRESSED
+
+    def action_hold_steps(self, time_step: float) -> int | None:
+        """Realtime with held actions: how many steps old an applied action may be; None when a
+        late action is never applied (lockstep, or ``late_actions: zero``)."""
+        if self.mode is RunMode.LOCKSTEP or self.late_actions is LateActions.ZERO:
+            return None
+        return int(self.action_hold_s / time_step + 1e-9)
 
     def wall_clock_period(self, time_step: float) -> float:
         """Realtime: seconds between two steps on the wall clock."""

@@ -72,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
             probe=args.probe,
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
+            late_actions=args.late_actions,
+            action_hold_s=args.action_hold / 1000.0,
             max_age_steps=args.max_age_steps,
             aggregate_routing=args.routing,
             impairment=impairment,
@@ -124,6 +126,20 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         type=float,
         default=default_of(RunConfig, "realtime_slowdown"),
         help="realtime: wall-clock period = SLOWDOWN × T (the dynamics keep T)",
+    )
+    parser.add_argument(
+        "--late-actions",
+        choices=["hold", "zero"],
+        default=default_of(RunConfig, "late_actions"),
+        help="realtime: a robot whose action is not in by its tick holds its latest one, a late one "
+        "applied once it arrives (hold), or gets zero control and the late one is dropped (zero)",
+    )
+    parser.add_argument(
+        "--action-hold",
+        type=parse_duration_ms,
+        default=default_of(RunConfig, "action_hold_s") * 1000.0,
+        metavar="D",
+        help="realtime, hold: the oldest action a robot still applies, in the robots' time, e.g. 500ms",
     )
     parser.add_argument(
         "--latency",

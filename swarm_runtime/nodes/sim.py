@@ -140,6 +140,7 @@ def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
         action_missing=result["action_missing"],
         step_seconds=result["step_seconds"],
         aggregate_age=result["aggregate_age"],
+        action_age=result["action_age"],
     )
     if rollout.expert_actions is not None:
         arrays["expert_actions"] = rollout.expert_actions
@@ -200,6 +201,19 @@ def age_summary(
     }
 
 
+def action_age_summary(action_age: np.ndarray, alive: np.ndarray) -> dict[str, Any]:
+    """Histogram of the ages of the actions live robots applied ({"0": on time, "1": …, "none":
+    zero control}), and the fraction on time and the fraction with no action at all."""
+    applied = action_age[alive]
+    histogram = {str(a): int((applied == a).sum()) for a in range(int(applied.max(initial=0)) + 1)}
+    histogram["none"] = int((applied == NO_AGGREGATE).sum())
+    return {
+        "action_ages": histogram,
+        "fraction_actions_on_time": float((applied == 0).mean()) if applied.size else None,
+        "fraction_actions_zeroed": float((applied == NO_AGGREGATE).mean()) if applied.size else None,
+    }
+
+
 @dataclass
 class _Trace:
     """What a run has simulated so far, step by step."""
@@ -212,6 +226,8 @@ class _Trace:
     alive: list[np.ndarray] = field(default_factory=list)
     missing: list[np.ndarray] = field(default_factory=list)
     ages: list[np.ndarray] = field(default_factory=list)
+    action_ages: list[np.ndarray] = field(default_factory=list)
+    """Per step (1, N) the age in steps of the action each robot applied (−1: zero control)."""
     experts: list[np.ndarray] = field(default_factory=list)
     step_seconds: list[float] = field(default_factory=list)
     probe: list[np.ndarray] = field(default_factory=list)
@@ -232,10 +248,12 @@ class _Trace:
         expert: np.ndarray | None,
         state: Any,
         seconds: float,
+        action_ages: np.ndarray,
         probe: np.ndarray | None = None,
     ) -> None:
         if probe is not None:
             self.probe.append(probe)
+        self.action_ages.append(action_ages)
         self.observations.append(obs)
         self.graphs.append(graph)
         self.applied.append(control)
@@ -359,7 +377,13 @@ class SimServer:
         self.silent = {}
         self.went_silent = {}
         self.collector = ActionCollector(
-            config.agents, self._action_size, config.max_age_steps, self.counters, episode, self.team_keys
+            config.agents,
+            self._action_size,
+            config.max_age_steps,
+            self.counters,
+            episode,
+            self.team_keys,
+            hold_steps=config.action_hold_steps(self.task.time_step),
         )
         self.step_index = 0
         self.trace = None
@@ -688,8 +712,9 @@ class SimServer:
             actions = self.collector.close()
             if lockstep:
                 self._note_silent(t, actions, missing)
+            applied, action_ages = self.collector.applied(t)
             control = np.zeros((1, cfg.agents, self._action_size))
-            for i, msg in actions.items():
+            for i, msg in applied.items():
                 control[0, i] = msg.action
             if missing:
                 trace.missed_steps += 1
@@ -713,6 +738,7 @@ class SimServer:
                 experts,
                 next_state,
                 time.monotonic() - tick,
+                action_ages[None],
                 probe_gaps(actions, cfg.agents)[None] if cfg.probe else None,
             )
             state = next_state
@@ -769,6 +795,7 @@ class SimServer:
             trace.alive,
             trace.missing,
             trace.ages,
+            trace.action_ages,
         )
         if trace.probe:
             lists = (*lists, trace.probe)
@@ -797,6 +824,7 @@ class SimServer:
             "action_missing": np.stack(trace.missing, axis=1),
             "step_seconds": np.array(trace.step_seconds)[None],
             "aggregate_age": np.stack(trace.ages, axis=1),
+            "action_age": np.stack(trace.action_ages, axis=1),
             "probe_gap": np.stack(trace.probe, axis=1) if trace.probe else None,
             "interrupted": steps < planned,
             "timing": {
@@ -862,6 +890,7 @@ class SimServer:
             **age_summary(
                 result["aggregate_age"], rollout.adjacency, result["action_missing"], result["alive"]
             ),
+            **action_age_summary(result["action_age"], result["alive"]),
             "latency_ms": (
                 {
                     "median": float(np.median(latencies)),
@@ -920,6 +949,7 @@ class SimServer:
                 trace.alive,
                 trace.missing,
                 trace.ages,
+                trace.action_ages,
                 started_at,
             )
             log.metadata(

@@ -120,6 +120,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "actions": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
             "alive": {"type": "array", "items": {"type": "boolean"}},
             "action_missing": {"type": "array", "items": {"type": "boolean"}},
+            "action_age": {
+                "type": "array",
+                "items": {"type": "integer"},
+                "description": "steps since the action a robot applied was computed for (-1: zero control)",
+            },
             "aggregate_age": {"type": "array", "items": {"type": "array", "items": {"type": "integer"}}},
         },
     },
@@ -371,6 +376,7 @@ def write_world(
     alive: list[np.ndarray],
     missing: list[np.ndarray],
     ages: list[np.ndarray],
+    action_ages: list[np.ndarray],
     started_at: float,
 ) -> None:
     """One ``/world`` message per step of a finished (or interrupted) episode of batch 1."""
@@ -392,6 +398,7 @@ def write_world(
             "actions": _listed(actions[t][0]),
             "alive": _listed(alive[t][0]),
             "action_missing": _listed(missing[t][0]),
+            "action_age": _listed(action_ages[t][0]),
             "aggregate_age": _listed(ages[t][0]),
         }
         log.write("/world", "swarm_runtime.World", message, started_at + t * time_step)

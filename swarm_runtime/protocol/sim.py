@@ -34,8 +34,18 @@ class ActionCollector:
         counters: MessageCounters,
         episode: int = 0,
         team_keys: TeamKeys | None = None,
+        hold_steps: int | None = None,
     ) -> None:
         self.agents = agents
+        self.hold_steps = hold_steps
+        """Realtime with held actions: a late action is kept, and :meth:`applied` uses an agent's
+        latest one up to this many steps old (None: a late action is dropped, as lockstep and
+        ``late_actions: zero`` do)."""
+        self._last_begun = -1
+        self.held: dict[int, ActionMsg] = {}
+        """Agent → the newest valid action received from it, on time or late (hold only)."""
+        self._recent: dict[int, dict[int, NDArray[np.int64]]] = {}
+        """Step → the neighbours each agent was sent: a late action is checked against its step's."""
         self.team_keys = team_keys
         """A keyed run: an action counts only with its agent's tag (``invalid_unauthenticated``)."""
         self.episode = episode
@@ -58,10 +68,14 @@ class ActionCollector:
         ``not_awaited`` agents (silent ones) are sent observations and may act, but the step does
         not wait for them.
         """
-        self.step = step
+        self.step = self._last_begun = step
         self.actions = {}
         self._neighbours = neighbours
         self._expected = set(neighbours) - set(not_awaited)
+        if self.hold_steps is not None:
+            self._recent[step] = neighbours
+            for old in [s for s in self._recent if s < step - self.hold_steps]:
+                del self._recent[old]  # an action that old is never applied
 
     def close(self) -> dict[int, ActionMsg]:
         """End the step; later actions for it count as late. Returns the accepted actions."""
@@ -106,9 +120,11 @@ class ActionCollector:
             self.counters.add("actions_other_episode")
             return
         if self.step is None or msg.step != self.step:
-            self.counters.add(
-                "actions_late" if self.step is None or msg.step < self.step else "actions_unexpected_step"
-            )
+            # between two steps, every step up to the one just closed is past
+            late = msg.step < (self.step if self.step is not None else self._last_begun + 1)
+            self.counters.add("actions_late" if late else "actions_unexpected_step")
+            if late and self.hold_steps is not None:
+                self._keep_late(msg)
             return
         if msg.agent not in self._neighbours:
             self.counters.add("actions_not_expected")
@@ -116,18 +132,63 @@ class ActionCollector:
         if msg.agent in self.actions:
             self.counters.add("actions_duplicate")
             return
-        listed = self._neighbours[msg.agent]
-        if len(msg.ages) != len(listed) or msg.expected != len(listed):
-            self.counters.invalid(DecodeError("wrong_shape", "ages"))
-            return
-        heard = len(msg.ages) - msg.ages.count(NO_AGGREGATE)  # msgspec has checked every age ≥ −1
-        if max(msg.ages, default=NO_AGGREGATE) > self.max_age or msg.heard != heard:
-            self.counters.invalid(DecodeError("invalid_fields", "ages"))
+        if not self._ages_fit(msg, self._neighbours[msg.agent]):
             return
         self.counters.add("actions_received")
         self.counters.add("aggregates_heard", msg.heard)
         self.counters.add("aggregates_expected", msg.expected)
         self.actions[msg.agent] = msg
+        if self.hold_steps is not None:
+            self.held[msg.agent] = msg
+
+    def _ages_fit(self, msg: ActionMsg, listed: NDArray[np.int64]) -> bool:
+        """One age per neighbour listed, each at most ``max_age``, and the count it claims heard."""
+        if len(msg.ages) != len(listed) or msg.expected != len(listed):
+            self.counters.invalid(DecodeError("wrong_shape", "ages"))
+            return False
+        heard = len(msg.ages) - msg.ages.count(NO_AGGREGATE)  # msgspec has checked every age ≥ −1
+        if max(msg.ages, default=NO_AGGREGATE) > self.max_age or msg.heard != heard:
+            self.counters.invalid(DecodeError("invalid_fields", "ages"))
+            return False
+        return True
+
+    def _keep_late(self, msg: ActionMsg) -> None:
+        """A late action of a step still in reach of the hold: the agent's latest, if newer."""
+        listed = self._recent.get(msg.step, {}).get(msg.agent)
+        if listed is None:
+            self.counters.add("actions_late_too_old")  # or never sent that step's observation
+            return
+        previous = self.held.get(msg.agent)
+        if previous is not None and previous.step >= msg.step:
+            self.counters.add("actions_late_superseded" if previous.step > msg.step else "actions_duplicate")
+            return
+        if self._ages_fit(msg, listed):
+            self.held[msg.agent] = msg
+
+    def applied(self, step: int) -> tuple[dict[int, ActionMsg], NDArray[np.int16]]:
+        """The action each agent sent an observation at ``step`` applies, and its age in steps.
+
+        On time (age 0) when it acted for ``step``; else, holding, its latest action if at most
+        ``hold_steps`` old (a late one counts from the step after it arrived); else none (age
+        −1: zero control). Without a hold only the step's own actions apply. Call after
+        :meth:`close`.
+        """
+        ages = np.full(self.agents, NO_AGGREGATE, dtype=np.int16)
+        chosen: dict[int, ActionMsg] = {}
+        for agent in self._neighbours:
+            msg = self.actions.get(agent)
+            if msg is None and self.hold_steps is not None:
+                held = self.held.get(agent)
+                if held is not None and step - held.step <= self.hold_steps:
+                    msg = held
+            if msg is not None:
+                chosen[agent] = msg
+                ages[agent] = step - msg.step
+        late = int((ages > 0).sum())
+        if late:
+            self.counters.add("actions_applied_late", late)
+        self.counters.add("actions_zeroed", len(self._neighbours) - len(chosen))
+        return chosen, ages
 
     def ages(self) -> NDArray[np.int8]:
         """(N, N) age of the aggregate each agent combined from each neighbour (−1: none or no link)."""

@@ -101,8 +101,9 @@ def test_realtime_with_latency_above_the_period_still_uses_aggregates(
 ) -> None:
     from swarm_runtime.run_config import RunMode
 
-    # A 50 ms period (slowdown 5) that 4 agents on two cores keep; 80 ms of emulated latency
-    # means no aggregate can serve its own step.
+    # A 50 ms period (slowdown 5) that 4 agents on two cores keep; 16 ms of emulated latency, in
+    # the robots' time (80 ms of wall time at slowdown 5), means no aggregate can serve its own
+    # 10 ms step.
     config = run_config(
         model_file,
         agents=4,
@@ -110,7 +111,7 @@ def test_realtime_with_latency_above_the_period_still_uses_aggregates(
         run_id="realtime-late",
         mode=RunMode.REALTIME,
         realtime_slowdown=5.0,
-        impairment=ImpairmentConfig(latency_ms=80, seed=2),
+        impairment=ImpairmentConfig(latency_ms=16, seed=2),
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.messages is not None

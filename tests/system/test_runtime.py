@@ -414,9 +414,18 @@ def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
     expected = steps * 0.01 * slowdown  # a fixed schedule: every period is waited out
     assert 0.98 * expected <= timing["seconds"] <= expected + 4.0
     assert 0.0 <= timing["fraction_actions_missed"] <= timing["fraction_steps_missing_actions"] <= 1.0
-    missing = np.load(tmp_path / "trajectory.npz")["action_missing"]
-    assert missing.shape == (1, steps, 4) and missing.sum() == timing["actions_missed"]
+    arrays = np.load(tmp_path / "trajectory.npz")
+    missing, age, control = arrays["action_missing"], arrays["action_age"], arrays["actions"]
+    assert missing.shape == age.shape == (1, steps, 4) and missing.sum() == timing["actions_missed"]
     assert result.messages is not None and result.messages["agents_reported"] == 4
+    # a robot applies its step's action (age 0) exactly when it was in by the tick; otherwise a
+    # held one (age > 0) or none: zero control
+    assert ((age == 0) == ~missing).all() and (age >= -1).all()
+    assert (control[age == -1] == 0).all()
+    histogram = result.messages["action_ages"]
+    assert sum(histogram.values()) == 4 * steps and histogram["none"] == int((age == -1).sum())
+    assert histogram["0"] == int((age == 0).sum())
+    assert result.messages["fraction_actions_on_time"] == pytest.approx((age == 0).mean())
 
 
 def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Path, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

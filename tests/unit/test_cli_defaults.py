@@ -23,6 +23,7 @@ RUN_OPTIONS: dict[str, tuple[Any, str]] = {
     "record": (RunConfig, "record"),
     "probe": (RunConfig, "probe"),
     "require_diss": (RunConfig, "require_diss"),
+    "late_actions": (RunConfig, "late_actions"),
     "latency": (ImpairmentConfig, "latency_ms"),
     "jitter": (ImpairmentConfig, "jitter_ms"),
     "drop": (ImpairmentConfig, "drop"),
@@ -77,3 +78,8 @@ def test_the_routing_choices_are_the_configs() -> None:
 def test_the_check_sees_an_option_whose_default_is_not_the_fields() -> None:
     # --seed (0) read against max_age_steps (5): the comparison is of values, not of names
     assert differences("run", {"seed": (RunConfig, "max_age_steps")}) == {"seed": (0, 5)}
+
+
+def test_the_action_hold_option_is_the_configs_in_milliseconds() -> None:
+    hold = next(a for a in command("run")._actions if a.dest == "action_hold")
+    assert hold.default == field_default(RunConfig, "action_hold_s") * 1000.0

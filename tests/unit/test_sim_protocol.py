@@ -184,3 +184,86 @@ def test_keys_are_checked_against_the_agent_every_time_and_forged_keys_do_not_gr
     assert set(c.actions) == {1}
     c.on_action("swarm/r/data/act/2", act(2, 5, [0]))
     assert set(c.actions) == {1, 2}
+
+
+# ---------------------------------------------------------------- realtime: held and late actions
+TEAM = {0: np.array([1]), 1: np.array([0])}
+
+
+def holding(hold_steps: int | None) -> tuple[ActionCollector, MessageCounters]:
+    counters = MessageCounters()
+    c = ActionCollector(agents=2, action_size=2, max_age_steps=2, counters=counters, hold_steps=hold_steps)
+    return c, counters
+
+
+def step(c: ActionCollector, t: int, *acts: tuple[int, int]) -> tuple[dict[int, ActionMsg], list[int]]:
+    """Open step t, deliver (agent, for_step) actions while it is open, close it, apply."""
+    c.begin(t, TEAM)
+    for agent, s in acts:
+        c.on_action(f"swarm/r/data/act/{agent}", act(agent, s, [0], action=[float(s), 0.0]))
+    c.close()
+    chosen, ages = c.applied(t)
+    return chosen, ages.tolist()
+
+
+def test_on_time_actions_apply_with_age_zero() -> None:
+    c, counters = holding(hold_steps=3)
+    chosen, ages = step(c, 0, (0, 0), (1, 0))
+    assert ages == [0, 0] and set(chosen) == {0, 1}
+    assert counters.counts["actions_applied_late"] == 0 and counters.counts["actions_zeroed"] == 0
+
+
+def test_a_late_action_is_applied_from_the_next_step_with_its_age() -> None:
+    c, counters = holding(hold_steps=3)
+    step(c, 0, (1, 0))  # agent 0 misses step 0: zero control
+    c.on_action("swarm/r/data/act/0", act(0, 0, [0], action=[9.0, 0.0]))  # between the steps
+    chosen, ages = step(c, 1, (1, 1))  # and misses step 1 too: its late step-0 action serves
+    assert ages == [1, 0] and chosen[0].action == [9.0, 0.0]
+    assert counters.counts["actions_late"] == 1 and counters.counts["actions_applied_late"] == 1
+    assert counters.counts["actions_zeroed"] == 1  # step 0's
+
+
+def test_the_hold_expires_after_hold_steps_boundary_included() -> None:
+    c, counters = holding(hold_steps=2)
+    step(c, 0, (0, 0), (1, 0))
+    assert step(c, 1, (1, 1))[1] == [1, 0]
+    assert step(c, 2, (1, 2))[1] == [2, 0]  # hold_steps old: still applied
+    assert step(c, 3, (1, 3))[1] == [-1, 0]  # one more: zero control
+    assert counters.counts["actions_zeroed"] == 1
+
+
+def test_without_a_hold_a_late_action_is_dropped_and_the_step_is_zero() -> None:
+    c, counters = holding(hold_steps=None)
+    step(c, 0, (0, 0), (1, 0))
+    assert step(c, 1, (1, 1))[1] == [-1, 0]  # no hold: agent 0's step-0 action does not serve
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0]))  # after step 1 closed: late
+    assert step(c, 2, (1, 2))[1] == [-1, 0]
+    assert counters.counts["actions_late"] == 1 and counters.counts["actions_applied_late"] == 0
+
+
+def test_a_late_action_older_than_the_held_one_never_replaces_it() -> None:
+    c, counters = holding(hold_steps=3)
+    step(c, 0, (1, 0))
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0], action=[1.0, 0.0]))  # step 1's, before it opens
+    assert counters.counts["actions_unexpected_step"] == 1  # a step not yet open is not held
+    step(c, 1, (1, 1))
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0], action=[1.0, 0.0]))  # now late: held
+    c.on_action("swarm/r/data/act/0", act(0, 0, [0], action=[7.0, 0.0]))  # older still: not taken
+    chosen, ages = step(c, 2, (1, 2))
+    assert ages == [1, 0] and chosen[0].action == [1.0, 0.0]
+    assert counters.counts["actions_late_superseded"] == 1
+
+
+def test_a_late_action_is_checked_against_its_own_steps_neighbours_and_the_window() -> None:
+    c, counters = holding(hold_steps=1)
+    step(c, 0, (1, 0))
+    c.begin(1, {0: np.array([]), 1: np.array([0])})  # at step 1 agent 0 had no neighbour
+    c.close()
+    c.applied(1)
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0]))  # one age for no neighbour listed
+    assert counters.counts["invalid_wrong_shape"] == 1
+    step(c, 2, (1, 2))
+    step(c, 3, (1, 3))
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0]))  # step 1 is out of the hold's reach
+    assert counters.counts["actions_late_too_old"] == 1
+    assert step(c, 4, (1, 4))[1] == [-1, 0]
