@@ -150,9 +150,10 @@ class RunConfig(FrozenModel):
     late_actions: LateActions = Field(
         default=LateActions.HOLD,
         description=(
-            "Realtime: hold (a robot applies its latest action, a late one once it arrives, up to "
-            "action_hold_s old, then zero control) or zero (no action by the tick: zero control, "
-            "and a late one is dropped). Lockstep waits for every action, so neither applies."
+            "hold (a robot applies its newest command, a late or delayed one once it arrives, up "
+            "to action_hold_s old, then zero control) or zero (a robot applies only the command "
+            "that reaches it at the step, and a late one is dropped). Lockstep waits for every "
+            "action, so the two differ there only with actuation delay or loss."
         ),
     )
     action_hold_s: float = Field(
@@ -160,9 +161,22 @@ class RunConfig(FrozenModel):
         ge=0,
         le=60,
         description=(
-            "Realtime, late_actions hold: the oldest action a robot still applies, in the robots' "
-            "time from the step it was computed for (0: only the step's own, as zero does, but "
-            "a late action still counts as late)."
+            "late_actions hold: the oldest command a robot still applies, in the robots' time "
+            "from the step it was computed for (0: only the step's own)."
+        ),
+    )
+    sensing: ImpairmentConfig = Field(
+        default_factory=ImpairmentConfig,
+        description=(
+            "Each robot's sensing link (observation delay, jitter and loss; the same models as "
+            "the aggregates'): the controller uses its freshest reading, sampled at the ticks."
+        ),
+    )
+    actuation: ImpairmentConfig = Field(
+        default_factory=ImpairmentConfig,
+        description=(
+            "Each robot's actuation link (command delay, jitter and loss): a command reaches the "
+            "actuator at the first tick after its delay, and late_actions says what it holds."
         ),
     )
     stop_grace_s: float = Field(default=3.0, gt=0, description="After STOP, how long processes get to exit.")
@@ -183,9 +197,9 @@ class RunConfig(FrozenModel):
         return self.aggregate_routing is AggregateRouting.ADDRESSED
 
     def action_hold_steps(self, time_step: float) -> int | None:
-        """Realtime with held actions: how many steps old an applied action may be; None when a
-        late action is never applied (lockstep, or ``late_actions: zero``)."""
-        if self.mode is RunMode.LOCKSTEP or self.late_actions is LateActions.ZERO:
+        """With held actions: how many steps old an applied command may be; None when a robot
+        applies only the command that reaches it at the step (``late_actions: zero``)."""
+        if self.late_actions is LateActions.ZERO:
             return None
         return int(self.action_hold_s / time_step + 1e-9)
 

@@ -148,12 +148,17 @@ def print_run(result: object, json_output: bool) -> None:
             f"invalid {totals.get('invalid', 0) + msg['sim'].get('invalid', 0)}, "
             f"actions missed {msg['sim'].get('actions_missed', 0)}"
         )
-        if m["mode"] == "realtime" and msg.get("action_ages"):
+        readings = msg.get("observation_ages") or {}
+        if any(k not in ("0", "none") and v for k, v in readings.items()):
+            ages = ", ".join(f"{k}: {v}" for k, v in readings.items() if k != "none")
+            print(f"  sensing: readings used, by age in steps {{{ages}}}")
+        delayed = any(k not in ("0", "none") and v for k, v in (msg.get("action_ages") or {}).items())
+        if (m["mode"] == "realtime" or delayed) and msg.get("action_ages"):
             late = sum(v for k, v in msg["action_ages"].items() if k not in ("0", "none"))
             total = sum(msg["action_ages"].values())
             ages = ", ".join(f"{k}: {v}" for k, v in msg["action_ages"].items())
             print(
-                f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, late (held) "
+                f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, older (late, delayed or held) "
                 f"{late / total:.1%}, zero control {msg['fraction_actions_zeroed']:.1%}; "
                 f"ages in steps {{{ages}}}"
             )

@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
             late_actions=args.late_actions,
+            **robot_links_from_args(args),
             action_hold_s=args.action_hold / 1000.0,
             max_age_steps=args.max_age_steps,
             aggregate_routing=args.routing,
@@ -231,3 +232,56 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         "--overwrite", action="store_true", help="replace a previous run in --out (default: refuse)"
     )
     add_link_arguments(parser)
+    add_robot_link_arguments(parser)
+
+
+ROBOT_LINKS = {"obs": "sensing", "act": "actuation"}
+"""Option prefix → the run config's link of each robot (docs/runtime.md, "Sensing and actuation")."""
+
+
+def add_robot_link_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--obs-latency`` … ``--act-drop``: each robot's own sensing and actuation links."""
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    group = parser.add_argument_group("sensing and actuation (docs/runtime.md, 'Sensing and actuation')")
+    for prefix, link in ROBOT_LINKS.items():
+        what = "a sensor reading" if link == "sensing" else "a command"
+        group.add_argument(
+            f"--{prefix}-latency",
+            type=parse_duration_ms,
+            default=default_of(ImpairmentConfig, "latency_ms"),
+            metavar="D",
+            help=f"{link} delay of {what}, in the robots' time (used from the first tick after it)",
+        )
+        group.add_argument(
+            f"--{prefix}-jitter",
+            type=parse_duration_ms,
+            default=default_of(ImpairmentConfig, "jitter_ms"),
+            metavar="D",
+            help=f"{link} jitter (±)",
+        )
+        group.add_argument(
+            f"--{prefix}-drop",
+            type=float,
+            default=default_of(ImpairmentConfig, "drop"),
+            metavar="P",
+            help=f"probability that the {link} link loses {what}",
+        )
+
+
+def robot_links_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The run config's ``sensing`` and ``actuation`` from the options, seeded with ``--seed``."""
+    from swarm_runtime.comm.impairment import ImpairmentConfig
+
+    try:
+        return {
+            link: ImpairmentConfig(
+                latency_ms=getattr(args, f"{prefix}_latency"),
+                jitter_ms=getattr(args, f"{prefix}_jitter"),
+                drop=getattr(args, f"{prefix}_drop"),
+                seed=args.seed,
+            )
+            for prefix, link in ROBOT_LINKS.items()
+        }
+    except ValueError as exc:
+        raise CliError(f"--obs-…/--act-…: {validation_line(exc)}") from None

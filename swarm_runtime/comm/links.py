@@ -118,3 +118,116 @@ class LinkAgeTracker:
             [(graph & (decided.reason == code)).sum(axis=(1, 2)) for code in range(len(REASONS))], axis=1
         ).astype(np.int64)
         return LinkStep(ages=ages, degrees=degrees, dropped=lost)
+
+
+# ---------------------------------------------------------------- a robot's own links
+ROBOT_LINK_PEER = -1
+"""The far end of a robot's sensing link (sender) and actuation link (receiver) in the link
+decisions: no robot index, so their numbers are never an aggregate link's."""
+
+
+def tick_steps(delay_s: float, period_s: float) -> int:
+    """Steps after its own step that a sensor reading or a command delayed by ``delay_s`` is first
+    used: the controller reads its sensors, and the actuator takes a command, at the ticks (every
+    T), so anything delayed at all waits for the next one: d = ⌈δ/T⌉ (0 → 0, 1 ms → 1 at T = 10 ms,
+    10 ms → 1, 10.5 ms → 2), with the aggregates' tolerance."""
+    return max(0, math.ceil(delay_s / period_s - _TOLERANCE))
+
+
+class SensingLinks:
+    """Which step's reading each robot's controller uses, through its emulated sensing link.
+
+    The reading of step s reaches robot i's controller from step s + ⌈δ/T⌉ unless the link loses
+    it (decisions of ``LinkImpairment(config)`` for ``ROBOT_LINK_PEER → i`` at s); at each step the
+    controller uses the freshest reading it has. The reading of step 0 is taken before the run
+    starts: never delayed or lost. The same in both clocks: the sensing delay is emulated in the
+    robots' time and sampled at the ticks.
+    """
+
+    def __init__(self, config: ImpairmentConfig, agents: int, period_s: float) -> None:
+        from swarm_runtime.comm.impairment import LinkImpairment
+
+        self.links = LinkImpairment(config)
+        self.agents, self.period = agents, period_s
+        self.used = np.zeros(agents, dtype=np.int64)
+        """The step of the reading each robot used last."""
+        self._pending: list[list[tuple[int, int]]] = [[] for _ in range(agents)]
+        self.dropped = 0
+        """Readings the links lost."""
+
+    def step(self, t: int) -> NDArray[np.int64]:
+        """(N,) the step of the reading each robot uses at step ``t`` (call once per step, in order)."""
+        for i in range(self.agents):
+            pending = self._pending[i]
+            if t == 0:
+                self.used[i] = 0
+                continue
+            decision = self.links.decide(ROBOT_LINK_PEER, i, t)
+            if decision.dropped:
+                self.dropped += 1
+            else:
+                pending.append((t + tick_steps(decision.delay_s, self.period), t))
+            released = [s for ready, s in pending if ready <= t]
+            if released:
+                self.used[i] = max(self.used[i], *released)
+                self._pending[i] = [(ready, s) for ready, s in pending if ready > t]
+        return self.used.copy()
+
+
+class Actuators:
+    """What each robot's actuator applies at each step, through its emulated actuation link.
+
+    A command computed for step s that the simulator has by step a (a = s when on time) is lost
+    by the link (decisions of ``LinkImpairment(config)`` for ``i → ROBOT_LINK_PEER`` at s) or
+    reaches the actuator from step max(s + ⌈δ/T⌉, a). The actuator applies the newest command it
+    has while it is at most ``hold_steps`` old (None: only at the step it arrives), else zero
+    control; a robot whose agent is gone applies zero and forgets its command.
+    """
+
+    def __init__(
+        self, config: ImpairmentConfig, agents: int, action_size: int, period_s: float, hold_steps: int | None
+    ) -> None:
+        from swarm_runtime.comm.impairment import LinkImpairment
+
+        self.links = LinkImpairment(config)
+        self.agents, self.action_size, self.period = agents, action_size, period_s
+        self.hold_steps = hold_steps
+        self._pending: list[list[tuple[int, int, NDArray[np.float64]]]] = [[] for _ in range(agents)]
+        self._held: list[tuple[int, NDArray[np.float64]] | None] = [None] * agents
+        self.dropped = 0
+        """Commands the links lost."""
+
+    def deliver(self, robot: int, step: int, action: NDArray[np.float64], arrived: int) -> None:
+        """The command robot ``robot``'s agent computed for ``step``, in the simulator's hands by
+        step ``arrived``."""
+        decision = self.links.decide(robot, ROBOT_LINK_PEER, step)
+        if decision.dropped:
+            self.dropped += 1
+            return
+        ready = max(step + tick_steps(decision.delay_s, self.period), arrived)
+        self._pending[robot].append((ready, step, np.asarray(action, dtype=np.float64)))
+
+    def apply(self, t: int, alive: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np.int16]]:
+        """(N, A) the control each robot applies at step ``t`` and (N,) its age in steps (−1: zero)."""
+        control = np.zeros((self.agents, self.action_size))
+        ages = np.full(self.agents, NO_AGGREGATE, dtype=np.int16)
+        for i in range(self.agents):
+            pending = self._pending[i]
+            if not alive[i]:
+                self._pending[i], self._held[i] = [], None
+                continue
+            arrived = [(step, action) for ready, step, action in pending if ready <= t]
+            fresh = False
+            if arrived:
+                self._pending[i] = [p for p in pending if p[0] > t]
+                newest = max(arrived, key=lambda p: p[0])
+                held = self._held[i]
+                if held is None or newest[0] > held[0]:
+                    self._held[i], fresh = newest, True
+            held = self._held[i]
+            if held is None:
+                continue
+            age = t - held[0]
+            if fresh or (self.hold_steps is not None and age <= self.hold_steps):
+                control[i], ages[i] = held[1], age
+        return control, ages

@@ -18,7 +18,7 @@ import torch
 from numpy.typing import NDArray
 
 from swarm_runtime.comm.impairment import ImpairmentConfig
-from swarm_runtime.comm.links import LinkAgeTracker
+from swarm_runtime.comm.links import Actuators, LinkAgeTracker, SensingLinks
 from swarm_runtime.model.support import SupportKind, aged_shift_coefficients
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
@@ -36,6 +36,10 @@ class LinkRecord:
 
     ages: list[NDArray[np.int64]] = field(default_factory=list)
     """Per step, (B, N, N) ages (−1: no aggregate used, or no link)."""
+    observation_ages: list[NDArray[np.int64]] = field(default_factory=list)
+    """Per step, (B, N) how many steps old the reading each robot's controller used was."""
+    action_ages: list[NDArray[np.int16]] = field(default_factory=list)
+    """Per step, (B, N) the age of the command each robot applied (−1: zero control)."""
     dropped: NDArray[np.int64] | None = None
     """(B, len(REASONS)) aggregates lost on graph links over the rollout, per trajectory and reason."""
 
@@ -53,14 +57,65 @@ def delayed_links_policy(
     time_step: float,
     support: SupportKind | None = None,
     record: LinkRecord | None = None,
+    sensing: ImpairmentConfig | None = None,
+    actuation: ImpairmentConfig | None = None,
+    hold_steps: int | None = None,
 ) -> PolicyFn:
-    """A batched closed-loop policy (float64) for :meth:`Task.rollout`; trajectory b uses ``seeds[b]``."""
+    """A batched closed-loop policy (float64) for :meth:`Task.rollout`; trajectory b uses ``seeds[b]``
+    for its aggregate, sensing and actuation links (:class:`~swarm_runtime.comm.links.SensingLinks`,
+    :class:`~swarm_runtime.comm.links.Actuators`, as the simulation server applies them)."""
     policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
     kind = SupportKind(support or weights.config.support)
     tracker = LinkAgeTracker(impairment, seeds, agents, max_age_steps, time_step)
     holder = {"state": policy.initial_aged_state(len(seeds), agents, max_age_steps)}
+    sensors = None
+    if sensing is not None and not sensing.ideal:
+        sensors = [SensingLinks(sensing.replace(seed=seed), agents, time_step) for seed in seeds]
+    readings: dict[int, NDArray[np.float64]] = {}
+    actuators: list[Actuators] | None = None
+    size = weights.config.output_features
+
+    def sensed(observations: Array, t: int) -> NDArray[np.float64]:
+        """(B, N, F) what each robot's controller reads at t: its freshest reading."""
+        obs = np.asarray(observations, dtype=np.float64)
+        if sensors is None:
+            if record is not None:
+                record.observation_ages.append(np.zeros(obs.shape[:2], dtype=np.int64))
+            return obs
+        readings[t] = obs
+        read = np.stack([s.step(t) for s in sensors])  # (B, N) the step of each robot's reading
+        for old in [s for s in readings if s < read.min()]:
+            del readings[old]
+        if record is not None:
+            record.observation_ages.append(t - read)
+        out = np.empty_like(obs)
+        for b, i in np.ndindex(*read.shape):
+            out[b, i] = readings[int(read[b, i])][b, i]
+        return out
+
+    def actuated(computed: NDArray[np.float64], t: int) -> NDArray[np.float64]:
+        """(B, N, A) what each robot's actuator applies at t."""
+        nonlocal actuators
+        if actuation is None or actuation.ideal:  # every command reaches its robot at its step
+            if record is not None:
+                record.action_ages.append(np.zeros(computed.shape[:2], dtype=np.int16))
+            return computed
+        if actuators is None:
+            actuators = [
+                Actuators(actuation.replace(seed=seed), agents, size, time_step, hold_steps) for seed in seeds
+            ]
+        alive = np.ones(agents, dtype=bool)
+        control, ages = np.empty_like(computed), np.empty(computed.shape[:2], dtype=np.int16)
+        for b, robots in enumerate(actuators):
+            for i in range(agents):
+                robots.deliver(i, t, computed[b, i], arrived=t)
+            control[b], ages[b] = robots.apply(t, alive)
+        if record is not None:
+            record.action_ages.append(ages)
+        return control
 
     def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
+        observations = sensed(observations, t)
         links = tracker.step(adjacency, link_lengths(state.positions))
         own, coefficients = aged_shift_coefficients(kind, links.ages, links.degrees, max_age_steps)
         if record is not None:
@@ -73,7 +128,7 @@ def delayed_links_policy(
                 torch.from_numpy(own),
                 torch.from_numpy(coefficients),
             )
-        return action.numpy()
+        return actuated(action.numpy(), t)
 
     return act
 
@@ -87,11 +142,23 @@ def delayed_links_rollout(
     max_age_steps: int,
     steps: int | None = None,
     radius: float | None = None,
+    sensing: ImpairmentConfig | None = None,
+    actuation: ImpairmentConfig | None = None,
+    hold_steps: int | None = None,
 ) -> tuple[Rollout[Any], LinkRecord]:
     """Roll out B = len(seeds) teams from ``initial`` with the delayed model; returns the links' record."""
     record = LinkRecord()
     fn = delayed_links_policy(
-        weights, impairment, seeds, initial.num_agents, max_age_steps, task.time_step, record=record
+        weights,
+        impairment,
+        seeds,
+        initial.num_agents,
+        max_age_steps,
+        task.time_step,
+        record=record,
+        sensing=sensing,
+        actuation=actuation,
+        hold_steps=hold_steps,
     )
     rollout = task.rollout(initial, fn, steps=steps, record_expert=False, radius=radius)
     return rollout, record

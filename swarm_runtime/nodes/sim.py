@@ -34,7 +34,7 @@ from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, TeamKeys
 from swarm_runtime.comm.blobs import BlobServer
 from swarm_runtime.comm.keys import RunKeys
-from swarm_runtime.comm.links import NO_AGGREGATE
+from swarm_runtime.comm.links import NO_AGGREGATE, SensingLinks
 from swarm_runtime.comm.messages import (
     DecodeError,
     EpisodeAckMsg,
@@ -141,6 +141,7 @@ def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
         step_seconds=result["step_seconds"],
         aggregate_age=result["aggregate_age"],
         action_age=result["action_age"],
+        observation_age=result["observation_age"],
     )
     if rollout.expert_actions is not None:
         arrays["expert_actions"] = rollout.expert_actions
@@ -201,14 +202,19 @@ def age_summary(
     }
 
 
+def _histogram(ages: np.ndarray) -> dict[str, int]:
+    """{"0": …, "1": …, …, "none": …} of ages in steps (−1: none)."""
+    histogram = {str(a): int((ages == a).sum()) for a in range(int(ages.max(initial=0)) + 1)}
+    histogram["none"] = int((ages == NO_AGGREGATE).sum())
+    return histogram
+
+
 def action_age_summary(action_age: np.ndarray, alive: np.ndarray) -> dict[str, Any]:
     """Histogram of the ages of the actions live robots applied ({"0": on time, "1": …, "none":
     zero control}), and the fraction on time and the fraction with no action at all."""
     applied = action_age[alive]
-    histogram = {str(a): int((applied == a).sum()) for a in range(int(applied.max(initial=0)) + 1)}
-    histogram["none"] = int((applied == NO_AGGREGATE).sum())
     return {
-        "action_ages": histogram,
+        "action_ages": _histogram(applied),
         "fraction_actions_on_time": float((applied == 0).mean()) if applied.size else None,
         "fraction_actions_zeroed": float((applied == NO_AGGREGATE).mean()) if applied.size else None,
     }
@@ -228,6 +234,8 @@ class _Trace:
     ages: list[np.ndarray] = field(default_factory=list)
     action_ages: list[np.ndarray] = field(default_factory=list)
     """Per step (1, N) the age in steps of the action each robot applied (−1: zero control)."""
+    observation_ages: list[np.ndarray] = field(default_factory=list)
+    """Per step (1, N) how many steps old the reading each robot's controller used was."""
     experts: list[np.ndarray] = field(default_factory=list)
     step_seconds: list[float] = field(default_factory=list)
     probe: list[np.ndarray] = field(default_factory=list)
@@ -249,11 +257,13 @@ class _Trace:
         state: Any,
         seconds: float,
         action_ages: np.ndarray,
+        observation_ages: np.ndarray,
         probe: np.ndarray | None = None,
     ) -> None:
         if probe is not None:
             self.probe.append(probe)
         self.action_ages.append(action_ages)
+        self.observation_ages.append(observation_ages)
         self.observations.append(obs)
         self.graphs.append(graph)
         self.applied.append(control)
@@ -384,7 +394,10 @@ class SimServer:
             episode,
             self.team_keys,
             hold_steps=config.action_hold_steps(self.task.time_step),
+            actuation=config.actuation,
+            period_s=self.task.time_step,
         )
+        self.sensing = SensingLinks(config.sensing, config.agents, self.task.time_step)
         self.step_index = 0
         self.trace = None
         self.finished = False
@@ -650,6 +663,8 @@ class SimServer:
         lockstep = cfg.mode is RunMode.LOCKSTEP
         trace = self.trace = _Trace(visited=[self.initial], started=time.monotonic())
         state = self.initial
+        readings: dict[int, np.ndarray] = {}
+        """Step → the observations of that step still in some robot's sensing link."""
         period = cfg.wall_clock_period(task.time_step)
         bar = tqdm(
             total=steps, desc=f"{cfg.mode.value} run", unit="step", disable=not self.progress, file=sys.stderr
@@ -672,6 +687,10 @@ class SimServer:
                 adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
                 adjacency[0, :, ~alive] = 0.0
             obs = task.observations(state)
+            readings[t] = obs
+            read = self.sensing.step(t)  # the step of the reading each robot's controller uses
+            for old in [s for s in readings if s < read.min()]:
+                del readings[old]
             positions = state.positions[0]
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
@@ -694,7 +713,7 @@ class SimServer:
                     ObservationMsg,
                     episode=self.episode,
                     step=t,
-                    features=obs[0, i].tolist(),
+                    features=readings[int(read[i])][0, i].tolist(),
                     neighbours=nbr.tolist(),
                     distances=link_lengths[i, nbr].tolist(),
                     sent_at=now,
@@ -713,9 +732,7 @@ class SimServer:
             if lockstep:
                 self._note_silent(t, actions, missing)
             applied, action_ages = self.collector.applied(t)
-            control = np.zeros((1, cfg.agents, self._action_size))
-            for i, msg in applied.items():
-                control[0, i] = msg.action
+            control = applied[None]
             if missing:
                 trace.missed_steps += 1
                 self.counters.add("actions_missed", len(missing))
@@ -739,6 +756,7 @@ class SimServer:
                 next_state,
                 time.monotonic() - tick,
                 action_ages[None],
+                (t - read)[None],
                 probe_gaps(actions, cfg.agents)[None] if cfg.probe else None,
             )
             state = next_state
@@ -796,6 +814,7 @@ class SimServer:
             trace.missing,
             trace.ages,
             trace.action_ages,
+            trace.observation_ages,
         )
         if trace.probe:
             lists = (*lists, trace.probe)
@@ -825,6 +844,7 @@ class SimServer:
             "step_seconds": np.array(trace.step_seconds)[None],
             "aggregate_age": np.stack(trace.ages, axis=1),
             "action_age": np.stack(trace.action_ages, axis=1),
+            "observation_age": np.stack(trace.observation_ages, axis=1),
             "probe_gap": np.stack(trace.probe, axis=1) if trace.probe else None,
             "interrupted": steps < planned,
             "timing": {
@@ -891,6 +911,7 @@ class SimServer:
                 result["aggregate_age"], rollout.adjacency, result["action_missing"], result["alive"]
             ),
             **action_age_summary(result["action_age"], result["alive"]),
+            "observation_ages": _histogram(result["observation_age"][result["alive"]]),
             "latency_ms": (
                 {
                     "median": float(np.median(latencies)),

@@ -18,8 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarm_runtime.comm.auth import TeamKeys
+from swarm_runtime.comm.impairment import ImpairmentConfig
 from swarm_runtime.comm.keys import KeyIndex, RunKeys
-from swarm_runtime.comm.links import NO_AGGREGATE
+from swarm_runtime.comm.links import NO_AGGREGATE, Actuators
 from swarm_runtime.comm.messages import ActionMsg, DecodeError, MessageCounters, decode
 
 
@@ -35,15 +36,21 @@ class ActionCollector:
         episode: int = 0,
         team_keys: TeamKeys | None = None,
         hold_steps: int | None = None,
+        actuation: ImpairmentConfig | None = None,
+        period_s: float = 1.0,
     ) -> None:
         self.agents = agents
         self.hold_steps = hold_steps
-        """Realtime with held actions: a late action is kept, and :meth:`applied` uses an agent's
-        latest one up to this many steps old (None: a late action is dropped, as lockstep and
-        ``late_actions: zero`` do)."""
+        """Held actions (``late_actions: hold``): a late action is kept, and each robot applies its
+        newest command up to this many steps old (None: a late action is dropped and a robot
+        applies only the command that reaches it at the step)."""
+        self.actuators = Actuators(actuation or ImpairmentConfig(), agents, action_size, period_s, hold_steps)
+        """The robots' actuation links and what each applies (comm/links.py)."""
         self._last_begun = -1
-        self.held: dict[int, ActionMsg] = {}
-        """Agent → the newest valid action received from it, on time or late (hold only)."""
+        self._latest: dict[int, int] = {}
+        """Agent → the newest step it sent a valid action for, on time or late."""
+        self._late: list[ActionMsg] = []
+        """Valid late actions received since the last step closed (held actions only)."""
         self._recent: dict[int, dict[int, NDArray[np.int64]]] = {}
         """Step → the neighbours each agent was sent: a late action is checked against its step's."""
         self.team_keys = team_keys
@@ -138,8 +145,7 @@ class ActionCollector:
         self.counters.add("aggregates_heard", msg.heard)
         self.counters.add("aggregates_expected", msg.expected)
         self.actions[msg.agent] = msg
-        if self.hold_steps is not None:
-            self.held[msg.agent] = msg
+        self._latest[msg.agent] = msg.step
 
     def _ages_fit(self, msg: ActionMsg, listed: NDArray[np.int64]) -> bool:
         """One age per neighbour listed, each at most ``max_age``, and the count it claims heard."""
@@ -153,42 +159,41 @@ class ActionCollector:
         return True
 
     def _keep_late(self, msg: ActionMsg) -> None:
-        """A late action of a step still in reach of the hold: the agent's latest, if newer."""
+        """A late action of a step still in reach of the hold, newer than the agent's last one:
+        handed to its actuator when the step closes."""
         listed = self._recent.get(msg.step, {}).get(msg.agent)
         if listed is None:
             self.counters.add("actions_late_too_old")  # or never sent that step's observation
             return
-        previous = self.held.get(msg.agent)
-        if previous is not None and previous.step >= msg.step:
-            self.counters.add("actions_late_superseded" if previous.step > msg.step else "actions_duplicate")
+        newest = self._latest.get(msg.agent, -1)
+        if newest >= msg.step:
+            self.counters.add("actions_late_superseded" if newest > msg.step else "actions_duplicate")
             return
         if self._ages_fit(msg, listed):
-            self.held[msg.agent] = msg
+            self._latest[msg.agent] = msg.step
+            self._late.append(msg)
 
-    def applied(self, step: int) -> tuple[dict[int, ActionMsg], NDArray[np.int16]]:
-        """The action each agent sent an observation at ``step`` applies, and its age in steps.
+    def applied(self, step: int) -> tuple[NDArray[np.float64], NDArray[np.int16]]:
+        """(N, A) the control each robot applies at ``step`` and (N,) its age in steps (−1: zero).
 
-        On time (age 0) when it acted for ``step``; else, holding, its latest action if at most
-        ``hold_steps`` old (a late one counts from the step after it arrived); else none (age
-        −1: zero control). Without a hold only the step's own actions apply. Call after
-        :meth:`close`.
+        Call after :meth:`close`. The step's own actions and the late ones received since the last
+        step go to the robots' actuators (:class:`~swarm_runtime.comm.links.Actuators`): a robot
+        applies the newest command that has reached it, held up to ``hold_steps`` old; a robot
+        that was sent no observation (its agent is gone) applies zero.
         """
-        ages = np.full(self.agents, NO_AGGREGATE, dtype=np.int16)
-        chosen: dict[int, ActionMsg] = {}
-        for agent in self._neighbours:
-            msg = self.actions.get(agent)
-            if msg is None and self.hold_steps is not None:
-                held = self.held.get(agent)
-                if held is not None and step - held.step <= self.hold_steps:
-                    msg = held
-            if msg is not None:
-                chosen[agent] = msg
-                ages[agent] = step - msg.step
+        for agent, msg in self.actions.items():
+            self.actuators.deliver(agent, msg.step, np.asarray(msg.action), arrived=step)
+        for msg in self._late:
+            self.actuators.deliver(msg.agent, msg.step, np.asarray(msg.action), arrived=step)
+        self._late = []
+        alive = np.zeros(self.agents, dtype=bool)
+        alive[list(self._neighbours)] = True
+        control, ages = self.actuators.apply(step, alive)
         late = int((ages > 0).sum())
         if late:
             self.counters.add("actions_applied_late", late)
-        self.counters.add("actions_zeroed", len(self._neighbours) - len(chosen))
-        return chosen, ages
+        self.counters.add("actions_zeroed", int((alive & (ages < 0)).sum()))
+        return control, ages
 
     def ages(self) -> NDArray[np.int8]:
         """(N, N) age of the aggregate each agent combined from each neighbour (−1: none or no link)."""

@@ -96,6 +96,57 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routin
     assert histogram["none"] == int((ages == -1).sum())
 
 
+SENSING = ImpairmentConfig(latency_ms=12, jitter_ms=10, drop=0.15, seed=5)
+ACTUATION = ImpairmentConfig(latency_ms=9, jitter_ms=9, drop=0.15, seed=5)
+
+
+def test_lockstep_with_all_three_links_delayed_equals_the_centralized_model(
+    tmp_path: Path, model_file: Path
+) -> None:
+    """Sensing, communication and actuation delayed, jittered and lossy, on a changing graph:
+    the agent processes compute what the centralized model does, every age included."""
+    config = run_config(
+        model_file,
+        agents=8,
+        steps=50,
+        run_id="three-links",
+        task_config={"communication_range": 1.5},
+        impairment=IMPAIRED,
+        sensing=SENSING,
+        actuation=ACTUATION,
+        max_age_steps=4,
+        action_hold_s=0.02,  # 2 steps: some commands expire before the next one arrives
+    )
+    result = run_local(config, tmp_path, progress=False)
+    assert result.exit_code == exit_codes.OK and result.messages is not None
+    task = make_task(config)
+    reference, links = delayed_links_rollout(
+        task,
+        load_weights(model_file),
+        initial_state(config, task),
+        IMPAIRED,
+        [IMPAIRED.seed],
+        4,
+        steps=50,
+        sensing=SENSING,
+        actuation=ACTUATION,
+        hold_steps=config.action_hold_steps(task.time_step),
+    )
+    run = _arrays(tmp_path)
+    np.testing.assert_allclose(run["actions"], reference.actions, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(run["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(run["aggregate_age"], links.age_array())
+    np.testing.assert_array_equal(run["observation_age"][0], np.stack(links.observation_ages, axis=1)[0])
+    np.testing.assert_array_equal(run["action_age"][0], np.stack(links.action_ages, axis=1)[0])
+    # every rule was exercised: stale readings, late and held commands, expired ones (zero control)
+    observation_ages, action_ages = run["observation_age"][0], run["action_age"][0]
+    assert observation_ages.max() >= 2 and (observation_ages == 0).any()
+    assert {-1, 1, 2} <= set(np.unique(action_ages).tolist())
+    assert (run["actions"][0][action_ages == -1] == 0).all()
+    histogram = result.messages["action_ages"]
+    assert histogram["none"] == int((action_ages == -1).sum()) and sum(histogram.values()) == 8 * 50
+
+
 def test_realtime_with_latency_above_the_period_still_uses_aggregates(
     tmp_path: Path, model_file: Path
 ) -> None:

@@ -226,3 +226,86 @@ def test_a_burst_chain_keeps_a_bounded_window_and_answers_older_steps_as_a_fresh
     assert 0.2 < np.mean(states) < 0.8  # both states occur: the draws below are not trivial
     # a query older than the window it kept recomputes from step 0: the same answers as a fresh chain
     assert [long.bad(s) for s in (0, 17, steps // 2)] == fresh
+
+
+# ---------------------------------------------------------------- a robot's sensing and actuation
+@pytest.mark.parametrize(("delay_ms", "steps"), [(0.0, 0), (1.0, 1), (10.0, 1), (10.5, 2), (30.0, 3)])
+def test_a_reading_or_command_waits_for_the_first_tick_after_its_delay(delay_ms: float, steps: int) -> None:
+    from swarm_runtime.comm.links import tick_steps
+
+    assert tick_steps(delay_ms / 1000.0, 0.01) == steps
+
+
+def test_a_fixed_sensing_delay_makes_every_reading_that_old_from_step_zero_on() -> None:
+    from swarm_runtime.comm.links import SensingLinks
+
+    links = SensingLinks(ImpairmentConfig(latency_ms=20), agents=2, period_s=0.01)  # 2 steps
+    used = [links.step(t).tolist() for t in range(5)]
+    # step 0's reading is taken before the run; step 1's arrives at 3, step 2's at 4
+    assert used == [[0, 0], [0, 0], [0, 0], [1, 1], [2, 2]]
+
+
+def test_a_lost_reading_leaves_the_freshest_one_and_jitter_never_goes_back() -> None:
+    from swarm_runtime.comm.links import SensingLinks
+
+    lossy = SensingLinks(ImpairmentConfig(drop=1.0), agents=1, period_s=0.01)
+    assert [lossy.step(t).tolist() for t in range(4)] == [[0]] * 4 and lossy.dropped == 3
+    jittery = SensingLinks(ImpairmentConfig(latency_ms=20, jitter_ms=20, seed=1), agents=3, period_s=0.01)
+    used = np.stack([jittery.step(t) for t in range(200)])
+    assert (np.diff(used, axis=0) >= 0).all() and (used <= np.arange(200)[:, None]).all()
+    assert len(np.unique(np.arange(200)[:, None] - used)) >= 3  # the ages vary
+
+
+def test_an_actuator_applies_a_delayed_command_when_it_arrives_and_holds_it() -> None:
+    from swarm_runtime.comm.links import Actuators
+
+    robots = Actuators(ImpairmentConfig(latency_ms=20), 1, 1, 0.01, hold_steps=3)  # 2 steps late
+    alive = np.ones(1, dtype=bool)
+    applied = []
+    for t in range(4):
+        robots.deliver(0, t, np.array([float(t + 1)]), arrived=t)
+        control, ages = robots.apply(t, alive)
+        applied.append((control[0, 0], int(ages[0])))
+    assert applied == [(0.0, -1), (0.0, -1), (1.0, 2), (2.0, 2)]
+
+
+def test_the_hold_expires_at_hold_steps_and_without_a_hold_only_an_arrival_applies() -> None:
+    from swarm_runtime.comm.links import Actuators
+
+    alive = np.ones(1, dtype=bool)
+    for hold, expected in ((2, [0, 1, 2, -1]), (None, [0, -1, -1, -1])):
+        robots = Actuators(ImpairmentConfig(), 1, 1, 0.01, hold_steps=hold)
+        robots.deliver(0, 0, np.array([5.0]), arrived=0)
+        ages = [int(robots.apply(t, alive)[1][0]) for t in range(4)]
+        assert ages == expected, hold
+
+
+def test_a_late_command_counts_from_its_arrival_an_older_one_never_replaces_a_newer() -> None:
+    from swarm_runtime.comm.links import Actuators
+
+    robots = Actuators(ImpairmentConfig(), 1, 1, 0.01, hold_steps=5)
+    alive = np.ones(1, dtype=bool)
+    robots.deliver(0, 3, np.array([3.0]), arrived=3)
+    assert robots.apply(3, alive)[0][0, 0] == 3.0
+    robots.deliver(0, 1, np.array([1.0]), arrived=4)  # older, late: ignored
+    control, ages = robots.apply(4, alive)
+    assert control[0, 0] == 3.0 and ages[0] == 1
+    robots.deliver(0, 4, np.array([4.0]), arrived=6)  # step 4's, in the simulator's hands at 6
+    assert robots.apply(5, alive)[1][0] == 2  # still step 3's
+    control, ages = robots.apply(6, alive)
+    assert control[0, 0] == 4.0 and ages[0] == 2
+
+
+def test_a_lost_command_is_never_applied_and_a_robot_without_agent_forgets_its_own() -> None:
+    from swarm_runtime.comm.links import Actuators
+
+    lossy = Actuators(ImpairmentConfig(drop=1.0), 1, 1, 0.01, hold_steps=5)
+    lossy.deliver(0, 0, np.array([1.0]), arrived=0)
+    assert lossy.apply(0, np.ones(1, dtype=bool))[1][0] == -1 and lossy.dropped == 1
+    robots = Actuators(ImpairmentConfig(), 2, 1, 0.01, hold_steps=5)
+    for i in range(2):
+        robots.deliver(i, 0, np.array([1.0]), arrived=0)
+    robots.apply(0, np.ones(2, dtype=bool))
+    control, ages = robots.apply(1, np.array([True, False]))  # agent 1 is gone
+    assert ages.tolist() == [1, -1] and control[1, 0] == 0.0
+    assert robots.apply(2, np.ones(2, dtype=bool))[1].tolist() == [2, -1]  # and it did not come back held

@@ -196,20 +196,21 @@ def holding(hold_steps: int | None) -> tuple[ActionCollector, MessageCounters]:
     return c, counters
 
 
-def step(c: ActionCollector, t: int, *acts: tuple[int, int]) -> tuple[dict[int, ActionMsg], list[int]]:
-    """Open step t, deliver (agent, for_step) actions while it is open, close it, apply."""
+def step(c: ActionCollector, t: int, *acts: tuple[int, int]) -> tuple[np.ndarray, list[int]]:
+    """Open step t, deliver (agent, for_step) actions while it is open, close it, apply: the
+    control and the ages."""
     c.begin(t, TEAM)
     for agent, s in acts:
         c.on_action(f"swarm/r/data/act/{agent}", act(agent, s, [0], action=[float(s), 0.0]))
     c.close()
-    chosen, ages = c.applied(t)
-    return chosen, ages.tolist()
+    control, ages = c.applied(t)
+    return control, ages.tolist()
 
 
 def test_on_time_actions_apply_with_age_zero() -> None:
     c, counters = holding(hold_steps=3)
-    chosen, ages = step(c, 0, (0, 0), (1, 0))
-    assert ages == [0, 0] and set(chosen) == {0, 1}
+    control, ages = step(c, 0, (0, 0), (1, 0))
+    assert ages == [0, 0] and control.tolist() == [[0.0, 0.0], [0.0, 0.0]]  # step 0's actions
     assert counters.counts["actions_applied_late"] == 0 and counters.counts["actions_zeroed"] == 0
 
 
@@ -217,8 +218,8 @@ def test_a_late_action_is_applied_from_the_next_step_with_its_age() -> None:
     c, counters = holding(hold_steps=3)
     step(c, 0, (1, 0))  # agent 0 misses step 0: zero control
     c.on_action("swarm/r/data/act/0", act(0, 0, [0], action=[9.0, 0.0]))  # between the steps
-    chosen, ages = step(c, 1, (1, 1))  # and misses step 1 too: its late step-0 action serves
-    assert ages == [1, 0] and chosen[0].action == [9.0, 0.0]
+    control, ages = step(c, 1, (1, 1))  # and misses step 1 too: its late step-0 action serves
+    assert ages == [1, 0] and control.tolist() == [[9.0, 0.0], [1.0, 0.0]]
     assert counters.counts["actions_late"] == 1 and counters.counts["actions_applied_late"] == 1
     assert counters.counts["actions_zeroed"] == 1  # step 0's
 
@@ -249,8 +250,8 @@ def test_a_late_action_older_than_the_held_one_never_replaces_it() -> None:
     step(c, 1, (1, 1))
     c.on_action("swarm/r/data/act/0", act(0, 1, [0], action=[1.0, 0.0]))  # now late: held
     c.on_action("swarm/r/data/act/0", act(0, 0, [0], action=[7.0, 0.0]))  # older still: not taken
-    chosen, ages = step(c, 2, (1, 2))
-    assert ages == [1, 0] and chosen[0].action == [1.0, 0.0]
+    control, ages = step(c, 2, (1, 2))
+    assert ages == [1, 0] and control[0].tolist() == [1.0, 0.0]
     assert counters.counts["actions_late_superseded"] == 1
 
 
