@@ -158,8 +158,9 @@ def print_run(result: object, json_output: bool) -> None:
             total = sum(msg["action_ages"].values())
             ages = ", ".join(f"{k}: {v}" for k, v in msg["action_ages"].items())
             print(
-                f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, older (late, delayed or held) "
-                f"{late / total:.1%}, zero control {msg['fraction_actions_zeroed']:.1%}; "
+                f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, "
+                f"older (late, delayed or held) {late / total:.1%}, "
+                f"zero control {msg['fraction_actions_zeroed']:.1%}; "
                 f"ages in steps {{{ages}}}"
             )
         if msg.get("fraction_aggregates_used") is not None:
