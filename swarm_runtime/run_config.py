@@ -199,9 +199,7 @@ class RunConfig(FrozenModel):
     def action_hold_steps(self, time_step: float) -> int | None:
         """With held actions: how many steps old an applied command may be; None when a robot
         applies only the command that reaches it at the step (``late_actions: zero``)."""
-        if self.late_actions is LateActions.ZERO:
-            return None
-        return int(self.action_hold_s / time_step + 1e-9)
+        return hold_steps(self.late_actions, self.action_hold_s, time_step)
 
     def wall_clock_period(self, time_step: float) -> float:
         """Realtime: seconds between two steps on the wall clock."""
@@ -239,3 +237,16 @@ def episode_config(fields: dict[str, Any], run_id: str) -> RunConfig:
     if config.run_id != run_id:
         raise DecodeError("invalid_fields", "run_id")
     return config
+
+
+def hold_steps(late_actions: LateActions, action_hold_s: float, time_step: float) -> int | None:
+    """:meth:`RunConfig.action_hold_steps` of these fields."""
+    if late_actions is LateActions.ZERO:
+        return None
+    return int(action_hold_s / time_step + 1e-9)
+
+
+def default_hold_steps(time_step: float) -> int | None:
+    """The hold of a run config that leaves ``late_actions`` and ``action_hold_s`` at their defaults."""
+    fields = RunConfig.model_fields
+    return hold_steps(fields["late_actions"].default, fields["action_hold_s"].default, time_step)

@@ -62,6 +62,22 @@ def register(sub: Any) -> None:
     sweep.add_argument(
         "--drop", type=float, nargs="+", default=[0.0, 0.1, 0.3], metavar="P", help="drop probabilities"
     )
+    sweep.add_argument(
+        "--obs-latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0],
+        metavar="D",
+        help="each robot's sensing delays, e.g. 0ms 30ms (docs/runtime.md, 'Sensing and actuation')",
+    )
+    sweep.add_argument(
+        "--act-latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0],
+        metavar="D",
+        help="each robot's actuation delays (commands held as run's defaults hold them)",
+    )
     sweep.add_argument("--trajectories", type=int, default=10, help="trajectories per cell")
     sweep.add_argument(
         "--steps", type=int, default=None, help="steps per trajectory (default: the task's horizon)"
@@ -139,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
             latency_ms=args.latency,
             jitter_ms=args.jitter,
             drop=args.drop,
+            sensing_latency_ms=args.obs_latency,
+            actuation_latency_ms=args.act_latency,
             links=links,
             max_age_steps=args.max_age_steps,
             trajectories=args.trajectories,
@@ -179,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
             f"{metric} {cell[metric]['median']:.3g} | failures {fail['rate']:.0%} "
             f"[{fail['ci95'][0]:.0%}, {fail['ci95'][1]:.0%}] | "
             f"aggregates used {cell['fraction_aggregates_used'] or 0:.0%}"
+            + _robot_links(cell)
             + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
         )
     from swarm_runtime.evaluation.stats import significance
@@ -189,15 +208,21 @@ def run(args: argparse.Namespace) -> int:
         base = rows[0]["baseline"]
         print(
             f"change of the median {metric} from {base['latency_ms']:g} ms ± {base['jitter_ms']:g}, drop "
-            f"{base['drop']:g} (same N, R), paired per trajectory, {b} against {a}:"
+            f"{base['drop']:g}{_robot_links(base)} (same N, R), paired per trajectory, {b} against {a}:"
         )
         for d in rows:
             change = d[metric]
             print(
                 f"  N={d['agents']:<3} R={d['range']:g} m | {d['latency_ms']:>5g} ms ± {d['jitter_ms']:g} | "
                 f"drop {d['drop']:<4g} | {d['a']} {change['a_median_change']:+.3g}, {d['b']} "
-                f"{change['b_median_change']:+.3g} | {significance(change['p'])}"
+                f"{change['b_median_change']:+.3g}{_robot_links(d)} | {significance(change['p'])}"
             )
     print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
     print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
     return exit_codes.OK
+
+
+def _robot_links(row: dict[str, Any]) -> str:
+    """`` | sensing S ms, actuation A ms`` when a row has either delay, else nothing."""
+    sense, act = row.get("sensing_latency_ms", 0.0), row.get("actuation_latency_ms", 0.0)
+    return f" | sensing {sense:g} ms, actuation {act:g} ms" if sense or act else ""

@@ -80,6 +80,12 @@ class SweepSpec(FrozenModel):
     drop: list[Annotated[float, Field(ge=0, le=1)]] = Field(
         min_length=1, description="Independent drop probabilities."
     )
+    sensing_latency_ms: list[NonNegative] = Field(
+        default=[0.0], min_length=1, description="Each robot's sensing delays [ms] (docs/runtime.md)."
+    )
+    actuation_latency_ms: list[NonNegative] = Field(
+        default=[0.0], min_length=1, description="Each robot's actuation delays [ms]; commands are held."
+    )
     links: ImpairmentConfig = Field(
         default_factory=ImpairmentConfig,
         description="The other loss kinds (burst, reception, outages, drop per metre) for every cell; "
@@ -122,6 +128,8 @@ class Cell:
     latency_ms: float
     jitter_ms: float
     drop: float
+    sensing_latency_ms: float = 0.0
+    actuation_latency_ms: float = 0.0
 
     def condition(self) -> dict[str, float | int]:
         return {
@@ -130,17 +138,23 @@ class Cell:
             "latency_ms": self.latency_ms,
             "jitter_ms": self.jitter_ms,
             "drop": self.drop,
+            "sensing_latency_ms": self.sensing_latency_ms,
+            "actuation_latency_ms": self.actuation_latency_ms,
         }
 
     def key(self, spec: SweepSpec) -> str:
         """Hash of everything that determines this cell's result."""
         links = spec.links.model_dump(exclude={"latency_ms", "jitter_ms", "drop", "seed"})
+        condition = self.condition()
+        for robot_link in ("sensing_latency_ms", "actuation_latency_ms"):
+            if not condition[robot_link]:
+                del condition[robot_link]  # a cell without them keeps the key it had before them
         identity = {
             "engine": spec.engine,
             "task": spec.task,
             "task_config": spec.task_config,
             "model": self.model.sha256,
-            **self.condition(),
+            **condition,
             "links": links,
             "max_age_steps": spec.max_age_steps,
             "trajectories": spec.trajectories,
@@ -157,6 +171,14 @@ class Cell:
             seed=link_seed(spec.seed, trajectory),
         )
 
+    def robot_links(self, spec: SweepSpec, trajectory: int) -> dict[str, ImpairmentConfig]:
+        """The run config's ``sensing`` and ``actuation`` of a trajectory (the aggregates' seed)."""
+        seed = link_seed(spec.seed, trajectory)
+        return {
+            "sensing": ImpairmentConfig(latency_ms=self.sensing_latency_ms, seed=seed),
+            "actuation": ImpairmentConfig(latency_ms=self.actuation_latency_ms, seed=seed),
+        }
+
 
 def link_seed(seed: int, trajectory: int) -> int:
     """Impairment seed of trajectory ``trajectory``: the same in every cell of a sweep."""
@@ -170,9 +192,16 @@ def file_sha256(path: str | Path) -> str:
 def cells_of(spec: SweepSpec) -> list[Cell]:
     """The grid, controllers innermost (so paired cells finish together)."""
     return [
-        Cell(model, n, r, lat, jit, drop)
-        for n, r, jit, lat, drop, model in itertools.product(
-            spec.agents, spec.ranges, spec.jitter_ms, spec.latency_ms, spec.drop, spec.models
+        Cell(model, n, r, lat, jit, drop, sense, act)
+        for n, r, jit, sense, act, lat, drop, model in itertools.product(
+            spec.agents,
+            spec.ranges,
+            spec.jitter_ms,
+            spec.sensing_latency_ms,
+            spec.actuation_latency_ms,
+            spec.latency_ms,
+            spec.drop,
+            spec.models,
         )
     ]
 
@@ -207,12 +236,23 @@ def link_statistics(ages: np.ndarray, adjacency: np.ndarray) -> list[dict[str, f
 # ---------------------------------------------------------------------- engines
 def _batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[dict[str, Any]]:
     from swarm_runtime.evaluation.delayed import delayed_links_rollout
+    from swarm_runtime.run_config import default_hold_steps
 
     task = task_for(spec, cell.range)
     initial = initial_states(task, spec, cell.agents)
     seeds = [link_seed(spec.seed, b) for b in range(spec.trajectories)]
+    robot_links = cell.robot_links(spec, 0)  # each trajectory reseeds them with its own seed
     rollout, record = delayed_links_rollout(
-        task, weights, initial, cell.impairment(spec, 0), seeds, spec.max_age_steps, steps=spec.steps
+        task,
+        weights,
+        initial,
+        cell.impairment(spec, 0),
+        seeds,
+        spec.max_age_steps,
+        steps=spec.steps,
+        sensing=robot_links["sensing"],
+        actuation=robot_links["actuation"],
+        hold_steps=default_hold_steps(task.time_step),  # what a runtime cell's run config holds
     )
     links = link_statistics(record.age_array(), rollout.adjacency)
     assert record.dropped is not None
@@ -275,6 +315,7 @@ def _runtime_trajectory(
         steps=spec.steps or task.horizon_steps,
         initial_state=str(folder / "initial.npz"),
         impairment=cell.impairment(spec, trajectory),
+        **cell.robot_links(spec, trajectory),
         max_age_steps=spec.max_age_steps,
     )
     result = run_local(
@@ -427,7 +468,10 @@ def _runtime_cells(
 
 
 # ---------------------------------------------------------------------- summaries
-CONDITION_FIELDS = ("agents", "range", "latency_ms", "jitter_ms", "drop")
+LINK_FIELDS = ("latency_ms", "jitter_ms", "drop", "sensing_latency_ms", "actuation_latency_ms")
+"""The fields of a condition that describe its links (the degradation's baseline is their first values)."""
+
+CONDITION_FIELDS = ("agents", "range", *LINK_FIELDS)
 """The fields of a row that name its condition (the order of :func:`_condition_key`)."""
 
 
@@ -537,7 +581,7 @@ def _degradation(
     """Does one controller degrade less than the other? Per condition, each trajectory's change of
     ``metric`` from the baseline link (the grid's first latency, jitter and drop, at the same N
     and R), averaged over seeds; B's change against A's by Wilcoxon signed-rank."""
-    baseline = (spec.latency_ms[0], spec.jitter_ms[0], spec.drop[0])
+    baseline = tuple(getattr(spec, field)[0] for field in LINK_FIELDS)
     out = []
     for condition, per_controller in sorted(by_condition.items()):
         agents, radius, *link = condition
@@ -553,7 +597,7 @@ def _degradation(
                 **dict(zip(CONDITION_FIELDS, condition, strict=True)),
                 "a": a,
                 "b": b,
-                "baseline": dict(zip(("latency_ms", "jitter_ms", "drop"), baseline, strict=True)),
+                "baseline": dict(zip(LINK_FIELDS, baseline, strict=True)),
                 metric: {
                     "a_median_change": float(np.nanmedian(change_a))
                     if np.isfinite(change_a).any()
@@ -589,19 +633,24 @@ def write_sweep_outputs(
     paths["json"] = json_path
     metric = next(iter(summary["headline_metrics"]))
     label = summary["headline_metrics"][metric]
-    for r, jitter in itertools.product(spec.ranges, spec.jitter_ms):
+    robot = len(spec.sensing_latency_ms) > 1 or len(spec.actuation_latency_ms) > 1
+    for r, jitter, sense, act in itertools.product(
+        spec.ranges, spec.jitter_ms, spec.sensing_latency_ms, spec.actuation_latency_ms
+    ):
         suffix = "" if len(spec.ranges) == 1 and len(spec.jitter_ms) == 1 else f"_R{r:g}_J{jitter:g}"
-        cells = [c for c in summary["cells"] if c["range"] == r and c["jitter_ms"] == jitter]
+        suffix += f"_S{sense:g}_A{act:g}" if robot else ""
+        page = {"range": r, "jitter_ms": jitter, "sensing_latency_ms": sense, "actuation_latency_ms": act}
+        cells = [c for c in summary["cells"] if all(c[k] == v for k, v in page.items())]
         difference = summary["difference"] or {}
         comparisons = [
             c
             for c in summary["comparisons"]
-            if c["range"] == r
-            and c["jitter_ms"] == jitter
+            if all(c[k] == v for k, v in page.items())
             and (c["a"], c["b"]) == (difference.get("a"), difference.get("b"))  # the map's pair
         ]
+        robot_title = f", sensing {sense:g} ms, actuation {act:g} ms" if sense or act else ""
         title = (
-            f"{spec.task}: R = {r:g} m, jitter ± {jitter:g} ms, "
+            f"{spec.task}: R = {r:g} m, jitter ± {jitter:g} ms{robot_title}, "
             f"{spec.trajectories} trajectories per cell ({spec.engine} engine)"
         )
         for kind in ("failure", metric):

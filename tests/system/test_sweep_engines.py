@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from swarm_runtime.cli import main
@@ -64,6 +65,52 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
     assert ages[("30.0", "0.0")] > ages[("0.0", "0.0")]  # the delay reached the agent processes
     # every run of the runtime engine kept its own folder, logs included
     assert len(list((tmp_path / "runtime" / "runs").glob("*/0/trajectory.npz"))) == 4
+
+
+def test_both_engines_agree_on_the_sensing_and_actuation_axes(tmp_path: Path, model_file: Path) -> None:
+    common = [
+        "sweep",
+        "flocking",
+        "--model",
+        f"m={model_file}",
+        "--agents",
+        "4",
+        "--latency",
+        "10ms",
+        "--drop",
+        "0.1",
+        "--obs-latency",
+        "0ms",
+        "25ms",
+        "--act-latency",
+        "15ms",
+        "--trajectories",
+        "1",
+        "--steps",
+        "30",
+        "--quiet",
+    ]
+    assert main([*common, "--engine", "runtime", "--workers", "2", "--out", str(tmp_path / "runtime")]) == 0
+    assert main([*common, "--engine", "batched", "--out", str(tmp_path / "batched")]) == 0
+    runtime = list(csv.DictReader((tmp_path / "runtime" / "results.csv").open()))
+    batched = list(csv.DictReader((tmp_path / "batched" / "results.csv").open()))
+    assert len(runtime) == len(batched) == 2
+    for r, b in zip(runtime, batched, strict=True):
+        assert (r["sensing_latency_ms"], r["actuation_latency_ms"]) == (
+            b["sensing_latency_ms"],
+            b["actuation_latency_ms"],
+        )
+        for name in ("flocking_error", "leader_error", "min_distance", "mean_aggregate_age"):
+            assert float(r[name]) == pytest.approx(float(b[name]), abs=1e-6), name
+    errors = {r["sensing_latency_ms"]: float(r["flocking_error"]) for r in batched}
+    assert errors["0.0"] != errors["25.0"]  # the sensing delay reached the controllers
+    # the runtime engine's robots really read stale sensors and applied delayed commands
+    stale = []
+    for run in sorted((tmp_path / "runtime" / "runs").glob("*/0")):
+        with np.load(run / "trajectory.npz") as data:
+            assert (data["action_age"][0, 2:] == 2).all()  # 15 ms: two ticks later, every step
+            stale.append(int(data["observation_age"].max()))
+    assert sorted(stale) == [0, 3]  # 25 ms of sensing delay: readings three ticks old
 
 
 def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file: Path) -> None:

@@ -207,7 +207,13 @@ def test_degradation_compares_each_controllers_change_from_the_baseline_link(
     # every condition but the baseline (0 ms, drop 0) of the 2 × 2 grid
     assert {(d["latency_ms"], d["drop"]) for d in degradation} == {(0.0, 0.5), (30.0, 0.0), (30.0, 0.5)}
     for d in degradation:
-        assert d["baseline"] == {"latency_ms": 0.0, "jitter_ms": 0.0, "drop": 0.0}
+        assert d["baseline"] == {
+            "latency_ms": 0.0,
+            "jitter_ms": 0.0,
+            "drop": 0.0,
+            "sensing_latency_ms": 0.0,
+            "actuation_latency_ms": 0.0,
+        }
         changes = {
             name: [
                 x - y
