@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 
 def format_certificate_table(cert_summary: dict[str, object], support: str, s_bound_note: str) -> str:
@@ -148,21 +149,7 @@ def print_run(result: object, json_output: bool) -> None:
             f"invalid {totals.get('invalid', 0) + msg['sim'].get('invalid', 0)}, "
             f"actions missed {msg['sim'].get('actions_missed', 0)}"
         )
-        readings = msg.get("observation_ages") or {}
-        if any(k not in ("0", "none") and v for k, v in readings.items()):
-            ages = ", ".join(f"{k}: {v}" for k, v in readings.items() if k != "none")
-            print(f"  sensing: readings used, by age in steps {{{ages}}}")
-        delayed = any(k not in ("0", "none") and v for k, v in (msg.get("action_ages") or {}).items())
-        if (m["mode"] == "realtime" or delayed) and msg.get("action_ages"):
-            late = sum(v for k, v in msg["action_ages"].items() if k not in ("0", "none"))
-            total = sum(msg["action_ages"].values())
-            ages = ", ".join(f"{k}: {v}" for k, v in msg["action_ages"].items())
-            print(
-                f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, "
-                f"older (late, delayed or held) {late / total:.1%}, "
-                f"zero control {msg['fraction_actions_zeroed']:.1%}; "
-                f"ages in steps {{{ages}}}"
-            )
+        _print_robot_links(m, msg)
         if msg.get("fraction_aggregates_used") is not None:
             ages = ", ".join(f"{k}: {v}" for k, v in msg["aggregate_ages"].items())
             print(
@@ -173,3 +160,22 @@ def print_run(result: object, json_output: bool) -> None:
             lat = msg["latency_ms"]
             print(f"  aggregate latency median {lat['median']:.2f} ms, p95 {lat['p95']:.2f} ms")
     print(f"  run folder: {result.out} (trajectory plot: {result.out / 'trajectory.png'})")
+
+
+def _print_robot_links(m: dict[str, Any], msg: dict[str, Any]) -> None:
+    """The sensing line (when a reading was stale) and the actions line (realtime, or delayed)."""
+    readings = msg.get("observation_ages") or {}
+    if any(k not in ("0", "none") and v for k, v in readings.items()):
+        ages = ", ".join(f"{k}: {v}" for k, v in readings.items() if k != "none")
+        print(f"  sensing: readings used, by age in steps {{{ages}}}")
+    delayed = any(k not in ("0", "none") and v for k, v in (msg.get("action_ages") or {}).items())
+    if (m["mode"] == "realtime" or delayed) and msg.get("action_ages"):
+        late = sum(v for k, v in msg["action_ages"].items() if k not in ("0", "none"))
+        total = sum(msg["action_ages"].values())
+        ages = ", ".join(f"{k}: {v}" for k, v in msg["action_ages"].items())
+        print(
+            f"  actions applied on time {msg['fraction_actions_on_time']:.1%}, "
+            f"older (late, delayed or held) {late / total:.1%}, "
+            f"zero control {msg['fraction_actions_zeroed']:.1%}; "
+            f"ages in steps {{{ages}}}"
+        )

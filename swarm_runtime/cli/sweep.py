@@ -62,22 +62,7 @@ def register(sub: Any) -> None:
     sweep.add_argument(
         "--drop", type=float, nargs="+", default=[0.0, 0.1, 0.3], metavar="P", help="drop probabilities"
     )
-    sweep.add_argument(
-        "--obs-latency",
-        type=parse_duration_ms,
-        nargs="+",
-        default=[0.0],
-        metavar="D",
-        help="each robot's sensing delays, e.g. 0ms 30ms (docs/runtime.md, 'Sensing and actuation')",
-    )
-    sweep.add_argument(
-        "--act-latency",
-        type=parse_duration_ms,
-        nargs="+",
-        default=[0.0],
-        metavar="D",
-        help="each robot's actuation delays (commands held as run's defaults hold them)",
-    )
+    _add_robot_link_axes(sweep)
     sweep.add_argument("--trajectories", type=int, default=10, help="trajectories per cell")
     sweep.add_argument(
         "--steps", type=int, default=None, help="steps per trajectory (default: the task's horizon)"
@@ -226,3 +211,23 @@ def _robot_links(row: dict[str, Any]) -> str:
     """`` | sensing S ms, actuation A ms`` when a row has either delay, else nothing."""
     sense, act = row.get("sensing_latency_ms", 0.0), row.get("actuation_latency_ms", 0.0)
     return f" | sensing {sense:g} ms, actuation {act:g} ms" if sense or act else ""
+
+
+def _add_robot_link_axes(parser: argparse.ArgumentParser) -> None:
+    """``--obs-latency`` and ``--act-latency``: each robot's own links as axes of the grid."""
+    parser.add_argument(
+        "--obs-latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0],
+        metavar="D",
+        help="each robot's sensing delays, e.g. 0ms 30ms (docs/runtime.md, 'Sensing and actuation')",
+    )
+    parser.add_argument(
+        "--act-latency",
+        type=parse_duration_ms,
+        nargs="+",
+        default=[0.0],
+        metavar="D",
+        help="each robot's actuation delays (commands held as run's defaults hold them)",
+    )

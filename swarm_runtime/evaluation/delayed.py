@@ -68,54 +68,13 @@ def delayed_links_policy(
     kind = SupportKind(support or weights.config.support)
     tracker = LinkAgeTracker(impairment, seeds, agents, max_age_steps, time_step)
     holder = {"state": policy.initial_aged_state(len(seeds), agents, max_age_steps)}
-    sensors = None
-    if sensing is not None and not sensing.ideal:
-        sensors = [SensingLinks(sensing.replace(seed=seed), agents, time_step) for seed in seeds]
-    readings: dict[int, NDArray[np.float64]] = {}
-    actuators: list[Actuators] | None = None
-    size = weights.config.output_features
-
-    def sensed(observations: Array, t: int) -> NDArray[np.float64]:
-        """(B, N, F) what each robot's controller reads at t: its freshest reading."""
-        obs = np.asarray(observations, dtype=np.float64)
-        if sensors is None:
-            if record is not None:
-                record.observation_ages.append(np.zeros(obs.shape[:2], dtype=np.int64))
-            return obs
-        readings[t] = obs
-        read = np.stack([s.step(t) for s in sensors])  # (B, N) the step of each robot's reading
-        for old in [s for s in readings if s < read.min()]:
-            del readings[old]
-        if record is not None:
-            record.observation_ages.append(t - read)
-        out = np.empty_like(obs)
-        for b, i in np.ndindex(*read.shape):
-            out[b, i] = readings[int(read[b, i])][b, i]
-        return out
-
-    def actuated(computed: NDArray[np.float64], t: int) -> NDArray[np.float64]:
-        """(B, N, A) what each robot's actuator applies at t."""
-        nonlocal actuators
-        if actuation is None or actuation.ideal:  # every command reaches its robot at its step
-            if record is not None:
-                record.action_ages.append(np.zeros(computed.shape[:2], dtype=np.int16))
-            return computed
-        if actuators is None:
-            actuators = [
-                Actuators(actuation.replace(seed=seed), agents, size, time_step, hold_steps) for seed in seeds
-            ]
-        alive = np.ones(agents, dtype=bool)
-        control, ages = np.empty_like(computed), np.empty(computed.shape[:2], dtype=np.int16)
-        for b, robots in enumerate(actuators):
-            for i in range(agents):
-                robots.deliver(i, t, computed[b, i], arrived=t)
-            control[b], ages[b] = robots.apply(t, alive)
-        if record is not None:
-            record.action_ages.append(ages)
-        return control
+    sensed = _Sensing(sensing, seeds, agents, time_step, record)
+    actuated = _Actuation(
+        actuation, seeds, agents, weights.config.output_features, time_step, hold_steps, record
+    )
 
     def act(state: WorldState, observations: Array, adjacency: Array, t: int) -> Array:
-        observations = sensed(observations, t)
+        observations = sensed.read(observations, t)
         links = tracker.step(adjacency, link_lengths(state.positions))
         own, coefficients = aged_shift_coefficients(kind, links.ages, links.degrees, max_age_steps)
         if record is not None:
@@ -128,9 +87,83 @@ def delayed_links_policy(
                 torch.from_numpy(own),
                 torch.from_numpy(coefficients),
             )
-        return actuated(action.numpy(), t)
+        return actuated.apply(action.numpy(), t)
 
     return act
+
+
+class _Sensing:
+    """What each robot's controller reads: its freshest reading through its sensing link."""
+
+    def __init__(
+        self,
+        config: ImpairmentConfig | None,
+        seeds: list[int],
+        agents: int,
+        time_step: float,
+        record: LinkRecord | None,
+    ) -> None:
+        self.links = None
+        if config is not None and not config.ideal:
+            self.links = [SensingLinks(config.replace(seed=seed), agents, time_step) for seed in seeds]
+        self.readings: dict[int, NDArray[np.float64]] = {}
+        """Step → the observations of that step still in some robot's sensing link."""
+        self.record = record
+
+    def read(self, observations: Array, t: int) -> NDArray[np.float64]:
+        """(B, N, F) what each robot's controller reads at ``t``."""
+        obs = np.asarray(observations, dtype=np.float64)
+        if self.links is None:
+            if self.record is not None:
+                self.record.observation_ages.append(np.zeros(obs.shape[:2], dtype=np.int64))
+            return obs
+        self.readings[t] = obs
+        read = np.stack([s.step(t) for s in self.links])  # (B, N) the step of each robot's reading
+        for old in [s for s in self.readings if s < read.min()]:
+            del self.readings[old]
+        if self.record is not None:
+            self.record.observation_ages.append(t - read)
+        out = np.empty_like(obs)
+        for b, i in np.ndindex(*read.shape):
+            out[b, i] = self.readings[int(read[b, i])][b, i]
+        return out
+
+
+class _Actuation:
+    """What each robot's actuator applies: the newest command that reached it, held."""
+
+    def __init__(
+        self,
+        config: ImpairmentConfig | None,
+        seeds: list[int],
+        agents: int,
+        size: int,
+        time_step: float,
+        hold_steps: int | None,
+        record: LinkRecord | None,
+    ) -> None:
+        self.actuators = None
+        if config is not None and not config.ideal:  # else every command reaches its robot at its step
+            self.actuators = [
+                Actuators(config.replace(seed=seed), agents, size, time_step, hold_steps) for seed in seeds
+            ]
+        self.alive = np.ones(agents, dtype=bool)
+        self.record = record
+
+    def apply(self, computed: NDArray[np.float64], t: int) -> NDArray[np.float64]:
+        """(B, N, A) the control each robot applies at ``t``, from the commands computed for it."""
+        if self.actuators is None:
+            if self.record is not None:
+                self.record.action_ages.append(np.zeros(computed.shape[:2], dtype=np.int16))
+            return computed
+        control, ages = np.empty_like(computed), np.empty(computed.shape[:2], dtype=np.int16)
+        for b, robots in enumerate(self.actuators):
+            for i in range(computed.shape[1]):
+                robots.deliver(i, t, computed[b, i], arrived=t)
+            control[b], ages[b] = robots.apply(t, self.alive)
+        if self.record is not None:
+            self.record.action_ages.append(ages)
+        return control
 
 
 def delayed_links_rollout(

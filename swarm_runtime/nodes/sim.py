@@ -893,6 +893,31 @@ class SimServer:
         if result.get("probe_gap") is not None:
             metrics["probe"] = probe_summary(result["probe_gap"][0], metrics["certificate_reported"])
         write_atomically(self.out / "metrics.json", strict_json(metrics))
+        messages = self._messages(result)
+        write_atomically(self.out / "messages.json", strict_json(messages))
+        from swarm_runtime.plots import plot_trajectories
+
+        tmp_png = self.out / "trajectory.tmp.png"
+        plot_trajectories(
+            {self._picture_label(): rollout},
+            tmp_png,
+            title=self._picture_title(metrics),
+            scene=self.task.scene,
+        )
+        tmp_png.replace(self.out / "trajectory.png")
+        if result.get("probe_gap") is not None:
+            from swarm_runtime.plots import plot_probe
+
+            tmp_probe = self.out / "probe.tmp.png"
+            plot_probe(result["probe_gap"][0], metrics["probe"], tmp_probe, self.task.time_step)
+            tmp_probe.replace(self.out / "probe.png")
+        if self.config.record:
+            self._write_record(code, metrics)
+        return {"metrics": metrics, "messages": messages}
+
+    def _messages(self, result: dict[str, Any]) -> dict[str, Any]:
+        """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
+        rollout: Rollout[Any] = result["rollout"]
         totals: dict[str, int] = {}
         latencies: list[float] = []
         for report in self.reports.values():
@@ -928,26 +953,7 @@ class SimServer:
                 for k, v in sorted(self.reports.items())
             },
         }
-        write_atomically(self.out / "messages.json", strict_json(messages))
-        from swarm_runtime.plots import plot_trajectories
-
-        tmp_png = self.out / "trajectory.tmp.png"
-        plot_trajectories(
-            {self._picture_label(): rollout},
-            tmp_png,
-            title=self._picture_title(metrics),
-            scene=self.task.scene,
-        )
-        tmp_png.replace(self.out / "trajectory.png")
-        if result.get("probe_gap") is not None:
-            from swarm_runtime.plots import plot_probe
-
-            tmp_probe = self.out / "probe.tmp.png"
-            plot_probe(result["probe_gap"][0], metrics["probe"], tmp_probe, self.task.time_step)
-            tmp_probe.replace(self.out / "probe.png")
-        if self.config.record:
-            self._write_record(code, metrics)
-        return {"metrics": metrics, "messages": messages}
+        return messages
 
     def _write_record(self, code: int, metrics: dict[str, Any]) -> None:
         """The sim's part of the recording: the world per step, the run, the certificate, the model."""
