@@ -51,6 +51,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery, Inbox
 from swarm_runtime.protocol.agent import AgentProtocol, Send, check_peers
+from swarm_runtime.protocol.episodes import AgentEpisodes, EndVerdict, ResetVerdict
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import RunConfig, episode_config
 from swarm_runtime.stability.certificate import ModelCertificate, certify
@@ -89,8 +90,8 @@ class AgentNode:
         self.key = key
         """This agent's secret (comm/auth.py): RESET, END, STOP and observations count only with its
         tag, and what it sends carries it; None: unauthenticated (the episode rules still hold)."""
-        self._conflicting_nonces: set[str] = set()
-        """Nonces of a second, different RESET for the current episode (a forgery or a second sim)."""
+        self.episodes = AgentEpisodes(agent_id)
+        """Which RESET, END and STOP this agent obeys (protocol/episodes.py)."""
         self.keys = keys
         self.agent_id = agent_id
         self.zenoh = zenoh
@@ -119,13 +120,9 @@ class AgentNode:
         self.node_counters = MessageCounters()
         """What the node itself counts (RESETs, messages outside an episode); added to each report."""
         self.core: AgentProtocol | None = None
-        self.nonce: str | None = None
-        """The current episode's nonce: END and STOP must carry it (a late forger cannot know it)."""
         self._send: Callable[[list[Send]], None] = lambda sends: None
         self._progress = (0, time.time())
         """(observations accepted, when that count last grew), for the stalled-sim watchdog."""
-        self.episode = -1
-        """The last episode this agent was RESET for (−1: none yet)."""
         self.dead_peers: set[int] = set()
         self.inbox = Inbox()
         self.sim_seen = False
@@ -137,6 +134,16 @@ class AgentNode:
         self._publish: dict[str, Callable[[bytes], Any]] = {}
         self._aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
         """(receiver, lossless) → publisher; receiver None: the broadcast key."""
+
+    @property
+    def episode(self) -> int:
+        """The last episode this agent was RESET for (−1: none yet)."""
+        return self.episodes.episode
+
+    @property
+    def nonce(self) -> str | None:
+        """The current episode's nonce: END and STOP must carry it (a late forger cannot know it)."""
+        return self.episodes.nonce
 
     def _aggregate_publisher(self, receiver: int | None, lossless: bool) -> Any:
         """Declared once; addressed, an agent sends to its candidates only."""
@@ -219,36 +226,25 @@ class AgentNode:
         except DecodeError as exc:
             self.node_counters.invalid(exc)
             return
-        if msg.episode == self.episode:
-            if msg.nonce != self.nonce:
-                self._conflicting_reset(msg)
-            elif self.agent_id in msg.rejoining:
-                # the sim resumes us at a later step (we missed some): the next observation may skip
-                if self.core is not None:
-                    self._send(self.core.resync(msg.step))
-                self.node_counters.add("resyncs")
-            else:
-                self.node_counters.add("resets_repeated")  # a repeat for agents that rejoin: a no-op
+        previous = (self.episodes.episode, self.episodes.nonce)
+        verdict = self.episodes.on_reset(msg.episode, msg.nonce, msg.rejoining, config.agents)
+        self.node_counters.add(verdict.value)
+        if verdict is ResetVerdict.CONFLICT:
+            self._conflicting_reset(msg)
             return
-        # Episodes follow one another: the next one, or, for a process that was never RESET (it was
-        # restarted), the one under way that the sim resumes it in. Anything else (an old RESET, one
-        # far ahead that would make every genuine one stale) is refused.
-        follows = msg.episode == self.episode + 1 or (self.episode == -1 and self.agent_id in msg.rejoining)
-        if not follows:
-            self.node_counters.add("resets_stale" if msg.episode < self.episode else "resets_out_of_sequence")
+        if verdict is ResetVerdict.RESYNC and self.core is not None:
+            # the sim resumes us at a later step (we missed some): the next observation may skip
+            self._send(self.core.resync(msg.step))
+        if verdict not in (ResetVerdict.START, ResetVerdict.SIT_OUT):
             return
-        self._conflicting_nonces = set()
         if self.core is not None:
-            self._send_report()  # a new episode ends the previous one, also without END
+            self._send_report(*previous)  # a new episode ends the previous one, also without END
         self.core = None
-        self.episode = msg.episode
-        self.nonce = msg.nonce
-        self.node_counters.add("resets")
-        if self.agent_id >= config.agents:
+        if verdict is ResetVerdict.SIT_OUT:
             # A smaller team: this agent sits the episode out, and stops hearing the team's
             # aggregates (the router need not copy every one of them to it).
+            self.node_counters.add("resets")
             self._hear_aggregates(None)
-            self.node_counters.add("episodes_sat_out")
             return
         self._hear_aggregates(config.addressed)  # before the ack: the router knows it before step 0
         refused, cert = None, None
@@ -330,24 +326,20 @@ class AgentNode:
         """A second, different RESET for the episode under way: one of the two is forged (or two sims
         share the run id), and nothing tells which. The agent runs neither and says so to both, so
         the genuine sim ends the run naming the cause (exit code 9) instead of running a forgery."""
-        if msg.nonce in self._conflicting_nonces:
-            self.node_counters.add("resets_repeated")
-            return
-        self._conflicting_nonces.add(msg.nonce)
-        self.node_counters.add("resets_conflicting")
         print(
             f"agent {self.agent_id}: two different RESETs for episode {msg.episode}; running neither",
             file=sys.stderr,
         )
         self.core = None
-        for nonce in (self.nonce, msg.nonce):
-            if nonce is None:
-                continue
+        for nonce in self.episodes.conflict_answers(msg.nonce):
             refusal = "two different RESETs for this episode"
             self._send_ack(msg, nonce, secrets.token_hex(16), refusal, conflict=True)
 
-    def _send_report(self) -> None:
-        """The ending episode's statistics (with the node's and the inbox's counts)."""
+    def _send_report(self, episode: int | None = None, nonce: str | None = None) -> None:
+        """The ending episode's statistics (with the node's and the inbox's counts); ``episode`` and
+        ``nonce`` default to the current episode's."""
+        if episode is None:
+            episode, nonce = self.episode, self.nonce
         core = self.core
         counters = MessageCounters()
         if core is not None:
@@ -359,13 +351,13 @@ class AgentNode:
         self.inbox.dropped.clear()
         self.node_counters = MessageCounters()
         report = ReportMsg(
-            episode=max(self.episode, 0),
+            episode=max(episode, 0),
             agent=self.agent_id,
             counters=counters.as_dict(),
             latency_ms=core.latencies if core is not None else [],
             diss_values=self._episode_diss,
             weights_sha256=self._episode_weights,
-            nonce=self.nonce or "",
+            nonce=nonce or "",
         )
         self._publish["report"](self._to_sim(self.keys.report(self.agent_id), encode(report)))
 
@@ -440,13 +432,14 @@ class AgentNode:
             except DecodeError as exc:
                 self.counters.invalid(exc)
                 return None
-            if end.nonce != self.nonce:
-                self.node_counters.add("ends_refused")
-            elif end.episode == self.episode and self.core is not None:
+            verdict = self.episodes.on_end(end.episode, end.nonce, running=self.core is not None)
+            if verdict is EndVerdict.REFUSED:
+                self.node_counters.add(verdict.value)
+            elif verdict is EndVerdict.END:
                 self._send_report()
                 self.core = None
             else:
-                self.counters.add("ends_unexpected")
+                self.counters.add(verdict.value)
         elif delivery.kind == EventKind.STOP:
             return exit_codes.OK if self._valid_stop(delivery.payload) else None
         return None
@@ -468,7 +461,7 @@ class AgentNode:
         except DecodeError as exc:
             self.counters.invalid(exc)
             return False
-        if self.nonce is not None and stop.nonce != self.nonce and stop.nonce not in self._conflicting_nonces:
+        if not self.episodes.obeys_stop(stop.nonce):
             self.counters.add("stops_refused")
             return False
         return True
