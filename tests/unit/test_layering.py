@@ -174,7 +174,6 @@ LONG_FUNCTIONS = {
     "swarm_runtime/deploy/plan.py": {"write_plan"},
     "swarm_runtime/evaluation/study.py": {"check_claim", "_report"},
     "swarm_runtime/evaluation/evaluate.py": {"run_evaluation"},
-    "swarm_runtime/nodes/agent.py": {"_on_reset"},
     "swarm_runtime/nodes/sim.py": {"_run_steps"},
     "swarm_runtime/nodes/worker.py": {"run_worker", "_run_job"},
     "swarm_runtime/outputs/live_view.py": {"publish"},
