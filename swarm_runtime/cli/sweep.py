@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
             + _robot_links(cell)
             + (f" | {cell['seeds']} seeds" if cell["seeds"] > 1 else "")
         )
-    from swarm_runtime.evaluation.stats import significance
+    from swarm_runtime.evaluation.stats import ALPHA, pairs_needed, significance, smallest_wilcoxon_p
 
     pairs = list(dict.fromkeys((d["a"], d["b"]) for d in summary["degradation"]))
     for a, b in pairs:
@@ -199,8 +199,16 @@ def run(args: argparse.Namespace) -> int:
             change = d[metric]
             print(
                 f"  N={d['agents']:<3} R={d['range']:g} m | {d['latency_ms']:>5g} ms ± {d['jitter_ms']:g} | "
-                f"drop {d['drop']:<4g} | {d['a']} {change['a_median_change']:+.3g}, {d['b']} "
-                f"{change['b_median_change']:+.3g}{_robot_links(d)} | {significance(change['p'])}"
+                f"drop {d['drop']:<4g}{_robot_links(d)} | {d['a']} {change['a_median_change']:+.3g}, "
+                f"{d['b']} {change['b_median_change']:+.3g} | {direction(change, a, b)} | "
+                f"{significance(change['p'])}"
+            )
+        pairs_seen = min(d[metric]["n"] for d in rows)
+        if smallest_wilcoxon_p(pairs_seen) >= ALPHA:
+            print(
+                f"  warning: with {pairs_seen} paired trajectories no test can reach p < {ALPHA:g} (the "
+                f"smallest p is {smallest_wilcoxon_p(pairs_seen):.3g}); use --trajectories {pairs_needed()} "
+                "or more"
             )
     print(f"results: {outcome.paths['csv']}, {outcome.paths['json']}")
     print("heatmaps: " + ", ".join(str(p) for k, p in outcome.paths.items() if k.startswith("heatmap")))
@@ -231,3 +239,21 @@ def _add_robot_link_axes(parser: argparse.ArgumentParser) -> None:
         metavar="D",
         help="each robot's actuation delays (commands held as run's defaults hold them)",
     )
+
+
+def direction(change: dict[str, Any], a: str, b: str) -> str:
+    """Which controller degraded less, on how many trajectories, by how much (median, 95 % CI)."""
+    lower, higher, n = change["b_lower"], change["b_higher"], change["n"]
+    difference, interval = change["median_difference"], change.get("median_difference_ci95")
+    if difference is None or lower == higher:
+        return f"neither degrades less ({lower} of {n} trajectories each way)"
+    better, count = (b, lower) if lower > higher else (a, higher)
+    size = abs(difference)
+    shown = f", by {size:.3g}" if interval is None else f", by {size:.3g} [{_span(interval, difference)}]"
+    return f"{better} degrades less on {count} of {n} trajectories{shown}"
+
+
+def _span(interval: list[float], difference: float) -> str:
+    """The CI of B − A as a span of the amount the better one degrades less (same sign as shown)."""
+    low, high = sorted(abs(x) if (x < 0) == (difference < 0) else -abs(x) for x in interval)
+    return f"{low:.3g}, {high:.3g}"

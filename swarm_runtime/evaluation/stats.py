@@ -21,6 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import stats
 
+ALPHA = 0.05
+"""The significance level of every test this project reports."""
+
 
 def wilson_interval(failures: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion; (0, 1) when there are no trials."""
@@ -53,6 +56,7 @@ def paired_errors(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
     out: dict[str, Any] = {
         "n": int(diff.size),
         "median_difference": float(np.median(diff)) if diff.size else None,
+        "median_difference_ci95": median_interval(diff),
         "b_lower": int((diff < 0).sum()),
         "b_higher": int((diff > 0).sum()),
         "p": None,
@@ -67,6 +71,17 @@ def paired_errors(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
             stats.wilcoxon(x, y, zero_method="wilcox", alternative="two-sided", method=method).pvalue
         )
     return out
+
+
+def median_interval(values: ArrayLike, resamples: int = 2000, seed: int = 0) -> list[float] | None:
+    """95 % percentile-bootstrap interval of the median of ``values`` (seeded: the same values give
+    the same interval); None for fewer than two values."""
+    x = np.asarray(values, dtype=float)
+    if x.size < 2:
+        return None
+    draws = np.random.default_rng(seed).integers(0, x.size, size=(resamples, x.size))
+    medians = np.median(x[draws], axis=1)
+    return [float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))]
 
 
 def smallest_wilcoxon_p(pairs: int) -> float:
@@ -113,7 +128,15 @@ def paired_failure_fractions(a: ArrayLike, b: ArrayLike, one_seed_each: bool) ->
     return out
 
 
-def significance(p: float | None, alpha: float = 0.05) -> str:
+def pairs_needed(alpha: float = ALPHA) -> int:
+    """The fewest pairs whose exact signed-rank test can give p < ``alpha`` (6 at 0.05)."""
+    pairs = 1
+    while smallest_wilcoxon_p(pairs) >= alpha:
+        pairs += 1
+    return pairs
+
+
+def significance(p: float | None, alpha: float = ALPHA) -> str:
     """Words for a p-value: 'differs (p = 0.003)' or 'no significant difference (p = 0.4)'."""
     if p is None:
         return "no test possible (identical pairs)"

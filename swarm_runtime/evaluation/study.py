@@ -31,6 +31,7 @@ import numpy as np
 
 from swarm_runtime.evaluation.evaluate import EXPERT, EvaluationResult
 from swarm_runtime.evaluation.stats import (
+    ALPHA,
     mean_over_seeds,
     oriented_pairs,
     paired_bootstrap,
@@ -42,8 +43,6 @@ from swarm_runtime.evaluation.stats import (
     trend,
 )
 from swarm_runtime.tasks.base import Condition, PaperClaim, Scene
-
-ALPHA = 0.05
 
 
 # ---------------------------------------------------------------------- per-trajectory values

@@ -669,4 +669,46 @@ def write_sweep_outputs(
                 title=title,
             )
             paths[path.stem] = path
+        degradation = [
+            d
+            for d in summary["degradation"]
+            if all(d[k] == v for k, v in page.items())
+            and (d["a"], d["b"]) == (difference.get("a"), difference.get("b"))
+        ]
+        if degradation:
+            path = out / f"heatmap_degradation_{metric}{suffix}.png"
+            plot_sweep_heatmaps(
+                *_degradation_cells(degradation, metric, spec),
+                controllers=list(spec.controllers()),
+                agents=spec.agents,
+                latencies=spec.latency_ms,
+                drops=spec.drop,
+                metric="change",
+                label=f"median change of {label}",
+                difference=summary["difference"],
+                path=path,
+                title=title + f"\nchange from {spec.latency_ms[0]:g} ms, drop {spec.drop[0]:g}, paired",
+            )
+            paths[path.stem] = path
     return paths
+
+
+def _degradation_cells(
+    degradation: list[dict[str, Any]], metric: str, spec: SweepSpec
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The degradation rows as heatmap cells (each controller's median change, 0 at the baseline)
+    and comparisons (the paired test of the changes)."""
+    cells, comparisons = [], []
+    for d in degradation:
+        where = {"agents": d["agents"], "drop": d["drop"], "latency_ms": d["latency_ms"]}
+        change = d[metric]
+        for side in ("a", "b"):
+            cells.append(
+                {**where, "controller": d[side], "change": {"median": change[f"{side}_median_change"]}}
+            )
+        comparisons.append({**where, "a": d["a"], "b": d["b"], "change": change})
+    for n in {d["agents"] for d in degradation}:
+        for name in {d[side] for d in degradation for side in ("a", "b")}:
+            base = {"agents": n, "drop": spec.drop[0], "latency_ms": spec.latency_ms[0]}
+            cells.append({**base, "controller": name, "change": {"median": 0.0}})
+    return cells, comparisons

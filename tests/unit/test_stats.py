@@ -143,3 +143,14 @@ def test_a_trend_needs_three_finite_values_that_vary() -> None:
         result = trend(x, y)
         assert result["p"] is None and result["spearman_rho"] is None, why
     assert trend([1, 2, 3, 4], [0.1, np.nan, 0.2, 0.5])["n"] == 3  # the NaN trial is left out
+
+
+def test_the_median_interval_holds_the_median_is_seeded_and_needs_two_values() -> None:
+    from swarm_runtime.evaluation.stats import median_interval, pairs_needed
+
+    values = [0.1, 0.4, 0.2, 0.9, 0.3, 0.5]
+    low, high = median_interval(values)  # type: ignore[misc]
+    assert low <= float(np.median(values)) <= high and low < high
+    assert median_interval(values) == median_interval(values)
+    assert median_interval([1.0]) is None and median_interval([]) is None
+    assert pairs_needed(0.05) == 6 and pairs_needed(0.2) == 4  # 2/2⁶ < 0.05 ≤ 2/2⁵

@@ -284,3 +284,45 @@ def test_a_sweep_of_three_controllers_reports_each_pair(
     # c is a's file: every one of their paired differences is zero
     same = [c for c in summary["comparisons"] if (c["a"], c["b"]) == ("a", "c")]
     assert same and all(c["flocking_error"]["median_difference"] == 0 for c in same)
+
+
+def test_the_printed_degradation_says_which_degrades_less_and_when_no_test_can_tell(
+    tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "printed"
+    args = ["sweep", "flocking", "--out", str(out), "--quiet", *GRID]
+    for m in models:
+        args += ["--model", str(m)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    rows = [line for line in printed.splitlines() if "degrades less" in line]
+    assert len(rows) == 3  # the three conditions beside the baseline
+    assert all(" of 3 trajectories" in line for line in rows)
+    # three pairs allow p ≥ 0.25 at best: said once, with the size that could answer
+    assert printed.count("warning: with 3 paired trajectories no test can reach p < 0.05") == 1
+    assert "use --trajectories 6 or more" in printed
+    assert (out / "heatmap_degradation_flocking_error.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("lower", "higher", "expected"),
+    [
+        (3, 1, "b degrades less on 3 of 4 trajectories, by 0.2 [0.1, 0.3]"),
+        (1, 3, "a degrades less on 3 of 4 trajectories, by 0.2 [0.1, 0.3]"),
+        (2, 2, "neither degrades less (2 of 4 trajectories each way)"),
+    ],
+)
+def test_the_direction_names_the_controller_its_count_and_the_interval(
+    lower: int, higher: int, expected: str
+) -> None:
+    from swarm_runtime.cli.sweep import direction
+
+    sign = -1.0 if lower > higher else 1.0  # B − A: negative when B degrades less
+    change = {
+        "n": 4,
+        "b_lower": lower,
+        "b_higher": higher,
+        "median_difference": sign * 0.2,
+        "median_difference_ci95": sorted([sign * 0.3, sign * 0.1]),
+    }
+    assert direction(change, "a", "b") == expected
