@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--live", type=int, default=None, metavar="PORT", help="with --config: serve the run to Foxglove"
     )
+    parser.add_argument(
+        "--json", action="store_true", help="with --config: print the summary as JSON, not as swarm run does"
+    )
     parser.add_argument("--run", help="without --config: the coordinator run id to serve")
     parser.add_argument("--worker", help="without --config: this worker's id")
     parser.add_argument("--agents-max", type=int, default=None, help="worker: its agent processes")
@@ -76,6 +79,7 @@ def main(argv: Sequence[str]) -> int:
                 progress=args.progress,
                 live_port=args.live,
                 key=key,
+                summary_json=args.json,
             )
     except (ConfigError, ModelFileError, ValueError) as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)

@@ -287,9 +287,12 @@ class SimServer:
         progress: bool = False,
         live_port: int | None = None,
         key: Key | None = None,
+        summary_json: bool = False,
     ) -> None:
         self._init_swarm(RunKeys(config.run_id), config.agents, zenoh, out, progress, key)
         self.live_port = live_port
+        self.summary_json = summary_json
+        """Print the finished run's summary as one JSON object instead of ``swarm run``'s lines."""
         self._begin(config, initial=None, episode=0)
         from swarm_runtime.model.weights import load_weights
 
@@ -1159,7 +1162,9 @@ class SimServer:
             # leave half a folder, so signals are held until the files are in place.
             with _signals_held() as held:
                 written = self._write(self._result(), code)
-            print(json.dumps({"run_folder": str(self.out), "metrics": written["metrics"]}))
+            from swarm_runtime.outputs.summary import print_run_summary
+
+            print_run_summary(code, self.out, written["metrics"], written["messages"], self.summary_json)
             return held.code if held.code is not None and code == exit_codes.OK else code
         finally:
             if self._record is not None:
