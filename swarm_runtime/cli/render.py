@@ -65,10 +65,21 @@ def format_measured(measured: dict[str, object]) -> str:
             + " (standard), "
             + ", ".join(f"{d:.3f}" for d in measured.get("diss_tight") or [])  # type: ignore[attr-defined]
             + " (tight)",
+            *_delayed_line(measured.get("contraction_delayed")),
             f"  memory: open-loop MSE {memory['mse']:.4f}; with the state zeroed every step "
             f"{memory['mse_state_reset_every_step']:.4f} (× {memory['reset_error_ratio']:.2f})",
         ]
     )
+
+
+def _delayed_line(delayed: object) -> list[str]:
+    """The unit-delayed form's rate: what the agents run and ``swarm run --probe`` measures."""
+    if not isinstance(delayed, dict):
+        return []
+    return [
+        f"  unit-delayed form (the agents'; swarm run --probe): rate per step "
+        f"{delayed['rate_per_step']:.3f} (median), {delayed['worst_rate_per_step']:.3f} (worst)"
+    ]
 
 
 def print_run(result: object, json_output: bool) -> None:

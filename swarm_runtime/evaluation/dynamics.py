@@ -70,21 +70,60 @@ def measure_dynamics(
     contraction_steps: int = 100,
 ) -> dict[str, Any]:
     """Certificate, measured contraction (first ``contraction_steps`` steps) and memory of
-    ``weights`` on expert trajectories ``groups``."""
+    ``weights`` on expert trajectories ``groups``.
+
+    Contraction is measured in both filter forms: ``contraction`` in the instantaneous one (the
+    recurrence the certificate bounds, one step at a time) and ``contraction_delayed`` in the
+    unit-delayed one the agents run (the figure ``swarm run --probe`` measures, where a state
+    difference also rides the taps' pipeline). Each runs a second copy of the whole team from
+    another initial state on the same inputs.
+    """
     policy = GGNNPolicy.from_weights(weights, dtype=torch.float64)
     reset = GGNNPolicy.from_weights(stateless(weights), dtype=torch.float64)
     form = FilterForm.INSTANTANEOUS
     sequences = _sequences(task, groups, weights.config.support)
-    generator = torch.Generator().manual_seed(seed)
-    gaps: list[np.ndarray] = []
     squared, squared_reset, count = 0.0, 0.0, 0
     scale = weights.config.max_output
     with torch.no_grad():
         for features, supports, targets in sequences:
-            batch, steps, agents, _ = features.shape
             squared += float((((policy(features, supports, form) - targets) / scale) ** 2).sum())
             squared_reset += float((((reset(features, supports, form) - targets) / scale) ** 2).sum())
             count += int(targets.numel())
+    cert = certify(weights)
+    mse, mse_reset = squared / count, squared_reset / count
+    instantaneous = _contraction(policy, sequences, FilterForm.INSTANTANEOUS, seed, contraction_steps)
+    delayed = _contraction(policy, sequences, FilterForm.DELAYED, seed, contraction_steps)
+    delayed.pop("trajectories")
+    return {
+        "diss": [layer.diss for layer in cert.layers],
+        "diss_tight": cert.diss_tight_values,
+        "certified_diss": cert.diss,
+        "certified_by": cert.diss_bound,
+        "contraction": instantaneous,
+        "contraction_delayed": delayed,
+        "memory": {
+            "mse": mse,
+            "mse_state_reset_every_step": mse_reset,
+            "reset_error_ratio": mse_reset / mse if mse > 0 else None,
+        },
+        "trajectories": instantaneous.pop("trajectories"),
+    }
+
+
+def _contraction(
+    policy: GGNNPolicy,
+    sequences: list[tuple[torch.Tensor, ...]],
+    form: FilterForm,
+    seed: int,
+    contraction_steps: int,
+) -> dict[str, Any]:
+    """The gap between two copies of the team in ``form`` and its per-step rate (the one estimator,
+    stability/measured.py, from the gap after the first step as the probe sees it)."""
+    generator = torch.Generator().manual_seed(seed)
+    gaps: list[np.ndarray] = []
+    with torch.no_grad():
+        for features, supports, _targets in sequences:
+            batch, steps, agents, _ = features.shape
             state = policy.initial_state(batch, agents, form)
             other = policy.initial_state(batch, agents, form)
             other.states = [
@@ -101,24 +140,12 @@ def measure_dynamics(
     horizon = min(g.shape[1] for g in gaps)
     gap_all = np.concatenate([g[:, :horizon] for g in gaps])
     median_gap = np.median(gap_all, axis=0)
-    cert = certify(weights)
-    mse, mse_reset = squared / count, squared_reset / count
     return {
-        "diss": [layer.diss for layer in cert.layers],
-        "diss_tight": cert.diss_tight_values,
-        "certified_diss": cert.diss,
-        "certified_by": cert.diss_bound,
-        "contraction": {
-            "initial_gap": float(median_gap[0]),
-            "gap_at_step": {str(t): float(median_gap[t]) for t in CHECKPOINTS if t < len(median_gap)},
-            "rate_per_step": contraction_rate(median_gap),
-            "worst_rate_per_step": contraction_rate(np.max(gap_all, axis=0)),
-        },
-        "memory": {
-            "mse": mse,
-            "mse_state_reset_every_step": mse_reset,
-            "reset_error_ratio": mse_reset / mse if mse > 0 else None,
-        },
+        "form": form.value,
+        "initial_gap": float(median_gap[0]),
+        "gap_at_step": {str(t): float(median_gap[t]) for t in CHECKPOINTS if t < len(median_gap)},
+        "rate_per_step": contraction_rate(median_gap[1:]),
+        "worst_rate_per_step": contraction_rate(np.max(gap_all, axis=0)[1:]),
         "trajectories": int(gap_all.shape[0]),
     }
 
