@@ -27,6 +27,7 @@ def register(sub: Any) -> None:
         "run",
         help="run a swarm of agent processes over Zenoh on this machine",
         description="Start a Zenoh router, the simulation server and N agent processes; print metrics.",
+        epilog="What each printed figure means: README.md, 'Reading the output'.",
     )
     add_run_arguments(parser)
     parser.set_defaults(handler=run)

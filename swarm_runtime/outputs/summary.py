@@ -80,7 +80,8 @@ def print_run_summary(
             print("  no aggregates expected")
         print(
             f"  dropped (emulated) {totals.get('aggregates_dropped_emulated', 0)}{drop_reasons(totals)}, "
-            f"missed {totals.get('aggregates_missed', 0)}, late {totals.get('aggregates_late', 0)}, "
+            f"missed {totals.get('aggregates_missed', 0)}, late {totals.get('aggregates_late', 0)} "
+            f"({totals.get('aggregates_late_not_neighbour', 0)} of them from non-neighbours), "
             f"invalid {totals.get('invalid', 0) + msg['sim'].get('invalid', 0)}, "
             f"actions missed {msg['sim'].get('actions_missed', 0)}"
         )

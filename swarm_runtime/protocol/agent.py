@@ -269,7 +269,11 @@ class AgentProtocol:
             self.counters.add("aggregates_unexpected_step")
             return
         if msg.step <= self.last_step:
-            self.counters.add("aggregates_late")  # missed its own step; may still serve a later one
+            # after this agent acted on its step: a neighbour's may still serve a later step; one
+            # from an agent that was no neighbour then (broadcast routing hears every agent) never
+            self.counters.add("aggregates_late")
+            if msg.step in self.seen and msg.sender not in self.seen[msg.step]:
+                self.counters.add("aggregates_late_not_neighbour")
             if msg.step < self.last_step + 1 - self.max_age:
                 self.counters.add("aggregates_too_old")
                 return
