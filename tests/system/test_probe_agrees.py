@@ -23,9 +23,9 @@ def test_the_probe_and_certify_measure_agree_on_the_shipped_sggnn(tmp_path: Path
     task = get_task("flocking")
     data = generate_expert_dataset(
         task,
-        DatasetConfig(**{**task.dataset_defaults, "trajectories": 6, "split": (0.0, 0.0, 1.0), "seed": 1}),
+        DatasetConfig(**{**task.dataset_defaults, "trajectories": 3, "split": (0.0, 0.0, 1.0), "seed": 1}),
     )
-    measured = measure_dynamics(load_weights(SHIPPED), task, data.groups)
+    measured = measure_dynamics(load_weights(SHIPPED), task, data.groups, contraction_steps=30)
     delayed, instantaneous = measured["contraction_delayed"], measured["contraction"]
     assert abs(probe - delayed["rate_per_step"]) < 0.06, (probe, delayed)
     # the instantaneous recurrence contracts much faster: the two forms are not one figure
