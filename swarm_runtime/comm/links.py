@@ -50,7 +50,8 @@ def delay_steps(delay_s: float, period_s: float) -> int:
 
 def delay_steps_array(delay_s: NDArray[np.float64], period_s: float) -> NDArray[np.int64]:
     """:func:`delay_steps` elementwise, with the same floating-point operations."""
-    return np.maximum(0, np.ceil(delay_s / period_s - _TOLERANCE) - 1).astype(np.int64)
+    steps: NDArray[np.int64] = np.maximum(0, np.ceil(delay_s / period_s - _TOLERANCE) - 1).astype(np.int64)
+    return steps
 
 
 @dataclass(frozen=True)

@@ -83,7 +83,8 @@ class SwarmParallelEnv(ParallelEnv[AgentID, Array, Array]):
     @property
     def adjacency(self) -> Array:
         """(N, N) range graph at the current state."""
-        return self._episode.adjacency[0]
+        graph: Array = self._episode.adjacency[0]
+        return graph
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None

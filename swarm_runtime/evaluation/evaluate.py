@@ -256,7 +256,8 @@ def _states(
     drawn = here.draw_initial_states(cond.agents, trajectories, [seed, cond_index])
     if store is not None:
         store.save_states(cond_index, drawn)
-    return drawn
+    states: WorldState = drawn
+    return states
 
 
 def _of_job(states: dict[int, Any], job: _Job) -> WorldState:

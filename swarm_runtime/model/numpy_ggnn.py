@@ -127,7 +127,8 @@ class AgentGGNN:
         state += np.multiply(gates[f:], from_input[:f], out=to_candidate)
         state += w["b"]
         np.tanh(state, out=state)
-        return state
+        new_state: NDArray[np.float64] = state
+        return new_state
 
     def readout(self, output_taps: Array, out: ModelBuffers | None = None) -> Array:
         """Output filter Y_S(x^M) + b_y, then the readout MLP saturated to max_output."""

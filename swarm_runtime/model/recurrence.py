@@ -154,5 +154,6 @@ def gated_recurrence(
     if not torch.is_grad_enabled() or not any(t.requires_grad for t in (inputs, weight, gate_bias, bias)):
         states = _run_steps(inputs, supports, weight, gate_bias, bias, taps, delayed)[3]
         return states.transpose(0, 1).contiguous()
-    out: Tensor = GatedRecurrence.apply(inputs, supports, weight, gate_bias, bias, taps, delayed)
+    # torch.autograd.Function.apply is untyped; its result is our forward's tensor
+    out: Tensor = GatedRecurrence.apply(inputs, supports, weight, gate_bias, bias, taps, delayed)  # type: ignore[no-untyped-call]
     return out

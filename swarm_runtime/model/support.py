@@ -64,7 +64,8 @@ def disk_adjacency(positions: FloatArray, radius: float) -> FloatArray:
     adj = (dist2 <= radius * radius).astype(positions.dtype)
     n = positions.shape[-2]
     adj[..., np.arange(n), np.arange(n)] = 0.0
-    return adj
+    out: NDArray[np.float64] = adj
+    return out
 
 
 def support_matrix(adjacency: FloatArray, kind: SupportKind | str) -> FloatArray:
@@ -78,12 +79,17 @@ def support_matrix(adjacency: FloatArray, kind: SupportKind | str) -> FloatArray
     if kind is SupportKind.ADJACENCY:
         return adj.copy()
     if kind is SupportKind.LAPLACIAN:
-        return degree[..., :, None] * eye - adj
+        laplacian: NDArray[np.float64] = degree[..., :, None] * eye - adj
+        return laplacian
     if kind is SupportKind.RANDOM_WALK_LAPLACIAN:
         inv_deg = np.divide(1.0, degree, out=np.zeros_like(degree), where=degree > 0)
-        return has_edges[..., :, None] * eye - inv_deg[..., :, None] * adj
+        walk: NDArray[np.float64] = has_edges[..., :, None] * eye - inv_deg[..., :, None] * adj
+        return walk
     inv_sqrt = np.divide(1.0, np.sqrt(degree), out=np.zeros_like(degree), where=degree > 0)
-    return has_edges[..., :, None] * eye - inv_sqrt[..., :, None] * adj * inv_sqrt[..., None, :]
+    normalized: NDArray[np.float64] = (
+        has_edges[..., :, None] * eye - inv_sqrt[..., :, None] * adj * inv_sqrt[..., None, :]
+    )
+    return normalized
 
 
 def local_shift_coefficients(

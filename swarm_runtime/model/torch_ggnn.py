@@ -94,7 +94,8 @@ class GGNNPolicy(nn.Module):
 
     def param(self, name: str) -> nn.Parameter:
         """The parameter with the file's tensor name, e.g. ``ggnn.0.A_hat``."""
-        return self.params[name.replace(".", "__")]
+        found: nn.Parameter = self.params[name.replace(".", "__")]
+        return found
 
     def layer_params(self, layer: int) -> dict[str, Tensor]:
         """The nine tensors of GGNN layer ``layer`` keyed by short name (A, b_hat, …)."""

@@ -234,7 +234,8 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
                     break
             else:  # pragma: no cover - geometric packing always leaves room on the rim
                 raise RuntimeError("could not place agents with the requested spacing")
-        return positions - positions.mean(axis=0)
+        centred: Array = positions - positions.mean(axis=0)
+        return centred
 
     def sample_initial_states(self, num_agents: int, count: int, rng: np.random.Generator) -> FlockingState:
         if num_agents < 2:
@@ -257,7 +258,8 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
 
     def step_reach(self, state: FlockingState) -> Array:
         """Exact: a step moves positions by T·v, before the action acts."""
-        return self.config.time_step * np.linalg.norm(state.velocities, axis=-1)
+        reach: Array = self.config.time_step * np.linalg.norm(state.velocities, axis=-1)
+        return reach
 
     def _leader_mask(self, state: FlockingState) -> Array:
         mask = np.zeros(state.positions.shape[:2], dtype=bool)
@@ -289,7 +291,8 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         leader_vel = state.velocities[batch, state.leader.astype(int)]
         to_target = -c.leader_gain * (leader_pos - state.target) - c.leader_damping * leader_vel
         u = np.where(self._leader_mask(state)[..., None], to_target[:, None, :], consensus) + avoidance
-        return np.clip(u, -c.max_acceleration, c.max_acceleration)
+        clipped: Array = np.clip(u, -c.max_acceleration, c.max_acceleration)
+        return clipped
 
     def rewards(self, state: FlockingState, actions: Array, next_state: FlockingState) -> Array:
         """−‖v_i − v̄‖² after the step for every agent (the paper's flocking cost J, split per agent:
@@ -302,7 +305,8 @@ class FlockingTask(Task[FlockingState, FlockingConfig]):
         leader = next_state.leader.astype(int)
         to_target = next_state.positions[batch, leader] - next_state.target
         reward[batch, leader] -= np.linalg.norm(to_target, axis=-1)
-        return reward
+        out: Array = reward
+        return out
 
     def step_metrics(self, state: FlockingState) -> dict[str, float]:
         """J(v) and the leader–target distance at this state (trajectory 0)."""
