@@ -707,8 +707,12 @@ def _degradation_cells(
                 {**where, "controller": d[side], "change": {"median": change[f"{side}_median_change"]}}
             )
         comparisons.append({**where, "a": d["a"], "b": d["b"], "change": change})
+    # the baseline itself changes by 0, on the page where it lies (the robot delays of its own)
+    taken = {(c["agents"], c["drop"], c["latency_ms"]) for c in cells}
     for n in {d["agents"] for d in degradation}:
+        base = {"agents": n, "drop": spec.drop[0], "latency_ms": spec.latency_ms[0]}
+        if (n, base["drop"], base["latency_ms"]) in taken:
+            continue
         for name in {d[side] for d in degradation for side in ("a", "b")}:
-            base = {"agents": n, "drop": spec.drop[0], "latency_ms": spec.latency_ms[0]}
             cells.append({**base, "controller": name, "change": {"median": 0.0}})
     return cells, comparisons

@@ -326,3 +326,25 @@ def test_the_direction_names_the_controller_its_count_and_the_interval(
         "median_difference_ci95": sorted([sign * 0.3, sign * 0.1]),
     }
     assert direction(change, "a", "b") == expected
+
+
+def test_the_degradation_map_puts_zero_only_where_the_baseline_lies() -> None:
+    from swarm_runtime.evaluation.sweep import SweepModel, SweepSpec, _degradation_cells
+
+    model = SweepModel(name="a", path="a.safetensors", sha256="0" * 64)
+    spec = SweepSpec(
+        task="flocking", models=[model], agents=[4], ranges=[4.0], latency_ms=[0.0, 30.0], drop=[0.0],
+        trajectories=2,
+    )  # fmt: skip
+
+    def row(latency: float) -> dict[str, object]:
+        change = {"a_median_change": 0.5, "b_median_change": 0.25, "median_difference": -0.25, "p": None}
+        return {"agents": 4, "drop": 0.0, "latency_ms": latency, "a": "a", "b": "b", "flocking_error": change}
+
+    # the baseline's page: its own cell is not a degradation row, and changes by 0
+    cells, _ = _degradation_cells([row(30.0)], "flocking_error", spec)
+    at_baseline = [c["change"]["median"] for c in cells if c["latency_ms"] == 0.0]
+    assert at_baseline == [0.0, 0.0]
+    # a page with robot delays: 0 ms is a degradation row itself, and keeps its change
+    cells, _ = _degradation_cells([row(0.0), row(30.0)], "flocking_error", spec)
+    assert sorted(c["change"]["median"] for c in cells if c["latency_ms"] == 0.0) == [0.25, 0.5]
