@@ -14,8 +14,17 @@
 # `swarm train … --collector zenoh --workers 0 --connect ROUTER --zenoh-config HOST_DIR/coordinator.json5
 #  --key-file HOST_DIR/coordinator.msgkey`.
 set -euo pipefail
+if [ $# -lt 1 ]; then
+  echo "usage: $0 HOST_DIR RUN_YAML [OUT_DIR]" >&2
+  exit 2
+fi
 host_dir=$1 run_yaml=${2:-} out=${3:-runs/planned}
-run_id=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["run_id"])' "$host_dir/host.json")
+if ! command -v swarm >/dev/null; then
+  echo "$0: no swarm on PATH: activate the venv (source .venv/bin/activate) or install the package" >&2
+  exit 2
+fi
+# the run id of this host's plan, and a run config that is of that run (else exit 2, named)
+run_id=$(swarm deploy check "$host_dir" ${run_yaml:+"$run_yaml"})
 export SWARM_PARENT_PID=$$  # every process below ends itself if this script dies, SIGKILL included
 
 pids=()

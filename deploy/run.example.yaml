@@ -1,9 +1,11 @@
-# A run config for agents on several hosts (see docs/deploy.md). Every host needs the same
-# file and the model at the same path. Fields are documented in swarm_runtime/run_config.py.
-run_id: multi-host-demo
+# A run config for agents on several hosts (see docs/deploy.md), for the plan of
+# deploy/hosts.example.yaml (run id and team size must be the plan's). Every host needs the same
+# file; the model only on the sim's host (the sim serves its weights, hash-checked, to agents
+# that lack it). Fields are documented in swarm_runtime/run_config.py.
+run_id: multi
 task: flocking
 task_config: {}
-agents: 50
+agents: 6
 model: /opt/swarm/models/flocking_sggnn.safetensors
 mode: lockstep
 steps: null            # the task's horizon (250 steps of 0.01 s)

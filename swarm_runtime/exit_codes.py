@@ -26,6 +26,9 @@ simulation servers share a run id. The run stops rather than guess which is genu
 and the exchange are named on stderr."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
+PIPE_CLOSED = 141
+"""``swarm`` (a command's output): the reader of its output left (``swarm … | head``), as a death by
+SIGPIPE reads in the shell; nothing else was wrong."""
 TERMINATED = 143
 """SIGTERM."""
 
@@ -49,6 +52,7 @@ def describe(code: int) -> str:
         REPLAY_MISMATCH: "a replayed agent did not reproduce its recorded messages",
         FORGED: "forged or conflicting control traffic (two senders claim one identity)",
         INTERRUPTED: "interrupted (SIGINT)",
+        PIPE_CLOSED: "the reader of the output left (SIGPIPE)",
         TERMINATED: "terminated (SIGTERM)",
     }
     if code in known:

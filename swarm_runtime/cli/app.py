@@ -7,6 +7,7 @@ Heavy imports (torch, zenoh, matplotlib) happen inside the command that needs th
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -79,6 +80,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         target.error(unrecognized_message(target, extra))
     try:
         code: int = args.handler(args)
+        sys.stdout.flush()  # a closed pipe shows here, not as a traceback at exit
+    except BrokenPipeError:
+        # `swarm … | head`: the reader left. Quiet, and the shell's code for a death by SIGPIPE.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return exit_codes.PIPE_CLOSED
     except CliError as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT

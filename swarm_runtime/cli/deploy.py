@@ -1,4 +1,4 @@
-"""``swarm deploy plan|denials|worker-key``: secured multi-host deployments."""
+"""``swarm deploy plan|denials|worker-key|check``: secured multi-host deployments."""
 
 from __future__ import annotations
 
@@ -55,6 +55,18 @@ def register(sub: Any) -> None:
     worker_key.add_argument("worker", help="the worker's id")
     worker_key.add_argument("--out", required=True, type=Path, help="the worker's key file to write")
     worker_key.set_defaults(handler=_worker_key)
+    check = deploy_sub.add_parser(
+        "check",
+        help="print a host folder's run id, refusing a run config of another run",
+        description=(
+            "Read HOST_DIR/host.json of a plan and print its run id; with RUN_YAML, also validate "
+            "the run config and refuse (exit 2) one whose run_id is not the plan's: the plan's "
+            "access control would refuse every process of it, silently."
+        ),
+    )
+    check.add_argument("host_dir", type=Path, help="this host's folder of the plan (plan/a)")
+    check.add_argument("run_yaml", type=Path, nargs="?", default=None, help="the run config to start")
+    check.set_defaults(handler=_check)
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -110,7 +122,30 @@ def _worker_key(args: argparse.Namespace) -> int:
     return exit_codes.OK
 
 
-_ACTIONS = {"plan": _plan, "denials": _denials, "worker-key": _worker_key}
+def _check(args: argparse.Namespace) -> int:
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.run_config import RunConfig
+
+    host_file = args.host_dir / "host.json"
+    try:
+        run_id = json.loads(host_file.read_text())["run_id"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise CliError(f"{args.host_dir}: not a host folder of a plan (no readable host.json)") from None
+    if args.run_yaml is not None:
+        try:
+            config = load_yaml_config(args.run_yaml, RunConfig)
+        except ConfigError as exc:
+            raise CliError(str(exc)) from exc
+        if config.run_id != run_id:
+            raise CliError(
+                f"{args.run_yaml} has run_id {config.run_id!r} but the plan is for {run_id!r}: its "
+                "access control would refuse every process (set run_id, or plan for this run)"
+            )
+    print(run_id)
+    return exit_codes.OK
+
+
+_ACTIONS = {"plan": _plan, "denials": _denials, "worker-key": _worker_key, "check": _check}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -640,6 +640,17 @@ class SimServer:
         return None
 
     # ------------------------------------------------------------------ stepping
+    def _not_ready_hint(self) -> str:
+        """Why agents that run may still never show up here: with a Zenoh config (a plan's TLS,
+        credentials and access control), a router refuses a process of another run id silently."""
+        if self.zenoh.config_file is None:
+            return ""
+        return (
+            f"; with an access-controlled config the likely cause is a refused agent: check that "
+            f"every host's run config has run_id {self.keys.run_id!r} and its plan's credentials "
+            "(swarm deploy check HOST_DIR RUN_YAML; swarm deploy denials on a router log)"
+        )
+
     def _take_held_actions(self, wake_after: float = math.inf) -> int:
         return self.inbox.process_held(self._handle, wake_after)
 
@@ -1123,7 +1134,7 @@ class SimServer:
                     if missing:
                         reason = (
                             f"agents not ready: {missing} (no further agent became ready for "
-                            f"{self.config.ready_timeout_s:g} s)"
+                            f"{self.config.ready_timeout_s:g} s)" + self._not_ready_hint()
                         )
                         print(f"sim: error: {reason}", file=sys.stderr)
                         code = exit_codes.NOT_READY

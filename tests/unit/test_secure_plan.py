@@ -182,3 +182,15 @@ def test_swarm_deploy_denials_prints_the_counts_and_says_when_nothing_was_logged
     log.write_text("READY zid=1\n")
     assert main(["deploy", "denials", str(log)]) == 0
     assert "RUST_LOG=" in capsys.readouterr().out
+
+
+def test_the_deploy_examples_agree_with_each_other() -> None:
+    """The example run config is one the example plan's access control lets through."""
+    from swarm_runtime.config import load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap
+    from swarm_runtime.run_config import RunConfig
+
+    root = Path(__file__).resolve().parents[2] / "deploy"
+    hosts = load_yaml_config(root / "hosts.example.yaml", HostMap)
+    run = load_yaml_config(root / "run.example.yaml", RunConfig)
+    assert (run.run_id, run.agents) == (hosts.run_id, hosts.agents)

@@ -79,3 +79,14 @@ def test_each_agent_that_becomes_ready_restarts_the_ready_timeout_and_a_flapping
     sim._session = object()  # type: ignore[assignment]  # so a vanished token is checked (and not found)
     assert sim._wait_ready() == [2]
     assert clock[0] == pytest.approx(27.0)
+
+
+def test_agents_not_ready_under_an_access_controlled_config_name_the_likely_cause(tmp_path: Path) -> None:
+    model = tmp_path / "m.safetensors"
+    random_weights(paper_architecture(), seed=0).save(model)
+    config = RunConfig(run_id="acl", task="flocking", agents=2, model=str(model), mode=RunMode.LOCKSTEP)
+    plain = SimServer(config, ZenohOptions(), tmp_path / "plain")
+    assert plain._not_ready_hint() == ""
+    secured = SimServer(config, ZenohOptions(config_file=tmp_path / "sim.json5"), tmp_path / "secured")
+    hint = secured._not_ready_hint()
+    assert "run_id 'acl'" in hint and "swarm deploy check" in hint and "denials" in hint
