@@ -755,7 +755,7 @@ class SimServer:
             missed = np.zeros(cfg.agents, dtype=bool)
             missed[list(missing)] = True
             if self.live is not None:
-                self.live.publish(t, state, adjacency[0], ages[0], alive, missed)
+                self.live.publish(t, state, adjacency[0], ages[0], alive, missed, action_ages)
             experts = task.expert_actions(state) if cfg.record_expert else None
             next_state = task.step(state, control)
             # appended together, so an interruption between two lines cannot leave ragged lists

@@ -32,6 +32,11 @@ METRICS_SCHEMA: dict[str, Any] = {
         "step": {"type": "integer"},
         "time_s": {"type": "number"},
         "actions_missed": {"type": "integer"},
+        "actions_zeroed": {"type": "integer", "description": "robots with no command to apply"},
+        "median_action_age": {
+            "type": ["number", "null"],
+            "description": "steps since the applied commands were computed for (0: on time)",
+        },
         "links": {"type": "integer", "description": "directed links of the range graph"},
         "links_without_aggregate": {"type": "integer"},
         "median_age": {"type": ["number", "null"]},
@@ -78,9 +83,10 @@ class LiveView:
         ages: np.ndarray,
         alive: np.ndarray,
         missing: np.ndarray,
+        action_ages: np.ndarray | None = None,
     ) -> None:
-        """One step of batch 1: ``adjacency`` (N, N), ``ages`` (N, N) receiver × sender, ``alive``
-        and ``missing`` (N,)."""
+        """One step of batch 1: ``adjacency`` (N, N), ``ages`` (N, N) receiver × sender, ``alive``,
+        ``missing`` and ``action_ages`` (N,) (the age of the command each robot applies, −1: none)."""
         from foxglove.messages import (
             Color,
             LinePrimitive,
@@ -157,6 +163,7 @@ class LiveView:
             "step": step,
             "time_s": step * self.task.time_step,
             "actions_missed": int(np.sum(missing)),
+            **_action_metrics(action_ages, alive),
             "links": int(graph.sum()),
             "links_without_aggregate": int(np.sum(used < 0)),
             "median_age": float(np.median(used[used >= 0])) if np.any(used >= 0) else None,
@@ -166,3 +173,15 @@ class LiveView:
 
     def close(self) -> None:
         self.server.stop()
+
+
+def _action_metrics(action_ages: np.ndarray | None, alive: np.ndarray) -> dict[str, Any]:
+    """How many live robots apply no command, and the median age of the commands applied."""
+    if action_ages is None:
+        return {"actions_zeroed": None, "median_action_age": None}
+    live = np.asarray(action_ages)[np.asarray(alive, dtype=bool)]
+    applied = live[live >= 0]
+    return {
+        "actions_zeroed": int(np.sum(live < 0)),
+        "median_action_age": float(np.median(applied)) if applied.size else None,
+    }

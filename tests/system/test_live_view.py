@@ -84,6 +84,8 @@ def test_a_foxglove_client_receives_the_scene_and_the_metrics_of_a_running_swarm
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
     assert {"flocking_error", "leader_target_distance"} <= set(metrics[-1]["task"])
     assert all(m["links"] >= 0 and m["actions_missed"] >= 0 for m in metrics)
+    # every robot applied a command of a known age (realtime: held when its action came late)
+    assert all(m["actions_zeroed"] >= 0 and m["median_action_age"] is not None for m in metrics[5:])
     assert len(received["/swarm/scene"]) >= 5 and all(len(m) > 50 for m in received["/swarm/scene"])
 
 
