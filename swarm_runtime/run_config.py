@@ -7,7 +7,8 @@ from typing import Any
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from swarm_runtime.comm.impairment import ImpairmentConfig
+from swarm_runtime.comm.auth import MAX_RECIPIENTS
+from swarm_runtime.comm.impairment import MAX_SEED, ImpairmentConfig
 from swarm_runtime.comm.keys import check_run_id
 from swarm_runtime.comm.messages import DecodeError
 from swarm_runtime.config import FrozenModel
@@ -45,6 +46,9 @@ class LateActions(StrEnum):
     """The earlier rule: zero control for the step, and an action that comes late is dropped."""
 
 
+MAX_AGENTS = MAX_RECIPIENTS
+"""The largest team a run takes: a keyed broadcast (RESET, STOP) carries one tag per agent."""
+
 ADDRESSED_FROM_AGENTS = 100
 """AUTO routes a team larger than this addressed: the measured crossover on two cores lies between
 100 and 150 flocking agents (docs/runtime.md, "Aggregate routing")."""
@@ -56,12 +60,19 @@ class RunConfig(FrozenModel):
     run_id: str = Field(description="Namespace of the run's Zenoh keys (swarm/{run_id}/…).")
     task: str = Field(description="Task name (swarm_runtime.tasks.REGISTRY).")
     task_config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the task's config.")
-    agents: int = Field(ge=1, description="Number of agent processes (robots).")
+    agents: int = Field(
+        ge=1,
+        le=MAX_AGENTS,
+        description="Number of agent processes (robots); at most MAX_AGENTS, the tags one broadcast carries.",
+    )
     model: str = Field(description="Path of the safetensors model every agent loads.")
     mode: RunMode = Field(description="lockstep or realtime.")
     steps: int | None = Field(default=None, ge=1, description="Steps to run (default: the task's horizon).")
     seed: int = Field(
-        default=0, ge=0, description="Seed of the initial state (numpy takes no negative seed)."
+        default=0,
+        ge=0,
+        le=MAX_SEED,
+        description="Seed of the initial state (numpy takes no negative seed; messages carry 64 bits).",
     )
     initial_state: str | None = Field(
         default=None,

@@ -95,3 +95,14 @@ def default_task() -> str:
     from swarm_runtime.tasks import DEFAULT_TASK
 
     return DEFAULT_TASK
+
+
+def port_number(text: str) -> int:
+    """A TCP port, 0 … 65535 (0: any free one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 … 65535, got {value}")
+    return value

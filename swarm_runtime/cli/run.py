@@ -17,7 +17,7 @@ from swarm_runtime.cli.common import (
     validation_line,
 )
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
-from swarm_runtime.cli.parsing import default_task, parse_duration_ms, task_names
+from swarm_runtime.cli.parsing import default_task, parse_duration_ms, port_number, task_names
 from swarm_runtime.cli.render import print_run
 
 
@@ -57,6 +57,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} is a file, not a run folder")
+    if args.listen is not None:
+        from swarm_runtime.comm.session import ZenohSetupError, check_endpoint
+
+        try:
+            check_endpoint(args.listen)
+        except ZenohSetupError as exc:
+            raise CliError(f"--listen: {exc}") from None
     run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
     impairment = impairment_from_args(args, args.latency, args.jitter, args.drop, args.seed)
     try:
@@ -173,7 +180,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     )
     parser.add_argument(
         "--live",
-        type=int,
+        type=port_number,
         nargs="?",
         const=8765,
         default=None,

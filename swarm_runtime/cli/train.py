@@ -106,13 +106,20 @@ def run(args: argparse.Namespace) -> int:
     check_threads(args.threads)
     config = with_settings(config, task_settings(args.set))
     overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
-    config = config.replace(**overrides)
+    try:
+        config = config.replace(**overrides)
+    except ValueError as exc:
+        raise CliError(validation_line(exc)) from None
     from swarm_runtime.tasks import task_with_overrides
 
     try:
-        task_with_overrides(config.task, config.task_config)
+        task = task_with_overrides(config.task, config.task_config)
     except ValueError as exc:
         raise CliError(f"{args.config}: task_config: {validation_line(exc)}") from None
+    try:
+        config.architecture.apply(task.default_architecture())  # the model it would build
+    except ValueError as exc:
+        raise CliError(f"{args.config}: architecture: {validation_line(exc)}") from None
     from swarm_runtime.train.dagger import DaggerTrainer
     from swarm_runtime.train.dataset import ExpertDataset
 

@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_run_id(args.run)
         check_worker_id(worker_id)
+        zenoh = options_from_args(args)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     from swarm_runtime.comm.auth import MAX_RECIPIENTS
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     return run_worker(
         args.run,
         worker_id,
-        options_from_args(args),
+        zenoh,
         args.agents_max,
         logs=args.logs,
         agents_at_once=args.agents_at_once,

@@ -47,6 +47,9 @@ _MASK = (1 << 64) - 1
 _TAG_DROP, _TAG_JITTER, _TAG_BURST_CHAIN, _TAG_BURST_LOSS, _TAG_OUTAGE, _TAG_RECEPTION = 1, 2, 3, 4, 5, 6
 _OUTAGE_KEY = 0x0DA6E  # keeps the per-robot chain's numbers apart from any link's
 
+MAX_SEED = 2**63 - 1
+"""The largest seed of a run: seeds travel in messages (msgpack) as 64-bit integers."""
+
 REASONS = ("outage", "burst", "reception", "random")
 """Loss reasons, in the order they are checked; counters are ``aggregates_dropped_<reason>``."""
 
@@ -155,7 +158,10 @@ class ImpairmentConfig(FrozenModel):
     reception: ReceptionCurve | None = Field(default=None, description="Logistic loss over link length.")
     outages: Outages = Field(default_factory=Outages, description="Per-robot radio outages.")
     seed: int = Field(
-        default=0, ge=0, description="Seed of every drop and delay decision (numpy takes no negative seed)."
+        default=0,
+        ge=0,
+        le=MAX_SEED,
+        description="Seed of every drop and delay decision (numpy takes no negative seed).",
     )
 
     @model_validator(mode="after")

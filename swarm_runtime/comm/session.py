@@ -75,10 +75,39 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "cl
 
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:
-    """The :class:`ZenohOptions` given by :func:`add_zenoh_arguments` flags."""
+    """The :class:`ZenohOptions` given by :func:`add_zenoh_arguments` flags; a malformed endpoint is
+    a :class:`ZenohSetupError` naming it."""
+    for endpoint in (*args.connect, *args.listen):
+        check_endpoint(endpoint)
     return ZenohOptions(
         mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen), config_file=args.zenoh_config
     )
+
+
+NETWORK_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws")
+"""Endpoint protocols whose address is HOST:PORT."""
+
+OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+"""Zenoh's other endpoint protocols, whose addresses it checks itself."""
+
+
+def check_endpoint(endpoint: str) -> None:
+    """``PROTOCOL/HOST:PORT`` (``unixsock-stream/PATH``), else a :class:`ZenohSetupError` that says
+    what is wrong: Zenoh itself checks only the ``PROTOCOL/ADDRESS`` form, and a router given
+    ``tcp/HOST:99999`` never listens, which a launcher sees only as a silent timeout."""
+    protocol, slash, address = endpoint.partition("/")
+    address = address.split("?")[0].split("#")[0]
+    example = "e.g. tcp/127.0.0.1:7447"
+    if not slash or not protocol or not address:
+        raise ZenohSetupError(f"{endpoint!r} is not a Zenoh endpoint ({example})")
+    if protocol not in NETWORK_PROTOCOLS:
+        if protocol in OTHER_PROTOCOLS:
+            return  # a path or a device: Zenoh checks it
+        known = ", ".join((*NETWORK_PROTOCOLS, *OTHER_PROTOCOLS))
+        raise ZenohSetupError(f"{endpoint!r}: unknown protocol {protocol!r} (known: {known})")
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ZenohSetupError(f"{endpoint!r}: the address must be HOST:PORT, a port 0 … 65535 ({example})")
 
 
 class ZenohSetupError(ValueError):

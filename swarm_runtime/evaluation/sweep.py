@@ -38,7 +38,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from swarm_runtime.comm.impairment import REASONS, ImpairmentConfig
+from swarm_runtime.comm.impairment import MAX_SEED, REASONS, ImpairmentConfig
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.evaluation.stats import (
@@ -94,7 +94,12 @@ class SweepSpec(FrozenModel):
     max_age_steps: int = Field(default=5, ge=0, description="Oldest aggregate an agent combines [steps].")
     trajectories: int = Field(ge=1, description="Trajectories per cell.")
     steps: int | None = Field(default=None, ge=1, description="Steps per trajectory (default: horizon).")
-    seed: int = Field(default=0, description="Seed of the initial states and link decisions.")
+    seed: int = Field(
+        default=0,
+        ge=0,
+        le=MAX_SEED // 1_000_004,  # its link seeds (link_seed) stay within a run's seeds
+        description="Seed of the initial states and link decisions.",
+    )
     engine: Engine = Field(default="batched", description="batched (torch) or runtime (agent processes).")
 
     @model_validator(mode="after")

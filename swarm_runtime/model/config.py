@@ -7,11 +7,19 @@ metadata), so one file is a complete model.
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Annotated
 
 from pydantic import Field, model_validator
 
 from swarm_runtime.config import FrozenModel
 from swarm_runtime.model.support import SupportKind
+
+MAX_WIDTH = 4096
+"""The widest GGNN state a model file may declare (a bound against typos: 50 is the paper's)."""
+MAX_LAYERS = 16
+"""The most GGNN layers."""
+MAX_TAPS = 64
+"""The longest graph filter K (the paper's is 2; the certificate sums K + 1 powers of ‖S‖)."""
 
 
 class FilterForm(StrEnum):
@@ -35,8 +43,10 @@ class ModelConfig(FrozenModel):
     encoder_output: int = Field(
         ge=1, description="Width G of the encoded input u fed to the first GGNN layer."
     )
-    ggnn_features: list[int] = Field(min_length=1, description="Hidden state width F of each GGNN layer.")
-    taps: int = Field(ge=0, description="Filter length K: taps k = 0..K of every graph filter.")
+    ggnn_features: list[Annotated[int, Field(ge=1, le=MAX_WIDTH)]] = Field(
+        min_length=1, max_length=MAX_LAYERS, description="Hidden state width F of each GGNN layer."
+    )
+    taps: int = Field(ge=0, le=MAX_TAPS, description="Filter length K: taps k = 0..K of every graph filter.")
     support: SupportKind = Field(description="Graph shift operator used by every filter.")
     output_filter_features: int = Field(ge=1, description="Width of the output graph filter Y_S(x^M) + b_y.")
     readout_hidden: list[int] = Field(description="Hidden widths of the readout MLP after the output filter.")

@@ -413,8 +413,11 @@ def run_folder(out: Path, overwrite: bool) -> Iterator[None]:
 
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out} is a file, not a run folder")
-    out.mkdir(parents=True, exist_ok=True)
-    handle = (out / ".lock").open("a+")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        handle = (out / ".lock").open("a+")
+    except OSError as exc:  # under a file, on a read-only filesystem, without permission
+        raise RunFolderError(f"{out}: cannot write the run folder there ({exc.strerror})") from None
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
@@ -31,11 +31,17 @@ class ArchitectureOverrides(FrozenModel):
         return base.replace(**changes)
 
 
+MAX_THREADS = 256
+"""The most torch threads a config may ask for (a million crashes torch)."""
+
+
 class OptimizerConfig(FrozenModel):
     """Adam, as in the paper."""
 
-    learning_rate: float = Field(default=1e-3, gt=0, description="Adam step size.")
-    betas: tuple[float, float] = Field(default=(0.9, 0.999), description="Adam forgetting factors.")
+    learning_rate: float = Field(default=1e-3, gt=0, allow_inf_nan=False, description="Adam step size.")
+    betas: tuple[Annotated[float, Field(ge=0, lt=1)], Annotated[float, Field(ge=0, lt=1)]] = Field(
+        default=(0.9, 0.999), description="Adam forgetting factors, each in [0, 1)."
+    )
     ggnn_learning_rate: float | None = Field(
         default=None,
         gt=0,
@@ -143,5 +149,8 @@ class TrainConfig(FrozenModel):
     )
     seed: int = Field(default=0, description="Seed of initialization, batching and DAgger.")
     threads: int = Field(
-        default=1, ge=1, description="torch intra-op threads (1 lets two trainings share 2 cores)."
+        default=1,
+        ge=1,
+        le=MAX_THREADS,
+        description="torch intra-op threads (1 lets two trainings share 2 cores).",
     )

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,11 +28,19 @@ from swarm_runtime.tasks.base import Task, WorldState
 SPLITS = ("train", "val", "test")
 
 
+MAX_TRAJECTORIES = 100_000
+"""The most expert trajectories a dataset may hold (a bound against typos: the paper's are 120)."""
+MAX_TEAM = 1024
+"""The largest team of a dataset (the paper's largest is 50; one rollout holds N² links per step)."""
+
+
 class DatasetConfig(FrozenModel):
     """How an expert dataset is generated (the paper: 120 trajectories, N ∈ {4, 6, 10, 12, 15}, 70/10/20)."""
 
-    trajectories: int = Field(default=120, ge=3, description="Number of expert trajectories.")
-    team_sizes: list[int] = Field(
+    trajectories: int = Field(
+        default=120, ge=3, le=MAX_TRAJECTORIES, description="Number of expert trajectories."
+    )
+    team_sizes: list[Annotated[int, Field(le=MAX_TEAM)]] = Field(
         default=[4, 6, 10, 12, 15], min_length=1, description="Each trajectory draws N uniformly from these."
     )
     split: tuple[float, float, float] = Field(

@@ -40,7 +40,35 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         (["train", "flocking", "--config", str(CONFIG), "--out", "t", "--threads", "0"], "--threads"),
         (["sweep", "flocking", "--model", str(MODEL), "--threads", "0", "--out", "s"], "--threads"),
         (["certify", "."], "is a folder"),
-        (["router", "--listen", "nonsense"], "Endpoints must be of the form"),
+        (["router", "--listen", "nonsense"], "'nonsense' is not a Zenoh endpoint"),
+        (["router", "--listen", "tcp/127.0.0.1:99999"], "a port 0 … 65535"),
+        (
+            ["run", "--model", str(MODEL), "--listen", "garbage"],
+            "--listen: 'garbage' is not a Zenoh endpoint",
+        ),
+        (["run", "--model", str(MODEL), "--live", "99999"], "a port is 0 … 65535, got 99999"),
+        (["run", "--model", str(MODEL), "--seed", str(2**70)], "less than or equal to 9223372036854775807"),
+        (
+            ["run", "--model", str(MODEL), "--agents", "1000000"],
+            "agents: Input should be less than or equal to",
+        ),
+        (["run", "--model", str(MODEL), "--out", "/etc/passwd/run"], "cannot write the run folder there"),
+        (["run", "--model", str(MODEL), "--obs-drop", "2"], "drop: Input should be less than or equal to 1"),
+        (["dataset", "flocking", "--out", "d.npz", "--agents", "1000000"], "team_sizes.0"),
+        (["sweep", "flocking", "--model", str(MODEL), "--seed", "-1", "--out", "s"], "seed"),
+        *[
+            (["train", "flocking", "--config", str(CONFIG), "--out", "t", "--set", setting], wanted)
+            for setting, wanted in (
+                ("optimizer.learning_rate=.inf", "optimizer.learning_rate: Input should be a finite number"),
+                ("optimizer.betas=[2, -1]", "optimizer.betas.0"),
+                ("architecture.ggnn_features=[0]", "architecture: ggnn_features.0"),
+                ("architecture.taps=1000000", "architecture: taps"),
+                ("dataset.trajectories=1000000000000", "dataset.trajectories"),
+                ("dataset.team_sizes=[1000000]", "dataset.team_sizes.0"),
+                ("threads=1000000", "threads: Input should be less than or equal to 256"),
+            )
+        ],
+        (["train", "flocking", "--config", str(CONFIG), "--out", "t", "--threads", "1000000"], "threads"),
         (["router", "--listen", "tcp/127.0.0.1:1", "--zenoh-config", "missing.json5"], "no such file"),
     ],
 )
