@@ -94,32 +94,7 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Train, export both candidates, print the exported epoch and its certificate."""
-    from swarm_runtime.config import ConfigError, load_yaml_config
-    from swarm_runtime.train.config import TrainConfig
-
-    try:
-        config = load_yaml_config(args.config, TrainConfig)
-    except ConfigError as exc:
-        raise CliError(str(exc)) from exc
-    if config.task != args.task:
-        raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
-    check_threads(args.threads)
-    config = with_settings(config, task_settings(args.set))
-    overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
-    try:
-        config = config.replace(**overrides)
-    except ValueError as exc:
-        raise CliError(validation_line(exc)) from None
-    from swarm_runtime.tasks import task_with_overrides
-
-    try:
-        task = task_with_overrides(config.task, config.task_config)
-    except ValueError as exc:
-        raise CliError(f"{args.config}: task_config: {validation_line(exc)}") from None
-    try:
-        config.architecture.apply(task.default_architecture())  # the model it would build
-    except ValueError as exc:
-        raise CliError(f"{args.config}: architecture: {validation_line(exc)}") from None
+    config, overrides = _config(args)
     from swarm_runtime.train.dagger import DaggerTrainer
     from swarm_runtime.train.dataset import ExpertDataset
 
@@ -252,3 +227,34 @@ def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contex
         store=out / "rollouts",
         task_config=trainer.config.task_config,
     )
+
+
+def _config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The training config of ``--config`` with ``--set``, ``--seed`` and ``--threads``, validated
+    down to the task and the model it would build; and the ``--seed``/``--threads`` overrides."""
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.tasks import task_with_overrides
+    from swarm_runtime.train.config import TrainConfig
+
+    try:
+        config = load_yaml_config(args.config, TrainConfig)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from exc
+    if config.task != args.task:
+        raise CliError(f"{args.config} trains task {config.task!r}, not {args.task!r}")
+    check_threads(args.threads)
+    config = with_settings(config, task_settings(args.set))
+    overrides = {k: v for k, v in (("seed", args.seed), ("threads", args.threads)) if v is not None}
+    try:
+        config = config.replace(**overrides)
+    except ValueError as exc:
+        raise CliError(validation_line(exc)) from None
+    try:
+        task = task_with_overrides(config.task, config.task_config)
+    except ValueError as exc:
+        raise CliError(f"{args.config}: task_config: {validation_line(exc)}") from None
+    try:
+        config.architecture.apply(task.default_architecture())  # the model it would build
+    except ValueError as exc:
+        raise CliError(f"{args.config}: architecture: {validation_line(exc)}") from None
+    return config, overrides
