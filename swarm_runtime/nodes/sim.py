@@ -51,6 +51,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.files import read_npz, strict_json, write_atomically
 from swarm_runtime.nodes.inbox import Delivery, Inbox
+from swarm_runtime.outputs.run_result import RunResult
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.protocol.sim import ActionCollector, candidate_receivers
 from swarm_runtime.run_config import RunConfig, RunMode
@@ -126,28 +127,6 @@ def initial_state(config: RunConfig, task: Task[Any, Any]) -> Any:
         except ValueError as exc:
             raise ValueError(f"{config.initial_state}: {exc}") from None
     return task.sample_initial_states(config.agents, 1, np.random.default_rng(config.seed))
-
-
-def trajectory_arrays(result: dict[str, Any]) -> dict[str, Any]:
-    """The arrays of ``trajectory.npz`` (also what a worker sends its coordinator)."""
-    rollout: Rollout[Any] = result["rollout"]
-    arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
-    arrays.update(
-        observations=rollout.observations,
-        actions=rollout.actions,
-        adjacency=rollout.adjacency,
-        alive=result["alive"],
-        action_missing=result["action_missing"],
-        step_seconds=result["step_seconds"],
-        aggregate_age=result["aggregate_age"],
-        action_age=result["action_age"],
-        observation_age=result["observation_age"],
-    )
-    if rollout.expert_actions is not None:
-        arrays["expert_actions"] = rollout.expert_actions
-    if result.get("probe_gap") is not None:
-        arrays["probe_gap"] = result["probe_gap"]
-    return arrays
 
 
 def probe_gaps(actions: dict[int, Any], agents: int) -> np.ndarray:
@@ -815,7 +794,7 @@ class SimServer:
                 file=sys.stderr,
             )
 
-    def _result(self) -> dict[str, Any]:
+    def _result(self) -> RunResult:
         """The rollout and statistics of what :attr:`trace` holds (all steps, or those done)."""
         trace, cfg = self.trace, self.config
         assert trace is not None and trace.observations
@@ -851,17 +830,17 @@ class SimServer:
             expert_actions=np.stack(trace.experts, axis=1) if trace.experts else None,
             adjacency=np.stack(trace.graphs, axis=1),
         )
-        return {
-            "rollout": rollout,
-            "alive": np.stack(trace.alive, axis=1),
-            "action_missing": np.stack(trace.missing, axis=1),
-            "step_seconds": np.array(trace.step_seconds)[None],
-            "aggregate_age": np.stack(trace.ages, axis=1),
-            "action_age": np.stack(trace.action_ages, axis=1),
-            "observation_age": np.stack(trace.observation_ages, axis=1),
-            "probe_gap": np.stack(trace.probe, axis=1) if trace.probe else None,
-            "interrupted": steps < planned,
-            "timing": {
+        return RunResult(
+            rollout=rollout,
+            alive=np.stack(trace.alive, axis=1),
+            action_missing=np.stack(trace.missing, axis=1),
+            step_seconds=np.array(trace.step_seconds)[None],
+            aggregate_age=np.stack(trace.ages, axis=1),
+            action_age=np.stack(trace.action_ages, axis=1),
+            observation_age=np.stack(trace.observation_ages, axis=1),
+            probe_gap=np.stack(trace.probe, axis=1) if trace.probe else None,
+            interrupted=steps < planned,
+            timing={
                 "steps": steps,
                 "planned_steps": planned,
                 "seconds": elapsed,
@@ -877,24 +856,24 @@ class SimServer:
                 "fraction_actions_missed": self.counters.counts["actions_missed"]
                 / max(1, self.counters.counts["observations_sent"]),
             },
-        }
+        )
 
     # ------------------------------------------------------------------ outputs
-    def _write(self, result: dict[str, Any], code: int) -> dict[str, Any]:
+    def _write(self, result: RunResult, code: int) -> dict[str, Any]:
         """The run folder's files, each written under a temporary name and renamed into place,
         so a folder holds complete files; an interrupted run is marked as such in metrics.json."""
         self.out.mkdir(parents=True, exist_ok=True)
-        rollout: Rollout[Any] = result["rollout"]
+        rollout = result.rollout
         write_atomically(self.out / "config.yaml", dump_yaml_config(self.config))
         tmp = self.out / "trajectory.tmp.npz"
-        np.savez_compressed(tmp, **trajectory_arrays(result))
+        np.savez_compressed(tmp, **result.trajectory_arrays())
         tmp.replace(self.out / "trajectory.npz")
-        timing = result["timing"]
+        timing = result.timing
         metrics = {
             "task": self.task.name,
             "agents": self.config.agents,
             "mode": self.config.mode.value,
-            "status": "interrupted" if result["interrupted"] else "finished",
+            "status": "interrupted" if result.interrupted else "finished",
             "exit_code": code,
             "last_step": timing["steps"] - 1,
             **self.task.metrics(rollout)[0],
@@ -904,8 +883,8 @@ class SimServer:
             "certificate_reported": self._reported_certificate(),
             "timing": timing,
         }
-        if result.get("probe_gap") is not None:
-            metrics["probe"] = probe_summary(result["probe_gap"][0], metrics["certificate_reported"])
+        if result.probe_gap is not None:
+            metrics["probe"] = probe_summary(result.probe_gap[0], metrics["certificate_reported"])
         write_atomically(self.out / "metrics.json", strict_json(metrics))
         messages = self._messages(result)
         write_atomically(self.out / "messages.json", strict_json(messages))
@@ -919,19 +898,19 @@ class SimServer:
             scene=self.task.scene,
         )
         tmp_png.replace(self.out / "trajectory.png")
-        if result.get("probe_gap") is not None:
+        if result.probe_gap is not None:
             from swarm_runtime.plots import plot_probe
 
             tmp_probe = self.out / "probe.tmp.png"
-            plot_probe(result["probe_gap"][0], metrics["probe"], tmp_probe, self.task.time_step)
+            plot_probe(result.probe_gap[0], metrics["probe"], tmp_probe, self.task.time_step)
             tmp_probe.replace(self.out / "probe.png")
         if self.config.record:
             self._write_record(code, metrics)
         return {"metrics": metrics, "messages": messages}
 
-    def _messages(self, result: dict[str, Any]) -> dict[str, Any]:
+    def _messages(self, result: RunResult) -> dict[str, Any]:
         """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
-        rollout: Rollout[Any] = result["rollout"]
+        rollout = result.rollout
         totals: dict[str, int] = {}
         latencies: list[float] = []
         for report in self.reports.values():
@@ -946,11 +925,9 @@ class SimServer:
             "aggregate_delivery_ratio": self.counters.counts["aggregates_heard"] / expected
             if expected
             else None,
-            **age_summary(
-                result["aggregate_age"], rollout.adjacency, result["action_missing"], result["alive"]
-            ),
-            **action_age_summary(result["action_age"], result["alive"]),
-            "observation_ages": _histogram(result["observation_age"][result["alive"]]),
+            **age_summary(result.aggregate_age, rollout.adjacency, result.action_missing, result.alive),
+            **action_age_summary(result.action_age, result.alive),
+            "observation_ages": _histogram(result.observation_age[result.alive]),
             "latency_ms": (
                 {
                     "median": float(np.median(latencies)),

@@ -49,7 +49,6 @@ from swarm_runtime.nodes.sim import (
     ForgedTraffic,
     SimServer,
     read_initial_state,
-    trajectory_arrays,
 )
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.run_config import episode_config
@@ -246,10 +245,12 @@ class WorkerSim(SimServer):
                 "steps_s": stepped - stepping,
                 "teardown_s": time.monotonic() - stepped,
             },
-            "metrics": self.task.metrics(result["rollout"])[0],
+            "metrics": self.task.metrics(result.rollout)[0],
         }
         result_key = self.coord.result(self.worker_id)
-        for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(trajectory_arrays(result), meta)):
+        for chunk in chunk_payloads(
+            f"{job.job}#{job.attempt}", result_blob(result.trajectory_arrays(), meta)
+        ):
             result_pub.put(self._to_coordinator(result_key, chunk))
         self.jobs_done += 1
         return None
