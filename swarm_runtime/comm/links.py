@@ -153,16 +153,29 @@ class SensingLinks:
         self.used = np.zeros(agents, dtype=np.int64)
         """The step of the reading each robot used last."""
         self._pending: list[list[tuple[int, int]]] = [[] for _ in range(agents)]
+        self._readings: dict[int, NDArray[np.float64]] = {}
+        """Step → the (N, F) readings of that step still in some robot's link (:meth:`read`)."""
         self.dropped = 0
         """Readings the links lost."""
 
+    def read(self, observations: NDArray[np.float64], t: int) -> NDArray[np.float64]:
+        """(N, F) what each robot's controller reads at step ``t``, from the step's (N, F)
+        ``observations``: each robot's row of the reading it uses (call once per step, in order)."""
+        used = self.step(t)
+        if self.links.ideal:
+            return observations
+        self._readings[t] = observations
+        for old in [s for s in self._readings if s < used.min()]:
+            del self._readings[old]
+        return np.stack([self._readings[int(s)][i] for i, s in enumerate(used)])
+
     def step(self, t: int) -> NDArray[np.int64]:
         """(N,) the step of the reading each robot uses at step ``t`` (call once per step, in order)."""
+        if t == 0 or self.links.ideal:
+            self.used[:] = t  # the reading of step 0 is taken before the run; an ideal link is instant
+            return self.used.copy()
         for i in range(self.agents):
             pending = self._pending[i]
-            if t == 0:
-                self.used[i] = 0
-                continue
             decision = self.links.decide(ROBOT_LINK_PEER, i, t)
             if decision.dropped:
                 self.dropped += 1

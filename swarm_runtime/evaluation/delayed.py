@@ -103,29 +103,16 @@ class _Sensing:
         time_step: float,
         record: LinkRecord | None,
     ) -> None:
-        self.links = None
-        if config is not None and not config.ideal:
-            self.links = [SensingLinks(config.replace(seed=seed), agents, time_step) for seed in seeds]
-        self.readings: dict[int, NDArray[np.float64]] = {}
-        """Step → the observations of that step still in some robot's sensing link."""
+        config = config or ImpairmentConfig()
+        self.links = [SensingLinks(config.replace(seed=seed), agents, time_step) for seed in seeds]
         self.record = record
 
     def read(self, observations: Array, t: int) -> NDArray[np.float64]:
         """(B, N, F) what each robot's controller reads at ``t``."""
         obs = np.asarray(observations, dtype=np.float64)
-        if self.links is None:
-            if self.record is not None:
-                self.record.observation_ages.append(np.zeros(obs.shape[:2], dtype=np.int64))
-            return obs
-        self.readings[t] = obs
-        read = np.stack([s.step(t) for s in self.links])  # (B, N) the step of each robot's reading
-        for old in [s for s in self.readings if s < read.min()]:
-            del self.readings[old]
+        out = np.stack([links.read(obs[b], t) for b, links in enumerate(self.links)])
         if self.record is not None:
-            self.record.observation_ages.append(t - read)
-        out = np.empty_like(obs)
-        for b, i in np.ndindex(*read.shape):
-            out[b, i] = self.readings[int(read[b, i])][b, i]
+            self.record.observation_ages.append(t - np.stack([links.used for links in self.links]))
         return out
 
 

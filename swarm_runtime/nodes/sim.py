@@ -4,8 +4,9 @@ Before step 0 it RESETs the team for the episode (run config, weights version an
 it serves the weights to agents that lack them) and waits for every agent's ack. Per step
 it computes the range graph (dead robots' radios are off: they leave the
 graph), sends every live agent its local observation and neighbour set, collects
-actions (lockstep: all live agents; realtime: what arrived by the next tick),
-holds zero control for robots without an action, and applies the task's dynamics.
+actions (lockstep: all live agents; realtime: what arrived by the next tick), lets each robot
+apply the newest command that has reached it (held; zero control when there is none), and
+applies the task's dynamics.
 At the end it sends STOP, gathers the agents' message reports and writes the run
 folder: ``config.yaml``, ``trajectory.npz``, ``metrics.json``, ``messages.json``,
 ``trajectory.png``.
@@ -656,8 +657,6 @@ class SimServer:
         lockstep = cfg.mode is RunMode.LOCKSTEP
         trace = self.trace = _Trace(visited=[self.initial], started=time.monotonic())
         state = self.initial
-        readings: dict[int, np.ndarray] = {}
-        """Step → the observations of that step still in some robot's sensing link."""
         period = cfg.wall_clock_period(task.time_step)
         bar = tqdm(
             total=steps, desc=f"{cfg.mode.value} run", unit="step", disable=not self.progress, file=sys.stderr
@@ -680,10 +679,7 @@ class SimServer:
                 adjacency[0, ~alive, :] = 0.0  # a dead robot's radio is off
                 adjacency[0, :, ~alive] = 0.0
             obs = task.observations(state)
-            readings[t] = obs
-            read = self.sensing.step(t)  # the step of the reading each robot's controller uses
-            for old in [s for s in readings if s < read.min()]:
-                del readings[old]
+            sensed = self.sensing.read(obs[0], t)  # each robot's freshest reading (its sensing link)
             positions = state.positions[0]
             link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
             now = time.time()
@@ -706,7 +702,7 @@ class SimServer:
                     ObservationMsg,
                     episode=self.episode,
                     step=t,
-                    features=readings[int(read[i])][0, i].tolist(),
+                    features=sensed[i].tolist(),
                     neighbours=nbr.tolist(),
                     distances=link_lengths[i, nbr].tolist(),
                     sent_at=now,
@@ -749,7 +745,7 @@ class SimServer:
                 next_state,
                 time.monotonic() - tick,
                 action_ages[None],
-                (t - read)[None],
+                (t - self.sensing.used)[None],
                 probe_gaps(actions, cfg.agents)[None] if cfg.probe else None,
             )
             state = next_state
@@ -908,6 +904,14 @@ class SimServer:
             self._write_record(code, metrics)
         return {"metrics": metrics, "messages": messages}
 
+    def _robot_link_drops(self) -> dict[str, int]:
+        """Readings and commands the robots' emulated sensing and actuation links lost (when any)."""
+        drops = {
+            "observations_dropped_emulated": self.sensing.dropped,
+            "commands_dropped_emulated": self.collector.actuators.dropped,
+        }
+        return {name: count for name, count in drops.items() if count}
+
     def _messages(self, result: RunResult) -> dict[str, Any]:
         """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
         rollout = result.rollout
@@ -919,7 +923,7 @@ class SimServer:
             latencies += report["latency_ms"]
         expected = self.counters.counts["aggregates_expected"]
         messages = {
-            "sim": self.counters.as_dict(),
+            "sim": {**self.counters.as_dict(), **self._robot_link_drops()},
             "agents_total": totals,
             "agents_reported": len(self.reports),
             "aggregate_delivery_ratio": self.counters.counts["aggregates_heard"] / expected

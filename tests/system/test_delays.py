@@ -145,6 +145,15 @@ def test_lockstep_with_all_three_links_delayed_equals_the_centralized_model(
     assert (run["actions"][0][action_ages == -1] == 0).all()
     histogram = result.messages["action_ages"]
     assert histogram["none"] == int((action_ages == -1).sum()) and sum(histogram.values()) == 8 * 50
+    # what the robots' own links lost is counted: every reading after step 0, every command
+    from swarm_runtime.comm.impairment import LinkImpairment
+    from swarm_runtime.comm.links import ROBOT_LINK_PEER
+
+    sensing, actuation = LinkImpairment(SENSING), LinkImpairment(ACTUATION)
+    lost_readings = sum(sensing.decide(ROBOT_LINK_PEER, i, s).dropped for i in range(8) for s in range(1, 50))
+    lost_commands = sum(actuation.decide(i, ROBOT_LINK_PEER, s).dropped for i in range(8) for s in range(50))
+    assert result.messages["sim"]["observations_dropped_emulated"] == lost_readings > 0
+    assert result.messages["sim"]["commands_dropped_emulated"] == lost_commands > 0
 
 
 def test_realtime_with_latency_above_the_period_still_uses_aggregates(
