@@ -142,10 +142,9 @@ def probe_gaps(actions: dict[int, Any], agents: int) -> np.ndarray:
 def probe_summary(gaps: np.ndarray, certificate: dict[str, Any] | None) -> dict[str, Any]:
     """The measured contraction of a probed run beside the certificate.
 
-    ``gaps`` (T, N): per step and agent ‖x − x′‖∞ after the step. The rate is the geometric mean
-    per-step ratio of the median gap over agents, from step 0 over the first 25 steps (or until the
-    gap vanishes), as ``swarm certify --measure`` reports it; the certificate bounds it by 𝒜_δ for a
-    δISS layer when the inputs agree, which they do here by construction.
+    ``gaps`` (T, N): per step and agent ‖x − x′‖∞ after the step. The rate is the one estimator
+    (stability/measured.py) over the median gap over agents: the unit-delayed filter's figure, which
+    ``swarm certify --measure`` reports beside the instantaneous one.
     """
     from swarm_runtime.stability.measured import contraction_rate
 

@@ -11,6 +11,16 @@ import pytest
 from swarm_runtime.cli import main
 
 
+def both_engines(tmp_path: Path, common: list[str]) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
+    """The rows of ``results.csv`` of one sweep run by each engine (runtime with two workers)."""
+    assert main([*common, "--engine", "runtime", "--workers", "2", "--out", str(tmp_path / "runtime")]) == 0
+    assert main([*common, "--engine", "batched", "--out", str(tmp_path / "batched")]) == 0
+    runtime, batched = (
+        list(csv.DictReader((tmp_path / engine / "results.csv").open())) for engine in ("runtime", "batched")
+    )
+    return runtime, batched
+
+
 def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, model_file: Path) -> None:
     common = [
         "sweep",
@@ -41,10 +51,7 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
         "1.5",
         "--quiet",
     ]
-    assert main([*common, "--engine", "runtime", "--workers", "2", "--out", str(tmp_path / "runtime")]) == 0
-    assert main([*common, "--engine", "batched", "--out", str(tmp_path / "batched")]) == 0
-    runtime = list(csv.DictReader((tmp_path / "runtime" / "results.csv").open()))
-    batched = list(csv.DictReader((tmp_path / "batched" / "results.csv").open()))
+    runtime, batched = both_engines(tmp_path, common)
     assert len(runtime) == len(batched) == 4
     numeric = [
         "flocking_error",
@@ -90,10 +97,7 @@ def test_both_engines_agree_on_the_sensing_and_actuation_axes(tmp_path: Path, mo
         "30",
         "--quiet",
     ]
-    assert main([*common, "--engine", "runtime", "--workers", "2", "--out", str(tmp_path / "runtime")]) == 0
-    assert main([*common, "--engine", "batched", "--out", str(tmp_path / "batched")]) == 0
-    runtime = list(csv.DictReader((tmp_path / "runtime" / "results.csv").open()))
-    batched = list(csv.DictReader((tmp_path / "batched" / "results.csv").open()))
+    runtime, batched = both_engines(tmp_path, common)
     assert len(runtime) == len(batched) == 2
     for r, b in zip(runtime, batched, strict=True):
         assert (r["sensing_latency_ms"], r["actuation_latency_ms"]) == (
