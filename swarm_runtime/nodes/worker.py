@@ -45,12 +45,9 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery
-from swarm_runtime.nodes.sim import (
-    ForgedTraffic,
-    SimServer,
-    read_initial_state,
-)
+from swarm_runtime.nodes.sim import SimCore, read_initial_state
 from swarm_runtime.protocol.events import EventKind
+from swarm_runtime.protocol.sim_episode import ForgedTraffic
 from swarm_runtime.run_config import episode_config
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
@@ -70,8 +67,9 @@ def result_blob(arrays: dict[str, Any], meta: dict[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
-class WorkerSim(SimServer):
-    """The worker's simulation server; :meth:`serve` returns the exit code."""
+class WorkerSim:
+    """The worker's simulation server: one :class:`~swarm_runtime.nodes.sim.SimCore` for its
+    swarm, an episode per job; :meth:`serve` returns the exit code."""
 
     def __init__(
         self,
@@ -82,9 +80,10 @@ class WorkerSim(SimServer):
         ready_timeout_s: float = 60.0,
         key: Key | None = None,
     ) -> None:
-        # Not SimServer.__init__: a worker has no run config until its first job.
-        # Its key (comm/auth.py: its own under the coordinator's) is its swarm's run key too.
-        self._init_swarm(RunKeys(run_id, worker_id), agents_max, zenoh, Path("."), progress=False, key=key)
+        # A worker has no run config until its first job. Its key (comm/auth.py: its own under
+        # the coordinator's) is its swarm's run key too.
+        self.core = SimCore(RunKeys(run_id, worker_id), agents_max, zenoh, key, on_other=self._on_job)
+        self.agents_max = agents_max
         self.key = key
         self.worker_id = worker_id
         self.coord = CoordinatorKeys(run_id)
@@ -94,11 +93,11 @@ class WorkerSim(SimServer):
         """SHA-256 → the round's weights, as bytes (served to the agents) and parsed."""
         self.jobs_done = 0
 
-    def _other(self, delivery: Delivery) -> None:
+    def _on_job(self, delivery: Delivery) -> None:
         if delivery.kind == EventKind.JOB:
             self.jobs.append(delivery.payload)  # one episode at a time: the next waits its turn
         else:
-            super()._other(delivery)
+            self.core.counters.add(f"unhandled_{delivery.kind}")
 
     def _answer_info(self, query: Query) -> None:
         info = WorkerInfoMsg(
@@ -118,18 +117,18 @@ class WorkerSim(SimServer):
         """Wait for the agents, register, run jobs until SIGTERM/SIGINT or a lost agent."""
         previous = signal.signal(signal.SIGTERM, raise_terminated)
         code = exit_codes.FAILED
+        core = self.core
         try:
-            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
-                publishers = self._declare(session, stack)
-                stack.callback(self._close_weight_servers)
-                stack.callback(self._send_stop, "worker stopped")
+            with open_session(core.zenoh) as session, contextlib.ExitStack() as stack:
+                core.declare(session, stack)
+                stack.callback(core.send_stop, "worker stopped")
                 job_sub = session.declare_subscriber(
-                    self.coord.job(self.worker_id), self.inbox.sink(EventKind.JOB)
+                    self.coord.job(self.worker_id), core.inbox.sink(EventKind.JOB)
                 )
                 stack.callback(job_sub.undeclare)
                 result_pub = data_publisher(session, self.coord.result(self.worker_id), lossless=True)
-                end_pub = data_publisher(session, self.keys.end, lossless=True)
-                missing = self._wait_ready(range(self.agents_max), self.ready_timeout_s)
+                end_pub = data_publisher(session, core.keys.end, lossless=True)
+                missing = core.wait_ready(range(self.agents_max), self.ready_timeout_s)
                 if missing:
                     print(
                         f"worker {self.worker_id}: agents not ready: {missing} (no further agent "
@@ -146,16 +145,14 @@ class WorkerSim(SimServer):
                 try:
                     while True:
                         if self.jobs:
-                            outcome = self._run_job(
-                                session, self.jobs.popleft(), publishers, end_pub, result_pub
-                            )
+                            outcome = self._run_job(session, self.jobs.popleft(), end_pub, result_pub)
                             if outcome is not None:
                                 return outcome
                             continue
-                        delivery = self.inbox.get(timeout=1.0)
+                        delivery = core.inbox.get(timeout=1.0)
                         if delivery is not None:
-                            self._handle(delivery)
-                        if lost := sorted(self.ever_alive - self.alive):
+                            core.handle(delivery)
+                        if lost := sorted(core.ever_alive - core.alive):
                             print(f"worker {self.worker_id}: agents {lost} lost; exiting", file=sys.stderr)
                             return exit_codes.AGENTS_LOST
                 except Terminated:
@@ -171,18 +168,17 @@ class WorkerSim(SimServer):
         failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
         result_pub.put(self._to_coordinator(self.coord.result(self.worker_id), failed))
 
-    def _run_job(
-        self, session: Session, payload: bytes, publishers: dict[int, Any], end_pub: Any, result_pub: Any
-    ) -> int | None:
+    def _run_job(self, session: Session, payload: bytes, end_pub: Any, result_pub: Any) -> int | None:
         """One job, start to result; returns an exit code when the worker must end."""
+        core = self.core
         received = time.monotonic()
         try:
             if self.key is not None:
                 payload = self.key.open(self.coord.job(self.worker_id), payload)
             job = decode(payload, JobMsg)
-            config = episode_config(job.config, self.keys.run_id)
+            config = episode_config(job.config, core.keys.run_id)
         except DecodeError as exc:
-            self.counters.invalid(exc)
+            core.counters.invalid(exc)
             return None
         if config.agents > self.agents_max:
             self._fail(
@@ -204,22 +200,22 @@ class WorkerSim(SimServer):
                 for old in [d for d in self.weights_blobs if d != job.weights_sha256]:
                     del self.weights_blobs[old]  # one version per round
             blob, weights = cached
-            self._begin(config, None, self.next_episode)  # no gap: the agents take only the next one
-            self.task.check_weights(weights)
-            initial = read_initial_state(self.task, job.initial_state, config.agents)
+            core.begin(config, None)  # the next episode, no gap: the agents take only the next one
+            core.task.check_weights(weights)
+            initial = read_initial_state(core.task, job.initial_state, config.agents)
         except (BlobUnavailable, ModelFileError, ValueError, OSError, KeyError) as exc:
             self._fail(result_pub, job, str(exc))
             return None
-        self.initial = initial
-        self._serve_weights(session, job.weights_version, blob)
+        core.initial = initial
+        core.serve_weights(session, job.weights_version, blob)
         try:
-            refusal = self._reset_agents(job.weights_version, job.weights_sha256)
+            refusal = core.reset_agents(job.weights_version, job.weights_sha256)
             if refusal is not None:
                 self._fail(result_pub, job, refusal[1])
                 return None
             stepping = time.monotonic()
-            self._run_steps(publishers)
-            self._take_held_actions()
+            core.run_steps()
+            core.take_held_actions()
         except ForgedTraffic as exc:
             # No trajectory of an episode whose control traffic was forged goes to a dataset.
             self._fail(result_pub, job, str(exc))
@@ -227,17 +223,17 @@ class WorkerSim(SimServer):
             return None
         stepped = time.monotonic()
         self._end_episode(end_pub)
-        self._gather_reports()
-        if self.lost:
-            self._fail(result_pub, job, f"agents {sorted(self.lost)} lost during the episode")
+        core.gather_reports()
+        if core.episode.lost:
+            self._fail(result_pub, job, f"agents {sorted(core.episode.lost)} lost during the episode")
             return exit_codes.AGENTS_LOST
-        result = self._result()
+        result = core.result()
         meta = {
             "job": job.job,
             "attempt": job.attempt,
             "weights_sha256": job.weights_sha256,
             "worker": self.worker_id,
-            "episode": self.episode,
+            "episode": core.episode.episode,
             # what an episode costs besides its steps: weights, RESET and acks before; END and
             # reports after (the result's own transfer follows)
             "timing": {
@@ -245,7 +241,7 @@ class WorkerSim(SimServer):
                 "steps_s": stepped - stepping,
                 "teardown_s": time.monotonic() - stepped,
             },
-            "metrics": self.task.metrics(result.rollout)[0],
+            "metrics": core.task.metrics(result.rollout)[0],
         }
         result_key = self.coord.result(self.worker_id)
         for chunk in chunk_payloads(
@@ -257,10 +253,10 @@ class WorkerSim(SimServer):
 
     def _end_episode(self, end_pub: Any) -> None:
         """END (tagged for every agent in a keyed swarm); the agents' reports are taken from now."""
-        self.reports_open = True
-        end_pub.put(
-            self._broadcast(self.keys.end, encode(EpisodeEndMsg(episode=self.episode, nonce=self.nonce)))
-        )
+        core = self.core
+        core.episode.reports_open = True
+        end = encode(EpisodeEndMsg(episode=core.episode.episode, nonce=core.episode.nonce))
+        end_pub.put(core.broadcast(core.keys.end, end))
 
 
 def worker_command(

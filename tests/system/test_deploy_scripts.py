@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from swarm_runtime import exit_codes
@@ -87,6 +88,11 @@ def test_the_plain_script_waits_for_its_router_and_ends_with_its_agents(
         stdout=log, stderr=log, env=ENV, start_new_session=True,
     )  # fmt: skip
     try:
+        # the sim connects to the script's router, so it starts once that router listens
+        deadline = time.monotonic() + 60.0
+        while b"router READY" not in (tmp_path / "host.log").read_bytes():
+            assert host.poll() is None and time.monotonic() < deadline, (tmp_path / "host.log").read_text()
+            time.sleep(0.05)
         sim = subprocess.run(
             [sys.executable, "-m", "sim_server", "--config", str(run_yaml), "--out", str(tmp_path / "run"),
              "--connect", f"tcp/127.0.0.1:{port}"],

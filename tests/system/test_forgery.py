@@ -68,7 +68,9 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
         while (
             time.monotonic() < injecting_until and swarm.sim is not None and swarm.sim.process.poll() is None
         ):
-            for step in range(watcher.latest + 1, watcher.latest + 3):
+            # a band around the watcher's step: it may lag the agents by a few steps under load,
+            # and a forged aggregate counts only while the genuine one of its step is held
+            for step in range(max(0, watcher.latest - 3), watcher.latest + 3):
                 agg = {"step": step, "sender": 2, "degree": 2, "taps": taps, "sent_at": 0.0}
                 put(keys.aggregate(2), encode_fields(AggregateMsg, **agg))
             time.sleep(0.05)  # pacing the injection, not waiting on an event
@@ -96,14 +98,14 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
     out_of_range = sum(
         a.get("invalid_out_of_range", 0) + a.get("aggregates_conflicting", 0) for a in agents.values()
     )
-    assert out_of_range >= 1
+    assert out_of_range >= 1, {i: {k: v for k, v in a.items() if "aggregate" in k} for i, a in agents.items()}
     # robot 0 was driven by its own agent only: the forged control was never applied
     with np.load(swarm.folder / "trajectory.npz") as data:
         applied = data["actions"][0, :, 0]
     assert not np.any(np.all(np.isclose(applied, FORGED), axis=-1))
 
 
-@pytest.mark.slow  # CI time; the sim's silent-agent rule is covered by test_sim_silent (unit)
+@pytest.mark.slow  # CI time; the sim's silent-agent rule is covered by test_sim_episode (unit)
 def test_a_forged_token_cannot_hide_a_dead_agent(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
     steps = 300
     # neighbours give up on a missing aggregate before the sim gives up on their action (as the

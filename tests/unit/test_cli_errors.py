@@ -157,23 +157,21 @@ def test_a_process_refuses_a_model_that_does_not_fit_the_task(process: str, tmp_
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
-def test_realtime_says_once_that_the_machine_cannot_keep_up(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from swarm_runtime.comm.session import ZenohOptions
-    from swarm_runtime.nodes.sim import SimServer, _Trace
-    from swarm_runtime.run_config import RunConfig
+def test_realtime_says_once_that_the_machine_cannot_keep_up() -> None:
+    from swarm_runtime.outputs.run_result import BEHIND_MIN_STEPS, StepTrace, behind_warning
 
-    config = RunConfig(run_id="x", task="flocking", agents=12, model=str(MODEL), mode="realtime")
-    server = SimServer(config, ZenohOptions(), tmp_path)
-    trace = _Trace(visited=[], started=0.0)
-    for _ in range(60):
-        server._warn_if_behind(trace, missed=1, expected=12, period=0.01)  # 8 %: fine
-    assert capsys.readouterr().err == ""
-    for _ in range(60):
-        server._warn_if_behind(trace, missed=6, expected=12, period=0.01)
-    err = capsys.readouterr().err
-    assert err.count("warning") == 1 and "--slowdown 4" in err and "10 ms tick" in err
+    trace = StepTrace(visited=[], started=0.0)
+    early = [trace.behind(missed=6, expected=12) for _ in range(BEHIND_MIN_STEPS - 1)]
+    assert early == [None] * (BEHIND_MIN_STEPS - 1)  # too few steps for a verdict
+    trace = StepTrace(visited=[], started=0.0)
+    assert {trace.behind(missed=1, expected=12) for _ in range(60)} == {None}  # 8 %: fine
+    verdicts = [trace.behind(missed=6, expected=12) for _ in range(60)]
+    (fraction,) = [v for v in verdicts if v is not None]  # once, not every step after
+    assert 0.2 < fraction < 0.5
+    trace = StepTrace(visited=[], started=0.0)
+    assert {trace.behind(missed=12, expected=60) for _ in range(100)} == {None}  # 20 %: the boundary
+    err = behind_warning(fraction, 0.01, 100, 12, 1.0)
+    assert "warning" in err and "--slowdown 4" in err and "10 ms tick" in err and "12 agents" in err
 
 
 def test_threads_option_sets_torchs_thread_count() -> None:

@@ -31,12 +31,13 @@ from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.nodes.agent import AgentNode
 from swarm_runtime.nodes.inbox import Delivery
-from swarm_runtime.nodes.sim import ForgedTraffic, SimServer
+from swarm_runtime.nodes.sim import SimCore
 from swarm_runtime.protocol.events import EventKind
+from swarm_runtime.protocol.sim_episode import ForgedTraffic
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
 from tests.unit.test_agent_episodes import NONCE, deliver, node_and_outbox, reset
-from tests.unit.test_sim_silent import ScriptedInbox
+from tests.unit.test_sim_silent import scripted_core
 
 RUN = "hs"
 KEYS = RunKeys(RUN)
@@ -49,18 +50,11 @@ def model(tmp_path: Path) -> Path:
     return path
 
 
-def make_sim(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch, key: Key | None = None
-) -> tuple[SimServer, list[bytes]]:
+def make_sim(tmp_path: Path, model: Path, key: Key | None = None) -> tuple[SimCore, list[bytes]]:
     config = RunConfig(
         run_id=RUN, task="flocking", agents=2, model=str(model), mode=RunMode.LOCKSTEP, ready_timeout_s=1.0
     )
-    sim = SimServer(config, ZenohOptions(), tmp_path / "out", key=key)
-    clock = [0.0]
-    monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
-    sim.inbox = ScriptedInbox(clock, [])  # type: ignore[assignment]
-    published: list[bytes] = []
-    sim._publish_reset = published.append
+    sim, _, published = scripted_core(config, key=key)
     return sim, published
 
 
@@ -79,41 +73,39 @@ def ack(agent: int, nonce: str, digest: str, token: str = "1" * 32, **changes: A
     return encode(EpisodeAckMsg(**fields))
 
 
-def deliver_ack(sim: SimServer, agent: int, payload: bytes) -> None:
-    sim._handle(Delivery(EventKind.ACK, KEYS.ack(agent), payload, 0.0))
+def deliver_ack(sim: SimCore, agent: int, payload: bytes) -> None:
+    sim.handle(Delivery(EventKind.ACK, KEYS.ack(agent), payload, 0.0))
 
 
-def sent_reset(sim: SimServer, published: list[bytes], digest: str) -> ResetMsg:
-    assert sim._reset_agents(0, digest) is not None  # nobody acked in the scripted inbox
+def sent_reset(sim: SimCore, published: list[bytes], digest: str) -> ResetMsg:
+    assert sim.reset_agents(0, digest) is not None  # nobody acked in the scripted inbox
     return decode(published[-1], ResetMsg)
 
 
-def test_an_ack_counts_only_after_the_reset_with_its_nonce_and_weights(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    sim, published = make_sim(tmp_path, model, monkeypatch)
+def test_an_ack_counts_only_after_the_reset_with_its_nonce_and_weights(tmp_path: Path, model: Path) -> None:
+    sim, published = make_sim(tmp_path, model)
     digest = sha256(model.read_bytes())
     guessed = "2" * 32
     deliver_ack(sim, 0, ack(0, guessed, digest))  # before any RESET: a forgery laid in wait
-    assert sim.acks == {} and sim.counters.counts["acks_unexpected"] == 1
+    assert sim.episode.acks == {} and sim.counters.counts["acks_unexpected"] == 1
     nonce = sent_reset(sim, published, digest).nonce
     deliver_ack(sim, 0, ack(0, guessed, digest))  # the RESET is out, but this is not its nonce
     deliver_ack(sim, 0, ack(0, nonce, digest, episode=1))  # another episode
     deliver_ack(sim, 0, ack(0, nonce, "f" * 64))  # other weights than those served
     deliver_ack(sim, 0, ack(0, nonce, digest, weights_version=3))
-    assert sim.acks == {}
+    assert sim.episode.acks == {}
     assert sim.counters.counts["acks_unexpected"] == 3
     assert sim.counters.counts["invalid_wrong_weights"] == 2
     deliver_ack(sim, 0, ack(0, nonce, digest))
-    assert set(sim.acks) == {0} and sim.collector.tokens == {0: "1" * 32}
+    assert set(sim.episode.acks) == {0} and sim.collector.tokens == {0: "1" * 32}
     deliver_ack(sim, 0, ack(0, nonce, digest))  # the same ack again: a duplicate, harmless
     assert sim.counters.counts["acks_duplicate"] == 1
 
 
 def test_two_different_acks_of_one_agent_or_a_conflict_it_reports_end_the_run_as_forged(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, model: Path
 ) -> None:
-    sim, published = make_sim(tmp_path, model, monkeypatch)
+    sim, published = make_sim(tmp_path, model)
     digest = sha256(model.read_bytes())
     nonce = sent_reset(sim, published, digest).nonce
     deliver_ack(sim, 1, ack(1, nonce, digest))
@@ -123,7 +115,7 @@ def test_two_different_acks_of_one_agent_or_a_conflict_it_reports_end_the_run_as
         deliver_ack(sim, 0, ack(0, nonce, digest, refused="two", conflict=True))
     assert sim.collector.tokens == {1: "1" * 32}  # the first stays; nothing else was taken
     # a restarted agent acknowledges once more, with a new token; a third is forgery again
-    sim.rejoined[1] = 5
+    sim.episode.rejoined[1] = 5
     deliver_ack(sim, 1, ack(1, nonce, digest, token="4" * 32))
     assert sim.collector.tokens[1] == "4" * 32
     with pytest.raises(ForgedTraffic):
@@ -137,27 +129,26 @@ def report(agent: int, nonce: str, **changes: Any) -> bytes:
 
 
 def test_reports_count_once_per_agent_after_stop_with_the_nonce_and_two_void_each_other(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, model: Path
 ) -> None:
-    sim, published = make_sim(tmp_path, model, monkeypatch)
+    sim, published = make_sim(tmp_path, model)
     nonce = sent_reset(sim, published, sha256(model.read_bytes())).nonce
 
     def send(agent: int, payload: bytes) -> None:
-        sim._handle(Delivery(EventKind.REPORT, KEYS.report(agent), payload, 0.0))
+        sim.handle(Delivery(EventKind.REPORT, KEYS.report(agent), payload, 0.0))
 
     send(0, report(0, nonce))  # before END or STOP: no agent reports yet
-    assert sim.reports == {} and sim.counters.counts["reports_unexpected"] == 1
-    sim._stop_pub = type("P", (), {"put": lambda self, payload: None})()
-    sim._send_stop("finished")
+    assert sim.episode.reports == {} and sim.counters.counts["reports_unexpected"] == 1
+    sim.send_stop("finished")
     send(0, report(0, "9" * 32))  # another episode's nonce
-    assert sim.reports == {} and sim.counters.counts["reports_unexpected"] == 2
+    assert sim.episode.reports == {} and sim.counters.counts["reports_unexpected"] == 2
     send(0, report(0, nonce))
     send(0, report(0, nonce))
-    assert set(sim.reports) == {0} and sim.counters.counts["reports_duplicate"] == 1
+    assert set(sim.episode.reports) == {0} and sim.counters.counts["reports_duplicate"] == 1
     send(1, report(1, nonce))
     send(1, report(1, nonce, counters={"x": 10**6}))  # a forger's, after the genuine one
     send(1, report(1, nonce))  # and neither comes back
-    assert set(sim.reports) == {0} and sim.report_conflicts == {1}
+    assert set(sim.episode.reports) == {0} and sim.episode.report_conflicts == {1}
     assert sim.counters.counts["reports_conflicting"] == 3
 
 
@@ -288,21 +279,21 @@ def test_a_keyed_agent_takes_only_its_sims_tagged_messages_and_tags_its_own(mode
 
 
 def test_a_keyed_sim_takes_acks_actions_and_reports_only_with_their_agents_tags(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, model: Path
 ) -> None:
     run_key = Key.generate()
     team = TeamKeys(run_key)
-    sim, published = make_sim(tmp_path, model, monkeypatch, key=run_key)
+    sim, published = make_sim(tmp_path, model, key=run_key)
     digest = sha256(model.read_bytes())
-    assert sim._reset_agents(0, digest) is not None
+    assert sim.reset_agents(0, digest) is not None
     nonce = decode(open_broadcast(team.agent(0), 0, KEYS.reset, published[-1]), ResetMsg).nonce
     genuine = ack(0, nonce, digest)
     deliver_ack(sim, 0, genuine)  # untagged: an eavesdropper's copy
     deliver_ack(sim, 0, team.agent(1).seal(KEYS.ack(0), genuine))  # agent 1's tag on agent 0's key
     deliver_ack(sim, 0, Key.generate().seal(KEYS.ack(0), genuine))
-    assert sim.acks == {} and sim.counters.counts["invalid_unauthenticated"] == 3
+    assert sim.episode.acks == {} and sim.counters.counts["invalid_unauthenticated"] == 3
     deliver_ack(sim, 0, team.agent(0).seal(KEYS.ack(0), genuine))
-    assert set(sim.acks) == {0}
+    assert set(sim.episode.acks) == {0}
     # a forger's ack for agent 1 fails; the genuine one that follows is taken (no conflict)
     deliver_ack(sim, 1, ack(1, nonce, digest, token="6" * 32))
     deliver_ack(sim, 1, team.agent(1).seal(KEYS.ack(1), ack(1, nonce, digest)))
@@ -319,15 +310,15 @@ def test_a_keyed_sim_takes_acks_actions_and_reports_only_with_their_agents_tags(
 
 
 def test_a_keyed_sim_tags_observations_for_their_agent_and_broadcasts_for_each(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, model: Path
 ) -> None:
     run_key = Key.generate()
     team = TeamKeys(run_key)
-    sim, published = make_sim(tmp_path, model, monkeypatch, key=run_key)
-    assert sim._reset_agents(0, sha256(model.read_bytes())) is not None
+    sim, published = make_sim(tmp_path, model, key=run_key)
+    assert sim.reset_agents(0, sha256(model.read_bytes())) is not None
     for agent in (0, 1):
         body = open_broadcast(team.agent(agent), agent, KEYS.reset, published[-1])
-        assert decode(body, ResetMsg).nonce == sim.nonce
+        assert decode(body, ResetMsg).nonce == sim.episode.nonce
     with pytest.raises(Exception, match="unauthenticated"):
         open_broadcast(team.agent(0), 1, KEYS.reset, published[-1])  # agent 1's tag, agent 0's key
     obs = encode_fields(

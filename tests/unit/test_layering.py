@@ -40,6 +40,7 @@ def test_sim_server_never_imports_torch() -> None:
         "swarm_runtime.train.coordinator",
         "swarm_runtime.protocol.agent",
         "swarm_runtime.protocol.sim",
+        "swarm_runtime.protocol.sim_episode",
     ],
 )
 def test_lower_layers_never_import_zenoh(module: str) -> None:
@@ -174,7 +175,6 @@ LONG_FUNCTIONS = {
     "swarm_runtime/deploy/plan.py": {"write_plan"},
     "swarm_runtime/evaluation/study.py": {"check_claim", "_report"},
     "swarm_runtime/evaluation/evaluate.py": {"run_evaluation"},
-    "swarm_runtime/nodes/sim.py": {"_run_steps"},
     "swarm_runtime/nodes/worker.py": {"run_worker", "_run_job"},
     "swarm_runtime/outputs/live_view.py": {"publish"},
     "swarm_runtime/plots.py": {"plot_sweep_heatmaps"},

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm_runtime.nodes.sim import probe_gaps, probe_summary
+from swarm_runtime.outputs.run_folder import probe_gaps, probe_summary
 from swarm_runtime.stability.measured import contraction_rate
 
 

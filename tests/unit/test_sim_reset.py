@@ -9,16 +9,14 @@ import numpy as np
 import pytest
 
 from swarm_runtime.comm.messages import ResetMsg, decode
-from swarm_runtime.comm.session import ZenohOptions
 from swarm_runtime.model.weights import random_weights
 from swarm_runtime.nodes import sim as sim_node
-from swarm_runtime.nodes.sim import SimServer
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.flocking import paper_architecture
-from tests.unit.test_sim_silent import ScriptedInbox
+from tests.unit.test_sim_silent import scripted_core
 
 
-def sent_reset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, routing: str, agents: int = 60) -> ResetMsg:
+def sent_reset(tmp_path: Path, routing: str, agents: int = 60) -> ResetMsg:
     model = tmp_path / "m.safetensors"
     random_weights(paper_architecture(), seed=0).save(model)
     config = RunConfig(
@@ -30,21 +28,14 @@ def sent_reset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, routing: str, ag
         ready_timeout_s=1.0,
         aggregate_routing=routing,
     )
-    sim = SimServer(config, ZenohOptions(), tmp_path / "out")
-    clock = [0.0]
-    monkeypatch.setattr("swarm_runtime.nodes.sim.time.monotonic", lambda: clock[0])
-    sim.inbox = ScriptedInbox(clock, [])  # type: ignore[assignment]  # no agent acknowledges
-    published: list[bytes] = []
-    sim._publish_reset = published.append
-    assert sim._reset_agents(0, "0" * 64) is not None  # refused: nobody acked
+    core, _, published = scripted_core(config)  # no agent acknowledges
+    assert core.reset_agents(0, "0" * 64) is not None  # refused: nobody acked
     (payload,) = published
     return decode(payload, ResetMsg)
 
 
-def test_an_addressed_reset_names_the_candidates_of_the_first_observation(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    reset = sent_reset(tmp_path, monkeypatch, "addressed")
+def test_an_addressed_reset_names_the_candidates_of_the_first_observation(tmp_path: Path) -> None:
+    reset = sent_reset(tmp_path, "addressed")
     model = tmp_path / "m.safetensors"
     config = RunConfig(
         run_id="r",
@@ -70,17 +61,17 @@ def test_an_addressed_reset_names_the_candidates_of_the_first_observation(
     assert sum(map(len, reset.receivers)) < 60 * 59  # not everyone: the addressing means something
 
 
-def test_a_broadcast_reset_names_no_receivers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    assert sent_reset(tmp_path, monkeypatch, "broadcast").receivers is None
+def test_a_broadcast_reset_names_no_receivers(tmp_path: Path) -> None:
+    assert sent_reset(tmp_path, "broadcast").receivers is None
 
 
 def test_receivers_beyond_the_reset_budget_are_left_to_first_use(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    full = sent_reset(tmp_path, monkeypatch, "addressed").receivers
+    full = sent_reset(tmp_path, "addressed").receivers
     assert full is not None
     entries = sum(map(len, full))
     monkeypatch.setattr(sim_node, "RECEIVERS_MAX_ENTRIES", entries)
-    assert sent_reset(tmp_path, monkeypatch, "addressed").receivers == full  # the boundary: in
+    assert sent_reset(tmp_path, "addressed").receivers == full  # the boundary: in
     monkeypatch.setattr(sim_node, "RECEIVERS_MAX_ENTRIES", entries - 1)
-    assert sent_reset(tmp_path, monkeypatch, "addressed").receivers is None
+    assert sent_reset(tmp_path, "addressed").receivers is None
