@@ -110,9 +110,7 @@ class SwarmParallelEnv(ParallelEnv[AgentID, Array, Array]):
         missing = [a for a in self.agents if a not in actions]
         unknown = [a for a in actions if a not in self.agents]
         if missing or unknown:
-            raise ValueError(
-                f"actions must name every live agent once: missing {missing}, unknown {unknown}"
-            )
+            raise ValueError(f"actions must name every live agent once: missing {missing}, unknown {unknown}")
         stacked = np.stack([np.asarray(actions[a], dtype=np.float64) for a in self.possible_agents])
         rewards = self._episode.advance(stacked[None])[0]
         final = self._episode.done

@@ -84,6 +84,8 @@ class AgentNode:
         sim_loss_grace_s: float = 3.0,
         record_to: Path | None = None,
         key: Key | None = None,
+        clock: Callable[[], float] = time.time,
+        fetch_weights: Callable[[int, str], bytes] | None = None,
     ) -> None:
         if agent_id < 0:
             raise ValueError(f"agent id {agent_id} is negative")
@@ -95,6 +97,11 @@ class AgentNode:
         self.keys = keys
         self.agent_id = agent_id
         self.zenoh = zenoh
+        self.clock = clock
+        self.fetch_weights = fetch_weights or self._fetch_from_sim
+        """(version, SHA-256) → the bytes of weights this agent lacks; default: queried from the sim."""
+        """Wall-clock seconds (messages carry wall-clock send times): every wait and grace, and the
+        protocol core's clock."""
         self.ready_timeout_s = ready_timeout_s
         self.stop_grace_s = stop_grace_s
         self.sim_loss_grace_s = sim_loss_grace_s
@@ -120,18 +127,21 @@ class AgentNode:
         self.node_counters = MessageCounters()
         """What the node itself counts (RESETs, messages outside an episode); added to each report."""
         self.core: AgentProtocol | None = None
-        self._send: Callable[[list[Send]], None] = lambda sends: None
-        self._progress = (0, time.time())
+        self.send: Callable[[list[Send]], None] = lambda sends: None
+        """Publishes what the protocol core returns (set once the session is open)."""
+        self._progress = (0, clock())
         """(observations accepted, when that count last grew), for the stalled-sim watchdog."""
         self.dead_peers: set[int] = set()
         self.inbox = Inbox()
         self.sim_seen = False
         self.sim_alive = False
-        self._session: Session | None = None
+        self.session: Session | None = None
+        """Open while the agent runs: weights are fetched and vanished tokens checked on it."""
         self._aggregates: Any = None
         """The subscriber to the episode's aggregates while this agent takes part (None otherwise)."""
         self._aggregates_key: str | None = None
-        self._publish: dict[str, Callable[[bytes], Any]] = {}
+        self.outlets: dict[str, Callable[[bytes], Any]] = {}
+        """Where the agent's control traffic goes: ``act``, ``report`` and ``ack`` publishers' puts."""
         self._aggregate_publishers: dict[tuple[int | None, bool], Any] = {}
         """(receiver, lossless) → publisher; receiver None: the broadcast key."""
 
@@ -145,18 +155,18 @@ class AgentNode:
         """The current episode's nonce: END and STOP must carry it (a late forger cannot know it)."""
         return self.episodes.nonce
 
-    def _aggregate_publisher(self, receiver: int | None, lossless: bool) -> Any:
+    def aggregate_publisher(self, receiver: int | None, lossless: bool) -> Any:
         """Declared once; addressed, an agent sends to its candidates only."""
         found = self._aggregate_publishers.get((receiver, lossless))
         if found is None:
-            assert self._session is not None
+            assert self.session is not None
             key = (
                 self.keys.aggregate(self.agent_id)
                 if receiver is None
                 else self.keys.aggregate_to(self.agent_id, receiver)
             )
             found = self._aggregate_publishers[(receiver, lossless)] = data_publisher(
-                self._session, key, lossless=lossless
+                self.session, key, lossless=lossless
             )
         return found
 
@@ -183,15 +193,17 @@ class AgentNode:
         return self.core.counters if self.core is not None else self.node_counters
 
     # ------------------------------------------------------------------ episodes
+    def _fetch_from_sim(self, version: int, digest: str) -> bytes:
+        assert self.session is not None
+        return fetch_blob(
+            self.session, self.keys.weights(version), f"weights-{version}", digest, WEIGHTS_FETCH_TIMEOUT_S
+        )
+
     def _weights(self, version: int, digest: str) -> ModelWeights:
         if digest in self.weights_cache:
             self.weights_cache.move_to_end(digest)
             return self.weights_cache[digest]
-        assert self._session is not None
-        blob = fetch_blob(
-            self._session, self.keys.weights(version), f"weights-{version}", digest, WEIGHTS_FETCH_TIMEOUT_S
-        )
-        weights = weights_from_bytes(blob, f"weights version {version}")
+        weights = weights_from_bytes(self.fetch_weights(version, digest), f"weights version {version}")
         self.weights_cache[digest] = weights
         while len(self.weights_cache) > WEIGHTS_CACHED:
             self.weights_cache.popitem(last=False)
@@ -207,7 +219,7 @@ class AgentNode:
                 del self._certificates[old]
         return cached
 
-    def _from_sim(self, key_expr: str, payload: bytes, broadcast: bool) -> bytes:
+    def from_sim(self, key_expr: str, payload: bytes, broadcast: bool) -> bytes:
         """A sim message's payload, its tag checked in a keyed run (DecodeError ``unauthenticated``)."""
         if self.key is None:
             return payload
@@ -220,7 +232,7 @@ class AgentNode:
 
     def _on_reset(self, payload: bytes) -> None:
         try:
-            msg = decode(self._from_sim(self.keys.reset, payload, broadcast=True), ResetMsg)
+            msg = decode(self.from_sim(self.keys.reset, payload, broadcast=True), ResetMsg)
             config = episode_config(msg.config, self.keys.run_id)
             receivers = self._first_receivers(msg, config)
         except DecodeError as exc:
@@ -234,7 +246,7 @@ class AgentNode:
             return
         if verdict is ResetVerdict.RESYNC and self.core is not None:
             # the sim resumes us at a later step (we missed some): the next observation may skip
-            self._send(self.core.resync(msg.step))
+            self.send(self.core.resync(msg.step))
         if verdict not in (ResetVerdict.START, ResetVerdict.SIT_OUT):
             return
         if self.core is not None:
@@ -244,9 +256,9 @@ class AgentNode:
             # A smaller team: this agent sits the episode out, and stops hearing the team's
             # aggregates (the router need not copy every one of them to it).
             self.node_counters.add("resets")
-            self._hear_aggregates(None)
+            self.hear_aggregates(None)
             return
-        self._hear_aggregates(config.addressed)  # before the ack: the router knows it before step 0
+        self.hear_aggregates(config.addressed)  # before the ack: the router knows it before step 0
         refused, cert = None, None
         self._episode_diss, self._episode_weights = [], ""
         try:
@@ -278,7 +290,7 @@ class AgentNode:
                 weights,
                 spec.time_step,
                 spec.horizon_steps,
-                clock=time.time,
+                clock=self.clock,
                 episode=msg.episode,
                 token=token,
                 resume_step=resume,
@@ -289,7 +301,7 @@ class AgentNode:
             # router answers) then load the router while the sim waits for the acks, not inside
             # the first step, where they delayed aggregates past the neighbour timeout.
             for receiver in receivers:
-                self._aggregate_publisher(receiver, lossless=core.lockstep)
+                self.aggregate_publisher(receiver, lossless=core.lockstep)
             for peer in self.dead_peers:
                 core.on_peer(peer, live=False)
             self.core = core
@@ -320,7 +332,7 @@ class AgentNode:
             nonce=nonce,
             conflict=conflict,
         )
-        self._publish["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
+        self.outlets["ack"](self._to_sim(self.keys.ack(self.agent_id), encode(ack)))
 
     def _conflicting_reset(self, msg: ResetMsg) -> None:
         """A second, different RESET for the episode under way: one of the two is forged (or two sims
@@ -359,7 +371,7 @@ class AgentNode:
             weights_sha256=self._episode_weights,
             nonce=nonce or "",
         )
-        self._publish["report"](self._to_sim(self.keys.report(self.agent_id), encode(report)))
+        self.outlets["report"](self._to_sim(self.keys.report(self.agent_id), encode(report)))
 
     # ------------------------------------------------------------------ inbox
     def _on_aggregate(self, delivery: Delivery) -> None:
@@ -377,7 +389,7 @@ class AgentNode:
             return
         self.node_counters.add(counter)
 
-    def _handle(self, delivery: Delivery) -> int | None:
+    def handle(self, delivery: Delivery) -> int | None:
         """Process one control delivery; returns an exit code to stop with, if any."""
         if delivery.kind == EventKind.AGENT_ALIVE:
             peer = self.keys.agent_of_token(delivery.key)
@@ -386,8 +398,8 @@ class AgentNode:
             elif peer != self.agent_id:
                 if (
                     not delivery.live
-                    and self._session is not None
-                    and token_alive(self._session, delivery.key, timeout=0.5)
+                    and self.session is not None
+                    and token_alive(self.session, delivery.key, timeout=0.5)
                 ):
                     # The token is still there: a session that flapped, or a second (forged) one
                     # on the same key that went; the peer lives.
@@ -401,7 +413,7 @@ class AgentNode:
             if delivery.live:
                 self.sim_seen = True
                 if self.sim_missing_since is not None:
-                    gone = time.time() - self.sim_missing_since
+                    gone = self.clock() - self.sim_missing_since
                     print(
                         f"agent {self.agent_id}: simulation server back after {gone:.1f} s", file=sys.stderr
                     )
@@ -412,7 +424,7 @@ class AgentNode:
                 # as different resources and may arrive in either order.
                 if self._stop_follows(grace=0.5):
                     return exit_codes.OK
-                if self._session is not None and token_alive(self._session, self.keys.alive_sim, 1.0):
+                if self.session is not None and token_alive(self.session, self.keys.alive_sim, 1.0):
                     self.counters.add("liveliness_false_alarms")
                     self.sim_alive = True
                     return None
@@ -423,12 +435,12 @@ class AgentNode:
                     f"waiting {self._sim_grace_s():g} s for it",
                     file=sys.stderr,
                 )
-                self.sim_missing_since = time.time()
+                self.sim_missing_since = self.clock()
         elif delivery.kind == EventKind.RESET:
             self._on_reset(delivery.payload)
         elif delivery.kind == EventKind.END:
             try:
-                end = decode(self._from_sim(self.keys.end, delivery.payload, broadcast=True), EpisodeEndMsg)
+                end = decode(self.from_sim(self.keys.end, delivery.payload, broadcast=True), EpisodeEndMsg)
             except DecodeError as exc:
                 self.counters.invalid(exc)
                 return None
@@ -441,23 +453,23 @@ class AgentNode:
             else:
                 self.counters.add(verdict.value)
         elif delivery.kind == EventKind.STOP:
-            return exit_codes.OK if self._valid_stop(delivery.payload) else None
+            return exit_codes.OK if self.valid_stop(delivery.payload) else None
         return None
 
     def _stop_follows(self, grace: float) -> bool:
-        deadline = time.time() + grace
-        while (remaining := deadline - time.time()) > 0:
+        deadline = self.clock() + grace
+        while (remaining := deadline - self.clock()) > 0:
             delivery = self.inbox.get(timeout=remaining)
             if delivery is None:
                 break
-            if delivery.kind == EventKind.STOP and self._valid_stop(delivery.payload):
+            if delivery.kind == EventKind.STOP and self.valid_stop(delivery.payload):
                 return True
         return False
 
-    def _valid_stop(self, payload: bytes) -> bool:
+    def valid_stop(self, payload: bytes) -> bool:
         """A STOP ends the agent once RESET for an episode only if it carries that episode's nonce."""
         try:
-            stop = decode(self._from_sim(self.keys.stop, payload, broadcast=True), StopMsg)
+            stop = decode(self.from_sim(self.keys.stop, payload, broadcast=True), StopMsg)
         except DecodeError as exc:
             self.counters.invalid(exc)
             return False
@@ -477,10 +489,10 @@ class AgentNode:
 
                     self._record = McapLog(self.record_to)
                     stack.callback(self._record.close)
-                self._session = session
+                self.session = session
                 keys = self.keys
                 # Until the first RESET says the routing: the broadcast keys (a small team's).
-                self._hear_aggregates(False)
+                self.hear_aggregates(False)
                 subscribers = [
                     session.declare_subscriber(
                         keys.observation(self.agent_id), self.inbox.sink(EventKind.OBSERVATION)
@@ -501,20 +513,20 @@ class AgentNode:
                 # the last step's traffic.
                 report_pub = data_publisher(session, keys.report(self.agent_id), lossless=True)
                 ack_pub = data_publisher(session, keys.ack(self.agent_id), lossless=True)
-                self._publish = {"act": act_pub.put, "report": report_pub.put, "ack": ack_pub.put}
+                self.outlets = {"act": act_pub.put, "report": report_pub.put, "ack": ack_pub.put}
 
                 def publish(sends: list[Send]) -> None:
                     for send in sends:
                         if send.kind == "agg":
                             lossless = self.core is None or self.core.lockstep
                             for receiver in (None,) if send.to is None else send.to:
-                                self._aggregate_publisher(receiver, lossless).put(send.payload)
+                                self.aggregate_publisher(receiver, lossless).put(send.payload)
                         elif send.kind == "act":
-                            self._publish["act"](self._to_sim(action_key, send.payload))
+                            self.outlets["act"](self._to_sim(action_key, send.payload))
                         else:
-                            self._publish[send.kind](send.payload)
+                            self.outlets[send.kind](send.payload)
 
-                self._send = publish
+                self.send = publish
 
                 # Readiness: declared last, after every subscriber, so a peer that sees it can reach us.
                 token = session.liveliness().declare_token(keys.alive_agent(self.agent_id))
@@ -533,7 +545,7 @@ class AgentNode:
                     for publisher in self._aggregate_publishers.values():
                         publisher.undeclare()
                     self._aggregate_publishers.clear()
-                    self._hear_aggregates(None)
+                    self.hear_aggregates(None)
         except Terminated:
             return exit_codes.TERMINATED
         except KeyboardInterrupt:
@@ -548,7 +560,7 @@ class AgentNode:
         if core is None:
             return False
         accepted = core.counters.counts["observations_received"]
-        now = time.time()
+        now = self.clock()
         if accepted != self._progress[0]:
             self._progress = (accepted, now)
             return False
@@ -565,10 +577,10 @@ class AgentNode:
         )
         return True
 
-    def _hear_aggregates(self, addressed: bool | None) -> None:
+    def hear_aggregates(self, addressed: bool | None) -> None:
         """Subscribe to the aggregates of an episode's routing: those addressed to this agent, or
         the team's broadcast ones; None leaves them (an agent that sits an episode out)."""
-        if self._session is None:
+        if self.session is None:
             return
         key = None
         if addressed is not None:
@@ -579,9 +591,7 @@ class AgentNode:
             self._aggregates.undeclare()
             self._aggregates = None
         if key is not None:
-            self._aggregates = self._session.declare_subscriber(
-                key, self.inbox.held_sink(EventKind.AGGREGATE)
-            )
+            self._aggregates = self.session.declare_subscriber(key, self.inbox.held_sink(EventKind.AGGREGATE))
         self._aggregates_key = key
 
     def _sim_grace_s(self) -> float:
@@ -594,9 +604,9 @@ class AgentNode:
         """
         return self.sim_loss_grace_s if self.episode >= 0 else self.ready_timeout_s
 
-    def _sim_gone(self) -> bool:
+    def sim_gone(self) -> bool:
         """The sim's token went more than :meth:`_sim_grace_s` ago and has not come back."""
-        if self.sim_missing_since is None or time.time() - self.sim_missing_since <= self._sim_grace_s():
+        if self.sim_missing_since is None or self.clock() - self.sim_missing_since <= self._sim_grace_s():
             return False
         print(f"agent {self.agent_id}: simulation server lost; exiting", file=sys.stderr)
         return True
@@ -604,14 +614,14 @@ class AgentNode:
     def _stay_until_sim_left(self) -> None:
         """Closing a session drops what it has not sent yet, so after the last report the agent
         stays (at most ``stop_grace_s``) until the sim, which leaves once it has every report, is gone."""
-        deadline = time.time() + self.stop_grace_s
-        while self.sim_alive and (remaining := deadline - time.time()) > 0:
+        deadline = self.clock() + self.stop_grace_s
+        while self.sim_alive and (remaining := deadline - self.clock()) > 0:
             delivery = self.inbox.get(timeout=remaining)
             if delivery is not None and delivery.kind == EventKind.SIM_ALIVE:
                 self.sim_alive = delivery.live
 
     def _loop(self, publish: Callable[[list[Send]], None]) -> int:
-        started = time.time()
+        started = self.clock()
         observation_key = self.keys.observation(self.agent_id)
         while True:
             timeout = 1.0
@@ -624,12 +634,12 @@ class AgentNode:
                     if self.inbox.process_held(self._on_aggregate, wake_after=core.awaited() or math.inf):
                         continue
                     wake = core.wake_at()
-                    timeout = 1.0 if wake is None else wake - time.time()
-            if self._stalled() or self._sim_gone():
+                    timeout = 1.0 if wake is None else wake - self.clock()
+            if self._stalled() or self.sim_gone():
                 return exit_codes.PEER_LOST
             delivery = self.inbox.get(timeout=min(timeout, 1.0))
             if delivery is None:
-                if not self.sim_seen and time.time() - started > self.ready_timeout_s:
+                if not self.sim_seen and self.clock() - started > self.ready_timeout_s:
                     print(
                         f"agent {self.agent_id}: no simulation server after "
                         f"{self.ready_timeout_s:g} s; exiting",
@@ -642,7 +652,7 @@ class AgentNode:
                     self._outside_episode(delivery.payload, ObservationMsg, "observations_outside_episode")
                     continue
                 try:
-                    payload = self._from_sim(observation_key, delivery.payload, broadcast=False)
+                    payload = self.from_sim(observation_key, delivery.payload, broadcast=False)
                 except DecodeError as exc:
                     self.counters.invalid(exc)
                     continue
@@ -652,6 +662,6 @@ class AgentNode:
                 continue
             if delivery.kind == EventKind.WAKE:
                 continue
-            code = self._handle(delivery)
+            code = self.handle(delivery)
             if code is not None:
                 return code

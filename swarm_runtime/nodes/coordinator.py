@@ -79,11 +79,11 @@ class Coordinator:
         self.processes: Any = None
         """The local router and workers, when :func:`local_coordinator` started them."""
         self._stack = contextlib.ExitStack()
-        self._session: zenoh.Session | None = None
+        self.session: zenoh.Session | None = None
 
     def __enter__(self) -> Coordinator:
         try:
-            session = self._session = self._stack.enter_context(open_session(self.zenoh))
+            session = self.session = self._stack.enter_context(open_session(self.zenoh))
             for sub in (
                 session.liveliness().declare_subscriber(
                     self.keys.workers, self.inbox.liveliness_sink(EventKind.WORKER), history=True
@@ -109,13 +109,13 @@ class Coordinator:
             found = self._worker_keys[worker] = worker_key(self.key, worker)
         return found
 
-    def _worker_info(self, worker: str) -> WorkerInfoMsg | None:
+    def worker_info(self, worker: str) -> WorkerInfoMsg | None:
         """The registration of ``worker``: the one answer with its tag; two different ones (two
         processes under one id) refuse it, named."""
-        assert self._session is not None
+        assert self.session is not None
         key_expr = self.keys.info(worker)
         found: list[WorkerInfoMsg] = []
-        for reply in self._session.get(key_expr, timeout=5.0):
+        for reply in self.session.get(key_expr, timeout=5.0):
             if reply.ok is None:
                 continue
             try:
@@ -148,7 +148,7 @@ class Coordinator:
             if worker not in self.workers and len(self.workers) >= MAX_WORKERS:
                 self.counters.add("workers_over_limit")
                 return
-            info = self._worker_info(worker)
+            info = self.worker_info(worker)
             if info is None:
                 self.counters.add("workers_without_info")
                 if worker in self.workers:  # a second process now answers under a registered id
@@ -160,8 +160,8 @@ class Coordinator:
             if book is not None:
                 book.worker_up(worker, info.agents_max)
         elif worker in self.workers:
-            assert self._session is not None
-            if token_alive(self._session, self.keys.worker(worker), timeout=0.5):
+            assert self.session is not None
+            if token_alive(self.session, self.keys.worker(worker), timeout=0.5):
                 self.counters.add("liveliness_false_alarms")
                 return
             self.say(f"worker {worker} lost")
@@ -201,8 +201,8 @@ class Coordinator:
         ``check(job_id, arrays)`` says why a result is not that job's trajectory (None: it is);
         a refused result counts as a failure of its attempt, which is queued again.
         """
-        assert self._session is not None
-        session = self._session
+        assert self.session is not None
+        session = self.session
         digest = sha256(weights_blob)
         by_id = {job.id: job for job in jobs}
         book = JobBook([Job(job.id, job.team) for job in jobs], job_timeout_s=self.job_timeout_s)
@@ -242,7 +242,7 @@ class Coordinator:
                         if worker not in assemblers and len(assemblers) >= MAX_WORKERS:
                             assemblers.clear()
                         assembler = assemblers.setdefault(worker, Assembler(self.counters))
-                        if self._on_result(worker, payload, assembler, book, digest, keep, check):
+                        if self.on_result(worker, payload, assembler, book, digest, keep, check):
                             bar.update(1)
                 for job_id in book.expire():
                     self.say(f"job {job_id} timed out after {self.job_timeout_s:g} s; queued again")
@@ -272,7 +272,7 @@ class Coordinator:
             self.counters.invalid(exc)
             return None
 
-    def _on_result(
+    def on_result(
         self,
         worker: str,
         payload: bytes,

@@ -129,6 +129,10 @@ class Inbox:
 
         return callback
 
+    def put(self, delivery: Delivery) -> None:
+        """Queue a delivery made elsewhere (a test's, or a node's own marker)."""
+        self._queue.put(delivery)
+
     def get(self, timeout: float) -> Delivery | None:
         """The next delivery, or None after ``timeout`` seconds."""
         try:

@@ -79,6 +79,37 @@ class TrajectoryGroup:
         if self.origin.shape[0] != self.observations.shape[0]:
             self.origin = np.zeros(self.observations.shape[0], dtype=np.int64)
 
+    def check(self) -> None:
+        """ValueError unless the arrays are one group's: observations (B, T, N, F), expert actions
+        (B, T, N, A) and positions (B, T, N, D), finite; one split label ("train", "val", "test")
+        and one origin per trajectory; initial states of B."""
+        obs, expert, positions = self.observations, self.expert_actions, self.positions
+        if obs.ndim != 4 or expert.ndim != 4 or positions.ndim != 4:
+            raise ValueError(
+                f"observations, expert actions and positions must be (B, T, N, ·), not "
+                f"{obs.shape}, {expert.shape} and {positions.shape}"
+            )
+        if expert.shape[:3] != obs.shape[:3] or positions.shape[:3] != obs.shape[:3]:
+            raise ValueError(
+                f"observations {obs.shape}, expert actions {expert.shape} and positions "
+                f"{positions.shape} disagree on trajectories, steps or agents"
+            )
+        if min(obs.shape) == 0:
+            raise ValueError(f"observations {obs.shape} hold nothing")
+        for name, array in (("observations", obs), ("expert actions", expert), ("positions", positions)):
+            if array.dtype.kind != "f" or not np.isfinite(array).all():
+                raise ValueError(f"{name} must be finite floats")
+        if self.split.shape != (obs.shape[0],) or not set(self.split.tolist()) <= {"train", "val", "test"}:
+            raise ValueError(
+                f"the split must give each of {obs.shape[0]} trajectories one of train, val, test, "
+                f"not {self.split.shape[0] if self.split.ndim else 0} labels"
+            )
+        if self.origin.shape != (obs.shape[0],):
+            raise ValueError(f"the origins must be one per trajectory, not {self.origin.shape}")
+        for name, array in self.initial.items():
+            if array.ndim == 0 or array.shape[0] != obs.shape[0]:
+                raise ValueError(f"initial state {name!r} {array.shape} is not one per trajectory")
+
     @property
     def num_agents(self) -> int:
         return int(self.observations.shape[2])
@@ -181,9 +212,11 @@ class ExpertDataset:
                         origin=data[f"g{i}.origin"],
                     )
                 )
+                groups[-1].check()
                 i += 1
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise ValueError(f"{path}: not a swarm_runtime dataset ({exc})") from exc
+            where = f" (group {i})" if groups else ""
+            raise ValueError(f"{path}: not a swarm_runtime dataset{where}: {exc}") from exc
         if not groups:
             raise ValueError(f"{path}: a swarm_runtime dataset without trajectories")
         return cls(task_name=task, meta=meta, groups=groups)

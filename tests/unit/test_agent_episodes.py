@@ -37,10 +37,16 @@ def weights_file(tmp_path: Path) -> Path:
     return path
 
 
-def node_and_outbox(model: Path) -> tuple[AgentNode, dict[str, list[bytes]]]:
-    node = AgentNode(RunKeys("ep", "w0"), 2, ZenohOptions(), local_model=model)
+def node_and_outbox(
+    model: Path, clock: list[float] | None = None, **options: object
+) -> tuple[AgentNode, dict[str, list[bytes]]]:
+    """Agent 2 of run "ep", its control traffic kept in the outbox; on ``clock`` when given
+    (``options``: more of AgentNode's)."""
+    if clock is not None:
+        options["clock"] = lambda: clock[0]
+    node = AgentNode(RunKeys("ep", "w0"), 2, ZenohOptions(), local_model=model, **options)  # type: ignore[arg-type]
     outbox: dict[str, list[bytes]] = {"ack": [], "report": [], "act": []}
-    node._publish = {kind: outbox[kind].append for kind in outbox}
+    node.outlets = {kind: outbox[kind].append for kind in outbox}
     return node, outbox
 
 
@@ -81,7 +87,7 @@ def reset(
 
 
 def deliver(node: AgentNode, kind: str, payload: bytes) -> None:
-    node._handle(Delivery(EventKind(kind), f"swarm/ep/worker/w0/ctl/{kind}", payload, 0.0))
+    node.handle(Delivery(EventKind(kind), f"swarm/ep/worker/w0/ctl/{kind}", payload, 0.0))
 
 
 def test_a_reset_builds_a_fresh_core_and_acknowledges_with_the_certificate(weights_file: Path) -> None:
@@ -150,13 +156,13 @@ def test_after_a_reset_only_the_episodes_nonce_stops_or_ends(weights_file: Path)
     from swarm_runtime.comm.messages import StopMsg
 
     node, _ = node_and_outbox(weights_file)
-    assert node._valid_stop(encode(StopMsg(reason="before any episode")))  # nothing to protect yet
+    assert node.valid_stop(encode(StopMsg(reason="before any episode")))  # nothing to protect yet
     deliver(node, "reset", reset(weights_file, episode=0))
-    assert not node._valid_stop(encode(StopMsg(reason="forged")))
-    assert not node._valid_stop(encode(StopMsg(reason="forged", nonce="1" * 32)))
+    assert not node.valid_stop(encode(StopMsg(reason="forged")))
+    assert not node.valid_stop(encode(StopMsg(reason="forged", nonce="1" * 32)))
     assert node.node_counters.counts["stops_refused"] == 0  # counted in the episode's counters
     assert node.counters.counts["stops_refused"] == 2
-    assert node._valid_stop(encode(StopMsg(reason="the sim's", nonce=NONCE)))
+    assert node.valid_stop(encode(StopMsg(reason="the sim's", nonce=NONCE)))
     deliver(node, "end", encode(EpisodeEndMsg(episode=0, nonce="1" * 32)))
     assert node.core is not None and node.node_counters.counts["ends_refused"] == 1
 
@@ -166,7 +172,7 @@ def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -
 
     node, _ = node_and_outbox(weights_file)
     sent: list[object] = []
-    node._send = sent.extend
+    node.send = sent.extend
     deliver(node, "reset", reset(weights_file, episode=0))
     core = node.core
     assert core is not None
@@ -186,57 +192,54 @@ def alive_sim(live: bool) -> Delivery:
     return Delivery(EventKind.SIM_ALIVE, "swarm/ep/worker/w0/ctl/alive/sim", b"", 0.0, live=live)
 
 
-def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(
-    weights_file: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    node, _ = node_and_outbox(weights_file)
-    node.sim_loss_grace_s = 3.0
+def test_a_sim_out_of_reach_for_less_than_the_grace_is_waited_for(weights_file: Path) -> None:
     clock = [1000.0]
-    monkeypatch.setattr("swarm_runtime.nodes.agent.time.time", lambda: clock[0])
-    assert node._handle(alive_sim(True)) is None
+    node, _ = node_and_outbox(weights_file, clock)
+    node.sim_loss_grace_s = 3.0
+    assert node.handle(alive_sim(True)) is None
     deliver(node, "reset", reset(weights_file, episode=0))  # in an episode: the short grace
-    assert node._handle(alive_sim(False)) is None  # no STOP follows: out of reach, not ended
+    assert node.handle(alive_sim(False)) is None  # no STOP follows: out of reach, not ended
     assert node.sim_missing_since == 1000.0
     clock[0] += 3.0
-    assert not node._sim_gone()  # at the grace: still waited for
-    assert node._handle(alive_sim(True)) is None
+    assert not node.sim_gone()  # at the grace: still waited for
+    assert node.handle(alive_sim(True)) is None
     assert node.sim_missing_since is None and node.node_counters.counts["sim_reconnected"] == 1
     # gone again, and this time for longer than the grace
-    node._handle(alive_sim(False))
+    node.handle(alive_sim(False))
     clock[0] += 3.01
-    assert node._sim_gone()
+    assert node.sim_gone()
 
 
 def test_before_its_first_reset_an_agent_waits_its_ready_timeout_for_a_vanished_sim(
-    weights_file: Path, monkeypatch: pytest.MonkeyPatch
+    weights_file: Path,
 ) -> None:
-    node, _ = node_and_outbox(weights_file)
-    node.sim_loss_grace_s, node.ready_timeout_s = 3.0, 60.0
     clock = [1000.0]
-    monkeypatch.setattr("swarm_runtime.nodes.agent.time.time", lambda: clock[0])
-    node._handle(alive_sim(True))
-    node._handle(alive_sim(False))
+    node, _ = node_and_outbox(weights_file, clock)
+    node.sim_loss_grace_s, node.ready_timeout_s = 3.0, 60.0
+    node.handle(alive_sim(True))
+    node.handle(alive_sim(False))
     clock[0] += 3.01
-    assert not node._sim_gone()  # the short grace is over, but no episode has begun
+    assert not node.sim_gone()  # the short grace is over, but no episode has begun
     clock[0] += 60.0 - 3.01
-    assert not node._sim_gone()  # at the ready timeout: still waited for
+    assert not node.sim_gone()  # at the ready timeout: still waited for
     clock[0] += 0.01
-    assert node._sim_gone()
+    assert node.sim_gone()
 
 
 def test_a_sim_that_ends_with_stop_ends_the_agent_at_once(weights_file: Path) -> None:
     node, _ = node_and_outbox(weights_file)
-    node._handle(alive_sim(True))
+    node.handle(alive_sim(True))
     stop = encode(StopMsg(reason="done"))
-    node.inbox._queue.put(Delivery(EventKind.STOP, "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
-    assert node._handle(alive_sim(False)) == 0
+    node.inbox.put(Delivery(EventKind.STOP, "swarm/ep/worker/w0/ctl/stop", stop, 0.0))
+    assert node.handle(alive_sim(False)) == 0
 
 
 def test_an_agent_that_sits_an_episode_out_stops_hearing_the_teams_aggregates(weights_file: Path) -> None:
     node, outbox = node_and_outbox(weights_file)  # agent 2
     session = RecordingSession()
-    node._session = session  # type: ignore[assignment]
-    node._aggregates = session.declare_subscriber(node.keys.aggregates, None)
+    node.session = session  # type: ignore[assignment]
+    node.hear_aggregates(False)  # as the agent starts: the team's broadcast aggregates
+    assert session.live == [node.keys.aggregates]
     deliver(node, "reset", reset(weights_file, episode=0, agents=2))  # a team of 0 and 1
     assert session.live == [] and outbox["ack"] == []
     assert node.node_counters.counts["episodes_sat_out"] == 1
@@ -260,15 +263,15 @@ def test_an_addressed_reset_declares_the_first_receivers_publishers_before_the_a
 ) -> None:
     node, _outbox = node_and_outbox(weights_file)  # agent 2
     session = RecordingSession()
-    node._session = session  # type: ignore[assignment]
+    node.session = session  # type: ignore[assignment]
     declared_at_ack: list[list[str]] = []
-    node._publish["ack"] = lambda payload: declared_at_ack.append(list(session.live))
+    node.outlets["ack"] = lambda payload: declared_at_ack.append(list(session.live))
     deliver(node, "reset", reset(weights_file, 0, receivers=FIRST_RECEIVERS, aggregate_routing="addressed"))
     first = [node.keys.aggregate_to(2, 0), node.keys.aggregate_to(2, 3)]
     (at_ack,) = declared_at_ack
     assert [key for key in at_ack if key in first] == first
     # the first observation's candidates are those: sending to them declares nothing new
-    node._aggregate_publisher(3, lossless=True)
+    node.aggregate_publisher(3, lossless=True)
     assert len(session.live) == len(at_ack)
     # a later RESET (the next episode) declares only the receivers it adds
     deliver(
@@ -293,7 +296,7 @@ def test_a_reset_with_malformed_first_receivers_is_invalid(
     weights_file: Path, receivers: list[list[int]], routing: str, why: str
 ) -> None:
     node, outbox = node_and_outbox(weights_file)  # agent 2
-    node._session = RecordingSession()  # type: ignore[assignment]
+    node.session = RecordingSession()  # type: ignore[assignment]
     deliver(node, "reset", reset(weights_file, 0, receivers=receivers, aggregate_routing=routing))
     assert node.core is None and node.episode == -1 and outbox["ack"] == [], why
     assert node.node_counters.counts["invalid_receivers"] == 1, why
@@ -306,7 +309,7 @@ def test_a_reset_with_malformed_first_receivers_is_invalid(
 def test_a_reset_without_first_receivers_declares_publishers_on_first_use(weights_file: Path) -> None:
     node, outbox = node_and_outbox(weights_file)
     session = RecordingSession()
-    node._session = session  # type: ignore[assignment]
+    node.session = session  # type: ignore[assignment]
     deliver(node, "reset", reset(weights_file, 0, aggregate_routing="addressed"))
     assert node.core is not None and len(outbox["ack"]) == 1
     assert session.live == [node.keys.aggregates_to(2)]  # its subscription, no publisher yet

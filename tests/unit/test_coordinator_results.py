@@ -146,7 +146,7 @@ class Round:
     def send(self, blob: bytes, blob_id: str = "j0#0", worker: str = "w0") -> bool:
         done = False
         for chunk in chunk_payloads(blob_id, blob):
-            done = self.coordinator._on_result(
+            done = self.coordinator.on_result(
                 worker,
                 chunk,
                 self.assembler,
@@ -237,7 +237,7 @@ def test_a_result_or_failure_from_a_worker_not_given_the_attempt_is_ignored(
     assert round_.book.counts["results_not_holder"] == 1 and round_.kept == []
     for _ in range(3):  # three forged failures used to abort the training
         failed = encode(JobFailedMsg(job="j0", attempt=0, reason="forged"))
-        round_.coordinator._on_result(
+        round_.coordinator.on_result(
             "nobody", failed, round_.assembler, round_.book, DIGEST, lambda *a: None, lambda *a: None
         )
     assert round_.book.counts["failures_not_holder"] == 3 and round_.book.jobs["j0"].failures == []

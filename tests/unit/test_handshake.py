@@ -196,20 +196,19 @@ def test_a_second_different_reset_for_the_episode_runs_neither_and_tells_both(mo
     deliver(node, "reset", reset(model, episode=0, nonce=other))  # repeated: nothing new
     assert len(outbox["ack"]) == 3
     # either sim's STOP still ends the agent
-    assert node._valid_stop(encode(StopMsg(reason="the sim's", nonce=other)))
+    assert node.valid_stop(encode(StopMsg(reason="the sim's", nonce=other)))
 
 
-def test_weights_of_a_dtype_numpy_cannot_read_are_refused_with_the_reason(tmp_path: Path) -> None:
+def bf16_model_bytes() -> bytes:
+    """A model file whose first tensor is declared bfloat16 (two bytes per value, as safetensors
+    wants): a dtype NumPy cannot read."""
     from safetensors.numpy import save
-
-    from swarm_runtime.model.weights import ModelFileError, weights_from_bytes
 
     weights = random_weights(paper_architecture(), seed=0)
     blob = weights.to_bytes()
     header_length = int.from_bytes(blob[:8], "little")
     header = json.loads(blob[8 : 8 + header_length])
     name = next(k for k in header if k != "__metadata__")
-    # the same header with one tensor declared bfloat16 (two bytes per value, as safetensors wants)
     entry = header[name]
     count = 1
     for size in entry["shape"]:
@@ -221,30 +220,34 @@ def test_weights_of_a_dtype_numpy_cannot_read_are_refused_with_the_reason(tmp_pa
     plain_header[name] = {"dtype": "BF16", "shape": entry["shape"], "data_offsets": [end, end + 2 * count]}
     encoded = json.dumps(plain_header).encode()
     data = plain[8 + int.from_bytes(plain[:8], "little") :] + b"\0" * (2 * count)
-    forged = len(encoded).to_bytes(8, "little") + encoded + data
+    return len(encoded).to_bytes(8, "little") + encoded + data
+
+
+def test_weights_of_a_dtype_numpy_cannot_read_are_refused_with_the_reason(tmp_path: Path) -> None:
+    from swarm_runtime.model.weights import ModelFileError, load_weights, weights_from_bytes
+
+    forged = bf16_model_bytes()
     with pytest.raises(ModelFileError, match="is 'BF16'"):
         weights_from_bytes(forged, "served weights")
     path = tmp_path / "bf16.safetensors"
     path.write_bytes(forged)
-    from swarm_runtime.model.weights import load_weights
-
     with pytest.raises(ModelFileError, match="is 'BF16'"):
         load_weights(path)
 
 
 def test_an_agent_refuses_served_weights_it_cannot_read_and_says_why(model: Path) -> None:
-    node, outbox = node_and_outbox(model)
+    served: list[tuple[int, str]] = []
+
+    def fetch(version: int, digest: str) -> bytes:
+        served.append((version, digest))
+        return bf16_model_bytes()
+
+    node, outbox = node_and_outbox(model, fetch_weights=fetch)
     node.weights_cache.clear()  # the RESET names weights it must fetch
-
-    def unreadable(version: int, digest: str) -> object:
-        from swarm_runtime.model.weights import ModelFileError
-
-        raise ModelFileError("weights version 1: tensor 'x' is 'BF16'")
-
-    node._weights = unreadable  # type: ignore[method-assign,assignment]
     deliver(node, "reset", reset(model, episode=0))
     (refusal,) = [decode(p, EpisodeAckMsg) for p in outbox["ack"]]
     assert node.core is None and refusal.refused is not None and "BF16" in refusal.refused
+    assert served == [(1, sha256(model.read_bytes()))]  # the version and hash the RESET named
 
 
 # ---------------------------------------------------------------- a keyed run
@@ -273,9 +276,9 @@ def test_a_keyed_agent_takes_only_its_sims_tagged_messages_and_tags_its_own(mode
     with pytest.raises(DecodeError):
         decode(sealed_ack, EpisodeAckMsg)  # not readable as a plain message either
     stop = encode(StopMsg(reason="forged", nonce=NONCE))  # an eavesdropper knows the nonce
-    assert not node._valid_stop(stop)
-    assert not node._valid_stop(team.agent(2).seal(keys.stop, stop))  # unicast-tagged, wrong form
-    assert node._valid_stop(team.broadcast(keys.stop, stop, 4))
+    assert not node.valid_stop(stop)
+    assert not node.valid_stop(team.agent(2).seal(keys.stop, stop))  # unicast-tagged, wrong form
+    assert node.valid_stop(team.broadcast(keys.stop, stop, 4))
 
 
 def test_a_keyed_sim_takes_acks_actions_and_reports_only_with_their_agents_tags(
@@ -326,9 +329,9 @@ def test_a_keyed_sim_tags_observations_for_their_agent_and_broadcasts_for_each(
     )
     sealed = team.agent(1).seal(KEYS.observation(1), obs)
     node, _ = keyed_node(model, team.agent(1))
-    assert node._from_sim(KEYS.observation(1), sealed, broadcast=False) == obs
+    assert node.from_sim(KEYS.observation(1), sealed, broadcast=False) == obs
     with pytest.raises(Exception, match="unauthenticated"):
-        node._from_sim(KEYS.observation(1), obs, broadcast=False)
+        node.from_sim(KEYS.observation(1), obs, broadcast=False)
 
 
 # ---------------------------------------------------------------- keys and registrations
@@ -359,15 +362,15 @@ def test_two_workers_answering_under_one_id_are_refused_and_named() -> None:
         return encode(WorkerInfoMsg(worker="w", agents_max=4, host=host, pid=pid))
 
     replies: list[_Reply] = []
-    coordinator._session = type("S", (), {"get": lambda self, key, timeout: replies})()  # type: ignore[assignment]
+    coordinator.session = type("S", (), {"get": lambda self, key, timeout: replies})()  # type: ignore[assignment]
     replies[:] = [_Reply(info("a", 1))]  # untagged: not worker w's
-    assert coordinator._worker_info("w") is None
+    assert coordinator.worker_info("w") is None
     assert coordinator.counters.counts["invalid_unauthenticated"] == 1
     replies[:] = [_Reply(own.seal(key_expr, info("a", 1))), _Reply(own.seal(key_expr, info("a", 1)))]
-    found = coordinator._worker_info("w")  # the same answer twice (two routes): one worker
+    found = coordinator.worker_info("w")  # the same answer twice (two routes): one worker
     assert found is not None and found.pid == 1
     replies[:] = [_Reply(own.seal(key_expr, info("a", 1))), _Reply(own.seal(key_expr, info("b", 2)))]
-    assert coordinator._worker_info("w") is None
+    assert coordinator.worker_info("w") is None
     assert "host a pid 1; host b pid 2" in coordinator.refused_workers["w"]
     assert coordinator.counters.counts["workers_duplicate"] == 1
     with pytest.raises(msgspec.ValidationError):

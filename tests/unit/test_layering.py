@@ -249,3 +249,51 @@ def test_inbox_kinds_are_the_enum_in_every_node() -> None:
             if tests_kind and not all(is_member(c) for c in node.comparators):
                 bad.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
     assert subscriptions >= 12 and not bad, bad
+
+
+def _node_private_names() -> set[str]:
+    """Private methods and ``self._…`` attributes of the classes in ``swarm_runtime/nodes/``."""
+    names: set[str] = set()
+    for path, tree in _modules():
+        if not path.startswith("swarm_runtime/nodes/"):
+            continue
+        for cls in (n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)):
+            for node in ast.walk(cls):
+                if isinstance(node, ast.FunctionDef) and node.name.startswith("_"):
+                    names.add(node.name)
+                if (
+                    isinstance(node, ast.Attribute)
+                    and isinstance(node.value, ast.Name)
+                    and node.value.id == "self"
+                    and node.attr.startswith("_")
+                ):
+                    names.add(node.attr)
+    return {n for n in names if not n.startswith("__")}
+
+
+def test_tests_use_nodes_through_their_public_methods_and_never_patch_a_nodes_time() -> None:
+    """A node's rules are tested through its public methods (its clock injected), so a test that
+    reaches a private attribute or patches ``time`` inside a node fails here. Names bound by an
+    import (a module's private function) are not a node's."""
+    private = _node_private_names()
+    assert {"_on_reset", "_send_observations"} <= private  # the scan sees the nodes' privates
+    found = []
+    root = Path(__file__).resolve().parents[2]
+    for path in sorted((root / "tests").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        imported = {
+            (alias.asname or alias.name).split(".")[0]
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Import | ast.ImportFrom)
+            for alias in node.names
+        }
+        where = path.relative_to(root)
+        for node in ast.walk(tree):
+            owner = getattr(node, "value", None)
+            exempt = isinstance(owner, ast.Name) and owner.id in imported | {"self"}
+            if isinstance(node, ast.Attribute) and node.attr in private and not exempt:
+                found.append(f"{where}:{node.lineno}: {ast.unparse(node)}")
+            text = node.value if isinstance(node, ast.Constant) else None
+            if isinstance(text, str) and text.startswith("swarm_runtime.nodes.") and ".time." in text:
+                found.append(f"{where}:{node.lineno}: patches {text}")
+    assert found == []

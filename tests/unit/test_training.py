@@ -85,6 +85,43 @@ def test_dataset_is_deterministic_and_split(tmp_path: Path) -> None:
     assert not np.array_equal(other.groups[0].observations[:1], a.groups[0].observations[:1])
 
 
+@pytest.mark.parametrize(
+    ("change", "why"),
+    [
+        ({"g0.split": np.array(["train", "val"])}, "the split must give each of 3"),
+        ({"g0.split": np.array(["train", "val", "nope"])}, "one of train, val, test"),
+        ({"g0.observations": np.zeros(12, dtype=np.float32)}, "must be (B, T, N, ·)"),
+        ({"g0.expert_actions": np.zeros((3, 2, 3, 2), dtype=np.float32)}, "disagree on"),
+        ({"g0.origin": np.zeros(2, dtype=np.int64)}, None),  # an older file's: filled with zeros
+        ({"g0.initial.positions": np.zeros((2, 3, 2))}, "'positions'"),
+        ({"g0.positions": np.full((3, 0, 3, 2), 1.0)}, "disagree on"),
+        ("nan", "finite floats"),
+    ],
+)
+def test_a_dataset_whose_arrays_do_not_fit_is_refused_in_one_line(
+    tmp_path: Path, change: dict[str, np.ndarray] | str, why: str | None
+) -> None:
+    task = get_task("flocking", get_task("flocking").config.replace(duration=0.1))
+    path = tmp_path / "d.npz"
+    generate_expert_dataset(task, DatasetConfig(trajectories=3, team_sizes=[3])).save(path, compress=False)
+    with np.load(path) as data:
+        arrays = dict(data.items())
+    if change == "nan":
+        arrays["g0.observations"] = arrays["g0.observations"].copy()
+        arrays["g0.observations"][0, 0, 0, 0] = np.nan
+    else:
+        assert isinstance(change, dict)
+        arrays.update(change)
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)  # type: ignore[arg-type]
+    if why is None:
+        assert ExpertDataset.load(bad).groups[0].origin.tolist() == [0, 0, 0]
+        return
+    with pytest.raises(ValueError, match=r"not a swarm_runtime dataset \(group 0\)") as raised:
+        ExpertDataset.load(bad)
+    assert why in str(raised.value)
+
+
 def test_not_a_dataset_is_reported(tmp_path: Path) -> None:
     junk = tmp_path / "x.npz"
     junk.write_text("nope")
