@@ -97,6 +97,17 @@ def default_task() -> str:
     return DEFAULT_TASK
 
 
+def endpoint_text(text: str) -> str:
+    """A Zenoh endpoint (``PROTOCOL/HOST:PORT``), checked as a router would need it."""
+    from swarm_runtime.comm.session import ZenohSetupError, check_endpoint
+
+    try:
+        check_endpoint(text)
+    except ZenohSetupError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def port_number(text: str) -> int:
     """A TCP port, 0 … 65535 (0: any free one)."""
     try:

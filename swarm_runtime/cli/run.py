@@ -17,8 +17,9 @@ from swarm_runtime.cli.common import (
     validation_line,
 )
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
-from swarm_runtime.cli.parsing import default_task, parse_duration_ms, port_number, task_names
+from swarm_runtime.cli.parsing import default_task, endpoint_text, parse_duration_ms, port_number, task_names
 from swarm_runtime.cli.render import print_run
+from swarm_runtime.outputs.live_view import serve_run_folder
 
 
 def register(sub: Any) -> None:
@@ -47,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         if args.clock is not None and args.clock != args.mode_deprecated:
             raise CliError(f"--clock {args.clock} and --mode {args.mode_deprecated} disagree")
     clock = args.clock or args.mode_deprecated or "lockstep"
+    if args.keep_serving and args.live is None:
+        raise CliError("--keep-serving serves the live view after the run: give --live [PORT] too")
     if args.agents < 2:
         raise CliError(f"--agents must be at least 2, got {args.agents}")
     if not 0 <= args.drop <= 1:
@@ -57,13 +60,6 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} is a file, not a run folder")
-    if args.listen is not None:
-        from swarm_runtime.comm.session import ZenohSetupError, check_endpoint
-
-        try:
-            check_endpoint(args.listen)
-        except ZenohSetupError as exc:
-            raise CliError(f"--listen: {exc}") from None
     run_id = args.run_id or f"run-{os.getpid()}-{int(time.time())}"
     impairment = impairment_from_args(args, args.latency, args.jitter, args.drop, args.seed)
     try:
@@ -105,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     except RunFolderError as exc:
         raise CliError(str(exc)) from exc
     print_run(result, args.json)
+    if args.keep_serving and (out / "trajectory.npz").is_file():
+        serve_run_folder(out, args.live)
     return result.exit_code
 
 
@@ -189,6 +187,11 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         "robots, links coloured by aggregate age, the task's scene, per-step metrics",
     )
     parser.add_argument(
+        "--keep-serving",
+        action="store_true",
+        help="with --live: after the run, serve its replay (looped) there until Ctrl-C; exit: the run's",
+    )
+    parser.add_argument(
         "--spawn-agents",
         action="store_true",
         help="start each agent as a fresh interpreter, not as a fork of one that has imported an "
@@ -228,6 +231,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
     )
     parser.add_argument(
         "--listen",
+        type=endpoint_text,
         default=None,
         metavar="ENDPOINT",
         help="where the run's router listens (default tcp/127.0.0.1:<free port>; tls/… with a TLS config)",

@@ -12,13 +12,21 @@ The simulation server publishes, once per step, through foxglove-sdk's server:
   (the flocking error), the actions missed, the links without an aggregate, the median age.
 
 Open the Foxglove app, "Open connection", ``ws://127.0.0.1:PORT``, add a 3D panel and a Plot
-panel (docs/runtime.md, "Live view"). The server listens on loopback only.
+panel (docs/runtime.md, "Live view"). The server listens on loopback only. After the run,
+:func:`serve_finished_run` serves its replay on the same port until Ctrl-C (``--keep-serving``),
+for a client that connects late.
 """
 
 from __future__ import annotations
 
 import json
+import signal
+import sys
+import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -185,3 +193,82 @@ def _action_metrics(action_ages: np.ndarray | None, alive: np.ndarray) -> dict[s
         "actions_zeroed": int(np.sum(live < 0)),
         "median_action_age": float(np.median(applied)) if applied.size else None,
     }
+
+
+def serve_finished_run(
+    task: Task[Any, Any],
+    folder: Path,
+    port: int,
+    period_s: float,
+    sleep: Callable[[float], None] = time.sleep,
+    rounds: int | None = None,
+    on_ready: Callable[[int], None] | None = None,
+) -> int:
+    """Serve a finished run's ``trajectory.npz`` to the Foxglove app on ``port``, step by step at
+    ``period_s`` per step, from the start again when it ends, until Ctrl-C or SIGTERM (or for
+    ``rounds`` passes); returns how many steps it served. ``on_ready`` is told the port it listens
+    on (``port`` 0: any free one). What a client sees is what the run
+    showed live: the states, graphs, aggregate ages, lost robots, missed actions and action ages
+    the sim recorded."""
+    with np.load(folder / "trajectory.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    fields = {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
+    steps = arrays["actions"].shape[1]
+    view = LiveView(task, port)
+    served = 0
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM ends it as Ctrl-C does
+    try:
+        if on_ready is not None:
+            on_ready(view.port)
+        done = 0
+        while rounds is None or done < rounds:
+            for t in range(steps):
+                state = task.state_type.from_arrays({k: v[:, t] for k, v in fields.items()})
+                view.publish(
+                    t,
+                    state,
+                    arrays["adjacency"][0, t],
+                    arrays["aggregate_age"][0, t],
+                    arrays["alive"][0, t],
+                    arrays["action_missing"][0, t],
+                    arrays["action_age"][0, t] if "action_age" in arrays else None,
+                )
+                served += 1
+                sleep(period_s)
+            done += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        view.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return served
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
+def serve_run_folder(folder: Path, port: int) -> int:
+    """:func:`serve_finished_run` for a run folder, at the run's own pace (its period, times the
+    slowdown in realtime), saying where; returns the steps served."""
+    from swarm_runtime.config import load_yaml_config
+    from swarm_runtime.run_config import RunConfig, RunMode
+    from swarm_runtime.tasks import task_with_overrides
+
+    config = load_yaml_config(folder / "config.yaml", RunConfig)
+    task = task_with_overrides(config.task, config.task_config)
+    realtime = config.mode is RunMode.REALTIME
+    period = config.wall_clock_period(task.time_step) if realtime else task.time_step
+
+    def ready(actual: int) -> None:
+        print(
+            f"swarm run: the run is over; its replay is served at ws://127.0.0.1:{actual} "
+            "(Foxglove: Open connection) until Ctrl-C",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return serve_finished_run(task, folder, port, period, on_ready=ready)

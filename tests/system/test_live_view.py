@@ -102,3 +102,53 @@ def test_a_link_takes_the_colour_of_its_older_end_and_grey_without_an_aggregate(
     ages: tuple[int, int], expected: tuple[float, float, float]
 ) -> None:
     assert link_colour(*ages) == expected
+
+
+def test_keep_serving_replays_the_finished_run_until_ctrl_c_and_exits_with_the_runs_code(
+    tmp_path: Path, model_file: Path
+) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    port = free_port()
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "swarm_runtime.cli", "run", "--model", str(model_file),
+               "--agents", "3", "--steps", "15", "--live", str(port), "--keep-serving", "--quiet",
+               "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 120.0
+        lines = []
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            assert line or proc.poll() is None, "".join(lines)
+            lines.append(line)
+            if "its replay is served at" in line:
+                break
+        assert f"ws://127.0.0.1:{port}" in lines[-1], "".join(lines)
+        assert proc.poll() is None  # still serving after the run
+        advertised, received = watch(port, deadline=time.monotonic() + 30.0)
+        assert {"/swarm/scene", "/swarm/metrics"} <= set(advertised)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == exit_codes.OK  # Ctrl-C ends the replay, not the run
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    # what it served is the run's own record, step by step
+    with np.load(out / "trajectory.npz") as data:
+        links = data["adjacency"][0].reshape(15, -1).astype(bool).sum(axis=1)
+    metrics = [json.loads(m) for m in received["/swarm/metrics"]]
+    assert metrics and all(m["links"] == links[m["step"]] for m in metrics)
+    # from the start again at its end, at the run's pace
+    from swarm_runtime.outputs.live_view import serve_finished_run
+    from swarm_runtime.tasks import get_task
+
+    paced: list[float] = []
+    task = get_task("flocking")
+    assert serve_finished_run(task, out, 0, task.time_step, sleep=paced.append, rounds=2) == 30
+    assert paced == [task.time_step] * 30

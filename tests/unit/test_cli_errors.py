@@ -47,6 +47,10 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
             "--listen: 'garbage' is not a Zenoh endpoint",
         ),
         (["run", "--model", str(MODEL), "--live", "99999"], "a port is 0 … 65535, got 99999"),
+        (
+            ["run", "--model", str(MODEL), "--keep-serving"],
+            "--keep-serving serves the live view after the run",
+        ),
         (["run", "--model", str(MODEL), "--seed", str(2**70)], "less than or equal to 9223372036854775807"),
         (
             ["run", "--model", str(MODEL), "--agents", "1000000"],
