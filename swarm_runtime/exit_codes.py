@@ -24,6 +24,9 @@ FORGED = 9
 one agent for one RESET, or an agent sent two different RESETs): traffic was forged, or two
 simulation servers share a run id. The run stops rather than guess which is genuine; the agent
 and the exchange are named on stderr."""
+HOST_LOST = 10
+"""``swarm run --hosts``: a host daemon went before its processes were done (the host is named);
+the other hosts' processes were stopped."""
 INTERRUPTED = 130
 """SIGINT (Ctrl-C)."""
 PIPE_CLOSED = 141
@@ -51,6 +54,7 @@ def describe(code: int) -> str:
         MODEL_REFUSED: "an agent refused the model (not certified δISS under --require-diss, or unfit)",
         REPLAY_MISMATCH: "a replayed agent did not reproduce its recorded messages",
         FORGED: "forged or conflicting control traffic (two senders claim one identity)",
+        HOST_LOST: "a host daemon was lost during the run",
         INTERRUPTED: "interrupted (SIGINT)",
         PIPE_CLOSED: "the reader of the output left (SIGPIPE)",
         TERMINATED: "terminated (SIGTERM)",

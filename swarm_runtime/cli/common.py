@@ -3,6 +3,8 @@ model files checked against a task."""
 
 from __future__ import annotations
 
+import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -124,3 +126,16 @@ def default_of(model: Any, field: str) -> Any:
     own default, so the two cannot drift apart (``tests/unit/test_cli_defaults.py``)."""
     default = model.model_fields[field].get_default(call_default_factory=True)
     return getattr(default, "value", default)  # an enum's option takes its value
+
+
+def clock_of(args: argparse.Namespace) -> str:
+    """``swarm run``'s clock: ``--clock``, else the deprecated ``--mode`` (with a warning), else lockstep."""
+    if args.mode_deprecated is not None:
+        print(
+            "swarm run: warning: --mode is deprecated here (it names Zenoh's session mode on sim, agent "
+            "and router); use --clock",
+            file=sys.stderr,
+        )
+        if args.clock is not None and args.clock != args.mode_deprecated:
+            raise CliError(f"--clock {args.clock} and --mode {args.mode_deprecated} disagree")
+    return str(args.clock or args.mode_deprecated or "lockstep")

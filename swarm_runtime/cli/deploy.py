@@ -55,6 +55,19 @@ def register(sub: Any) -> None:
     worker_key.add_argument("worker", help="the worker's id")
     worker_key.add_argument("--out", required=True, type=Path, help="the worker's key file to write")
     worker_key.set_defaults(handler=_worker_key)
+    host = deploy_sub.add_parser(
+        "host-key",
+        help="the key of one host daemon (swarm host), derived from a launcher's",
+        description=(
+            "Write host H's own key, derived from the launcher's key LAUNCHER_KEY (created if it does "
+            "not exist yet): `swarm host --name H --key-file OUT` needs it, `swarm run --hosts "
+            "--launcher-key LAUNCHER_KEY` derives it again; a host holds no other host's key."
+        ),
+    )
+    host.add_argument("launcher_key", type=Path, help="the launcher's key file (created when missing)")
+    host.add_argument("host", help="the host's name in the host map")
+    host.add_argument("--out", required=True, type=Path, help="the host's key file to write")
+    host.set_defaults(handler=_host_key)
     check = deploy_sub.add_parser(
         "check",
         help="print a host folder's run id, refusing a run config of another run",
@@ -119,6 +132,22 @@ def _worker_key(args: argparse.Namespace) -> int:
         f"{args.out}: the key of worker {args.worker} "
         f"(swarm worker --worker-id {args.worker} --key-file {args.out})"
     )
+    return exit_codes.OK
+
+
+def _host_key(args: argparse.Namespace) -> int:
+    from swarm_runtime.comm.auth import Key, host_key, read_key_file, write_key_file
+    from swarm_runtime.comm.keys import check_worker_id
+
+    try:
+        check_worker_id(args.host)
+        if not args.launcher_key.exists():
+            write_key_file(args.launcher_key, Key.generate())
+            print(f"{args.launcher_key}: a new launcher key (keep it on the launching machine only)")
+        write_key_file(args.out, host_key(read_key_file(args.launcher_key), args.host))
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"{args.out}: the key of host {args.host} (swarm host --name {args.host} --key-file {args.out})")
     return exit_codes.OK
 
 

@@ -4,18 +4,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from swarm_runtime.cli.common import (
     CliError,
+    clock_of,
     default_of,
     existing_zenoh_config,
     task_model,
     validation_line,
 )
+from swarm_runtime.cli.host import add_hosts_arguments, run_on_hosts
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
 from swarm_runtime.cli.parsing import default_task, endpoint_text, parse_duration_ms, port_number, task_names
 from swarm_runtime.cli.render import print_run
@@ -39,21 +40,11 @@ def run(args: argparse.Namespace) -> int:
     from swarm_runtime.run_config import RunConfig
     from swarm_runtime.supervise.launcher import run_local
 
-    if args.mode_deprecated is not None:
-        print(
-            "swarm run: warning: --mode is deprecated here (it names Zenoh's session mode on sim, agent "
-            "and router); use --clock",
-            file=sys.stderr,
-        )
-        if args.clock is not None and args.clock != args.mode_deprecated:
-            raise CliError(f"--clock {args.clock} and --mode {args.mode_deprecated} disagree")
-    clock = args.clock or args.mode_deprecated or "lockstep"
+    clock = clock_of(args)
     if args.keep_serving and args.live is None:
         raise CliError("--keep-serving serves the live view after the run: give --live [PORT] too")
     if args.agents < 2:
         raise CliError(f"--agents must be at least 2, got {args.agents}")
-    if not 0 <= args.drop <= 1:
-        raise CliError(f"--drop must be in [0, 1], got {args.drop:g}")
     from swarm_runtime.tasks import get_task
 
     task_model(get_task(args.task), args.model)
@@ -85,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(validation_line(exc)) from exc
+    if args.hosts is not None:
+        return run_on_hosts(args, config, out)
     from swarm_runtime.supervise.launcher import RunFolderError
 
     try:
@@ -186,6 +179,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         help="serve the running swarm to the Foxglove app at ws://127.0.0.1:PORT (default 8765): "
         "robots, links coloured by aggregate age, the task's scene, per-step metrics",
     )
+    add_hosts_arguments(parser)
     parser.add_argument(
         "--keep-serving",
         action="store_true",

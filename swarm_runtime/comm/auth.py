@@ -88,6 +88,25 @@ class Key:
             raise DecodeError("unauthenticated")
         return payload
 
+    def encrypt(self, key_expr: str, plaintext: bytes) -> bytes:
+        """``plaintext`` encrypted and authenticated for ``key_expr`` (AES-256-GCM under a key
+        derived from this one, a fresh nonce in front): for secrets a launcher hands a host, which
+        an eavesdropper must not read even on a network without TLS."""
+        from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+
+        nonce = secrets.token_bytes(12)
+        return nonce + AESGCM(self.derive("encrypt")._secret).encrypt(nonce, plaintext, key_expr.encode())
+
+    def decrypt(self, key_expr: str, sealed: bytes) -> bytes:
+        """Inverse of :meth:`encrypt`; DecodeError ``unauthenticated`` for anything else."""
+        from cryptography.exceptions import InvalidTag
+        from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+
+        try:
+            return AESGCM(self.derive("encrypt")._secret).decrypt(sealed[:12], sealed[12:], key_expr.encode())
+        except (InvalidTag, ValueError):
+            raise DecodeError("unauthenticated") from None
+
     def __repr__(self) -> str:  # never print a secret
         return "Key(…)"
 
@@ -139,6 +158,11 @@ def open_broadcast(key: Key, agent: int, key_expr: str, sealed: bytes) -> bytes:
 def worker_key(coordinator: Key, worker: str) -> Key:
     """Worker ``worker``'s secret under a coordinator's."""
     return coordinator.derive(f"worker/{worker}")
+
+
+def host_key(launcher: Key, host: str) -> Key:
+    """Host daemon ``host``'s secret under a launcher's (``swarm deploy host-key``)."""
+    return launcher.derive(f"host/{host}")
 
 
 def read_key_file(path: Path) -> Key:

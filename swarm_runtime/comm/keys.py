@@ -215,3 +215,49 @@ class CoordinatorKeys:
     def last_chunk(key: str) -> str:
         """The last chunk of a key (a worker id)."""
         return key.rsplit("/", 1)[-1]
+
+
+class HostKeys:
+    """The key expressions between a launcher (``swarm run --hosts``) and one host daemon
+    (``swarm host``), under ``swarm/host/{host}/``: host names are single key chunks."""
+
+    def __init__(self, host: str) -> None:
+        self.host = check_worker_id(host)
+        self.prefix = f"{ROOT}/host/{host}"
+
+    @property
+    def alive(self) -> str:
+        """Liveliness token of the host daemon: present while it waits for or runs a launch."""
+        return f"{self.prefix}/alive"
+
+    @property
+    def info(self) -> str:
+        """Queryable of the daemon: who it is and the nonce its next launch must carry."""
+        return f"{self.prefix}/info"
+
+    @property
+    def launch(self) -> str:
+        """Launcher → daemon: the processes to start (sealed with the host's key)."""
+        return f"{self.prefix}/launch"
+
+    @property
+    def stop(self) -> str:
+        """Launcher → daemon: end the launch's processes."""
+        return f"{self.prefix}/stop"
+
+    @property
+    def events(self) -> str:
+        """Daemon → launcher: its processes' starts, log lines and exit codes (sealed)."""
+        return f"{self.prefix}/event"
+
+    def launcher(self, launch: str) -> str:
+        """Liveliness token of the launcher of ``launch``: the daemon ends the launch without it."""
+        return f"{self.prefix}/launcher/{check_worker_id(launch)}"
+
+    def model(self, launch: str) -> str:
+        """Queryable of the launcher: the chunks of the launch's model file."""
+        return f"{self.prefix}/model/{check_worker_id(launch)}"
+
+    def result(self, launch: str) -> str:
+        """Queryable of the sim's daemon: the chunks of the finished run folder (a zip)."""
+        return f"{self.prefix}/result/{check_worker_id(launch)}"

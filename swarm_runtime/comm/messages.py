@@ -265,6 +265,62 @@ class JobFailedMsg(Message, tag="job_failed", frozen=True):
     reason: Str300
 
 
+class HostInfoMsg(Message, tag="host_info", frozen=True):
+    """A host daemon's answer to the launcher's query (sealed with the host's key)."""
+
+    host: Str64
+    nonce: Str32
+    """What the next launch must carry: a recorded launch replayed later is refused."""
+    machine: Str200
+    """The machine's host name, for the launcher's log."""
+    pid: NonNegative
+
+
+class HostLaunchMsg(Message, tag="host_launch", frozen=True):
+    """Launcher → host daemon: start these processes of a run (sealed with the host's key)."""
+
+    launch: Str64
+    """The launch's id (its run id): the keys of its model, result and events."""
+    nonce: Str32
+    """The nonce of the daemon's info answer."""
+    config: dict[str, Any]
+    """The run's RunConfig (its JSON fields); ``model`` is replaced by the host's copy."""
+    model_sha256: SHA256
+    sim: bool
+    """Start the simulation server here."""
+    agents: list[Annotated[int, Meta(ge=0, le=4095)]]
+    """The agents to start here."""
+    secrets: bytes
+    """The processes' message keys, encrypted for this host (comm/auth.py ``Key.encrypt``)."""
+
+
+class HostStopMsg(Message, tag="host_stop", frozen=True):
+    """Launcher → host daemon: end the launch's processes (STOP, SIGTERM, SIGKILL)."""
+
+    launch: Str64
+    nonce: Str32
+    reason: Str300
+
+
+class HostEventMsg(Message, tag="host_event", frozen=True):
+    """Host daemon → launcher: one of its launch's process events (sealed with the host's key)."""
+
+    launch: Str64
+    nonce: Str32
+    """The launch's nonce: an event of another launch is refused."""
+    seq: NonNegative
+    """Events of one launch are numbered: a replayed or reordered one is refused."""
+    process: Str32
+    """``sim``, ``agent 3``, or ``host`` (the daemon itself)."""
+    kind: Literal["started", "log", "exit", "done"]
+    """``done``: every process of the launch has ended (``result_sha256``: the run folder's zip,
+    from the sim's host)."""
+    code: int | None = None
+    """``exit``: the process's exit code (exit_codes.py)."""
+    line: Annotated[str, Meta(max_length=1000)] = ""
+    result_sha256: SHA256 | None = None
+
+
 for _kind in Message.__subclasses__():
     _kind.TYPE = str(_kind.__struct_config__.tag)
 

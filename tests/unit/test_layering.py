@@ -251,11 +251,12 @@ def test_inbox_kinds_are_the_enum_in_every_node() -> None:
     assert subscriptions >= 12 and not bad, bad
 
 
-def _node_private_names() -> set[str]:
-    """Private methods and ``self._…`` attributes of the classes in ``swarm_runtime/nodes/``."""
+def _private_names(in_nodes: bool) -> set[str]:
+    """Private methods and ``self._…`` attributes of the classes in ``swarm_runtime/nodes/``
+    (``in_nodes``), or of every other library class."""
     names: set[str] = set()
     for path, tree in _modules():
-        if not path.startswith("swarm_runtime/nodes/"):
+        if path.startswith("swarm_runtime/nodes/") != in_nodes:
             continue
         for cls in (n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)):
             for node in ast.walk(cls):
@@ -274,8 +275,9 @@ def _node_private_names() -> set[str]:
 def test_tests_use_nodes_through_their_public_methods_and_never_patch_a_nodes_time() -> None:
     """A node's rules are tested through its public methods (its clock injected), so a test that
     reaches a private attribute or patches ``time`` inside a node fails here. Names bound by an
-    import (a module's private function) are not a node's."""
-    private = _node_private_names()
+    import (a module's private function), and private names other classes have too, are not
+    told apart from a node's, so they are not checked."""
+    private = _private_names(in_nodes=True) - _private_names(in_nodes=False)
     assert {"_on_reset", "_send_observations"} <= private  # the scan sees the nodes' privates
     found = []
     root = Path(__file__).resolve().parents[2]

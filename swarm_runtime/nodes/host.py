@@ -1,0 +1,326 @@
+"""``swarm host``: a daemon per machine that starts a run's processes there for a launcher.
+
+It connects to the launcher's router (retrying until it listens), declares its liveliness token
+``swarm/host/{name}/alive`` and answers queries on ``…/info`` with a fresh nonce. A launch sealed
+with the host's key (``swarm deploy host-key``) and carrying that nonce (protocol/hosts.py) names
+the run config, the model's hash and the processes to start here; the daemon fetches the model
+from the launcher (chunked, hash-checked), decrypts the processes' message keys (each process gets
+only its own), starts the simulation server and agents as its children, and sends their starts,
+log lines and exit codes back, sealed. When they have all ended it serves the sim's run folder (a
+zip) and says ``done``. A stop with the launch's nonce, or the launcher's token going, ends the
+launch's processes (STOP, SIGTERM, SIGKILL); SIGTERM or Ctrl-C ends the daemon and them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import sys
+import time
+import zipfile
+from pathlib import Path
+from typing import Any, Literal
+
+from zenoh import Query, Session
+
+from swarm_runtime import exit_codes
+from swarm_runtime.comm.auth import Key, with_key
+from swarm_runtime.comm.blobs import BlobServer, BlobUnavailable, fetch_blob, sha256
+from swarm_runtime.comm.keys import HostKeys
+from swarm_runtime.comm.messages import (
+    DecodeError,
+    HostEventMsg,
+    HostInfoMsg,
+    HostLaunchMsg,
+    HostStopMsg,
+    MessageCounters,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, data_publisher, open_session
+from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.nodes.inbox import Delivery, Inbox
+from swarm_runtime.protocol.events import EventKind
+from swarm_runtime.protocol.hosts import DaemonLaunches, LaunchVerdict
+from swarm_runtime.run_config import RunConfig
+from swarm_runtime.supervise.launcher import Child, ProcessGroup, package_environment
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
+
+EventName = Literal["started", "log", "exit", "done"]
+
+MODEL_FETCH_TIMEOUT_S = 30.0
+CONNECT_RETRY_S = 1.0
+LOG_LINES_PER_TURN = 200
+"""Log lines sent per turn of the loop at most (a chatty process cannot starve the others)."""
+RESULT_SERVED_S = 60.0
+"""How long the run folder stays served after ``done`` when the launcher does not stop first."""
+
+
+def run_folder_zip(folder: Path) -> bytes:
+    """The sim's run folder as zip bytes (its logs and run files; no subfolder but logs)."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for path in sorted(folder.rglob("*")):
+            if path.is_file():
+                archive.write(path, path.relative_to(folder).as_posix())
+    return buffer.getvalue()
+
+
+class HostDaemon:
+    """One machine's daemon; :meth:`run` returns the exit code."""
+
+    def __init__(
+        self, name: str, zenoh: ZenohOptions, key: Key, workdir: Path, connect_timeout_s: float = 60.0
+    ) -> None:
+        self.keys = HostKeys(name)
+        self.name = name
+        self.zenoh = zenoh
+        self.key = key
+        self.workdir = Path(workdir)
+        self.connect_timeout_s = connect_timeout_s
+        self.launches = DaemonLaunches(secrets.token_hex(16))
+        self.counters = MessageCounters()
+        self.inbox = Inbox()
+        self.session: Session | None = None
+        self.group: ProcessGroup | None = None
+        self.children: dict[str, Child] = {}
+        self._logs: dict[str, tuple[Path, int]] = {}
+        """Process → (its log file, bytes already sent)."""
+        self._reported: set[str] = set()
+        self._seq = 0
+        self._events: Any = None
+        self._result: BlobServer | None = None
+        self._result_until = 0.0
+        self._launcher_gone = False
+        self._launcher_token: Any = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def _open(self, stack: contextlib.ExitStack) -> Session:
+        """The session, retried until the launcher's router listens (up to ``connect_timeout_s``)."""
+        deadline = time.monotonic() + self.connect_timeout_s
+        while True:
+            try:
+                session: Session = stack.enter_context(open_session(self.zenoh))
+                return session
+            except ZenohSetupError as exc:
+                if not exc.unreachable or time.monotonic() > deadline:
+                    raise
+                time.sleep(CONNECT_RETRY_S)
+
+    def run(self) -> int:
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
+        try:
+            with contextlib.ExitStack() as stack:
+                session = self.session = self._open(stack)
+                keys = self.keys
+                for sub in (
+                    session.declare_subscriber(keys.launch, self.inbox.sink(EventKind.LAUNCH)),
+                    session.declare_subscriber(keys.stop, self.inbox.sink(EventKind.HOST_STOP)),
+                    session.declare_queryable(keys.info, self._answer_info),
+                ):
+                    stack.callback(sub.undeclare)
+                self._events = data_publisher(session, keys.events, lossless=True)
+                token = session.liveliness().declare_token(keys.alive)
+                stack.callback(token.undeclare)
+                stack.callback(self._end_launch, "the host daemon stops")
+                print(f"READY host {self.name}", flush=True)
+                while True:
+                    delivery = self.inbox.get(timeout=0.2)
+                    if delivery is not None:
+                        self._handle(delivery)
+                    self._tend()
+        except ZenohSetupError as exc:
+            print(f"host {self.name}: error: {exc}", file=sys.stderr)
+            return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        except Terminated:
+            return exit_codes.TERMINATED
+        except KeyboardInterrupt:
+            return exit_codes.INTERRUPTED
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _answer_info(self, query: Query) -> None:
+        info = HostInfoMsg(
+            host=self.name, nonce=self.launches.nonce, machine=socket.gethostname()[:200], pid=os.getpid()
+        )
+        query.reply(self.keys.info, self.key.seal(self.keys.info, encode(info)))
+
+    # ------------------------------------------------------------------ inbox
+    def _handle(self, delivery: Delivery) -> None:
+        if delivery.kind == EventKind.LAUNCH:
+            try:
+                launch = decode(self.key.open(self.keys.launch, delivery.payload), HostLaunchMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                print(f"host {self.name}: refused a launch ({exc})", file=sys.stderr)
+                return
+            verdict = self.launches.on_launch(launch)
+            self.counters.add(verdict.value)
+            if verdict is LaunchVerdict.START:
+                self._start(launch)
+            else:
+                print(
+                    f"host {self.name}: refused launch {launch.launch}: {verdict.name.lower()}",
+                    file=sys.stderr,
+                )
+        elif delivery.kind == EventKind.HOST_STOP:
+            try:
+                stop = decode(self.key.open(self.keys.stop, delivery.payload), HostStopMsg)
+            except DecodeError as exc:
+                self.counters.invalid(exc)
+                return
+            if self.launches.obeys_stop(stop):
+                self._end_launch(stop.reason)
+            else:
+                self.counters.add("stops_refused")
+        elif delivery.kind == EventKind.LAUNCHER_ALIVE and not delivery.live:
+            self._launcher_gone = True
+
+    def _send(self, process: str, kind: EventName, **fields: Any) -> None:
+        running = self.launches.running
+        if running is None or self._events is None:
+            return
+        event = HostEventMsg(
+            launch=running.launch, nonce=running.nonce, seq=self._seq, process=process, kind=kind, **fields
+        )
+        self._seq += 1
+        self._events.put(self.key.seal(self.keys.events, encode(event)))
+
+    # ------------------------------------------------------------------ a launch
+    def _start(self, launch: HostLaunchMsg) -> None:
+        """Fetch the model, write the run config, start the processes; a failure is sent as the
+        host's exit and ends the launch."""
+        assert self.session is not None
+        folder = self.workdir / launch.launch
+        self._seq, self._reported, self._logs, self.children = 0, set(), {}, {}
+        self._launcher_gone = False
+        try:
+            if folder.exists():
+                shutil.rmtree(folder)
+            (folder / "logs").mkdir(parents=True)
+            model = fetch_blob(
+                self.session,
+                self.keys.model(launch.launch),
+                "model",
+                launch.model_sha256,
+                MODEL_FETCH_TIMEOUT_S,
+            )
+            (folder / "model.safetensors").write_bytes(model)
+            config = RunConfig.model_validate({**launch.config, "model": str(folder / "model.safetensors")})
+            (folder / "run.yaml").write_text(dump_yaml_config(config))
+            handed = json.loads(self.key.decrypt(self.keys.launch, launch.secrets))
+        except (BlobUnavailable, DecodeError, ValueError, OSError) as exc:
+            self._send("host", "exit", code=exit_codes.BAD_INPUT, line=f"cannot start: {exc}"[:1000])
+            self._send("host", "done")
+            self.launches.finished(secrets.token_hex(16))
+            return
+        lost = self.session.liveliness().declare_subscriber(
+            self.keys.launcher(launch.launch),
+            self.inbox.liveliness_sink(EventKind.LAUNCHER_ALIVE),
+            history=True,
+        )
+        self._launcher_token = lost
+        env = package_environment()
+        connect = [*self.zenoh.to_args()]
+        common = ["--config", str(folder / "run.yaml"), *connect]
+        self.group = ProcessGroup()
+        starts: list[tuple[str, list[str], str | None]] = []
+        if launch.sim:
+            sim_args = [sys.executable, "-m", "sim_server", *common, "--out", str(folder / "run")]
+            starts.append(("sim", sim_args, handed.get("sim")))
+        for i in launch.agents:
+            starts.append(
+                (
+                    f"agent {i}",
+                    [sys.executable, "-m", "agent", *common, "--id", str(i)],
+                    handed["agents"].get(str(i)),
+                )
+            )
+        for name, argv, secret in starts:
+            log = folder / "logs" / f"{name.replace(' ', '_')}.log"
+            child_key = None if secret is None else Key.from_hex(secret)
+            self.children[name] = self.group.start(name, argv, log_path=log, env=with_key(env, child_key))
+            self._logs[name] = (log, 0)
+            self._send(name, "started", line=f"pid {self.children[name].pid}")
+        print(
+            f"host {self.name}: launch {launch.launch}: started {', '.join(self.children)}", file=sys.stderr
+        )
+
+    def _tend(self) -> None:
+        """Per turn: forward new log lines, report exits, end a finished or orphaned launch."""
+        running = self.launches.running
+        if self._result is not None and time.monotonic() > self._result_until:
+            self._close_result()
+        if running is None or self.group is None:
+            return
+        budget = LOG_LINES_PER_TURN
+        for name, (path, sent) in list(self._logs.items()):
+            with contextlib.suppress(OSError), open(path, "rb") as handle:
+                handle.seek(sent)
+                chunk = handle.read(64 * 1024)
+                complete = chunk.rfind(b"\n") + 1
+                for line in chunk[:complete].splitlines()[:budget]:
+                    self._send(name, "log", line=line.decode(errors="replace")[:1000])
+                    budget -= 1
+                self._logs[name] = (path, sent + complete)
+        for name, child in self.children.items():
+            returncode = child.process.poll()
+            if returncode is not None and name not in self._reported:
+                self._reported.add(name)
+                self._send(name, "exit", code=exit_codes.from_returncode(returncode))
+        if self._launcher_gone:
+            self._end_launch("the launcher is gone")
+        elif len(self._reported) == len(self.children):
+            self._finish()
+
+    def _finish(self) -> None:
+        """Every process ended: serve the run folder (from the sim's host), say done, wait for the next."""
+        running = self.launches.running
+        assert running is not None and self.session is not None
+        digest = None
+        folder = self.workdir / running.launch / "run"
+        if running.sim and folder.is_dir():
+            blob = run_folder_zip(folder)
+            digest = sha256(blob)
+            self._close_result()
+            self._result = BlobServer(self.session, self.keys.result(running.launch), "result", blob)
+            self._result_until = time.monotonic() + RESULT_SERVED_S
+        self._send("host", "done", result_sha256=digest)
+        print(f"host {self.name}: launch {running.launch} done", file=sys.stderr)
+        self._close_group()
+        self.launches.finished(secrets.token_hex(16))
+
+    def _end_launch(self, reason: str) -> None:
+        """End the running launch's processes now (STOP first through the run, then signals)."""
+        if self.launches.running is None or self.group is None:
+            return
+        print(f"host {self.name}: ending launch {self.launches.running.launch}: {reason}", file=sys.stderr)
+        self.group.shutdown(grace=2.0)
+        for name, child in self.children.items():
+            if name not in self._reported:
+                self._reported.add(name)
+                self._send(
+                    name, "exit", code=exit_codes.from_returncode(child.process.poll() or 0), line=reason
+                )
+        self._send("host", "done")
+        self._close_group()
+        self.launches.finished(secrets.token_hex(16))
+
+    def _close_group(self) -> None:
+        if self.group is not None:
+            self.group.shutdown(grace=1.0)
+            self.group = None
+        if self._launcher_token is not None:
+            self._launcher_token.undeclare()
+            self._launcher_token = None
+
+    def _close_result(self) -> None:
+        if self._result is not None:
+            self._result.close()
+            self._result = None

@@ -1,0 +1,277 @@
+"""``swarm run --hosts``'s Zenoh side: place a run's processes on host daemons and follow them.
+
+For each host of the host map it waits for the daemon's token, asks for its nonce (the answer
+sealed with the host's key, ``comm/auth.py`` ``host_key``), serves the model file to it (chunked,
+hash-checked), and sends it a launch sealed with its key, carrying the nonce and only the message
+keys of the processes it starts (encrypted for it). Then it prints every host's log lines and
+exits as they come (taken only in sequence, from that host, for this launch: protocol/hosts.py),
+fetches the run folder from the sim's host once it is done, and returns the sim's exit code. A
+host whose token goes before it is done ends the run (:data:`~swarm_runtime.exit_codes.HOST_LOST`,
+the host named); Ctrl-C or SIGTERM stop every host's processes first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sys
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm_runtime import exit_codes
+from swarm_runtime.comm.auth import Key, TeamKeys, host_key
+from swarm_runtime.comm.blobs import BlobServer, BlobUnavailable, fetch_blob, sha256
+from swarm_runtime.comm.keys import HostKeys
+from swarm_runtime.comm.messages import (
+    DecodeError,
+    HostEventMsg,
+    HostInfoMsg,
+    HostLaunchMsg,
+    HostStopMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.nodes.inbox import Inbox
+from swarm_runtime.protocol.events import EventKind
+from swarm_runtime.protocol.hosts import LaunchEvents
+from swarm_runtime.run_config import RunConfig
+from swarm_runtime.supervise.signals import Terminated
+
+RESULT_FETCH_TIMEOUT_S = 60.0
+STOP_GRACE_S = 15.0
+"""After a stop, how long the launcher waits for each host's ``done``."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """What one host runs."""
+
+    host: str
+    sim: bool
+    agents: tuple[int, ...]
+
+
+@dataclass
+class _Host:
+    placement: Placement
+    keys: HostKeys
+    key: Key
+    events: LaunchEvents | None = None
+    publishers: dict[str, Any] = field(default_factory=dict)
+
+
+def check_placements(placements: list[Placement], agents: int) -> None:
+    """ValueError unless one host runs the sim and the agents 0 … ``agents`` − 1 run once each."""
+    sims = [p.host for p in placements if p.sim]
+    if len(sims) != 1:
+        raise ValueError(f"exactly one host runs the sim, not {len(sims)} ({', '.join(sims) or 'none'})")
+    placed = sorted(i for p in placements for i in p.agents)
+    if placed != list(range(agents)):
+        raise ValueError(f"the hosts must run agents 0 … {agents - 1} once each, not {placed}")
+    names = [p.host for p in placements]
+    if len(set(names)) != len(names):
+        raise ValueError(f"a host is named twice: {names}")
+
+
+def _info(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
+    """The daemon's sealed answer (its nonce), or None."""
+    for reply in session.get(host.keys.info, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            info = decode(host.key.open(host.keys.info, reply.ok.payload.to_bytes()), HostInfoMsg)
+        except DecodeError:
+            continue
+        if info.host == host.placement.host:
+            return info
+    return None
+
+
+def run_on_hosts(
+    config: RunConfig,
+    placements: list[Placement],
+    launcher_key: Key,
+    out: Path,
+    zenoh: ZenohOptions,
+    ready_timeout_s: float = 60.0,
+) -> int:
+    """Start the run on its hosts, follow it to its end, write the run folder to ``out``."""
+    check_placements(placements, config.agents)
+    model = Path(config.model).read_bytes()
+    digest = sha256(model)
+    run_key = Key.generate()
+    team = TeamKeys(run_key)
+    launch_id = config.run_id
+    hosts = [_Host(p, HostKeys(p.host), host_key(launcher_key, p.host)) for p in placements]
+    inbox = Inbox()
+    code = exit_codes.FAILED
+    with open_session(zenoh) as session, contextlib.ExitStack() as stack:
+        for host in hosts:
+            stack.enter_context(_Served(BlobServer(session, host.keys.model(launch_id), "model", model)))
+            token = session.liveliness().declare_token(host.keys.launcher(launch_id))
+            stack.callback(token.undeclare)
+            sub = session.declare_subscriber(host.keys.events, inbox.sink(EventKind.HOST_EVENT))
+            stack.callback(sub.undeclare)
+            alive = session.liveliness().declare_subscriber(
+                host.keys.alive, inbox.liveliness_sink(EventKind.HOST_ALIVE), history=True
+            )
+            stack.callback(alive.undeclare)
+            host.publishers = {
+                "launch": data_publisher(session, host.keys.launch, lossless=True),
+                "stop": data_publisher(session, host.keys.stop, lossless=True),
+            }
+        try:
+            for host in hosts:
+                info = _wait_for(session, host, ready_timeout_s)
+                if info is None:
+                    print(
+                        f"swarm run: host {host.placement.host} did not answer with its key within "
+                        f"{ready_timeout_s:g} s (not started, or holding another launcher's key?)",
+                        file=sys.stderr,
+                    )
+                    code = exit_codes.NOT_READY
+                    _stop_all(hosts, "a host was not ready")
+                    return code
+                _launch(host, info, config, digest, team)
+                print(f"swarm run: host {host.placement.host} ({info.machine}) launching", file=sys.stderr)
+            code = _follow(hosts, inbox)
+        except (KeyboardInterrupt, Terminated) as exc:
+            code = exit_codes.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else exit_codes.TERMINATED
+            _stop_all(hosts, "the launcher was stopped")
+            _drain(hosts, inbox, STOP_GRACE_S)
+        sim_host = next(h for h in hosts if h.placement.sim)
+        done = sim_host.events.done if sim_host.events is not None else None
+        if done is not None and done.result_sha256 is not None:
+            try:
+                blob = fetch_blob(
+                    session,
+                    sim_host.keys.result(launch_id),
+                    "result",
+                    done.result_sha256,
+                    RESULT_FETCH_TIMEOUT_S,
+                )
+                out.mkdir(parents=True, exist_ok=True)
+                with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+                    archive.extractall(out)
+            except (BlobUnavailable, zipfile.BadZipFile, OSError) as exc:
+                print(f"swarm run: the run folder could not be fetched from {sim_host.placement.host}: {exc}",
+                      file=sys.stderr)  # fmt: skip
+    return code
+
+
+class _Served(contextlib.AbstractContextManager["_Served"]):
+    def __init__(self, server: BlobServer) -> None:
+        self.server = server
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.close()
+
+
+def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        info = _info(session, host, timeout=min(2.0, max(0.1, deadline - time.monotonic())))
+        if info is not None:
+            return info
+        time.sleep(0.2)
+    return None
+
+
+def _launch(host: _Host, info: HostInfoMsg, config: RunConfig, digest: str, team: TeamKeys) -> None:
+    p = host.placement
+    handed: dict[str, Any] = {
+        "sim": team.run_key.hex() if p.sim else None,
+        "agents": {str(i): team.agent(i).hex() for i in p.agents},
+    }
+    launch = HostLaunchMsg(
+        launch=config.run_id,
+        nonce=info.nonce,
+        config=config.model_dump(mode="json"),
+        model_sha256=digest,
+        sim=p.sim,
+        agents=list(p.agents),
+        secrets=host.key.encrypt(host.keys.launch, json.dumps(handed).encode()),
+    )
+    host.events = LaunchEvents(config.run_id, info.nonce)
+    host.publishers["launch"].put(host.key.seal(host.keys.launch, encode(launch)))
+
+
+def _stop_all(hosts: list[_Host], reason: str) -> None:
+    for host in hosts:
+        if host.events is None or host.events.finished:
+            continue
+        stop = HostStopMsg(launch=host.events.launch, nonce=host.events.nonce, reason=reason[:300])
+        host.publishers["stop"].put(host.key.seal(host.keys.stop, encode(stop)))
+
+
+def _on_event(hosts: list[_Host], key: str, payload: bytes) -> tuple[_Host, HostEventMsg] | None:
+    """The event a delivery carries, from the host its key names, sealed with that host's key and
+    next in its launch; else None."""
+    for host in hosts:
+        if key == host.keys.events:
+            try:
+                event = decode(host.key.open(key, payload), HostEventMsg)
+            except DecodeError:
+                return None
+            if host.events is None or not host.events.take(event):
+                return None
+            return host, event
+    return None
+
+
+def _show(host: _Host, event: HostEventMsg) -> None:
+    name = host.placement.host
+    if event.kind == "log":
+        print(f"[{name}] {event.process}: {event.line}", file=sys.stderr)
+    elif event.kind == "exit":
+        said = f" ({event.line})" if event.line else ""
+        code = event.code if event.code is not None else exit_codes.FAILED
+        print(f"[{name}] {event.process} exited {code}: {exit_codes.describe(code)}{said}", file=sys.stderr)
+
+
+def _follow(hosts: list[_Host], inbox: Inbox) -> int:
+    """Until every host is done: the sim's exit code, or HOST_LOST for a host that went first."""
+    lost: str | None = None
+    while any(h.events is not None and not h.events.finished for h in hosts):
+        delivery = inbox.get(timeout=0.5)
+        if delivery is None:
+            continue
+        if delivery.kind == EventKind.HOST_ALIVE:
+            if not delivery.live:
+                host = next((h for h in hosts if h.keys.alive == delivery.key), None)
+                if host is not None and host.events is not None and not host.events.finished:
+                    lost = host.placement.host
+                    host.events.lost = True
+                    print(f"swarm run: host {lost} was lost; stopping the run", file=sys.stderr)
+                    _stop_all(hosts, f"host {lost} was lost")
+            continue
+        found = _on_event(hosts, delivery.key, delivery.payload)
+        if found is not None:
+            _show(*found)
+    if lost is not None:
+        return exit_codes.HOST_LOST
+    sim_host = next(h for h in hosts if h.placement.sim)
+    assert sim_host.events is not None
+    if "sim" in sim_host.events.exits:
+        return sim_host.events.exits["sim"]
+    return sim_host.events.exits.get("host", exit_codes.FAILED)
+
+
+def _drain(hosts: list[_Host], inbox: Inbox, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while any(h.events is not None and not h.events.finished for h in hosts) and time.monotonic() < deadline:
+        delivery = inbox.get(timeout=0.5)
+        if delivery is not None and delivery.kind == EventKind.HOST_EVENT:
+            found = _on_event(hosts, delivery.key, delivery.payload)
+            if found is not None:
+                _show(*found)
+
+
+def placements_of(hostmap: Any) -> list[Placement]:
+    """The placements a host map (deploy/plan.py ``HostMap``) names."""
+    return [Placement(h.name, h.sim, tuple(h.agents)) for h in hostmap.hosts]

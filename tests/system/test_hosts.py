@@ -1,0 +1,176 @@
+"""``swarm run --hosts`` on ``swarm host`` daemons, on loopback: one command runs a swarm split over
+two hosts exactly as a local run; a host killed mid-run is named with exit 10 and nothing is left
+of the run on the other; a host without the launcher's key, and a forged launch, start nothing."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarm_runtime import exit_codes
+from swarm_runtime.comm.auth import Key, host_key, write_key_file
+from swarm_runtime.supervise.launcher import free_port
+from tests.system.conftest import descendants, still_running
+
+SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
+HOSTMAP = """run_id: hosts-test
+agents: 4
+hosts:
+  - name: a
+    address: 127.0.0.1
+    sim: true
+    agents: [0, 1]
+  - name: b
+    address: 127.0.0.1
+    agents: [2, 3]
+"""
+
+
+@dataclass
+class Hosts:
+    folder: Path
+    port: int
+    launcher_key: Path
+    daemons: dict[str, subprocess.Popen[bytes]]
+
+    def run(self, model: Path, *more: str, out: str = "out") -> list[str]:
+        return [*SWARM, "run", "--hosts", str(self.folder / "hosts.yaml"), "--listen",
+                f"tcp/127.0.0.1:{self.port}", "--launcher-key", str(self.launcher_key), "--model",
+                str(model), "--agents", "4", "--seed", "5", "--hosts-timeout", "30", "--out",
+                str(self.folder / out), *more]  # fmt: skip
+
+
+def start_daemon(folder: Path, port: int, name: str, key: Key) -> subprocess.Popen[bytes]:
+    write_key_file(folder / f"{name}.key", key)
+    log = (folder / f"{name}.log").open("wb")
+    return subprocess.Popen(
+        [*SWARM, "host", "--name", name, "--connect", f"tcp/127.0.0.1:{port}", "--key-file",
+         str(folder / f"{name}.key"), "--workdir", str(folder / f"work_{name}")],
+        stdout=log, stderr=log, start_new_session=True,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def hosts(tmp_path: Path) -> Iterator[Hosts]:
+    launcher = Key.generate()
+    write_key_file(tmp_path / "launcher.key", launcher)
+    (tmp_path / "hosts.yaml").write_text(HOSTMAP)
+    port = free_port()
+    daemons = {name: start_daemon(tmp_path, port, name, host_key(launcher, name)) for name in ("a", "b")}
+    try:
+        yield Hosts(tmp_path, port, tmp_path / "launcher.key", daemons)
+    finally:
+        for daemon in daemons.values():
+            with_children = descendants(daemon.pid) | {daemon.pid}
+            if daemon.poll() is None:
+                os.killpg(daemon.pid, signal.SIGTERM)
+                try:
+                    daemon.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    os.killpg(daemon.pid, signal.SIGKILL)
+                    daemon.wait()
+            deadline = time.monotonic() + 10
+            while still_running(with_children) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not still_running(with_children), "a daemon left processes behind"
+
+
+def test_a_run_over_two_hosts_from_one_command_is_the_local_run(hosts: Hosts, model_file: Path) -> None:
+    done = subprocess.run(hosts.run(model_file, "--steps", "30"), capture_output=True, text=True, timeout=240)
+    assert done.returncode == exit_codes.OK, done.stderr[-3000:]
+    assert "[b] agent 3 exited 0" in done.stderr and "[a] sim exited 0" in done.stderr
+    local = hosts.folder / "local"
+    alone = subprocess.run(
+        [*SWARM, "run", "--model", str(model_file), "--agents", "4", "--seed", "5", "--steps", "30",
+         "--quiet", "--out", str(local)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert alone.returncode == exit_codes.OK, alone.stderr[-2000:]
+    with np.load(hosts.folder / "out" / "trajectory.npz") as split, np.load(local / "trajectory.npz") as one:
+        assert set(split.files) == set(one.files)
+        for name in split.files:
+            if name != "step_seconds":  # wall time
+                np.testing.assert_array_equal(split[name], one[name], err_msg=name)
+
+
+def test_a_host_killed_mid_run_is_named_and_the_others_processes_end(hosts: Hosts, model_file: Path) -> None:
+    run = subprocess.Popen(hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True)
+    try:
+        assert run.stderr is not None
+        lines = []
+        deadline = time.monotonic() + 120
+        while not any("[b] agent 3: READY" in line for line in lines):
+            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
+            lines.append(run.stderr.readline())
+        a_processes = descendants(hosts.daemons["a"].pid)
+        b_processes = descendants(hosts.daemons["b"].pid)
+        assert len(a_processes) >= 3 and len(b_processes) >= 2  # the sim and two agents; two agents
+        os.killpg(hosts.daemons["b"].pid, signal.SIGKILL)  # the host, its agents with it
+        assert run.wait(timeout=120) == exit_codes.HOST_LOST
+        rest = run.stderr.read()
+        assert "host b was lost" in rest
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    deadline = time.monotonic() + 30
+    while still_running(a_processes | b_processes) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not still_running(a_processes), "host a kept the run's processes"
+    assert not still_running(b_processes), "host b's agents outlived it"
+    assert hosts.daemons["a"].poll() is None  # the daemon itself waits for the next launch
+
+
+def test_a_host_with_another_key_is_refused_and_named_and_runs_nothing(
+    hosts: Hosts, model_file: Path
+) -> None:
+    os.killpg(hosts.daemons["b"].pid, signal.SIGTERM)
+    hosts.daemons["b"].wait(timeout=30)
+    hosts.daemons["b"] = start_daemon(hosts.folder, hosts.port, "b", Key.generate())  # not the launcher's
+    command = hosts.run(model_file, "--steps", "30")
+    command[command.index("--hosts-timeout") + 1] = "5"
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240)
+    assert done.returncode == exit_codes.NOT_READY, done.stderr[-2000:]
+    assert "host b did not answer with its key" in done.stderr
+    assert descendants(hosts.daemons["b"].pid) == set()
+
+
+def test_a_forged_or_replayed_launch_starts_nothing(hosts: Hosts, model_file: Path) -> None:
+    from swarm_runtime.comm.keys import HostKeys
+    from swarm_runtime.comm.messages import HostLaunchMsg, encode
+    from swarm_runtime.comm.session import ZenohOptions, open_session
+    from swarm_runtime.supervise.launcher import ProcessGroup, start_router
+
+    group = ProcessGroup()
+    try:
+        start_router(group, f"tcp/127.0.0.1:{hosts.port}")
+        keys = HostKeys("a")
+        forged = HostLaunchMsg(launch="forged", nonce="0" * 32, config={}, model_sha256="0" * 64, sim=True,
+                               agents=[0], secrets=b"")  # fmt: skip
+        with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{hosts.port}",))) as session:
+            deadline = time.monotonic() + 60
+            while not list(session.liveliness().get(keys.alive, timeout=1.0)):
+                assert time.monotonic() < deadline, "host a never connected"
+            session.put(keys.launch, encode(forged))  # unsealed
+            session.put(keys.launch, Key.generate().seal(keys.launch, encode(forged)))  # another key
+            own = host_key(Key.from_hex((hosts.folder / "launcher.key").read_text()), "a")
+            session.put(keys.launch, own.seal(keys.launch, encode(forged)))  # its key, a stale nonce
+            deadline = time.monotonic() + 30
+            log = hosts.folder / "a.log"
+            while log.read_text().count("refused") < 3:
+                assert time.monotonic() < deadline, log.read_text()
+                time.sleep(0.1)
+        text = log.read_text()
+        assert text.count("refused a launch (unauthenticated)") == 2 and "launch forged: stale" in text
+        assert descendants(hosts.daemons["a"].pid) == set()
+    finally:
+        group.shutdown(grace=2.0)
