@@ -1,4 +1,5 @@
-"""Files whole or not at all: written through a temporary name and one rename, read with one error.
+"""Files whole or not at all: written through a temporary name and one rename (the temporary removed
+when the write fails, on a full disk say), read with one error.
 
 A reader (a resumed run, a launcher reading a run folder) never sees a torn file, even when the
 writer is killed halfway; an .npz that is damaged or not an .npz (a file, or bytes off the wire)
@@ -7,24 +8,41 @@ is one ``ValueError``, never the zip module's own exceptions.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 
+@contextlib.contextmanager
+def atomic_path(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to: renamed onto ``path`` when the block ends,
+    removed when it raises (a full disk, an interrupt), so ``path`` holds the old file or the new
+    one, never a torn one, and no temporary is left. ``keep_suffix``: ``NAME.tmp.SUFFIX`` (for a
+    writer that infers the format from the suffix, as matplotlib does), else ``NAME.tmp``."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}" if keep_suffix else path.name + ".tmp")
+    try:
+        yield tmp
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_atomically(path: Path, data: str | bytes) -> None:
-    """Write ``data`` to ``path`` via ``path.tmp`` and a rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    if isinstance(data, str):
-        tmp.write_text(data)
-    else:
-        tmp.write_bytes(data)
-    tmp.replace(path)
+    """Write ``data`` to ``path`` through :func:`atomic_path`."""
+    with atomic_path(path) as tmp:
+        if isinstance(data, str):
+            tmp.write_text(data)
+        else:
+            tmp.write_bytes(data)
 
 
 def read_npz(source: bytes | Path) -> dict[str, Any]:

@@ -42,6 +42,7 @@ from swarm_runtime.evaluation.stats import (
     smallest_wilcoxon_p,
     trend,
 )
+from swarm_runtime.files import write_atomically
 from swarm_runtime.tasks.base import Condition, PaperClaim, Scene
 
 
@@ -362,9 +363,10 @@ def write_study(
             for v in verdicts
         ],
     }
-    (out / "summary.json").write_text(json.dumps(document, indent=2))
-    (out / "report.md").write_text(
-        _report(title, command, result, summary, comparisons, verdicts, metrics, dynamics or {}, figures)
+    write_atomically(out / "summary.json", json.dumps(document, indent=2))
+    write_atomically(
+        out / "report.md",
+        _report(title, command, result, summary, comparisons, verdicts, metrics, dynamics or {}, figures),
     )
     return document
 

@@ -48,7 +48,7 @@ from swarm_runtime.evaluation.stats import (
     paired_failure_fractions,
     rate_summary,
 )
-from swarm_runtime.files import write_atomically
+from swarm_runtime.files import atomic_path, write_atomically
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
@@ -626,12 +626,10 @@ def write_sweep_outputs(
     paths: dict[str, Path] = {}
     csv_path = out / "results.csv"
     fields = list(dict.fromkeys(k for r in records for k in r))
-    tmp = csv_path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as handle:
+    with atomic_path(csv_path) as tmp, tmp.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=fields)
         writer.writeheader()
         writer.writerows(records)
-    tmp.replace(csv_path)
     paths["csv"] = csv_path
     json_path = out / "summary.json"
     write_atomically(json_path, json.dumps(summary, indent=2))

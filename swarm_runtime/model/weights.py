@@ -20,6 +20,7 @@ from pydantic import ValidationError
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import save_file
 
+from swarm_runtime.files import atomic_path
 from swarm_runtime.model.config import ModelConfig
 
 FORMAT_NAME = "swarm-runtime-ggnn"
@@ -108,7 +109,8 @@ class ModelWeights:
             metadata[key] = json.dumps(value)
         arrays = {name: np.ascontiguousarray(t, dtype=np.float32) for name, t in self.tensors.items()}
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        save_file(arrays, str(path), metadata=metadata)
+        with atomic_path(Path(path)) as tmp:
+            save_file(arrays, str(tmp), metadata=metadata)
 
     def fingerprint(self) -> str:
         """SHA-256 of the model's content (architecture, metadata, float32 tensors), independent of

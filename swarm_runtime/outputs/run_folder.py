@@ -18,7 +18,7 @@ import numpy as np
 
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.files import strict_json, write_atomically
+from swarm_runtime.files import atomic_path, strict_json, write_atomically
 from swarm_runtime.outputs.run_result import RunResult
 from swarm_runtime.protocol.sim_episode import SimEpisode
 from swarm_runtime.run_config import RunConfig
@@ -151,9 +151,8 @@ def write_run_folder(
     out.mkdir(parents=True, exist_ok=True)
     rollout = result.rollout
     write_atomically(out / "config.yaml", dump_yaml_config(config))
-    tmp = out / "trajectory.tmp.npz"
-    np.savez_compressed(tmp, **result.trajectory_arrays())
-    tmp.replace(out / "trajectory.npz")
+    with atomic_path(out / "trajectory.npz") as tmp, open(tmp, "wb") as handle:
+        np.savez_compressed(handle, **result.trajectory_arrays())
     timing = result.timing
     metrics = {
         "task": task.name,
@@ -174,18 +173,15 @@ def write_run_folder(
     write_atomically(out / "messages.json", strict_json(messages))
     from swarm_runtime.plots import plot_trajectories
 
-    tmp_png = out / "trajectory.tmp.png"
     label = f"{config.agents} agent processes, {config.mode.value}"
-    plot_trajectories(
-        {label: rollout}, tmp_png, title=_picture_title(config, task, metrics), scene=task.scene
-    )
-    tmp_png.replace(out / "trajectory.png")
+    title = _picture_title(config, task, metrics)
+    with atomic_path(out / "trajectory.png", keep_suffix=True) as tmp_png:
+        plot_trajectories({label: rollout}, tmp_png, title=title, scene=task.scene)
     if result.probe_gap is not None:
         from swarm_runtime.plots import plot_probe
 
-        tmp_probe = out / "probe.tmp.png"
-        plot_probe(result.probe_gap[0], metrics["probe"], tmp_probe, task.time_step)
-        tmp_probe.replace(out / "probe.png")
+        with atomic_path(out / "probe.png", keep_suffix=True) as tmp_probe:
+            plot_probe(result.probe_gap[0], metrics["probe"], tmp_probe, task.time_step)
     return WrittenRun(metrics, messages)
 
 

@@ -23,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.files import atomic_path, write_atomically
 from swarm_runtime.model.config import FilterForm, ModelConfig
 from swarm_runtime.model.support import SupportKind, support_matrix
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
@@ -415,28 +416,25 @@ class DaggerTrainer:
 
     def save_checkpoint(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        tmp = self.out / "checkpoint.pt.tmp"
-        torch.save(
-            {
-                "epoch": self.epoch,
-                "model": self.policy.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "history": self.history,
-                "candidates": self.candidates,
-                "selection_due": self.selection_due,
-                "dagger_pending": self.dagger_pending,
-                "dataset": self.dataset_fingerprint,
-                "config": self.config.model_dump(mode="json"),
-            },
-            tmp,
-        )
-        tmp.replace(self.out / "checkpoint.pt")
+        with atomic_path(self.out / "checkpoint.pt") as tmp:
+            torch.save(
+                {
+                    "epoch": self.epoch,
+                    "model": self.policy.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "history": self.history,
+                    "candidates": self.candidates,
+                    "selection_due": self.selection_due,
+                    "dagger_pending": self.dagger_pending,
+                    "dataset": self.dataset_fingerprint,
+                    "config": self.config.model_dump(mode="json"),
+                },
+                tmp,
+            )
 
     def _save_dagger_data(self) -> None:
         data = ExpertDataset(task_name=self.task.name, meta=self.dataset.meta, groups=self.train_groups)
-        tmp = self.out / "dagger_data.npz.tmp"
-        data.save(tmp, compress=False)  # rewritten after every round, read back only on --resume
-        tmp.replace(self.out / "dagger_data.npz")
+        data.save(self.out / "dagger_data.npz", compress=False)  # rewritten every round, read on --resume
 
     def resume(self) -> bool:
         """Continue from ``out/checkpoint.pt`` if present; returns whether it resumed."""
@@ -487,7 +485,7 @@ class DaggerTrainer:
     def run(self) -> ModelWeights:
         """Train to ``epochs`` (from a resumed epoch if any) and export the final model."""
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.yaml").write_text(dump_yaml_config(self.config))
+        write_atomically(self.out / "config.yaml", dump_yaml_config(self.config))
         bar = tqdm(
             total=self.config.epochs,
             initial=self.epoch,
@@ -564,8 +562,8 @@ class DaggerTrainer:
         self.policy.load_state_dict(self.candidates[self.config.selection]["state"])
         weights.save(self.out / "model.safetensors")
         cert = certificates[self.config.selection]
-        (self.out / "certificate.json").write_text(json.dumps(cert.summary(), indent=2))
-        (self.out / "history.json").write_text(json.dumps(self.history, indent=2))
+        write_atomically(self.out / "certificate.json", json.dumps(cert.summary(), indent=2))
+        write_atomically(self.out / "history.json", json.dumps(self.history, indent=2))
         if self.history:
             from swarm_runtime.plots import plot_training_curves
 

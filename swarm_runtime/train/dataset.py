@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from pydantic import Field, field_validator
 
 from swarm_runtime.config import FrozenModel
-from swarm_runtime.files import read_npz
+from swarm_runtime.files import atomic_path, read_npz
 from swarm_runtime.tasks.base import Task, WorldState
 
 SPLITS = ("train", "val", "test")
@@ -187,10 +187,8 @@ class ExpertDataset:
         path.parent.mkdir(parents=True, exist_ok=True)
         # Written beside and renamed: a file at ``path`` is always a whole dataset (a campaign
         # takes its existence as "done").
-        partial = path.with_name(path.name + ".partial")
-        with open(partial, "wb") as handle:
+        with atomic_path(path) as partial, open(partial, "wb") as handle:
             (np.savez_compressed if compress else np.savez)(handle, **arrays)
-        partial.replace(path)
 
     @classmethod
     def load(cls, path: str | Path) -> ExpertDataset:
