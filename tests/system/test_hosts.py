@@ -174,3 +174,27 @@ def test_a_forged_or_replayed_launch_starts_nothing(hosts: Hosts, model_file: Pa
         assert descendants(hosts.daemons["a"].pid) == set()
     finally:
         group.shutdown(grace=2.0)
+
+
+def test_ctrl_c_to_the_launcher_stops_every_hosts_processes(hosts: Hosts, model_file: Path) -> None:
+    run = subprocess.Popen(hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True)
+    try:
+        assert run.stderr is not None
+        lines = []
+        deadline = time.monotonic() + 120
+        while not any("[b] agent 3: READY" in line for line in lines):
+            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
+            lines.append(run.stderr.readline())
+        started = descendants(hosts.daemons["a"].pid) | descendants(hosts.daemons["b"].pid)
+        assert len(started) >= 5
+        run.send_signal(signal.SIGINT)
+        assert run.wait(timeout=120) == exit_codes.INTERRUPTED
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    deadline = time.monotonic() + 30
+    while still_running(started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not still_running(started), "a host kept the run's processes"
+    assert all(d.poll() is None for d in hosts.daemons.values())  # the daemons wait for the next run
