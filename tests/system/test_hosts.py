@@ -198,3 +198,28 @@ def test_ctrl_c_to_the_launcher_stops_every_hosts_processes(hosts: Hosts, model_
         time.sleep(0.2)
     assert not still_running(started), "a host kept the run's processes"
     assert all(d.poll() is None for d in hosts.daemons.values())  # the daemons wait for the next run
+
+
+def test_a_launcher_killed_mid_run_leaves_no_process_on_the_hosts(hosts: Hosts, model_file: Path) -> None:
+    run = subprocess.Popen(
+        hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        assert run.stderr is not None
+        lines = []
+        deadline = time.monotonic() + 120
+        while not any("[b] agent 3: READY" in line for line in lines):
+            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
+            lines.append(run.stderr.readline())
+        started = descendants(hosts.daemons["a"].pid) | descendants(hosts.daemons["b"].pid)
+        os.killpg(run.pid, signal.SIGKILL)  # the launcher and its router, with no chance to stop anything
+        run.wait(timeout=30)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    deadline = time.monotonic() + 60
+    while still_running(started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not still_running(started), "a host kept the run's processes without its launcher"
+    assert all(d.poll() is None for d in hosts.daemons.values())
