@@ -1,6 +1,7 @@
 # A host map for `swarm deploy plan deploy/hosts.example.yaml --out plan/` (docs/deploy.md).
 run_id: multi
 agents: 6
+daemons: false      # true: a `swarm host --plan-dir` daemon per host, `swarm run --hosts PLAN` (docs/deploy.md)
 hosts:
   - name: a            # the sim's host; its router is the hub the others connect to
     address: 10.0.0.1

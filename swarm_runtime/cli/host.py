@@ -5,6 +5,7 @@ side, ``swarm run --hosts HOSTMAP``, which places a run on such daemons (docs/de
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +27,13 @@ def register(sub: Any) -> None:
             "launcher. Ctrl-C or SIGTERM ends it and its processes."
         ),
     )
-    parser.add_argument("--name", required=True, help="this host's name in the launcher's host map")
-    parser.add_argument("--connect", required=True, type=endpoint_text, metavar="ENDPOINT",
+    parser.add_argument("--name", help="this host's name in the launcher's host map")
+    parser.add_argument("--connect", type=endpoint_text, metavar="ENDPOINT",
                         help="the launcher's router (e.g. tcp/10.0.0.1:7447)")  # fmt: skip
-    parser.add_argument(
-        "--key-file", required=True, type=Path, help="this host's key (swarm deploy host-key)"
-    )
+    parser.add_argument("--key-file", type=Path, help="this host's key (swarm deploy host-key)")
+    parser.add_argument("--plan-dir", type=Path, default=None, metavar="DIR",
+                        help="secured instead: this host's folder of a plan with `daemons: true` (its "
+                        "name, router, credentials and every process's; docs/deploy.md)")  # fmt: skip
     parser.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
                         help="a Zenoh JSON5 file (TLS, credentials) for it and its processes")  # fmt: skip
     parser.add_argument("--workdir", type=Path, default=Path("runs/host"), help="where launches are kept")
@@ -47,6 +49,10 @@ def run(args: argparse.Namespace) -> int:
     from swarm_runtime.comm.session import ZenohOptions
     from swarm_runtime.nodes.host import HostDaemon
 
+    if args.plan_dir is not None:
+        return _planned_daemon(args)
+    if args.name is None or args.connect is None or args.key_file is None:
+        raise CliError("give --name, --connect and --key-file, or --plan-dir")
     try:
         check_worker_id(args.name)
         key = read_key_file(args.key_file)
@@ -54,6 +60,24 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     zenoh = ZenohOptions(connect=(args.connect,), config_file=existing_zenoh_config(args.zenoh_config))
     return HostDaemon(args.name, zenoh, key, args.workdir, args.connect_timeout).run()
+
+
+def _planned_daemon(args: argparse.Namespace) -> int:
+    """``swarm host --plan-dir DIR``: name, router, config and key from the plan's host folder."""
+    import json
+
+    from swarm_runtime.comm.auth import read_key_file
+    from swarm_runtime.comm.session import ZenohOptions
+    from swarm_runtime.nodes.host import HostDaemon
+
+    folder = args.plan_dir.resolve()
+    try:
+        name = str(json.loads((folder / "host.json").read_text())["host"])
+        key = read_key_file(folder / f"host-{name}.msgkey")
+    except (OSError, ValueError, KeyError) as exc:
+        raise CliError(f"--plan-dir {folder}: not a host folder of a plan with daemons ({exc})") from None
+    zenoh = ZenohOptions(config_file=folder / f"host-{name}.json5")
+    return HostDaemon(name, zenoh, key, args.workdir, args.connect_timeout, plan=folder).run()
 
 
 def add_hosts_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,6 +103,8 @@ def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
     from swarm_runtime.supervise.launcher import process_group, start_router
     from swarm_runtime.supervise.signals import raise_terminated
 
+    if args.hosts.is_dir():
+        return _run_on_planned_hosts(args, config, out)
     if args.listen is None or args.launcher_key is None:
         raise CliError("--hosts needs --listen ENDPOINT (where the hosts connect) and --launcher-key FILE")
     try:
@@ -102,5 +128,48 @@ def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
         signal.signal(signal.SIGTERM, previous)
     if (out / "metrics.json").is_file():
         print(f"swarm run: run folder {out} (from the sim's host)")
+    print(f"swarm run: exit {code}: {exit_codes.describe(code)}")
+    return code
+
+
+def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
+    """``swarm run --hosts PLAN``: the hub's daemon runs its router; the launcher logs in to it with
+    the plan's credential and key and runs on the daemons the plan names."""
+    import json
+    import signal
+
+    from swarm_runtime.comm.auth import read_key_file
+    from swarm_runtime.comm.session import ZenohOptions
+    from swarm_runtime.nodes.host_launcher import Placement, check_placements, run_on_hosts
+    from swarm_runtime.supervise.signals import raise_terminated
+
+    plan = args.hosts.resolve()
+    try:
+        summary = json.loads((plan / "plan.json").read_text())
+        hub = plan / summary["hub"]
+        key = read_key_file(hub / "launcher.msgkey")
+        placements = [
+            Placement(
+                name,
+                "sim" in h["processes"],
+                tuple(int(p[6:]) for p in h["processes"] if p.startswith("agent-")),
+            )
+            for name, h in summary["hosts"].items()
+        ]
+        config = config.model_copy(update={"run_id": summary["run_id"]})
+        check_placements(placements, config.agents)
+    except (OSError, ValueError, KeyError) as exc:
+        raise CliError(f"--hosts {plan}: not a plan with daemons ({exc})") from None
+    from swarm_runtime.comm.session import ZenohSetupError
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        zenoh = ZenohOptions(config_file=hub / "launcher.json5")
+        code = run_on_hosts(config, placements, key, out, zenoh, args.hosts_timeout, secured=True)
+    except ZenohSetupError as exc:
+        print(f"swarm run: error: {exc} (is the hub's `swarm host --plan-dir` running?)", file=sys.stderr)
+        code = exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(f"swarm run: exit {code}: {exit_codes.describe(code)}")
     return code

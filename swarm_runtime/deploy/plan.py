@@ -35,11 +35,13 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
-from swarm_runtime.comm.auth import Key, TeamKeys, worker_key, write_key_file
-from swarm_runtime.comm.keys import CoordinatorKeys, RunKeys, check_run_id, check_worker_id
+from swarm_runtime.comm.auth import Key, TeamKeys, host_key, worker_key, write_key_file
+from swarm_runtime.comm.keys import ROOT, CoordinatorKeys, HostKeys, RunKeys, check_run_id, check_worker_id
 from swarm_runtime.config import FrozenModel
 
 CERT_DAYS = 365
+HOSTS_PREFIX = f"{ROOT}/host/**"
+"""Every host daemon's keys (swarm/host/{host}/…): the launcher and the routers hear them all."""
 
 
 class HostSpec(FrozenModel):
@@ -69,6 +71,14 @@ class HostMap(FrozenModel):
     hub: str | None = Field(
         default=None,
         description="Host whose router the others connect to (default: the sim's, else the coordinator's).",
+    )
+    daemons: bool = Field(
+        default=False,
+        description=(
+            "Whether each host runs a `swarm host --plan-dir` daemon (its router with it) and the hub "
+            "the launcher, `swarm run --hosts PLAN`: one credential and key for each daemon and for "
+            "the launcher, and the ACL rules of the swarm/host/… keys."
+        ),
     )
     lease_ms: int = Field(
         default=10_000,
@@ -121,6 +131,10 @@ class HostMap(FrozenModel):
             if host.coordinator:
                 found["coordinator"] = ("coordinator", None)
             found.update({f"worker-{w}": ("worker", w) for w in host.workers})
+            if self.daemons:
+                found[f"host-{host.name}"] = ("host", host.name)
+        if self.daemons:
+            found["launcher"] = ("launcher", None)
         return found
 
     def processes(self, host: HostSpec) -> list[str]:
@@ -130,6 +144,8 @@ class HostMap(FrozenModel):
             + [f"agent-{i}" for i in host.agents]
             + (["coordinator"] if host.coordinator else [])
             + [f"worker-{w}" for w in host.workers]
+            + ([f"host-{host.name}"] if self.daemons else [])
+            + (["launcher"] if self.daemons and host is self.hub_host else [])
         )
 
 
@@ -273,18 +289,27 @@ def role_rules(
     send what the processes it serves (``forwards``: their roles and members) may send, and
     nothing of its own, so a router's credential is worth no more than its host's processes'."""
     name = f"{role}-{member}" if member is not None else role
+    hears = {
+        "host": [f"{HostKeys(str(member)).prefix}/**"],
+        "launcher": [HOSTS_PREFIX],
+        "router": [HOSTS_PREFIX],
+    }
     if role != "router":
-        return [*_receive_rules(run_id, name), *_sending_rules(run_id, role, member, name)]
-    rules = _receive_rules(run_id, name)
+        return [
+            *_receive_rules(run_id, name, hears.get(role, [])),
+            *_sending_rules(run_id, role, member, name),
+        ]
+    rules = _receive_rules(run_id, name, hears["router"])
     for other_role, other_member in forwards:
         other = f"{other_role}-{other_member}" if other_member is not None else other_role
         rules += _sending_rules(run_id, other_role, other_member, f"{name}-forward-{other}")
     return rules
 
 
-def _receive_rules(run_id: str, name: str) -> list[dict[str, Any]]:
-    """What any member may receive and watch: deliveries to it pass the router's egress."""
-    everything = [f"{RunKeys(run_id).prefix}/**"]
+def _receive_rules(run_id: str, name: str, more: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """What any member may receive and watch: deliveries to it pass the router's egress (the run's
+    keys, and ``more``: the host-daemon keys for a daemon, the launcher and the routers)."""
+    everything = [f"{RunKeys(run_id).prefix}/**", *more]
     return [
         # Deliveries to it, and the declarations that tell its publishers and queriers who listens
         # (without them a client's publisher declared first filters everything out locally).
@@ -336,6 +361,21 @@ def _sending_rules(run_id: str, role: str, member: str | None, name: str) -> lis
             _rule(f"{name}-put", ["put"], [swarm, coord.result(member)], ["ingress"]),
             _rule(f"{name}-alive", ["liveliness_token"], [swarm, coord.worker(member)], ["ingress"]),
             *_serve(name, [swarm, coord.info(member)]),
+        ]
+    if role == "host":
+        assert member is not None
+        host = HostKeys(member)
+        return [
+            _rule(f"{name}-put", ["put"], [host.events], ["ingress"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [host.alive], ["ingress"]),
+            *_serve(name, [host.info, f"{host.prefix}/result/**"]),
+        ]
+    if role == "launcher":
+        any_host = f"{ROOT}/host/*"
+        return [
+            _rule(f"{name}-put", ["put"], [f"{any_host}/launch", f"{any_host}/stop"], ["ingress"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [f"{any_host}/launcher/*"], ["ingress"]),
+            *_serve(name, [f"{any_host}/model/**"]),
         ]
     raise ValueError(f"unknown role {role!r}")
 
@@ -438,9 +478,10 @@ def router_forwards(hosts: HostMap) -> dict[str, list[tuple[str, str | None]]]:
 
 
 def process_keys(hosts: HostMap) -> dict[str, Key]:
-    """Each process's message key (comm/auth.py), from one run key and one coordinator key: the sim
-    holds the run key, agent i its own derived one, the coordinator its key, worker w its own."""
-    run_key, coordinator = Key.generate(), Key.generate()
+    """Each process's message key (comm/auth.py), from one run key, one coordinator key and one
+    launcher key: the sim holds the run key, agent i its own derived one, the coordinator its key,
+    worker w its own, the launcher its key and host daemon h its own."""
+    run_key, coordinator, launcher = Key.generate(), Key.generate(), Key.generate()
     team = TeamKeys(run_key)
     keys: dict[str, Key] = {}
     for identity, (role, member) in hosts.identities().items():
@@ -452,6 +493,10 @@ def process_keys(hosts: HostMap) -> dict[str, Key]:
             keys[identity] = coordinator
         elif role == "worker":
             keys[identity] = worker_key(coordinator, str(member))
+        elif role == "launcher":
+            keys[identity] = launcher
+        elif role == "host":
+            keys[identity] = host_key(launcher, str(member))
     return keys
 
 

@@ -76,8 +76,21 @@ class HostDaemon:
     """One machine's daemon; :meth:`run` returns the exit code."""
 
     def __init__(
-        self, name: str, zenoh: ZenohOptions, key: Key, workdir: Path, connect_timeout_s: float = 60.0
+        self,
+        name: str,
+        zenoh: ZenohOptions,
+        key: Key,
+        workdir: Path,
+        connect_timeout_s: float = 60.0,
+        plan: Path | None = None,
     ) -> None:
+        self.plan = plan
+        """A host folder of ``swarm deploy plan`` (``daemons: true``): the daemon runs the host's
+        router, and each process it starts connects with its own planned config and key; None:
+        they connect as the daemon does, with the keys the launch hands them."""
+        self.plan_run_id = (
+            None if plan is None else str(json.loads((plan / "host.json").read_text())["run_id"])
+        )
         self.keys = HostKeys(name)
         self.name = name
         self.zenoh = zenoh
@@ -116,7 +129,10 @@ class HostDaemon:
     def run(self) -> int:
         previous = signal.signal(signal.SIGTERM, raise_terminated)
         try:
+            self.workdir.mkdir(parents=True, exist_ok=True)
             with contextlib.ExitStack() as stack:
+                if self.plan is not None:
+                    stack.enter_context(self._planned_router())
                 session = self.session = self._open(stack)
                 keys = self.keys
                 for sub in (
@@ -144,6 +160,31 @@ class HostDaemon:
             return exit_codes.INTERRUPTED
         finally:
             signal.signal(signal.SIGTERM, previous)
+
+    @contextlib.contextmanager
+    def _planned_router(self) -> Any:
+        """The host's router of the plan, for the daemon's life."""
+        from swarm_runtime.supervise.launcher import process_group, start_router
+
+        assert self.plan is not None
+        endpoint = str(json.loads((self.plan / "host.json").read_text())["router"])
+        with process_group() as group:
+            start_router(
+                group, endpoint, log_path=self.workdir / "router.log", zenoh_config=self.plan / "router.json5"
+            )
+            yield
+
+    def _process_options(self, identity: str, secret: str | None) -> tuple[list[str], Key | None]:
+        """A process's Zenoh flags and message key: planned (its own config and key file) or the
+        daemon's connection with the key the launch handed it."""
+        if self.plan is None:
+            return self.zenoh.to_args(), None if secret is None else Key.from_hex(secret)
+        config, key_file = self.plan / f"{identity}.json5", self.plan / f"{identity}.msgkey"
+        if not config.is_file() or not key_file.is_file():
+            raise ValueError(
+                f"{identity} is not planned on this host ({config.name} or {key_file.name} missing)"
+            )
+        return ["--zenoh-config", str(config), "--key-file", str(key_file)], None
 
     def _answer_info(self, query: Query) -> None:
         info = HostInfoMsg(
@@ -213,38 +254,35 @@ class HostDaemon:
             )
             (folder / "model.safetensors").write_bytes(model)
             config = RunConfig.model_validate({**launch.config, "model": str(folder / "model.safetensors")})
+            if self.plan_run_id is not None and config.run_id != self.plan_run_id:
+                raise ValueError(f"run id {config.run_id!r} is not the plan's {self.plan_run_id!r}")
             (folder / "run.yaml").write_text(dump_yaml_config(config))
             handed = json.loads(self.key.decrypt(self.keys.launch, launch.secrets))
-        except (BlobUnavailable, DecodeError, ValueError, OSError) as exc:
+            starts: list[tuple[str, list[str], Key | None]] = []
+            common = ["--config", str(folder / "run.yaml")]
+            if launch.sim:
+                flags, key = self._process_options("sim", handed.get("sim"))
+                sim_args = [sys.executable, "-m", "sim_server", *common, *flags, "--out", str(folder / "run")]
+                starts.append(("sim", sim_args, key))
+            for i in launch.agents:
+                flags, key = self._process_options(f"agent-{i}", handed["agents"].get(str(i)))
+                starts.append(
+                    (f"agent {i}", [sys.executable, "-m", "agent", *common, *flags, "--id", str(i)], key)
+                )
+        except (BlobUnavailable, DecodeError, ValueError, OSError, KeyError) as exc:
             self._send("host", "exit", code=exit_codes.BAD_INPUT, line=f"cannot start: {exc}"[:1000])
             self._send("host", "done")
             self.launches.finished(secrets.token_hex(16))
             return
-        lost = self.session.liveliness().declare_subscriber(
+        self._launcher_token = self.session.liveliness().declare_subscriber(
             self.keys.launcher(launch.launch),
             self.inbox.liveliness_sink(EventKind.LAUNCHER_ALIVE),
             history=True,
         )
-        self._launcher_token = lost
         env = package_environment()
-        connect = [*self.zenoh.to_args()]
-        common = ["--config", str(folder / "run.yaml"), *connect]
         self.group = ProcessGroup()
-        starts: list[tuple[str, list[str], str | None]] = []
-        if launch.sim:
-            sim_args = [sys.executable, "-m", "sim_server", *common, "--out", str(folder / "run")]
-            starts.append(("sim", sim_args, handed.get("sim")))
-        for i in launch.agents:
-            starts.append(
-                (
-                    f"agent {i}",
-                    [sys.executable, "-m", "agent", *common, "--id", str(i)],
-                    handed["agents"].get(str(i)),
-                )
-            )
-        for name, argv, secret in starts:
+        for name, argv, child_key in starts:
             log = folder / "logs" / f"{name.replace(' ', '_')}.log"
-            child_key = None if secret is None else Key.from_hex(secret)
             self.children[name] = self.group.start(name, argv, log_path=log, env=with_key(env, child_key))
             self._logs[name] = (log, 0)
             self._send(name, "started", line=f"pid {self.children[name].pid}")

@@ -99,8 +99,12 @@ def run_on_hosts(
     out: Path,
     zenoh: ZenohOptions,
     ready_timeout_s: float = 60.0,
+    secured: bool = False,
 ) -> int:
-    """Start the run on its hosts, follow it to its end, write the run folder to ``out``."""
+    """Start the run on its hosts, follow it to its end, write the run folder to ``out``.
+
+    ``secured``: under a plan, whose processes have their own credentials and keys; no key is
+    handed to a host, and the hub's router (its daemon's) is retried until it listens."""
     check_placements(placements, config.agents)
     model = Path(config.model).read_bytes()
     digest = sha256(model)
@@ -110,7 +114,8 @@ def run_on_hosts(
     hosts = [_Host(p, HostKeys(p.host), host_key(launcher_key, p.host)) for p in placements]
     inbox = Inbox()
     code = exit_codes.FAILED
-    with open_session(zenoh) as session, contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
+        session = _open(stack, zenoh, ready_timeout_s if secured else 0.0)
         for host in hosts:
             stack.enter_context(_Served(BlobServer(session, host.keys.model(launch_id), "model", model)))
             token = session.liveliness().declare_token(host.keys.launcher(launch_id))
@@ -137,7 +142,7 @@ def run_on_hosts(
                     code = exit_codes.NOT_READY
                     _stop_all(hosts, "a host was not ready")
                     return code
-                _launch(host, info, config, digest, team)
+                _launch(host, info, config, digest, None if secured else team)
                 print(f"swarm run: host {host.placement.host} ({info.machine}) launching", file=sys.stderr)
             code = _follow(hosts, inbox)
         except (KeyboardInterrupt, Terminated) as exc:
@@ -182,12 +187,29 @@ def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
     return None
 
 
-def _launch(host: _Host, info: HostInfoMsg, config: RunConfig, digest: str, team: TeamKeys) -> None:
+def _open(stack: contextlib.ExitStack, zenoh: ZenohOptions, retry_s: float) -> Any:
+    """The launcher's session, retried for ``retry_s`` while its router does not listen yet."""
+    from swarm_runtime.comm.session import ZenohSetupError
+
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            return stack.enter_context(open_session(zenoh))
+        except ZenohSetupError as exc:
+            if not exc.unreachable or time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)
+
+
+def _launch(host: _Host, info: HostInfoMsg, config: RunConfig, digest: str, team: TeamKeys | None) -> None:
+    """The launch of ``host``'s processes; ``team``: the keys to hand them (None: they have their own)."""
     p = host.placement
-    handed: dict[str, Any] = {
-        "sim": team.run_key.hex() if p.sim else None,
-        "agents": {str(i): team.agent(i).hex() for i in p.agents},
-    }
+    handed: dict[str, Any] = {"sim": None, "agents": {}}
+    if team is not None:
+        handed = {
+            "sim": team.run_key.hex() if p.sim else None,
+            "agents": {str(i): team.agent(i).hex() for i in p.agents},
+        }
     launch = HostLaunchMsg(
         launch=config.run_id,
         nonce=info.nonce,

@@ -223,3 +223,56 @@ def test_a_launcher_killed_mid_run_leaves_no_process_on_the_hosts(hosts: Hosts, 
         time.sleep(0.2)
     assert not still_running(started), "a host kept the run's processes without its launcher"
     assert all(d.poll() is None for d in hosts.daemons.values())
+
+
+@pytest.mark.slow  # CI time, as test_secured: TLS handshakes for two routers and eight clients
+def test_a_secured_plan_with_daemons_runs_from_one_command_and_its_acl_keeps_hosts_apart(
+    tmp_path: Path, model_file: Path
+) -> None:
+    from swarm_runtime.comm.keys import HostKeys
+    from swarm_runtime.comm.session import ZenohOptions, open_session
+    from swarm_runtime.deploy.plan import HostMap, write_plan
+
+    ports = [free_port(), free_port()]
+    hostmap = HostMap.model_validate(
+        {"run_id": "secured-hosts", "agents": 4, "daemons": True, "hosts": [
+            {"name": "a", "address": "127.0.0.1", "port": ports[0], "sim": True, "agents": [0, 1]},
+            {"name": "b", "address": "127.0.0.1", "port": ports[1], "agents": [2, 3]}]}
+    )  # fmt: skip
+    plan = tmp_path / "plan"
+    write_plan(hostmap, plan)
+    daemons = {}
+    for name in ("a", "b"):
+        log = (tmp_path / f"{name}.log").open("wb")
+        daemons[name] = subprocess.Popen(
+            [*SWARM, "host", "--plan-dir", str(plan / name), "--workdir", str(tmp_path / f"work_{name}")],
+            stdout=log, stderr=log, start_new_session=True,
+        )  # fmt: skip
+    try:
+        command = [*SWARM, "run", "--hosts", str(plan), "--model", str(model_file), "--agents", "4",
+                   "--seed", "5", "--steps", "30", "--out", str(tmp_path / "out")]  # fmt: skip
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert done.returncode == exit_codes.OK, done.stderr[-3000:]
+        assert "[b] agent 2 exited 0" in done.stderr
+        # host b's own credential may not launch anything on host a: its router drops the put
+        with open_session(ZenohOptions(config_file=plan / "b" / "host-b.json5")) as session:
+            session.put(HostKeys("a").launch, b"from host b")
+            time.sleep(1.0)  # no event to wait on: a refused put leaves no trace but the router's log
+        assert "refused a launch" not in (tmp_path / "a.log").read_text()
+    finally:
+        for daemon in daemons.values():
+            if daemon.poll() is None:
+                os.killpg(daemon.pid, signal.SIGTERM)
+                daemon.wait(timeout=30)
+    local = subprocess.run(
+        [*SWARM, "run", "--model", str(model_file), "--agents", "4", "--seed", "5", "--steps", "30",
+         "--quiet", "--out", str(tmp_path / "local")],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert local.returncode == exit_codes.OK
+    with (
+        np.load(tmp_path / "out" / "trajectory.npz") as split,
+        np.load(tmp_path / "local" / "trajectory.npz") as one,
+    ):
+        np.testing.assert_array_equal(split["actions"], one["actions"])
+        np.testing.assert_array_equal(split["state.positions"], one["state.positions"])

@@ -113,6 +113,41 @@ def test_a_worker_acts_only_within_its_own_swarm_and_registration() -> None:
     assert not may(rules, "reply", coord.weights(1))
 
 
+def test_with_daemons_each_host_speaks_only_as_itself_and_only_the_launcher_launches(tmp_path: Path) -> None:
+    from swarm_runtime.comm.auth import host_key, read_key_file
+    from swarm_runtime.comm.keys import HostKeys
+
+    hosts = host_map(
+        {**SWARM, "agents": [0, 1]}, {"name": "b", "address": "10.0.0.2", "agents": [2]}, daemons=True
+    )
+    assert hosts.processes(hosts.hosts[0])[-2:] == ["host-a", "launcher"]  # the launcher at the hub
+    assert hosts.processes(hosts.hosts[1]) == ["agent-2", "host-b"]
+    a, b = HostKeys("a"), HostKeys("b")
+    daemon = role_rules("r", "host", "b")
+    assert may(daemon, "put", b.events) and may(daemon, "liveliness_token", b.alive)
+    assert may(daemon, "reply", b.info) and may(daemon, "reply", b.result("r"))
+    for key in (a.events, b.launch, b.stop, a.launch):
+        assert not may(daemon, "put", key)
+    assert not may(daemon, "liveliness_token", a.alive) and not may(daemon, "reply", b.model("r"))
+    assert may(daemon, "put", b.launch, flow="egress")  # it is sent its launches …
+    assert not may(daemon, "put", a.launch, flow="egress")  # … and not another host's
+    launcher = role_rules("r", "launcher")
+    for key in (a.launch, b.stop):
+        assert may(launcher, "put", key)
+    assert may(launcher, "reply", a.model("r")) and may(launcher, "liveliness_token", b.launcher("r"))
+    assert not may(launcher, "put", a.events) and not may(launcher, "put", RunKeys("r").stop)
+    for process in ("sim", "agent"):
+        assert not may(role_rules("r", process, "0" if process == "agent" else None), "put", a.launch)
+    write_plan(hosts, tmp_path / "plan")
+    root = read_key_file(tmp_path / "plan" / "a" / "launcher.msgkey")
+    for name in ("a", "b"):
+        own = read_key_file(tmp_path / "plan" / name / f"host-{name}.msgkey")
+        assert own.hex() == host_key(root, name).hex()
+    assert not (tmp_path / "plan" / "b" / "launcher.msgkey").exists()  # the launcher's key stays at the hub
+    plain = host_map(SWARM)
+    assert not any(i.startswith("host-") or i == "launcher" for i in plain.identities())
+
+
 def test_the_plan_writes_routers_that_reconnect_within_the_lease(tmp_path: Path) -> None:
     hosts = host_map(
         {**SWARM, "agents": [0]},
