@@ -12,6 +12,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -59,6 +60,22 @@ def start_daemon(folder: Path, port: int, name: str, key: Key) -> subprocess.Pop
     )  # fmt: skip
 
 
+def running(hosts: Hosts, model: Path, **popen: Any) -> subprocess.Popen[str]:
+    """A long ``swarm run --hosts``, returned once every process of it runs (host b's last agent
+    said READY)."""
+    run = subprocess.Popen(hosts.run(model, "--steps", "100000"), stderr=subprocess.PIPE, text=True, **popen)
+    assert run.stderr is not None
+    lines: list[str] = []
+    deadline = time.monotonic() + 120
+    while not any("[b] agent 3: READY" in line for line in lines):
+        if time.monotonic() > deadline or run.poll() is not None:
+            run.kill()
+            run.wait()
+            raise AssertionError("".join(lines))
+        lines.append(run.stderr.readline())
+    return run
+
+
 @pytest.fixture
 def hosts(tmp_path: Path) -> Iterator[Hosts]:
     launcher = Key.generate()
@@ -103,14 +120,8 @@ def test_a_run_over_two_hosts_from_one_command_is_the_local_run(hosts: Hosts, mo
 
 
 def test_a_host_killed_mid_run_is_named_and_the_others_processes_end(hosts: Hosts, model_file: Path) -> None:
-    run = subprocess.Popen(hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True)
+    run = running(hosts, model_file)
     try:
-        assert run.stderr is not None
-        lines = []
-        deadline = time.monotonic() + 120
-        while not any("[b] agent 3: READY" in line for line in lines):
-            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
-            lines.append(run.stderr.readline())
         a_processes = descendants(hosts.daemons["a"].pid)
         b_processes = descendants(hosts.daemons["b"].pid)
         assert len(a_processes) >= 3 and len(b_processes) >= 2  # the sim and two agents; two agents
@@ -177,14 +188,8 @@ def test_a_forged_or_replayed_launch_starts_nothing(hosts: Hosts, model_file: Pa
 
 
 def test_ctrl_c_to_the_launcher_stops_every_hosts_processes(hosts: Hosts, model_file: Path) -> None:
-    run = subprocess.Popen(hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True)
+    run = running(hosts, model_file)
     try:
-        assert run.stderr is not None
-        lines = []
-        deadline = time.monotonic() + 120
-        while not any("[b] agent 3: READY" in line for line in lines):
-            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
-            lines.append(run.stderr.readline())
         started = descendants(hosts.daemons["a"].pid) | descendants(hosts.daemons["b"].pid)
         assert len(started) >= 5
         run.send_signal(signal.SIGINT)
@@ -201,16 +206,8 @@ def test_ctrl_c_to_the_launcher_stops_every_hosts_processes(hosts: Hosts, model_
 
 
 def test_a_launcher_killed_mid_run_leaves_no_process_on_the_hosts(hosts: Hosts, model_file: Path) -> None:
-    run = subprocess.Popen(
-        hosts.run(model_file, "--steps", "100000"), stderr=subprocess.PIPE, text=True, start_new_session=True
-    )
+    run = running(hosts, model_file, start_new_session=True)
     try:
-        assert run.stderr is not None
-        lines = []
-        deadline = time.monotonic() + 120
-        while not any("[b] agent 3: READY" in line for line in lines):
-            assert time.monotonic() < deadline and run.poll() is None, "".join(lines)
-            lines.append(run.stderr.readline())
         started = descendants(hosts.daemons["a"].pid) | descendants(hosts.daemons["b"].pid)
         os.killpg(run.pid, signal.SIGKILL)  # the launcher and its router, with no chance to stop anything
         run.wait(timeout=30)
