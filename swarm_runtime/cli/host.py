@@ -126,10 +126,23 @@ def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
             code = run_on_hosts(config, placements, key, out, zenoh, args.hosts_timeout)
     finally:
         signal.signal(signal.SIGTERM, previous)
-    if (out / "metrics.json").is_file():
-        print(f"swarm run: run folder {out} (from the sim's host)")
-    print(f"swarm run: exit {code}: {exit_codes.describe(code)}")
+    _summary(code, out, args.json)
     return code
+
+
+def _summary(code: int, out: Path, json_output: bool) -> None:
+    """The run's summary as ``swarm run`` prints it, from the run folder the sim's host sent."""
+    import json
+
+    from swarm_runtime.outputs.summary import print_run_summary
+
+    def read(name: str) -> Any:
+        try:
+            return json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            return None
+
+    print_run_summary(code, out, read("metrics.json"), read("messages.json"), json_output)
 
 
 def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
@@ -171,5 +184,5 @@ def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path
         code = exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
     finally:
         signal.signal(signal.SIGTERM, previous)
-    print(f"swarm run: exit {code}: {exit_codes.describe(code)}")
+    _summary(code, out, args.json)
     return code

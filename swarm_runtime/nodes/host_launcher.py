@@ -4,7 +4,8 @@ For each host of the host map it waits for the daemon's token, asks for its nonc
 sealed with the host's key, ``comm/auth.py`` ``host_key``), serves the model file to it (chunked,
 hash-checked), and sends it a launch sealed with its key, carrying the nonce and only the message
 keys of the processes it starts (encrypted for it). Then it prints every host's log lines and
-exits as they come (taken only in sequence, from that host, for this launch: protocol/hosts.py),
+exits as they come (taken only in sequence, from that host, for this launch: protocol/hosts.py)
+and keeps them in ``OUT/logs/HOST_PROCESS.log``,
 fetches the run folder from the sim's host once it is done, and returns the sim's exit code. A
 host whose token goes before it is done ends the run (:data:`~swarm_runtime.exit_codes.HOST_LOST`,
 the host named); Ctrl-C or SIGTERM stop every host's processes first.
@@ -113,6 +114,8 @@ def run_on_hosts(
     launch_id = config.run_id
     hosts = [_Host(p, HostKeys(p.host), host_key(launcher_key, p.host)) for p in placements]
     inbox = Inbox()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
     code = exit_codes.FAILED
     with contextlib.ExitStack() as stack:
         session = _open(stack, zenoh, ready_timeout_s if secured else 0.0)
@@ -144,11 +147,11 @@ def run_on_hosts(
                     return code
                 _launch(host, info, config, digest, None if secured else team)
                 print(f"swarm run: host {host.placement.host} ({info.machine}) launching", file=sys.stderr)
-            code = _follow(hosts, inbox)
+            code = _follow(hosts, inbox, logs)
         except (KeyboardInterrupt, Terminated) as exc:
             code = exit_codes.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else exit_codes.TERMINATED
             _stop_all(hosts, "the launcher was stopped")
-            _drain(hosts, inbox, STOP_GRACE_S)
+            _drain(hosts, inbox, STOP_GRACE_S, logs)
         sim_host = next(h for h in hosts if h.placement.sim)
         done = sim_host.events.done if sim_host.events is not None else None
         if done is not None and done.result_sha256 is not None:
@@ -246,17 +249,27 @@ def _on_event(hosts: list[_Host], key: str, payload: bytes) -> tuple[_Host, Host
     return None
 
 
-def _show(host: _Host, event: HostEventMsg) -> None:
+def _show(host: _Host, event: HostEventMsg, logs: Path) -> None:
+    """Print a log line or an exit, and keep it in ``logs/HOST_PROCESS.log`` (the run's logs here)."""
     name = host.placement.host
     if event.kind == "log":
-        print(f"[{name}] {event.process}: {event.line}", file=sys.stderr)
+        line = event.line
+        print(f"[{name}] {event.process}: {line}", file=sys.stderr)
     elif event.kind == "exit":
         said = f" ({event.line})" if event.line else ""
         code = event.code if event.code is not None else exit_codes.FAILED
-        print(f"[{name}] {event.process} exited {code}: {exit_codes.describe(code)}{said}", file=sys.stderr)
+        line = f"exited {code}: {exit_codes.describe(code)}{said}"
+        print(f"[{name}] {event.process} {line}", file=sys.stderr)
+    else:
+        return
+    with (
+        contextlib.suppress(OSError),
+        open(logs / f"{name}_{event.process.replace(' ', '_')}.log", "a") as log,
+    ):
+        log.write(line + "\n")
 
 
-def _follow(hosts: list[_Host], inbox: Inbox) -> int:
+def _follow(hosts: list[_Host], inbox: Inbox, logs: Path) -> int:
     """Until every host is done: the sim's exit code, or HOST_LOST for a host that went first."""
     lost: str | None = None
     while any(h.events is not None and not h.events.finished for h in hosts):
@@ -274,7 +287,7 @@ def _follow(hosts: list[_Host], inbox: Inbox) -> int:
             continue
         found = _on_event(hosts, delivery.key, delivery.payload)
         if found is not None:
-            _show(*found)
+            _show(*found, logs)
     if lost is not None:
         return exit_codes.HOST_LOST
     sim_host = next(h for h in hosts if h.placement.sim)
@@ -284,14 +297,14 @@ def _follow(hosts: list[_Host], inbox: Inbox) -> int:
     return sim_host.events.exits.get("host", exit_codes.FAILED)
 
 
-def _drain(hosts: list[_Host], inbox: Inbox, timeout: float) -> None:
+def _drain(hosts: list[_Host], inbox: Inbox, timeout: float, logs: Path) -> None:
     deadline = time.monotonic() + timeout
     while any(h.events is not None and not h.events.finished for h in hosts) and time.monotonic() < deadline:
         delivery = inbox.get(timeout=0.5)
         if delivery is not None and delivery.kind == EventKind.HOST_EVENT:
             found = _on_event(hosts, delivery.key, delivery.payload)
             if found is not None:
-                _show(*found)
+                _show(*found, logs)
 
 
 def placements_of(hostmap: Any) -> list[Placement]:

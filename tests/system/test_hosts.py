@@ -105,6 +105,12 @@ def test_a_run_over_two_hosts_from_one_command_is_the_local_run(hosts: Hosts, mo
     done = subprocess.run(hosts.run(model_file, "--steps", "30"), capture_output=True, text=True, timeout=240)
     assert done.returncode == exit_codes.OK, done.stderr[-3000:]
     assert "[b] agent 3 exited 0" in done.stderr and "[a] sim exited 0" in done.stderr
+    # the summary swarm run prints, of the run folder brought back here
+    assert "flocking error J(v)" in done.stdout and f"run folder: {hosts.folder / 'out'}" in done.stdout
+    # and every host's process logs, kept here
+    logs = hosts.folder / "out" / "logs"
+    assert "READY agent 3" in (logs / "b_agent_3.log").read_text()
+    assert "exited 0" in (logs / "a_sim.log").read_text()
     local = hosts.folder / "local"
     alone = subprocess.run(
         [*SWARM, "run", "--model", str(model_file), "--agents", "4", "--seed", "5", "--steps", "30",
@@ -152,6 +158,7 @@ def test_a_host_with_another_key_is_refused_and_named_and_runs_nothing(
     done = subprocess.run(command, capture_output=True, text=True, timeout=240)
     assert done.returncode == exit_codes.NOT_READY, done.stderr[-2000:]
     assert "host b did not answer with its key" in done.stderr
+    assert "run FAILED" in done.stdout and (hosts.folder / "out" / "logs").is_dir()
     assert descendants(hosts.daemons["b"].pid) == set()
 
 
