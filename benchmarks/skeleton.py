@@ -364,6 +364,9 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto", model: str | No
 
 
 if __name__ == "__main__":
+    from swarm_runtime.supervise.lifeline import watch_parent
+
+    watch_parent()  # ends with its launcher, as the runtime's processes do (and with their thread)
     role, endpoint = sys.argv[1], sys.argv[2]
     routing = sys.argv[5] if len(sys.argv) > 5 else "auto"
     model = sys.argv[6] if len(sys.argv) > 6 else None
