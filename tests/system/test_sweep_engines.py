@@ -144,6 +144,8 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
         "30ms",
         "--trajectories",
         "2",
+        "--steps",
+        "100000",  # no run can end before the interrupt, whatever the machine's speed
         "--engine",
         "runtime",
         "--workers",
