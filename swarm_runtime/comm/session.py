@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -203,21 +204,36 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
     return config
 
 
+RETRY_PERIOD_S = 1.0
+"""How often :func:`open_session` tries again while it waits for a router to listen."""
+
+
 @contextmanager
-def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
+def open_session(options: ZenohOptions, retry_s: float = 0.0) -> Iterator[zenoh.Session]:
     """``with open_session(opts) as session``: the session is closed on every exit path.
 
     A session left open hangs the interpreter at exit, so nothing may hold one
     outside such a block. Zenoh's own log goes to stdout when ``RUST_LOG`` asks for it
     (Zenoh's convention, e.g. ``RUST_LOG=zenoh_transport=debug``); silent otherwise.
+    ``retry_s``: how long to keep trying while no router is reachable (a daemon started before
+    the router it connects to); 0 tries once.
     """
     zenoh.try_init_log_from_env()
-    config = build_config(options)
-    try:
-        session = zenoh.open(config)
-    except Exception as exc:
-        where = ", ".join([*options.connect, *options.listen]) or "the configured endpoints"
-        raise ZenohSetupError(f"cannot open a Zenoh session on {where}: {_first_line(exc)}", True) from None
+    config = build_config(options)  # a bad config fails here, at once, not after the retries
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            session = zenoh.open(config)
+            break
+        except Exception as exc:
+            if time.monotonic() < deadline:
+                time.sleep(RETRY_PERIOD_S)
+                config = build_config(options)  # a fresh one: zenoh.open may take it over
+                continue
+            where = ", ".join([*options.connect, *options.listen]) or "the configured endpoints"
+            raise ZenohSetupError(
+                f"cannot open a Zenoh session on {where}: {_first_line(exc)}", True
+            ) from None
     try:
         yield session
     finally:

@@ -55,7 +55,6 @@ from swarm_runtime.supervise.signals import Terminated, raise_terminated
 EventName = Literal["started", "log", "exit", "done"]
 
 MODEL_FETCH_TIMEOUT_S = 30.0
-CONNECT_RETRY_S = 1.0
 LOG_LINES_PER_TURN = 200
 """Log lines sent per turn of the loop at most (a chatty process cannot starve the others)."""
 RESULT_SERVED_S = 60.0
@@ -63,7 +62,7 @@ RESULT_SERVED_S = 60.0
 
 
 def run_folder_zip(folder: Path) -> bytes:
-    """The sim's run folder as zip bytes (its logs and run files; no subfolder but logs)."""
+    """The sim's run folder as zip bytes: every file under it, by its path relative to it."""
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
         for path in sorted(folder.rglob("*")):
@@ -88,9 +87,8 @@ class HostDaemon:
         """A host folder of ``swarm deploy plan`` (``daemons: true``): the daemon runs the host's
         router, and each process it starts connects with its own planned config and key; None:
         they connect as the daemon does, with the keys the launch hands them."""
-        self.plan_run_id = (
-            None if plan is None else str(json.loads((plan / "host.json").read_text())["run_id"])
-        )
+        self.planned: dict[str, Any] = {} if plan is None else json.loads((plan / "host.json").read_text())
+        """The plan's ``host.json`` (its run id, its router's endpoint); empty without a plan."""
         self.keys = HostKeys(name)
         self.name = name
         self.zenoh = zenoh
@@ -114,18 +112,6 @@ class HostDaemon:
         self._launcher_token: Any = None
 
     # ------------------------------------------------------------------ lifecycle
-    def _open(self, stack: contextlib.ExitStack) -> Session:
-        """The session, retried until the launcher's router listens (up to ``connect_timeout_s``)."""
-        deadline = time.monotonic() + self.connect_timeout_s
-        while True:
-            try:
-                session: Session = stack.enter_context(open_session(self.zenoh))
-                return session
-            except ZenohSetupError as exc:
-                if not exc.unreachable or time.monotonic() > deadline:
-                    raise
-                time.sleep(CONNECT_RETRY_S)
-
     def run(self) -> int:
         previous = signal.signal(signal.SIGTERM, raise_terminated)
         try:
@@ -133,7 +119,7 @@ class HostDaemon:
             with contextlib.ExitStack() as stack:
                 if self.plan is not None:
                     stack.enter_context(self._planned_router())
-                session = self.session = self._open(stack)
+                session = self.session = stack.enter_context(open_session(self.zenoh, self.connect_timeout_s))
                 keys = self.keys
                 for sub in (
                     session.declare_subscriber(keys.launch, self.inbox.sink(EventKind.LAUNCH)),
@@ -167,7 +153,7 @@ class HostDaemon:
         from swarm_runtime.supervise.launcher import process_group, start_router
 
         assert self.plan is not None
-        endpoint = str(json.loads((self.plan / "host.json").read_text())["router"])
+        endpoint = str(self.planned["router"])
         with process_group() as group:
             start_router(
                 group, endpoint, log_path=self.workdir / "router.log", zenoh_config=self.plan / "router.json5"
@@ -254,8 +240,9 @@ class HostDaemon:
             )
             (folder / "model.safetensors").write_bytes(model)
             config = RunConfig.model_validate({**launch.config, "model": str(folder / "model.safetensors")})
-            if self.plan_run_id is not None and config.run_id != self.plan_run_id:
-                raise ValueError(f"run id {config.run_id!r} is not the plan's {self.plan_run_id!r}")
+            planned_run = self.planned.get("run_id")
+            if planned_run is not None and config.run_id != planned_run:
+                raise ValueError(f"run id {config.run_id!r} is not the plan's {planned_run!r}")
             (folder / "run.yaml").write_text(dump_yaml_config(config))
             handed = json.loads(self.key.decrypt(self.keys.launch, launch.secrets))
             starts: list[tuple[str, list[str], Key | None]] = []
@@ -272,7 +259,7 @@ class HostDaemon:
         except (BlobUnavailable, DecodeError, ValueError, OSError, KeyError) as exc:
             self._send("host", "exit", code=exit_codes.BAD_INPUT, line=f"cannot start: {exc}"[:1000])
             self._send("host", "done")
-            self.launches.finished(secrets.token_hex(16))
+            self._release()
             return
         self._launcher_token = self.session.liveliness().declare_subscriber(
             self.keys.launcher(launch.launch),
@@ -331,8 +318,9 @@ class HostDaemon:
             self._result_until = time.monotonic() + RESULT_SERVED_S
         self._send("host", "done", result_sha256=digest)
         print(f"host {self.name}: launch {running.launch} done", file=sys.stderr)
-        self._close_group()
-        self.launches.finished(secrets.token_hex(16))
+        assert self.group is not None
+        self.group.shutdown(grace=1.0)  # all have exited: this reaps them and closes their logs
+        self._release()
 
     def _end_launch(self, reason: str) -> None:
         """End the running launch's processes now (STOP first through the run, then signals)."""
@@ -343,20 +331,20 @@ class HostDaemon:
         for name, child in self.children.items():
             if name not in self._reported:
                 self._reported.add(name)
-                self._send(
-                    name, "exit", code=exit_codes.from_returncode(child.process.poll() or 0), line=reason
-                )
+                returncode = child.process.poll()
+                code = exit_codes.FAILED if returncode is None else exit_codes.from_returncode(returncode)
+                self._send(name, "exit", code=code, line=reason)
         self._send("host", "done")
-        self._close_group()
-        self.launches.finished(secrets.token_hex(16))
+        self._release()
 
-    def _close_group(self) -> None:
-        if self.group is not None:
-            self.group.shutdown(grace=1.0)
-            self.group = None
+    def _release(self) -> None:
+        """The launch is over (its processes ended and reaped): stop watching its launcher, and
+        wait for the next under a new nonce."""
+        self.group = None
         if self._launcher_token is not None:
             self._launcher_token.undeclare()
             self._launcher_token = None
+        self.launches.finished(secrets.token_hex(16))
 
     def _close_result(self) -> None:
         if self._result is not None:

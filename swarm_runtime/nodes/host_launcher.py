@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import sys
 import time
 import zipfile
@@ -109,8 +110,7 @@ def run_on_hosts(
     check_placements(placements, config.agents)
     model = Path(config.model).read_bytes()
     digest = sha256(model)
-    run_key = Key.generate()
-    team = TeamKeys(run_key)
+    team = None if secured else TeamKeys(Key.generate())
     launch_id = config.run_id
     hosts = [_Host(p, HostKeys(p.host), host_key(launcher_key, p.host)) for p in placements]
     inbox = Inbox()
@@ -118,9 +118,9 @@ def run_on_hosts(
     logs.mkdir(parents=True, exist_ok=True)
     code = exit_codes.FAILED
     with contextlib.ExitStack() as stack:
-        session = _open(stack, zenoh, ready_timeout_s if secured else 0.0)
+        session = stack.enter_context(open_session(zenoh, ready_timeout_s if secured else 0.0))
         for host in hosts:
-            stack.enter_context(_Served(BlobServer(session, host.keys.model(launch_id), "model", model)))
+            stack.callback(BlobServer(session, host.keys.model(launch_id), "model", model).close)
             token = session.liveliness().declare_token(host.keys.launcher(launch_id))
             stack.callback(token.undeclare)
             sub = session.declare_subscriber(host.keys.events, inbox.sink(EventKind.HOST_EVENT))
@@ -145,13 +145,13 @@ def run_on_hosts(
                     code = exit_codes.NOT_READY
                     _stop_all(hosts, "a host was not ready")
                     return code
-                _launch(host, info, config, digest, None if secured else team)
+                _launch(host, info, config, digest, team)
                 print(f"swarm run: host {host.placement.host} ({info.machine}) launching", file=sys.stderr)
             code = _follow(hosts, inbox, logs)
         except (KeyboardInterrupt, Terminated) as exc:
             code = exit_codes.INTERRUPTED if isinstance(exc, KeyboardInterrupt) else exit_codes.TERMINATED
             _stop_all(hosts, "the launcher was stopped")
-            _drain(hosts, inbox, STOP_GRACE_S, logs)
+            _follow(hosts, inbox, logs, within_s=STOP_GRACE_S)
         sim_host = next(h for h in hosts if h.placement.sim)
         done = sim_host.events.done if sim_host.events is not None else None
         if done is not None and done.result_sha256 is not None:
@@ -163,21 +163,12 @@ def run_on_hosts(
                     done.result_sha256,
                     RESULT_FETCH_TIMEOUT_S,
                 )
-                out.mkdir(parents=True, exist_ok=True)
                 with zipfile.ZipFile(io.BytesIO(blob)) as archive:
                     archive.extractall(out)
             except (BlobUnavailable, zipfile.BadZipFile, OSError) as exc:
                 print(f"swarm run: the run folder could not be fetched from {sim_host.placement.host}: {exc}",
                       file=sys.stderr)  # fmt: skip
     return code
-
-
-class _Served(contextlib.AbstractContextManager["_Served"]):
-    def __init__(self, server: BlobServer) -> None:
-        self.server = server
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.close()
 
 
 def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
@@ -188,20 +179,6 @@ def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
             return info
         time.sleep(0.2)
     return None
-
-
-def _open(stack: contextlib.ExitStack, zenoh: ZenohOptions, retry_s: float) -> Any:
-    """The launcher's session, retried for ``retry_s`` while its router does not listen yet."""
-    from swarm_runtime.comm.session import ZenohSetupError
-
-    deadline = time.monotonic() + retry_s
-    while True:
-        try:
-            return stack.enter_context(open_session(zenoh))
-        except ZenohSetupError as exc:
-            if not exc.unreachable or time.monotonic() > deadline:
-                raise
-            time.sleep(1.0)
 
 
 def _launch(host: _Host, info: HostInfoMsg, config: RunConfig, digest: str, team: TeamKeys | None) -> None:
@@ -269,10 +246,12 @@ def _show(host: _Host, event: HostEventMsg, logs: Path) -> None:
         log.write(line + "\n")
 
 
-def _follow(hosts: list[_Host], inbox: Inbox, logs: Path) -> int:
-    """Until every host is done: the sim's exit code, or HOST_LOST for a host that went first."""
+def _follow(hosts: list[_Host], inbox: Inbox, logs: Path, within_s: float = math.inf) -> int:
+    """Until every host is done (or ``within_s`` has passed: after a stop): the sim's exit code,
+    or HOST_LOST for a host that went first."""
     lost: str | None = None
-    while any(h.events is not None and not h.events.finished for h in hosts):
+    deadline = time.monotonic() + within_s
+    while any(h.events is not None and not h.events.finished for h in hosts) and time.monotonic() < deadline:
         delivery = inbox.get(timeout=0.5)
         if delivery is None:
             continue
@@ -295,16 +274,6 @@ def _follow(hosts: list[_Host], inbox: Inbox, logs: Path) -> int:
     if "sim" in sim_host.events.exits:
         return sim_host.events.exits["sim"]
     return sim_host.events.exits.get("host", exit_codes.FAILED)
-
-
-def _drain(hosts: list[_Host], inbox: Inbox, timeout: float, logs: Path) -> None:
-    deadline = time.monotonic() + timeout
-    while any(h.events is not None and not h.events.finished for h in hosts) and time.monotonic() < deadline:
-        delivery = inbox.get(timeout=0.5)
-        if delivery is not None and delivery.kind == EventKind.HOST_EVENT:
-            found = _on_event(hosts, delivery.key, delivery.payload)
-            if found is not None:
-                _show(*found, logs)
 
 
 def placements_of(hostmap: Any) -> list[Placement]:
