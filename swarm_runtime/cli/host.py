@@ -132,17 +132,11 @@ def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
 
 def _summary(code: int, out: Path, json_output: bool) -> None:
     """The run's summary as ``swarm run`` prints it, from the run folder the sim's host sent."""
-    import json
-
+    from swarm_runtime.files import read_json_or_none
     from swarm_runtime.outputs.summary import print_run_summary
 
-    def read(name: str) -> Any:
-        try:
-            return json.loads((out / name).read_text())
-        except (OSError, ValueError):
-            return None
-
-    print_run_summary(code, out, read("metrics.json"), read("messages.json"), json_output)
+    metrics, messages = read_json_or_none(out / "metrics.json"), read_json_or_none(out / "messages.json")
+    print_run_summary(code, out, metrics, messages, json_output)
 
 
 def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:

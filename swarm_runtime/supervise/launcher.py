@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import json
 import os
 import select
 import signal
@@ -28,6 +27,7 @@ from typing import IO, Any
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import KEY_ENV, Key, TeamKeys, with_key
 from swarm_runtime.config import dump_yaml_config
+from swarm_runtime.files import read_json_or_none
 from swarm_runtime.outputs.recording import RECORD_FOLDER, RUN_FILE, merge_parts
 from swarm_runtime.run_config import RunConfig
 from swarm_runtime.supervise.forkserver import ForkedProcess, ForkServer, ForkServerError
@@ -594,8 +594,8 @@ def _run_in(
             signal.signal(signal.SIGTERM, previous)
     if config.record:
         _merge_recording(out, progress)
-    metrics = _read_json(out / "metrics.json")
-    messages = _read_json(out / "messages.json")
+    metrics = read_json_or_none(out / "metrics.json")
+    messages = read_json_or_none(out / "messages.json")
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)
 
 
@@ -634,11 +634,3 @@ def _merge_recording(out: Path, progress: bool) -> None:
             f"in {out / RUN_FILE}",
             file=sys.stderr,
         )
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        loaded: dict[str, Any] = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return loaded
