@@ -520,13 +520,15 @@ class SimCore:
     def sim_counters(self) -> dict[str, int]:
         """messages.json's ``sim``: the episode's counters, what the inbox dropped, and the readings
         and commands the robots' emulated sensing and actuation links lost (when any)."""
+        counters = MessageCounters()  # a copy: reading the figures twice must not count twice
+        counters.counts.update(self.counters.counts)
         for why, count in self.inbox.dropped.items():
-            self.counters.add(f"inbox_dropped_{why}", count)
+            counters.add(f"inbox_dropped_{why}", count)
         drops = {
             "observations_dropped_emulated": self.sensing.dropped,
             "commands_dropped_emulated": self.collector.actuators.dropped,
         }
-        return {**self.counters.as_dict(), **{name: count for name, count in drops.items() if count}}
+        return {**counters.as_dict(), **{name: count for name, count in drops.items() if count}}
 
     # ------------------------------------------------------------------ Zenoh
     def declare(self, session: Session, stack: contextlib.ExitStack) -> None:

@@ -1,6 +1,6 @@
 """The sim's waits, on an injected clock: for a team that is still starting, and what it says when
 agents never show up under an access-controlled config. (An agent whose token stays but that no
-longer acts: tests/unit/test_sim_episode.py.)"""
+longer acts: tests/unit/test_sim_episode.py.) And the message figures, read as often as asked."""
 
 from __future__ import annotations
 
@@ -112,3 +112,15 @@ def test_agents_not_ready_under_an_access_controlled_config_name_the_likely_caus
     secured, _, _ = scripted_core(config, zenoh=ZenohOptions(config_file=tmp_path / "sim.json5"))
     hint = secured.not_ready_hint()
     assert "run_id 'acl'" in hint and "swarm deploy check" in hint and "denials" in hint
+
+
+def test_the_sims_message_figures_count_what_the_inbox_dropped_once_however_often_read(
+    tmp_path: Path,
+) -> None:
+    config = flocking_config(tmp_path)
+    core = SimCore(RunKeys(config.run_id), config.agents, ZenohOptions())
+    core.begin(config, initial_state(config, make_task(config)))
+    core.inbox.dropped["oversized"] = 2
+    first, second = core.sim_counters(), core.sim_counters()
+    assert first == second and first["inbox_dropped_oversized"] == 2
+    assert "inbox_dropped_oversized" not in core.counters.counts  # the episode's own stay its own
