@@ -289,17 +289,14 @@ def role_rules(
     send what the processes it serves (``forwards``: their roles and members) may send, and
     nothing of its own, so a router's credential is worth no more than its host's processes'."""
     name = f"{role}-{member}" if member is not None else role
-    hears = {
-        "host": [f"{HostKeys(str(member)).prefix}/**"],
-        "launcher": [HOSTS_PREFIX],
-        "router": [HOSTS_PREFIX],
-    }
     if role != "router":
-        return [
-            *_receive_rules(run_id, name, hears.get(role, [])),
-            *_sending_rules(run_id, role, member, name),
-        ]
-    rules = _receive_rules(run_id, name, hears["router"])
+        # beyond the run's keys: a daemon its own swarm/host/H/…, the launcher every host's
+        hears = [f"{HostKeys(str(member)).prefix}/**"] if role == "host" else []
+        hears += [HOSTS_PREFIX] if role == "launcher" else []
+        return [*_receive_rules(run_id, name, hears), *_sending_rules(run_id, role, member, name)]
+    # A router carries the host daemons' traffic only where it serves a daemon or the launcher.
+    daemons = any(other_role in ("host", "launcher") for other_role, _ in forwards)
+    rules = _receive_rules(run_id, name, [HOSTS_PREFIX] if daemons else [])
     for other_role, other_member in forwards:
         other = f"{other_role}-{other_member}" if other_member is not None else other_role
         rules += _sending_rules(run_id, other_role, other_member, f"{name}-forward-{other}")

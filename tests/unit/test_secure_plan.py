@@ -146,6 +146,9 @@ def test_with_daemons_each_host_speaks_only_as_itself_and_only_the_launcher_laun
     assert not (tmp_path / "plan" / "b" / "launcher.msgkey").exists()  # the launcher's key stays at the hub
     plain = host_map(SWARM)
     assert not any(i.startswith("host-") or i == "launcher" for i in plain.identities())
+    # a router hears the daemons' keys only where it carries a daemon's or the launcher's traffic
+    assert may(role_rules("r", "router", None, [("host", "b")]), "put", b.launch, flow="egress")
+    assert not may(role_rules("r", "router", None, [("agent", "2")]), "put", b.launch, flow="egress")
 
 
 def test_the_plan_writes_routers_that_reconnect_within_the_lease(tmp_path: Path) -> None:
