@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import numpy as np
 import zenoh
 from tqdm import tqdm
 
@@ -33,7 +32,7 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, open_session, token_alive
 from swarm_runtime.nodes.inbox import Inbox
 from swarm_runtime.protocol.events import EventKind
-from swarm_runtime.train.coordinator import PreparedJob, read_result
+from swarm_runtime.train.coordinator import PreparedJob, ResultCheck, read_result
 from swarm_runtime.train.jobs import Job, JobBook
 
 NO_WORKER_HINT_S = 20.0
@@ -74,6 +73,9 @@ class Coordinator:
         self.workers: dict[str, int] = {}
         """Registered workers → agents_max, kept across rounds."""
         self.results_kept = 0
+        self.job_seconds: dict[str, float] = {}
+        """Job → seconds from its hand-out to its result kept (weights, episode, transfer,
+        screening and keeping: what a job costs end to end, for benchmarks)."""
         self.last_book: JobBook | None = None
         """The current (or last) round's bookkeeping, for progress and tests."""
         self.processes: Any = None
@@ -194,11 +196,11 @@ class Coordinator:
         version: int,
         keep: Callable[[str, bytes], None],
         label: str,
-        check: Callable[[str, dict[str, np.ndarray]], str | None] = lambda job_id, arrays: None,
+        check: ResultCheck = lambda job_id, arrays, meta: None,
     ) -> None:
         """Run every job on the workers; ``keep(job_id, result_bytes)`` gets each first valid result.
 
-        ``check(job_id, arrays)`` says why a result is not that job's trajectory (None: it is);
+        ``check(job_id, arrays, meta)`` says why a result is not that job's (None: it is);
         a refused result counts as a failure of its attempt, which is queued again.
         """
         assert self.session is not None
@@ -280,7 +282,7 @@ class Coordinator:
         book: JobBook,
         digest: str,
         keep: Callable[[str, bytes], None],
-        check: Callable[[str, dict[str, np.ndarray]], str | None],
+        check: ResultCheck,
     ) -> bool:
         """One message on ``result/{worker}``; True when it completed a job's first valid result."""
         kind = _peek_type(payload)
@@ -312,7 +314,7 @@ class Coordinator:
         ):
             self.counters.add("results_mismatched")  # another round's or another worker's result
             return False
-        problem = check(job_id, arrays) if book.expects(job_id) else None
+        problem = check(job_id, arrays, meta) if book.expects(job_id) else None
         if problem is not None:
             self.counters.add("results_refused")
             self.say(f"worker {worker}: result of job {job_id} refused: {problem}")
@@ -321,6 +323,7 @@ class Coordinator:
         if not book.result(worker, job_id, attempt):
             return False
         keep(job_id, data)
+        self.job_seconds[job_id] = book.clock() - book.jobs[job_id].handed_at[attempt]
         self.results_kept += 1
         return True
 

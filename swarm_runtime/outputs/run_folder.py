@@ -102,15 +102,20 @@ def action_age_summary(action_age: np.ndarray, alive: np.ndarray) -> dict[str, A
     }
 
 
-def messages_summary(result: RunResult, episode: SimEpisode, sim_counters: dict[str, int]) -> dict[str, Any]:
-    """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
-    rollout = result.rollout
+def agents_total(episode: SimEpisode) -> dict[str, int]:
+    """messages.json's ``agents_total``: every counter summed over the agents' reports."""
     totals: dict[str, int] = {}
-    latencies: list[float] = []
     for report in episode.reports.values():
         for name, value in report.counters.items():
             totals[name] = totals.get(name, 0) + value
-        latencies += report.latency_ms
+    return totals
+
+
+def messages_summary(result: RunResult, episode: SimEpisode, sim_counters: dict[str, int]) -> dict[str, Any]:
+    """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
+    rollout = result.rollout
+    totals = agents_total(episode)
+    latencies = [ms for report in episode.reports.values() for ms in report.latency_ms]
     expected = sim_counters.get("aggregates_expected", 0)
     return {
         "sim": sim_counters,
@@ -138,6 +143,29 @@ def messages_summary(result: RunResult, episode: SimEpisode, sim_counters: dict[
     }
 
 
+def run_metrics(
+    config: RunConfig, task: Task[Any, Any], result: RunResult, code: int, episode: SimEpisode
+) -> dict[str, Any]:
+    """``metrics.json``: the run, the task's metrics of its trajectory, the agents lost, rejoined
+    and silent, the certificate they reported, the timing (and the probe's summary, with one)."""
+    timing = result.timing
+    metrics = {
+        "task": task.name,
+        "agents": config.agents,
+        "mode": config.mode.value,
+        "status": "interrupted" if result.interrupted else "finished",
+        "exit_code": code,
+        "last_step": timing["steps"] - 1,
+        **task.metrics(result.rollout)[0],
+        **episode.agents_summary(),
+        "certificate_reported": episode.reported_certificate(),
+        "timing": timing,
+    }
+    if result.probe_gap is not None:
+        metrics["probe"] = probe_summary(result.probe_gap[0], metrics["certificate_reported"])
+    return metrics
+
+
 def write_run_folder(
     out: Path,
     config: RunConfig,
@@ -153,21 +181,7 @@ def write_run_folder(
     write_atomically(out / "config.yaml", dump_yaml_config(config))
     with atomic_path(out / "trajectory.npz") as tmp, open(tmp, "wb") as handle:
         np.savez_compressed(handle, **result.trajectory_arrays())
-    timing = result.timing
-    metrics = {
-        "task": task.name,
-        "agents": config.agents,
-        "mode": config.mode.value,
-        "status": "interrupted" if result.interrupted else "finished",
-        "exit_code": code,
-        "last_step": timing["steps"] - 1,
-        **task.metrics(rollout)[0],
-        **episode.agents_summary(),
-        "certificate_reported": episode.reported_certificate(),
-        "timing": timing,
-    }
-    if result.probe_gap is not None:
-        metrics["probe"] = probe_summary(result.probe_gap[0], metrics["certificate_reported"])
+    metrics = run_metrics(config, task, result, code, episode)
     write_atomically(out / "metrics.json", strict_json(metrics))
     messages = messages_summary(result, episode, sim_counters)
     write_atomically(out / "messages.json", strict_json(messages))

@@ -90,13 +90,28 @@ class ExpectedResult:
     """The task's bound on every action component (its model's saturation): no expert label exceeds it."""
 
     @classmethod
-    def of(cls, task: Task[Any, Any], initial: dict[str, np.ndarray]) -> ExpectedResult:
-        steps, state = task.horizon_steps, task.state_type.from_arrays(initial)
+    def of(
+        cls,
+        task: Task[Any, Any],
+        initial: dict[str, np.ndarray],
+        steps: int | None = None,
+        expert: bool = True,
+    ) -> ExpectedResult:
+        """A trajectory of ``steps`` (default: the task's horizon) from ``initial``, with the
+        expert's labels when ``expert`` (a DAgger rollout) and with the links' record otherwise
+        (a sweep's trajectory: its row reads the aggregate ages and the graph)."""
+        steps = task.horizon_steps if steps is None else steps
+        state = task.state_type.from_arrays(initial)
+        n = state.num_agents
         # the task's own stacking says which of its arrays gain a time axis (some are the episode's)
         stacked = task.state_type.stack_time([state] * (steps + 1)).arrays()
         shapes = {f"state.{k}": v.shape for k, v in stacked.items()}
-        shapes["observations"] = (1, steps, state.num_agents, task.input_features)
-        shapes["expert_actions"] = (1, steps, state.num_agents, task.output_features)
+        shapes["observations"] = (1, steps, n, task.input_features)
+        shapes["actions"] = (1, steps, n, task.output_features)
+        if expert:
+            shapes["expert_actions"] = (1, steps, n, task.output_features)
+        else:
+            shapes["adjacency"] = shapes["aggregate_age"] = (1, steps, n, n)
         return cls(shapes, initial, float(task.default_architecture().max_output))
 
     def problem(self, arrays: dict[str, np.ndarray]) -> str | None:
@@ -112,8 +127,8 @@ class ExpectedResult:
             # in float32, as training reads them: 1e39 is finite in float64 and inf there
             if array.dtype.kind == "f" and not _finite_in_float32(array):
                 return f"{name} holds values that are not finite (in float32, as training reads them)"
-        labels = np.abs(arrays["expert_actions"])
-        if labels.size and labels.max() > self.action_bound * (1.0 + LABEL_TOLERANCE):
+        labels = np.abs(arrays["expert_actions"]) if "expert_actions" in self.shapes else None
+        if labels is not None and labels.size and labels.max() > self.action_bound * (1.0 + LABEL_TOLERANCE):
             return (
                 f"expert_actions reach {labels.max():.3g}, beyond the task's action bound "
                 f"{self.action_bound:g}"
@@ -131,6 +146,10 @@ def _finite_in_float32(array: np.ndarray) -> bool:
         return bool(np.isfinite(array.astype(np.float32)).all())
 
 
+ResultCheck = Callable[[str, dict[str, np.ndarray], dict[str, Any]], "str | None"]
+"""``check(job_id, arrays, meta)``: why a worker's result is not that job's, or None when it is."""
+
+
 class RoundRunner(Protocol):
     """What the collector needs of a coordinator (:class:`~swarm_runtime.nodes.coordinator.Coordinator`)."""
 
@@ -146,7 +165,7 @@ class RoundRunner(Protocol):
         version: int,
         keep: Callable[[str, bytes], None],
         label: str,
-        check: Callable[[str, dict[str, np.ndarray]], str | None] = ...,
+        check: ResultCheck = ...,
     ) -> None:
         """Serve ``weights``, run every job on the workers, ``keep`` each result that ``check`` passes."""
 
@@ -214,7 +233,7 @@ class CoordinatorCollector:
                 version=round_index,
                 keep=lambda name, data: write_atomically(folder / f"{name}.npz", data),
                 label=f"DAgger round {round_index}",
-                check=lambda name, arrays: expected[name].problem(arrays),
+                check=lambda name, arrays, meta: expected[name].problem(arrays),
             )
         return [
             labelled_group(

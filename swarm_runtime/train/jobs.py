@@ -35,6 +35,8 @@ class Job:
     failures: list[str] = field(default_factory=list)
     holders: dict[int, str] = field(default_factory=dict)
     """Attempt → the worker it was handed to."""
+    handed_at: dict[int, float] = field(default_factory=dict)
+    """Attempt → when it was handed out (the book's clock): a job's time from hand-out to result."""
 
 
 @dataclass
@@ -117,6 +119,7 @@ class JobBook:
             attempt = job.attempts
             job.attempts += 1
             job.holders[attempt] = name
+            job.handed_at[attempt] = self.clock()
             state.job, state.attempt, state.since = fitting, attempt, self.clock()
             out.append((name, job, attempt))
         return out

@@ -38,7 +38,11 @@ def rolled_out(task: Any, seed: int = 0) -> tuple[dict[str, np.ndarray], dict[st
         initial, lambda state, obs, adj, t: np.zeros((1, AGENTS, task.output_features)), record_expert=False
     )
     arrays = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
-    arrays.update(observations=rollout.observations, expert_actions=np.zeros_like(rollout.actions))
+    arrays.update(
+        observations=rollout.observations,
+        actions=rollout.actions,
+        expert_actions=np.zeros_like(rollout.actions),
+    )
     return initial.arrays(), arrays
 
 
@@ -153,7 +157,7 @@ class Round:
                 self.book,
                 DIGEST,
                 lambda job_id, data: self.kept.append(job_id),
-                lambda job_id, arrays: self.expected.problem(arrays),
+                lambda job_id, arrays, meta: self.expected.problem(arrays),
             )
         return done
 

@@ -164,3 +164,17 @@ def test_news_of_an_unknown_worker_or_a_finished_job_changes_nothing() -> None:
     jobs.failed("a", "j0", 0, "a failure reported after the result")
     jobs.failed("a", "nope", 0, "a job that is not this round's")
     assert list(jobs.queue) == [] and jobs.jobs["j0"].failures == [] and jobs.counts["jobs_failed"] == 0
+
+
+def test_each_attempt_records_when_it_was_handed_out() -> None:
+    clock = Clock()
+    jobs = book([4], timeout=10.0, clock=clock)
+    jobs.worker_up("a", agents_max=4)
+    clock.now = 2.0
+    jobs.assignments()
+    jobs.worker_up("b", agents_max=4)
+    clock.now = 13.0  # past the timeout: queued again, and handed to b
+    assert jobs.expire() == ["j0"]
+    clock.now = 14.0
+    assert [(w, a) for w, _, a in jobs.assignments()] == [("b", 1)]
+    assert jobs.jobs["j0"].handed_at == {0: 2.0, 1: 14.0}
