@@ -46,6 +46,7 @@ from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_sessio
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery
 from swarm_runtime.nodes.sim import SimCore, read_initial_state
+from swarm_runtime.outputs.run_folder import agents_total, run_metrics
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.protocol.sim_episode import ForgedTraffic
 from swarm_runtime.run_config import episode_config
@@ -176,9 +177,15 @@ class WorkerSim:
             if self.key is not None:
                 payload = self.key.open(self.coord.job(self.worker_id), payload)
             job = decode(payload, JobMsg)
-            config = episode_config(job.config, core.keys.run_id)
         except DecodeError as exc:
             core.counters.invalid(exc)
+            return None
+        try:
+            config = episode_config(job.config, core.keys.run_id)
+        except DecodeError as exc:
+            # an authentic job this worker cannot run: answered, or the coordinator waits it out
+            core.counters.invalid(exc)
+            self._fail(result_pub, job, f"its run config is not one this worker runs ({exc})")
             return None
         if config.agents > self.agents_max:
             self._fail(
@@ -241,7 +248,10 @@ class WorkerSim:
                 "steps_s": stepped - stepping,
                 "teardown_s": time.monotonic() - stepped,
             },
-            "metrics": core.task.metrics(result.rollout)[0],
+            # what the run's metrics.json and messages.json's agents_total would hold (a sweep's
+            # row takes the agents' drop counts and reported certificate from them)
+            "metrics": run_metrics(config, core.task, result, exit_codes.OK, core.episode),
+            "agents_total": agents_total(core.episode),
         }
         result_key = self.coord.result(self.worker_id)
         for chunk in chunk_payloads(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -219,6 +220,31 @@ def test_kill_of_the_trainer_then_resume_reruns_only_the_missing_rollouts(tmp_pa
     groups = ExpertDataset.load(out / "dagger_data.npz").groups
     origins = np.concatenate([g.origin for g in groups])
     assert (origins == 1).sum() == 6 and (origins == 0).sum() == 6  # the round once, nothing twice
+
+
+def test_a_job_whose_run_config_a_worker_cannot_run_is_answered_as_failed(
+    tmp_path: Path, model_file: Path
+) -> None:
+    """An authentic job with another run's config is refused by the worker with a reason at once
+    (it used to be dropped unanswered: the coordinator waited its job timeout out)."""
+    from swarm_runtime.run_config import RunConfig, RunMode
+    from swarm_runtime.train.coordinator import PreparedJob
+    from swarm_runtime.train.jobs import JobsFailed
+
+    task = get_task("flocking")
+    initial = task.sample_initial_states(3, 1, np.random.default_rng(0)).arrays()
+    buffer = io.BytesIO()
+    np.savez(buffer, **initial)
+    config = RunConfig(
+        run_id="another-run", task="flocking", agents=3, model="-", mode=RunMode.LOCKSTEP, steps=5
+    )
+    job = PreparedJob("j0", 3, config.model_dump(mode="json"), buffer.getvalue())
+    with local_coordinator("coord-bad", workers=1, agents_max=3, logs=tmp_path / "logs") as coordinator:
+        began = time.monotonic()
+        with pytest.raises(JobsFailed, match="run config is not one this worker runs"):
+            coordinator.run_round([job], model_file.read_bytes(), 1, lambda *a: None, "bad")
+        assert time.monotonic() - began < 60  # answered, not timed out (600 s)
+        assert coordinator.last_book is not None and len(coordinator.last_book.jobs["j0"].failures) == 3
 
 
 @pytest.mark.parametrize("flag", ["--workers", "--listen"])
