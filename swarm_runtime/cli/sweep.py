@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -17,6 +18,11 @@ from swarm_runtime.cli.common import (
     set_torch_threads,
     task_model,
     validation_line,
+)
+from swarm_runtime.cli.coordination import (
+    add_coordinator_arguments,
+    coordinator_flags_given,
+    open_coordinator,
 )
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
 from swarm_runtime.cli.parsing import parse_duration_ms, task_names
@@ -67,23 +73,7 @@ def register(sub: Any) -> None:
     sweep.add_argument(
         "--steps", type=int, default=None, help="steps per trajectory (default: the task's horizon)"
     )
-    sweep.add_argument(
-        "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
-    )
-    sweep.add_argument("--workers", type=int, default=1, help="runtime engine: runs at a time")
-    sweep.add_argument(
-        "--zenoh-config",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="runtime engine: a Zenoh JSON5 file (TLS, credentials) for every run's router, sim and agents",
-    )
-    sweep.add_argument(
-        "--transport",
-        choices=["tcp", "tls"],
-        default="tcp",
-        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: TLS config)",
-    )
+    _add_engine_arguments(sweep)
     sweep.add_argument(
         "--threads",
         type=int,
@@ -96,6 +86,34 @@ def register(sub: Any) -> None:
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     add_link_arguments(sweep)
     sweep.set_defaults(handler=run)
+
+
+def _add_engine_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--engine`` and what the runtime engine's runs use: local runs or a coordinator's workers."""
+    parser.add_argument(
+        "--engine", choices=["batched", "runtime"], default="batched", help="how cells are computed"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="runtime engine: runs at a time; with --collector zenoh, local workers (0: remote only)",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="runtime engine: a Zenoh JSON5 file (TLS, credentials) for every run's router, sim and agents; "
+        "with --collector zenoh, for the coordinator's router, its workers and itself",
+    )
+    parser.add_argument(
+        "--transport",
+        choices=["tcp", "tls"],
+        default="tcp",
+        help="runtime engine: each run's router listens on TRANSPORT/127.0.0.1:<free port> (tls: TLS config)",
+    )
+    add_coordinator_arguments(parser, "runtime engine: trajectories")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -124,10 +142,20 @@ def run(args: argparse.Namespace) -> int:
     for n in args.agents:
         if n < 2:
             raise CliError(f"--agents must be at least 2, got {n}")
-    if args.workers < 1:
-        raise CliError(f"--workers must be at least 1, got {args.workers}")
-    if args.engine != "runtime" and (args.zenoh_config is not None or args.transport != "tcp"):
-        raise CliError("--zenoh-config and --transport are for --engine runtime (agent processes)")
+    coordinated = args.collector == "zenoh"
+    if args.workers < (0 if coordinated else 1):
+        raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
+    if args.engine != "runtime" and (args.zenoh_config is not None or args.transport != "tcp" or coordinated):
+        raise CliError(
+            "--zenoh-config, --transport and --collector zenoh are for --engine runtime (agent processes); "
+            "batched cells are computed in this process"
+        )
+    if coordinated and args.transport != "tcp":
+        raise CliError(
+            "--transport is for local runs; with --collector zenoh, give --zenoh-config and --listen"
+        )
+    if not coordinated and coordinator_flags_given(args):
+        raise CliError("--listen, --connect, --run-id and --key-file need --collector zenoh")
     transport = Transport(existing_zenoh_config(args.zenoh_config), args.transport)
     task = get_task(args.task)
     links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
@@ -156,9 +184,20 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out} is a file, not a folder")
     started = time.perf_counter()
     try:
-        outcome = run_delay_sweep(
-            spec, out, workers=args.workers, progress=not args.quiet and not args.json, transport=transport
-        )
+        with contextlib.ExitStack() as stack:
+            runner = (
+                open_coordinator(args, out, args.workers, max(spec.agents), "sweep", stack)
+                if coordinated
+                else None
+            )
+            outcome = run_delay_sweep(
+                spec,
+                out,
+                workers=args.workers,
+                progress=not args.quiet and not args.json,
+                transport=transport,
+                runner=runner,
+            )
     except SweepError as exc:
         print(f"swarm sweep: {exc}", file=sys.stderr)
         return exit_codes.FAILED

@@ -12,10 +12,14 @@ from swarm_runtime import exit_codes
 from swarm_runtime.cli.common import (
     CliError,
     check_threads,
-    existing_zenoh_config,
     task_settings,
     validation_line,
     with_settings,
+)
+from swarm_runtime.cli.coordination import (
+    add_coordinator_arguments,
+    coordinator_flags_given,
+    open_coordinator,
 )
 from swarm_runtime.cli.parsing import task_names
 
@@ -47,46 +51,16 @@ def register(sub: Any) -> None:
         "--set epochs=5 --set dataset.trajectories=12 --set stability.rho_plus=2 "
         "--set task_config.duration=1.0; validated like the file",
     )
-    train.add_argument(
-        "--collector",
-        choices=["local", "zenoh"],
-        default="local",
-        help="DAgger rollouts in this process (local) or as episodes on worker swarms over Zenoh (zenoh)",
-    )
+    add_coordinator_arguments(train, "DAgger rollouts")
     train.add_argument(
         "--workers", type=int, default=None, help="zenoh: local workers to start (default 1; 0: remote only)"
     )
-    train.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh: the coordinator's router listens here (default a free port on 127.0.0.1)",
-    )
-    train.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh: use the router at ENDPOINT instead of starting one",
-    )
-    train.add_argument("--run-id", default=None, help="zenoh: the run id workers join (default from --out)")
     train.add_argument(
         "--zenoh-config",
         type=Path,
         default=None,
         metavar="FILE",
         help="zenoh: a Zenoh JSON5 file (TLS, credentials, ACL) for the router, workers and coordinator",
-    )
-    train.add_argument(
-        "--key-file",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help=(
-            "zenoh: the coordinator's message key (swarm deploy plan writes it); default: "
-            "OUT/coordinator/coordinator.key, made on first use"
-        ),
     )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(handler=run)
@@ -109,9 +83,11 @@ def run(args: argparse.Namespace) -> int:
     command = " ".join(["swarm", "train", args.task, "--config", str(args.config), "--out", str(args.out)])
     command += "".join(f" --set {option}" for option in args.set)
     command += "".join(f" --{k} {v}" for k, v in overrides.items())
-    zenoh_flags = (args.workers is not None, args.listen, args.connect, args.run_id, args.zenoh_config)
+    zenoh_flags = (args.workers is not None, coordinator_flags_given(args), args.zenoh_config)
     if args.collector != "zenoh" and any(zenoh_flags):
-        raise CliError("--workers, --listen, --connect, --run-id and --zenoh-config need --collector zenoh")
+        raise CliError(
+            "--workers, --listen, --connect, --run-id, --key-file and --zenoh-config need --collector zenoh"
+        )
     if args.collector == "zenoh":
         command += " --collector zenoh"
     from swarm_runtime.train.dagger import CheckpointError, DatasetUnfit
@@ -170,57 +146,12 @@ def _check_dataset_fits(dataset: Any, config: Any, path: Path) -> None:
 
 def _coordinator_collector(args: argparse.Namespace, trainer: Any, stack: contextlib.ExitStack) -> Any:
     """``--collector zenoh``: a coordinator with ``--workers`` local workers, open until ``stack`` closes."""
-    import hashlib
-
-    from swarm_runtime.comm.keys import check_run_id
-    from swarm_runtime.nodes.coordinator import local_coordinator
     from swarm_runtime.train.coordinator import CoordinatorCollector
 
+    out = Path(args.out)
     workers = 1 if args.workers is None else args.workers
-    if workers < 0:
-        raise CliError(f"--workers must be 0 or more, got {workers}")
-    if workers == 0 and not (args.listen or args.connect):
-        raise CliError("--workers 0 needs --listen ENDPOINT (or --connect) for remote workers to reach")
-    out = Path(args.out).resolve()
-    # Derived from the folder, so a --resume keeps the run id that remote workers were given.
-    run_id = args.run_id or "train-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
-    try:
-        check_run_id(run_id)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     largest = max(g.num_agents for g in trainer.train_groups)
-    from swarm_runtime.comm.auth import Key, read_key_file, write_key_file
-
-    # The coordinator's key: a plan's, or one kept in the run folder, so that a --resume keeps
-    # the keys remote workers were given (they derive from it: swarm deploy worker-key).
-    key_file = args.key_file or out / "coordinator" / "coordinator.key"
-    try:
-        if key_file.is_file():
-            key = read_key_file(key_file)
-        elif args.key_file is not None:
-            raise CliError(f"--key-file {args.key_file}: no such file")
-        else:
-            key = Key.generate()
-            write_key_file(key_file, key)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    try:
-        coordinator = stack.enter_context(
-            local_coordinator(
-                run_id,
-                workers,
-                agents_max=largest,
-                logs=out / "coordinator",
-                listen=args.listen,
-                connect=args.connect,
-                progress=not args.quiet,
-                zenoh_config=existing_zenoh_config(args.zenoh_config),
-                key=key,
-                key_file=key_file,
-            )
-        )
-    except RuntimeError as exc:
-        raise CliError(str(exc)) from None
+    coordinator = open_coordinator(args, out, workers, largest, "train", stack)
     return CoordinatorCollector(
         coordinator,
         trainer.task,

@@ -52,6 +52,7 @@ from swarm_runtime.files import atomic_path, write_atomically
 from swarm_runtime.model.weights import ModelWeights, load_weights
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
+from swarm_runtime.train.coordinator import RoundRunner
 
 Engine = Literal["batched", "runtime"]
 NonNegative = Annotated[float, Field(ge=0)]
@@ -291,6 +292,44 @@ class Transport:
     """Each run's router listens on ``{scheme}/127.0.0.1:<a free port>`` (``tls`` with a TLS config)."""
 
 
+COORDINATED_MODEL = "(weights pushed by the coordinator)"
+"""A coordinated trajectory's ``model``: its workers run the weights the coordinator serves."""
+
+
+def trajectory_config(
+    spec: SweepSpec, cell: Cell, trajectory: int, model: str, initial_state: str | None
+) -> Any:
+    """The lockstep run config of one trajectory of ``cell`` (local or on a worker alike)."""
+    from swarm_runtime.run_config import RunConfig, RunMode
+
+    task = task_for(spec, cell.range)
+    return RunConfig(
+        run_id=f"sweep-{cell.key(spec)[:10]}-{trajectory}-{os.getpid()}",
+        task=spec.task,
+        task_config={**spec.task_config, Task.RANGE_FIELD: cell.range},
+        agents=cell.agents,
+        model=model,
+        mode=RunMode.LOCKSTEP,
+        steps=spec.steps or task.horizon_steps,
+        initial_state=initial_state,
+        impairment=cell.impairment(spec, trajectory),
+        **cell.robot_links(spec, trajectory),
+        max_age_steps=spec.max_age_steps,
+    )
+
+
+def trajectory_row(
+    metrics: dict[str, Any], arrays: dict[str, np.ndarray], agents_total: dict[str, Any]
+) -> dict[str, Any]:
+    """A runtime trajectory's row: the run's metrics (not the run's own bookkeeping), its links'
+    statistics and the aggregates its agents dropped, by reason."""
+    links = link_statistics(arrays["aggregate_age"], arrays["adjacency"])[0]
+    drops = {
+        f"dropped_{reason}": int(agents_total.get(f"aggregates_dropped_{reason}", 0)) for reason in REASONS
+    }
+    return {**{k: v for k, v in metrics.items() if k not in _RUNTIME_KEYS}, **links, **drops}
+
+
 def _runtime_trajectory(
     spec: SweepSpec,
     cell: Cell,
@@ -299,7 +338,6 @@ def _runtime_trajectory(
     cancel: threading.Event,
     transport: Transport = Transport(),
 ) -> dict[str, Any]:
-    from swarm_runtime.run_config import RunConfig, RunMode
     from swarm_runtime.supervise.launcher import free_port, run_local
 
     done = folder / "result.json"
@@ -310,18 +348,8 @@ def _runtime_trajectory(
     task = task_for(spec, cell.range)
     start = initial_states(task, spec, cell.agents).select(slice(trajectory, trajectory + 1))
     np.savez(folder / "initial.npz", **start.arrays())
-    config = RunConfig(
-        run_id=f"sweep-{cell.key(spec)[:10]}-{trajectory}-{os.getpid()}",
-        task=spec.task,
-        task_config={**spec.task_config, Task.RANGE_FIELD: cell.range},
-        agents=cell.agents,
-        model=str(Path(cell.model.path).resolve()),
-        mode=RunMode.LOCKSTEP,
-        steps=spec.steps or task.horizon_steps,
-        initial_state=str(folder / "initial.npz"),
-        impairment=cell.impairment(spec, trajectory),
-        **cell.robot_links(spec, trajectory),
-        max_age_steps=spec.max_age_steps,
+    config = trajectory_config(
+        spec, cell, trajectory, str(Path(cell.model.path).resolve()), str(folder / "initial.npz")
     )
     result = run_local(
         config,
@@ -337,10 +365,8 @@ def _runtime_trajectory(
             f"{result.exit_code} (logs in {folder / 'logs'})"
         )
     with np.load(folder / "trajectory.npz") as data:
-        links = link_statistics(data["aggregate_age"], data["adjacency"])[0]
-    totals = (result.messages or {}).get("agents_total", {})
-    drops = {f"dropped_{reason}": int(totals.get(f"aggregates_dropped_{reason}", 0)) for reason in REASONS}
-    row = {**{k: v for k, v in result.metrics.items() if k not in _RUNTIME_KEYS}, **links, **drops}
+        arrays = {k: data[k] for k in ("aggregate_age", "adjacency")}
+    row = trajectory_row(result.metrics, arrays, (result.messages or {}).get("agents_total", {}))
     write_atomically(done, json.dumps(row))
     return row
 
@@ -368,11 +394,16 @@ def run_delay_sweep(
     progress: bool = True,
     on_cell: Callable[[Cell, int, int], None] | None = None,
     transport: Transport = Transport(),
+    runner: RoundRunner | None = None,
 ) -> SweepOutcome:
     """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``;
-    ``transport`` is how the runtime engine's runs connect."""
+    ``transport`` is how the runtime engine's runs connect. With ``runner`` (a coordinator), the
+    runtime engine's trajectories run as jobs on its worker swarms
+    (:mod:`swarm_runtime.evaluation.sweep_jobs`) instead of ``workers`` local runs at a time."""
     from tqdm import tqdm
 
+    if runner is not None and spec.engine != "runtime":
+        raise ValueError("worker swarms run the runtime engine's trajectories; batched cells run here")
     out = Path(out)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
@@ -413,23 +444,26 @@ def run_delay_sweep(
                 )
                 finish(cell, _batched_cell(spec, cell, weights[cell.model.sha256]))
                 bar.update(1)
+        elif runner is not None:
+            from swarm_runtime.evaluation.sweep_jobs import coordinated_cells
+
+            coordinated_cells(spec, todo, out, finish, bar.update, runner)
         else:
             _runtime_cells(spec, todo, out, max(1, workers), finish, bar, transport)
     finally:
         bar.close()
-    records = []
-    for cell in cells:
-        for b, row in enumerate(results[cell.key(spec)]):
-            records.append(
-                {
-                    "controller": cell.model.name,
-                    "seed": spec.seed_of(cell.model),
-                    **cell.condition(),
-                    "trajectory": b,
-                    "engine": spec.engine,
-                    **row,
-                }
-            )
+    records = [
+        {
+            "controller": cell.model.name,
+            "seed": spec.seed_of(cell.model),
+            **cell.condition(),
+            "trajectory": b,
+            "engine": spec.engine,
+            **row,
+        }
+        for cell in cells
+        for b, row in enumerate(results[cell.key(spec)])
+    ]
     summary = summarize_sweep(spec, records)
     paths = write_sweep_outputs(spec, records, summary, out)
     return SweepOutcome(records=records, summary=summary, paths=paths, computed=len(todo))

@@ -73,6 +73,38 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
     # every run of the runtime engine kept its own folder, logs included
     assert len(list((tmp_path / "runtime" / "runs").glob("*/0/trajectory.npz"))) == 4
 
+    # The same trajectories as jobs on two worker swarms of a coordinator: bit for bit the local
+    # runs' rows (every kind of loss above included), each result kept beside its row.
+    coordinated = tmp_path / "coordinated"
+    argv = [
+        *common,
+        "--engine",
+        "runtime",
+        "--collector",
+        "zenoh",
+        "--workers",
+        "2",
+        "--out",
+        str(coordinated),
+    ]
+    assert main(argv) == 0
+    assert (coordinated / "results.csv").read_text() == (tmp_path / "runtime" / "results.csv").read_text()
+    local_rows = sorted((tmp_path / "runtime" / "runs").glob("*/0/result.json"))
+    assert [p.read_text() for p in local_rows] == [
+        (coordinated / p.relative_to(tmp_path / "runtime")).read_text() for p in local_rows
+    ]
+    assert len(list((coordinated / "runs").glob("*/0/result.npz"))) == 4
+    # --resume of a sweep whose cells were lost: the trajectories' rows are reused, and no worker
+    # is needed (none is started and none may join)
+    for cell in (coordinated / "cells").glob("*.json"):
+        cell.unlink()
+    from swarm_runtime.supervise.launcher import free_port
+
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    resumed = [*common, "--engine", "runtime", "--collector", "zenoh", "--workers", "0", "--listen", listen]
+    assert main([*resumed, "--out", str(coordinated)]) == 0
+    assert (coordinated / "results.csv").read_text() == (tmp_path / "runtime" / "results.csv").read_text()
+
 
 def test_both_engines_agree_on_the_sensing_and_actuation_axes(tmp_path: Path, model_file: Path) -> None:
     common = [

@@ -186,6 +186,35 @@ def test_the_same_file_twice_under_one_name_is_refused(
     assert "same model file twice" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--collector", "zenoh"], "are for --engine runtime"),  # the batched engine computes here
+        (["--engine", "runtime", "--listen", "tcp/127.0.0.1:1"], "need --collector zenoh"),
+        (["--engine", "runtime", "--key-file", "k.key"], "need --collector zenoh"),
+        (
+            ["--engine", "runtime", "--collector", "zenoh", "--transport", "tls"],
+            "--transport is for local runs",
+        ),
+        (["--engine", "runtime", "--collector", "zenoh", "--workers", "-1"], "at least 0"),
+        (["--engine", "runtime", "--workers", "0"], "at least 1"),
+        (["--engine", "runtime", "--collector", "zenoh", "--workers", "0"], "--workers 0 needs --listen"),
+    ],
+)
+def test_coordinator_options_are_checked_before_anything_starts(
+    tmp_path: Path,
+    models: tuple[Path, Path],
+    capsys: pytest.CaptureFixture[str],
+    extra: list[str],
+    message: str,
+) -> None:
+    args = ["sweep", "flocking", "--model", f"a={models[0]}", "--out", str(tmp_path / "o"), "--quiet", *GRID]
+    assert main([*args, *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o" / "coordinator").exists()
+
+
 def test_degradation_compares_each_controllers_change_from_the_baseline_link(
     tmp_path: Path, models: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

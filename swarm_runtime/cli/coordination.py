@@ -1,0 +1,112 @@
+"""The options and set-up shared by the commands that hand their long jobs to worker swarms
+(``swarm train`` for DAgger rollouts, ``swarm sweep --engine runtime`` for trajectories):
+``--collector zenoh`` with a coordinator, its router, local workers and remote ones."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from swarm_runtime.cli.common import CliError, existing_zenoh_config
+
+
+def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str) -> None:
+    """``--collector``, ``--listen``, ``--connect``, ``--run-id`` and ``--key-file``; ``jobs``
+    names what the workers run ("DAgger rollouts"). ``--workers`` and ``--zenoh-config`` are
+    each command's own (they mean something without a coordinator too)."""
+    parser.add_argument(
+        "--collector",
+        choices=["local", "zenoh"],
+        default="local",
+        help=f"{jobs} in this process (local) or as episodes on worker swarms over Zenoh (zenoh)",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh: the coordinator's router listens here (default a free port on 127.0.0.1)",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh: use the router at ENDPOINT instead of starting one",
+    )
+    parser.add_argument("--run-id", default=None, help="zenoh: the run id workers join (default from --out)")
+    parser.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=(
+            "zenoh: the coordinator's message key (swarm deploy plan writes it); default: "
+            "OUT/coordinator/coordinator.key, made on first use"
+        ),
+    )
+
+
+def coordinator_flags_given(args: argparse.Namespace) -> bool:
+    """Whether any of the coordinator-only options was given."""
+    return bool(args.listen or args.connect or args.run_id or args.key_file)
+
+
+def open_coordinator(
+    args: argparse.Namespace,
+    out: Path,
+    workers: int,
+    agents_max: int,
+    prefix: str,
+    stack: contextlib.ExitStack,
+) -> Any:
+    """A coordinator with ``workers`` local workers of ``agents_max`` agents (and room for remote
+    ones), open until ``stack`` closes; ``prefix`` starts its default run id (``train``)."""
+    from swarm_runtime.comm.auth import Key, read_key_file, write_key_file
+    from swarm_runtime.comm.keys import check_run_id
+    from swarm_runtime.nodes.coordinator import local_coordinator
+
+    if workers < 0:
+        raise CliError(f"--workers must be 0 or more, got {workers}")
+    if workers == 0 and not (args.listen or args.connect):
+        raise CliError("--workers 0 needs --listen ENDPOINT (or --connect) for remote workers to reach")
+    out = Path(out).resolve()
+    # Derived from the folder, so a --resume keeps the run id that remote workers were given.
+    run_id = args.run_id or f"{prefix}-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
+    try:
+        check_run_id(run_id)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    # The coordinator's key: a plan's, or one kept in the run folder, so that a --resume keeps
+    # the keys remote workers were given (they derive from it: swarm deploy worker-key).
+    key_file = args.key_file or out / "coordinator" / "coordinator.key"
+    try:
+        if key_file.is_file():
+            key = read_key_file(key_file)
+        elif args.key_file is not None:
+            raise CliError(f"--key-file {args.key_file}: no such file")
+        else:
+            key = Key.generate()
+            write_key_file(key_file, key)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        return stack.enter_context(
+            local_coordinator(
+                run_id,
+                workers,
+                agents_max=agents_max,
+                logs=out / "coordinator",
+                listen=args.listen,
+                connect=args.connect,
+                progress=not args.quiet,
+                zenoh_config=existing_zenoh_config(args.zenoh_config),
+                key=key,
+                key_file=key_file,
+            )
+        )
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
