@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 7
+PROTOCOL_VERSION = 8
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -54,7 +54,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[7] = 7
+    v: Literal[8] = 8
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -254,7 +254,9 @@ class WorkerInfoMsg(Message, tag="worker_info", frozen=True):
     host: Str200
     """Host name, for the coordinator's log."""
     pid: NonNegative
-    """Process id of the worker's simulation server."""
+    """Process id of the worker's simulation server (of the worker itself, for a compute worker)."""
+    kind: Literal["swarm", "compute"] = "swarm"
+    """What it runs: a swarm's episodes (a sim and its agents) or computations only (no agents)."""
 
 
 class JobFailedMsg(Message, tag="job_failed", frozen=True):

@@ -72,6 +72,8 @@ class Coordinator:
         self.counters = MessageCounters()
         self.workers: dict[str, int] = {}
         """Registered workers → agents_max, kept across rounds."""
+        self.worker_kinds: dict[str, str] = {}
+        """Registered workers → what they run (``swarm`` or ``compute``)."""
         self.results_kept = 0
         self.job_seconds: dict[str, float] = {}
         """Job → seconds from its hand-out to its result kept (weights, episode, transfer,
@@ -157,10 +159,12 @@ class Coordinator:
                     self._drop_worker(worker, book)
                 return
             if worker not in self.workers:
-                self.say(f"worker {worker} joined ({info.agents_max} agents, host {info.host})")
+                what = "computations" if info.kind == "compute" else f"{info.agents_max} agents"
+                self.say(f"worker {worker} joined ({what}, host {info.host})")
             self.workers[worker] = info.agents_max
+            self.worker_kinds[worker] = info.kind
             if book is not None:
-                book.worker_up(worker, info.agents_max)
+                book.worker_up(worker, info.agents_max, info.kind)
         elif worker in self.workers:
             assert self.session is not None
             if token_alive(self.session, self.keys.worker(worker), timeout=0.5):
@@ -171,6 +175,7 @@ class Coordinator:
 
     def _drop_worker(self, worker: str, book: JobBook | None) -> None:
         del self.workers[worker]
+        self.worker_kinds.pop(worker, None)
         if book is not None:
             book.worker_down(worker)
 
@@ -207,10 +212,10 @@ class Coordinator:
         session = self.session
         digest = sha256(weights_blob)
         by_id = {job.id: job for job in jobs}
-        book = JobBook([Job(job.id, job.team) for job in jobs], job_timeout_s=self.job_timeout_s)
+        book = JobBook([Job(job.id, job.team, job.kind) for job in jobs], job_timeout_s=self.job_timeout_s)
         self.last_book = book
         for worker, agents_max in self.workers.items():
-            book.worker_up(worker, agents_max)
+            book.worker_up(worker, agents_max, self.worker_kinds.get(worker, "swarm"))
         assemblers: dict[str, Assembler] = {}
         """Per worker: a blob's chunks count only from the worker that sent its first."""
         server = BlobServer(session, self.keys.weights(version), f"weights-{version}", weights_blob)
@@ -351,6 +356,7 @@ def local_coordinator(
     agents_at_once: int | None = None,
     key: Key | None = None,
     key_file: Path | None = None,
+    compute: bool = False,
 ) -> Iterator[Coordinator]:
     """A coordinator with its own router (on ``listen``, default a free loopback port; or the
     router at ``connect``) and ``workers`` local workers; every process it started ends with it.
@@ -359,7 +365,8 @@ def local_coordinator(
     a time (default :func:`~swarm_runtime.supervise.launcher.start_window`). ``key`` is the
     coordinator's secret (default: a new one); each local worker gets only its own derived one,
     and a remote worker needs its own in ``--key-file`` (``swarm deploy worker-key``, from the
-    coordinator's ``key_file``, when given, which the hint names)."""
+    coordinator's ``key_file``, when given, which the hint names). ``compute``: the local workers
+    (and the ones the hint adds) are compute workers (``swarm worker --compute``)."""
     from swarm_runtime.nodes.worker import worker_command
     from swarm_runtime.supervise.launcher import ProcessGroup, free_port, package_environment, start_router
 
@@ -379,8 +386,8 @@ def local_coordinator(
             else "its key from swarm deploy plan"
         )
         hint = (
-            f"; add one with: swarm worker --run {run_id} --connect {endpoint} --worker-id W "
-            f"--key-file W.key ({made})"
+            f"; add one with: swarm worker{' --compute' if compute else ''} --run {run_id} --connect "
+            f"{endpoint} --worker-id W --key-file W.key ({made})"
         )
         if progress:
             print(f"coordinator: run {run_id}, router {endpoint}{hint}", file=sys.stderr)
@@ -389,7 +396,7 @@ def local_coordinator(
         for k in range(workers):
             group.start(
                 f"worker {k}",
-                worker_command(run_id, f"local{k}", worker_zenoh, agents_max, agents_at_once),
+                worker_command(run_id, f"local{k}", worker_zenoh, agents_max, agents_at_once, compute),
                 log_path=logs / f"worker_{k}.log",
                 env=with_key(env, worker_key(key, f"local{k}")),
             )

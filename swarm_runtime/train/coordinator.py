@@ -52,7 +52,10 @@ class PreparedJob:
     id: str
     team: int
     config: dict[str, Any]
+    """A swarm job's run config; a compute job's description (its ``kind`` field says which)."""
     initial_state: bytes
+    kind: str = "swarm"
+    """Who runs it (:class:`~swarm_runtime.train.jobs.Job`): ``swarm`` or ``compute``."""
 
 
 def rollout_job_id(round_index: int, group: int, index: int) -> str:

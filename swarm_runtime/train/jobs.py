@@ -3,8 +3,8 @@
 :class:`JobBook` holds one DAgger round's jobs (one episode each) and the workers that can
 run them. Rules, each unit-tested (``tests/unit/test_jobs.py``):
 
-- a free worker gets the first queued job whose team fits its ``agents_max``; one job per
-  worker at a time;
+- a free worker gets the first queued job of its kind (a swarm's episode, or a computation)
+  whose team fits its ``agents_max``; one job per worker at a time;
 - a worker that goes away (its liveliness token is gone) gives its job back to the front of
   the queue, with the attempt number raised;
 - a job held longer than ``job_timeout_s`` is queued again for another worker (its first
@@ -31,6 +31,8 @@ class Job:
 
     id: str
     team: int
+    kind: str = "swarm"
+    """Who can run it: ``swarm`` (a sim and its agents) or ``compute`` (a computation only)."""
     attempts: int = 0
     failures: list[str] = field(default_factory=list)
     holders: dict[int, str] = field(default_factory=dict)
@@ -42,6 +44,7 @@ class Job:
 @dataclass
 class _Worker:
     agents_max: int
+    kind: str = "swarm"
     job: str | None = None
     attempt: int = -1
     since: float = 0.0
@@ -71,10 +74,10 @@ class JobBook:
         self.counts: Counter[str] = Counter()
 
     # ------------------------------------------------------------------ workers
-    def worker_up(self, worker: str, agents_max: int) -> None:
-        """A worker registered (or came back): it can take jobs."""
+    def worker_up(self, worker: str, agents_max: int, kind: str = "swarm") -> None:
+        """A worker registered (or came back): it can take jobs of its ``kind``."""
         if worker not in self.workers:
-            self.workers[worker] = _Worker(agents_max)
+            self.workers[worker] = _Worker(agents_max, kind)
             self.counts["workers_joined"] += 1
 
     def worker_down(self, worker: str) -> None:
@@ -111,7 +114,7 @@ class JobBook:
             state = self.workers[name]
             if state.job is not None:
                 continue
-            fitting = next((j for j in self.queue if self.jobs[j].team <= state.agents_max), None)
+            fitting = next((j for j in self.queue if self._fits(self.jobs[j], state)), None)
             if fitting is None:
                 continue
             self.queue.remove(fitting)
@@ -123,6 +126,10 @@ class JobBook:
             state.job, state.attempt, state.since = fitting, attempt, self.clock()
             out.append((name, job, attempt))
         return out
+
+    @staticmethod
+    def _fits(job: Job, worker: _Worker) -> bool:
+        return job.kind == worker.kind and job.team <= worker.agents_max
 
     def holds(self, worker: str, job_id: str, attempt: int) -> bool:
         """Whether attempt ``attempt`` of ``job_id`` was handed to ``worker``."""
@@ -185,9 +192,9 @@ class JobBook:
         return expired
 
     def unrunnable(self) -> list[str]:
-        """Queued jobs that no registered worker is large enough for."""
-        largest = max((w.agents_max for w in self.workers.values()), default=0)
-        return [j for j in self.queue if self.jobs[j].team > largest]
+        """Queued jobs that no registered worker is large enough for, or of the right kind."""
+        workers = list(self.workers.values())
+        return [j for j in self.queue if not any(self._fits(self.jobs[j], w) for w in workers)]
 
     @property
     def complete(self) -> bool:
