@@ -13,15 +13,15 @@ from typing import Any
 from swarm_runtime.cli.common import CliError, existing_zenoh_config
 
 
-def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str) -> None:
-    """``--collector``, ``--listen``, ``--connect``, ``--run-id`` and ``--key-file``; ``jobs``
-    names what the workers run ("DAgger rollouts"). ``--workers`` and ``--zenoh-config`` are
-    each command's own (they mean something without a coordinator too)."""
+def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str, zenoh_config: bool = False) -> None:
+    """``--collector``, ``--listen``, ``--connect``, ``--run-id`` and ``--key-file`` (and
+    ``--zenoh-config`` with ``zenoh_config``); ``jobs`` names what the workers run ("DAgger
+    rollouts"). ``--workers`` is each command's own (it means something without a coordinator)."""
     parser.add_argument(
         "--collector",
         choices=["local", "zenoh"],
         default="local",
-        help=f"{jobs} in this process (local) or as episodes on worker swarms over Zenoh (zenoh)",
+        help=f"{jobs} in this process (local) or as jobs for workers over Zenoh (zenoh: swarm worker)",
     )
     parser.add_argument(
         "--listen",
@@ -48,11 +48,35 @@ def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str) -> Non
             "OUT/coordinator/coordinator.key, made on first use"
         ),
     )
+    if zenoh_config:
+        parser.add_argument(
+            "--zenoh-config",
+            type=Path,
+            default=None,
+            metavar="FILE",
+            help="zenoh: a Zenoh JSON5 file (TLS, credentials, ACL) for the router, workers and coordinator",
+        )
 
 
 def coordinator_flags_given(args: argparse.Namespace) -> bool:
     """Whether any of the coordinator-only options was given."""
     return bool(args.listen or args.connect or args.run_id or args.key_file)
+
+
+def check_collector(args: argparse.Namespace, extra: tuple[str, ...] = ()) -> bool:
+    """Whether ``--collector zenoh`` was chosen; exit 2 when a coordinator-only option (or one
+    of the command's ``extra`` ones, by attribute) is given without it."""
+    coordinated = bool(args.collector == "zenoh")
+    if not coordinated and (coordinator_flags_given(args) or any(getattr(args, e) for e in extra)):
+        flags = [
+            "--listen",
+            "--connect",
+            "--run-id",
+            "--key-file",
+            *(f"--{e.replace('_', '-')}" for e in extra),
+        ]
+        raise CliError(f"{', '.join(flags)} need --collector zenoh")
+    return coordinated
 
 
 def open_coordinator(
@@ -62,9 +86,11 @@ def open_coordinator(
     agents_max: int,
     prefix: str,
     stack: contextlib.ExitStack,
+    compute: bool = False,
 ) -> Any:
-    """A coordinator with ``workers`` local workers of ``agents_max`` agents (and room for remote
-    ones), open until ``stack`` closes; ``prefix`` starts its default run id (``train``)."""
+    """A coordinator with ``workers`` local workers of ``agents_max`` agents (compute workers
+    with ``compute``; and room for remote ones), open until ``stack`` closes; ``prefix`` starts
+    its default run id (``train``)."""
     from swarm_runtime.comm.auth import Key, read_key_file, write_key_file
     from swarm_runtime.comm.keys import check_run_id
     from swarm_runtime.nodes.coordinator import local_coordinator
@@ -106,6 +132,7 @@ def open_coordinator(
                 zenoh_config=existing_zenoh_config(args.zenoh_config),
                 key=key,
                 key_file=key_file,
+                compute=compute,
             )
         )
     except RuntimeError as exc:

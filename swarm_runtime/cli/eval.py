@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ from swarm_runtime.cli.common import (
     task_settings,
     validation_line,
 )
+from swarm_runtime.cli.coordination import add_coordinator_arguments, check_collector, open_coordinator
 from swarm_runtime.cli.parsing import task_names
 
 
@@ -79,8 +81,10 @@ def register(sub: Any) -> None:
         "--workers",
         type=int,
         default=1,
-        help="conditions evaluated at a time, one process each (the same results as one)",
+        help="conditions evaluated at a time, one process each (the same results as one); with "
+        "--collector zenoh, local compute workers (0: remote only)",
     )
+    add_coordinator_arguments(ev, "evaluation parts", zenoh_config=True)
     ev.add_argument(
         "--set-only",
         dest="sets",
@@ -145,8 +149,9 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"--range must be positive, got {r:g}")
     if args.trajectories < 1:
         raise CliError(f"--trajectories must be at least 1, got {args.trajectories}")
-    if args.workers < 1:
-        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    coordinated = check_collector(args, ("zenoh_config",))
+    if args.workers < (0 if coordinated else 1):
+        raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
     if not args.no_measure and args.measure_trajectories < 3:
         raise CliError(f"--measure-trajectories must be at least 3, got {args.measure_trajectories}")
     from swarm_runtime.evaluation.evaluate import EXPERT, Controller, run_evaluation
@@ -182,16 +187,20 @@ def run(args: argparse.Namespace) -> int:
         Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag) for n in agents for r in ranges
     ]
     try:
-        result = run_evaluation(
-            task,
-            controllers,
-            conditions,
-            args.trajectories,
-            args.seed,
-            progress=not args.quiet,
-            workers=args.workers,
-            parts=Path(args.out) / "parts",
-        )
+        with contextlib.ExitStack() as stack:
+            result = run_evaluation(
+                task,
+                controllers,
+                conditions,
+                args.trajectories,
+                args.seed,
+                progress=not args.quiet,
+                workers=args.workers,
+                parts=Path(args.out) / "parts",
+                runner=open_coordinator(args, Path(args.out), args.workers, 1, "eval", stack, compute=True)
+                if coordinated
+                else None,
+            )
     except ValueError as exc:
         raise CliError(str(exc)) from exc
     metrics = _report_metrics(task.headline_metrics, args.metric, result.records)

@@ -42,6 +42,11 @@ def register(sub: Any) -> None:
         action="store_true",
         help="start each agent as a fresh interpreter, not as a fork of a pre-loaded one",
     )
+    worker.add_argument(
+        "--compute",
+        action="store_true",
+        help="a compute worker: no sim, no agents; runs evaluation parts (swarm eval --collector zenoh)",
+    )
     worker.add_argument("--logs", type=Path, default=None, help="folder for the sim's and agents' logs")
     add_zenoh_arguments(worker)
     from swarm_runtime.comm.auth import add_key_argument
@@ -87,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
             "without its key",
             file=sys.stderr,
         )
+    if args.compute:
+        from swarm_runtime.nodes.compute_worker import ComputeWorker
+
+        print(f"worker {worker_id}: computations for run {args.run}", file=sys.stderr)
+        return ComputeWorker(args.run, worker_id, zenoh, key).serve()
     print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
     return run_worker(
         args.run,

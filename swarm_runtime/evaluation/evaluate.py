@@ -31,6 +31,7 @@ from swarm_runtime.model.torch_ggnn import GGNNPolicy
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.stability.certificate import certify
 from swarm_runtime.tasks.base import Condition, Rollout, Task, WorldState
+from swarm_runtime.train.coordinator import RoundRunner
 from swarm_runtime.train.policy import torch_policy_fn
 
 EXPERT = "expert"
@@ -89,7 +90,7 @@ MODEL_CODE = ("model/torch_ggnn.py", "model/support.py", "train/policy.py")
 
 
 @dataclass(frozen=True)
-class _Job:
+class EvalPart:
     """One controller's trajectories ``first`` .. ``stop`` − 1 of one condition."""
 
     condition: int
@@ -107,13 +108,16 @@ def run_evaluation(
     progress: bool = True,
     workers: int = 1,
     parts: Path | None = None,
+    runner: RoundRunner | None = None,
 ) -> EvaluationResult:
     """Roll out every controller (every seed) in every condition on the same initial states;
     with ``workers`` > 1, jobs run in that many processes (same results, any order).
 
     With ``parts``, each condition's initial states and each job's metrics are written there as
     they finish, and a later call with the same arguments reuses them instead of recomputing (an
-    interrupted evaluation resumes); a part whose inputs or result code differ is not reused."""
+    interrupted evaluation resumes); a part whose inputs or result code differ is not reused.
+    With ``runner`` (a coordinator), the parts run as jobs on its compute workers instead
+    (:mod:`swarm_runtime.evaluation.eval_jobs`; the same records)."""
     keys = [c.key for c in conditions]
     if len(set(keys)) != len(keys):
         raise ValueError(f"conditions repeat: {sorted(k for k in keys if keys.count(k) > 1)}")
@@ -137,10 +141,11 @@ def run_evaluation(
         for k, ctrl in enumerate(controllers):
             size = EXPERT_CHUNK if ctrl.weights is None else trajectories
             jobs += [
-                _Job(ci, k, first, min(first + size, trajectories)) for first in range(0, trajectories, size)
+                EvalPart(ci, k, first, min(first + size, trajectories))
+                for first in range(0, trajectories, size)
             ]
-    metrics: dict[_Job, list[dict[str, Any]]] = {}
-    examples: dict[_Job, Rollout[Any]] = {}
+    metrics: dict[EvalPart, list[dict[str, Any]]] = {}
+    examples: dict[EvalPart, Rollout[Any]] = {}
     for job in jobs:
         part = store.load(job) if store is not None else None
         if part is not None:
@@ -157,7 +162,7 @@ def run_evaluation(
     if len(todo) < len(jobs):
         bar.write(f"reusing {len(jobs) - len(todo)} of {len(jobs)} finished parts in {parts}")
 
-    def finish(job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
+    def finish(job: EvalPart, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
         metrics[job] = found
         if example is not None:
             examples[job] = example
@@ -175,11 +180,19 @@ def run_evaluation(
     )
     needed = sorted({job.condition for job in todo})
     states: dict[int, Any] = {}
-    if workers <= 1 or len(todo) <= 1:
+    if runner is not None:
+        from swarm_runtime.evaluation.eval_jobs import coordinated_parts
+
+        for ci in needed:
+            states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
+        coordinated_parts(
+            task, controllers, conditions, todo, lambda job: _of_job(states, job), finish, runner
+        )
+    elif workers <= 1 or len(todo) <= 1:
         for ci in needed:
             states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
         for job in todo:
-            found, example = _run_job(
+            found, example = run_part(
                 task, controllers[job.controller], job, conditions[job.condition], _of_job(states, job)
             )
             finish(job, found, example)
@@ -199,7 +212,7 @@ def run_evaluation(
                 states[drawn[drawing]] = drawing.result()
             running = {
                 pool.submit(
-                    _run_job,
+                    run_part,
                     task,
                     controllers[job.controller],
                     job,
@@ -260,14 +273,14 @@ def _states(
     return states
 
 
-def _of_job(states: dict[int, Any], job: _Job) -> WorldState:
+def _of_job(states: dict[int, Any], job: EvalPart) -> WorldState:
     """The initial states of ``job``'s trajectories (all a worker process is sent)."""
     drawn: WorldState = states[job.condition].select(slice(job.first, job.stop))
     return drawn
 
 
-def _run_job(
-    task: Task[Any, Any], ctrl: Controller, job: _Job, cond: Condition, initial: WorldState
+def run_part(
+    task: Task[Any, Any], ctrl: Controller, job: EvalPart, cond: Condition, initial: WorldState
 ) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
     """The task's metrics of each trajectory of ``job`` from its ``initial`` states, and its first
     trajectory's rollout when it is the picture's (the first condition, a controller's first seed)."""
@@ -289,7 +302,7 @@ def _one_torch_thread() -> Iterator[None]:
 
 
 def _rollout_metrics(
-    task: Task[Any, Any], ctrl: Controller, job: _Job, cond: Condition, initial: WorldState
+    task: Task[Any, Any], ctrl: Controller, job: EvalPart, cond: Condition, initial: WorldState
 ) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
     here = task.with_overrides(dict(cond.overrides))
     if ctrl.weights is None:
@@ -304,11 +317,11 @@ def _rollout_metrics(
         record_expert=False,
         radius=cond.communication_range,
     )
-    example = _first_trajectory(rollout) if _wants_example(job, ctrl.seed) else None
+    example = _first_trajectory(rollout) if first_trajectory_wanted(job, ctrl.seed) else None
     return list(here.metrics(rollout)), example
 
 
-def _wants_example(job: _Job, seed: int) -> bool:
+def first_trajectory_wanted(job: EvalPart, seed: int) -> bool:
     """The picture shows the first condition's first trajectory, one per controller (its first seed)."""
     return job.condition == 0 and job.first == 0 and seed == 0
 
@@ -382,13 +395,13 @@ class _Parts:
     def _states_path(self, cond_index: int) -> Path:
         return self.folder / f"states-{self._key({'condition': self._conditions[cond_index]})}.npz"
 
-    def _job_path(self, job: _Job, suffix: str) -> Path:
+    def _job_path(self, job: EvalPart, suffix: str) -> Path:
         key = self._key(
             {
                 "condition": self._conditions[job.condition],
                 "controller": self._controllers[job.controller],
                 "trajectories_of_job": [job.first, job.stop],
-                "example": _wants_example(job, self._seeds[job.controller]),
+                "example": first_trajectory_wanted(job, self._seeds[job.controller]),
             }
         )
         return self.folder / f"{key}{suffix}"
@@ -403,7 +416,7 @@ class _Parts:
     def save_states(self, cond_index: int, states: WorldState) -> None:
         write_atomically(self._states_path(cond_index), _npz(states.arrays()))
 
-    def load(self, job: _Job) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
+    def load(self, job: EvalPart) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
         path = self._job_path(job, ".json")
         if not path.is_file():
             return None
@@ -424,7 +437,7 @@ class _Parts:
             )
         return found, example
 
-    def save(self, job: _Job, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
+    def save(self, job: EvalPart, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:
         if example is not None:
             arrays: dict[str, Any] = {f"state.{k}": v for k, v in example.states.arrays().items()}
             arrays.update(

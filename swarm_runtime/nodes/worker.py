@@ -270,10 +270,20 @@ class WorkerSim:
 
 
 def worker_command(
-    run_id: str, worker_id: str, zenoh: ZenohOptions, agents_max: int, agents_at_once: int | None = None
+    run_id: str,
+    worker_id: str,
+    zenoh: ZenohOptions,
+    agents_max: int,
+    agents_at_once: int | None = None,
+    compute: bool = False,
 ) -> list[str]:
-    """The ``swarm worker`` command line that starts this worker (for a launcher)."""
-    window = [] if agents_at_once is None else ["--agents-at-once", str(agents_at_once)]
+    """The ``swarm worker`` command line that starts this worker (for a launcher); ``compute``:
+    a compute worker (no sim, no agents: ``agents_max`` and ``agents_at_once`` do not apply)."""
+    if compute:
+        size = ["--compute"]
+    else:
+        window = [] if agents_at_once is None else ["--agents-at-once", str(agents_at_once)]
+        size = ["--agents-max", str(agents_max), *window]
     return [
         sys.executable,
         "-m",
@@ -283,9 +293,7 @@ def worker_command(
         run_id,
         "--worker-id",
         worker_id,
-        "--agents-max",
-        str(agents_max),
-        *window,
+        *size,
         *zenoh.to_args(),
     ]
 

@@ -83,7 +83,7 @@ def test_eval_writes_every_promised_output(
     def no_rollout(*_: object) -> None:
         raise AssertionError("a finished part was recomputed")
 
-    monkeypatch.setattr(sweep, "_run_job", no_rollout)
+    monkeypatch.setattr(sweep, "run_part", no_rollout)
     before = (out / "results.csv").read_text()
     assert main([*args, "--no-measure"]) == 0
     assert (out / "results.csv").read_text() == before

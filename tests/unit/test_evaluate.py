@@ -111,13 +111,13 @@ def test_a_rerun_reuses_finished_parts_and_recomputes_only_what_is_missing_or_ch
     assert len(list(parts.glob("states-*.npz"))) == 2
 
     calls: list[Any] = []
-    real = sweep._run_job
+    real = sweep.run_part
 
     def counted(*args: Any) -> Any:
         calls.append(args[2])
         return real(*args)
 
-    monkeypatch.setattr(sweep, "_run_job", counted)
+    monkeypatch.setattr(sweep, "run_part", counted)
     again = run_evaluation(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
     assert calls == []
     assert again.records == first.records

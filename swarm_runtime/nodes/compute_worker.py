@@ -1,0 +1,161 @@
+"""A compute worker: one process, no sim and no agents, running a coordinator's computations.
+
+``swarm worker --compute --run RUN --connect ENDPOINT`` registers with the coordinator as a swarm
+worker does (a liveliness token ``swarm/{run}/coord/worker/{w}`` and a queryable that says it
+runs computations) and serves its compute jobs one at a time: fetch the job's weights from the
+coordinator (chunked, hash-checked; cached) unless the job needs none, run the described
+computation (an evaluation's part: :func:`~swarm_runtime.evaluation.eval_jobs.run_described_part`)
+and send the result back chunked, tagged with its key. A job it cannot run is answered with a
+failure and its reason; Ctrl-C or SIGTERM ends it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import sys
+import time
+from collections import deque
+from typing import Any
+
+from swarm_runtime import exit_codes
+from swarm_runtime.comm.auth import Key
+from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
+from swarm_runtime.comm.keys import CoordinatorKeys
+from swarm_runtime.comm.messages import (
+    DecodeError,
+    JobFailedMsg,
+    JobMsg,
+    MessageCounters,
+    WorkerInfoMsg,
+    decode,
+    encode,
+)
+from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
+from swarm_runtime.nodes.inbox import Inbox
+from swarm_runtime.nodes.worker import WEIGHTS_FETCH_TIMEOUT_S, result_blob
+from swarm_runtime.protocol.events import EventKind
+from swarm_runtime.supervise.signals import Terminated, raise_terminated
+
+COMPUTE_AGENTS_MAX = 4096
+"""What a compute worker registers as its largest team: it runs a part of any team size."""
+
+
+class ComputeWorker:
+    """Registers, then runs compute jobs until SIGTERM/SIGINT; :meth:`serve` returns the exit code."""
+
+    def __init__(self, run_id: str, worker_id: str, zenoh: ZenohOptions, key: Key | None = None) -> None:
+        self.worker_id = worker_id
+        self.zenoh = zenoh
+        self.key = key
+        self.coord = CoordinatorKeys(run_id)
+        self.inbox = Inbox()
+        self.counters = MessageCounters()
+        self.weights: dict[str, ModelWeights] = {}
+        """SHA-256 → the round's weights (one version kept)."""
+        self.jobs_done = 0
+
+    def _seal(self, key_expr: str, payload: bytes) -> bytes:
+        return payload if self.key is None else self.key.seal(key_expr, payload)
+
+    def _answer_info(self, query: Any) -> None:
+        info = WorkerInfoMsg(
+            worker=self.worker_id,
+            agents_max=COMPUTE_AGENTS_MAX,
+            host=socket.gethostname()[:200],
+            pid=os.getpid(),
+            kind="compute",
+        )
+        key_expr = self.coord.info(self.worker_id)
+        query.reply(key_expr, self._seal(key_expr, encode(info)))
+
+    def serve(self) -> int:
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
+        try:
+            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
+                sub = session.declare_subscriber(
+                    self.coord.job(self.worker_id), self.inbox.sink(EventKind.JOB)
+                )
+                stack.callback(sub.undeclare)
+                results = data_publisher(session, self.coord.result(self.worker_id), lossless=True)
+                info = session.declare_queryable(self.coord.info(self.worker_id), self._answer_info)
+                stack.callback(info.undeclare)
+                token = session.liveliness().declare_token(self.coord.worker(self.worker_id))
+                stack.callback(token.undeclare)
+                print(f"READY worker {self.worker_id} (computations)", flush=True)
+                waiting: deque[bytes] = deque()
+                try:
+                    while True:
+                        delivery = self.inbox.get(timeout=1.0)
+                        if delivery is not None and delivery.kind == EventKind.JOB:
+                            waiting.append(delivery.payload)
+                        while waiting:
+                            self._run_job(session, waiting.popleft(), results)
+                except Terminated:
+                    return exit_codes.TERMINATED
+                except KeyboardInterrupt:
+                    return exit_codes.INTERRUPTED
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    def _fail(self, results: Any, job: JobMsg, reason: str) -> None:
+        print(f"worker {self.worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
+        failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
+        results.put(self._seal(self.coord.result(self.worker_id), failed))
+
+    def _run_job(self, session: Any, payload: bytes, results: Any) -> None:
+        from swarm_runtime.evaluation.eval_jobs import run_described_part
+
+        received = time.monotonic()
+        try:
+            if self.key is not None:
+                payload = self.key.open(self.coord.job(self.worker_id), payload)
+            job = decode(payload, JobMsg)
+        except DecodeError as exc:
+            self.counters.invalid(exc)
+            return
+        try:
+            weights = None
+            if not job.config.get("controller", {}).get("expert", False):
+                weights = self._weights(session, job)
+            fetched = time.monotonic()
+            arrays, meta = run_described_part(job.config, weights, job.initial_state)
+        except (
+            BlobUnavailable,
+            ModelFileError,
+            ValueError,
+            KeyError,
+            TypeError,
+            OSError,
+            RuntimeError,
+        ) as exc:
+            self._fail(results, job, f"{type(exc).__name__}: {exc}")
+            return
+        meta.update(
+            job=job.job,
+            attempt=job.attempt,
+            weights_sha256=job.weights_sha256,
+            worker=self.worker_id,
+            timing={"setup_s": fetched - received, "steps_s": time.monotonic() - fetched, "teardown_s": 0.0},
+        )
+        result_key = self.coord.result(self.worker_id)
+        for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(arrays, meta)):
+            results.put(self._seal(result_key, chunk))
+        self.jobs_done += 1
+
+    def _weights(self, session: Any, job: JobMsg) -> ModelWeights:
+        found = self.weights.get(job.weights_sha256)
+        if found is None:
+            blob = fetch_blob(
+                session,
+                self.coord.weights(job.weights_version),
+                f"weights-{job.weights_version}",
+                job.weights_sha256,
+                WEIGHTS_FETCH_TIMEOUT_S,
+            )
+            found = weights_from_bytes(blob, f"weights version {job.weights_version}")
+            self.weights = {job.weights_sha256: found}  # one version per round
+        return found
