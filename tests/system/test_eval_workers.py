@@ -1,8 +1,8 @@
-"""``swarm eval --collector zenoh``: an evaluation's parts on compute workers (``swarm worker
---compute``), local or started by hand as on another host, equal the local evaluation."""
+"""``swarm eval --workers``: worker processes end with the evaluation, even when it is SIGKILLed."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -10,79 +10,54 @@ import sys
 import time
 from pathlib import Path
 
-from swarm_runtime import exit_codes
-from swarm_runtime.cli import main
-from swarm_runtime.supervise.launcher import free_port
-from tests.system.conftest import ROOT, descendants, outliving
+
+def children(pid: int) -> set[int]:
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            found |= {int(c) for c in (task / "children").read_text().split()}
+        except (OSError, ValueError):
+            continue
+    return found
 
 
-def common(model: Path) -> list[str]:
-    return ["eval", "flocking", "--model", f"m={model}", "--agents", "3", "--agents", "5", "--delayed",
-            "--set", "duration=0.5", "--trajectories", "6", "--no-measure", "--quiet"]  # fmt: skip
-
-
-def same_outputs(a: Path, b: Path) -> None:
-    assert (a / "results.csv").read_text() == (b / "results.csv").read_text()
-    assert (a / "summary.json").read_text().replace(str(a), "OUT") == (
-        b / "summary.json"
-    ).read_text().replace(str(b), "OUT")
-
-
-def test_an_evaluation_on_two_local_compute_workers_equals_the_local_one(
-    tmp_path: Path, model_file: Path
-) -> None:
-    assert main([*common(model_file), "--out", str(tmp_path / "local")]) == 0
-    coordinated = tmp_path / "coordinated"
-    assert (
-        main([*common(model_file), "--collector", "zenoh", "--workers", "2", "--out", str(coordinated)]) == 0
-    )
-    same_outputs(tmp_path / "local", coordinated)
-    logs = [(coordinated / "coordinator" / f"worker_{k}.log").read_text() for k in (0, 1)]
-    assert all("READY worker" in log and "(computations)" in log for log in logs)
-
-
-def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model_file: Path) -> None:
-    """Two workers join a coordinator with no local worker, as from another host: one with its
-    own key does the work; one holding another worker's key is told and never counts."""
-    assert main([*common(model_file), "--out", str(tmp_path / "local")]) == 0
-    out = tmp_path / "remote"
-    listen = f"tcp/127.0.0.1:{free_port()}"
-    chatty = [a for a in common(model_file) if a != "--quiet"]  # the coordinator's lines are the finding
-    argv = [sys.executable, "-m", "swarm_runtime.cli", *chatty, "--collector", "zenoh",
-            "--workers", "0", "--listen", listen, "--run-id", "eval-remote", "--out", str(out)]  # fmt: skip
-    evaluation = subprocess.Popen(argv, cwd=ROOT, start_new_session=True, stderr=subprocess.PIPE, text=True)
-    workers: list[subprocess.Popen[str]] = []
+def alive(pid: int) -> bool:
     try:
-        key = out / "coordinator" / "coordinator.key"
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_sigkill_of_a_parallel_evaluation_leaves_no_worker(tmp_path: Path) -> None:
+    command = [
+        sys.executable, "-m", "swarm_runtime.cli", "eval", "flocking", "--agents", "20", "--agents", "25",
+        "--trajectories", "6", "--workers", "2", "--no-measure", "--quiet", "--out", str(tmp_path / "out"),
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
+    workers: set[int] = set()
+    try:
         deadline = time.monotonic() + 60
-        while not key.is_file():
-            assert time.monotonic() < deadline and evaluation.poll() is None, "no coordinator key"
+        while time.monotonic() < deadline and len(workers) < 2:
+            workers = {
+                c for c in children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()
+            }
             time.sleep(0.1)
-        for worker, key_of in (("good", "good"), ("forger", "good")):
-            made = tmp_path / f"{worker}.key"
-            assert main(["deploy", "worker-key", str(key), key_of, "--out", str(made)]) == 0
-            command = [sys.executable, "-m", "swarm_runtime.cli", "worker", "--compute", "--run",
-                       "eval-remote", "--connect", listen, "--worker-id", worker,
-                       "--key-file", str(made)]  # fmt: skip
-            workers.append(
-                subprocess.Popen(command, cwd=ROOT, start_new_session=True, stderr=subprocess.PIPE, text=True)
-            )
-        _, err = evaluation.communicate(timeout=240)
-        assert evaluation.returncode == exit_codes.OK, err
-        assert "worker forger registers without its key" in err
-        assert "worker good joined (computations" in err
-        same_outputs(tmp_path / "local", out)
+        assert len(workers) >= 2, "the pool's workers never started"
+        descendants = children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        # A worker still importing torch (seconds on a loaded machine) starts its watchdog after.
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and any(alive(p) for p in descendants):
+            time.sleep(0.1)
+        assert not [p for p in descendants if alive(p)]
     finally:
-        children = set()
-        for proc in [evaluation, *workers]:
-            children |= descendants(proc.pid) | {proc.pid}
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-        for proc in workers:
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-        assert outliving(children, within=20) == set()
-    # a compute worker ends on SIGTERM with its documented code
-    assert [w.returncode for w in workers] == [exit_codes.TERMINATED] * 2
+        for pid in children(proc.pid) | workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
