@@ -428,6 +428,7 @@ class SimCore:
             missing = self.collector.missing(self.alive)
             ages = self.collector.ages()[None]
             actions = self.collector.close()
+            self.episode.acted(actions)
             if lockstep:
                 for note in self.episode.note_silent(t, actions, missing):
                     print(f"sim: {note}", file=sys.stderr)

@@ -66,6 +66,9 @@ class SimEpisode:
     reacked: set[int] = field(default_factory=set)
     last_sent: dict[int, int] = field(default_factory=dict)
     """Agent → last step it was sent an observation for (a gap means it must resync)."""
+    unresumed: set[int] = field(default_factory=set)
+    """Agents offered a resume that have not acted since: the offer is repeated every step (after
+    a partition a token can come back before the routes that carry the RESET, which is lost)."""
     missed_in_a_row: dict[int, int] = field(default_factory=dict)
     silent: dict[int, int] = field(default_factory=dict)
     """Agent → step since which it is not awaited: alive by its token, yet it stopped acting."""
@@ -201,12 +204,18 @@ class SimEpisode:
 
     def resuming(self, sent_to: Iterable[int], step: int) -> list[int]:
         """Of the agents sent step ``step``'s observation, those that missed steps (lost and back,
-        or restarted): they may resume at ``step``. Marks them all as sent."""
+        or restarted) and those offered a resume that have not acted since: they may resume at
+        ``step``. Marks them all as sent."""
         agents = list(sent_to)
-        gaps = [i for i in agents if step > 0 and self.last_sent.get(i) != step - 1]
+        gaps = {i for i in agents if step > 0 and self.last_sent.get(i) != step - 1}
         for i in agents:
             self.last_sent[i] = step
-        return gaps
+        self.unresumed |= gaps
+        return sorted(self.unresumed & set(agents))
+
+    def acted(self, agents: Iterable[int]) -> None:
+        """These agents' actions for a step arrived: those that were resuming have resumed."""
+        self.unresumed -= set(agents)
 
     def note_silent(self, step: int, acted: Iterable[int], missing: Iterable[int]) -> list[str]:
         """Lockstep: an agent whose token stays but that missed ``SILENT_AFTER_STEPS`` steps in a

@@ -66,7 +66,25 @@ def test_an_agent_resumes_after_a_gap_and_not_at_step_zero_or_in_sequence() -> N
     assert e.resuming([0, 1, 2], 0) == []  # step 0: nothing to resume
     assert e.resuming([0, 2], 1) == []  # 1 was not sent this step
     assert e.resuming([0, 1, 2], 2) == [1]  # 1 missed step 1
+    e.acted([0, 1, 2])
     assert e.resuming([0, 1, 2], 3) == []
+
+
+def test_a_resume_is_offered_again_every_step_until_the_agent_acts() -> None:
+    """After a partition an agent's token can come back before the routes that carry the RESET:
+    an offer made once was lost, and the agent ignored every observation until it gave up."""
+    e = episode()
+    e.resuming([0, 1, 2], 0)
+    e.acted([0, 1, 2])
+    assert e.resuming([0, 2], 1) == []  # 1 lost for a step
+    assert e.resuming([0, 1, 2], 2) == [1]
+    e.acted([0, 2])  # 1 did not act: its RESET may have been lost
+    assert e.resuming([0, 1, 2], 3) == [1]
+    assert e.resuming([0, 2], 4) == []  # not sent this step: nothing to offer it now
+    e.acted([0, 2])
+    assert e.resuming([0, 1, 2], 5) == [1]  # a gap again, and still not resumed
+    e.acted([1])
+    assert e.resuming([0, 1, 2], 6) == []
 
 
 def test_reports_are_awaited_from_agents_that_ran_and_were_not_lost_for_good() -> None:
