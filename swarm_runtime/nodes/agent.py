@@ -240,7 +240,10 @@ class AgentNode:
             return
         previous = (self.episodes.episode, self.episodes.nonce)
         verdict = self.episodes.on_reset(msg.episode, msg.nonce, msg.rejoining, config.agents)
-        self.node_counters.add(verdict.value)
+        repeated = (
+            verdict is ResetVerdict.RESYNC and self.core is not None and not self.core.resume_is_new(msg.step)
+        )
+        self.node_counters.add("resyncs_repeated" if repeated else verdict.value)
         if verdict is ResetVerdict.CONFLICT:
             self._conflicting_reset(msg)
             return

@@ -223,6 +223,13 @@ class AgentProtocol:
         return np.concatenate(blocks) * (1.0 + TAP_BOUND_TOLERANCE) + TAP_BOUND_TOLERANCE
 
     # ------------------------------------------------------------------ inputs
+    def resume_is_new(self, step: int) -> bool:
+        """Whether a resume at ``step`` lets this agent skip steps it has not seen. The sim
+        repeats its offer every step until the agent acts: an offer made while an earlier one is
+        unused, or for no later step than the next, is such a repeat."""
+        seen = self.pending.obs.step if self.pending is not None else self.last_step
+        return not self._jump_allowed and step > seen + 1
+
     def resync(self, step: int) -> list[Send]:
         """The sim announced (in a repeated RESET) that this agent resumes at ``step``."""
         self._expect_from = max(step, self.last_step + 1)

@@ -26,7 +26,9 @@ class ResetVerdict(StrEnum):
     SIT_OUT = "episodes_sat_out"
     """A new episode whose team is smaller than this agent's index: it sits it out."""
     RESYNC = "resyncs"
-    """The episode under way resumes this agent at a later step (it missed some)."""
+    """The episode under way resumes this agent at a later step (it missed some). The sim repeats
+    the offer every step until the agent acts; the agent counts a repeat of an offer it has not
+    used yet as ``resyncs_repeated``."""
     REPEATED = "resets_repeated"
     """The same RESET again (for agents that rejoin), or a conflicting one already answered."""
     CONFLICT = "resets_conflicting"

@@ -186,6 +186,13 @@ def test_a_repeated_reset_resyncs_only_the_agents_it_names(weights_file: Path) -
     deliver(node, "reset", reset(weights_file, episode=0, step=9, rejoining=(2,)))
     assert core.pending is not None and core.pending.obs.step == 9 and sent  # its aggregate went out
     assert node.node_counters.counts["resyncs"] == 1
+    # the sim offers the resume every step until the agent acts: a repeat skips nothing
+    deliver(node, "reset", reset(weights_file, episode=0, step=10, rejoining=(2,)))
+    assert node.node_counters.counts["resyncs"] == 1 and node.node_counters.counts["resyncs_repeated"] == 1
+    assert core.pending is not None and core.pending.obs.step == 9  # the step under way goes on
+    # an offer while the last one is unused (no observation taken since) repeats it too
+    deliver(node, "reset", reset(weights_file, episode=0, step=30, rejoining=(2,)))
+    assert node.node_counters.counts["resyncs"] == 1 and node.node_counters.counts["resyncs_repeated"] == 2
 
 
 def alive_sim(live: bool) -> Delivery:
