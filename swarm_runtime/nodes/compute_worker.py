@@ -4,7 +4,7 @@
 worker does (a liveliness token ``swarm/{run}/coord/worker/{w}`` and a queryable that says it
 runs computations) and serves its compute jobs one at a time: fetch the job's weights from the
 coordinator (chunked, hash-checked; cached) unless the job needs none, run the described
-computation (an evaluation's part: :func:`~swarm_runtime.evaluation.eval_jobs.run_described_part`)
+computation (an evaluation's part, a batched sweep cell: :mod:`swarm_runtime.evaluation.compute_jobs`)
 and send the result back chunked, tagged with its key. A job it cannot run is answered with a
 failure and its reason; Ctrl-C or SIGTERM ends it.
 """
@@ -15,18 +15,16 @@ import contextlib
 import os
 import signal
 import socket
-import sys
 import time
 from collections import deque
 from typing import Any
 
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key
-from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads, fetch_blob
+from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads
 from swarm_runtime.comm.keys import CoordinatorKeys
 from swarm_runtime.comm.messages import (
     DecodeError,
-    JobFailedMsg,
     JobMsg,
     MessageCounters,
     WorkerInfoMsg,
@@ -34,9 +32,9 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
-from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
+from swarm_runtime.model.weights import ModelFileError
 from swarm_runtime.nodes.inbox import Inbox
-from swarm_runtime.nodes.worker import WEIGHTS_FETCH_TIMEOUT_S, result_blob
+from swarm_runtime.nodes.worker import RoundWeights, result_blob, send_failure
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
@@ -54,8 +52,7 @@ class ComputeWorker:
         self.coord = CoordinatorKeys(run_id)
         self.inbox = Inbox()
         self.counters = MessageCounters()
-        self.weights: dict[str, ModelWeights] = {}
-        """SHA-256 → the round's weights (one version kept)."""
+        self.weights = RoundWeights()
         self.jobs_done = 0
 
     def _seal(self, key_expr: str, payload: bytes) -> bytes:
@@ -102,12 +99,10 @@ class ComputeWorker:
             signal.signal(signal.SIGTERM, previous)
 
     def _fail(self, results: Any, job: JobMsg, reason: str) -> None:
-        print(f"worker {self.worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
-        failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
-        results.put(self._seal(self.coord.result(self.worker_id), failed))
+        send_failure(results, self.key, self.coord.result(self.worker_id), self.worker_id, job, reason)
 
     def _run_job(self, session: Any, payload: bytes, results: Any) -> None:
-        from swarm_runtime.evaluation.eval_jobs import run_described_part
+        from swarm_runtime.evaluation.compute_jobs import needs_weights, run_compute_job
 
         received = time.monotonic()
         try:
@@ -119,10 +114,10 @@ class ComputeWorker:
             return
         try:
             weights = None
-            if not job.config.get("controller", {}).get("expert", False):
-                weights = self._weights(session, job)
+            if needs_weights(job.config):
+                weights = self.weights.get(session, self.coord, job)[1]
             fetched = time.monotonic()
-            arrays, meta = run_described_part(job.config, weights, job.initial_state)
+            arrays, meta = run_compute_job(job.config, weights, job.initial_state)
         except (
             BlobUnavailable,
             ModelFileError,
@@ -145,17 +140,3 @@ class ComputeWorker:
         for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(arrays, meta)):
             results.put(self._seal(result_key, chunk))
         self.jobs_done += 1
-
-    def _weights(self, session: Any, job: JobMsg) -> ModelWeights:
-        found = self.weights.get(job.weights_sha256)
-        if found is None:
-            blob = fetch_blob(
-                session,
-                self.coord.weights(job.weights_version),
-                f"weights-{job.weights_version}",
-                job.weights_sha256,
-                WEIGHTS_FETCH_TIMEOUT_S,
-            )
-            found = weights_from_bytes(blob, f"weights version {job.weights_version}")
-            self.weights = {job.weights_sha256: found}  # one version per round
-        return found

@@ -68,6 +68,37 @@ def result_blob(arrays: dict[str, Any], meta: dict[str, Any]) -> bytes:
     return buffer.getvalue()
 
 
+class RoundWeights:
+    """A worker's weights of the current round: fetched from the coordinator once (chunked,
+    hash-checked) and kept, as bytes (what a sim serves its agents) and parsed, until a job of
+    another round needs others."""
+
+    def __init__(self) -> None:
+        self._kept: tuple[str, bytes, ModelWeights] | None = None
+
+    def get(self, session: Session, coord: CoordinatorKeys, job: JobMsg) -> tuple[bytes, ModelWeights]:
+        if self._kept is None or self._kept[0] != job.weights_sha256:
+            name = f"weights-{job.weights_version}"
+            blob = fetch_blob(
+                session, coord.weights(job.weights_version), name, job.weights_sha256, WEIGHTS_FETCH_TIMEOUT_S
+            )
+            self._kept = (
+                job.weights_sha256,
+                blob,
+                weights_from_bytes(blob, f"weights version {job.weights_version}"),
+            )
+        return self._kept[1], self._kept[2]
+
+
+def send_failure(
+    publisher: Any, key: Key | None, key_expr: str, worker_id: str, job: JobMsg, reason: str
+) -> None:
+    """Tell the coordinator (on ``key_expr``, tagged with the worker's ``key``) that ``job`` failed, why."""
+    print(f"worker {worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
+    failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
+    publisher.put(failed if key is None else key.seal(key_expr, failed))
+
+
 class WorkerSim:
     """The worker's simulation server: one :class:`~swarm_runtime.nodes.sim.SimCore` for its
     swarm, an episode per job; :meth:`serve` returns the exit code."""
@@ -90,8 +121,7 @@ class WorkerSim:
         self.coord = CoordinatorKeys(run_id)
         self.ready_timeout_s = ready_timeout_s
         self.jobs: deque[bytes] = deque()
-        self.weights_blobs: dict[str, tuple[bytes, ModelWeights]] = {}
-        """SHA-256 → the round's weights, as bytes (served to the agents) and parsed."""
+        self.weights = RoundWeights()
         self.jobs_done = 0
 
     def _on_job(self, delivery: Delivery) -> None:
@@ -165,9 +195,7 @@ class WorkerSim:
             signal.signal(signal.SIGTERM, previous)
 
     def _fail(self, result_pub: Any, job: JobMsg, reason: str) -> None:
-        print(f"worker {self.worker_id}: job {job.job} failed: {reason}", file=sys.stderr)
-        failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason=reason[:300]))
-        result_pub.put(self._to_coordinator(self.coord.result(self.worker_id), failed))
+        send_failure(result_pub, self.key, self.coord.result(self.worker_id), self.worker_id, job, reason)
 
     def _run_job(self, session: Session, payload: bytes, end_pub: Any, result_pub: Any) -> int | None:
         """One job, start to result; returns an exit code when the worker must end."""
@@ -193,20 +221,7 @@ class WorkerSim:
             )
             return None
         try:
-            cached = self.weights_blobs.get(job.weights_sha256)
-            if cached is None:
-                blob = fetch_blob(
-                    session,
-                    self.coord.weights(job.weights_version),
-                    f"weights-{job.weights_version}",
-                    job.weights_sha256,
-                    WEIGHTS_FETCH_TIMEOUT_S,
-                )
-                weights = weights_from_bytes(blob, f"weights version {job.weights_version}")
-                cached = self.weights_blobs[job.weights_sha256] = (blob, weights)
-                for old in [d for d in self.weights_blobs if d != job.weights_sha256]:
-                    del self.weights_blobs[old]  # one version per round
-            blob, weights = cached
+            blob, weights = self.weights.get(session, self.coord, job)
             core.begin(config, None)  # the next episode, no gap: the agents take only the next one
             core.task.check_weights(weights)
             initial = read_initial_state(core.task, job.initial_state, config.agents)
