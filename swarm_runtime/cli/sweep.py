@@ -21,7 +21,7 @@ from swarm_runtime.cli.common import (
 )
 from swarm_runtime.cli.coordination import (
     add_coordinator_arguments,
-    coordinator_flags_given,
+    check_collector,
     open_coordinator,
 )
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
@@ -97,7 +97,8 @@ def _add_engine_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=1,
-        help="runtime engine: runs at a time; with --collector zenoh, local workers (0: remote only)",
+        help="runtime engine: runs at a time; with --collector zenoh, local workers (0: remote only): "
+        "swarms for the runtime engine, compute workers for the batched one",
     )
     parser.add_argument(
         "--zenoh-config",
@@ -142,20 +143,22 @@ def run(args: argparse.Namespace) -> int:
     for n in args.agents:
         if n < 2:
             raise CliError(f"--agents must be at least 2, got {n}")
-    coordinated = args.collector == "zenoh"
+    coordinated = check_collector(args)
     if args.workers < (0 if coordinated else 1):
         raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
-    if args.engine != "runtime" and (args.zenoh_config is not None or args.transport != "tcp" or coordinated):
+    if (
+        args.engine != "runtime"
+        and not coordinated
+        and (args.zenoh_config is not None or args.transport != "tcp")
+    ):
         raise CliError(
-            "--zenoh-config, --transport and --collector zenoh are for --engine runtime (agent processes); "
+            "--zenoh-config and --transport are for --engine runtime (agent processes) or --collector zenoh; "
             "batched cells are computed in this process"
         )
-    if coordinated and args.transport != "tcp":
+    if args.transport != "tcp" and (coordinated or args.engine != "runtime"):
         raise CliError(
-            "--transport is for local runs; with --collector zenoh, give --zenoh-config and --listen"
+            "--transport is for local runtime runs; with --collector zenoh, give --zenoh-config and --listen"
         )
-    if not coordinated and coordinator_flags_given(args):
-        raise CliError("--listen, --connect, --run-id and --key-file need --collector zenoh")
     transport = Transport(existing_zenoh_config(args.zenoh_config), args.transport)
     task = get_task(args.task)
     links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
@@ -186,7 +189,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         with contextlib.ExitStack() as stack:
             runner = (
-                open_coordinator(args, out, args.workers, max(spec.agents), "sweep", stack)
+                open_coordinator(
+                    args,
+                    out,
+                    args.workers,
+                    max(spec.agents),
+                    "sweep",
+                    stack,
+                    compute=spec.engine == "batched",
+                )
                 if coordinated
                 else None
             )

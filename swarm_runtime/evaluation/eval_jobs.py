@@ -46,6 +46,7 @@ def part_description(
     """What a compute worker needs to run ``part`` (JSON; the weights and states travel apart)."""
     return {
         "kind": EVAL_PART,
+        "weights": ctrl.weights is not None,
         "task": task.name,
         "task_config": task.config.model_dump(mode="json"),
         "condition": {

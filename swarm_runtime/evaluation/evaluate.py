@@ -284,12 +284,12 @@ def run_part(
 ) -> tuple[list[dict[str, Any]], Rollout[Any] | None]:
     """The task's metrics of each trajectory of ``job`` from its ``initial`` states, and its first
     trajectory's rollout when it is the picture's (the first condition, a controller's first seed)."""
-    with _one_torch_thread():
+    with one_torch_thread():
         return _rollout_metrics(task, ctrl, job, cond, initial)
 
 
 @contextlib.contextmanager
-def _one_torch_thread() -> Iterator[None]:
+def one_torch_thread() -> Iterator[None]:
     """Every job computes with one torch thread, in a worker process or in this one: a float32
     product's rounding can depend on the thread count (and, with several threads, on the load),
     and an evaluation's records must not depend on ``workers``, ``--threads`` or the machine's load."""

@@ -240,7 +240,7 @@ def link_statistics(ages: np.ndarray, adjacency: np.ndarray) -> list[dict[str, f
 
 
 # ---------------------------------------------------------------------- engines
-def _batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[dict[str, Any]]:
+def batched_cell(spec: SweepSpec, cell: Cell, weights: ModelWeights) -> list[dict[str, Any]]:
     from swarm_runtime.evaluation.delayed import delayed_links_rollout
     from swarm_runtime.run_config import default_hold_steps
 
@@ -398,12 +398,10 @@ def run_delay_sweep(
 ) -> SweepOutcome:
     """Compute every missing cell (resumable), then write CSV, JSON and heatmaps to ``out``;
     ``transport`` is how the runtime engine's runs connect. With ``runner`` (a coordinator), the
-    runtime engine's trajectories run as jobs on its worker swarms
-    (:mod:`swarm_runtime.evaluation.sweep_jobs`) instead of ``workers`` local runs at a time."""
+    runtime engine's trajectories run as jobs on its worker swarms, the batched engine's cells on
+    its compute workers (:mod:`swarm_runtime.evaluation.sweep_jobs`)."""
     from tqdm import tqdm
 
-    if runner is not None and spec.engine != "runtime":
-        raise ValueError("worker swarms run the runtime engine's trajectories; batched cells run here")
     out = Path(out)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     write_atomically(out / "sweep.json", spec.model_dump_json(indent=2))
@@ -437,12 +435,16 @@ def run_delay_sweep(
             on_cell(cell, len(results), len(cells))
 
     try:
-        if spec.engine == "batched":
+        if spec.engine == "batched" and runner is not None:
+            from swarm_runtime.evaluation.sweep_jobs import coordinated_batched_cells
+
+            coordinated_batched_cells(spec, todo, finish, bar.update, runner)
+        elif spec.engine == "batched":
             for cell in todo:
                 bar.set_postfix_str(
                     f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}"
                 )
-                finish(cell, _batched_cell(spec, cell, weights[cell.model.sha256]))
+                finish(cell, batched_cell(spec, cell, weights[cell.model.sha256]))
                 bar.update(1)
         elif runner is not None:
             from swarm_runtime.evaluation.sweep_jobs import coordinated_cells

@@ -1,5 +1,5 @@
-"""A runtime sweep's trajectories as jobs for worker swarms (``swarm sweep --engine runtime
---collector zenoh``).
+"""A sweep's work as jobs for workers (``swarm sweep --collector zenoh``): the runtime engine's
+trajectories on worker swarms, the batched engine's cells on compute workers.
 
 Every trajectory of a cell is the lockstep run config the local runtime engine starts (the same
 initial state, link seeds and robot links), handed as a job to a ``swarm worker`` by the trainer's
@@ -15,8 +15,13 @@ computes it: the task's metrics are **recomputed from the returned states** (a w
 figures are not taken), the link statistics from its aggregate ages and graph, and the drop
 counts, silent agents and reported certificate from its ``meta``. Each result is kept as
 ``runs/<cell>/<b>/result.npz`` beside the row ``result.json`` that the local engine writes too,
-so ``--resume`` reuses a trajectory whichever collector computed it. This module imports no
-Zenoh.
+so ``--resume`` reuses a trajectory whichever collector computed it.
+
+A batched cell travels as its sweep's spec and its index in the grid; a compute worker
+(``swarm worker --compute``) computes it with the very function a local sweep uses, with one
+torch thread, so its rows equal a local sweep's run with ``--threads 1`` bit for bit. Its rows
+must be one per trajectory, each a mapping of names to numbers, booleans or null. This module
+imports no Zenoh.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from swarm_runtime.evaluation.sweep import (
     trajectory_row,
 )
 from swarm_runtime.files import strict_json, write_atomically
+from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.tasks.base import Rollout, Task
 from swarm_runtime.train.coordinator import ExpectedResult, PreparedJob, RoundRunner, read_result
 
@@ -170,3 +176,94 @@ def coordinated_cells(
         if jobs:
             label = f"sweep: {model.name} (seed {spec.seed_of(model)})"
             runner.run_round(jobs, blob, version, keep, label, check)
+
+
+SWEEP_CELL = "sweep_cell"
+"""The ``kind`` of a compute job's description that is a batched sweep cell."""
+
+
+def cell_description(spec: SweepSpec, index: int) -> dict[str, Any]:
+    """What a compute worker needs to compute cell ``index`` of ``spec``'s grid (the weights travel apart)."""
+    return {"kind": SWEEP_CELL, "weights": True, "spec": spec.model_dump(mode="json"), "cell": index}
+
+
+def run_described_cell(
+    description: dict[str, Any], weights: ModelWeights | None, initial: bytes
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Compute a described batched cell (what a compute worker does): ``{"rows": [...]}``."""
+    from swarm_runtime.evaluation.evaluate import one_torch_thread
+    from swarm_runtime.evaluation.sweep import batched_cell, cells_of
+
+    if description.get("kind") != SWEEP_CELL:
+        raise ValueError(f"not a sweep cell: kind {description.get('kind')!r}")
+    if weights is None:
+        raise ValueError("a sweep cell without its model's weights")
+    spec = SweepSpec.model_validate(description["spec"])
+    cells = cells_of(spec)
+    index = int(description["cell"])
+    if not 0 <= index < len(cells):
+        raise ValueError(f"the sweep has no cell {index}")
+    with one_torch_thread():
+        rows = batched_cell(spec, cells[index], weights)
+    return {}, {"rows": json.loads(strict_json(rows, indent=None))}
+
+
+def rows_problem(meta: dict[str, Any], trajectories: int) -> str | None:
+    """Why a result's rows cannot be a cell's (None: they can)."""
+    rows = meta.get("rows")
+    if not isinstance(rows, list) or len(rows) != trajectories:
+        return f"its rows are not {trajectories} rows"
+    for row in rows:
+        if not isinstance(row, dict) or not row:
+            return "a row is not a mapping"
+        for name, value in row.items():
+            if not isinstance(name, str) or not (value is None or isinstance(value, bool | int | float)):
+                return f"{name!r} is not a number"
+    if any(set(r) != set(rows[0]) for r in rows):
+        return "its rows do not name the same fields"
+    return None
+
+
+def coordinated_batched_cells(
+    spec: SweepSpec,
+    todo: Sequence[Cell],
+    finish: Callable[[Cell, list[dict[str, Any]]], None],
+    advance: Callable[[int], None],
+    runner: RoundRunner,
+) -> None:
+    """Every cell of ``todo`` on the coordinator's compute workers, one round per model file."""
+    from swarm_runtime.evaluation.sweep import cells_of
+
+    index = {cell: i for i, cell in enumerate(cells_of(spec))}
+    by_model: dict[str, list[Cell]] = {}
+    for cell in todo:
+        by_model.setdefault(cell.model.sha256, []).append(cell)
+    owners: dict[str, Cell] = {}
+
+    def check(job_id: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> str | None:
+        if job_id not in owners:
+            return "not a cell of this sweep"
+        return ("it holds arrays no one asked for" if arrays else None) or rows_problem(
+            meta, spec.trajectories
+        )
+
+    def keep(job_id: str, data: bytes) -> None:
+        _, meta = read_result(data)
+        finish(owners[job_id], list(meta["rows"]))
+        advance(1)
+
+    for version, cells in enumerate(by_model.values(), start=1):
+        model = cells[0].model
+        blob = Path(model.path).read_bytes()
+        if hashlib.sha256(blob).hexdigest() != model.sha256:
+            raise SweepError(f"{model.path} changed since the sweep began (its SHA-256 differs)")
+        jobs = []
+        for cell in cells:
+            job_id = f"cell-{cell.key(spec)}"
+            owners[job_id] = cell
+            jobs.append(
+                PreparedJob(job_id, cell.agents, cell_description(spec, index[cell]), b"", kind="compute")
+            )
+        runner.run_round(
+            jobs, blob, version, keep, f"sweep: {model.name} (seed {spec.seed_of(model)})", check
+        )

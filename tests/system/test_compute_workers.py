@@ -1,5 +1,6 @@
-"""``swarm eval --collector zenoh``: an evaluation's parts on compute workers (``swarm worker
---compute``), local or started by hand as on another host, equal the local evaluation."""
+"""Compute workers (``swarm worker --compute``), local or started by hand as on another host:
+an evaluation's parts (``swarm eval --collector zenoh``) and a batched sweep's cells (``swarm
+sweep --collector zenoh``) equal what this process computes."""
 
 from __future__ import annotations
 
@@ -86,3 +87,19 @@ def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model
         assert outliving(children, within=20) == set()
     # a compute worker ends on SIGTERM with its documented code
     assert [w.returncode for w in workers] == [exit_codes.TERMINATED] * 2
+
+
+def test_a_batched_sweep_on_two_compute_workers_equals_the_local_one(
+    tmp_path: Path, model_file: Path
+) -> None:
+    grid = ["sweep", "flocking", "--model", f"m={model_file}", "--agents", "3", "5",
+            "--latency", "0ms", "30ms", "--drop", "0", "0.2", "--trajectories", "3", "--steps", "40",
+            "--burst", "0.1", "0.5", "--quiet"]  # fmt: skip
+    # one torch thread: a compute worker computes with one, and float32 rounding can depend on it
+    assert main([*grid, "--threads", "1", "--out", str(tmp_path / "local")]) == 0
+    coordinated = tmp_path / "coordinated"
+    assert main([*grid, "--collector", "zenoh", "--workers", "2", "--out", str(coordinated)]) == 0
+    assert (coordinated / "results.csv").read_text() == (tmp_path / "local" / "results.csv").read_text()
+    assert len(list((coordinated / "cells").glob("*.json"))) == 8
+    logs = [(coordinated / "coordinator" / f"worker_{k}.log").read_text() for k in (0, 1)]
+    assert all("(computations)" in log for log in logs)

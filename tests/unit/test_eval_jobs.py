@@ -1,7 +1,7 @@
 """An evaluation's parts as compute jobs, without a network: a fake coordinator runs each job's
 description as a compute worker does (``run_described_part``), and the evaluation must equal the
 local one; a result that is not the part's is refused. (Real compute workers:
-``tests/system/test_eval_compute_workers.py``.)"""
+``tests/system/test_compute_workers.py``.)"""
 
 from __future__ import annotations
 

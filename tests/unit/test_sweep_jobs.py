@@ -186,7 +186,93 @@ def test_a_meta_that_cannot_make_a_row_is_refused(change: Any, reason: str) -> N
     assert problem is not None and reason in problem
 
 
-def test_the_batched_engine_does_not_take_a_coordinator(spec: SweepSpec, tmp_path: Path) -> None:
-    batched = spec.model_copy(update={"engine": "batched"})
-    with pytest.raises(ValueError, match="runtime engine"):
-        run_delay_sweep(batched, tmp_path / "out", progress=False, runner=FakeCoordinator())
+class FakeComputeWorkers:
+    """Computes each batched cell as a compute worker does (``run_compute_job``)."""
+
+    run_id = "sweep-fake"
+
+    def __init__(self, tamper: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.rounds: list[tuple[int, int]] = []
+        self.refused: list[str] = []
+        self.tamper = tamper
+
+    def say(self, text: str) -> None:
+        pass
+
+    def run_round(
+        self,
+        jobs: Sequence[PreparedJob],
+        weights_blob: bytes,
+        version: int,
+        keep: Callable[[str, bytes], None],
+        label: str,
+        check: Any = None,
+    ) -> None:
+        from swarm_runtime.evaluation.compute_jobs import run_compute_job
+        from swarm_runtime.model.weights import weights_from_bytes
+
+        self.rounds.append((version, len(jobs)))
+        weights = weights_from_bytes(weights_blob, "round")
+        for job in jobs:
+            assert job.kind == "compute"
+            arrays, meta = run_compute_job(job.config, weights, job.initial_state)
+            if self.tamper is not None:
+                bad = {"rows": [dict(r) for r in meta["rows"]]}
+                self.tamper(bad)
+                problem = check(job.id, arrays, bad)
+                assert problem is not None, "a tampered result passed the screening"
+                self.refused.append(problem)
+            assert check(job.id, arrays, meta) is None
+            keep(job.id, result_blob(arrays, meta))
+
+
+def test_batched_cells_on_compute_workers_equal_the_local_sweep(spec: SweepSpec, tmp_path: Path) -> None:
+    import torch
+
+    batched = spec.model_copy(update={"engine": "batched", "steps": 20})
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)  # as a compute worker computes
+    try:
+        local = run_delay_sweep(batched, tmp_path / "local", progress=False)
+    finally:
+        torch.set_num_threads(previous)
+    fake = FakeComputeWorkers()
+    remote = run_delay_sweep(batched, tmp_path / "remote", progress=False, runner=fake)
+    assert fake.rounds == [(1, 2), (2, 2)]  # a round per model file, its two latencies
+    assert remote.records == local.records and remote.computed == 4
+    again = FakeComputeWorkers()
+    assert run_delay_sweep(batched, tmp_path / "remote", progress=False, runner=again).computed == 0
+    assert again.rounds == []  # finished cells are kept, whichever way they were computed
+
+
+@pytest.mark.parametrize(
+    ("tamper", "reason"),
+    [
+        (lambda m: m["rows"].pop(), "not 2 rows"),
+        (lambda m: m.update(rows="all good"), "not 2 rows"),
+        (lambda m: m["rows"][0].update(flocking_error="fine"), "not a number"),
+        (lambda m: m["rows"][1].update(extra=1), "same fields"),
+        (lambda m: m["rows"].__setitem__(0, {}), "not a mapping"),
+    ],
+)
+def test_a_cell_whose_rows_are_not_its_own_is_refused(
+    spec: SweepSpec, tmp_path: Path, tamper: Any, reason: str
+) -> None:
+    batched = spec.model_copy(update={"engine": "batched", "steps": 5, "latency_ms": [0.0]})
+    fake = FakeComputeWorkers(tamper)
+    run_delay_sweep(batched, tmp_path / "out", progress=False, runner=fake)
+    assert fake.refused and all(reason in p for p in fake.refused), fake.refused
+
+
+def test_a_compute_job_of_an_unknown_kind_or_cell_raises(spec: SweepSpec) -> None:
+    from swarm_runtime.evaluation.compute_jobs import run_compute_job
+    from swarm_runtime.evaluation.sweep_jobs import cell_description
+    from swarm_runtime.model.weights import load_weights
+
+    weights = load_weights(spec.models[0].path)
+    with pytest.raises(ValueError, match="no computation of kind 'mine'"):
+        run_compute_job({"kind": "mine"}, weights, b"")
+    with pytest.raises(ValueError, match="the sweep has no cell 99"):
+        run_compute_job(cell_description(spec, 99), weights, b"")
+    with pytest.raises(ValueError, match="without its model's weights"):
+        run_compute_job(cell_description(spec, 0), None, b"")
