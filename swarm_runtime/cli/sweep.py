@@ -146,19 +146,10 @@ def run(args: argparse.Namespace) -> int:
     coordinated = check_collector(args)
     if args.workers < (0 if coordinated else 1):
         raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
-    if (
-        args.engine != "runtime"
-        and not coordinated
-        and (args.zenoh_config is not None or args.transport != "tcp")
-    ):
-        raise CliError(
-            "--zenoh-config and --transport are for --engine runtime (agent processes) or --collector zenoh; "
-            "batched cells are computed in this process"
-        )
     if args.transport != "tcp" and (coordinated or args.engine != "runtime"):
-        raise CliError(
-            "--transport is for local runtime runs; with --collector zenoh, give --zenoh-config and --listen"
-        )
+        raise CliError("--transport is for local runtime runs; with --collector zenoh, give --zenoh-config")
+    if args.engine != "runtime" and not coordinated and args.zenoh_config is not None:
+        raise CliError("--zenoh-config is for --engine runtime or --collector zenoh (batched cells run here)")
     transport = Transport(existing_zenoh_config(args.zenoh_config), args.transport)
     task = get_task(args.task)
     links = impairment_from_args(args, 0.0, 0.0, 0.0, 0)
@@ -188,19 +179,9 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     try:
         with contextlib.ExitStack() as stack:
-            runner = (
-                open_coordinator(
-                    args,
-                    out,
-                    args.workers,
-                    max(spec.agents),
-                    "sweep",
-                    stack,
-                    compute=spec.engine == "batched",
-                )
-                if coordinated
-                else None
-            )
+            runner, batched = None, spec.engine == "batched"  # a batched sweep's workers compute only
+            if coordinated:
+                runner = open_coordinator(args, out, args.workers, max(spec.agents), "sweep", stack, batched)
             outcome = run_delay_sweep(
                 spec,
                 out,

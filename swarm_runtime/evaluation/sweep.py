@@ -414,7 +414,6 @@ def run_delay_sweep(
             results[cell.key(spec)] = json.loads(path.read_text())["rows"]
         else:
             todo.append(cell)
-    weights = {m.sha256: load_weights(m.path) for m in spec.models}
     units = len(todo) * (spec.trajectories if spec.engine == "runtime" else 1)
     bar = tqdm(
         total=units,
@@ -435,21 +434,15 @@ def run_delay_sweep(
             on_cell(cell, len(results), len(cells))
 
     try:
-        if spec.engine == "batched" and runner is not None:
-            from swarm_runtime.evaluation.sweep_jobs import coordinated_batched_cells
+        if runner is not None:
+            from swarm_runtime.evaluation import sweep_jobs
 
-            coordinated_batched_cells(spec, todo, finish, bar.update, runner)
+            if spec.engine == "batched":
+                sweep_jobs.coordinated_batched_cells(spec, todo, finish, bar.update, runner)
+            else:
+                sweep_jobs.coordinated_cells(spec, todo, out, finish, bar.update, runner)
         elif spec.engine == "batched":
-            for cell in todo:
-                bar.set_postfix_str(
-                    f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}"
-                )
-                finish(cell, batched_cell(spec, cell, weights[cell.model.sha256]))
-                bar.update(1)
-        elif runner is not None:
-            from swarm_runtime.evaluation.sweep_jobs import coordinated_cells
-
-            coordinated_cells(spec, todo, out, finish, bar.update, runner)
+            _local_batched_cells(spec, todo, finish, bar)
         else:
             _runtime_cells(spec, todo, out, max(1, workers), finish, bar, transport)
     finally:
@@ -469,6 +462,17 @@ def run_delay_sweep(
     summary = summarize_sweep(spec, records)
     paths = write_sweep_outputs(spec, records, summary, out)
     return SweepOutcome(records=records, summary=summary, paths=paths, computed=len(todo))
+
+
+def _local_batched_cells(
+    spec: SweepSpec, todo: Sequence[Cell], finish: Callable[[Cell, list[dict[str, Any]]], None], bar: Any
+) -> None:
+    """Each cell in this process, one after another."""
+    weights = {m.sha256: load_weights(m.path) for m in spec.models}
+    for cell in todo:
+        bar.set_postfix_str(f"{cell.model.name} N={cell.agents} {cell.latency_ms:g}ms drop {cell.drop:g}")
+        finish(cell, batched_cell(spec, cell, weights[cell.model.sha256]))
+        bar.update(1)
 
 
 def _runtime_cells(

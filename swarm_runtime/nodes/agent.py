@@ -262,24 +262,10 @@ class AgentNode:
             self.hear_aggregates(None)
             return
         self.hear_aggregates(config.addressed)  # before the ack: the router knows it before step 0
-        refused, cert = None, None
-        self._episode_diss, self._episode_weights = [], ""
-        try:
-            weights = self._weights(msg.weights_version, msg.weights_sha256)
-            # The task's config and class say what the agent needs; the task itself is not built.
-            spec = task_config(config.task, config.task_config)
-            task_class(config.task).check_weights(weights)
-            cert = self._certificate(msg.weights_sha256, weights)
-            self._episode_diss = cert.diss_values
-            self._episode_weights = msg.weights_sha256
-            if config.require_diss and not cert.diss:
-                details = cert.verdict().removeprefix("not δISS ")
-                refused = f"the model is not certified δISS {details} and the run requires it"
-        except (BlobUnavailable, ModelFileError, ValueError) as exc:
-            refused = str(exc)[:300]
-            self.node_counters.add("models_refused")  # unreadable, unfit or not served
+        weights, spec, cert, refused = self._episode_model(msg, config)
         token = secrets.token_hex(16)
         if refused is None:
+            assert weights is not None and spec is not None
             # a process that joins an episode under way (it was restarted) starts where the sim says
             resume = msg.step if self.agent_id in msg.rejoining else 0
             build: Callable[..., AgentProtocol] = AgentProtocol
@@ -311,6 +297,28 @@ class AgentNode:
         else:
             print(f"agent {self.agent_id}: refusing episode {msg.episode}: {refused}", file=sys.stderr)
         self._send_ack(msg, msg.nonce, token, refused, cert)
+
+    def _episode_model(
+        self, msg: ResetMsg, config: RunConfig
+    ) -> tuple[ModelWeights | None, Any, ModelCertificate | None, str | None]:
+        """The episode's weights, task config and certificate, or why this agent refuses them."""
+        weights, spec, cert, refused = None, None, None, None
+        self._episode_diss, self._episode_weights = [], ""
+        try:
+            weights = self._weights(msg.weights_version, msg.weights_sha256)
+            # The task's config and class say what the agent needs; the task itself is not built.
+            spec = task_config(config.task, config.task_config)
+            task_class(config.task).check_weights(weights)
+            cert = self._certificate(msg.weights_sha256, weights)
+            self._episode_diss = cert.diss_values
+            self._episode_weights = msg.weights_sha256
+            if config.require_diss and not cert.diss:
+                details = cert.verdict().removeprefix("not δISS ")
+                refused = f"the model is not certified δISS {details} and the run requires it"
+        except (BlobUnavailable, ModelFileError, ValueError) as exc:
+            refused = str(exc)[:300]
+            self.node_counters.add("models_refused")  # unreadable, unfit or not served
+        return weights, spec, cert, refused
 
     def _send_ack(
         self,

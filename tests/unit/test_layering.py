@@ -175,7 +175,7 @@ LONG_FUNCTIONS = {
     "swarm_runtime/deploy/plan.py": {"write_plan"},
     "swarm_runtime/evaluation/study.py": {"check_claim", "_report"},
     "swarm_runtime/evaluation/evaluate.py": {"run_evaluation"},
-    "swarm_runtime/nodes/worker.py": {"run_worker", "_run_job"},
+    "swarm_runtime/nodes/worker.py": {"run_worker"},
     "swarm_runtime/outputs/live_view.py": {"publish"},
     "swarm_runtime/plots.py": {"plot_sweep_heatmaps"},
     "swarm_runtime/protocol/agent.py": {"__init__"},

@@ -189,7 +189,7 @@ def test_the_same_file_twice_under_one_name_is_refused(
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--zenoh-config", "z.json5"], "are for --engine runtime"),  # the batched engine computes here
+        (["--zenoh-config", "z.json5"], "is for --engine runtime"),  # the batched engine computes here
         (["--transport", "tls"], "--transport is for local runtime runs"),
         (["--collector", "zenoh", "--transport", "tls"], "--transport is for local runtime runs"),
         (["--engine", "runtime", "--listen", "tcp/127.0.0.1:1"], "need --collector zenoh"),
