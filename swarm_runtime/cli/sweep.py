@@ -147,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < (0 if coordinated else 1):
         raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
     if args.transport != "tcp" and (coordinated or args.engine != "runtime"):
-        raise CliError("--transport is for local runtime runs; with --collector zenoh, give --zenoh-config")
+        raise CliError(
+            "--transport is for --engine runtime's local runs; with --collector zenoh, give --zenoh-config"
+        )
     if args.engine != "runtime" and not coordinated and args.zenoh_config is not None:
         raise CliError("--zenoh-config is for --engine runtime or --collector zenoh (batched cells run here)")
     transport = Transport(existing_zenoh_config(args.zenoh_config), args.transport)

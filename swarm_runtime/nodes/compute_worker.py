@@ -38,6 +38,9 @@ from swarm_runtime.nodes.worker import RoundWeights, result_blob, send_failure
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
+CONNECT_RETRY_S = 60.0
+"""How long a compute worker keeps trying to reach its router (one started before the coordinator's)."""
+
 COMPUTE_AGENTS_MAX = 4096
 """What a compute worker registers as its largest team: it runs a part of any team size."""
 
@@ -72,7 +75,7 @@ class ComputeWorker:
     def serve(self) -> int:
         previous = signal.signal(signal.SIGTERM, raise_terminated)
         try:
-            with open_session(self.zenoh) as session, contextlib.ExitStack() as stack:
+            with open_session(self.zenoh, CONNECT_RETRY_S) as session, contextlib.ExitStack() as stack:
                 sub = session.declare_subscriber(
                     self.coord.job(self.worker_id), self.inbox.sink(EventKind.JOB)
                 )

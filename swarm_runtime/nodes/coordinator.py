@@ -39,6 +39,11 @@ NO_WORKER_HINT_S = 20.0
 """After this long with jobs queued and no worker able to take them, say how to add one."""
 
 
+INFO_RETRY_S = 1.0
+"""A worker whose token came before its queryable could be reached (no answer at all) is asked
+again after this long, as long as its token stays."""
+
+
 MAX_WORKERS = 1024
 """Most workers registered at once: registrations past it are refused (and counted)."""
 
@@ -54,13 +59,18 @@ class Coordinator:
         job_timeout_s: float = 600.0,
         join_hint: str = "",
         key: Key | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.keys = CoordinatorKeys(run_id)
+        self.clock = clock
+        """When to ask again an unanswered registration (injected by tests)."""
         self.key = key if key is not None else Key.generate()
         """The coordinator's secret (comm/auth.py): worker w holds only its own derived one, and a
         registration, result or failure counts only with w's tag; a job goes out with it."""
         self._worker_keys: dict[str, Key] = {}
         self._told_unkeyed: set[str] = set()
+        self._info_retry: dict[str, float] = {}
+        """Worker → when to ask again for the registration it did not answer (its token came first)."""
         self.refused_workers: dict[str, str] = {}
         """Worker id → why its registration was refused (two workers under one id)."""
         self.run_id = run_id
@@ -119,9 +129,11 @@ class Coordinator:
         assert self.session is not None
         key_expr = self.keys.info(worker)
         found: list[WorkerInfoMsg] = []
+        answered = False
         for reply in self.session.get(key_expr, timeout=5.0):
             if reply.ok is None:
                 continue
+            answered = True
             try:
                 payload = self.worker_key(worker).open(key_expr, reply.ok.payload.to_bytes())
                 info = decode(payload, WorkerInfoMsg)
@@ -144,10 +156,27 @@ class Coordinator:
                 f"refusing worker {worker}: {self.refused_workers[worker]}; give each its own --worker-id"
             )
             return None
+        if not answered and len(self._info_retry) < MAX_WORKERS:
+            # A liveliness token can reach us before the worker's queryable is routable: no answer
+            # yet is not a refusal. Asked again while its token stays (it used to be ignored for good).
+            self._info_retry[worker] = self.clock() + INFO_RETRY_S
+            self.counters.add("worker_info_unanswered")
         return found[0] if found else None
 
-    def _on_worker(self, key: str, live: bool, book: JobBook | None) -> None:
+    def retry_registrations(self, book: JobBook | None) -> None:
+        """Ask again the workers whose registration went unanswered, once their time has come."""
+        now = self.clock()
+        for worker, when in list(self._info_retry.items()):
+            if when <= now:
+                del self._info_retry[worker]
+                self.on_worker(self.keys.worker(worker), True, book)
+
+    def on_worker(self, key: str, live: bool, book: JobBook | None) -> None:
+        """A worker's liveliness token came (``live``) or went: register it, or drop it and give
+        its job back."""
         worker = CoordinatorKeys.last_chunk(key)
+        if not live:
+            self._info_retry.pop(worker, None)
         if live:
             if worker not in self.workers and len(self.workers) >= MAX_WORKERS:
                 self.counters.add("workers_over_limit")
@@ -188,9 +217,10 @@ class Coordinator:
         """Wait until ``count`` workers have registered (or ``timeout``); returns how many have."""
         deadline = time.monotonic() + timeout
         while len(self.workers) < count and time.monotonic() < deadline:
-            delivery = self.inbox.get(timeout=deadline - time.monotonic())
+            delivery = self.inbox.get(timeout=min(INFO_RETRY_S, max(0.0, deadline - time.monotonic())))
             if delivery is not None and delivery.kind == EventKind.WORKER:
-                self._on_worker(delivery.key, delivery.live, None)
+                self.on_worker(delivery.key, delivery.live, None)
+            self.retry_registrations(None)
         return len(self.workers)
 
     # ------------------------------------------------------------------ rounds
@@ -241,7 +271,7 @@ class Coordinator:
                     )
                 delivery = self.inbox.get(timeout=0.5)
                 if delivery is not None and delivery.kind == EventKind.WORKER:
-                    self._on_worker(delivery.key, delivery.live, book)
+                    self.on_worker(delivery.key, delivery.live, book)
                 elif delivery is not None and delivery.kind == EventKind.RESULT:
                     worker = CoordinatorKeys.last_chunk(delivery.key)
                     payload = self._from_worker(worker, delivery.key, delivery.payload)
@@ -251,6 +281,7 @@ class Coordinator:
                         assembler = assemblers.setdefault(worker, Assembler(self.counters))
                         if self.on_result(worker, payload, assembler, book, digest, keep, check):
                             bar.update(1)
+                self.retry_registrations(book)
                 for job_id in book.expire():
                     self.say(f"job {job_id} timed out after {self.job_timeout_s:g} s; queued again")
                 bar.set_postfix(workers=book.alive, busy=book.busy, refresh=False)

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -59,7 +60,11 @@ def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model
         while not key.is_file():
             assert time.monotonic() < deadline and evaluation.poll() is None, "no coordinator key"
             time.sleep(0.1)
-        for worker, key_of in (("good", "good"), ("forger", "good")):
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(evaluation.stderr or ()), daemon=True)
+        reader.start()
+
+        def start_worker(worker: str, key_of: str) -> None:
             made = tmp_path / f"{worker}.key"
             assert main(["deploy", "worker-key", str(key), key_of, "--out", str(made)]) == 0
             command = [sys.executable, "-m", "swarm_runtime.cli", "worker", "--compute", "--run",
@@ -68,10 +73,20 @@ def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model
             workers.append(
                 subprocess.Popen(command, cwd=ROOT, start_new_session=True, stderr=subprocess.PIPE, text=True)
             )
-        _, err = evaluation.communicate(timeout=240)
+
+        # The forger first, alone: the evaluation cannot finish before the coordinator has
+        # looked at it (with the good worker first, it could, and the test raced).
+        start_worker("forger", "good")
+        deadline = time.monotonic() + 90
+        while not any("worker forger registers without its key" in line for line in lines):
+            assert time.monotonic() < deadline and evaluation.poll() is None, "".join(lines)
+            time.sleep(0.1)
+        start_worker("good", "good")
+        evaluation.wait(timeout=240)
+        reader.join(timeout=10)
+        err = "".join(lines)
         assert evaluation.returncode == exit_codes.OK, err
-        assert "worker forger registers without its key" in err
-        assert "worker good joined (computations" in err
+        assert "worker good joined (computations" in err and "worker forger joined" not in err
         same_outputs(tmp_path / "local", out)
     finally:
         children = set()

@@ -247,3 +247,52 @@ def test_a_result_or_failure_from_a_worker_not_given_the_attempt_is_ignored(
     assert round_.book.counts["failures_not_holder"] == 3 and round_.book.jobs["j0"].failures == []
     assert round_.send(result_blob(arrays, meta()))  # the holder's own
     assert round_.kept == ["j0"]
+
+
+class _Reply:
+    def __init__(self, payload: bytes) -> None:
+        self.ok = type("Sample", (), {"payload": type("Bytes", (), {"to_bytes": lambda _self: payload})()})()
+
+
+class _Session:
+    """Answers the registration query with ``answers`` in turn (a list of replies each time)."""
+
+    def __init__(self, answers: list[list[bytes]]) -> None:
+        self.answers = answers
+        self.asked = 0
+
+    def get(self, key_expr: str, timeout: float) -> list[_Reply]:
+        self.asked += 1
+        return [_Reply(p) for p in (self.answers.pop(0) if self.answers else [])]
+
+
+def test_a_worker_whose_token_came_before_its_queryable_is_asked_again() -> None:
+    """No answer at all is not a refusal: the worker is asked again, and joins."""
+    from swarm_runtime.comm.keys import CoordinatorKeys
+    from swarm_runtime.comm.messages import WorkerInfoMsg, encode
+    from swarm_runtime.nodes import coordinator as module
+
+    now = [100.0]
+    coordinator = Coordinator("retry-test", ZenohOptions(), progress=False, clock=lambda: now[0])
+    keys = CoordinatorKeys("retry-test")
+    info = WorkerInfoMsg(worker="w1", agents_max=4, host="h", pid=1, kind="compute")
+    sealed = coordinator.worker_key("w1").seal(keys.info("w1"), encode(info))
+    coordinator.session = _Session([[], [sealed]])  # type: ignore[assignment]
+    book = JobBook([Job("j0", 3, kind="compute")], clock=lambda: 0.0)
+    coordinator.on_worker(keys.worker("w1"), True, book)
+    assert coordinator.workers == {} and coordinator.counters.as_dict()["worker_info_unanswered"] == 1
+    coordinator.retry_registrations(book)  # not yet: its time has not come
+    assert coordinator.session.asked == 1  # type: ignore[attr-defined]
+    now[0] += module.INFO_RETRY_S
+    coordinator.retry_registrations(book)
+    assert coordinator.workers == {"w1": 4} and coordinator.worker_kinds == {"w1": "compute"}
+    assert [(w, j.id) for w, j, _ in book.assignments()] == [("w1", "j0")]
+    coordinator.retry_registrations(book)
+    assert coordinator.session.asked == 2  # type: ignore[attr-defined]  # joined: not asked again
+    # a token that goes while its worker is unanswered is not asked again
+    coordinator.session = _Session([[]])  # type: ignore[assignment]
+    coordinator.on_worker(keys.worker("w2"), True, book)
+    coordinator.on_worker(keys.worker("w2"), False, book)
+    now[0] += module.INFO_RETRY_S
+    coordinator.retry_registrations(book)
+    assert coordinator.session.asked == 1  # type: ignore[attr-defined]

@@ -190,13 +190,13 @@ def test_the_same_file_twice_under_one_name_is_refused(
     ("extra", "message"),
     [
         (["--zenoh-config", "z.json5"], "is for --engine runtime"),  # the batched engine computes here
-        (["--transport", "tls"], "--transport is for local runtime runs"),
-        (["--collector", "zenoh", "--transport", "tls"], "--transport is for local runtime runs"),
+        (["--transport", "tls"], "--transport is for --engine runtime's local runs"),
+        (["--collector", "zenoh", "--transport", "tls"], "--transport is for --engine runtime's local runs"),
         (["--engine", "runtime", "--listen", "tcp/127.0.0.1:1"], "need --collector zenoh"),
         (["--engine", "runtime", "--key-file", "k.key"], "need --collector zenoh"),
         (
             ["--engine", "runtime", "--collector", "zenoh", "--transport", "tls"],
-            "--transport is for local runtime runs",
+            "--transport is for --engine runtime's local runs",
         ),
         (["--engine", "runtime", "--collector", "zenoh", "--workers", "-1"], "at least 0"),
         (["--engine", "runtime", "--workers", "0"], "at least 1"),
