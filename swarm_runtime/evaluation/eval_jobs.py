@@ -16,7 +16,6 @@ where one was asked for, with its shapes. This module imports no Zenoh.
 from __future__ import annotations
 
 import io
-import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,6 +27,7 @@ from swarm_runtime.evaluation.evaluate import (
     first_trajectory_wanted,
     run_part,
 )
+from swarm_runtime.evaluation.stats import records_problem
 from swarm_runtime.files import read_npz
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.model.support import SupportKind
@@ -105,44 +105,13 @@ def run_described_part(
     if states.batch != part.stop - part.first or states.num_agents != cond.agents:
         raise ValueError("its initial states are not the part's trajectories")
     found, example = run_part(task, ctrl, part, cond, states)
-    arrays = {} if example is None else rollout_arrays(example)
+    arrays = {} if example is None else example.to_arrays()
     return arrays, {"metrics": found}
-
-
-def rollout_arrays(rollout: Rollout[Any]) -> dict[str, np.ndarray]:
-    arrays: dict[str, np.ndarray] = {f"state.{k}": v for k, v in rollout.states.arrays().items()}
-    arrays.update(observations=rollout.observations, actions=rollout.actions, adjacency=rollout.adjacency)
-    return arrays
-
-
-def arrays_rollout(task: Task[Any, Any], arrays: dict[str, np.ndarray]) -> Rollout[Any]:
-    return Rollout(
-        states=task.state_type.from_arrays(
-            {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
-        ),
-        observations=arrays["observations"],
-        actions=arrays["actions"],
-        expert_actions=None,
-        adjacency=arrays["adjacency"],
-    )
 
 
 def metrics_problem(meta: dict[str, Any], trajectories: int) -> str | None:
     """Why a result's metrics cannot be the part's (None: they can)."""
-    found = meta.get("metrics")
-    if not isinstance(found, list) or len(found) != trajectories:
-        return f"its metrics are not {trajectories} records"
-    for record in found:
-        if not isinstance(record, dict) or not record:
-            return "a metrics record is not a mapping"
-        for name, value in record.items():
-            if not isinstance(name, str) or not (value is None or isinstance(value, bool | int | float)):
-                return f"metric {name!r} is not a number"
-            if isinstance(value, float) and math.isinf(value):
-                return f"metric {name!r} is infinite"
-    if any(set(r) != set(found[0]) for r in found):
-        return "its records do not name the same metrics"
-    return None
+    return records_problem(meta.get("metrics"), trajectories, "metrics records")
 
 
 def example_problem(arrays: dict[str, np.ndarray], wanted: bool, agents: int) -> str | None:
@@ -198,7 +167,7 @@ def coordinated_parts(
     def keep(job_id: str, data: bytes) -> None:
         part, wanted = owners[job_id]
         arrays, meta = read_result(data)
-        finish(part, list(meta["metrics"]), arrays_rollout(task, arrays) if wanted else None)
+        finish(part, list(meta["metrics"]), Rollout.from_arrays(task.state_type, arrays) if wanted else None)
 
     ordered = sorted(rounds, key=lambda key: key != "expert")
     for version, key in enumerate(ordered, start=1):

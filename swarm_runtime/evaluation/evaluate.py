@@ -426,15 +426,7 @@ class _Parts:
         if rollout_path.is_file():
             with np.load(rollout_path) as data:
                 arrays = dict(data)
-            example = Rollout(
-                states=self._state_type.from_arrays(
-                    {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
-                ),
-                observations=arrays["observations"],
-                actions=arrays["actions"],
-                expert_actions=None,
-                adjacency=arrays["adjacency"],
-            )
+            example = Rollout.from_arrays(self._state_type, arrays)
         return found, example
 
     def save(self, job: EvalPart, found: list[dict[str, Any]], example: Rollout[Any] | None) -> None:

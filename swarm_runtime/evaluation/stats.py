@@ -185,3 +185,21 @@ def oriented_pairs(names: Sequence[str], certified: Callable[[str], bool]) -> li
         for i, a in enumerate(names)
         for b in names[i + 1 :]
     ]
+
+
+def records_problem(records: Any, count: int, what: str) -> str | None:
+    """Why ``records`` (a worker's metrics or rows) are not ``count`` records of one shape: each
+    a mapping of the same names to finite numbers, booleans or null (None: they are)."""
+    if not isinstance(records, list) or len(records) != count:
+        return f"its {what} are not {count}"
+    for record in records:
+        if not isinstance(record, dict) or not record:
+            return f"one of its {what} is not a mapping"
+        for name, value in record.items():
+            if not isinstance(name, str) or not (value is None or isinstance(value, bool | int | float)):
+                return f"{name!r} is not a number"
+            if isinstance(value, float) and math.isinf(value):
+                return f"{name!r} is infinite"
+    if any(set(r) != set(records[0]) for r in records):
+        return f"its {what} do not name the same fields"
+    return None

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from swarm_runtime.evaluation.stats import records_problem
 from swarm_runtime.evaluation.sweep import (
     COORDINATED_MODEL,
     Cell,
@@ -79,16 +80,7 @@ def meta_problem(meta: dict[str, Any]) -> str | None:
 
 def recomputed_metrics(task: Task[Any, Any], arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     """The task's metrics of a returned trajectory, computed from its states and graph."""
-    rollout: Rollout[Any] = Rollout(
-        states=task.state_type.from_arrays(
-            {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
-        ),
-        observations=arrays["observations"],
-        actions=arrays["actions"],
-        expert_actions=None,
-        adjacency=arrays["adjacency"],
-    )
-    return dict(task.metrics(rollout)[0])
+    return dict(task.metrics(Rollout.from_arrays(task.state_type, arrays))[0])
 
 
 def result_row(task: Task[Any, Any], arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
@@ -210,18 +202,7 @@ def run_described_cell(
 
 def rows_problem(meta: dict[str, Any], trajectories: int) -> str | None:
     """Why a result's rows cannot be a cell's (None: they can)."""
-    rows = meta.get("rows")
-    if not isinstance(rows, list) or len(rows) != trajectories:
-        return f"its rows are not {trajectories} rows"
-    for row in rows:
-        if not isinstance(row, dict) or not row:
-            return "a row is not a mapping"
-        for name, value in row.items():
-            if not isinstance(name, str) or not (value is None or isinstance(value, bool | int | float)):
-                return f"{name!r} is not a number"
-    if any(set(r) != set(rows[0]) for r in rows):
-        return "its rows do not name the same fields"
-    return None
+    return records_problem(meta.get("rows"), trajectories, "rows")
 
 
 def coordinated_batched_cells(

@@ -144,6 +144,25 @@ class Rollout(Generic[StateT]):
     adjacency: Array
     """(B, T, N, N) communication graph used at each step."""
 
+    def to_arrays(self) -> dict[str, Array]:
+        """Its arrays by name, the states' as ``state.<field>`` (the expert's labels left out)."""
+        arrays: dict[str, Array] = {f"state.{k}": v for k, v in self.states.arrays().items()}
+        arrays.update(observations=self.observations, actions=self.actions, adjacency=self.adjacency)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, state_type: type[StateT], arrays: dict[str, Array]) -> Rollout[StateT]:
+        """The rollout that :meth:`to_arrays` (or a run's trajectory) holds, without expert labels."""
+        return cls(
+            states=state_type.from_arrays(
+                {k.removeprefix("state."): v for k, v in arrays.items() if k.startswith("state.")}
+            ),
+            observations=arrays["observations"],
+            actions=arrays["actions"],
+            expert_actions=None,
+            adjacency=arrays["adjacency"],
+        )
+
 
 @dataclasses.dataclass(frozen=True)
 class Condition:

@@ -97,11 +97,11 @@ def test_parts_on_compute_workers_equal_the_local_evaluation(setup: Any) -> None
 @pytest.mark.parametrize(
     ("tamper", "reason"),
     [
-        (lambda arrays, meta: meta["metrics"].pop(), "not 2 records"),
-        (lambda arrays, meta: meta.update(metrics={"a": 1}), "not 2 records"),
+        (lambda arrays, meta: meta["metrics"].pop(), "are not 2"),
+        (lambda arrays, meta: meta.update(metrics={"a": 1}), "are not 2"),
         (lambda arrays, meta: meta["metrics"][0].update(flocking_error="low"), "not a number"),
         (lambda arrays, meta: meta["metrics"][0].update(flocking_error=float("inf")), "infinite"),
-        (lambda arrays, meta: meta["metrics"][1].update(extra=1.0), "same metrics"),
+        (lambda arrays, meta: meta["metrics"][1].update(extra=1.0), "same fields"),
         (lambda arrays, meta: meta["metrics"].__setitem__(0, {}), "not a mapping"),
         (lambda arrays, meta: arrays.update(junk=np.zeros(2)), "'junk' that no rollout has"),
     ],

@@ -248,8 +248,8 @@ def test_batched_cells_on_compute_workers_equal_the_local_sweep(spec: SweepSpec,
 @pytest.mark.parametrize(
     ("tamper", "reason"),
     [
-        (lambda m: m["rows"].pop(), "not 2 rows"),
-        (lambda m: m.update(rows="all good"), "not 2 rows"),
+        (lambda m: m["rows"].pop(), "are not 2"),
+        (lambda m: m.update(rows="all good"), "are not 2"),
         (lambda m: m["rows"][0].update(flocking_error="fine"), "not a number"),
         (lambda m: m["rows"][1].update(extra=1), "same fields"),
         (lambda m: m["rows"].__setitem__(0, {}), "not a mapping"),
