@@ -45,6 +45,13 @@ def write_atomically(path: Path, data: str | bytes) -> None:
             tmp.write_bytes(data)
 
 
+def npz_bytes(arrays: dict[str, Any]) -> bytes:
+    """Arrays as the bytes of an .npz file (what a job or a result carries, or a part stores)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
 def read_npz(source: bytes | Path) -> dict[str, Any]:
     """Every array of an .npz (bytes or a file), read now; ValueError if it cannot be read whole."""
     try:

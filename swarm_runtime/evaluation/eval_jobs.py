@@ -15,7 +15,6 @@ where one was asked for, with its shapes. This module imports no Zenoh.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,7 +27,7 @@ from swarm_runtime.evaluation.evaluate import (
     run_part,
 )
 from swarm_runtime.evaluation.stats import records_problem
-from swarm_runtime.files import read_npz
+from swarm_runtime.files import npz_bytes, read_npz
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.weights import ModelWeights
@@ -59,7 +58,6 @@ def part_description(
         },
         "controller": {
             "name": ctrl.name,
-            "expert": ctrl.weights is None,
             "support": None if ctrl.support is None else ctrl.support.value,
             "seed": ctrl.seed,
         },
@@ -91,11 +89,12 @@ def run_described_part(
         tag=str(c["tag"]),
     )
     k = description["controller"]
-    if not k["expert"] and weights is None:
+    model = bool(description["weights"])  # False: the expert's part
+    if model and weights is None:
         raise ValueError("a model's part without its weights")
     ctrl = Controller(
         name=str(k["name"]),
-        weights=None if k["expert"] else weights,
+        weights=weights if model else None,
         support=None if k["support"] is None else SupportKind(k["support"]),
         seed=int(k["seed"]),
     )
@@ -151,7 +150,7 @@ def coordinated_parts(
         ctrl = controllers[part.controller]
         key = "expert" if ctrl.weights is None else ctrl.weights.fingerprint()
         rounds.setdefault(key, []).append(part)
-        if ctrl.weights is not None:
+        if ctrl.weights is not None and key not in blobs:
             blobs[key] = ctrl.weights.to_bytes()
     owners: dict[str, tuple[EvalPart, bool]] = {}
 
@@ -176,10 +175,9 @@ def coordinated_parts(
             ctrl, cond = controllers[part.controller], conditions[part.condition]
             job_id = f"c{part.condition}-m{part.controller}-t{part.first}"
             owners[job_id] = (part, first_trajectory_wanted(part, ctrl.seed))
-            buffer = io.BytesIO()
-            np.savez(buffer, **states(part).arrays())
             description = part_description(task, ctrl, part, cond)
-            jobs.append(PreparedJob(job_id, cond.agents, description, buffer.getvalue(), kind="compute"))
+            initial = npz_bytes(states(part).arrays())
+            jobs.append(PreparedJob(job_id, cond.agents, description, initial, kind="compute"))
         label = (
             "evaluating: expert"
             if key == "expert"

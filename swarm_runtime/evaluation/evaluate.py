@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import inspect
-import io
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -24,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from swarm_runtime.files import write_atomically
+from swarm_runtime.files import npz_bytes, write_atomically
 from swarm_runtime.model.config import FilterForm
 from swarm_runtime.model.support import SupportKind
 from swarm_runtime.model.torch_ggnn import GGNNPolicy
@@ -414,7 +413,7 @@ class _Parts:
             return self._state_type.from_arrays(dict(data))
 
     def save_states(self, cond_index: int, states: WorldState) -> None:
-        write_atomically(self._states_path(cond_index), _npz(states.arrays()))
+        write_atomically(self._states_path(cond_index), npz_bytes(states.arrays()))
 
     def load(self, job: EvalPart) -> tuple[list[dict[str, Any]], Rollout[Any] | None] | None:
         path = self._job_path(job, ".json")
@@ -435,7 +434,7 @@ class _Parts:
             arrays.update(
                 observations=example.observations, actions=example.actions, adjacency=example.adjacency
             )
-            write_atomically(self._job_path(job, ".npz"), _npz(arrays))
+            write_atomically(self._job_path(job, ".npz"), npz_bytes(arrays))
         # The metrics last: a part counts as finished once its JSON exists.
         text = json.dumps({"job": [job.condition, job.controller, job.first, job.stop], "metrics": found})
         write_atomically(self._job_path(job, ".json"), text)
@@ -447,12 +446,6 @@ def _digest(sources: Sequence[Path]) -> str:
         code.update(source.name.encode())
         code.update(source.read_bytes())
     return code.hexdigest()
-
-
-def _npz(arrays: dict[str, Any]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
 
 
 def _add_relative_metrics(task: Task[Any, Any], result: EvaluationResult) -> None:

@@ -27,9 +27,8 @@ imports no Zenoh.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,13 +39,14 @@ from swarm_runtime.evaluation.sweep import (
     COORDINATED_MODEL,
     Cell,
     SweepError,
+    SweepModel,
     SweepSpec,
     initial_states,
     task_for,
     trajectory_config,
     trajectory_row,
 )
-from swarm_runtime.files import strict_json, write_atomically
+from swarm_runtime.files import npz_bytes, strict_json, write_atomically
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.tasks.base import Rollout, Task
 from swarm_runtime.train.coordinator import ExpectedResult, PreparedJob, RoundRunner, read_result
@@ -97,6 +97,24 @@ def result_row(task: Task[Any, Any], arrays: dict[str, np.ndarray], meta: dict[s
     return loaded
 
 
+def model_rounds(todo: Sequence[Cell]) -> Iterator[tuple[int, SweepModel, bytes, list[Cell]]]:
+    """The cells of ``todo`` by model file, one round each: its version, model, weights' bytes
+    (checked against the SHA-256 the sweep recorded) and cells."""
+    by_model: dict[str, list[Cell]] = {}
+    for cell in todo:
+        by_model.setdefault(cell.model.sha256, []).append(cell)
+    for version, cells in enumerate(by_model.values(), start=1):
+        model = cells[0].model
+        blob = Path(model.path).read_bytes()
+        if hashlib.sha256(blob).hexdigest() != model.sha256:
+            raise SweepError(f"{model.path} changed since the sweep began (its SHA-256 differs)")
+        yield version, model, blob, cells
+
+
+def round_label(spec: SweepSpec, model: SweepModel) -> str:
+    return f"sweep: {model.name} (seed {spec.seed_of(model)})"
+
+
 def coordinated_cells(
     spec: SweepSpec,
     todo: Sequence[Cell],
@@ -108,9 +126,6 @@ def coordinated_cells(
     """Every missing trajectory of ``todo`` on the coordinator's workers, one round per model
     file; ``finish`` gets each cell once all its rows are in, ``advance`` each trajectory done."""
     rows: dict[str, list[dict[str, Any] | None]] = {c.key(spec): [None] * spec.trajectories for c in todo}
-    by_model: dict[str, list[Cell]] = {}
-    for cell in todo:
-        by_model.setdefault(cell.model.sha256, []).append(cell)
 
     def store(cell: Cell, b: int, row: dict[str, Any]) -> None:
         slots = rows[cell.key(spec)]
@@ -139,17 +154,14 @@ def coordinated_cells(
         write_atomically(folder / "result.json", json.dumps(row))
         store(cell, b, row)
 
-    for version, cells in enumerate(by_model.values(), start=1):
-        model = cells[0].model
-        blob = Path(model.path).read_bytes()
-        if hashlib.sha256(blob).hexdigest() != model.sha256:
-            raise SweepError(f"{model.path} changed since the sweep began (its SHA-256 differs)")
+    for version, model, blob, cells in model_rounds(todo):
         jobs: list[PreparedJob] = []
         for cell in cells:
             task = task_for(spec, cell.range)
             starts = initial_states(task, spec, cell.agents)
+            key = cell.key(spec)
             for b in range(spec.trajectories):
-                done = out / "runs" / cell.key(spec) / str(b) / "result.json"
+                done = out / "runs" / key / str(b) / "result.json"
                 if done.is_file():
                     store(cell, b, json.loads(done.read_text()))
                     continue
@@ -157,17 +169,14 @@ def coordinated_cells(
                 config = trajectory_config(spec, cell, b, COORDINATED_MODEL, None).replace(
                     run_id=runner.run_id  # a worker runs only its coordinator's run
                 )
-                job_id = trajectory_job_id(cell.key(spec), b)
+                job_id = trajectory_job_id(key, b)
                 expected = ExpectedResult.of(task, initial, steps=config.steps, expert=False)
                 owners[job_id] = (cell, b, task, expected)
-                buffer = io.BytesIO()
-                np.savez(buffer, **initial)
                 jobs.append(
-                    PreparedJob(job_id, cell.agents, config.model_dump(mode="json"), buffer.getvalue())
+                    PreparedJob(job_id, cell.agents, config.model_dump(mode="json"), npz_bytes(initial))
                 )
         if jobs:
-            label = f"sweep: {model.name} (seed {spec.seed_of(model)})"
-            runner.run_round(jobs, blob, version, keep, label, check)
+            runner.run_round(jobs, blob, version, keep, round_label(spec, model), check)
 
 
 SWEEP_CELL = "sweep_cell"
@@ -216,9 +225,6 @@ def coordinated_batched_cells(
     from swarm_runtime.evaluation.sweep import cells_of
 
     index = {cell: i for i, cell in enumerate(cells_of(spec))}
-    by_model: dict[str, list[Cell]] = {}
-    for cell in todo:
-        by_model.setdefault(cell.model.sha256, []).append(cell)
     owners: dict[str, Cell] = {}
 
     def check(job_id: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> str | None:
@@ -233,11 +239,7 @@ def coordinated_batched_cells(
         finish(owners[job_id], list(meta["rows"]))
         advance(1)
 
-    for version, cells in enumerate(by_model.values(), start=1):
-        model = cells[0].model
-        blob = Path(model.path).read_bytes()
-        if hashlib.sha256(blob).hexdigest() != model.sha256:
-            raise SweepError(f"{model.path} changed since the sweep began (its SHA-256 differs)")
+    for version, model, blob, cells in model_rounds(todo):
         jobs = []
         for cell in cells:
             job_id = f"cell-{cell.key(spec)}"
@@ -245,6 +247,4 @@ def coordinated_batched_cells(
             jobs.append(
                 PreparedJob(job_id, cell.agents, cell_description(spec, index[cell]), b"", kind="compute")
             )
-        runner.run_round(
-            jobs, blob, version, keep, f"sweep: {model.name} (seed {spec.seed_of(model)})", check
-        )
+        runner.run_round(jobs, blob, version, keep, round_label(spec, model), check)

@@ -12,11 +12,8 @@ failure and its reason; Ctrl-C or SIGTERM ends it.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
-import socket
 import time
-from collections import deque
 from typing import Any
 
 from swarm_runtime import exit_codes
@@ -24,17 +21,13 @@ from swarm_runtime.comm.auth import Key
 from swarm_runtime.comm.blobs import BlobUnavailable, chunk_payloads
 from swarm_runtime.comm.keys import CoordinatorKeys
 from swarm_runtime.comm.messages import (
-    DecodeError,
     JobMsg,
     MessageCounters,
-    WorkerInfoMsg,
-    decode,
-    encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError
 from swarm_runtime.nodes.inbox import Inbox
-from swarm_runtime.nodes.worker import RoundWeights, result_blob, send_failure
+from swarm_runtime.nodes.worker import RoundWeights, answer_info, open_job, result_blob, send_failure
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
@@ -62,15 +55,7 @@ class ComputeWorker:
         return payload if self.key is None else self.key.seal(key_expr, payload)
 
     def _answer_info(self, query: Any) -> None:
-        info = WorkerInfoMsg(
-            worker=self.worker_id,
-            agents_max=COMPUTE_AGENTS_MAX,
-            host=socket.gethostname()[:200],
-            pid=os.getpid(),
-            kind="compute",
-        )
-        key_expr = self.coord.info(self.worker_id)
-        query.reply(key_expr, self._seal(key_expr, encode(info)))
+        answer_info(query, self.coord, self.worker_id, self.key, COMPUTE_AGENTS_MAX, "compute")
 
     def serve(self) -> int:
         previous = signal.signal(signal.SIGTERM, raise_terminated)
@@ -86,14 +71,11 @@ class ComputeWorker:
                 token = session.liveliness().declare_token(self.coord.worker(self.worker_id))
                 stack.callback(token.undeclare)
                 print(f"READY worker {self.worker_id} (computations)", flush=True)
-                waiting: deque[bytes] = deque()
                 try:
-                    while True:
+                    while True:  # one job at a time: the inbox holds the next ones
                         delivery = self.inbox.get(timeout=1.0)
                         if delivery is not None and delivery.kind == EventKind.JOB:
-                            waiting.append(delivery.payload)
-                        while waiting:
-                            self._run_job(session, waiting.popleft(), results)
+                            self._run_job(session, delivery.payload, results)
                 except Terminated:
                     return exit_codes.TERMINATED
                 except KeyboardInterrupt:
@@ -108,12 +90,8 @@ class ComputeWorker:
         from swarm_runtime.evaluation.compute_jobs import needs_weights, run_compute_job
 
         received = time.monotonic()
-        try:
-            if self.key is not None:
-                payload = self.key.open(self.coord.job(self.worker_id), payload)
-            job = decode(payload, JobMsg)
-        except DecodeError as exc:
-            self.counters.invalid(exc)
+        job = open_job(payload, self.key, self.coord.job(self.worker_id), self.counters)
+        if job is None:
             return
         try:
             weights = None

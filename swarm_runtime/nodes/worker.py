@@ -14,7 +14,6 @@ the worker (exit 5), and the coordinator hands the job to another worker.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import signal
@@ -24,7 +23,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from zenoh import Query, Session
@@ -38,11 +37,13 @@ from swarm_runtime.comm.messages import (
     EpisodeEndMsg,
     JobFailedMsg,
     JobMsg,
+    MessageCounters,
     WorkerInfoMsg,
     decode,
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.files import npz_bytes
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery
 from swarm_runtime.nodes.sim import SimCore, read_initial_state
@@ -63,9 +64,7 @@ def default_worker_id() -> str:
 
 def result_blob(arrays: dict[str, Any], meta: dict[str, Any]) -> bytes:
     """A job's result: the trajectory arrays and a JSON ``meta`` entry, as .npz bytes."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays, meta=np.array(json.dumps(meta)))
-    return buffer.getvalue()
+    return npz_bytes({**arrays, "meta": np.array(json.dumps(meta))})
 
 
 class RoundWeights:
@@ -88,6 +87,33 @@ class RoundWeights:
                 weights_from_bytes(blob, f"weights version {job.weights_version}"),
             )
         return self._kept[1], self._kept[2]
+
+
+def open_job(payload: bytes, key: Key | None, key_expr: str, counters: MessageCounters) -> JobMsg | None:
+    """A message on a worker's job key: opened with its key (when it has one) and decoded; None,
+    counted, when it is not an authentic job."""
+    try:
+        return decode(payload if key is None else key.open(key_expr, payload), JobMsg)
+    except DecodeError as exc:
+        counters.invalid(exc)
+        return None
+
+
+def answer_info(
+    query: Query,
+    coord: CoordinatorKeys,
+    worker_id: str,
+    key: Key | None,
+    agents_max: int,
+    kind: Literal["swarm", "compute"],
+) -> None:
+    """Answer the coordinator's registration query: what this worker runs, tagged with its key."""
+    info = WorkerInfoMsg(
+        worker=worker_id, agents_max=agents_max, host=socket.gethostname()[:200], pid=os.getpid(), kind=kind
+    )
+    key_expr = coord.info(worker_id)
+    payload = encode(info)
+    query.reply(key_expr, payload if key is None else key.seal(key_expr, payload))
 
 
 def send_failure(
@@ -131,14 +157,7 @@ class WorkerSim:
             self.core.counters.add(f"unhandled_{delivery.kind}")
 
     def _answer_info(self, query: Query) -> None:
-        info = WorkerInfoMsg(
-            worker=self.worker_id,
-            agents_max=self.agents_max,
-            host=socket.gethostname()[:200],
-            pid=os.getpid(),
-        )
-        key_expr = self.coord.info(self.worker_id)
-        query.reply(key_expr, self._to_coordinator(key_expr, encode(info)))
+        answer_info(query, self.coord, self.worker_id, self.key, self.agents_max, "swarm")
 
     def _to_coordinator(self, key_expr: str, payload: bytes) -> bytes:
         """Tagged with this worker's key, when it has one: the coordinator takes nothing else."""
@@ -201,12 +220,8 @@ class WorkerSim:
         """One job, start to result; returns an exit code when the worker must end."""
         core = self.core
         received = time.monotonic()
-        try:
-            if self.key is not None:
-                payload = self.key.open(self.coord.job(self.worker_id), payload)
-            job = decode(payload, JobMsg)
-        except DecodeError as exc:
-            core.counters.invalid(exc)
+        job = open_job(payload, self.key, self.coord.job(self.worker_id), core.counters)
+        if job is None:
             return None
         try:
             config = episode_config(job.config, core.keys.run_id)

@@ -215,7 +215,8 @@ class SimEpisode:
 
     def acted(self, agents: Iterable[int]) -> None:
         """These agents' actions for a step arrived: those that were resuming have resumed."""
-        self.unresumed -= set(agents)
+        if self.unresumed:  # every step: nothing to do unless an agent is resuming
+            self.unresumed -= set(agents)
 
     def note_silent(self, step: int, acted: Iterable[int], missing: Iterable[int]) -> list[str]:
         """Lockstep: an agent whose token stays but that missed ``SILENT_AFTER_STEPS`` steps in a

@@ -23,7 +23,6 @@ module imports no Zenoh.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import shutil
@@ -35,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from swarm_runtime.comm.impairment import ImpairmentConfig
-from swarm_runtime.files import read_npz, write_atomically
+from swarm_runtime.files import npz_bytes, read_npz, write_atomically
 from swarm_runtime.model.weights import ModelWeights
 from swarm_runtime.run_config import RunConfig, RunMode
 from swarm_runtime.tasks.base import Task
@@ -219,10 +218,8 @@ class CoordinatorCollector:
                 paths[(gi, b)] = path = folder / f"{name}.npz"
                 if path.is_file() and self._fits(path, expected[name]):
                     continue
-                buffer = io.BytesIO()
-                np.savez(buffer, **initial)
                 jobs.append(
-                    PreparedJob(name, group.num_agents, self._config(group.num_agents), buffer.getvalue())
+                    PreparedJob(name, group.num_agents, self._config(group.num_agents), npz_bytes(initial))
                 )
         reused = len(paths) - len(jobs)
         if reused:
