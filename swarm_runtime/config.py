@@ -46,10 +46,17 @@ def load_yaml_config(path: str | Path, model: type[ConfigT]) -> ConfigT:
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}" for err in exc.errors()
-        )
-        raise ConfigError(f"{path}: {problems}") from exc
+        raise ConfigError(f"{path}: {validation_problems(exc)}") from exc
+
+
+def validation_problems(exc: ValidationError) -> str:
+    """Each problem as ``field.path: reason`` (a model-wide validator's own sentence alone), ``; ``-joined."""
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"])
+        message = str(err["msg"]).removeprefix("Value error, ")  # a validator's own sentence
+        parts.append(f"{where}: {message}" if where else message)
+    return "; ".join(parts)
 
 
 def dump_yaml_config(config: BaseModel) -> str:

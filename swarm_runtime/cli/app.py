@@ -29,7 +29,7 @@ from swarm_runtime.cli import (
     worker,
 )
 from swarm_runtime.cli import eval as eval_command
-from swarm_runtime.cli.common import CliError
+from swarm_runtime.cli.common import CliError, CommandFailed
 from swarm_runtime.cli.parsing import Parser, chosen_parser, unrecognized_message
 
 COMMANDS: tuple[ModuleType, ...] = (
@@ -90,6 +90,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return exit_codes.BAD_INPUT
+    except CommandFailed as exc:
+        print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
+        return exc.code
     except KeyboardInterrupt:
         print(f"swarm {args.command}: interrupted", file=sys.stderr)
         return exit_codes.INTERRUPTED

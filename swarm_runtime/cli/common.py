@@ -13,17 +13,23 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
+class CommandFailed(Exception):
+    """A command that cannot go on for a reason other than its input: printed as one line, with
+    its own exit code (exit_codes.py; e.g. NOT_READY for a host that never answered)."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 def validation_line(exc: Exception) -> str:
     """One line naming the field and the reason of a pydantic error."""
     from pydantic import ValidationError
 
+    from swarm_runtime.config import validation_problems
+
     if isinstance(exc, ValidationError):
-        parts = []
-        for err in exc.errors():
-            where = ".".join(str(p) for p in err["loc"])
-            message = str(err["msg"]).removeprefix("Value error, ")  # a validator's own sentence
-            parts.append(f"{where}: {message}" if where else message)
-        return "; ".join(parts)
+        return validation_problems(exc)
     return str(exc).splitlines()[-1]
 
 

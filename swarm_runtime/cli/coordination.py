@@ -48,6 +48,30 @@ def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str, zenoh_
             "OUT/coordinator/coordinator.key, made on first use"
         ),
     )
+    parser.add_argument(
+        "--hosts",
+        type=Path,
+        default=None,
+        metavar="HOSTMAP",
+        help=(
+            "zenoh: also start the workers a host map names (its hosts' `workers:`) on their `swarm "
+            "host` daemons; needs --listen and --launcher-key (docs/deploy.md)"
+        ),
+    )
+    parser.add_argument(
+        "--launcher-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="with --hosts: the hosts' keys' root (swarm deploy host-key)",
+    )
+    parser.add_argument(
+        "--hosts-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="with --hosts: how long to wait for each host's daemon to answer (60)",
+    )
     if zenoh_config:
         parser.add_argument(
             "--zenoh-config",
@@ -60,7 +84,9 @@ def add_coordinator_arguments(parser: argparse.ArgumentParser, jobs: str, zenoh_
 
 def coordinator_flags_given(args: argparse.Namespace) -> bool:
     """Whether any of the coordinator-only options was given."""
-    return bool(args.listen or args.connect or args.run_id or args.key_file)
+    return bool(
+        args.listen or args.connect or args.run_id or args.key_file or args.hosts or args.launcher_key
+    )
 
 
 def check_collector(args: argparse.Namespace, extra: tuple[str, ...] = ()) -> bool:
@@ -73,6 +99,8 @@ def check_collector(args: argparse.Namespace, extra: tuple[str, ...] = ()) -> bo
             "--connect",
             "--run-id",
             "--key-file",
+            "--hosts",
+            "--launcher-key",
             *(f"--{e.replace('_', '-')}" for e in extra),
         ]
         raise CliError(f"{', '.join(flags)} need --collector zenoh")
@@ -100,8 +128,13 @@ def open_coordinator(
     if workers == 0 and not (args.listen or args.connect):
         raise CliError("--workers 0 needs --listen ENDPOINT (or --connect) for remote workers to reach")
     out = Path(out).resolve()
+    hostmap = _read_hostmap(args, workers) if args.hosts is not None else None
     # Derived from the folder, so a --resume keeps the run id that remote workers were given.
-    run_id = args.run_id or f"{prefix}-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
+    run_id = (
+        args.run_id
+        or (hostmap.run_id if hostmap is not None else None)
+        or f"{prefix}-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
+    )
     try:
         check_run_id(run_id)
     except ValueError as exc:
@@ -120,7 +153,7 @@ def open_coordinator(
     except ValueError as exc:
         raise CliError(str(exc)) from None
     try:
-        return stack.enter_context(
+        coordinator = stack.enter_context(
             local_coordinator(
                 run_id,
                 workers,
@@ -137,3 +170,68 @@ def open_coordinator(
         )
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
+    if hostmap is not None:
+        _start_host_workers(args, hostmap, coordinator, out, agents_max, compute, stack)
+    return coordinator
+
+
+def _read_hostmap(args: argparse.Namespace, local_workers: int) -> Any:
+    """``--hosts``'s host map, checked against the other options (exit 2 when it does not fit)."""
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap
+
+    if args.hosts.is_dir():
+        raise CliError(
+            f"--hosts {args.hosts}: a plan folder (secured daemons) runs `swarm run --hosts` only; "
+            "for workers give a host map (docs/deploy.md, 'Workers on host daemons')"
+        )
+    if not args.listen or args.launcher_key is None:
+        raise CliError("--hosts needs --listen ENDPOINT (where the hosts connect) and --launcher-key FILE")
+    try:
+        hostmap = load_yaml_config(args.hosts, HostMap)
+    except ConfigError as exc:
+        raise CliError(f"--hosts {exc}") from None
+    named = [w for h in hostmap.hosts for w in h.workers]
+    if not named:
+        raise CliError(f"--hosts {args.hosts}: no host names a worker (`workers: [ID, …]`)")
+    clash = sorted(set(named) & {f"local{k}" for k in range(local_workers)})
+    if clash:
+        raise CliError(f"--hosts {args.hosts}: {', '.join(clash)} is the id of a local worker; rename it")
+    return hostmap
+
+
+def _start_host_workers(
+    args: argparse.Namespace,
+    hostmap: Any,
+    coordinator: Any,
+    out: Path,
+    agents_max: int,
+    compute: bool,
+    stack: contextlib.ExitStack,
+) -> None:
+    """Start the host map's workers on its hosts' daemons for as long as ``stack`` is open."""
+    from swarm_runtime import exit_codes
+    from swarm_runtime.cli.common import CommandFailed
+    from swarm_runtime.comm.auth import read_key_file
+    from swarm_runtime.nodes.host_launcher import HostsNotReady, HostWorkers, placements_of
+
+    try:
+        launcher_key = read_key_file(args.launcher_key)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--launcher-key {args.launcher_key}: {exc}") from None
+    workers = HostWorkers(
+        placements_of(hostmap),
+        coordinator.run_id,
+        launcher_key,
+        coordinator.zenoh,
+        out / "coordinator" / "hosts",
+        coordinator.worker_key,
+        compute,
+        agents_max,
+        ready_timeout_s=args.hosts_timeout,
+        log_lines=not args.quiet,
+    )
+    try:
+        stack.enter_context(workers)
+    except HostsNotReady as exc:
+        raise CommandFailed(exit_codes.NOT_READY, str(exc)) from None

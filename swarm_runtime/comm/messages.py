@@ -25,7 +25,7 @@ import numpy as np
 from msgspec import Meta
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 8
+PROTOCOL_VERSION = 9
 MAX_MESSAGE_BYTES = 1 << 20
 
 FiniteFloat = Annotated[float, Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
@@ -54,7 +54,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
     """
 
     TYPE: ClassVar[str]
-    v: Literal[8] = 8
+    v: Literal[9] = 9
     """Protocol version (PROTOCOL_VERSION)."""
 
 
@@ -279,21 +279,38 @@ class HostInfoMsg(Message, tag="host_info", frozen=True):
 
 
 class HostLaunchMsg(Message, tag="host_launch", frozen=True):
-    """Launcher → host daemon: start these processes of a run (sealed with the host's key)."""
+    """Launcher → host daemon: start these processes (sealed with the host's key): a run's sim
+    and agents (``config`` and ``model_sha256``), or a coordinator's workers (``workers``)."""
 
     launch: Str64
-    """The launch's id (its run id): the keys of its model, result and events."""
+    """The launch's id (the run id, or the coordinator's): the keys of its model, result and events."""
     nonce: Str32
     """The nonce of the daemon's info answer."""
-    config: dict[str, Any]
-    """The run's RunConfig (its JSON fields); ``model`` is replaced by the host's copy."""
-    model_sha256: SHA256
-    sim: bool
-    """Start the simulation server here."""
-    agents: list[Annotated[int, Meta(ge=0, le=4095)]]
-    """The agents to start here."""
     secrets: bytes
     """The processes' message keys, encrypted for this host (comm/auth.py ``Key.encrypt``)."""
+    config: dict[str, Any] | None = None
+    """A run's RunConfig (its JSON fields); ``model`` is replaced by the host's copy."""
+    model_sha256: SHA256 | None = None
+    sim: bool = False
+    """Start the simulation server here."""
+    agents: list[Annotated[int, Meta(ge=0, le=4095)]] = []
+    """The agents to start here."""
+    workers: list[Str64] = []
+    """Instead of a run: the ids of the coordinator workers (``swarm worker``) to start here; they
+    join the coordinator of run ``launch`` on the daemon's router."""
+    compute: bool = False
+    """The workers are compute workers (``swarm worker --compute``)."""
+    agents_max: Annotated[int, Meta(ge=0, le=4095)] = 0
+    """A swarm worker's agent processes (the largest team of the coordinator's jobs)."""
+
+    def __post_init__(self) -> None:
+        if self.workers:
+            if self.config is not None or self.model_sha256 is not None or self.sim or self.agents:
+                raise ValueError("a launch of workers starts no sim or agent and carries no run")
+            if not self.compute and self.agents_max < 1:
+                raise ValueError("a swarm worker runs at least one agent (agents_max)")
+        elif self.config is None or self.model_sha256 is None:
+            raise ValueError("a launch of a run carries its config and its model's hash")
 
 
 class HostStopMsg(Message, tag="host_stop", frozen=True):

@@ -53,6 +53,8 @@ from swarm_runtime.supervise.launcher import Child, ProcessGroup, package_enviro
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
 EventName = Literal["started", "log", "exit", "done"]
+Start = tuple[str, list[str], Key | None]
+"""A process to start: its name, its command line, the message key it gets (None: its own)."""
 
 MODEL_FETCH_TIMEOUT_S = 30.0
 LOG_LINES_PER_TURN = 200
@@ -231,31 +233,12 @@ class HostDaemon:
             if folder.exists():
                 shutil.rmtree(folder)
             (folder / "logs").mkdir(parents=True)
-            model = fetch_blob(
-                self.session,
-                self.keys.model(launch.launch),
-                "model",
-                launch.model_sha256,
-                MODEL_FETCH_TIMEOUT_S,
-            )
-            (folder / "model.safetensors").write_bytes(model)
-            config = RunConfig.model_validate({**launch.config, "model": str(folder / "model.safetensors")})
-            planned_run = self.planned.get("run_id")
-            if planned_run is not None and config.run_id != planned_run:
-                raise ValueError(f"run id {config.run_id!r} is not the plan's {planned_run!r}")
-            (folder / "run.yaml").write_text(dump_yaml_config(config))
             handed = json.loads(self.key.decrypt(self.keys.launch, launch.secrets))
-            starts: list[tuple[str, list[str], Key | None]] = []
-            common = ["--config", str(folder / "run.yaml")]
-            if launch.sim:
-                flags, key = self._process_options("sim", handed.get("sim"))
-                sim_args = [sys.executable, "-m", "sim_server", *common, *flags, "--out", str(folder / "run")]
-                starts.append(("sim", sim_args, key))
-            for i in launch.agents:
-                flags, key = self._process_options(f"agent-{i}", handed["agents"].get(str(i)))
-                starts.append(
-                    (f"agent {i}", [sys.executable, "-m", "agent", *common, *flags, "--id", str(i)], key)
-                )
+            starts = (
+                self._worker_starts(launch, folder, handed)
+                if launch.workers
+                else self._run_starts(launch, folder, handed)
+            )
         except (BlobUnavailable, DecodeError, ValueError, OSError, KeyError) as exc:
             self._send("host", "exit", code=exit_codes.BAD_INPUT, line=f"cannot start: {exc}"[:1000])
             self._send("host", "done")
@@ -276,6 +259,48 @@ class HostDaemon:
         print(
             f"host {self.name}: launch {launch.launch}: started {', '.join(self.children)}", file=sys.stderr
         )
+
+    def _run_starts(self, launch: HostLaunchMsg, folder: Path, handed: dict[str, Any]) -> list[Start]:
+        """A run's sim and agents: fetch the model, write the run config."""
+        assert self.session is not None and launch.config is not None and launch.model_sha256 is not None
+        model = fetch_blob(
+            self.session, self.keys.model(launch.launch), "model", launch.model_sha256, MODEL_FETCH_TIMEOUT_S
+        )
+        (folder / "model.safetensors").write_bytes(model)
+        config = RunConfig.model_validate({**launch.config, "model": str(folder / "model.safetensors")})
+        self._check_planned_run(config.run_id)
+        (folder / "run.yaml").write_text(dump_yaml_config(config))
+        starts: list[Start] = []
+        common = ["--config", str(folder / "run.yaml")]
+        if launch.sim:
+            flags, key = self._process_options("sim", handed.get("sim"))
+            sim_args = [sys.executable, "-m", "sim_server", *common, *flags, "--out", str(folder / "run")]
+            starts.append(("sim", sim_args, key))
+        for i in launch.agents:
+            flags, key = self._process_options(f"agent-{i}", handed["agents"].get(str(i)))
+            starts.append(
+                (f"agent {i}", [sys.executable, "-m", "agent", *common, *flags, "--id", str(i)], key)
+            )
+        return starts
+
+    def _worker_starts(self, launch: HostLaunchMsg, folder: Path, handed: dict[str, Any]) -> list[Start]:
+        """A coordinator's workers, each under its own id and key, joining run ``launch.launch``."""
+        from swarm_runtime.comm.keys import check_worker_id
+        from swarm_runtime.nodes.worker import worker_command
+
+        self._check_planned_run(launch.launch)
+        starts: list[Start] = []
+        for worker in launch.workers:
+            check_worker_id(worker)
+            flags, key = self._process_options(f"worker-{worker}", handed.get("workers", {}).get(worker))
+            argv = worker_command(launch.launch, worker, None, launch.agents_max, compute=launch.compute)
+            starts.append((f"worker {worker}", [*argv, *flags, "--logs", str(folder / "logs" / worker)], key))
+        return starts
+
+    def _check_planned_run(self, run_id: str) -> None:
+        planned_run = self.planned.get("run_id")
+        if planned_run is not None and run_id != planned_run:
+            raise ValueError(f"run id {run_id!r} is not the plan's {planned_run!r}")
 
     def _tend(self) -> None:
         """Per turn: forward new log lines, report exits, end a finished or orphaned launch."""
@@ -327,6 +352,9 @@ class HostDaemon:
         if self.launches.running is None or self.group is None:
             return
         print(f"host {self.name}: ending launch {self.launches.running.launch}: {reason}", file=sys.stderr)
+        if self.launches.running.workers:
+            # Workers serve until told to stop: SIGTERM makes each STOP its agents and exit.
+            self.group.terminate(list(self.group.children))
         self.group.shutdown(grace=2.0)
         for name, child in self.children.items():
             if name not in self._reported:

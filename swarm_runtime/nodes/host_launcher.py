@@ -18,8 +18,10 @@ import io
 import json
 import math
 import sys
+import threading
 import time
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +40,7 @@ from swarm_runtime.comm.messages import (
     encode,
 )
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
-from swarm_runtime.nodes.inbox import Inbox
+from swarm_runtime.nodes.inbox import Delivery, Inbox
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.protocol.hosts import LaunchEvents
 from swarm_runtime.run_config import RunConfig
@@ -56,6 +58,8 @@ class Placement:
     host: str
     sim: bool
     agents: tuple[int, ...]
+    workers: tuple[str, ...] = ()
+    """A coordinator's workers (``swarm worker``) to start there instead (HostWorkers)."""
 
 
 @dataclass
@@ -121,18 +125,7 @@ def run_on_hosts(
         session = stack.enter_context(open_session(zenoh, ready_timeout_s if secured else 0.0))
         for host in hosts:
             stack.callback(BlobServer(session, host.keys.model(launch_id), "model", model).close)
-            token = session.liveliness().declare_token(host.keys.launcher(launch_id))
-            stack.callback(token.undeclare)
-            sub = session.declare_subscriber(host.keys.events, inbox.sink(EventKind.HOST_EVENT))
-            stack.callback(sub.undeclare)
-            alive = session.liveliness().declare_subscriber(
-                host.keys.alive, inbox.liveliness_sink(EventKind.HOST_ALIVE), history=True
-            )
-            stack.callback(alive.undeclare)
-            host.publishers = {
-                "launch": data_publisher(session, host.keys.launch, lossless=True),
-                "stop": data_publisher(session, host.keys.stop, lossless=True),
-            }
+            _declare(session, host, launch_id, inbox, stack)
         try:
             for host in hosts:
                 info = _wait_for(session, host, ready_timeout_s)
@@ -169,6 +162,23 @@ def run_on_hosts(
                 print(f"swarm run: the run folder could not be fetched from {sim_host.placement.host}: {exc}",
                       file=sys.stderr)  # fmt: skip
     return code
+
+
+def _declare(session: Any, host: _Host, launch_id: str, inbox: Inbox, stack: contextlib.ExitStack) -> None:
+    """The launcher's token for ``host``, its subscriptions to the host's events and token, and
+    its launch and stop publishers, undeclared when ``stack`` closes."""
+    token = session.liveliness().declare_token(host.keys.launcher(launch_id))
+    stack.callback(token.undeclare)
+    sub = session.declare_subscriber(host.keys.events, inbox.sink(EventKind.HOST_EVENT))
+    stack.callback(sub.undeclare)
+    alive = session.liveliness().declare_subscriber(
+        host.keys.alive, inbox.liveliness_sink(EventKind.HOST_ALIVE), history=True
+    )
+    stack.callback(alive.undeclare)
+    host.publishers = {
+        "launch": data_publisher(session, host.keys.launch, lossless=True),
+        "stop": data_publisher(session, host.keys.stop, lossless=True),
+    }
 
 
 def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
@@ -226,17 +236,29 @@ def _on_event(hosts: list[_Host], key: str, payload: bytes) -> tuple[_Host, Host
     return None
 
 
-def _show(host: _Host, event: HostEventMsg, logs: Path) -> None:
-    """Print a log line or an exit, and keep it in ``logs/HOST_PROCESS.log`` (the run's logs here)."""
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
+def _show(
+    host: _Host,
+    event: HostEventMsg,
+    logs: Path,
+    write: Callable[[str], None] = _stderr,
+    log_lines: bool = True,
+) -> None:
+    """Print a log line (with ``log_lines``) or an exit with ``write``, and keep it in
+    ``logs/HOST_PROCESS.log`` (the run's logs here)."""
     name = host.placement.host
     if event.kind == "log":
         line = event.line
-        print(f"[{name}] {event.process}: {line}", file=sys.stderr)
+        if log_lines:
+            write(f"[{name}] {event.process}: {line}")
     elif event.kind == "exit":
         said = f" ({event.line})" if event.line else ""
         code = event.code if event.code is not None else exit_codes.FAILED
         line = f"exited {code}: {exit_codes.describe(code)}{said}"
-        print(f"[{name}] {event.process} {line}", file=sys.stderr)
+        write(f"[{name}] {event.process} {line}")
     else:
         return
     with (
@@ -246,27 +268,39 @@ def _show(host: _Host, event: HostEventMsg, logs: Path) -> None:
         log.write(line + "\n")
 
 
+def _unfinished(hosts: list[_Host]) -> bool:
+    return any(h.events is not None and not h.events.finished for h in hosts)
+
+
+def _take(hosts: list[_Host], delivery: Delivery | None, logs: Path, **show: Any) -> str | None:
+    """Show the event a delivery carries (when it is one to take; ``show``: how, :func:`_show`);
+    the host's name when the delivery says a launched host, not yet done, was lost."""
+    if delivery is None:
+        return None
+    if delivery.kind == EventKind.HOST_ALIVE:
+        if not delivery.live:
+            host = next((h for h in hosts if h.keys.alive == delivery.key), None)
+            if host is not None and host.events is not None and not host.events.finished:
+                host.events.lost = True
+                return host.placement.host
+        return None
+    found = _on_event(hosts, delivery.key, delivery.payload)
+    if found is not None:
+        _show(*found, logs, **show)
+    return None
+
+
 def _follow(hosts: list[_Host], inbox: Inbox, logs: Path, within_s: float = math.inf) -> int:
     """Until every host is done (or ``within_s`` has passed: after a stop): the sim's exit code,
     or HOST_LOST for a host that went first."""
     lost: str | None = None
     deadline = time.monotonic() + within_s
-    while any(h.events is not None and not h.events.finished for h in hosts) and time.monotonic() < deadline:
-        delivery = inbox.get(timeout=0.5)
-        if delivery is None:
-            continue
-        if delivery.kind == EventKind.HOST_ALIVE:
-            if not delivery.live:
-                host = next((h for h in hosts if h.keys.alive == delivery.key), None)
-                if host is not None and host.events is not None and not host.events.finished:
-                    lost = host.placement.host
-                    host.events.lost = True
-                    print(f"swarm run: host {lost} was lost; stopping the run", file=sys.stderr)
-                    _stop_all(hosts, f"host {lost} was lost")
-            continue
-        found = _on_event(hosts, delivery.key, delivery.payload)
-        if found is not None:
-            _show(*found, logs)
+    while _unfinished(hosts) and time.monotonic() < deadline:
+        gone = _take(hosts, inbox.get(timeout=0.5), logs)
+        if gone is not None:
+            lost = gone
+            print(f"swarm run: host {lost} was lost; stopping the run", file=sys.stderr)
+            _stop_all(hosts, f"host {lost} was lost")
     if lost is not None:
         return exit_codes.HOST_LOST
     sim_host = next(h for h in hosts if h.placement.sim)
@@ -277,5 +311,132 @@ def _follow(hosts: list[_Host], inbox: Inbox, logs: Path, within_s: float = math
 
 
 def placements_of(hostmap: Any) -> list[Placement]:
-    """The placements a host map (deploy/plan.py ``HostMap``) names."""
-    return [Placement(h.name, h.sim, tuple(h.agents)) for h in hostmap.hosts]
+    """The placements a host map (deploy/plan.py ``HostMap``) names: every host's sim, agents and
+    workers."""
+    return [Placement(h.name, h.sim, tuple(h.agents), tuple(h.workers)) for h in hostmap.hosts]
+
+
+# ---------------------------------------------------------------- a coordinator's workers
+class HostsNotReady(RuntimeError):
+    """A host's daemon did not answer with its key in time (the message names it)."""
+
+
+class HostWorkers:
+    """A coordinator's workers on host daemons while the block lasts (``swarm train``, ``eval``
+    and ``sweep`` with ``--hosts``).
+
+    On entry it launches, on every host that names workers, those workers (each with only its
+    own key, derived from the coordinator's, encrypted for that host; none under a plan, whose
+    workers have their own), then follows the hosts in a thread: their log lines and exits are
+    printed and kept in ``logs/HOST_PROCESS.log``. A lost host is named; its workers' jobs go
+    back to the queue (the coordinator's rule for any lost worker) and the others carry on. On
+    exit every host's workers are stopped (SIGTERM: each stops its agents) and each host's
+    ``done`` is waited for. :class:`HostsNotReady` when a host's daemon does not answer.
+    """
+
+    def __init__(
+        self,
+        placements: list[Placement],
+        run_id: str,
+        launcher_key: Key,
+        zenoh: ZenohOptions,
+        logs: Path,
+        worker_key: Callable[[str], Key] | None,
+        compute: bool,
+        agents_max: int,
+        ready_timeout_s: float = 60.0,
+        log_lines: bool = True,
+    ) -> None:
+        if not any(p.workers for p in placements):
+            raise ValueError("no host of the map names a worker")
+        self.hosts = [
+            _Host(p, HostKeys(p.host), host_key(launcher_key, p.host)) for p in placements if p.workers
+        ]
+        self.run_id = run_id
+        self.zenoh = zenoh
+        self.logs = logs
+        self.worker_key = worker_key
+        """Worker id → its key, handed to its host; None: the workers hold their own (a plan's)."""
+        self.compute = compute
+        self.agents_max = agents_max
+        self.ready_timeout_s = ready_timeout_s
+        self.log_lines = log_lines
+        self.lost: list[str] = []
+        """The hosts that were lost, in order."""
+        self.inbox = Inbox()
+        self._stack = contextlib.ExitStack()
+        self._closing = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> HostWorkers:
+        try:
+            self.logs.mkdir(parents=True, exist_ok=True)
+            session = self._stack.enter_context(open_session(self.zenoh))
+            for host in self.hosts:
+                _declare(session, host, self.run_id, self.inbox, self._stack)
+            for host in self.hosts:
+                info = _wait_for(session, host, self.ready_timeout_s)
+                if info is None:
+                    raise HostsNotReady(
+                        f"host {host.placement.host} did not answer with its key within "
+                        f"{self.ready_timeout_s:g} s (not started, or holding another launcher's key?)"
+                    )
+                self._launch(host, info)
+                _write(f"hosts: {host.placement.host} ({info.machine}) starts workers "
+                       f"{', '.join(host.placement.workers)}")  # fmt: skip
+            self._thread = threading.Thread(target=self._watch, name="host-workers", daemon=True)
+            self._thread.start()
+        except BaseException:
+            self._close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._close()
+
+    def _launch(self, host: _Host, info: HostInfoMsg) -> None:
+        workers = list(host.placement.workers)
+        handed: dict[str, Any] = {}
+        if self.worker_key is not None:
+            handed = {"workers": {w: self.worker_key(w).hex() for w in workers}}
+        launch = HostLaunchMsg(
+            launch=self.run_id,
+            nonce=info.nonce,
+            workers=workers,
+            compute=self.compute,
+            agents_max=0 if self.compute else self.agents_max,
+            secrets=host.key.encrypt(host.keys.launch, json.dumps(handed).encode()),
+        )
+        host.events = LaunchEvents(self.run_id, info.nonce)
+        host.publishers["launch"].put(host.key.seal(host.keys.launch, encode(launch)))
+
+    def _watch(self) -> None:
+        while not self._closing.is_set():
+            gone = _take(
+                self.hosts, self.inbox.get(timeout=0.2), self.logs, write=_write, log_lines=self.log_lines
+            )
+            if gone is not None:
+                self.lost.append(gone)
+                _write(f"hosts: host {gone} was lost; its workers' jobs go to the other workers")
+
+    def _close(self) -> None:
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        _stop_all(self.hosts, "the coordinator is done")
+        deadline = time.monotonic() + STOP_GRACE_S
+        while _unfinished(self.hosts) and time.monotonic() < deadline:
+            _take(self.hosts, self.inbox.get(timeout=0.2), self.logs, write=_write, log_lines=False)
+        for host in self.hosts:
+            if host.events is not None and not host.events.finished:
+                _write(f"hosts: host {host.placement.host} did not say its workers ended "
+                       f"within {STOP_GRACE_S:g} s")  # fmt: skip
+        self._stack.close()
+
+
+def _write(line: str) -> None:
+    """A line on stderr that keeps a coordinator's progress bar whole."""
+    from tqdm import tqdm
+
+    tqdm.write(line, file=sys.stderr)

@@ -302,13 +302,14 @@ class WorkerSim:
 def worker_command(
     run_id: str,
     worker_id: str,
-    zenoh: ZenohOptions,
+    zenoh: ZenohOptions | None,
     agents_max: int,
     agents_at_once: int | None = None,
     compute: bool = False,
 ) -> list[str]:
     """The ``swarm worker`` command line that starts this worker (for a launcher); ``compute``:
-    a compute worker (no sim, no agents: ``agents_max`` and ``agents_at_once`` do not apply)."""
+    a compute worker (no sim, no agents: ``agents_max`` and ``agents_at_once`` do not apply);
+    ``zenoh`` None: the caller appends the Zenoh options (a host daemon: the plan's)."""
     if compute:
         size = ["--compute"]
     else:
@@ -324,7 +325,7 @@ def worker_command(
         "--worker-id",
         worker_id,
         *size,
-        *zenoh.to_args(),
+        *(zenoh.to_args() if zenoh is not None else []),
     ]
 
 

@@ -1,8 +1,10 @@
-"""Two hosts emulated by network namespaces, secured by `swarm deploy plan`.
+"""Two hosts emulated by network namespaces: a swarm secured by `swarm deploy plan`, and an
+evaluation on two hosts' `swarm host` daemons.
 
-Each test creates two namespaces joined by a veth pair (addresses inside them only), a router
-per namespace, the sim and agents 0-2 on host A, agents 3-5 on host B, and removes all of it,
-also on failure. Needs root (``ip netns``); skipped with the reason elsewhere. Run alone with
+Each test creates two namespaces joined by a veth pair (addresses inside them only); the swarm
+tests start a router per namespace, the sim and agents 0-2 on host A, agents 3-5 on host B; the
+evaluation test a daemon per namespace, the evaluation's coordinator on host A. All of it is
+removed, also on failure. Needs root (``ip netns``); skipped with the reason elsewhere. Run alone with
 ``sudo .venv/bin/python -m pytest tests/system/test_two_hosts.py``.
 """
 
@@ -255,3 +257,51 @@ def test_a_partition_between_the_hosts_loses_and_rejoins_only_the_far_agents(dep
         assert report["actions_sent"] >= metrics["last_step"] - back
     assert all("resyncs" not in messages["per_agent"][str(i)] for i in NEAR)
     assert messages["agents_reported"] == 6
+
+
+@pytest.mark.slow  # CI time: the same evaluation on loopback daemons runs by default (test_host_workers)
+def test_an_evaluation_split_over_two_hosts_workers_equals_the_local_one(
+    hosts: Hosts, tmp_path: Path, model_file: Path
+) -> None:
+    from swarm_runtime.comm.auth import Key, host_key, write_key_file
+
+    launcher = Key.generate()
+    write_key_file(tmp_path / "launcher.key", launcher)
+    hub = f"tcp/{hosts.address['a']}:{PORT}"
+    (tmp_path / "hosts.yaml").write_text(
+        f"run_id: eval-two-hosts\nhosts:\n"
+        f"  - {{name: a, address: {hosts.address['a']}, coordinator: true, workers: [a0]}}\n"
+        f"  - {{name: b, address: {hosts.address['b']}, workers: [b0, b1]}}\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    group = ProcessGroup()
+    evaluation = ["-m", "swarm_runtime.cli", "eval", "flocking", "--model", f"m={model_file}",
+                  "--agents", "3", "--agents", "5", "--delayed", "--set", "duration=0.5",
+                  "--trajectories", "6", "--no-measure", "--quiet"]  # fmt: skip
+    try:
+        for side in ("a", "b"):
+            write_key_file(tmp_path / f"{side}.key", host_key(launcher, side))
+            group.start(
+                f"host {side}",
+                ["ip", "netns", "exec", hosts.ns[side], sys.executable, "-m", "swarm_runtime.cli", "host",
+                 "--name", side, "--connect", hub, "--key-file", str(tmp_path / f"{side}.key"),
+                 "--workdir", str(tmp_path / f"work_{side}")],
+                log_path=tmp_path / f"host_{side}.log", env=env,
+            )  # fmt: skip
+        done = subprocess.run(
+            ["ip", "netns", "exec", hosts.ns["a"], sys.executable, *evaluation, "--collector", "zenoh",
+             "--workers", "0", "--listen", hub, "--hosts", str(tmp_path / "hosts.yaml"), "--launcher-key",
+             str(tmp_path / "launcher.key"), "--out", str(tmp_path / "split")],
+            env=env, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert done.returncode == exit_codes.OK, done.stderr[-3000:]
+        assert "[b] worker b1 exited 143" in done.stderr  # host b's workers ran, and were stopped
+    finally:
+        group.shutdown(grace=5.0)
+        assert not group.alive(), "a daemon survived shutdown"
+    local = subprocess.run([sys.executable, *evaluation, "--out", str(tmp_path / "local")], env=env,
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert local.returncode == exit_codes.OK, local.stderr[-2000:]
+    for name in ("results.csv", "summary.json"):
+        split = (tmp_path / "split" / name).read_text().replace(str(tmp_path / "split"), "OUT")
+        assert split == (tmp_path / "local" / name).read_text().replace(str(tmp_path / "local"), "OUT"), name

@@ -258,3 +258,40 @@ def test_an_outage_that_cannot_happen_or_a_negative_seed_is_refused_before_start
     code = main(["run", "--model", str(model), "--out", str(tmp_path), *extra])
     err = capsys.readouterr().err.strip()
     assert code == 2 and says in err and len(err.splitlines()) == 1 and "Value error" not in err
+
+
+@pytest.mark.parametrize(
+    ("hostmap", "extra", "says"),
+    [
+        (None, [], "--hosts, --launcher-key, --zenoh-config need --collector zenoh"),
+        ("plan", ["--collector", "zenoh"], "a plan folder (secured daemons) runs `swarm run --hosts` only"),
+        ("map", ["--collector", "zenoh"], "--hosts needs --listen ENDPOINT"),
+        ("map", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1"], "--hosts needs --listen ENDPOINT"),
+        ("none", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k"],
+         "no host names a worker"),
+        ("local", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k",
+                   "--workers", "2"], "local1 is the id of a local worker; rename it"),
+        ("bad", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k"],
+         "must run on exactly one host"),
+    ],
+)  # fmt: skip
+def test_workers_on_hosts_are_checked_before_anything_starts(
+    hostmap: str | None, extra: list[str], says: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    maps = {
+        "map": "run_id: r\nhosts: [{name: a, address: 127.0.0.1, coordinator: true, workers: [a0]}]\n",
+        "none": "run_id: r\nhosts: [{name: a, address: 127.0.0.1, sim: true, agents: [0]}]\nagents: 1\n",
+        "local": "run_id: r\nhosts: [{name: a, address: 127.0.0.1, coordinator: true, workers: [local1]}]\n",
+        "bad": "run_id: r\nagents: 2\nhosts: [{name: a, address: 127.0.0.1, sim: true, agents: [0]}]\n",
+    }
+    path = tmp_path / "hosts.yaml"
+    if hostmap == "plan":
+        path.mkdir()
+    elif hostmap is not None:
+        path.write_text(maps[hostmap])
+    out = tmp_path / "e"
+    argv = ["eval", "flocking", "--model", str(MODEL), "--out", str(out), "--quiet", "--hosts", str(path)]
+    if hostmap is None:
+        argv += ["--launcher-key", "k"]
+    assert says in one_line_error(capsys, [*argv, *extra])
+    assert not (out / "coordinator").exists()

@@ -86,3 +86,53 @@ def test_secrets_are_encrypted_for_one_host_and_its_key_expression() -> None:
     with pytest.raises(DecodeError, match="unauthenticated"):
         a.decrypt("swarm/host/a/launch", sealed[:-1] + bytes([sealed[-1] ^ 1]))
     assert host_key(launcher, "a").hex() == a.hex() and a.hex() != b.hex()
+
+
+def bare_launch(**fields: object) -> HostLaunchMsg:
+    return HostLaunchMsg(launch="r", nonce=NONCE, secrets=b"", **fields)  # type: ignore[arg-type]
+
+
+def test_a_launch_is_a_run_or_workers_never_both_nor_half_of_one() -> None:
+    run = {"config": {}, "model_sha256": "0" * 64}
+    assert bare_launch(**run, sim=True).workers == []
+    assert bare_launch(workers=["w0"], compute=True).config is None
+    assert bare_launch(workers=["w0"], agents_max=3).agents_max == 3
+    for wrong, said in [
+        ({}, "carries its config and its model's hash"),
+        ({"config": {}}, "carries its config and its model's hash"),
+        ({**run, "workers": ["w0"], "compute": True}, "carries no run"),
+        ({"config": {}, "workers": ["w0"], "compute": True}, "carries no run"),
+        ({"workers": ["w0"], "compute": True, "sim": True}, "starts no sim or agent"),
+        ({"workers": ["w0"], "compute": True, "agents": [1]}, "starts no sim or agent"),
+        ({"workers": ["w0"]}, "at least one agent"),
+    ]:
+        with pytest.raises(ValueError, match=said):
+            bare_launch(**wrong)
+    # and on the wire: a daemon decodes a half launch as invalid, never as a run without a model
+    import msgspec
+
+    from swarm_runtime.comm.messages import PROTOCOL_VERSION, decode
+
+    half = {
+        "type": "host_launch",
+        "v": PROTOCOL_VERSION,
+        "launch": "r",
+        "nonce": "n",
+        "secrets": b"",
+        "config": {},
+    }
+    with pytest.raises(DecodeError, match="invalid_fields"):
+        decode(msgspec.msgpack.encode(half), HostLaunchMsg)
+
+
+def test_a_placement_of_a_host_map_keeps_its_workers() -> None:
+    from swarm_runtime.deploy.plan import HostMap
+    from swarm_runtime.nodes.host_launcher import HostWorkers, placements_of
+
+    hostmap = HostMap.model_validate(
+        {"run_id": "r", "hosts": [{"name": "a", "address": "127.0.0.1", "coordinator": True},
+                                  {"name": "b", "address": "127.0.0.2", "workers": ["b0", "b1"]}]}
+    )  # fmt: skip
+    assert placements_of(hostmap) == [Placement("a", False, ()), Placement("b", False, (), ("b0", "b1"))]
+    with pytest.raises(ValueError, match="no host of the map names a worker"):
+        HostWorkers([Placement("a", False, ())], "r", Key.generate(), None, None, None, True, 0)  # type: ignore[arg-type]

@@ -232,3 +232,14 @@ def test_the_deploy_examples_agree_with_each_other() -> None:
     hosts = load_yaml_config(root / "hosts.example.yaml", HostMap)
     run = load_yaml_config(root / "run.example.yaml", RunConfig)
     assert (run.run_id, run.agents) == (hosts.run_id, hosts.agents)
+
+
+def test_the_workers_example_is_a_host_map_that_workers_on_hosts_take() -> None:
+    from swarm_runtime.config import load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap
+    from swarm_runtime.nodes.host_launcher import placements_of
+
+    root = Path(__file__).resolve().parents[2] / "deploy"
+    hosts = load_yaml_config(root / "workers.example.yaml", HostMap)
+    assert [p.workers for p in placements_of(hosts)] == [("a0",), ("b0", "b1")]
+    assert hosts.run_id == "study-1" and hosts.agents == 0
