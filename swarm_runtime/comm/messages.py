@@ -249,6 +249,9 @@ class WorkerInfoMsg(Message, tag="worker_info", frozen=True):
     """A worker's answer to the coordinator's query: what it can run."""
 
     worker: Str64
+    nonce: Str32
+    """The nonce the coordinator's query carried: a recorded answer replayed to a later query
+    (a worker that has gone, a coordinator run again) registers nothing."""
     agents_max: Annotated[int, Meta(ge=1, le=4096)]
     """Largest team the worker runs (its agent processes; at most as many as a broadcast tags)."""
     host: Str200

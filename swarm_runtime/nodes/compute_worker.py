@@ -27,12 +27,16 @@ from swarm_runtime.comm.messages import (
 from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError
 from swarm_runtime.nodes.inbox import Inbox
-from swarm_runtime.nodes.worker import RoundWeights, answer_info, open_job, result_blob, send_failure
+from swarm_runtime.nodes.worker import (
+    CONNECT_RETRY_S,
+    RoundWeights,
+    answer_info,
+    open_job,
+    result_blob,
+    send_failure,
+)
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
-
-CONNECT_RETRY_S = 60.0
-"""How long a compute worker keeps trying to reach its router (one started before the coordinator's)."""
 
 COMPUTE_AGENTS_MAX = 4096
 """What a compute worker registers as its largest team: it runs a part of any team size."""

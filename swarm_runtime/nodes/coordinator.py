@@ -7,6 +7,7 @@ runs what).
 from __future__ import annotations
 
 import contextlib
+import secrets
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -130,7 +131,8 @@ class Coordinator:
         key_expr = self.keys.info(worker)
         found: list[WorkerInfoMsg] = []
         answered = False
-        for reply in self.session.get(key_expr, timeout=5.0):
+        nonce = secrets.token_hex(16)
+        for reply in self.session.get(key_expr, payload=nonce.encode(), timeout=5.0):
             if reply.ok is None:
                 continue
             answered = True
@@ -145,6 +147,9 @@ class Coordinator:
                         f"worker {worker} registers without its key; start it with --key-file "
                         f"(swarm deploy worker-key COORDINATOR_KEY {worker} --out FILE)"
                     )
+                continue
+            if info.nonce != nonce:
+                self.counters.add("worker_info_stale")  # a recorded answer to another query
                 continue
             if info.worker == worker and info not in found:
                 found.append(info)

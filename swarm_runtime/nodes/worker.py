@@ -42,7 +42,7 @@ from swarm_runtime.comm.messages import (
     decode,
     encode,
 )
-from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, data_publisher, open_session
 from swarm_runtime.files import npz_bytes
 from swarm_runtime.model.weights import ModelFileError, ModelWeights, weights_from_bytes
 from swarm_runtime.nodes.inbox import Delivery
@@ -53,6 +53,8 @@ from swarm_runtime.protocol.sim_episode import ForgedTraffic
 from swarm_runtime.run_config import episode_config
 from swarm_runtime.supervise.signals import Terminated, raise_terminated
 
+CONNECT_RETRY_S = 60.0
+"""How long a worker keeps trying to reach its router (one started before the coordinator's)."""
 WEIGHTS_FETCH_TIMEOUT_S = 30.0
 
 
@@ -107,9 +109,16 @@ def answer_info(
     agents_max: int,
     kind: Literal["swarm", "compute"],
 ) -> None:
-    """Answer the coordinator's registration query: what this worker runs, tagged with its key."""
+    """Answer the coordinator's registration query: what this worker runs, with the query's
+    nonce, tagged with its key."""
+    asked = query.payload.to_bytes() if query.payload is not None else b""
     info = WorkerInfoMsg(
-        worker=worker_id, agents_max=agents_max, host=socket.gethostname()[:200], pid=os.getpid(), kind=kind
+        worker=worker_id,
+        nonce=asked[:32].decode("ascii", errors="replace"),
+        agents_max=agents_max,
+        host=socket.gethostname()[:200],
+        pid=os.getpid(),
+        kind=kind,
     )
     key_expr = coord.info(worker_id)
     payload = encode(info)
@@ -359,6 +368,12 @@ def run_worker(
         wait_for_line,
     )
 
+    try:
+        with open_session(zenoh, CONNECT_RETRY_S):
+            pass  # its router listens: the sim and agents, which try once, can connect now
+    except ZenohSetupError as exc:
+        print(f"worker {worker_id}: error: {exc}", file=sys.stderr)
+        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
     env = package_environment()
     if logs is not None:
         logs.mkdir(parents=True, exist_ok=True)

@@ -165,6 +165,33 @@ def test_a_worker_behind_a_second_router_takes_part_and_a_restarted_one_is_used_
     assert not np.array_equal(got[0].observations[0], first_round[0].observations[0])
 
 
+def test_a_worker_started_before_its_router_waits_for_it_then_joins(tmp_path: Path) -> None:
+    """A remote worker started first (its host's boot order): it keeps trying to reach the
+    router, and its sim and agents start once it listens."""
+    from swarm_runtime.comm.auth import Key, worker_key
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = Key.generate()
+    group = ProcessGroup()
+    try:
+        worker = group.start(
+            "early worker",
+            worker_command("coord-early", "early", ZenohOptions(connect=(endpoint,)), 2),
+            log_path=tmp_path / "early.log",
+            env=with_key(package_environment(), worker_key(key, "early")),
+        )
+        time.sleep(1.5)  # the stimulus: no router for a while (no event to wait on but time)
+        assert worker.process.poll() is None, (tmp_path / "early.log").read_text()
+        with local_coordinator(
+            "coord-early", 0, 2, tmp_path / "logs", listen=[endpoint], progress=False, key=key
+        ) as coordinator:
+            assert coordinator.wait_for_workers(1, timeout=120) == 1, (tmp_path / "early.log").read_text()
+            assert coordinator.workers == {"early": 2}
+    finally:
+        group.shutdown(grace=5.0)
+    assert not group.alive()
+
+
 TINY_TRAINING = """
 task: flocking
 task_config: {duration: 0.4}

@@ -1,5 +1,6 @@
-"""A forger on a training's router: eavesdropped jobs answered with well-formed forged
-trajectories, forged failures and a fake registration; none of it reaches the dataset."""
+"""A forger on a coordinator's router: a training's eavesdropped jobs answered with well-formed
+forged trajectories, an evaluation's with forged records, forged failures and a fake
+registration; none of it reaches the dataset or the evaluation."""
 
 from __future__ import annotations
 
@@ -68,7 +69,8 @@ def test_forged_results_failures_and_registrations_never_reach_the_dataset(
                 forged.set()
 
             def register(query: zenoh.Query) -> None:
-                info = WorkerInfoMsg(worker="nobody", agents_max=3, host="forger", pid=1)
+                asked = query.payload.to_bytes().decode() if query.payload is not None else ""
+                info = WorkerInfoMsg(worker="nobody", nonce=asked, agents_max=3, host="forger", pid=1)
                 query.reply(keys.info("nobody"), encode(info))
 
             jobs = forger.declare_subscriber(f"{keys.prefix}/job/*", answer)
@@ -94,3 +96,71 @@ def test_forged_results_failures_and_registrations_never_reach_the_dataset(
         for name in ("observations", "expert_actions", "positions"):
             assert np.array_equal(getattr(got, name), getattr(ref, name)), name
         assert not np.any(got.expert_actions == FORGED_LABEL)
+
+
+def test_forged_evaluation_records_from_an_eavesdropper_never_count(tmp_path: Path) -> None:
+    """The compute jobs of an evaluation, answered by a forger that reads them: records with a
+    made-up flocking error under the local worker's id (untagged) and under its own id, forged
+    failures, and a registration of its own without a key. The evaluation's records are the
+    local evaluation's."""
+    from swarm_runtime.evaluation.compute_jobs import needs_weights, run_compute_job
+    from swarm_runtime.evaluation.evaluate import EXPERT, Controller, run_evaluation
+    from swarm_runtime.model.config import FilterForm
+    from swarm_runtime.model.weights import random_weights
+    from swarm_runtime.tasks import get_task
+    from swarm_runtime.tasks.base import Condition
+
+    task = get_task("flocking", get_task("flocking").config.replace(duration=0.5))
+    controllers = [Controller(EXPERT), Controller("m", random_weights(task.default_architecture(), seed=1))]
+    conditions = [Condition(3, 4.0, FilterForm.DELAYED)]
+    run = "eval-forged"
+    keys = CoordinatorKeys(run)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    forged = threading.Event()
+    forged_error = 123.25  # a flocking error no controller here reaches
+    with local_coordinator(
+        run, workers=1, agents_max=1, logs=tmp_path / "logs", listen=[endpoint], progress=False, compute=True
+    ) as coordinator:
+        with open_session(ZenohOptions(connect=(endpoint,))) as forger:
+            block = zenoh.CongestionControl.BLOCK
+
+            def answer(sample: zenoh.Sample) -> None:
+                job = decode(sample.payload.to_bytes()[:-TAG_BYTES], JobMsg)  # it reads, it cannot tag
+                weights = controllers[1].weights if needs_weights(job.config) else None  # any will do
+                arrays, meta = run_compute_job(job.config, weights, job.initial_state)
+                for record in meta.get("metrics", []):
+                    record["flocking_error"] = forged_error
+                for worker in ("local0", "nobody"):
+                    meta.update(
+                        job=job.job, attempt=job.attempt, weights_sha256=job.weights_sha256, worker=worker
+                    )
+                    for chunk in chunk_payloads(f"{job.job}#{job.attempt}", result_blob(arrays, meta)):
+                        forger.put(keys.result(worker), chunk, congestion_control=block)
+                failed = encode(JobFailedMsg(job=job.job, attempt=job.attempt, reason="forged"))
+                forger.put(keys.result("local0"), failed, congestion_control=block)
+                forged.set()
+
+            def register(query: zenoh.Query) -> None:
+                asked = query.payload.to_bytes().decode() if query.payload is not None else ""
+                info = WorkerInfoMsg(
+                    worker="nobody", nonce=asked, agents_max=1, host="forger", pid=1, kind="compute"
+                )
+                query.reply(keys.info("nobody"), encode(info))
+
+            jobs = forger.declare_subscriber(f"{keys.prefix}/job/*", answer)
+            info = forger.declare_queryable(keys.info("nobody"), register)
+            token = forger.liveliness().declare_token(keys.worker("nobody"))
+            remote = run_evaluation(
+                task, controllers, conditions, trajectories=3, seed=2, progress=False, runner=coordinator
+            )
+            token.undeclare()
+            info.undeclare()
+            jobs.undeclare()
+        counts = coordinator.counters.as_dict()
+        registered = dict(coordinator.workers)
+    assert forged.is_set(), "the forger saw no job"
+    assert list(registered) == ["local0"]  # the forger's registration was refused
+    assert counts["invalid_unauthenticated"] >= 3  # forged chunks, the failure and the registration
+    local = run_evaluation(task, controllers, conditions, trajectories=3, seed=2, progress=False)
+    assert remote.records == local.records
+    assert all(r["flocking_error"] != forged_error for r in remote.records)

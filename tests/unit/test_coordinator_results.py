@@ -7,6 +7,7 @@ handed to the coordinator's result handler with a job book, as its Zenoh callbac
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -255,15 +256,16 @@ class _Reply:
 
 
 class _Session:
-    """Answers the registration query with ``answers`` in turn (a list of replies each time)."""
+    """Answers the registration query with ``answers`` in turn (each a list of replies, made
+    from the query's nonce)."""
 
-    def __init__(self, answers: list[list[bytes]]) -> None:
+    def __init__(self, answers: list[list[Callable[[str], bytes]]]) -> None:
         self.answers = answers
         self.asked = 0
 
-    def get(self, key_expr: str, timeout: float) -> list[_Reply]:
+    def get(self, key_expr: str, payload: bytes, timeout: float) -> list[_Reply]:
         self.asked += 1
-        return [_Reply(p) for p in (self.answers.pop(0) if self.answers else [])]
+        return [_Reply(p(payload.decode())) for p in (self.answers.pop(0) if self.answers else [])]
 
 
 def test_a_worker_whose_token_came_before_its_queryable_is_asked_again() -> None:
@@ -275,8 +277,11 @@ def test_a_worker_whose_token_came_before_its_queryable_is_asked_again() -> None
     now = [100.0]
     coordinator = Coordinator("retry-test", ZenohOptions(), progress=False, clock=lambda: now[0])
     keys = CoordinatorKeys("retry-test")
-    info = WorkerInfoMsg(worker="w1", agents_max=4, host="h", pid=1, kind="compute")
-    sealed = coordinator.worker_key("w1").seal(keys.info("w1"), encode(info))
+
+    def sealed(nonce: str) -> bytes:
+        info = WorkerInfoMsg(worker="w1", nonce=nonce, agents_max=4, host="h", pid=1, kind="compute")
+        return coordinator.worker_key("w1").seal(keys.info("w1"), encode(info))
+
     coordinator.session = _Session([[], [sealed]])  # type: ignore[assignment]
     book = JobBook([Job("j0", 3, kind="compute")], clock=lambda: 0.0)
     coordinator.on_worker(keys.worker("w1"), True, book)

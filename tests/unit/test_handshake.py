@@ -4,6 +4,7 @@ agent's RESETs, and both ends of a keyed run (comm/auth.py)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -357,21 +358,34 @@ def test_two_workers_answering_under_one_id_are_refused_and_named() -> None:
     coordinator = Coordinator("reg", ZenohOptions(), progress=False)
     key_expr = coordinator.keys.info("w")
     own = coordinator.worker_key("w")
+    asked: list[str] = []
 
-    def info(host: str, pid: int) -> bytes:
-        return encode(WorkerInfoMsg(worker="w", agents_max=4, host=host, pid=pid))
+    def info(host: str, pid: int, nonce: str | None = None) -> bytes:
+        return encode(WorkerInfoMsg(worker="w", nonce=nonce or asked[-1], agents_max=4, host=host, pid=pid))
 
-    replies: list[_Reply] = []
-    coordinator.session = type("S", (), {"get": lambda self, key, timeout: replies})()  # type: ignore[assignment]
-    replies[:] = [_Reply(info("a", 1))]  # untagged: not worker w's
+    def get(self: object, key: str, payload: bytes, timeout: float) -> list[_Reply]:
+        asked.append(payload.decode())
+        return [_Reply(make()) for make in replies]
+
+    replies: list[Callable[[], bytes]] = []
+    coordinator.session = type("S", (), {"get": get})()  # type: ignore[assignment]
+    replies[:] = [lambda: info("a", 1)]  # untagged: not worker w's
     assert coordinator.worker_info("w") is None
     assert coordinator.counters.counts["invalid_unauthenticated"] == 1
-    replies[:] = [_Reply(own.seal(key_expr, info("a", 1))), _Reply(own.seal(key_expr, info("a", 1)))]
+    replies[:] = [lambda: own.seal(key_expr, info("a", 1))] * 2
     found = coordinator.worker_info("w")  # the same answer twice (two routes): one worker
     assert found is not None and found.pid == 1
-    replies[:] = [_Reply(own.seal(key_expr, info("a", 1))), _Reply(own.seal(key_expr, info("b", 2)))]
+    # each query carries a fresh nonce, and an answer counts only with the one it was asked with
+    assert len(asked) == 2 and len(set(asked)) == 2 and all(len(n) == 32 for n in asked)
+    recorded = own.seal(key_expr, info("a", 1, nonce=asked[-1]))
+    replies[:] = [lambda: recorded]  # the worker's own tagged answer, replayed to the next query
+    assert coordinator.worker_info("w") is None
+    assert coordinator.counters.counts["worker_info_stale"] == 1
+    replies[:] = [lambda: own.seal(key_expr, info("a", 1)), lambda: own.seal(key_expr, info("b", 2))]
     assert coordinator.worker_info("w") is None
     assert "host a pid 1; host b pid 2" in coordinator.refused_workers["w"]
     assert coordinator.counters.counts["workers_duplicate"] == 1
     with pytest.raises(msgspec.ValidationError):
-        msgspec.convert({"worker": "w", "agents_max": 10**9, "host": "h", "pid": 1}, WorkerInfoMsg)
+        msgspec.convert(
+            {"worker": "w", "nonce": "n", "agents_max": 10**9, "host": "h", "pid": 1}, WorkerInfoMsg
+        )
