@@ -119,20 +119,23 @@ def open_coordinator(
     """A coordinator with ``workers`` local workers of ``agents_max`` agents (compute workers
     with ``compute``; and room for remote ones), open until ``stack`` closes; ``prefix`` starts
     its default run id (``train``)."""
+    from swarm_runtime.cli.worker_hosts import read_worker_hosts, start_worker_hosts
     from swarm_runtime.comm.auth import Key, read_key_file, write_key_file
     from swarm_runtime.comm.keys import check_run_id
     from swarm_runtime.nodes.coordinator import local_coordinator
 
     if workers < 0:
         raise CliError(f"--workers must be 0 or more, got {workers}")
-    if workers == 0 and not (args.listen or args.connect):
+    hosts = read_worker_hosts(args, workers) if args.hosts is not None else None
+    planned = hosts is not None and hosts.planned
+    connect = list(hosts.connect) if hosts is not None and planned else args.connect
+    if workers == 0 and not (args.listen or connect):
         raise CliError("--workers 0 needs --listen ENDPOINT (or --connect) for remote workers to reach")
     out = Path(out).resolve()
-    hostmap = _read_hostmap(args, workers) if args.hosts is not None else None
     # Derived from the folder, so a --resume keeps the run id that remote workers were given.
     run_id = (
         args.run_id
-        or (hostmap.run_id if hostmap is not None else None)
+        or (hosts.run_id if hosts is not None else None)
         or f"{prefix}-" + hashlib.sha256(str(out).encode()).hexdigest()[:10]
     )
     try:
@@ -141,12 +144,13 @@ def open_coordinator(
         raise CliError(str(exc)) from None
     # The coordinator's key: a plan's, or one kept in the run folder, so that a --resume keeps
     # the keys remote workers were given (they derive from it: swarm deploy worker-key).
-    key_file = args.key_file or out / "coordinator" / "coordinator.key"
+    key_file = (hosts.coordinator_key if hosts is not None else None) or args.key_file
+    key_file = key_file or out / "coordinator" / "coordinator.key"
     try:
         if key_file.is_file():
             key = read_key_file(key_file)
-        elif args.key_file is not None:
-            raise CliError(f"--key-file {args.key_file}: no such file")
+        elif args.key_file is not None or planned:
+            raise CliError(f"--key-file {key_file}: no such file")
         else:
             key = Key.generate()
             write_key_file(key_file, key)
@@ -160,9 +164,10 @@ def open_coordinator(
                 agents_max=agents_max,
                 logs=out / "coordinator",
                 listen=args.listen,
-                connect=args.connect,
+                connect=connect,
                 progress=not args.quiet,
-                zenoh_config=existing_zenoh_config(args.zenoh_config),
+                zenoh_config=(hosts.coordinator_config if hosts is not None else None)
+                or existing_zenoh_config(args.zenoh_config),
                 key=key,
                 key_file=key_file,
                 compute=compute,
@@ -170,68 +175,6 @@ def open_coordinator(
         )
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
-    if hostmap is not None:
-        _start_host_workers(args, hostmap, coordinator, out, agents_max, compute, stack)
+    if hosts is not None:
+        start_worker_hosts(args, hosts, coordinator, out, agents_max, compute, stack)
     return coordinator
-
-
-def _read_hostmap(args: argparse.Namespace, local_workers: int) -> Any:
-    """``--hosts``'s host map, checked against the other options (exit 2 when it does not fit)."""
-    from swarm_runtime.config import ConfigError, load_yaml_config
-    from swarm_runtime.deploy.plan import HostMap
-
-    if args.hosts.is_dir():
-        raise CliError(
-            f"--hosts {args.hosts}: a plan folder (secured daemons) runs `swarm run --hosts` only; "
-            "for workers give a host map (docs/deploy.md, 'Workers on host daemons')"
-        )
-    if not args.listen or args.launcher_key is None:
-        raise CliError("--hosts needs --listen ENDPOINT (where the hosts connect) and --launcher-key FILE")
-    try:
-        hostmap = load_yaml_config(args.hosts, HostMap)
-    except ConfigError as exc:
-        raise CliError(f"--hosts {exc}") from None
-    named = [w for h in hostmap.hosts for w in h.workers]
-    if not named:
-        raise CliError(f"--hosts {args.hosts}: no host names a worker (`workers: [ID, …]`)")
-    clash = sorted(set(named) & {f"local{k}" for k in range(local_workers)})
-    if clash:
-        raise CliError(f"--hosts {args.hosts}: {', '.join(clash)} is the id of a local worker; rename it")
-    return hostmap
-
-
-def _start_host_workers(
-    args: argparse.Namespace,
-    hostmap: Any,
-    coordinator: Any,
-    out: Path,
-    agents_max: int,
-    compute: bool,
-    stack: contextlib.ExitStack,
-) -> None:
-    """Start the host map's workers on its hosts' daemons for as long as ``stack`` is open."""
-    from swarm_runtime import exit_codes
-    from swarm_runtime.cli.common import CommandFailed
-    from swarm_runtime.comm.auth import read_key_file
-    from swarm_runtime.nodes.host_launcher import HostsNotReady, HostWorkers, placements_of
-
-    try:
-        launcher_key = read_key_file(args.launcher_key)
-    except (OSError, ValueError) as exc:
-        raise CliError(f"--launcher-key {args.launcher_key}: {exc}") from None
-    workers = HostWorkers(
-        placements_of(hostmap),
-        coordinator.run_id,
-        launcher_key,
-        coordinator.zenoh,
-        out / "coordinator" / "hosts",
-        coordinator.worker_key,
-        compute,
-        agents_max,
-        ready_timeout_s=args.hosts_timeout,
-        log_lines=not args.quiet,
-    )
-    try:
-        stack.enter_context(workers)
-    except HostsNotReady as exc:
-        raise CommandFailed(exit_codes.NOT_READY, str(exc)) from None

@@ -2,7 +2,8 @@
 host`` daemons (on loopback). An evaluation on two hosts' workers equals the local one; a host
 lost mid-evaluation is named and its jobs go to the other host; a host without the launcher's key
 is named with exit 3 and nothing is left running; a training's DAgger rollouts on two hosts'
-swarm workers give the model a local coordinated training gives."""
+swarm workers give the model a local coordinated training gives; under a secured plan with
+daemons, an evaluation on its workers equals the local one."""
 
 from __future__ import annotations
 
@@ -188,3 +189,48 @@ def test_a_training_on_two_hosts_swarm_workers_gives_the_local_coordinated_model
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.slow  # CI time, as test_secured: TLS handshakes for two routers and their clients
+def test_an_evaluation_on_a_secured_plans_workers_equals_the_local_one(
+    tmp_path: Path, model_file: Path
+) -> None:
+    """``--hosts PLAN``: the coordinator and the launcher log in with their own credentials, each
+    worker with its own (the routers take no client without a certificate of the plan, so a
+    worker that joined holds its own); nothing is handed over the network, and the records are
+    the local ones."""
+    from swarm_runtime.deploy.plan import HostMap, write_plan
+
+    ports = [free_port(), free_port()]
+    hostmap = HostMap.model_validate(
+        {"run_id": "secured-workers", "daemons": True, "hosts": [
+            {"name": "a", "address": "127.0.0.1", "port": ports[0], "coordinator": True, "workers": ["a0"]},
+            {"name": "b", "address": "127.0.0.1", "port": ports[1], "workers": ["b0"]}]}
+    )  # fmt: skip
+    plan = tmp_path / "plan"
+    write_plan(hostmap, plan)
+    daemons = {}
+    for name in ("a", "b"):
+        log = (tmp_path / f"{name}.log").open("wb")
+        daemons[name] = subprocess.Popen(
+            [*SWARM, "host", "--plan-dir", str(plan / name), "--workdir", str(tmp_path / f"work_{name}")],
+            stdout=log, stderr=log, start_new_session=True,
+        )  # fmt: skip
+    try:
+        out = tmp_path / "secured"
+        done = subprocess.run(
+            [*evaluation(model_file), "--collector", "zenoh", "--workers", "0", "--hosts", str(plan),
+             "--hosts-timeout", "60", "--out", str(out)],
+            cwd=ROOT, capture_output=True, text=True, timeout=400,
+        )  # fmt: skip
+        assert done.returncode == exit_codes.OK, done.stderr[-3000:]
+        assert "worker b0 joined (computations" in done.stderr and "[b] worker b0 exited 143" in done.stderr
+    finally:
+        everything = set().union(*(descendants(d.pid) | {d.pid} for d in daemons.values()))
+        for daemon in daemons.values():
+            if daemon.poll() is None:
+                os.killpg(daemon.pid, signal.SIGTERM)
+                daemon.wait(timeout=30)
+        assert outliving(everything, within=20) == set()
+    local_evaluation(model_file, tmp_path / "local")
+    same_outputs(tmp_path / "local", out)

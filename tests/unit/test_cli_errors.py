@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -264,14 +265,20 @@ def test_an_outage_that_cannot_happen_or_a_negative_seed_is_refused_before_start
     ("hostmap", "extra", "says"),
     [
         (None, [], "--hosts, --launcher-key, --zenoh-config need --collector zenoh"),
-        ("plan", ["--collector", "zenoh"], "a plan folder (secured daemons) runs `swarm run --hosts` only"),
+        ("plan", ["--collector", "zenoh", "--workers", "0"], "not a plan with daemons and workers"),
+        ("far", ["--collector", "zenoh", "--workers", "0"], "the coordinator must run on the hub, a"),
+        ("near", ["--collector", "zenoh", "--workers", "0", "--run-id", "other"], "not the plan's run id, r"),
+        ("plan", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1"], "drop --listen"),
+        ("plan", ["--collector", "zenoh", "--workers", "1"], "--hosts PLAN needs --workers 0"),
+        ("plan", ["--collector", "zenoh", "--workers", "0", "--launcher-key", "KEY", "--key-file", "c"],
+         "drop --key-file, --launcher-key"),
         ("map", ["--collector", "zenoh"], "--hosts needs --listen ENDPOINT"),
         ("map", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1"], "--hosts needs --listen ENDPOINT"),
-        ("none", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k"],
+        ("none", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "KEY"],
          "no host names a worker"),
-        ("local", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k",
+        ("local", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "KEY",
                    "--workers", "2"], "local1 is the id of a local worker; rename it"),
-        ("bad", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "k"],
+        ("bad", ["--collector", "zenoh", "--listen", "tcp/127.0.0.1:1", "--launcher-key", "KEY"],
          "must run on exactly one host"),
     ],
 )  # fmt: skip
@@ -284,14 +291,30 @@ def test_workers_on_hosts_are_checked_before_anything_starts(
         "local": "run_id: r\nhosts: [{name: a, address: 127.0.0.1, coordinator: true, workers: [local1]}]\n",
         "bad": "run_id: r\nagents: 2\nhosts: [{name: a, address: 127.0.0.1, sim: true, agents: [0]}]\n",
     }
+    from swarm_runtime.comm.auth import Key, write_key_file
+
+    write_key_file(tmp_path / "launcher.key", Key.generate())
+    extra = [str(tmp_path / "launcher.key") if a == "KEY" else a for a in extra]
     path = tmp_path / "hosts.yaml"
     if hostmap == "plan":
         path.mkdir()
+    elif hostmap in ("far", "near"):  # a plan whose coordinator runs on another host than the hub, or on it
+        (path / "a").mkdir(parents=True)
+        write_key_file(path / "a" / "launcher.msgkey", Key.generate())
+        where = {"far": "b", "near": "a"}[hostmap]
+        hosts = {
+            name: {
+                "router": "tls/127.0.0.1:1",
+                "processes": ["coordinator"] * (name == where) + [f"worker-{name}0"],
+            }
+            for name in ("a", "b")
+        }
+        (path / "plan.json").write_text(json.dumps({"run_id": "r", "hub": "a", "hosts": hosts}))
     elif hostmap is not None:
         path.write_text(maps[hostmap])
     out = tmp_path / "e"
     argv = ["eval", "flocking", "--model", str(MODEL), "--out", str(out), "--quiet", "--hosts", str(path)]
     if hostmap is None:
-        argv += ["--launcher-key", "k"]
+        argv += ["--launcher-key", str(tmp_path / "launcher.key")]
     assert says in one_line_error(capsys, [*argv, *extra])
     assert not (out / "coordinator").exists()

@@ -159,7 +159,17 @@ def test_every_command_module_registers_and_runs_and_stays_short() -> None:
     from swarm_runtime.cli.app import COMMANDS
 
     folder = LIBRARY / "cli"
-    shared = {"__init__", "__main__", "app", "common", "coordination", "parsing", "links", "render"}
+    shared = {
+        "__init__",
+        "__main__",
+        "app",
+        "common",
+        "coordination",
+        "parsing",
+        "links",
+        "render",
+        "worker_hosts",
+    }
     command_files = {p.stem for p in folder.glob("*.py")} - shared
     assert command_files == {c.__name__.rsplit(".", 1)[1] for c in COMMANDS}  # none left out
     for name in command_files:
