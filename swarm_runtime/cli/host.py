@@ -91,6 +91,27 @@ def add_hosts_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --hosts: how long to wait for each host's daemon to answer")  # fmt: skip
 
 
+def launch_config(args: argparse.Namespace) -> RunConfig | None:
+    """The run config of a launch file (``--hosts FILE`` whose host map has a ``run:`` section),
+    or None: the run is the command line's."""
+    from swarm_runtime.cli.common import validation_line
+    from swarm_runtime.config import ConfigError, load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap
+
+    if args.hosts.is_dir():
+        return None
+    try:
+        config = load_yaml_config(args.hosts, HostMap).run_config(args.hosts.resolve().parent)
+    except ConfigError as exc:
+        raise CliError(f"--hosts {exc}") from None
+    except ValueError as exc:
+        raise CliError(f"--hosts {args.hosts}: run: {validation_line(exc)}") from None
+    if config is not None:
+        print(f"swarm run: the run is {args.hosts}'s run: section (run options on the command line "
+              "are not used)", file=sys.stderr)  # fmt: skip
+    return config
+
+
 def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
     """``swarm run --hosts``: a router here, the run on the daemons, the run folder in ``out``."""
     import signal

@@ -16,7 +16,7 @@ from swarm_runtime.cli.common import (
     task_model,
     validation_line,
 )
-from swarm_runtime.cli.host import add_hosts_arguments, run_on_hosts
+from swarm_runtime.cli.host import add_hosts_arguments, launch_config, run_on_hosts
 from swarm_runtime.cli.links import add_link_arguments, impairment_from_args
 from swarm_runtime.cli.parsing import default_task, endpoint_text, parse_duration_ms, port_number, task_names
 from swarm_runtime.cli.render import print_run
@@ -31,7 +31,7 @@ def register(sub: Any) -> None:
         description="Start a Zenoh router, the simulation server and N agent processes; print metrics.",
         epilog="What each printed figure means: README.md, 'Reading the output'.",
     )
-    add_run_arguments(parser)
+    add_run_arguments(parser, model_required=False)  # a launch file (--hosts FILE) may name it
     parser.set_defaults(handler=run)
 
 
@@ -40,6 +40,11 @@ def run(args: argparse.Namespace) -> int:
     from swarm_runtime.run_config import RunConfig
     from swarm_runtime.supervise.launcher import run_local
 
+    launch = launch_config(args) if args.hosts is not None else None
+    if launch is not None:
+        return run_on_hosts(args, launch, Path(args.out))
+    if args.model is None:
+        raise CliError("--model is required (or --hosts FILE, a host map with a run: section)")
     clock = clock_of(args)
     if args.keep_serving and args.live is None:
         raise CliError("--keep-serving serves the live view after the run: give --live [PORT] too")

@@ -31,13 +31,16 @@ import secrets
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import Field, model_validator
 
 from swarm_runtime.comm.auth import Key, TeamKeys, host_key, worker_key, write_key_file
 from swarm_runtime.comm.keys import ROOT, CoordinatorKeys, HostKeys, RunKeys, check_run_id, check_worker_id
 from swarm_runtime.config import FrozenModel
+
+if TYPE_CHECKING:
+    from swarm_runtime.run_config import RunConfig
 
 CERT_DAYS = 365
 HOSTS_PREFIX = f"{ROOT}/host/**"
@@ -80,6 +83,15 @@ class HostMap(FrozenModel):
             "the launcher, and the ACL rules of the swarm/host/… keys."
         ),
     )
+    run: dict[str, Any] | None = Field(
+        default=None,
+        description=(
+            "The run itself, making the map a launch file for `swarm run --hosts FILE`, which then "
+            "needs no run options: RunConfig fields (`model`, `steps`, `seed`, `impairment`, …) "
+            "but `run_id` and `agents`, which are the map's; `task` defaults to flocking and `mode` "
+            "to lockstep, and a relative `model` is relative to the file."
+        ),
+    )
     lease_ms: int = Field(
         default=10_000,
         ge=500,
@@ -113,7 +125,30 @@ class HostMap(FrozenModel):
             raise ValueError("nothing to deploy: no sim and agents, no coordinator and workers")
         if self.hub is not None and self.hub not in names:
             raise ValueError(f"hub {self.hub!r} is not a host of the map")
+        if self.run is not None:
+            if self.agents == 0 or {"run_id", "agents"} & set(self.run):
+                raise ValueError(
+                    "a run: section needs the map's agents, and takes its run_id and agents from it"
+                )
+            self.run_config()  # a launch file that cannot start fails as it is read
         return self
+
+    def run_config(self, folder: Path | None = None) -> RunConfig | None:
+        """The ``run:`` section as a RunConfig (``model`` relative to ``folder``); None without one."""
+        from swarm_runtime.run_config import RunConfig
+
+        if self.run is None:
+            return None
+        fields = {
+            "task": "flocking",
+            "mode": "lockstep",
+            **self.run,
+            "run_id": self.run_id,
+            "agents": self.agents,
+        }
+        if folder is not None and "model" in fields:
+            fields["model"] = str((folder / str(fields["model"])).resolve())
+        return RunConfig.model_validate(fields)
 
     @property
     def hub_host(self) -> HostSpec:

@@ -101,9 +101,17 @@ def hosts(tmp_path: Path) -> Iterator[Hosts]:
             assert not still_running(with_children), "a daemon left processes behind"
 
 
-def test_a_run_over_two_hosts_from_one_command_is_the_local_run(hosts: Hosts, model_file: Path) -> None:
-    done = subprocess.run(hosts.run(model_file, "--steps", "30"), capture_output=True, text=True, timeout=240)
+def test_a_run_over_two_hosts_from_one_launch_file_is_the_local_run(hosts: Hosts, model_file: Path) -> None:
+    # the launch file: the host map with the run in it (its model relative to the file)
+    (hosts.folder / "model.safetensors").write_bytes(model_file.read_bytes())
+    launch = hosts.folder / "launch.yaml"
+    launch.write_text(HOSTMAP + "run: {model: model.safetensors, seed: 5, steps: 30}\n")
+    command = [*SWARM, "run", "--hosts", str(launch), "--listen", f"tcp/127.0.0.1:{hosts.port}",
+               "--launcher-key", str(hosts.launcher_key), "--hosts-timeout", "30",
+               "--out", str(hosts.folder / "out")]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240)
     assert done.returncode == exit_codes.OK, done.stderr[-3000:]
+    assert "the run is" in done.stderr and "run: section" in done.stderr
     assert "[b] agent 3 exited 0" in done.stderr and "[a] sim exited 0" in done.stderr
     # the summary swarm run prints, of the run folder brought back here
     assert "flocking error J(v)" in done.stdout and f"run folder: {hosts.folder / 'out'}" in done.stdout

@@ -30,6 +30,7 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
     ("argv", "wanted"),
     [
         (["run", "--model", str(MODEL), "--steps", "0"], "steps: Input should be greater than or equal to 1"),
+        (["run", "--steps", "5"], "--model is required (or --hosts FILE, a host map with a run: section)"),
         (["run", "--model", str(MODEL), "--slowdown", "0"], "realtime_slowdown"),
         (["run", "--model", str(MODEL), "--drop-per-metre", "5"], "drop_per_metre"),
         (["run", "--model", str(MODEL), "--burst", "0.5", "0"], "leave_bad"),

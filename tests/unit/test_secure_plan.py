@@ -243,3 +243,34 @@ def test_the_workers_example_is_a_host_map_that_workers_on_hosts_take() -> None:
     hosts = load_yaml_config(root / "workers.example.yaml", HostMap)
     assert [p.workers for p in placements_of(hosts)] == [("a0",), ("b0", "b1")]
     assert hosts.run_id == "study-1" and hosts.agents == 0
+
+
+def test_a_host_map_with_a_run_section_is_a_launch_file(tmp_path: Path) -> None:
+    from swarm_runtime.deploy.plan import HostMap
+
+    hosts = [{"name": "a", "address": "127.0.0.1", "sim": True, "agents": [0, 1]}]
+    launch = HostMap.model_validate(
+        {"run_id": "r", "agents": 2, "hosts": hosts, "run": {"model": "m.safetensors"}}
+    )
+    config = launch.run_config(tmp_path)
+    assert config is not None
+    assert (config.run_id, config.agents, config.task, config.mode.value) == ("r", 2, "flocking", "lockstep")
+    assert config.model == str(tmp_path / "m.safetensors")  # relative to the file's folder
+    assert HostMap.model_validate({"run_id": "r", "agents": 2, "hosts": hosts}).run_config() is None
+    for run, said in [
+        ({"model": "m", "run_id": "x"}, "takes its run_id and agents from it"),
+        ({"model": "m", "agents": 3}, "takes its run_id and agents from it"),
+        ({"model": "m", "steps": 0}, "greater than or equal to 1"),
+        ({"steps": 5}, "model"),
+    ]:
+        with pytest.raises(ValueError, match=said):
+            HostMap.model_validate({"run_id": "r", "agents": 2, "hosts": hosts, "run": run})
+
+
+def test_the_launch_example_is_a_launch_file_of_the_shipped_model() -> None:
+    from swarm_runtime.config import load_yaml_config
+    from swarm_runtime.deploy.plan import HostMap
+
+    root = Path(__file__).resolve().parents[2] / "deploy"
+    config = load_yaml_config(root / "launch.example.yaml", HostMap).run_config(root)
+    assert config is not None and Path(config.model).is_file() and (config.agents, config.steps) == (6, 500)
