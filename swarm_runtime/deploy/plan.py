@@ -88,7 +88,7 @@ class HostMap(FrozenModel):
         description=(
             "The run itself, making the map a launch file for `swarm run --hosts FILE`, which then "
             "needs no run options: RunConfig fields (`model`, `steps`, `seed`, `impairment`, …) "
-            "but `run_id` and `agents`, which are the map's; `task` defaults to flocking and `mode` "
+            "but `run_id` and `agents`, which are the map's; `task` defaults to the default task and `mode` "
             "to lockstep, and a relative `model` is relative to the file."
         ),
     )
@@ -136,11 +136,12 @@ class HostMap(FrozenModel):
     def run_config(self, folder: Path | None = None) -> RunConfig | None:
         """The ``run:`` section as a RunConfig (``model`` relative to ``folder``); None without one."""
         from swarm_runtime.run_config import RunConfig
+        from swarm_runtime.tasks import DEFAULT_TASK
 
         if self.run is None:
             return None
         fields = {
-            "task": "flocking",
+            "task": DEFAULT_TASK,
             "mode": "lockstep",
             **self.run,
             "run_id": self.run_id,

@@ -50,9 +50,11 @@ def test_events_are_taken_in_sequence_for_the_launch_and_record_exits_and_done()
     assert not events.take(event(2))  # out of order
     assert not events.take(event(1, nonce="b" * 32))  # another launch's
     assert not events.take(event(1, launch="other"))
-    assert events.take(event(1, "exit", code=5)) and events.exits == {"sim": 5}
+    assert events.take(event(1, "log", code=7)) and events.exits == {}  # a log line is no exit
+    assert events.take(event(2, "exit")) and events.exits == {}  # an exit without its code: none known
+    assert events.take(event(3, "exit", code=5)) and events.exits == {"sim": 5}
     assert not events.finished
-    assert events.take(event(2, "done", process="host")) and events.finished
+    assert events.take(event(4, "done", process="host")) and events.finished
     assert events.refused == 4
     lost = LaunchEvents("run", NONCE)
     lost.lost = True
