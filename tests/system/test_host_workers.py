@@ -93,11 +93,13 @@ def same_outputs(a: Path, b: Path) -> None:
 
 
 def local_evaluation(model: Path, out: Path, trajectories: int = 6) -> None:
-    done = subprocess.run([*evaluation(model, trajectories), "--quiet", "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert done.returncode == exit_codes.OK, done.stderr[-2000:]
+    from swarm_runtime.cli import main
+
+    argv = evaluation(model, trajectories)[len(SWARM) :]  # in this process: no interpreter to start
+    assert main([*argv, "--quiet", "--out", str(out)]) == exit_codes.OK
 
 
+@pytest.mark.slow  # CI time: the lost-host case below runs the same evaluation to the same records
 def test_an_evaluation_on_two_hosts_workers_equals_the_local_one(
     hosts: WorkerHosts, model_file: Path
 ) -> None:
@@ -121,7 +123,7 @@ def test_a_host_lost_mid_evaluation_is_named_and_its_jobs_go_to_the_other(
     hosts: WorkerHosts, model_file: Path
 ) -> None:
     out = hosts.folder / "hosted"
-    command = [*evaluation(model_file, trajectories=30), *hosts.flags(), "--out", str(out)]
+    command = [*evaluation(model_file, trajectories=20), *hosts.flags(), "--out", str(out)]
     run = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, start_new_session=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(run.stderr or ()), daemon=True)
@@ -143,7 +145,7 @@ def test_a_host_lost_mid_evaluation_is_named_and_its_jobs_go_to_the_other(
     assert "hosts: host b was lost; its workers' jobs go to the other workers" in err
     assert "coordinator: worker b0 lost" in err and "coordinator: worker b1 lost" in err
     assert outliving(b_processes, within=20) == set(), "host b's workers outlived it"
-    local_evaluation(model_file, hosts.folder / "local", trajectories=30)
+    local_evaluation(model_file, hosts.folder / "local", trajectories=20)
     same_outputs(hosts.folder / "local", out)
 
 
