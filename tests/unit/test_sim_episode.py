@@ -139,3 +139,58 @@ def test_the_reported_certificate_says_whether_the_agents_agree() -> None:
     e.on_ack(ack(1, diss_values=[0.7]))
     certificate = e.reported_certificate()
     assert certificate is not None and certificate["agents"] == 2 and certificate["agree"] is False
+
+
+# ---------------------------------------------------------------- pinned by surviving mutants
+def test_an_ack_that_does_not_count_says_so_whatever_its_reason() -> None:
+    """Each refusal returns False (the sim counts the agent as acknowledged only on True), also
+    after STOP, when a forgery is only counted."""
+    e = episode(team=2)
+    assert not e.on_ack(ack(0, weights_sha256="e" * 64))  # another model's hash
+    assert e.counters.counts["invalid_wrong_weights"] == 1 and e.acks == {}
+    assert not e.on_ack(ack(0, weights_version=1))
+    assert e.counters.counts["invalid_wrong_weights"] == 2
+    assert e.on_ack(ack(0))
+    assert not e.on_ack(ack(0))  # the same ack again: a duplicate
+    assert e.counters.counts["acks_duplicate"] == 1
+    e.finished = True
+    assert not e.on_ack(ack(1, conflict=True))  # two RESETs reported, after STOP: counted only
+    assert not e.on_ack(ack(0, token="2" * 32))
+    assert e.counters.counts["forgeries_detected"] == 2 and set(e.acks) == {0}
+    assert not e.on_ack(ack(5)) and e.counters.counts["acks_unexpected"] == 1  # not of the team
+
+
+def test_a_report_of_an_agent_outside_the_team_never_counts_and_one_kept_is_whole() -> None:
+    e = episode(team=2)
+    e.reports_open = True
+    e.on_report(ReportMsg(agent=7, counters={"x": 1}, latency_ms=[1.0], nonce=NONCE))
+    assert e.reports == {} and e.counters.counts["reports_unexpected"] == 1
+    e.on_report(ReportMsg(agent=1, counters={"x": 1}, latency_ms=[2.0], nonce=NONCE, episode=1))
+    assert e.reports == {} and e.counters.counts["reports_unexpected"] == 2
+    full = ReportMsg(agent=1, counters={"x": 1}, latency_ms=[2.0], nonce=NONCE, diss_values=[0.25],
+                     weights_sha256=DIGEST)  # fmt: skip
+    e.on_report(full)
+    kept = e.reports[1]
+    assert (kept.diss_values, kept.weights_sha256, kept.latency_ms) == ([0.25], DIGEST, [2.0])
+
+
+def test_an_agent_first_sent_at_step_one_resumes_there() -> None:
+    e = episode()
+    assert e.resuming([0, 1], 0) == []
+    assert e.resuming([0, 1, 2], 1) == [2]  # 2 missed step 0: a gap even this early
+
+
+def test_the_summary_names_silent_agents_and_the_certificate_is_whole() -> None:
+    e = episode()
+    for t in range(SILENT_AFTER_STEPS):
+        e.note_silent(t, acted=[0, 1], missing=[2])
+    assert e.agents_summary()["agents_silent"] == {"2": SILENT_AFTER_STEPS - 1}
+    e.on_ack(ack(0, diss_tight_values=[0.25]))
+    assert e.reported_certificate() == {
+        "diss": True,
+        "diss_values": [0.5],
+        "diss_tight_values": [0.25],
+        "agents": 1,
+        "agree": True,
+        "weights_sha256": DIGEST,
+    }

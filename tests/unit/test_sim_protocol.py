@@ -268,3 +268,67 @@ def test_a_late_action_is_checked_against_its_own_steps_neighbours_and_the_windo
     c.on_action("swarm/r/data/act/0", act(0, 1, [0]))  # step 1 is out of the hold's reach
     assert counters.counts["actions_late_too_old"] == 1
     assert step(c, 4, (1, 4))[1] == [-1, 0]
+
+
+# ---------------------------------------------------------------- pinned by surviving mutants
+def test_each_accepted_action_adds_its_counts() -> None:
+    c, counters = collector()
+    c.on_action("swarm/r/data/act/0", act(0, 5, [0, -1]))  # heard 1 of 2
+    c.on_action("swarm/r/data/act/1", act(1, 5, [1]))  # heard 1 of 1
+    assert counters.counts["actions_received"] == 2
+    assert counters.counts["aggregates_heard"] == 2 and counters.counts["aggregates_expected"] == 3
+    assert c.ages().dtype == np.int8  # one byte per pair in trajectory.npz
+
+
+def test_a_late_copy_of_an_action_already_taken_is_a_duplicate_not_held() -> None:
+    c, counters = holding(hold_steps=3)
+    step(c, 0, (0, 0), (1, 0))
+    c.on_action("swarm/r/data/act/0", act(0, 0, [0]))  # step 0's again, once step 0 closed
+    assert counters.counts["actions_duplicate"] == 1 and counters.counts["actions_late_superseded"] == 0
+    assert step(c, 1, (0, 1), (1, 1))[1] == [0, 0]
+
+
+def test_a_step_not_yet_open_is_never_taken_for_a_late_one() -> None:
+    c, counters = holding(hold_steps=3)
+    step(c, 0, (0, 0), (1, 0))
+    c.on_action("swarm/r/data/act/0", act(0, 3, [0]))  # far ahead
+    assert counters.counts["actions_unexpected_step"] == 1
+    assert counters.counts["actions_late"] == 0 and counters.counts["actions_late_too_old"] == 0
+
+
+def test_an_action_hold_steps_old_still_arrives_in_time_to_serve() -> None:
+    c, counters = holding(hold_steps=2)
+    step(c, 0, (1, 0))
+    step(c, 1, (1, 1))
+    step(c, 2, (1, 2))
+    c.begin(3, TEAM)
+    c.on_action("swarm/r/data/act/1", act(1, 3, [0]))
+    c.close()
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0], action=[5.0, 0.0]))  # step 1's: 2 old at step 3
+    assert counters.counts["actions_late_too_old"] == 0  # still in the window: held
+    control, ages = c.applied(3)
+    assert ages.tolist() == [2, 0] and control[0].tolist() == [5.0, 0.0]
+    c.begin(4, TEAM)
+    c.close()
+    c.on_action("swarm/r/data/act/0", act(0, 1, [0]))  # step 1's at step 4: past the hold
+    assert counters.counts["actions_late_too_old"] == 1
+
+
+def test_every_robot_applying_a_late_command_is_counted() -> None:
+    c, counters = holding(hold_steps=3)
+    step(c, 0)
+    c.on_action("swarm/r/data/act/0", act(0, 0, [0]))
+    c.on_action("swarm/r/data/act/1", act(1, 0, [0]))
+    assert step(c, 1)[1] == [1, 1]
+    assert counters.counts["actions_applied_late"] == 2
+
+
+def test_a_candidate_exactly_at_the_slackened_bound_is_included() -> None:
+    from swarm_runtime.protocol.sim import CANDIDATE_SLACK
+
+    reach = np.array([0.25, 0.5])
+    bound = (2.0 + 0.25 + 0.5) * (1.0 + CANDIDATE_SLACK)
+    distances = np.array([[0.0, bound], [bound, 0.0]])
+    assert candidate_receivers(distances, reach, 2.0) == [[1], [0]]
+    beyond = np.nextafter(bound, np.inf)
+    assert candidate_receivers(np.array([[0.0, beyond], [beyond, 0.0]]), reach, 2.0) == [[], []]
