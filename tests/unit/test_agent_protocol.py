@@ -750,3 +750,40 @@ def test_an_emulated_delay_is_robot_time_so_the_slowdown_stretches_it(
     (act,) = actions(core.poll())
     assert act.heard == 1 and act.ages == [0]
     assert core.latencies == [pytest.approx(2.0)]  # ms of the robots' time: sent and arrived at once
+
+
+# ---------------------------------------------------------------- pinned by surviving mutants
+def test_only_another_member_of_the_team_can_be_lost_or_back(weights: ModelWeights) -> None:
+    core, _ = make(weights)  # agent 0 of 4
+    for peer in (ME, 4, 5):  # itself, and ids past the team (4 is the boundary)
+        core.on_peer(peer, live=False)
+    assert core.dead == set()
+    for peer in (1, 3):  # the first and the last other member
+        core.on_peer(peer, live=False)
+    assert core.dead == {1, 3}
+    core.on_peer(3, live=True)
+    assert core.dead == {1} and core.alive_since[3] == core.last_step + 1
+
+
+def test_a_tap_exactly_at_its_bound_is_plausible_and_one_beyond_is_not(weights: ModelWeights) -> None:
+    from swarm_runtime.model.support import support_norm_bound
+    from swarm_runtime.protocol.agent import TAP_BOUND_TOLERANCE
+
+    core, _ = make(weights)
+    norm = support_norm_bound(weights.config.support, 3)  # the largest degree in a team of 4
+    taps = norm ** np.arange(weights.config.taps, dtype=np.float64)
+    expected = np.concatenate([np.repeat(taps, w) for w in core.controller.widths])
+    np.testing.assert_array_equal(
+        core._tap_bound, expected * (1.0 + TAP_BOUND_TOLERANCE) + TAP_BOUND_TOLERANCE
+    )
+    slices = core.controller.signal_slices
+    at_bound = [core._tap_bound[s].reshape(-1) for s in slices]
+    assert core._plausible(aggregate_msg(1, 0, at_bound))
+    beyond = [np.nextafter(a, np.inf) for a in at_bound]
+    assert not core._plausible(aggregate_msg(1, 0, beyond))
+
+
+def aggregate_msg(sender: int, step: int, blocks: list[np.ndarray]) -> AggregateMsg:
+    return AggregateMsg(
+        step=step, sender=sender, taps=[array_to_bytes(b) for b in blocks], degree=1, sent_at=0.0
+    )
