@@ -787,3 +787,32 @@ def aggregate_msg(sender: int, step: int, blocks: list[np.ndarray]) -> Aggregate
     return AggregateMsg(
         step=step, sender=sender, taps=[array_to_bytes(b) for b in blocks], degree=1, sent_at=0.0
     )
+
+
+def test_a_restart_one_step_in_may_still_jump_to_where_the_sim_is() -> None:
+    weights = random_weights(paper_architecture(), seed=3)
+    config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
+    core = AgentProtocol(config, ME, weights, T, 250, clock=Clock(), resume_step=1)
+    core.on_observation(observation(3, []), 0.0)  # past the announced step: taken
+    assert core.pending is not None and core.pending.obs.step == 3
+
+
+def test_a_resume_is_new_only_past_the_next_step_and_the_next_observation_counts(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(0, []), clock.now)
+    actions(core.poll())
+    assert core.counters.counts["actions_sent"] == 1
+    assert not core.resume_is_new(1) and core.resume_is_new(2)  # the next step is no resume
+    core.resync(0)  # a resume at a step it already took: it goes on from the next one
+    core.on_observation(observation(1, []), clock.now)
+    assert core.pending is not None and core.pending.obs.step == 1
+
+
+def test_the_last_step_sends_no_aggregate_for_a_step_after_it(weights: ModelWeights) -> None:
+    core, clock = make(weights, steps=2)  # steps 0 and 1
+    core.on_observation(observation(0, []), clock.now)
+    assert [s.kind for s in core.poll()] == ["act", "agg"]  # its taps for step 1
+    core.on_observation(observation(1, []), clock.now)
+    assert [s.kind for s in core.poll()] == ["act"]
