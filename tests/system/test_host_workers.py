@@ -26,7 +26,7 @@ from swarm_runtime.comm.auth import Key, host_key, write_key_file
 from swarm_runtime.supervise.launcher import free_port
 from tests.system.conftest import ROOT, descendants, outliving, still_running
 from tests.system.test_coordinator import TINY_TRAINING
-from tests.system.test_hosts import start_daemon
+from tests.system.test_hosts import planned_daemons, start_daemon
 
 SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
 HOSTMAP = """run_id: host-workers
@@ -201,7 +201,7 @@ def test_an_evaluation_on_a_secured_plans_workers_equals_the_local_one(
     worker with its own (the routers take no client without a certificate of the plan, so a
     worker that joined holds its own); nothing is handed over the network, and the records are
     the local ones."""
-    from swarm_runtime.deploy.plan import HostMap, write_plan
+    from swarm_runtime.deploy.plan import HostMap
 
     ports = [free_port(), free_port()]
     hostmap = HostMap.model_validate(
@@ -210,14 +210,7 @@ def test_an_evaluation_on_a_secured_plans_workers_equals_the_local_one(
             {"name": "b", "address": "127.0.0.1", "port": ports[1], "workers": ["b0"]}]}
     )  # fmt: skip
     plan = tmp_path / "plan"
-    write_plan(hostmap, plan)
-    daemons = {}
-    for name in ("a", "b"):
-        log = (tmp_path / f"{name}.log").open("wb")
-        daemons[name] = subprocess.Popen(
-            [*SWARM, "host", "--plan-dir", str(plan / name), "--workdir", str(tmp_path / f"work_{name}")],
-            stdout=log, stderr=log, start_new_session=True,
-        )  # fmt: skip
+    daemons = planned_daemons(hostmap, plan, tmp_path)
     try:
         out = tmp_path / "secured"
         done = subprocess.run(

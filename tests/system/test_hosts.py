@@ -60,6 +60,23 @@ def start_daemon(folder: Path, port: int, name: str, key: Key) -> subprocess.Pop
     )  # fmt: skip
 
 
+def planned_daemons(hostmap: Any, plan: Path, folder: Path) -> dict[str, subprocess.Popen[bytes]]:
+    """Write the plan of ``hostmap`` (with daemons) into ``plan`` and start each host's
+    ``swarm host --plan-dir``, logging to ``folder/HOST.log``."""
+    from swarm_runtime.deploy.plan import write_plan
+
+    write_plan(hostmap, plan)
+    daemons = {}
+    for host in hostmap.hosts:
+        log = (folder / f"{host.name}.log").open("wb")
+        work = folder / f"work_{host.name}"
+        daemons[host.name] = subprocess.Popen(
+            [*SWARM, "host", "--plan-dir", str(plan / host.name), "--workdir", str(work)],
+            stdout=log, stderr=log, start_new_session=True,
+        )  # fmt: skip
+    return daemons
+
+
 def running(hosts: Hosts, model: Path, **popen: Any) -> subprocess.Popen[str]:
     """A long ``swarm run --hosts``, returned once every process of it runs (host b's last agent
     said READY)."""
@@ -243,7 +260,7 @@ def test_a_secured_plan_with_daemons_runs_from_one_command_and_its_acl_keeps_hos
 ) -> None:
     from swarm_runtime.comm.keys import HostKeys
     from swarm_runtime.comm.session import ZenohOptions, open_session
-    from swarm_runtime.deploy.plan import HostMap, write_plan
+    from swarm_runtime.deploy.plan import HostMap
 
     ports = [free_port(), free_port()]
     hostmap = HostMap.model_validate(
@@ -252,14 +269,7 @@ def test_a_secured_plan_with_daemons_runs_from_one_command_and_its_acl_keeps_hos
             {"name": "b", "address": "127.0.0.1", "port": ports[1], "agents": [2, 3]}]}
     )  # fmt: skip
     plan = tmp_path / "plan"
-    write_plan(hostmap, plan)
-    daemons = {}
-    for name in ("a", "b"):
-        log = (tmp_path / f"{name}.log").open("wb")
-        daemons[name] = subprocess.Popen(
-            [*SWARM, "host", "--plan-dir", str(plan / name), "--workdir", str(tmp_path / f"work_{name}")],
-            stdout=log, stderr=log, start_new_session=True,
-        )  # fmt: skip
+    daemons = planned_daemons(hostmap, plan, tmp_path)
     try:
         command = [*SWARM, "run", "--hosts", str(plan), "--model", str(model_file), "--agents", "4",
                    "--seed", "5", "--steps", "30", "--out", str(tmp_path / "out")]  # fmt: skip
