@@ -30,7 +30,8 @@ def test_a_corrupted_chunk_drops_the_blob() -> None:
     blob = os.urandom(CHUNK_BYTES + 1)
     first, second = chunk_payloads("b", blob)
     chunk = decode(second, ChunkMsg)
-    forged = encode(msgspec.structs.replace(chunk, data=b"x" * len(chunk.data)))
+    # every byte flipped: a fixed filler equals the random original one time in 256 (it did once)
+    forged = encode(msgspec.structs.replace(chunk, data=bytes(b ^ 0xFF for b in chunk.data)))
     assembler = Assembler()
     assembler.add(first)
     assert assembler.add(forged) is None
