@@ -119,6 +119,27 @@ def summary(found: dict[str, str], equivalent: dict[str, str], folder: Path, dif
     }
 
 
+def merge(parts: list[Path], out: Path) -> int:
+    """One result of several runs on disjoint source paths (the slow stability tests may run apart)."""
+    runs = [json.loads(p.read_text()) for p in parts]
+    modules = {m: c for r in runs for m, c in r["modules"].items()}
+    total: Counter[str] = Counter()
+    for counts in modules.values():
+        total.update({k: counts[k] for k in ("mutants", "killed", "equivalent")})
+    judged = total["mutants"] - total["equivalent"]
+    merged = {
+        **{k: runs[0][k] for k in ("what", "score", "tests")},
+        "runs": [{k: r[k] for k in ("commit", "source_paths", "seconds")} for r in runs],
+        "modules": dict(sorted(modules.items())),
+        "total": {**counts_of(total), "score": round(total["killed"] / judged, 4) if judged else None},
+        "survivors": [s for r in runs for s in r["survivors"]],
+    }
+    out.write_text(json.dumps(merged, indent=2, ensure_ascii=False) + "\n")
+    print(f"{total['killed']}/{total['mutants']} killed, {total['equivalent']} equivalent, "
+          f"score {merged['total']['score']} ({out})")  # fmt: skip
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", action="append", default=[], metavar="PATH",
@@ -128,8 +149,12 @@ def main() -> int:
     parser.add_argument("--diffs", action="store_true", help="each survivor's diff in the JSON (slow)")
     parser.add_argument("--from", dest="done", type=Path, default=None, metavar="DIR",
                         help="summarize the run kept in DIR (--keep) instead of running again")  # fmt: skip
+    parser.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
+                        help="combine results of runs on disjoint paths into --out, and stop")  # fmt: skip
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    if args.merge:
+        return merge(args.merge, args.out)
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mutmut"]
     folder = args.done or args.keep or Path(tempfile.mkdtemp(prefix="mutation-"))
     folder.mkdir(parents=True, exist_ok=True)
