@@ -816,3 +816,39 @@ def test_the_last_step_sends_no_aggregate_for_a_step_after_it(weights: ModelWeig
     assert [s.kind for s in core.poll()] == ["act", "agg"]  # its taps for step 1
     core.on_observation(observation(1, []), clock.now)
     assert [s.kind for s in core.poll()] == ["act"]
+
+
+def test_every_neighbour_missed_is_counted_and_a_late_one_from_a_stranger_is_named(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights)
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    clock.now += 1.0  # past the deadline: both missed
+    assert actions(core.poll())[0].heard == 0
+    assert core.counters.counts["aggregates_missed"] == 2
+    slices = core.controller.signal_slices
+    core.on_aggregate("swarm/unit/data/agg/3", aggregate(3, 0, peer_taps(core, 3), slices), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), slices), clock.now)
+    assert core.counters.counts["aggregates_late"] == 2
+    assert core.counters.counts["aggregates_late_not_neighbour"] == 1  # 3 was no neighbour at step 0
+
+
+def test_an_emulated_drop_is_counted_once_with_its_reason(weights: ModelWeights) -> None:
+    core, clock = make(weights, impairment=ImpairmentConfig(drop=1.0))
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), core.controller.signal_slices), clock.now
+    )
+    core.poll()
+    clock.now += 1.0
+    core.poll()
+    counts = core.counters.counts
+    assert counts["aggregates_dropped_emulated"] == 1
+    assert (
+        sum(
+            v
+            for k, v in counts.items()
+            if k.startswith("aggregates_dropped_") and k != "aggregates_dropped_emulated"
+        )
+        == 1
+    )
