@@ -852,3 +852,16 @@ def test_an_emulated_drop_is_counted_once_with_its_reason(weights: ModelWeights)
         )
         == 1
     )
+
+
+def test_a_lockstep_latency_is_the_wall_time_from_send_to_arrival(weights: ModelWeights) -> None:
+    core, clock = make(weights)  # realtime_slowdown 10 does not stretch lockstep's clock
+    core.on_observation(observation(0, [1]), clock.now)
+    packed = peer_taps(core, 1)
+    core.on_aggregate(
+        "swarm/unit/data/agg/1",
+        aggregate(1, 0, packed, core.controller.signal_slices, sent_at=clock.now - 0.004),
+        clock.now,
+    )
+    actions(core.poll())
+    assert core.latencies == [pytest.approx(4.0)]
