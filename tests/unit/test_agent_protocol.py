@@ -765,13 +765,20 @@ def test_only_another_member_of_the_team_can_be_lost_or_back(weights: ModelWeigh
     assert core.dead == {1} and core.alive_since[3] == core.last_step + 1
 
 
-def test_a_tap_exactly_at_its_bound_is_plausible_and_one_beyond_is_not(weights: ModelWeights) -> None:
+@pytest.mark.parametrize(
+    ("support", "agents"), [("random_walk_laplacian", 4), ("laplacian", 2), ("laplacian", 4)]
+)
+def test_a_tap_exactly_at_its_bound_is_plausible_and_one_beyond_is_not(
+    weights: ModelWeights, support: str, agents: int
+) -> None:
     from swarm_runtime.model.support import support_norm_bound
     from swarm_runtime.protocol.agent import TAP_BOUND_TOLERANCE
 
-    core, _ = make(weights)
-    norm = support_norm_bound(weights.config.support, 3)  # the largest degree in a team of 4
-    taps = norm ** np.arange(weights.config.taps, dtype=np.float64)
+    config = weights.config.model_copy(update={"support": support, "certificate_max_degree": 24})
+    model = ModelWeights(config=config, tensors=weights.tensors)
+    core, _ = make(model, agents=agents)
+    norm = support_norm_bound(support, agents - 1)  # the largest degree in the team
+    taps = norm ** np.arange(config.taps, dtype=np.float64)
     expected = np.concatenate([np.repeat(taps, w) for w in core.controller.widths])
     np.testing.assert_array_equal(
         core._tap_bound, expected * (1.0 + TAP_BOUND_TOLERANCE) + TAP_BOUND_TOLERANCE
