@@ -872,3 +872,11 @@ def test_a_lockstep_latency_is_the_wall_time_from_send_to_arrival(weights: Model
     )
     actions(core.poll())
     assert core.latencies == [pytest.approx(4.0)]
+
+
+def test_an_agent_id_outside_the_team_is_refused_at_once(weights: ModelWeights) -> None:
+    config = RunConfig(run_id="unit", task="flocking", agents=4, model="x", mode=RunMode.LOCKSTEP, steps=50)
+    for agent_id in (-1, 4):  # 4: the boundary, one past the last
+        with pytest.raises(ValueError, match=rf"agent id {agent_id} outside 0..3"):
+            AgentProtocol(config, agent_id, weights, T, 250, clock=Clock())
+    assert AgentProtocol(config, 3, weights, T, 250, clock=Clock()).agent_id == 3
