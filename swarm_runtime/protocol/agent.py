@@ -112,8 +112,8 @@ class _Pending:
 class _Choice:
     chosen: dict[int, tuple[_Held, int]] = field(default_factory=dict)
     """Neighbour → (aggregate, age)."""
-    unresolved: int = 0
-    """Neighbours for which something better may still come."""
+    unresolved: bool = False
+    """Whether something better may still come for some neighbour (the wait goes on)."""
     awaited: int = 0
     """Of those, messages not yet arrived (the inbox wakes the loop once they could all be here)."""
     next_release: float = math.inf
@@ -389,19 +389,19 @@ class AgentProtocol:
                     if held is None:
                         if j in self.silent_peers:
                             continue  # not waited for; an older one serves, if held
-                        choice.unresolved += 1
+                        choice.unresolved = True
                         choice.awaited += 1
                         choice.waiting_for.add(j)
                         continue  # used only if the wait times out: an older one, if held
                 elif held is None:
                     if age == 0:
-                        choice.unresolved += 1
+                        choice.unresolved = True
                         choice.awaited += 1
                     continue
                 else:
                     release = held.arrived_at + decision.delay_s * self.wall_per_robot_s
                     if release > now:
-                        choice.unresolved += 1
+                        choice.unresolved = True
                         choice.next_release = min(choice.next_release, release)
                         continue
                 choice.chosen[j] = (held, age)

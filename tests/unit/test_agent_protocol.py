@@ -880,3 +880,57 @@ def test_an_agent_id_outside_the_team_is_refused_at_once(weights: ModelWeights) 
         with pytest.raises(ValueError, match=rf"agent id {agent_id} outside 0..3"):
             AgentProtocol(config, agent_id, weights, T, 250, clock=Clock())
     assert AgentProtocol(config, 3, weights, T, 250, clock=Clock()).agent_id == 3
+
+
+def test_a_dead_neighbour_listed_first_does_not_hide_the_live_ones(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.on_peer(1, live=False)
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    assert core.poll() == [] and core.awaited() == 1  # only 2 is waited for
+    core.on_aggregate(
+        "swarm/unit/data/agg/2", aggregate(2, 0, peer_taps(core, 2), core.controller.signal_slices), clock.now
+    )
+    (act,) = actions(core.poll())
+    assert act.heard == 1 and act.ages == [-1, 0]
+
+
+def test_realtime_awaits_each_neighbour_whose_fresh_aggregate_has_not_come(weights: ModelWeights) -> None:
+    core, clock = make(weights, RunMode.REALTIME)
+    core.on_observation(observation(0, [1, 2, 3]), clock.now)
+    assert core.poll() == [] and core.awaited() == 3
+
+
+def test_no_aggregate_older_than_the_largest_age_serves(weights: ModelWeights) -> None:
+    core, clock = make(weights, max_age_steps=0)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1]), clock.now)
+    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 0, peer_taps(core, 1), slices), clock.now)
+    actions(core.poll())
+    core.on_observation(observation(1, [1]), clock.now)
+    clock.now += 1.0  # step 1's never comes; step 0's is one step old, past max_age 0
+    assert actions(core.poll())[0].ages == [-1]
+
+
+def test_a_peer_that_never_restarted_serves_from_step_zero_beside_one_that_did(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    core.on_peer(2, live=False)
+    core.on_peer(2, live=True)  # restarted before step 0: alive since step 0
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    for j in (1, 2):
+        core.on_aggregate(f"swarm/unit/data/agg/{j}", aggregate(j, 0, peer_taps(core, j), slices), clock.now)
+    assert actions(core.poll())[0].ages == [0, 0]
+
+
+def test_a_restarted_peer_s_older_aggregates_never_serve_even_at_the_deadline(weights: ModelWeights) -> None:
+    core, clock = make(weights, max_age_steps=3)
+    slices = core.controller.signal_slices
+    for t in range(2):
+        core.on_observation(observation(t, [1]), clock.now)
+        core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, t, peer_taps(core, t), slices), clock.now)
+        core.poll()
+    core.on_peer(1, live=False)
+    core.on_peer(1, live=True)  # back: alive since step 2
+    core.on_observation(observation(2, [1]), clock.now)
+    clock.now += 1.0  # its step-2 aggregate never comes
+    assert actions(core.poll())[0].ages == [-1]  # step 1's was sent before it restarted
