@@ -934,3 +934,16 @@ def test_a_restarted_peer_s_older_aggregates_never_serve_even_at_the_deadline(we
     core.on_observation(observation(2, [1]), clock.now)
     clock.now += 1.0  # its step-2 aggregate never comes
     assert actions(core.poll())[0].ages == [-1]  # step 1's was sent before it restarted
+
+
+def test_each_aggregate_used_is_counted_by_its_age_and_strangers_held_for_the_step_are_counted(
+    weights: ModelWeights,
+) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    core.on_observation(observation(0, [1, 2]), clock.now)
+    for j in (1, 2, 3):  # 3 is no neighbour at step 0 (broadcast routing hears it anyway)
+        core.on_aggregate(f"swarm/unit/data/agg/{j}", aggregate(j, 0, peer_taps(core, j), slices), clock.now)
+    actions(core.poll())
+    assert core.counters.counts["aggregate_age_0"] == 2
+    assert core.counters.counts["aggregates_not_neighbour"] == 1
