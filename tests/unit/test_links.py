@@ -309,3 +309,22 @@ def test_a_lost_command_is_never_applied_and_a_robot_without_agent_forgets_its_o
     control, ages = robots.apply(1, np.array([True, False]))  # agent 1 is gone
     assert ages.tolist() == [1, -1] and control[1, 0] == 0.0
     assert robots.apply(2, np.ones(2, dtype=bool))[1].tolist() == [2, -1]  # and it did not come back held
+
+
+def test_of_two_commands_arriving_together_the_newest_step_serves_and_a_copy_is_not_fresh() -> None:
+    """Pinned after surviving mutants: the newest by step (not by value, not the first), each
+    lost command counted, and a second copy of a step already applied is not a new arrival."""
+    from swarm_runtime.comm.links import Actuators
+
+    alive = np.ones(1, dtype=bool)
+    robots = Actuators(ImpairmentConfig(), 1, 1, 0.01, hold_steps=None)
+    robots.deliver(0, 0, np.array([9.0]), arrived=1)  # step 0's, late
+    robots.deliver(0, 1, np.array([1.0]), arrived=1)  # step 1's, on time
+    control, ages = robots.apply(1, alive)
+    assert control[0, 0] == 1.0 and ages[0] == 0 and ages.dtype == np.int16
+    robots.deliver(0, 1, np.array([1.0]), arrived=2)  # the same step's command again
+    assert robots.apply(2, alive)[1][0] == -1  # no hold, nothing new: zero control
+    lossy = Actuators(ImpairmentConfig(drop=1.0), 1, 1, 0.01, hold_steps=None)
+    for t in range(3):
+        lossy.deliver(0, t, np.array([1.0]), arrived=t)
+    assert lossy.dropped == 3

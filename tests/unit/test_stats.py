@@ -154,3 +154,19 @@ def test_the_median_interval_holds_the_median_is_seeded_and_needs_two_values() -
     assert median_interval(values) == median_interval(values)
     assert median_interval([1.0]) is None and median_interval([]) is None
     assert pairs_needed(0.05) == 6 and pairs_needed(0.2) == 4  # 2/2⁶ < 0.05 ≤ 2/2⁵
+
+
+def test_the_smallest_p_and_the_pairs_needed_at_their_boundaries() -> None:
+    from swarm_runtime.evaluation.stats import pairs_needed, smallest_wilcoxon_p
+
+    assert [smallest_wilcoxon_p(n) for n in (0, 1, 2, 4)] == [1.0, 1.0, 0.5, 0.125]
+    assert pairs_needed(0.05) == 6  # 2/2^5 = 0.0625 ≥ 0.05; 2/2^6 = 0.03125 < 0.05
+    assert pairs_needed(0.125) == 5  # exactly the smallest p of 4 pairs: not below it
+    assert significance(0.05, alpha=0.05).startswith("no significant difference")  # p = α is not below
+    assert significance(None) == "no test possible (identical pairs)"
+
+
+def test_three_finite_values_are_enough_for_a_trend_and_an_untestable_one_keeps_its_count() -> None:
+    three = trend([1, 2, 3, 4], [0.1, np.nan, 0.2, 0.5])
+    assert three["n"] == 3 and three["p"] is not None and three["spearman_rho"] is not None
+    assert trend([1, 2, 3, 4], [0.1, np.nan, 0.2, np.nan]) == {"n": 2, "spearman_rho": None, "p": None}
