@@ -156,6 +156,8 @@ def main() -> int:
     if args.merge:
         return merge(args.merge, args.out)
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mutmut"]
+    # the commit the copy is made of (a run takes minutes; the checkout may move on meanwhile)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
     folder = args.done or args.keep or Path(tempfile.mkdtemp(prefix="mutation-"))
     folder.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the copy's code, not a checkout's
@@ -173,7 +175,6 @@ def main() -> int:
     finally:
         if args.keep is None and args.done is None:
             shutil.rmtree(folder, ignore_errors=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
     result = {
         "what": "mutation score of the unit tests (benchmarks/mutation.py)",
         "score": "killed / (mutants − equivalent); killed includes timeouts",
