@@ -947,3 +947,53 @@ def test_each_aggregate_used_is_counted_by_its_age_and_strangers_held_for_the_st
     actions(core.poll())
     assert core.counters.counts["aggregate_age_0"] == 2
     assert core.counters.counts["aggregates_not_neighbour"] == 1
+
+
+@pytest.mark.parametrize(
+    ("routing", "fields", "counter"),
+    [
+        ("broadcast", {"features": [0.0] * 9}, "invalid_wrong_shape"),  # 9 features, not 10
+        ("broadcast", {"distances": [1.0]}, "invalid_wrong_shape"),  # one distance for two neighbours
+        ("broadcast", {"candidates": [1, 2]}, "invalid_candidates"),  # candidates under broadcast
+        ("addressed", {}, "invalid_candidates"),  # none under addressed routing
+        ("addressed", {"candidates": [1, 1]}, "invalid_candidates"),  # repeated
+        ("broadcast", {"neighbours": [1, 4], "distances": [1.0, 1.0]}, "invalid_invalid_neighbour"),
+    ],
+)
+def test_each_malformed_observation_is_counted_under_its_own_reason(
+    weights: ModelWeights, routing: str, fields: dict[str, object], counter: str
+) -> None:
+    core, clock = make(weights, aggregate_routing=routing)
+    message: dict[str, object] = {
+        "episode": 0, "step": 0, "features": np.linspace(-1, 1, 10).tolist(), "neighbours": [1, 2],
+        "distances": [1.0, 1.0], "sent_at": 0.0, **fields,
+    }  # fmt: skip
+    assert core.on_observation(encode_fields(ObservationMsg, **message), clock.now) == []
+    assert core.pending is None
+    assert core.counters.counts[counter] == 1 and core.counters.counts["invalid"] == 1
+
+
+def test_each_malformed_aggregate_is_counted_under_its_own_reason(weights: ModelWeights) -> None:
+    core, clock = make(weights)
+    slices = core.controller.signal_slices
+    good = peer_taps(core, 1)
+    blobs = [array_to_bytes(good[sl]) for sl in slices]
+    cases = [
+        ("swarm/unit/data/agg/2", {"sender": 1}, "invalid_sender_mismatch"),
+        ("swarm/unit/data/agg/4", {"sender": 4}, "invalid_unknown_sender"),  # a team of 4 has no 4
+        ("swarm/unit/data/agg/1", {"taps": blobs[:-1]}, "invalid_wrong_shape"),  # one input short
+        ("swarm/unit/data/agg/1", {"taps": [blobs[0][:-8], *blobs[1:]]}, "invalid_wrong_shape"),
+    ]
+    for key, changes, counter in cases:
+        fields: dict[str, object] = {
+            "step": 0,
+            "sender": 1,
+            "degree": 1,
+            "taps": blobs,
+            "sent_at": 0.0,
+            **changes,
+        }
+        before = core.counters.counts[counter]
+        core.on_aggregate(key, encode_fields(AggregateMsg, **fields), clock.now)
+        assert core.counters.counts[counter] == before + 1, (key, changes)
+    assert core.counters.counts["aggregates_received"] == 0
