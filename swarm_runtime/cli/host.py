@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from swarm_runtime import exit_codes
 from swarm_runtime.cli.common import CliError, existing_zenoh_config
 from swarm_runtime.cli.parsing import endpoint_text
 from swarm_runtime.run_config import RunConfig
@@ -168,7 +167,7 @@ def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path
 
     from swarm_runtime.comm.auth import read_key_file
     from swarm_runtime.comm.session import ZenohOptions
-    from swarm_runtime.nodes.host_launcher import Placement, check_placements, run_on_hosts
+    from swarm_runtime.nodes.host_launcher import check_placements, planned_placements, run_on_hosts
     from swarm_runtime.supervise.signals import raise_terminated
 
     plan = args.hosts.resolve()
@@ -176,14 +175,7 @@ def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path
         summary = json.loads((plan / "plan.json").read_text())
         hub = plan / summary["hub"]
         key = read_key_file(hub / "launcher.msgkey")
-        placements = [
-            Placement(
-                name,
-                "sim" in h["processes"],
-                tuple(int(p[6:]) for p in h["processes"] if p.startswith("agent-")),
-            )
-            for name, h in summary["hosts"].items()
-        ]
+        placements = planned_placements(summary)
         config = config.model_copy(update={"run_id": summary["run_id"]})
         check_placements(placements, config.agents)
     except (OSError, ValueError, KeyError) as exc:
@@ -196,7 +188,7 @@ def _run_on_planned_hosts(args: argparse.Namespace, config: RunConfig, out: Path
         code = run_on_hosts(config, placements, key, out, zenoh, args.hosts_timeout, secured=True)
     except ZenohSetupError as exc:
         print(f"swarm run: error: {exc} (is the hub's `swarm host --plan-dir` running?)", file=sys.stderr)
-        code = exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        code = exc.exit_code
     finally:
         signal.signal(signal.SIGTERM, previous)
     _summary(code, out, args.json)

@@ -93,16 +93,10 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     if args.compute:
-        from swarm_runtime import exit_codes
-        from swarm_runtime.comm.session import ZenohSetupError
         from swarm_runtime.nodes.compute_worker import ComputeWorker
 
         print(f"worker {worker_id}: computations for run {args.run}", file=sys.stderr)
-        try:
-            return ComputeWorker(args.run, worker_id, zenoh, key).serve()
-        except ZenohSetupError as exc:
-            print(f"worker {worker_id}: error: {exc}", file=sys.stderr)
-            return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        return ComputeWorker(args.run, worker_id, zenoh, key).serve()
     print(f"worker {worker_id}: starting {args.agents_max} agents for run {args.run}", file=sys.stderr)
     return run_worker(
         args.run,

@@ -69,7 +69,7 @@ def _planned(args: argparse.Namespace, local_workers: int) -> WorkerHosts:
     own planned credentials and keys; each worker starts with its own."""
     from swarm_runtime.comm.auth import read_key_file
     from swarm_runtime.comm.session import ZenohOptions
-    from swarm_runtime.nodes.host_launcher import Placement
+    from swarm_runtime.nodes.host_launcher import planned_placements
 
     options = {
         "--listen": args.listen,
@@ -91,10 +91,7 @@ def _planned(args: argparse.Namespace, local_workers: int) -> WorkerHosts:
         if "coordinator" not in summary["hosts"][hub_name]["processes"]:
             raise ValueError(f"the coordinator must run on the hub, {hub_name}, where the launcher is")
         launcher_key = read_key_file(hub / "launcher.msgkey")
-        placements = [
-            Placement(name, False, (), tuple(p[7:] for p in h["processes"] if p.startswith("worker-")))
-            for name, h in summary["hosts"].items()
-        ]
+        placements = planned_placements(summary)
         endpoint = str(summary["hosts"][hub_name]["router"])
         run_id = str(summary["run_id"])
     except (OSError, ValueError, KeyError, TypeError) as exc:

@@ -119,6 +119,13 @@ class ZenohSetupError(ValueError):
         self.unreachable = unreachable
         """True when the config was fine but no router could be reached (exit 3, not 2)."""
 
+    @property
+    def exit_code(self) -> int:
+        """NOT_READY when no router could be reached, else BAD_INPUT (the config or endpoint)."""
+        from swarm_runtime import exit_codes
+
+        return exit_codes.NOT_READY if self.unreachable else exit_codes.BAD_INPUT
+
 
 def _first_line(error: Exception) -> str:
     """Zenoh's errors carry a Rust location and a debug dump: keep the human part."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import time
 from typing import Any
 
@@ -24,7 +25,7 @@ from swarm_runtime.comm.messages import (
     JobMsg,
     MessageCounters,
 )
-from swarm_runtime.comm.session import ZenohOptions, data_publisher, open_session
+from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, data_publisher, open_session
 from swarm_runtime.model.weights import ModelFileError
 from swarm_runtime.nodes.inbox import Inbox
 from swarm_runtime.nodes.worker import (
@@ -84,6 +85,9 @@ class ComputeWorker:
                     return exit_codes.TERMINATED
                 except KeyboardInterrupt:
                     return exit_codes.INTERRUPTED
+        except ZenohSetupError as exc:
+            print(f"worker {self.worker_id}: error: {exc}", file=sys.stderr)
+            return exc.exit_code
         finally:
             signal.signal(signal.SIGTERM, previous)
 

@@ -141,7 +141,7 @@ class HostDaemon:
                     self._tend()
         except ZenohSetupError as exc:
             print(f"host {self.name}: error: {exc}", file=sys.stderr)
-            return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+            return exc.exit_code
         except Terminated:
             return exit_codes.TERMINATED
         except KeyboardInterrupt:

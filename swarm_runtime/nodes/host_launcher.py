@@ -130,11 +130,7 @@ def run_on_hosts(
             for host in hosts:
                 info = _wait_for(session, host, ready_timeout_s)
                 if info is None:
-                    print(
-                        f"swarm run: host {host.placement.host} did not answer with its key within "
-                        f"{ready_timeout_s:g} s (not started, or holding another launcher's key?)",
-                        file=sys.stderr,
-                    )
+                    print(f"swarm run: {_no_answer(host, ready_timeout_s)}", file=sys.stderr)
                     code = exit_codes.NOT_READY
                     _stop_all(hosts, "a host was not ready")
                     return code
@@ -179,6 +175,13 @@ def _declare(session: Any, host: _Host, launch_id: str, inbox: Inbox, stack: con
         "launch": data_publisher(session, host.keys.launch, lossless=True),
         "stop": data_publisher(session, host.keys.stop, lossless=True),
     }
+
+
+def _no_answer(host: _Host, timeout: float) -> str:
+    return (
+        f"host {host.placement.host} did not answer with its key within {timeout:g} s "
+        "(not started, or holding another launcher's key?)"
+    )
 
 
 def _wait_for(session: Any, host: _Host, timeout: float) -> HostInfoMsg | None:
@@ -310,6 +313,18 @@ def _follow(hosts: list[_Host], inbox: Inbox, logs: Path, within_s: float = math
     return sim_host.events.exits.get("host", exit_codes.FAILED)
 
 
+def planned_placements(summary: dict[str, Any]) -> list[Placement]:
+    """The placements a plan's ``plan.json`` names: per host, from its process identities
+    (``sim``, ``agent-I``, ``worker-W``). KeyError or ValueError when it is not such a summary."""
+    placements = []
+    for name, host in summary["hosts"].items():
+        processes = host["processes"]
+        agents = tuple(int(p.removeprefix("agent-")) for p in processes if p.startswith("agent-"))
+        workers = tuple(p.removeprefix("worker-") for p in processes if p.startswith("worker-"))
+        placements.append(Placement(name, "sim" in processes, agents, workers))
+    return placements
+
+
 def placements_of(hostmap: Any) -> list[Placement]:
     """The placements a host map (deploy/plan.py ``HostMap``) names: every host's sim, agents and
     workers."""
@@ -361,8 +376,6 @@ class HostWorkers:
         self.agents_max = agents_max
         self.ready_timeout_s = ready_timeout_s
         self.log_lines = log_lines
-        self.lost: list[str] = []
-        """The hosts that were lost, in order."""
         self.inbox = Inbox()
         self._stack = contextlib.ExitStack()
         self._closing = threading.Event()
@@ -377,10 +390,7 @@ class HostWorkers:
             for host in self.hosts:
                 info = _wait_for(session, host, self.ready_timeout_s)
                 if info is None:
-                    raise HostsNotReady(
-                        f"host {host.placement.host} did not answer with its key within "
-                        f"{self.ready_timeout_s:g} s (not started, or holding another launcher's key?)"
-                    )
+                    raise HostsNotReady(_no_answer(host, self.ready_timeout_s))
                 self._launch(host, info)
                 _write(f"hosts: {host.placement.host} ({info.machine}) starts workers "
                        f"{', '.join(host.placement.workers)}")  # fmt: skip
@@ -416,7 +426,6 @@ class HostWorkers:
                 self.hosts, self.inbox.get(timeout=0.2), self.logs, write=_write, log_lines=self.log_lines
             )
             if gone is not None:
-                self.lost.append(gone)
                 _write(f"hosts: host {gone} was lost; its workers' jobs go to the other workers")
 
     def _close(self) -> None:

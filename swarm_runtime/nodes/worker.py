@@ -373,7 +373,7 @@ def run_worker(
             pass  # its router listens: the sim and agents, which try once, can connect now
     except ZenohSetupError as exc:
         print(f"worker {worker_id}: error: {exc}", file=sys.stderr)
-        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        return exc.exit_code
     env = package_environment()
     if logs is not None:
         logs.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from swarm_runtime import exit_codes
 from swarm_runtime.comm.keys import RunKeys
 from swarm_runtime.comm.messages import ObservationMsg, decode, encode
 from swarm_runtime.comm.session import ZenohOptions, ZenohSetupError, build_config, open_session
@@ -78,8 +79,16 @@ def test_config_turns_scouting_and_shared_memory_off_and_applies_flags(tmp_path:
     config = build_config(ZenohOptions(mode="peer", config_file=custom))
     assert config.get_json("scouting/multicast/enabled") == "true"  # the file wins where it speaks
     assert config.get_json("transport/shared_memory/enabled") == "true"
-    with pytest.raises(ZenohSetupError, match=r"missing\.json5: no such file"):
+    with pytest.raises(ZenohSetupError, match=r"missing\.json5: no such file") as bad:
         build_config(ZenohOptions(config_file=tmp_path / "missing.json5"))
+    assert bad.value.exit_code == exit_codes.BAD_INPUT  # a bad config is the user's input
+    port = free_port()  # nothing listens there
+    with (
+        pytest.raises(ZenohSetupError) as gone,
+        open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",))),
+    ):
+        pass
+    assert gone.value.unreachable and gone.value.exit_code == exit_codes.NOT_READY
 
 
 def test_links_outlive_a_router_busy_for_longer_than_zenohs_default_lease(tmp_path: Path) -> None:
