@@ -4,10 +4,13 @@ registration; none of it reaches the dataset or the evaluation."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -44,6 +47,28 @@ def forged_trajectory(task: Any, job: JobMsg, worker: str) -> bytes:
     return result_blob(arrays, meta)
 
 
+@contextlib.contextmanager
+def eavesdropping(
+    forger: zenoh.Session, keys: CoordinatorKeys, answer: Callable[[zenoh.Sample], None], fake: WorkerInfoMsg
+) -> Iterator[None]:
+    """While the block runs: ``answer`` gets every job the coordinator hands out, and a worker
+    ``fake.worker`` registers untagged (repeating each query's nonce, as a genuine one would)."""
+
+    def register(query: zenoh.Query) -> None:
+        asked = query.payload.to_bytes().decode() if query.payload is not None else ""
+        query.reply(keys.info(fake.worker), encode(msgspec.structs.replace(fake, nonce=asked)))
+
+    jobs = forger.declare_subscriber(f"{keys.prefix}/job/*", answer)
+    info = forger.declare_queryable(keys.info(fake.worker), register)
+    token = forger.liveliness().declare_token(keys.worker(fake.worker))
+    try:
+        yield
+    finally:
+        token.undeclare()
+        info.undeclare()
+        jobs.undeclare()
+
+
 def test_forged_results_failures_and_registrations_never_reach_the_dataset(
     tmp_path: Path, model_file: Path
 ) -> None:
@@ -68,20 +93,11 @@ def test_forged_results_failures_and_registrations_never_reach_the_dataset(
                     forger.put(keys.result("local0"), failed, congestion_control=block)
                 forged.set()
 
-            def register(query: zenoh.Query) -> None:
-                asked = query.payload.to_bytes().decode() if query.payload is not None else ""
-                info = WorkerInfoMsg(worker="nobody", nonce=asked, agents_max=3, host="forger", pid=1)
-                query.reply(keys.info("nobody"), encode(info))
-
-            jobs = forger.declare_subscriber(f"{keys.prefix}/job/*", answer)
-            info = forger.declare_queryable(keys.info("nobody"), register)
-            token = forger.liveliness().declare_token(keys.worker("nobody"))
-            store = tmp_path / "rollouts"
-            collector = CoordinatorCollector(coordinator, task, store, task_config=task_config)
-            groups = collector.collect(load_weights(model_file), wanted, round_index=1)
-            token.undeclare()
-            info.undeclare()
-            jobs.undeclare()
+            with eavesdropping(forger, keys, answer, WorkerInfoMsg(worker="nobody", nonce="", agents_max=3,
+                                                                    host="forger", pid=1)):  # fmt: skip
+                store = tmp_path / "rollouts"
+                collector = CoordinatorCollector(coordinator, task, store, task_config=task_config)
+                groups = collector.collect(load_weights(model_file), wanted, round_index=1)
         counts = coordinator.counters.as_dict()
         registered = dict(coordinator.workers)
     assert forged.is_set(), "the forger saw no job"
@@ -140,22 +156,13 @@ def test_forged_evaluation_records_from_an_eavesdropper_never_count(tmp_path: Pa
                 forger.put(keys.result("local0"), failed, congestion_control=block)
                 forged.set()
 
-            def register(query: zenoh.Query) -> None:
-                asked = query.payload.to_bytes().decode() if query.payload is not None else ""
-                info = WorkerInfoMsg(
-                    worker="nobody", nonce=asked, agents_max=1, host="forger", pid=1, kind="compute"
-                )
-                query.reply(keys.info("nobody"), encode(info))
-
-            jobs = forger.declare_subscriber(f"{keys.prefix}/job/*", answer)
-            info = forger.declare_queryable(keys.info("nobody"), register)
-            token = forger.liveliness().declare_token(keys.worker("nobody"))
-            remote = run_evaluation(
-                task, controllers, conditions, trajectories=3, seed=2, progress=False, runner=coordinator
+            fake = WorkerInfoMsg(
+                worker="nobody", nonce="", agents_max=1, host="forger", pid=1, kind="compute"
             )
-            token.undeclare()
-            info.undeclare()
-            jobs.undeclare()
+            with eavesdropping(forger, keys, answer, fake):
+                remote = run_evaluation(
+                    task, controllers, conditions, trajectories=3, seed=2, progress=False, runner=coordinator
+                )
         counts = coordinator.counters.as_dict()
         registered = dict(coordinator.workers)
     assert forged.is_set(), "the forger saw no job"

@@ -22,11 +22,11 @@ import pytest
 from safetensors.numpy import load_file
 
 from swarm_runtime import exit_codes
-from swarm_runtime.comm.auth import Key, host_key, write_key_file
+from swarm_runtime.comm.auth import Key
 from swarm_runtime.supervise.launcher import free_port
 from tests.system.conftest import ROOT, descendants, outliving, still_running
 from tests.system.test_coordinator import TINY_TRAINING
-from tests.system.test_hosts import planned_daemons, start_daemon
+from tests.system.test_hosts import planned_daemons, start_daemon, two_daemons
 
 SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
 HOSTMAP = """run_id: host-workers
@@ -59,24 +59,8 @@ class WorkerHosts:
 
 @pytest.fixture
 def hosts(tmp_path: Path) -> Iterator[WorkerHosts]:
-    launcher = Key.generate()
-    write_key_file(tmp_path / "launcher.key", launcher)
-    (tmp_path / "hosts.yaml").write_text(HOSTMAP)
-    port = free_port()
-    daemons = {name: start_daemon(tmp_path, port, name, host_key(launcher, name)) for name in ("a", "b")}
-    try:
+    with two_daemons(tmp_path, HOSTMAP, within=20) as (port, daemons):
         yield WorkerHosts(tmp_path, port, daemons)
-    finally:
-        everything = set().union(*(descendants(d.pid) | {d.pid} for d in daemons.values()))
-        for daemon in daemons.values():
-            if daemon.poll() is None:
-                os.killpg(daemon.pid, signal.SIGTERM)
-                try:
-                    daemon.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(daemon.pid, signal.SIGKILL)
-                    daemon.wait()
-        assert outliving(everything, within=20) == set(), "a daemon left processes behind"
 
 
 def evaluation(model: Path, trajectories: int = 6) -> list[str]:

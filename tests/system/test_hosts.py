@@ -4,6 +4,7 @@ of the run on the other; a host without the launcher's key, and a forged launch,
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -20,7 +21,7 @@ import pytest
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, host_key, write_key_file
 from swarm_runtime.supervise.launcher import free_port
-from tests.system.conftest import descendants, still_running
+from tests.system.conftest import descendants, outliving, still_running
 
 SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
 HOSTMAP = """run_id: hosts-test
@@ -93,18 +94,24 @@ def running(hosts: Hosts, model: Path, **popen: Any) -> subprocess.Popen[str]:
     return run
 
 
-@pytest.fixture
-def hosts(tmp_path: Path) -> Iterator[Hosts]:
+@contextlib.contextmanager
+def two_daemons(
+    folder: Path, hostmap: str, within: float
+) -> Iterator[tuple[int, dict[str, subprocess.Popen[bytes]]]]:
+    """Daemons a and b for ``hostmap`` (written to ``folder/hosts.yaml``), keyed by a new
+    launcher key (``folder/launcher.key``), on a free port: (the port, the daemons by name). A
+    test may replace a daemon in the dict. On exit each is ended (SIGTERM, then SIGKILL), and no
+    process of theirs may outlive them by ``within`` seconds."""
     launcher = Key.generate()
-    write_key_file(tmp_path / "launcher.key", launcher)
-    (tmp_path / "hosts.yaml").write_text(HOSTMAP)
+    write_key_file(folder / "launcher.key", launcher)
+    (folder / "hosts.yaml").write_text(hostmap)
     port = free_port()
-    daemons = {name: start_daemon(tmp_path, port, name, host_key(launcher, name)) for name in ("a", "b")}
+    daemons = {name: start_daemon(folder, port, name, host_key(launcher, name)) for name in ("a", "b")}
     try:
-        yield Hosts(tmp_path, port, tmp_path / "launcher.key", daemons)
+        yield port, daemons
     finally:
+        everything = set().union(*(descendants(d.pid) | {d.pid} for d in daemons.values()))
         for daemon in daemons.values():
-            with_children = descendants(daemon.pid) | {daemon.pid}
             if daemon.poll() is None:
                 os.killpg(daemon.pid, signal.SIGTERM)
                 try:
@@ -112,10 +119,13 @@ def hosts(tmp_path: Path) -> Iterator[Hosts]:
                 except subprocess.TimeoutExpired:
                     os.killpg(daemon.pid, signal.SIGKILL)
                     daemon.wait()
-            deadline = time.monotonic() + 10
-            while still_running(with_children) and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert not still_running(with_children), "a daemon left processes behind"
+        assert outliving(everything, within=within) == set(), "a daemon left processes behind"
+
+
+@pytest.fixture
+def hosts(tmp_path: Path) -> Iterator[Hosts]:
+    with two_daemons(tmp_path, HOSTMAP, within=10) as (port, daemons):
+        yield Hosts(tmp_path, port, tmp_path / "launcher.key", daemons)
 
 
 def test_a_run_over_two_hosts_from_one_launch_file_is_the_local_run(hosts: Hosts, model_file: Path) -> None:

@@ -310,7 +310,12 @@ def test_a_newer_observation_makes_a_waiting_agent_act_on_the_old_one_first(weig
     assert core.pending is not None and core.pending.obs.step == 1
 
 
-def test_a_restarted_peer_is_not_awaited_for_steps_before_it_came_back(weights: ModelWeights) -> None:
+@pytest.mark.parametrize("comes", [True, False])
+def test_a_restarted_peer_is_not_awaited_for_steps_before_it_came_back(
+    weights: ModelWeights, comes: bool
+) -> None:
+    """Its fresh aggregate serves when it comes; its older ones, sent before it restarted, never
+    serve, not even once the deadline has passed."""
     core, clock = make(weights, max_age_steps=3)
     slices = core.controller.signal_slices
     for t in range(2):
@@ -321,8 +326,12 @@ def test_a_restarted_peer_is_not_awaited_for_steps_before_it_came_back(weights: 
     core.on_peer(1, live=True)  # it restarted: it has sent nothing for steps ≤ 1
     core.on_observation(observation(2, [1]), clock.now)
     assert core.poll() == [] and core.awaited() == 1
-    core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 2, peer_taps(core, 2), slices), clock.now)
-    assert actions(core.poll())[0].ages == [0]
+    if comes:
+        core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, 2, peer_taps(core, 2), slices), clock.now)
+        assert actions(core.poll())[0].ages == [0]
+    else:
+        clock.now += 1.0  # its step-2 aggregate never comes
+        assert actions(core.poll())[0].ages == [-1]  # step 1's was sent before it restarted
 
 
 def test_lockstep_takes_observations_one_step_after_the_other(weights: ModelWeights) -> None:
@@ -920,20 +929,6 @@ def test_a_peer_that_never_restarted_serves_from_step_zero_beside_one_that_did(w
     for j in (1, 2):
         core.on_aggregate(f"swarm/unit/data/agg/{j}", aggregate(j, 0, peer_taps(core, j), slices), clock.now)
     assert actions(core.poll())[0].ages == [0, 0]
-
-
-def test_a_restarted_peer_s_older_aggregates_never_serve_even_at_the_deadline(weights: ModelWeights) -> None:
-    core, clock = make(weights, max_age_steps=3)
-    slices = core.controller.signal_slices
-    for t in range(2):
-        core.on_observation(observation(t, [1]), clock.now)
-        core.on_aggregate("swarm/unit/data/agg/1", aggregate(1, t, peer_taps(core, t), slices), clock.now)
-        core.poll()
-    core.on_peer(1, live=False)
-    core.on_peer(1, live=True)  # back: alive since step 2
-    core.on_observation(observation(2, [1]), clock.now)
-    clock.now += 1.0  # its step-2 aggregate never comes
-    assert actions(core.poll())[0].ages == [-1]  # step 1's was sent before it restarted
 
 
 def test_each_aggregate_used_is_counted_by_its_age_and_strangers_held_for_the_step_are_counted(
