@@ -86,4 +86,4 @@ def main(argv: Sequence[str]) -> int:
         return node.run()
     except ZenohSetupError as exc:
         print(f"agent {args.id}: error: {exc}", file=sys.stderr)
-        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        return exc.exit_code

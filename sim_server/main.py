@@ -90,4 +90,4 @@ def main(argv: Sequence[str]) -> int:
         return server.serve() if isinstance(server, WorkerSim) else server.run()
     except ZenohSetupError as exc:
         print(f"sim_server: error: {exc}", file=sys.stderr)
-        return exit_codes.NOT_READY if exc.unreachable else exit_codes.BAD_INPUT
+        return exc.exit_code

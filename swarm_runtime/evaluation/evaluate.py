@@ -197,7 +197,9 @@ def run_evaluation(
             finish(job, found, example)
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import ProcessPoolExecutor
+
+        from swarm_runtime.supervise.signals import as_they_finish
 
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
@@ -207,7 +209,7 @@ def run_evaluation(
             drawn = {
                 pool.submit(_states, task, conditions[ci], ci, trajectories, seed, store): ci for ci in needed
             }
-            for drawing in as_completed(drawn):
+            for drawing in as_they_finish(drawn):
                 states[drawn[drawing]] = drawing.result()
             running = {
                 pool.submit(
@@ -220,7 +222,7 @@ def run_evaluation(
                 ): job
                 for job in todo
             }
-            for future in as_completed(running):
+            for future in as_they_finish(running):
                 finish(running[future], *future.result())
     bar.close()
     for job in jobs:

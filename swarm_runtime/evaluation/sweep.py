@@ -30,7 +30,7 @@ import json
 import os
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_EXCEPTION, Future, ThreadPoolExecutor, wait
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -50,6 +50,7 @@ from swarm_runtime.evaluation.stats import (
 )
 from swarm_runtime.files import atomic_path, write_atomically
 from swarm_runtime.model.weights import ModelWeights, load_weights
+from swarm_runtime.supervise.signals import wait_first_failure
 from swarm_runtime.tasks import task_with_overrides
 from swarm_runtime.tasks.base import Task
 from swarm_runtime.train.coordinator import RoundRunner
@@ -502,9 +503,7 @@ def _runtime_cells(
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sweep-run") as pool:
         futures: list[Future[None]] = [pool.submit(job, c, b) for c in todo for b in range(spec.trajectories)]
         try:
-            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
-            for future in done:
-                future.result()  # re-raise the first failure
+            wait_first_failure(futures)
         except BaseException:
             cancel.set()  # Ctrl-C reaches this thread only: end the runs on the others
             for future in futures:

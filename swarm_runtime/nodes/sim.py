@@ -641,21 +641,9 @@ class SimServer:
     def run(self) -> int:
         """Wait for the agents, run one episode, stop them, write the run folder; returns an exit code."""
         previous = signal.signal(signal.SIGTERM, raise_terminated)
-        from swarm_runtime.comm.blobs import sha256
-
         core = self.core
-        blob = Path(self.config.model).read_bytes()
-        if self.config.record:
-            from swarm_runtime.outputs.recording import RECORD_FOLDER, McapLog
-
-            core.record = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
         try:
-            with open_session(core.zenoh) as session, contextlib.ExitStack() as stack:
-                core.declare(session, stack)
-                if self.live_port is not None:
-                    self._start_live_view(stack)
-                core.serve_weights(session, 0, blob)
-                code = self._episode(sha256(blob))
+            code = self._session()
             trace = core.trace
             if trace is None or not trace.steps:
                 return code
@@ -671,6 +659,31 @@ class SimServer:
             if core.record is not None:
                 core.record.close()  # a run that simulated nothing still leaves a readable part
             signal.signal(signal.SIGTERM, previous)
+
+    def _session(self) -> int:
+        """Open the session, serve the weights, run the episode; returns the episode's exit code.
+
+        A signal before the episode (while the session opens or the weights are declared) is an
+        exit code like one during it, never a traceback: a launcher may stop a run at any time."""
+        from swarm_runtime.comm.blobs import sha256
+
+        core = self.core
+        try:
+            blob = Path(self.config.model).read_bytes()
+            if self.config.record:
+                from swarm_runtime.outputs.recording import RECORD_FOLDER, McapLog
+
+                core.record = McapLog(self.out / RECORD_FOLDER / "sim.mcap")
+            with open_session(core.zenoh) as session, contextlib.ExitStack() as stack:
+                core.declare(session, stack)
+                if self.live_port is not None:
+                    self._start_live_view(stack)
+                core.serve_weights(session, 0, blob)
+                return self._episode(sha256(blob))
+        except Terminated:
+            return exit_codes.TERMINATED
+        except KeyboardInterrupt:
+            return exit_codes.INTERRUPTED
 
     def _episode(self, weights_sha256: str) -> int:
         """The one episode, from waiting for the agents to their reports; returns the exit code."""

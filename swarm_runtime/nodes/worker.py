@@ -51,7 +51,7 @@ from swarm_runtime.outputs.run_folder import agents_total, run_metrics
 from swarm_runtime.protocol.events import EventKind
 from swarm_runtime.protocol.sim_episode import ForgedTraffic
 from swarm_runtime.run_config import episode_config
-from swarm_runtime.supervise.signals import Terminated, raise_terminated
+from swarm_runtime.supervise.signals import Terminated, raise_terminated, wait_child
 
 CONNECT_RETRY_S = 60.0
 """How long a worker keeps trying to reach its router (one started before the coordinator's)."""
@@ -424,7 +424,7 @@ def run_worker(
                     return exit_codes.NOT_READY if ended in (None, exit_codes.OK) else ended
                 print(ready.decode(errors="replace"), flush=True)
                 drain_stdout(sim)
-                code = exit_codes.from_returncode(sim.process.wait())
+                code = exit_codes.from_returncode(wait_child(sim.process))
             except KeyboardInterrupt:
                 code = exit_codes.INTERRUPTED
             except Terminated:

@@ -198,7 +198,16 @@ def test_ctrl_c_of_a_runtime_sweep_leaves_no_process(tmp_path: Path, model_file:
         children = descendants(proc.pid)
         assert len(children) >= 10  # two routers, two sims, six agents
         os.kill(proc.pid, signal.SIGINT)
-        assert proc.wait(timeout=30) == exit_codes.INTERRUPTED
+        try:
+            code = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail(
+                f"the sweep did not end within 30 s of Ctrl-C; it said: {proc.communicate()[1][-3000:]!r}"
+            )
+        said = proc.communicate()[1].decode()
+        assert code == exit_codes.INTERRUPTED, said
+        assert "Traceback" not in said  # a run stopped while it starts says nothing
         assert still_running(children) == set()  # routers included: their command line names no folder
         assert _processes_mentioning(str(out)) == []
         assert not list((out / "cells").glob("*.json"))  # nothing half-done is taken for a result
