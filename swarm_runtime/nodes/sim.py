@@ -247,6 +247,11 @@ class SimCore:
             ack = self._from_agent(delivery, EpisodeAckMsg)
             if ack is not None and self.episode.on_ack(ack) and ack.refused is None:
                 self.collector.tokens[ack.agent] = ack.token
+                # The ack (the agent's own, with the RESET's nonce) proves that it runs now, which
+                # a token cannot: a forger's token may have stood in for it until its own arrives
+                # after this ack, and the forger's undeclare taken it off the live set meanwhile.
+                self.alive.add(ack.agent)
+                self.ever_alive.add(ack.agent)
         elif self.on_other is not None:
             self.on_other(delivery)
         else:

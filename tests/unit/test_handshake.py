@@ -103,6 +103,32 @@ def test_an_ack_counts_only_after_the_reset_with_its_nonce_and_weights(tmp_path:
     assert sim.counters.counts["acks_duplicate"] == 1
 
 
+def test_an_agent_whose_token_a_forger_flapped_before_its_ack_is_live_once_it_acks(
+    tmp_path: Path, model: Path
+) -> None:
+    """A forger's token for agent 1 counted it ready before it ran, and the forger's undeclare
+    (unconfirmed: no token was left) took it off the live set; its own token reaches the sim
+    only after its ack. Left off, it would miss step 0's observation, which a clean run sends."""
+    sim, published = make_sim(tmp_path, model)
+    digest = sha256(model.read_bytes())
+
+    def token(agent: int, live: bool) -> None:
+        sim.handle(Delivery(EventKind.AGENT_ALIVE, KEYS.alive_agent(agent), b"", 0.0, live=live))
+
+    token(0, True)
+    token(1, True)  # the forger's
+    token(1, False)  # the forger's undeclare, before agent 1 declared its own
+    assert sim.alive == {0}
+    nonce = sent_reset(sim, published, digest).nonce
+    deliver_ack(sim, 1, ack(1, "2" * 32, digest))  # a guessed nonce proves nothing
+    assert sim.alive == {0}
+    deliver_ack(sim, 1, ack(1, nonce, digest))
+    deliver_ack(sim, 0, ack(0, nonce, digest))
+    assert sim.alive == {0, 1} and sim.ever_alive == {0, 1}
+    token(0, False)  # a token that goes after the ack is still a loss
+    assert sim.alive == {1}
+
+
 def test_two_different_acks_of_one_agent_or_a_conflict_it_reports_end_the_run_as_forged(
     tmp_path: Path, model: Path
 ) -> None:
