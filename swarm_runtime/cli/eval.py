@@ -245,8 +245,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(document))
         return exit_codes.OK
     metric = next(iter(task.headline_metrics))
+    files = sum(1 for c in controllers if c.weights is not None)
     print(
-        f"evaluated {len(result.controllers)} controllers ({len(controllers)} model files and the expert) × "
+        f"evaluated {len(result.controllers)} controllers ({files} model files and the expert) × "
         f"{len(conditions)} conditions × {args.trajectories} trajectories"
     )
     for name in result.controllers:

@@ -277,3 +277,4 @@ def test_eval_prints_only_the_claims_it_judged(
     assert skipped  # a custom condition: none of the paper's sets ran
     assert "not evaluated" not in printed.replace("not evaluated here", "")
     assert f"({len(skipped)} paper claims not evaluated here: see the report)" in printed
+    assert "(2 model files and the expert)" in printed  # the expert is no model file
