@@ -70,7 +70,7 @@ def test_ctrl_c_delivered_to_another_thread_ends_the_wait_for_futures(
     try:
         with pytest.raises(KeyboardInterrupt):
             waits([never])
-        assert time.monotonic() - started < 0.2 + SIGNAL_POLL_S + 1.0
+        assert time.monotonic() - started < FALLBACK_S / 2  # woken by the signal, not by the fallback
     finally:
         finished.set()
 
@@ -85,10 +85,9 @@ def test_the_wait_for_futures_returns_when_all_are_done_and_raises_the_first_fai
     with pytest.raises(ValueError, match="run exited 1"):
         wait_first_failure([running, failed])
     late: Future[int] = Future()
-    threading.Timer(0.5, late.set_result, (2,)).start()
-    started = time.monotonic()
+    threading.Timer(3 * SIGNAL_POLL_S, late.set_result, (2,)).start()
     wait_first_failure([finished, late])  # waits past several polls for the last one
-    assert time.monotonic() - started >= 0.5
+    assert late.done()
 
 
 def test_as_they_finish_hands_out_each_future_once_as_it_finishes() -> None:
@@ -107,7 +106,7 @@ def test_sigterm_delivered_to_another_thread_ends_the_wait_for_a_child() -> None
     try:
         with pytest.raises(Terminated):
             wait_child(child)
-        assert time.monotonic() - started < 0.2 + SIGNAL_POLL_S + 1.0
+        assert time.monotonic() - started < FALLBACK_S / 2  # woken by the signal, not by the fallback
     finally:
         signal.signal(signal.SIGTERM, previous)
         finished.set()
