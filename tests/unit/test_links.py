@@ -328,3 +328,36 @@ def test_of_two_commands_arriving_together_the_newest_step_serves_and_a_copy_is_
     for t in range(3):
         lossy.deliver(0, t, np.array([1.0]), arrived=t)
     assert lossy.dropped == 3
+
+
+def test_a_decision_without_a_distance_is_at_zero_metres_and_adds_no_delay_beyond_the_latency() -> None:
+    """Pinned after surviving mutants: the default distance is 0 m (a link with per-metre loss
+    then loses nothing), a lossy link without latency adds none, and a certain outage rate
+    takes the radio off at once."""
+    per_metre = LinkImpairment(ImpairmentConfig(drop_per_metre=1.0))
+    assert not any(per_metre.decide(0, 1, t).dropped for t in range(50))  # 0 m: p = 0
+    assert all(per_metre.decide(0, 1, t, distance=1.0).dropped for t in range(50))  # 1 m: p = 1
+    lossy = LinkImpairment(ImpairmentConfig(drop=0.5))
+    assert {lossy.decide(0, 1, t).delay_s for t in range(50)} == {0.0}
+    slow = LinkImpairment(ImpairmentConfig(latency_ms=1.0, jitter_ms=5.0))
+    delays = [slow.decide(0, 1, t).delay_s for t in range(200)]
+    assert min(delays) == 0.0 and max(delays) > 0.001  # a jitter below −latency is clamped at 0
+    always = LinkImpairment(ImpairmentConfig(outages=Outages(rate=1.0, mean_steps=1.0)))
+    assert always.radio_off(0, 0) and always.decide(0, 1, 0).reason == "outage"
+
+
+def test_two_copies_of_a_step_arriving_together_serve_once_and_a_robot_without_agent_hides_no_other() -> None:
+    """Pinned after surviving mutants: copies are told apart by their step alone (never by
+    comparing their commands), and the robots after one without an agent still get theirs."""
+    from swarm_runtime.comm.links import Actuators
+
+    robots = Actuators(ImpairmentConfig(), 1, 2, 0.01, hold_steps=None)
+    for _ in range(2):  # a duplicate, in the same step
+        robots.deliver(0, 2, np.array([1.0, 2.0]), arrived=2)
+    control, ages = robots.apply(2, np.ones(1, dtype=bool))
+    assert control[0].tolist() == [1.0, 2.0] and ages[0] == 0
+    team = Actuators(ImpairmentConfig(), 3, 1, 0.01, hold_steps=None)
+    for i in range(3):
+        team.deliver(i, 0, np.array([float(i + 1)]), arrived=0)
+    control, ages = team.apply(0, np.array([False, True, True]))
+    assert control[:, 0].tolist() == [0.0, 2.0, 3.0] and ages.tolist() == [-1, 0, 0]

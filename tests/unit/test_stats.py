@@ -170,3 +170,10 @@ def test_three_finite_values_are_enough_for_a_trend_and_an_untestable_one_keeps_
     three = trend([1, 2, 3, 4], [0.1, np.nan, 0.2, 0.5])
     assert three["n"] == 3 and three["p"] is not None and three["spearman_rho"] is not None
     assert trend([1, 2, 3, 4], [0.1, np.nan, 0.2, np.nan]) == {"n": 2, "spearman_rho": None, "p": None}
+
+
+def test_a_trend_of_failures_given_as_booleans() -> None:
+    """Pinned after a surviving mutant: failure flags (booleans, not fractions) are numbers to
+    the rank test (numpy cannot take a range of booleans)."""
+    found = trend([1, 2, 3, 4, 5, 6], [False, False, False, True, True, True])
+    assert found["n"] == 6 and found["spearman_rho"] == pytest.approx(0.8783, abs=1e-4)
