@@ -361,3 +361,46 @@ def test_two_copies_of_a_step_arriving_together_serve_once_and_a_robot_without_a
         team.deliver(i, 0, np.array([float(i + 1)]), arrived=0)
     control, ages = team.apply(0, np.array([False, True, True]))
     assert control[:, 0].tolist() == [0.0, 2.0, 3.0] and ages.tolist() == [-1, 0, 0]
+
+
+def test_an_aged_aggregate_carries_its_senders_degree_from_the_step_it_was_sent() -> None:
+    """Pinned after surviving mutants: the degree beside each age is the sender's own (its row
+    sum, here on a graph where rows and columns differ) at the step its aggregate was sent."""
+    steps, n = 5, 3
+    adjacency = np.zeros((steps, n, n))
+    adjacency[:, 0, 1] = adjacency[:, 1, 0] = 1.0  # 0 and 1 hear each other at every step
+    adjacency[::2, 1, 2] = 1.0  # at even steps 1 also hears 2: its degree is 2 there, else 1
+    tracker = LinkAgeTracker(ImpairmentConfig(latency_ms=20), [0], n, 3, 0.01)  # one step late
+    for t in range(steps):
+        found = tracker.step(adjacency[t][None], np.ones((1, n, n)))
+        assert found.ages.dtype == np.int64 and found.dropped.dtype == np.int64
+        if t == 0:
+            assert found.ages[0, 0, 1] == NO_AGGREGATE and found.degrees[0, 0, 1] == 0.0
+            continue
+        assert found.ages[0, 0, 1] == 1
+        assert found.degrees[0, 0, 1] == (2.0 if (t - 1) % 2 == 0 else 1.0), t  # row 1 at t − 1
+        assert found.degrees[0, 1, 0] == 1.0  # node 0's row: one link
+
+
+def test_each_robot_reads_the_row_of_the_reading_it_uses() -> None:
+    """Pinned after surviving mutants: the readings behind a delayed sensing link are the steps'
+    own rows, and a reading still in use is kept."""
+    from swarm_runtime.comm.links import SensingLinks
+
+    links = SensingLinks(ImpairmentConfig(latency_ms=20), agents=2, period_s=0.01)  # 2 steps
+    read = []
+    for t in range(6):
+        observations = np.array([[10.0 * t], [10.0 * t + 1]])  # robot i's row of step t: 10t + i
+        read.append(links.read(observations, t)[:, 0].tolist())
+    assert read == [[0, 1], [0, 1], [0, 1], [10, 11], [20, 21], [30, 31]]
+    ideal = SensingLinks(ImpairmentConfig(), agents=2, period_s=0.01)
+    now = np.array([[5.0], [6.0]])
+    assert ideal.read(now, 0) is now and ideal.read(now, 1) is now
+
+
+def test_a_max_age_of_zero_takes_fresh_aggregates_only_and_a_negative_one_is_refused() -> None:
+    fresh = LinkAgeTracker(ImpairmentConfig(), [0], 2, 0, 0.01)
+    linked = (np.ones((2, 2)) - np.eye(2))[None]
+    assert fresh.step(linked, np.ones((1, 2, 2))).ages[0, 0, 1] == 0
+    with pytest.raises(ValueError, match="max_age_steps must be ≥ 0, got -1"):
+        LinkAgeTracker(ImpairmentConfig(), [0], 2, -1, 0.01)
