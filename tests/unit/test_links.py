@@ -129,6 +129,7 @@ def test_reception_curve_is_half_at_its_half_range() -> None:
 def test_delay_rounds_to_whole_steps_with_one_period_on_time(delay_ms: float, steps: int) -> None:
     assert delay_steps(delay_ms / 1000, 0.01) == steps
     assert delay_steps_array(np.array([delay_ms / 1000]), 0.01)[0] == steps
+    assert delay_steps_array(np.array([delay_ms / 1000]), 0.01).dtype == np.int64  # steps index arrays
 
 
 def _tracker_ages(config: ImpairmentConfig, adjacency: np.ndarray, max_age: int) -> list[np.ndarray]:
@@ -243,6 +244,7 @@ def test_a_fixed_sensing_delay_makes_every_reading_that_old_from_step_zero_on() 
     used = [links.step(t).tolist() for t in range(5)]
     # step 0's reading is taken before the run; step 1's arrives at 3, step 2's at 4
     assert used == [[0, 0], [0, 0], [0, 0], [1, 1], [2, 2]]
+    assert links.step(5).dtype == np.int64  # steps, not floats
 
 
 def test_a_lost_reading_leaves_the_freshest_one_and_jitter_never_goes_back() -> None:
@@ -404,3 +406,12 @@ def test_a_max_age_of_zero_takes_fresh_aggregates_only_and_a_negative_one_is_ref
     assert fresh.step(linked, np.ones((1, 2, 2))).ages[0, 0, 1] == 0
     with pytest.raises(ValueError, match="max_age_steps must be ≥ 0, got -1"):
         LinkAgeTracker(ImpairmentConfig(), [0], 2, -1, 0.01)
+
+
+def test_the_tracker_counts_each_lost_aggregate_of_a_link_in_range_by_its_reason() -> None:
+    """Pinned after surviving mutants: only links of the graph count, each under its reason."""
+    adjacency = np.zeros((1, 3, 3))
+    adjacency[0, 0, 1] = adjacency[0, 1, 0] = 1.0  # robot 2 is out of everyone's range
+    lossy = LinkAgeTracker(ImpairmentConfig(drop=1.0), [0], 3, 2, 0.01)
+    dropped = lossy.step(adjacency, np.ones((1, 3, 3))).dropped[0]
+    assert dropped.tolist() == [2 if reason == "random" else 0 for reason in REASONS]
