@@ -415,3 +415,15 @@ def test_the_tracker_counts_each_lost_aggregate_of_a_link_in_range_by_its_reason
     lossy = LinkAgeTracker(ImpairmentConfig(drop=1.0), [0], 3, 2, 0.01)
     dropped = lossy.step(adjacency, np.ones((1, 3, 3))).dropped[0]
     assert dropped.tolist() == [2 if reason == "random" else 0 for reason in REASONS]
+
+
+def test_batch_decisions_of_a_lossy_link_add_no_delay_and_mark_delivered_messages_minus_one() -> None:
+    """Pinned after surviving mutants: the batch form of the single-message rules above, and an
+    outage window for a robot outside the team is ignored."""
+    lossy = BatchLinkImpairment(ImpairmentConfig(drop=0.5), [0, 1], 3)
+    decided = lossy.decide(0, np.ones((2, 3, 3)))
+    assert (decided.delay_s == 0.0).all()
+    assert decided.reason.dtype == np.int8 and (decided.reason[~decided.dropped] == -1).all()
+    assert decided.dropped.any() and not decided.dropped.all()
+    outside = ImpairmentConfig(outages=Outages(windows=[OutageWindow(robot=3, start_step=0, steps=5)]))
+    assert not BatchLinkImpairment(outside, [0], 3).decide(0, np.ones((1, 3, 3))).dropped.any()
