@@ -143,7 +143,8 @@ def merge(parts: list[Path], out: Path) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", action="append", default=[], metavar="PATH",
-                        help="mutate these paths only (default: [tool.mutmut] source_paths)")  # fmt: skip
+                        help="mutate these paths only (default: [tool.mutmut] source_paths); with "
+                             "--from, summarize only their mutants")  # fmt: skip
     parser.add_argument("--keep", type=Path, default=None, metavar="DIR", help="run in DIR and keep it")
     parser.add_argument("--jobs", type=int, default=1, help="mutants tested at once (mutmut --max-children)")
     parser.add_argument("--diffs", action="store_true", help="each survivor's diff in the JSON (slow)")
@@ -171,7 +172,13 @@ def main() -> int:
                            cwd=folder, env=env, check=True, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
             seconds = round(time.monotonic() - started, 1)
         equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else {}
-        result = summary(statuses(folder), equivalent, folder, args.diffs)
+        found = statuses(folder)
+        if args.done is not None and args.only:
+            # A kept run summarized for some of its modules only (one whose other modules it did
+            # not finish): the mutants of the paths given.
+            wanted = {p.removesuffix(".py").replace("/", ".") for p in args.only}
+            found = {name: status for name, status in found.items() if module_of(name) in wanted}
+        result = summary(found, equivalent, folder, args.diffs)
     finally:
         if args.keep is None and args.done is None:
             shutil.rmtree(folder, ignore_errors=True)

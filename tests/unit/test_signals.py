@@ -65,6 +65,8 @@ def test_ctrl_c_delivered_to_another_thread_ends_the_wait_for_futures(
     waits: Callable[[list[Future[None]]], object],
 ) -> None:
     never: Future[None] = Future()
+    # Python's own Ctrl-C handler, whatever the runner (mutmut's stats run, say) left installed
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     finished = _signal_from_another_thread(signal.SIGINT, lambda: never.set_result(None))
     started = time.monotonic()
     try:
@@ -72,6 +74,7 @@ def test_ctrl_c_delivered_to_another_thread_ends_the_wait_for_futures(
             waits([never])
         assert time.monotonic() - started < FALLBACK_S / 2  # woken by the signal, not by the fallback
     finally:
+        signal.signal(signal.SIGINT, previous)
         finished.set()
 
 
