@@ -40,20 +40,25 @@ FALLBACK_S = 10.0
 test allows, well within its timeout."""
 
 
-def _signal_from_another_thread(sig: int, fallback: Callable[[], object]) -> threading.Event:
-    """A thread that, after a moment, delivers ``sig`` to itself (not to the main thread). Unless
-    the returned event is set within FALLBACK_S, it then ends the wait itself with ``fallback``,
-    so that a wait that slept through the signal fails the test instead of hanging it."""
-    finished = threading.Event()
+def _signal_from_another_thread(
+    sig: int, fallback: Callable[[], object]
+) -> tuple[threading.Event, threading.Event]:
+    """A thread that, a moment after the returned ``waiting`` event is set (just before the
+    wait, inside the block that expects the exception, so a slow machine cannot raise it
+    anywhere else), delivers ``sig`` to itself, not to the main thread. Unless the returned
+    ``finished`` event is set within FALLBACK_S, it then ends the wait itself with
+    ``fallback``, so that a wait that slept through the signal fails the test, not hangs it."""
+    waiting, finished = threading.Event(), threading.Event()
 
     def deliver() -> None:
+        waiting.wait(FALLBACK_S)
         time.sleep(0.2)
         signal.pthread_kill(threading.get_ident(), sig)
         if not finished.wait(FALLBACK_S):
             fallback()
 
     threading.Thread(target=deliver, daemon=True).start()
-    return finished
+    return waiting, finished
 
 
 @pytest.mark.parametrize(
@@ -67,10 +72,11 @@ def test_ctrl_c_delivered_to_another_thread_ends_the_wait_for_futures(
     never: Future[None] = Future()
     # Python's own Ctrl-C handler, whatever the runner (mutmut's stats run, say) left installed
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    finished = _signal_from_another_thread(signal.SIGINT, lambda: never.set_result(None))
+    waiting, finished = _signal_from_another_thread(signal.SIGINT, lambda: never.set_result(None))
     started = time.monotonic()
     try:
         with pytest.raises(KeyboardInterrupt):
+            waiting.set()
             waits([never])
         assert time.monotonic() - started < FALLBACK_S / 2  # woken by the signal, not by the fallback
     finally:
@@ -104,10 +110,11 @@ def test_as_they_finish_hands_out_each_future_once_as_it_finishes() -> None:
 def test_sigterm_delivered_to_another_thread_ends_the_wait_for_a_child() -> None:
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     previous = signal.signal(signal.SIGTERM, raise_terminated)
-    finished = _signal_from_another_thread(signal.SIGTERM, child.kill)
+    waiting, finished = _signal_from_another_thread(signal.SIGTERM, child.kill)
     started = time.monotonic()
     try:
         with pytest.raises(Terminated):
+            waiting.set()
             wait_child(child)
         assert time.monotonic() - started < FALLBACK_S / 2  # woken by the signal, not by the fallback
     finally:
