@@ -7,7 +7,7 @@ import contextlib
 import signal
 import subprocess
 from collections.abc import Iterable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, FIRST_EXCEPTION, Future, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from types import FrameType
 from typing import Any, Protocol, TypeVar
 
@@ -36,17 +36,6 @@ SIGNAL_POLL_S = 0.2
 # Python runs signal handlers in the main thread only, at its next bytecode. The kernel may
 # deliver a process's signal to any of its threads; then a main thread asleep in a wait without
 # a timeout (a lock, a waitpid) is never woken, and Ctrl-C or SIGTERM waits for the work to end.
-def wait_first_failure(futures: Sequence[Future[Any]]) -> None:
-    """Return once every future is done; the first one that failed raises its exception.
-
-    Signals interrupt the wait, whichever thread they were delivered to."""
-    pending = set(futures)
-    while pending:
-        done, pending = wait(pending, timeout=SIGNAL_POLL_S, return_when=FIRST_EXCEPTION)
-        for future in done:
-            future.result()
-
-
 def as_they_finish(futures: Iterable[Future[T]]) -> Iterator[Future[T]]:
     """``concurrent.futures.as_completed`` that signals interrupt, whichever thread they were
     delivered to: each future once, as it finishes."""
@@ -54,6 +43,14 @@ def as_they_finish(futures: Iterable[Future[T]]) -> Iterator[Future[T]]:
     while pending:
         done, pending = wait(pending, timeout=SIGNAL_POLL_S, return_when=FIRST_COMPLETED)
         yield from done
+
+
+def wait_first_failure(futures: Sequence[Future[Any]]) -> None:
+    """Return once every future is done; the first one that failed raises its exception.
+
+    Signals interrupt the wait, whichever thread they were delivered to."""
+    for future in as_they_finish(futures):
+        future.result()
 
 
 class Child(Protocol):
