@@ -606,10 +606,11 @@ class SimCore:
             server.close()
         self._weight_servers.clear()
 
-    def gather_reports(self) -> None:
-        """Wait up to ``stop_grace_s`` for the report of every agent that ran the episode."""
+    def gather_reports(self, still_alive: bool = False) -> None:
+        """Wait up to ``stop_grace_s`` for the report of every agent that ran the episode (with
+        ``still_alive``: of those alive now, as agents stopped by the same signal send none)."""
         deadline = self.clock() + self.config.stop_grace_s
-        wanted = self.episode.reports_wanted(self.ever_alive)
+        wanted = self.episode.reports_wanted(self.alive if still_alive else self.ever_alive)
         while not wanted <= set(self.episode.reports) and (now := self.clock()) < deadline:
             delivery = self.inbox.get(timeout=deadline - now)
             if delivery is not None:
@@ -729,6 +730,10 @@ class SimServer:
             core.send_stop(reason)
             if code in (exit_codes.OK, exit_codes.AGENTS_LOST, exit_codes.FORGED):
                 core.gather_reports()
+            elif code in (exit_codes.TERMINATED, exit_codes.INTERRUPTED):
+                # An interrupted run's counters are those of the agents still there to report
+                # (a second signal ends this wait); without them its summary would read zero.
+                core.gather_reports(still_alive=True)
         return code
 
     def _write(self, code: int) -> WrittenRun:

@@ -74,6 +74,11 @@ def print_run_summary(
     if m.get("agents_rejoined"):
         print(f"  agents rejoined (agent: step): {m['agents_rejoined']}")
     if msg is not None:
+        if msg["agents_reported"] < m["agents"]:
+            print(
+                f"  agent reports: {msg['agents_reported']} of {m['agents']} (the agents' counts "
+                "below are of those that reported)"
+            )
         ratio = msg["aggregate_delivery_ratio"]
         totals = msg["agents_total"]
         if ratio is None:

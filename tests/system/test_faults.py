@@ -115,6 +115,9 @@ def test_a_signal_to_swarm_run_ends_every_child_and_keeps_what_was_simulated(
         assert still_running(children) == set()  # router, sim and agents: nobody left
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "interrupted" and 0 < metrics["timing"]["steps"] < 100_000
+    # the agents, stopped by the sim, still reported: the run's counters are theirs, not zeros
+    messages = json.loads((out / "messages.json").read_text())
+    assert messages["agents_reported"] == 3 and messages["agents_total"]["actions_sent"] > 0
     with np.load(out / "trajectory.npz") as data:
         assert data["actions"].shape[1] == metrics["timing"]["steps"] == metrics["last_step"] + 1
     assert not list(out.glob("*.tmp*"))  # every file complete, renamed into place

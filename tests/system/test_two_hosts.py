@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -156,6 +158,17 @@ class Deployment:
                                             "--zenoh-config", credentials])  # fmt: skip
         return sim
 
+    def rejoined(self, agents: list[int], timeout: float) -> int:
+        """Wait until the sim's log says each of ``agents`` rejoined; the last step one did."""
+        log, deadline = self.folder / "sim.log", time.monotonic() + timeout
+        while True:
+            text = log.read_text(errors="replace") if log.exists() else ""
+            steps = {int(m[1]): int(m[2]) for m in re.finditer(r"agent (\d+) rejoined at step (\d+)", text)}
+            if set(agents) <= set(steps):
+                return max(steps[i] for i in agents)
+            assert time.monotonic() < deadline, f"not every one of {agents} rejoined: {steps}"
+            time.sleep(0.2)
+
     def agent_codes(self) -> list[int]:
         return [c.process.wait(timeout=30) for c in self.group.children if c.name.startswith("agent")]
 
@@ -224,10 +237,10 @@ def test_a_run_across_two_hosts_equals_the_centralized_model_and_its_acl_holds(
     [
         {
             "agents": 6,
-            # Long enough to outlast the partition and the reconnection (~5 s) even when the near
-            # agents step alone at full speed (~200 steps/s on an idle 2-core machine: with 450
-            # steps the run ended before the far host came back, and the test failed alone).
-            "steps": 3000,
+            # Open-ended, ended by the test once the far agents have acted again for a while: a
+            # fixed length had to outlast the partition and the reconnection on any machine (with
+            # 450 steps the run ended before the far host came back; 3000 took 43 s).
+            "steps": 1_000_000,
             "run_id": "partition",
             "step_timeout_s": 0.5,
             "neighbour_timeout_s": 0.5,
@@ -242,10 +255,14 @@ def test_a_partition_between_the_hosts_loses_and_rejoins_only_the_far_agents(dep
     watcher = str(deployment.plan / "a" / "agent-0.json5")
     assert deployment.client("a", "watch", watcher, deployment.config.run_id, "50") == 0
     deployment.hosts.partition(2.0)
-    assert sim.wait(timeout=180) == exit_codes.OK
-    assert deployment.agent_codes() == [exit_codes.OK] * 6
+    back_at = deployment.rejoined(FAR, timeout=120)
+    # the far agents act again for a while, then the run is ended: the sim writes what it simulated
+    assert deployment.client("a", "watch", watcher, deployment.config.run_id, str(back_at + 100)) == 0
+    sim.send_signal(signal.SIGTERM)
+    assert sim.wait(timeout=60) == exit_codes.TERMINATED
+    assert deployment.agent_codes() == [exit_codes.OK] * 6  # each got the STOP
     metrics, messages = deployment.results()
-    assert metrics["status"] == "finished"
+    assert metrics["status"] == "interrupted"
     assert set(metrics["agents_lost"]) == {str(i) for i in FAR}  # the far host, and only it
     assert set(metrics["agents_rejoined"]) == {str(i) for i in FAR}
     for i in FAR:
