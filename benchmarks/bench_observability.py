@@ -52,7 +52,8 @@ def steps_per_second(model: Path, agents: int, steps: int, folder: Path, changes
     )
     result = run_local(config, folder, progress=False)
     assert result.exit_code == 0 and result.metrics is not None, f"run failed: {result.exit_code}"
-    return float(result.metrics["timing"]["steps_per_second"])
+    assert result.metrics is not None and result.metrics.timing.steps_per_second is not None
+    return result.metrics.timing.steps_per_second
 
 
 def main() -> int:

@@ -76,10 +76,12 @@ def ours(
     if result.exit_code != 0 or result.metrics is None:
         raise RunFailed(result.exit_code, folder)
     timing = {
-        **result.metrics["timing"],
-        "agents_lost": len(result.metrics["agents_lost"]),
+        **result.metrics.timing.model_dump(),
+        "agents_lost": len(result.metrics.agents_lost),
         "run_wall_s": wall_s,
-        "aggregates_missed": (result.messages or {}).get("agents_total", {}).get("aggregates_missed"),
+        "aggregates_missed": (
+            result.messages.agents_total.get("aggregates_missed") if result.messages is not None else None
+        ),
     }
     import numpy as np
 
@@ -87,7 +89,7 @@ def ours(
         timing["mean_degree"] = float(data["adjacency"].sum(axis=-1).mean())
     timing["addressed"] = config.addressed
     assert result.messages is not None
-    timing["aggregates_received_per_step"] = result.messages["agents_total"]["aggregates_received"] / steps
+    timing["aggregates_received_per_step"] = result.messages.agents_total["aggregates_received"] / steps
     if mode is RunMode.REALTIME:
         # Steady state: the first second of a realtime run is a cold start (see docs/runtime.md).
         import numpy as np

@@ -62,15 +62,6 @@ def read_npz(source: bytes | Path) -> dict[str, Any]:
         raise ValueError(str(exc) or type(exc).__name__) from exc
 
 
-def read_json_or_none(path: Path) -> dict[str, Any] | None:
-    """A JSON object from ``path``, or None when it is missing or not JSON (a run that wrote none)."""
-    try:
-        loaded: dict[str, Any] = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-    return loaded
-
-
 def strict_json(value: Any, indent: int | None = 2) -> str:
     """JSON as RFC 8259 has it: a float that is not finite becomes null (Python's default writes
     ``NaN`` and ``Infinity``, which other readers refuse)."""

@@ -13,6 +13,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from swarm_runtime.outputs.run_stats import ProbeSummary
 from swarm_runtime.tasks.base import Scene
 
 
@@ -52,7 +53,7 @@ def plot_training_curves(history: Sequence[dict[str, Any]], path: Path, title: s
     _finish(fig, path, title)
 
 
-def plot_probe(gaps: np.ndarray, summary: dict[str, Any], path: Path, time_step: float) -> None:
+def plot_probe(gaps: np.ndarray, summary: ProbeSummary, path: Path, time_step: float) -> None:
     """A probed run: ‖x − x′‖∞ per step (median and range over agents, log) beside the decay
     𝒜_δ^t that the certificate allows from the first step's gap (largest 𝒜_δ over layers)."""
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
@@ -66,10 +67,8 @@ def plot_probe(gaps: np.ndarray, summary: dict[str, Any], path: Path, time_step:
         low, high = np.nanmin(positive, axis=1), np.nanmax(positive, axis=1)
         lowest, highest = (float(np.nanmin(v)) if np.isfinite(v).any() else np.nan for v in (low, high))
     ax.fill_between(steps, low, high, color="#1f77b4", alpha=0.2, label="range over agents")
-    ax.plot(
-        steps, median, color="#1f77b4", label=f"median (rate {summary.get('rate_per_step') or 0:.3g}/step)"
-    )
-    diss = summary.get("diss") or []
+    ax.plot(steps, median, color="#1f77b4", label=f"median (rate {summary.rate_per_step or 0:.3g}/step)")
+    diss = summary.diss or []
     if diss and np.isfinite(median[0]):
         bound = max(diss)
         with np.errstate(over="ignore"):

@@ -152,10 +152,10 @@ def run_on_hosts(args: argparse.Namespace, config: RunConfig, out: Path) -> int:
 
 def _summary(code: int, out: Path, json_output: bool) -> None:
     """The run's summary as ``swarm run`` prints it, from the run folder the sim's host sent."""
-    from swarm_runtime.files import read_json_or_none
+    from swarm_runtime.outputs.run_stats import MessageStats, RunMetrics
     from swarm_runtime.outputs.summary import print_run_summary
 
-    metrics, messages = read_json_or_none(out / "metrics.json"), read_json_or_none(out / "messages.json")
+    metrics, messages = RunMetrics.read(out / "metrics.json"), MessageStats.read(out / "messages.json")
     print_run_summary(code, out, metrics, messages, json_output)
 
 

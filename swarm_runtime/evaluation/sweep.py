@@ -367,7 +367,8 @@ def _runtime_trajectory(
         )
     with np.load(folder / "trajectory.npz") as data:
         arrays = {k: data[k] for k in ("aggregate_age", "adjacency")}
-    row = trajectory_row(result.metrics, arrays, (result.messages or {}).get("agents_total", {}))
+    totals = result.messages.agents_total if result.messages is not None else {}
+    row = trajectory_row(result.metrics.model_dump(), arrays, totals)
     write_atomically(done, json.dumps(row))
     return row
 

@@ -289,7 +289,7 @@ class WorkerSim:
             },
             # what the run's metrics.json and messages.json's agents_total would hold (a sweep's
             # row takes the agents' drop counts and reported certificate from them)
-            "metrics": run_metrics(config, core.task, result, exit_codes.OK, core.episode),
+            "metrics": run_metrics(config, core.task, result, exit_codes.OK, core.episode).model_dump(),
             "agents_total": agents_total(core.episode),
         }
         result_key = self.coord.result(self.worker_id)

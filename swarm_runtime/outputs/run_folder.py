@@ -18,8 +18,16 @@ import numpy as np
 
 from swarm_runtime.comm.links import NO_AGGREGATE
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.files import atomic_path, strict_json, write_atomically
+from swarm_runtime.files import atomic_path, write_atomically
 from swarm_runtime.outputs.run_result import RunResult
+from swarm_runtime.outputs.run_stats import (
+    AgentCertificate,
+    LatencySummary,
+    MessageStats,
+    ProbeSummary,
+    ReportedCertificate,
+    RunMetrics,
+)
 from swarm_runtime.protocol.sim_episode import SimEpisode
 from swarm_runtime.run_config import RunConfig
 from swarm_runtime.tasks.base import Task
@@ -29,8 +37,8 @@ from swarm_runtime.tasks.base import Task
 class WrittenRun:
     """What the run folder's two JSON files hold (the run's printed summary reads them)."""
 
-    metrics: dict[str, Any]
-    messages: dict[str, Any]
+    metrics: RunMetrics
+    messages: MessageStats
 
 
 def probe_gaps(actions: dict[int, Any], agents: int) -> np.ndarray:
@@ -42,7 +50,7 @@ def probe_gaps(actions: dict[int, Any], agents: int) -> np.ndarray:
     return gaps
 
 
-def probe_summary(gaps: np.ndarray, certificate: dict[str, Any] | None) -> dict[str, Any]:
+def probe_summary(gaps: np.ndarray, certificate: ReportedCertificate | None) -> ProbeSummary:
     """The measured contraction of a probed run beside the certificate.
 
     ``gaps`` (T, N): per step and agent ‖x − x′‖∞ after the step. The rate is the one estimator
@@ -54,16 +62,16 @@ def probe_summary(gaps: np.ndarray, certificate: dict[str, Any] | None) -> dict[
     usable = ~np.isnan(gaps).all(axis=1)
     median = np.nanmedian(gaps[usable], axis=1) if usable.any() else np.array([])
     worst = np.nanmax(gaps[usable], axis=1) if usable.any() else np.array([])
-    return {
-        "steps": int(usable.sum()),
-        "gap_first_step": float(median[0]) if len(median) else None,
-        "gap_last_step": float(median[-1]) if len(median) else None,
-        "rate_per_step": contraction_rate(median) if len(median) > 1 else None,
-        "worst_rate_per_step": contraction_rate(worst) if len(worst) > 1 else None,
-        "diss": certificate.get("diss_values") if certificate else None,
-        "diss_tight": certificate.get("diss_tight_values") if certificate else None,
-        "certified_diss": certificate.get("diss") if certificate else None,
-    }
+    return ProbeSummary(
+        steps=int(usable.sum()),
+        gap_first_step=float(median[0]) if len(median) else None,
+        gap_last_step=float(median[-1]) if len(median) else None,
+        rate_per_step=contraction_rate(median) if len(median) > 1 else None,
+        worst_rate_per_step=contraction_rate(worst) if len(worst) > 1 else None,
+        diss=certificate.diss_values if certificate else None,
+        diss_tight=certificate.diss_tight_values if certificate else None,
+        certified_diss=certificate.diss if certificate else None,
+    )
 
 
 def age_summary(
@@ -111,59 +119,58 @@ def agents_total(episode: SimEpisode) -> dict[str, int]:
     return totals
 
 
-def messages_summary(result: RunResult, episode: SimEpisode, sim_counters: dict[str, int]) -> dict[str, Any]:
+def messages_summary(result: RunResult, episode: SimEpisode, sim_counters: dict[str, int]) -> MessageStats:
     """``messages.json``: the sim's and agents' counters, ages and latencies of links and actions."""
     rollout = result.rollout
     totals = agents_total(episode)
     latencies = [ms for report in episode.reports.values() for ms in report.latency_ms]
     expected = sim_counters.get("aggregates_expected", 0)
-    return {
-        "sim": sim_counters,
-        "agents_total": totals,
-        "agents_reported": len(episode.reports),
-        "aggregate_delivery_ratio": sim_counters.get("aggregates_heard", 0) / expected if expected else None,
+    return MessageStats(
+        sim=sim_counters,
+        agents_total=totals,
+        agents_reported=len(episode.reports),
+        aggregate_delivery_ratio=sim_counters.get("aggregates_heard", 0) / expected if expected else None,
         **age_summary(result.aggregate_age, rollout.adjacency, result.action_missing, result.alive),
         **action_age_summary(result.action_age, result.alive),
-        "observation_ages": age_histogram(result.observation_age[result.alive]),
-        "latency_ms": (
-            {
-                "median": float(np.median(latencies)),
-                "p95": float(np.percentile(latencies, 95)),
-                "max": float(np.max(latencies)),
-                "samples": len(latencies),
-            }
+        observation_ages=age_histogram(result.observation_age[result.alive]),
+        latency_ms=(
+            LatencySummary(
+                median=float(np.median(latencies)),
+                p95=float(np.percentile(latencies, 95)),
+                max=float(np.max(latencies)),
+                samples=len(latencies),
+            )
             if latencies
             else None
         ),
-        "per_agent": {str(k): v.counters for k, v in sorted(episode.reports.items())},
-        "certificates_reported": {
-            str(k): {"diss_values": v.diss_values, "weights_sha256": v.weights_sha256}
+        per_agent={str(k): v.counters for k, v in sorted(episode.reports.items())},
+        certificates_reported={
+            str(k): AgentCertificate(diss_values=v.diss_values, weights_sha256=v.weights_sha256)
             for k, v in sorted(episode.reports.items())
         },
-    }
+    )
 
 
 def run_metrics(
     config: RunConfig, task: Task[Any, Any], result: RunResult, code: int, episode: SimEpisode
-) -> dict[str, Any]:
+) -> RunMetrics:
     """``metrics.json``: the run, the task's metrics of its trajectory, the agents lost, rejoined
     and silent, the certificate they reported, the timing (and the probe's summary, with one)."""
-    timing = result.timing
-    metrics = {
-        "task": task.name,
-        "agents": config.agents,
-        "mode": config.mode.value,
-        "status": "interrupted" if result.interrupted else "finished",
-        "exit_code": code,
-        "last_step": timing["steps"] - 1,
-        **task.metrics(result.rollout)[0],
+    reported = episode.reported_certificate()
+    certificate = ReportedCertificate(**reported) if reported is not None else None
+    return RunMetrics(
+        task=task.name,
+        agents=config.agents,
+        mode=config.mode.value,
+        status="interrupted" if result.interrupted else "finished",
+        exit_code=code,
+        last_step=result.timing.steps - 1,
+        task_metrics=dict(task.metrics(result.rollout)[0]),
         **episode.agents_summary(),
-        "certificate_reported": episode.reported_certificate(),
-        "timing": timing,
-    }
-    if result.probe_gap is not None:
-        metrics["probe"] = probe_summary(result.probe_gap[0], metrics["certificate_reported"])
-    return metrics
+        certificate_reported=certificate,
+        timing=result.timing,
+        probe=probe_summary(result.probe_gap[0], certificate) if result.probe_gap is not None else None,
+    )
 
 
 def write_run_folder(
@@ -182,9 +189,9 @@ def write_run_folder(
     with atomic_path(out / "trajectory.npz") as tmp, open(tmp, "wb") as handle:
         np.savez_compressed(handle, **result.trajectory_arrays())
     metrics = run_metrics(config, task, result, code, episode)
-    write_atomically(out / "metrics.json", strict_json(metrics))
+    write_atomically(out / "metrics.json", metrics.to_json())
     messages = messages_summary(result, episode, sim_counters)
-    write_atomically(out / "messages.json", strict_json(messages))
+    write_atomically(out / "messages.json", messages.to_json())
     from swarm_runtime.plots import plot_trajectories
 
     label = f"{config.agents} agent processes, {config.mode.value}"
@@ -195,7 +202,8 @@ def write_run_folder(
         from swarm_runtime.plots import plot_probe
 
         with atomic_path(out / "probe.png", keep_suffix=True) as tmp_probe:
-            plot_probe(result.probe_gap[0], metrics["probe"], tmp_probe, task.time_step)
+            assert metrics.probe is not None
+            plot_probe(result.probe_gap[0], metrics.probe, tmp_probe, task.time_step)
     return WrittenRun(metrics, messages)
 
 
@@ -207,7 +215,7 @@ def write_sim_record(
     episode: int,
     started_at: float,
     code: int,
-    metrics: dict[str, Any],
+    metrics: RunMetrics,
 ) -> None:
     """The sim's part of the recording (an open ``McapLog``, closed here): the world per step
     from ``started_at`` (wall clock, s), the run, the certificate the agents reported, the model."""
@@ -219,7 +227,7 @@ def write_sim_record(
         log.attach(weights_attachment(sha256(blob)), "application/x-safetensors", blob)
         rollout = result.rollout
         states = type(rollout.states)
-        steps = result.timing["steps"]
+        steps = result.timing.steps
         arrays = rollout.states.arrays()
         write_world(
             log,
@@ -239,16 +247,17 @@ def write_sim_record(
             {
                 "config": dump_yaml_config(config),
                 "exit_code": str(code),
-                "status": str(metrics["status"]),
+                "status": metrics.status,
                 "task": task.name,
             },
         )
-        log.metadata("certificate", {"reported": json.dumps(metrics["certificate_reported"])})
+        reported = metrics.certificate_reported
+        log.metadata("certificate", {"reported": json.dumps(reported.model_dump() if reported else None)})
     finally:
         log.close()
 
 
-def _picture_title(config: RunConfig, task: Task[Any, Any], metrics: dict[str, Any]) -> str:
+def _picture_title(config: RunConfig, task: Task[Any, Any], metrics: RunMetrics) -> str:
     imp = config.impairment
     try:
         from swarm_runtime.model.weights import load_weights
@@ -258,7 +267,7 @@ def _picture_title(config: RunConfig, task: Task[Any, Any], metrics: dict[str, A
         model = f"{Path(config.model).stem} ({cert.verdict()})"
     except Exception:  # the picture must not fail the run
         model = Path(config.model).stem
-    status = "" if metrics["status"] == "finished" else f" — interrupted at step {metrics['last_step']}"
+    status = "" if metrics.status == "finished" else f" — interrupted at step {metrics.last_step}"
     return (
         f"{task.name}: N = {config.agents}, {config.mode.value}, "
         f"latency {imp.latency_ms:g} ± {imp.jitter_ms:g} ms, drop {imp.drop:g}{status}\n{model}"

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from swarm_runtime.outputs.run_stats import Timing
 from swarm_runtime.tasks.base import Rollout
 
 
@@ -35,7 +36,7 @@ class RunResult:
     """(1, T, N) the probe's gap per agent and step (``--probe``), else None."""
     interrupted: bool
     """Fewer steps than planned were simulated."""
-    timing: dict[str, Any]
+    timing: Timing
     """Steps, seconds, steps per second, the realtime period and what was missed (metrics.json)."""
 
     def trajectory_arrays(self) -> dict[str, Any]:
@@ -203,17 +204,17 @@ class StepTrace:
             observation_age=np.stack(self.observation_ages, axis=1),
             probe_gap=np.stack(self.probe, axis=1) if self.probe else None,
             interrupted=steps < planned,
-            timing={
-                "steps": steps,
-                "planned_steps": planned,
-                "seconds": elapsed_s,
-                "steps_per_second": steps / elapsed_s if elapsed_s > 0 else float("inf"),
-                "median_step_ms": float(np.median(self.step_seconds) * 1000),
-                "wall_clock_period_ms": None if period_s is None else period_s * 1000,
-                "overrun_steps": self.overrun_steps,
-                "steps_with_missing_actions": self.missed_steps,
-                "fraction_steps_missing_actions": self.missed_steps / steps,
-                "actions_missed": actions_missed,
-                "fraction_actions_missed": actions_missed / max(1, observations_sent),
-            },
+            timing=Timing(
+                steps=steps,
+                planned_steps=planned,
+                seconds=elapsed_s,
+                steps_per_second=steps / elapsed_s if elapsed_s > 0 else float("inf"),
+                median_step_ms=float(np.median(self.step_seconds) * 1000),
+                wall_clock_period_ms=None if period_s is None else period_s * 1000,
+                overrun_steps=self.overrun_steps,
+                steps_with_missing_actions=self.missed_steps,
+                fraction_steps_missing_actions=self.missed_steps / steps,
+                actions_missed=actions_missed,
+                fraction_actions_missed=actions_missed / max(1, observations_sent),
+            ),
         )

@@ -22,13 +22,13 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import KEY_ENV, Key, TeamKeys, with_key
 from swarm_runtime.config import dump_yaml_config
-from swarm_runtime.files import read_json_or_none
 from swarm_runtime.outputs.recording import RECORD_FOLDER, RUN_FILE, merge_parts
+from swarm_runtime.outputs.run_stats import MessageStats, RunMetrics
 from swarm_runtime.run_config import RunConfig
 from swarm_runtime.supervise.forkserver import ForkedProcess, ForkServer, ForkServerError
 from swarm_runtime.supervise.lifeline import child_environment
@@ -385,8 +385,9 @@ class LocalRun:
 
     exit_code: int
     out: Path
-    metrics: dict[str, Any] | None
-    messages: dict[str, Any] | None
+    metrics: RunMetrics | None
+    """The run folder's ``metrics.json``, None when the run wrote none."""
+    messages: MessageStats | None
 
 
 SIM_WRITE_GRACE_S = 15.0
@@ -594,8 +595,8 @@ def _run_in(
             signal.signal(signal.SIGTERM, previous)
     if config.record:
         _merge_recording(out, progress)
-    metrics = read_json_or_none(out / "metrics.json")
-    messages = read_json_or_none(out / "messages.json")
+    metrics = RunMetrics.read(out / "metrics.json")
+    messages = MessageStats.read(out / "messages.json")
     return LocalRun(exit_code=code, out=out, metrics=metrics, messages=messages)
 
 

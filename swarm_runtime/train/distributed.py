@@ -69,7 +69,7 @@ class LauncherCollector:
                     )
                     began = time.monotonic()
                     run = run_local(config, folder / f"run_{gi}_{b}", progress=False)
-                    steps_s = float((run.metrics or {}).get("timing", {}).get("seconds", float("nan")))
+                    steps_s = run.metrics.timing.seconds if run.metrics is not None else float("nan")
                     self.timings.append((time.monotonic() - began, steps_s))
                     if run.exit_code != 0:
                         raise RuntimeError(f"DAgger rollout {gi}/{b} failed with exit code {run.exit_code}")

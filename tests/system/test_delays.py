@@ -63,7 +63,7 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routin
         assert np.array_equal(rerun[name], run[name]), name  # bit for bit
     # ... though addressed, fewer aggregates travelled: none to an agent out of reach
     assert first.messages is not None and again.messages is not None
-    received = [r.messages["agents_total"]["aggregates_received"] for r in (first, again)]
+    received = [r.messages.agents_total["aggregates_received"] for r in (first, again)]
     # Step 0's aggregates go to the neighbours at 0, each later one to the candidates a step before.
     visited = reference.states.select(0)  # the time axis as the batch
     reach = task.step_reach(visited)
@@ -89,9 +89,9 @@ def test_lockstep_with_latency_jitter_and_drop_is_reproducible_under_both_routin
 
     messages = first.messages
     assert messages is not None
-    dropped = messages["agents_total"]["aggregates_dropped_emulated"]
+    dropped = messages.agents_total["aggregates_dropped_emulated"]
     assert links.dropped is not None and dropped == int(links.dropped.sum()) > 0
-    histogram = messages["aggregate_ages"]
+    histogram = messages.aggregate_ages
     assert sum(histogram.values()) == int((run["adjacency"] > 0).sum())
     assert histogram["none"] == int((ages == -1).sum())
 
@@ -143,7 +143,7 @@ def test_lockstep_with_all_three_links_delayed_equals_the_centralized_model(
     assert observation_ages.max() >= 2 and (observation_ages == 0).any()
     assert {-1, 1, 2} <= set(np.unique(action_ages).tolist())
     assert (run["actions"][0][action_ages == -1] == 0).all()
-    histogram = result.messages["action_ages"]
+    histogram = result.messages.action_ages
     assert histogram["none"] == int((action_ages == -1).sum()) and sum(histogram.values()) == 8 * 50
     # what the robots' own links lost is counted: every reading after step 0, every command
     from swarm_runtime.comm.impairment import LinkImpairment
@@ -152,8 +152,8 @@ def test_lockstep_with_all_three_links_delayed_equals_the_centralized_model(
     sensing, actuation = LinkImpairment(SENSING), LinkImpairment(ACTUATION)
     lost_readings = sum(sensing.decide(ROBOT_LINK_PEER, i, s).dropped for i in range(8) for s in range(1, 50))
     lost_commands = sum(actuation.decide(i, ROBOT_LINK_PEER, s).dropped for i in range(8) for s in range(50))
-    assert result.messages["sim"]["observations_dropped_emulated"] == lost_readings > 0
-    assert result.messages["sim"]["commands_dropped_emulated"] == lost_commands > 0
+    assert result.messages.sim["observations_dropped_emulated"] == lost_readings > 0
+    assert result.messages.sim["commands_dropped_emulated"] == lost_commands > 0
 
 
 def test_realtime_with_latency_above_the_period_still_uses_aggregates(
@@ -176,10 +176,10 @@ def test_realtime_with_latency_above_the_period_still_uses_aggregates(
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.messages is not None
     messages = result.messages
-    histogram = messages["aggregate_ages"]
+    histogram = messages.aggregate_ages
     assert histogram.get("0", 0) == 0
     assert histogram.get("1", 0) + histogram.get("2", 0) > 0.5 * sum(histogram.values())
-    assert messages["fraction_aggregates_used"] > 0.7
+    assert messages.fraction_aggregates_used > 0.7
 
 
 def test_max_age_zero_means_a_late_aggregate_is_a_link_down(tmp_path: Path, model_file: Path) -> None:
@@ -193,9 +193,9 @@ def test_max_age_zero_means_a_late_aggregate_is_a_link_down(tmp_path: Path, mode
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.messages is not None
-    assert result.messages["fraction_aggregates_used"] == 0.0
+    assert result.messages.fraction_aggregates_used == 0.0
     links = int((_arrays(tmp_path)["adjacency"] > 0).sum())
-    assert result.messages["aggregate_ages"] == {"none": links} and links > 0
+    assert result.messages.aggregate_ages == {"none": links} and links > 0
 
 
 def test_the_symmetric_support_combines_the_degree_each_stale_aggregate_carries(

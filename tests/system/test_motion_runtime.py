@@ -43,4 +43,5 @@ def test_a_motion_run_equals_the_centralized_model_and_reports_its_metrics(
     np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
     np.testing.assert_allclose(data["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
     assert result.metrics is not None
-    assert {"success", "deadlock", "robot_collision", "obstacle_collision"} <= set(result.metrics)
+    kinds = {"success", "deadlock", "robot_collision", "obstacle_collision"}
+    assert kinds <= set(result.metrics.task_metrics)

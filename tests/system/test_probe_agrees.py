@@ -19,7 +19,7 @@ SHIPPED = ROOT / "swarm_runtime" / "assets" / "flocking_sggnn.safetensors"
 def test_the_probe_and_certify_measure_agree_on_the_shipped_sggnn(tmp_path: Path) -> None:
     result = run_local(run_config(SHIPPED, agents=6, steps=60, run_id="probe-agrees", probe=True), tmp_path)
     assert result.exit_code == exit_codes.OK and result.metrics is not None
-    probe = result.metrics["probe"]["rate_per_step"]
+    probe = result.metrics.probe.rate_per_step
     task = get_task("flocking")
     data = generate_expert_dataset(
         task,

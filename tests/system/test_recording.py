@@ -209,11 +209,11 @@ def test_a_probed_realtime_recording_reports_its_contraction_and_replays_in_reco
     gaps = np.load(tmp_path / "trajectory.npz")["probe_gap"]
     acted = ~np.load(tmp_path / "trajectory.npz")["action_missing"]
     assert gaps.shape == (1, 30, 3) and np.isfinite(gaps[acted]).all() and (gaps[acted] >= 0).all()
-    probe = result.metrics["probe"]
-    assert probe["diss"] == result.metrics["certificate_reported"]["diss_values"]
+    probe = result.metrics.probe
+    assert probe.diss == result.metrics.certificate_reported.diss_values
     assert (tmp_path / "probe.png").stat().st_size > 0
     # Every agent's report carries the certificate it computed when it loaded the weights.
     reports = json.loads((tmp_path / "messages.json").read_text())["certificates_reported"]
     assert sorted(reports) == ["0", "1", "2"]
-    assert all(r["diss_values"] == probe["diss"] and len(r["weights_sha256"]) == 64 for r in reports.values())
+    assert all(r["diss_values"] == probe.diss and len(r["weights_sha256"]) == 64 for r in reports.values())
     assert swarm_main(["replay", str(tmp_path)]) == exit_codes.OK

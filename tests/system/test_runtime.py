@@ -77,7 +77,7 @@ def test_lockstep_run_equals_the_centralized_delayed_model(
     assert np.abs(reference.actions).max() > 0.1  # a real controller output, not zeros
     np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
     np.testing.assert_allclose(data["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
-    assert result.messages is not None and result.messages["aggregate_delivery_ratio"] == 1.0
+    assert result.messages is not None and result.messages.aggregate_delivery_ratio == 1.0
     for name in ("config.yaml", "metrics.json", "messages.json", "trajectory.png", "trajectory.npz"):
         assert (tmp_path / name).is_file()
     # opt-in outputs stay off: no recording, no probe
@@ -102,14 +102,14 @@ def test_thirty_percent_drop_run_completes(tmp_path: Path, model_file: Path) -> 
     messages = result.messages
     # 30 % of the step's own aggregates are lost; a lost one is replaced by the previous one
     # (max_age_steps 5), so almost every neighbour still contributes
-    assert 0.6 < messages["fraction_aggregates_fresh"] < 0.8
-    assert messages["fraction_aggregates_used"] > 0.95
-    assert messages["aggregate_delivery_ratio"] == pytest.approx(messages["fraction_aggregates_used"])
-    ages = messages["aggregate_ages"]
+    assert 0.6 < messages.fraction_aggregates_fresh < 0.8
+    assert messages.fraction_aggregates_used > 0.95
+    assert messages.aggregate_delivery_ratio == pytest.approx(messages.fraction_aggregates_used)
+    ages = messages.aggregate_ages
     assert ages["1"] > ages.get("2", 0) > 0
-    totals = messages["agents_total"]
+    totals = messages.agents_total
     assert totals["aggregates_dropped_random"] == totals["aggregates_dropped_emulated"] > 0
-    assert messages["agents_reported"] == 6
+    assert messages.agents_reported == 6
 
 
 @pytest.mark.slow
@@ -120,9 +120,9 @@ def test_eighty_agents_lose_nobody(tmp_path: Path, model_file: Path) -> None:
     result = run_local(config, tmp_path, progress=False, startup_timeout=60.0)
     assert result.exit_code == exit_codes.OK
     assert result.metrics is not None and result.messages is not None
-    assert result.metrics["agents_lost"] == {}
-    assert result.metrics["timing"]["actions_missed"] == 0
-    assert result.messages["agents_reported"] == 80
+    assert result.metrics.agents_lost == {}
+    assert result.metrics.timing.actions_missed == 0
+    assert result.messages.agents_reported == 80
 
 
 def test_killed_agent_is_detected_and_holds_zero_control(swarm_factory, model_file: Path) -> None:  # type: ignore[no-untyped-def]
@@ -408,24 +408,24 @@ def test_realtime_run_keeps_the_wall_clock_and_counts_what_it_misses(
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK and result.metrics is not None
-    timing = result.metrics["timing"]
-    assert timing["steps"] == steps
-    assert timing["wall_clock_period_ms"] == pytest.approx(10.0 * slowdown)
+    timing = result.metrics.timing
+    assert timing.steps == steps
+    assert timing.wall_clock_period_ms == pytest.approx(10.0 * slowdown)
     expected = steps * 0.01 * slowdown  # a fixed schedule: every period is waited out
-    assert 0.98 * expected <= timing["seconds"] <= expected + 4.0
-    assert 0.0 <= timing["fraction_actions_missed"] <= timing["fraction_steps_missing_actions"] <= 1.0
+    assert 0.98 * expected <= timing.seconds <= expected + 4.0
+    assert 0.0 <= timing.fraction_actions_missed <= timing.fraction_steps_missing_actions <= 1.0
     arrays = np.load(tmp_path / "trajectory.npz")
     missing, age, control = arrays["action_missing"], arrays["action_age"], arrays["actions"]
-    assert missing.shape == age.shape == (1, steps, 4) and missing.sum() == timing["actions_missed"]
-    assert result.messages is not None and result.messages["agents_reported"] == 4
+    assert missing.shape == age.shape == (1, steps, 4) and missing.sum() == timing.actions_missed
+    assert result.messages is not None and result.messages.agents_reported == 4
     # a robot applies its step's action (age 0) exactly when it was in by the tick; otherwise a
     # held one (age > 0) or none: zero control
     assert ((age == 0) == ~missing).all() and (age >= -1).all()
     assert (control[age == -1] == 0).all()
-    histogram = result.messages["action_ages"]
+    histogram = result.messages.action_ages
     assert sum(histogram.values()) == 4 * steps and histogram["none"] == int((age == -1).sum())
     assert histogram["0"] == int((age == 0).sum())
-    assert result.messages["fraction_actions_on_time"] == pytest.approx((age == 0).mean())
+    assert result.messages.fraction_actions_on_time == pytest.approx((age == 0).mean())
 
 
 def test_agents_and_sim_behind_two_chained_routers(swarm_factory, model_file: Path, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

@@ -143,7 +143,7 @@ def test_a_run_folder_written_on_a_full_disk_keeps_what_was_complete(
     assert "run_id: disk" in (out / "config.yaml").read_text()
     monkeypatch.undo()
     written = run_folder.write_run_folder(out, config, task, result, 0, episode, {})  # with space: whole
-    assert written.metrics["last_step"] == 1
+    assert written.metrics.last_step == 1
     assert sorted(p.name for p in out.iterdir()) == [
         "config.yaml", "messages.json", "metrics.json", "trajectory.npz", "trajectory.png"
     ]  # fmt: skip

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from swarm_runtime.outputs.run_stats import ProbeSummary
 from swarm_runtime.plots import plot_probe
 
 
@@ -19,5 +20,9 @@ def test_the_probe_plot_draws_gaps_that_vanish_without_warnings(tmp_path: Path, 
     path = tmp_path / "probe.png"
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # numpy's "All-NaN slice" leaked to the user's terminal
-        plot_probe(gaps, {"rate_per_step": 0.5, "diss": [0.9]}, path, time_step=0.01)
+        summary = ProbeSummary(
+            steps=30, gap_first_step=1.0, gap_last_step=0.0, rate_per_step=0.5, worst_rate_per_step=0.5,
+            diss=[0.9], diss_tight=None, certified_diss=True,
+        )  # fmt: skip
+        plot_probe(gaps, summary, path, time_step=0.01)
     assert path.is_file() and path.stat().st_size > 1000

@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from swarm_runtime import exit_codes
+from swarm_runtime.outputs.run_stats import MessageStats, RunMetrics
 from swarm_runtime.outputs.summary import print_run_summary
 
 METRICS: dict[str, Any] = {
@@ -25,7 +26,21 @@ METRICS: dict[str, Any] = {
     "failure": False,
     "agents_lost": {},
     "agents_rejoined": {},
-    "timing": {"steps": 100, "planned_steps": 100, "seconds": 2.0, "steps_per_second": 50.0},
+    "agents_silent": {},
+    "certificate_reported": None,
+    "timing": {
+        "steps": 100,
+        "planned_steps": 100,
+        "seconds": 2.0,
+        "steps_per_second": 50.0,
+        "median_step_ms": 20.0,
+        "wall_clock_period_ms": None,
+        "overrun_steps": 0,
+        "steps_with_missing_actions": 1,
+        "fraction_steps_missing_actions": 0.01,
+        "actions_missed": 2,
+        "fraction_actions_missed": 0.0067,
+    },
 }
 MESSAGES: dict[str, Any] = {
     "sim": {"aggregates_expected": 400, "aggregates_heard": 380, "invalid": 1, "actions_missed": 2},
@@ -42,11 +57,14 @@ MESSAGES: dict[str, Any] = {
     "aggregate_ages": {"0": 370, "1": 10, "none": 20},
     "fraction_aggregates_used": 0.95,
     "fraction_aggregates_fresh": 0.925,
+    "mean_aggregate_age": 0.027,
     "action_ages": {"0": 300, "none": 0},
     "fraction_actions_on_time": 1.0,
     "fraction_actions_zeroed": 0.0,
     "observation_ages": {"0": 300, "none": 0},
     "latency_ms": {"median": 1.5, "p95": 3.25, "max": 4.0, "samples": 380},
+    "per_agent": {str(i): {"actions_sent": 100} for i in range(3)},
+    "certificates_reported": {str(i): {"diss_values": [0.5], "weights_sha256": "ab"} for i in range(3)},
 }
 
 
@@ -55,7 +73,8 @@ def printed(capsys: pytest.CaptureFixture[str], code: int = exit_codes.OK, **cha
     for name, value in changes.items():
         target = messages if name in messages else metrics
         target[name] = value
-    print_run_summary(code, Path("runs/x"), metrics, messages)
+    typed = RunMetrics.model_validate(metrics), MessageStats.model_validate(messages)
+    print_run_summary(code, Path("runs/x"), *typed)
     return capsys.readouterr().out.splitlines()
 
 
@@ -84,7 +103,7 @@ def test_an_interrupted_or_failed_run_says_so_first(capsys: pytest.CaptureFixtur
         capsys,
         code=exit_codes.TERMINATED,
         status="interrupted",
-        timing={"steps": 40, "planned_steps": 100, "seconds": 1.0, "steps_per_second": 40.0},
+        timing={**METRICS["timing"], "steps": 40, "seconds": 1.0, "steps_per_second": 40.0},
     )
     assert lines[0].startswith("run FAILED: ") and "(exit code 143)" in lines[0]
     assert lines[1] == "  interrupted: 40 of 100 steps simulated and written"
@@ -102,8 +121,31 @@ def test_losses_rejoins_and_stale_readings_get_their_lines(capsys: pytest.Captur
     assert "  sensing: readings used, by age in steps {0: 250, 1: 50}" in lines
 
 
+def test_the_files_read_back_as_they_were_written(tmp_path: Path) -> None:
+    metrics, messages = RunMetrics.model_validate(METRICS), MessageStats.model_validate(MESSAGES)
+    assert metrics.task_metrics == {"flocking_error": 0.25, "leader_error": 0.5, "failure": False}
+    (tmp_path / "metrics.json").write_text(metrics.to_json())
+    (tmp_path / "messages.json").write_text(messages.to_json())
+    # the task's metrics stay at the top level of the file, after the run's own fields, as before
+    assert list(json.loads((tmp_path / "metrics.json").read_text())) == list(METRICS)
+    assert RunMetrics.read(tmp_path / "metrics.json") == metrics
+    assert MessageStats.read(tmp_path / "messages.json") == messages
+    assert RunMetrics.read(tmp_path / "missing.json") is None
+    (tmp_path / "bad.json").write_text('{"task": "flocking"}')
+    assert RunMetrics.read(tmp_path / "bad.json") is None
+
+
+def test_a_value_that_is_not_finite_is_written_as_null(tmp_path: Path) -> None:
+    metrics = RunMetrics.model_validate({**METRICS, "flow_time": float("inf")})
+    (tmp_path / "metrics.json").write_text(metrics.to_json())
+    assert json.loads((tmp_path / "metrics.json").read_text())["flow_time"] is None
+    read = RunMetrics.read(tmp_path / "metrics.json")
+    assert read is not None and read.task_metrics["flow_time"] is None
+
+
 def test_the_json_summary_is_one_object_with_both_files(capsys: pytest.CaptureFixture[str]) -> None:
-    print_run_summary(exit_codes.OK, Path("runs/x"), METRICS, MESSAGES, json_output=True)
+    typed = RunMetrics.model_validate(METRICS), MessageStats.model_validate(MESSAGES)
+    print_run_summary(exit_codes.OK, Path("runs/x"), *typed, json_output=True)
     (line,) = capsys.readouterr().out.splitlines()
     expected = {"exit_code": 0, "run_folder": "runs/x", "metrics": METRICS, "messages": MESSAGES}
     assert json.loads(line) == expected
