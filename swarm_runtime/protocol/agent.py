@@ -103,7 +103,6 @@ class _Held:
 @dataclass
 class _Pending:
     obs: ObservationMsg
-    arrived_at: float
     deadline: float
     neighbours: dict[int, float]
 
@@ -261,7 +260,7 @@ class AgentProtocol:
             if self.lockstep
             else self.config.realtime_wait_fraction * self.period
         )
-        self.pending = _Pending(obs, arrived_at, arrived_at + wait, neighbours)
+        self.pending = _Pending(obs, arrived_at + wait, neighbours)
         self._open = _Choice()
         if self._aggregate_sent_for != obs.step:
             sends.append(self._aggregate(obs.step, len(neighbours), obs.neighbours))

@@ -265,6 +265,23 @@ def test_realtime_falls_back_to_an_older_aggregate_when_the_fresh_one_does_not_c
     assert actions(core.poll())[0].ages == [1]
 
 
+def test_realtime_serves_a_released_older_aggregate_while_the_fresh_one_is_held(
+    weights: ModelWeights,
+) -> None:
+    # 50 ms of latency at slowdown 10: every aggregate is held for 500 ms of wall time
+    core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=50.0))
+    core.on_observation(observation(0, [1]), clock.now)
+    deliver(core, clock, 1, 0)
+    clock.now += 0.051
+    assert actions(core.poll())[0].ages == [NO_AGGREGATE]  # not released by the deadline
+    clock.now += 0.5  # step 0's is released now
+    core.on_observation(observation(1, [1]), clock.now)
+    deliver(core, clock, 1, 1)  # held until 500 ms from now
+    assert core.poll() == []  # the fresh one may still be released within the wait
+    clock.now += 0.051
+    assert actions(core.poll())[0].ages == [1]
+
+
 def test_realtime_acts_on_the_waiting_step_when_the_next_observation_comes(weights: ModelWeights) -> None:
     # 50 ms of latency at slowdown 10: the step-0 aggregate is held for 500 ms of wall time
     core, clock = make(weights, RunMode.REALTIME, impairment=ImpairmentConfig(latency_ms=50.0))
@@ -390,3 +407,20 @@ def test_the_latency_sample_keeps_milliseconds_and_is_the_same_for_the_same_agen
         core._record_latencies([0.001 * k for k in range(LATENCY_SAMPLES)])
         samples.append(list(core.latencies))
     assert samples[0] == samples[1]  # the reservoir's draws are seeded by the agent's id
+
+
+def test_the_latency_sample_is_algorithm_r_over_every_latency_seen(weights: ModelWeights) -> None:
+    """Each latency after the first LATENCY_SAMPLES replaces a kept one with probability
+    LATENCY_SAMPLES / (how many were seen, it included): Vitter's Algorithm R, drawn as the core
+    draws (random.Random seeded by the agent's id)."""
+    import random
+
+    core, _ = make(weights)
+    values = [0.001 * k for k in range(LATENCY_SAMPLES + 500)]
+    core._record_latencies(values)
+    rng, kept = random.Random(ME), [v * 1000.0 for v in values[:LATENCY_SAMPLES]]
+    for seen, value in enumerate(values[LATENCY_SAMPLES:], start=LATENCY_SAMPLES + 1):
+        j = int(rng.random() * seen)
+        if j < LATENCY_SAMPLES:
+            kept[j] = value * 1000.0
+    assert core.latencies == kept
