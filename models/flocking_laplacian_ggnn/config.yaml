@@ -27,7 +27,12 @@ optimizer:
   - 0.9
   - 0.999
   ggnn_learning_rate: 1.0e-05
-normalize_loss: true
+normalize_loss: false
+feature_scaling: none
+feature_clip: null
+selection: closed_loop
+selection_every: 5
+selection_trajectories: null
 dagger_every: 20
 dagger_trajectories: null
 epoch_trajectories: 84

@@ -27,7 +27,12 @@ optimizer:
   - 0.9
   - 0.999
   ggnn_learning_rate: 1.0e-05
-normalize_loss: true
+normalize_loss: false
+feature_scaling: none
+feature_clip: null
+selection: closed_loop
+selection_every: 5
+selection_trajectories: null
 dagger_every: 20
 dagger_trajectories: null
 epoch_trajectories: 84
@@ -37,6 +42,7 @@ stability:
   rho_minus: 0.01
   epsilon: -0.05
   smooth_max_temperature: 0.02
+  bound: standard
 ggnn_init_gain: 0.0005
 seed: 2
 threads: 1

@@ -25,9 +25,14 @@ optimizer:
   - 0.9
   - 0.999
   ggnn_learning_rate: null
-normalize_loss: true
+normalize_loss: false
+feature_scaling: none
+feature_clip: null
+selection: closed_loop
+selection_every: 5
+selection_trajectories: 20
 dagger_every: 20
-dagger_trajectories: 8
+dagger_trajectories: null
 epoch_trajectories: 28
 filter_form: delayed
 stability: null

@@ -122,9 +122,12 @@ def adversarial_gain(
 
 
 SHIPPED = sorted(p.name for p in MODELS.glob("*sggnn*.safetensors"))
+# Seed 0 of every certified arm by default; its seeds 1 and 2 (the same formula on other weights)
+# with the slow tests, for the default suite's time.
+SHIPPED_PARAMS = [pytest.param(name, marks=pytest.mark.slow) if "_seed" in name else name for name in SHIPPED]
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", SHIPPED_PARAMS)
 def test_no_one_step_gain_of_a_shipped_sggnn_exceeds_its_tight_bound(name: str) -> None:
     weights = load_weights(MODELS / name)
     cert = certify(weights)
