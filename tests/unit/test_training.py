@@ -43,6 +43,20 @@ def test_shipped_configs_load(name: str) -> None:
         assert (config.stability.rho_plus, config.stability.rho_minus) == (1.0, 0.01)
 
 
+def test_the_quick_try_config_is_the_shipped_sggnn_made_small() -> None:
+    """configs/try/ (README's quick try) differs from the shipped sGGNN config only in sizes and in
+    the initialization that lets Π certify within its 10 epochs."""
+    shipped = load_yaml_config(CONFIGS / "flocking_sggnn.yaml", TrainConfig).model_dump()
+    quick = load_yaml_config(CONFIGS / "try" / "flocking_sggnn.yaml", TrainConfig).model_dump()
+    differ = {k for k in shipped if shipped[k] != quick[k]}
+    assert differ == {"dataset", "epochs", "dagger_every", "epoch_trajectories", "ggnn_init_gain"}
+    assert {k for k in shipped["dataset"] if shipped["dataset"][k] != quick["dataset"][k]} == {
+        "trajectories",
+        "team_sizes",
+    }
+    assert quick["epochs"] == 10 and quick["dataset"]["trajectories"] == 16
+
+
 @pytest.mark.parametrize(
     ("plain", "stable"),
     [
