@@ -119,20 +119,48 @@ def summary(found: dict[str, str], equivalent: dict[str, str], folder: Path, dif
     }
 
 
+def _covers(source_path: str, module: str) -> bool:
+    """Whether mutating ``source_path`` (a file or a folder) measures ``module`` (a dotted name)."""
+    dotted = source_path.removesuffix(".py").strip("/").replace("/", ".")
+    return module == dotted or module.startswith(dotted + ".")
+
+
 def merge(parts: list[Path], out: Path) -> int:
-    """One result of several runs on disjoint source paths (the slow stability tests may run apart)."""
+    """One result of several runs (the slow stability tests may run apart). A module measured by a
+    later run replaces the earlier run's figures and survivors for it (a re-run after new tests)."""
     runs = [json.loads(p.read_text()) for p in parts]
-    modules = {m: c for r in runs for m, c in r["modules"].items()}
+    modules: dict[str, dict[str, Any]] = {}
+    owner: dict[str, int] = {}
+    for index, run in enumerate(runs):
+        for module, counts in run["modules"].items():
+            modules[module], owner[module] = counts, index
+
+    def module_of(mutant: str) -> str:
+        return max((m for m in modules if mutant.startswith(m + ".")), key=len, default="")
+
+    survivors = [
+        s for i, r in enumerate(runs) for s in r["survivors"] if owner.get(module_of(s["mutant"])) == i
+    ]
     total: Counter[str] = Counter()
     for counts in modules.values():
         total.update({k: counts[k] for k in ("mutants", "killed", "equivalent")})
     judged = total["mutants"] - total["equivalent"]
+    entries = []  # each input's runs (a merged input lists several), with the modules each still holds
+    for i, run in enumerate(runs):
+        for entry in run.get("runs") or [run]:
+            covered = entry.get("modules") or [
+                m for m in run["modules"] if any(_covers(path, m) for path in entry["source_paths"])
+            ]
+            held = sorted(m for m in covered if owner.get(m) == i)
+            if held:
+                fields = {k: entry[k] for k in ("commit", "source_paths", "seconds")}
+                entries.append({**fields, "modules": held})
     merged = {
         **{k: runs[0][k] for k in ("what", "score", "tests")},
-        "runs": [{k: r[k] for k in ("commit", "source_paths", "seconds")} for r in runs],
+        "runs": entries,
         "modules": dict(sorted(modules.items())),
         "total": {**counts_of(total), "score": round(total["killed"] / judged, 4) if judged else None},
-        "survivors": [s for r in runs for s in r["survivors"]],
+        "survivors": survivors,
     }
     out.write_text(json.dumps(merged, indent=2, ensure_ascii=False) + "\n")
     print(f"{total['killed']}/{total['mutants']} killed, {total['equivalent']} equivalent, "
