@@ -140,9 +140,6 @@ def run(args: argparse.Namespace) -> int:
         for path in paths:
             task_model(task_class(args.task), path)
             models.append(SweepModel(name=name, path=str(path.resolve()), sha256=file_sha256(path)))
-    for n in args.agents:
-        if n < 2:
-            raise CliError(f"--agents must be at least 2, got {n}")
     coordinated = check_collector(args)
     if args.workers < (0 if coordinated else 1):
         raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")

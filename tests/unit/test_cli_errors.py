@@ -62,6 +62,16 @@ def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
         (["run", "--model", str(MODEL), "--obs-drop", "2"], "drop: Input should be less than or equal to 1"),
         (["dataset", "flocking", "--out", "d.npz", "--agents", "1000000"], "team_sizes.0"),
         (["sweep", "flocking", "--model", str(MODEL), "--seed", "-1", "--out", "s"], "seed"),
+        # the sweep's bounds are its spec's (SweepSpec), reported in one line by field
+        (
+            ["sweep", "flocking", "--model", str(MODEL), "--agents", "4", "1", "--out", "s"],
+            "agents.1: Input should be greater than or equal to 2",
+        ),
+        (
+            ["sweep", "flocking", "--model", str(MODEL), "--range", "-1", "--out", "s"],
+            "ranges.0: Input should be greater than 0",
+        ),
+        (["run", "--model", str(MODEL), "--agents", "1"], "--agents must be at least 2, got 1"),
         *[
             (["train", "flocking", "--config", str(CONFIG), "--out", "t", "--set", setting], wanted)
             for setting, wanted in (
