@@ -50,8 +50,9 @@ def module_of(mutant: str) -> str:
     return ".".join(parts)
 
 
-def scratch_copy(target: Path, only: list[str]) -> None:
-    """The tracked files into ``target``, with the mutmut config narrowed to ``only`` if given."""
+def scratch_copy(target: Path, only: list[str], tests: list[str]) -> None:
+    """The tracked files into ``target``, with the mutmut config narrowed to ``only`` and its
+    test selection to ``tests`` if given."""
     files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
     for name in files.decode().split("\0"):
         if name and (ROOT / name).is_file():
@@ -61,6 +62,15 @@ def scratch_copy(target: Path, only: list[str]) -> None:
         text = (target / "pyproject.toml").read_text()
         paths = ", ".join(json.dumps(p) for p in only)
         text = re.sub(r"(?m)^source_paths = \[[^\]]*\]", f"source_paths = [{paths}]", text)
+        (target / "pyproject.toml").write_text(text)
+    if tests:
+        text = (target / "pyproject.toml").read_text()
+        selection = ", ".join(json.dumps(t) for t in tests)
+        text = re.sub(
+            r"(?m)^pytest_add_cli_args_test_selection = \[[^\]]*\]",
+            f"pytest_add_cli_args_test_selection = [{selection}]",
+            text,
+        )
         (target / "pyproject.toml").write_text(text)
 
 
@@ -154,6 +164,7 @@ def merge(parts: list[Path], out: Path) -> int:
             held = sorted(m for m in covered if owner.get(m) == i)
             if held:
                 fields = {k: entry[k] for k in ("commit", "source_paths", "seconds")}
+                fields["tests"] = entry.get("tests", run["tests"])
                 entries.append({**fields, "modules": held})
     merged = {
         **{k: runs[0][k] for k in ("what", "score", "tests")},
@@ -173,6 +184,9 @@ def main() -> int:
     parser.add_argument("--only", action="append", default=[], metavar="PATH",
                         help="mutate these paths only (default: [tool.mutmut] source_paths); with "
                              "--from, summarize only their mutants")  # fmt: skip
+    parser.add_argument("--tests", nargs="+", default=[], metavar="PATH",
+                        help="run only these tests against the mutants (default: [tool.mutmut]'s selection); "
+                             "fewer tests kill fewer mutants, so the score is a lower bound")  # fmt: skip
     parser.add_argument("--keep", type=Path, default=None, metavar="DIR", help="run in DIR and keep it")
     parser.add_argument("--jobs", type=int, default=1, help="mutants tested at once (mutmut --max-children)")
     parser.add_argument("--diffs", action="store_true", help="each survivor's diff in the JSON (slow)")
@@ -193,7 +207,7 @@ def main() -> int:
     seconds = None
     try:
         if args.done is None:
-            scratch_copy(folder, args.only)
+            scratch_copy(folder, args.only, args.tests)
             log = (folder / "mutmut.log").open("w")  # mutmut's own account, for a run that fails
             started = time.monotonic()
             subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.jobs)],
@@ -215,7 +229,7 @@ def main() -> int:
         "score": "killed / (mutants − equivalent); killed includes timeouts",
         "commit": commit.stdout.strip(),
         "source_paths": args.only or config["source_paths"],
-        "tests": config["pytest_add_cli_args_test_selection"],
+        "tests": args.tests or config["pytest_add_cli_args_test_selection"],
         "seconds": seconds,
         **result,
     }

@@ -177,3 +177,21 @@ def test_a_trend_of_failures_given_as_booleans() -> None:
     the rank test (numpy cannot take a range of booleans)."""
     found = trend([1, 2, 3, 4, 5, 6], [False, False, False, True, True, True])
     assert found["n"] == 6 and found["spearman_rho"] == pytest.approx(0.8783, abs=1e-4)
+
+
+def test_mcnemar_counts_failures_given_as_numbers() -> None:
+    # 0.0/1.0 flags (a CSV's column read as numbers) are failures as booleans are
+    a, b = [1.0, 0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 1.0, 1.0, 0.0]
+    got = paired_failures(a, b)
+    assert (got["only_a_failed"], got["only_b_failed"]) == (1, 2)
+    assert got == paired_failures(np.array(a, dtype=bool), np.array(b, dtype=bool))
+
+
+def test_the_bootstrap_reports_its_size_its_resolution_and_no_mean_of_nothing() -> None:
+    shifted = paired_bootstrap([0.0] * 8, [1.0, 2.0, 1.5, 0.5, 1.0, 2.0, 3.0, 1.0])
+    assert shifted["n"] == 8 and shifted["mean_difference"] == pytest.approx(1.5)
+    # every resample's mean is above zero: p is its floor, 2 (0 + 1) / (10 000 + 1)
+    assert shifted["p"] == pytest.approx(2 / 10_001, rel=0, abs=1e-15)
+    same = paired_bootstrap([1.0, 2.0], [1.0, 2.0])
+    assert same == {"n": 2, "mean_difference": 0.0, "ci95": [0.0, 0.0], "p": None}
+    assert paired_bootstrap([], []) == {"n": 0, "mean_difference": None, "ci95": None, "p": None}
