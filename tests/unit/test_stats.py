@@ -7,11 +7,14 @@ import pytest
 
 from swarm_runtime.evaluation.stats import (
     mean_over_seeds,
+    median_interval,
+    oriented_pairs,
     paired_bootstrap,
     paired_errors,
     paired_failure_fractions,
     paired_failures,
     rate_summary,
+    records_problem,
     significance,
     trend,
     wilson_interval,
@@ -195,3 +198,114 @@ def test_the_bootstrap_reports_its_size_its_resolution_and_no_mean_of_nothing() 
     same = paired_bootstrap([1.0, 2.0], [1.0, 2.0])
     assert same == {"n": 2, "mean_difference": 0.0, "ci95": [0.0, 0.0], "p": None}
     assert paired_bootstrap([], []) == {"n": 0, "mean_difference": None, "ci95": None, "p": None}
+
+
+def test_the_upper_wilson_bound_never_passes_one() -> None:
+    # at 16 of 16 the formula gives 1 + 2e-16: the interval is clipped to a probability
+    assert wilson_interval(16, 16)[1] == 1.0 and wilson_interval(0, 16)[0] == 0.0
+
+
+def test_a_rate_of_no_trials_is_none() -> None:
+    assert rate_summary([]) == {"failures": 0, "trials": 0, "rate": None, "ci95": [0.0, 1.0]}
+
+
+def test_the_median_interval_is_the_seeded_percentile_bootstrap() -> None:
+    import inspect
+
+    values = np.random.default_rng(5).normal(size=9)
+    # few resamples, so that the interval moves with every draw
+    draws = np.random.default_rng(0).integers(0, values.size, size=(20, values.size))
+    medians = np.median(values[draws], axis=1)
+    expected = [float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))]
+    assert median_interval(values, resamples=20) == expected == median_interval(values, resamples=20)
+    assert median_interval(values, resamples=20, seed=1) != expected
+    # what the shipped reports' intervals were drawn with: 2000 resamples from seed 0
+    defaults = inspect.signature(median_interval).parameters
+    assert (defaults["resamples"].default, defaults["seed"].default) == (2000, 0)
+    pair = median_interval([1.0, 3.0])  # two values are enough
+    assert pair is not None and 1.0 <= pair[0] <= pair[1] <= 3.0
+
+
+def test_the_paired_bootstrap_is_the_seeded_percentile_bootstrap_of_the_mean() -> None:
+    a = np.array([0.2, 0.5, 0.1, 0.9, 0.4, 0.3, 0.8, 0.6])
+    b = a + np.array([0.3, -0.1, 0.2, 0.4, 0.0, 0.25, -0.05, 0.35])
+    diff = b - a
+    means = diff[np.random.default_rng(0).integers(0, diff.size, size=(10_000, diff.size))].mean(axis=1)
+    tail = min((means <= 0).sum(), (means >= 0).sum())
+    got = paired_bootstrap(a, b)
+    assert got["ci95"] == [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+    assert got["p"] == min(1.0, 2 * (tail + 1) / 10_001)
+    assert paired_bootstrap(a, b, seed=1)["ci95"] != got["ci95"]
+    assert paired_bootstrap(a, b) == got  # seeded: the same data give the same interval and p
+
+
+def test_resampled_means_at_zero_count_on_both_sides_and_p_stays_a_probability() -> None:
+    # half the resampled means of (+1, −1) are exactly 0: both tails hold them, so p is 1, not 1.5
+    # (and not 0.5, as a strict comparison on either side would give)
+    assert paired_bootstrap([0.0, 0.0], [1.0, -1.0])["p"] == 1.0
+
+
+def test_paired_errors_count_ties_on_neither_side_and_give_the_median_interval() -> None:
+    a = [1.0, 2.0, 3.0, 4.0, 5.0]
+    b = [1.0, 2.5, 2.0, 4.5, 5.75]  # one tie, three higher, one lower
+    got = paired_errors(a, b)
+    assert (got["b_lower"], got["b_higher"], got["n"]) == (1, 3, 5)
+    assert got["median_difference_ci95"] == median_interval(np.subtract(b, a))
+    empty = paired_errors([np.nan], [1.0])
+    assert empty["n"] == 0 and empty["median_difference"] is None and empty["p"] is None
+
+
+def test_one_nonzero_difference_is_testable() -> None:
+    assert paired_errors([1.0, 2.0], [1.0, 3.0])["p"] == 1.0  # the exact test on one pair
+
+
+@pytest.mark.parametrize(
+    ("differences", "method"),
+    [
+        (np.arange(1, 51) * np.where(np.arange(50) % 7 == 0, -1, 1), "exact"),  # 50 pairs, no ties
+        (np.arange(1, 52) * np.where(np.arange(51) % 7 == 0, -1, 1), "asymptotic"),  # 51 pairs
+        (np.array([1, 1, 2, 3, -1, 4, 5, 6, 2, 7]), "asymptotic"),  # ties, however few pairs
+    ],
+    ids=["50 without ties", "51", "ties"],
+)
+def test_the_signed_rank_test_is_exact_up_to_50_untied_pairs(differences: np.ndarray, method: str) -> None:
+    from scipy import stats
+
+    a = np.linspace(0.0, 1.0, differences.size)
+    b = a + differences / 10.0
+    expected = stats.wilcoxon(b - a, method=method).pvalue
+    other = stats.wilcoxon(b - a, method="asymptotic" if method == "exact" else "exact").pvalue
+    assert expected != pytest.approx(other, rel=1e-6)  # the two methods differ on these data
+    assert paired_errors(a, b)["p"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_pairs_are_oriented_with_the_certified_controller_second() -> None:
+    certified = {"sggnn", "tight"}.__contains__
+    assert oriented_pairs(["ggnn", "sggnn", "tight"], certified) == [
+        ("ggnn", "sggnn"),
+        ("ggnn", "tight"),
+        ("sggnn", "tight"),
+    ]
+    assert oriented_pairs(["sggnn", "ggnn"], certified) == [("ggnn", "sggnn")]
+    assert oriented_pairs(["a", "b"], lambda _: False) == [("a", "b")]
+    assert oriented_pairs(["solo"], certified) == []
+
+
+@pytest.mark.parametrize(
+    ("records", "problem"),
+    [
+        ([{"x": 1.0, "ok": True}, {"x": None, "ok": False}], None),
+        ({"x": 1.0}, "its rows are not 2"),
+        ([{"x": 1.0}], "its rows are not 2"),
+        ([{"x": 1.0}, {}], "one of its rows is not a mapping"),
+        ([{"x": 1.0}, [1.0]], "one of its rows is not a mapping"),
+        ([{"x": 1.0}, {"x": "1"}], "'x' is not a number"),
+        ([{"x": 1.0}, {3: 1.0}], "3 is not a number"),
+        ([{"x": 1.0}, {"x": float("inf")}], "'x' is infinite"),
+        ([{"x": 1.0}, {"y": 1.0}], "its rows do not name the same fields"),
+    ],
+)
+def test_a_workers_records_are_checked_for_count_shape_and_values(
+    records: object, problem: str | None
+) -> None:
+    assert records_problem(records, 2, "rows") == problem
