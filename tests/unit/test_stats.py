@@ -212,8 +212,8 @@ def test_a_rate_of_no_trials_is_none() -> None:
 def test_the_median_interval_is_the_seeded_percentile_bootstrap() -> None:
     import inspect
 
-    values = np.random.default_rng(5).normal(size=9)
-    # few resamples, so that the interval moves with every draw
+    values = np.random.default_rng(5).normal(size=12)
+    # few resamples, so that the interval moves with every draw and with each percentile
     draws = np.random.default_rng(0).integers(0, values.size, size=(20, values.size))
     medians = np.median(values[draws], axis=1)
     expected = [float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))]
@@ -309,3 +309,4 @@ def test_a_workers_records_are_checked_for_count_shape_and_values(
     records: object, problem: str | None
 ) -> None:
     assert records_problem(records, 2, "rows") == problem
+    assert records_problem([{"x": 1.0}], 1, "rows") is None  # one record is one shape
