@@ -204,6 +204,9 @@ def main() -> int:
     folder = args.done or args.keep or Path(tempfile.mkdtemp(prefix="mutation-"))
     folder.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the copy's code, not a checkout's
+    # mutmut forks a child per mutant: a torch (OpenMP) thread pool started before the fork can
+    # deadlock the child, which then sits idle until killed; one thread has no pool to deadlock
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     seconds = None
     try:
         if args.done is None:
