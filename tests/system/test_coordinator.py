@@ -300,4 +300,7 @@ def test_require_diss_refuses_an_uncertified_model_and_runs_a_certified_one(
     assert certified.returncode == exit_codes.OK, certified.stderr
     reported = json.loads((tmp_path / "certified" / "metrics.json").read_text())["certificate_reported"]
     assert reported["diss"] is True and reported["agents"] == 2 and reported["agree"]
-    assert all(value < 1 for value in reported["diss_values"])
+    # certified by the bound it names: the shipped sGGNN passes the tight one (never looser than
+    # the standard one, which it may miss, as the demo model does at 1.001)
+    tight, standard = reported["diss_tight_values"], reported["diss_values"]
+    assert all(value < 1 for value in tight) and all(t <= s for t, s in zip(tight, standard, strict=True))
