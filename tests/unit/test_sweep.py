@@ -105,7 +105,7 @@ def test_a_cell_key_follows_what_determines_the_result(models: tuple[Path, Path]
     ("extra", "message"),
     [
         (["--drop", "1.5"], "drop"),
-        (["--agents", "1"], "--agents"),
+        (["--agents", "1"], "agents.0: Input should be greater than or equal to 2"),  # SweepSpec
         (["--workers", "0"], "--workers"),
         (["--burst", "0.1"], "--burst"),
         (["--reception", "-1"], "half_range_m"),
