@@ -37,6 +37,8 @@ def test_the_smooth_maximum_bounds_the_maximum_from_above_within_its_temperature
     # the gradient is spread over the entries near the top, in their order, and sums to one
     assert grad[1] > grad[2] > grad[0] > grad[4] > grad[3] >= 0 and grad[2] > 0.1
     assert grad.sum() == pytest.approx(1.0)
+    # of all-zero values too (the temperature never reaches zero, nor below)
+    assert float(smooth_maximum(0.05)(torch.zeros(3, dtype=torch.float64))) > 0.0
     # a colder temperature comes closer to the maximum
     assert float(smooth_maximum(0.01)(v.detach())) < float(got.detach())
 
@@ -51,9 +53,9 @@ def test_both_bounds_in_torch_are_the_certificates(small_architecture: ModelConf
     np.testing.assert_allclose(tight, cert.diss_tight_values, rtol=1e-12)
     # with a smooth maximum, an upper bound of each, and close to it
     smooth = values(layer_diss(policy, smooth_max_temperature=0.02))
-    assert all(e <= s <= 1.2 * e for e, s in zip(cert.diss_values, smooth, strict=True))
+    assert all(e < s <= 1.2 * e for e, s in zip(cert.diss_values, smooth, strict=True))
     smooth_tight = values(layer_diss(policy, smooth_max_temperature=0.02, bound="tight"))
-    assert all(e <= s <= 1.2 * e for e, s in zip(tight, smooth_tight, strict=True))
+    assert all(e < s <= 1.2 * e for e, s in zip(tight, smooth_tight, strict=True))
     with pytest.raises(ValueError, match="unknown bound 'loose'"):
         layer_diss(policy, bound="loose")
 
@@ -131,5 +133,7 @@ def test_the_contraction_rate_over_its_window_and_above_its_floor() -> None:
     assert contraction_rate(floored) == pytest.approx(0.25, rel=1e-12)
     assert contraction_rate(np.array([1.0, 0.0, 0.0])) == 0.0  # gone at once
     assert contraction_rate(np.array([1e-12, 1e-13])) == 0.0  # nothing to contract
+    assert contraction_rate(np.array([1e-12, 0.5, 0.25])) == 0.0  # a first gap at the floor is noise
+    assert contraction_rate(np.array([1e-13, 1.0, 0.5])) == 0.0
     assert contraction_rate(np.array([1.0])) == 0.0  # no step after the first
     assert contraction_rate(np.array([1.0, 2.0, 4.0])) == pytest.approx(2.0)  # an expansion too
