@@ -12,6 +12,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from swarm_runtime import exit_codes
 from swarm_runtime.cli import main
 from swarm_runtime.supervise.launcher import free_port
@@ -104,6 +106,9 @@ def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model
     assert [w.returncode for w in workers] == [exit_codes.TERMINATED] * 2
 
 
+# The default suite's time: the same workers run an evaluation's parts by default (above), and
+# tests/unit/test_sweep_jobs.py checks the sweep's cell jobs.
+@pytest.mark.slow
 def test_a_batched_sweep_on_two_compute_workers_equals_the_local_one(
     tmp_path: Path, model_file: Path
 ) -> None:

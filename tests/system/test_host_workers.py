@@ -133,6 +133,7 @@ def test_a_host_lost_mid_evaluation_is_named_and_its_jobs_go_to_the_other(
     same_outputs(hosts.folder / "local", out)
 
 
+@pytest.mark.slow  # the default suite's time: test_hosts.py refuses a daemon with another key by default
 def test_a_host_without_the_launchers_key_is_named_and_nothing_keeps_running(
     hosts: WorkerHosts, model_file: Path
 ) -> None:

@@ -157,7 +157,10 @@ def scaled(seed: int, target: float, kind: SupportKind) -> ModelWeights:
     return ModelWeights(config=config, tensors=tensors)
 
 
-@pytest.mark.parametrize("kind", [SupportKind.RANDOM_WALK_LAPLACIAN, SupportKind.LAPLACIAN])
+# the Laplacian case with the slow tests (the default suite's time): its shipped models run by default
+@pytest.mark.parametrize(
+    "kind", [SupportKind.RANDOM_WALK_LAPLACIAN, pytest.param(SupportKind.LAPLACIAN, marks=pytest.mark.slow)]
+)
 def test_no_one_step_gain_of_a_random_layer_exceeds_its_tight_bound_and_a_gateless_bound_is_exceeded(
     kind: SupportKind,
 ) -> None:
