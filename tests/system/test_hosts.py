@@ -128,6 +128,7 @@ def hosts(tmp_path: Path) -> Iterator[Hosts]:
         yield Hosts(tmp_path, port, tmp_path / "launcher.key", daemons)
 
 
+@pytest.mark.slow  # the default suite's time: test_three_hosts runs a swarm over host daemons and checks it
 def test_a_run_over_two_hosts_from_one_launch_file_is_the_local_run(hosts: Hosts, model_file: Path) -> None:
     # the launch file: the host map with the run in it (its model relative to the file)
     (hosts.folder / "model.safetensors").write_bytes(model_file.read_bytes())
