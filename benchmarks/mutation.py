@@ -145,9 +145,6 @@ def merge(parts: list[Path], out: Path) -> int:
         for module, counts in run["modules"].items():
             modules[module], owner[module] = counts, index
 
-    def module_of(mutant: str) -> str:
-        return max((m for m in modules if mutant.startswith(m + ".")), key=len, default="")
-
     survivors = [
         s for i, r in enumerate(runs) for s in r["survivors"] if owner.get(module_of(s["mutant"])) == i
     ]
