@@ -128,6 +128,14 @@ class RunConfig(FrozenModel):
             "swarm replay checks it."
         ),
     )
+    plot: bool = Field(
+        default=True,
+        description=(
+            "Draw trajectory.png (and probe.png with the probe) in the run folder. Sweeps and "
+            "DAgger rollouts turn it off: drawing is most of the CPU a short run spends after it "
+            "ends, and their reports have their own plots."
+        ),
+    )
     ready_timeout_s: float = Field(
         default=60.0,
         gt=0,

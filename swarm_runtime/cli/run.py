@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             record_expert=args.record_expert,
             record=args.record,
+            plot=not args.no_plot,
             probe=args.probe,
             require_diss=args.require_diss,
             realtime_slowdown=args.slowdown,
@@ -215,6 +216,11 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         action="store_true",
         help="write run.mcap: every message each agent received, with its clock, sends and link "
         "decisions, and the world per step (check it with swarm replay)",
+    )
+    parser.add_argument(
+        "--no-plot",
+        action="store_true",
+        help="leave out trajectory.png and probe.png (the run's data is in trajectory.npz)",
     )
     parser.add_argument(
         "--require-diss",

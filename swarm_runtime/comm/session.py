@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -189,6 +190,11 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
         # a router refuses the rest, and at 250 agents on two cores 18 exited with "Unable to
         # connect" (docs/performance.md, "Scaling, footprint, realtime").
         config.insert_json5("transport/unicast/accept_pending", "1000")
+    if options.mode == "router" and not options.connect and not {"connect", "delay"} & set(_words(file_text)):
+        # Zenoh's open returns after its scouting delay, the time a router gives itself to
+        # connect to the routers it was told of. A router told of none (and scouting nothing:
+        # multicast is off) waits for nothing, and every local run starts with one.
+        config.insert_json5("scouting/delay", "0")
     if "lease" not in file_text:
         # At 250 agents on two cores, the first step's burst of publisher declarations kept the
         # router from sending keep-alives for longer than Zenoh's default lease (10 s). The
@@ -209,6 +215,11 @@ def _build_config(options: ZenohOptions) -> zenoh.Config:
         # A client or peer listens nowhere unless asked: no stray open ports.
         config.insert_json5("listen/endpoints", "[]")
     return config
+
+
+def _words(text: str) -> list[str]:
+    """The identifiers in a JSON5 text (its keys among them)."""
+    return re.findall(r"[A-Za-z_]+", text)
 
 
 RETRY_PERIOD_S = 1.0

@@ -316,6 +316,7 @@ def trajectory_config(
         impairment=cell.impairment(spec, trajectory),
         **cell.robot_links(spec, trajectory),
         max_age_steps=spec.max_age_steps,
+        plot=False,  # the sweep's report has the plots; one per trajectory would be most of its CPU
     )
 
 

@@ -192,6 +192,8 @@ def write_run_folder(
     write_atomically(out / "metrics.json", metrics.to_json())
     messages = messages_summary(result, episode, sim_counters)
     write_atomically(out / "messages.json", messages.to_json())
+    if not config.plot:
+        return WrittenRun(metrics, messages)
     from swarm_runtime.plots import plot_trajectories
 
     label = f"{config.agents} agent processes, {config.mode.value}"

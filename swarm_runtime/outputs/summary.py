@@ -85,7 +85,9 @@ def print_run_summary(
         if msg.latency_ms is not None:
             lat = msg.latency_ms
             print(f"  aggregate latency median {lat.median:.2f} ms, p95 {lat.p95:.2f} ms")
-    print(f"  run folder: {out} (trajectory plot: {out / 'trajectory.png'})")
+    plot = out / "trajectory.png"
+    # a run without plots (RunConfig.plot) is not told to have one
+    print(f"  run folder: {out} (trajectory plot: {plot})" if plot.is_file() else f"  run folder: {out}")
 
 
 def _print_probe(probe: ProbeSummary) -> None:

@@ -205,11 +205,12 @@ def start_router(
     log_path: Path | None = None,
     zenoh_config: Path | None = None,
 ) -> Child:
-    """``swarm router --listen endpoint`` as a child of ``group``; returns once it prints READY.
+    """A router (``swarm router --listen endpoint``) as a child of ``group``; returns once it prints READY.
 
     Its later output (Zenoh's log, when ``RUST_LOG`` asks for one) goes to ``log_path``.
     """
-    argv = [sys.executable, "-m", "swarm_runtime.cli", "router", "--listen", endpoint]
+    # the router module itself, not ``swarm router``: the same flags without the CLI's imports
+    argv = [sys.executable, "-m", "swarm_runtime.comm.router", "--listen", endpoint]
     for upstream in connect:
         argv += ["--connect", upstream]
     if zenoh_config is not None:

@@ -64,6 +64,7 @@ class LauncherCollector:
                         mode=RunMode.LOCKSTEP,
                         steps=self.task.horizon_steps,
                         record_expert=True,
+                        plot=False,  # rollouts are data: nobody looks at their pictures
                         initial_state=str(start_path),
                         impairment=self.impairment,
                     )

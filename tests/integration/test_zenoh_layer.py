@@ -116,3 +116,30 @@ def test_a_router_takes_a_whole_swarm_connecting_at_once(tmp_path: Path) -> None
     custom.write_text("{ transport: { unicast: { accept_pending: 7 } } }")
     mine = build_config(ZenohOptions(mode="router", config_file=custom))
     assert mine.get_json("transport/unicast/accept_pending") == "7"  # the file wins
+
+
+def test_a_router_with_nothing_to_connect_to_opens_without_the_scouting_delay(tmp_path: Path) -> None:
+    def delay(**options: object) -> str:
+        return build_config(ZenohOptions(**options)).get_json("scouting/delay")
+
+    default = zenoh.Config().get_json("scouting/delay")
+    assert delay(mode="router", listen=("tcp/127.0.0.1:7999",)) == "0" != default
+    # one that connects upstream (a spoke of a deployment), and every other mode, keep Zenoh's
+    assert delay(mode="router", connect=("tcp/127.0.0.1:7999",)) == default
+    assert delay(mode="client", connect=("tcp/127.0.0.1:7999",)) == default
+    assert delay(mode="peer", listen=("tcp/127.0.0.1:7999",)) == default
+    upstream = tmp_path / "spoke.json5"  # as is one whose file connects it
+    upstream.write_text('{ connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    assert delay(mode="router", config_file=upstream) == default
+    own = tmp_path / "own.json5"  # and a file's own delay wins
+    own.write_text("{ scouting: { delay: 250 } }")
+    assert delay(mode="router", config_file=own) == "250"
+
+
+def test_the_launchers_router_entry_refuses_a_bad_endpoint_as_swarm_router_does(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from swarm_runtime.comm import router
+
+    assert router.main(["--listen", "tcp/127.0.0.1:99999"]) == exit_codes.BAD_INPUT
+    assert "a port 0 … 65535" in capsys.readouterr().err

@@ -51,6 +51,8 @@ def run_config(model: Path, agents: int, steps: int, run_id: str, **changes: obj
         # a dead sim ends the agents after this grace: short here, where no partition is meant
         "sim_loss_grace_s": 1.0,
         "impairment": ImpairmentConfig(),
+        # drawing is a CPU second per run; the tests that look at the plots ask for them
+        "plot": False,
     }
     return RunConfig(**{**base, **changes})  # type: ignore[arg-type]
 

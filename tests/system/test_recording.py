@@ -202,6 +202,7 @@ def test_a_probed_realtime_recording_reports_its_contraction_and_replays_in_reco
         realtime_slowdown=2.0,
         impairment=impairment,
         probe=True,
+        plot=True,  # probe.png is checked
         record=True,
     )
     result = run_local(config, tmp_path, progress=False)

@@ -69,6 +69,7 @@ def test_lockstep_run_equals_the_centralized_delayed_model(
         run_id=f"equiv-{support}",
         task_config={"communication_range": 1.5},
         aggregate_routing="broadcast" if support == "random_walk_laplacian" else "addressed",
+        plot=support == "random_walk_laplacian",  # and the plot is left out, as sweeps do
     )
     result = run_local(config, tmp_path, progress=False)
     assert result.exit_code == exit_codes.OK
@@ -78,8 +79,9 @@ def test_lockstep_run_equals_the_centralized_delayed_model(
     np.testing.assert_allclose(data["actions"], reference.actions, rtol=0, atol=1e-9)
     np.testing.assert_allclose(data["state.positions"], reference.states.positions, rtol=0, atol=1e-9)
     assert result.messages is not None and result.messages.aggregate_delivery_ratio == 1.0
-    for name in ("config.yaml", "metrics.json", "messages.json", "trajectory.png", "trajectory.npz"):
+    for name in ("config.yaml", "metrics.json", "messages.json", "trajectory.npz"):
         assert (tmp_path / name).is_file()
+    assert (tmp_path / "trajectory.png").is_file() == config.plot
     # opt-in outputs stay off: no recording, no probe
     assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "record").exists()
     assert not (tmp_path / "probe.png").exists() and "probe_gap" not in data

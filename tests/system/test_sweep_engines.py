@@ -72,6 +72,7 @@ def test_both_engines_give_the_same_metrics_on_a_small_grid(tmp_path: Path, mode
     assert ages[("30.0", "0.0")] > ages[("0.0", "0.0")]  # the delay reached the agent processes
     # every run of the runtime engine kept its own folder, logs included
     assert len(list((tmp_path / "runtime" / "runs").glob("*/0/trajectory.npz"))) == 4
+    assert not list((tmp_path / "runtime" / "runs").glob("*/0/*.png"))  # the report has the plots
 
     # The same trajectories as jobs on two worker swarms of a coordinator: bit for bit the local
     # runs' rows (every kind of loss above included), each result kept beside its row.

@@ -83,3 +83,8 @@ def test_the_check_sees_an_option_whose_default_is_not_the_fields() -> None:
 def test_the_action_hold_option_is_the_configs_in_milliseconds() -> None:
     hold = next(a for a in command("run")._actions if a.dest == "action_hold")
     assert hold.default == field_default(RunConfig, "action_hold_s") * 1000.0
+
+
+def test_no_plot_is_the_negation_of_the_plot_field() -> None:
+    no_plot = next(a for a in command("run")._actions if a.dest == "no_plot")
+    assert no_plot.default is (not field_default(RunConfig, "plot"))

@@ -88,8 +88,20 @@ def test_a_finished_run_prints_each_figure_from_its_field(capsys: pytest.Capture
     )
     assert lines[3] == "  aggregates combined 95.0% (on time 92.5%); ages in steps {0: 370, 1: 10, none: 20}"
     assert lines[4] == "  aggregate latency median 1.50 ms, p95 3.25 ms"
-    assert lines[5] == "  run folder: runs/x (trajectory plot: runs/x/trajectory.png)"
+    assert lines[5] == "  run folder: runs/x"  # no trajectory.png there: none is named
     assert len(lines) == 6  # nothing lost, nothing stale, lockstep on time: no further line
+
+
+def test_the_plot_is_named_only_when_the_run_folder_has_it(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    typed = RunMetrics.model_validate(METRICS), MessageStats.model_validate(MESSAGES)
+    print_run_summary(exit_codes.OK, tmp_path, *typed)
+    assert capsys.readouterr().out.splitlines()[-1] == f"  run folder: {tmp_path}"
+    (tmp_path / "trajectory.png").write_bytes(b"")
+    print_run_summary(exit_codes.OK, tmp_path, *typed)
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last == f"  run folder: {tmp_path} (trajectory plot: {tmp_path / 'trajectory.png'})"
 
 
 def test_fewer_reports_than_agents_are_named_before_the_counts(capsys: pytest.CaptureFixture[str]) -> None:
