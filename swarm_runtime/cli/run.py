@@ -217,15 +217,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, model_required: bool = Tr
         help="write run.mcap: every message each agent received, with its clock, sends and link "
         "decisions, and the world per step (check it with swarm replay)",
     )
+    parser.add_argument("--no-plot", action="store_true", help="leave out trajectory.png and probe.png")
     parser.add_argument(
-        "--no-plot",
-        action="store_true",
-        help="leave out trajectory.png and probe.png (the run's data is in trajectory.npz)",
-    )
-    parser.add_argument(
-        "--require-diss",
-        action="store_true",
-        help="agents refuse a model that is not certified δISS (the run then exits with code 7)",
+        "--require-diss", action="store_true", help="agents refuse a model not certified δISS (exit code 7)"
     )
     parser.add_argument(
         "--zenoh-config",

@@ -98,7 +98,9 @@ def wait_for_steps(out: Path, config_run_id: str, step: int = 20, timeout: float
 
 def role_of(pid: int) -> str:
     line = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\x00", b" ").decode(errors="replace")
-    return "router" if " router " in f"{line} " else ("sim" if "sim_server" in line else "agent")
+    # swarm router, or the launcher's python -m swarm_runtime.comm.router
+    router = " router " in f"{line} " or ".comm.router " in line
+    return "router" if router else ("sim" if "sim_server" in line else "agent")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
