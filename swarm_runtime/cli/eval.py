@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import sys
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Any
 from swarm_runtime import exit_codes
 from swarm_runtime.cli.common import (
     CliError,
+    default_of,
     model_files,
     set_torch_threads,
     task_model,
@@ -20,10 +22,13 @@ from swarm_runtime.cli.common import (
 )
 from swarm_runtime.cli.coordination import add_coordinator_arguments, check_collector, open_coordinator
 from swarm_runtime.cli.parsing import task_names
+from swarm_runtime.cli.render import evaluation_lines
+from swarm_runtime.evaluation.spec import EvaluationSpec
 
 
 def register(sub: Any) -> None:
     """Add this command's parser to ``swarm``'s subcommands."""
+    spec = functools.partial(default_of, EvaluationSpec)  # a flag's default is the spec field's
     ev = sub.add_parser(
         "eval",
         help="evaluate models beside the expert over a sweep",
@@ -65,8 +70,10 @@ def register(sub: Any) -> None:
         help="also summarise and compare this per-trajectory metric (a column of results.csv) beside "
         "the task's headline ones (repeatable), e.g. --metric min_distance",
     )
-    ev.add_argument("--trajectories", type=int, default=40, help="trajectories per condition")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the initial states")
+    ev.add_argument(
+        "--trajectories", type=int, default=spec("trajectories"), help="trajectories per condition"
+    )
+    ev.add_argument("--seed", type=int, default=spec("seed"), help="seed of the initial states")
     ev.add_argument(
         "--support", default=None, help="evaluate the models on this support instead of their own"
     )
@@ -80,7 +87,7 @@ def register(sub: Any) -> None:
     ev.add_argument(
         "--workers",
         type=int,
-        default=1,
+        default=spec("workers"),
         help="conditions evaluated at a time, one process each (the same results as one); with "
         "--collector zenoh, local compute workers (0: remote only)",
     )
@@ -98,7 +105,10 @@ def register(sub: Any) -> None:
     )
     ev.add_argument("--no-measure", action="store_true", help="skip measuring contraction and memory")
     ev.add_argument(
-        "--measure-trajectories", type=int, default=10, help="expert trajectories for the measurements"
+        "--measure-trajectories",
+        type=int,
+        default=spec("measure_trajectories"),
+        help="expert trajectories for the measurements",
     )
     ev.add_argument(
         "--threads",
@@ -139,21 +149,20 @@ def run(args: argparse.Namespace) -> int:
     for suite in args.suite:
         if suite not in suites:
             raise CliError(f"unknown suite {suite!r} for {args.task} (known: {', '.join(suites) or 'none'})")
-    agents = args.agents or ([] if args.suite else [10])
-    ranges = args.range or ([] if args.suite else [task.communication_range])
-    for n in agents:
-        if n < 2:
-            raise CliError(f"--agents must be at least 2, got {n}")
-    for r in ranges:
-        if not r > 0:
-            raise CliError(f"--range must be positive, got {r:g}")
-    if args.trajectories < 1:
-        raise CliError(f"--trajectories must be at least 1, got {args.trajectories}")
     coordinated = check_collector(args, ("zenoh_config",))
-    if args.workers < (0 if coordinated else 1):
-        raise CliError(f"--workers must be at least {0 if coordinated else 1}, got {args.workers}")
-    if not args.no_measure and args.measure_trajectories < 3:
-        raise CliError(f"--measure-trajectories must be at least 3, got {args.measure_trajectories}")
+    try:
+        spec = EvaluationSpec(
+            agents=args.agents or ([] if args.suite else [10]),
+            ranges=args.range or ([] if args.suite else [task.communication_range]),
+            trajectories=args.trajectories,
+            seed=args.seed,
+            workers=args.workers,
+            coordinated=coordinated,
+            measure=not args.no_measure,
+            measure_trajectories=args.measure_trajectories,
+        )
+    except ValueError as exc:
+        raise CliError(validation_line(exc)) from None
     from swarm_runtime.evaluation.evaluate import EXPERT, Controller, run_evaluation
 
     controllers = [Controller(EXPERT)]
@@ -184,7 +193,9 @@ def run(args: argparse.Namespace) -> int:
             )
         conditions = [c for c in conditions if c.sweep in args.sets]
     conditions += [
-        Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag) for n in agents for r in ranges
+        Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag)
+        for n in spec.agents
+        for r in spec.ranges
     ]
     try:
         with contextlib.ExitStack() as stack:
@@ -192,12 +203,12 @@ def run(args: argparse.Namespace) -> int:
                 task,
                 controllers,
                 conditions,
-                args.trajectories,
-                args.seed,
+                spec.trajectories,
+                spec.seed,
                 progress=not args.quiet,
-                workers=args.workers,
+                workers=spec.workers,
                 parts=Path(args.out) / "parts",
-                runner=open_coordinator(args, Path(args.out), args.workers, 1, "eval", stack, compute=True)
+                runner=open_coordinator(args, Path(args.out), spec.workers, 1, "eval", stack, compute=True)
                 if coordinated
                 else None,
             )
@@ -205,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from exc
     metrics = _report_metrics(task.headline_metrics, args.metric, result.records)
     dynamics: dict[str, list[dict[str, object]]] = {}
-    if not args.no_measure:
+    if spec.measure:
         from swarm_runtime.evaluation.dynamics import measure_dynamics
         from swarm_runtime.train.dataset import DatasetConfig, generate_expert_dataset
 
@@ -214,9 +225,9 @@ def run(args: argparse.Namespace) -> int:
             DatasetConfig(
                 **{
                     **task.dataset_defaults,
-                    "trajectories": args.measure_trajectories,
+                    "trajectories": spec.measure_trajectories,
                     "split": (0.0, 0.0, 1.0),
-                    "seed": args.seed + 1,
+                    "seed": spec.seed + 1,
                 }
             ),
         )
@@ -237,34 +248,16 @@ def run(args: argparse.Namespace) -> int:
         title=f"{args.task} evaluation",
         command=command,
         dynamics=dynamics,
-        extra={"task": args.task, "seed": args.seed, "trajectories": args.trajectories},
+        extra={"task": args.task, "seed": spec.seed, "trajectories": spec.trajectories},
         scene=task.scene,
         animate=args.animate,
     )
     if args.json:
         print(json.dumps(document))
         return exit_codes.OK
-    metric = next(iter(task.headline_metrics))
     files = sum(1 for c in controllers if c.weights is not None)
-    print(
-        f"evaluated {len(result.controllers)} controllers ({files} model files and the expert) × "
-        f"{len(conditions)} conditions × {args.trajectories} trajectories"
-    )
-    for name in result.controllers:
-        for entry in document["results"][name].values():
-            f = entry["failure"]
-            print(
-                f"  {name:>16} | {entry['sweep'] + ': ' + entry['label']:<40} | {metric} median "
-                f"{entry[metric]['median']:.3f} | failures {f['rate']:.0%} "
-                f"[{f['ci95'][0]:.0%}, {f['ci95'][1]:.0%}]"
-            )
-    # Claims whose conditions were not run (a custom --agents/--range set) stay in the report's
-    # table only: printed, they were lines of "not evaluated" that said nothing.
-    judged = [c for c in document["claims"] if c["verdict"] != "not evaluated"]
-    for claim in judged:
-        print(f"  claim: {claim['claim']} → {claim['verdict']}")
-    if len(judged) < len(document["claims"]):
-        print(f"  ({len(document['claims']) - len(judged)} paper claims not evaluated here: see the report)")
+    lines = evaluation_lines(document, result.controllers, next(iter(task.headline_metrics)), files)
+    print("\n".join(lines))
     print(f"report: {out / 'report.md'}")
     return exit_codes.OK
 

@@ -1,6 +1,9 @@
-"""How results are printed: the certificate table, measured dynamics, a run's summary."""
+"""How results are printed: the certificate table, measured dynamics, a run's summary, an
+evaluation's results."""
 
 from __future__ import annotations
+
+from typing import Any
 
 
 def format_certificate_table(cert_summary: dict[str, object], support: str, s_bound_note: str) -> str:
@@ -89,3 +92,31 @@ def print_run(result: object, json_output: bool) -> None:
 
     assert isinstance(result, LocalRun)
     print_run_summary(result.exit_code, result.out, result.metrics, result.messages, json_output)
+
+
+def evaluation_lines(document: dict[str, Any], controllers: list[str], metric: str, files: int) -> list[str]:
+    """``swarm eval``'s summary of its study ``document`` (summary.json): per controller and
+    condition the median of the headline ``metric`` and the failure rate with its interval, then
+    the paper's claims it judged; ``files`` model files were evaluated beside the expert."""
+    conditions = document["conditions"]
+    lines = [
+        f"evaluated {len(controllers)} controllers ({files} model files and the expert) × "
+        f"{len(conditions)} conditions × {document['trajectories']} trajectories"
+    ]
+    for name in controllers:
+        for entry in document["results"][name].values():
+            f = entry["failure"]
+            lines.append(
+                f"  {name:>16} | {entry['sweep'] + ': ' + entry['label']:<40} | {metric} median "
+                f"{entry[metric]['median']:.3f} | failures {f['rate']:.0%} "
+                f"[{f['ci95'][0]:.0%}, {f['ci95'][1]:.0%}]"
+            )
+    # Claims whose conditions were not run (a custom --agents/--range set) stay in the report's
+    # table only: printed, they were lines of "not evaluated" that said nothing.
+    judged = [c for c in document["claims"] if c["verdict"] != "not evaluated"]
+    lines += [f"  claim: {claim['claim']} → {claim['verdict']}" for claim in judged]
+    if len(judged) < len(document["claims"]):
+        lines.append(
+            f"  ({len(document['claims']) - len(judged)} paper claims not evaluated here: see the report)"
+        )
+    return lines

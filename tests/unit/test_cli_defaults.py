@@ -10,6 +10,7 @@ import pytest
 
 from swarm_runtime.cli import build_parser
 from swarm_runtime.comm.impairment import ImpairmentConfig, Outages
+from swarm_runtime.evaluation.spec import EvaluationSpec
 from swarm_runtime.evaluation.sweep import SweepSpec
 from swarm_runtime.run_config import RunConfig
 
@@ -41,6 +42,13 @@ SWEEP_OPTIONS: dict[str, tuple[Any, str]] = {
     "outage_mean_steps": (Outages, "mean_steps"),
 }
 
+EVAL_OPTIONS: dict[str, tuple[Any, str]] = {
+    "trajectories": (EvaluationSpec, "trajectories"),
+    "seed": (EvaluationSpec, "seed"),
+    "workers": (EvaluationSpec, "workers"),
+    "measure_trajectories": (EvaluationSpec, "measure_trajectories"),
+}
+
 
 def command(name: str) -> argparse.ArgumentParser:
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
@@ -63,7 +71,9 @@ def differences(name: str, table: dict[str, tuple[Any, str]]) -> dict[str, tuple
     }
 
 
-@pytest.mark.parametrize(("name", "table"), [("run", RUN_OPTIONS), ("sweep", SWEEP_OPTIONS)])
+@pytest.mark.parametrize(
+    ("name", "table"), [("run", RUN_OPTIONS), ("sweep", SWEEP_OPTIONS), ("eval", EVAL_OPTIONS)]
+)
 def test_an_option_that_sets_a_config_field_has_its_default(name: str, table: dict[str, Any]) -> None:
     assert not differences(name, table)
 
