@@ -98,7 +98,8 @@ def register(sub: Any) -> None:
         action="append",
         default=[],
         metavar="SET",
-        help="of the --suite conditions, keep only this set (repeatable; an unknown SET lists them)",
+        help="of the --suite conditions, keep only this set (repeatable; an unknown SET lists them); "
+        "initial states follow a condition's place, so a set after the first gets other starts",
     )
     ev.add_argument(
         "--animate", action="store_true", help="also write trajectories.gif, the first condition's runs"

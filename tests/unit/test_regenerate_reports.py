@@ -1,0 +1,81 @@
+"""reports/regenerate.py compares a rerun's rows with a report's: identical rows, rows whose
+numbers moved by rounding, and rows that differ in a flag or are missing are told apart."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def regenerate() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("regenerate", ROOT / "reports" / "regenerate.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["regenerate"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+EVAL = ["controller", "seed", "condition_key", "trajectory", "flocking_error", "failure"]
+SWEEP = ["controller", "seed", "latency_ms", "trajectory", "engine", "flocking_error", "failure"]
+
+
+def write(folder: Path, columns: list[str], rows: list[list[object]]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / "results.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(columns)
+        writer.writerows(rows)
+    return folder
+
+
+def test_identical_rounded_and_mismatched_rows_are_told_apart(regenerate: ModuleType, tmp_path: Path) -> None:
+    report = write(
+        tmp_path / "report", EVAL, [["m", 0, "N=4", 0, "0.5", "False"], ["m", 0, "N=4", 1, "0.25", "False"]]
+    )
+    same = write(tmp_path / "same", EVAL, [["m", 0, "N=4", 0, "0.5", "False"]])
+    assert regenerate.compare(report, same) == (1, 1, 0.0, [])
+    rounded = write(tmp_path / "rounded", EVAL, [["m", 0, "N=4", 1, "0.2500001", "False"]])
+    compared, identical, largest, mismatched = regenerate.compare(report, rounded)
+    assert (compared, identical, mismatched) == (1, 0, []) and largest == pytest.approx(4e-7)
+    flipped = write(tmp_path / "flipped", EVAL, [["m", 0, "N=4", 1, "0.25", "True"]])
+    assert regenerate.compare(report, flipped)[3] == [
+        "('m', '0', 'N=4', '1'): failure is 'True', the report's 'False'"
+    ]
+    missing = write(tmp_path / "missing", EVAL, [["m", 0, "N=4", 2, "0.25", "False"]])
+    assert regenerate.compare(report, missing)[3] == ["('m', '0', 'N=4', '2'): not in the report"]
+    assert regenerate.compare(report, write(tmp_path / "empty", EVAL, []))[3] == ["the rerun wrote no rows"]
+
+
+def test_a_sweep_row_is_named_by_its_grid_coordinates(regenerate: ModuleType, tmp_path: Path) -> None:
+    # two rows that differ only in latency: a key of controller, seed and trajectory would mix them
+    rows = [["m", 0, "0.0", 0, "batched", "0.5", "False"], ["m", 0, "30.0", 0, "batched", "0.7", "False"]]
+    report = write(tmp_path / "report", SWEEP, rows)
+    assert regenerate.compare(report, write(tmp_path / "rerun", SWEEP, rows[::-1])) == (2, 2, 0.0, [])
+
+
+def test_a_campaign_path_without_the_campaign_is_the_shipped_arm(regenerate: ModuleType) -> None:
+    pattern = "runs/nowhere/flocking_sggnn_tight_seed*/model.safetensors"
+    assert [p.name for p in regenerate.campaign_models(pattern)] == [
+        "flocking_tight_sggnn.safetensors",
+        "flocking_tight_sggnn_seed1.safetensors",
+        "flocking_tight_sggnn_seed2.safetensors",
+    ]
+    assert regenerate.campaign_models("runs/nowhere/unknown_arm_seed0/model.safetensors") == []
+
+
+def test_columns_added_since_the_report_are_named_and_left_out(
+    regenerate: ModuleType, tmp_path: Path
+) -> None:
+    report = write(tmp_path / "report", EVAL, [["m", 0, "N=4", 0, "0.5", "False"]])
+    rerun = write(tmp_path / "rerun", [*EVAL, "arrived"], [["m", 0, "N=4", 0, "0.5", "False", "0.9"]])
+    assert regenerate.new_columns(report, rerun) == ["arrived"]
+    assert regenerate.compare(report, rerun) == (1, 1, 0.0, [])
