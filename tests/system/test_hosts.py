@@ -21,6 +21,7 @@ import pytest
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key, host_key, write_key_file
 from swarm_runtime.supervise.launcher import free_port
+from swarm_runtime.supervise.lifeline import child_environment
 from tests.system.conftest import descendants, outliving, still_running
 
 SWARM = [sys.executable, "-m", "swarm_runtime.cli"]
@@ -52,12 +53,14 @@ class Hosts:
 
 
 def start_daemon(folder: Path, port: int, name: str, key: Key) -> subprocess.Popen[bytes]:
+    # The daemons watch this test process (child_environment), so they end with it even when it
+    # is killed and no teardown runs.
     write_key_file(folder / f"{name}.key", key)
     log = (folder / f"{name}.log").open("wb")
     return subprocess.Popen(
         [*SWARM, "host", "--name", name, "--connect", f"tcp/127.0.0.1:{port}", "--key-file",
          str(folder / f"{name}.key"), "--workdir", str(folder / f"work_{name}")],
-        stdout=log, stderr=log, start_new_session=True,
+        stdout=log, stderr=log, start_new_session=True, env=child_environment(),
     )  # fmt: skip
 
 
@@ -73,7 +76,7 @@ def planned_daemons(hostmap: Any, plan: Path, folder: Path) -> dict[str, subproc
         work = folder / f"work_{host.name}"
         daemons[host.name] = subprocess.Popen(
             [*SWARM, "host", "--plan-dir", str(plan / host.name), "--workdir", str(work)],
-            stdout=log, stderr=log, start_new_session=True,
+            stdout=log, stderr=log, start_new_session=True, env=child_environment(),
         )  # fmt: skip
     return daemons
 
