@@ -99,7 +99,7 @@ def register(sub: Any) -> None:
         default=[],
         metavar="SET",
         help="of the --suite conditions, keep only this set (repeatable; an unknown SET lists them); "
-        "initial states follow a condition's place, so a set after the first gets other starts",
+        "its conditions have the initial states they have in the whole suite",
     )
     ev.add_argument(
         "--animate", action="store_true", help="also write trajectories.gif, the first condition's runs"
@@ -192,12 +192,16 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(
                 f"unknown set {unknown[0]!r} in the chosen suites (known: {', '.join(set_names) or 'none'})"
             )
-        conditions = [c for c in conditions if c.sweep in args.sets]
     conditions += [
         Condition(n, r, form, overrides=tuple(overrides.items()), tag=tag)
         for n in spec.agents
         for r in spec.ranges
     ]
+    # each kept condition draws its starts with its place among all of them: a set alone has the
+    # initial states it has in the whole suite (the custom ones, after the suites', are all kept)
+    suite_count = sum(len(suites[suite]) for suite in args.suite)
+    draws = [i for i, c in enumerate(conditions) if i >= suite_count or not args.sets or c.sweep in args.sets]
+    conditions = [conditions[i] for i in draws]
     try:
         with contextlib.ExitStack() as stack:
             result = run_evaluation(
@@ -209,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.quiet,
                 workers=spec.workers,
                 parts=Path(args.out) / "parts",
+                draws=draws,
                 runner=open_coordinator(args, Path(args.out), spec.workers, 1, "eval", stack, compute=True)
                 if coordinated
                 else None,

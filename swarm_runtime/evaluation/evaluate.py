@@ -108,15 +108,23 @@ def run_evaluation(
     workers: int = 1,
     parts: Path | None = None,
     runner: RoundRunner | None = None,
+    draws: Sequence[int] | None = None,
 ) -> EvaluationResult:
     """Roll out every controller (every seed) in every condition on the same initial states;
     with ``workers`` > 1, jobs run in that many processes (same results, any order).
+
+    A condition's initial states are drawn with the sweep's ``seed`` and its draw index: its place
+    in ``conditions``, or ``draws[i]`` for condition i (``swarm eval --set-only`` gives each kept
+    condition its place among all the command's, so a set alone has the starts it has there).
 
     With ``parts``, each condition's initial states and each job's metrics are written there as
     they finish, and a later call with the same arguments reuses them instead of recomputing (an
     interrupted evaluation resumes); a part whose inputs or result code differ is not reused.
     With ``runner`` (a coordinator), the parts run as jobs on its compute workers instead
     (:mod:`swarm_runtime.evaluation.eval_jobs`; the same records)."""
+    draws = list(range(len(conditions))) if draws is None else list(draws)
+    if len(draws) != len(conditions) or len(set(draws)) != len(draws):
+        raise ValueError(f"draws must be one distinct index per condition, got {draws}")
     keys = [c.key for c in conditions]
     if len(set(keys)) != len(keys):
         raise ValueError(f"conditions repeat: {sorted(k for k in keys if keys.count(k) > 1)}")
@@ -134,7 +142,9 @@ def run_evaluation(
         summary = certify(c.weights, support=kind, max_degree=degree).summary()
         result.certificates.setdefault(c.name, []).append(summary)
         result.seeds.setdefault(c.name, []).append(c.source)
-    store = _Parts(parts, task, controllers, conditions, trajectories, seed) if parts is not None else None
+    store = (
+        _Parts(parts, task, controllers, conditions, trajectories, seed, draws) if parts is not None else None
+    )
     jobs = []
     for ci in range(len(conditions)):
         for k, ctrl in enumerate(controllers):
@@ -183,13 +193,13 @@ def run_evaluation(
         from swarm_runtime.evaluation.eval_jobs import coordinated_parts
 
         for ci in needed:
-            states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
+            states[ci] = _states(task, conditions[ci], ci, draws[ci], trajectories, seed, store)
         coordinated_parts(
             task, controllers, conditions, todo, lambda job: _of_job(states, job), finish, runner
         )
     elif workers <= 1 or len(todo) <= 1:
         for ci in needed:
-            states[ci] = _states(task, conditions[ci], ci, trajectories, seed, store)
+            states[ci] = _states(task, conditions[ci], ci, draws[ci], trajectories, seed, store)
         for job in todo:
             found, example = run_part(
                 task, controllers[job.controller], job, conditions[job.condition], _of_job(states, job)
@@ -207,7 +217,8 @@ def run_evaluation(
         ) as pool:
             # Each condition's initial states once (they cost planning), then every job from them.
             drawn = {
-                pool.submit(_states, task, conditions[ci], ci, trajectories, seed, store): ci for ci in needed
+                pool.submit(_states, task, conditions[ci], ci, draws[ci], trajectories, seed, store): ci
+                for ci in needed
             }
             for drawing in as_they_finish(drawn):
                 states[drawn[drawing]] = drawing.result()
@@ -258,16 +269,22 @@ def _worker_start(parent: int) -> None:
 
 
 def _states(
-    task: Task[Any, Any], cond: Condition, cond_index: int, trajectories: int, seed: int, store: _Parts | None
+    task: Task[Any, Any],
+    cond: Condition,
+    cond_index: int,
+    draw: int,
+    trajectories: int,
+    seed: int,
+    store: _Parts | None,
 ) -> WorldState:
-    """A condition's draw of initial states, seeded by the sweep's seed and the condition's index
-    (so it does not depend on the other conditions), trajectory k by k alone (so it does not depend
-    on the count either); from ``store`` when it holds them."""
+    """The initial states of condition ``cond_index``, seeded by the sweep's seed and its ``draw``
+    index (so they do not depend on the other conditions), trajectory k by k alone (so they do not
+    depend on the count either); from ``store`` when it holds them."""
     found = store.load_states(cond_index) if store is not None else None
     if found is not None:
         return found
     here = task.with_overrides(dict(cond.overrides))
-    drawn = here.draw_initial_states(cond.agents, trajectories, [seed, cond_index])
+    drawn = here.draw_initial_states(cond.agents, trajectories, [seed, draw])
     if store is not None:
         store.save_states(cond_index, drawn)
     states: WorldState = drawn
@@ -351,6 +368,7 @@ class _Parts:
         conditions: Sequence[Condition],
         trajectories: int,
         seed: int,
+        draws: Sequence[int],
     ) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -371,11 +389,11 @@ class _Parts:
         self._conditions = [
             {
                 "key": c.key,
-                "index": i,
+                "index": draw,  # what its initial states are drawn with
                 "overrides": [list(o) for o in c.overrides],
                 "range": c.communication_range,
             }
-            for i, c in enumerate(conditions)
+            for draw, c in zip(draws, conditions, strict=True)
         ]
         self._seeds = [c.seed for c in controllers]
         self._controllers = [

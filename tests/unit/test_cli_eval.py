@@ -280,3 +280,16 @@ def test_eval_prints_only_the_claims_it_judged(
     assert "not evaluated" not in printed.replace("not evaluated here", "")
     assert f"({len(skipped)} paper claims not evaluated here: see the report)" in printed
     assert "(2 model files and the expert)" in printed  # the expert is no model file
+
+
+def test_a_set_alone_has_the_initial_states_it_has_in_the_whole_suite(tmp_path: Path) -> None:
+    def rows(out: Path, *extra: str) -> list[dict[str, str]]:
+        argv = ["eval", "flocking", "--suite", "paper", *extra, "--trajectories", "1", "--no-measure"]
+        assert main([*argv, "--quiet", "--out", str(out)]) == 0
+        with (out / "results.csv").open() as handle:
+            return list(csv.DictReader(handle))
+
+    later = "communication range"  # not the suite's first set: its conditions' places change alone
+    alone = rows(tmp_path / "alone", "--set-only", later)
+    whole = [r for r in rows(tmp_path / "whole") if r["sweep"] == later]
+    assert alone == whole and len(alone) > 1

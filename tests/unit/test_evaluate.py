@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 
 from swarm_runtime.evaluation.evaluate import EXPERT, Controller, run_evaluation
 from swarm_runtime.model.config import FilterForm
@@ -143,3 +144,27 @@ def test_a_rerun_reuses_finished_parts_and_recomputes_only_what_is_missing_or_ch
     monkeypatch.setattr(sweep, "TASK_CODE", ())
     run_evaluation(task, controllers, conditions, 7, seed=1, progress=False, parts=parts)
     assert len(calls) == 6
+
+
+def test_a_condition_drawn_with_its_place_among_others_has_the_same_starts_alone(tmp_path: Any) -> None:
+    # swarm eval --set-only keeps a set's conditions with the draw indices they have in the whole
+    # command; without them, the second condition alone would be drawn as the first
+    task = get_task("flocking")
+    inst = FilterForm.INSTANTANEOUS
+    both = [Condition(3, 4.0, inst, "a"), Condition(3, 4.0, inst, "b")]
+    whole = run_evaluation(task, [Controller(EXPERT)], both, 2, 0, progress=False)
+    alone = run_evaluation(task, [Controller(EXPERT)], both[1:], 2, 0, progress=False, draws=[1])
+    moved = run_evaluation(task, [Controller(EXPERT)], both[1:], 2, 0, progress=False)
+
+    def errors(result: Any) -> list[float]:
+        return [r["flocking_error"] for r in result.records if r["sweep"] == "b"]
+
+    assert errors(alone) == errors(whole) != errors(moved)
+    # the parts it keeps are those of its draw: a resume with the other draw recomputes them
+    parts = tmp_path / "parts"
+    first = run_evaluation(task, [Controller(EXPERT)], both[1:], 2, 0, progress=False, parts=parts, draws=[1])
+    assert errors(first) == errors(whole)
+    again = run_evaluation(task, [Controller(EXPERT)], both[1:], 2, 0, progress=False, parts=parts)
+    assert errors(again) == errors(moved)
+    with pytest.raises(ValueError, match="one distinct index per condition"):
+        run_evaluation(task, [Controller(EXPERT)], both, 2, 0, progress=False, draws=[1, 1])
