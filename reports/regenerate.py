@@ -6,10 +6,11 @@
 REPORT is a folder of ``reports/`` (``flocking_three_arms``, ``delay_sweep``, …). An evaluation
 report (``summary.json`` with its ``command``) is rerun with ``swarm eval`` and a sweep report
 (``sweep.json``, its spec) with the sweep's engine, on the first ``K`` trajectories of every
-condition (the whole report: every set and condition of its command). With ``K`` at least the report's own count every row must be identical, string for
-string. With fewer, the initial states are the report's (they are drawn per trajectory), but a
-model rolls out all of a condition's trajectories as one float32 batch, whose sums round by batch
-size: then every flag and name must match and a number may differ by ``--tolerance`` (relative).
+condition (the whole report: every set and condition of its command). With ``K`` at least the
+report's own count every row must be identical, string for string. With fewer, the initial
+states are the report's (they are drawn per trajectory), but a model rolls out all of a
+condition's trajectories as one float32 batch, whose sums round by batch size: then every flag
+and name must match and a number may differ by ``--tolerance`` (relative).
 
 The models are the report's own. A path under ``models/`` is read from the git commit that last
 wrote the report's ``results.csv`` (earlier reports were made with earlier shipped models); a
