@@ -30,7 +30,7 @@ def test_a_longer_draw_extends_a_shorter_one(name: str) -> None:
 def test_eval_and_sweep_draw_their_starts_that_way() -> None:
     task = task_with_overrides("flocking", {})
     condition = Condition(4, 4.0, FilterForm.INSTANTANEOUS)
-    two, four = (_states(task, condition, 0, n, seed=5, store=None) for n in (2, 4))
+    two, four = (_states(task, condition, 0, draw=0, trajectories=n, seed=5, store=None) for n in (2, 4))
     np.testing.assert_array_equal(two.positions, four.positions[:2])
     # The draw reads the seed and the count alone: the rest of a sweep's spec does not matter here.
     short = delay_sweep.initial_states(task, delay_sweep.SweepSpec.model_construct(trajectories=2, seed=5), 4)
