@@ -48,6 +48,18 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
         def put(key: str, payload: bytes) -> None:
             session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
+        # First, while the run surely goes on: aggregates of 1e6 published for agent 2 in a band
+        # around the watcher's step, wide ahead. The watcher (this process) lags the agents under
+        # load, and a forged aggregate counts only while the genuine one of its step is held;
+        # those too far ahead are refused as unexpected, harmlessly. (Sent after the other
+        # forgeries, they once found the 400 steps over: nothing was injected.)
+        taps = [array_to_bytes(huge[sl]) for sl in slices]
+        injecting_until, first_step = time.monotonic() + 3.0, watcher.latest
+        while time.monotonic() < injecting_until and watcher.latest < first_step + 100:
+            for step in range(max(0, watcher.latest - 3), watcher.latest + 15):
+                agg = {"step": step, "sender": 2, "degree": 2, "taps": taps, "sent_at": 0.0}
+                put(keys.aggregate(2), encode_fields(AggregateMsg, **agg))
+            time.sleep(0.05)  # pacing the injection, not waiting on an event
         put(keys.stop, encode(StopMsg(reason="forged")))  # no nonce
         put(keys.stop, encode(StopMsg(reason="forged", nonce="0" * 32)))  # a guessed one
         for step in range(watcher.latest, watcher.latest + 30):
@@ -60,20 +72,6 @@ def test_forged_stop_actions_observations_aggregates_and_reports_are_refused(
         # reports for an agent that is not in the team, and one claiming another agent's key
         put(keys.report(7), encode(ReportMsg(agent=7, counters={"x": 1}, latency_ms=[])))
         put(keys.report(1), encode(ReportMsg(agent=0, counters={"x": 1}, latency_ms=[])))
-        # aggregates of 1e6 published ahead for agent 2, for the next steps. Repeated for a
-        # while: under load the watcher's step lags the agents', and an aggregate older than the
-        # agents' window is dropped as too old before its values are looked at.
-        taps = [array_to_bytes(huge[sl]) for sl in slices]
-        injecting_until = time.monotonic() + 3.0
-        while (
-            time.monotonic() < injecting_until and swarm.sim is not None and swarm.sim.process.poll() is None
-        ):
-            # a band around the watcher's step: it may lag the agents by a few steps under load,
-            # and a forged aggregate counts only while the genuine one of its step is held
-            for step in range(max(0, watcher.latest - 3), watcher.latest + 3):
-                agg = {"step": step, "sender": 2, "degree": 2, "taps": taps, "sent_at": 0.0}
-                put(keys.aggregate(2), encode_fields(AggregateMsg, **agg))
-            time.sleep(0.05)  # pacing the injection, not waiting on an event
         assert swarm.sim is not None
         code = swarm.sim.process.wait(timeout=300)
         elapsed = time.monotonic() - started
