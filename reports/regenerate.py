@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import fnmatch
+import functools
 import hashlib
 import json
 import shlex
@@ -41,12 +42,21 @@ sys.path.insert(0, str(ROOT / "models"))
 
 from ship import ARMS, shipped_stem  # noqa: E402 - models/ship.py, after the path fix
 
+from swarm_runtime.evaluation.sweep import file_sha256  # noqa: E402 - after the path fix
+
 ROW_KEY = ("controller", "seed", "condition_key", "trajectory")
 """Columns that name an evaluation row; a sweep row is named by every column up to its metrics."""
 
 
 def git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+
+
+def git_blob(revision: str) -> bytes:
+    """A file's bytes as git holds them (``COMMIT:PATH`` or a blob id)."""
+    return subprocess.run(
+        ["git", "cat-file", "blob", revision], cwd=ROOT, capture_output=True, check=True
+    ).stdout
 
 
 def report_commit(report: Path) -> str:
@@ -61,8 +71,7 @@ def models_at(commit: str, pattern: str, into: Path) -> list[Path]:
     for name in sorted(n for n in names if fnmatch.fnmatch(n, pattern)):
         target = into / commit[:10] / name
         target.parent.mkdir(parents=True, exist_ok=True)
-        blob = subprocess.run(["git", "show", f"{commit}:{name}"], cwd=ROOT, capture_output=True, check=True)
-        target.write_bytes(blob.stdout)
+        target.write_bytes(git_blob(f"{commit}:{name}"))
         found.append(target)
     return found
 
@@ -111,27 +120,34 @@ def eval_argv(report: Path, trajectories: int, out: Path, scratch: Path, extra: 
     return [*argv, *extra, "--trajectories", str(trajectories), "--quiet", "--out", str(out)]
 
 
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+@functools.cache
+def history_models() -> dict[str, tuple[str, str]]:
+    """Every model file ever committed under ``models/``: its SHA-256 → (blob id, file name), each
+    distinct blob read once."""
+    found: dict[str, tuple[str, str]] = {}
+    seen: set[str] = set()
+    for commit in git("log", "--format=%H", "--", "models/").split():
+        for line in git("ls-tree", commit, "models/").splitlines():
+            info, name = line.split("\t", 1)
+            blob = info.split()[2]
+            if name.endswith(".safetensors") and blob not in seen:
+                seen.add(blob)
+                found.setdefault(hashlib.sha256(git_blob(blob)).hexdigest(), (blob, Path(name).name))
+    return found
 
 
 def model_by_sha(digest: str, hint: Path, scratch: Path) -> Path:
     """A model file with SHA-256 ``digest``: at ``hint``, shipped now, or in the history of models/."""
     for candidate in [hint, *sorted((ROOT / "models").glob("*.safetensors"))]:
-        if candidate.is_file() and sha256(candidate) == digest:
+        if candidate.is_file() and file_sha256(candidate) == digest:
             return candidate
-    for commit in git("log", "--format=%H", "--", "models/").split():
-        for name in git("ls-tree", "--name-only", commit, "models/").split():
-            if name.endswith(".safetensors"):
-                blob = subprocess.run(
-                    ["git", "show", f"{commit}:{name}"], cwd=ROOT, capture_output=True
-                ).stdout
-                if hashlib.sha256(blob).hexdigest() == digest:
-                    target = scratch / digest[:12] / Path(name).name
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    target.write_bytes(blob)
-                    return target
-    raise SystemExit(f"no model with SHA-256 {digest[:12]}… (was {hint})")
+    if digest not in history_models():
+        raise SystemExit(f"no model with SHA-256 {digest[:12]}… (was {hint})")
+    blob, name = history_models()[digest]
+    target = scratch / digest[:12] / name
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(git_blob(blob))
+    return target
 
 
 def rerun_sweep(report: Path, trajectories: int, out: Path, scratch: Path) -> None:
