@@ -185,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--set: {validation_line(exc)}") from None
     tag = ", ".join(f"{k}={v}" for k, v in overrides.items())
     conditions = [c for suite in args.suite for c in suites[suite]]
+    suite_count = len(conditions)  # the custom conditions come after the suites'
     if args.sets:
         set_names = list(dict.fromkeys(c.sweep for c in conditions))
         unknown = [wanted for wanted in args.sets if wanted not in set_names]
@@ -198,8 +199,7 @@ def run(args: argparse.Namespace) -> int:
         for r in spec.ranges
     ]
     # each kept condition draws its starts with its place among all of them: a set alone has the
-    # initial states it has in the whole suite (the custom ones, after the suites', are all kept)
-    suite_count = sum(len(suites[suite]) for suite in args.suite)
+    # initial states it has in the whole suite (the custom ones are all kept)
     draws = [i for i, c in enumerate(conditions) if i >= suite_count or not args.sets or c.sweep in args.sets]
     conditions = [conditions[i] for i in draws]
     try:
