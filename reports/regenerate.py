@@ -212,6 +212,18 @@ def compare(report: Path, rerun: Path) -> tuple[int, int, float, list[str]]:
     return len(mine), identical, largest, mismatched
 
 
+def verdict_line(name: str, compared: int, identical: int, largest: float, mismatched: int) -> str:
+    """What one comparison found, in one line (the other rows are named only when there are some)."""
+    if mismatched:
+        return f"{name}: {mismatched} of {compared} rows differ beyond their numbers"
+    if identical == compared:
+        return f"{name}: {identical} of {compared} rows identical"
+    return (
+        f"{name}: {identical} of {compared} rows identical; the others differ in no flag and in "
+        f"numbers by at most {largest:.2g} (relative)"
+    )
+
+
 def _report_trajectories(report: Path) -> int:
     document = report / ("sweep.json" if (report / "sweep.json").is_file() else "summary.json")
     return int(json.loads(document.read_text())["trajectories"])
@@ -253,12 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             compared, identical, largest, mismatched = compare(report, out)
             exact = args.trajectories >= _report_trajectories(report)
             failed |= compared == 0 or bool(mismatched) or (largest > (0.0 if exact else args.tolerance))
-            print(
-                f"{report.name}: {identical} of {compared} rows identical; the others differ in no "
-                f"flag and in numbers by at most {largest:.2g} (relative)"
-                if not mismatched
-                else f"{report.name}: {len(mismatched)} of {compared} rows differ beyond their numbers"
-            )
+            print(verdict_line(report.name, compared, identical, largest, len(mismatched)))
             for line in mismatched[:5]:
                 print(f"  {line}")
             if added := new_columns(report, out):

@@ -79,3 +79,12 @@ def test_columns_added_since_the_report_are_named_and_left_out(
     rerun = write(tmp_path / "rerun", [*EVAL, "arrived"], [["m", 0, "N=4", 0, "0.5", "False", "0.9"]])
     assert regenerate.new_columns(report, rerun) == ["arrived"]
     assert regenerate.compare(report, rerun) == (1, 1, 0.0, [])
+
+
+def test_the_verdict_names_the_other_rows_only_when_there_are_some(regenerate: ModuleType) -> None:
+    assert regenerate.verdict_line("r", 480, 480, 0.0, 0) == "r: 480 of 480 rows identical"
+    assert regenerate.verdict_line("r", 96, 62, 8.7e-16, 0) == (
+        "r: 62 of 96 rows identical; the others differ in no flag "
+        "and in numbers by at most 8.7e-16 (relative)"
+    )
+    assert regenerate.verdict_line("r", 96, 90, 0.0, 2) == "r: 2 of 96 rows differ beyond their numbers"
