@@ -565,13 +565,21 @@ def main() -> int:
             line = f"N={n}: ours {o:.1f} steps/s, skeleton {s:.1f} steps/s, ratio {o / s:.2f}"
             if with_work:
                 w = statistics.median(work_runs)
+                # The machine's pace drifts between repeats (shared cores): each repeat's ratio pairs
+                # runs made side by side, so their median is the drift-free figure.
+                paired = [a / b for a, b in zip(ours_runs, work_runs, strict=True)]
                 lockstep[str(n)].update(
                     work_floor_steps_per_s=w,
                     work_floor_over_skeleton=w / s,
                     ours_over_work_floor=o / w,
+                    ours_over_work_floor_paired_median=statistics.median(paired),
+                    ours_over_work_floor_paired=paired,
                     work_floor_runs=work_runs,
                 )
-                line += f"; work floor {w:.1f} steps/s ({w / s:.2f} of the skeleton, ours {o / w:.2f} of it)"
+                line += (
+                    f"; work floor {w:.1f} steps/s ({w / s:.2f} of the skeleton, ours {o / w:.2f} of it; "
+                    f"median of the paired repeats' ratios {statistics.median(paired):.2f})"
+                )
             print(line, flush=True)
         if args.lockstep_only:
             previous = previous_results()
