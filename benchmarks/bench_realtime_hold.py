@@ -8,7 +8,15 @@ an older one (late or held), none (zero control), the fraction of actions older 
 period, and the flocking error J(v). Medians over rounds go to
 ``benchmarks/results/realtime_hold.json``. Nothing else should run on the machine meanwhile.
 
+``--floor-multiple M`` adds the issue's own period: each round first times the work floor's
+lockstep step at the same team size (``benchmarks/skeleton.py`` with the same model, as
+``bench_runtime.py`` runs it), then runs both rules at a period of M times that step
+(slowdown = M · step / T), so the period follows the machine's pace in that round. A run
+cannot be faster than the robots' own time: where M · step < T the run keeps T (slowdown 1, a
+longer period than asked), and the JSON has both the slowdown wanted and the one run.
+
     python benchmarks/bench_realtime_hold.py [--agents 12] [--steps 300] [--rounds 3] [--slowdowns 1 1.5]
+        [--floor-multiple 1.5]
 """
 
 from __future__ import annotations
@@ -25,6 +33,25 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 MODEL = ROOT / "swarm_runtime" / "assets" / "flocking_sggnn.safetensors"
+
+
+def _flocking_time_step() -> float:
+    sys.path.insert(0, str(ROOT))
+    from swarm_runtime.tasks import task_with_overrides
+
+    return float(task_with_overrides("flocking", {}).time_step)
+
+
+TIME_STEP_S = _flocking_time_step()
+"""The task's period T: a realtime run's wall-clock period is slowdown · T."""
+
+
+def work_floor_step_s(agents: int, steps: int) -> float:
+    """One lockstep run of the work floor at this team size with the same model: seconds a step."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_runtime import skeleton
+
+    return 1.0 / skeleton(agents, steps, work=MODEL)
 
 
 def one_run(agents: int, steps: int, slowdown: float, rule: str, out: Path) -> dict[str, Any]:
@@ -60,14 +87,37 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--slowdowns", type=float, nargs="+", default=[1.0, 1.5])
+    parser.add_argument(
+        "--floor-multiple",
+        type=float,
+        default=None,
+        help="also run at this multiple of the work floor's lockstep step, timed in each round",
+    )
     args = parser.parse_args()
     runs: dict[str, list[dict[str, Any]]] = {}
+    floor_steps_ms: list[float] = []
+    floor_slowdowns: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         for round_index in range(args.rounds):
-            for slowdown in args.slowdowns:
+            periods: list[tuple[str, float]] = [(f"slowdown {s:g}", s) for s in args.slowdowns]
+            if args.floor_multiple is not None:
+                step_s = work_floor_step_s(args.agents, args.steps)
+                floor_steps_ms.append(step_s * 1000.0)
+                wanted = args.floor_multiple * step_s / TIME_STEP_S
+                floor_slowdowns.append(wanted)
+                # A run cannot be faster than the robots' time (slowdown ≥ 1): a machine whose floor
+                # is that fast is held to the task's own period, a longer one than asked (reported).
+                periods.append((f"{args.floor_multiple:g} x work floor", max(1.0, wanted)))
+                print(
+                    f"round {round_index}: work floor step {step_s * 1000:.2f} ms, "
+                    f"{args.floor_multiple:g}x of it is slowdown {wanted:.3g}",
+                    file=sys.stderr,
+                )
+            for name, slowdown in periods:
                 for rule in ("hold", "zero"):
-                    key = f"slowdown {slowdown:g}, {rule}"
+                    key = f"{name}, {rule}"
                     found = one_run(args.agents, args.steps, slowdown, rule, Path(tmp) / "run")
+                    found["slowdown"] = slowdown
                     runs.setdefault(key, []).append(found)
                     print(f"round {round_index}: {key}: {found}", file=sys.stderr)
     medians = {key: {k: statistics.median(r[k] for r in rows) for k in rows[0]} for key, rows in runs.items()}
@@ -76,6 +126,9 @@ def main() -> int:
         "agents": args.agents,
         "steps": args.steps,
         "rounds": args.rounds,
+        "work_floor_step_ms": floor_steps_ms or None,
+        "floor_multiple_slowdown_wanted": floor_slowdowns or None,
+        "floor_multiple_slowdown_run": [max(1.0, s) for s in floor_slowdowns] or None,
         "medians": medians,
         "runs": runs,
     }
