@@ -77,6 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     watch_parent()
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.argv = tuple(argv)  # the words after `swarm`, for a report that records how it was made
     if extra:
         target = chosen_parser(parser, argv)
         target.error(unrecognized_message(target, extra))

@@ -6,7 +6,7 @@ import argparse
 import contextlib
 import functools
 import json
-import sys
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -243,9 +243,9 @@ def run(args: argparse.Namespace) -> int:
     from swarm_runtime.evaluation.study import write_study
 
     out = Path(args.out)
-    command = (
-        "swarm " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("swarm") else "swarm eval"
-    )
+    # How it was called, quoted as a shell reads it (a model's glob stays one word), whether from
+    # the swarm script, python -m swarm_runtime.cli or main() in a test.
+    command = "swarm " + shlex.join(args.argv)
     document = write_study(
         result,
         metrics,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -35,6 +36,19 @@ def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("model") / "flocking.safetensors"
     assert swarm_main(["model", "init", "--task", "flocking", "--seed", "7", "--out", str(path)]) == 0
     return path
+
+
+def same_evaluation(a: Path, b: Path) -> None:
+    """Two evaluation folders hold the same study: results.csv byte for byte, summary.json but for
+    the folder's own path and the command (each names its own flags: workers, collector, out)."""
+    assert (a / "results.csv").read_text() == (b / "results.csv").read_text()
+
+    def summary(folder: Path) -> dict[str, object]:
+        document = json.loads((folder / "summary.json").read_text().replace(str(folder), "OUT"))
+        assert document.pop("command").startswith("swarm eval ")
+        return document  # type: ignore[no-any-return]
+
+    assert summary(a) == summary(b)
 
 
 def run_config(model: Path, agents: int, steps: int, run_id: str, **changes: object) -> RunConfig:

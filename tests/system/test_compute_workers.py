@@ -17,19 +17,12 @@ import pytest
 from swarm_runtime import exit_codes
 from swarm_runtime.cli import main
 from swarm_runtime.supervise.launcher import free_port
-from tests.system.conftest import ROOT, descendants, outliving
+from tests.system.conftest import ROOT, descendants, outliving, same_evaluation
 
 
 def common(model: Path) -> list[str]:
     return ["eval", "flocking", "--model", f"m={model}", "--agents", "3", "--agents", "5", "--delayed",
             "--set", "duration=0.5", "--trajectories", "6", "--no-measure", "--quiet"]  # fmt: skip
-
-
-def same_outputs(a: Path, b: Path) -> None:
-    assert (a / "results.csv").read_text() == (b / "results.csv").read_text()
-    assert (a / "summary.json").read_text().replace(str(a), "OUT") == (
-        b / "summary.json"
-    ).read_text().replace(str(b), "OUT")
 
 
 def test_an_evaluation_on_two_local_compute_workers_equals_the_local_one(
@@ -40,7 +33,7 @@ def test_an_evaluation_on_two_local_compute_workers_equals_the_local_one(
     assert (
         main([*common(model_file), "--collector", "zenoh", "--workers", "2", "--out", str(coordinated)]) == 0
     )
-    same_outputs(tmp_path / "local", coordinated)
+    same_evaluation(tmp_path / "local", coordinated)
     logs = [(coordinated / "coordinator" / f"worker_{k}.log").read_text() for k in (0, 1)]
     assert all("READY worker" in log and "(computations)" in log for log in logs)
 
@@ -89,7 +82,7 @@ def test_remote_compute_workers_with_and_without_their_key(tmp_path: Path, model
         err = "".join(lines)
         assert evaluation.returncode == exit_codes.OK, err
         assert "worker good joined (computations" in err and "worker forger joined" not in err
-        same_outputs(tmp_path / "local", out)
+        same_evaluation(tmp_path / "local", out)
     finally:
         children = set()
         for proc in [evaluation, *workers]:

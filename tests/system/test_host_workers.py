@@ -24,7 +24,7 @@ from safetensors.numpy import load_file
 from swarm_runtime import exit_codes
 from swarm_runtime.comm.auth import Key
 from swarm_runtime.supervise.launcher import free_port
-from tests.system.conftest import ROOT, descendants, outliving, still_running
+from tests.system.conftest import ROOT, descendants, outliving, same_evaluation, still_running
 from tests.system.test_coordinator import TINY_TRAINING
 from tests.system.test_hosts import planned_daemons, start_daemon, two_daemons
 
@@ -69,13 +69,6 @@ def evaluation(model: Path, trajectories: int = 6) -> list[str]:
             "--no-measure"]  # fmt: skip
 
 
-def same_outputs(a: Path, b: Path) -> None:
-    assert (a / "results.csv").read_text() == (b / "results.csv").read_text()
-    assert (a / "summary.json").read_text().replace(str(a), "OUT") == (
-        b / "summary.json"
-    ).read_text().replace(str(b), "OUT")
-
-
 def local_evaluation(model: Path, out: Path, trajectories: int = 6) -> None:
     from swarm_runtime.cli import main
 
@@ -98,7 +91,7 @@ def test_an_evaluation_on_two_hosts_workers_equals_the_local_one(
     assert "[b] worker b1 exited 143: terminated (SIGTERM) (the coordinator is done)" in done.stderr
     assert "READY worker b0" in (out / "coordinator" / "hosts" / "b_worker_b0.log").read_text()
     local_evaluation(model_file, hosts.folder / "local")
-    same_outputs(hosts.folder / "local", out)
+    same_evaluation(hosts.folder / "local", out)
     assert outliving(hosts.processes(), within=20) == set()
     assert all(d.poll() is None for d in hosts.daemons.values())  # they wait for the next launch
 
@@ -130,7 +123,7 @@ def test_a_host_lost_mid_evaluation_is_named_and_its_jobs_go_to_the_other(
     assert "coordinator: worker b0 lost" in err and "coordinator: worker b1 lost" in err
     assert outliving(b_processes, within=20) == set(), "host b's workers outlived it"
     local_evaluation(model_file, hosts.folder / "local", trajectories=20)
-    same_outputs(hosts.folder / "local", out)
+    same_evaluation(hosts.folder / "local", out)
 
 
 @pytest.mark.slow  # the default suite's time: test_hosts.py refuses a daemon with another key by default
@@ -213,4 +206,4 @@ def test_an_evaluation_on_a_secured_plans_workers_equals_the_local_one(
                 daemon.wait(timeout=30)
         assert outliving(everything, within=20) == set()
     local_evaluation(model_file, tmp_path / "local")
-    same_outputs(tmp_path / "local", out)
+    same_evaluation(tmp_path / "local", out)

@@ -33,7 +33,7 @@ from swarm_runtime.config import dump_yaml_config
 from swarm_runtime.deploy.plan import DENIAL_LOG, HostMap, count_denials, write_plan
 from swarm_runtime.run_config import RunConfig
 from swarm_runtime.supervise.launcher import ProcessGroup, drain_stdout, wait_for_line
-from tests.system.conftest import ROOT, run_config
+from tests.system.conftest import ROOT, run_config, same_evaluation
 from tests.system.netns_client import FORGED_TOKEN_AGENT
 from tests.system.test_runtime import centralized_delayed_rollout
 
@@ -319,6 +319,4 @@ def test_an_evaluation_split_over_two_hosts_workers_equals_the_local_one(
     local = subprocess.run([sys.executable, *evaluation, "--out", str(tmp_path / "local")], env=env,
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert local.returncode == exit_codes.OK, local.stderr[-2000:]
-    for name in ("results.csv", "summary.json"):
-        split = (tmp_path / "split" / name).read_text().replace(str(tmp_path / "split"), "OUT")
-        assert split == (tmp_path / "local" / name).read_text().replace(str(tmp_path / "local"), "OUT"), name
+    same_evaluation(tmp_path / "split", tmp_path / "local")

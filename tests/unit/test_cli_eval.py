@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -104,10 +105,13 @@ def test_files_with_one_name_are_seeds_of_one_model(
     assert len(summary["certificates"]["m"]) == 2
     pattern = str(two_models[0].parent / "tiny_*.safetensors")
     glob_out = tmp_path / "glob"
-    assert main(["eval", "flocking", "--model", f"m={pattern}", *common, "--out", str(glob_out)]) == 0
-    assert json.loads((glob_out / "summary.json").read_text())["models"]["m"] == sorted(
-        str(p) for p in two_models
-    )
+    glob_args = ["eval", "flocking", "--model", f"m={pattern}", *common, "--out", str(glob_out)]
+    assert main(glob_args) == 0
+    written = json.loads((glob_out / "summary.json").read_text())
+    assert written["models"]["m"] == sorted(str(p) for p in two_models)
+    # The command as called, the glob quoted as one word: pasted into a shell it runs the same study.
+    assert written["command"] == "swarm " + shlex.join(glob_args)
+    assert shlex.split(written["command"])[1:] == glob_args
 
 
 def test_metric_adds_a_column_of_the_results_to_the_summary_and_rejects_a_flag(
