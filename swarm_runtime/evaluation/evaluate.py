@@ -70,6 +70,8 @@ class EvaluationResult:
     """Controller name → its model files (one per seed)."""
     certificates: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     """Controller name → the certificate of each seed."""
+    validation_losses: dict[str, list[float | None]] = field(default_factory=dict)
+    """Controller name → each seed's validation loss at its exported epoch (None: not recorded)."""
 
 
 EXPERT_CHUNK = 5
@@ -141,6 +143,7 @@ def run_evaluation(
             degree = largest_degree
         summary = certify(c.weights, support=kind, max_degree=degree).summary()
         result.certificates.setdefault(c.name, []).append(summary)
+        result.validation_losses.setdefault(c.name, []).append(c.weights.validation_loss)
         result.seeds.setdefault(c.name, []).append(c.source)
     store = (
         _Parts(parts, task, controllers, conditions, trajectories, seed, draws) if parts is not None else None

@@ -355,6 +355,7 @@ def write_study(
         "roles": roles(result),
         "models": result.seeds,
         "certificates": result.certificates,
+        "validation_losses": result.validation_losses,
         "dynamics": dynamics or {},
         "results": summary,
         "comparisons": comparisons,
@@ -390,22 +391,28 @@ def _report(
         "Roles come from the certificates (stable: every seed certified δISS). Measured on expert "
         "trajectories: the per-step contraction rate of two states started apart (median), and the "
         "open-loop error when the state is zeroed every step, relative to the model as it is "
-        "(1.00: the state carries nothing).",
+        "(1.00: the state carries nothing). Validation loss: the training's, at the exported epoch, "
+        "as the model file records it.",
         "",
-        "| controller | role | seed | file | 𝒜_δ per layer | measured contraction rate "
+        "| controller | role | seed | file | 𝒜_δ per layer | validation loss | measured contraction rate "
         "| error × when reset |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for ctrl in result.controllers:
         if role[ctrl] == "expert":
-            lines.append(f"| {ctrl} | expert | – | – | – | – | – |")
+            lines.append(f"| {ctrl} | expert | – | – | – | – | – | – |")
             continue
+        losses = result.validation_losses.get(ctrl, [])
         for s, (cert, source) in enumerate(zip(result.certificates[ctrl], result.seeds[ctrl], strict=True)):
             diss = ", ".join(f"{layer['diss']:.3g}" for layer in cert["layers"])
+            loss = losses[s] if s < len(losses) else None
+            validation = "–" if loss is None else f"{loss:.4g}"
             measured = dynamics.get(ctrl, [])
             rate = f"{measured[s]['contraction']['rate_per_step']:.3f}" if s < len(measured) else "–"
             ratio = f"{measured[s]['memory']['reset_error_ratio']:.2f}" if s < len(measured) else "–"
-            lines.append(f"| {ctrl} | {role[ctrl]} | {s} | `{source}` | {diss} | {rate} | {ratio} |")
+            lines.append(
+                f"| {ctrl} | {role[ctrl]} | {s} | `{source}` | {diss} | {validation} | {rate} | {ratio} |"
+            )
     lines += ["", "## The paper's claims", "", "| claim | paper | ours | verdict |", "|---|---|---|---|"]
     for v in verdicts:
         lines.append(f"| {v.claim.text} | {v.claim.paper} | {v.ours} | **{v.verdict}** |")

@@ -94,6 +94,14 @@ class ModelWeights:
         named = config.get("task") if isinstance(config, dict) else self.extra_metadata.get("task")
         return named if isinstance(named, str) else None
 
+    @property
+    def validation_loss(self) -> float | None:
+        """The training's validation loss at the exported epoch, where the file records one
+        (``swarm train``); None for a file that does not (``swarm model init``, an older file)."""
+        training = self.extra_metadata.get("training")
+        loss = training.get("selected_val_loss") if isinstance(training, dict) else None
+        return float(loss) if isinstance(loss, (int, float)) and not isinstance(loss, bool) else None
+
     def layer(self, i: int) -> dict[str, NDArray[np.float64]]:
         """The nine tensors of GGNN layer ``i`` keyed by their short names (A, b_hat, …)."""
         return {name: self.tensors[f"ggnn.{i}.{name}"] for name in (*GATE_FILTERS, *GATE_BIASES)}

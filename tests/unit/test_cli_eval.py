@@ -297,3 +297,23 @@ def test_a_set_alone_has_the_initial_states_it_has_in_the_whole_suite(tmp_path: 
     alone = rows(tmp_path / "alone", "--set-only", later)
     whole = [r for r in rows(tmp_path / "whole") if r["sweep"] == later]
     assert alone == whole and len(alone) > 1
+
+
+def test_the_report_gives_each_seeds_validation_loss_where_its_file_records_one(
+    tmp_path: Path, two_models: tuple[Path, Path]
+) -> None:
+    import dataclasses
+
+    from swarm_runtime.model.weights import load_weights
+
+    trained = tmp_path / "trained.safetensors"
+    weights = load_weights(two_models[0])
+    record = {**weights.extra_metadata, "training": {"selected_val_loss": 0.01234, "selected_epoch": 7}}
+    dataclasses.replace(weights, extra_metadata=record).save(trained)
+    out = tmp_path / "e"
+    args = ["eval", "flocking", "--model", f"m={trained}", "--model", f"m={two_models[1]}", "--agents", "3"]
+    assert main([*args, "--trajectories", "2", "--no-measure", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["validation_losses"] == {"m": [0.01234, None]}
+    rows = [line for line in (out / "report.md").read_text().splitlines() if line.startswith("| m |")]
+    assert len(rows) == 2
+    assert rows[0].split(" | ")[5] == "0.01234" and rows[1].split(" | ")[5] == "–"
