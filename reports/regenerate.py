@@ -30,6 +30,7 @@ import fnmatch
 import functools
 import hashlib
 import json
+import math
 import shlex
 import subprocess
 import sys
@@ -60,8 +61,10 @@ def git_blob(revision: str) -> bytes:
 
 
 def report_commit(report: Path) -> str:
-    """The commit that last wrote the report's results."""
-    return git("log", "-1", "--format=%H", "--", str((report / "results.csv").relative_to(ROOT))).strip()
+    """The commit that last wrote the report's summary (its command, and so the models it names):
+    a report rerun with its rows unchanged has the results.csv of an older commit, whose models/
+    may have been other files."""
+    return git("log", "-1", "--format=%H", "--", str((report / "summary.json").relative_to(ROOT))).strip()
 
 
 def models_at(commit: str, pattern: str, into: Path) -> list[Path]:
@@ -212,15 +215,19 @@ def compare(report: Path, rerun: Path) -> tuple[int, int, float, list[str]]:
     return len(mine), identical, largest, mismatched
 
 
-def verdict_line(name: str, compared: int, identical: int, largest: float, mismatched: int) -> str:
-    """What one comparison found, in one line (the other rows are named only when there are some)."""
+def verdict_line(
+    name: str, compared: int, identical: int, largest: float, mismatched: int, allowed: float = math.inf
+) -> str:
+    """What one comparison found, in one line (the other rows are named only when there are some,
+    and a difference beyond the ``allowed`` one is said to be)."""
     if mismatched:
         return f"{name}: {mismatched} of {compared} rows differ beyond their numbers"
     if identical == compared:
         return f"{name}: {identical} of {compared} rows identical"
+    beyond = f", more than the {allowed:g} allowed" if largest > allowed else ""
     return (
         f"{name}: {identical} of {compared} rows identical; the others differ in no flag and in "
-        f"numbers by at most {largest:.2g} (relative)"
+        f"numbers by at most {largest:.2g} (relative){beyond}"
     )
 
 
@@ -263,9 +270,9 @@ def main(argv: list[str] | None = None) -> int:
                     failed = True
                     continue
             compared, identical, largest, mismatched = compare(report, out)
-            exact = args.trajectories >= _report_trajectories(report)
-            failed |= compared == 0 or bool(mismatched) or (largest > (0.0 if exact else args.tolerance))
-            print(verdict_line(report.name, compared, identical, largest, len(mismatched)))
+            allowed = 0.0 if args.trajectories >= _report_trajectories(report) else args.tolerance
+            failed |= compared == 0 or bool(mismatched) or largest > allowed
+            print(verdict_line(report.name, compared, identical, largest, len(mismatched), allowed))
             for line in mismatched[:5]:
                 print(f"  {line}")
             if added := new_columns(report, out):

@@ -88,3 +88,6 @@ def test_the_verdict_names_the_other_rows_only_when_there_are_some(regenerate: M
         "and in numbers by at most 8.7e-16 (relative)"
     )
     assert regenerate.verdict_line("r", 96, 90, 0.0, 2) == "r: 2 of 96 rows differ beyond their numbers"
+    beyond = regenerate.verdict_line("r", 20, 11, 0.058, 0, 1e-4)
+    assert beyond.endswith("(relative), more than the 0.0001 allowed")
+    assert regenerate.verdict_line("r", 20, 11, 1e-5, 0, 1e-4).endswith("(relative)")
