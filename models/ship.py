@@ -89,10 +89,11 @@ def table() -> str:
             standard, tight = max(cert.diss_values), max(cert.diss_tight_values)
             verdict = {"standard": "yes", "tight": "yes, by the tight bound"}.get(str(cert.diss_bound), "no")
             seconds = training_seconds(stem)
+            loss = weights.validation_loss
             rows.append(
                 f"| `{stem}.safetensors` | {seed} | {standard:.4g} / {tight:.3g} | {verdict} | "
                 f"{training.get('selected_epoch', '–')} of {training.get('epochs', '–')} | "
-                f"{training.get('selected_val_loss', float('nan')):.4g} | "
+                f"{'–' if loss is None else f'{loss:.4g}'} | "
                 f"{seconds / 60:.0f} min |"
             )
     return "\n".join(rows)
