@@ -537,22 +537,32 @@ def comparison_pair(spec: SweepSpec, certificates: dict[str, dict[str, Any]]) ->
     return pairs[0] if pairs else None
 
 
-def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per cell: quartiles of the task's headline metrics, failure rate with CI, link statistics;
-    per condition: paired tests of the comparison pair; the controllers' certificates."""
+def sweep_certificates(spec: SweepSpec) -> dict[str, dict[str, Any]]:
+    """Per controller: whether every seed is certified ISS and δISS, each seed's certificate, and
+    beside it (as in an evaluation's report) its validation loss (None: the file records none)."""
     from swarm_runtime.stability.certificate import certify
-    from swarm_runtime.tasks import get_task
 
-    task = get_task(spec.task)
-    metrics = list(task.headline_metrics)
     certificates: dict[str, dict[str, Any]] = {}
     for name, files in spec.controllers().items():
-        per_seed = [certify(load_weights(m.path)).summary() for m in files]
+        weights = [load_weights(m.path) for m in files]
+        per_seed = [certify(w).summary() for w in weights]
         certificates[name] = {
             "iss": all(c["iss"] for c in per_seed),
             "diss": all(c["diss"] for c in per_seed),
             "seeds": per_seed,
+            "validation_losses": [w.validation_loss for w in weights],
         }
+    return certificates
+
+
+def summarize_sweep(spec: SweepSpec, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per cell: quartiles of the task's headline metrics, failure rate with CI, link statistics;
+    per condition: paired tests of the comparison pair; the controllers' certificates."""
+    from swarm_runtime.tasks import get_task
+
+    task = get_task(spec.task)
+    metrics = list(task.headline_metrics)
+    certificates = sweep_certificates(spec)
     cells = []
     by_condition: dict[tuple[Any, ...], dict[str, list[dict[str, Any]]]] = {}
     for key, group in itertools.groupby(

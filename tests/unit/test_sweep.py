@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,7 @@ import pytest
 
 from swarm_runtime.cli import main
 from swarm_runtime.evaluation.sweep import Cell, SweepModel, SweepSpec, file_sha256
+from swarm_runtime.model.weights import load_weights
 
 GRID = [
     "--agents",
@@ -130,6 +132,9 @@ def test_files_under_one_name_are_seeds_pooled_and_averaged_per_trajectory(
     third = tmp_path / "c.safetensors"
     assert main(["model", "init", "--task", "flocking", "--seed", "7", "--out", str(third)]) == 0
     capsys.readouterr()
+    trained = load_weights(third)  # a file with a training record: its validation loss is reported
+    record = {**trained.extra_metadata, "training": {"selected_val_loss": 0.5}}
+    dataclasses.replace(trained, extra_metadata=record).save(third)
     out = tmp_path / "seeds"
     args = ["sweep", "flocking", "--out", str(out), "--quiet", "--json", *GRID]
     args += ["--model", f"pair={models[0]}", "--model", f"pair={models[1]}", "--model", f"one={third}"]
@@ -140,6 +145,8 @@ def test_files_under_one_name_are_seeds_pooled_and_averaged_per_trajectory(
         rows = list(csv.DictReader(handle))
     assert {(r["controller"], r["seed"]) for r in rows} == {("pair", "0"), ("pair", "1"), ("one", "0")}
     assert len(summary["certificates"]["pair"]["seeds"]) == 2
+    assert summary["certificates"]["pair"]["validation_losses"] == [None, None]
+    assert summary["certificates"]["one"]["validation_losses"] == [0.5]
     for cell in summary["cells"]:
         assert cell["seeds"] == (2 if cell["controller"] == "pair" else 1)
         mine = [
