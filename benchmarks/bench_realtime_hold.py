@@ -96,7 +96,7 @@ def main() -> int:
     args = parser.parse_args()
     runs: dict[str, list[dict[str, Any]]] = {}
     floor_steps_ms: list[float] = []
-    floor_slowdowns: list[float] = []
+    floor_slowdowns: list[tuple[float, float]] = []  # per round: M · step / T asked for, and the one run
     with tempfile.TemporaryDirectory() as tmp:
         for round_index in range(args.rounds):
             periods: list[tuple[str, float]] = [(f"slowdown {s:g}", s) for s in args.slowdowns]
@@ -104,10 +104,10 @@ def main() -> int:
                 step_s = work_floor_step_s(args.agents, args.steps)
                 floor_steps_ms.append(step_s * 1000.0)
                 wanted = args.floor_multiple * step_s / TIME_STEP_S
-                floor_slowdowns.append(wanted)
                 # A run cannot be faster than the robots' time (slowdown ≥ 1): a machine whose floor
                 # is that fast is held to the task's own period, a longer one than asked (reported).
-                periods.append((f"{args.floor_multiple:g} x work floor", max(1.0, wanted)))
+                floor_slowdowns.append((wanted, max(1.0, wanted)))
+                periods.append((f"{args.floor_multiple:g} x work floor", floor_slowdowns[-1][1]))
                 print(
                     f"round {round_index}: work floor step {step_s * 1000:.2f} ms, "
                     f"{args.floor_multiple:g}x of it is slowdown {wanted:.3g}",
@@ -127,8 +127,8 @@ def main() -> int:
         "steps": args.steps,
         "rounds": args.rounds,
         "work_floor_step_ms": floor_steps_ms or None,
-        "floor_multiple_slowdown_wanted": floor_slowdowns or None,
-        "floor_multiple_slowdown_run": [max(1.0, s) for s in floor_slowdowns] or None,
+        "floor_multiple_slowdown_wanted": [wanted for wanted, _ in floor_slowdowns] or None,
+        "floor_multiple_slowdown_run": [run for _, run in floor_slowdowns] or None,
         "medians": medians,
         "runs": runs,
     }

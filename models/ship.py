@@ -84,8 +84,7 @@ def table() -> str:
             stem = shipped_stem(arm, seed)
             weights = load_weights(ROOT / "models" / f"{stem}.safetensors")
             cert = certify(weights)
-            found = weights.extra_metadata.get("training")
-            training = found if isinstance(found, dict) else {}
+            training = weights.training
             standard, tight = max(cert.diss_values), max(cert.diss_tight_values)
             verdict = {"standard": "yes", "tight": "yes, by the tight bound"}.get(str(cert.diss_bound), "no")
             seconds = training_seconds(stem)

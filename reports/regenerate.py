@@ -13,7 +13,8 @@ condition's trajectories as one float32 batch, whose sums round by batch size: t
 and name must match and a number may differ by ``--tolerance`` (relative).
 
 The models are the report's own. A path under ``models/`` is read from the git commit that last
-wrote the report's ``results.csv`` (earlier reports were made with earlier shipped models); a
+wrote the report's ``summary.json``, its command (earlier reports were made with earlier shipped
+models); a
 ``runs/campaign/ARM_seedS/model.safetensors`` path is used where the campaign folder is, else the
 shipped copy of that arm (``models/ship.py``); a sweep's models are found by their SHA-256.
 

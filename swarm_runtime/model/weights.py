@@ -86,11 +86,17 @@ class ModelWeights:
             raise ModelFileError("tensor input.scale holds a value that is not positive")
 
     @property
+    def training(self) -> dict[str, Any]:
+        """The training's record in the file (``swarm train``: its config, the selected epoch, …);
+        empty for a file without one (``swarm model init``)."""
+        found = self.extra_metadata.get("training")
+        return found if isinstance(found, dict) else {}
+
+    @property
     def task(self) -> str | None:
         """The task this model was made for, where its file says: ``task`` (``swarm model init``)
         or the training config's (``swarm train``); None for a file that records neither."""
-        training = self.extra_metadata.get("training")
-        config = training.get("config") if isinstance(training, dict) else None
+        config = self.training.get("config")
         named = config.get("task") if isinstance(config, dict) else self.extra_metadata.get("task")
         return named if isinstance(named, str) else None
 
@@ -98,8 +104,7 @@ class ModelWeights:
     def validation_loss(self) -> float | None:
         """The training's validation loss at the exported epoch, where the file records one
         (``swarm train``); None for a file that does not (``swarm model init``, an older file)."""
-        training = self.extra_metadata.get("training")
-        loss = training.get("selected_val_loss") if isinstance(training, dict) else None
+        loss = self.training.get("selected_val_loss")
         return float(loss) if isinstance(loss, (int, float)) and not isinstance(loss, bool) else None
 
     def layer(self, i: int) -> dict[str, NDArray[np.float64]]:
