@@ -2,8 +2,10 @@
 
 Per condition (team size N, obstacle density, the paper's 40 s limit) and arm, ``--runs`` expert
 rollouts from the same initial states (paired): ``coordinated``, the shipped expert (jams resolved
-by giving way, docs/motion.md), and ``independent``, the same expert with ``coordination: false``
-(each robot on its own path, the MPC's constraints alone). Recorded per run: success, the failure
+by giving way, the robots that gave way coming back one by one, docs/motion.md); ``simultaneous``,
+the same with ``deadlock_release_s: 0`` (they all come back at once: the expert before the
+staggered release); and ``independent``, the same expert with ``coordination: false`` (each robot
+on its own path, the MPC's constraints alone). Recorded per run: success, the failure
 kinds (robot/obstacle collision, deadlock: a robot stuck short of its goal, late: still on its
 way), the fraction of robots arrived, and the expert's time per step (the whole loop of one step:
 MPC action, dynamics, bookkeeping). Every finished run is appended to ``--parts`` as one JSON line
@@ -44,11 +46,18 @@ CONDITIONS = {
 
 KINDS = ("robot_collision", "obstacle_collision", "deadlock", "late")
 
+ARMS: dict[str, dict[str, object]] = {
+    "coordinated": {},
+    "simultaneous": {"deadlock_release_s": 0.0},
+    "independent": {"coordination": False},
+}
+"""Each arm's task overrides of the shipped expert's config."""
+
 
 def run_one(condition: str, index: int, arm: str) -> dict[str, Any]:
     """One expert rollout; the initial state is drawn from the condition's own seed and index."""
     agents, density = CONDITIONS[condition]
-    task = task_with_overrides("motion", {"obstacle_density": density, "coordination": arm == "coordinated"})
+    task = task_with_overrides("motion", {"obstacle_density": density, **ARMS[arm]})
     rng = np.random.default_rng([agents, round(density * 100), index])
     initial = task.sample_initial_states(agents, 1, rng)
     started = time.perf_counter()
@@ -111,9 +120,7 @@ def main() -> int:
         help="index of the first initial state (40: a fresh set, apart from states used to tune)",
     )
     parser.add_argument("--workers", type=int, default=1, help="processes running rollouts")
-    parser.add_argument(
-        "--arms", nargs="+", default=["coordinated", "independent"], choices=["coordinated", "independent"]
-    )
+    parser.add_argument("--arms", nargs="+", default=["coordinated", "independent"], choices=list(ARMS))
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     parser.add_argument(
         "--parts", type=Path, default=ROOT / "runs" / "bench_motion_expert.jsonl", help="finished runs"

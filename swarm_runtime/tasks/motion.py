@@ -137,6 +137,13 @@ class MotionConfig(TaskConfig):
         gt=0,
         description="How long a robot that gives way backs along its own path, at full speed [s].",
     )
+    deadlock_release_s: float = Field(
+        default=1.0,
+        ge=0,
+        description="After its retreat, the k-th robot of a jam in priority order (0: the first after "
+        "the winner) waits k times this long where it backed to before going on, so a jam's robots "
+        "come back one by one instead of all at once into the same jam [s]; 0: all at once.",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,7 +156,8 @@ class MotionState(WorldState):
     The bookkeeping is the coordinated expert's memory, kept in the state (like ``progress``) so the
     expert stays a function of the state it labels: ``stall``, seconds a robot has been stalled
     short of its goal; ``retreat``, seconds it still gives way; ``anchor``, the arc length on its
-    own path its retreat has reached. All zero at the start (and when a file lacks them)."""
+    own path its retreat has reached; ``hold``, seconds it then still waits there before going on.
+    All zero at the start (and when a file lacks them)."""
 
     progress: Array
     goals: Array
@@ -158,9 +166,10 @@ class MotionState(WorldState):
     stall: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
     retreat: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
     anchor: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    hold: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
 
-    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress", "stall", "retreat", "anchor")
-    BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor")
+    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress", "stall", "retreat", "anchor", "hold")
+    BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor", "hold")
 
     def __post_init__(self) -> None:
         for name in self.BOOKKEEPING:
@@ -437,8 +446,9 @@ class MotionTask(Task[MotionState, MotionConfig]):
         one by gaps under the separation plus 0.25 m form a jam, in which one robot short of its goal
         goes on, by a fixed priority (the longest path, then the lowest index), and every other one
         (parked robots too) backs along its own path for ``deadlock_retreat_s`` at full speed, its
-        progress going back with it. A fixed total order means two robots never take turns at
-        losing, and the robots with the most to do within the time limit lose least; the jam's
+        progress going back with it, then waits there ``deadlock_release_s`` times its rank among
+        them, so they come back one by one. A fixed total order means two robots never take turns
+        at losing, and the robots with the most to do within the time limit lose least; the jam's
         stall clocks restart, giving the winner time to move. ``lengths``: the paths' arc lengths
         (B, N, V), which ``step`` has computed."""
         from scipy.sparse.csgraph import connected_components
@@ -448,10 +458,14 @@ class MotionTask(Task[MotionState, MotionConfig]):
         arrived = np.linalg.norm(after.positions - after.goals, axis=-1) <= c.goal_tolerance
         slow = np.linalg.norm(after.positions - before.positions, axis=-1) < 0.2 * c.max_speed * dt
         retreat = np.maximum(before.retreat - dt, 0.0)
-        giving_way = retreat > 0
-        anchor = np.where(giving_way, np.maximum(before.anchor - c.max_speed * dt, 0.0), before.anchor)
+        # The wait starts when the retreat ends: a robot backs first, then holds where it backed to.
+        hold = np.where(before.retreat > 0, before.hold, before.hold - dt)
+        hold = np.where(hold > 1e-9, hold, 0.0)  # k waits of a step each end after k steps
+        giving_way = (retreat > 0) | (hold > 0)
+        anchor = np.where(retreat > 0, np.maximum(before.anchor - c.max_speed * dt, 0.0), before.anchor)
         # Progress goes back with a retreat, so the robot does not rush back to where it gave way.
-        progress = np.where(before.retreat > 0, np.minimum(after.progress, anchor), after.progress)
+        yielded = (before.retreat > 0) | (before.hold > 0)
+        progress = np.where(yielded, np.minimum(after.progress, anchor), after.progress)
         stall = np.where(slow & ~arrived & ~giving_way, before.stall + dt, 0.0)
         stalled = stall >= c.deadlock_stall_s - 1e-9
         for b in np.flatnonzero(stalled.any(axis=1)):
@@ -466,16 +480,20 @@ class MotionTask(Task[MotionState, MotionConfig]):
                     continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
                 # A fixed priority, so two robots never take turns at losing: the longest path
                 # first (the robot with the most to do within the time limit), then the lowest index.
-                winner = waiting[np.lexsort((waiting, -lengths[b, waiting, -1]))[0]]
-                losers = members[(members != winner) & (retreat[b, members] == 0)]
+                # The robots at their goals rank last: they wait longest before coming back.
+                ranked = members[np.lexsort((members, -lengths[b, members, -1], arrived[b, members]))]
+                losers = ranked[1:][~giving_way[b, ranked[1:]]]  # ranked[0], the winner, goes on
                 retreat[b, losers] = c.deadlock_retreat_s
+                hold[b, losers] = c.deadlock_release_s * np.arange(len(losers))
                 # Where the robot is on its own path (it may have been pushed back from its progress).
                 anchor[b, losers] = project_progress(
                     after.paths[b, losers], lengths[b, losers], p[losers], np.zeros(len(losers)), ahead=1e9
                 )
                 anchor[b, losers] = np.minimum(anchor[b, losers], progress[b, losers])
                 stall[b, members] = 0.0
-        return dataclasses.replace(after, progress=progress, stall=stall, retreat=retreat, anchor=anchor)
+        return dataclasses.replace(
+            after, progress=progress, stall=stall, retreat=retreat, anchor=anchor, hold=hold
+        )
 
     def step_reach(self, state: MotionState) -> Array:
         """The speed bound: a step moves a robot by at most T·v_max."""
@@ -490,9 +508,11 @@ class MotionTask(Task[MotionState, MotionConfig]):
         s = state.progress[..., None] + horizon  # (B, N, H)
         # A robot giving way tracks its own path backward from its anchor, kept to the right of it
         # by the separation: two robots face to face in the open do not stay on one line.
-        giving_way = state.retreat[..., None] > 0
+        # After its retreat, a robot waiting for its turn holds its reference where it backed to.
+        backing = state.retreat[..., None] > 0
+        giving_way = backing | (state.hold[..., None] > 0)
         backward = np.maximum(state.anchor[..., None] - horizon, 0.0)
-        s = np.where(giving_way, backward, s)
+        s = np.where(backing, backward, np.where(giving_way, state.anchor[..., None], s))
         references = point_at(state.paths[:, :, None], lengths[:, :, None], s)  # (B, N, H, 2)
         if giving_way.any():
             ahead = point_at(state.paths, lengths, state.anchor + 0.05) - point_at(

@@ -191,8 +191,66 @@ def test_in_a_jam_the_longest_path_goes_on_then_the_lowest_index_and_the_others_
         giving_way = after.retreat[0] > 0
         assert not giving_way[winner] and giving_way.sum() == 2, (goals, after.retreat)
         assert (after.stall == 0).all()  # the jam's clocks restart
+        # After their retreats, the losers come back one by one in the same order: the second waits.
+        first, second = sorted(
+            np.flatnonzero(giving_way), key=lambda i: (-np.linalg.norm(np.subtract(goals[i], starts[i])), i)
+        )
+        assert after.hold[0, first] == 0.0 and after.hold[0, second] == t.config.deadlock_release_s
+        assert after.hold[0, winner] == 0.0
     one_short = dataclasses.replace(s, stall=np.full((1, 3), t.config.deadlock_stall_s - 0.2))
     assert (t.step(one_short, np.zeros((1, 3, 2))).retreat == 0).all()  # not stalled long enough yet
+
+
+def test_robots_at_their_goals_wait_longest_and_a_release_of_zero_sends_all_back_at_once() -> None:
+    # Robot 0 has arrived (at its goal, the longest path of the three); 1 and 2 have not.
+    starts = [[10.0, 10.0], [10.5, 10.0], [11.0, 10.0]]
+    goals = [[10.0, 10.0], [7.0, 10.0], [6.0, 10.0]]
+    paths = np.stack(
+        [
+            np.array([[0.0, 10.0], [10.0, 10.0]]),
+            *(np.array([s_, g]) for s_, g in zip(starts[1:], goals[1:], strict=True)),
+        ]
+    )[None]
+    for release in (1.5, 0.0):
+        t = task(coordination=True, deadlock_release_s=release)
+        s = dataclasses.replace(
+            state(starts, goals, paths=paths), stall=np.full((1, 3), t.config.deadlock_stall_s)
+        )
+        after = t.step(s, np.zeros((1, 3, 2)))
+        assert after.retreat[0, 2] == 0.0 and (after.retreat[0, :2] > 0).all()  # 2: the longer way left
+        np.testing.assert_array_equal(after.hold[0], [release, 0.0, 0.0])  # the parked robot last
+
+
+def test_a_robot_backs_first_then_holds_where_it_backed_to_then_goes_on() -> None:
+    t = task(coordination=True, deadlock_release_s=1.0)
+    dt = t.config.time_step
+    paths = np.array([[[10.0, 10.0], [16.0, 10.0]], [[3.0, 3.0], [3.0, 5.0]]])[None]
+    s = state([[12.0, 10.0], [3.0, 3.0]], [[16.0, 10.0], [3.0, 5.0]], paths=paths)
+    s = dataclasses.replace(
+        s,
+        progress=np.array([[2.0, 0.0]]),
+        retreat=np.array([[2 * dt, 0.0]]),
+        hold=np.array([[3 * dt, 0.0]]),
+        anchor=np.array([[1.5, 0.0]]),
+    )
+    zero = np.zeros((1, 2, 2))
+    # Backing: the anchor goes back at full speed; the hold waits for the retreat to end.
+    s = t.step(s, zero)
+    assert abs(s.retreat[0, 0] - dt) < 1e-12 and s.hold[0, 0] == 3 * dt and abs(s.anchor[0, 0] - 1.4) < 1e-12
+    s = t.step(s, zero)
+    assert s.retreat[0, 0] == 0.0 and s.hold[0, 0] == 3 * dt and abs(s.anchor[0, 0] - 1.4) < 1e-12
+    # Holding: the anchor stays, progress stays at it, no stall counts; the expert heads back to it.
+    action = t.expert_actions(s)[0, 0]
+    assert action[0] < -0.5, action  # from 2.0 m along the path back towards 1.4 m, not on
+    held = t.step(s, zero)
+    assert abs(held.hold[0, 0] - 2 * dt) < 1e-12 and held.anchor[0, 0] == s.anchor[0, 0]
+    assert held.progress[0, 0] <= s.anchor[0, 0] and held.stall[0, 0] == 0.0
+    for _ in range(2):
+        held = t.step(held, zero)
+    assert held.hold[0, 0] == 0.0
+    held = dataclasses.replace(held, positions=np.array([[[11.4, 10.0], [3.0, 3.0]]]))  # it went back
+    assert t.expert_actions(held)[0, 0, 0] > 0.5  # released: on towards the goal
+    assert t.step(held, zero).stall[0, 0] > 0  # and stalling counts again
 
 
 def test_a_state_saved_before_the_jam_bookkeeping_loads_with_it_at_zero(sampled) -> None:  # type: ignore[no-untyped-def]
