@@ -4,8 +4,10 @@ Per condition (team size N, obstacle density, the paper's 40 s limit) and arm, `
 rollouts from the same initial states (paired): ``coordinated``, the shipped expert (jams resolved
 by giving way, the robots that gave way coming back one by one, docs/motion.md); ``simultaneous``,
 the same with ``deadlock_release_s: 0`` (they all come back at once: the expert before the
-staggered release); and ``independent``, the same expert with ``coordination: false`` (each robot
-on its own path, the MPC's constraints alone). Recorded per run: success, the failure
+staggered release); ``rrt_paths``, the same with ``raster_shortest: false`` (the RRT path even
+where the raster's shortest path is shorter: the expert before that check); and
+``independent``, the same expert with ``coordination: false`` (each robot on its own path, the
+MPC's constraints alone). Recorded per run: success, the failure
 kinds (robot/obstacle collision, deadlock: a robot stuck short of its goal, late: still on its
 way), the fraction of robots arrived, and the expert's time per step (the whole loop of one step:
 MPC action, dynamics, bookkeeping). Every finished run is appended to ``--parts`` as one JSON line
@@ -49,6 +51,7 @@ KINDS = ("robot_collision", "obstacle_collision", "deadlock", "late")
 ARMS: dict[str, dict[str, object]] = {
     "coordinated": {},
     "simultaneous": {"deadlock_release_s": 0.0},
+    "rrt_paths": {"raster_shortest": False},
     "independent": {"coordination": False},
 }
 """Each arm's task overrides of the shipped expert's config."""

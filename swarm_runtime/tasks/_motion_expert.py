@@ -9,6 +9,7 @@ cheap), and the MPC's matrices, assembled with NumPy index arithmetic.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import numpy as np
@@ -85,21 +86,31 @@ class PathPlanner:
         i, j = int(x / RASTER), int(y / RASTER)
         return 0 <= i < self._cells and 0 <= j < self._cells and self._free[i][j]
 
-    def plan(self, start: Array, goal: Array, seed: int, iterations: int) -> Array:
+    def plan(
+        self, start: Array, goal: Array, seed: int, iterations: int, raster_shortest: bool = True
+    ) -> Array:
         """Vertices (V, 2) of an exact path from ``start`` to ``goal``: Informed RRT* with an
-        iteration budget doubling up to 8×; where it finds none (a narrow passage it does not
-        sample), the shortest 8-connected path on the planner's own raster, shortcut by line of
-        sight (complete: it finds a path whenever the two cells are connected); else, start and
-        goal in two components, the straight segment."""
+        iteration budget doubling up to 8× until it finds one, unless the shortest 8-connected
+        path on the planner's own raster, shortcut by line of sight, is shorter (Informed RRT* can
+        settle on a long detour within its budget), or where it finds none (a narrow passage it
+        does not sample): the raster's path is complete, found whenever the two cells are
+        connected. Else, start and goal in two components, the straight segment. Without
+        ``raster_shortest``, the sampled path whenever there is one (the raster's only without)."""
+        found = None
         budget = iterations
-        while budget <= 8 * iterations:
+        while found is None and budget <= 8 * iterations:
             found = self._solve(start, goal, seed, budget)
-            if found is not None:
-                return _without_collinear(found)
             budget *= 2
+        if found is not None and not raster_shortest:
+            return _without_collinear(found)
         cells = self._grid_path(start, goal)
-        if cells is not None:
-            return _without_collinear(self._shortcut(cells))
+        on_raster = None if cells is None else _without_collinear(self._shortcut(cells))
+        if found is not None:
+            sampled = _without_collinear(found)
+            if on_raster is None or polyline_length(sampled) <= polyline_length(on_raster):
+                return sampled
+        if on_raster is not None:
+            return on_raster
         return np.stack([np.asarray(start, dtype=float), np.asarray(goal, dtype=float)])
 
     def _cell(self, point: Array) -> tuple[int, int]:
@@ -117,22 +128,10 @@ class PathPlanner:
         if not all(0 <= c < cells for c in (*a, *b)) or not (free[a] and free[b]):
             return None
         index = np.arange(cells * cells).reshape(cells, cells)
-        rows, cols, weights = [], [], []
-        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            i0, i1 = max(0, -di), cells - max(0, di)
-            j0, j1 = max(0, -dj), cells - max(0, dj)
-            both = free[i0:i1, j0:j1] & free[i0 + di : i1 + di, j0 + dj : j1 + dj]
-            if di and dj:  # a diagonal step needs both cells it passes between
-                both &= free[i0 + di : i1 + di, j0:j1] & free[i0:i1, j0 + dj : j1 + dj]
-            rows.append(index[i0:i1, j0:j1][both])
-            cols.append(index[i0 + di : i1 + di, j0 + dj : j1 + dj][both])
-            weights.append(np.full(int(both.sum()), RASTER * (np.sqrt(2.0) if di and dj else 1.0)))
-        graph = sparse.csr_matrix(
-            (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(cells**2, cells**2),
-        )
         source, target = int(index[a]), int(index[b])
-        distance, previous = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+        distance, previous = dijkstra(
+            self._raster_graph, directed=False, indices=source, return_predecessors=True
+        )
         if not np.isfinite(distance[target]):
             return None
         chain = [target]
@@ -143,10 +142,33 @@ class PathPlanner:
         points[0], points[-1] = start, goal
         return np.asarray(points, dtype=np.float64)
 
+    @functools.cached_property
+    def _raster_graph(self) -> sparse.csr_matrix:
+        """The free cells' 8-connected graph (edge weights in metres), built once per map."""
+        free, cells = self._raster, self._cells
+        index = np.arange(cells * cells).reshape(cells, cells)
+        rows, cols, weights = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            i0, i1 = max(0, -di), cells - max(0, di)
+            j0, j1 = max(0, -dj), cells - max(0, dj)
+            both = free[i0:i1, j0:j1] & free[i0 + di : i1 + di, j0 + dj : j1 + dj]
+            if di and dj:  # a diagonal step needs both cells it passes between
+                both &= free[i0 + di : i1 + di, j0:j1] & free[i0:i1, j0 + dj : j1 + dj]
+            rows.append(index[i0:i1, j0:j1][both])
+            cols.append(index[i0 + di : i1 + di, j0 + dj : j1 + dj][both])
+            weights.append(np.full(int(both.sum()), RASTER * (np.sqrt(2.0) if di and dj else 1.0)))
+        return sparse.csr_matrix(
+            (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(cells**2, cells**2),
+        )
+
     def _visible(self, a: Array, b: Array) -> bool:
         """Whether the segment a → b stays in free cells (checked every half cell)."""
         steps = max(2, int(np.ceil(float(np.linalg.norm(b - a)) / (0.5 * RASTER))) + 1)
-        return all(self.valid(float(x), float(y)) for x, y in np.linspace(a, b, steps))
+        ij = (np.linspace(a, b, steps) / RASTER).astype(int)  # truncation, as in ``valid``
+        if not ((ij >= 0) & (ij < self._cells)).all():
+            return False
+        return bool(self._raster[ij[:, 0], ij[:, 1]].all())
 
     def _shortcut(self, points: Array) -> Array:
         """The polyline through ``points`` with runs replaced by straight segments: from each kept
@@ -201,6 +223,11 @@ class PathPlanner:
             return None
         path = setup.getSolutionPath()
         return np.array([[path.getState(k)[0], path.getState(k)[1]] for k in range(path.getStateCount())])
+
+
+def polyline_length(vertices: Array) -> float:
+    """Arc length of a polyline (V, 2) [m]."""
+    return float(np.linalg.norm(np.diff(vertices, axis=0), axis=1).sum())
 
 
 def _without_collinear(vertices: Array, tolerance: float = 1e-6) -> Array:

@@ -105,6 +105,12 @@ class MotionConfig(TaskConfig):
         ge=10,
         description="Informed RRT* iterations per path; doubled (up to 8×) until the path is exact.",
     )
+    raster_shortest: bool = Field(
+        default=True,
+        description="The shortest path on the planner's raster (shortcut by line of sight) replaces "
+        "an RRT path that is longer (Informed RRT* can settle on a long detour); false: the RRT path "
+        "whenever there is one.",
+    )
     mpc_horizon: int = Field(default=8, ge=1, description="MPC horizon [steps].")
     mpc_linearizations: int = Field(
         default=2, ge=1, description="Convex subproblems per MPC solve (sequential convex programming)."
@@ -419,7 +425,13 @@ class MotionTask(Task[MotionState, MotionConfig]):
         c = self.config
         planner = PathPlanner(obstacles, c.map_size, c.robot_radius + c.obstacle_clearance)
         planned = [
-            planner.plan(start, goal, seed=(seed + 7919 * i) % (2**31 - 1), iterations=c.planner_iterations)
+            planner.plan(
+                start,
+                goal,
+                seed=(seed + 7919 * i) % (2**31 - 1),
+                iterations=c.planner_iterations,
+                raster_shortest=c.raster_shortest,
+            )
             for i, (start, goal) in enumerate(zip(starts, goals, strict=True))
         ]
         width = max(len(p) for p in planned)

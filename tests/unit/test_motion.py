@@ -359,6 +359,32 @@ def test_a_narrow_passage_the_sampling_planner_misses_is_found_on_the_raster() -
     np.testing.assert_array_equal(closed.plan(start, goal, seed=1, iterations=10), np.stack([start, goal]))
 
 
+def test_a_sampled_detour_gives_way_to_the_shorter_raster_path_and_a_short_sampled_path_stays(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from swarm_runtime.tasks._motion_expert import PathPlanner, polyline_length
+
+    # One disc between start and goal: the way round it is about 10.5 m; a sampled path that
+    # went round by the map's corner is some 30 m (what Informed RRT* returned within its
+    # budget for some robots at N = 50: 43.8 m where 6.1 m suffice).
+    planner = PathPlanner(np.array([[10.0, 10.0, 1.0]]), 20.0, 0.3)
+    start, goal = np.array([5.0, 10.0]), np.array([15.0, 10.0])
+    detour = np.array([start, [5.0, 1.0], [15.0, 1.0], goal])
+    assert planner._visible(detour[0], detour[1]) and planner._visible(detour[1], detour[2])
+    monkeypatch.setattr(PathPlanner, "_solve", lambda self, a, b, seed, budget: detour)
+    path = planner.plan(start, goal, seed=1, iterations=10)
+    assert polyline_length(path) < 11.0 and all(planner._visible(a, b) for a, b in itertools.pairwise(path))
+    assert np.allclose(path[0], start) and np.allclose(path[-1], goal)
+    off = planner.plan(start, goal, seed=1, iterations=10, raster_shortest=False)
+    np.testing.assert_array_equal(off, detour)  # the earlier expert: the sampled path, detour or not
+    # A sampled path shorter than the raster's (here the raster's made the detour) is kept as sampled.
+    short = np.array([start, [7.0, 11.6], [13.0, 11.6], goal])
+    assert all(planner._visible(a, b) for a, b in itertools.pairwise(short))
+    monkeypatch.setattr(PathPlanner, "_solve", lambda self, a, b, seed, budget: short)
+    monkeypatch.setattr(PathPlanner, "_grid_path", lambda self, a, b: detour)
+    np.testing.assert_array_equal(planner.plan(start, goal, seed=1, iterations=10), short)
+
+
 def test_the_expert_acts_from_a_state_that_violates_its_constraints() -> None:
     t = task()
     s = state([[10.2, 10.0], [10.25, 10.0]], [[15.0, 10.0], [5.0, 10.0]], obstacles=[[10.0, 10.0, 0.5]])
