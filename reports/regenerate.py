@@ -20,7 +20,9 @@ shipped copy of that arm (``models/ship.py``); a sweep's models are found by the
 
 Prints, per report, how many rows were compared, how many are identical and the largest relative
 difference of the others (rows that differ otherwise are listed); exits 1 when one differs beyond
-that, or a model cannot be found. ``--keep DIR`` keeps the reruns.
+that, or a model cannot be found. ``--keep DIR`` keeps the reruns. A report written before a
+commit that changed a default of its task's config (``DEFAULTS_CHANGED``) is rerun with the
+setting it was made with.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,6 +71,41 @@ def report_commit(report: Path) -> str:
     return git("log", "-1", "--format=%H", "--", str((report / "summary.json").relative_to(ROOT))).strip()
 
 
+DEFAULTS_CHANGED: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("c53cffe06509391909e34a2a5c6922adea83b485", "motion", ("deadlock_release_s=0",)),
+    ("439c4297723c2d28d3ef981d917a16914be8c8d1", "motion", ("raster_shortest=false",)),
+)
+"""(commit, task, settings) for each commit that changed a default of a task's config: a report
+of that task written before the commit is rerun with the settings it was made with (the robots
+that gave way came back at once; the RRT path even where the raster's was shorter)."""
+
+
+def settings_made_with(task: str, predates: Callable[[str], bool]) -> list[str]:
+    """``--set`` arguments restoring the defaults a report of ``task`` was made with;
+    ``predates(commit)``: whether the report was written before that commit."""
+    return [
+        word
+        for commit, changed, settings in DEFAULTS_CHANGED
+        if changed == task and predates(commit)
+        for setting in settings
+        for word in ("--set", setting)
+    ]
+
+
+def written_before(report_commit: str) -> Callable[[str], bool]:
+    """Whether a change came after ``report_commit`` (it is not among the report's ancestors)."""
+
+    def predates(change: str) -> bool:
+        if not report_commit:  # never committed: made with today's code
+            return False
+        ancestor = subprocess.run(
+            ["git", "merge-base", "--is-ancestor", change, report_commit], cwd=ROOT, capture_output=True
+        )
+        return ancestor.returncode != 0
+
+    return predates
+
+
 def models_at(commit: str, pattern: str, into: Path) -> list[Path]:
     """The files under ``models/`` matching ``pattern`` as they were at ``commit``, copied into ``into``."""
     names = git("ls-tree", "--name-only", commit, "models/").split()
@@ -94,8 +132,8 @@ def campaign_models(pattern: str) -> list[Path]:
 def eval_argv(report: Path, trajectories: int, out: Path, scratch: Path, extra: list[str]) -> list[str]:
     """The report's ``swarm eval`` command with its models found, K trajectories, ``out`` and the
     ``extra`` arguments (``--workers``: the results must not depend on them)."""
-    command = json.loads((report / "summary.json").read_text())["command"]
-    words = shlex.split(command)[1:]  # without "swarm"
+    summary = json.loads((report / "summary.json").read_text())
+    words = shlex.split(summary["command"])[1:]  # without "swarm"
     commit = report_commit(report)
     argv: list[str] = []
     skip_next = False
@@ -121,6 +159,7 @@ def eval_argv(report: Path, trajectories: int, out: Path, scratch: Path, extra: 
         argv.append(word)
     if "--no-measure" not in argv:
         argv.append("--no-measure")  # the rows do not depend on the measurement
+    argv += settings_made_with(summary["task"], written_before(commit))
     return [*argv, *extra, "--trajectories", str(trajectories), "--quiet", "--out", str(out)]
 
 

@@ -91,3 +91,17 @@ def test_the_verdict_names_the_other_rows_only_when_there_are_some(regenerate: M
     beyond = regenerate.verdict_line("r", 20, 11, 0.058, 0, 1e-4)
     assert beyond.endswith("(relative), more than the 0.0001 allowed")
     assert regenerate.verdict_line("r", 20, 11, 1e-5, 0, 1e-4).endswith("(relative)")
+
+
+def test_a_report_made_before_a_default_changed_is_rerun_with_the_setting_it_was_made_with(
+    regenerate: ModuleType,
+) -> None:
+    changes = [commit for commit, task, _ in regenerate.DEFAULTS_CHANGED if task == "motion"]
+    assert len(changes) == 2
+    before_both = regenerate.settings_made_with("motion", lambda commit: True)
+    assert before_both == ["--set", "deadlock_release_s=0", "--set", "raster_shortest=false"]
+    between = regenerate.settings_made_with("motion", lambda commit: commit == changes[1])
+    assert between == ["--set", "raster_shortest=false"]
+    assert regenerate.settings_made_with("motion", lambda commit: False) == []  # made after both
+    assert regenerate.settings_made_with("flocking", lambda commit: True) == []  # another task's
+    assert regenerate.written_before("")(changes[0]) is False  # never committed: today's code
