@@ -5,7 +5,8 @@ rollouts from the same initial states (paired): ``coordinated``, the shipped exp
 by giving way, the robots that gave way coming back one by one, docs/motion.md); ``simultaneous``,
 the same with ``deadlock_release_s: 0`` (they all come back at once: the expert before the
 staggered release); ``rrt_paths``, the same with ``raster_shortest: false`` (the RRT path even
-where the raster's shortest path is shorter: the expert before that check); and
+where the raster's shortest path is shorter: the expert before that check); ``earlier``, both
+off (the expert before either); and
 ``independent``, the same expert with ``coordination: false`` (each robot on its own path, the
 MPC's constraints alone). Recorded per run: success, the failure
 kinds (robot/obstacle collision, deadlock: a robot stuck short of its goal, late: still on its
@@ -16,7 +17,9 @@ and never run again, so the command resumes after any stop.
     python benchmarks/bench_motion_expert.py [--runs 40] [--workers 2] [--arms coordinated independent]
 
 Output: benchmarks/results/motion_expert.json (success rate with a Wilson 95 % interval, failure
-kinds, median and p90 step time per condition and arm).
+kinds, median and p90 step time per condition and arm). ``--draws K`` instead times K draws of an
+initial state (every robot's path planned) per team size with the raster check on and off,
+alternating, and adds them to that JSON as ``planning``.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ ARMS: dict[str, dict[str, object]] = {
     "coordinated": {},
     "simultaneous": {"deadlock_release_s": 0.0},
     "rrt_paths": {"raster_shortest": False},
+    "earlier": {"deadlock_release_s": 0.0, "raster_shortest": False},
     "independent": {"coordination": False},
 }
 """Each arm's task overrides of the shipped expert's config."""
@@ -84,6 +88,26 @@ def run_one(condition: str, index: int, arm: str) -> dict[str, Any]:
         **{kind: bool(record[kind]) for kind in KINDS},
         "step_s_median": statistics.median(step_times),
         "seconds": time.perf_counter() - started,
+    }
+
+
+def draw_costs(agents: int, draws: int) -> dict[str, Any]:
+    """Seconds to draw one initial state at N = ``agents``, 20 % (map, starts, goals and every
+    robot's path) with the raster check on and off, alternating draw by draw on the same seeds;
+    medians and the paired ratio."""
+    times: dict[str, list[float]] = {"raster_shortest": [], "rrt_paths": []}
+    for draw in range(draws):
+        for arm, check in (("raster_shortest", True), ("rrt_paths", False)):
+            task = task_with_overrides("motion", {"obstacle_density": 0.2, "raster_shortest": check})
+            started = time.perf_counter()
+            task.sample_initial_states(agents, 1, np.random.default_rng([agents, 20, 1000 + draw]))
+            times[arm].append(time.perf_counter() - started)
+    ratios = [a / b for a, b in zip(times["raster_shortest"], times["rrt_paths"], strict=True)]
+    return {
+        "agents": agents,
+        "draws": draws,
+        **{f"{arm}_draw_s_median": statistics.median(ts) for arm, ts in times.items()},
+        "ratio_paired_median": statistics.median(ratios),
     }
 
 
@@ -129,7 +153,29 @@ def main() -> int:
         "--parts", type=Path, default=ROOT / "runs" / "bench_motion_expert.jsonl", help="finished runs"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "motion_expert.json")
+    parser.add_argument(
+        "--section",
+        default="results",
+        help="where in the JSON the summary goes: 'results' (the top level) or a key of its own "
+        "(a second set of starts, an ablation); the JSON's other keys are kept",
+    )
+    parser.add_argument(
+        "--draws",
+        type=int,
+        default=0,
+        help="only time drawing initial states (paths planned) with the raster check on and off, "
+        "this many per team size, into the JSON's 'planning' (no rollouts)",
+    )
     args = parser.parse_args()
+    if args.draws:
+        previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
+        previous["planning"] = {
+            "command": " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]]),
+            "results": [draw_costs(agents, args.draws) for agents in (10, 50)],
+        }
+        args.out.write_text(json.dumps(previous, indent=2) + "\n")
+        print(json.dumps(previous["planning"], indent=2))
+        return 0
     args.parts.parent.mkdir(parents=True, exist_ok=True)
     done = [json.loads(line) for line in args.parts.read_text().splitlines()] if args.parts.is_file() else []
     have = {(p["condition"], p["index"], p["arm"]) for p in done}
@@ -157,7 +203,12 @@ def main() -> int:
         "time_limit_s": task_with_overrides("motion", {}).config.duration,
         "results": summarize(done, args.first, args.runs, args.arms),
     }
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    document = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if args.section == "results":
+        document.update(result)
+    else:
+        document[args.section] = result
+    args.out.write_text(json.dumps(document, indent=2) + "\n")
     print(json.dumps(result["results"], indent=2))
     return 0
 
