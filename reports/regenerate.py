@@ -218,12 +218,26 @@ def new_columns(report: Path, rerun: Path) -> list[str]:
     return [c for c in (mine[0] if mine else {}) if theirs and c not in theirs[0]]
 
 
-def compare(report: Path, rerun: Path) -> tuple[int, int, float, list[str]]:
+def without_settings(condition_key: str, fields: list[str]) -> str:
+    """A condition's name without the ``, FIELD=VALUE`` parts of ``fields`` (a rerun with the
+    settings a report was made with names them; the report, made with them as defaults, did not)."""
+    parts = condition_key.split(", ")
+    return ", ".join(p for p in parts if p.partition("=")[0] not in fields or "=" not in p)
+
+
+def compare(
+    report: Path, rerun: Path, settings: tuple[str, ...] | list[str] = ()
+) -> tuple[int, int, float, list[str]]:
     """Each rerun row against the report's row of the same name, on the report's columns: (rows
     compared, rows identical, the largest relative difference of a number, the rows that differ
-    otherwise or are missing)."""
+    otherwise or are missing). ``settings``: the fields the rerun set as the report's defaults."""
     added = set(new_columns(report, rerun))
     mine = [{k: v for k, v in row.items() if k not in added} for row in rows(rerun / "results.csv")]
+    if settings:
+        for row in mine:
+            for column in ("condition_key", "condition"):
+                if column in row:
+                    row[column] = without_settings(row[column], list(settings))
     theirs = rows(report / "results.csv")
     if not mine:
         return 0, 0, 0.0, ["the rerun wrote no rows"]
@@ -309,7 +323,16 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{report.name}: swarm eval exited {code}")
                     failed = True
                     continue
-            compared, identical, largest, mismatched = compare(report, out)
+            restored = (
+                []
+                if (report / "sweep.json").is_file()
+                else settings_made_with(
+                    json.loads((report / "summary.json").read_text())["task"],
+                    written_before(report_commit(report)),
+                )
+            )
+            fields = [setting.partition("=")[0] for setting in restored[1::2]]
+            compared, identical, largest, mismatched = compare(report, out, fields)
             allowed = 0.0 if args.trajectories >= _report_trajectories(report) else args.tolerance
             failed |= compared == 0 or bool(mismatched) or largest > allowed
             print(verdict_line(report.name, compared, identical, largest, len(mismatched), allowed))

@@ -105,3 +105,17 @@ def test_a_report_made_before_a_default_changed_is_rerun_with_the_setting_it_was
     assert regenerate.settings_made_with("motion", lambda commit: False) == []  # made after both
     assert regenerate.settings_made_with("flocking", lambda commit: True) == []  # another task's
     assert regenerate.written_before("")(changes[0]) is False  # never committed: today's code
+
+
+def test_a_rerun_with_restored_settings_is_compared_under_the_reports_condition_names(
+    regenerate: ModuleType, tmp_path: Path
+) -> None:
+    named = "custom: N=10, R=4 m, deadlock_release_s=0, raster_shortest=False"
+    fields = ["deadlock_release_s", "raster_shortest"]
+    assert regenerate.without_settings(named, fields) == "custom: N=10, R=4 m"
+    assert regenerate.without_settings(named, ["raster_shortest"]).endswith("deadlock_release_s=0")
+    assert regenerate.without_settings("custom: N=10, R=4 m", fields) == "custom: N=10, R=4 m"
+    report = write(tmp_path / "report", EVAL, [["m", 0, "custom: N=10, R=4 m", 0, "0.5", "False"]])
+    rerun = write(tmp_path / "rerun", EVAL, [["m", 0, named, 0, "0.5", "False"]])
+    assert regenerate.compare(report, rerun, fields) == (1, 1, 0.0, [])
+    assert regenerate.compare(report, rerun)[3] == [f"('m', '0', '{named}', '0'): not in the report"]
