@@ -137,6 +137,17 @@ def summarize(parts: list[dict[str, Any]], first: int, runs: int, arms: list[str
     return out
 
 
+def write_section(out: Path, section: str | None, value: dict[str, Any]) -> None:
+    """Put ``value`` into the JSON at ``out`` under ``section`` (None: its top level), keeping the
+    JSON's other keys."""
+    document = json.loads(out.read_text()) if out.is_file() else {}
+    if section is None:
+        document.update(value)
+    else:
+        document[section] = value
+    out.write_text(json.dumps(document, indent=2) + "\n")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=40, help="expert rollouts per condition and arm")
@@ -167,14 +178,11 @@ def main() -> int:
         "this many per team size, into the JSON's 'planning' (no rollouts)",
     )
     args = parser.parse_args()
+    command = " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]])
     if args.draws:
-        previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
-        previous["planning"] = {
-            "command": " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]]),
-            "results": [draw_costs(agents, args.draws) for agents in (10, 50)],
-        }
-        args.out.write_text(json.dumps(previous, indent=2) + "\n")
-        print(json.dumps(previous["planning"], indent=2))
+        planning = {"command": command, "results": [draw_costs(agents, args.draws) for agents in (10, 50)]}
+        write_section(args.out, "planning", planning)
+        print(json.dumps(planning, indent=2))
         return 0
     args.parts.parent.mkdir(parents=True, exist_ok=True)
     done = [json.loads(line) for line in args.parts.read_text().splitlines()] if args.parts.is_file() else []
@@ -197,18 +205,13 @@ def main() -> int:
                 file=sys.stderr,
             )
     result = {
-        "command": " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]]),
+        "command": command,
         "runs_per_condition": args.runs,
         "first_index": args.first,
         "time_limit_s": task_with_overrides("motion", {}).config.duration,
         "results": summarize(done, args.first, args.runs, args.arms),
     }
-    document = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    if args.section == "results":
-        document.update(result)
-    else:
-        document[args.section] = result
-    args.out.write_text(json.dumps(document, indent=2) + "\n")
+    write_section(args.out, None if args.section == "results" else args.section, result)
     print(json.dumps(result["results"], indent=2))
     return 0
 

@@ -38,7 +38,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,9 +131,10 @@ def campaign_models(pattern: str) -> list[Path]:
 
 def eval_argv(report: Path, trajectories: int, out: Path, scratch: Path, extra: list[str]) -> list[str]:
     """The report's ``swarm eval`` command with its models found, K trajectories, ``out`` and the
-    ``extra`` arguments (``--workers``: the results must not depend on them)."""
-    summary = json.loads((report / "summary.json").read_text())
-    words = shlex.split(summary["command"])[1:]  # without "swarm"
+    ``extra`` arguments (``--workers``: the results must not depend on them; the ``--set``s of
+    :func:`settings_made_with`)."""
+    command = json.loads((report / "summary.json").read_text())["command"]
+    words = shlex.split(command)[1:]  # without "swarm"
     commit = report_commit(report)
     argv: list[str] = []
     skip_next = False
@@ -159,7 +160,6 @@ def eval_argv(report: Path, trajectories: int, out: Path, scratch: Path, extra: 
         argv.append(word)
     if "--no-measure" not in argv:
         argv.append("--no-measure")  # the rows do not depend on the measurement
-    argv += settings_made_with(summary["task"], written_before(commit))
     return [*argv, *extra, "--trajectories", str(trajectories), "--quiet", "--out", str(out)]
 
 
@@ -225,9 +225,7 @@ def without_settings(condition_key: str, fields: list[str]) -> str:
     return ", ".join(p for p in parts if p.partition("=")[0] not in fields or "=" not in p)
 
 
-def compare(
-    report: Path, rerun: Path, settings: tuple[str, ...] | list[str] = ()
-) -> tuple[int, int, float, list[str]]:
+def compare(report: Path, rerun: Path, settings: Sequence[str] = ()) -> tuple[int, int, float, list[str]]:
     """Each rerun row against the report's row of the same name, on the report's columns: (rows
     compared, rows identical, the largest relative difference of a number, the rows that differ
     otherwise or are missing). ``settings``: the fields the rerun set as the report's defaults."""
@@ -314,23 +312,18 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.reports:
             report = (ROOT / "reports" / name) if not Path(name).is_dir() else Path(name).resolve()
             out, scratch = where / report.name, Path(tmp) / "models" / report.name
+            restored: list[str] = []
             if (report / "sweep.json").is_file():
                 rerun_sweep(report, args.trajectories, out, scratch)
             else:
+                task = json.loads((report / "summary.json").read_text())["task"]
+                restored = settings_made_with(task, written_before(report_commit(report)))
                 extra = ["--workers", str(args.workers)] if args.workers is not None else []
-                code = swarm(eval_argv(report, args.trajectories, out, scratch, extra))
+                code = swarm(eval_argv(report, args.trajectories, out, scratch, [*extra, *restored]))
                 if code != 0:
                     print(f"{report.name}: swarm eval exited {code}")
                     failed = True
                     continue
-            restored = (
-                []
-                if (report / "sweep.json").is_file()
-                else settings_made_with(
-                    json.loads((report / "summary.json").read_text())["task"],
-                    written_before(report_commit(report)),
-                )
-            )
             fields = [setting.partition("=")[0] for setting in restored[1::2]]
             compared, identical, largest, mismatched = compare(report, out, fields)
             allowed = 0.0 if args.trajectories >= _report_trajectories(report) else args.tolerance

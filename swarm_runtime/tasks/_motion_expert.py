@@ -101,14 +101,15 @@ class PathPlanner:
         while found is None and budget <= 8 * iterations:
             found = self._solve(start, goal, seed, budget)
             budget *= 2
-        if found is not None and not raster_shortest:
-            return _without_collinear(found)
+        sampled = None if found is None else _without_collinear(found)
+        if sampled is not None and not raster_shortest:
+            return sampled
         cells = self._grid_path(start, goal)
         on_raster = None if cells is None else _without_collinear(self._shortcut(cells))
-        if found is not None:
-            sampled = _without_collinear(found)
-            if on_raster is None or polyline_length(sampled) <= polyline_length(on_raster):
-                return sampled
+        if sampled is not None and (
+            on_raster is None or polyline_length(sampled) <= polyline_length(on_raster)
+        ):
+            return sampled
         if on_raster is not None:
             return on_raster
         return np.stack([np.asarray(start, dtype=float), np.asarray(goal, dtype=float)])
@@ -127,8 +128,7 @@ class PathPlanner:
         cells = self._cells
         if not all(0 <= c < cells for c in (*a, *b)) or not (free[a] and free[b]):
             return None
-        index = np.arange(cells * cells).reshape(cells, cells)
-        source, target = int(index[a]), int(index[b])
+        source, target = a[0] * cells + a[1], b[0] * cells + b[1]  # row-major, as the graph's
         distance, previous = dijkstra(
             self._raster_graph, directed=False, indices=source, return_predecessors=True
         )

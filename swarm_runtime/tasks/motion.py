@@ -487,8 +487,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
             _, label = connected_components(linked, directed=False)
             for jam in np.unique(label[stalled[b]]):
                 members = np.flatnonzero(label == jam)
-                waiting = members[~arrived[b, members]]
-                if len(members) < 2 or not len(waiting):
+                if len(members) < 2 or arrived[b, members].all():
                     continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
                 # A fixed priority, so two robots never take turns at losing: the longest path
                 # first (the robot with the most to do within the time limit), then the lowest index.
