@@ -481,7 +481,13 @@ class SimCore:
         positions = state.positions[0]
         link_lengths = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
         now = time.time()
-        sent_to = {i: np.flatnonzero(adjacency[0, i]) for i in self.team if i in self.alive}
+        # Every agent's neighbours from one nonzero over the matrix (row-major, so each row's
+        # columns are contiguous and ascending), as arrays for the collector and lists to send.
+        rows, columns = np.nonzero(adjacency[0])
+        bounds = np.searchsorted(rows, np.arange(cfg.agents + 1)).tolist()
+        neighbour_ids, lengths = columns.tolist(), link_lengths[rows, columns].tolist()
+        features = sensed.tolist()
+        sent_to = {i: columns[bounds[i] : bounds[i + 1]] for i in self.team if i in self.alive}
         candidates: list[list[int]] | list[None] = [None] * cfg.agents
         if cfg.addressed:
             candidates = self.candidates(state, link_lengths)
@@ -493,14 +499,15 @@ class SimCore:
             self.outlets.reset(self.broadcast(self.keys.reset, reset))
         self.collector.begin(t, sent_to, not_awaited=episode.silent if lockstep else ())
         team_keys, publishers = self.team_keys, self.outlets.observations
-        for i, nbr in sent_to.items():
+        for i in sent_to:
+            first, end = bounds[i], bounds[i + 1]
             payload = encode_fields(
                 ObservationMsg,
                 episode=episode.episode,
                 step=t,
-                features=sensed[i].tolist(),
-                neighbours=nbr.tolist(),
-                distances=link_lengths[i, nbr].tolist(),
+                features=features[i],
+                neighbours=neighbour_ids[first:end],
+                distances=lengths[first:end],
                 sent_at=now,
                 nonce=episode.nonce,
                 candidates=candidates[i],

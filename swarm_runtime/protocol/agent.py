@@ -94,20 +94,20 @@ class Send:
     """Addressed routing: the agents an aggregate goes to, each on its own key (None: broadcast)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class _Held:
     message: AggregateMsg
     arrived_at: float
 
 
-@dataclass
+@dataclass(slots=True)
 class _Pending:
     obs: ObservationMsg
     deadline: float
     neighbours: dict[int, float]
 
 
-@dataclass
+@dataclass(slots=True)
 class _Choice:
     chosen: dict[int, tuple[_Held, int]] = field(default_factory=dict)
     """Neighbour → (aggregate, age)."""
@@ -271,8 +271,9 @@ class AgentProtocol:
         msg = self._decode_aggregate(key, payload)
         if msg is None or msg.sender == self.agent_id:
             return  # our own message comes back through the wildcard subscription
+        counts = self.counters.counts
         if msg.step > self.last_step + UNEXPECTED_STEPS_AHEAD:
-            self.counters.add("aggregates_unexpected_step")
+            counts["aggregates_unexpected_step"] += 1
             return
         if msg.step <= self.last_step:
             # after this agent acted on its step: a neighbour's may still serve a later step; one
@@ -283,7 +284,7 @@ class AgentProtocol:
             if msg.step < self.last_step + 1 - self.max_age:
                 self.counters.add("aggregates_too_old")
                 return
-        self.counters.add("aggregates_received")
+        counts["aggregates_received"] += 1
         if msg.sender in self.silent_peers:
             self.silent_peers.discard(msg.sender)  # heard again: waited for again
             self._missed_in_a_row.pop(msg.sender, None)
@@ -418,10 +419,11 @@ class AgentProtocol:
             used = sorted(choice.chosen)
             rows = b"".join(b"".join(choice.chosen[j][0].message.taps) for j in used)
             taps = np.frombuffer(rows, dtype="<f8").reshape(len(used), self.controller.packed_size)
-            # One comparison rejects NaN, ±inf and out-of-range values alike; why, only on failure.
-            plausible = (np.abs(taps) <= self._tap_bound).all(axis=1)
-            if plausible.all():
+            # One comparison rejects NaN, ±inf and out-of-range values alike; which and why,
+            # only on failure.
+            if (np.abs(taps) <= self._tap_bound).all():
                 return choice, taps
+            plausible = (np.abs(taps) <= self._tap_bound).all(axis=1)
             finite = np.isfinite(taps).all(axis=1)
             for j, ok, fin in zip(used, plausible, finite, strict=True):
                 if not ok:
@@ -460,11 +462,9 @@ class AgentProtocol:
             latencies.append((released - held.message.sent_at) / self.wall_per_robot_s)
         self._record_latencies(latencies)
         self._note_silent_peers(choice)
-        missed = sum(1 for j in pending.neighbours if j not in choice.chosen and j not in self.dead)
-        self.counters.add("aggregates_missed", missed)
-        self.counters.add(
-            "aggregates_not_neighbour", len(set(self.held.get(t, {})) - set(pending.neighbours))
-        )
+        unused = pending.neighbours.keys() - choice.chosen.keys()
+        counts["aggregates_missed"] += len(unused - self.dead) if unused else 0
+        counts["aggregates_not_neighbour"] += len(self.held.get(t, {}).keys() - pending.neighbours.keys())
         sends = [
             Send(
                 "act",
@@ -483,7 +483,7 @@ class AgentProtocol:
                 t,
             )
         ]
-        self.counters.add("actions_sent")
+        counts["actions_sent"] += 1
         self.last_step = t
         self.pending = None
         self._forget_before(t + 1 - self.max_age)
@@ -601,11 +601,11 @@ class AgentProtocol:
                 raise DecodeError("sender_mismatch")
             if msg.sender >= self.config.agents:
                 raise DecodeError("unknown_sender")
-            if len(msg.taps) != len(self._tap_sizes):
-                raise DecodeError("wrong_shape", "number of filter inputs")
-            for blob, size in zip(msg.taps, self._tap_sizes, strict=True):
-                if len(blob) != size:
-                    raise DecodeError("wrong_shape", f"{len(blob)} bytes, expected {size}")
+            if list(map(len, msg.taps)) != self._tap_sizes:  # one comparison; why, only on failure
+                if len(msg.taps) != len(self._tap_sizes):
+                    raise DecodeError("wrong_shape", "number of filter inputs")
+                sizes = ", ".join(map(str, map(len, msg.taps)))
+                raise DecodeError("wrong_shape", f"{sizes} bytes, expected {self._tap_sizes}")
         except DecodeError as exc:
             self.counters.invalid(exc)
             return None

@@ -141,9 +141,10 @@ class ActionCollector:
             return
         if not self._ages_fit(msg, self._neighbours[msg.agent]):
             return
-        self.counters.add("actions_received")
-        self.counters.add("aggregates_heard", msg.heard)
-        self.counters.add("aggregates_expected", msg.expected)
+        counts = self.counters.counts
+        counts["actions_received"] += 1
+        counts["aggregates_heard"] += msg.heard
+        counts["aggregates_expected"] += msg.expected
         self.actions[msg.agent] = msg
         self._latest[msg.agent] = msg.step
 
