@@ -6,7 +6,9 @@ by giving way, the robots that gave way coming back one by one, docs/motion.md);
 the same with ``deadlock_release_s: 0`` (they all come back at once: the expert before the
 staggered release); ``rrt_paths``, the same with ``raster_shortest: false`` (the RRT path even
 where the raster's shortest path is shorter: the expert before that check); ``earlier``, both
-off (the expert before either); and
+off (the expert before either); ``remaining`` and ``remaining_rrt``, the shipped expert and
+``rrt_paths`` with ``deadlock_priority: remaining`` (in a jam the robot with the longest way left
+goes on, not the one with the longest path); and
 ``independent``, the same expert with ``coordination: false`` (each robot on its own path, the
 MPC's constraints alone). Recorded per run: success, the failure
 kinds (robot/obstacle collision, deadlock: a robot stuck short of its goal, late: still on its
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import sys
 import time
@@ -56,6 +59,8 @@ ARMS: dict[str, dict[str, object]] = {
     "simultaneous": {"deadlock_release_s": 0.0},
     "rrt_paths": {"raster_shortest": False},
     "earlier": {"deadlock_release_s": 0.0, "raster_shortest": False},
+    "remaining": {"deadlock_priority": "remaining"},
+    "remaining_rrt": {"deadlock_priority": "remaining", "raster_shortest": False},
     "independent": {"coordination": False},
 }
 """Each arm's task overrides of the shipped expert's config."""
@@ -111,10 +116,12 @@ def draw_costs(agents: int, draws: int) -> dict[str, Any]:
     }
 
 
-def summarize(parts: list[dict[str, Any]], first: int, runs: int, arms: list[str]) -> dict[str, Any]:
+def summarize(
+    parts: list[dict[str, Any]], first: int, runs: int, arms: list[str], conditions: list[str]
+) -> dict[str, Any]:
     """Per condition and arm asked for, the runs of ``parts`` with index in [first, first + runs)."""
     out: dict[str, Any] = {}
-    for condition in CONDITIONS:
+    for condition in (c for c in CONDITIONS if c in conditions):
         for arm in arms:
             rows = [
                 p
@@ -178,7 +185,7 @@ def main() -> int:
         "this many per team size, into the JSON's 'planning' (no rollouts)",
     )
     args = parser.parse_args()
-    command = " ".join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]])
+    command = shlex.join(["python", "benchmarks/bench_motion_expert.py", *sys.argv[1:]])
     if args.draws:
         planning = {"command": command, "results": [draw_costs(agents, args.draws) for agents in (10, 50)]}
         write_section(args.out, "planning", planning)
@@ -209,7 +216,7 @@ def main() -> int:
         "runs_per_condition": args.runs,
         "first_index": args.first,
         "time_limit_s": task_with_overrides("motion", {}).config.duration,
-        "results": summarize(done, args.first, args.runs, args.arms),
+        "results": summarize(done, args.first, args.runs, args.arms, args.conditions),
     }
     write_section(args.out, None if args.section == "results" else args.section, result)
     print(json.dumps(result["results"], indent=2))
