@@ -138,6 +138,20 @@ class MotionConfig(TaskConfig):
         gt=0,
         description="A robot slower than a fifth of full speed this long, short of its goal, is stalled [s].",
     )
+    deadlock_priority: Literal["path", "remaining"] = Field(
+        default="path",
+        description="Who goes on in a jam: the robot with the longest path (path: a fixed order), "
+        "or (remaining) a robot that holds the right of way from a jam it won within deadlock_lead_s, "
+        "else the one with the longest way still to go (the least slack before the time limit, so a "
+        "robot that gave way ranks higher each time); ties to the lowest index.",
+    )
+    deadlock_lead_s: float = Field(
+        default=4.0,
+        ge=0,
+        description="With deadlock_priority remaining: how long the winner of a jam keeps the right "
+        "of way over the robots it meets again (renewed by each jam it wins, lost by one it loses), "
+        "so two robots in a corridor do not take turns at giving way [s].",
+    )
     deadlock_retreat_s: float = Field(
         default=2.0,
         gt=0,
@@ -162,7 +176,8 @@ class MotionState(WorldState):
     The bookkeeping is the coordinated expert's memory, kept in the state (like ``progress``) so the
     expert stays a function of the state it labels: ``stall``, seconds a robot has been stalled
     short of its goal; ``retreat``, seconds it still gives way; ``anchor``, the arc length on its
-    own path its retreat has reached; ``hold``, seconds it then still waits there before going on.
+    own path its retreat has reached; ``hold``, seconds it then still waits there before going on;
+    ``lead``, seconds it keeps the right of way it won in a jam (``deadlock_priority: remaining``).
     All zero at the start (and when a file lacks them)."""
 
     progress: Array
@@ -173,9 +188,12 @@ class MotionState(WorldState):
     retreat: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
     anchor: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
     hold: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    lead: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
 
-    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress", "stall", "retreat", "anchor", "hold")
-    BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor", "hold")
+    PER_STEP: ClassVar[tuple[str, ...]] = (
+        "positions", "progress", "stall", "retreat", "anchor", "hold", "lead"
+    )  # fmt: skip
+    BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor", "hold", "lead")
 
     def __post_init__(self) -> None:
         for name in self.BOOKKEEPING:
@@ -474,6 +492,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
         hold = np.where(before.retreat > 0, before.hold, before.hold - dt)
         hold = np.where(hold > 1e-9, hold, 0.0)  # k waits of a step each end after k steps
         giving_way = (retreat > 0) | (hold > 0)
+        lead = np.maximum(before.lead - dt, 0.0)
         anchor = np.where(retreat > 0, np.maximum(before.anchor - c.max_speed * dt, 0.0), before.anchor)
         # Progress goes back with a retreat, so the robot does not rush back to where it gave way.
         yielded = (before.retreat > 0) | (before.hold > 0)
@@ -491,9 +510,17 @@ class MotionTask(Task[MotionState, MotionConfig]):
                     continue  # a robot stalled alone (an obstacle's corner): nothing to give way to
                 # A fixed priority, so two robots never take turns at losing: the longest path
                 # first (the robot with the most to do within the time limit), then the lowest index.
-                # The robots at their goals rank last: they wait longest before coming back.
-                ranked = members[np.lexsort((members, -lengths[b, members, -1], arrived[b, members]))]
+                # Or the longest way left, the right of way a robot won ranking first: without it,
+                # two robots in a corridor would give way to each other in turn. The robots at their
+                # goals rank last: they wait longest before coming back.
+                to_go, leading = lengths[b, members, -1], np.zeros(len(members), dtype=bool)
+                if c.deadlock_priority == "remaining":
+                    to_go, leading = to_go - progress[b, members], lead[b, members] > 0
+                ranked = members[np.lexsort((members, -to_go, ~leading, arrived[b, members]))]
                 losers = ranked[1:][~giving_way[b, ranked[1:]]]  # ranked[0], the winner, goes on
+                if c.deadlock_priority == "remaining":
+                    lead[b, members] = 0.0
+                    lead[b, ranked[0]] = c.deadlock_lead_s
                 retreat[b, losers] = c.deadlock_retreat_s
                 hold[b, losers] = c.deadlock_release_s * np.arange(len(losers))
                 # Where the robot is on its own path (it may have been pushed back from its progress).
@@ -503,7 +530,7 @@ class MotionTask(Task[MotionState, MotionConfig]):
                 anchor[b, losers] = np.minimum(anchor[b, losers], progress[b, losers])
                 stall[b, members] = 0.0
         return dataclasses.replace(
-            after, progress=progress, stall=stall, retreat=retreat, anchor=anchor, hold=hold
+            after, progress=progress, stall=stall, retreat=retreat, anchor=anchor, hold=hold, lead=lead
         )
 
     def step_reach(self, state: MotionState) -> Array:

@@ -201,6 +201,37 @@ def test_in_a_jam_the_longest_path_goes_on_then_the_lowest_index_and_the_others_
     assert (t.step(one_short, np.zeros((1, 3, 2))).retreat == 0).all()  # not stalled long enough yet
 
 
+def test_by_remaining_priority_the_robot_with_the_longer_way_left_goes_on() -> None:
+    # Robot 0's path is the longer (14 m) but it is 10 m along it (4 m to go); robot 1 has 6 m to go.
+    starts, goals = [[10.0, 10.0], [10.5, 10.0]], [[14.0, 10.0], [4.5, 10.0]]
+    paths = np.array([[[0.0, 10.0], [10.0, 10.0], [14.0, 10.0]], [[10.5, 10.0], [4.5, 10.0], [4.5, 10.0]]])
+    for priority, winner in (("path", 0), ("remaining", 1)):
+        t = task(coordination=True, deadlock_priority=priority)
+        s = dataclasses.replace(
+            state(starts, goals, paths=paths[None]),
+            progress=np.array([[10.0, 0.0]]),
+            stall=np.full((1, 2), t.config.deadlock_stall_s),
+        )
+        after = t.step(s, np.zeros((1, 2, 2)))
+        assert after.retreat[0, winner] == 0.0 and after.retreat[0, 1 - winner] > 0, (priority, after.retreat)
+        # The winner holds the right of way (by remaining priority only), the loser has none.
+        expected = [0.0, t.config.deadlock_lead_s] if priority == "remaining" else [0.0, 0.0]
+        np.testing.assert_array_equal(after.lead[0], expected)
+    # The right of way outranks the longer way left, and runs down with time.
+    t = task(coordination=True, deadlock_priority="remaining")
+    led = dataclasses.replace(
+        state(starts, goals, paths=paths[None]),
+        progress=np.array([[10.0, 0.0]]),
+        stall=np.full((1, 2), t.config.deadlock_stall_s),
+        lead=np.array([[0.5, 0.0]]),
+    )
+    after = t.step(led, np.zeros((1, 2, 2)))
+    assert after.retreat[0, 0] == 0.0 and after.retreat[0, 1] > 0
+    np.testing.assert_array_equal(after.lead[0], [t.config.deadlock_lead_s, 0.0])
+    quiet = dataclasses.replace(led, stall=np.zeros((1, 2)))  # no jam: the lead only runs down
+    np.testing.assert_allclose(t.step(quiet, np.zeros((1, 2, 2))).lead[0], [0.5 - t.config.time_step, 0.0])
+
+
 def test_robots_at_their_goals_wait_longest_and_a_release_of_zero_sends_all_back_at_once() -> None:
     # Robot 0 has arrived (at its goal, the longest path of the three); 1 and 2 have not.
     starts = [[10.0, 10.0], [10.5, 10.0], [11.0, 10.0]]
@@ -329,15 +360,21 @@ def test_a_one_lane_corridor_deadlocks_independent_plans_and_the_coordinated_exp
     obstacles = [[x, 10.0 + side * offset, radius] for x in np.arange(7.0, 13.01, 0.5) for side in (1, -1)]
     starts, goals = [[5.0, 10.0], [15.0, 10.0]], [[15.0, 10.0], [5.0, 10.0]]
     records = {}
-    for coordination in (False, True):
-        t = task(duration=30.0, coordination=coordination)
+    # By remaining priority too: without the winner's right of way the two took turns at giving
+    # way, four times each, and never got through.
+    for arm in ("independent", "path", "remaining"):
+        t = task(
+            duration=30.0,
+            coordination=arm != "independent",
+            deadlock_priority="remaining" if arm == "remaining" else "path",
+        )
         rollout = t.rollout(state(starts, goals, obstacles=obstacles), t.expert_policy(), record_expert=False)
-        records[coordination] = t.metrics(rollout)[0]
-        if coordination:  # someone gave way, and never both at once: each jam has one winner
+        records[arm] = t.metrics(rollout)[0]
+        if arm != "independent":  # someone gave way, and never both at once: each jam has one winner
             giving_way = rollout.states.retreat[0] > 0
             assert giving_way.any() and not giving_way.all(axis=1).any()
-    assert records[False]["deadlock"] and records[False]["arrived"] == 0.0, records[False]
-    assert records[True]["success"] == 1.0, records[True]
+    assert records["independent"]["deadlock"] and records["independent"]["arrived"] == 0.0, records
+    assert records["path"]["success"] == 1.0 and records["remaining"]["success"] == 1.0, records
     for record in records.values():  # neither collides: the jam is resolved, not run through
         assert not record["robot_collision"] and not record["obstacle_collision"]
 
