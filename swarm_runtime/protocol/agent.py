@@ -463,7 +463,7 @@ class AgentProtocol:
         self._record_latencies(latencies)
         self._note_silent_peers(choice)
         unused = pending.neighbours.keys() - choice.chosen.keys()
-        counts["aggregates_missed"] += len(unused - self.dead) if unused else 0
+        counts["aggregates_missed"] += len(unused - self.dead)
         counts["aggregates_not_neighbour"] += len(self.held.get(t, {}).keys() - pending.neighbours.keys())
         sends = [
             Send(

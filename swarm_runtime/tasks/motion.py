@@ -190,10 +190,8 @@ class MotionState(WorldState):
     hold: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
     lead: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
 
-    PER_STEP: ClassVar[tuple[str, ...]] = (
-        "positions", "progress", "stall", "retreat", "anchor", "hold", "lead"
-    )  # fmt: skip
     BOOKKEEPING: ClassVar[tuple[str, ...]] = ("stall", "retreat", "anchor", "hold", "lead")
+    PER_STEP: ClassVar[tuple[str, ...]] = ("positions", "progress", *BOOKKEEPING)
 
     def __post_init__(self) -> None:
         for name in self.BOOKKEEPING:
