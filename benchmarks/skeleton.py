@@ -359,8 +359,8 @@ def agent(endpoint: str, n: int, me: int, routing: str = "auto", model: str | No
         token.undeclare()
         for sub in subs:
             sub.undeclare()
-        for agg in aggs:
-            agg.undeclare()
+        # The publishers close with the session: a callback still under way may be putting on one,
+        # and undeclaring it here meanwhile fails ("Already borrowed").
 
 
 if __name__ == "__main__":
